@@ -1,2 +1,26 @@
+//! codemerge: a checkpoint store and model-merging server.
+//!
+//! A request reads top to bottom: `http` (transport) → `codebook` (the domain) → `math` (pure
+//! maths) and `store` (bytes on disk), with `safetensors` for the file format. `math`, `store`
+//! and `safetensors` never import `http` or `codebook`; `http` never touches `store`.
+
+pub mod codebook;
+pub mod config;
+pub mod http;
 pub mod math;
 pub mod safetensors;
+pub mod store;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use codebook::{Limits, Service};
+use http::{auth::Auth, metrics::Metrics, AppState, HttpLimits};
+
+/// Opens a data directory and builds the app around it: what `main` serves and tests drive.
+pub fn open_app(data_dir: &Path, limits: Limits, http_limits: HttpLimits, auth: Auth) -> Result<(axum::Router, Arc<Service>), codebook::Error> {
+    let engines = store::open_data_dir(data_dir)?;
+    let svc = Service::open(engines, limits)?;
+    let state = AppState { svc: svc.clone(), limits: http_limits, auth: Arc::new(auth), metrics: Arc::new(Metrics::default()) };
+    Ok((http::router(state), svc))
+}

@@ -1,1 +1,82 @@
-fn main() {}
+//! The `codemerge` binary: parse the config, open the data directory, serve, shut down on
+//! SIGTERM or Ctrl-C.
+
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use clap::Parser;
+use codemerge::codebook::Limits;
+use codemerge::config::{Cli, Command, ServeArgs};
+use codemerge::http::{auth::Auth, HttpLimits};
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("CODEMERGE_LOG").unwrap_or_else(|_| "info".into()))
+        .init();
+    match Cli::parse().command {
+        Command::Serve(args) => serve(args).await,
+    }
+}
+
+async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let auth = match &args.tokens {
+        Some(path) => Auth::from_file(path).map_err(anyhow::Error::msg)?,
+        None => Auth::default(),
+    };
+    if !args.listen.ip().is_loopback() && !auth.enabled() && !args.insecure {
+        bail!(
+            "refusing to listen on {} without tokens: give --tokens FILE (or CODEMERGE_TOKENS_FILE), or --insecure to allow it anyway",
+            args.listen
+        );
+    }
+    let limits = Limits {
+        max_header_bytes: args.max_header_bytes,
+        max_tensors: args.max_tensors,
+        max_projection_bytes: args.max_projection_bytes,
+        ..Limits::default()
+    };
+    let http_limits = HttpLimits { max_upload_bytes: args.max_upload_bytes, max_json_bytes: args.max_json_bytes };
+    let data_dir = args.data_dir.clone();
+    let (app, _svc) = tokio::task::spawn_blocking(move || codemerge::open_app(&data_dir, limits, http_limits, auth))
+        .await?
+        .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
+    let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
+    tracing::info!(listen = %listener.local_addr()?, data_dir = %args.data_dir.display(), tokens = args.tokens.is_some(), "codemerge is serving");
+
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let server = axum::serve(listener, app).with_graceful_shutdown(async move {
+        shutdown_signal().await;
+        tracing::info!("shutting down: finishing open requests");
+        let _ = stop_tx.send(true);
+    });
+    let timeout = Duration::from_secs(args.shutdown_timeout_s);
+    let mut stop_rx2 = stop_rx.clone();
+    tokio::select! {
+        r = server.into_future() => r?,
+        _ = async move {
+            let _ = stop_rx2.wait_for(|s| *s).await;
+            tokio::time::sleep(timeout).await;
+        } => tracing::warn!(timeout_s = args.shutdown_timeout_s, "open requests did not finish in time; ending them"),
+    }
+    drop(stop_rx);
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

@@ -1,0 +1,596 @@
+//! Uploads: entries (multipart parts, in any order) and the base checkpoint (a raw body).
+//!
+//! The checkpoint arrives in pieces and goes straight through the safetensors stream reader
+//! into [`ChunkSink`], which cuts every tensor into chunks of at most [`CHUNK_BYTES`], checks
+//! float tensors for NaN/inf, and writes each chunk durably before the next piece is read. Only
+//! [`EntryUpload::finish`] touches the index, in one commit; until then the chunks are held by
+//! pins, so an upload that fails or is cut off leaves nothing a reader sees and nothing kept.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use super::config::Eviction;
+use super::records::*;
+use super::{add_refs, json, load_json_chunk, time, Codebook, EntryView, Error, Pins, RefDeltas, Result, Service, CHUNK_BYTES};
+use crate::math::dtype::{first_non_finite, FloatDtype};
+use crate::math::select::top_leverage;
+use crate::safetensors::{build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink};
+use crate::store::{ChunkId, Op};
+
+/// Cuts tensors into chunks and writes them as they arrive.
+pub struct ChunkSink {
+    svc: Arc<Service>,
+    schema: Option<Arc<Schema>>,
+    pins: Pins,
+    buf: Vec<u8>,
+    /// Element offset of `buf` within the current tensor (for NaN messages).
+    buf_start: u64,
+    tensors: Vec<StoredTensor>,
+    raw_header: Option<ChunkId>,
+    raw_header_bytes: u64,
+    /// The distinct chunks written or reused, with their sizes.
+    chunk_sizes: BTreeMap<ChunkId, u64>,
+}
+
+fn sink_err(e: Error) -> SafetensorsError {
+    SafetensorsError::Sink(e.to_string())
+}
+
+impl ChunkSink {
+    pub fn new(svc: Arc<Service>, schema: Option<Arc<Schema>>) -> ChunkSink {
+        let pins = svc.pins();
+        ChunkSink {
+            svc,
+            schema,
+            pins,
+            buf: Vec::new(),
+            buf_start: 0,
+            tensors: Vec::new(),
+            raw_header: None,
+            raw_header_bytes: 0,
+            chunk_sizes: BTreeMap::new(),
+        }
+    }
+
+    /// Writes `data` as a chunk (pinned until this upload ends) and returns its id.
+    pub fn put_chunk(&mut self, data: &[u8]) -> Result<ChunkId> {
+        let id = ChunkId::of(data);
+        self.pins.add(id);
+        self.svc.chunks().put(&id, data)?;
+        self.chunk_sizes.insert(id, data.len() as u64);
+        Ok(id)
+    }
+
+    fn flush(&mut self, index: usize) -> Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let t = &self.tensors[index].info;
+        if let Some(dt) = FloatDtype::from_safetensors_name(&t.dtype) {
+            if let Some(i) = first_non_finite(dt, &self.buf) {
+                return Err(Error::NonFinite(format!(
+                    "tensor `{}` has a NaN or infinite value at element {}; checkpoints must be finite",
+                    t.name,
+                    self.buf_start + i as u64
+                )));
+            }
+            self.buf_start += (self.buf.len() / dt.size()) as u64;
+        }
+        let data = std::mem::take(&mut self.buf);
+        let id = self.put_chunk(&data)?;
+        self.buf = data;
+        self.buf.clear();
+        self.tensors[index].chunks.push(id);
+        Ok(())
+    }
+}
+
+impl TensorSink for ChunkSink {
+    fn header(&mut self, header: &Header, raw_header: &[u8]) -> std::result::Result<(), SafetensorsError> {
+        if let Some(schema) = &self.schema {
+            for t in &header.tensors {
+                schema.check_tensor(t).map_err(|m| sink_err(Error::SchemaMismatch(m)))?;
+            }
+        }
+        self.raw_header = Some(self.put_chunk(raw_header).map_err(sink_err)?);
+        self.raw_header_bytes = raw_header.len() as u64;
+        self.tensors = header.tensors.iter().map(|t| StoredTensor { info: t.clone(), chunks: Vec::new() }).collect();
+        Ok(())
+    }
+
+    fn tensor_data(&mut self, index: usize, _tensor: &TensorInfo, mut bytes: &[u8]) -> std::result::Result<(), SafetensorsError> {
+        while !bytes.is_empty() {
+            let room = CHUNK_BYTES - self.buf.len();
+            let take = room.min(bytes.len());
+            self.buf.extend_from_slice(&bytes[..take]);
+            bytes = &bytes[take..];
+            if self.buf.len() == CHUNK_BYTES {
+                self.flush(index).map_err(sink_err)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn tensor_end(&mut self, index: usize, _tensor: &TensorInfo) -> std::result::Result<(), SafetensorsError> {
+        self.flush(index).map_err(sink_err)?;
+        self.buf_start = 0;
+        Ok(())
+    }
+}
+
+/// A checkpoint being received: the stream reader and its sink.
+pub struct CheckpointIngest {
+    reader: StreamReader,
+    pub sink: ChunkSink,
+}
+
+/// Turns a stream-reader error into the domain's: a sink error carries the domain's message.
+fn reader_err(e: SafetensorsError) -> Error {
+    match e {
+        SafetensorsError::Sink(m) => Error::InvalidUpload(m),
+        other => Error::InvalidSafetensors(format!("the checkpoint is not a valid safetensors file: {other}")),
+    }
+}
+
+impl CheckpointIngest {
+    pub fn new(svc: Arc<Service>, schema: Option<Arc<Schema>>) -> CheckpointIngest {
+        let limits = crate::safetensors::Limits { max_header_bytes: svc.limits.max_header_bytes, max_tensors: svc.limits.max_tensors };
+        CheckpointIngest { reader: StreamReader::new(limits), sink: ChunkSink::new(svc, schema) }
+    }
+
+    pub fn feed(&mut self, data: &[u8]) -> Result<()> {
+        self.reader.feed(data, &mut self.sink).map_err(reader_err)
+    }
+
+    /// Ends the stream; returns the manifest of what was received.
+    pub fn finish(mut self) -> Result<(Manifest, ChunkSink)> {
+        self.reader.finish(&mut self.sink).map_err(reader_err)?;
+        let header = self.sink.raw_header.ok_or_else(|| Error::InvalidSafetensors("the checkpoint has no header".into()))?;
+        let manifest = Manifest { header, header_bytes: self.sink.raw_header_bytes, tensors: std::mem::take(&mut self.sink.tensors) };
+        Ok((manifest, self.sink))
+    }
+}
+
+// A sink error may wrap a typed domain error (schema, NaN); keep its message, pick the code.
+fn classify(e: Error) -> Error {
+    match e {
+        Error::InvalidUpload(m) if m.contains("schema") => Error::SchemaMismatch(m),
+        Error::InvalidUpload(m) if m.contains("NaN or infinite") => Error::NonFinite(m),
+        other => other,
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct UploadResult {
+    #[serde(flatten)]
+    pub entry: EntryView,
+    pub stored_bytes: u64,
+    pub evicted: Vec<u64>,
+}
+
+enum FingerprintPart {
+    Fingerprint(Vec<f32>),
+    Features(Vec<f32>),
+}
+
+#[derive(Clone, Debug)]
+enum Parent {
+    Seq(u64),
+    Base,
+}
+
+/// One `POST .../entries`: parts arrive in any order; `finish` validates and commits.
+pub struct EntryUpload {
+    svc: Arc<Service>,
+    cb: Arc<Codebook>,
+    checkpoint: Option<CheckpointIngest>,
+    checkpoint_done: Option<(Manifest, ChunkSink)>,
+    vector: Option<FingerprintPart>,
+    metadata: Option<serde_json::Value>,
+    parent: Option<Parent>,
+    key: Option<String>,
+}
+
+/// Decodes a vector part: a JSON array of numbers, or little-endian f32 bytes.
+fn decode_vector(what: &str, bytes: &[u8], binary: bool) -> Result<Vec<f32>> {
+    let v: Vec<f32> = if binary {
+        if bytes.len() % 4 != 0 {
+            return Err(Error::InvalidFingerprint(format!(
+                "the {what} part is {} bytes, not a whole number of little-endian f32 values",
+                bytes.len()
+            )));
+        }
+        bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    } else {
+        let nums: Vec<f64> = serde_json::from_slice(bytes).map_err(|e| {
+            Error::InvalidFingerprint(format!("the {what} part must be a JSON array of numbers (or f32 bytes sent as application/octet-stream): {e}"))
+        })?;
+        nums.into_iter().map(|x| x as f32).collect()
+    };
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(Error::NonFinite(format!("the {what} has a NaN or infinite value at index {i} (also after conversion to f32)")));
+    }
+    Ok(v)
+}
+
+impl EntryUpload {
+    pub fn new(svc: &Arc<Service>, name: &str) -> Result<EntryUpload> {
+        let cb = svc.codebook(name)?;
+        Ok(EntryUpload { svc: svc.clone(), cb, checkpoint: None, checkpoint_done: None, vector: None, metadata: None, parent: None, key: None })
+    }
+
+    fn dup(&self, part: &str) -> Error {
+        Error::InvalidUpload(format!("the `{part}` part appears twice; send each part once"))
+    }
+
+    pub fn checkpoint_start(&mut self) -> Result<()> {
+        if self.checkpoint.is_some() || self.checkpoint_done.is_some() {
+            return Err(self.dup("checkpoint"));
+        }
+        let schema = self.cb.lock().schema.clone();
+        self.checkpoint = Some(CheckpointIngest::new(self.svc.clone(), schema));
+        Ok(())
+    }
+
+    pub fn checkpoint_data(&mut self, data: &[u8]) -> Result<()> {
+        match &mut self.checkpoint {
+            Some(c) => c.feed(data).map_err(classify),
+            None => Err(Error::Internal("checkpoint data before its start".into())),
+        }
+    }
+
+    pub fn checkpoint_end(&mut self) -> Result<()> {
+        let c = self.checkpoint.take().ok_or_else(|| Error::Internal("checkpoint end before its start".into()))?;
+        self.checkpoint_done = Some(c.finish().map_err(classify)?);
+        Ok(())
+    }
+
+    /// A small part (everything but the checkpoint), whole.
+    pub fn part(&mut self, name: &str, binary: bool, bytes: &[u8]) -> Result<()> {
+        match name {
+            "fingerprint" | "features" => {
+                if self.vector.is_some() {
+                    return Err(Error::InvalidUpload("send one of `fingerprint` or `features`, once".into()));
+                }
+                let v = decode_vector(name, bytes, binary)?;
+                self.vector = Some(if name == "fingerprint" { FingerprintPart::Fingerprint(v) } else { FingerprintPart::Features(v) });
+            }
+            "metadata" => {
+                if self.metadata.is_some() {
+                    return Err(self.dup(name));
+                }
+                let max = self.svc.limits.max_metadata_bytes;
+                if bytes.len() > max {
+                    return Err(Error::TooLarge(format!("the metadata part is {} bytes; the limit is {max}", bytes.len())));
+                }
+                let v: serde_json::Value = serde_json::from_slice(bytes)
+                    .map_err(|e| Error::InvalidUpload(format!("the metadata part must be a JSON object: {e}")))?;
+                if !v.is_object() {
+                    return Err(Error::InvalidUpload("the metadata part must be a JSON object".into()));
+                }
+                self.metadata = Some(v);
+            }
+            "parent" => {
+                if self.parent.is_some() {
+                    return Err(self.dup(name));
+                }
+                let s = std::str::from_utf8(bytes).unwrap_or("").trim();
+                self.parent = Some(if s == "base" {
+                    Parent::Base
+                } else {
+                    Parent::Seq(s.parse::<u64>().map_err(|_| {
+                        Error::InvalidUpload(format!("the parent part must be an entry's seq or `base`, got `{s}`"))
+                    })?)
+                });
+            }
+            "key" => {
+                if self.key.is_some() {
+                    return Err(self.dup(name));
+                }
+                let s = std::str::from_utf8(bytes).map_err(|_| Error::InvalidUpload("the key part must be UTF-8 text".into()))?;
+                if s.is_empty() || s.len() > 256 {
+                    return Err(Error::InvalidUpload("the key part must be 1 to 256 bytes".into()));
+                }
+                self.key = Some(s.to_string());
+            }
+            other => {
+                return Err(Error::InvalidUpload(format!(
+                    "unknown part `{other}`; the parts are fingerprint or features, checkpoint, metadata, parent, key"
+                )))
+            }
+        }
+        Ok(())
+    }
+
+    pub fn finish(self) -> Result<(UploadResult, bool)> {
+        let name = self.cb.name.clone();
+        if self.checkpoint.is_some() {
+            return Err(Error::Internal("checkpoint part not ended".into()));
+        }
+        let (uploaded, mut sink) = self
+            .checkpoint_done
+            .ok_or_else(|| Error::InvalidUpload("the upload has no `checkpoint` part (a safetensors file)".into()))?;
+        let vector = self
+            .vector
+            .ok_or_else(|| Error::InvalidUpload("the upload has neither a `fingerprint` nor a `features` part".into()))?;
+
+        // Everything that needs the codebook's current state happens under its lock, so the
+        // parent cannot vanish and seqs come out in order.
+        let mut state = self.cb.lock();
+        let config = state.record.config.clone();
+        let z = match vector {
+            FingerprintPart::Fingerprint(z) => z,
+            FingerprintPart::Features(f) => match &state.projection {
+                Some(p) => p.project(&f).map_err(|e| Error::InvalidFingerprint(e.to_string()))?,
+                None => {
+                    return Err(Error::InvalidUpload(format!(
+                        "codebook `{name}` has no feature_dim, so it cannot project features; send a `fingerprint` part instead"
+                    )))
+                }
+            },
+        };
+        if z.len() != config.fingerprint_dim {
+            return Err(Error::InvalidFingerprint(format!(
+                "the fingerprint has {} values; codebook `{name}` expects fingerprint_dim = {}",
+                z.len(),
+                config.fingerprint_dim
+            )));
+        }
+
+        // Compose the stored manifest: inherit missing tensors from the parent.
+        let parent_manifest = match &self.parent {
+            None => None,
+            Some(Parent::Base) => {
+                let id = state.record.base.ok_or_else(|| Error::BaseNotFound(name.clone()))?;
+                Some(load_json_chunk::<Manifest>(self.svc.chunks(), &id, "manifest")?)
+            }
+            Some(Parent::Seq(seq)) => {
+                let e = state.entries.get(seq).ok_or_else(|| {
+                    Error::InvalidUpload(format!("the parent entry {seq} does not exist in codebook `{name}`"))
+                })?;
+                Some(load_json_chunk::<Manifest>(self.svc.chunks(), &e.manifest, "manifest")?)
+            }
+        };
+        let manifest = match parent_manifest {
+            None => uploaded,
+            Some(parent) => inherit(&mut sink, uploaded, &parent)?,
+        };
+        let new_schema = Schema::of(&manifest.tensors.iter().map(|t| t.info.clone()).collect::<Vec<_>>());
+        let mut fixes_schema = None;
+        match &state.schema {
+            Some(schema) => check_complete(schema, &new_schema)?,
+            None => fixes_schema = Some(sink.put_chunk(&json(&new_schema))?),
+        }
+        let manifest_id = sink.put_chunk(&json(&manifest))?;
+        let logical_bytes = manifest.logical_bytes();
+        let metadata = self.metadata.unwrap_or_else(|| serde_json::json!({}));
+
+        let z_bytes: Vec<u8> = z.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let digest = {
+            let mut h = blake3::Hasher::new();
+            h.update(&z_bytes);
+            h.update(manifest_id.to_hex().as_bytes());
+            h.update(&json(&metadata));
+            h.finalize().to_hex().to_string()
+        };
+        if let Some(key) = &self.key {
+            if let Some(v) = self.svc.index().get(&idem_key(&name, key))? {
+                let kr: KeyRecord = super::parse("idempotency record", &v)?;
+                if kr.digest != digest {
+                    return Err(Error::IdempotencyConflict(format!(
+                        "idempotency key `{key}` was used for entry {} with other content; use a new key for a new entry",
+                        kr.seq
+                    )));
+                }
+                let entry = state.entry(&name, kr.seq)?;
+                let view = EntryView::of(entry);
+                return Ok((UploadResult { entry: view, stored_bytes: 0, evicted: vec![] }, false));
+            }
+        }
+
+        // The commit: the entry, its fingerprint, its references, the record, evictions.
+        let seq = state.record.next_seq;
+        let mut chunks: Vec<ChunkId> = manifest.tensors.iter().flat_map(|t| t.chunks.iter().copied()).collect();
+        chunks.push(manifest.header);
+        chunks.push(manifest_id);
+        chunks.sort();
+        chunks.dedup();
+        let sizes = |id: &ChunkId| sink.chunk_sizes.get(id).copied();
+        let mut deltas = RefDeltas::new();
+        for id in &chunks {
+            let bytes = match sizes(id) {
+                Some(b) => b,
+                None => self.svc.index().get(&global_ref_key(id))?.and_then(|v| RefCount::decode(&v)).map(|r| r.bytes).unwrap_or(0),
+            };
+            add_refs(&mut deltas, [(*id, bytes)], 1);
+        }
+        let entry = EntryRecord { seq, created_at: time::now_rfc3339(), metadata, logical_bytes, manifest: manifest_id, chunks };
+        let mut record = state.record.clone();
+        record.next_seq = seq + 1;
+        let mut ops = vec![
+            Op::Put(entry_key(&name, seq), json(&entry)),
+            Op::Put(fingerprint_key(&name, seq), z_bytes),
+        ];
+        if let Some(key) = &self.key {
+            ops.push(Op::Put(idem_key(&name, key), json(&KeyRecord { seq, digest })));
+        }
+        let mut schema_arc = None;
+        if let Some(schema_id) = fixes_schema {
+            record.schema = Some(schema_id);
+            add_refs(&mut deltas, [(schema_id, sink.chunk_sizes[&schema_id])], 1);
+            schema_arc = Some(Arc::new(new_schema));
+        }
+
+        // Eviction is decided with the new entry counted, and committed with it.
+        state.scores.insert(seq, &z);
+        let mut evicted = Vec::new();
+        if let Some(cap) = config.capacity {
+            let over = (state.entries.len() as u64 + 1).saturating_sub(cap) as usize;
+            if over > 0 {
+                let candidates: Vec<u64> = match config.eviction {
+                    Eviction::Oldest => state.entries.keys().take(over).copied().collect(),
+                    Eviction::LowestLeverage => {
+                        let params = state.params();
+                        let scores = match state.scores.scores(&params) {
+                            Ok(s) => s,
+                            Err(e) => {
+                                state.scores.remove(seq);
+                                return Err(e);
+                            }
+                        };
+                        let seqs = state.scores.seqs().to_vec();
+                        // Lowest first: the reverse of the leverage order (which breaks ties by larger seq first).
+                        let order = top_leverage(&seqs, &scores, seqs.len()).unwrap_or_default();
+                        order.iter().rev().map(|&i| seqs[i]).filter(|&s| s != seq).take(over).collect()
+                    }
+                };
+                for victim in candidates {
+                    let e = state.entries[&victim].clone();
+                    state.delete_ops(&name, &e, self.svc.index(), &mut ops, &mut deltas)?;
+                    evicted.push(victim);
+                }
+            }
+        }
+        let new_bytes = match self.svc.commit(&name, ops, &deltas, Some(&mut record)) {
+            Ok(b) => b,
+            Err(e) => {
+                state.scores.remove(seq);
+                return Err(e);
+            }
+        };
+        state.record = record;
+        if schema_arc.is_some() {
+            state.schema = schema_arc;
+        }
+        for v in &evicted {
+            state.forget(*v);
+        }
+        let view = EntryView::of(&entry);
+        state.entries.insert(seq, entry);
+        drop(state);
+        drop(sink);
+        Ok((UploadResult { entry: view, stored_bytes: new_bytes, evicted }, true))
+    }
+}
+
+/// Every schema tensor must be in a complete checkpoint; names the first one that is not.
+fn check_complete(schema: &Schema, got: &Schema) -> Result<()> {
+    for t in &schema.tensors {
+        match got.get(&t.name) {
+            None => {
+                return Err(Error::SchemaMismatch(format!(
+                    "the checkpoint has no tensor `{}`, which the codebook's schema has (send `parent` to inherit missing tensors)",
+                    t.name
+                )))
+            }
+            Some(g) if g != t => {
+                return Err(Error::SchemaMismatch(format!(
+                    "tensor `{}` is {} {:?} but the codebook's schema has {} {:?}",
+                    t.name, g.dtype, g.shape, t.dtype, t.shape
+                )))
+            }
+            Some(_) => {}
+        }
+    }
+    if let Some(extra) = got.tensors.iter().find(|t| schema.get(&t.name).is_none()) {
+        return Err(Error::SchemaMismatch(format!("tensor `{}` is not in the codebook's schema", extra.name)));
+    }
+    Ok(())
+}
+
+/// Completes a partial upload with the parent's tensors: the result has the parent's tensor
+/// order and a freshly written header (the uploaded header describes only the uploaded part).
+fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Result<Manifest> {
+    let mut own: BTreeMap<String, StoredTensor> = uploaded.tensors.into_iter().map(|t| (t.info.name.clone(), t)).collect();
+    let mut parts = Vec::with_capacity(parent.tensors.len());
+    for p in &parent.tensors {
+        let t = own.remove(&p.info.name).unwrap_or_else(|| p.clone());
+        // The parent's chunks become ours: pin them until the commit holds a reference.
+        sink.pins.extend(&t.chunks);
+        parts.push(t);
+    }
+    if let Some((name, _)) = own.into_iter().next() {
+        return Err(Error::SchemaMismatch(format!("tensor `{name}` is not in the parent checkpoint")));
+    }
+    let layout: Vec<(String, String, Vec<u64>)> = parts.iter().map(|t| (t.info.name.clone(), t.info.dtype.clone(), t.info.shape.clone())).collect();
+    let (prefix, infos) = build_header(&layout, None).map_err(|e| Error::Internal(e.to_string()))?;
+    for (t, info) in parts.iter_mut().zip(infos) {
+        t.info = info;
+    }
+    let header = sink.put_chunk(&prefix[8..])?;
+    Ok(Manifest { header, header_bytes: (prefix.len() - 8) as u64, tensors: parts })
+}
+
+/// `PUT .../base`: a raw safetensors body. Replaces an earlier base; must match the schema.
+pub struct BaseUpload {
+    svc: Arc<Service>,
+    cb: Arc<Codebook>,
+    ingest: CheckpointIngest,
+}
+
+impl BaseUpload {
+    pub fn new(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
+        let cb = svc.codebook(name)?;
+        let schema = cb.lock().schema.clone();
+        Ok(BaseUpload { svc: svc.clone(), ingest: CheckpointIngest::new(svc.clone(), schema), cb })
+    }
+
+    pub fn feed(&mut self, data: &[u8]) -> Result<()> {
+        self.ingest.feed(data).map_err(classify)
+    }
+
+    /// Returns whether this codebook had no base before, and the base's size in bytes.
+    pub fn finish(self) -> Result<(bool, u64)> {
+        let name = self.cb.name.clone();
+        let (manifest, mut sink) = self.ingest.finish().map_err(classify)?;
+        let mut state = self.cb.lock();
+        let new_schema = Schema::of(&manifest.tensors.iter().map(|t| t.info.clone()).collect::<Vec<_>>());
+        let mut record = state.record.clone();
+        let mut deltas = RefDeltas::new();
+        let mut schema_arc = None;
+        match &state.schema {
+            Some(schema) => check_complete(schema, &new_schema)?,
+            None => {
+                let id = sink.put_chunk(&json(&new_schema))?;
+                record.schema = Some(id);
+                add_refs(&mut deltas, [(id, sink.chunk_sizes[&id])], 1);
+                schema_arc = Some(Arc::new(new_schema));
+            }
+        }
+        let manifest_id = sink.put_chunk(&json(&manifest))?;
+        let mut chunks: Vec<ChunkId> = manifest.tensors.iter().flat_map(|t| t.chunks.iter().copied()).collect();
+        chunks.push(manifest.header);
+        chunks.push(manifest_id);
+        chunks.sort();
+        chunks.dedup();
+        for id in &chunks {
+            add_refs(&mut deltas, [(*id, sink.chunk_sizes.get(id).copied().unwrap_or(0))], 1);
+        }
+        // Release the previous base's references.
+        let created = record.base.is_none();
+        if let Some(old) = record.base {
+            let old_manifest: Manifest = load_json_chunk(self.svc.chunks(), &old, "manifest")?;
+            let mut old_chunks: Vec<ChunkId> = old_manifest.tensors.iter().flat_map(|t| t.chunks.iter().copied()).collect();
+            old_chunks.push(old_manifest.header);
+            old_chunks.push(old);
+            old_chunks.sort();
+            old_chunks.dedup();
+            for id in old_chunks {
+                let bytes = self.svc.index().get(&global_ref_key(&id))?.and_then(|v| RefCount::decode(&v)).map(|r| r.bytes).unwrap_or(0);
+                add_refs(&mut deltas, [(id, bytes)], -1);
+            }
+        }
+        record.base = Some(manifest_id);
+        record.base_logical_bytes = manifest.logical_bytes();
+        self.svc.commit(&name, vec![], &deltas, Some(&mut record))?;
+        state.record = record;
+        if schema_arc.is_some() {
+            state.schema = schema_arc;
+        }
+        drop(state);
+        drop(sink);
+        Ok((created, manifest.logical_bytes()))
+    }
+}

@@ -1,0 +1,216 @@
+//! Leverage reports and selections (spec §3.2–3.3): which entries, in which order, with which
+//! weights. Pure maths lives in `math`; this file maps requests onto it.
+
+use serde::{Deserialize, Serialize};
+
+use super::config::{validate_lambda, WeightsKind};
+use super::state::State;
+use super::{Error, Result, Service};
+use crate::math::leverage::{LeverageParams, Normalization};
+use crate::math::select;
+
+/// Overrides of the codebook's leverage parameters (a request may take a slower path).
+#[derive(Clone, Debug, Default, Deserialize)]
+pub struct LeverageOverrides {
+    pub lambda: Option<f64>,
+    pub normalization: Option<Normalization>,
+    pub center: Option<bool>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(untagged)]
+pub enum WeightsSpec {
+    Kind(WeightsKind),
+    List(Vec<f64>),
+}
+
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelectRequest {
+    pub strategy: Option<String>,
+    pub k: Option<usize>,
+    pub seed: Option<u64>,
+    pub seqs: Option<Vec<u64>>,
+    pub weights: Option<WeightsSpec>,
+    pub lambda: Option<f64>,
+    pub normalization: Option<Normalization>,
+    pub center: Option<bool>,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Selected {
+    pub seq: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub score: Option<f64>,
+    pub weight: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SeqScore {
+    pub seq: u64,
+    pub score: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct LeverageReport {
+    pub n: usize,
+    pub lambda: f64,
+    pub normalization: Normalization,
+    pub center: bool,
+    pub scores: Vec<SeqScore>,
+    pub top_k: Vec<Selected>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Strategy {
+    Leverage,
+    Recent,
+    Random,
+    KmeansPp,
+    Explicit,
+}
+
+impl Strategy {
+    pub fn parse(s: &str) -> Result<Strategy> {
+        Ok(match s {
+            "leverage" => Strategy::Leverage,
+            "recent" => Strategy::Recent,
+            "random" => Strategy::Random,
+            // `+` means a space in a query string, so `kmeans++` may arrive as `kmeans  `.
+            "kmeans++" | "kmeanspp" | "kmeans  " => Strategy::KmeansPp,
+            "explicit" => Strategy::Explicit,
+            other => {
+                return Err(Error::UnsupportedStrategy(format!(
+                    "unknown strategy `{other}`; use leverage, recent, random, kmeans++ (or kmeanspp) or explicit"
+                )))
+            }
+        })
+    }
+}
+
+fn params_with(state: &State, o: &LeverageOverrides, k: Option<usize>) -> Result<LeverageParams> {
+    let mut p = state.params();
+    if let Some(l) = o.lambda {
+        validate_lambda(l).map_err(Error::InvalidParameter)?;
+        p.lambda = l;
+    }
+    if let Some(n) = o.normalization {
+        p.normalization = n;
+    }
+    if let Some(c) = o.center {
+        p.center = c;
+    }
+    // A request's k changes how many are selected, not c (spec §3.2).
+    let _ = k;
+    Ok(p)
+}
+
+fn check_k(k: usize) -> Result<usize> {
+    if k == 0 {
+        return Err(Error::InvalidParameter("k must be at least 1".into()));
+    }
+    Ok(k)
+}
+
+fn leverage_selection(state: &mut State, params: &LeverageParams, k: usize, weights: WeightsKind) -> Result<(Vec<f64>, Vec<Selected>)> {
+    let scores = state.scores.scores(params)?;
+    let seqs = state.scores.seqs();
+    let order = select::top_leverage(seqs, &scores, k)?;
+    let picked: Vec<f64> = order.iter().map(|&i| scores[i]).collect();
+    let w = match weights {
+        WeightsKind::Leverage => select::leverage_weights(&picked),
+        WeightsKind::Uniform => select::uniform_weights(order.len()),
+    };
+    let sel = order.iter().zip(w).map(|(&i, w)| Selected { seq: seqs[i], score: Some(scores[i]), weight: w }).collect();
+    Ok((scores, sel))
+}
+
+impl Service {
+    pub fn leverage(&self, name: &str, o: &LeverageOverrides, k: Option<usize>) -> Result<LeverageReport> {
+        let cb = self.codebook(name)?;
+        let mut state = cb.lock();
+        let params = params_with(&state, o, k)?;
+        let k = check_k(k.unwrap_or(state.record.config.top_k))?;
+        let weights = state.record.config.weights;
+        let (scores, top_k) = leverage_selection(&mut state, &params, k, weights)?;
+        let seqs = state.scores.seqs();
+        Ok(LeverageReport {
+            n: seqs.len(),
+            lambda: params.lambda,
+            normalization: params.normalization,
+            center: params.center,
+            scores: seqs.iter().zip(&scores).map(|(&seq, &score)| SeqScore { seq, score }).collect(),
+            top_k,
+        })
+    }
+
+    pub fn select(&self, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
+        let cb = self.codebook(name)?;
+        let mut state = cb.lock();
+        select_in(&mut state, name, req)
+    }
+}
+
+/// Resolves a selection against a locked codebook state.
+pub(crate) fn select_in(state: &mut State, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
+    let strategy = Strategy::parse(req.strategy.as_deref().unwrap_or("leverage"))?;
+    if strategy != Strategy::Explicit && (req.seqs.is_some() || matches!(req.weights, Some(WeightsSpec::List(_)))) {
+        return Err(Error::InvalidParameter("`seqs` and a list of `weights` go with strategy `explicit`".into()));
+    }
+    if state.scores.len() == 0 {
+        return Err(Error::Empty(name.to_string()));
+    }
+    let k = check_k(req.k.unwrap_or(state.record.config.top_k))?;
+    let seqs = state.scores.seqs().to_vec();
+    let uniform = |idx: Vec<usize>| {
+        let w = select::uniform_weights(idx.len());
+        idx.into_iter().zip(w).map(|(i, w)| Selected { seq: seqs[i], score: None, weight: w }).collect::<Vec<_>>()
+    };
+    let seed = req.seed.unwrap_or(0);
+    Ok(match strategy {
+        Strategy::Leverage => {
+            let o = LeverageOverrides { lambda: req.lambda, normalization: req.normalization, center: req.center };
+            let params = params_with(state, &o, Some(k))?;
+            let weights = match &req.weights {
+                Some(WeightsSpec::Kind(w)) => *w,
+                _ => state.record.config.weights,
+            };
+            leverage_selection(state, &params, k, weights)?.1
+        }
+        Strategy::Recent => uniform(select::recent(&seqs, k)?),
+        Strategy::Random => uniform(select::random(&seqs, k, seed)?),
+        Strategy::KmeansPp => uniform(select::kmeans_pp(state.scores.z(), state.scores.dim(), &seqs, k, seed)?),
+        Strategy::Explicit => {
+            let list = req.seqs.clone().unwrap_or_default();
+            if list.is_empty() {
+                return Err(Error::InvalidParameter("strategy `explicit` needs a non-empty `seqs` list".into()));
+            }
+            let mut seen = std::collections::HashSet::new();
+            for s in &list {
+                if !state.entries.contains_key(s) {
+                    return Err(Error::EntryNotFound { codebook: name.to_string(), seq: *s });
+                }
+                if !seen.insert(*s) {
+                    return Err(Error::InvalidParameter(format!("seq {s} appears twice in `seqs`")));
+                }
+            }
+            let w = match &req.weights {
+                Some(WeightsSpec::List(w)) => {
+                    if w.len() != list.len() {
+                        return Err(Error::InvalidParameter(format!(
+                            "`weights` has {} values for {} seqs; give one weight per seq",
+                            w.len(),
+                            list.len()
+                        )));
+                    }
+                    select::normalize_weights(w)?
+                }
+                Some(WeightsSpec::Kind(WeightsKind::Leverage)) => {
+                    return Err(Error::InvalidParameter("with strategy `explicit`, `weights` is a list of numbers".into()))
+                }
+                _ => select::uniform_weights(list.len()),
+            };
+            list.into_iter().zip(w).map(|(seq, weight)| Selected { seq, score: None, weight }).collect()
+        }
+    })
+}

@@ -1,0 +1,176 @@
+//! What the domain keeps in the index, and under which keys. Everything here is small: the big
+//! things (checkpoint bytes, manifests, schemas) are chunks, and records name them by hash.
+//!
+//! Keys (codebook names never contain `\0`, so it separates safely):
+//! - `cb/{name}`               → [`CodebookRecord`] (JSON)
+//! - `en/{name}\0{seq:be64}`   → [`EntryRecord`] (JSON)
+//! - `fp/{name}\0{seq:be64}`   → the fingerprint, little-endian f32
+//! - `ik/{name}\0{key}`        → [`KeyRecord`] (JSON), idempotency keys
+//! - `cr/{name}\0{chunk}`      → [`RefCount`] of that chunk held by this codebook
+//! - `gr/{chunk}`              → [`RefCount`] over all codebooks; a chunk with none is garbage
+
+use serde::{Deserialize, Serialize};
+
+use super::config::CodebookConfig;
+use crate::safetensors::TensorInfo;
+use crate::store::ChunkId;
+
+pub fn codebook_key(name: &str) -> Vec<u8> {
+    format!("cb/{name}").into_bytes()
+}
+pub const CODEBOOK_PREFIX: &[u8] = b"cb/";
+
+fn scoped(tag: &str, name: &str, rest: &[u8]) -> Vec<u8> {
+    let mut k = format!("{tag}/{name}\0").into_bytes();
+    k.extend_from_slice(rest);
+    k
+}
+pub fn scope_prefix(tag: &str, name: &str) -> Vec<u8> {
+    scoped(tag, name, &[])
+}
+pub fn entry_key(name: &str, seq: u64) -> Vec<u8> {
+    scoped("en", name, &seq.to_be_bytes())
+}
+pub fn fingerprint_key(name: &str, seq: u64) -> Vec<u8> {
+    scoped("fp", name, &seq.to_be_bytes())
+}
+pub fn idem_key(name: &str, key: &str) -> Vec<u8> {
+    scoped("ik", name, key.as_bytes())
+}
+pub fn codebook_ref_key(name: &str, id: &ChunkId) -> Vec<u8> {
+    scoped("cr", name, &id.0)
+}
+pub fn global_ref_key(id: &ChunkId) -> Vec<u8> {
+    let mut k = b"gr/".to_vec();
+    k.extend_from_slice(&id.0);
+    k
+}
+pub fn chunk_of_global_ref_key(key: &[u8]) -> Option<ChunkId> {
+    key.strip_prefix(b"gr/".as_slice())
+        .and_then(|r| <[u8; 32]>::try_from(r).ok())
+        .map(ChunkId)
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CodebookRecord {
+    pub name: String,
+    pub config: CodebookConfig,
+    pub created_at: String,
+    /// The seq the next entry gets; seqs are never reused.
+    pub next_seq: u64,
+    /// The schema chunk (a JSON [`Schema`]) once a checkpoint or the base fixed it.
+    pub schema: Option<ChunkId>,
+    /// The base checkpoint's manifest chunk.
+    pub base: Option<ChunkId>,
+    pub base_logical_bytes: u64,
+    /// Bytes of the distinct chunks this codebook references.
+    pub stored_bytes: u64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EntryRecord {
+    pub seq: u64,
+    pub created_at: String,
+    pub metadata: serde_json::Value,
+    pub logical_bytes: u64,
+    pub manifest: ChunkId,
+    /// Every distinct chunk the entry references (manifest, header, data): what its deletion
+    /// releases.
+    pub chunks: Vec<ChunkId>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct KeyRecord {
+    pub seq: u64,
+    pub digest: String,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RefCount {
+    pub count: u64,
+    pub bytes: u64,
+}
+
+impl RefCount {
+    pub fn encode(&self) -> Vec<u8> {
+        let mut v = self.count.to_le_bytes().to_vec();
+        v.extend_from_slice(&self.bytes.to_le_bytes());
+        v
+    }
+    pub fn decode(v: &[u8]) -> Option<RefCount> {
+        if v.len() != 16 {
+            return None;
+        }
+        let count = u64::from_le_bytes(v[..8].try_into().ok()?);
+        let bytes = u64::from_le_bytes(v[8..].try_into().ok()?);
+        Some(RefCount { count, bytes })
+    }
+}
+
+/// A stored checkpoint: how to rebuild its safetensors bytes from chunks.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    /// The raw JSON header (the bytes after the 8-byte length), as a chunk: a download gives back
+    /// the uploaded file byte for byte.
+    pub header: ChunkId,
+    pub header_bytes: u64,
+    /// In data-offset order.
+    pub tensors: Vec<StoredTensor>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct StoredTensor {
+    #[serde(flatten)]
+    pub info: TensorInfo,
+    pub chunks: Vec<ChunkId>,
+}
+
+impl Manifest {
+    pub fn logical_bytes(&self) -> u64 {
+        8 + self.header_bytes + self.tensors.iter().map(|t| t.info.nbytes()).sum::<u64>()
+    }
+    pub fn tensor(&self, name: &str) -> Option<&StoredTensor> {
+        self.tensors.iter().find(|t| t.info.name == name)
+    }
+}
+
+/// The tensors every checkpoint of a codebook must have: names, dtypes, shapes, in the order of
+/// the checkpoint that fixed them.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Schema {
+    pub tensors: Vec<SchemaTensor>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SchemaTensor {
+    pub name: String,
+    pub dtype: String,
+    pub shape: Vec<u64>,
+}
+
+impl Schema {
+    pub fn of(tensors: &[TensorInfo]) -> Schema {
+        Schema {
+            tensors: tensors
+                .iter()
+                .map(|t| SchemaTensor { name: t.name.clone(), dtype: t.dtype.clone(), shape: t.shape.clone() })
+                .collect(),
+        }
+    }
+
+    pub fn get(&self, name: &str) -> Option<&SchemaTensor> {
+        self.tensors.iter().find(|t| t.name == name)
+    }
+
+    /// Checks one uploaded tensor against the schema; the message names the tensor.
+    pub fn check_tensor(&self, t: &TensorInfo) -> Result<(), String> {
+        match self.get(&t.name) {
+            None => Err(format!("tensor `{}` is not in the codebook's schema", t.name)),
+            Some(s) if s.dtype != t.dtype || s.shape != t.shape => Err(format!(
+                "tensor `{}` is {} {:?} but the codebook's schema has {} {:?}",
+                t.name, t.dtype, t.shape, s.dtype, s.shape
+            )),
+            Some(_) => Ok(()),
+        }
+    }
+}

@@ -1,0 +1,53 @@
+//! Command line and environment. Every option has an env var `CODEMERGE_*` and a stated default.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "codemerge", version, about = "Checkpoint codebooks with leverage-guided, sign-consistent merging")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP server.
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on. A non-loopback address needs --tokens (or --insecure).
+    #[arg(long, env = "CODEMERGE_LISTEN", default_value = "127.0.0.1:7070")]
+    pub listen: SocketAddr,
+    /// Where the index (sled) and the chunk files live.
+    #[arg(long, env = "CODEMERGE_DATA_DIR", default_value = "./codemerge-data")]
+    pub data_dir: PathBuf,
+    /// JSON list of bearer tokens: [{"token": "...", "role": "admin|writer|reader", "codebooks": ["glob", ...]}].
+    #[arg(long, env = "CODEMERGE_TOKENS_FILE")]
+    pub tokens: Option<PathBuf>,
+    /// Allow a non-loopback --listen without tokens.
+    #[arg(long, env = "CODEMERGE_INSECURE", default_value_t = false)]
+    pub insecure: bool,
+    /// Largest upload body (entries, base), in bytes.
+    #[arg(long, env = "CODEMERGE_MAX_UPLOAD_BYTES", default_value_t = 16 << 30)]
+    pub max_upload_bytes: u64,
+    /// Largest JSON body or small multipart part (fingerprint, features, metadata), in bytes.
+    #[arg(long, env = "CODEMERGE_MAX_JSON_BYTES", default_value_t = 64 << 20)]
+    pub max_json_bytes: usize,
+    /// Largest safetensors JSON header, in bytes (the reference crate's limit by default).
+    #[arg(long, env = "CODEMERGE_MAX_HEADER_BYTES", default_value_t = 100_000_000)]
+    pub max_header_bytes: u64,
+    /// Most tensors in one checkpoint.
+    #[arg(long, env = "CODEMERGE_MAX_TENSORS", default_value_t = 100_000)]
+    pub max_tensors: usize,
+    /// Largest `gaussian` projection matrix a codebook may hold in memory, in bytes.
+    #[arg(long, env = "CODEMERGE_MAX_PROJECTION_BYTES", default_value_t = 1 << 30)]
+    pub max_projection_bytes: usize,
+    /// Seconds a shutdown waits for open requests (streams included) before it ends them.
+    #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
+    pub shutdown_timeout_s: u64,
+}

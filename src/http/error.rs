@@ -1,0 +1,86 @@
+//! The one place where errors become status codes and the one error body:
+//! `{"error": {"code": "snake_case", "message": "..."}}`. Internal details are logged here,
+//! once, and never sent to clients.
+
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+
+use crate::codebook::Error;
+use crate::store::StoreError;
+
+#[derive(Debug)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
+        ApiError { status, code, message: message.into() }
+    }
+    pub fn bad_request(message: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::BAD_REQUEST, "invalid_request", message)
+    }
+    pub fn unprocessable(code: &'static str, message: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, code, message)
+    }
+    pub fn too_large(message: impl Into<String>) -> ApiError {
+        ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", message)
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = serde_json::json!({"error": {"code": self.code, "message": self.message}});
+        (self.status, Json(body)).into_response()
+    }
+}
+
+impl From<Error> for ApiError {
+    fn from(e: Error) -> ApiError {
+        use StatusCode as S;
+        let msg = e.to_string();
+        let (status, code) = match &e {
+            Error::InvalidName(_) => (S::BAD_REQUEST, "invalid_name"),
+            Error::InvalidConfig(_) => (S::UNPROCESSABLE_ENTITY, "invalid_config"),
+            Error::ConfigConflict(_) => (S::CONFLICT, "config_conflict"),
+            Error::CodebookNotFound(_) => (S::NOT_FOUND, "codebook_not_found"),
+            Error::EntryNotFound { .. } => (S::NOT_FOUND, "entry_not_found"),
+            Error::BaseNotFound(_) => (S::NOT_FOUND, "base_not_found"),
+            Error::InvalidSafetensors(_) => (S::UNPROCESSABLE_ENTITY, "invalid_safetensors"),
+            Error::SchemaMismatch(_) => (S::UNPROCESSABLE_ENTITY, "schema_mismatch"),
+            Error::InvalidFingerprint(_) => (S::UNPROCESSABLE_ENTITY, "invalid_fingerprint"),
+            Error::NonFinite(_) => (S::UNPROCESSABLE_ENTITY, "non_finite_value"),
+            Error::InvalidUpload(_) => (S::UNPROCESSABLE_ENTITY, "invalid_upload"),
+            Error::InvalidParameter(_) => (S::UNPROCESSABLE_ENTITY, "invalid_parameter"),
+            Error::UnsupportedStrategy(_) => (S::UNPROCESSABLE_ENTITY, "unsupported_strategy"),
+            Error::UnsupportedMethod(_) => (S::UNPROCESSABLE_ENTITY, "unsupported_method"),
+            Error::BaseRequired(_) => (S::UNPROCESSABLE_ENTITY, "base_required"),
+            Error::Empty(_) => (S::CONFLICT, "codebook_empty"),
+            Error::IdempotencyConflict(_) => (S::CONFLICT, "idempotency_conflict"),
+            Error::TooLarge(_) => (S::PAYLOAD_TOO_LARGE, "payload_too_large"),
+            Error::Store(StoreError::Full(_)) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
+            Error::Store(StoreError::CorruptChunk(_) | StoreError::MissingChunk(_)) => {
+                tracing::error!(error = %msg, "stored data failed its integrity check");
+                return ApiError::new(S::INTERNAL_SERVER_ERROR, "data_corrupted", "a stored chunk failed its integrity check; the operator has been told in the server log");
+            }
+            Error::Store(_) | Error::Internal(_) => {
+                tracing::error!(error = %msg, "internal error");
+                return ApiError::new(S::INTERNAL_SERVER_ERROR, "internal", "internal error; details are in the server log");
+            }
+        };
+        if status == S::INSUFFICIENT_STORAGE {
+            return ApiError::new(status, code, "the server's disk is full; nothing was stored. Free space or delete entries, then retry");
+        }
+        ApiError::new(status, code, msg)
+    }
+}
+
+impl From<tokio::task::JoinError> for ApiError {
+    fn from(e: tokio::task::JoinError) -> ApiError {
+        tracing::error!(error = %e, "a blocking task failed");
+        ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error; details are in the server log")
+    }
+}

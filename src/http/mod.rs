@@ -1,0 +1,96 @@
+//! Transport only: the router, one file per resource, the error mapping, auth, and the glue
+//! between async bodies and the synchronous domain (which runs on blocking threads).
+//! Handlers unpack the request, call `codebook::Service`, and map the result. This module never
+//! touches `store`.
+
+pub mod auth;
+mod codebooks;
+mod entries;
+pub mod error;
+mod health;
+mod merges;
+pub mod metrics;
+mod stream;
+
+use std::sync::Arc;
+
+use axum::extract::DefaultBodyLimit;
+use axum::routing::{get, post, put};
+use axum::Router;
+
+use crate::codebook::Service;
+pub use error::ApiError;
+
+#[derive(Clone, Debug)]
+pub struct HttpLimits {
+    /// Upload bodies (entries, base).
+    pub max_upload_bytes: u64,
+    /// JSON bodies and small multipart parts.
+    pub max_json_bytes: usize,
+}
+
+impl Default for HttpLimits {
+    fn default() -> Self {
+        HttpLimits { max_upload_bytes: 16 << 30, max_json_bytes: 64 << 20 }
+    }
+}
+
+#[derive(Clone)]
+pub struct AppState {
+    pub svc: Arc<Service>,
+    pub limits: HttpLimits,
+    pub auth: Arc<auth::Auth>,
+    pub metrics: Arc<metrics::Metrics>,
+}
+
+/// Every route, as (method, path) in OpenAPI's spelling; `tests/openapi.rs` checks that
+/// `api/openapi.yaml` lists exactly these.
+pub const ROUTES: &[(&str, &str)] = &[
+    ("get", "/healthz"),
+    ("get", "/metrics"),
+    ("get", "/v1/codebooks"),
+    ("put", "/v1/codebooks/{name}"),
+    ("get", "/v1/codebooks/{name}"),
+    ("delete", "/v1/codebooks/{name}"),
+    ("put", "/v1/codebooks/{name}/base"),
+    ("get", "/v1/codebooks/{name}/base"),
+    ("post", "/v1/codebooks/{name}/entries"),
+    ("get", "/v1/codebooks/{name}/entries"),
+    ("get", "/v1/codebooks/{name}/entries/{seq}"),
+    ("delete", "/v1/codebooks/{name}/entries/{seq}"),
+    ("get", "/v1/codebooks/{name}/entries/{seq}/checkpoint"),
+    ("get", "/v1/codebooks/{name}/entries/{seq}/fingerprint"),
+    ("get", "/v1/codebooks/{name}/leverage"),
+    ("post", "/v1/codebooks/{name}/select"),
+    ("post", "/v1/codebooks/{name}/merge"),
+    ("get", "/v1/codebooks/{name}/merged"),
+];
+
+pub fn router(state: AppState) -> Router {
+    let upload_limit = DefaultBodyLimit::max(usize::try_from(state.limits.max_upload_bytes).unwrap_or(usize::MAX));
+    let json_limit = DefaultBodyLimit::max(state.limits.max_json_bytes);
+    let v1 = Router::new()
+        .route("/codebooks", get(codebooks::list_codebooks))
+        .route(
+            "/codebooks/{name}",
+            put(codebooks::create_codebook).get(codebooks::get_codebook).delete(codebooks::delete_codebook),
+        )
+        .route("/codebooks/{name}/base", put(entries::put_base).get(entries::get_base).layer(upload_limit.clone()))
+        .route("/codebooks/{name}/entries", post(entries::create_entry).get(entries::list_entries).layer(upload_limit))
+        .route("/codebooks/{name}/entries/{seq}", get(entries::get_entry).delete(entries::delete_entry))
+        .route("/codebooks/{name}/entries/{seq}/checkpoint", get(entries::get_checkpoint))
+        .route("/codebooks/{name}/entries/{seq}/fingerprint", get(entries::get_fingerprint))
+        .route("/codebooks/{name}/leverage", get(merges::get_leverage))
+        .route("/codebooks/{name}/select", post(merges::select))
+        .route("/codebooks/{name}/merge", post(merges::merge))
+        .route("/codebooks/{name}/merged", get(merges::merged));
+    Router::new()
+        .route("/healthz", get(health::healthz))
+        .route("/metrics", get(health::metrics))
+        .nest("/v1", v1)
+        .fallback(health::not_found)
+        .layer(json_limit)
+        .layer(axum::middleware::from_fn_with_state(state.clone(), auth::require_token))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), metrics::record))
+        .with_state(state)
+}

@@ -1,0 +1,124 @@
+//! [`ChunkStore`] on the file system: `chunks/ab/abcdef…` named by BLAKE3 hash.
+//!
+//! A write goes to `tmp/` first, is fsynced, renamed into place and the directory fsynced, so a
+//! chunk file is either whole or absent after a crash. Leftover temporaries are removed at open.
+
+use std::fs::{self, File};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use super::{ChunkId, ChunkStore, StoreError};
+
+pub struct FsChunkStore {
+    root: PathBuf,
+    tmp: PathBuf,
+    counter: AtomicU64,
+}
+
+impl FsChunkStore {
+    pub fn open(root: &Path) -> Result<FsChunkStore, StoreError> {
+        let tmp = root.join("tmp");
+        fs::create_dir_all(&tmp).map_err(|e| StoreError::from_io("creating the chunk store", e))?;
+        let store = FsChunkStore { root: root.to_path_buf(), tmp, counter: AtomicU64::new(0) };
+        store.clean_temporaries()?;
+        Ok(store)
+    }
+
+    fn path(&self, id: &ChunkId) -> PathBuf {
+        let hex = id.to_hex();
+        self.root.join(&hex[..2]).join(&hex)
+    }
+}
+
+fn sync_dir(dir: &Path) -> Result<(), StoreError> {
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| StoreError::from_io("syncing a chunk directory", e))
+}
+
+impl ChunkStore for FsChunkStore {
+    fn put(&self, id: &ChunkId, data: &[u8]) -> Result<bool, StoreError> {
+        let dest = self.path(id);
+        if dest.exists() {
+            return Ok(false);
+        }
+        let n = self.counter.fetch_add(1, Ordering::Relaxed);
+        let tmp = self.tmp.join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
+        let write = || -> std::io::Result<()> {
+            let mut f = File::create(&tmp)?;
+            f.write_all(data)?;
+            f.sync_all()?;
+            Ok(())
+        };
+        if let Err(e) = write() {
+            let _ = fs::remove_file(&tmp);
+            return Err(StoreError::from_io("writing a chunk", e));
+        }
+        let dir = dest.parent().expect("chunk paths have a parent");
+        fs::create_dir_all(dir).map_err(|e| StoreError::from_io("creating a chunk directory", e))?;
+        if let Err(e) = fs::rename(&tmp, &dest) {
+            let _ = fs::remove_file(&tmp);
+            return Err(StoreError::from_io("renaming a chunk into place", e));
+        }
+        sync_dir(dir)?;
+        Ok(true)
+    }
+
+    fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
+        let mut buf = Vec::new();
+        match File::open(self.path(id)) {
+            Ok(mut f) => f
+                .read_to_end(&mut buf)
+                .map_err(|e| StoreError::from_io("reading a chunk", e))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(StoreError::MissingChunk(*id))
+            }
+            Err(e) => return Err(StoreError::from_io("opening a chunk", e)),
+        };
+        if ChunkId::of(&buf) != *id {
+            return Err(StoreError::CorruptChunk(*id));
+        }
+        Ok(buf)
+    }
+
+    fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
+        Ok(self.path(id).exists())
+    }
+
+    fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
+        match fs::remove_file(self.path(id)) {
+            Ok(()) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(StoreError::from_io("removing a chunk", e)),
+        }
+    }
+
+    fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
+        let mut out = Vec::new();
+        let io = |e| StoreError::from_io("listing chunks", e);
+        for dir in fs::read_dir(&self.root).map_err(io)? {
+            let dir = dir.map_err(io)?;
+            if dir.file_name() == "tmp" || !dir.file_type().map_err(io)?.is_dir() {
+                continue;
+            }
+            for f in fs::read_dir(dir.path()).map_err(io)? {
+                let f = f.map_err(io)?;
+                if let Some(id) = f.file_name().to_str().and_then(ChunkId::from_hex) {
+                    out.push(id);
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    fn clean_temporaries(&self) -> Result<usize, StoreError> {
+        let io = |e| StoreError::from_io("cleaning chunk temporaries", e);
+        let mut n = 0;
+        for f in fs::read_dir(&self.tmp).map_err(io)? {
+            fs::remove_file(f.map_err(io)?.path()).map_err(io)?;
+            n += 1;
+        }
+        Ok(n)
+    }
+}

@@ -1,0 +1,58 @@
+//! Storage format versions. The version lives in the index under `meta/format`; each step
+//! upgrades one version to the next and is described in `migrations/` at the repository root.
+//!
+//! Opening a directory of a newer (unknown) version fails with a message instead of guessing.
+
+use super::{Index, Op, StoreError};
+
+pub const FORMAT_VERSION: u32 = 1;
+const VERSION_KEY: &[u8] = b"meta/format";
+
+/// One upgrade step: from `from` to `from + 1`.
+struct Step {
+    from: u32,
+    run: fn(&dyn Index) -> Result<(), StoreError>,
+}
+
+/// The steps, in order. Version 1 is the first format, so there is nothing to upgrade yet; a
+/// future `Step { from: 1, run: v1_to_v2 }` goes here with its `migrations/0002-*.md`.
+const STEPS: &[Step] = &[];
+
+pub fn check_and_upgrade(index: &dyn Index) -> Result<(), StoreError> {
+    let found = match index.get(VERSION_KEY)? {
+        None => {
+            // A new directory, or one with no codebooks: stamp it with the current version.
+            if !index.scan_prefix(b"")?.is_empty() {
+                return Err(StoreError::Version {
+                    found: 0,
+                    supported: FORMAT_VERSION,
+                    hint: "the index has data but no format version; it was not written by codemerge".into(),
+                });
+            }
+            index.commit(vec![Op::Put(VERSION_KEY.to_vec(), FORMAT_VERSION.to_string().into_bytes())])?;
+            return Ok(());
+        }
+        Some(v) => std::str::from_utf8(&v).ok().and_then(|s| s.parse::<u32>().ok()).ok_or_else(|| {
+            StoreError::Version { found: 0, supported: FORMAT_VERSION, hint: "the format version record is unreadable".into() }
+        })?,
+    };
+    if found > FORMAT_VERSION {
+        return Err(StoreError::Version {
+            found,
+            supported: FORMAT_VERSION,
+            hint: "upgrade codemerge to a release that knows this format".into(),
+        });
+    }
+    let mut version = found;
+    while version < FORMAT_VERSION {
+        let step = STEPS.iter().find(|s| s.from == version).ok_or_else(|| StoreError::Version {
+            found,
+            supported: FORMAT_VERSION,
+            hint: format!("no migration step from version {version}"),
+        })?;
+        (step.run)(index)?;
+        version += 1;
+        index.commit(vec![Op::Put(VERSION_KEY.to_vec(), version.to_string().into_bytes())])?;
+    }
+    Ok(())
+}

@@ -1,0 +1,138 @@
+//! Storage: the only module that knows how bytes reach the disk.
+//!
+//! Two engines sit behind two small traits so that either can be replaced (an S3 object store
+//! for chunks, PostgreSQL for the index) without touching the rest of the server:
+//! - [`Index`]: an ordered key-value map with atomic, durable multi-key commits (sled here).
+//! - [`ChunkStore`]: immutable content-addressed blobs (files here, named by their BLAKE3 hash).
+//!
+//! This module never imports `http` or `codebook`; it knows nothing of codebooks or tensors.
+//! Key layout and record types are the domain's business; see `codebook::records`.
+
+mod chunks;
+pub mod migrate;
+mod sled_index;
+
+use std::fmt;
+use std::path::Path;
+use std::sync::Arc;
+
+pub use chunks::FsChunkStore;
+pub use sled_index::SledIndex;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("the disk is full: {0}")]
+    Full(String),
+    #[error("chunk {0} is missing from the chunk store")]
+    MissingChunk(ChunkId),
+    #[error("chunk {0} is corrupted: its content does not match its hash")]
+    CorruptChunk(ChunkId),
+    #[error("the data directory has storage format version {found}, this build reads {supported}: {hint}")]
+    Version { found: u32, supported: u32, hint: String },
+    #[error("storage i/o error: {0}")]
+    Io(String),
+    #[error("index error: {0}")]
+    Index(String),
+}
+
+impl StoreError {
+    pub(crate) fn from_io(context: &str, err: std::io::Error) -> StoreError {
+        // ENOSPC and EDQUOT: both mean "no room", and the client can act on that (507).
+        if matches!(err.raw_os_error(), Some(28) | Some(122))
+            || err.kind() == std::io::ErrorKind::StorageFull
+        {
+            StoreError::Full(format!("{context}: {err}"))
+        } else {
+            StoreError::Io(format!("{context}: {err}"))
+        }
+    }
+}
+
+/// A chunk's name: the BLAKE3 hash of its content.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct ChunkId(pub [u8; 32]);
+
+impl ChunkId {
+    pub fn of(data: &[u8]) -> ChunkId {
+        ChunkId(*blake3::hash(data).as_bytes())
+    }
+
+    pub fn to_hex(&self) -> String {
+        blake3::Hash::from(self.0).to_hex().to_string()
+    }
+
+    pub fn from_hex(s: &str) -> Option<ChunkId> {
+        blake3::Hash::from_hex(s).ok().map(|h| ChunkId(*h.as_bytes()))
+    }
+}
+
+impl fmt::Display for ChunkId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.to_hex())
+    }
+}
+
+impl fmt::Debug for ChunkId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "ChunkId({})", &self.to_hex()[..12])
+    }
+}
+
+impl serde::Serialize for ChunkId {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.to_hex())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for ChunkId {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        ChunkId::from_hex(&s).ok_or_else(|| serde::de::Error::custom("invalid chunk id"))
+    }
+}
+
+/// One write of an [`Index`] commit.
+#[derive(Debug, Clone)]
+pub enum Op {
+    Put(Vec<u8>, Vec<u8>),
+    Delete(Vec<u8>),
+}
+
+/// An ordered key-value index. A commit is atomic (all ops or none, also across a crash) and
+/// durable on return: this is where "an acknowledged write survives kill -9" is kept.
+pub trait Index: Send + Sync + 'static {
+    fn get(&self, key: &[u8]) -> Result<Option<Vec<u8>>, StoreError>;
+    /// Every pair whose key starts with `prefix`, in key order.
+    fn scan_prefix(&self, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError>;
+    fn commit(&self, ops: Vec<Op>) -> Result<(), StoreError>;
+}
+
+/// Immutable blobs named by their hash. `put` is durable on return; `get` verifies the hash so a
+/// corrupted chunk is reported, never served.
+pub trait ChunkStore: Send + Sync + 'static {
+    /// Stores `data` under `id` (which must be `ChunkId::of(data)`). Returns false when the
+    /// chunk was already there and nothing was written.
+    fn put(&self, id: &ChunkId, data: &[u8]) -> Result<bool, StoreError>;
+    fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError>;
+    fn contains(&self, id: &ChunkId) -> Result<bool, StoreError>;
+    fn remove(&self, id: &ChunkId) -> Result<(), StoreError>;
+    fn list(&self) -> Result<Vec<ChunkId>, StoreError>;
+    /// Removes what interrupted writes left behind (temporary files).
+    fn clean_temporaries(&self) -> Result<usize, StoreError>;
+}
+
+/// The engines of a data directory: `index/` (sled) and `chunks/` (files).
+pub struct Engines {
+    pub index: Arc<dyn Index>,
+    pub chunks: Arc<dyn ChunkStore>,
+}
+
+/// Opens (or creates) the data directory, checks its format version and runs pending
+/// migration steps.
+pub fn open_data_dir(dir: &Path) -> Result<Engines, StoreError> {
+    std::fs::create_dir_all(dir).map_err(|e| StoreError::from_io("creating the data directory", e))?;
+    let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
+    let chunks: Arc<dyn ChunkStore> = Arc::new(FsChunkStore::open(&dir.join("chunks"))?);
+    migrate::check_and_upgrade(index.as_ref())?;
+    Ok(Engines { index, chunks })
+}
