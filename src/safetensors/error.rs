@@ -105,9 +105,11 @@ pub enum SafetensorsError {
     },
 
     #[error(
-        "{extra_bytes} unexpected bytes after the end of the data section (the header declares \
-         {data_bytes} data bytes); a safetensors file must end with its last tensor"
+        "unexpected bytes after the end of the data section (at least {extra_bytes} more after \
+         the {data_bytes} data bytes the header declares); a safetensors file must end with its \
+         last tensor"
     )]
+    /// `extra_bytes` counts what had arrived when the reader stopped, not the whole excess.
     TrailingBytes { data_bytes: u64, extra_bytes: u64 },
 
     #[error("the reader already failed on an earlier error; start a new reader")]
