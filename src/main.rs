@@ -13,6 +13,8 @@ use codemerge::http::{auth::Auth, HttpLimits};
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("CODEMERGE_LOG").unwrap_or_else(|_| "info".into()))
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
         Command::Serve(args) => serve(args).await,
@@ -53,7 +55,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let timeout = Duration::from_secs(args.shutdown_timeout_s);
     let mut stop_rx2 = stop_rx.clone();
     tokio::select! {
-        r = server.into_future() => r?,
+        r = std::future::IntoFuture::into_future(server) => r?,
         _ = async move {
             let _ = stop_rx2.wait_for(|s| *s).await;
             tokio::time::sleep(timeout).await;

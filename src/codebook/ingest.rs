@@ -424,7 +424,7 @@ impl EntryUpload {
         }
 
         // Eviction is decided with the new entry counted, and committed with it.
-        state.scores.insert(seq, &z);
+        state.scores.insert(seq, &z)?;
         let mut evicted = Vec::new();
         if let Some(cap) = config.capacity {
             let over = (state.entries.len() as u64 + 1).saturating_sub(cap) as usize;

@@ -258,14 +258,14 @@ impl MergeJob {
                 let numel: u64 = t.shape.iter().product();
                 let mut states = Vec::with_capacity(t.chunks.len());
                 for input in &t.chunks {
-                    let mut finder = TrimFinder::new(dtype, numel, density);
+                    let mut finder = TrimFinder::new(dtype, numel, density)?;
                     while finder.pass_needed() {
                         for (j, id) in input.iter().enumerate() {
-                            finder.feed(&chunks.get(id)?, &chunks.get(&base[j])?);
+                            finder.feed(&chunks.get(id)?, &chunks.get(&base[j])?)?;
                         }
-                        finder.end_pass();
+                        finder.end_pass()?;
                     }
-                    states.push(finder.finish());
+                    states.push(finder.finish()?);
                 }
                 trims = Some(states);
             }

@@ -47,7 +47,7 @@ impl State {
         for ((_, e), (_, f)) in ens.iter().zip(fps.iter()) {
             let entry: EntryRecord = parse("entry record", e)?;
             let z: Vec<f32> = f.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            state.scores.insert(entry.seq, &z);
+            state.scores.insert(entry.seq, &z).map_err(|e| Error::Internal(format!("codebook `{name}` entry {}: {e}", entry.seq)))?;
             state.entries.insert(entry.seq, entry);
         }
         Ok(state)
@@ -123,18 +123,20 @@ impl Scores {
         self.d
     }
 
-    pub fn insert(&mut self, seq: u64, z: &[f32]) {
+    pub fn insert(&mut self, seq: u64, z: &[f32]) -> Result<()> {
         debug_assert!(self.seqs.last().is_none_or(|&l| l < seq));
+        self.gram.add(z)?;
         self.seqs.push(seq);
         self.z.extend_from_slice(z);
-        self.gram.add(z);
         self.cached = None;
+        Ok(())
     }
 
     pub fn remove(&mut self, seq: u64) {
         if let Ok(i) = self.seqs.binary_search(&seq) {
             let row: Vec<f32> = self.z[i * self.d..(i + 1) * self.d].to_vec();
-            self.gram.remove(&row);
+            // The row came from this matrix, so its length is right and this cannot fail.
+            let _ = self.gram.remove(&row);
             self.seqs.remove(i);
             self.z.drain(i * self.d..(i + 1) * self.d);
             self.cached = None;
