@@ -94,7 +94,12 @@ fn ulp(dtype: FloatDtype, x: f64) -> f64 {
     let b = encode(dtype, &[x.abs()]);
     let bits = u16::from_le_bytes([b[0], b[1]]);
     let mut v = [0.0; 2];
-    let both = [b[0], b[1], (bits + 1).to_le_bytes()[0], (bits + 1).to_le_bytes()[1]];
+    let both = [
+        b[0],
+        b[1],
+        (bits + 1).to_le_bytes()[0],
+        (bits + 1).to_le_bytes()[1],
+    ];
     load(dtype, &both, &mut v).unwrap();
     v[1] - v[0]
 }
@@ -194,12 +199,23 @@ fn merges_match_float64_reference_within_spec_tolerance() {
                 // (plus f64 noise), far tighter than the spec asks.
                 if dtype == FloatDtype::F32 {
                     let half_ulp = (x as f32).abs().max(f32::MIN_POSITIVE) as f64 * 2f64.powi(-24);
-                    assert!((m - x).abs() <= half_ulp * 1.0001 + 1e-300, "{}: f32 rounding", c.name);
+                    assert!(
+                        (m - x).abs() <= half_ulp * 1.0001 + 1e-300,
+                        "{}: f32 rounding",
+                        c.name
+                    );
                 }
                 let s = dtype.size();
-                let identical = inputs.iter().all(|x| x[e * s..(e + 1) * s] == inputs[0][e * s..(e + 1) * s]);
+                let identical = inputs
+                    .iter()
+                    .all(|x| x[e * s..(e + 1) * s] == inputs[0][e * s..(e + 1) * s]);
                 if identical && c.method != "ties" {
-                    assert_eq!(out[e * s..(e + 1) * s], inputs[0][e * s..(e + 1) * s], "{}: bit-identical rule", c.name);
+                    assert_eq!(
+                        out[e * s..(e + 1) * s],
+                        inputs[0][e * s..(e + 1) * s],
+                        "{}: bit-identical rule",
+                        c.name
+                    );
                 }
             }
         }
@@ -239,7 +255,10 @@ fn gram_add_remove_sequences_track_exact_scores_at_scale() {
             let want = exact_scores(&z, rows.len(), d, &p).unwrap();
             let got = g.scores(&z, rows.len(), &p).unwrap();
             let e = max_rel(&got, &want);
-            assert!(e < 1e-9, "step {step} {normalization:?} center={center}: {e:e}");
+            assert!(
+                e < 1e-9,
+                "step {step} {normalization:?} center={center}: {e:e}"
+            );
             // Leverage scores of a ridge problem lie in (0, c) and sum to less than d.
             let c = p.c(rows.len());
             assert!(want.iter().all(|&s| s > 0.0 && s < c));

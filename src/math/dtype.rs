@@ -206,7 +206,7 @@ mod tests {
         assert_eq!(f16_bits(-2f64.powi(-25)), 0x8000);
         assert_eq!(f16_bits(2f64.powi(-25) * (1.0 + 2f64.powi(-40))), 0x0001);
         assert_eq!(f16_bits(3.0 * 2f64.powi(-25)), 0x0002); // 1.5 ulp -> 2 (even)
-        // Largest subnormal rounding up into the smallest normal.
+                                                            // Largest subnormal rounding up into the smallest normal.
         assert_eq!(f16_bits(2f64.powi(-14) - 2f64.powi(-26)), 0x0400);
         // 1 + 2^-11 is halfway between 1 and 1+2^-10: ties to even (1.0); a hair above goes up.
         assert_eq!(f16_bits(1.0 + 2f64.powi(-11)), 0x3C00);
@@ -228,7 +228,10 @@ mod tests {
         let max = f32::from_bits(0x7F7F_0000) as f64;
         assert_eq!(bf16_bits(max), 0x7F7F);
         assert_eq!(bf16_bits(2f64.powi(128) - 2f64.powi(119)), 0x7F80); // halfway -> even = inf
-        assert_eq!(bf16_bits(2f64.powi(128) - 2f64.powi(119) - 2f64.powi(100)), 0x7F7F);
+        assert_eq!(
+            bf16_bits(2f64.powi(128) - 2f64.powi(119) - 2f64.powi(100)),
+            0x7F7F
+        );
         assert_eq!(bf16_bits(2f64.powi(-133)), 0x0001); // smallest subnormal
         assert_eq!(bf16_bits(2f64.powi(-134)), 0x0000); // its half, ties to even
         assert_eq!(bf16_bits(-3.0 * 2f64.powi(-134)), 0x8002);
@@ -266,7 +269,12 @@ mod tests {
 
     #[test]
     fn load_store_round_trip_and_length_checks() {
-        for dtype in [FloatDtype::F64, FloatDtype::F32, FloatDtype::F16, FloatDtype::BF16] {
+        for dtype in [
+            FloatDtype::F64,
+            FloatDtype::F32,
+            FloatDtype::F16,
+            FloatDtype::BF16,
+        ] {
             let vals = [0.0, -0.0, 1.5, -2.25, 0.125];
             let mut bytes = vec![0u8; vals.len() * dtype.size()];
             store(dtype, &vals, &mut bytes).unwrap();
@@ -278,7 +286,10 @@ mod tests {
                 "{dtype:?} round trip"
             );
             assert!(load(dtype, &bytes[1..], &mut back).is_err());
-            assert_eq!(FloatDtype::from_safetensors_name(dtype.safetensors_name()), Some(dtype));
+            assert_eq!(
+                FloatDtype::from_safetensors_name(dtype.safetensors_name()),
+                Some(dtype)
+            );
         }
         assert_eq!(FloatDtype::from_safetensors_name("I64"), None);
         assert_eq!(f32::from_le_bytes([0, 0, 0x80, 0x3F]), 1.0);
@@ -286,7 +297,12 @@ mod tests {
 
     #[test]
     fn first_non_finite_finds_nan_and_inf() {
-        for dtype in [FloatDtype::F64, FloatDtype::F32, FloatDtype::F16, FloatDtype::BF16] {
+        for dtype in [
+            FloatDtype::F64,
+            FloatDtype::F32,
+            FloatDtype::F16,
+            FloatDtype::BF16,
+        ] {
             let mut bytes = vec![0u8; 6 * dtype.size()];
             store(dtype, &[1.0, -0.0, 65504.0, 3.0, 4.0, 5.0], &mut bytes).unwrap();
             assert_eq!(first_non_finite(dtype, &bytes), None, "{dtype:?}");

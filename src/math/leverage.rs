@@ -150,7 +150,8 @@ pub fn exact_scores(
         let linv = inverse_cholesky_factor(m, params.lambda)?;
         Ok(linv
             .column_iter()
-            .map(|col| c * (1.0 - shift * col.norm_squared()))
+            // Clamped: the subtraction can round a zero score (a centred single row) to -1e-16.
+            .map(|col| (c * (1.0 - shift * col.norm_squared())).max(0.0))
             .collect())
     } else {
         let mut a = &zt * zt.transpose();
@@ -291,16 +292,31 @@ mod tests {
     fn assert_close(got: &[f64], want: &[f64], tol: f64) {
         assert_eq!(got.len(), want.len());
         for (g, w) in got.iter().zip(want) {
-            assert!((g - w).abs() <= tol * w.abs().max(1e-300), "{got:?} vs {want:?}");
+            assert!(
+                (g - w).abs() <= tol * w.abs().max(1e-300),
+                "{got:?} vs {want:?}"
+            );
         }
     }
 
     #[test]
     fn worked_example_of_spec_3_6() {
         let cases = [
-            (Normalization::Rows, false, [2.285206, 1.449733, 2.032392, 1.143591, 2.840213]),
-            (Normalization::TopK, false, [1.589840, 1.049859, 1.409219, 0.788335, 1.862653]),
-            (Normalization::Rows, true, [1.396340, 1.338429, 1.303683, 0.270558, 1.848043]),
+            (
+                Normalization::Rows,
+                false,
+                [2.285206, 1.449733, 2.032392, 1.143591, 2.840213],
+            ),
+            (
+                Normalization::TopK,
+                false,
+                [1.589840, 1.049859, 1.409219, 0.788335, 1.862653],
+            ),
+            (
+                Normalization::Rows,
+                true,
+                [1.396340, 1.338429, 1.303683, 0.270558, 1.848043],
+            ),
         ];
         for (norm, center, want) in cases {
             let p = params(norm, center);
@@ -405,7 +421,7 @@ mod tests {
     }
 
     #[test]
-    #[ignore = "timing information only: cargo test --release --lib leverage_speed -- --ignored --nocapture"]
+    #[ignore = "timing information only; run optimised: cargo test --config 'profile.dev.package.codemerge.opt-level=3' --lib leverage_speed -- --ignored --nocapture"]
     fn leverage_speed_n1000_d1024() {
         let mut r = Rng::new(1);
         let (n, d) = (1000, 1024);

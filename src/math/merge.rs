@@ -545,15 +545,27 @@ mod tests {
             ),
             (Method::Linear, [0.65, -0.475, 1.05, 0.15, 2.0, -1.3]),
             (
-                Method::Ties { density: 1.0, scale: 1.0, renormalize: true },
+                Method::Ties {
+                    density: 1.0,
+                    scale: 1.0,
+                    renormalize: true,
+                },
                 [0.928571, 0.05, 1.5, 0.428571, 2.0, -1.642857],
             ),
             (
-                Method::Ties { density: 0.5, scale: 1.0, renormalize: true },
+                Method::Ties {
+                    density: 0.5,
+                    scale: 1.0,
+                    renormalize: true,
+                },
                 [1.0, -1.0, 1.5, 0.5, 2.0, -2.0],
             ),
             (
-                Method::Ties { density: 0.5, scale: 0.85, renormalize: false },
+                Method::Ties {
+                    density: 0.5,
+                    scale: 0.85,
+                    renormalize: false,
+                },
                 [0.7125, -0.7125, 1.1275, 0.2125, 2.0, -1.17],
             ),
         ];
@@ -562,9 +574,15 @@ mod tests {
             let b = enc(dtype, &base);
             for (method, want) in &cases {
                 for chunk in [1, 2, 6] {
-                    let got = dec(dtype, &merge_tensor(dtype, method, &inputs, &w, Some(&b), chunk));
+                    let got = dec(
+                        dtype,
+                        &merge_tensor(dtype, method, &inputs, &w, Some(&b), chunk),
+                    );
                     for (g, x) in got.iter().zip(want) {
-                        assert!((g - x).abs() < 1e-6, "{dtype:?} {method:?} chunk {chunk}: {got:?}");
+                        assert!(
+                            (g - x).abs() < 1e-6,
+                            "{dtype:?} {method:?} chunk {chunk}: {got:?}"
+                        );
                     }
                 }
             }
@@ -590,19 +608,30 @@ mod tests {
         assert_eq!(got, [1.0, -1.0, 0.0, 0.0, 3.0]);
         // A three-way tie (+, 0, −) goes to the first checkpoint's sign.
         let tri = [enc(dtype, &[-2.0]), enc(dtype, &[0.0]), enc(dtype, &[5.0])];
-        let got = dec(dtype, &merge_tensor(dtype, &m, &tri, &[0.5, 0.25, 0.25], None, 1));
+        let got = dec(
+            dtype,
+            &merge_tensor(dtype, &m, &tri, &[0.5, 0.25, 0.25], None, 1),
+        );
         assert_eq!(got, [-1.0]);
     }
 
     #[test]
     fn bit_identical_elements_come_out_exactly() {
         // 0.1 with weights summing to 1 would not survive w1*x + w2*x + w3*x exactly.
-        for dtype in [FloatDtype::F64, FloatDtype::F32, FloatDtype::F16, FloatDtype::BF16] {
+        for dtype in [
+            FloatDtype::F64,
+            FloatDtype::F32,
+            FloatDtype::F16,
+            FloatDtype::BF16,
+        ] {
             let x = enc(dtype, &[0.1, -0.0, 3.3, 7.0]);
             let y = enc(dtype, &[0.1, -0.0, 3.3, 7.5]);
             let inputs = vec![x.clone(), x.clone(), y];
             let w = [0.3, 0.3, 0.3];
-            for m in [Method::Linear, Method::SignConsistent { renormalize: false }] {
+            for m in [
+                Method::Linear,
+                Method::SignConsistent { renormalize: false },
+            ] {
                 let out = merge_tensor(dtype, &m, &inputs, &w, None, 4);
                 let s = dtype.size();
                 assert_eq!(out[..3 * s], x[..3 * s], "{dtype:?} {m:?}");
@@ -616,15 +645,45 @@ mod tests {
     fn ties_without_base_or_bad_parameters_is_an_error() {
         let x = enc(FloatDtype::F32, &[1.0]);
         let mut out = vec![0u8; 4];
-        let m = Method::Ties { density: 1.0, scale: 1.0, renormalize: true };
+        let m = Method::Ties {
+            density: 1.0,
+            scale: 1.0,
+            renormalize: true,
+        };
         let r = merge_chunk(FloatDtype::F32, &m, &[&x], &[1.0], None, None, &mut out);
         assert_eq!(r, Err(MathError::MissingBase));
-        let m = Method::Ties { density: 0.0, scale: 1.0, renormalize: true };
+        let m = Method::Ties {
+            density: 0.0,
+            scale: 1.0,
+            renormalize: true,
+        };
         assert!(merge_chunk(FloatDtype::F32, &m, &[&x], &[1.0], Some(&x), None, &mut out).is_err());
-        let m = Method::Ties { density: 0.5, scale: 1.0, renormalize: true };
+        let m = Method::Ties {
+            density: 0.5,
+            scale: 1.0,
+            renormalize: true,
+        };
         assert!(merge_chunk(FloatDtype::F32, &m, &[&x], &[1.0], Some(&x), None, &mut out).is_err());
-        assert!(merge_chunk(FloatDtype::F32, &Method::Linear, &[&x], &[], None, None, &mut out).is_err());
-        assert!(merge_chunk(FloatDtype::F32, &Method::Linear, &[&x[..2]], &[1.0], None, None, &mut out).is_err());
+        assert!(merge_chunk(
+            FloatDtype::F32,
+            &Method::Linear,
+            &[&x],
+            &[],
+            None,
+            None,
+            &mut out
+        )
+        .is_err());
+        assert!(merge_chunk(
+            FloatDtype::F32,
+            &Method::Linear,
+            &[&x[..2]],
+            &[1.0],
+            None,
+            None,
+            &mut out
+        )
+        .is_err());
         assert!(TrimFinder::new(FloatDtype::F32, 10, 1.5).is_err());
     }
 
@@ -634,7 +693,11 @@ mod tests {
         let base = enc(dtype, &[-0.0, 1.0]);
         // δ = 0 everywhere: never matches a sign, so Θ0 comes back bit for bit.
         let inputs = vec![base.clone(), base.clone()];
-        let m = Method::Ties { density: 1.0, scale: 0.5, renormalize: false };
+        let m = Method::Ties {
+            density: 1.0,
+            scale: 0.5,
+            renormalize: false,
+        };
         let out = merge_tensor(dtype, &m, &inputs, &[0.5, 0.5], Some(&base), 2);
         assert_eq!(out, base);
     }
@@ -653,7 +716,12 @@ mod tests {
     #[test]
     fn trim_finder_matches_sorting_across_chunks_with_ties_at_the_cut() {
         let mut r = Rng::new(2);
-        for dtype in [FloatDtype::F64, FloatDtype::F32, FloatDtype::F16, FloatDtype::BF16] {
+        for dtype in [
+            FloatDtype::F64,
+            FloatDtype::F32,
+            FloatDtype::F16,
+            FloatDtype::BF16,
+        ] {
             for trial in 0..20 {
                 let n = 1 + r.below(300) as usize;
                 // Small integers give many equal magnitudes (ties at the cut); others are
@@ -675,7 +743,10 @@ mod tests {
                 let chunk = 1 + r.below(50) as usize;
                 let mut passes = 0;
                 while f.pass_needed() {
-                    for (a, b) in x.chunks(chunk * dtype.size()).zip(base.chunks(chunk * dtype.size())) {
+                    for (a, b) in x
+                        .chunks(chunk * dtype.size())
+                        .zip(base.chunks(chunk * dtype.size()))
+                    {
                         f.feed(a, b).unwrap();
                     }
                     f.end_pass().unwrap();
@@ -698,7 +769,11 @@ mod tests {
                     })
                     .collect();
                 let mags: Vec<f64> = decoded.iter().map(|v| v.abs()).collect();
-                assert_eq!(got, kept_by_sorting(&mags, keep), "{dtype:?} n={n} density={density}");
+                assert_eq!(
+                    got,
+                    kept_by_sorting(&mags, keep),
+                    "{dtype:?} n={n} density={density}"
+                );
             }
         }
     }

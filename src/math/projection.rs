@@ -94,23 +94,27 @@ impl Projection {
                 Inner::Gaussian { matrix }
             }
             ProjectionKind::Srht => {
-                let padded_dim = feature_dim.checked_next_power_of_two().ok_or(
-                    MathError::InvalidParameter {
-                        name: "feature_dim",
-                        value: feature_dim.to_string(),
-                        expected: "feature_dim is too large to pad to a power of two",
-                    },
-                )?;
+                let padded_dim =
+                    feature_dim
+                        .checked_next_power_of_two()
+                        .ok_or(MathError::InvalidParameter {
+                            name: "feature_dim",
+                            value: feature_dim.to_string(),
+                            expected: "feature_dim is too large to pad to a power of two",
+                        })?;
                 if fingerprint_dim > padded_dim || padded_dim > u32::MAX as usize {
                     return Err(MathError::InvalidParameter {
                         name: "fingerprint_dim",
                         value: fingerprint_dim.to_string(),
-                        expected: "srht needs fingerprint_dim <= feature_dim rounded up to a power \
+                        expected:
+                            "srht needs fingerprint_dim <= feature_dim rounded up to a power \
                                    of two; use a smaller fingerprint_dim or gaussian",
                     });
                 }
                 let mut signs = Rng::stream(seed, SIGN_STREAM);
-                let flip = (0..feature_dim).map(|_| signs.next_u64() >> 63 == 1).collect();
+                let flip = (0..feature_dim)
+                    .map(|_| signs.next_u64() >> 63 == 1)
+                    .collect();
                 let mut rng = Rng::stream(seed, SAMPLE_STREAM);
                 let mut all: Vec<u32> = (0..padded_dim as u32).collect();
                 for j in 0..fingerprint_dim {
@@ -234,7 +238,13 @@ mod tests {
             let want: f64 = x
                 .iter()
                 .enumerate()
-                .map(|(j, xj)| if (i & j).count_ones() % 2 == 0 { *xj } else { -xj })
+                .map(|(j, xj)| {
+                    if (i & j).count_ones() % 2 == 0 {
+                        *xj
+                    } else {
+                        -xj
+                    }
+                })
                 .sum();
             assert_eq!(*yi, want);
         }
@@ -284,11 +294,14 @@ mod tests {
         );
         assert!((nf - nz).abs() < 1e-5 * nf, "{nf} {nz}");
         assert!(Projection::new(ProjectionKind::Srht, 5, 100, 129, MB).is_err());
-        assert_eq!(p.project(&f[..99]), Err(MathError::LengthMismatch {
-            what: "features",
-            expected: 100,
-            actual: 99
-        }));
+        assert_eq!(
+            p.project(&f[..99]),
+            Err(MathError::LengthMismatch {
+                what: "features",
+                expected: 100,
+                actual: 99
+            })
+        );
     }
 
     #[test]

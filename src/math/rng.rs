@@ -132,8 +132,9 @@ pub fn ln(x: f64) -> f64 {
     if x.is_infinite() {
         return x;
     }
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01; // 0x3FE62E42FEE00000
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10; // 0x3DEA39EF35793C76
+    // fdlibm's split of ln 2: the high part has 32 trailing zero bits, so e * LN2_HI is exact.
+    const LN2_HI: f64 = f64::from_bits(0x3FE6_2E42_FEE0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3DEA_39EF_3579_3C76);
     let mut bits = x.to_bits();
     let mut e: i64 = 0;
     if bits >> 52 == 0 {
@@ -224,7 +225,11 @@ mod tests {
             }
             let a = ln(x);
             let b = x.ln();
-            let rel = if b == 0.0 { a.abs() } else { ((a - b) / b).abs() };
+            let rel = if b == 0.0 {
+                a.abs()
+            } else {
+                ((a - b) / b).abs()
+            };
             worst = worst.max(rel);
         }
         assert!(worst < 1e-15, "worst relative error {worst}");
@@ -252,8 +257,16 @@ mod tests {
         assert_eq!(w, GOLDEN_BELOW);
     }
 
-    const GOLDEN_U64: [u64; 3] = [1546998764402558742, 6990951692964543102, 12544586762248559009];
-    const GOLDEN_STREAM: [u64; 3] = [5651188517417849559, 1975572057679171551, 5168568624852488759];
+    const GOLDEN_U64: [u64; 3] = [
+        1546998764402558742,
+        6990951692964543102,
+        12544586762248559009,
+    ];
+    const GOLDEN_STREAM: [u64; 3] = [
+        5651188517417849559,
+        1975572057679171551,
+        5168568624852488759,
+    ];
     const GOLDEN_NORMAL_BITS: [u64; 4] = [
         4605270825394486818,
         13828162583525553446,

@@ -242,7 +242,10 @@ mod tests {
             }
         }
         // Each index expected 500 times (sd ~19).
-        assert!(hits.iter().all(|&h| (h as i64 - 500).abs() < 100), "{hits:?}");
+        assert!(
+            hits.iter().all(|&h| (h as i64 - 500).abs() < 100),
+            "{hits:?}"
+        );
         let all = random(&seqs[..4], 9, 3).unwrap();
         let mut s = all.clone();
         s.sort();
