@@ -14,6 +14,9 @@
 //! Version 1 of this module is pinned by the golden vectors in its tests; any change to a
 //! sequence is a new projection version.
 
+/// Name and version of the generator, to store next to anything derived from a seed (spec §3.1).
+pub const ALGORITHM: &str = "splitmix64-xoshiro256starstar-polar/1";
+
 /// The SplitMix64 increment (2^64 / golden ratio).
 const GOLDEN_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
 
