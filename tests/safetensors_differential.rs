@@ -14,8 +14,8 @@ use safetensors::{Dtype, SafeTensors};
 use safetensors_util::{file_with_header, reference_verdict, stream};
 
 const DTYPES: &[&str] = &[
-    "BOOL", "U8", "I8", "F8_E5M2", "F8_E4M3", "F8_E8M0", "I16", "U16", "F16", "BF16", "I32",
-    "U32", "F32", "F64", "I64", "U64", "F4", "F6_E2M3", "F6_E3M2",
+    "BOOL", "U8", "I8", "F8_E5M2", "F8_E4M3", "F8_E8M0", "I16", "U16", "F16", "BF16", "I32", "U32",
+    "F32", "F64", "I64", "U64", "F4", "F6_E2M3", "F6_E3M2",
 ];
 
 fn reference_dtype(name: &str) -> Dtype {
@@ -30,7 +30,9 @@ struct RandomTensor {
 }
 
 fn random_name(rng: &mut StdRng) -> String {
-    const CHARS: &[char] = &['a', 'b', 'Z', '.', '_', '-', '0', ' ', 'é', '"', '\\', '/', 'ü', '\n'];
+    const CHARS: &[char] = &[
+        'a', 'b', 'Z', '.', '_', '-', '0', ' ', 'é', '"', '\\', '/', 'ü', '\n',
+    ];
     let len = rng.gen_range(0..8);
     (0..len).map(|_| *CHARS.choose(rng).unwrap()).collect()
 }
@@ -54,7 +56,12 @@ fn random_file(rng: &mut StdRng) -> (Vec<RandomTensor>, Option<BTreeMap<String, 
         };
         let nbytes = shape.iter().product::<u64>() * bits / 8;
         let data = (0..nbytes).map(|_| rng.gen()).collect();
-        tensors.push(RandomTensor { name, dtype, shape, data });
+        tensors.push(RandomTensor {
+            name,
+            dtype,
+            shape,
+            data,
+        });
     }
     let metadata = match rng.gen_range(0..3) {
         0 => None,
@@ -97,7 +104,10 @@ fn reference_contents(file: &[u8]) -> Contents {
         .into_iter()
         .map(|(name, view)| {
             let shape = view.shape().iter().map(|&d| d as u64).collect();
-            (name, (view.dtype().to_string(), shape, view.data().to_vec()))
+            (
+                name,
+                (view.dtype().to_string(), shape, view.data().to_vec()),
+            )
         })
         .collect();
     let (_, metadata) = SafeTensors::read_metadata(file).unwrap();
@@ -111,9 +121,16 @@ fn reference_contents(file: &[u8]) -> Contents {
 fn streamed_contents(file: &[u8], pieces: &[usize]) -> Contents {
     let (header, sink) = stream(file, pieces, Limits::default()).unwrap();
     let n = u64::from_le_bytes(file[..8].try_into().unwrap()) as usize;
-    assert_eq!(sink.raw_header, &file[8..8 + n], "raw header differs from the file's");
+    assert_eq!(
+        sink.raw_header,
+        &file[8..8 + n],
+        "raw header differs from the file's"
+    );
     assert_eq!(8 + n as u64 + header.data_bytes, file.len() as u64);
-    assert_eq!(parse_header(&file[8..8 + n], &Limits::default()).unwrap(), header);
+    assert_eq!(
+        parse_header(&file[8..8 + n], &Limits::default()).unwrap(),
+        header
+    );
     let mut expected_begin = 0;
     for t in &header.tensors {
         assert_eq!(t.begin, expected_begin, "tensors not in offset order");
@@ -161,7 +178,11 @@ fn build_header_files_are_read_back_by_the_reference_crate() {
         let mut file = prefix.clone();
         for (t, info) in tensors.iter().zip(&infos) {
             assert_eq!(info.name, t.name);
-            assert_eq!(info.begin, (file.len() - prefix.len()) as u64, "case {case}");
+            assert_eq!(
+                info.begin,
+                (file.len() - prefix.len()) as u64,
+                "case {case}"
+            );
             file.extend_from_slice(&t.data);
         }
         let total: u64 = infos.iter().map(|t| t.nbytes()).sum();
@@ -171,7 +192,12 @@ fn build_header_files_are_read_back_by_the_reference_crate() {
         let (got, got_metadata) = reference_contents(&file);
         let want: BTreeMap<_, _> = tensors
             .iter()
-            .map(|t| (t.name.clone(), (t.dtype.to_string(), t.shape.clone(), t.data.clone())))
+            .map(|t| {
+                (
+                    t.name.clone(),
+                    (t.dtype.to_string(), t.shape.clone(), t.data.clone()),
+                )
+            })
             .collect();
         assert_eq!(got, want, "case {case}");
         assert_eq!(got_metadata, metadata, "case {case}");
@@ -215,9 +241,14 @@ fn build_header_matches_reference_serialize_byte_for_byte_in_its_order() {
 fn corrupt(rng: &mut StdRng, file: &[u8]) -> Vec<u8> {
     use serde_json::{json, Value};
     let n = u64::from_le_bytes(file[..8].try_into().unwrap()) as usize;
-    let mut header: serde_json::Map<String, Value> = serde_json::from_slice(&file[8..8 + n]).unwrap();
+    let mut header: serde_json::Map<String, Value> =
+        serde_json::from_slice(&file[8..8 + n]).unwrap();
     let mut data = file[8 + n..].to_vec();
-    let names: Vec<String> = header.keys().filter(|k| *k != "__metadata__").cloned().collect();
+    let names: Vec<String> = header
+        .keys()
+        .filter(|k| *k != "__metadata__")
+        .cloned()
+        .collect();
     let pick = names.choose(rng).cloned();
     let mut json_suffix = String::new();
     let mut length_delta: i64 = 0;
@@ -239,8 +270,17 @@ fn corrupt(rng: &mut StdRng, file: &[u8]) -> Vec<u8> {
             header[&name]["data_offsets"][i] = json!(v);
         }
         (1, Some(name)) => {
-            let dtypes = [json!("f32"), json!("F33"), json!("C64"), json!(5), json!({"F32": null}),
-                          json!("BOOL"), json!("F4"), json!("U64"), json!(["F32"])];
+            let dtypes = [
+                json!("f32"),
+                json!("F33"),
+                json!("C64"),
+                json!(5),
+                json!({"F32": null}),
+                json!("BOOL"),
+                json!("F4"),
+                json!("U64"),
+                json!(["F32"]),
+            ];
             header[&name]["dtype"] = dtypes.choose(rng).unwrap().clone();
         }
         (2, Some(name)) => {
@@ -255,7 +295,11 @@ fn corrupt(rng: &mut StdRng, file: &[u8]) -> Vec<u8> {
                     shape[i] = odd.choose(rng).unwrap().clone();
                 }
                 _ => {
-                    *shape = vec![json!(1u64 << 32), json!(1u64 << 32), json!(rng.gen_range(0..2))];
+                    *shape = vec![
+                        json!(1u64 << 32),
+                        json!(1u64 << 32),
+                        json!(rng.gen_range(0..2)),
+                    ];
                 }
             }
         }
@@ -273,7 +317,12 @@ fn corrupt(rng: &mut StdRng, file: &[u8]) -> Vec<u8> {
             let cut = rng.gen_range(1..=data.len().min(3));
             data.truncate(data.len() - cut);
         }
-        (6, _) => json_suffix = ["   ", "\n", "x", "}", ",", "\u{0}"].choose(rng).unwrap().to_string(),
+        (6, _) => {
+            json_suffix = ["   ", "\n", "x", "}", ",", "\u{0}"]
+                .choose(rng)
+                .unwrap()
+                .to_string()
+        }
         (7, Some(name)) => {
             header[&name]["extra"] = json!(1);
         }
@@ -305,7 +354,10 @@ fn corrupt(rng: &mut StdRng, file: &[u8]) -> Vec<u8> {
         (_, _) => {
             let name = random_name(rng);
             if name != "__metadata__" && !header.contains_key(&name) {
-                header.insert(name, json!({"dtype": "U8", "shape": [1], "data_offsets": [0, 1]}));
+                header.insert(
+                    name,
+                    json!({"dtype": "U8", "shape": [1], "data_offsets": [0, 1]}),
+                );
             }
         }
     }
@@ -337,8 +389,13 @@ fn corrupted_files_get_the_reference_crates_verdict() {
         // Same outcome and same kind of error whatever the piece size (only the count of
         // trailing bytes seen before stopping may differ).
         assert_eq!(
-            ours.as_ref().map(|(h, _)| h.clone()).map_err(std::mem::discriminant),
-            ours_bytewise.as_ref().map(|(h, _)| h.clone()).map_err(std::mem::discriminant),
+            ours.as_ref()
+                .map(|(h, _)| h.clone())
+                .map_err(std::mem::discriminant),
+            ours_bytewise
+                .as_ref()
+                .map(|(h, _)| h.clone())
+                .map_err(std::mem::discriminant),
             "case {case}: verdict depends on piece size: {:?} vs {:?}",
             ours.as_ref().err(),
             ours_bytewise.as_ref().err()
@@ -351,5 +408,8 @@ fn corrupted_files_get_the_reference_crates_verdict() {
         }
     }
     // Both outcomes must be well represented or the comparison proves little.
-    assert!(accepted > 300 && rejected > 1000, "accepted {accepted}, rejected {rejected}");
+    assert!(
+        accepted > 300 && rejected > 1000,
+        "accepted {accepted}, rejected {rejected}"
+    );
 }

@@ -66,7 +66,10 @@ fn our_error(file: &[u8], limits: Limits) -> SafetensorsError {
 /// Both the reference crate and we reject `file`; returns our error.
 fn both_reject(file: &[u8]) -> SafetensorsError {
     let reference = reference_verdict(file);
-    assert!(reference.is_err(), "reference crate accepted it: {reference:?}");
+    assert!(
+        reference.is_err(),
+        "reference crate accepted it: {reference:?}"
+    );
     our_error(file, Limits::default())
 }
 
@@ -118,7 +121,14 @@ fn offsets_not_starting_at_zero_are_rejected() {
     let json = format!(r#"{{"a":{F32_2}[4,12]}}}}"#);
     let err = both_reject(&file_with_header(json.as_bytes(), &[0; 12]));
     assert!(
-        matches!(err, SafetensorsError::InvalidOffsets { begin: 4, expected_begin: 0, .. }),
+        matches!(
+            err,
+            SafetensorsError::InvalidOffsets {
+                begin: 4,
+                expected_begin: 0,
+                ..
+            }
+        ),
         "{err:?}"
     );
 }
@@ -230,12 +240,21 @@ fn header_length_over_the_limit_fails_on_the_prefix_without_allocating_it() {
     );
     assert!(largest < 1 << 20, "allocated {largest} bytes");
     // The reader stays failed.
-    assert_eq!(reader.feed(b"{}", &mut sink), Err(SafetensorsError::ReaderFailed));
+    assert_eq!(
+        reader.feed(b"{}", &mut sink),
+        Err(SafetensorsError::ReaderFailed)
+    );
     assert!(sink.header.is_none());
 
     let huge = u64::MAX.to_le_bytes();
     let err = our_error(&huge, Limits::default());
-    assert!(matches!(err, SafetensorsError::HeaderTooLarge { header_bytes: u64::MAX, .. }));
+    assert!(matches!(
+        err,
+        SafetensorsError::HeaderTooLarge {
+            header_bytes: u64::MAX,
+            ..
+        }
+    ));
 }
 
 #[test]
@@ -245,10 +264,16 @@ fn header_limit_is_configurable() {
         ..Limits::default()
     };
     let err = our_error(&valid_file(), limits);
-    assert!(matches!(err, SafetensorsError::HeaderTooLarge { limit: 16, .. }), "{err:?}");
+    assert!(
+        matches!(err, SafetensorsError::HeaderTooLarge { limit: 16, .. }),
+        "{err:?}"
+    );
     assert!(matches!(
         parse_header(b"{}                 ", &limits),
-        Err(SafetensorsError::HeaderTooLarge { header_bytes: 19, limit: 16 })
+        Err(SafetensorsError::HeaderTooLarge {
+            header_bytes: 19,
+            limit: 16
+        })
     ));
 }
 
@@ -259,7 +284,13 @@ fn header_length_beyond_the_file_is_rejected_without_allocating_it() {
     assert!(reference_verdict(&file).is_err());
     let (err, largest) = largest_allocation_during(|| our_error(&file, Limits::default()));
     assert!(
-        matches!(err, SafetensorsError::HeaderTruncated { got: 53, expected: 99_999_992 }),
+        matches!(
+            err,
+            SafetensorsError::HeaderTruncated {
+                got: 53,
+                expected: 99_999_992
+            }
+        ),
         "{err:?}"
     );
     assert!(largest < 1 << 20, "allocated {largest} bytes");
@@ -288,10 +319,16 @@ fn non_string_metadata_values_are_rejected() {
     for value in ["1", "null", "[]", "{}", "true"] {
         let json = format!(r#"{{"__metadata__":{{"ok":"x","bad":{value}}}}}"#);
         let err = both_reject(&file_with_header(json.as_bytes(), &[]));
-        assert!(matches!(err, SafetensorsError::InvalidMetadata { .. }), "{value}: {err:?}");
+        assert!(
+            matches!(err, SafetensorsError::InvalidMetadata { .. }),
+            "{value}: {err:?}"
+        );
     }
     let err = both_reject(&file_with_header(br#"{"__metadata__":"text"}"#, &[]));
-    assert!(matches!(err, SafetensorsError::InvalidMetadata { .. }), "{err:?}");
+    assert!(
+        matches!(err, SafetensorsError::InvalidMetadata { .. }),
+        "{err:?}"
+    );
 }
 
 #[test]
@@ -304,7 +341,14 @@ fn null_metadata_is_no_metadata_like_the_reference() {
 
 #[test]
 fn invalid_json_is_rejected() {
-    for json in [&b"{\"a\":"[..], b"", b"[]", b"{}x", b"{\"a\":{}}", b"\"str\""] {
+    for json in [
+        &b"{\"a\":"[..],
+        b"",
+        b"[]",
+        b"{}x",
+        b"{\"a\":{}}",
+        b"\"str\"",
+    ] {
         let err = both_reject(&file_with_header(json, &[]));
         assert!(
             matches!(
@@ -354,7 +398,10 @@ fn more_tensors_than_the_limit_are_rejected() {
         max_tensors: 3,
         ..Limits::default()
     };
-    assert_eq!(our_error(&file, two), SafetensorsError::TooManyTensors { limit: 2 });
+    assert_eq!(
+        our_error(&file, two),
+        SafetensorsError::TooManyTensors { limit: 2 }
+    );
     assert_eq!(stream(&file, &[0], three).unwrap().0.tensors.len(), 3);
     assert_eq!(Limits::default().max_tensors, 100_000);
 }
@@ -373,19 +420,28 @@ fn shape_whose_element_count_overflows_u64_is_rejected() {
     // The element count fits in u64 but its bits do not.
     let json = br#"{"a":{"dtype":"U64","shape":[1152921504606846976],"data_offsets":[0,0]}}"#;
     let err = both_reject(&file_with_header(json, &[]));
-    assert!(matches!(err, SafetensorsError::ShapeOverflow { .. }), "{err:?}");
+    assert!(
+        matches!(err, SafetensorsError::ShapeOverflow { .. }),
+        "{err:?}"
+    );
     // A zero dimension first keeps the running product at 0, as in the reference crate.
     let json = br#"{"a":{"dtype":"U8","shape":[0,4294967296,4294967296],"data_offsets":[0,0]}}"#;
     let file = file_with_header(json, &[]);
     assert_eq!(reference_verdict(&file), Ok(1));
-    assert_eq!(stream(&file, &[0], Limits::default()).unwrap().0.tensors[0].numel(), 0);
+    assert_eq!(
+        stream(&file, &[0], Limits::default()).unwrap().0.tensors[0].numel(),
+        0
+    );
 }
 
 #[test]
 fn sub_byte_tensor_not_filling_whole_bytes_is_rejected() {
     let json = br#"{"a":{"dtype":"F4","shape":[3],"data_offsets":[0,1]}}"#;
     let err = both_reject(&file_with_header(json, &[0]));
-    assert!(matches!(err, SafetensorsError::MisalignedSubByte { numel: 3, .. }), "{err:?}");
+    assert!(
+        matches!(err, SafetensorsError::MisalignedSubByte { numel: 3, .. }),
+        "{err:?}"
+    );
     let json = br#"{"a":{"dtype":"F4","shape":[4],"data_offsets":[0,2]}}"#;
     assert_eq!(reference_verdict(&file_with_header(json, &[0, 0])), Ok(1));
     assert!(stream(&file_with_header(json, &[0, 0]), &[1], Limits::default()).is_ok());
@@ -393,10 +449,19 @@ fn sub_byte_tensor_not_filling_whole_bytes_is_rejected() {
 
 #[test]
 fn offsets_that_are_not_two_unsigned_integers_are_rejected() {
-    for offsets in ["[0]", "[0,4,8]", "[-1,3]", "[0,4.0]", "[0,18446744073709551616]"] {
+    for offsets in [
+        "[0]",
+        "[0,4,8]",
+        "[-1,3]",
+        "[0,4.0]",
+        "[0,18446744073709551616]",
+    ] {
         let json = format!(r#"{{"a":{{"dtype":"F32","shape":[1],"data_offsets":{offsets}}}}}"#);
         let err = both_reject(&file_with_header(json.as_bytes(), &[0; 4]));
-        assert!(matches!(err, SafetensorsError::InvalidTensorEntry { .. }), "{offsets}: {err:?}");
+        assert!(
+            matches!(err, SafetensorsError::InvalidTensorEntry { .. }),
+            "{offsets}: {err:?}"
+        );
     }
 }
 
@@ -426,6 +491,12 @@ fn a_sink_error_aborts_the_stream_with_its_reason() {
     assert_eq!(err, SafetensorsError::Sink("disk full".into()));
     assert_eq!(err.to_string(), "disk full");
     assert_eq!(sink.calls, 1);
-    assert_eq!(reader.feed(&[], &mut sink), Err(SafetensorsError::ReaderFailed));
-    assert_eq!(reader.finish(&mut sink), Err(SafetensorsError::ReaderFailed));
+    assert_eq!(
+        reader.feed(&[], &mut sink),
+        Err(SafetensorsError::ReaderFailed)
+    );
+    assert_eq!(
+        reader.finish(&mut sink),
+        Err(SafetensorsError::ReaderFailed)
+    );
 }

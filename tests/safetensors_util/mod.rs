@@ -2,7 +2,9 @@
 //! `StreamReader` hands it and checks the callback order the `TensorSink` contract promises.
 #![allow(dead_code)]
 
-use codemerge::safetensors::{Header, Limits, SafetensorsError, StreamReader, TensorInfo, TensorSink};
+use codemerge::safetensors::{
+    Header, Limits, SafetensorsError, StreamReader, TensorInfo, TensorSink,
+};
 
 #[derive(Default, Debug)]
 pub struct CollectSink {
@@ -31,18 +33,32 @@ impl TensorSink for CollectSink {
         bytes: &[u8],
     ) -> Result<(), SafetensorsError> {
         let header = self.header.as_ref().expect("data before header");
-        assert_eq!(&header.tensors[index], tensor, "tensor does not match its index");
-        assert_eq!(index, self.ended.len(), "data for tensor {index} out of order");
+        assert_eq!(
+            &header.tensors[index], tensor,
+            "tensor does not match its index"
+        );
+        assert_eq!(
+            index,
+            self.ended.len(),
+            "data for tensor {index} out of order"
+        );
         assert!(!bytes.is_empty(), "empty tensor_data call");
         self.data[index].extend_from_slice(bytes);
-        assert!(self.data[index].len() as u64 <= tensor.nbytes(), "more bytes than the tensor has");
+        assert!(
+            self.data[index].len() as u64 <= tensor.nbytes(),
+            "more bytes than the tensor has"
+        );
         self.data_calls += 1;
         Ok(())
     }
 
     fn tensor_end(&mut self, index: usize, tensor: &TensorInfo) -> Result<(), SafetensorsError> {
         assert_eq!(index, self.ended.len(), "tensor_end out of order");
-        assert_eq!(self.data[index].len() as u64, tensor.nbytes(), "tensor ended early");
+        assert_eq!(
+            self.data[index].len() as u64,
+            tensor.nbytes(),
+            "tensor ended early"
+        );
         self.ended.push(index);
         Ok(())
     }
@@ -60,14 +76,22 @@ pub fn stream(
     let mut i = 0;
     while !rest.is_empty() {
         let want = pieces[i % pieces.len()];
-        let n = if want == 0 { rest.len() } else { want.min(rest.len()) };
+        let n = if want == 0 {
+            rest.len()
+        } else {
+            want.min(rest.len())
+        };
         reader.feed(&rest[..n], &mut sink)?;
         rest = &rest[n..];
         i += 1;
     }
     let header = reader.finish(&mut sink)?;
     assert_eq!(sink.header.as_ref(), Some(&header));
-    assert_eq!(sink.ended.len(), header.tensors.len(), "not every tensor ended");
+    assert_eq!(
+        sink.ended.len(),
+        header.tensors.len(),
+        "not every tensor ended"
+    );
     Ok((header, sink))
 }
 
