@@ -336,6 +336,25 @@ mod tests {
     }
 
     #[test]
+    fn the_unknown_dtype_message_lists_exactly_known_dtypes() {
+        let message = SafetensorsError::UnknownDtype {
+            name: "t".into(),
+            dtype: "X".into(),
+        }
+        .to_string();
+        let list = message
+            .split("(known: ")
+            .nth(1)
+            .unwrap()
+            .trim_end_matches(')');
+        let names: Vec<&str> = list.split(", ").collect();
+        assert_eq!(names.len(), 19);
+        for name in names {
+            assert!(dtype_bits(name).is_some(), "{name} is not a known dtype");
+        }
+    }
+
+    #[test]
     fn numel_of_scalar_is_one_and_overflow_saturates() {
         let mut t = TensorInfo {
             name: "x".into(),
