@@ -46,7 +46,10 @@ async fn worked_example_scores_and_selection_match_the_spec() {
         assert!((g - w).abs() < 1e-6, "{weights:?}");
     }
 
-    let (_, lev) = get_json(&c, &s, "/v1/codebooks/ex/leverage?normalization=top_k&k=3").await;
+    // c = K is the codebook's top_k (the example's K = 3), not the request's k.
+    example_codebook(&c, &s, "ex3", json!({"top_k": 3})).await;
+    let (_, lev) = get_json(&c, &s, "/v1/codebooks/ex3/leverage?normalization=top_k&k=1").await;
+    assert_eq!(lev["top_k"].as_array().unwrap().len(), 1);
     for (i, w) in [1.589840, 1.049859, 1.409219, 0.788335, 1.862653].iter().enumerate() {
         assert!((lev["scores"][i]["score"].as_f64().unwrap() - w).abs() < 1e-6, "{lev}");
     }
@@ -347,14 +350,14 @@ async fn features_are_projected_with_the_codebooks_seed() {
     let (st, body) = upload(&c, &s, "f", form).await;
     assert_eq!(st, 201, "{body}");
     let (_, fp) = get_json(&c, &s, "/v1/codebooks/f/entries/1/fingerprint").await;
-    let z: Vec<f64> = fp["fingerprint"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let z: Vec<f32> = fp["fingerprint"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
     assert_eq!(z.len(), 16);
     // The same projection computed in-process from the same seed.
     let p = codemerge::math::projection::Projection::new(codemerge::math::projection::ProjectionKind::Gaussian, 3, 100, 16, 1 << 20).unwrap();
     let want = p.project(&features).unwrap();
-    assert_eq!(z, want.iter().map(|&v| v as f64).collect::<Vec<_>>());
+    assert_eq!(z, want);
     // E|z|^2 = |f|^2 only on average; here just check it is the right order of magnitude.
-    let norm_z: f64 = z.iter().map(|v| v * v).sum();
+    let norm_z: f64 = z.iter().map(|v| (*v as f64).powi(2)).sum();
     let norm_f: f64 = features.iter().map(|v| (*v as f64).powi(2)).sum();
     assert!(norm_z > 0.2 * norm_f && norm_z < 5.0 * norm_f);
 }
