@@ -67,12 +67,10 @@ async fn bad_checkpoints_are_rejected_and_store_nothing() {
     let mut trailing = good.clone();
     trailing.extend_from_slice(b"junk");
     let mut nan = example_checkpoint(0);
-    // The first F32 value of `w` (data starts after the header): make it a NaN.
-    let st = safetensors::SafeTensors::deserialize(&good).unwrap();
-    let w_start = 8 + header_len + st.tensor("w").unwrap().data().as_ptr() as usize - st.tensor("w").unwrap().data().as_ptr() as usize;
+    // Make the first value of `w` a NaN: its bytes start at its begin offset in the data section.
     let (_, meta) = safetensors::SafeTensors::read_metadata(&good).unwrap();
-    let w_begin = meta.info("w").unwrap().data_offsets.0;
-    nan[w_start + w_begin..w_start + w_begin + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let w_at = 8 + header_len + meta.info("w").unwrap().data_offsets.0;
+    nan[w_at..w_at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     let mut gapped = String::from_utf8(good[8..8 + header_len].to_vec()).unwrap();
     gapped = gapped.replacen("[0,24]", "[8,32]", 1);
     let gapped_file = {

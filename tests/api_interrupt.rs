@@ -1,0 +1,92 @@
+//! An upload cut off before its answer leaves nothing a reader sees, and nothing the collector
+//! keeps: neither when the client vanishes nor when the server is killed mid-upload.
+
+mod common;
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use common::*;
+use serde_json::json;
+
+/// Sends the first `cut` bytes of a multipart upload on a raw socket and returns the socket.
+fn partial_upload(s: &Server, name: &str, checkpoint: &[u8], cut: usize) -> std::net::TcpStream {
+    let boundary = "XcodemergeX";
+    let mut body = Vec::new();
+    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"fingerprint\"\r\n\r\n[1,2,3]\r\n").as_bytes());
+    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"checkpoint\"; filename=\"c\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
+    body.extend_from_slice(checkpoint);
+    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
+    let addr = s.base.trim_start_matches("http://");
+    let mut sock = std::net::TcpStream::connect(addr).unwrap();
+    let head = format!(
+        "POST /v1/codebooks/{name}/entries HTTP/1.1\r\nHost: {addr}\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    sock.write_all(head.as_bytes()).unwrap();
+    sock.write_all(&body[..cut.min(body.len())]).unwrap();
+    sock.flush().unwrap();
+    sock
+}
+
+fn big_checkpoint_of(x: f32) -> Vec<u8> {
+    // 3 tensors of 4 MiB + a bit: several chunks are written before the cut.
+    let t = |name: &str, x: f32| f32_tensor(name, &vec![x; (4 << 20) / 4 + 100]);
+    safetensors_file(&[t("a", x), t("b", x + 1.0), t("c", x + 2.0)])
+}
+
+fn big_checkpoint() -> Vec<u8> {
+    big_checkpoint_of(1.0)
+}
+
+#[tokio::test]
+async fn a_client_that_vanishes_mid_upload_leaves_no_entry_and_no_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "i", json!({"fingerprint_dim": 3})).await;
+    let before = chunk_files(dir.path());
+    let ck = big_checkpoint();
+    let sock = partial_upload(&s, "i", &ck, ck.len() * 3 / 4);
+    // Wait until the server has written chunks of it, then hang up.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while chunk_files(dir.path()).len() <= before.len() + 1 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(chunk_files(dir.path()).len() > before.len(), "the upload got far enough to write chunks");
+    drop(sock);
+    // The server notices the closed connection and drops the upload's pins, deleting its chunks.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while chunk_files(dir.path()) != before && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(chunk_files(dir.path()), before, "the cut-off upload left chunks behind");
+    let (_, cb) = get_json(&c, &s, "/v1/codebooks/i").await;
+    assert_eq!(cb["stats"]["entries"], 0);
+    assert_eq!(cb["stats"]["stored_bytes"], 0);
+}
+
+#[tokio::test]
+async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = client();
+    let s = Server::start(dir.path());
+    create(&c, &s, "i", json!({"fingerprint_dim": 3})).await;
+    let (st, _) = upload(&c, &s, "i", entry_form(&[1.0, 0.0, 0.0], big_checkpoint_of(10.0))).await;
+    assert_eq!(st, 201);
+    let before = chunk_files(dir.path());
+    let ck = big_checkpoint();
+    let _sock = partial_upload(&s, "i", &ck, ck.len() / 2);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while chunk_files(dir.path()).len() <= before.len() && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(chunk_files(dir.path()).len() > before.len());
+    s.kill9();
+    let s = Server::start(dir.path());
+    assert_eq!(chunk_files(dir.path()), before, "the sweep at open removes what the cut-off upload wrote");
+    let (_, p) = get_json(&c, &s, "/v1/codebooks/i/entries").await;
+    assert_eq!(p["entries"].as_array().unwrap().len(), 1);
+    let got = c.get(s.url("/v1/codebooks/i/entries/1/checkpoint")).send().await.unwrap().bytes().await.unwrap();
+    assert_eq!(got.to_vec(), big_checkpoint_of(10.0));
+}
