@@ -6,7 +6,11 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "codemerge", version, about = "Checkpoint codebooks with leverage-guided, sign-consistent merging")]
+#[command(
+    name = "codemerge",
+    version,
+    about = "Checkpoint codebooks with leverage-guided, sign-consistent merging"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -39,7 +43,11 @@ pub struct ServeArgs {
     #[arg(long, env = "CODEMERGE_MAX_JSON_BYTES", default_value_t = 64 << 20)]
     pub max_json_bytes: usize,
     /// Largest safetensors JSON header, in bytes (the reference crate's limit by default).
-    #[arg(long, env = "CODEMERGE_MAX_HEADER_BYTES", default_value_t = 100_000_000)]
+    #[arg(
+        long,
+        env = "CODEMERGE_MAX_HEADER_BYTES",
+        default_value_t = 100_000_000
+    )]
     pub max_header_bytes: u64,
     /// Most tensors in one checkpoint.
     #[arg(long, env = "CODEMERGE_MAX_TENSORS", default_value_t = 100_000)]

@@ -18,9 +18,19 @@ use codebook::{Limits, Service};
 use http::{auth::Auth, metrics::Metrics, AppState, HttpLimits};
 
 /// Opens a data directory and builds the app around it: what `main` serves and tests drive.
-pub fn open_app(data_dir: &Path, limits: Limits, http_limits: HttpLimits, auth: Auth) -> Result<(axum::Router, Arc<Service>), codebook::Error> {
+pub fn open_app(
+    data_dir: &Path,
+    limits: Limits,
+    http_limits: HttpLimits,
+    auth: Auth,
+) -> Result<(axum::Router, Arc<Service>), codebook::Error> {
     let engines = store::open_data_dir(data_dir)?;
     let svc = Service::open(engines, limits)?;
-    let state = AppState { svc: svc.clone(), limits: http_limits, auth: Arc::new(auth), metrics: Arc::new(Metrics::default()) };
+    let state = AppState {
+        svc: svc.clone(),
+        limits: http_limits,
+        auth: Arc::new(auth),
+        metrics: Arc::new(Metrics::default()),
+    };
     Ok((http::router(state), svc))
 }

@@ -12,7 +12,10 @@ use codemerge::http::{auth::Auth, HttpLimits};
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("CODEMERGE_LOG").unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("CODEMERGE_LOG")
+                .unwrap_or_else(|_| "info".into()),
+        )
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr)
         .init();
@@ -38,12 +41,19 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_projection_bytes: args.max_projection_bytes,
         ..Limits::default()
     };
-    let http_limits = HttpLimits { max_upload_bytes: args.max_upload_bytes, max_json_bytes: args.max_json_bytes };
+    let http_limits = HttpLimits {
+        max_upload_bytes: args.max_upload_bytes,
+        max_json_bytes: args.max_json_bytes,
+    };
     let data_dir = args.data_dir.clone();
-    let (app, _svc) = tokio::task::spawn_blocking(move || codemerge::open_app(&data_dir, limits, http_limits, auth))
-        .await?
-        .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
-    let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
+    let (app, _svc) = tokio::task::spawn_blocking(move || {
+        codemerge::open_app(&data_dir, limits, http_limits, auth)
+    })
+    .await?
+    .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
+    let listener = tokio::net::TcpListener::bind(args.listen)
+        .await
+        .with_context(|| format!("binding {}", args.listen))?;
     tracing::info!(listen = %listener.local_addr()?, data_dir = %args.data_dir.display(), tokens = args.tokens.is_some(), "codemerge is serving");
 
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);

@@ -53,14 +53,21 @@ async fn a_client_that_vanishes_mid_upload_leaves_no_entry_and_no_chunk() {
     while chunk_files(dir.path()).len() <= before.len() + 1 && Instant::now() < deadline {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert!(chunk_files(dir.path()).len() > before.len(), "the upload got far enough to write chunks");
+    assert!(
+        chunk_files(dir.path()).len() > before.len(),
+        "the upload got far enough to write chunks"
+    );
     drop(sock);
     // The server notices the closed connection and drops the upload's pins, deleting its chunks.
     let deadline = Instant::now() + Duration::from_secs(30);
     while chunk_files(dir.path()) != before && Instant::now() < deadline {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert_eq!(chunk_files(dir.path()), before, "the cut-off upload left chunks behind");
+    assert_eq!(
+        chunk_files(dir.path()),
+        before,
+        "the cut-off upload left chunks behind"
+    );
     let (_, cb) = get_json(&c, &s, "/v1/codebooks/i").await;
     assert_eq!(cb["stats"]["entries"], 0);
     assert_eq!(cb["stats"]["stored_bytes"], 0);
@@ -72,7 +79,13 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
     let c = client();
     let s = Server::start(dir.path());
     create(&c, &s, "i", json!({"fingerprint_dim": 3})).await;
-    let (st, _) = upload(&c, &s, "i", entry_form(&[1.0, 0.0, 0.0], big_checkpoint_of(10.0))).await;
+    let (st, _) = upload(
+        &c,
+        &s,
+        "i",
+        entry_form(&[1.0, 0.0, 0.0], big_checkpoint_of(10.0)),
+    )
+    .await;
     assert_eq!(st, 201);
     let before = chunk_files(dir.path());
     let ck = big_checkpoint();
@@ -84,9 +97,20 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
     assert!(chunk_files(dir.path()).len() > before.len());
     s.kill9();
     let s = Server::start(dir.path());
-    assert_eq!(chunk_files(dir.path()), before, "the sweep at open removes what the cut-off upload wrote");
+    assert_eq!(
+        chunk_files(dir.path()),
+        before,
+        "the sweep at open removes what the cut-off upload wrote"
+    );
     let (_, p) = get_json(&c, &s, "/v1/codebooks/i/entries").await;
     assert_eq!(p["entries"].as_array().unwrap().len(), 1);
-    let got = c.get(s.url("/v1/codebooks/i/entries/1/checkpoint")).send().await.unwrap().bytes().await.unwrap();
+    let got = c
+        .get(s.url("/v1/codebooks/i/entries/1/checkpoint"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
     assert_eq!(got.to_vec(), big_checkpoint_of(10.0));
 }

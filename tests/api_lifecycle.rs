@@ -8,7 +8,9 @@ use serde_json::{json, Value};
 
 async fn example_codebook(c: &reqwest::Client, s: &Server, name: &str, extra: Value) {
     let mut cfg = json!({"fingerprint_dim": 3, "lambda": 0.5});
-    cfg.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+    cfg.as_object_mut()
+        .unwrap()
+        .extend(extra.as_object().unwrap().clone());
     create(c, s, name, cfg).await;
     for (i, fp) in FP.iter().enumerate() {
         let (st, body) = upload(c, s, name, entry_form(fp, example_checkpoint(i))).await;
@@ -17,8 +19,18 @@ async fn example_codebook(c: &reqwest::Client, s: &Server, name: &str, extra: Va
     }
 }
 
-async fn merge_bytes(c: &reqwest::Client, s: &Server, name: &str, req: Value) -> (reqwest::header::HeaderMap, Vec<u8>) {
-    let r = c.post(s.url(&format!("/v1/codebooks/{name}/merge"))).json(&req).send().await.unwrap();
+async fn merge_bytes(
+    c: &reqwest::Client,
+    s: &Server,
+    name: &str,
+    req: Value,
+) -> (reqwest::header::HeaderMap, Vec<u8>) {
+    let r = c
+        .post(s.url(&format!("/v1/codebooks/{name}/merge")))
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200, "merge {req}");
     let headers = r.headers().clone();
     (headers, r.bytes().await.unwrap().to_vec())
@@ -39,9 +51,19 @@ async fn worked_example_scores_and_selection_match_the_spec() {
         let got = lev["scores"][i]["score"].as_f64().unwrap();
         assert!((got - w).abs() < 1e-6, "score {i}: {got} vs {w}");
     }
-    let top: Vec<u64> = lev["top_k"].as_array().unwrap().iter().map(|e| e["seq"].as_u64().unwrap()).collect();
+    let top: Vec<u64> = lev["top_k"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seq"].as_u64().unwrap())
+        .collect();
     assert_eq!(top, vec![5, 1, 3]);
-    let weights: Vec<f64> = lev["top_k"].as_array().unwrap().iter().map(|e| e["weight"].as_f64().unwrap()).collect();
+    let weights: Vec<f64> = lev["top_k"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["weight"].as_f64().unwrap())
+        .collect();
     for (g, w) in weights.iter().zip([0.396799, 0.319260, 0.283940]) {
         assert!((g - w).abs() < 1e-6, "{weights:?}");
     }
@@ -50,19 +72,52 @@ async fn worked_example_scores_and_selection_match_the_spec() {
     example_codebook(&c, &s, "ex3", json!({"top_k": 3})).await;
     let (_, lev) = get_json(&c, &s, "/v1/codebooks/ex3/leverage?normalization=top_k&k=1").await;
     assert_eq!(lev["top_k"].as_array().unwrap().len(), 1);
-    for (i, w) in [1.589840, 1.049859, 1.409219, 0.788335, 1.862653].iter().enumerate() {
-        assert!((lev["scores"][i]["score"].as_f64().unwrap() - w).abs() < 1e-6, "{lev}");
+    for (i, w) in [1.589840, 1.049859, 1.409219, 0.788335, 1.862653]
+        .iter()
+        .enumerate()
+    {
+        assert!(
+            (lev["scores"][i]["score"].as_f64().unwrap() - w).abs() < 1e-6,
+            "{lev}"
+        );
     }
     let (_, lev) = get_json(&c, &s, "/v1/codebooks/ex/leverage?center=true").await;
-    for (i, w) in [1.396340, 1.338429, 1.303683, 0.270558, 1.848043].iter().enumerate() {
-        assert!((lev["scores"][i]["score"].as_f64().unwrap() - w).abs() < 1e-6, "{lev}");
+    for (i, w) in [1.396340, 1.338429, 1.303683, 0.270558, 1.848043]
+        .iter()
+        .enumerate()
+    {
+        assert!(
+            (lev["scores"][i]["score"].as_f64().unwrap() - w).abs() < 1e-6,
+            "{lev}"
+        );
     }
     assert_eq!(lev["center"], json!(true));
 
-    let r: Value = c.post(s.url("/v1/codebooks/ex/select")).json(&json!({"k": 3})).send().await.unwrap().json().await.unwrap();
-    let sel: Vec<u64> = r["selected"].as_array().unwrap().iter().map(|e| e["seq"].as_u64().unwrap()).collect();
+    let r: Value = c
+        .post(s.url("/v1/codebooks/ex/select"))
+        .json(&json!({"k": 3}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let sel: Vec<u64> = r["selected"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seq"].as_u64().unwrap())
+        .collect();
     assert_eq!(sel, vec![5, 1, 3]);
-    let r: Value = c.post(s.url("/v1/codebooks/ex/select")).json(&json!({"k": 3, "weights": "uniform"})).send().await.unwrap().json().await.unwrap();
+    let r: Value = c
+        .post(s.url("/v1/codebooks/ex/select"))
+        .json(&json!({"k": 3, "weights": "uniform"}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert!((r["selected"][0]["weight"].as_f64().unwrap() - 1.0 / 3.0).abs() < 1e-12);
 }
 
@@ -73,42 +128,89 @@ async fn worked_example_merges_match_the_spec_for_every_method() {
     let c = client();
     example_codebook(&c, &s, "ex", json!({})).await;
     let base = safetensors_file(&[f32_tensor("w", &BASE), i64_tensor("steps", &[0, 0])]);
-    let r = c.put(s.url("/v1/codebooks/ex/base")).body(base.clone()).send().await.unwrap();
+    let r = c
+        .put(s.url("/v1/codebooks/ex/base"))
+        .body(base.clone())
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 201);
-    let got = c.get(s.url("/v1/codebooks/ex/base")).send().await.unwrap().bytes().await.unwrap();
+    let got = c
+        .get(s.url("/v1/codebooks/ex/base"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
     assert_eq!(got.to_vec(), base, "the base comes back byte for byte");
 
     let sel = json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2]});
     let cases: [(Value, [f64; 6]); 6] = [
         (json!({}), [0.65, -0.575, 1.05, 0.3, 2.0, -1.3]),
-        (json!({"renormalize": true}), [0.928571, -0.71875, 1.05, 0.428571, 2.0, -1.3]),
-        (json!({"method": "linear"}), [0.65, -0.475, 1.05, 0.15, 2.0, -1.3]),
-        (json!({"method": "ties"}), [0.928571, 0.05, 1.5, 0.428571, 2.0, -1.642857]),
-        (json!({"method": "ties", "density": 0.5}), [1.0, -1.0, 1.5, 0.5, 2.0, -2.0]),
-        (json!({"method": "ties", "density": 0.5, "scale": 0.85, "renormalize": false}), [0.7125, -0.7125, 1.1275, 0.2125, 2.0, -1.17]),
+        (
+            json!({"renormalize": true}),
+            [0.928571, -0.71875, 1.05, 0.428571, 2.0, -1.3],
+        ),
+        (
+            json!({"method": "linear"}),
+            [0.65, -0.475, 1.05, 0.15, 2.0, -1.3],
+        ),
+        (
+            json!({"method": "ties"}),
+            [0.928571, 0.05, 1.5, 0.428571, 2.0, -1.642857],
+        ),
+        (
+            json!({"method": "ties", "density": 0.5}),
+            [1.0, -1.0, 1.5, 0.5, 2.0, -2.0],
+        ),
+        (
+            json!({"method": "ties", "density": 0.5, "scale": 0.85, "renormalize": false}),
+            [0.7125, -0.7125, 1.1275, 0.2125, 2.0, -1.17],
+        ),
     ];
     for (extra, want) in cases {
         let mut req = sel.clone();
-        req.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+        req.as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
         let (headers, bytes) = merge_bytes(&c, &s, "ex", req.clone()).await;
-        assert_eq!(headers["content-length"].to_str().unwrap(), bytes.len().to_string());
+        assert_eq!(
+            headers["content-length"].to_str().unwrap(),
+            bytes.len().to_string()
+        );
         assert_eq!(headers["x-codemerge-selected"], "1,2,3");
         assert_eq!(headers["x-codemerge-weights"], "0.5,0.3,0.2");
         assert_close(&read_f32(&bytes, "w"), &want, 1e-6);
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         // The integer tensor is copied from the first selected entry (seq 1 = checkpoint 0).
-        assert_eq!(st.tensor("steps").unwrap().data(), &[0i64, 7].iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<_>>()[..]);
+        assert_eq!(
+            st.tensor("steps").unwrap().data(),
+            &[0i64, 7]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect::<Vec<_>>()[..]
+        );
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         let meta = meta.metadata().clone().unwrap();
         assert_eq!(meta["codemerge.selected"], "[1,2,3]");
         assert_eq!(meta["codemerge.copied"], "[\"steps\"]");
-        let method = req.get("method").and_then(Value::as_str).unwrap_or("sign_consistent");
+        let method = req
+            .get("method")
+            .and_then(Value::as_str)
+            .unwrap_or("sign_consistent");
         assert_eq!(meta["codemerge.method"], method);
     }
 
     // The GET form gives the same bytes as the POST form.
     let (_, posted) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2], "method": "linear"})).await;
-    let got = c.get(s.url("/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2,3&weights=5,3,2&method=linear")).send().await.unwrap();
+    let got = c
+        .get(s.url(
+            "/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2,3&weights=5,3,2&method=linear",
+        ))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(got.status(), 200);
     assert_eq!(got.bytes().await.unwrap().to_vec(), posted);
 
@@ -135,19 +237,38 @@ async fn a_restart_and_a_kill_keep_every_acknowledged_entry_and_answer() {
     assert_eq!(merged_before, merged_after);
 
     // kill -9 right after an acknowledged write: it is there after the restart.
-    let (st, body) = upload(&c, &s, "ex", entry_form(&[0.5, 0.5, 0.5], example_checkpoint(1))).await;
+    let (st, body) = upload(
+        &c,
+        &s,
+        "ex",
+        entry_form(&[0.5, 0.5, 0.5], example_checkpoint(1)),
+    )
+    .await;
     assert_eq!(st, 201);
     assert_eq!(body["seq"], 6);
     s.kill9();
     let s = Server::start(dir.path());
     let (st, e) = get_json(&c, &s, "/v1/codebooks/ex/entries/6").await;
     assert_eq!(st, 200, "{e}");
-    let got = c.get(s.url("/v1/codebooks/ex/entries/6/checkpoint")).send().await.unwrap().bytes().await.unwrap();
+    let got = c
+        .get(s.url("/v1/codebooks/ex/entries/6/checkpoint"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
     assert_eq!(got.to_vec(), example_checkpoint(1));
     let (_, fp) = get_json(&c, &s, "/v1/codebooks/ex/entries/6/fingerprint").await;
     assert_eq!(fp["fingerprint"], json!([0.5, 0.5, 0.5]));
     // Seqs are never reused, also across restarts.
-    let (_, body) = upload(&c, &s, "ex", entry_form(&[0.1, 0.2, 0.3], example_checkpoint(2))).await;
+    let (_, body) = upload(
+        &c,
+        &s,
+        "ex",
+        entry_form(&[0.1, 0.2, 0.3], example_checkpoint(2)),
+    )
+    .await;
     assert_eq!(body["seq"], 7);
 }
 
@@ -157,32 +278,81 @@ async fn codebooks_are_created_once_listed_and_deleted_with_their_chunks() {
     let s = Server::start(dir.path());
     let c = client();
     let put = |cfg: Value| c.put(s.url("/v1/codebooks/a")).json(&cfg).send();
-    assert_eq!(put(json!({"fingerprint_dim": 3})).await.unwrap().status(), 201);
-    assert_eq!(put(json!({"fingerprint_dim": 3})).await.unwrap().status(), 200);
+    assert_eq!(
+        put(json!({"fingerprint_dim": 3})).await.unwrap().status(),
+        201
+    );
+    assert_eq!(
+        put(json!({"fingerprint_dim": 3})).await.unwrap().status(),
+        200
+    );
     let r = put(json!({"fingerprint_dim": 4})).await.unwrap();
     assert_eq!(r.status(), 409);
     let body: Value = r.json().await.unwrap();
     assert_eq!(body["error"]["code"], "config_conflict");
-    create(&c, &s, "b", json!({"preset": "released", "fingerprint_dim": 3})).await;
+    create(
+        &c,
+        &s,
+        "b",
+        json!({"preset": "released", "fingerprint_dim": 3}),
+    )
+    .await;
     let (_, list) = get_json(&c, &s, "/v1/codebooks").await;
-    let names: Vec<&str> = list["codebooks"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect();
+    let names: Vec<&str> = list["codebooks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
     assert_eq!(names, vec!["a", "b"]);
     assert_eq!(list["codebooks"][1]["config"]["method"], "ties");
 
     // Two codebooks share a chunk; deleting one keeps it, deleting both frees everything.
     for name in ["a", "b"] {
-        let (st, _) = upload(&c, &s, name, entry_form(&[1.0, 2.0, 3.0], example_checkpoint(0))).await;
+        let (st, _) = upload(
+            &c,
+            &s,
+            name,
+            entry_form(&[1.0, 2.0, 3.0], example_checkpoint(0)),
+        )
+        .await;
         assert_eq!(st, 201);
     }
     let shared = chunk_files(dir.path());
     assert!(!shared.is_empty());
-    assert_eq!(c.delete(s.url("/v1/codebooks/a")).send().await.unwrap().status(), 204);
+    assert_eq!(
+        c.delete(s.url("/v1/codebooks/a"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        204
+    );
     assert_eq!(get_json(&c, &s, "/v1/codebooks/a").await.0, 404);
-    assert_eq!(chunk_files(dir.path()), shared, "b still references every chunk");
-    let r = c.get(s.url("/v1/codebooks/b/entries/1/checkpoint")).send().await.unwrap();
+    assert_eq!(
+        chunk_files(dir.path()),
+        shared,
+        "b still references every chunk"
+    );
+    let r = c
+        .get(s.url("/v1/codebooks/b/entries/1/checkpoint"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.bytes().await.unwrap().to_vec(), example_checkpoint(0));
-    assert_eq!(c.delete(s.url("/v1/codebooks/b")).send().await.unwrap().status(), 204);
-    assert!(chunk_files(dir.path()).is_empty(), "no orphan chunks: {:?}", chunk_files(dir.path()));
+    assert_eq!(
+        c.delete(s.url("/v1/codebooks/b"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        204
+    );
+    assert!(
+        chunk_files(dir.path()).is_empty(),
+        "no orphan chunks: {:?}",
+        chunk_files(dir.path())
+    );
 }
 
 #[tokio::test]
@@ -192,7 +362,14 @@ async fn entries_page_in_seq_order_and_deleting_one_frees_its_chunks() {
     let c = client();
     example_codebook(&c, &s, "ex", json!({})).await;
     let (_, p1) = get_json(&c, &s, "/v1/codebooks/ex/entries?limit=2").await;
-    let seqs = |p: &Value| p["entries"].as_array().unwrap().iter().map(|e| e["seq"].as_u64().unwrap()).collect::<Vec<_>>();
+    let seqs = |p: &Value| {
+        p["entries"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["seq"].as_u64().unwrap())
+            .collect::<Vec<_>>()
+    };
     assert_eq!(seqs(&p1), vec![1, 2]);
     assert_eq!(p1["next"], 2);
     let (_, p2) = get_json(&c, &s, "/v1/codebooks/ex/entries?after=2&limit=2").await;
@@ -201,14 +378,28 @@ async fn entries_page_in_seq_order_and_deleting_one_frees_its_chunks() {
     assert_eq!(seqs(&p3), vec![5]);
     assert_eq!(p3["next"], Value::Null);
 
-    assert_eq!(c.delete(s.url("/v1/codebooks/ex/entries/3")).send().await.unwrap().status(), 204);
+    assert_eq!(
+        c.delete(s.url("/v1/codebooks/ex/entries/3"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        204
+    );
     assert_eq!(get_json(&c, &s, "/v1/codebooks/ex/entries/3").await.0, 404);
     let (_, lev) = get_json(&c, &s, "/v1/codebooks/ex/leverage").await;
     assert_eq!(lev["n"], 4);
     let (_, cb) = get_json(&c, &s, "/v1/codebooks/ex").await;
     assert_eq!(cb["stats"]["entries"], 4);
     for seq in [1, 2, 4, 5] {
-        assert_eq!(c.delete(s.url(&format!("/v1/codebooks/ex/entries/{seq}"))).send().await.unwrap().status(), 204);
+        assert_eq!(
+            c.delete(s.url(&format!("/v1/codebooks/ex/entries/{seq}")))
+                .send()
+                .await
+                .unwrap()
+                .status(),
+            204
+        );
     }
     let (_, cb) = get_json(&c, &s, "/v1/codebooks/ex").await;
     assert_eq!(cb["stats"]["entries"], 0);
@@ -224,7 +415,12 @@ async fn identical_tensors_are_stored_once_and_a_delta_upload_stores_only_what_c
     create(&c, &s, "d", json!({"fingerprint_dim": 2})).await;
     let backbone: Vec<f32> = (0..250_000).map(|i| (i as f32).sin()).collect();
     let head = |x: f32| vec![x; 1000];
-    let full = |x: f32| safetensors_file(&[f32_tensor("backbone", &backbone), f32_tensor("head", &head(x))]);
+    let full = |x: f32| {
+        safetensors_file(&[
+            f32_tensor("backbone", &backbone),
+            f32_tensor("head", &head(x)),
+        ])
+    };
     let (st, first) = upload(&c, &s, "d", entry_form(&[1.0, 0.0], full(1.0))).await;
     assert_eq!(st, 201);
     assert!(first["stored_bytes"].as_u64().unwrap() >= 1_000_000);
@@ -239,7 +435,14 @@ async fn identical_tensors_are_stored_once_and_a_delta_upload_stores_only_what_c
     assert_eq!(st, 201, "{third}");
     assert!(third["stored_bytes"].as_u64().unwrap() < 20_000);
     assert_eq!(third["logical_bytes"], first["logical_bytes"]);
-    let got = c.get(s.url("/v1/codebooks/d/entries/3/checkpoint")).send().await.unwrap().bytes().await.unwrap();
+    let got = c
+        .get(s.url("/v1/codebooks/d/entries/3/checkpoint"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
     assert_eq!(read_f32(&got, "backbone"), backbone);
     assert_eq!(read_f32(&got, "head"), head(3.0));
     let (_, cb) = get_json(&c, &s, "/v1/codebooks/d").await;
@@ -279,18 +482,35 @@ async fn capacity_evicts_the_oldest_or_the_lowest_leverage_entry() {
     let c = client();
     example_codebook(&c, &s, "old", json!({"capacity": 3, "eviction": "oldest"})).await;
     let (_, p) = get_json(&c, &s, "/v1/codebooks/old/entries").await;
-    let seqs: Vec<u64> = p["entries"].as_array().unwrap().iter().map(|e| e["seq"].as_u64().unwrap()).collect();
+    let seqs: Vec<u64> = p["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seq"].as_u64().unwrap())
+        .collect();
     assert_eq!(seqs, vec![3, 4, 5]);
 
     // lowest_leverage with the worked example: after the 4th insert (scores over rows 1..4)
     // and the 5th, the evicted entries are the lowest-scored ones, computed here by hand with
     // the same formula over the rows present at each step.
-    create(&c, &s, "lev", json!({"fingerprint_dim": 3, "lambda": 0.5, "capacity": 4})).await;
+    create(
+        &c,
+        &s,
+        "lev",
+        json!({"fingerprint_dim": 3, "lambda": 0.5, "capacity": 4}),
+    )
+    .await;
     let mut evicted = Vec::new();
     for (i, fp) in FP.iter().enumerate() {
         let (st, body) = upload(&c, &s, "lev", entry_form(fp, example_checkpoint(i))).await;
         assert_eq!(st, 201);
-        evicted.extend(body["evicted"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()));
+        evicted.extend(
+            body["evicted"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap()),
+        );
     }
     // At the 5th insert all five rows are scored: the worked example says seq 4 is lowest.
     assert_eq!(evicted, vec![4]);
@@ -311,7 +531,12 @@ async fn strategies_recent_random_kmeanspp_and_explicit_select_as_specified() {
             let r = c.post(url).json(&req).send().await.unwrap();
             assert_eq!(r.status(), 200, "{req}");
             let v: Value = r.json().await.unwrap();
-            v["selected"].as_array().unwrap().iter().map(|e| (e["seq"].as_u64().unwrap(), e["weight"].as_f64().unwrap())).collect::<Vec<_>>()
+            v["selected"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|e| (e["seq"].as_u64().unwrap(), e["weight"].as_f64().unwrap()))
+                .collect::<Vec<_>>()
         }
     };
     let recent = select(json!({"strategy": "recent", "k": 2})).await;
@@ -332,7 +557,11 @@ async fn strategies_recent_random_kmeanspp_and_explicit_select_as_specified() {
     let ex = select(json!({"strategy": "explicit", "seqs": [2, 4], "weights": [1, 3]})).await;
     assert_eq!(ex, vec![(2, 0.25), (4, 0.75)]);
     // `+` is a space in a query string: kmeans++ arrives as "kmeans  " and still works.
-    let r = c.get(s.url("/v1/codebooks/ex/merged?strategy=kmeans++&k=2&seed=5")).send().await.unwrap();
+    let r = c
+        .get(s.url("/v1/codebooks/ex/merged?strategy=kmeans++&k=2&seed=5"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
 }
 
@@ -341,19 +570,45 @@ async fn features_are_projected_with_the_codebooks_seed() {
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path());
     let c = client();
-    create(&c, &s, "f", json!({"fingerprint_dim": 16, "feature_dim": 100, "projection": "gaussian", "seed": 3})).await;
+    create(
+        &c,
+        &s,
+        "f",
+        json!({"fingerprint_dim": 16, "feature_dim": 100, "projection": "gaussian", "seed": 3}),
+    )
+    .await;
     let features: Vec<f32> = (0..100).map(|i| (i as f32 * 0.1).cos()).collect();
     let bytes: Vec<u8> = features.iter().flat_map(|v| v.to_le_bytes()).collect();
     let form = reqwest::multipart::Form::new()
-        .part("features", reqwest::multipart::Part::bytes(bytes).mime_str("application/octet-stream").unwrap())
-        .part("checkpoint", reqwest::multipart::Part::bytes(example_checkpoint(0)));
+        .part(
+            "features",
+            reqwest::multipart::Part::bytes(bytes)
+                .mime_str("application/octet-stream")
+                .unwrap(),
+        )
+        .part(
+            "checkpoint",
+            reqwest::multipart::Part::bytes(example_checkpoint(0)),
+        );
     let (st, body) = upload(&c, &s, "f", form).await;
     assert_eq!(st, 201, "{body}");
     let (_, fp) = get_json(&c, &s, "/v1/codebooks/f/entries/1/fingerprint").await;
-    let z: Vec<f32> = fp["fingerprint"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    let z: Vec<f32> = fp["fingerprint"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
     assert_eq!(z.len(), 16);
     // The same projection computed in-process from the same seed.
-    let p = codemerge::math::projection::Projection::new(codemerge::math::projection::ProjectionKind::Gaussian, 3, 100, 16, 1 << 20).unwrap();
+    let p = codemerge::math::projection::Projection::new(
+        codemerge::math::projection::ProjectionKind::Gaussian,
+        3,
+        100,
+        16,
+        1 << 20,
+    )
+    .unwrap();
     let want = p.project(&features).unwrap();
     assert_eq!(z, want);
     // E|z|^2 = |f|^2 only on average; here just check it is the right order of magnitude.

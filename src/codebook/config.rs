@@ -145,7 +145,20 @@ impl ConfigRequest {
         macro_rules! take {
             ($($f:ident),*) => { $( if let Some(v) = self.$f { c.$f = v; } )* };
         }
-        take!(fingerprint_dim, projection, seed, lambda, normalization, center, top_k, weights, method, density, scale, eviction);
+        take!(
+            fingerprint_dim,
+            projection,
+            seed,
+            lambda,
+            normalization,
+            center,
+            top_k,
+            weights,
+            method,
+            density,
+            scale,
+            eviction
+        );
         c.feature_dim = self.feature_dim.or(c.feature_dim);
         c.renormalize = self.renormalize.or(c.renormalize);
         c.capacity = self.capacity.or(c.capacity);
@@ -164,7 +177,9 @@ impl CodebookConfig {
         }
         if let Some(d) = self.feature_dim {
             if d == 0 || d > MAX_FEATURE_DIM {
-                return Err(format!("feature_dim must be between 1 and {MAX_FEATURE_DIM}, got {d}"));
+                return Err(format!(
+                    "feature_dim must be between 1 and {MAX_FEATURE_DIM}, got {d}"
+                ));
             }
         }
         validate_lambda(self.lambda)?;
@@ -206,7 +221,9 @@ mod tests {
     use super::*;
 
     fn resolve(json: &str) -> Result<CodebookConfig, String> {
-        serde_json::from_str::<ConfigRequest>(json).map_err(|e| e.to_string())?.resolve()
+        serde_json::from_str::<ConfigRequest>(json)
+            .map_err(|e| e.to_string())?
+            .resolve()
     }
 
     #[test]
@@ -235,7 +252,9 @@ mod tests {
     #[test]
     fn bad_fields_are_rejected_with_the_field_named() {
         assert!(resolve(r#"{"lambda":0}"#).unwrap_err().contains("lambda"));
-        assert!(resolve(r#"{"density":1.5}"#).unwrap_err().contains("density"));
+        assert!(resolve(r#"{"density":1.5}"#)
+            .unwrap_err()
+            .contains("density"));
         assert!(resolve(r#"{"top_k":0}"#).unwrap_err().contains("top_k"));
         assert!(resolve(r#"{"lamda":1}"#).unwrap_err().contains("lamda"));
     }

@@ -13,10 +13,15 @@ use serde::Serialize;
 
 use super::config::Eviction;
 use super::records::*;
-use super::{add_refs, json, load_json_chunk, time, Codebook, EntryView, Error, Pins, RefDeltas, Result, Service, CHUNK_BYTES};
+use super::{
+    add_refs, json, load_json_chunk, time, Codebook, EntryView, Error, Pins, RefDeltas, Result,
+    Service, CHUNK_BYTES,
+};
 use crate::math::dtype::{first_non_finite, FloatDtype};
 use crate::math::select::top_leverage;
-use crate::safetensors::{build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink};
+use crate::safetensors::{
+    build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink,
+};
 use crate::store::{ChunkId, Op};
 
 /// Cuts tensors into chunks and writes them as they arrive.
@@ -88,19 +93,37 @@ impl ChunkSink {
 }
 
 impl TensorSink for ChunkSink {
-    fn header(&mut self, header: &Header, raw_header: &[u8]) -> std::result::Result<(), SafetensorsError> {
+    fn header(
+        &mut self,
+        header: &Header,
+        raw_header: &[u8],
+    ) -> std::result::Result<(), SafetensorsError> {
         if let Some(schema) = &self.schema {
             for t in &header.tensors {
-                schema.check_tensor(t).map_err(|m| sink_err(Error::SchemaMismatch(m)))?;
+                schema
+                    .check_tensor(t)
+                    .map_err(|m| sink_err(Error::SchemaMismatch(m)))?;
             }
         }
         self.raw_header = Some(self.put_chunk(raw_header).map_err(sink_err)?);
         self.raw_header_bytes = raw_header.len() as u64;
-        self.tensors = header.tensors.iter().map(|t| StoredTensor { info: t.clone(), chunks: Vec::new() }).collect();
+        self.tensors = header
+            .tensors
+            .iter()
+            .map(|t| StoredTensor {
+                info: t.clone(),
+                chunks: Vec::new(),
+            })
+            .collect();
         Ok(())
     }
 
-    fn tensor_data(&mut self, index: usize, _tensor: &TensorInfo, mut bytes: &[u8]) -> std::result::Result<(), SafetensorsError> {
+    fn tensor_data(
+        &mut self,
+        index: usize,
+        _tensor: &TensorInfo,
+        mut bytes: &[u8],
+    ) -> std::result::Result<(), SafetensorsError> {
         while !bytes.is_empty() {
             let room = CHUNK_BYTES - self.buf.len();
             let take = room.min(bytes.len());
@@ -113,7 +136,11 @@ impl TensorSink for ChunkSink {
         Ok(())
     }
 
-    fn tensor_end(&mut self, index: usize, _tensor: &TensorInfo) -> std::result::Result<(), SafetensorsError> {
+    fn tensor_end(
+        &mut self,
+        index: usize,
+        _tensor: &TensorInfo,
+    ) -> std::result::Result<(), SafetensorsError> {
         self.flush(index).map_err(sink_err)?;
         self.buf_start = 0;
         Ok(())
@@ -130,14 +157,22 @@ pub struct CheckpointIngest {
 fn reader_err(e: SafetensorsError) -> Error {
     match e {
         SafetensorsError::Sink(m) => Error::InvalidUpload(m),
-        other => Error::InvalidSafetensors(format!("the checkpoint is not a valid safetensors file: {other}")),
+        other => Error::InvalidSafetensors(format!(
+            "the checkpoint is not a valid safetensors file: {other}"
+        )),
     }
 }
 
 impl CheckpointIngest {
     pub fn new(svc: Arc<Service>, schema: Option<Arc<Schema>>) -> CheckpointIngest {
-        let limits = crate::safetensors::Limits { max_header_bytes: svc.limits.max_header_bytes, max_tensors: svc.limits.max_tensors };
-        CheckpointIngest { reader: StreamReader::new(limits), sink: ChunkSink::new(svc, schema) }
+        let limits = crate::safetensors::Limits {
+            max_header_bytes: svc.limits.max_header_bytes,
+            max_tensors: svc.limits.max_tensors,
+        };
+        CheckpointIngest {
+            reader: StreamReader::new(limits),
+            sink: ChunkSink::new(svc, schema),
+        }
     }
 
     pub fn feed(&mut self, data: &[u8]) -> Result<()> {
@@ -147,8 +182,15 @@ impl CheckpointIngest {
     /// Ends the stream; returns the manifest of what was received.
     pub fn finish(mut self) -> Result<(Manifest, ChunkSink)> {
         self.reader.finish(&mut self.sink).map_err(reader_err)?;
-        let header = self.sink.raw_header.ok_or_else(|| Error::InvalidSafetensors("the checkpoint has no header".into()))?;
-        let manifest = Manifest { header, header_bytes: self.sink.raw_header_bytes, tensors: std::mem::take(&mut self.sink.tensors) };
+        let header = self
+            .sink
+            .raw_header
+            .ok_or_else(|| Error::InvalidSafetensors("the checkpoint has no header".into()))?;
+        let manifest = Manifest {
+            header,
+            header_bytes: self.sink.raw_header_bytes,
+            tensors: std::mem::take(&mut self.sink.tensors),
+        };
         Ok((manifest, self.sink))
     }
 }
@@ -202,7 +244,10 @@ fn decode_vector(what: &str, bytes: &[u8], binary: bool) -> Result<Vec<f32>> {
                 bytes.len()
             )));
         }
-        bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+        bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
     } else {
         let nums: Vec<f64> = serde_json::from_slice(bytes).map_err(|e| {
             Error::InvalidFingerprint(format!("the {what} part must be a JSON array of numbers (or f32 bytes sent as application/octet-stream): {e}"))
@@ -210,7 +255,9 @@ fn decode_vector(what: &str, bytes: &[u8], binary: bool) -> Result<Vec<f32>> {
         nums.into_iter().map(|x| x as f32).collect()
     };
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        return Err(Error::NonFinite(format!("the {what} has a NaN or infinite value at index {i} (also after conversion to f32)")));
+        return Err(Error::NonFinite(format!(
+            "the {what} has a NaN or infinite value at index {i} (also after conversion to f32)"
+        )));
     }
     Ok(v)
 }
@@ -218,11 +265,22 @@ fn decode_vector(what: &str, bytes: &[u8], binary: bool) -> Result<Vec<f32>> {
 impl EntryUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<EntryUpload> {
         let cb = svc.codebook(name)?;
-        Ok(EntryUpload { svc: svc.clone(), cb, checkpoint: None, checkpoint_done: None, vector: None, metadata: None, parent: None, key: None })
+        Ok(EntryUpload {
+            svc: svc.clone(),
+            cb,
+            checkpoint: None,
+            checkpoint_done: None,
+            vector: None,
+            metadata: None,
+            parent: None,
+            key: None,
+        })
     }
 
     fn dup(&self, part: &str) -> Error {
-        Error::InvalidUpload(format!("the `{part}` part appears twice; send each part once"))
+        Error::InvalidUpload(format!(
+            "the `{part}` part appears twice; send each part once"
+        ))
     }
 
     pub fn checkpoint_start(&mut self) -> Result<()> {
@@ -242,7 +300,10 @@ impl EntryUpload {
     }
 
     pub fn checkpoint_end(&mut self) -> Result<()> {
-        let c = self.checkpoint.take().ok_or_else(|| Error::Internal("checkpoint end before its start".into()))?;
+        let c = self
+            .checkpoint
+            .take()
+            .ok_or_else(|| Error::Internal("checkpoint end before its start".into()))?;
         self.checkpoint_done = Some(c.finish().map_err(classify)?);
         Ok(())
     }
@@ -309,12 +370,14 @@ impl EntryUpload {
         if self.checkpoint.is_some() {
             return Err(Error::Internal("checkpoint part not ended".into()));
         }
-        let (uploaded, mut sink) = self
-            .checkpoint_done
-            .ok_or_else(|| Error::InvalidUpload("the upload has no `checkpoint` part (a safetensors file)".into()))?;
-        let vector = self
-            .vector
-            .ok_or_else(|| Error::InvalidUpload("the upload has neither a `fingerprint` nor a `features` part".into()))?;
+        let (uploaded, mut sink) = self.checkpoint_done.ok_or_else(|| {
+            Error::InvalidUpload("the upload has no `checkpoint` part (a safetensors file)".into())
+        })?;
+        let vector = self.vector.ok_or_else(|| {
+            Error::InvalidUpload(
+                "the upload has neither a `fingerprint` nor a `features` part".into(),
+            )
+        })?;
 
         // Everything that needs the codebook's current state happens under its lock, so the
         // parent cannot vanish and seqs come out in order.
@@ -343,21 +406,40 @@ impl EntryUpload {
         let parent_manifest = match &self.parent {
             None => None,
             Some(Parent::Base) => {
-                let id = state.record.base.ok_or_else(|| Error::BaseNotFound(name.clone()))?;
-                Some(load_json_chunk::<Manifest>(self.svc.chunks(), &id, "manifest")?)
+                let id = state
+                    .record
+                    .base
+                    .ok_or_else(|| Error::BaseNotFound(name.clone()))?;
+                Some(load_json_chunk::<Manifest>(
+                    self.svc.chunks(),
+                    &id,
+                    "manifest",
+                )?)
             }
             Some(Parent::Seq(seq)) => {
                 let e = state.entries.get(seq).ok_or_else(|| {
-                    Error::InvalidUpload(format!("the parent entry {seq} does not exist in codebook `{name}`"))
+                    Error::InvalidUpload(format!(
+                        "the parent entry {seq} does not exist in codebook `{name}`"
+                    ))
                 })?;
-                Some(load_json_chunk::<Manifest>(self.svc.chunks(), &e.manifest, "manifest")?)
+                Some(load_json_chunk::<Manifest>(
+                    self.svc.chunks(),
+                    &e.manifest,
+                    "manifest",
+                )?)
             }
         };
         let manifest = match parent_manifest {
             None => uploaded,
             Some(parent) => inherit(&mut sink, uploaded, &parent)?,
         };
-        let new_schema = Schema::of(&manifest.tensors.iter().map(|t| t.info.clone()).collect::<Vec<_>>());
+        let new_schema = Schema::of(
+            &manifest
+                .tensors
+                .iter()
+                .map(|t| t.info.clone())
+                .collect::<Vec<_>>(),
+        );
         let mut fixes_schema = None;
         match &state.schema {
             Some(schema) => check_complete(schema, &new_schema)?,
@@ -386,13 +468,24 @@ impl EntryUpload {
                 }
                 let entry = state.entry(&name, kr.seq)?;
                 let view = EntryView::of(entry);
-                return Ok((UploadResult { entry: view, stored_bytes: 0, evicted: vec![] }, false));
+                return Ok((
+                    UploadResult {
+                        entry: view,
+                        stored_bytes: 0,
+                        evicted: vec![],
+                    },
+                    false,
+                ));
             }
         }
 
         // The commit: the entry, its fingerprint, its references, the record, evictions.
         let seq = state.record.next_seq;
-        let mut chunks: Vec<ChunkId> = manifest.tensors.iter().flat_map(|t| t.chunks.iter().copied()).collect();
+        let mut chunks: Vec<ChunkId> = manifest
+            .tensors
+            .iter()
+            .flat_map(|t| t.chunks.iter().copied())
+            .collect();
         chunks.push(manifest.header);
         chunks.push(manifest_id);
         chunks.sort();
@@ -402,11 +495,24 @@ impl EntryUpload {
         for id in &chunks {
             let bytes = match sizes(id) {
                 Some(b) => b,
-                None => self.svc.index().get(&global_ref_key(id))?.and_then(|v| RefCount::decode(&v)).map(|r| r.bytes).unwrap_or(0),
+                None => self
+                    .svc
+                    .index()
+                    .get(&global_ref_key(id))?
+                    .and_then(|v| RefCount::decode(&v))
+                    .map(|r| r.bytes)
+                    .unwrap_or(0),
             };
             add_refs(&mut deltas, [(*id, bytes)], 1);
         }
-        let entry = EntryRecord { seq, created_at: time::now_rfc3339(), metadata, logical_bytes, manifest: manifest_id, chunks };
+        let entry = EntryRecord {
+            seq,
+            created_at: time::now_rfc3339(),
+            metadata,
+            logical_bytes,
+            manifest: manifest_id,
+            chunks,
+        };
         let mut record = state.record.clone();
         record.next_seq = seq + 1;
         let mut ops = vec![
@@ -414,7 +520,10 @@ impl EntryUpload {
             Op::Put(fingerprint_key(&name, seq), z_bytes),
         ];
         if let Some(key) = &self.key {
-            ops.push(Op::Put(idem_key(&name, key), json(&KeyRecord { seq, digest })));
+            ops.push(Op::Put(
+                idem_key(&name, key),
+                json(&KeyRecord { seq, digest }),
+            ));
         }
         let mut schema_arc = None;
         if let Some(schema_id) = fixes_schema {
@@ -443,7 +552,13 @@ impl EntryUpload {
                         let seqs = state.scores.seqs().to_vec();
                         // Lowest first: the reverse of the leverage order (which breaks ties by larger seq first).
                         let order = top_leverage(&seqs, &scores, seqs.len()).unwrap_or_default();
-                        order.iter().rev().map(|&i| seqs[i]).filter(|&s| s != seq).take(over).collect()
+                        order
+                            .iter()
+                            .rev()
+                            .map(|&i| seqs[i])
+                            .filter(|&s| s != seq)
+                            .take(over)
+                            .collect()
                     }
                 };
                 for victim in candidates {
@@ -471,7 +586,14 @@ impl EntryUpload {
         state.entries.insert(seq, entry);
         drop(state);
         drop(sink);
-        Ok((UploadResult { entry: view, stored_bytes: new_bytes, evicted }, true))
+        Ok((
+            UploadResult {
+                entry: view,
+                stored_bytes: new_bytes,
+                evicted,
+            },
+            true,
+        ))
     }
 }
 
@@ -495,7 +617,10 @@ fn check_complete(schema: &Schema, got: &Schema) -> Result<()> {
         }
     }
     if let Some(extra) = got.tensors.iter().find(|t| schema.get(&t.name).is_none()) {
-        return Err(Error::SchemaMismatch(format!("tensor `{}` is not in the codebook's schema", extra.name)));
+        return Err(Error::SchemaMismatch(format!(
+            "tensor `{}` is not in the codebook's schema",
+            extra.name
+        )));
     }
     Ok(())
 }
@@ -503,7 +628,11 @@ fn check_complete(schema: &Schema, got: &Schema) -> Result<()> {
 /// Completes a partial upload with the parent's tensors: the result has the parent's tensor
 /// order and a freshly written header (the uploaded header describes only the uploaded part).
 fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Result<Manifest> {
-    let mut own: BTreeMap<String, StoredTensor> = uploaded.tensors.into_iter().map(|t| (t.info.name.clone(), t)).collect();
+    let mut own: BTreeMap<String, StoredTensor> = uploaded
+        .tensors
+        .into_iter()
+        .map(|t| (t.info.name.clone(), t))
+        .collect();
     let mut parts = Vec::with_capacity(parent.tensors.len());
     for p in &parent.tensors {
         let t = own.remove(&p.info.name).unwrap_or_else(|| p.clone());
@@ -512,15 +641,31 @@ fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Resul
         parts.push(t);
     }
     if let Some((name, _)) = own.into_iter().next() {
-        return Err(Error::SchemaMismatch(format!("tensor `{name}` is not in the parent checkpoint")));
+        return Err(Error::SchemaMismatch(format!(
+            "tensor `{name}` is not in the parent checkpoint"
+        )));
     }
-    let layout: Vec<(String, String, Vec<u64>)> = parts.iter().map(|t| (t.info.name.clone(), t.info.dtype.clone(), t.info.shape.clone())).collect();
-    let (prefix, infos) = build_header(&layout, None).map_err(|e| Error::Internal(e.to_string()))?;
+    let layout: Vec<(String, String, Vec<u64>)> = parts
+        .iter()
+        .map(|t| {
+            (
+                t.info.name.clone(),
+                t.info.dtype.clone(),
+                t.info.shape.clone(),
+            )
+        })
+        .collect();
+    let (prefix, infos) =
+        build_header(&layout, None).map_err(|e| Error::Internal(e.to_string()))?;
     for (t, info) in parts.iter_mut().zip(infos) {
         t.info = info;
     }
     let header = sink.put_chunk(&prefix[8..])?;
-    Ok(Manifest { header, header_bytes: (prefix.len() - 8) as u64, tensors: parts })
+    Ok(Manifest {
+        header,
+        header_bytes: (prefix.len() - 8) as u64,
+        tensors: parts,
+    })
 }
 
 /// `PUT .../base`: a raw safetensors body. Replaces an earlier base; must match the schema.
@@ -534,7 +679,11 @@ impl BaseUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
         let cb = svc.codebook(name)?;
         let schema = cb.lock().schema.clone();
-        Ok(BaseUpload { svc: svc.clone(), ingest: CheckpointIngest::new(svc.clone(), schema), cb })
+        Ok(BaseUpload {
+            svc: svc.clone(),
+            ingest: CheckpointIngest::new(svc.clone(), schema),
+            cb,
+        })
     }
 
     pub fn feed(&mut self, data: &[u8]) -> Result<()> {
@@ -546,7 +695,13 @@ impl BaseUpload {
         let name = self.cb.name.clone();
         let (manifest, mut sink) = self.ingest.finish().map_err(classify)?;
         let mut state = self.cb.lock();
-        let new_schema = Schema::of(&manifest.tensors.iter().map(|t| t.info.clone()).collect::<Vec<_>>());
+        let new_schema = Schema::of(
+            &manifest
+                .tensors
+                .iter()
+                .map(|t| t.info.clone())
+                .collect::<Vec<_>>(),
+        );
         let mut record = state.record.clone();
         let mut deltas = RefDeltas::new();
         let mut schema_arc = None;
@@ -560,25 +715,43 @@ impl BaseUpload {
             }
         }
         let manifest_id = sink.put_chunk(&json(&manifest))?;
-        let mut chunks: Vec<ChunkId> = manifest.tensors.iter().flat_map(|t| t.chunks.iter().copied()).collect();
+        let mut chunks: Vec<ChunkId> = manifest
+            .tensors
+            .iter()
+            .flat_map(|t| t.chunks.iter().copied())
+            .collect();
         chunks.push(manifest.header);
         chunks.push(manifest_id);
         chunks.sort();
         chunks.dedup();
         for id in &chunks {
-            add_refs(&mut deltas, [(*id, sink.chunk_sizes.get(id).copied().unwrap_or(0))], 1);
+            add_refs(
+                &mut deltas,
+                [(*id, sink.chunk_sizes.get(id).copied().unwrap_or(0))],
+                1,
+            );
         }
         // Release the previous base's references.
         let created = record.base.is_none();
         if let Some(old) = record.base {
             let old_manifest: Manifest = load_json_chunk(self.svc.chunks(), &old, "manifest")?;
-            let mut old_chunks: Vec<ChunkId> = old_manifest.tensors.iter().flat_map(|t| t.chunks.iter().copied()).collect();
+            let mut old_chunks: Vec<ChunkId> = old_manifest
+                .tensors
+                .iter()
+                .flat_map(|t| t.chunks.iter().copied())
+                .collect();
             old_chunks.push(old_manifest.header);
             old_chunks.push(old);
             old_chunks.sort();
             old_chunks.dedup();
             for id in old_chunks {
-                let bytes = self.svc.index().get(&global_ref_key(&id))?.and_then(|v| RefCount::decode(&v)).map(|r| r.bytes).unwrap_or(0);
+                let bytes = self
+                    .svc
+                    .index()
+                    .get(&global_ref_key(&id))?
+                    .and_then(|v| RefCount::decode(&v))
+                    .map(|r| r.bytes)
+                    .unwrap_or(0);
                 add_refs(&mut deltas, [(id, bytes)], -1);
             }
         }

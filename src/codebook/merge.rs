@@ -13,7 +13,7 @@ use serde::Deserialize;
 
 use super::config::{validate_density, validate_scale, MethodName, WeightsKind};
 use super::glob::glob_match;
-use super::query::{select_in, Selected, SelectRequest, WeightsSpec};
+use super::query::{select_in, SelectRequest, Selected, WeightsSpec};
 use super::records::Manifest;
 use super::{load_json_chunk, Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
@@ -72,7 +72,10 @@ pub struct CheckpointStream {
 impl CheckpointStream {
     fn of(svc: &Arc<Service>, manifest: &Manifest) -> CheckpointStream {
         let mut pins = svc.pins();
-        let mut parts = vec![Part::Inline(Bytes::copy_from_slice(&manifest.header_bytes.to_le_bytes())), Part::Chunk(manifest.header)];
+        let mut parts = vec![
+            Part::Inline(Bytes::copy_from_slice(&manifest.header_bytes.to_le_bytes())),
+            Part::Chunk(manifest.header),
+        ];
         let mut ids = vec![manifest.header];
         for t in &manifest.tensors {
             for c in &t.chunks {
@@ -81,7 +84,12 @@ impl CheckpointStream {
             }
         }
         pins.extend(&ids);
-        CheckpointStream { content_length: manifest.logical_bytes(), parts, svc: svc.clone(), _pins: pins }
+        CheckpointStream {
+            content_length: manifest.logical_bytes(),
+            parts,
+            svc: svc.clone(),
+            _pins: pins,
+        }
     }
 
     /// Sends the file piece by piece; stops early (Ok) when `emit` says the client is gone.
@@ -111,7 +119,10 @@ impl Service {
     pub fn base(self: &Arc<Self>, name: &str) -> Result<CheckpointStream> {
         let cb = self.codebook(name)?;
         let state = cb.lock();
-        let id = state.record.base.ok_or_else(|| Error::BaseNotFound(name.to_string()))?;
+        let id = state
+            .record
+            .base
+            .ok_or_else(|| Error::BaseNotFound(name.to_string()))?;
         let manifest: Manifest = load_json_chunk(self.chunks(), &id, "manifest")?;
         Ok(CheckpointStream::of(self, &manifest))
     }
@@ -123,10 +134,15 @@ impl Service {
         let method_name = match &req.method {
             None => c.method,
             Some(m) => MethodName::parse(m).ok_or_else(|| {
-                Error::UnsupportedMethod(format!("unknown method `{m}`; use sign_consistent, ties or linear"))
+                Error::UnsupportedMethod(format!(
+                    "unknown method `{m}`; use sign_consistent, ties or linear"
+                ))
             })?,
         };
-        let renormalize = req.renormalize.or(c.renormalize).unwrap_or(method_name.default_renormalize());
+        let renormalize = req
+            .renormalize
+            .or(c.renormalize)
+            .unwrap_or(method_name.default_renormalize());
         let density = req.density.unwrap_or(c.density);
         validate_density(density).map_err(Error::InvalidParameter)?;
         let scale = req.scale.unwrap_or(c.scale);
@@ -134,33 +150,51 @@ impl Service {
         let method = match method_name {
             MethodName::SignConsistent => Method::SignConsistent { renormalize },
             MethodName::Linear => Method::Linear,
-            MethodName::Ties => Method::Ties { density, scale, renormalize },
+            MethodName::Ties => Method::Ties {
+                density,
+                scale,
+                renormalize,
+            },
         };
         if method_name == MethodName::Ties && state.record.base.is_none() {
             return Err(Error::BaseRequired(name.to_string()));
         }
         let mut sel_req = req.selection();
-        if sel_req.weights.is_none() && sel_req.strategy.as_deref().unwrap_or("leverage") == "leverage" {
+        if sel_req.weights.is_none()
+            && sel_req.strategy.as_deref().unwrap_or("leverage") == "leverage"
+        {
             sel_req.weights = Some(WeightsSpec::Kind(c.weights));
         }
         let selected = select_in(&mut state, name, &sel_req)?;
         let mut inputs = Vec::with_capacity(selected.len());
         for s in &selected {
             let e = state.entry(name, s.seq)?;
-            inputs.push(load_json_chunk::<Manifest>(self.chunks(), &e.manifest, "manifest")?);
+            inputs.push(load_json_chunk::<Manifest>(
+                self.chunks(),
+                &e.manifest,
+                "manifest",
+            )?);
         }
         let base = match (method_name, state.record.base) {
-            (MethodName::Ties, Some(id)) => Some(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?),
+            (MethodName::Ties, Some(id)) => {
+                Some(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?)
+            }
             _ => None,
         };
-        let schema = state.schema.clone().ok_or_else(|| Error::Empty(name.to_string()))?;
+        let schema = state
+            .schema
+            .clone()
+            .ok_or_else(|| Error::Empty(name.to_string()))?;
         drop(state);
         let _ = WeightsKind::Uniform;
 
         // Which tensors, in the schema's order, and where their chunks are.
         let patterns = req.tensors.clone().unwrap_or_default();
         let index = |m: &Manifest| -> HashMap<String, Vec<ChunkId>> {
-            m.tensors.iter().map(|t| (t.info.name.clone(), t.chunks.clone())).collect()
+            m.tensors
+                .iter()
+                .map(|t| (t.info.name.clone(), t.chunks.clone()))
+                .collect()
         };
         let input_idx: Vec<_> = inputs.iter().map(index).collect();
         let base_idx = base.as_ref().map(index);
@@ -174,12 +208,19 @@ impl Service {
             let float = FloatDtype::from_safetensors_name(&t.dtype);
             let chunks: Vec<Vec<ChunkId>> = input_idx
                 .iter()
-                .map(|m| m.get(&t.name).cloned().ok_or_else(|| Error::Internal(format!("manifest lacks tensor `{}`", t.name))))
+                .map(|m| {
+                    m.get(&t.name).cloned().ok_or_else(|| {
+                        Error::Internal(format!("manifest lacks tensor `{}`", t.name))
+                    })
+                })
                 .collect::<Result<_>>()?;
-            let base_chunks = match (&base_idx, float) {
-                (Some(b), Some(_)) => Some(b.get(&t.name).cloned().ok_or_else(|| Error::Internal(format!("base lacks tensor `{}`", t.name)))?),
-                _ => None,
-            };
+            let base_chunks =
+                match (&base_idx, float) {
+                    (Some(b), Some(_)) => Some(b.get(&t.name).cloned().ok_or_else(|| {
+                        Error::Internal(format!("base lacks tensor `{}`", t.name))
+                    })?),
+                    _ => None,
+                };
             if float.is_none() {
                 copied.push(t.name.clone());
                 pins.extend(&chunks[0]);
@@ -191,23 +232,57 @@ impl Service {
                     pins.extend(b);
                 }
             }
-            plan.push(TensorPlan { name: t.name.clone(), dtype: t.dtype.clone(), shape: t.shape.clone(), float, chunks, base: base_chunks });
+            plan.push(TensorPlan {
+                name: t.name.clone(),
+                dtype: t.dtype.clone(),
+                shape: t.shape.clone(),
+                float,
+                chunks,
+                base: base_chunks,
+            });
         }
         if plan.is_empty() {
-            return Err(Error::InvalidParameter(format!("no tensor matches `tensors` = {patterns:?}")));
+            return Err(Error::InvalidParameter(format!(
+                "no tensor matches `tensors` = {patterns:?}"
+            )));
         }
 
         let mut meta = BTreeMap::new();
         let seqs: Vec<u64> = selected.iter().map(|s| s.seq).collect();
         let weights: Vec<f64> = selected.iter().map(|s| s.weight).collect();
-        meta.insert("codemerge.selected".to_string(), serde_json::to_string(&seqs).unwrap_or_default());
-        meta.insert("codemerge.weights".to_string(), serde_json::to_string(&weights).unwrap_or_default());
-        meta.insert("codemerge.method".to_string(), method_name.as_str().to_string());
-        meta.insert("codemerge.copied".to_string(), serde_json::to_string(&copied).unwrap_or_default());
-        let layout: Vec<(String, String, Vec<u64>)> = plan.iter().map(|t| (t.name.clone(), t.dtype.clone(), t.shape.clone())).collect();
-        let (prefix, infos) = build_header(&layout, Some(&meta)).map_err(|e| Error::Internal(e.to_string()))?;
+        meta.insert(
+            "codemerge.selected".to_string(),
+            serde_json::to_string(&seqs).unwrap_or_default(),
+        );
+        meta.insert(
+            "codemerge.weights".to_string(),
+            serde_json::to_string(&weights).unwrap_or_default(),
+        );
+        meta.insert(
+            "codemerge.method".to_string(),
+            method_name.as_str().to_string(),
+        );
+        meta.insert(
+            "codemerge.copied".to_string(),
+            serde_json::to_string(&copied).unwrap_or_default(),
+        );
+        let layout: Vec<(String, String, Vec<u64>)> = plan
+            .iter()
+            .map(|t| (t.name.clone(), t.dtype.clone(), t.shape.clone()))
+            .collect();
+        let (prefix, infos) =
+            build_header(&layout, Some(&meta)).map_err(|e| Error::Internal(e.to_string()))?;
         let content_length = prefix.len() as u64 + infos.iter().map(|i| i.nbytes()).sum::<u64>();
-        Ok(MergeJob { svc: self.clone(), _pins: pins, selected, method_name, method, prefix, plan, content_length })
+        Ok(MergeJob {
+            svc: self.clone(),
+            _pins: pins,
+            selected,
+            method_name,
+            method,
+            prefix,
+            plan,
+            content_length,
+        })
     }
 }
 
@@ -254,7 +329,10 @@ impl MergeJob {
             let n_chunks = t.chunks[0].len();
             let mut trims: Option<Vec<TrimState>> = None;
             if let Method::Ties { density, .. } = self.method {
-                let base = t.base.as_ref().ok_or_else(|| Error::Internal("ties without base chunks".into()))?;
+                let base = t
+                    .base
+                    .as_ref()
+                    .ok_or_else(|| Error::Internal("ties without base chunks".into()))?;
                 let numel: u64 = t.shape.iter().product();
                 let mut states = Vec::with_capacity(t.chunks.len());
                 for input in &t.chunks {
@@ -283,15 +361,29 @@ impl MergeJob {
                 let out = match shortcut {
                     Some(id) => chunks.get(&id)?,
                     None => {
-                        let bufs: Vec<Vec<u8>> = t.chunks.iter().map(|c| chunks.get(&c[j])).collect::<std::result::Result<_, _>>()?;
+                        let bufs: Vec<Vec<u8>> = t
+                            .chunks
+                            .iter()
+                            .map(|c| chunks.get(&c[j]))
+                            .collect::<std::result::Result<_, _>>()?;
                         let refs: Vec<&[u8]> = bufs.iter().map(|b| b.as_slice()).collect();
                         let base_buf = match &t.base {
                             Some(b) if is_ties => Some(chunks.get(&b[j])?),
                             _ => None,
                         };
                         let mut out = vec![0u8; refs[0].len()];
-                        merge_chunk(dtype, &self.method, &refs, &weights, base_buf.as_deref(), trims.as_deref_mut(), &mut out)
-                            .map_err(|e| Error::Internal(format!("merging tensor `{}`: {e}", t.name)))?;
+                        merge_chunk(
+                            dtype,
+                            &self.method,
+                            &refs,
+                            &weights,
+                            base_buf.as_deref(),
+                            trims.as_deref_mut(),
+                            &mut out,
+                        )
+                        .map_err(|e| {
+                            Error::Internal(format!("merging tensor `{}`: {e}", t.name))
+                        })?;
                         out
                     }
                 };

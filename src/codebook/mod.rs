@@ -113,7 +113,9 @@ pub fn validate_name(name: &str) -> Result<()> {
     let ok = !name.is_empty()
         && name.len() <= 128
         && name.as_bytes()[0].is_ascii_alphanumeric()
-        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'.' || b == b'_' || b == b'-');
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'.' || b == b'_' || b == b'-');
     if ok {
         Ok(())
     } else {
@@ -128,13 +130,18 @@ fn json<T: Serialize>(v: &T) -> Vec<u8> {
 }
 
 fn parse<T: serde::de::DeserializeOwned>(what: &str, v: &[u8]) -> Result<T> {
-    serde_json::from_slice(v).map_err(|e| Error::Store(StoreError::Index(format!("unreadable {what}: {e}"))))
+    serde_json::from_slice(v)
+        .map_err(|e| Error::Store(StoreError::Index(format!("unreadable {what}: {e}"))))
 }
 
 /// Reference-count changes of one commit, per chunk: (delta, chunk bytes).
 pub(crate) type RefDeltas = BTreeMap<ChunkId, (i64, u64)>;
 
-pub(crate) fn add_refs(d: &mut RefDeltas, chunks: impl IntoIterator<Item = (ChunkId, u64)>, by: i64) {
+pub(crate) fn add_refs(
+    d: &mut RefDeltas,
+    chunks: impl IntoIterator<Item = (ChunkId, u64)>,
+    by: i64,
+) {
     for (id, bytes) in chunks {
         let e = d.entry(id).or_insert((0, bytes));
         e.0 += by;
@@ -180,12 +187,21 @@ impl Service {
         for (_, v) in svc.index.scan_prefix(CODEBOOK_PREFIX)? {
             let record: CodebookRecord = parse("codebook record", &v)?;
             let state = State::load(svc.index.as_ref(), svc.chunks.as_ref(), record, &svc.limits)?;
-            loaded.insert(state.record.name.clone(), Arc::new(Codebook { name: state.record.name.clone(), state: Mutex::new(state) }));
+            loaded.insert(
+                state.record.name.clone(),
+                Arc::new(Codebook {
+                    name: state.record.name.clone(),
+                    state: Mutex::new(state),
+                }),
+            );
         }
         *svc.codebooks.write().unwrap_or_else(|p| p.into_inner()) = loaded;
         let swept = svc.sweep()?;
         if swept > 0 {
-            tracing::info!(chunks.swept = swept, "removed chunks left unreferenced by an interrupted write");
+            tracing::info!(
+                chunks.swept = swept,
+                "removed chunks left unreferenced by an interrupted write"
+            );
         }
         Ok(svc)
     }
@@ -214,7 +230,10 @@ impl Service {
     }
 
     pub fn pins(self: &Arc<Self>) -> Pins {
-        Pins { svc: self.clone(), ids: Vec::new() }
+        Pins {
+            svc: self.clone(),
+            ids: Vec::new(),
+        }
     }
 
     fn pin(&self, ids: &[ChunkId]) {
@@ -245,7 +264,13 @@ impl Service {
     /// `ops`, updates `record.stored_bytes` (and writes the record, unless it is None: the
     /// codebook is being deleted), commits atomically, then deletes chunks nothing holds.
     /// Returns the bytes of chunks that became referenced for the first time.
-    pub(crate) fn commit(&self, name: &str, mut ops: Vec<Op>, deltas: &RefDeltas, record: Option<&mut CodebookRecord>) -> Result<u64> {
+    pub(crate) fn commit(
+        &self,
+        name: &str,
+        mut ops: Vec<Op>,
+        deltas: &RefDeltas,
+        record: Option<&mut CodebookRecord>,
+    ) -> Result<u64> {
         let _guard = self.commit_lock.lock().unwrap_or_else(|p| p.into_inner());
         let mut new_bytes = 0u64;
         let mut stored_delta = 0i64;
@@ -255,7 +280,11 @@ impl Service {
                 continue;
             }
             let read = |k: &[u8]| -> Result<RefCount> {
-                Ok(self.index.get(k)?.and_then(|v| RefCount::decode(&v)).unwrap_or_default())
+                Ok(self
+                    .index
+                    .get(k)?
+                    .and_then(|v| RefCount::decode(&v))
+                    .unwrap_or_default())
             };
             let ck = codebook_ref_key(name, id);
             let gk = global_ref_key(id);
@@ -263,7 +292,9 @@ impl Service {
             let nc = c.count as i64 + delta;
             let ng = g.count as i64 + delta;
             if nc < 0 || ng < 0 {
-                return Err(Error::Internal(format!("reference count of chunk {id} would go below zero")));
+                return Err(Error::Internal(format!(
+                    "reference count of chunk {id} would go below zero"
+                )));
             }
             if c.count == 0 && nc > 0 {
                 stored_delta += bytes as i64;
@@ -281,7 +312,14 @@ impl Service {
                 if n == 0 {
                     ops.push(Op::Delete(k));
                 } else {
-                    ops.push(Op::Put(k, RefCount { count: n as u64, bytes }.encode()));
+                    ops.push(Op::Put(
+                        k,
+                        RefCount {
+                            count: n as u64,
+                            bytes,
+                        }
+                        .encode(),
+                    ));
                 }
             }
         }
@@ -317,7 +355,8 @@ impl Service {
             config: state.record.config.clone(),
             stats: Stats {
                 entries: state.entries.len() as u64,
-                logical_bytes: state.entries.values().map(|e| e.logical_bytes).sum::<u64>() + state.record.base_logical_bytes,
+                logical_bytes: state.entries.values().map(|e| e.logical_bytes).sum::<u64>()
+                    + state.record.base_logical_bytes,
                 stored_bytes: state.record.stored_bytes,
             },
         }
@@ -325,7 +364,11 @@ impl Service {
 
     /// Creates a codebook; `Ok((view, true))` when new, `(view, false)` when it existed with
     /// the same resolved config.
-    pub fn create_codebook(&self, name: &str, request: config::ConfigRequest) -> Result<(CodebookView, bool)> {
+    pub fn create_codebook(
+        &self,
+        name: &str,
+        request: config::ConfigRequest,
+    ) -> Result<(CodebookView, bool)> {
         validate_name(name)?;
         let config = request.resolve().map_err(Error::InvalidConfig)?;
         let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
@@ -351,9 +394,16 @@ impl Service {
             stored_bytes: 0,
         };
         let state = State::new(record.clone(), None, &self.limits)?;
-        self.index.commit(vec![Op::Put(codebook_key(name), json(&record))])?;
+        self.index
+            .commit(vec![Op::Put(codebook_key(name), json(&record))])?;
         let view = Self::view(&state);
-        map.insert(name.to_string(), Arc::new(Codebook { name: name.to_string(), state: Mutex::new(state) }));
+        map.insert(
+            name.to_string(),
+            Arc::new(Codebook {
+                name: name.to_string(),
+                state: Mutex::new(state),
+            }),
+        );
         Ok((view, true))
     }
 
@@ -369,7 +419,10 @@ impl Service {
     pub fn delete_codebook(&self, name: &str) -> Result<()> {
         validate_name(name)?;
         let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
-        let cb = map.get(name).cloned().ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
+        let cb = map
+            .get(name)
+            .cloned()
+            .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
         let state = cb.lock();
         let mut ops = vec![Op::Delete(codebook_key(name))];
         for tag in ["en", "fp", "ik"] {
@@ -379,7 +432,9 @@ impl Service {
         }
         let mut deltas = RefDeltas::new();
         for (k, v) in self.index.scan_prefix(&scope_prefix("cr", name))? {
-            let id = <[u8; 32]>::try_from(&k[k.len() - 32..]).map(ChunkId).map_err(|_| Error::Internal("bad ref key".into()))?;
+            let id = <[u8; 32]>::try_from(&k[k.len() - 32..])
+                .map(ChunkId)
+                .map_err(|_| Error::Internal("bad ref key".into()))?;
             let rc = RefCount::decode(&v).unwrap_or_default();
             deltas.insert(id, (-(rc.count as i64), rc.bytes));
         }
@@ -389,7 +444,12 @@ impl Service {
         Ok(())
     }
 
-    pub fn list_entries(&self, name: &str, after: u64, limit: usize) -> Result<(Vec<EntryView>, Option<u64>)> {
+    pub fn list_entries(
+        &self,
+        name: &str,
+        after: u64,
+        limit: usize,
+    ) -> Result<(Vec<EntryView>, Option<u64>)> {
         let cb = self.codebook(name)?;
         let state = cb.lock();
         let mut out: Vec<EntryView> = state
@@ -417,7 +477,11 @@ impl Service {
         let cb = self.codebook(name)?;
         let state = cb.lock();
         state.entry(name, seq)?;
-        Ok(state.scores.fingerprint(seq).map(<[f32]>::to_vec).unwrap_or_default())
+        Ok(state
+            .scores
+            .fingerprint(seq)
+            .map(<[f32]>::to_vec)
+            .unwrap_or_default())
     }
 
     pub fn delete_entry(&self, name: &str, seq: u64) -> Result<()> {
@@ -440,7 +504,11 @@ impl Service {
 }
 
 /// Loads and parses a JSON chunk (manifests, schemas).
-pub(crate) fn load_json_chunk<T: serde::de::DeserializeOwned>(chunks: &dyn ChunkStore, id: &ChunkId, what: &str) -> Result<T> {
+pub(crate) fn load_json_chunk<T: serde::de::DeserializeOwned>(
+    chunks: &dyn ChunkStore,
+    id: &ChunkId,
+    what: &str,
+) -> Result<T> {
     let bytes = chunks.get(id)?;
     parse(what, &bytes)
 }

@@ -112,7 +112,12 @@ fn check_k(k: usize) -> Result<usize> {
     Ok(k)
 }
 
-fn leverage_selection(state: &mut State, params: &LeverageParams, k: usize, weights: WeightsKind) -> Result<(Vec<f64>, Vec<Selected>)> {
+fn leverage_selection(
+    state: &mut State,
+    params: &LeverageParams,
+    k: usize,
+    weights: WeightsKind,
+) -> Result<(Vec<f64>, Vec<Selected>)> {
     let scores = state.scores.scores(params)?;
     let seqs = state.scores.seqs();
     let order = select::top_leverage(seqs, &scores, k)?;
@@ -121,12 +126,25 @@ fn leverage_selection(state: &mut State, params: &LeverageParams, k: usize, weig
         WeightsKind::Leverage => select::leverage_weights(&picked),
         WeightsKind::Uniform => select::uniform_weights(order.len()),
     };
-    let sel = order.iter().zip(w).map(|(&i, w)| Selected { seq: seqs[i], score: Some(scores[i]), weight: w }).collect();
+    let sel = order
+        .iter()
+        .zip(w)
+        .map(|(&i, w)| Selected {
+            seq: seqs[i],
+            score: Some(scores[i]),
+            weight: w,
+        })
+        .collect();
     Ok((scores, sel))
 }
 
 impl Service {
-    pub fn leverage(&self, name: &str, o: &LeverageOverrides, k: Option<usize>) -> Result<LeverageReport> {
+    pub fn leverage(
+        &self,
+        name: &str,
+        o: &LeverageOverrides,
+        k: Option<usize>,
+    ) -> Result<LeverageReport> {
         let cb = self.codebook(name)?;
         let mut state = cb.lock();
         let params = params_with(&state, o, k)?;
@@ -139,7 +157,11 @@ impl Service {
             lambda: params.lambda,
             normalization: params.normalization,
             center: params.center,
-            scores: seqs.iter().zip(&scores).map(|(&seq, &score)| SeqScore { seq, score }).collect(),
+            scores: seqs
+                .iter()
+                .zip(&scores)
+                .map(|(&seq, &score)| SeqScore { seq, score })
+                .collect(),
             top_k,
         })
     }
@@ -152,10 +174,18 @@ impl Service {
 }
 
 /// Resolves a selection against a locked codebook state.
-pub(crate) fn select_in(state: &mut State, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
+pub(crate) fn select_in(
+    state: &mut State,
+    name: &str,
+    req: &SelectRequest,
+) -> Result<Vec<Selected>> {
     let strategy = Strategy::parse(req.strategy.as_deref().unwrap_or("leverage"))?;
-    if strategy != Strategy::Explicit && (req.seqs.is_some() || matches!(req.weights, Some(WeightsSpec::List(_)))) {
-        return Err(Error::InvalidParameter("`seqs` and a list of `weights` go with strategy `explicit`".into()));
+    if strategy != Strategy::Explicit
+        && (req.seqs.is_some() || matches!(req.weights, Some(WeightsSpec::List(_))))
+    {
+        return Err(Error::InvalidParameter(
+            "`seqs` and a list of `weights` go with strategy `explicit`".into(),
+        ));
     }
     if state.scores.len() == 0 {
         return Err(Error::Empty(name.to_string()));
@@ -164,12 +194,23 @@ pub(crate) fn select_in(state: &mut State, name: &str, req: &SelectRequest) -> R
     let seqs = state.scores.seqs().to_vec();
     let uniform = |idx: Vec<usize>| {
         let w = select::uniform_weights(idx.len());
-        idx.into_iter().zip(w).map(|(i, w)| Selected { seq: seqs[i], score: None, weight: w }).collect::<Vec<_>>()
+        idx.into_iter()
+            .zip(w)
+            .map(|(i, w)| Selected {
+                seq: seqs[i],
+                score: None,
+                weight: w,
+            })
+            .collect::<Vec<_>>()
     };
     let seed = req.seed.unwrap_or(0);
     Ok(match strategy {
         Strategy::Leverage => {
-            let o = LeverageOverrides { lambda: req.lambda, normalization: req.normalization, center: req.center };
+            let o = LeverageOverrides {
+                lambda: req.lambda,
+                normalization: req.normalization,
+                center: req.center,
+            };
             let params = params_with(state, &o, Some(k))?;
             let weights = match &req.weights {
                 Some(WeightsSpec::Kind(w)) => *w,
@@ -179,19 +220,32 @@ pub(crate) fn select_in(state: &mut State, name: &str, req: &SelectRequest) -> R
         }
         Strategy::Recent => uniform(select::recent(&seqs, k)?),
         Strategy::Random => uniform(select::random(&seqs, k, seed)?),
-        Strategy::KmeansPp => uniform(select::kmeans_pp(state.scores.z(), state.scores.dim(), &seqs, k, seed)?),
+        Strategy::KmeansPp => uniform(select::kmeans_pp(
+            state.scores.z(),
+            state.scores.dim(),
+            &seqs,
+            k,
+            seed,
+        )?),
         Strategy::Explicit => {
             let list = req.seqs.clone().unwrap_or_default();
             if list.is_empty() {
-                return Err(Error::InvalidParameter("strategy `explicit` needs a non-empty `seqs` list".into()));
+                return Err(Error::InvalidParameter(
+                    "strategy `explicit` needs a non-empty `seqs` list".into(),
+                ));
             }
             let mut seen = std::collections::HashSet::new();
             for s in &list {
                 if !state.entries.contains_key(s) {
-                    return Err(Error::EntryNotFound { codebook: name.to_string(), seq: *s });
+                    return Err(Error::EntryNotFound {
+                        codebook: name.to_string(),
+                        seq: *s,
+                    });
                 }
                 if !seen.insert(*s) {
-                    return Err(Error::InvalidParameter(format!("seq {s} appears twice in `seqs`")));
+                    return Err(Error::InvalidParameter(format!(
+                        "seq {s} appears twice in `seqs`"
+                    )));
                 }
             }
             let w = match &req.weights {
@@ -206,11 +260,20 @@ pub(crate) fn select_in(state: &mut State, name: &str, req: &SelectRequest) -> R
                     select::normalize_weights(w)?
                 }
                 Some(WeightsSpec::Kind(WeightsKind::Leverage)) => {
-                    return Err(Error::InvalidParameter("with strategy `explicit`, `weights` is a list of numbers".into()))
+                    return Err(Error::InvalidParameter(
+                        "with strategy `explicit`, `weights` is a list of numbers".into(),
+                    ))
                 }
                 _ => select::uniform_weights(list.len()),
             };
-            list.into_iter().zip(w).map(|(seq, weight)| Selected { seq, score: None, weight }).collect()
+            list.into_iter()
+                .zip(w)
+                .map(|(seq, weight)| Selected {
+                    seq,
+                    score: None,
+                    weight,
+                })
+                .collect()
         }
     })
 }

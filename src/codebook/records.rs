@@ -153,7 +153,11 @@ impl Schema {
         Schema {
             tensors: tensors
                 .iter()
-                .map(|t| SchemaTensor { name: t.name.clone(), dtype: t.dtype.clone(), shape: t.shape.clone() })
+                .map(|t| SchemaTensor {
+                    name: t.name.clone(),
+                    dtype: t.dtype.clone(),
+                    shape: t.shape.clone(),
+                })
                 .collect(),
         }
     }
@@ -165,7 +169,10 @@ impl Schema {
     /// Checks one uploaded tensor against the schema; the message names the tensor.
     pub fn check_tensor(&self, t: &TensorInfo) -> Result<(), String> {
         match self.get(&t.name) {
-            None => Err(format!("tensor `{}` is not in the codebook's schema", t.name)),
+            None => Err(format!(
+                "tensor `{}` is not in the codebook's schema",
+                t.name
+            )),
             Some(s) if s.dtype != t.dtype || s.shape != t.shape => Err(format!(
                 "tensor `{}` is {} {:?} but the codebook's schema has {} {:?}",
                 t.name, t.dtype, t.shape, s.dtype, s.shape

@@ -19,20 +19,41 @@ pub(crate) struct State {
 }
 
 impl State {
-    pub fn new(record: CodebookRecord, schema: Option<Arc<Schema>>, limits: &Limits) -> Result<State> {
+    pub fn new(
+        record: CodebookRecord,
+        schema: Option<Arc<Schema>>,
+        limits: &Limits,
+    ) -> Result<State> {
         let c = &record.config;
         let projection = match c.feature_dim {
             Some(d) => Some(Arc::new(
-                Projection::new(c.projection, c.seed, d, c.fingerprint_dim, limits.max_projection_bytes)
-                    .map_err(|e| Error::InvalidConfig(e.to_string()))?,
+                Projection::new(
+                    c.projection,
+                    c.seed,
+                    d,
+                    c.fingerprint_dim,
+                    limits.max_projection_bytes,
+                )
+                .map_err(|e| Error::InvalidConfig(e.to_string()))?,
             )),
             None => None,
         };
         let scores = Scores::new(c.fingerprint_dim);
-        Ok(State { record, schema, entries: BTreeMap::new(), scores, projection })
+        Ok(State {
+            record,
+            schema,
+            entries: BTreeMap::new(),
+            scores,
+            projection,
+        })
     }
 
-    pub fn load(index: &dyn Index, chunks: &dyn ChunkStore, record: CodebookRecord, limits: &Limits) -> Result<State> {
+    pub fn load(
+        index: &dyn Index,
+        chunks: &dyn ChunkStore,
+        record: CodebookRecord,
+        limits: &Limits,
+    ) -> Result<State> {
         let name = record.name.clone();
         let schema = match &record.schema {
             Some(id) => Some(Arc::new(load_json_chunk::<Schema>(chunks, id, "schema")?)),
@@ -42,23 +63,42 @@ impl State {
         let fps = index.scan_prefix(&scope_prefix("fp", &name))?;
         let ens = index.scan_prefix(&scope_prefix("en", &name))?;
         if fps.len() != ens.len() {
-            return Err(Error::Internal(format!("codebook `{name}`: {} entries but {} fingerprints in the index", ens.len(), fps.len())));
+            return Err(Error::Internal(format!(
+                "codebook `{name}`: {} entries but {} fingerprints in the index",
+                ens.len(),
+                fps.len()
+            )));
         }
         for ((_, e), (_, f)) in ens.iter().zip(fps.iter()) {
             let entry: EntryRecord = parse("entry record", e)?;
-            let z: Vec<f32> = f.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            state.scores.insert(entry.seq, &z).map_err(|e| Error::Internal(format!("codebook `{name}` entry {}: {e}", entry.seq)))?;
+            let z: Vec<f32> = f
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            state.scores.insert(entry.seq, &z).map_err(|e| {
+                Error::Internal(format!("codebook `{name}` entry {}: {e}", entry.seq))
+            })?;
             state.entries.insert(entry.seq, entry);
         }
         Ok(state)
     }
 
     pub fn entry(&self, name: &str, seq: u64) -> Result<&EntryRecord> {
-        self.entries.get(&seq).ok_or_else(|| Error::EntryNotFound { codebook: name.to_string(), seq })
+        self.entries.get(&seq).ok_or_else(|| Error::EntryNotFound {
+            codebook: name.to_string(),
+            seq,
+        })
     }
 
     /// The ops and reference changes that remove `entry`, to be committed by the caller.
-    pub fn delete_ops(&self, name: &str, entry: &EntryRecord, index: &dyn Index, ops: &mut Vec<Op>, deltas: &mut RefDeltas) -> Result<()> {
+    pub fn delete_ops(
+        &self,
+        name: &str,
+        entry: &EntryRecord,
+        index: &dyn Index,
+        ops: &mut Vec<Op>,
+        deltas: &mut RefDeltas,
+    ) -> Result<()> {
         ops.push(Op::Delete(entry_key(name, entry.seq)));
         ops.push(Op::Delete(fingerprint_key(name, entry.seq)));
         // Idempotency keys that point at this entry go with it.
@@ -88,7 +128,12 @@ impl State {
 
     pub fn params(&self) -> LeverageParams {
         let c = &self.record.config;
-        LeverageParams { lambda: c.lambda, normalization: c.normalization, center: c.center, top_k: c.top_k }
+        LeverageParams {
+            lambda: c.lambda,
+            normalization: c.normalization,
+            center: c.center,
+            top_k: c.top_k,
+        }
     }
 }
 
@@ -104,7 +149,13 @@ pub(crate) struct Scores {
 
 impl Scores {
     pub fn new(d: usize) -> Scores {
-        Scores { d, seqs: Vec::new(), z: Vec::new(), gram: Gram::new(d), cached: None }
+        Scores {
+            d,
+            seqs: Vec::new(),
+            z: Vec::new(),
+            gram: Gram::new(d),
+            cached: None,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -144,7 +195,10 @@ impl Scores {
     }
 
     pub fn fingerprint(&self, seq: u64) -> Option<&[f32]> {
-        self.seqs.binary_search(&seq).ok().map(|i| &self.z[i * self.d..(i + 1) * self.d])
+        self.seqs
+            .binary_search(&seq)
+            .ok()
+            .map(|i| &self.z[i * self.d..(i + 1) * self.d])
     }
 
     /// Scores of every row, in seq order. Cached for the most recent parameters.

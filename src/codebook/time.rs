@@ -3,7 +3,9 @@
 use std::time::{SystemTime, UNIX_EPOCH};
 
 pub fn now_rfc3339() -> String {
-    let d = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
+    let d = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default();
     format_unix_millis(d.as_millis() as i64)
 }
 
@@ -36,7 +38,13 @@ mod tests {
     fn known_instants_format_as_rfc3339() {
         assert_eq!(super::format_unix_millis(0), "1970-01-01T00:00:00.000Z");
         // 2026-12-13T18:57:45.123Z, checked with `date -u -d @1797188265`.
-        assert_eq!(super::format_unix_millis(1_797_188_265_123), "2026-12-13T18:57:45.123Z");
-        assert_eq!(super::format_unix_millis(951_782_400_000), "2000-02-29T00:00:00.000Z");
+        assert_eq!(
+            super::format_unix_millis(1_797_188_265_123),
+            "2026-12-13T18:57:45.123Z"
+        );
+        assert_eq!(
+            super::format_unix_millis(951_782_400_000),
+            "2000-02-29T00:00:00.000Z"
+        );
     }
 }

@@ -55,8 +55,14 @@ impl Auth {
 
     /// Reads a tokens file: a JSON list of `{"token", "role", "codebooks"}`.
     pub fn from_file(path: &std::path::Path) -> Result<Auth, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read tokens file {}: {e}", path.display()))?;
-        let tokens: Vec<Token> = serde_json::from_str(&text).map_err(|e| format!("tokens file {} is not a JSON list of tokens: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read tokens file {}: {e}", path.display()))?;
+        let tokens: Vec<Token> = serde_json::from_str(&text).map_err(|e| {
+            format!(
+                "tokens file {} is not a JSON list of tokens: {e}",
+                path.display()
+            )
+        })?;
         if tokens.iter().any(|t| t.token.is_empty()) {
             return Err(format!("tokens file {} has an empty token", path.display()));
         }
@@ -92,8 +98,13 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 /// The role a request needs, and the codebook it touches (None for the list and /metrics).
 fn requirement(method: &Method, path: &str) -> (Role, Option<String>) {
     let rest = path.strip_prefix("/v1/codebooks/");
-    let name = rest.map(|r| r.split('/').next().unwrap_or("").to_string()).filter(|n| !n.is_empty());
-    let sub = rest.and_then(|r| r.split_once('/')).map(|(_, s)| s).unwrap_or("");
+    let name = rest
+        .map(|r| r.split('/').next().unwrap_or("").to_string())
+        .filter(|n| !n.is_empty());
+    let sub = rest
+        .and_then(|r| r.split_once('/'))
+        .map(|(_, s)| s)
+        .unwrap_or("");
     let role = match (method, sub) {
         (&Method::GET, _) | (&Method::HEAD, _) => Role::Reader,
         (&Method::POST, "select") | (&Method::POST, "merge") => Role::Reader,
@@ -114,18 +125,32 @@ pub async fn require_token(State(app): State<AppState>, mut req: Request, next: 
         .and_then(|v| v.strip_prefix("Bearer "))
         .map(|v| v.trim().as_bytes().to_vec());
     let Some(token) = presented.as_deref().and_then(|p| app.auth.find(p)).cloned() else {
-        return ApiError::new(axum::http::StatusCode::UNAUTHORIZED, "unauthorized", "send a valid token as `Authorization: Bearer <token>`")
-            .into_response();
+        return ApiError::new(
+            axum::http::StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "send a valid token as `Authorization: Bearer <token>`",
+        )
+        .into_response();
     };
     let (needed, name) = requirement(req.method(), req.uri().path());
     let scope = Scope(token.codebooks.clone());
     if token.role < needed {
-        return ApiError::new(axum::http::StatusCode::FORBIDDEN, "forbidden", format!("this token's role cannot do that; it needs the {needed:?} role").to_lowercase())
-            .into_response();
+        return ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "forbidden",
+            format!("this token's role cannot do that; it needs the {needed:?} role")
+                .to_lowercase(),
+        )
+        .into_response();
     }
     if let Some(name) = name {
         if !scope.allows(&name) {
-            return ApiError::new(axum::http::StatusCode::FORBIDDEN, "forbidden", format!("this token may not touch codebook `{name}`")).into_response();
+            return ApiError::new(
+                axum::http::StatusCode::FORBIDDEN,
+                "forbidden",
+                format!("this token may not touch codebook `{name}`"),
+            )
+            .into_response();
         }
     }
     req.extensions_mut().insert(scope);
@@ -138,13 +163,34 @@ mod tests {
 
     #[test]
     fn roles_follow_the_spec_table() {
-        assert_eq!(requirement(&Method::PUT, "/v1/codebooks/a"), (Role::Admin, Some("a".into())));
-        assert_eq!(requirement(&Method::DELETE, "/v1/codebooks/a"), (Role::Admin, Some("a".into())));
-        assert_eq!(requirement(&Method::POST, "/v1/codebooks/a/entries"), (Role::Writer, Some("a".into())));
-        assert_eq!(requirement(&Method::PUT, "/v1/codebooks/a/base"), (Role::Writer, Some("a".into())));
-        assert_eq!(requirement(&Method::DELETE, "/v1/codebooks/a/entries/3"), (Role::Writer, Some("a".into())));
-        assert_eq!(requirement(&Method::POST, "/v1/codebooks/a/merge"), (Role::Reader, Some("a".into())));
-        assert_eq!(requirement(&Method::GET, "/v1/codebooks"), (Role::Reader, None));
+        assert_eq!(
+            requirement(&Method::PUT, "/v1/codebooks/a"),
+            (Role::Admin, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::DELETE, "/v1/codebooks/a"),
+            (Role::Admin, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::POST, "/v1/codebooks/a/entries"),
+            (Role::Writer, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::PUT, "/v1/codebooks/a/base"),
+            (Role::Writer, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::DELETE, "/v1/codebooks/a/entries/3"),
+            (Role::Writer, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::POST, "/v1/codebooks/a/merge"),
+            (Role::Reader, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::GET, "/v1/codebooks"),
+            (Role::Reader, None)
+        );
     }
 
     #[test]

@@ -25,18 +25,32 @@ enum Msg {
     CheckpointStart,
     CheckpointData(Bytes),
     CheckpointEnd,
-    Part { name: String, binary: bool, bytes: Bytes },
+    Part {
+        name: String,
+        binary: bool,
+        bytes: Bytes,
+    },
     Finish,
 }
 
 fn multipart_error(e: MultipartError) -> ApiError {
     if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        return ApiError::too_large(format!("the upload is larger than the server's limit: {}", e.body_text()));
+        return ApiError::too_large(format!(
+            "the upload is larger than the server's limit: {}",
+            e.body_text()
+        ));
     }
-    ApiError::bad_request(format!("the multipart body could not be read: {}", e.body_text()))
+    ApiError::bad_request(format!(
+        "the multipart body could not be read: {}",
+        e.body_text()
+    ))
 }
 
-pub async fn create_entry(State(app): State<AppState>, Path(name): Path<String>, mut multipart: Multipart) -> Result<Response, ApiError> {
+pub async fn create_entry(
+    State(app): State<AppState>,
+    Path(name): Path<String>,
+    mut multipart: Multipart,
+) -> Result<Response, ApiError> {
     let (tx, mut rx) = mpsc::channel::<Msg>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<_, Error> {
@@ -46,7 +60,11 @@ pub async fn create_entry(State(app): State<AppState>, Path(name): Path<String>,
                 Msg::CheckpointStart => up.checkpoint_start()?,
                 Msg::CheckpointData(b) => up.checkpoint_data(&b)?,
                 Msg::CheckpointEnd => up.checkpoint_end()?,
-                Msg::Part { name, binary, bytes } => up.part(&name, binary, &bytes)?,
+                Msg::Part {
+                    name,
+                    binary,
+                    bytes,
+                } => up.part(&name, binary, &bytes)?,
                 Msg::Finish => return up.finish().map(Some),
             }
         }
@@ -69,15 +87,27 @@ pub async fn create_entry(State(app): State<AppState>, Path(name): Path<String>,
                     return Ok(false);
                 }
             } else {
-                let binary = field.content_type().is_some_and(|t| t.starts_with("application/octet-stream"));
+                let binary = field
+                    .content_type()
+                    .is_some_and(|t| t.starts_with("application/octet-stream"));
                 let mut buf = Vec::new();
                 while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
                     if buf.len() + chunk.len() > max_part {
-                        return Err(ApiError::too_large(format!("the `{part}` part is over {max_part} bytes")));
+                        return Err(ApiError::too_large(format!(
+                            "the `{part}` part is over {max_part} bytes"
+                        )));
                     }
                     buf.extend_from_slice(&chunk);
                 }
-                if tx.send(Msg::Part { name: part, binary, bytes: Bytes::from(buf) }).await.is_err() {
+                if tx
+                    .send(Msg::Part {
+                        name: part,
+                        binary,
+                        bytes: Bytes::from(buf),
+                    })
+                    .await
+                    .is_err()
+                {
                     return Ok(false);
                 }
             }
@@ -93,14 +123,24 @@ pub async fn create_entry(State(app): State<AppState>, Path(name): Path<String>,
         (_, Err(e)) => Err(e.into()),
         (Err(e), _) => Err(e),
         (Ok(_), Ok(Some((result, created)))) => {
-            let status = if created { StatusCode::CREATED } else { StatusCode::OK };
+            let status = if created {
+                StatusCode::CREATED
+            } else {
+                StatusCode::OK
+            };
             Ok((status, Json(result)).into_response())
         }
-        (Ok(_), Ok(None)) => Err(ApiError::bad_request("the upload ended before it was complete")),
+        (Ok(_), Ok(None)) => Err(ApiError::bad_request(
+            "the upload ended before it was complete",
+        )),
     }
 }
 
-pub async fn put_base(State(app): State<AppState>, Path(name): Path<String>, body: Body) -> Result<Response, ApiError> {
+pub async fn put_base(
+    State(app): State<AppState>,
+    Path(name): Path<String>,
+    body: Body,
+) -> Result<Response, ApiError> {
     let (tx, mut rx) = mpsc::channel::<Option<Bytes>>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<Option<(bool, u64)>, Error> {
@@ -119,15 +159,22 @@ pub async fn put_base(State(app): State<AppState>, Path(name): Path<String>, bod
         let mut total = 0u64;
         while let Some(chunk) = stream.next().await {
             let chunk = chunk.map_err(|e| {
-                if std::error::Error::source(&e).is_some_and(|s| s.to_string().contains("length limit")) || e.to_string().contains("length limit") {
-                    ApiError::too_large(format!("the base checkpoint is larger than the server's limit of {limit} bytes"))
+                if std::error::Error::source(&e)
+                    .is_some_and(|s| s.to_string().contains("length limit"))
+                    || e.to_string().contains("length limit")
+                {
+                    ApiError::too_large(format!(
+                        "the base checkpoint is larger than the server's limit of {limit} bytes"
+                    ))
                 } else {
                     ApiError::bad_request(format!("the body could not be read: {e}"))
                 }
             })?;
             total += chunk.len() as u64;
             if total > limit {
-                return Err(ApiError::too_large(format!("the base checkpoint is larger than the server's limit of {limit} bytes")));
+                return Err(ApiError::too_large(format!(
+                    "the base checkpoint is larger than the server's limit of {limit} bytes"
+                )));
             }
             if tx.send(Some(chunk)).await.is_err() {
                 return Ok(());
@@ -142,14 +189,27 @@ pub async fn put_base(State(app): State<AppState>, Path(name): Path<String>, bod
         (_, Err(e)) => Err(e.into()),
         (Err(e), _) => Err(e),
         (Ok(()), Ok(Some((created, logical_bytes)))) => {
-            let status = if created { StatusCode::CREATED } else { StatusCode::OK };
-            Ok((status, Json(serde_json::json!({ "logical_bytes": logical_bytes }))).into_response())
+            let status = if created {
+                StatusCode::CREATED
+            } else {
+                StatusCode::OK
+            };
+            Ok((
+                status,
+                Json(serde_json::json!({ "logical_bytes": logical_bytes })),
+            )
+                .into_response())
         }
-        (Ok(()), Ok(None)) => Err(ApiError::bad_request("the upload ended before it was complete")),
+        (Ok(()), Ok(None)) => Err(ApiError::bad_request(
+            "the upload ended before it was complete",
+        )),
     }
 }
 
-pub async fn get_base(State(app): State<AppState>, Path(name): Path<String>) -> Result<Response, ApiError> {
+pub async fn get_base(
+    State(app): State<AppState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
     let stream = tokio::task::spawn_blocking(move || svc.base(&name)).await??;
     Ok(safetensors_response(stream, "base.safetensors"))
@@ -162,7 +222,10 @@ fn safetensors_response(stream: CheckpointStream, filename: &str) -> Response {
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
             (header::CONTENT_LENGTH, len.to_string()),
-            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{filename}\"")),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{filename}\""),
+            ),
         ],
         body,
     )
@@ -171,47 +234,80 @@ fn safetensors_response(stream: CheckpointStream, filename: &str) -> Response {
 
 pub(super) fn query_u64(q: &HashMap<String, String>, key: &str) -> Result<Option<u64>, ApiError> {
     q.get(key)
-        .map(|v| v.parse::<u64>().map_err(|_| ApiError::unprocessable("invalid_parameter", format!("`{key}` must be a non-negative integer, got `{v}`"))))
+        .map(|v| {
+            v.parse::<u64>().map_err(|_| {
+                ApiError::unprocessable(
+                    "invalid_parameter",
+                    format!("`{key}` must be a non-negative integer, got `{v}`"),
+                )
+            })
+        })
         .transpose()
 }
 
-pub async fn list_entries(State(app): State<AppState>, Path(name): Path<String>, Query(q): Query<HashMap<String, String>>) -> Result<Response, ApiError> {
+pub async fn list_entries(
+    State(app): State<AppState>,
+    Path(name): Path<String>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Response, ApiError> {
     let after = query_u64(&q, "after")?.unwrap_or(0);
     let limit = query_u64(&q, "limit")?.unwrap_or(100);
     if limit == 0 || limit > 1000 {
-        return Err(ApiError::unprocessable("invalid_parameter", format!("`limit` must be between 1 and 1000, got {limit}")));
+        return Err(ApiError::unprocessable(
+            "invalid_parameter",
+            format!("`limit` must be between 1 and 1000, got {limit}"),
+        ));
     }
     let svc = app.svc.clone();
-    let (entries, next) = tokio::task::spawn_blocking(move || svc.list_entries(&name, after, limit as usize)).await??;
+    let (entries, next) =
+        tokio::task::spawn_blocking(move || svc.list_entries(&name, after, limit as usize))
+            .await??;
     Ok(Json(serde_json::json!({ "entries": entries, "next": next })).into_response())
 }
 
 fn parse_seq(s: &str) -> Result<u64, ApiError> {
-    s.parse::<u64>().map_err(|_| ApiError::bad_request(format!("`{s}` is not an entry seq (a positive integer)")))
+    s.parse::<u64>().map_err(|_| {
+        ApiError::bad_request(format!("`{s}` is not an entry seq (a positive integer)"))
+    })
 }
 
-pub async fn get_entry(State(app): State<AppState>, Path((name, seq)): Path<(String, String)>) -> Result<Response, ApiError> {
+pub async fn get_entry(
+    State(app): State<AppState>,
+    Path((name, seq)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
     let entry = tokio::task::spawn_blocking(move || svc.get_entry(&name, seq)).await??;
     Ok(Json(entry).into_response())
 }
 
-pub async fn delete_entry(State(app): State<AppState>, Path((name, seq)): Path<(String, String)>) -> Result<Response, ApiError> {
+pub async fn delete_entry(
+    State(app): State<AppState>,
+    Path((name, seq)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
     tokio::task::spawn_blocking(move || svc.delete_entry(&name, seq)).await??;
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-pub async fn get_checkpoint(State(app): State<AppState>, Path((name, seq)): Path<(String, String)>) -> Result<Response, ApiError> {
+pub async fn get_checkpoint(
+    State(app): State<AppState>,
+    Path((name, seq)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
     let stream = tokio::task::spawn_blocking(move || svc.checkpoint(&name, seq)).await??;
-    Ok(safetensors_response(stream, &format!("entry-{seq}.safetensors")))
+    Ok(safetensors_response(
+        stream,
+        &format!("entry-{seq}.safetensors"),
+    ))
 }
 
-pub async fn get_fingerprint(State(app): State<AppState>, Path((name, seq)): Path<(String, String)>) -> Result<Response, ApiError> {
+pub async fn get_fingerprint(
+    State(app): State<AppState>,
+    Path((name, seq)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
     let z = tokio::task::spawn_blocking(move || svc.fingerprint(&name, seq)).await??;

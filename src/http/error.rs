@@ -18,7 +18,11 @@ pub struct ApiError {
 
 impl ApiError {
     pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
-        ApiError { status, code, message: message.into() }
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
     }
     pub fn bad_request(message: impl Into<String>) -> ApiError {
         ApiError::new(StatusCode::BAD_REQUEST, "invalid_request", message)
@@ -68,7 +72,11 @@ impl From<Error> for ApiError {
             }
             Error::Store(_) | Error::Internal(_) => {
                 tracing::error!(error = %msg, "internal error");
-                return ApiError::new(S::INTERNAL_SERVER_ERROR, "internal", "internal error; details are in the server log");
+                return ApiError::new(
+                    S::INTERNAL_SERVER_ERROR,
+                    "internal",
+                    "internal error; details are in the server log",
+                );
             }
         };
         if status == S::INSUFFICIENT_STORAGE {
@@ -81,6 +89,10 @@ impl From<Error> for ApiError {
 impl From<tokio::task::JoinError> for ApiError {
     fn from(e: tokio::task::JoinError) -> ApiError {
         tracing::error!(error = %e, "a blocking task failed");
-        ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error; details are in the server log")
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal",
+            "internal error; details are in the server log",
+        )
     }
 }

@@ -12,11 +12,17 @@ pub async fn healthz() -> &'static str {
 
 pub async fn metrics(State(app): State<AppState>) -> Response {
     let svc = app.svc.clone();
-    let codebooks = tokio::task::spawn_blocking(move || svc.list_codebooks()).await.unwrap_or_default();
+    let codebooks = tokio::task::spawn_blocking(move || svc.list_codebooks())
+        .await
+        .unwrap_or_default();
     let text = app.metrics.render(&codebooks);
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
 }
 
 pub async fn not_found() -> ApiError {
-    ApiError::new(axum::http::StatusCode::NOT_FOUND, "not_found", "no such route; the API is described in api/openapi.yaml")
+    ApiError::new(
+        axum::http::StatusCode::NOT_FOUND,
+        "not_found",
+        "no such route; the API is described in api/openapi.yaml",
+    )
 }

@@ -14,10 +14,13 @@ use axum::response::Response;
 use super::AppState;
 use crate::codebook::CodebookView;
 
+/// (method, route, status).
+type RequestKey = (String, String, u16);
+
 #[derive(Default)]
 pub struct Metrics {
-    /// (method, route, status) → (count, total seconds).
-    requests: Mutex<BTreeMap<(String, String, u16), (u64, f64)>>,
+    /// → (count, total seconds).
+    requests: Mutex<BTreeMap<RequestKey, (u64, f64)>>,
     merged_bytes: AtomicU64,
 }
 
@@ -31,7 +34,10 @@ impl Metrics {
         out.push_str("# HELP codemerge_http_requests_total HTTP requests by route and status.\n# TYPE codemerge_http_requests_total counter\n");
         let reqs = self.requests.lock().unwrap_or_else(|p| p.into_inner());
         for ((m, r, s), (n, _)) in reqs.iter() {
-            let _ = writeln!(out, "codemerge_http_requests_total{{method=\"{m}\",route=\"{r}\",status=\"{s}\"}} {n}");
+            let _ = writeln!(
+                out,
+                "codemerge_http_requests_total{{method=\"{m}\",route=\"{r}\",status=\"{s}\"}} {n}"
+            );
         }
         out.push_str("# HELP codemerge_http_request_seconds_sum Total time spent answering, by route and status.\n# TYPE codemerge_http_request_seconds_sum counter\n");
         for ((m, r, s), (_, t)) in reqs.iter() {
@@ -45,15 +51,27 @@ impl Metrics {
         );
         out.push_str("# HELP codemerge_codebook_entries Entries per codebook.\n# TYPE codemerge_codebook_entries gauge\n");
         for c in codebooks {
-            let _ = writeln!(out, "codemerge_codebook_entries{{codebook=\"{}\"}} {}", c.name, c.stats.entries);
+            let _ = writeln!(
+                out,
+                "codemerge_codebook_entries{{codebook=\"{}\"}} {}",
+                c.name, c.stats.entries
+            );
         }
         out.push_str("# HELP codemerge_codebook_stored_bytes Bytes of distinct chunks per codebook.\n# TYPE codemerge_codebook_stored_bytes gauge\n");
         for c in codebooks {
-            let _ = writeln!(out, "codemerge_codebook_stored_bytes{{codebook=\"{}\"}} {}", c.name, c.stats.stored_bytes);
+            let _ = writeln!(
+                out,
+                "codemerge_codebook_stored_bytes{{codebook=\"{}\"}} {}",
+                c.name, c.stats.stored_bytes
+            );
         }
         out.push_str("# HELP codemerge_codebook_logical_bytes Bytes of checkpoints as served, per codebook.\n# TYPE codemerge_codebook_logical_bytes gauge\n");
         for c in codebooks {
-            let _ = writeln!(out, "codemerge_codebook_logical_bytes{{codebook=\"{}\"}} {}", c.name, c.stats.logical_bytes);
+            let _ = writeln!(
+                out,
+                "codemerge_codebook_logical_bytes{{codebook=\"{}\"}} {}",
+                c.name, c.stats.logical_bytes
+            );
         }
         out
     }
@@ -62,14 +80,22 @@ impl Metrics {
 /// Middleware: counts every request under its route template (never the raw path, which would
 /// make one series per codebook and seq).
 pub async fn record(State(app): State<AppState>, req: Request, next: Next) -> Response {
-    let route = req.extensions().get::<MatchedPath>().map(|m| m.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|m| m.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
     let method = req.method().as_str().to_string();
     let start = Instant::now();
     let resp = next.run(req).await;
     let secs = start.elapsed().as_secs_f64();
     let status = resp.status().as_u16();
     tracing::debug!(http.method = %method, http.route = %route, http.status = status, duration_ms = secs * 1e3, "request");
-    let mut reqs = app.metrics.requests.lock().unwrap_or_else(|p| p.into_inner());
+    let mut reqs = app
+        .metrics
+        .requests
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
     let e = reqs.entry((method, route, status)).or_insert((0, 0.0));
     e.0 += 1;
     e.1 += secs;

@@ -31,7 +31,10 @@ pub struct HttpLimits {
 
 impl Default for HttpLimits {
     fn default() -> Self {
-        HttpLimits { max_upload_bytes: 16 << 30, max_json_bytes: 64 << 20 }
+        HttpLimits {
+            max_upload_bytes: 16 << 30,
+            max_json_bytes: 64 << 20,
+        }
     }
 }
 
@@ -67,19 +70,41 @@ pub const ROUTES: &[(&str, &str)] = &[
 ];
 
 pub fn router(state: AppState) -> Router {
-    let upload_limit = DefaultBodyLimit::max(usize::try_from(state.limits.max_upload_bytes).unwrap_or(usize::MAX));
+    let upload_limit =
+        DefaultBodyLimit::max(usize::try_from(state.limits.max_upload_bytes).unwrap_or(usize::MAX));
     let json_limit = DefaultBodyLimit::max(state.limits.max_json_bytes);
     let v1 = Router::new()
         .route("/codebooks", get(codebooks::list_codebooks))
         .route(
             "/codebooks/{name}",
-            put(codebooks::create_codebook).get(codebooks::get_codebook).delete(codebooks::delete_codebook),
+            put(codebooks::create_codebook)
+                .get(codebooks::get_codebook)
+                .delete(codebooks::delete_codebook),
         )
-        .route("/codebooks/{name}/base", put(entries::put_base).get(entries::get_base).layer(upload_limit.clone()))
-        .route("/codebooks/{name}/entries", post(entries::create_entry).get(entries::list_entries).layer(upload_limit))
-        .route("/codebooks/{name}/entries/{seq}", get(entries::get_entry).delete(entries::delete_entry))
-        .route("/codebooks/{name}/entries/{seq}/checkpoint", get(entries::get_checkpoint))
-        .route("/codebooks/{name}/entries/{seq}/fingerprint", get(entries::get_fingerprint))
+        .route(
+            "/codebooks/{name}/base",
+            put(entries::put_base)
+                .get(entries::get_base)
+                .layer(upload_limit),
+        )
+        .route(
+            "/codebooks/{name}/entries",
+            post(entries::create_entry)
+                .get(entries::list_entries)
+                .layer(upload_limit),
+        )
+        .route(
+            "/codebooks/{name}/entries/{seq}",
+            get(entries::get_entry).delete(entries::delete_entry),
+        )
+        .route(
+            "/codebooks/{name}/entries/{seq}/checkpoint",
+            get(entries::get_checkpoint),
+        )
+        .route(
+            "/codebooks/{name}/entries/{seq}/fingerprint",
+            get(entries::get_fingerprint),
+        )
         .route("/codebooks/{name}/leverage", get(merges::get_leverage))
         .route("/codebooks/{name}/select", post(merges::select))
         .route("/codebooks/{name}/merge", post(merges::merge))
@@ -90,7 +115,13 @@ pub fn router(state: AppState) -> Router {
         .nest("/v1", v1)
         .fallback(health::not_found)
         .layer(json_limit)
-        .layer(axum::middleware::from_fn_with_state(state.clone(), auth::require_token))
-        .layer(axum::middleware::from_fn_with_state(state.clone(), metrics::record))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_token,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            metrics::record,
+        ))
         .with_state(state)
 }

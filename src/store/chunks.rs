@@ -20,7 +20,11 @@ impl FsChunkStore {
     pub fn open(root: &Path) -> Result<FsChunkStore, StoreError> {
         let tmp = root.join("tmp");
         fs::create_dir_all(&tmp).map_err(|e| StoreError::from_io("creating the chunk store", e))?;
-        let store = FsChunkStore { root: root.to_path_buf(), tmp, counter: AtomicU64::new(0) };
+        let store = FsChunkStore {
+            root: root.to_path_buf(),
+            tmp,
+            counter: AtomicU64::new(0),
+        };
         store.clean_temporaries()?;
         Ok(store)
     }
@@ -44,7 +48,9 @@ impl ChunkStore for FsChunkStore {
             return Ok(false);
         }
         let n = self.counter.fetch_add(1, Ordering::Relaxed);
-        let tmp = self.tmp.join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
+        let tmp = self
+            .tmp
+            .join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
         let write = || -> std::io::Result<()> {
             let mut f = File::create(&tmp)?;
             f.write_all(data)?;
@@ -56,7 +62,8 @@ impl ChunkStore for FsChunkStore {
             return Err(StoreError::from_io("writing a chunk", e));
         }
         let dir = dest.parent().expect("chunk paths have a parent");
-        fs::create_dir_all(dir).map_err(|e| StoreError::from_io("creating a chunk directory", e))?;
+        fs::create_dir_all(dir)
+            .map_err(|e| StoreError::from_io("creating a chunk directory", e))?;
         if let Err(e) = fs::rename(&tmp, &dest) {
             let _ = fs::remove_file(&tmp);
             return Err(StoreError::from_io("renaming a chunk into place", e));

@@ -26,15 +26,25 @@ pub fn check_and_upgrade(index: &dyn Index) -> Result<(), StoreError> {
                 return Err(StoreError::Version {
                     found: 0,
                     supported: FORMAT_VERSION,
-                    hint: "the index has data but no format version; it was not written by codemerge".into(),
+                    hint:
+                        "the index has data but no format version; it was not written by codemerge"
+                            .into(),
                 });
             }
-            index.commit(vec![Op::Put(VERSION_KEY.to_vec(), FORMAT_VERSION.to_string().into_bytes())])?;
+            index.commit(vec![Op::Put(
+                VERSION_KEY.to_vec(),
+                FORMAT_VERSION.to_string().into_bytes(),
+            )])?;
             return Ok(());
         }
-        Some(v) => std::str::from_utf8(&v).ok().and_then(|s| s.parse::<u32>().ok()).ok_or_else(|| {
-            StoreError::Version { found: 0, supported: FORMAT_VERSION, hint: "the format version record is unreadable".into() }
-        })?,
+        Some(v) => std::str::from_utf8(&v)
+            .ok()
+            .and_then(|s| s.parse::<u32>().ok())
+            .ok_or_else(|| StoreError::Version {
+                found: 0,
+                supported: FORMAT_VERSION,
+                hint: "the format version record is unreadable".into(),
+            })?,
     };
     if found > FORMAT_VERSION {
         return Err(StoreError::Version {
@@ -45,14 +55,20 @@ pub fn check_and_upgrade(index: &dyn Index) -> Result<(), StoreError> {
     }
     let mut version = found;
     while version < FORMAT_VERSION {
-        let step = STEPS.iter().find(|s| s.from == version).ok_or_else(|| StoreError::Version {
-            found,
-            supported: FORMAT_VERSION,
-            hint: format!("no migration step from version {version}"),
-        })?;
+        let step = STEPS
+            .iter()
+            .find(|s| s.from == version)
+            .ok_or_else(|| StoreError::Version {
+                found,
+                supported: FORMAT_VERSION,
+                hint: format!("no migration step from version {version}"),
+            })?;
         (step.run)(index)?;
         version += 1;
-        index.commit(vec![Op::Put(VERSION_KEY.to_vec(), version.to_string().into_bytes())])?;
+        index.commit(vec![Op::Put(
+            VERSION_KEY.to_vec(),
+            version.to_string().into_bytes(),
+        )])?;
     }
     Ok(())
 }

@@ -28,7 +28,11 @@ pub enum StoreError {
     #[error("chunk {0} is corrupted: its content does not match its hash")]
     CorruptChunk(ChunkId),
     #[error("the data directory has storage format version {found}, this build reads {supported}: {hint}")]
-    Version { found: u32, supported: u32, hint: String },
+    Version {
+        found: u32,
+        supported: u32,
+        hint: String,
+    },
     #[error("storage i/o error: {0}")]
     Io(String),
     #[error("index error: {0}")]
@@ -62,7 +66,9 @@ impl ChunkId {
     }
 
     pub fn from_hex(s: &str) -> Option<ChunkId> {
-        blake3::Hash::from_hex(s).ok().map(|h| ChunkId(*h.as_bytes()))
+        blake3::Hash::from_hex(s)
+            .ok()
+            .map(|h| ChunkId(*h.as_bytes()))
     }
 }
 
@@ -91,6 +97,9 @@ impl<'de> serde::Deserialize<'de> for ChunkId {
     }
 }
 
+/// A key and its value.
+pub type Pair = (Vec<u8>, Vec<u8>);
+
 /// One write of an [`Index`] commit.
 #[derive(Debug, Clone)]
 pub enum Op {
@@ -103,7 +112,7 @@ pub enum Op {
 pub trait Index: Send + Sync + 'static {
     fn get(&self, key: &[u8]) -> Result<Option<Vec<u8>>, StoreError>;
     /// Every pair whose key starts with `prefix`, in key order.
-    fn scan_prefix(&self, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError>;
+    fn scan_prefix(&self, prefix: &[u8]) -> Result<Vec<Pair>, StoreError>;
     fn commit(&self, ops: Vec<Op>) -> Result<(), StoreError>;
 }
 
@@ -130,7 +139,8 @@ pub struct Engines {
 /// Opens (or creates) the data directory, checks its format version and runs pending
 /// migration steps.
 pub fn open_data_dir(dir: &Path) -> Result<Engines, StoreError> {
-    std::fs::create_dir_all(dir).map_err(|e| StoreError::from_io("creating the data directory", e))?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| StoreError::from_io("creating the data directory", e))?;
     let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
     let chunks: Arc<dyn ChunkStore> = Arc::new(FsChunkStore::open(&dir.join("chunks"))?);
     migrate::check_and_upgrade(index.as_ref())?;

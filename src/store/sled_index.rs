@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use super::{Index, Op, StoreError};
+use super::{Index, Op, Pair, StoreError};
 
 pub struct SledIndex {
     db: sled::Db,
@@ -38,7 +38,7 @@ impl Index for SledIndex {
             .map_err(|e| sled_err("reading the index", e))
     }
 
-    fn scan_prefix(&self, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError> {
+    fn scan_prefix(&self, prefix: &[u8]) -> Result<Vec<Pair>, StoreError> {
         self.db
             .scan_prefix(prefix)
             .map(|kv| kv.map(|(k, v)| (k.to_vec(), v.to_vec())))

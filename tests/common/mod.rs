@@ -48,11 +48,21 @@ impl Server {
                 log2.lock().unwrap().push(line);
             }
         });
-        let addr = rx.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| {
-            let _ = child.kill();
-            panic!("codemerge did not report its address; log: {:?}", log.lock().unwrap());
-        });
-        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), log }
+        let addr = rx
+            .recv_timeout(Duration::from_secs(60))
+            .unwrap_or_else(|_| {
+                let _ = child.kill();
+                panic!(
+                    "codemerge did not report its address; log: {:?}",
+                    log.lock().unwrap()
+                );
+            });
+        Server {
+            child,
+            base: format!("http://{addr}"),
+            data_dir: data_dir.to_path_buf(),
+            log,
+        }
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -93,18 +103,33 @@ pub struct T {
 }
 
 pub fn f32_tensor(name: &str, values: &[f32]) -> T {
-    T { name: name.into(), dtype: safetensors::Dtype::F32, shape: vec![values.len()], data: values.iter().flat_map(|v| v.to_le_bytes()).collect() }
+    T {
+        name: name.into(),
+        dtype: safetensors::Dtype::F32,
+        shape: vec![values.len()],
+        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
 }
 
 pub fn i64_tensor(name: &str, values: &[i64]) -> T {
-    T { name: name.into(), dtype: safetensors::Dtype::I64, shape: vec![values.len()], data: values.iter().flat_map(|v| v.to_le_bytes()).collect() }
+    T {
+        name: name.into(),
+        dtype: safetensors::Dtype::I64,
+        shape: vec![values.len()],
+        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
 }
 
 /// Serialises with the reference crate.
 pub fn safetensors_file(tensors: &[T]) -> Vec<u8> {
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
-        .map(|t| (t.name.clone(), safetensors::tensor::TensorView::new(t.dtype, t.shape.clone(), &t.data).unwrap()))
+        .map(|t| {
+            (
+                t.name.clone(),
+                safetensors::tensor::TensorView::new(t.dtype, t.shape.clone(), &t.data).unwrap(),
+            )
+        })
         .collect();
     safetensors::serialize(views, None).unwrap()
 }
@@ -114,23 +139,52 @@ pub fn read_f32(file: &[u8], name: &str) -> Vec<f32> {
     let st = safetensors::SafeTensors::deserialize(file).expect("a valid safetensors file");
     let t = st.tensor(name).expect("the tensor is there");
     assert_eq!(t.dtype(), safetensors::Dtype::F32);
-    t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    t.data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
 }
 
 pub fn entry_form(fingerprint: &[f32], checkpoint: Vec<u8>) -> Form {
     Form::new()
         .text("fingerprint", serde_json::to_string(fingerprint).unwrap())
-        .part("checkpoint", Part::bytes(checkpoint).file_name("ckpt.safetensors").mime_str("application/octet-stream").unwrap())
+        .part(
+            "checkpoint",
+            Part::bytes(checkpoint)
+                .file_name("ckpt.safetensors")
+                .mime_str("application/octet-stream")
+                .unwrap(),
+        )
 }
 
-pub async fn create(c: &reqwest::Client, s: &Server, name: &str, config: serde_json::Value) -> serde_json::Value {
-    let r = c.put(s.url(&format!("/v1/codebooks/{name}"))).json(&config).send().await.unwrap();
+pub async fn create(
+    c: &reqwest::Client,
+    s: &Server,
+    name: &str,
+    config: serde_json::Value,
+) -> serde_json::Value {
+    let r = c
+        .put(s.url(&format!("/v1/codebooks/{name}")))
+        .json(&config)
+        .send()
+        .await
+        .unwrap();
     assert!(r.status().is_success(), "create {name}: {}", r.status());
     r.json().await.unwrap()
 }
 
-pub async fn upload(c: &reqwest::Client, s: &Server, name: &str, form: Form) -> (u16, serde_json::Value) {
-    let r = c.post(s.url(&format!("/v1/codebooks/{name}/entries"))).multipart(form).send().await.unwrap();
+pub async fn upload(
+    c: &reqwest::Client,
+    s: &Server,
+    name: &str,
+    form: Form,
+) -> (u16, serde_json::Value) {
+    let r = c
+        .post(s.url(&format!("/v1/codebooks/{name}/entries")))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(serde_json::Value::Null))
 }
@@ -159,17 +213,33 @@ pub fn chunk_files(data_dir: &Path) -> Vec<PathBuf> {
 
 /// The spec's worked-example checkpoints (§3.6) and base, one tensor `w`, plus an integer
 /// tensor `steps` that is copied, never merged.
-pub const W: [[f32; 6]; 3] = [[1.0, -1.0, 1.0, 0.5, 2.0, -1.5], [0.0, -0.25, 1.5, -0.5, 2.0, -0.5], [0.75, 0.5, 0.5, 0.25, 2.0, -2.0]];
+pub const W: [[f32; 6]; 3] = [
+    [1.0, -1.0, 1.0, 0.5, 2.0, -1.5],
+    [0.0, -0.25, 1.5, -0.5, 2.0, -0.5],
+    [0.75, 0.5, 0.5, 0.25, 2.0, -2.0],
+];
 pub const BASE: [f32; 6] = [0.5, -0.5, 1.0, 0.0, 2.0, -1.0];
-pub const FP: [[f32; 3]; 5] = [[1.0, 0.0, 2.0], [0.0, 1.0, 1.0], [2.0, 1.0, 0.0], [1.0, 1.0, 1.0], [3.0, 0.0, 1.0]];
+pub const FP: [[f32; 3]; 5] = [
+    [1.0, 0.0, 2.0],
+    [0.0, 1.0, 1.0],
+    [2.0, 1.0, 0.0],
+    [1.0, 1.0, 1.0],
+    [3.0, 0.0, 1.0],
+];
 
 pub fn example_checkpoint(i: usize) -> Vec<u8> {
-    safetensors_file(&[f32_tensor("w", &W[i % 3]), i64_tensor("steps", &[i as i64, 7])])
+    safetensors_file(&[
+        f32_tensor("w", &W[i % 3]),
+        i64_tensor("steps", &[i as i64, 7]),
+    ])
 }
 
 pub fn assert_close(got: &[f32], want: &[f64], tol: f64) {
     assert_eq!(got.len(), want.len(), "lengths differ: {got:?} vs {want:?}");
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!((*g as f64 - w).abs() <= tol, "element {i}: got {g}, want {w} (all: {got:?})");
+        assert!(
+            (*g as f64 - w).abs() <= tol,
+            "element {i}: got {g}, want {w} (all: {got:?})"
+        );
     }
 }
