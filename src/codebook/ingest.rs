@@ -512,6 +512,7 @@ impl EntryUpload {
             logical_bytes,
             manifest: manifest_id,
             chunks,
+            key: self.key.clone(),
         };
         let mut record = state.record.clone();
         record.next_seq = seq + 1;

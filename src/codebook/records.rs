@@ -77,6 +77,9 @@ pub struct EntryRecord {
     /// Every distinct chunk the entry references (manifest, header, data): what its deletion
     /// releases.
     pub chunks: Vec<ChunkId>,
+    /// The idempotency key it was created with; deleted with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

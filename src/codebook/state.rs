@@ -101,13 +101,9 @@ impl State {
     ) -> Result<()> {
         ops.push(Op::Delete(entry_key(name, entry.seq)));
         ops.push(Op::Delete(fingerprint_key(name, entry.seq)));
-        // Idempotency keys that point at this entry go with it.
-        for (k, v) in index.scan_prefix(&scope_prefix("ik", name))? {
-            if let Ok(kr) = serde_json::from_slice::<KeyRecord>(&v) {
-                if kr.seq == entry.seq {
-                    ops.push(Op::Delete(k));
-                }
-            }
+        // Its idempotency key goes with it: the key may then name a new entry.
+        if let Some(key) = &entry.key {
+            ops.push(Op::Delete(idem_key(name, key)));
         }
         for id in &entry.chunks {
             let bytes = index
