@@ -1,0 +1,1695 @@
+# The codemerge HTTP API, v1. Kept in step with the router by tests/openapi.rs.
+#
+# Layout rules (tests/openapi.rs reads this file with a small block-YAML reader, not a YAML
+# crate; keep to them or the test fails and says which line it could not read):
+# - two spaces per level, no tabs; every sequence is indented two spaces under its key;
+# - block mappings and block sequences only; flow collections ([a, b], {}) only on one line;
+# - a long text is a block scalar (`>-` or `|`), never a plain scalar continued on the next line;
+# - no anchors, aliases or multi-document markers.
+# So `paths:` holds path keys at 2 spaces and method keys at 4 spaces.
+openapi: 3.1.0
+info:
+  title: codemerge
+  version: 1.0.0
+  summary: Checkpoint store and model-merging server.
+  description: >-
+    A bank of (fingerprint, checkpoint) pairs per named codebook, ranked by ridge leverage score
+    in fingerprint space and merged with sign-consistent, TIES or linear merges. The design rules
+    of this file (plural nouns, `<verb>_<resource>` operation ids, one error shape) are in
+    api/README.md; the contract is the project's spec, sections 2 to 7.
+  license:
+    name: Apache-2.0
+    identifier: Apache-2.0
+servers:
+  - url: http://127.0.0.1:7070
+    description: >-
+      The default listen address of `codemerge serve` (`--listen` / `CODEMERGE_LISTEN`).
+security:
+  - bearerAuth: []
+tags:
+  - name: health
+    description: Liveness and Prometheus metrics.
+  - name: codebooks
+    description: Named, independently configured banks.
+  - name: entries
+    description: Stored (fingerprint, checkpoint) pairs, and a codebook's base checkpoint.
+  - name: queries
+    description: Leverage scores, selections and merged checkpoints.
+paths:
+  /healthz:
+    get:
+      operationId: get_health
+      tags:
+        - health
+      summary: Liveness.
+      description: Needs no token, whatever the server's token configuration.
+      security: []
+      x-codemerge-role: none
+      responses:
+        '200':
+          description: The server is up.
+          content:
+            text/plain:
+              schema:
+                type: string
+                const: "ok\n"
+  /metrics:
+    get:
+      operationId: get_metrics
+      tags:
+        - health
+      summary: Prometheus text metrics.
+      description: >-
+        `codemerge_http_requests_total` and `codemerge_http_request_seconds_sum` by method,
+        route template and status; `codemerge_merged_bytes_total`; and per codebook
+        `codemerge_codebook_entries`, `codemerge_codebook_stored_bytes` and
+        `codemerge_codebook_logical_bytes`. Needs a token (any role) when tokens are configured.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: Prometheus text exposition format 0.0.4.
+          content:
+            text/plain; version=0.0.4:
+              schema:
+                type: string
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+  /v1/codebooks:
+    get:
+      operationId: list_codebooks
+      tags:
+        - codebooks
+      summary: List the codebooks.
+      description: >-
+        Every codebook, in name order. With tokens configured, only the codebooks the token's
+        `codebooks` patterns allow are listed (the others are left out, not refused).
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The codebooks.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/CodebookList'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+  /v1/codebooks/{name}:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    put:
+      operationId: create_codebook
+      tags:
+        - codebooks
+      summary: Create a codebook.
+      description: >-
+        Creates the codebook with the given configuration. Every field is optional; `preset`
+        fills defaults first and explicit fields win. Sending the same configuration again
+        answers 200 with the codebook; "same" compares the resolved configuration (defaults and
+        preset applied), including `preset` itself. A different configuration answers 409 and
+        changes nothing. An empty body is `{}`.
+      x-codemerge-role: admin
+      requestBody:
+        required: false
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/CodebookConfigRequest'
+            examples:
+              worked_example:
+                summary: The spec's worked example (section 3.6).
+                value:
+                  fingerprint_dim: 3
+                  lambda: 0.5
+              released:
+                summary: The released code's settings, with 256-dimensional fingerprints.
+                value:
+                  preset: released
+                  fingerprint_dim: 256
+      responses:
+        '201':
+          description: Created.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Codebook'
+        '200':
+          description: The codebook already exists with this resolved configuration; nothing changed.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Codebook'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`: the name does not match `^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: '`config_conflict`: the codebook exists with another configuration.'
+        '413':
+          description: >-
+            Over the server's JSON body limit. Known disagreement with the one error shape: this
+            answer is axum's own, `text/plain` "Failed to buffer the request body: length limit
+            exceeded", not an Error body.
+          content:
+            text/plain:
+              schema:
+                type: string
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `invalid_config`: the body is not JSON, has an unknown field or a value out of
+            range (fingerprint_dim, feature_dim, lambda, top_k, density, scale, capacity), or a
+            gaussian projection would be larger than the server's limit.
+        '500':
+          $ref: '#/components/responses/Internal'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
+    get:
+      operationId: get_codebook
+      tags:
+        - codebooks
+      summary: One codebook, its configuration and its stats.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The codebook.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Codebook'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`.'
+    delete:
+      operationId: delete_codebook
+      tags:
+        - codebooks
+      summary: Delete a codebook.
+      description: >-
+        Removes the codebook, its entries, its base and every chunk that no other codebook
+        references, in one atomic commit.
+      x-codemerge-role: admin
+      responses:
+        '204':
+          description: Deleted.
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
+  /v1/codebooks/{name}/base:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    put:
+      operationId: put_base
+      tags:
+        - entries
+      summary: Store or replace the base checkpoint.
+      description: >-
+        The body is the base checkpoint (the source model, needed by `ties`), a raw safetensors
+        file, streamed; its content type is not looked at. The first checkpoint a codebook
+        stores (this one or an entry's) fixes its schema; later ones must match it exactly. A
+        new base replaces the previous one, whose chunks are freed if nothing else holds them.
+      x-codemerge-role: writer
+      requestBody:
+        required: true
+        content:
+          application/octet-stream:
+            schema:
+              $ref: '#/components/schemas/Safetensors'
+      responses:
+        '201':
+          description: The codebook had no base; this one is stored.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BaseStored'
+        '200':
+          description: The previous base is replaced.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BaseStored'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: the body could not be read or ended early.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`.'
+        '413':
+          $ref: '#/components/responses/PayloadTooLarge'
+          description: '`payload_too_large`: the body is over the server''s upload limit.'
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `invalid_safetensors` (malformed or truncated file), `schema_mismatch` (names the
+            first differing tensor), `non_finite_value` (NaN or infinity in a float tensor),
+            `invalid_upload`.
+        '500':
+          $ref: '#/components/responses/Internal'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
+    get:
+      operationId: get_base
+      tags:
+        - entries
+      summary: Download the base checkpoint.
+      description: The stored base, byte for byte as it was uploaded.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          $ref: '#/components/responses/SafetensorsFile'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `base_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+  /v1/codebooks/{name}/entries:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    post:
+      operationId: create_entry
+      tags:
+        - entries
+      summary: Add an entry.
+      description: >-
+        A multipart upload; parts may come in any order and each at most once. The checkpoint
+        streams to disk as it arrives; the entry (fingerprint, checkpoint, metadata, score
+        state, evictions) commits atomically at the end, or nothing is stored. With `key`, the
+        same key and the same content again answer 200 with the first entry (nothing new is
+        stored, `stored_bytes` is 0 and `evicted` is empty); the same key with other content
+        answers 409.
+      x-codemerge-role: writer
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/EntryUpload'
+            encoding:
+              fingerprint:
+                contentType: application/json, application/octet-stream
+              features:
+                contentType: application/json, application/octet-stream
+              checkpoint:
+                contentType: application/octet-stream
+              metadata:
+                contentType: application/json
+              parent:
+                contentType: text/plain
+              key:
+                contentType: text/plain
+      responses:
+        '201':
+          description: The entry is stored.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/EntryCreated'
+              example:
+                seq: 6
+                created_at: '2025-01-31T12:00:00.000Z'
+                metadata:
+                  step: 120
+                logical_bytes: 1048832
+                stored_bytes: 4352
+                evicted:
+                  - 2
+        '200':
+          description: An idempotent replay; the first entry made with this `key`.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/EntryCreated'
+        '400':
+          description: >-
+            `invalid_name`, or `invalid_request`: the multipart body could not be read or ended
+            early. Known disagreement with the one error shape: a request that is not
+            `multipart/form-data` with a boundary gets axum's own `text/plain` answer ("Invalid
+            `boundary` for `multipart/form-data` request"), not an Error body.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+            text/plain:
+              schema:
+                type: string
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, or `base_not_found` (`parent` is `base` and the codebook has none).'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: '`idempotency_conflict`: `key` was used for an entry with other content.'
+        '413':
+          $ref: '#/components/responses/PayloadTooLarge'
+          description: >-
+            `payload_too_large`: the body is over the upload limit, a small part over the JSON
+            limit, or `metadata` over 64 KiB.
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `invalid_fingerprint` (wrong length, not numbers, f32 bytes not a multiple of 4),
+            `non_finite_value` (NaN or infinity in the fingerprint, features or a float tensor),
+            `invalid_safetensors`, `schema_mismatch` (names the first differing tensor),
+            `invalid_upload` (a part missing, repeated or unknown; `features` on a codebook
+            without `feature_dim`; metadata not a JSON object; an unknown `parent` seq; a bad
+            `key`).
+        '500':
+          $ref: '#/components/responses/Internal'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
+    get:
+      operationId: list_entries
+      tags:
+        - entries
+      summary: List entries, seq ascending, a page at a time.
+      description: >-
+        The entries with seq greater than `after`, at most `limit` of them. `next` is the seq
+        to pass as `after` for the next page, or null on the last page. Other query parameters
+        are ignored.
+      x-codemerge-role: reader
+      parameters:
+        - name: after
+          in: query
+          description: Only entries with a larger seq.
+          schema:
+            type: integer
+            format: int64
+            minimum: 0
+            default: 0
+        - name: limit
+          in: query
+          description: Page size.
+          schema:
+            type: integer
+            minimum: 1
+            maximum: 1000
+            default: 100
+      responses:
+        '200':
+          description: A page of entries.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/EntryList'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`.'
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: '`invalid_parameter`: `after` or `limit` is not a non-negative integer, or `limit` is outside 1..1000.'
+  /v1/codebooks/{name}/entries/{seq}:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+      - $ref: '#/components/parameters/Seq'
+    get:
+      operationId: get_entry
+      tags:
+        - entries
+      summary: One entry.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The entry.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Entry'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`.'
+    delete:
+      operationId: delete_entry
+      tags:
+        - entries
+      summary: Delete an entry.
+      description: >-
+        Removes the entry, its fingerprint and its score state, and frees the chunks nothing
+        else references. Its seq is never reused.
+      x-codemerge-role: writer
+      responses:
+        '204':
+          description: Deleted.
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
+  /v1/codebooks/{name}/entries/{seq}/checkpoint:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+      - $ref: '#/components/parameters/Seq'
+    get:
+      operationId: get_checkpoint
+      tags:
+        - entries
+      summary: Download an entry's checkpoint.
+      description: >-
+        The stored checkpoint as safetensors. A full upload comes back byte for byte; one
+        uploaded with `parent` comes back complete (inherited tensors included), with a header
+        the server wrote.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          $ref: '#/components/responses/SafetensorsFile'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+  /v1/codebooks/{name}/entries/{seq}/fingerprint:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+      - $ref: '#/components/parameters/Seq'
+    get:
+      operationId: get_fingerprint
+      tags:
+        - entries
+      summary: An entry's fingerprint.
+      description: >-
+        The stored fingerprint (f32 values; for an upload with `features`, the projection the
+        server computed).
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The fingerprint.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Fingerprint'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`.'
+  /v1/codebooks/{name}/leverage:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    get:
+      operationId: get_leverage
+      tags:
+        - queries
+      summary: Ridge leverage scores of every entry, and the top k.
+      description: >-
+        Scores of all n entries in seq order, and the leverage selection of the top k in
+        selection order (highest score first; equal scores, larger seq first) with the
+        codebook's `weights` kind. `lambda`, `normalization` and `center` override the
+        codebook's values for this request only; the response says which values were used.
+        `k` changes how many are selected, never the c of `normalization=top_k`. Other query
+        parameters are ignored.
+      x-codemerge-role: reader
+      parameters:
+        - $ref: '#/components/parameters/K'
+        - $ref: '#/components/parameters/Lambda'
+        - $ref: '#/components/parameters/Normalization'
+        - $ref: '#/components/parameters/Center'
+      responses:
+        '200':
+          description: The scores.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LeverageReport'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`.'
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: '`invalid_parameter`: a value that does not parse, `k` = 0, `lambda` <= 0.'
+  /v1/codebooks/{name}/select:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    post:
+      operationId: select_entries
+      tags:
+        - queries
+      summary: Select entries and their weights.
+      description: >-
+        Runs a selection strategy and returns the selected entries in selection order. Changes
+        nothing, so a reader token may call it. An empty body is `{}` (the codebook's leverage
+        top_k).
+      x-codemerge-role: reader
+      requestBody:
+        required: false
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SelectRequest'
+            examples:
+              leverage:
+                value:
+                  k: 3
+              explicit:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 2
+                    - 4
+                  weights:
+                    - 1
+                    - 3
+      responses:
+        '200':
+          description: The selection.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Selection'
+              example:
+                selected:
+                  - seq: 5
+                    score: 2.840213
+                    weight: 0.396799
+                  - seq: 1
+                    score: 2.285206
+                    weight: 0.31926
+                  - seq: 3
+                    score: 2.032392
+                    weight: 0.28394
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, or `entry_not_found` (a seq of `seqs`).'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: '`codebook_empty`: the codebook has no entries.'
+        '413':
+          description: >-
+            Over the server's JSON body limit. Known disagreement with the one error shape: this
+            answer is axum's own, `text/plain` "Failed to buffer the request body: length limit
+            exceeded", not an Error body.
+          content:
+            text/plain:
+              schema:
+                type: string
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `unsupported_strategy`; `invalid_parameter` (body not JSON or with an unknown field,
+            `k` = 0, `lambda` <= 0, `seqs` or a weight list without strategy `explicit`, an empty
+            or repeated `seqs`, a weight count that differs from `seqs`, negative or all-zero
+            weights).
+  /v1/codebooks/{name}/merge:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    post:
+      operationId: merge_entries
+      tags:
+        - queries
+      summary: Merge a selection into one checkpoint, streamed.
+      description: >-
+        Selects as `select` does, then streams the merged checkpoint as safetensors with an
+        exact Content-Length. Float tensors (F64, F32, F16, BF16) are merged; tensors of any
+        other dtype are copied from the first selected checkpoint and listed in
+        `codemerge.copied`. The output's `__metadata__` holds `codemerge.selected` (a JSON list
+        of seqs in selection order), `codemerge.weights` (a JSON list), `codemerge.method` and
+        `codemerge.copied` (a JSON list of tensor names). A failure after the headers are sent
+        cuts the body short (the client sees fewer bytes than Content-Length). Changes
+        nothing, so a reader token may call it.
+      x-codemerge-role: reader
+      requestBody:
+        required: false
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/MergeRequest'
+            examples:
+              ties:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 1
+                    - 2
+                    - 3
+                  weights:
+                    - 5
+                    - 3
+                    - 2
+                  method: ties
+                  density: 0.5
+      responses:
+        '200':
+          $ref: '#/components/responses/MergedFile'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, or `entry_not_found` (a seq of `seqs`).'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: '`codebook_empty`: the codebook has no entries.'
+        '413':
+          description: >-
+            Over the server's JSON body limit. Known disagreement with the one error shape: this
+            answer is axum's own, `text/plain` "Failed to buffer the request body: length limit
+            exceeded", not an Error body.
+          content:
+            text/plain:
+              schema:
+                type: string
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `unsupported_strategy`, `unsupported_method`, `base_required` (`ties` on a codebook
+            without a base), `invalid_parameter` (as for select, and `density` outside (0, 1],
+            a non-finite `scale`, `tensors` matching no tensor).
+        '500':
+          $ref: '#/components/responses/Internal'
+  /v1/codebooks/{name}/merged:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    get:
+      operationId: get_merged
+      tags:
+        - queries
+      summary: The same merge, from query parameters.
+      description: >-
+        `POST .../merge` for `curl -o merged.safetensors`: the fields of MergeRequest as query
+        parameters, lists comma-separated. Write `kmeans++` as `kmeanspp` or `kmeans%2B%2B`
+        (a literal `kmeans++` arrives as `kmeans  ` and is accepted too). Unknown query
+        parameters are refused.
+      x-codemerge-role: reader
+      parameters:
+        - name: strategy
+          in: query
+          schema:
+            $ref: '#/components/schemas/Strategy'
+        - $ref: '#/components/parameters/K'
+        - name: seed
+          in: query
+          description: Seed of `random` and `kmeans++`.
+          schema:
+            type: integer
+            format: int64
+            minimum: 0
+            default: 0
+        - name: seqs
+          in: query
+          description: Strategy `explicit`; comma-separated seqs, e.g. `1,2,3`.
+          style: form
+          explode: false
+          schema:
+            type: array
+            items:
+              type: integer
+              format: int64
+              minimum: 0
+        - name: weights
+          in: query
+          description: >-
+            `leverage` or `uniform` (strategy `leverage`), or comma-separated numbers, one per
+            seq (strategy `explicit`), e.g. `5,3,2`.
+          schema:
+            type: string
+            examples:
+              - uniform
+              - 5,3,2
+        - $ref: '#/components/parameters/Lambda'
+        - $ref: '#/components/parameters/Normalization'
+        - $ref: '#/components/parameters/Center'
+        - name: method
+          in: query
+          schema:
+            $ref: '#/components/schemas/Method'
+        - name: renormalize
+          in: query
+          schema:
+            type: boolean
+        - name: density
+          in: query
+          schema:
+            type: number
+            exclusiveMinimum: 0
+            maximum: 1
+        - name: scale
+          in: query
+          schema:
+            type: number
+        - name: tensors
+          in: query
+          description: Comma-separated glob patterns (`*`, `?`) of the tensors to output.
+          style: form
+          explode: false
+          schema:
+            type: array
+            items:
+              type: string
+      responses:
+        '200':
+          $ref: '#/components/responses/MergedFile'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, or `entry_not_found` (a seq of `seqs`).'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: '`codebook_empty`: the codebook has no entries.'
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            As for `POST .../merge`, and `invalid_parameter` for an unknown query parameter or
+            a value that does not parse.
+        '500':
+          $ref: '#/components/responses/Internal'
+components:
+  securitySchemes:
+    bearerAuth:
+      type: http
+      scheme: bearer
+      description: >-
+        Tokens come from `--tokens FILE` (`CODEMERGE_TOKENS_FILE`), a JSON list such as
+        `[{"token": "s3cret", "role": "writer", "codebooks": ["fleet-a-*"]}]`. Roles: `admin`
+        (everything, including creating and deleting codebooks), `writer` (entries, base,
+        select, merge and all reads), `reader` (GET, select and merge). `codebooks` holds glob
+        patterns of the names a token may touch (default `["*"]`). Each operation names the
+        least role it needs in `x-codemerge-role`. A missing or unknown token answers 401
+        `unauthorized`; a known token outside its role or patterns answers 403 `forbidden`.
+        `/healthz` needs no token. Without configured tokens every request passes, and the
+        server then listens only on a loopback address: it refuses to start on any other
+        address unless told `--insecure`.
+  parameters:
+    CodebookName:
+      name: name
+      in: path
+      required: true
+      description: The codebook's name.
+      schema:
+        type: string
+        pattern: '^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$'
+    Seq:
+      name: seq
+      in: path
+      required: true
+      description: >-
+        An entry's seq: starts at 1, grows by one per entry, never reused. A value that is not
+        a non-negative integer answers 400 `invalid_request`; 0 answers 404 `entry_not_found`.
+      schema:
+        type: integer
+        format: int64
+        minimum: 1
+    K:
+      name: k
+      in: query
+      description: How many entries to select; default the codebook's `top_k`. If n <= k, all are.
+      schema:
+        type: integer
+        minimum: 1
+    Lambda:
+      name: lambda
+      in: query
+      description: Ridge parameter for this request; default the codebook's `lambda`.
+      schema:
+        type: number
+        exclusiveMinimum: 0
+    Normalization:
+      name: normalization
+      in: query
+      description: For this request; default the codebook's `normalization`.
+      schema:
+        $ref: '#/components/schemas/Normalization'
+    Center:
+      name: center
+      in: query
+      description: For this request; default the codebook's `center`. Also accepts `1` and `0`.
+      schema:
+        type: boolean
+  headers:
+    ContentLength:
+      description: The exact length of the file in bytes.
+      required: true
+      schema:
+        type: integer
+        minimum: 8
+    ContentDisposition:
+      description: '`attachment; filename="..."` (`base.safetensors`, `entry-<seq>.safetensors`, `merged.safetensors`).'
+      required: true
+      schema:
+        type: string
+    XCodemergeSelected:
+      description: The selected seqs in selection order, comma-separated, e.g. `5,1,3`.
+      required: true
+      schema:
+        type: string
+        pattern: '^[0-9]+(,[0-9]+)*$'
+    XCodemergeWeights:
+      description: >-
+        Their weights in the same order, comma-separated, each the shortest decimal that reads
+        back as the same f64, e.g. `0.5,0.3,0.2`.
+      required: true
+      schema:
+        type: string
+    XCodemergeMethod:
+      description: The merge method used.
+      required: true
+      schema:
+        $ref: '#/components/schemas/Method'
+  responses:
+    SafetensorsFile:
+      description: A safetensors file, streamed.
+      headers:
+        Content-Length:
+          $ref: '#/components/headers/ContentLength'
+        Content-Disposition:
+          $ref: '#/components/headers/ContentDisposition'
+      content:
+        application/octet-stream:
+          schema:
+            $ref: '#/components/schemas/Safetensors'
+    MergedFile:
+      description: >-
+        The merged checkpoint, a safetensors file streamed with an exact Content-Length; the
+        selection is echoed in the X-Codemerge-* headers and in the file's `__metadata__`.
+      headers:
+        Content-Length:
+          $ref: '#/components/headers/ContentLength'
+        Content-Disposition:
+          $ref: '#/components/headers/ContentDisposition'
+        X-Codemerge-Selected:
+          $ref: '#/components/headers/XCodemergeSelected'
+        X-Codemerge-Weights:
+          $ref: '#/components/headers/XCodemergeWeights'
+        X-Codemerge-Method:
+          $ref: '#/components/headers/XCodemergeMethod'
+      content:
+        application/octet-stream:
+          schema:
+            $ref: '#/components/schemas/Safetensors'
+    BadRequest:
+      description: '`invalid_name` or `invalid_request`.'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    Unauthorized:
+      description: '`unauthorized`: tokens are configured and the request has no known `Authorization: Bearer` token.'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    Forbidden:
+      description: '`forbidden`: the token''s role or codebook patterns do not allow this.'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    NotFound:
+      description: The codebook, entry or base does not exist.
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    Conflict:
+      description: The request conflicts with the stored state.
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    PayloadTooLarge:
+      description: '`payload_too_large`: the body is over the configured limit.'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    Unprocessable:
+      description: The request is well formed but its content is not acceptable.
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    Internal:
+      description: >-
+        `internal`, or `data_corrupted` (a stored chunk failed its integrity check). Details are
+        in the server log, never in the response.
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+    InsufficientStorage:
+      description: '`insufficient_storage`: the disk is full; nothing was stored.'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
+  schemas:
+    Error:
+      description: The one error body of the API, for every 4xx and 5xx the server itself writes.
+      type: object
+      required:
+        - error
+      additionalProperties: false
+      properties:
+        error:
+          type: object
+          required:
+            - code
+            - message
+          additionalProperties: false
+          properties:
+            code:
+              $ref: '#/components/schemas/ErrorCode'
+            message:
+              type: string
+              description: A sentence a person can act on.
+      example:
+        error:
+          code: codebook_not_found
+          message: codebook `fleet-a-7` does not exist
+    ErrorCode:
+      description: >-
+        Every error code, stable; `x-codemerge-status` gives the status each one comes with.
+        `not_found` is the answer to a path that is no route.
+      type: string
+      enum:
+        - invalid_request
+        - invalid_name
+        - unauthorized
+        - forbidden
+        - not_found
+        - codebook_not_found
+        - entry_not_found
+        - base_not_found
+        - config_conflict
+        - codebook_empty
+        - idempotency_conflict
+        - payload_too_large
+        - invalid_config
+        - invalid_safetensors
+        - schema_mismatch
+        - invalid_fingerprint
+        - non_finite_value
+        - invalid_upload
+        - invalid_parameter
+        - unsupported_strategy
+        - unsupported_method
+        - base_required
+        - internal
+        - data_corrupted
+        - insufficient_storage
+      x-codemerge-status:
+        invalid_request: 400
+        invalid_name: 400
+        unauthorized: 401
+        forbidden: 403
+        not_found: 404
+        codebook_not_found: 404
+        entry_not_found: 404
+        base_not_found: 404
+        config_conflict: 409
+        codebook_empty: 409
+        idempotency_conflict: 409
+        payload_too_large: 413
+        invalid_config: 422
+        invalid_safetensors: 422
+        schema_mismatch: 422
+        invalid_fingerprint: 422
+        non_finite_value: 422
+        invalid_upload: 422
+        invalid_parameter: 422
+        unsupported_strategy: 422
+        unsupported_method: 422
+        base_required: 422
+        internal: 500
+        data_corrupted: 500
+        insufficient_storage: 507
+    Safetensors:
+      description: >-
+        A safetensors file: an 8-byte little-endian header length, a JSON header, then the
+        tensor bytes, contiguous from offset 0.
+      type: string
+      contentMediaType: application/octet-stream
+    Preset:
+      description: >-
+        Fills defaults at creation (explicit fields win). `paper`: normalization rows, center
+        false, lambda 1e-3, top_k 5, weights leverage, method sign_consistent, renormalize
+        false. `released`: normalization rows, center true, lambda 1e-3, top_k 5, weights
+        uniform, method ties, density 0.9, scale 0.85, renormalize true.
+      type: string
+      enum:
+        - paper
+        - released
+    Projection:
+      description: >-
+        How features become fingerprints: `gaussian` (entries i.i.d. N(0, 1/d')) or `srht`
+        (subsampled randomized Hadamard transform).
+      type: string
+      enum:
+        - gaussian
+        - srht
+    Normalization:
+      description: '`rows`: c = n, the scored rows. `top_k`: c = the codebook''s `top_k`.'
+      type: string
+      enum:
+        - rows
+        - top_k
+    WeightsKind:
+      description: '`leverage`: w_i = s_i / sum of the selected s. `uniform`: 1/k.'
+      type: string
+      enum:
+        - leverage
+        - uniform
+    Method:
+      description: >-
+        `sign_consistent` (the paper), `ties` (TIES-merging with mergekit's semantics; needs a
+        base), `linear`.
+      type: string
+      enum:
+        - sign_consistent
+        - ties
+        - linear
+    Strategy:
+      description: >-
+        `leverage` (highest scores; score and weights as the codebook's or request's
+        `weights`), `recent` (largest seqs, newest first), `random` and `kmeans++` (with the
+        request's `seed`), `explicit` (the request's `seqs`). All but `leverage` and an
+        `explicit` weight list give uniform weights. `kmeanspp` is another spelling of
+        `kmeans++`.
+      type: string
+      default: leverage
+      enum:
+        - leverage
+        - recent
+        - random
+        - kmeans++
+        - kmeanspp
+        - explicit
+    Eviction:
+      description: >-
+        Which entry goes when an insert exceeds `capacity`: `lowest_leverage` (the smallest
+        score after the insert, never the new entry) or `oldest` (the smallest seq).
+      type: string
+      enum:
+        - lowest_leverage
+        - oldest
+    CodebookConfigRequest:
+      description: The body of `PUT /v1/codebooks/{name}`. Every field is optional; unknown fields are refused.
+      type: object
+      additionalProperties: false
+      properties:
+        preset:
+          $ref: '#/components/schemas/Preset'
+        fingerprint_dim:
+          description: d', the length of every fingerprint.
+          type: integer
+          minimum: 1
+          maximum: 16384
+          default: 1024
+        feature_dim:
+          description: >-
+            d, the length of raw features; when set, uploads may send `features` and the server
+            projects them. Default none.
+          type: integer
+          minimum: 1
+          maximum: 67108864
+        projection:
+          allOf:
+            - $ref: '#/components/schemas/Projection'
+          default: srht
+        seed:
+          description: Seed of the projection; the same seed gives the same projection forever.
+          type: integer
+          format: int64
+          minimum: 0
+          default: 0
+        lambda:
+          description: Ridge parameter.
+          type: number
+          exclusiveMinimum: 0
+          default: 0.001
+        normalization:
+          allOf:
+            - $ref: '#/components/schemas/Normalization'
+          default: rows
+        center:
+          description: Subtract the mean fingerprint of the scored rows first (released preset true).
+          type: boolean
+          default: false
+        top_k:
+          description: Default k of selections, and the c of `normalization` top_k.
+          type: integer
+          minimum: 1
+          default: 5
+        weights:
+          allOf:
+            - $ref: '#/components/schemas/WeightsKind'
+          description: Weights of leverage selections (released preset uniform).
+          default: leverage
+        method:
+          allOf:
+            - $ref: '#/components/schemas/Method'
+          description: Default merge method (released preset ties).
+          default: sign_consistent
+        renormalize:
+          description: >-
+            Default `renormalize` of merges. When neither the request, the codebook nor its
+            preset says, the method decides: true for `ties`, false otherwise.
+          type: boolean
+        density:
+          description: TIES trim density (released preset 0.9).
+          type: number
+          exclusiveMinimum: 0
+          maximum: 1
+          default: 1
+        scale:
+          description: TIES scale of the mixed delta (released preset 0.85).
+          type: number
+          default: 1
+        capacity:
+          description: Most entries the codebook keeps; default no bound.
+          type: integer
+          format: int64
+          minimum: 1
+        eviction:
+          allOf:
+            - $ref: '#/components/schemas/Eviction'
+          default: lowest_leverage
+    CodebookConfig:
+      description: The stored, fully resolved configuration; every field is present.
+      type: object
+      additionalProperties: false
+      required:
+        - preset
+        - fingerprint_dim
+        - feature_dim
+        - projection
+        - projection_version
+        - seed
+        - lambda
+        - normalization
+        - center
+        - top_k
+        - weights
+        - method
+        - renormalize
+        - density
+        - scale
+        - capacity
+        - eviction
+      properties:
+        preset:
+          oneOf:
+            - $ref: '#/components/schemas/Preset'
+            - type: 'null'
+        fingerprint_dim:
+          type: integer
+          minimum: 1
+        feature_dim:
+          type:
+            - integer
+            - 'null'
+          minimum: 1
+        projection:
+          $ref: '#/components/schemas/Projection'
+        projection_version:
+          description: Version of the projection algorithm, stored with the codebook.
+          type: integer
+          minimum: 1
+        seed:
+          type: integer
+          format: int64
+          minimum: 0
+        lambda:
+          type: number
+          exclusiveMinimum: 0
+        normalization:
+          $ref: '#/components/schemas/Normalization'
+        center:
+          type: boolean
+        top_k:
+          type: integer
+          minimum: 1
+        weights:
+          $ref: '#/components/schemas/WeightsKind'
+        method:
+          $ref: '#/components/schemas/Method'
+        renormalize:
+          description: null means the method's own default (true for ties, false otherwise).
+          type:
+            - boolean
+            - 'null'
+        density:
+          type: number
+          exclusiveMinimum: 0
+          maximum: 1
+        scale:
+          type: number
+        capacity:
+          type:
+            - integer
+            - 'null'
+          minimum: 1
+        eviction:
+          $ref: '#/components/schemas/Eviction'
+    Stats:
+      type: object
+      additionalProperties: false
+      required:
+        - entries
+        - logical_bytes
+        - stored_bytes
+      properties:
+        entries:
+          type: integer
+          minimum: 0
+        logical_bytes:
+          description: Bytes of the entries' checkpoints and the base as served.
+          type: integer
+          minimum: 0
+        stored_bytes:
+          description: Bytes this codebook's chunks take on disk, each chunk once.
+          type: integer
+          minimum: 0
+    Codebook:
+      type: object
+      additionalProperties: false
+      required:
+        - name
+        - config
+        - stats
+      properties:
+        name:
+          type: string
+        config:
+          $ref: '#/components/schemas/CodebookConfig'
+        stats:
+          $ref: '#/components/schemas/Stats'
+    CodebookList:
+      type: object
+      additionalProperties: false
+      required:
+        - codebooks
+      properties:
+        codebooks:
+          type: array
+          items:
+            $ref: '#/components/schemas/Codebook'
+    Entry:
+      type: object
+      additionalProperties: false
+      required:
+        - seq
+        - created_at
+        - metadata
+        - logical_bytes
+      properties:
+        seq:
+          type: integer
+          format: int64
+          minimum: 1
+        created_at:
+          description: RFC 3339, UTC, milliseconds, e.g. `2025-01-31T12:00:00.000Z`.
+          type: string
+          format: date-time
+        metadata:
+          description: The uploaded `metadata` part, or `{}`.
+          type: object
+        logical_bytes:
+          description: Size of the checkpoint as served.
+          type: integer
+          minimum: 0
+    EntryCreated:
+      description: The new (or, for an idempotent replay, the first) entry.
+      type: object
+      additionalProperties: false
+      required:
+        - seq
+        - created_at
+        - metadata
+        - logical_bytes
+        - stored_bytes
+        - evicted
+      properties:
+        seq:
+          type: integer
+          format: int64
+          minimum: 1
+        created_at:
+          type: string
+          format: date-time
+        metadata:
+          type: object
+        logical_bytes:
+          type: integer
+          minimum: 0
+        stored_bytes:
+          description: New bytes this upload added to the store (chunks nobody held before).
+          type: integer
+          minimum: 0
+        evicted:
+          description: Seqs evicted by this insert (see `capacity`).
+          type: array
+          items:
+            type: integer
+            format: int64
+    EntryList:
+      type: object
+      additionalProperties: false
+      required:
+        - entries
+        - next
+      properties:
+        entries:
+          type: array
+          items:
+            $ref: '#/components/schemas/Entry'
+        next:
+          description: The `after` of the next page, or null on the last page.
+          type:
+            - integer
+            - 'null'
+    EntryUpload:
+      description: >-
+        The parts of `POST .../entries`, in any order, each at most once. Exactly one of
+        `fingerprint` or `features`, and `checkpoint`, are required.
+      type: object
+      required:
+        - checkpoint
+      properties:
+        fingerprint:
+          description: >-
+            d' (`fingerprint_dim`) finite numbers: a JSON array, or little-endian f32 bytes
+            when the part's content type is `application/octet-stream`.
+          oneOf:
+            - type: array
+              items:
+                type: number
+            - type: string
+              contentMediaType: application/octet-stream
+        features:
+          description: >-
+            d (`feature_dim`) finite numbers, encoded as `fingerprint`; only for a codebook
+            with `feature_dim`. The server projects them with the codebook's projection.
+          oneOf:
+            - type: array
+              items:
+                type: number
+            - type: string
+              contentMediaType: application/octet-stream
+        checkpoint:
+          description: >-
+            A safetensors file matching the codebook's schema, or, with `parent`, a subset of
+            its tensors (the rest are inherited from the parent).
+          type: string
+          contentMediaType: application/octet-stream
+        metadata:
+          description: A JSON object, at most 64 KiB; default `{}`.
+          type: object
+        parent:
+          description: An entry's seq, or `base`; tensors missing from `checkpoint` are inherited from it.
+          type: string
+          pattern: '^([0-9]+|base)$'
+        key:
+          description: An idempotency key, 1 to 256 bytes of UTF-8.
+          type: string
+          minLength: 1
+          maxLength: 256
+      oneOf:
+        - required:
+            - fingerprint
+        - required:
+            - features
+    BaseStored:
+      type: object
+      additionalProperties: false
+      required:
+        - logical_bytes
+      properties:
+        logical_bytes:
+          description: Size of the base checkpoint in bytes.
+          type: integer
+          minimum: 0
+    Fingerprint:
+      type: object
+      additionalProperties: false
+      required:
+        - fingerprint
+      properties:
+        fingerprint:
+          type: array
+          items:
+            type: number
+    SeqScore:
+      type: object
+      additionalProperties: false
+      required:
+        - seq
+        - score
+      properties:
+        seq:
+          type: integer
+          format: int64
+        score:
+          type: number
+    Selected:
+      type: object
+      additionalProperties: false
+      required:
+        - seq
+        - weight
+      properties:
+        seq:
+          type: integer
+          format: int64
+        score:
+          description: The entry's leverage score; present for strategy `leverage` only.
+          type: number
+        weight:
+          description: The weights of a selection sum to 1.
+          type: number
+          minimum: 0
+    LeverageReport:
+      type: object
+      additionalProperties: false
+      required:
+        - n
+        - lambda
+        - normalization
+        - center
+        - scores
+        - top_k
+      properties:
+        n:
+          description: Entries scored.
+          type: integer
+          minimum: 0
+        lambda:
+          description: The lambda used.
+          type: number
+        normalization:
+          $ref: '#/components/schemas/Normalization'
+        center:
+          type: boolean
+        scores:
+          description: Every entry's score, in seq order.
+          type: array
+          items:
+            $ref: '#/components/schemas/SeqScore'
+        top_k:
+          description: The leverage selection, in selection order.
+          type: array
+          items:
+            $ref: '#/components/schemas/Selected'
+    Weights:
+      description: >-
+        `leverage` or `uniform` for strategy `leverage` (default the codebook's `weights`); a
+        list of numbers >= 0, one per seq, for strategy `explicit` (normalised to sum to 1;
+        default uniform). Other strategies always weigh uniformly.
+      oneOf:
+        - $ref: '#/components/schemas/WeightsKind'
+        - type: array
+          items:
+            type: number
+            minimum: 0
+    SelectRequest:
+      description: The body of `POST .../select`. Every field is optional; unknown fields are refused.
+      type: object
+      additionalProperties: false
+      properties:
+        strategy:
+          $ref: '#/components/schemas/Strategy'
+        k:
+          description: How many to select; default the codebook's `top_k`.
+          type: integer
+          minimum: 1
+        seed:
+          description: Seed of `random` and `kmeans++`.
+          type: integer
+          format: int64
+          minimum: 0
+          default: 0
+        seqs:
+          description: Strategy `explicit` only; distinct, existing seqs, in the order to use.
+          type: array
+          minItems: 1
+          uniqueItems: true
+          items:
+            type: integer
+            format: int64
+        weights:
+          $ref: '#/components/schemas/Weights'
+        lambda:
+          description: Leverage override for this request; default the codebook's.
+          type: number
+          exclusiveMinimum: 0
+        normalization:
+          $ref: '#/components/schemas/Normalization'
+        center:
+          description: Leverage override for this request; default the codebook's.
+          type: boolean
+    Selection:
+      type: object
+      additionalProperties: false
+      required:
+        - selected
+      properties:
+        selected:
+          description: In selection order.
+          type: array
+          items:
+            $ref: '#/components/schemas/Selected'
+    MergeRequest:
+      description: >-
+        The body of `POST .../merge`: a selection (the fields of SelectRequest) and the merge
+        parameters. Every field is optional (defaults: the codebook's); unknown fields are
+        refused.
+      type: object
+      additionalProperties: false
+      properties:
+        strategy:
+          $ref: '#/components/schemas/Strategy'
+        k:
+          type: integer
+          minimum: 1
+        seed:
+          type: integer
+          format: int64
+          minimum: 0
+          default: 0
+        seqs:
+          type: array
+          minItems: 1
+          uniqueItems: true
+          items:
+            type: integer
+            format: int64
+        weights:
+          $ref: '#/components/schemas/Weights'
+        lambda:
+          type: number
+          exclusiveMinimum: 0
+        normalization:
+          $ref: '#/components/schemas/Normalization'
+        center:
+          type: boolean
+        method:
+          $ref: '#/components/schemas/Method'
+        renormalize:
+          description: >-
+            Divide by the sum of the kept weights; default the codebook's, else true for
+            `ties` and false otherwise.
+          type: boolean
+        density:
+          description: TIES trim density; checked for every method.
+          type: number
+          exclusiveMinimum: 0
+          maximum: 1
+        scale:
+          description: TIES scale of the mixed delta.
+          type: number
+        tensors:
+          description: Glob patterns (`*`, `?`); only matching tensors are output. Default all.
+          type: array
+          items:
+            type: string
