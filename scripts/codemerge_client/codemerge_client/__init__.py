@@ -1,0 +1,650 @@
+"""A small, typed client for the codemerge server (the API is ``api/openapi.yaml``).
+
+    from codemerge_client import Client
+    c = Client("http://127.0.0.1:7070")
+    c.create_codebook("run-1", preset="paper", feature_dim=64, fingerprint_dim=32)
+    c.push("run-1", {"head.weight": w}, features=f)        # numpy arrays or a torch state_dict
+    teacher = c.merged("run-1", k=5)                      # dict[str, np.ndarray]
+
+Depends on numpy, safetensors and requests; torch is used only when the caller passes torch
+tensors or asks for torch tensors back (``merged_state_dict``, ``checkpoint_state_dict``).
+
+Transfers:
+
+- Up: the checkpoint is serialised once (``safetensors.numpy.save`` / ``safetensors.torch.save``,
+  the one copy safetensors needs; or a safetensors file on disk, which is streamed from the
+  file) and sent as a multipart body that references those bytes without copying them again.
+- Down: ``merged_to_file`` / ``checkpoint_to_file`` stream to disk with ``iter_content``; the
+  in-memory forms read the body once and hand it to safetensors. A body shorter than its
+  Content-Length (the server cut a failing merge short) raises ``CodemergeError``.
+
+Retries: pushes always carry an idempotency ``key`` (a uuid4 unless given), so a push retried
+after a connection error or a 5xx answer returns the first entry (200) instead of making a
+second one. Reads, selections and merges, which change nothing, are retried the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any, BinaryIO, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+
+import numpy as np
+import requests
+import safetensors.numpy as _stnp
+
+__all__ = ["Client", "CodemergeError", "MergedBytes", "load_numpy", "safetensors_metadata", "__version__"]
+__version__ = "0.1.0"
+
+#: A checkpoint as the client accepts it: a dict of numpy arrays, a torch state_dict, the bytes
+#: of a safetensors file, or the path of one.
+Tensors = Union[Mapping[str, Any], bytes, bytearray, memoryview, str, "os.PathLike[str]"]
+#: A fingerprint or feature vector: anything numpy turns into a 1-D float array.
+Vector = Union[np.ndarray, Sequence[float]]
+
+_RETRY_STATUS = {500, 502, 503, 504}
+
+
+class CodemergeError(Exception):
+    """An error answer of the server (``{"error": {"code", "message"}}``), or a transfer failure.
+
+    ``status`` is the HTTP status (0 when no answer came, e.g. a connection that kept failing),
+    ``code`` the server's stable snake_case code (``codebook_not_found``, ``schema_mismatch``,
+    ...; ``connection_error`` / ``truncated_response`` for client-side failures) and ``message``
+    the server's sentence.
+    """
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(f"{status} {code}: {message}")
+        self.status = status
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class MergedBytes:
+    """A merged checkpoint as raw safetensors bytes, with the selection the server used."""
+
+    data: bytearray
+    selected: List[int]
+    weights: List[float]
+    method: str
+
+
+# ------------------------------------------------------------------------------------------------
+# Serialisation helpers
+
+
+def _is_torch_tensor(v: Any) -> bool:
+    return type(v).__module__.startswith("torch") and hasattr(v, "detach")
+
+
+def _serialize(tensors: Tensors) -> Union[bytes, memoryview, str]:
+    """Bytes of a safetensors file for `tensors` (or the path of one, to stream from disk)."""
+    if isinstance(tensors, (bytes, bytearray, memoryview)):
+        return memoryview(tensors)
+    if isinstance(tensors, (str, os.PathLike)):
+        return os.fspath(tensors)
+    if not isinstance(tensors, Mapping):
+        raise TypeError("tensors must be a dict of arrays, a torch state_dict, safetensors bytes or a path")
+    if any(_is_torch_tensor(v) for v in tensors.values()):
+        # safetensors.torch keeps bfloat16 and the other torch-only dtypes exactly.
+        import torch  # noqa: F401  (present, since a torch tensor was passed)
+        import safetensors.torch as _stt
+
+        out = {}
+        for k, v in tensors.items():
+            if _is_torch_tensor(v):
+                out[k] = v.detach().cpu().contiguous()
+            else:
+                out[k] = torch.from_numpy(np.ascontiguousarray(v))
+        return _stt.save(out)
+    return _stnp.save({k: np.ascontiguousarray(v) for k, v in tensors.items()})
+
+
+def _vector_bytes(v: Vector) -> bytes:
+    """Little-endian float32 bytes of a 1-D vector (any shape is flattened)."""
+    if _is_torch_tensor(v):
+        v = v.detach().cpu().float().numpy()  # type: ignore[union-attr]
+    return np.ascontiguousarray(np.asarray(v, dtype=np.float64).ravel(), dtype="<f4").tobytes()
+
+
+class _MultipartBody:
+    """A multipart/form-data body read from a list of segments without joining them.
+
+    Segments are bytes-like objects or file paths (streamed). ``len()`` is exact, so requests
+    sends a Content-Length. A fresh instance is made for each attempt of a retried request.
+    """
+
+    def __init__(self, segments: List[Union[bytes, memoryview, str]]) -> None:
+        self._segments = segments
+        self._len = sum(os.path.getsize(s) if isinstance(s, str) else len(s) for s in segments)
+        self._i = 0
+        self._off = 0
+        self._file: Optional[BinaryIO] = None
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __iter__(self) -> Iterator[bytes]:
+        while True:
+            chunk = self.read(1 << 20)
+            if not chunk:
+                return
+            yield chunk
+
+    def read(self, size: int = -1) -> bytes:
+        if size is None or size < 0:
+            size = self._len
+        out = bytearray()
+        while len(out) < size and self._i < len(self._segments):
+            seg = self._segments[self._i]
+            want = size - len(out)
+            if isinstance(seg, str):
+                if self._file is None:
+                    self._file = open(seg, "rb")
+                chunk = self._file.read(want)
+                if not chunk:
+                    self._file.close()
+                    self._file = None
+                    self._i += 1
+                    continue
+                out += chunk
+            else:
+                chunk = seg[self._off : self._off + want]
+                out += chunk
+                self._off += len(chunk)
+                if self._off >= len(seg):
+                    self._i += 1
+                    self._off = 0
+        return bytes(out)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def _multipart(parts: List[tuple]) -> tuple:
+    """(body segments, content type) for parts of (name, content type, payload)."""
+    boundary = "codemerge-" + uuid.uuid4().hex
+    segs: List[Union[bytes, memoryview, str]] = []
+    for name, ctype, payload in parts:
+        filename = '; filename="checkpoint.safetensors"' if name == "checkpoint" else ""
+        segs.append(
+            (
+                f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"{filename}\r\n"
+                f"Content-Type: {ctype}\r\n\r\n"
+            ).encode()
+        )
+        segs.append(payload)
+        segs.append(b"\r\n")
+    segs.append(f"--{boundary}--\r\n".encode())
+    return segs, f"multipart/form-data; boundary={boundary}"
+
+
+def _check_length(resp: requests.Response, got: int) -> None:
+    want = resp.headers.get("Content-Length")
+    if want is not None and int(want) != got:
+        raise _truncated(resp, got)
+
+
+def _truncated(resp: requests.Response, got: int, err: Any = None) -> CodemergeError:
+    want = resp.headers.get("Content-Length", "?")
+    return CodemergeError(
+        resp.status_code,
+        "truncated_response",
+        f"the server sent {got} of {want} bytes; the merge or download failed part way "
+        f"(see the server log){': ' + str(err) if err else ''}",
+    )
+
+
+def _read_all(resp: requests.Response) -> bytearray:
+    """The whole body of a streamed response, read into one preallocated buffer (each network
+    chunk is copied once, into place); a short body raises CodemergeError."""
+    want = resp.headers.get("Content-Length")
+    buf = bytearray(int(want)) if want is not None else bytearray()
+    n = 0
+    try:
+        with resp:
+            for chunk in resp.iter_content(chunk_size=1 << 20):
+                if want is None:
+                    buf += chunk
+                else:
+                    if n + len(chunk) > len(buf):
+                        raise _truncated(resp, n + len(chunk))
+                    buf[n : n + len(chunk)] = chunk
+                n += len(chunk)
+    except requests.RequestException as e:
+        raise _truncated(resp, n, e) from e
+    _check_length(resp, n)
+    return buf
+
+
+_NP_DTYPES = {
+    "F64": "<f8", "F32": "<f4", "F16": "<f2", "I64": "<i8", "I32": "<i4", "I16": "<i2", "I8": "i1",
+    "U64": "<u8", "U32": "<u4", "U16": "<u2", "U8": "u1", "BOOL": "?",
+}
+
+
+def load_numpy(buf: Union[bytes, bytearray, memoryview]) -> Dict[str, np.ndarray]:
+    """Numpy arrays of a safetensors buffer, as views into `buf` (no copy). BF16 and the
+    other dtypes numpy lacks raise ValueError: load those with torch (``merged_state_dict``)."""
+    mv = memoryview(buf)
+    if len(mv) < 8:
+        raise ValueError("not a safetensors file: shorter than 8 bytes")
+    hlen = int.from_bytes(mv[:8], "little")
+    header = json.loads(bytes(mv[8 : 8 + hlen]))
+    start = 8 + hlen
+    out: Dict[str, np.ndarray] = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        dt = _NP_DTYPES.get(info["dtype"])
+        if dt is None:
+            raise ValueError(f"tensor `{name}` has dtype {info['dtype']}, which numpy cannot hold; use torch")
+        b, e = info["data_offsets"]
+        arr = np.frombuffer(mv[start + b : start + e], dtype=dt)
+        out[name] = arr.reshape(info["shape"])
+    return out
+
+
+def safetensors_metadata(buf: Union[bytes, bytearray, memoryview]) -> Dict[str, str]:
+    """The ``__metadata__`` of a safetensors buffer (the merge's ``codemerge.*`` keys)."""
+    mv = memoryview(buf)
+    hlen = int.from_bytes(mv[:8], "little")
+    return json.loads(bytes(mv[8 : 8 + hlen])).get("__metadata__", {}) or {}
+
+
+def _selection_from_headers(resp: requests.Response) -> tuple:
+    sel = resp.headers.get("X-Codemerge-Selected", "")
+    w = resp.headers.get("X-Codemerge-Weights", "")
+    selected = [int(s) for s in sel.split(",") if s]
+    weights = [float(s) for s in w.split(",") if s]
+    return selected, weights, resp.headers.get("X-Codemerge-Method", "")
+
+
+# ------------------------------------------------------------------------------------------------
+# The client
+
+
+class Client:
+    """A codemerge server at ``url`` (e.g. ``http://127.0.0.1:7070``).
+
+    ``token`` is sent as ``Authorization: Bearer``. ``timeout`` is the connect and read timeout
+    of each request in seconds. ``retries`` bounds how many times a retryable request (a push,
+    a read, a selection or a merge) is tried again after a connection error or a 5xx answer,
+    waiting ``backoff * 2**attempt`` seconds (capped at 10 s) between tries.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        token: Optional[str] = None,
+        timeout: float = 60.0,
+        retries: int = 4,
+        backoff: float = 0.2,
+        session: Optional[requests.Session] = None,
+    ) -> None:
+        self.url = url.rstrip("/")
+        self.timeout = timeout
+        self.retries = retries
+        self.backoff = backoff
+        self.session = session or requests.Session()
+        if token:
+            self.session.headers["Authorization"] = f"Bearer {token}"
+
+    # -- transport ------------------------------------------------------------------------------
+
+    def _cb(self, name: str, *rest: Union[str, int]) -> str:
+        return "/v1/codebooks/" + "/".join([requests.utils.quote(name, safe="")] + [str(r) for r in rest])
+
+    def _request(
+        self,
+        method: str,
+        path: str,
+        *,
+        retry: bool = False,
+        body_factory: Any = None,
+        **kw: Any,
+    ) -> requests.Response:
+        """One request; raises CodemergeError on an error answer or after the last retry."""
+        attempts = 1 + (self.retries if retry else 0)
+        kw.setdefault("timeout", self.timeout)
+        last: Optional[BaseException] = None
+        for attempt in range(attempts):
+            if attempt:
+                time.sleep(min(10.0, self.backoff * 2 ** (attempt - 1)))
+            if body_factory is not None:
+                kw["data"] = body_factory()
+            try:
+                resp = self.session.request(method, self.url + path, **kw)
+            except (requests.ConnectionError, requests.Timeout) as e:
+                last = e
+                continue
+            if resp.status_code in _RETRY_STATUS and attempt + 1 < attempts:
+                resp.close()
+                continue
+            if resp.status_code >= 400:
+                raise self._error(resp)
+            return resp
+        raise CodemergeError(0, "connection_error", f"{method} {path} failed after {attempts} attempt(s): {last}")
+
+    @staticmethod
+    def _error(resp: requests.Response) -> CodemergeError:
+        try:
+            err = resp.json()["error"]
+            return CodemergeError(resp.status_code, str(err["code"]), str(err["message"]))
+        except Exception:
+            return CodemergeError(resp.status_code, "http_error", resp.text[:500] or resp.reason or "")
+
+    def _json(self, method: str, path: str, *, retry: bool = False, **kw: Any) -> Any:
+        resp = self._request(method, path, retry=retry, **kw)
+        return resp.json() if resp.content else None
+
+    # -- health ---------------------------------------------------------------------------------
+
+    def health(self) -> bool:
+        """True when ``/healthz`` answers ``ok``."""
+        return self._request("GET", "/healthz", retry=True).text.strip() == "ok"
+
+    def metrics(self) -> str:
+        """The Prometheus text of ``/metrics``."""
+        return self._request("GET", "/metrics", retry=True).text
+
+    # -- codebooks ------------------------------------------------------------------------------
+
+    def create_codebook(self, name: str, **config: Any) -> Dict[str, Any]:
+        """Create codebook `name` (``PUT /v1/codebooks/{name}``); returns ``{name, config, stats}``.
+
+        `config` holds the fields of ``CodebookConfigRequest``: ``preset`` (``paper`` or
+        ``released``), ``fingerprint_dim``, ``feature_dim``, ``projection``, ``seed``,
+        ``lambda_`` (or ``**{"lambda": ...}``), ``normalization``, ``center``, ``top_k``,
+        ``weights``, ``method``, ``renormalize``, ``density``, ``scale``, ``capacity``,
+        ``eviction``. The same configuration again is a no-op (200); another one raises
+        ``CodemergeError(409, "config_conflict", ...)``.
+        """
+        if "lambda_" in config:
+            config["lambda"] = config.pop("lambda_")
+        return self._json("PUT", self._cb(name), retry=True, json=config)
+
+    def codebook(self, name: str) -> Dict[str, Any]:
+        """``{name, config, stats: {entries, logical_bytes, stored_bytes}}`` of one codebook."""
+        return self._json("GET", self._cb(name), retry=True)
+
+    def list_codebooks(self) -> List[Dict[str, Any]]:
+        """Every codebook (that the token may see), in name order."""
+        return self._json("GET", "/v1/codebooks", retry=True)["codebooks"]
+
+    def delete_codebook(self, name: str) -> None:
+        """Delete a codebook with its entries and base (not retried: a repeat would answer 404)."""
+        self._request("DELETE", self._cb(name))
+
+    # -- base -----------------------------------------------------------------------------------
+
+    def put_base(self, name: str, tensors: Tensors) -> Dict[str, Any]:
+        """Store or replace the base checkpoint (the source model; needed by ``ties``)."""
+        data = _serialize(tensors)
+        return self._json(
+            "PUT",
+            self._cb(name, "base"),
+            retry=True,
+            body_factory=lambda: _MultipartBody([data]),
+            headers={"Content-Type": "application/octet-stream"},
+        )
+
+    def base(self, name: str) -> Dict[str, np.ndarray]:
+        """The base checkpoint as numpy arrays."""
+        return load_numpy(self._download("GET", self._cb(name, "base")))
+
+    # -- entries --------------------------------------------------------------------------------
+
+    def push(
+        self,
+        name: str,
+        tensors: Tensors,
+        fingerprint: Optional[Vector] = None,
+        features: Optional[Vector] = None,
+        metadata: Optional[Mapping[str, Any]] = None,
+        parent: Optional[Union[int, str]] = None,
+        key: Optional[str] = None,
+    ) -> Dict[str, Any]:
+        """Add an entry (``POST .../entries``); returns ``{seq, created_at, metadata,
+        logical_bytes, stored_bytes, evicted}``.
+
+        Exactly one of `fingerprint` (``fingerprint_dim`` numbers) or `features`
+        (``feature_dim`` numbers; the server projects them) is required; both are sent as
+        little-endian f32. `tensors` is a dict of numpy arrays, a torch state_dict, safetensors
+        bytes or the path of a safetensors file. With `parent` (a seq or ``"base"``), `tensors`
+        may hold only the changed tensors; the rest are inherited. `key` is the idempotency
+        key (a uuid4 when not given): the push is retried with it on connection errors and 5xx
+        answers, and the server answers a repeat with the first entry, so no retry duplicates
+        an entry.
+        """
+        if (fingerprint is None) == (features is None):
+            raise ValueError("pass exactly one of fingerprint= or features=")
+        key = key or str(uuid.uuid4())
+        data = _serialize(tensors)
+        parts: List[tuple] = []
+        if fingerprint is not None:
+            parts.append(("fingerprint", "application/octet-stream", _vector_bytes(fingerprint)))
+        else:
+            parts.append(("features", "application/octet-stream", _vector_bytes(features)))  # type: ignore[arg-type]
+        if metadata is not None:
+            parts.append(("metadata", "application/json", json.dumps(dict(metadata)).encode()))
+        if parent is not None:
+            parts.append(("parent", "text/plain", str(parent).encode()))
+        parts.append(("key", "text/plain", key.encode()))
+        parts.append(("checkpoint", "application/octet-stream", data))
+        segs, ctype = _multipart(parts)
+        return self._json(
+            "POST",
+            self._cb(name, "entries"),
+            retry=True,
+            body_factory=lambda: _MultipartBody(segs),
+            headers={"Content-Type": ctype},
+        )
+
+    def push_delta(
+        self,
+        name: str,
+        tensors: Tensors,
+        parent: Union[int, str],
+        fingerprint: Optional[Vector] = None,
+        features: Optional[Vector] = None,
+        metadata: Optional[Mapping[str, Any]] = None,
+        key: Optional[str] = None,
+    ) -> Dict[str, Any]:
+        """Push only the changed `tensors`; the others are inherited from `parent` (a seq or
+        ``"base"``) and stored once. Otherwise as ``push``."""
+        return self.push(name, tensors, fingerprint, features, metadata, parent=parent, key=key)
+
+    def list_entries(self, name: str, after: int = 0, limit: int = 100) -> Iterator[Dict[str, Any]]:
+        """Every entry with seq > `after`, seq ascending, fetched `limit` at a time (follows
+        ``next``). Yields ``{seq, created_at, metadata, logical_bytes}``."""
+        while True:
+            page = self._json(
+                "GET", self._cb(name, "entries"), retry=True, params={"after": after, "limit": limit}
+            )
+            yield from page["entries"]
+            if page.get("next") is None:
+                return
+            after = int(page["next"])
+
+    def entry(self, name: str, seq: int) -> Dict[str, Any]:
+        """One entry's ``{seq, created_at, metadata, logical_bytes}``."""
+        return self._json("GET", self._cb(name, "entries", seq), retry=True)
+
+    def delete_entry(self, name: str, seq: int) -> None:
+        """Delete an entry (its seq is never reused)."""
+        self._request("DELETE", self._cb(name, "entries", seq))
+
+    def fingerprint(self, name: str, seq: int) -> np.ndarray:
+        """An entry's stored fingerprint (f32; for a features upload, the server's projection)."""
+        return np.asarray(
+            self._json("GET", self._cb(name, "entries", seq, "fingerprint"), retry=True)["fingerprint"],
+            dtype=np.float32,
+        )
+
+    def checkpoint(self, name: str, seq: int) -> Dict[str, np.ndarray]:
+        """An entry's checkpoint as numpy arrays."""
+        return load_numpy(self.checkpoint_bytes(name, seq))
+
+    def checkpoint_bytes(self, name: str, seq: int) -> bytearray:
+        """An entry's checkpoint, the safetensors bytes as stored."""
+        return self._download("GET", self._cb(name, "entries", seq, "checkpoint"))
+
+    def checkpoint_state_dict(self, name: str, seq: int) -> Dict[str, Any]:
+        """An entry's checkpoint as torch tensors (needs torch; keeps bfloat16)."""
+        import safetensors.torch as _stt
+
+        return _stt.load(bytes(self.checkpoint_bytes(name, seq)))
+
+    def checkpoint_to_file(self, name: str, seq: int, path: Union[str, "os.PathLike[str]"]) -> int:
+        """Stream an entry's checkpoint to `path`; returns the bytes written."""
+        return self._download_to_file("GET", self._cb(name, "entries", seq, "checkpoint"), path)
+
+    # -- queries --------------------------------------------------------------------------------
+
+    def leverage(
+        self,
+        name: str,
+        k: Optional[int] = None,
+        lambda_: Optional[float] = None,
+        normalization: Optional[str] = None,
+        center: Optional[bool] = None,
+    ) -> Dict[str, Any]:
+        """``{n, lambda, normalization, center, scores: [{seq, score}], top_k: [{seq, score,
+        weight}]}``: every entry's ridge leverage score and the top `k` in selection order."""
+        params: Dict[str, Any] = {}
+        if k is not None:
+            params["k"] = k
+        if lambda_ is not None:
+            params["lambda"] = repr(float(lambda_))
+        if normalization is not None:
+            params["normalization"] = normalization
+        if center is not None:
+            params["center"] = "true" if center else "false"
+        return self._json("GET", self._cb(name, "leverage"), retry=True, params=params)
+
+    def select(
+        self,
+        name: str,
+        strategy: Optional[str] = None,
+        k: Optional[int] = None,
+        seed: Optional[int] = None,
+        seqs: Optional[Sequence[int]] = None,
+        weights: Optional[Union[str, Sequence[float]]] = None,
+        **overrides: Any,
+    ) -> List[Dict[str, Any]]:
+        """Run a selection; returns ``[{seq, score?, weight}]`` in selection order.
+
+        `strategy`: ``leverage`` (default), ``recent``, ``random``, ``kmeans++``, ``explicit``
+        (with `seqs` and optional `weights`, normalised by the server). `weights` is
+        ``"leverage"``/``"uniform"`` for ``leverage``. `overrides`: ``lambda_``,
+        ``normalization``, ``center``.
+        """
+        body = _selection_body(strategy, k, seed, seqs, weights, overrides)
+        return self._json("POST", self._cb(name, "select"), retry=True, json=body)["selected"]
+
+    def merged_bytes(self, name: str, **merge_request: Any) -> MergedBytes:
+        """``POST .../merge``; the merged safetensors bytes and the selection it used.
+
+        `merge_request` holds the fields of ``MergeRequest``: ``strategy``, ``k``, ``seed``,
+        ``seqs``, ``weights``, ``lambda_``, ``normalization``, ``center``, ``method``
+        (``sign_consistent``, ``ties``, ``linear``), ``renormalize``, ``density``, ``scale``,
+        ``tensors`` (glob patterns). Defaults are the codebook's.
+        """
+        resp = self._request(
+            "POST", self._cb(name, "merge"), retry=True, json=_merge_body(merge_request), stream=True
+        )
+        data = _read_all(resp)
+        selected, weights, method = _selection_from_headers(resp)
+        return MergedBytes(data, selected, weights, method)
+
+    def merged(self, name: str, **merge_request: Any) -> Dict[str, np.ndarray]:
+        """The merged checkpoint as numpy arrays (see ``merged_bytes`` for the fields)."""
+        return load_numpy(self.merged_bytes(name, **merge_request).data)
+
+    def merged_state_dict(self, name: str, **merge_request: Any) -> Dict[str, Any]:
+        """The merged checkpoint as torch tensors (needs torch; keeps bfloat16)."""
+        import safetensors.torch as _stt
+
+        return _stt.load(bytes(self.merged_bytes(name, **merge_request).data))
+
+    def merged_to_file(self, name: str, path: Union[str, "os.PathLike[str]"], **merge_request: Any) -> MergedBytes:
+        """Stream the merged checkpoint to `path` without holding it in memory. Returns the
+        selection (``data`` is empty). The file is written under a temporary name and renamed
+        into place once complete, so `path` never holds a partial merge."""
+        n, resp = self._download_to_file(
+            "POST", self._cb(name, "merge"), path, json=_merge_body(merge_request), with_response=True
+        )
+        selected, weights, method = _selection_from_headers(resp)
+        return MergedBytes(bytearray(), selected, weights, method)
+
+    # -- downloads ------------------------------------------------------------------------------
+
+    def _download(self, method: str, path: str, **kw: Any) -> bytearray:
+        return _read_all(self._request(method, path, retry=True, stream=True, **kw))
+
+    def _download_to_file(
+        self,
+        method: str,
+        path: str,
+        dest: Union[str, "os.PathLike[str]"],
+        with_response: bool = False,
+        **kw: Any,
+    ) -> Any:
+        dest = os.fspath(dest)
+        tmp = f"{dest}.part-{uuid.uuid4().hex[:8]}"
+        resp = self._request(method, path, retry=True, stream=True, **kw)
+        n = 0
+        try:
+            with resp, open(tmp, "wb") as f:
+                try:
+                    for chunk in resp.iter_content(chunk_size=1 << 20):
+                        f.write(chunk)
+                        n += len(chunk)
+                except requests.RequestException as e:
+                    raise _truncated(resp, n, e) from e
+            _check_length(resp, n)
+            os.replace(tmp, dest)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return (n, resp) if with_response else n
+
+
+def _selection_body(
+    strategy: Optional[str],
+    k: Optional[int],
+    seed: Optional[int],
+    seqs: Optional[Sequence[int]],
+    weights: Optional[Union[str, Sequence[float]]],
+    overrides: Mapping[str, Any],
+) -> Dict[str, Any]:
+    body: Dict[str, Any] = {}
+    if strategy is not None:
+        body["strategy"] = strategy
+    if k is not None:
+        body["k"] = int(k)
+    if seed is not None:
+        body["seed"] = int(seed)
+    if seqs is not None:
+        body["seqs"] = [int(s) for s in seqs]
+    if weights is not None:
+        body["weights"] = weights if isinstance(weights, str) else [float(w) for w in weights]
+    for key, v in overrides.items():
+        if v is not None:
+            body["lambda" if key == "lambda_" else key] = v
+    return body
+
+
+def _merge_body(req: Mapping[str, Any]) -> Dict[str, Any]:
+    req = dict(req)
+    sel = {k: req.pop(k, None) for k in ("strategy", "k", "seed", "seqs", "weights")}
+    return _selection_body(sel["strategy"], sel["k"], sel["seed"], sel["seqs"], sel["weights"], req)

@@ -1,0 +1,392 @@
+#!/usr/bin/env python3
+"""Tests of the Python client (scripts/codemerge_client) against the real codemerge binary.
+
+Usage (from the repository root, after `cargo build` and `pip install -e scripts/codemerge_client`):
+
+    python3 scripts/test_client.py [PATH_TO_CODEMERGE_BINARY]
+
+The binary defaults to $CODEMERGE_BIN, else target/debug/codemerge under the repository root.
+Every client call is exercised with numpy arrays; the torch path (state_dicts, bfloat16) runs
+only where `import torch` works and is skipped with a note otherwise. Values are checked against
+references computed here in float64 from the spec's rules. The last line is `N passed, M failed`;
+the exit status is non-zero if any check failed. Runs in a few seconds.
+"""
+
+from __future__ import annotations
+
+import http.server
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import traceback
+import uuid
+
+import numpy as np
+import requests
+import safetensors.numpy as stnp
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO_ROOT, "scripts", "codemerge_client"))  # works without pip install too
+
+from codemerge_client import Client, CodemergeError, load_numpy, safetensors_metadata  # noqa: E402
+
+PASSED = 0
+FAILED = 0
+
+
+def check(name: str, ok: bool, detail: str = "") -> bool:
+    global PASSED, FAILED
+    if ok:
+        PASSED += 1
+    else:
+        FAILED += 1
+        print(f"  FAIL {name}" + (f": {detail}" if detail else ""), flush=True)
+    return bool(ok)
+
+
+def raises(name: str, fn, status: int, code: str) -> None:
+    try:
+        fn()
+    except CodemergeError as e:
+        check(name, e.status == status and e.code == code and bool(e.message), f"got {e.status} {e.code}: {e.message}")
+        return
+    except Exception as e:  # noqa: BLE001
+        check(name, False, f"raised {type(e).__name__}: {e}")
+        return
+    check(name, False, "no exception")
+
+
+def close(a, b, tol=1e-6) -> bool:
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol * (1 + np.abs(b))))
+
+
+class Server:
+    def __init__(self, binary: str):
+        self.dir = tempfile.mkdtemp(prefix="codemerge-client-test-")
+        self.proc = subprocess.Popen(
+            [binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", os.path.join(self.dir, "data")],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        self.addr = None
+        ready = threading.Event()
+
+        def read():
+            ansi = re.compile(r"\x1b\[[0-9;]*m")
+            for raw in self.proc.stderr:
+                line = ansi.sub("", raw.decode("utf-8", "replace"))
+                m = re.search(r"listen=(\S+)", line)
+                if m and self.addr is None:
+                    self.addr = m.group(1)
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=read, daemon=True).start()
+        if not ready.wait(20) or self.addr is None:
+            self.stop()
+            raise RuntimeError("codemerge did not report listen=ADDR within 20 s")
+        self.url = f"http://{self.addr}"
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+class FlakyAdapter(requests.adapters.HTTPAdapter):
+    """Fails the first `fail` entry uploads after the server handled them: `mode` "lost" sends
+    the request for real and then raises ConnectionError (the answer was lost on the way back);
+    "503" answers a made-up 503 without sending anything."""
+
+    def __init__(self, mode: str, fail: int = 1):
+        super().__init__()
+        self.mode = mode
+        self.fail = fail
+        self.calls = 0
+
+    def send(self, request, **kw):
+        if request.method == "POST" and request.url.endswith("/entries"):
+            self.calls += 1
+            if self.calls <= self.fail:
+                if self.mode == "lost":
+                    resp = super().send(request, **kw)
+                    resp.close()
+                    raise requests.ConnectionError("simulated: the answer was lost")
+                r = requests.Response()
+                r.status_code = 503
+                r._content = b'{"error": {"code": "internal", "message": "simulated"}}'
+                r.headers["Content-Type"] = "application/json"
+                r.request = request
+                r.url = request.url
+                return r
+        return super().send(request, **kw)
+
+
+# ------------------------------------------------------------------------------------------------
+# References (spec §3.2-§3.4) in float64
+
+
+def ref_leverage(Z, lam):
+    Z = np.asarray(Z, np.float64)
+    A = Z.T @ Z / Z.shape[0] + lam * np.eye(Z.shape[1])
+    return np.einsum("ij,ij->i", Z @ np.linalg.inv(A), Z)
+
+
+def run(url: str) -> None:
+    c = Client(url, timeout=30)
+    rng = np.random.default_rng(0)
+
+    print("== health, codebooks")
+    check("health", c.health())
+    cb = c.create_codebook("t-main", fingerprint_dim=3, lambda_=0.5)
+    check("create_codebook returns the config", cb["name"] == "t-main" and cb["config"]["lambda"] == 0.5)
+    check("create again with the same config is fine", c.create_codebook("t-main", fingerprint_dim=3, lambda_=0.5)["name"] == "t-main")
+    raises("create with another config: 409 config_conflict", lambda: c.create_codebook("t-main", fingerprint_dim=4), 409, "config_conflict")
+    raises("bad name: 400 invalid_name", lambda: c.create_codebook("-bad"), 400, "invalid_name")
+    raises("unknown config field: 422 invalid_config", lambda: c.create_codebook("t-x", bogus=1), 422, "invalid_config")
+    check("list_codebooks", "t-main" in [b["name"] for b in c.list_codebooks()])
+    raises("unknown codebook: 404 codebook_not_found", lambda: c.codebook("nope"), 404, "codebook_not_found")
+    raises("merge on an empty codebook: 409 codebook_empty", lambda: c.merged("t-main"), 409, "codebook_empty")
+
+    print("== push, leverage, select (spec worked example)")
+    fps = [[1, 0, 2], [0, 1, 1], [2, 1, 0], [1, 1, 1], [3, 0, 1]]
+    ckpts = [
+        {"a.weight": rng.standard_normal((4, 3)).astype(np.float32), "b.bias": rng.standard_normal(5)}
+        for _ in fps
+    ]
+    seqs = []
+    for i, (fp, ck) in enumerate(zip(fps, ckpts)):
+        e = c.push("t-main", ck, fingerprint=np.array(fp, np.float32), metadata={"step": i})
+        seqs.append(e["seq"])
+        check(f"push {i} answers seq and metadata", e["seq"] == i + 1 and e["metadata"] == {"step": i} and e["evicted"] == [])
+    check("stats count the entries", c.codebook("t-main")["stats"]["entries"] == 5)
+    lev = c.leverage("t-main", k=3)
+    want = ref_leverage(fps, 0.5)
+    check("leverage scores = float64 reference", close([s["score"] for s in lev["scores"]], want))
+    check("leverage top 3 = seq 5, 1, 3", [s["seq"] for s in lev["top_k"]] == [5, 1, 3])
+    check("leverage worked-example weights", close([s["weight"] for s in lev["top_k"]], [0.396799, 0.319260, 0.283940], 1e-5))
+    check("leverage override lambda", close([s["score"] for s in c.leverage("t-main", lambda_=0.1)["scores"]], ref_leverage(fps, 0.1)))
+    sel = c.select("t-main", k=3)
+    check("select leverage", [s["seq"] for s in sel] == [5, 1, 3])
+    check("select uniform weights", close([s["weight"] for s in c.select("t-main", k=2, weights="uniform")], [0.5, 0.5]))
+    check("select recent: newest first", [s["seq"] for s in c.select("t-main", strategy="recent", k=3)] == [5, 4, 3])
+    r1 = c.select("t-main", strategy="random", k=3, seed=7)
+    check("select random: same seed, same answer", r1 == c.select("t-main", strategy="random", k=3, seed=7) and len({s["seq"] for s in r1}) == 3)
+    km = c.select("t-main", strategy="kmeans++", k=2, seed=1)
+    check("select kmeans++", len(km) == 2 and close([s["weight"] for s in km], [0.5, 0.5]))
+    ex = c.select("t-main", strategy="explicit", seqs=[2, 4], weights=[1, 3])
+    check("select explicit normalises weights", [s["seq"] for s in ex] == [2, 4] and close([s["weight"] for s in ex], [0.25, 0.75]))
+    raises("k = 0: 422 invalid_parameter", lambda: c.select("t-main", k=0), 422, "invalid_parameter")
+    raises("unknown strategy: 422 unsupported_strategy", lambda: c.select("t-main", strategy="nope"), 422, "unsupported_strategy")
+    raises("explicit with an unknown seq: 404 entry_not_found", lambda: c.select("t-main", strategy="explicit", seqs=[99]), 404, "entry_not_found")
+
+    print("== merges")
+    w = np.array([0.5, 0.3, 0.2])
+    m = c.merged("t-main", strategy="explicit", seqs=[1, 3, 5], weights=[5, 3, 2], method="linear")
+    for t in ("a.weight", "b.bias"):
+        ref = sum(wi * ckpts[s - 1][t].astype(np.float64) for wi, s in zip(w, [1, 3, 5]))
+        check(f"linear merge of {t} = numpy weighted sum (1e-6)", close(m[t], ref) and m[t].dtype == ckpts[0][t].dtype)
+    mb = c.merged_bytes("t-main", strategy="explicit", seqs=[1, 3, 5], weights=[5, 3, 2], method="linear")
+    check("merged_bytes echoes the selection", mb.selected == [1, 3, 5] and close(mb.weights, w) and mb.method == "linear")
+    meta = safetensors_metadata(mb.data)
+    check("merged metadata records the selection", meta.get("codemerge.selected") == "[1,3,5]" and meta.get("codemerge.method") == "linear", str(meta))
+    only = c.merged("t-main", k=3, tensors=["a.*"])
+    check("tensors glob restricts the output", list(only) == ["a.weight"])
+    lev_m = c.merged("t-main", k=3)  # paper default: leverage weights, sign_consistent
+    sw = np.array([s["weight"] for s in lev["top_k"]])
+    X = np.stack([ckpts[s - 1]["a.weight"].astype(np.float64) for s in (5, 1, 3)])
+    sg = np.sign(X)
+    pos, neg, zer = (sg > 0).sum(0), (sg < 0).sum(0), (sg == 0).sum(0)
+    best = np.maximum(np.maximum(pos, neg), zer)
+    maj = np.where(pos == best, 1.0, np.where(neg == best, -1.0, 0.0))  # no ties: K=3, no zeros
+    ref = np.einsum("k,k...->...", sw, X * (sg == maj))
+    check("default merge = sign_consistent with leverage weights", close(lev_m["a.weight"], ref))
+
+    path = os.path.join(tempfile.mkdtemp(prefix="cm-client-"), "merged.safetensors")
+    sel_file = c.merged_to_file("t-main", path, strategy="explicit", seqs=[1, 3, 5], weights=[5, 3, 2], method="linear")
+    with open(path, "rb") as f:
+        on_disk = f.read()
+    check("merged_to_file writes the same bytes", on_disk == bytes(mb.data) and sel_file.selected == [1, 3, 5])
+    check("merged_to_file leaves no temporary file", os.listdir(os.path.dirname(path)) == ["merged.safetensors"])
+    raises("ties without a base: 422 base_required", lambda: c.merged("t-main", method="ties"), 422, "base_required")
+    raises("unknown method: 422 unsupported_method", lambda: c.merged("t-main", method="nope"), 422, "unsupported_method")
+    raises("density 0: 422 invalid_parameter", lambda: c.merged("t-main", method="linear", density=0.0), 422, "invalid_parameter")
+
+    print("== base, ties, sign_consistent (spec worked example)")
+    c.create_codebook("t-ties", fingerprint_dim=2)
+    base = {"head.weight": np.array([0.5, -0.5, 1, 0, 2, -1], np.float32)}
+    check("put_base first time", c.put_base("t-ties", base)["logical_bytes"] > 0)
+    check("put_base again replaces", c.put_base("t-ties", base)["logical_bytes"] > 0)
+    check("base round trip", np.array_equal(c.base("t-ties")["head.weight"], base["head.weight"]))
+    thetas = [[1, -1, 1, 0.5, 2, -1.5], [0, -0.25, 1.5, -0.5, 2, -0.5], [0.75, 0.5, 0.5, 0.25, 2, -2]]
+    for i, th in enumerate(thetas):
+        c.push("t-ties", {"head.weight": np.array(th, np.float32)}, fingerprint=[float(i), 1.0])
+    ex3 = dict(strategy="explicit", seqs=[1, 2, 3], weights=[0.5, 0.3, 0.2])
+    check("sign_consistent worked example", close(c.merged("t-ties", **ex3, method="sign_consistent")["head.weight"], [0.65, -0.575, 1.05, 0.3, 2, -1.3]))
+    check("ties density 1 worked example", close(c.merged("t-ties", **ex3, method="ties")["head.weight"], [0.928571, 0.05, 1.5, 0.428571, 2, -1.642857], 1e-5))
+    check(
+        "ties density 0.5, scale 0.85, no renormalize",
+        close(c.merged("t-ties", **ex3, method="ties", density=0.5, scale=0.85, renormalize=False)["head.weight"], [0.7125, -0.7125, 1.1275, 0.2125, 2, -1.17], 1e-5),
+    )
+    raises("schema mismatch: 422 schema_mismatch", lambda: c.push("t-ties", {"head.weight": np.zeros(5, np.float32)}, fingerprint=[0, 0]), 422, "schema_mismatch")
+    raises("wrong fingerprint length: 422 invalid_fingerprint", lambda: c.push("t-ties", base, fingerprint=[1, 2, 3]), 422, "invalid_fingerprint")
+    raises("NaN fingerprint: 422 non_finite_value", lambda: c.push("t-ties", base, fingerprint=[np.nan, 1]), 422, "non_finite_value")
+    raises("features without feature_dim: 422 invalid_upload", lambda: c.push("t-ties", base, features=[1, 2]), 422, "invalid_upload")
+
+    print("== checkpoints, deltas, files, paging, deletes")
+    ck = {"backbone": rng.standard_normal((64, 32)).astype(np.float32), "head": rng.standard_normal(10).astype(np.float32)}
+    c.create_codebook("t-delta", fingerprint_dim=4, feature_dim=50)
+    full = c.push("t-delta", ck, features=rng.standard_normal(50))
+    check("push with features: stored fingerprint has fingerprint_dim values", c.fingerprint("t-delta", full["seq"]).shape == (4,))
+    check("checkpoint is byte for byte what was uploaded", bytes(c.checkpoint_bytes("t-delta", full["seq"])) == stnp.save(ck))
+    new_head = {"head": np.arange(10, dtype=np.float32)}
+    d = c.push_delta("t-delta", new_head, parent=full["seq"], features=rng.standard_normal(50))
+    back = c.checkpoint("t-delta", d["seq"])
+    check("delta inherits the other tensors", np.array_equal(back["backbone"], ck["backbone"]) and np.array_equal(back["head"], new_head["head"]))
+    check("delta stores fewer bytes than the full upload", d["stored_bytes"] < full["stored_bytes"], f"{d['stored_bytes']} vs {full['stored_bytes']}")
+    fpath = os.path.join(os.path.dirname(path), "ck.safetensors")
+    stnp.save_file(ck, fpath)
+    fe = c.push("t-delta", fpath, features=np.ones(50))
+    check("push from a safetensors file path", np.array_equal(c.checkpoint("t-delta", fe["seq"])["backbone"], ck["backbone"]))
+    out = os.path.join(os.path.dirname(path), "back.safetensors")
+    n = c.checkpoint_to_file("t-delta", fe["seq"], out)
+    check("checkpoint_to_file", n == os.path.getsize(fpath) and open(out, "rb").read() == open(fpath, "rb").read())
+    check("entry()", c.entry("t-delta", 1)["seq"] == 1)
+    for i in range(4):
+        c.push("t-delta", ck, features=rng.standard_normal(50), metadata={"i": i})
+    listed = [e["seq"] for e in c.list_entries("t-delta", limit=2)]
+    check("list_entries pages through everything", listed == [1, 2, 3, 4, 5, 6, 7], str(listed))
+    check("list_entries after=", [e["seq"] for e in c.list_entries("t-delta", after=5, limit=1)] == [6, 7])
+    c.delete_entry("t-delta", 2)
+    raises("deleted entry: 404 entry_not_found", lambda: c.entry("t-delta", 2), 404, "entry_not_found")
+    check("delete removes it from the listing", 2 not in [e["seq"] for e in c.list_entries("t-delta")])
+    raises("delete it again: 404", lambda: c.delete_entry("t-delta", 2), 404, "entry_not_found")
+
+    print("== idempotency and retries")
+    before = c.codebook("t-delta")["stats"]["entries"]
+    key = str(uuid.uuid4())
+    fv = rng.standard_normal(50)
+    a = c.push("t-delta", ck, features=fv, key=key)
+    b = c.push("t-delta", ck, features=fv, key=key)
+    check("same key twice: one entry, same seq", a["seq"] == b["seq"] and c.codebook("t-delta")["stats"]["entries"] == before + 1)
+    check("the replay stores nothing new", b["stored_bytes"] == 0 and b["evicted"] == [])
+    raises("same key, other content: 409 idempotency_conflict", lambda: c.push("t-delta", ck, features=fv + 1, key=key), 409, "idempotency_conflict")
+    for mode in ("lost", "503"):
+        flaky = FlakyAdapter(mode, fail=2)
+        s = requests.Session()
+        s.mount("http://", flaky)
+        fc = Client(url, session=s, retries=3, backoff=0.01)
+        n0 = c.codebook("t-delta")["stats"]["entries"]
+        e = fc.push("t-delta", ck, features=rng.standard_normal(50))
+        check(
+            f"retried push ({mode} twice) makes exactly one entry",
+            c.codebook("t-delta")["stats"]["entries"] == n0 + 1 and flaky.calls == 3 and e["seq"] == max(x["seq"] for x in c.list_entries("t-delta")),
+            f"calls={flaky.calls}",
+        )
+    flaky = FlakyAdapter("503", fail=10)
+    s = requests.Session()
+    s.mount("http://", flaky)
+    raises("retries are bounded: the last 5xx is raised", lambda: Client(url, session=s, retries=2, backoff=0.01).push("t-delta", ck, features=fv), 503, "internal")
+    check("bounded retries: 1 + 2 attempts", flaky.calls == 3)
+    dead = Client("http://127.0.0.1:9", retries=1, backoff=0.01, timeout=2)
+    raises("no server: connection_error", lambda: dead.list_codebooks(), 0, "connection_error")
+
+    print("== a body cut short is an error")
+    srv = http.server.HTTPServer(("127.0.0.1", 0), _ShortHandler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    short = Client(f"http://127.0.0.1:{srv.server_address[1]}", retries=0)
+    raises("merged() on a short body: truncated_response", lambda: short.merged("x"), 200, "truncated_response")
+    raises("merged_to_file() on a short body", lambda: short.merged_to_file("x", os.path.join(os.path.dirname(path), "short.st")), 200, "truncated_response")
+    check("no partial file left behind", not any(f.startswith("short.st") for f in os.listdir(os.path.dirname(path))))
+    srv.shutdown()
+
+    print("== torch")
+    try:
+        import torch  # noqa: F401
+    except Exception:
+        print("  note: torch is not importable here; the torch path (state_dicts, bfloat16) is skipped")
+    else:
+        torch_checks(c)
+
+    print("== delete codebooks")
+    for name in ("t-main", "t-ties", "t-delta"):
+        c.delete_codebook(name)
+    raises("deleted codebook: 404", lambda: c.codebook("t-main"), 404, "codebook_not_found")
+    shutil.rmtree(os.path.dirname(path), ignore_errors=True)
+
+
+class _ShortHandler(http.server.BaseHTTPRequestHandler):
+    """Answers a merge with a Content-Length of 1000 and only 16 bytes, then hangs up."""
+
+    def do_POST(self):  # noqa: N802
+        self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        self.send_response(200)
+        self.send_header("Content-Length", "1000")
+        self.send_header("X-Codemerge-Selected", "1")
+        self.end_headers()
+        self.wfile.write(b"\x08" + b"\x00" * 15)
+        self.wfile.flush()
+        self.close_connection = True
+
+    def log_message(self, *a):
+        pass
+
+
+def torch_checks(c: Client) -> None:
+    import torch
+
+    torch.manual_seed(0)
+    c.create_codebook("t-torch", fingerprint_dim=2)
+    sds = [
+        {"w": torch.randn(4, 3), "h": torch.randn(6).to(torch.bfloat16), "steps": torch.tensor([i], dtype=torch.int64)}
+        for i in range(2)
+    ]
+    for i, sd in enumerate(sds):
+        c.push("t-torch", sd, fingerprint=torch.tensor([float(i), 1.0]))
+    back = c.checkpoint_state_dict("t-torch", 1)
+    check("torch: bf16 round trip", back["h"].dtype == torch.bfloat16 and torch.equal(back["h"], sds[0]["h"]))
+    m = c.merged_state_dict("t-torch", strategy="explicit", seqs=[1, 2], weights=[0.25, 0.75], method="linear")
+    ref = 0.25 * sds[0]["w"].double() + 0.75 * sds[1]["w"].double()
+    check("torch: linear merge of an f32 tensor", torch.allclose(m["w"].double(), ref, atol=1e-6))
+    refh = (0.25 * sds[0]["h"].double() + 0.75 * sds[1]["h"].double()).to(torch.bfloat16)
+    diff = (m["h"].float() - refh.float()).abs().max().item()
+    check("torch: bf16 merge within one ulp", m["h"].dtype == torch.bfloat16 and diff <= refh.float().abs().max().item() * 2**-7, str(diff))
+    check("torch: int tensor copied from the first", torch.equal(m["steps"], sds[0]["steps"]))
+    c.delete_codebook("t-torch")
+
+
+def main() -> int:
+    binary = sys.argv[1] if len(sys.argv) > 1 else os.environ.get("CODEMERGE_BIN", os.path.join(REPO_ROOT, "target", "debug", "codemerge"))
+    if not os.path.exists(binary):
+        print(f"no codemerge binary at {binary}; build it (cargo build) or pass its path")
+        print("0 passed, 1 failed")
+        return 1
+    t0 = time.time()
+    server = Server(binary)
+    try:
+        run(server.url)
+    except Exception:  # noqa: BLE001
+        traceback.print_exc()
+        check("the test ran to its end", False)
+    finally:
+        server.stop()
+    print(f"({time.time() - t0:.1f} s)")
+    print(f"{PASSED} passed, {FAILED} failed")
+    return 1 if FAILED else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
