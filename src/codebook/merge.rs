@@ -15,7 +15,7 @@ use super::config::{validate_density, validate_scale, MethodName, WeightsKind};
 use super::glob::glob_match;
 use super::query::{select_in, SelectRequest, Selected, WeightsSpec};
 use super::records::Manifest;
-use super::{load_json_chunk, Error, Pins, Result, Service};
+use super::{load_json_chunk, Error, Pins, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::FloatDtype;
 use crate::math::leverage::Normalization;
 use crate::math::merge::{merge_chunk, Method, TrimFinder, TrimState};
@@ -307,91 +307,209 @@ pub struct MergeJob {
     pub content_length: u64,
 }
 
+/// One output chunk's inputs, read (and hash-verified) ahead of the arithmetic.
+enum Task {
+    /// Every input is this chunk: it is the output (the bit-identical rule, no arithmetic).
+    Same(Vec<u8>),
+    /// The K inputs (and the base, for ties) of one chunk of tensor `tensor`.
+    Merge {
+        tensor: usize,
+        inputs: Vec<Vec<u8>>,
+        base: Option<Vec<u8>>,
+    },
+    /// The trim states of tensor `tensor` (ties with density < 1), before its chunks.
+    Trims { states: Vec<TrimState> },
+}
+
+/// Bytes of read-ahead between the reader thread and the arithmetic.
+const READ_AHEAD_BYTES: usize = 96 << 20;
+
 impl MergeJob {
     /// Produces the merged safetensors file in order; stops early (Ok) when `emit` says the
     /// client is gone.
+    ///
+    /// Two stages: a reader thread reads and verifies the K chunks of the next output chunks
+    /// (and runs the trim passes of `ties`), while this thread merges the current one, split
+    /// across the cores when no trim state orders the elements.
     pub fn run(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
-        let chunks = self.svc.chunks();
         if !emit(Bytes::from(self.prefix.clone())) {
             return Ok(());
         }
         let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
+        let task_bytes = (self.selected.len() + 1) * CHUNK_BYTES;
+        let depth = (READ_AHEAD_BYTES / task_bytes).clamp(1, 4);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Task>>(depth);
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(8);
+        std::thread::scope(|scope| {
+            let reader = scope.spawn(|| {
+                let r = self.read_tasks(&tx);
+                if let Err(e) = r {
+                    let _ = tx.send(Err(e));
+                }
+                drop(tx);
+            });
+            let mut trims: Option<Vec<TrimState>> = None;
+            let result = (|| -> Result<()> {
+                for task in rx.iter() {
+                    let out = match task? {
+                        Task::Same(bytes) => bytes,
+                        Task::Trims { states } => {
+                            trims = Some(states);
+                            continue;
+                        }
+                        Task::Merge {
+                            tensor,
+                            inputs,
+                            base,
+                        } => {
+                            let t = &self.plan[tensor];
+                            let dtype = t.float.ok_or_else(|| {
+                                Error::Internal("merge task for a copied tensor".into())
+                            })?;
+                            let refs: Vec<&[u8]> = inputs.iter().map(|b| b.as_slice()).collect();
+                            let mut out = vec![0u8; refs[0].len()];
+                            let split = if trims.is_some() { 1 } else { threads };
+                            merge_parallel(
+                                dtype,
+                                &self.method,
+                                &refs,
+                                &weights,
+                                base.as_deref(),
+                                trims.as_deref_mut(),
+                                &mut out,
+                                split,
+                            )
+                            .map_err(|e| {
+                                Error::Internal(format!("merging tensor `{}`: {e}", t.name))
+                            })?;
+                            out
+                        }
+                    };
+                    if !emit(Bytes::from(out)) {
+                        return Ok(());
+                    }
+                }
+                Ok(())
+            })();
+            // Dropping the receiver stops the reader at its next send.
+            drop(rx);
+            let _ = reader.join();
+            result
+        })
+    }
+
+    /// The reader stage: every output chunk's inputs, in output order.
+    fn read_tasks(&self, tx: &std::sync::mpsc::SyncSender<Result<Task>>) -> Result<()> {
+        let chunks = self.svc.chunks();
         let is_ties = matches!(self.method, Method::Ties { .. });
-        for t in &self.plan {
-            let Some(dtype) = t.float else {
+        let send = |task: Task| tx.send(Ok(task)).is_ok();
+        for (ti, t) in self.plan.iter().enumerate() {
+            if t.float.is_none() {
                 for id in &t.chunks[0] {
-                    if !emit(Bytes::from(chunks.get(id)?)) {
+                    if !send(Task::Same(chunks.get(id)?)) {
                         return Ok(());
                     }
                 }
                 continue;
-            };
-            let n_chunks = t.chunks[0].len();
-            let mut trims: Option<Vec<TrimState>> = None;
-            if let Method::Ties { density, .. } = self.method {
-                let base = t
-                    .base
-                    .as_ref()
-                    .ok_or_else(|| Error::Internal("ties without base chunks".into()))?;
-                let numel: u64 = t.shape.iter().product();
-                let mut states = Vec::with_capacity(t.chunks.len());
-                for input in &t.chunks {
-                    let mut finder = TrimFinder::new(dtype, numel, density)?;
-                    while finder.pass_needed() {
-                        for (j, id) in input.iter().enumerate() {
-                            finder.feed(&chunks.get(id)?, &chunks.get(&base[j])?)?;
-                        }
-                        finder.end_pass()?;
-                    }
-                    states.push(finder.finish()?);
-                }
-                trims = Some(states);
             }
-            for j in 0..n_chunks {
+            if let (Method::Ties { density, .. }, Some(dtype)) = (self.method, t.float) {
+                if density < 1.0 {
+                    let base = t
+                        .base
+                        .as_ref()
+                        .ok_or_else(|| Error::Internal("ties without base chunks".into()))?;
+                    let numel: u64 = t.shape.iter().product();
+                    let mut states = Vec::with_capacity(t.chunks.len());
+                    for input in &t.chunks {
+                        let mut finder = TrimFinder::new(dtype, numel, density)?;
+                        while finder.pass_needed() {
+                            for (j, id) in input.iter().enumerate() {
+                                finder.feed(&chunks.get(id)?, &chunks.get(&base[j])?)?;
+                            }
+                            finder.end_pass()?;
+                        }
+                        states.push(finder.finish()?);
+                    }
+                    if !send(Task::Trims { states }) {
+                        return Ok(());
+                    }
+                }
+            }
+            for j in 0..t.chunks[0].len() {
                 let first = t.chunks[0][j];
                 let all_same = t.chunks.iter().all(|c| c[j] == first);
                 // The bit-identical rule at chunk granularity: no arithmetic for frozen tensors.
                 // For ties an unchanged chunk equals the base chunk: merged = base exactly.
-                let shortcut = if is_ties {
-                    let b = t.base.as_ref().map(|b| b[j]);
-                    (all_same && Some(first) == b).then_some(first)
+                let base_id = t.base.as_ref().map(|b| b[j]);
+                let same = if is_ties {
+                    all_same && Some(first) == base_id
                 } else {
-                    all_same.then_some(first)
+                    all_same
                 };
-                let out = match shortcut {
-                    Some(id) => chunks.get(&id)?,
-                    None => {
-                        let bufs: Vec<Vec<u8>> = t
-                            .chunks
-                            .iter()
-                            .map(|c| chunks.get(&c[j]))
-                            .collect::<std::result::Result<_, _>>()?;
-                        let refs: Vec<&[u8]> = bufs.iter().map(|b| b.as_slice()).collect();
-                        let base_buf = match &t.base {
-                            Some(b) if is_ties => Some(chunks.get(&b[j])?),
-                            _ => None,
-                        };
-                        let mut out = vec![0u8; refs[0].len()];
-                        merge_chunk(
-                            dtype,
-                            &self.method,
-                            &refs,
-                            &weights,
-                            base_buf.as_deref(),
-                            trims.as_deref_mut(),
-                            &mut out,
-                        )
-                        .map_err(|e| {
-                            Error::Internal(format!("merging tensor `{}`: {e}", t.name))
-                        })?;
-                        out
+                let task = if same {
+                    Task::Same(chunks.get(&first)?)
+                } else {
+                    let inputs = t
+                        .chunks
+                        .iter()
+                        .map(|c| chunks.get(&c[j]))
+                        .collect::<std::result::Result<Vec<_>, _>>()?;
+                    let base = match base_id {
+                        Some(b) if is_ties => Some(chunks.get(&b)?),
+                        _ => None,
+                    };
+                    Task::Merge {
+                        tensor: ti,
+                        inputs,
+                        base,
                     }
                 };
-                if !emit(Bytes::from(out)) {
+                if !send(task) {
                     return Ok(());
                 }
             }
         }
         Ok(())
     }
+}
+
+/// Merges one chunk on up to `split` threads, each taking a contiguous element range (the rules
+/// are per element, so the halves are independent unless trim states order them: split = 1).
+#[allow(clippy::too_many_arguments)]
+fn merge_parallel(
+    dtype: FloatDtype,
+    method: &Method,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    base: Option<&[u8]>,
+    trims: Option<&mut [TrimState]>,
+    out: &mut [u8],
+    split: usize,
+) -> std::result::Result<(), crate::math::MathError> {
+    let size = dtype.size();
+    let numel = out.len() / size;
+    // Below ~64K elements a thread costs more than it saves.
+    let parts = split.min(numel / 65_536).max(1);
+    if parts == 1 {
+        return merge_chunk(dtype, method, inputs, weights, base, trims, out);
+    }
+    let per = numel.div_ceil(parts) * size;
+    std::thread::scope(|scope| {
+        let mut handles = Vec::with_capacity(parts);
+        for (p, out_part) in out.chunks_mut(per).enumerate() {
+            let range = p * per..p * per + out_part.len();
+            let ins: Vec<&[u8]> = inputs.iter().map(|i| &i[range.clone()]).collect();
+            let b = base.map(|b| &b[range.clone()]);
+            handles.push(
+                scope.spawn(move || merge_chunk(dtype, method, &ins, weights, b, None, out_part)),
+            );
+        }
+        handles.into_iter().try_for_each(|h| {
+            h.join().unwrap_or(Err(crate::math::MathError::Protocol(
+                "a merge thread panicked",
+            )))
+        })
+    })
 }

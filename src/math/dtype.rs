@@ -88,8 +88,23 @@ pub(crate) fn store_one(dtype: FloatDtype, v: f64, out: &mut [u8]) {
 /// Little-endian `bytes` of `dtype` into f64 values; `out.len()` must be the element count.
 pub fn load(dtype: FloatDtype, bytes: &[u8], out: &mut [f64]) -> Result<(), MathError> {
     check_lengths(dtype, bytes.len(), out.len())?;
-    for (o, b) in out.iter_mut().zip(bytes.chunks_exact(dtype.size())) {
-        *o = load_one(dtype, b);
+    // One loop per dtype (the dispatch hoisted out) so each compiles to a tight, vectorised loop.
+    match dtype {
+        FloatDtype::F64 => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(8)) {
+                *o = f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]);
+            }
+        }
+        FloatDtype::F32 => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64;
+            }
+        }
+        FloatDtype::F16 | FloatDtype::BF16 => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                *o = load_one(dtype, b);
+            }
+        }
     }
     Ok(())
 }
@@ -98,8 +113,23 @@ pub fn load(dtype: FloatDtype, bytes: &[u8], out: &mut [f64]) -> Result<(), Math
 /// dtype's range become ±inf as IEEE rounding prescribes.
 pub fn store(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) -> Result<(), MathError> {
     check_lengths(dtype, out.len(), vals.len())?;
-    for (v, o) in vals.iter().zip(out.chunks_exact_mut(dtype.size())) {
-        store_one(dtype, *v, o);
+    match dtype {
+        FloatDtype::F64 => {
+            for (v, o) in vals.iter().zip(out.chunks_exact_mut(8)) {
+                o.copy_from_slice(&v.to_le_bytes());
+            }
+        }
+        FloatDtype::F32 => {
+            for (v, o) in vals.iter().zip(out.chunks_exact_mut(4)) {
+                // Rust's `as f32` is IEEE round-to-nearest-even, with overflow to infinity.
+                o.copy_from_slice(&(*v as f32).to_le_bytes());
+            }
+        }
+        FloatDtype::F16 | FloatDtype::BF16 => {
+            for (v, o) in vals.iter().zip(out.chunks_exact_mut(2)) {
+                store_one(dtype, *v, o);
+            }
+        }
     }
     Ok(())
 }

@@ -317,63 +317,14 @@ pub fn merge_chunk(
     let numel = out.len() / size;
     match *method {
         Method::SignConsistent { renormalize } => {
-            for e in 0..numel {
-                let r = e * size..(e + 1) * size;
-                if copy_if_identical(inputs, r.clone(), out) {
-                    continue;
-                }
-                let (mut pos, mut neg, mut zero) = (0usize, 0usize, 0usize);
-                for (v, input) in vals.iter_mut().zip(inputs) {
-                    *v = load_one(dtype, &input[r.clone()]);
-                    match class(*v) {
-                        1 => pos += 1,
-                        -1 => neg += 1,
-                        _ => zero += 1,
-                    }
-                }
-                let best = pos.max(neg).max(zero);
-                let count_of = |c: i8| match c {
-                    1 => pos,
-                    -1 => neg,
-                    _ => zero,
-                };
-                // Ties among the largest counts go to the first checkpoint whose sign is one of
-                // them; with no tie that is simply the majority sign.
-                let majority = vals
-                    .iter()
-                    .map(|&v| class(v))
-                    .find(|&c| count_of(c) == best)
-                    .unwrap_or(0);
-                let (mut sum, mut kept_w) = (0.0, 0.0);
-                for (&v, &w) in vals.iter().zip(weights) {
-                    if class(v) == majority {
-                        sum += w * v;
-                        kept_w += w;
-                    }
-                }
-                let merged = if !renormalize {
-                    sum
-                } else if kept_w != 0.0 {
-                    sum / kept_w
-                } else {
-                    0.0
-                };
-                store_one(dtype, merged, &mut out[r]);
-            }
+            blocked(dtype, inputs, numel, out, |xs, n, merged| {
+                sign_consistent_block(xs, n, weights, renormalize, merged)
+            })?;
         }
         Method::Linear => {
-            for e in 0..numel {
-                let r = e * size..(e + 1) * size;
-                if copy_if_identical(inputs, r.clone(), out) {
-                    continue;
-                }
-                let merged: f64 = inputs
-                    .iter()
-                    .zip(weights)
-                    .map(|(input, &w)| w * load_one(dtype, &input[r.clone()]))
-                    .sum();
-                store_one(dtype, merged, &mut out[r]);
-            }
+            blocked(dtype, inputs, numel, out, |xs, n, merged| {
+                linear_block(xs, n, weights, merged)
+            })?;
         }
         Method::Ties {
             density,
@@ -449,15 +400,140 @@ pub fn merge_chunk(
     Ok(())
 }
 
-/// The bit-identical rule: if all K inputs hold the same bytes for this element, copy them.
+/// Elements per block of the blocked kernels: K blocks of f64 stay in L1/L2 cache.
+const BLOCK: usize = 1024;
+
+/// Runs `kernel` over the chunk in blocks: each input's block is decoded to f64 once (the dtype
+/// dispatch is per block, not per element), the kernel fills `merged`, which is encoded once.
+fn blocked(
+    dtype: FloatDtype,
+    inputs: &[&[u8]],
+    numel: usize,
+    out: &mut [u8],
+    mut kernel: impl FnMut(&[Vec<f64>], usize, &mut [f64]),
+) -> Result<(), MathError> {
+    let size = dtype.size();
+    let mut xs = vec![vec![0.0f64; BLOCK]; inputs.len()];
+    let mut merged = vec![0.0f64; BLOCK];
+    let mut start = 0;
+    while start < numel {
+        let n = BLOCK.min(numel - start);
+        let bytes = start * size..(start + n) * size;
+        for (x, input) in xs.iter_mut().zip(inputs) {
+            super::dtype::load(dtype, &input[bytes.clone()], &mut x[..n])?;
+        }
+        kernel(&xs, n, &mut merged[..n]);
+        super::dtype::store(dtype, &merged[..n], &mut out[bytes])?;
+        start += n;
+    }
+    Ok(())
+}
+
+/// True when every input holds the same bits at `e` (decoding to f64 is injective on the
+/// finite values uploads allow, −0.0 included, so comparing f64 bits compares the inputs).
 #[inline]
-fn copy_if_identical(inputs: &[&[u8]], r: std::ops::Range<usize>, out: &mut [u8]) -> bool {
-    let first = &inputs[0][r.clone()];
-    if inputs[1..].iter().all(|input| &input[r.clone()] == first) {
-        out[r].copy_from_slice(first);
-        true
-    } else {
-        false
+fn identical_at(xs: &[Vec<f64>], e: usize) -> bool {
+    let first = xs[0][e].to_bits();
+    xs[1..].iter().all(|x| x[e].to_bits() == first)
+}
+
+fn sign_consistent_block(
+    xs: &[Vec<f64>],
+    n: usize,
+    weights: &[f64],
+    renormalize: bool,
+    merged: &mut [f64],
+) {
+    // Laid out for the vectoriser: every loop runs over the elements of the block with the
+    // checkpoint index outside, and nothing in it branches on the data (real weights have near
+    // random signs; a mispredicted branch per input per element would cost more than the maths).
+    let k = xs.len() as f64;
+    let mut pos = [0.0f64; BLOCK];
+    let mut neg = [0.0f64; BLOCK];
+    // Selection-order index of the first positive / negative / zero input, k if none.
+    let mut first_pos = [k; BLOCK];
+    let mut first_neg = [k; BLOCK];
+    let mut first_zero = [k; BLOCK];
+    let (pos, neg) = (&mut pos[..n], &mut neg[..n]);
+    let (first_pos, first_neg, first_zero) = (
+        &mut first_pos[..n],
+        &mut first_neg[..n],
+        &mut first_zero[..n],
+    );
+    for (i, x) in xs.iter().enumerate().rev() {
+        let fi = i as f64;
+        // Slices of length n: the bounds checks go, and the loop vectorises.
+        let x = &x[..n];
+        for e in 0..n {
+            let v = x[e];
+            let (p, q) = (v > 0.0, v < 0.0);
+            pos[e] += p as u8 as f64;
+            neg[e] += q as u8 as f64;
+            first_pos[e] = if p { fi } else { first_pos[e] };
+            first_neg[e] = if q { fi } else { first_neg[e] };
+            first_zero[e] = if !p && !q { fi } else { first_zero[e] };
+        }
+    }
+    // The majority sign has the largest count; among equal counts the one whose first
+    // checkpoint comes first in selection order (the spec's tie rule) — one comparison key:
+    // count·(k+1) + (k − first).
+    let mut maj = [0.0f64; BLOCK];
+    let maj = &mut maj[..n];
+    for e in 0..n {
+        let kp = pos[e] * (k + 1.0) + (k - first_pos[e]);
+        let kn = neg[e] * (k + 1.0) + (k - first_neg[e]);
+        let kz = (k - pos[e] - neg[e]) * (k + 1.0) + (k - first_zero[e]);
+        let s = if kp > kn { 1.0 } else { -1.0 };
+        let best = if kp > kn { kp } else { kn };
+        maj[e] = if kz > best { 0.0 } else { s };
+    }
+    let mut kept_w = [0.0f64; BLOCK];
+    let kept_w = &mut kept_w[..n];
+    merged.fill(0.0);
+    for (x, &w) in xs.iter().zip(weights) {
+        let x = &x[..n];
+        for e in 0..n {
+            let v = x[e];
+            let sign = (v > 0.0) as u8 as f64 - (v < 0.0) as u8 as f64;
+            let keep = sign == maj[e];
+            merged[e] += if keep { w * v } else { 0.0 };
+            kept_w[e] += if keep { w } else { 0.0 };
+        }
+    }
+    if renormalize {
+        for e in 0..n {
+            merged[e] = if kept_w[e] != 0.0 {
+                merged[e] / kept_w[e]
+            } else {
+                0.0
+            };
+        }
+    }
+    // The bit-identical rule; re-encoding a value decoded from the dtype gives back its bits.
+    let first = &xs[0][..n];
+    for x in &xs[1..] {
+        let x = &x[..n];
+        for e in 0..n {
+            // Marks differing elements with NaN in a scratch copy would cost more; compare bits.
+            pos[e] = if x[e].to_bits() == first[e].to_bits() {
+                pos[e]
+            } else {
+                f64::NAN
+            };
+        }
+    }
+    for e in 0..n {
+        merged[e] = if pos[e].is_nan() { merged[e] } else { first[e] };
+    }
+}
+
+fn linear_block(xs: &[Vec<f64>], n: usize, weights: &[f64], merged: &mut [f64]) {
+    for e in 0..n {
+        if identical_at(xs, e) {
+            merged[e] = xs[0][e];
+            continue;
+        }
+        merged[e] = xs.iter().zip(weights).map(|(x, &w)| w * x[e]).sum();
     }
 }
 
