@@ -22,7 +22,7 @@ use crate::math::select::top_leverage;
 use crate::safetensors::{
     build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink,
 };
-use crate::store::{ChunkId, Op};
+use crate::store::{ChunkId, Op, Staged};
 
 /// Cuts tensors into chunks and writes them as they arrive.
 pub struct ChunkSink {
@@ -37,6 +37,8 @@ pub struct ChunkSink {
     raw_header_bytes: u64,
     /// The distinct chunks written or reused, with their sizes.
     chunk_sizes: BTreeMap<ChunkId, u64>,
+    /// Written but not yet durable: published together before the commit.
+    staged: Vec<Staged>,
 }
 
 fn sink_err(e: Error) -> SafetensorsError {
@@ -56,16 +58,29 @@ impl ChunkSink {
             raw_header: None,
             raw_header_bytes: 0,
             chunk_sizes: BTreeMap::new(),
+            staged: Vec::new(),
         }
     }
 
-    /// Writes `data` as a chunk (pinned until this upload ends) and returns its id.
+    /// Writes `data` as a chunk (pinned until this upload ends) and returns its id. It becomes
+    /// durable and visible at [`ChunkSink::publish`].
     pub fn put_chunk(&mut self, data: &[u8]) -> Result<ChunkId> {
         let id = ChunkId::of(data);
+        if self.chunk_sizes.contains_key(&id) {
+            return Ok(id);
+        }
         self.pins.add(id);
-        self.svc.chunks().put(&id, data)?;
+        self.staged.push(self.svc.chunks().stage(&id, data)?);
         self.chunk_sizes.insert(id, data.len() as u64);
         Ok(id)
+    }
+
+    /// Makes every chunk written so far durable and visible: called right before the commit
+    /// that references them.
+    pub fn publish(&mut self) -> Result<()> {
+        let staged = std::mem::take(&mut self.staged);
+        self.svc.chunks().publish(staged)?;
+        Ok(())
     }
 
     fn flush(&mut self, index: usize) -> Result<()> {
@@ -89,6 +104,14 @@ impl ChunkSink {
         self.buf.clear();
         self.tensors[index].chunks.push(id);
         Ok(())
+    }
+}
+
+impl Drop for ChunkSink {
+    fn drop(&mut self) {
+        // Whatever was staged and not published belongs to an upload that did not commit.
+        let staged = std::mem::take(&mut self.staged);
+        self.svc.chunks().discard(staged);
     }
 }
 
@@ -569,6 +592,10 @@ impl EntryUpload {
                 }
             }
         }
+        if let Err(e) = sink.publish() {
+            state.scores.remove(seq);
+            return Err(e);
+        }
         let new_bytes = match self.svc.commit(&name, ops, &deltas, Some(&mut record)) {
             Ok(b) => b,
             Err(e) => {
@@ -758,6 +785,7 @@ impl BaseUpload {
         }
         record.base = Some(manifest_id);
         record.base_logical_bytes = manifest.logical_bytes();
+        sink.publish()?;
         self.svc.commit(&name, vec![], &deltas, Some(&mut record))?;
         state.record = record;
         if schema_arc.is_some() {

@@ -8,7 +8,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::{ChunkId, ChunkStore, StoreError};
+use super::{ChunkId, ChunkStore, Staged, StoreError};
 
 pub struct FsChunkStore {
     root: PathBuf,
@@ -41,7 +41,70 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
         .map_err(|e| StoreError::from_io("syncing a chunk directory", e))
 }
 
+/// Threads that wait on the disk at once in `publish`: concurrent fsyncs share ext4's journal
+/// commits, so a batch costs about one wait instead of one per file.
+const SYNC_THREADS: usize = 8;
+
+fn parallel<T: Sync>(items: &[T], f: impl Fn(&T) -> Result<(), StoreError> + Sync) -> Result<(), StoreError> {
+    let per = items.len().div_ceil(SYNC_THREADS).max(1);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = items.chunks(per).map(|part| scope.spawn(|| part.iter().try_for_each(&f))).collect();
+        handles
+            .into_iter()
+            .try_for_each(|h| h.join().unwrap_or(Err(StoreError::Io("a sync thread panicked".into()))))
+    })
+}
+
 impl ChunkStore for FsChunkStore {
+    fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+        if self.path(id).exists() {
+            return Ok(Staged { id: *id, tmp: None });
+        }
+        let n = self.counter.fetch_add(1, Ordering::Relaxed);
+        let tmp = self.tmp.join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
+        if let Err(e) = File::create(&tmp).and_then(|mut f| f.write_all(data)) {
+            let _ = fs::remove_file(&tmp);
+            return Err(StoreError::from_io("writing a chunk", e));
+        }
+        Ok(Staged { id: *id, tmp: Some(tmp) })
+    }
+
+    fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
+        let pending: Vec<(PathBuf, PathBuf)> = staged
+            .into_iter()
+            .filter_map(|s| s.tmp.map(|t| (t, self.path(&s.id))))
+            .collect();
+        let result = (|| {
+            parallel(&pending, |(tmp, _)| {
+                File::open(tmp).and_then(|f| f.sync_all()).map_err(|e| StoreError::from_io("syncing a chunk", e))
+            })?;
+            let mut dirs = std::collections::BTreeSet::new();
+            for (tmp, dest) in &pending {
+                let dir = dest.parent().expect("chunk paths have a parent");
+                if dirs.insert(dir.to_path_buf()) {
+                    fs::create_dir_all(dir).map_err(|e| StoreError::from_io("creating a chunk directory", e))?;
+                }
+                fs::rename(tmp, dest).map_err(|e| StoreError::from_io("renaming a chunk into place", e))?;
+            }
+            let dirs: Vec<PathBuf> = dirs.into_iter().collect();
+            parallel(&dirs, |d| sync_dir(d))
+        })();
+        if result.is_err() {
+            for (tmp, _) in &pending {
+                let _ = fs::remove_file(tmp);
+            }
+        }
+        result
+    }
+
+    fn discard(&self, staged: Vec<Staged>) {
+        for s in staged {
+            if let Some(tmp) = s.tmp {
+                let _ = fs::remove_file(tmp);
+            }
+        }
+    }
+
     fn put(&self, id: &ChunkId, data: &[u8]) -> Result<bool, StoreError> {
         let dest = self.path(id);
         if dest.exists() {

@@ -97,6 +97,14 @@ impl<'de> serde::Deserialize<'de> for ChunkId {
     }
 }
 
+/// A chunk written by [`ChunkStore::stage`], not yet durable or visible. `tmp` is the
+/// engine's handle on the pending write; None when the chunk was already stored.
+#[derive(Debug)]
+pub struct Staged {
+    pub id: ChunkId,
+    pub tmp: Option<std::path::PathBuf>,
+}
+
 /// A key and its value.
 pub type Pair = (Vec<u8>, Vec<u8>);
 
@@ -122,6 +130,15 @@ pub trait ChunkStore: Send + Sync + 'static {
     /// Stores `data` under `id` (which must be `ChunkId::of(data)`). Returns false when the
     /// chunk was already there and nothing was written.
     fn put(&self, id: &ChunkId, data: &[u8]) -> Result<bool, StoreError>;
+    /// Writes `data` without waiting for the disk and without making it visible; [`publish`]
+    /// makes a batch durable and visible at once (one wait for the disk instead of one per
+    /// chunk). A staged chunk that is never published is removed at the next open.
+    ///
+    /// [`publish`]: ChunkStore::publish
+    fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError>;
+    fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError>;
+    /// Drops staged chunks that will not be published (a failed or repeated upload).
+    fn discard(&self, staged: Vec<Staged>);
     fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError>;
     fn contains(&self, id: &ChunkId) -> Result<bool, StoreError>;
     fn remove(&self, id: &ChunkId) -> Result<(), StoreError>;
