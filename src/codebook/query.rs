@@ -114,15 +114,21 @@ fn check_k(k: usize) -> Result<usize> {
 
 fn leverage_selection(state: &mut State, params: &LeverageParams, k: usize, weights: WeightsKind) -> Result<(Vec<f64>, Vec<Selected>)> {
     let scores = state.scores.scores(params)?;
+    // Served from the scores just cached.
+    let sel = leverage_top(state, params, k, weights)?;
+    Ok((scores, sel))
+}
+
+/// The top-k selection alone: with the codebook's own parameters, the engine's fast path.
+fn leverage_top(state: &mut State, params: &LeverageParams, k: usize, weights: WeightsKind) -> Result<Vec<Selected>> {
+    let top = state.scores.top(params, k)?;
     let seqs = state.scores.seqs();
-    let order = select::top_leverage(seqs, &scores, k)?;
-    let picked: Vec<f64> = order.iter().map(|&i| scores[i]).collect();
+    let picked: Vec<f64> = top.iter().map(|&(_, s)| s).collect();
     let w = match weights {
         WeightsKind::Leverage => select::leverage_weights(&picked),
-        WeightsKind::Uniform => select::uniform_weights(order.len()),
+        WeightsKind::Uniform => select::uniform_weights(top.len()),
     };
-    let sel = order.iter().zip(w).map(|(&i, w)| Selected { seq: seqs[i], score: Some(scores[i]), weight: w }).collect();
-    Ok((scores, sel))
+    Ok(top.iter().zip(w).map(|(&(i, s), w)| Selected { seq: seqs[i], score: Some(s), weight: w }).collect())
 }
 
 impl Service {
@@ -175,7 +181,7 @@ pub(crate) fn select_in(state: &mut State, name: &str, req: &SelectRequest) -> R
                 Some(WeightsSpec::Kind(w)) => *w,
                 _ => state.record.config.weights,
             };
-            leverage_selection(state, &params, k, weights)?.1
+            leverage_top(state, &params, k, weights)?
         }
         Strategy::Recent => uniform(select::recent(&seqs, k)?),
         Strategy::Random => uniform(select::random(&seqs, k, seed)?),

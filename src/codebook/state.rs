@@ -6,7 +6,10 @@ use std::sync::Arc;
 
 use super::records::*;
 use super::{load_json_chunk, parse, Error, Limits, RefDeltas, Result};
-use crate::math::leverage::{exact_scores, Gram, LeverageParams};
+use crate::math::incremental::{Incremental, Tuning};
+use crate::math::leverage::{exact_scores, LeverageParams};
+use crate::math::select::top_leverage;
+use crate::math::MathError;
 use crate::math::projection::Projection;
 use crate::store::{ChunkStore, Index, Op};
 
@@ -28,7 +31,8 @@ impl State {
             )),
             None => None,
         };
-        let scores = Scores::new(c.fingerprint_dim);
+        let own = LeverageParams { lambda: c.lambda, normalization: c.normalization, center: c.center, top_k: c.top_k };
+        let scores = Scores::new(c.fingerprint_dim, own);
         Ok(State { record, schema, entries: BTreeMap::new(), scores, projection })
     }
 
@@ -93,18 +97,36 @@ impl State {
 }
 
 /// The fingerprint matrix (rows in seq order) and its leverage state.
+///
+/// The codebook's own parameters (center false) are kept current by the incremental engine of
+/// `math::incremental` once the codebook has [`engine_min_rows`] rows; below that, and for
+/// overrides or `center: true`, scores are computed from scratch (the dual form is cheap while
+/// n is small). Inserts only append: the engine takes the new rows in at the next read (a query,
+/// an eviction decision or a delete), so a bulk load at open costs one O(n d^2) build instead of
+/// n updates, and an upload followed by a query costs one O(n d + d^2) update.
 pub(crate) struct Scores {
     d: usize,
     seqs: Vec<u64>,
     z: Vec<f32>,
-    gram: Gram,
-    /// Scores under the codebook's own parameters, valid until the next change.
+    own: LeverageParams,
+    engine: Option<Incremental>,
+    /// Trailing rows of `z` not yet taken into the engine.
+    pending: usize,
+    /// Scores for the most recent parameters, valid until the next change.
     cached: Option<(LeverageParams, Vec<f64>)>,
 }
 
+/// Below this many rows the engine is not kept. Balances the engine's O(d^3) builds (amortised
+/// over about 0.05 n inserts with `rows`) against a from-scratch dual-form scoring (O(n^2 d)):
+/// n^3 ~ 20 d^2, about 280 rows at d = 1024. It also keeps the 16 MiB fixed cost off small
+/// codebooks.
+pub(crate) fn engine_min_rows(d: usize) -> usize {
+    (((20 * d * d) as f64).cbrt().ceil() as usize).max(8)
+}
+
 impl Scores {
-    pub fn new(d: usize) -> Scores {
-        Scores { d, seqs: Vec::new(), z: Vec::new(), gram: Gram::new(d), cached: None }
+    pub fn new(d: usize, own: LeverageParams) -> Scores {
+        Scores { d, seqs: Vec::new(), z: Vec::new(), own, engine: None, pending: 0, cached: None }
     }
 
     pub fn len(&self) -> usize {
@@ -123,28 +145,86 @@ impl Scores {
         self.d
     }
 
+    /// Heap bytes of the leverage state (Z, seqs and the engine), for the memory figures above.
+    #[cfg(test)]
+    pub fn heap_bytes(&self) -> usize {
+        4 * self.z.capacity() + 8 * self.seqs.capacity() + self.engine.as_ref().map_or(0, |e| e.heap_bytes())
+    }
+
     pub fn insert(&mut self, seq: u64, z: &[f32]) -> Result<()> {
         debug_assert!(self.seqs.last().is_none_or(|&l| l < seq));
-        self.gram.add(z)?;
+        if z.len() != self.d {
+            return Err(MathError::LengthMismatch { what: "fingerprint", expected: self.d, actual: z.len() }.into());
+        }
+        if let Some(index) = z.iter().position(|x| !x.is_finite()) {
+            return Err(MathError::NonFinite { what: "fingerprint", index }.into());
+        }
         self.seqs.push(seq);
         self.z.extend_from_slice(z);
+        self.pending += 1;
         self.cached = None;
         Ok(())
     }
 
     pub fn remove(&mut self, seq: u64) {
-        if let Ok(i) = self.seqs.binary_search(&seq) {
-            let row: Vec<f32> = self.z[i * self.d..(i + 1) * self.d].to_vec();
-            // The row came from this matrix, so its length is right and this cannot fail.
-            let _ = self.gram.remove(&row);
-            self.seqs.remove(i);
-            self.z.drain(i * self.d..(i + 1) * self.d);
-            self.cached = None;
+        let Ok(i) = self.seqs.binary_search(&seq) else { return };
+        let d = self.d;
+        self.cached = None;
+        let n_before = self.seqs.len();
+        // Without an engine every row is pending; with one, only the trailing `pending` rows are.
+        let unseen = i >= n_before - self.pending;
+        if !unseen && self.sync().is_err() {
+            self.drop_engine();
         }
+        let unseen = i >= n_before - self.pending;
+        let row: Vec<f32> = self.z.drain(i * d..(i + 1) * d).collect();
+        self.seqs.remove(i);
+        let n = n_before - 1;
+        if unseen {
+            self.pending -= 1;
+        } else if let Some(e) = &mut self.engine {
+            if n < engine_min_rows(d) / 2 || e.remove(&self.z, n, i, &row).is_err() {
+                // Small again, or a rebuild failed: drop the state; it is rebuilt when needed.
+                self.drop_engine();
+            }
+        }
+    }
+
+    fn drop_engine(&mut self) {
+        self.engine = None;
+        self.pending = self.seqs.len();
     }
 
     pub fn fingerprint(&self, seq: u64) -> Option<&[f32]> {
         self.seqs.binary_search(&seq).ok().map(|i| &self.z[i * self.d..(i + 1) * self.d])
+    }
+
+    /// Whether the engine can serve `params`.
+    fn kept(&self, params: &LeverageParams) -> bool {
+        *params == self.own && !params.center
+    }
+
+    /// Brings the engine up to date with every row (building it once the codebook is large
+    /// enough); a long backlog is cheaper as one rebuild than as separate updates.
+    fn sync(&mut self) -> Result<()> {
+        let n = self.seqs.len();
+        if self.own.center {
+            return Ok(());
+        }
+        match &mut self.engine {
+            None if n < engine_min_rows(self.d) => return Ok(()),
+            None => {
+                self.engine = Some(Incremental::new(&self.z, n, self.d, &self.own, Tuning::default())?);
+            }
+            Some(e) if self.pending > self.d / 4 => e.rebuild(&self.z, n)?,
+            Some(e) => {
+                for m in n + 1 - self.pending..=n {
+                    e.insert(&self.z[..m * self.d], m)?;
+                }
+            }
+        }
+        self.pending = 0;
+        Ok(())
     }
 
     /// Scores of every row, in seq order. Cached for the most recent parameters.
@@ -155,12 +235,91 @@ impl Scores {
             }
         }
         let n = self.seqs.len();
-        let s = if params.center {
-            exact_scores(&self.z, n, self.d, params)?
-        } else {
-            self.gram.scores(&self.z, n, params)?
+        if !params.center {
+            self.sync()?;
+        }
+        let s = match &mut self.engine {
+            Some(e) if *params == self.own && !params.center => e.scores(&self.z, n)?,
+            Some(e) if !params.center => e.gram().scores(&self.z, n, params)?,
+            _ => exact_scores(&self.z, n, self.d, params)?,
         };
         self.cached = Some((*params, s.clone()));
         Ok(s)
+    }
+
+    /// The k best rows (indices into `seqs`) in selection order (spec §3.3) with their scores.
+    /// With the codebook's own parameters this is the engine's O(n d)-ish path; otherwise it
+    /// scores every row.
+    pub fn top(&mut self, params: &LeverageParams, k: usize) -> Result<Vec<(usize, f64)>> {
+        let n = self.seqs.len();
+        if self.kept(params) && self.cached.as_ref().is_none_or(|(p, _)| p != params) {
+            self.sync()?;
+            if let Some(e) = &mut self.engine {
+                return Ok(e.top(&self.z, n, k)?);
+            }
+        }
+        let s = self.scores(params)?;
+        Ok(top_leverage(&self.seqs, &s, k)?.into_iter().map(|i| (i, s[i])).collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::leverage::Normalization;
+    use crate::math::rng::Rng;
+
+    fn close(got: &[f64], want: &[f64], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() <= 1e-9 * w.abs(), "{what}: {g} vs {w}");
+        }
+    }
+
+    /// Inserts and deletes across the engine threshold (both ways), deletes of rows the engine
+    /// has not taken in yet, and override queries, all checked against a from-scratch score.
+    #[test]
+    fn scores_and_top_match_exact_across_engine_build_and_drop() {
+        let d = 4;
+        let min = engine_min_rows(d);
+        for (normalization, center) in [(Normalization::Rows, false), (Normalization::TopK, false), (Normalization::Rows, true)] {
+            let own = LeverageParams { lambda: 1e-2, normalization, center, top_k: 3 };
+            let mut s = Scores::new(d, own);
+            let mut r = Rng::new(11);
+            let mut seq = 0;
+            for step in 0..(4 * min) {
+                let grow = step < 2 * min || step % 3 == 0;
+                if grow || s.len() < 2 {
+                    seq += 1;
+                    let z: Vec<f32> = (0..d).map(|_| r.normal() as f32).collect();
+                    s.insert(seq, &z).unwrap();
+                } else {
+                    // Oldest, newest (possibly not yet taken in) or random.
+                    let seqs = s.seqs().to_vec();
+                    let victim = match step % 3 {
+                        1 => seqs[0],
+                        2 => *seqs.last().unwrap(),
+                        _ => seqs[r.below(seqs.len() as u64) as usize],
+                    };
+                    s.remove(victim);
+                }
+                if step % 2 == 0 {
+                    continue; // let inserts pile up between reads
+                }
+                let n = s.len();
+                let want = exact_scores(s.z(), n, d, &own).unwrap();
+                let want_top = top_leverage(s.seqs(), &want, 3).unwrap();
+                let got_top = s.top(&own, 3).unwrap();
+                assert_eq!(got_top.iter().map(|t| t.0).collect::<Vec<_>>(), want_top, "step {step}");
+                close(&got_top.iter().map(|t| t.1).collect::<Vec<_>>(), &want_top.iter().map(|&i| want[i]).collect::<Vec<_>>(), "top");
+                if step % 5 == 1 {
+                    close(&s.scores(&own).unwrap(), &want, "all scores");
+                    let other = LeverageParams { lambda: 0.5, ..own };
+                    close(&s.scores(&other).unwrap(), &exact_scores(s.z(), n, d, &other).unwrap(), "override");
+                }
+                assert_eq!(s.engine.is_some(), !center && (s.engine.is_some() && n >= min / 2 || n >= min), "step {step} n {n}");
+            }
+            assert!(center || s.heap_bytes() >= 8 * 2 * d * d, "the engine was built");
+        }
     }
 }

@@ -186,9 +186,34 @@ impl Gram {
         }
     }
 
+    /// The Gram of the n rows of `z` (row-major n x d), formed with matrix products in blocks
+    /// (one rank-b update per block instead of n rank-1 updates: the difference between a
+    /// compute-bound O(n d^2) and n passes over the d x d matrix).
+    pub fn from_rows(z: &[f32], n: usize, d: usize) -> Result<Self, MathError> {
+        check_block(z, n, d)?;
+        let mut g = Gram::new(d);
+        const BLOCK_ROWS: usize = 256;
+        for block in z.chunks(BLOCK_ROWS * d) {
+            let b = block.len() / d;
+            // Columns are rows of Z, so x * x^T is this block's sum of z z^T.
+            let x = DMatrix::from_iterator(d, b, block.iter().map(|&v| v as f64));
+            g.sum_zzt.gemm(1.0, &x, &x.transpose(), 1.0);
+            for col in x.column_iter() {
+                g.sum_z += col;
+            }
+        }
+        g.count = n;
+        Ok(g)
+    }
+
     /// Rows currently included.
     pub fn count(&self) -> usize {
         self.count
+    }
+
+    /// The kept sum of z z^T (d x d, symmetric).
+    pub fn sum_zzt(&self) -> &DMatrix<f64> {
+        &self.sum_zzt
     }
 
     fn update(&mut self, z: &[f32], sign: f64) -> Result<(), MathError> {

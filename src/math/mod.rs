@@ -5,6 +5,7 @@
 //! plain slices and returns plain values or a [`MathError`].
 
 pub mod dtype;
+pub mod incremental;
 pub mod leverage;
 pub mod merge;
 pub mod projection;

@@ -35,14 +35,18 @@ pub fn top_leverage(seqs: &[u64], scores: &[f64], k: usize) -> Result<Vec<usize>
         });
     }
     let mut idx: Vec<usize> = (0..seqs.len()).collect();
-    // A full sort is O(n log n); with n up to 1e5 that is a few ms, and it keeps the order rule
-    // in one comparator.
-    idx.sort_unstable_by(|&a, &b| {
-        scores[b]
-            .total_cmp(&scores[a])
-            .then_with(|| seqs[b].cmp(&seqs[a]))
-    });
-    idx.truncate(k);
+    // One comparator keeps the order rule in one place; selecting the k best first makes this
+    // O(n + k log k) instead of a full O(n log n) sort (it runs on every leverage query).
+    let order = |a: &usize, b: &usize| {
+        scores[*b]
+            .total_cmp(&scores[*a])
+            .then_with(|| seqs[*b].cmp(&seqs[*a]))
+    };
+    if k < idx.len() {
+        idx.select_nth_unstable_by(k, order);
+        idx.truncate(k);
+    }
+    idx.sort_unstable_by(order);
     Ok(idx)
 }
 
