@@ -1,5 +1,18 @@
 //! A codebook's in-memory state: its record, schema, entries and the fingerprint matrix with
 //! the leverage state that keeps queries cheap. Rebuilt from the index at open.
+//!
+//! Memory of the leverage state, d = fingerprint_dim (d' = 1024 in the figures):
+//! - per entry: the fingerprint, 4 d bytes (4 KiB), its seq (8 B), and once the engine is kept
+//!   m1 (8 B) and, for `normalization: rows`, m2 (8 B): 4,120 B per entry at d' = 1024, so
+//!   100,000 entries hold about 412 MB; a cached full score vector adds 8 B per entry.
+//! - per codebook, once it has [`engine_min_rows`] entries (280 at d' = 1024) and center is
+//!   false: P = (C + mu0 I)^-1 and the Gram C, both f64 d x d, 16 d^2 bytes = 16 MiB, plus
+//!   transient buffers while a rebuild runs (about 20 MiB at d' = 1024: a Cholesky copy, its
+//!   inverse and two 256-row blocks). Smaller codebooks, and centred ones, keep no d x d state
+//!   at all and score from scratch (dual form, O(n^2 d)), so hundreds of small codebooks cost
+//!   only their fingerprints.
+//! Not done yet: a memory budget that drops cold codebooks' engines and rebuilds them on first
+//! use (issue 3, item 2); `Scores::sync` already rebuilds from Z when the engine is absent.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;

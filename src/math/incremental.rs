@@ -91,9 +91,9 @@ const NEAR_SINGULAR: f64 = 1e-2;
 /// Relative guard added to the `rows` bounds for the rounding in the kept m1, m2 (spot checks
 /// hold them to 1e-9, so 1e-8 is a safe margin that costs almost no extra candidates).
 const BOUND_GUARD: f64 = 1e-8;
-/// Refinement stops when the first-order correction |x^T r| is below this times the score;
-/// the reported second-order value is then accurate to roughly its square.
-const REFINE_TOLERANCE: f64 = 1e-11;
+/// Refinement stops when the proven bound |r|^2 / mu on the error of the reported value is
+/// below this times the value.
+const REFINE_TOLERANCE: f64 = 1e-12;
 const REFINE_MAX_STEPS: usize = 40;
 /// Rows per block when Z is turned into f64 columns for a matrix product.
 const BLOCK_ROWS: usize = 256;
@@ -213,6 +213,13 @@ impl Incremental {
     pub fn rebuild(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
         self.check_rows(z, n)?;
         self.gram = Gram::from_rows(z, n, self.d)?;
+        self.reshift(z, n)
+    }
+
+    /// Moves mu0 to the current shift with the kept Gram (whose drift is a rounding of running
+    /// sums, ~1e-16 per update): P, m1, m2 from it. O(d^3 + n d^2), a third cheaper than
+    /// [`Self::rebuild`].
+    fn reshift(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
         self.mu0 = self.shift_for(n);
         self.p = self.fresh_inverse()?;
         self.m1 = vec![0.0; n];
@@ -279,7 +286,7 @@ impl Incremental {
         if self.is_rows() {
             let eps = (self.shift_for(n) - self.mu0).abs() / self.mu0;
             if eps > self.tuning.max_shift_drift {
-                return self.rebuild(z, n);
+                return self.reshift(z, n);
             }
         }
         if self.since_refresh >= self.refresh_every() {
@@ -370,7 +377,7 @@ impl Incremental {
     pub fn scores(&mut self, z: &[f32], n: usize) -> Result<Vec<f64>, MathError> {
         self.check_rows(z, n)?;
         if self.is_rows() && self.shift_for(n) != self.mu0 {
-            self.rebuild(z, n)?;
+            self.reshift(z, n)?;
         }
         let c = self.c();
         Ok(self.m1.iter().map(|m| c * m).collect())
@@ -431,8 +438,8 @@ impl Incremental {
             let m = chunk.len();
             let y = DMatrix::from_fn(d, m, |r, j| z[chunk[j] * d + r] as f64);
             let precondition = |r: &DMatrix<f64>| {
-                let pr = &self.p * r;
-                let ppr = &self.p * &pr;
+                let pr = thin_product(&self.p, r);
+                let ppr = thin_product(&self.p, &pr);
                 pr - ppr * delta
             };
             let mut x = precondition(&y);
@@ -440,13 +447,14 @@ impl Incremental {
             let mut converged = false;
             let mut f = vec![0.0; m];
             for _ in 0..REFINE_MAX_STEPS {
-                let mx = c * &x + &x * mu;
+                let mx = thin_product(c, &x) + &x * mu;
                 let r = &y - mx;
                 converged = true;
                 for j in 0..m {
                     let xr = x.column(j).dot(&r.column(j));
                     f[j] = y.column(j).dot(&x.column(j)) + xr;
-                    if xr.abs() > REFINE_TOLERANCE * f[j].abs() {
+                    // The error of f is e^T M e = r^T M^-1 r <= |r|^2 / mu, since M >= mu I.
+                    if r.column(j).norm_squared() / mu > REFINE_TOLERANCE * f[j].abs() {
                         converged = false;
                     }
                 }
@@ -473,6 +481,24 @@ impl Incremental {
         }
         Ok(out)
     }
+}
+
+/// a * b for a d x d matrix and a thin d x m block: one pass over `a` for all m columns.
+/// (nalgebra's general product packs all of `a` on every call, several times slower here.)
+fn thin_product(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
+    let (d, m) = (a.nrows(), b.ncols());
+    let mut out = DMatrix::<f64>::zeros(d, m);
+    for (j, col) in a.column_iter().enumerate() {
+        let col = col.as_slice();
+        for c in 0..m {
+            let w = b[(j, c)];
+            let o = &mut out.as_mut_slice()[c * d..(c + 1) * d];
+            for (oi, ai) in o.iter_mut().zip(col) {
+                *oi += ai * w;
+            }
+        }
+    }
+    out
 }
 
 fn rel(kept: f64, exact: f64) -> f64 {
