@@ -11,6 +11,7 @@
 //!   inverse and two 256-row blocks). Smaller codebooks, and centred ones, keep no d x d state
 //!   at all and score from scratch (dual form, O(n^2 d)), so hundreds of small codebooks cost
 //!   only their fingerprints.
+//!
 //! Not done yet: a memory budget that drops cold codebooks' engines and rebuilds them on first
 //! use (issue 3, item 2); `Scores::sync` already rebuilds from Z when the engine is absent.
 

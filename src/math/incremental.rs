@@ -450,11 +450,11 @@ impl Incremental {
                 let mx = thin_product(c, &x) + &x * mu;
                 let r = &y - mx;
                 converged = true;
-                for j in 0..m {
+                for (j, fj) in f.iter_mut().enumerate() {
                     let xr = x.column(j).dot(&r.column(j));
-                    f[j] = y.column(j).dot(&x.column(j)) + xr;
+                    *fj = y.column(j).dot(&x.column(j)) + xr;
                     // The error of f is e^T M e = r^T M^-1 r <= |r|^2 / mu, since M >= mu I.
-                    if r.column(j).norm_squared() / mu > REFINE_TOLERANCE * f[j].abs() {
+                    if r.column(j).norm_squared() / mu > REFINE_TOLERANCE * fj.abs() {
                         converged = false;
                     }
                 }
@@ -610,19 +610,23 @@ fn dot_rows2_body<const FMA: bool>(
     for ((row, oa), ob) in z.chunks_exact(d).zip(a.iter_mut()).zip(b.iter_mut()) {
         let mut acc_a = [0.0f64; H];
         let mut acc_b = [0.0f64; H];
-        let full = d - d % H;
-        for j in (0..full).step_by(H) {
+        // Zipped exact chunks, not indexing: no bounds checks, so the loop vectorises.
+        let rc = row.chunks_exact(H);
+        let uc = u.chunks_exact(H);
+        let vc = v.chunks_exact(H);
+        let (rt, ut, vt) = (rc.remainder(), uc.remainder(), vc.remainder());
+        for ((r, wu), wv) in rc.zip(uc).zip(vc) {
             for l in 0..H {
-                let x = row[j + l] as f64;
-                acc_a[l] = madd::<FMA>(acc_a[l], x, u[j + l]);
-                acc_b[l] = madd::<FMA>(acc_b[l], x, v[j + l]);
+                let x = r[l] as f64;
+                acc_a[l] = madd::<FMA>(acc_a[l], x, wu[l]);
+                acc_b[l] = madd::<FMA>(acc_b[l], x, wv[l]);
             }
         }
         let (mut sa, mut sb) = (0.0, 0.0);
-        for j in full..d {
-            let x = row[j] as f64;
-            sa = madd::<FMA>(sa, x, u[j]);
-            sb = madd::<FMA>(sb, x, v[j]);
+        for ((r, wu), wv) in rt.iter().zip(ut).zip(vt) {
+            let x = *r as f64;
+            sa = madd::<FMA>(sa, x, *wu);
+            sb = madd::<FMA>(sb, x, *wv);
         }
         *oa = acc_a.iter().sum::<f64>() + sa;
         *ob = acc_b.iter().sum::<f64>() + sb;
