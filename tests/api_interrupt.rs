@@ -50,19 +50,26 @@ async fn a_client_that_vanishes_mid_upload_leaves_no_entry_and_no_chunk() {
     let sock = partial_upload(&s, "i", &ck, ck.len() * 3 / 4);
     // Wait until the server has written chunks of it, then hang up.
     let deadline = Instant::now() + Duration::from_secs(30);
-    while chunk_files(dir.path()).len() <= before.len() + 1 && Instant::now() < deadline {
+    while staged_files(dir.path()) < 2 && Instant::now() < deadline {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert!(
-        chunk_files(dir.path()).len() > before.len(),
+        staged_files(dir.path()) >= 2,
         "the upload got far enough to write chunks"
     );
     drop(sock);
     // The server notices the closed connection and drops the upload's pins, deleting its chunks.
     let deadline = Instant::now() + Duration::from_secs(30);
-    while chunk_files(dir.path()) != before && Instant::now() < deadline {
+    while (chunk_files(dir.path()) != before || staged_files(dir.path()) > 0)
+        && Instant::now() < deadline
+    {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    assert_eq!(
+        staged_files(dir.path()),
+        0,
+        "the cut-off upload left staged chunks behind"
+    );
     assert_eq!(
         chunk_files(dir.path()),
         before,
@@ -91,10 +98,13 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
     let ck = big_checkpoint();
     let _sock = partial_upload(&s, "i", &ck, ck.len() / 2);
     let deadline = Instant::now() + Duration::from_secs(30);
-    while chunk_files(dir.path()).len() <= before.len() && Instant::now() < deadline {
+    while staged_files(dir.path()) == 0 && Instant::now() < deadline {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert!(chunk_files(dir.path()).len() > before.len());
+    assert!(
+        staged_files(dir.path()) > 0,
+        "the upload got far enough to write chunks"
+    );
     s.kill9();
     let s = Server::start(dir.path());
     assert_eq!(
@@ -102,6 +112,7 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
         before,
         "the sweep at open removes what the cut-off upload wrote"
     );
+    assert_eq!(staged_files(dir.path()), 0, "and its staged chunks");
     let (_, p) = get_json(&c, &s, "/v1/codebooks/i/entries").await;
     assert_eq!(p["entries"].as_array().unwrap().len(), 1);
     let got = c

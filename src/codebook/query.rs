@@ -119,23 +119,34 @@ fn leverage_selection(
     weights: WeightsKind,
 ) -> Result<(Vec<f64>, Vec<Selected>)> {
     let scores = state.scores.scores(params)?;
+    // Served from the scores just cached.
+    let sel = leverage_top(state, params, k, weights)?;
+    Ok((scores, sel))
+}
+
+/// The top-k selection alone: with the codebook's own parameters, the engine's fast path.
+fn leverage_top(
+    state: &mut State,
+    params: &LeverageParams,
+    k: usize,
+    weights: WeightsKind,
+) -> Result<Vec<Selected>> {
+    let top = state.scores.top(params, k)?;
     let seqs = state.scores.seqs();
-    let order = select::top_leverage(seqs, &scores, k)?;
-    let picked: Vec<f64> = order.iter().map(|&i| scores[i]).collect();
+    let picked: Vec<f64> = top.iter().map(|&(_, s)| s).collect();
     let w = match weights {
         WeightsKind::Leverage => select::leverage_weights(&picked),
-        WeightsKind::Uniform => select::uniform_weights(order.len()),
+        WeightsKind::Uniform => select::uniform_weights(top.len()),
     };
-    let sel = order
+    Ok(top
         .iter()
         .zip(w)
-        .map(|(&i, w)| Selected {
+        .map(|(&(i, s), w)| Selected {
             seq: seqs[i],
-            score: Some(scores[i]),
+            score: Some(s),
             weight: w,
         })
-        .collect();
-    Ok((scores, sel))
+        .collect())
 }
 
 impl Service {
@@ -216,7 +227,7 @@ pub(crate) fn select_in(
                 Some(WeightsSpec::Kind(w)) => *w,
                 _ => state.record.config.weights,
             };
-            leverage_selection(state, &params, k, weights)?.1
+            leverage_top(state, &params, k, weights)?
         }
         Strategy::Recent => uniform(select::recent(&seqs, k)?),
         Strategy::Random => uniform(select::random(&seqs, k, seed)?),

@@ -211,6 +211,11 @@ pub fn chunk_files(data_dir: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// Chunks written by uploads in progress (staged, not yet published).
+pub fn staged_files(data_dir: &Path) -> usize {
+    std::fs::read_dir(data_dir.join("chunks").join("tmp")).map_or(0, |d| d.count())
+}
+
 /// The spec's worked-example checkpoints (§3.6) and base, one tensor `w`, plus an integer
 /// tensor `steps` that is copied, never merged.
 pub const W: [[f32; 6]; 3] = [
