@@ -55,6 +55,9 @@ pub struct ServeArgs {
     /// Largest `gaussian` projection matrix a codebook may hold in memory, in bytes.
     #[arg(long, env = "CODEMERGE_MAX_PROJECTION_BYTES", default_value_t = 1 << 30)]
     pub max_projection_bytes: usize,
+    /// Bytes of recent merge outputs kept on disk to answer repeated merges at once (0: off).
+    #[arg(long, env = "CODEMERGE_MERGE_CACHE_BYTES", default_value_t = 1 << 30)]
+    pub merge_cache_bytes: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

@@ -24,7 +24,7 @@ pub fn open_app(
     http_limits: HttpLimits,
     auth: Auth,
 ) -> Result<(axum::Router, Arc<Service>), codebook::Error> {
-    let engines = store::open_data_dir(data_dir)?;
+    let engines = store::open_data_dir(data_dir, limits.merge_cache_bytes)?;
     let svc = Service::open(engines, limits)?;
     let state = AppState {
         svc: svc.clone(),

@@ -214,6 +214,31 @@ async fn worked_example_merges_match_the_spec_for_every_method() {
     assert_eq!(got.status(), 200);
     assert_eq!(got.bytes().await.unwrap().to_vec(), posted);
 
+    // A repeated merge is answered from the cache: same bytes, one more hit.
+    let hits = || async {
+        let m = c
+            .get(s.url("/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        m.lines()
+            .find_map(|l| l.strip_prefix("codemerge_merge_cache_hits_total "))
+            .unwrap()
+            .parse::<u64>()
+            .unwrap()
+    };
+    let before = hits().await;
+    let (_, again) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2], "method": "linear"})).await;
+    assert_eq!(again, posted);
+    assert_eq!(hits().await, before + 1);
+    // Other weights are another merge.
+    let (_, other) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [1, 1, 1], "method": "linear"})).await;
+    assert_ne!(other, posted);
+    assert_eq!(hits().await, before + 1);
+
     // Restricting to some tensors.
     let (_, only) = merge_bytes(&c, &s, "ex", json!({"tensors": ["w*"]})).await;
     let st = safetensors::SafeTensors::deserialize(&only).unwrap();

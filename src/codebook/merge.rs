@@ -273,7 +273,34 @@ impl Service {
         let (prefix, infos) =
             build_header(&layout, Some(&meta)).map_err(|e| Error::Internal(e.to_string()))?;
         let content_length = prefix.len() as u64 + infos.iter().map(|i| i.nbytes()).sum::<u64>();
+        let cache_key = {
+            let mut h = blake3::Hasher::new();
+            h.update(b"codemerge merge v1\0");
+            for (s, m) in selected.iter().zip(&inputs) {
+                h.update(&s.seq.to_le_bytes());
+                h.update(&s.weight.to_bits().to_le_bytes());
+                h.update(m.header.0.as_slice());
+                for t in &m.tensors {
+                    for c in &t.chunks {
+                        h.update(&c.0);
+                    }
+                }
+            }
+            if let Some(b) = &base {
+                for t in &b.tensors {
+                    for c in &t.chunks {
+                        h.update(&c.0);
+                    }
+                }
+            }
+            h.update(format!("{method:?}").as_bytes());
+            h.update(&prefix);
+            h.finalize().to_hex().to_string()
+        };
+        let cached = self.cache.get(&cache_key);
         Ok(MergeJob {
+            cache_key,
+            cached,
             svc: self.clone(),
             _pins: pins,
             selected,
@@ -298,6 +325,11 @@ struct TensorPlan {
 
 pub struct MergeJob {
     svc: Arc<Service>,
+    /// What determines the output: the inputs' chunks in selection order, weights, method and
+    /// its parameters, the base's chunks, and the output header.
+    cache_key: String,
+    /// A complete earlier output for the same key.
+    cached: Option<std::fs::File>,
     _pins: Pins,
     pub selected: Vec<Selected>,
     pub method_name: MethodName,
@@ -305,6 +337,30 @@ pub struct MergeJob {
     prefix: Vec<u8>,
     plan: Vec<TensorPlan>,
     pub content_length: u64,
+}
+
+/// Streams a cached output file, checking that it still has the expected length.
+fn stream_file(
+    mut file: std::fs::File,
+    len: u64,
+    emit: &mut dyn FnMut(Bytes) -> bool,
+) -> Result<()> {
+    use std::io::Read;
+    let mut left = len;
+    while left > 0 {
+        let mut buf = vec![0u8; (left as usize).min(CHUNK_BYTES)];
+        file.read_exact(&mut buf).map_err(|e| {
+            Error::Store(crate::store::StoreError::from_io(
+                "reading the merge cache",
+                e,
+            ))
+        })?;
+        left -= buf.len() as u64;
+        if !emit(Bytes::from(buf)) {
+            break;
+        }
+    }
+    Ok(())
 }
 
 /// One output chunk's inputs, read (and hash-verified) ahead of the arithmetic.
@@ -331,9 +387,29 @@ impl MergeJob {
     /// Two stages: a reader thread reads and verifies the K chunks of the next output chunks
     /// (and runs the trim passes of `ties`), while this thread merges the current one, split
     /// across the cores when no trim state orders the elements.
-    pub fn run(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
+    pub fn run(mut self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
+        if let Some(file) = self.cached.take() {
+            return stream_file(file, self.content_length, emit);
+        }
+        let svc = self.svc.clone();
+        let mut writer = svc.cache.writer(&self.cache_key, self.content_length);
+        let mut tee = |b: Bytes| {
+            if let Some(w) = &mut writer {
+                w.write(&b);
+            }
+            emit(b)
+        };
+        let complete = self.compute(&mut tee)?;
+        if let (true, Some(w)) = (complete, writer) {
+            w.finish();
+        }
+        Ok(())
+    }
+
+    /// The merge itself; Ok(false) when the client went away before the end.
+    fn compute(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<bool> {
         if !emit(Bytes::from(self.prefix.clone())) {
-            return Ok(());
+            return Ok(false);
         }
         let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
         let task_bytes = (self.selected.len() + 1) * CHUNK_BYTES;
@@ -351,7 +427,7 @@ impl MergeJob {
                 drop(tx);
             });
             let mut trims: Option<Vec<TrimState>> = None;
-            let result = (|| -> Result<()> {
+            let result = (|| -> Result<bool> {
                 for task in rx.iter() {
                     let out = match task? {
                         Task::Same(bytes) => bytes,
@@ -388,10 +464,10 @@ impl MergeJob {
                         }
                     };
                     if !emit(Bytes::from(out)) {
-                        return Ok(());
+                        return Ok(false);
                     }
                 }
-                Ok(())
+                Ok(true)
             })();
             // Dropping the receiver stops the reader at its next send.
             drop(rx);

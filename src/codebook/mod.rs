@@ -42,6 +42,8 @@ pub struct Limits {
     pub max_metadata_bytes: usize,
     /// Gaussian projection matrices above this are refused (suggesting srht).
     pub max_projection_bytes: usize,
+    /// Bytes of recent merge outputs kept on disk to answer repeated merges (0: no cache).
+    pub merge_cache_bytes: u64,
 }
 
 impl Default for Limits {
@@ -51,6 +53,7 @@ impl Default for Limits {
             max_tensors: 100_000,
             max_metadata_bytes: 64 * 1024,
             max_projection_bytes: 1 << 30,
+            merge_cache_bytes: 1 << 30,
         }
     }
 }
@@ -69,6 +72,7 @@ impl Codebook {
 pub struct Service {
     index: Arc<dyn Index>,
     chunks: Arc<dyn ChunkStore>,
+    pub(crate) cache: Arc<crate::store::cache::FileCache>,
     codebooks: RwLock<BTreeMap<String, Arc<Codebook>>>,
     /// Serialises the read-modify-write of reference counts shared across codebooks.
     commit_lock: Mutex<()>,
@@ -178,6 +182,7 @@ impl Service {
         let svc = Arc::new(Service {
             index: engines.index,
             chunks: engines.chunks,
+            cache: engines.cache,
             codebooks: RwLock::new(BTreeMap::new()),
             commit_lock: Mutex::new(()),
             pins: Mutex::new(HashMap::new()),
@@ -204,6 +209,15 @@ impl Service {
             );
         }
         Ok(svc)
+    }
+
+    /// Merge cache hits and misses since start.
+    pub fn merge_cache_stats(&self) -> (u64, u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        (
+            self.cache.hits.load(Relaxed),
+            self.cache.misses.load(Relaxed),
+        )
     }
 
     pub fn chunks(&self) -> &dyn ChunkStore {

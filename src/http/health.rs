@@ -15,7 +15,11 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
     let codebooks = tokio::task::spawn_blocking(move || svc.list_codebooks())
         .await
         .unwrap_or_default();
-    let text = app.metrics.render(&codebooks);
+    let mut text = app.metrics.render(&codebooks);
+    let (hits, misses) = app.svc.merge_cache_stats();
+    text.push_str(&format!(
+        "# HELP codemerge_merge_cache_hits_total Merges answered from the cache of recent outputs.\n# TYPE codemerge_merge_cache_hits_total counter\ncodemerge_merge_cache_hits_total {hits}\n# HELP codemerge_merge_cache_misses_total Merges computed.\n# TYPE codemerge_merge_cache_misses_total counter\ncodemerge_merge_cache_misses_total {misses}\n"
+    ));
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
 }
 

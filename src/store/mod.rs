@@ -8,6 +8,7 @@
 //! This module never imports `http` or `codebook`; it knows nothing of codebooks or tensors.
 //! Key layout and record types are the domain's business; see `codebook::records`.
 
+pub mod cache;
 mod chunks;
 pub mod migrate;
 mod sled_index;
@@ -147,19 +148,29 @@ pub trait ChunkStore: Send + Sync + 'static {
     fn clean_temporaries(&self) -> Result<usize, StoreError>;
 }
 
-/// The engines of a data directory: `index/` (sled) and `chunks/` (files).
+/// The engines of a data directory: `index/` (sled), `chunks/` (files) and `cache/` (recent
+/// merge outputs).
 pub struct Engines {
     pub index: Arc<dyn Index>,
     pub chunks: Arc<dyn ChunkStore>,
+    pub cache: Arc<cache::FileCache>,
 }
 
 /// Opens (or creates) the data directory, checks its format version and runs pending
 /// migration steps.
-pub fn open_data_dir(dir: &Path) -> Result<Engines, StoreError> {
+pub fn open_data_dir(dir: &Path, merge_cache_bytes: u64) -> Result<Engines, StoreError> {
     std::fs::create_dir_all(dir)
         .map_err(|e| StoreError::from_io("creating the data directory", e))?;
     let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
     let chunks: Arc<dyn ChunkStore> = Arc::new(FsChunkStore::open(&dir.join("chunks"))?);
     migrate::check_and_upgrade(index.as_ref())?;
-    Ok(Engines { index, chunks })
+    let cache = Arc::new(cache::FileCache::open(
+        &dir.join("cache"),
+        merge_cache_bytes,
+    )?);
+    Ok(Engines {
+        index,
+        chunks,
+        cache,
+    })
 }
