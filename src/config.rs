@@ -58,6 +58,10 @@ pub struct ServeArgs {
     /// Bytes of recent merge outputs kept on disk to answer repeated merges at once (0: off).
     #[arg(long, env = "CODEMERGE_MERGE_CACHE_BYTES", default_value_t = 1 << 30)]
     pub merge_cache_bytes: u64,
+    /// Bytes of leverage state (fingerprints, engines) kept in memory over all codebooks; the
+    /// least recently used codebooks' state is dropped beyond it and reloaded on next use (0: no bound).
+    #[arg(long, env = "CODEMERGE_MEMORY_BUDGET_BYTES", default_value_t = 8 << 30)]
+    pub memory_budget_bytes: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

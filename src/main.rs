@@ -40,6 +40,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_tensors: args.max_tensors,
         max_projection_bytes: args.max_projection_bytes,
         merge_cache_bytes: args.merge_cache_bytes,
+        memory_budget_bytes: args.memory_budget_bytes,
         ..Limits::default()
     };
     let http_limits = HttpLimits {

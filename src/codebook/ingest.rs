@@ -404,7 +404,7 @@ impl EntryUpload {
 
         // Everything that needs the codebook's current state happens under its lock, so the
         // parent cannot vanish and seqs come out in order.
-        let mut state = self.cb.lock();
+        let mut state = self.svc.lock_resident(&self.cb)?;
         let config = state.record.config.clone();
         let z = match vector {
             FingerprintPart::Fingerprint(z) => z,

@@ -129,7 +129,7 @@ impl Service {
 
     pub fn plan_merge(self: &Arc<Self>, name: &str, req: &MergeRequest) -> Result<MergeJob> {
         let cb = self.codebook(name)?;
-        let mut state = cb.lock();
+        let mut state = self.lock_resident(&cb)?;
         let c = state.record.config.clone();
         let method_name = match &req.method {
             None => c.method,

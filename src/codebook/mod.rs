@@ -44,6 +44,9 @@ pub struct Limits {
     pub max_projection_bytes: usize,
     /// Bytes of recent merge outputs kept on disk to answer repeated merges (0: no cache).
     pub merge_cache_bytes: u64,
+    /// Leverage state (fingerprints, engines) kept in memory over all codebooks; the least
+    /// recently used are dropped beyond it and reloaded from the index on next use (0: no bound).
+    pub memory_budget_bytes: u64,
 }
 
 impl Default for Limits {
@@ -54,6 +57,7 @@ impl Default for Limits {
             max_metadata_bytes: 64 * 1024,
             max_projection_bytes: 1 << 30,
             merge_cache_bytes: 1 << 30,
+            memory_budget_bytes: 8 << 30,
         }
     }
 }
@@ -61,6 +65,8 @@ impl Default for Limits {
 pub struct Codebook {
     pub name: String,
     state: Mutex<State>,
+    /// The service's clock at the last use of this codebook's leverage state.
+    last_used: std::sync::atomic::AtomicU64,
 }
 
 impl Codebook {
@@ -77,6 +83,8 @@ pub struct Service {
     /// Serialises the read-modify-write of reference counts shared across codebooks.
     commit_lock: Mutex<()>,
     pins: Mutex<HashMap<ChunkId, usize>>,
+    /// Ticks once per use of a codebook's leverage state (for least-recently-used unloading).
+    clock: std::sync::atomic::AtomicU64,
     pub limits: Limits,
 }
 
@@ -186,6 +194,7 @@ impl Service {
             codebooks: RwLock::new(BTreeMap::new()),
             commit_lock: Mutex::new(()),
             pins: Mutex::new(HashMap::new()),
+            clock: std::sync::atomic::AtomicU64::new(0),
             limits,
         });
         let mut loaded = BTreeMap::new();
@@ -197,6 +206,7 @@ impl Service {
                 Arc::new(Codebook {
                     name: state.record.name.clone(),
                     state: Mutex::new(state),
+                    last_used: Default::default(),
                 }),
             );
         }
@@ -353,6 +363,65 @@ impl Service {
         Ok(new_bytes)
     }
 
+    /// Locks a codebook with its leverage state in memory (reloading it if it was dropped), after
+    /// dropping other codebooks' state if the memory budget is exceeded.
+    pub(crate) fn lock_resident<'a>(&self, cb: &'a Codebook) -> Result<MutexGuard<'a, State>> {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.enforce_memory_budget(&cb.name);
+        let mut state = cb.lock();
+        state.ensure_resident(self.index.as_ref())?;
+        cb.last_used
+            .store(self.clock.fetch_add(1, Relaxed) + 1, Relaxed);
+        Ok(state)
+    }
+
+    /// Heap bytes of the leverage state held now, over all codebooks (busy ones not counted).
+    pub fn resident_state_bytes(&self) -> u64 {
+        let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+        map.values()
+            .filter_map(|cb| {
+                cb.state
+                    .try_lock()
+                    .ok()
+                    .map(|s| s.scores.heap_bytes() as u64)
+            })
+            .sum()
+    }
+
+    fn enforce_memory_budget(&self, keep: &str) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let budget = self.limits.memory_budget_bytes;
+        if budget == 0 {
+            return;
+        }
+        let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+        // Codebooks busy in another request are neither counted nor dropped.
+        let mut resident: Vec<(u64, u64, &Arc<Codebook>)> = map
+            .values()
+            .filter(|cb| cb.name != keep)
+            .filter_map(|cb| {
+                let s = cb.state.try_lock().ok()?;
+                s.resident
+                    .then(|| (cb.last_used.load(Relaxed), s.scores.heap_bytes() as u64, cb))
+            })
+            .collect();
+        let mut total: u64 = resident.iter().map(|r| r.1).sum();
+        if let Some(own) = map.get(keep).and_then(|cb| cb.state.try_lock().ok()) {
+            total += own.scores.heap_bytes() as u64;
+        }
+        resident.sort_by_key(|r| r.0);
+        for (_, bytes, cb) in resident {
+            if total <= budget {
+                break;
+            }
+            if let Ok(mut s) = cb.state.try_lock() {
+                s.unload();
+                total = total.saturating_sub(bytes);
+                tracing::debug!(codebook.name = %cb.name, freed_bytes = bytes, "dropped a cold codebook's leverage state");
+            }
+        }
+    }
+
     pub fn codebook(&self, name: &str) -> Result<Arc<Codebook>> {
         validate_name(name)?;
         self.codebooks
@@ -416,6 +485,7 @@ impl Service {
             Arc::new(Codebook {
                 name: name.to_string(),
                 state: Mutex::new(state),
+                last_used: Default::default(),
             }),
         );
         Ok((view, true))
@@ -489,7 +559,7 @@ impl Service {
 
     pub fn fingerprint(&self, name: &str, seq: u64) -> Result<Vec<f32>> {
         let cb = self.codebook(name)?;
-        let state = cb.lock();
+        let state = self.lock_resident(&cb)?;
         state.entry(name, seq)?;
         Ok(state
             .scores
@@ -500,7 +570,7 @@ impl Service {
 
     pub fn delete_entry(&self, name: &str, seq: u64) -> Result<()> {
         let cb = self.codebook(name)?;
-        let mut state = cb.lock();
+        let mut state = self.lock_resident(&cb)?;
         let entry = state.entry(name, seq)?.clone();
         let mut ops = Vec::new();
         let mut deltas = RefDeltas::new();

@@ -157,7 +157,7 @@ impl Service {
         k: Option<usize>,
     ) -> Result<LeverageReport> {
         let cb = self.codebook(name)?;
-        let mut state = cb.lock();
+        let mut state = self.lock_resident(&cb)?;
         let params = params_with(&state, o, k)?;
         let k = check_k(k.unwrap_or(state.record.config.top_k))?;
         let weights = state.record.config.weights;
@@ -179,7 +179,7 @@ impl Service {
 
     pub fn select(&self, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
         let cb = self.codebook(name)?;
-        let mut state = cb.lock();
+        let mut state = self.lock_resident(&cb)?;
         select_in(&mut state, name, req)
     }
 }

@@ -12,8 +12,10 @@
 //!   at all and score from scratch (dual form, O(n^2 d)), so hundreds of small codebooks cost
 //!   only their fingerprints.
 //!
-//! Not done yet: a memory budget that drops cold codebooks' engines and rebuilds them on first
-//! use (issue 3, item 2); `Scores::sync` already rebuilds from Z when the engine is absent.
+//! Under a memory budget (`--memory-budget-bytes`) the service drops the leverage state of the
+//! least recently used codebooks ([`State::unload`]) and reloads it from the index on next use
+//! ([`State::ensure_resident`]); the engine then rebuilds at the first read. At open every
+//! codebook starts unloaded, so a start costs the entry records, not the fingerprints.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -33,6 +35,8 @@ pub(crate) struct State {
     pub entries: BTreeMap<u64, EntryRecord>,
     pub scores: Scores,
     pub projection: Option<Arc<Projection>>,
+    /// Whether `scores` holds the codebook's fingerprints (false: dropped to save memory).
+    pub resident: bool,
 }
 
 impl State {
@@ -68,6 +72,7 @@ impl State {
             entries: BTreeMap::new(),
             scores,
             projection,
+            resident: true,
         })
     }
 
@@ -83,26 +88,12 @@ impl State {
             None => None,
         };
         let mut state = State::new(record, schema, limits)?;
-        let fps = index.scan_prefix(&scope_prefix("fp", &name))?;
-        let ens = index.scan_prefix(&scope_prefix("en", &name))?;
-        if fps.len() != ens.len() {
-            return Err(Error::Internal(format!(
-                "codebook `{name}`: {} entries but {} fingerprints in the index",
-                ens.len(),
-                fps.len()
-            )));
-        }
-        for ((_, e), (_, f)) in ens.iter().zip(fps.iter()) {
-            let entry: EntryRecord = parse("entry record", e)?;
-            let z: Vec<f32> = f
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            state.scores.insert(entry.seq, &z).map_err(|e| {
-                Error::Internal(format!("codebook `{name}` entry {}: {e}", entry.seq))
-            })?;
+        for (_, e) in index.scan_prefix(&scope_prefix("en", &name))? {
+            let entry: EntryRecord = parse("entry record", &e)?;
             state.entries.insert(entry.seq, entry);
         }
+        // Fingerprints load on first use.
+        state.unload();
         Ok(state)
     }
 
@@ -136,6 +127,41 @@ impl State {
                 .unwrap_or(0);
             super::add_refs(deltas, [(*id, bytes)], -1);
         }
+        Ok(())
+    }
+
+    /// Drops the fingerprints and leverage state (they stay in the index).
+    pub fn unload(&mut self) {
+        self.scores = Scores::new(self.record.config.fingerprint_dim, self.params());
+        self.resident = false;
+    }
+
+    /// Reloads the fingerprints from the index if they were dropped.
+    pub fn ensure_resident(&mut self, index: &dyn Index) -> Result<()> {
+        if self.resident {
+            return Ok(());
+        }
+        let name = self.record.name.clone();
+        let fps = index.scan_prefix(&scope_prefix("fp", &name))?;
+        if fps.len() != self.entries.len() {
+            return Err(Error::Internal(format!(
+                "codebook `{name}`: {} entries but {} fingerprints in the index",
+                self.entries.len(),
+                fps.len()
+            )));
+        }
+        let mut scores = Scores::new(self.record.config.fingerprint_dim, self.params());
+        for ((&seq, _), (_, f)) in self.entries.iter().zip(fps.iter()) {
+            let z: Vec<f32> = f
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            scores
+                .insert(seq, &z)
+                .map_err(|e| Error::Internal(format!("codebook `{name}` entry {seq}: {e}")))?;
+        }
+        self.scores = scores;
+        self.resident = true;
         Ok(())
     }
 
@@ -214,7 +240,6 @@ impl Scores {
     }
 
     /// Heap bytes of the leverage state (Z, seqs and the engine), for the memory figures above.
-    #[cfg(test)]
     pub fn heap_bytes(&self) -> usize {
         4 * self.z.capacity()
             + 8 * self.seqs.capacity()
