@@ -31,7 +31,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def start_server(binary, data_dir):
-    p = subprocess.Popen([binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", data_dir],
+    # A merge cache large enough for the K-way output, so the "again" row measures a cache hit.
+    p = subprocess.Popen([binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", data_dir,
+                          "--merge-cache-bytes", str(64 << 30)],
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     for line in p.stderr:
         if "listen=" in line:
@@ -147,12 +149,11 @@ def main():
         rss_upload = 0
         t_up = []
         for i, p in enumerate(paths):
+            # curl streams the file (Python's requests would read it whole into memory first).
             def up():
-                with open(p, "rb") as f:
-                    r = s.post(f"{url}/v1/codebooks/bench/entries",
-                               files={"fingerprint": (None, json.dumps([float(i + 1), 1.0, 0.5, 0.25])),
-                                      "checkpoint": ("c", f, "application/octet-stream")})
-                    r.raise_for_status()
+                subprocess.run(["curl", "-sf", "-o", "/dev/null", "-X", "POST", f"{url}/v1/codebooks/bench/entries",
+                                "-F", f"fingerprint={json.dumps([float(i + 1), 1.0, 0.5, 0.25])}",
+                                "-F", f"checkpoint=@{p}"], check=True)
             dt, rss = peak_rss_during(srv.pid, up)
             t_up.append(dt)
             rss_upload = max(rss_upload, rss)
@@ -167,15 +168,16 @@ def main():
 
         req = {"strategy": "explicit", "seqs": list(range(1, args.k + 1)), "weights": [1.0] * args.k,
                "method": "sign_consistent"}
-        def merge():
-            with s.post(f"{url}/v1/codebooks/bench/merge", json=req, stream=True) as r:
-                r.raise_for_status()
-                n = 0
-                for b in r.iter_content(1 << 20):
-                    n += len(b)
-                assert n == int(r.headers["content-length"])
-        merge()  # warm
-        t_merge, rss_merge = min((peak_rss_during(srv.pid, merge) for _ in range(3)), key=lambda x: x[0])
+        def merge(cache_bust):
+            # Weights differ per run so that every run computes (the merge cache keys on them).
+            body = dict(req, weights=[1.0 + cache_bust * 1e-9] + [1.0] * (args.k - 1))
+            out = subprocess.run(["curl", "-sf", "-o", "/dev/null", "-w", "%{size_download}", "-X", "POST",
+                                  f"{url}/v1/codebooks/bench/merge", "-d", json.dumps(body)],
+                                 check=True, capture_output=True, text=True).stdout
+            assert int(out) > size // 2
+        merge(0)  # warm
+        t_merge, rss_merge = min((peak_rss_during(srv.pid, lambda i=i: merge(i)) for i in range(1, 4)), key=lambda x: x[0])
+        t_cached = best_of(3, lambda: merge(3))
         t_np = best_of(1, lambda: numpy_sign_consistent(paths, [1.0 / args.k] * args.k))
         srv.terminate()
         srv.wait()
@@ -188,6 +190,7 @@ def main():
         print(f"{'upload of one checkpoint (best of K)':<44} {up_best:8.2f} {size / (1 << 30) / up_best:7.2f} {t_cp / up_best:7.2f}")
         print(f"{'cat of the K stored chunk sets (floor)':<44} {t_cat:8.2f} {stored / (1 << 30) / t_cat:7.2f} {1.0:7.2f}")
         print(f"{'merge, K inputs -> 1 output streamed':<44} {t_merge:8.2f} {gib_in / t_merge:7.2f} {t_cat / t_merge:7.2f}")
+        print(f"{'the same merge again (from the cache)':<44} {t_cached:8.2f} {gib_in / t_cached:7.2f} {t_cat / t_cached:7.2f}")
         print(f"{'numpy merge of the same files (f32)':<44} {t_np:8.2f} {gib_in / t_np:7.2f} {t_np / t_merge:7.2f}x slower")
         print(f"server peak RSS: upload {rss_upload / (1 << 20):.0f} MiB, merge {rss_merge / (1 << 20):.0f} MiB")
         print("ratios: upload = cp_time/upload_time (target >= 0.5); merge = cat_time/merge_time (target >= 0.5)")

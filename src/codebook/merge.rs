@@ -378,7 +378,7 @@ enum Task {
 }
 
 /// Bytes of read-ahead between the reader thread and the arithmetic.
-const READ_AHEAD_BYTES: usize = 96 << 20;
+const READ_AHEAD_BYTES: usize = 48 << 20;
 
 impl MergeJob {
     /// Produces the merged safetensors file in order; stops early (Ok) when `emit` says the

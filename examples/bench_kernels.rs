@@ -1,5 +1,6 @@
-//! Throughput of the pieces of a merge, one core: BLAKE3 over a chunk, f32 decode, and the
-//! merge kernels. `cargo run --release --example kernel_speed`
+//! One core's throughput of the pieces of an upload and a merge (BLAKE3 over a chunk, f32
+//! decode, the merge kernels) and the time of an SRHT projection at the paper's size.
+//! `cargo run --release --example bench_kernels`
 use codemerge::math::dtype::FloatDtype;
 use codemerge::math::merge::{merge_chunk, Method};
 use std::time::Instant;
@@ -71,4 +72,21 @@ fn main() {
             gib(t.elapsed().as_secs_f64(), n * 4 * k)
         );
     }
+    let p = codemerge::math::projection::Projection::new(
+        codemerge::math::projection::ProjectionKind::Srht,
+        3,
+        230_400,
+        1024,
+        0,
+    )
+    .unwrap();
+    let f: Vec<f32> = (0..230_400).map(|_| rng.normal() as f32).collect();
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(p.project(&f).unwrap());
+    }
+    println!(
+        "srht 230400->1024 {:6.2} ms per projection",
+        t.elapsed().as_secs_f64() * 1e3 / reps as f64
+    );
 }
