@@ -1064,6 +1064,7 @@ components:
         - config_conflict
         - codebook_empty
         - idempotency_conflict
+        - request_timeout
         - payload_too_large
         - invalid_config
         - invalid_safetensors
@@ -1090,6 +1091,7 @@ components:
         config_conflict: 409
         codebook_empty: 409
         idempotency_conflict: 409
+        request_timeout: 408
         payload_too_large: 413
         invalid_config: 422
         invalid_safetensors: 422

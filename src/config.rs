@@ -62,6 +62,9 @@ pub struct ServeArgs {
     /// least recently used codebooks' state is dropped beyond it and reloaded on next use (0: no bound).
     #[arg(long, env = "CODEMERGE_MEMORY_BUDGET_BYTES", default_value_t = 8 << 30)]
     pub memory_budget_bytes: u64,
+    /// Seconds an upload may send nothing, or a download take nothing, before it is ended.
+    #[arg(long, env = "CODEMERGE_STALL_TIMEOUT_S", default_value_t = 60)]
+    pub stall_timeout_s: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

@@ -46,6 +46,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let http_limits = HttpLimits {
         max_upload_bytes: args.max_upload_bytes,
         max_json_bytes: args.max_json_bytes,
+        stall_timeout_s: args.stall_timeout_s,
     };
     let data_dir = args.data_dir.clone();
     let (app, _svc) = tokio::task::spawn_blocking(move || {

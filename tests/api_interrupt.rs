@@ -125,3 +125,63 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
         .unwrap();
     assert_eq!(got.to_vec(), big_checkpoint_of(10.0));
 }
+
+#[tokio::test]
+async fn a_stalled_upload_is_ended_and_a_stalled_download_lets_go_of_its_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start_with(dir.path(), &["--stall-timeout-s", "1"]);
+    let c = client();
+    create(&c, &s, "i", json!({"fingerprint_dim": 3})).await;
+    let (st, _) = upload(
+        &c,
+        &s,
+        "i",
+        entry_form(&[1.0, 0.0, 0.0], big_checkpoint_of(10.0)),
+    )
+    .await;
+    assert_eq!(st, 201);
+    let before = chunk_files(dir.path());
+
+    // An upload that stops sending: answered 408 after the stall timeout, nothing kept.
+    let ck = big_checkpoint();
+    let mut sock = partial_upload(&s, "i", &ck, ck.len() / 2);
+    sock.set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let mut answer = String::new();
+    let _ = std::io::Read::read_to_string(&mut sock, &mut answer);
+    assert!(
+        answer.starts_with("HTTP/1.1 408"),
+        "{}",
+        answer.lines().next().unwrap_or("")
+    );
+    assert!(answer.contains("request_timeout"));
+    assert_eq!(staged_files(dir.path()), 0);
+    assert_eq!(chunk_files(dir.path()), before);
+
+    // A download whose reader takes nothing: the server stops producing and unpins, so deleting
+    // the entry frees its chunks even though the client never hung up.
+    let addr = s.base.trim_start_matches("http://").to_string();
+    let mut reader = std::net::TcpStream::connect(&addr).unwrap();
+    write!(
+        reader,
+        "GET /v1/codebooks/i/entries/1/checkpoint HTTP/1.1\r\nHost: {addr}\r\n\r\n"
+    )
+    .unwrap();
+    let r = c
+        .delete(s.url("/v1/codebooks/i/entries/1"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while chunk_files(dir.path()).len() > 1 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Only the codebook's schema chunk is left.
+    assert_eq!(
+        chunk_files(dir.path()).len(),
+        1,
+        "the stalled download still holds chunks"
+    );
+    drop(reader);
+}

@@ -2,6 +2,7 @@
 //! downloads (streamed out of one), and the small reads.
 
 use std::collections::HashMap;
+use std::time::Duration;
 
 use axum::body::{Body, Bytes};
 use axum::extract::multipart::MultipartError;
@@ -33,6 +34,23 @@ enum Msg {
     Finish,
 }
 
+/// Awaits one piece of a request body, giving up when the client sends nothing for `stall`.
+async fn stalled<T>(
+    stall: Duration,
+    f: impl std::future::Future<Output = T>,
+) -> Result<T, ApiError> {
+    tokio::time::timeout(stall, f).await.map_err(|_| {
+        ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "request_timeout",
+            format!(
+                "the upload sent nothing for {} s; nothing was stored",
+                stall.as_secs()
+            ),
+        )
+    })
+}
+
 fn multipart_error(e: MultipartError) -> ApiError {
     if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
         return ApiError::too_large(format!(
@@ -51,6 +69,7 @@ pub async fn create_entry(
     Path(name): Path<String>,
     mut multipart: Multipart,
 ) -> Result<Response, ApiError> {
+    let stall = Duration::from_secs(app.limits.stall_timeout_s);
     let (tx, mut rx) = mpsc::channel::<Msg>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<_, Error> {
@@ -72,13 +91,19 @@ pub async fn create_entry(
     });
     let max_part = app.limits.max_json_bytes;
     let read = async {
-        while let Some(mut field) = multipart.next_field().await.map_err(multipart_error)? {
+        while let Some(mut field) = stalled(stall, multipart.next_field())
+            .await?
+            .map_err(multipart_error)?
+        {
             let part = field.name().unwrap_or("").to_string();
             if part == "checkpoint" {
                 if tx.send(Msg::CheckpointStart).await.is_err() {
                     return Ok(false);
                 }
-                while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
+                while let Some(chunk) = stalled(stall, field.chunk())
+                    .await?
+                    .map_err(multipart_error)?
+                {
                     if tx.send(Msg::CheckpointData(chunk)).await.is_err() {
                         return Ok(false);
                     }
@@ -91,7 +116,10 @@ pub async fn create_entry(
                     .content_type()
                     .is_some_and(|t| t.starts_with("application/octet-stream"));
                 let mut buf = Vec::new();
-                while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
+                while let Some(chunk) = stalled(stall, field.chunk())
+                    .await?
+                    .map_err(multipart_error)?
+                {
                     if buf.len() + chunk.len() > max_part {
                         return Err(ApiError::too_large(format!(
                             "the `{part}` part is over {max_part} bytes"
@@ -141,6 +169,7 @@ pub async fn put_base(
     Path(name): Path<String>,
     body: Body,
 ) -> Result<Response, ApiError> {
+    let stall = Duration::from_secs(app.limits.stall_timeout_s);
     let (tx, mut rx) = mpsc::channel::<Option<Bytes>>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<Option<(bool, u64)>, Error> {
@@ -157,7 +186,7 @@ pub async fn put_base(
     let read = async {
         let mut stream = body.into_data_stream();
         let mut total = 0u64;
-        while let Some(chunk) = stream.next().await {
+        while let Some(chunk) = stalled(stall, stream.next()).await? {
             let chunk = chunk.map_err(|e| {
                 if std::error::Error::source(&e)
                     .is_some_and(|s| s.to_string().contains("length limit"))
@@ -212,12 +241,18 @@ pub async fn get_base(
 ) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
     let stream = tokio::task::spawn_blocking(move || svc.base(&name)).await??;
-    Ok(safetensors_response(stream, "base.safetensors"))
+    Ok(safetensors_response(
+        stream,
+        "base.safetensors",
+        Duration::from_secs(app.limits.stall_timeout_s),
+    ))
 }
 
-fn safetensors_response(stream: CheckpointStream, filename: &str) -> Response {
+fn safetensors_response(stream: CheckpointStream, filename: &str, stall: Duration) -> Response {
     let len = stream.content_length;
-    let body = blocking_body(move |emit| stream.run(emit).map_err(|e| e.to_string()));
+    let body = blocking_body(stall, move |emit| {
+        stream.run(emit).map_err(|e| e.to_string())
+    });
     (
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
@@ -298,9 +333,11 @@ pub async fn get_checkpoint(
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
     let stream = tokio::task::spawn_blocking(move || svc.checkpoint(&name, seq)).await??;
+    let stall = Duration::from_secs(app.limits.stall_timeout_s);
     Ok(safetensors_response(
         stream,
         &format!("entry-{seq}.safetensors"),
+        stall,
     ))
 }
 

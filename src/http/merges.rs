@@ -173,16 +173,19 @@ async fn run_merge(app: AppState, name: String, req: MergeRequest) -> Result<Res
     let len = job.content_length;
     let method = job.method_name.as_str();
     let metrics = app.metrics.clone();
-    let body = blocking_body(move |emit| {
-        let mut sent = 0u64;
-        let mut counting = |b: Bytes| {
-            sent += b.len() as u64;
-            emit(b)
-        };
-        let r = job.run(&mut counting).map_err(|e| e.to_string());
-        metrics.add_merged_bytes(sent);
-        r
-    });
+    let body = blocking_body(
+        std::time::Duration::from_secs(app.limits.stall_timeout_s),
+        move |emit| {
+            let mut sent = 0u64;
+            let mut counting = |b: Bytes| {
+                sent += b.len() as u64;
+                emit(b)
+            };
+            let r = job.run(&mut counting).map_err(|e| e.to_string());
+            metrics.add_merged_bytes(sent);
+            r
+        },
+    );
     let mut resp = body.into_response();
     let h = resp.headers_mut();
     h.insert(

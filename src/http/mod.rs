@@ -27,6 +27,8 @@ pub struct HttpLimits {
     pub max_upload_bytes: u64,
     /// JSON bodies and small multipart parts.
     pub max_json_bytes: usize,
+    /// An upload that sends nothing, or a download that takes nothing, for this long is ended.
+    pub stall_timeout_s: u64,
 }
 
 impl Default for HttpLimits {
@@ -34,6 +36,7 @@ impl Default for HttpLimits {
         HttpLimits {
             max_upload_bytes: 16 << 30,
             max_json_bytes: 64 << 20,
+            stall_timeout_s: 60,
         }
     }
 }
