@@ -16,7 +16,9 @@ info:
     A bank of (fingerprint, checkpoint) pairs per named codebook, ranked by ridge leverage score
     in fingerprint space and merged with sign-consistent, TIES or linear merges. The design rules
     of this file (plural nouns, `<verb>_<resource>` operation ids, one error shape) are in
-    api/README.md; the contract is the project's spec, sections 2 to 7.
+    api/README.md; the contract is the project's spec, sections 2 to 7. Every response carries
+    an `X-Request-Id` header: the request's own when it is 1 to 128 characters of
+    `[A-Za-z0-9._:-]`, else one the server made; the server's log lines for the request carry it.
   license:
     name: Apache-2.0
     identifier: Apache-2.0
@@ -60,10 +62,16 @@ paths:
         - health
       summary: Prometheus text metrics.
       description: >-
-        `codemerge_http_requests_total` and `codemerge_http_request_seconds_sum` by method,
-        route template and status; `codemerge_merged_bytes_total`; and per codebook
-        `codemerge_codebook_entries`, `codemerge_codebook_stored_bytes` and
-        `codemerge_codebook_logical_bytes`. Needs a token (any role) when tokens are configured.
+        `codemerge_http_requests_total` by method, route template and status;
+        `codemerge_http_request_duration_seconds` (a histogram: `_bucket{le=...}`, `_sum`,
+        `_count`) by method and route template, timed to the response headers;
+        `codemerge_uploaded_bytes_total`, `codemerge_stored_bytes_total` and
+        `codemerge_dedup_saved_bytes_total` for uploads; `codemerge_merged_bytes_total`,
+        `codemerge_merge_seconds_total` and `codemerge_merges_total` for merges; and per codebook
+        `codemerge_codebook_entries`, `codemerge_codebook_stored_bytes`,
+        `codemerge_codebook_logical_bytes` and `codemerge_codebook_memory_bytes` (by `part`:
+        fingerprints, engine, projection). There is no merge cache, hence no cache series. Needs
+        a token (any role) when tokens are configured.
       x-codemerge-role: reader
       responses:
         '200':
@@ -907,6 +915,15 @@ components:
       schema:
         type: boolean
   headers:
+    XRequestId:
+      description: >-
+        The request's id: the request's own `X-Request-Id` when it is 1 to 128 characters of
+        `[A-Za-z0-9._:-]`, else 32 hex digits the server made. Quote it when reporting a problem;
+        the server's log lines for the request carry it as `request_id`.
+      required: true
+      schema:
+        type: string
+        pattern: '^[A-Za-z0-9._:-]{1,128}$'
     ContentLength:
       description: The exact length of the file in bytes.
       required: true
@@ -940,6 +957,8 @@ components:
     SafetensorsFile:
       description: A safetensors file, streamed.
       headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
         Content-Length:
           $ref: '#/components/headers/ContentLength'
         Content-Disposition:
@@ -953,6 +972,8 @@ components:
         The merged checkpoint, a safetensors file streamed with an exact Content-Length; the
         selection is echoed in the X-Codemerge-* headers and in the file's `__metadata__`.
       headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
         Content-Length:
           $ref: '#/components/headers/ContentLength'
         Content-Disposition:
@@ -969,42 +990,63 @@ components:
             $ref: '#/components/schemas/Safetensors'
     BadRequest:
       description: '`invalid_name` or `invalid_request`.'
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     Unauthorized:
       description: '`unauthorized`: tokens are configured and the request has no known `Authorization: Bearer` token.'
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     Forbidden:
       description: '`forbidden`: the token''s role or codebook patterns do not allow this.'
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     NotFound:
       description: The codebook, entry or base does not exist.
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     Conflict:
       description: The request conflicts with the stored state.
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     PayloadTooLarge:
       description: '`payload_too_large`: the body is over the configured limit.'
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     Unprocessable:
       description: The request is well formed but its content is not acceptable.
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
@@ -1013,12 +1055,18 @@ components:
       description: >-
         `internal`, or `data_corrupted` (a stored chunk failed its integrity check). Details are
         in the server log, never in the response.
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
     InsufficientStorage:
       description: '`insufficient_storage`: the disk is full; nothing was stored.'
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
       content:
         application/json:
           schema:

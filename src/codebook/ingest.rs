@@ -718,8 +718,9 @@ impl BaseUpload {
         self.ingest.feed(data).map_err(classify)
     }
 
-    /// Returns whether this codebook had no base before, and the base's size in bytes.
-    pub fn finish(self) -> Result<(bool, u64)> {
+    /// Returns whether this codebook had no base before, the base's size in bytes, and the
+    /// bytes of chunks it stored for the first time.
+    pub fn finish(self) -> Result<(bool, u64, u64)> {
         let name = self.cb.name.clone();
         let (manifest, mut sink) = self.ingest.finish().map_err(classify)?;
         let mut state = self.cb.lock();
@@ -786,13 +787,13 @@ impl BaseUpload {
         record.base = Some(manifest_id);
         record.base_logical_bytes = manifest.logical_bytes();
         sink.publish()?;
-        self.svc.commit(&name, vec![], &deltas, Some(&mut record))?;
+        let new_bytes = self.svc.commit(&name, vec![], &deltas, Some(&mut record))?;
         state.record = record;
         if schema_arc.is_some() {
             state.schema = schema_arc;
         }
         drop(state);
         drop(sink);
-        Ok((created, manifest.logical_bytes()))
+        Ok((created, manifest.logical_bytes(), new_bytes))
     }
 }

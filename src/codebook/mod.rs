@@ -90,6 +90,19 @@ pub struct Stats {
     pub stored_bytes: u64,
 }
 
+/// Heap bytes of one codebook's in-memory state (entry records and the schema not counted:
+/// they are small next to these).
+#[derive(Clone, Debug)]
+pub struct MemoryView {
+    pub name: String,
+    /// The fingerprint matrix, its seqs and the cached score vector.
+    pub fingerprint_bytes: u64,
+    /// The incremental leverage engine (P and the Gram), once the codebook is large enough.
+    pub engine_bytes: u64,
+    /// A `gaussian` projection matrix (an `srht` holds only signs and a sample).
+    pub projection_bytes: u64,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct EntryView {
     pub seq: u64,
@@ -410,6 +423,24 @@ impl Service {
     pub fn list_codebooks(&self) -> Vec<CodebookView> {
         let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
         map.values().map(|cb| Self::view(&cb.lock())).collect()
+    }
+
+    /// Heap bytes each codebook's in-memory state holds, for `/metrics`.
+    pub fn memory(&self) -> Vec<MemoryView> {
+        let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+        map.values()
+            .map(|cb| {
+                let state = cb.lock();
+                let (fingerprint_bytes, engine_bytes) = state.scores.memory_bytes();
+                MemoryView {
+                    name: cb.name.clone(),
+                    fingerprint_bytes: fingerprint_bytes as u64,
+                    engine_bytes: engine_bytes as u64,
+                    projection_bytes: state.projection.as_ref().map_or(0, |p| p.heap_bytes())
+                        as u64,
+                }
+            })
+            .collect()
     }
 
     pub fn get_codebook(&self, name: &str) -> Result<CodebookView> {

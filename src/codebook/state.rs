@@ -216,9 +216,18 @@ impl Scores {
     /// Heap bytes of the leverage state (Z, seqs and the engine), for the memory figures above.
     #[cfg(test)]
     pub fn heap_bytes(&self) -> usize {
-        4 * self.z.capacity()
-            + 8 * self.seqs.capacity()
-            + self.engine.as_ref().map_or(0, |e| e.heap_bytes())
+        let (fingerprints, engine) = self.memory_bytes();
+        fingerprints + engine
+    }
+
+    /// (fingerprints: Z, seqs and the cached scores; engine: P, the Gram and per-row vectors),
+    /// in heap bytes. Arithmetic on capacities only, so `/metrics` can ask on every scrape.
+    pub fn memory_bytes(&self) -> (usize, usize) {
+        let cached = self.cached.as_ref().map_or(0, |(_, s)| 8 * s.capacity());
+        (
+            4 * self.z.capacity() + 8 * self.seqs.capacity() + cached,
+            self.engine.as_ref().map_or(0, |e| e.heap_bytes()),
+        )
     }
 
     pub fn insert(&mut self, seq: u64, z: &[f32]) -> Result<()> {

@@ -29,8 +29,7 @@ pub async fn create_codebook(
 ) -> Result<Response, ApiError> {
     let request: ConfigRequest = parse_json(&body, "invalid_config")?;
     let svc = app.svc.clone();
-    let (view, created) =
-        tokio::task::spawn_blocking(move || svc.create_codebook(&name, request)).await??;
+    let (view, created) = super::blocking(move || svc.create_codebook(&name, request)).await??;
     let status = if created {
         StatusCode::CREATED
     } else {
@@ -44,7 +43,7 @@ pub async fn list_codebooks(
     scope: Option<Extension<Scope>>,
 ) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
-    let mut all = tokio::task::spawn_blocking(move || svc.list_codebooks()).await?;
+    let mut all = super::blocking(move || svc.list_codebooks()).await?;
     if let Some(Extension(scope)) = scope {
         all.retain(|c| scope.allows(&c.name));
     }
@@ -56,7 +55,7 @@ pub async fn get_codebook(
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
-    let view = tokio::task::spawn_blocking(move || svc.get_codebook(&name)).await??;
+    let view = super::blocking(move || svc.get_codebook(&name)).await??;
     Ok(Json(view).into_response())
 }
 
@@ -65,6 +64,6 @@ pub async fn delete_codebook(
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
-    tokio::task::spawn_blocking(move || svc.delete_codebook(&name)).await??;
+    super::blocking(move || svc.delete_codebook(&name)).await??;
     Ok(StatusCode::NO_CONTENT.into_response())
 }

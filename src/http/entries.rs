@@ -53,7 +53,7 @@ pub async fn create_entry(
 ) -> Result<Response, ApiError> {
     let (tx, mut rx) = mpsc::channel::<Msg>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
-    let worker = tokio::task::spawn_blocking(move || -> Result<_, Error> {
+    let worker = super::blocking(move || -> Result<_, Error> {
         let mut up = EntryUpload::new(&svc, &name)?;
         while let Some(msg) = rx.blocking_recv() {
             match msg {
@@ -79,6 +79,7 @@ pub async fn create_entry(
                     return Ok(false);
                 }
                 while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
+                    app.metrics.add_uploaded_bytes(chunk.len() as u64);
                     if tx.send(Msg::CheckpointData(chunk)).await.is_err() {
                         return Ok(false);
                     }
@@ -123,6 +124,10 @@ pub async fn create_entry(
         (_, Err(e)) => Err(e.into()),
         (Err(e), _) => Err(e),
         (Ok(_), Ok(Some((result, created)))) => {
+            if created {
+                app.metrics
+                    .add_committed_upload(result.entry.logical_bytes, result.stored_bytes);
+            }
             let status = if created {
                 StatusCode::CREATED
             } else {
@@ -143,7 +148,7 @@ pub async fn put_base(
 ) -> Result<Response, ApiError> {
     let (tx, mut rx) = mpsc::channel::<Option<Bytes>>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
-    let worker = tokio::task::spawn_blocking(move || -> Result<Option<(bool, u64)>, Error> {
+    let worker = super::blocking(move || -> Result<Option<(bool, u64, u64)>, Error> {
         let mut up = BaseUpload::new(&svc, &name)?;
         while let Some(msg) = rx.blocking_recv() {
             match msg {
@@ -171,6 +176,7 @@ pub async fn put_base(
                 }
             })?;
             total += chunk.len() as u64;
+            app.metrics.add_uploaded_bytes(chunk.len() as u64);
             if total > limit {
                 return Err(ApiError::too_large(format!(
                     "the base checkpoint is larger than the server's limit of {limit} bytes"
@@ -188,7 +194,8 @@ pub async fn put_base(
     match (read_result, worker.await?) {
         (_, Err(e)) => Err(e.into()),
         (Err(e), _) => Err(e),
-        (Ok(()), Ok(Some((created, logical_bytes)))) => {
+        (Ok(()), Ok(Some((created, logical_bytes, new_bytes)))) => {
+            app.metrics.add_committed_upload(logical_bytes, new_bytes);
             let status = if created {
                 StatusCode::CREATED
             } else {
@@ -211,7 +218,7 @@ pub async fn get_base(
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
-    let stream = tokio::task::spawn_blocking(move || svc.base(&name)).await??;
+    let stream = super::blocking(move || svc.base(&name)).await??;
     Ok(safetensors_response(stream, "base.safetensors"))
 }
 
@@ -260,8 +267,7 @@ pub async fn list_entries(
     }
     let svc = app.svc.clone();
     let (entries, next) =
-        tokio::task::spawn_blocking(move || svc.list_entries(&name, after, limit as usize))
-            .await??;
+        super::blocking(move || svc.list_entries(&name, after, limit as usize)).await??;
     Ok(Json(serde_json::json!({ "entries": entries, "next": next })).into_response())
 }
 
@@ -277,7 +283,7 @@ pub async fn get_entry(
 ) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
-    let entry = tokio::task::spawn_blocking(move || svc.get_entry(&name, seq)).await??;
+    let entry = super::blocking(move || svc.get_entry(&name, seq)).await??;
     Ok(Json(entry).into_response())
 }
 
@@ -287,7 +293,7 @@ pub async fn delete_entry(
 ) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
-    tokio::task::spawn_blocking(move || svc.delete_entry(&name, seq)).await??;
+    super::blocking(move || svc.delete_entry(&name, seq)).await??;
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
@@ -297,7 +303,7 @@ pub async fn get_checkpoint(
 ) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
-    let stream = tokio::task::spawn_blocking(move || svc.checkpoint(&name, seq)).await??;
+    let stream = super::blocking(move || svc.checkpoint(&name, seq)).await??;
     Ok(safetensors_response(
         stream,
         &format!("entry-{seq}.safetensors"),
@@ -310,6 +316,6 @@ pub async fn get_fingerprint(
 ) -> Result<Response, ApiError> {
     let seq = parse_seq(&seq)?;
     let svc = app.svc.clone();
-    let z = tokio::task::spawn_blocking(move || svc.fingerprint(&name, seq)).await??;
+    let z = super::blocking(move || svc.fingerprint(&name, seq)).await??;
     Ok(Json(serde_json::json!({ "fingerprint": z })).into_response())
 }

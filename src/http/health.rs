@@ -12,10 +12,10 @@ pub async fn healthz() -> &'static str {
 
 pub async fn metrics(State(app): State<AppState>) -> Response {
     let svc = app.svc.clone();
-    let codebooks = tokio::task::spawn_blocking(move || svc.list_codebooks())
+    let (codebooks, memory) = super::blocking(move || (svc.list_codebooks(), svc.memory()))
         .await
         .unwrap_or_default();
-    let text = app.metrics.render(&codebooks);
+    let text = app.metrics.render(&codebooks, &memory);
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
 }
 

@@ -67,7 +67,7 @@ pub async fn get_leverage(
     };
     let k = query_k(&q)?;
     let svc = app.svc.clone();
-    let report = tokio::task::spawn_blocking(move || svc.leverage(&name, &o, k)).await??;
+    let report = super::blocking(move || svc.leverage(&name, &o, k)).await??;
     Ok(Json(report).into_response())
 }
 
@@ -78,7 +78,7 @@ pub async fn select(
 ) -> Result<Response, ApiError> {
     let req: SelectRequest = parse_json(&body, "invalid_parameter")?;
     let svc = app.svc.clone();
-    let selected = tokio::task::spawn_blocking(move || svc.select(&name, &req)).await??;
+    let selected = super::blocking(move || svc.select(&name, &req)).await??;
     Ok(Json(serde_json::json!({ "selected": selected })).into_response())
 }
 
@@ -167,7 +167,7 @@ pub async fn merged(
 
 async fn run_merge(app: AppState, name: String, req: MergeRequest) -> Result<Response, ApiError> {
     let svc = app.svc.clone();
-    let job = tokio::task::spawn_blocking(move || svc.plan_merge(&name, &req)).await??;
+    let job = super::blocking(move || svc.plan_merge(&name, &req)).await??;
     let seqs: Vec<String> = job.selected.iter().map(|s| s.seq.to_string()).collect();
     let weights: Vec<String> = job.selected.iter().map(|s| s.weight.to_string()).collect();
     let len = job.content_length;
@@ -179,8 +179,9 @@ async fn run_merge(app: AppState, name: String, req: MergeRequest) -> Result<Res
             sent += b.len() as u64;
             emit(b)
         };
+        let start = std::time::Instant::now();
         let r = job.run(&mut counting).map_err(|e| e.to_string());
-        metrics.add_merged_bytes(sent);
+        metrics.add_merge(sent, start.elapsed().as_secs_f64());
         r
     });
     let mut resp = body.into_response();

@@ -69,6 +69,16 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/codebooks/{name}/merged"),
 ];
 
+/// `spawn_blocking` inside the request's span, so the domain's log lines carry its request id.
+pub(crate) fn blocking<F, R>(f: F) -> tokio::task::JoinHandle<R>
+where
+    F: FnOnce() -> R + Send + 'static,
+    R: Send + 'static,
+{
+    let span = tracing::Span::current();
+    tokio::task::spawn_blocking(move || span.in_scope(f))
+}
+
 pub fn router(state: AppState) -> Router {
     let upload_limit =
         DefaultBodyLimit::max(usize::try_from(state.limits.max_upload_bytes).unwrap_or(usize::MAX));

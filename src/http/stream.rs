@@ -16,7 +16,7 @@ where
     F: FnOnce(&mut dyn FnMut(Bytes) -> bool) -> Result<(), String> + Send + 'static,
 {
     let (tx, rx) = mpsc::channel::<Result<Bytes, std::io::Error>>(DOWNLOAD_DEPTH);
-    tokio::task::spawn_blocking(move || {
+    super::blocking(move || {
         let mut emit = |b: Bytes| tx.blocking_send(Ok(b)).is_ok();
         if let Err(e) = produce(&mut emit) {
             tracing::error!(error = %e, "a streamed response failed midway; the client sees a cut-off body");

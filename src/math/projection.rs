@@ -56,6 +56,14 @@ pub struct Projection {
 }
 
 impl Projection {
+    /// Heap bytes held: the gaussian matrix, or the srht's signs and sample.
+    pub fn heap_bytes(&self) -> usize {
+        match &self.inner {
+            Inner::Gaussian { matrix } => 4 * matrix.capacity(),
+            Inner::Srht { flip, sample, .. } => flip.capacity() + 4 * sample.capacity(),
+        }
+    }
+
     /// Builds the projection; a Gaussian matrix over `max_matrix_bytes` is refused.
     pub fn new(
         kind: ProjectionKind,
