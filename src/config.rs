@@ -9,7 +9,8 @@ use clap::{Parser, Subcommand};
 #[command(
     name = "codemerge",
     version,
-    about = "Checkpoint codebooks with leverage-guided, sign-consistent merging"
+    about = "Checkpoint codebooks with leverage-guided, sign-consistent merging",
+    after_help = crate::cli::EXIT_CODES_HELP
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -20,6 +21,9 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP server.
     Serve(ServeArgs),
+    /// The client subcommands: they talk to a server at --url (CODEMERGE_URL).
+    #[command(flatten)]
+    Client(crate::cli::ClientCommand),
 }
 
 #[derive(Debug, Clone, clap::Args)]

@@ -2,8 +2,10 @@
 //!
 //! A request reads top to bottom: `http` (transport) → `codebook` (the domain) → `math` (pure
 //! maths) and `store` (bytes on disk), with `safetensors` for the file format. `math`, `store`
-//! and `safetensors` never import `http` or `codebook`; `http` never touches `store`.
+//! and `safetensors` never import `http` or `codebook`; `http` never touches `store`. `cli` is
+//! the other side of the wire: the client subcommands, talking HTTP to a server.
 
+pub mod cli;
 pub mod codebook;
 pub mod config;
 pub mod http;

@@ -1,5 +1,5 @@
-//! The `codemerge` binary: parse the config, open the data directory, serve, shut down on
-//! SIGTERM or Ctrl-C.
+//! The `codemerge` binary: parse the config, then either serve (open the data directory,
+//! serve, shut down on SIGTERM or Ctrl-C) or run a client subcommand (`codemerge::cli`).
 
 use std::time::Duration;
 
@@ -11,6 +11,16 @@ use codemerge::http::{auth::Auth, HttpLimits};
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Serve(args) => {
+            init_tracing();
+            serve(args).await
+        }
+        Command::Client(cmd) => std::process::exit(codemerge::cli::run(cmd).await),
+    }
+}
+
+fn init_tracing() {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("CODEMERGE_LOG")
@@ -19,9 +29,6 @@ async fn main() -> anyhow::Result<()> {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
-        Command::Serve(args) => serve(args).await,
-    }
 }
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {

@@ -1,0 +1,225 @@
+//! The client subcommands (`ls`, `show`, `create`, `push`, `pull`, `merge`, `rm`, `stats`):
+//! parse the arguments, make the HTTP calls, print. Thin on purpose: every rule lives in the
+//! server; this module never imports `codebook`, `store` or `http`.
+
+mod client;
+mod commands;
+mod progress;
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+
+pub use client::{EXIT_CLIENT_ERROR, EXIT_OK, EXIT_SERVER, EXIT_USAGE};
+
+/// Shown under every client subcommand's `--help` (and the top-level one).
+pub const EXIT_CODES_HELP: &str = "\
+Exit codes (client subcommands):
+  0  done
+  1  the server refused the request (4xx); its error code and message are printed
+  2  usage error: bad arguments, or a local file that cannot be read, parsed or written
+  3  the server failed (5xx) or could not be reached, or a transfer was cut off";
+
+#[derive(Debug, Clone, Args)]
+pub struct ServerOpts {
+    /// The server's base URL.
+    #[arg(long, env = "CODEMERGE_URL", default_value = "http://127.0.0.1:7070")]
+    pub url: String,
+    /// Bearer token, for a server with tokens configured. Never printed.
+    #[arg(long, env = "CODEMERGE_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Print the server's JSON answers (one document on stdout) instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ClientCommand {
+    /// List codebooks, or the entries of one codebook (seq ascending).
+    #[command(after_help = EXIT_CODES_HELP)]
+    Ls(LsArgs),
+    /// Show a codebook (config and stats) or one entry, as JSON.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Show(ShowArgs),
+    /// Create a codebook (or check that it exists with the same config).
+    #[command(after_help = EXIT_CODES_HELP)]
+    Create(CreateArgs),
+    /// Push a safetensors checkpoint as a new entry (with a fingerprint or features), or as
+    /// the codebook's base.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Push(PushArgs),
+    /// Download an entry's checkpoint, or the base, to a file.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Pull(PullArgs),
+    /// Select entries and download their merge to a file.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Merge(MergeArgs),
+    /// Remove an entry, or a whole codebook (with --yes).
+    #[command(after_help = EXIT_CODES_HELP)]
+    Rm(RmArgs),
+    /// Storage figures per codebook and the server's upload, deduplication and merge counters.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Stats(StatsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct LsArgs {
+    /// A codebook: list its entries instead of the codebooks.
+    pub codebook: Option<String>,
+    /// Entries with a seq above this only.
+    #[arg(long, requires = "codebook")]
+    pub after: Option<u64>,
+    /// At most this many entries.
+    #[arg(long, requires = "codebook")]
+    pub limit: Option<u64>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct ShowArgs {
+    pub codebook: String,
+    /// An entry's seq: show the entry instead of the codebook.
+    pub seq: Option<u64>,
+    /// With a seq: include the entry's stored fingerprint.
+    #[arg(long, requires = "seq")]
+    pub fingerprint: bool,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct CreateArgs {
+    pub codebook: String,
+    /// The config as JSON, or @FILE to read it from a file (spec §3 fields).
+    #[arg(long)]
+    pub config: Option<String>,
+    /// Sets `preset` (e.g. paper, released) over --config.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Sets `fingerprint_dim` over --config.
+    #[arg(long)]
+    pub fingerprint_dim: Option<u64>,
+    /// Sets `feature_dim` over --config (entries may then be pushed with --features).
+    #[arg(long)]
+    pub feature_dim: Option<u64>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct PushArgs {
+    pub codebook: String,
+    /// The safetensors checkpoint to upload (streamed).
+    pub file: PathBuf,
+    /// The fingerprint: a JSON file (an array, or `{"fingerprint": [...]}` as `show
+    /// --fingerprint` prints it), or a comma-separated list of numbers.
+    #[arg(long, conflicts_with_all = ["features", "base"], required_unless_present_any = ["features", "base"])]
+    pub fingerprint: Option<String>,
+    /// Features to be projected by the server (codebooks with `feature_dim`): a JSON file or a
+    /// comma-separated list of numbers.
+    #[arg(long, conflicts_with = "base")]
+    pub features: Option<String>,
+    /// Metadata: a JSON object, or @FILE.
+    #[arg(long, conflicts_with = "base")]
+    pub metadata: Option<String>,
+    /// A seq, or `base`: tensors missing from FILE are inherited from it.
+    #[arg(long, conflicts_with = "base")]
+    pub parent: Option<String>,
+    /// Idempotency key: pushing again with the same key and content returns the first entry.
+    #[arg(long, conflicts_with = "base")]
+    pub key: Option<String>,
+    /// Store FILE as the codebook's base checkpoint instead of as an entry.
+    #[arg(long)]
+    pub base: bool,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct PullArgs {
+    pub codebook: String,
+    /// An entry's seq, or `base`.
+    pub what: String,
+    /// Where to write it; default `entry-<seq>.safetensors` or `base.safetensors`.
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    pub codebook: String,
+    /// Where to write the merged checkpoint.
+    #[arg(short, long, default_value = "merged.safetensors")]
+    pub output: PathBuf,
+    /// Selection strategy: leverage, recent, random, kmeans++, explicit, ... (default: the
+    /// codebook's).
+    #[arg(long)]
+    pub strategy: Option<String>,
+    /// How many entries to merge.
+    #[arg(short, long)]
+    pub k: Option<u64>,
+    /// Seed for the random strategies.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Seqs for `explicit`, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub seqs: Option<Vec<u64>>,
+    /// `leverage`, `uniform`, or comma-separated numbers (one per selected entry).
+    #[arg(long)]
+    pub weights: Option<String>,
+    #[arg(long)]
+    pub lambda: Option<f64>,
+    /// `rows` or `top_k`.
+    #[arg(long)]
+    pub normalization: Option<String>,
+    #[arg(long)]
+    pub center: Option<bool>,
+    /// Merge method: sign_consistent, ties, linear, ...
+    #[arg(long)]
+    pub method: Option<String>,
+    #[arg(long)]
+    pub renormalize: Option<bool>,
+    #[arg(long)]
+    pub density: Option<f64>,
+    #[arg(long)]
+    pub scale: Option<f64>,
+    /// Only these tensors (names or globs), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub tensors: Option<Vec<String>>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct RmArgs {
+    pub codebook: String,
+    /// The entry to remove; without it the whole codebook goes (needs --yes).
+    pub seq: Option<u64>,
+    /// Confirm removing a whole codebook and everything only it references.
+    #[arg(long)]
+    pub yes: bool,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct StatsArgs {
+    /// Only this codebook.
+    pub codebook: Option<String>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+/// Runs one client subcommand and returns the process exit code; errors are printed here.
+pub async fn run(cmd: ClientCommand) -> i32 {
+    match commands::run(cmd).await {
+        Ok(()) => EXIT_OK,
+        Err(e) => {
+            eprintln!("codemerge: {e}");
+            e.exit_code()
+        }
+    }
+}

@@ -1,0 +1,531 @@
+//! The client subcommands, run as a user runs them: the real binary's `serve` on a free port and
+//! `codemerge <subcommand>` processes against it, checking what they print, the files they
+//! write (byte for byte) and their exit codes.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::*;
+use serde_json::{json, Value};
+
+struct Out {
+    code: i32,
+    stdout: String,
+    stderr: String,
+}
+
+impl Out {
+    fn json(&self) -> Value {
+        serde_json::from_str(&self.stdout)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.stdout))
+    }
+}
+
+/// Runs `codemerge args...` in `dir` against `url`, with no token and no proxy from the
+/// environment of whoever runs the tests.
+fn run_at(url: &str, dir: &Path, args: &[&str]) -> Out {
+    let o = Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(args)
+        .current_dir(dir)
+        .env("CODEMERGE_URL", url)
+        .env_remove("CODEMERGE_TOKEN")
+        .env("NO_PROXY", "*")
+        .env("no_proxy", "*")
+        .output()
+        .expect("the binary runs");
+    Out {
+        code: o.status.code().expect("exited, not killed"),
+        stdout: String::from_utf8_lossy(&o.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&o.stderr).into_owned(),
+    }
+}
+
+/// Runs and expects exit code `want`.
+fn cm(s: &Server, dir: &Path, want: i32, args: &[&str]) -> Out {
+    let out = run_at(&s.base, dir, args);
+    assert_eq!(
+        out.code, want,
+        "codemerge {args:?}\nstdout: {}\nstderr: {}",
+        out.stdout, out.stderr
+    );
+    out
+}
+
+fn base_checkpoint() -> Vec<u8> {
+    safetensors_file(&[f32_tensor("w", &BASE), i64_tensor("steps", &[0, 7])])
+}
+
+#[tokio::test]
+async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Server::start(&tmp.path().join("data"));
+    let d = tmp.path();
+
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "create",
+            "ex",
+            "--fingerprint-dim",
+            "3",
+            "--config",
+            r#"{"lambda": 0.5}"#,
+        ],
+    );
+    assert_eq!(out.stdout.trim(), "created codebook ex");
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "create",
+            "ex",
+            "--fingerprint-dim",
+            "3",
+            "--config",
+            r#"{"lambda": 0.5}"#,
+        ],
+    );
+    assert_eq!(out.stdout.trim(), "codebook ex exists with this config");
+
+    let base = base_checkpoint();
+    std::fs::write(d.join("base.safetensors"), &base).unwrap();
+    let ckpts: Vec<Vec<u8>> = (0..3).map(example_checkpoint).collect();
+    for (i, c) in ckpts.iter().enumerate() {
+        std::fs::write(d.join(format!("step{i}.safetensors")), c).unwrap();
+    }
+    cm(&s, d, 0, &["push", "ex", "base.safetensors", "--base"]);
+
+    // A fingerprint as a comma list, as a JSON array file, and as `show --fingerprint` prints it.
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "push",
+            "ex",
+            "step0.safetensors",
+            "--fingerprint",
+            "1,0,2",
+            "--metadata",
+            r#"{"frame": 100}"#,
+            "--key",
+            "k1",
+        ],
+    );
+    assert!(out.stdout.starts_with("entry 1 of ex: "), "{}", out.stdout);
+    std::fs::write(d.join("fp2.json"), "[0, 1, 1]").unwrap();
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "push",
+            "ex",
+            "step1.safetensors",
+            "--fingerprint",
+            "fp2.json",
+            "--json",
+        ],
+    );
+    assert_eq!(out.json()["seq"], json!(2));
+    std::fs::write(d.join("fp3.json"), r#"{"fingerprint": [2, 1, 0]}"#).unwrap();
+    cm(
+        &s,
+        d,
+        0,
+        &[
+            "push",
+            "ex",
+            "step2.safetensors",
+            "--fingerprint",
+            "fp3.json",
+        ],
+    );
+    // A retried push with the same key returns the first entry and stores nothing.
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "push",
+            "ex",
+            "step0.safetensors",
+            "--fingerprint",
+            "1,0,2",
+            "--metadata",
+            r#"{"frame": 100}"#,
+            "--key",
+            "k1",
+        ],
+    );
+    assert_eq!(
+        out.stdout.trim(),
+        "entry 1 of ex (already pushed with this key; nothing stored)"
+    );
+
+    let out = cm(&s, d, 0, &["ls"]);
+    let row = out
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("ex "))
+        .expect("a row for ex");
+    assert_eq!(row.split_whitespace().nth(1), Some("3"), "{row}");
+    assert_eq!(
+        cm(&s, d, 0, &["ls", "--json"]).json()["codebooks"][0]["stats"]["entries"],
+        json!(3)
+    );
+    let out = cm(&s, d, 0, &["ls", "ex"]);
+    let seqs: Vec<&str> = out
+        .stdout
+        .lines()
+        .skip(1)
+        .map(|l| l.split_whitespace().next().unwrap())
+        .collect();
+    assert_eq!(seqs, ["1", "2", "3"]);
+    assert!(
+        out.stdout
+            .lines()
+            .nth(1)
+            .unwrap()
+            .ends_with(r#"{"frame":100}"#),
+        "{}",
+        out.stdout
+    );
+    let page = cm(
+        &s,
+        d,
+        0,
+        &["ls", "ex", "--after", "1", "--limit", "1", "--json"],
+    )
+    .json();
+    assert_eq!(page["entries"].as_array().unwrap().len(), 1);
+    assert_eq!(page["entries"][0]["seq"], json!(2));
+
+    let shown = cm(&s, d, 0, &["show", "ex", "1", "--fingerprint"]).json();
+    assert_eq!(shown["fingerprint"], json!([1.0, 0.0, 2.0]));
+    assert_eq!(shown["metadata"], json!({"frame": 100}));
+    assert_eq!(
+        cm(&s, d, 0, &["show", "ex"]).json()["config"]["fingerprint_dim"],
+        json!(3)
+    );
+    // What `show --fingerprint` prints can be pushed back as a fingerprint file.
+    std::fs::write(d.join("shown.json"), shown.to_string()).unwrap();
+    let again = cm(
+        &s,
+        d,
+        0,
+        &[
+            "push",
+            "ex",
+            "step0.safetensors",
+            "--fingerprint",
+            "shown.json",
+            "--json",
+        ],
+    )
+    .json();
+    assert_eq!(again["seq"], json!(4));
+    assert_eq!(
+        again["stored_bytes"],
+        json!(0),
+        "the same checkpoint is deduplicated"
+    );
+
+    // Downloads are byte for byte what was uploaded; the default names follow the server's.
+    cm(&s, d, 0, &["pull", "ex", "2", "-o", "got2.safetensors"]);
+    assert_eq!(std::fs::read(d.join("got2.safetensors")).unwrap(), ckpts[1]);
+    std::fs::remove_file(d.join("base.safetensors")).unwrap();
+    let out = cm(&s, d, 0, &["pull", "ex", "base"]);
+    assert!(
+        out.stdout.starts_with("wrote base.safetensors"),
+        "{}",
+        out.stdout
+    );
+    assert_eq!(std::fs::read(d.join("base.safetensors")).unwrap(), base);
+    cm(&s, d, 0, &["pull", "ex", "3"]);
+    assert_eq!(
+        std::fs::read(d.join("entry-3.safetensors")).unwrap(),
+        ckpts[2]
+    );
+
+    // A delta push: only `w`, the rest inherited from the base.
+    let delta = safetensors_file(&[f32_tensor("w", &W[2])]);
+    std::fs::write(d.join("delta.safetensors"), &delta).unwrap();
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "push",
+            "ex",
+            "delta.safetensors",
+            "--fingerprint",
+            "1,1,1",
+            "--parent",
+            "base",
+            "--json",
+        ],
+    );
+    let seq = out.json()["seq"].as_u64().unwrap().to_string();
+    cm(
+        &s,
+        d,
+        0,
+        &["pull", "ex", &seq, "-o", "delta-full.safetensors"],
+    );
+    let full = std::fs::read(d.join("delta-full.safetensors")).unwrap();
+    assert_eq!(read_f32(&full, "w"), W[2]);
+    let st = safetensors::SafeTensors::deserialize(&full).unwrap();
+    let base_st = safetensors::SafeTensors::deserialize(&base).unwrap();
+    assert_eq!(
+        st.tensor("steps").unwrap().data(),
+        base_st.tensor("steps").unwrap().data()
+    );
+
+    // The merge file is the one the server's GET form gives for the same selection.
+    let out = cm(
+        &s,
+        d,
+        0,
+        &[
+            "merge",
+            "ex",
+            "--strategy",
+            "explicit",
+            "--seqs",
+            "1,2",
+            "--weights",
+            "0.5,0.5",
+            "--method",
+            "linear",
+            "--json",
+        ],
+    );
+    let m = out.json();
+    assert_eq!(m["selected"], json!([1, 2]));
+    assert_eq!(m["weights"], json!([0.5, 0.5]));
+    assert_eq!(m["method"], json!("linear"));
+    let merged = std::fs::read(d.join("merged.safetensors")).unwrap();
+    assert_eq!(m["bytes"], json!(merged.len()));
+    let want = client()
+        .get(s.url(
+            "/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2&weights=0.5,0.5&method=linear",
+        ))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    assert_eq!(merged, want.to_vec());
+    let w: Vec<f64> = (0..6)
+        .map(|i| 0.5 * (W[0][i] as f64 + W[1][i] as f64))
+        .collect();
+    assert_close(&read_f32(&merged, "w"), &w, 1e-6);
+    let out = cm(
+        &s,
+        d,
+        0,
+        &["merge", "ex", "-k", "2", "-o", "top2.safetensors"],
+    );
+    assert!(out.stdout.starts_with("merged entries "), "{}", out.stdout);
+    assert!(
+        out.stdout.contains("into top2.safetensors"),
+        "{}",
+        out.stdout
+    );
+
+    // Stats: the codebook's figures and the server's counters (every checkpoint byte sent).
+    let stats = cm(&s, d, 0, &["stats", "--json"]).json();
+    assert_eq!(stats["codebooks"][0]["stats"]["entries"], json!(5));
+    let sent =
+        base.len() + ckpts.iter().map(Vec::len).sum::<usize>() + 2 * ckpts[0].len() + delta.len();
+    assert_eq!(
+        stats["server"]["codemerge_uploaded_bytes_total"],
+        json!(sent)
+    );
+    // (The merge counters are recorded by the producer after its last piece, so they may lag
+    // the client by a moment; tests/observability.rs waits for them.)
+    assert!(stats["server"]["codemerge_merges_total"].is_u64());
+    let out = cm(&s, d, 0, &["stats"]);
+    assert!(
+        out.stdout.contains("(all)") && out.stdout.contains("saved by deduplication"),
+        "{}",
+        out.stdout
+    );
+
+    // Removing: an entry, then (only with --yes) the codebook.
+    assert_eq!(
+        cm(&s, d, 0, &["rm", "ex", "2"]).stdout.trim(),
+        "removed entry 2 of ex"
+    );
+    let out = cm(&s, d, 1, &["show", "ex", "2"]);
+    assert!(
+        out.stderr.contains("entry_not_found") && out.stderr.contains("HTTP 404"),
+        "{}",
+        out.stderr
+    );
+    cm(&s, d, 2, &["rm", "ex"]);
+    cm(&s, d, 0, &["rm", "ex", "--yes"]);
+    assert_eq!(
+        cm(&s, d, 0, &["ls", "--json"]).json()["codebooks"],
+        json!([])
+    );
+}
+
+#[test]
+fn a_checkpoint_of_several_chunks_goes_up_and_comes_back_byte_for_byte() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Server::start(&tmp.path().join("data"));
+    let d = tmp.path();
+    // 9 MiB of f32: three 4 MiB chunks, several 1 MiB reads and many response pieces.
+    let values: Vec<f32> = (0..(9 << 18)).map(|i| (i % 1000) as f32 * 0.25).collect();
+    let big = safetensors_file(&[f32_tensor("big", &values)]);
+    std::fs::write(d.join("big.safetensors"), &big).unwrap();
+    cm(&s, d, 0, &["create", "big", "--fingerprint-dim", "2"]);
+    cm(
+        &s,
+        d,
+        0,
+        &["push", "big", "big.safetensors", "--fingerprint", "0.5,-1"],
+    );
+    cm(&s, d, 0, &["pull", "big", "1", "-o", "back.safetensors"]);
+    assert!(std::fs::read(d.join("back.safetensors")).unwrap() == big);
+    assert!(!d.join("back.safetensors.partial").exists());
+}
+
+#[test]
+fn exit_codes_tell_refusals_usage_errors_and_unreachable_servers_apart() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tokens = tmp.path().join("tokens.json");
+    std::fs::write(&tokens, r#"[{"token": "cli-secret", "role": "admin"}]"#).unwrap();
+    let s = Server::start_with(
+        &tmp.path().join("data"),
+        &["--tokens", tokens.to_str().unwrap()],
+    );
+    let d = tmp.path();
+
+    // 401 without the token; with it (flag or env), the request goes through.
+    let out = cm(&s, d, 1, &["ls"]);
+    assert!(
+        out.stderr.contains("unauthorized") && out.stderr.contains("HTTP 401"),
+        "{}",
+        out.stderr
+    );
+    cm(&s, d, 0, &["ls", "--token", "cli-secret"]);
+    let o = Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["create", "c", "--fingerprint-dim", "2"])
+        .env("CODEMERGE_URL", &s.base)
+        .env("CODEMERGE_TOKEN", "cli-secret")
+        .env("NO_PROXY", "*")
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+
+    // 404s: the server's code and message are printed, exit 1, no file left behind.
+    let out = cm(
+        &s,
+        d,
+        1,
+        &[
+            "pull",
+            "c",
+            "7",
+            "--token",
+            "cli-secret",
+            "-o",
+            "x.safetensors",
+        ],
+    );
+    assert!(out.stderr.contains("entry_not_found"), "{}", out.stderr);
+    assert!(!d.join("x.safetensors").exists() && !d.join("x.safetensors.partial").exists());
+    let out = cm(&s, d, 1, &["show", "nope", "--token", "cli-secret"]);
+    assert!(out.stderr.contains("codebook_not_found"), "{}", out.stderr);
+    // 422 is a refusal too.
+    std::fs::write(d.join("c.safetensors"), example_checkpoint(0)).unwrap();
+    let out = cm(
+        &s,
+        d,
+        1,
+        &[
+            "push",
+            "c",
+            "c.safetensors",
+            "--fingerprint",
+            "1,2,3",
+            "--token",
+            "cli-secret",
+        ],
+    );
+    assert!(out.stderr.contains("HTTP 422"), "{}", out.stderr);
+
+    // Usage errors, found by the argument parser or by the CLI before anything is sent: 2.
+    cm(&s, d, 2, &["push", "c", "c.safetensors"]); // no fingerprint
+    cm(
+        &s,
+        d,
+        2,
+        &[
+            "push",
+            "c",
+            "missing.safetensors",
+            "--fingerprint",
+            "1,2",
+            "--token",
+            "cli-secret",
+        ],
+    );
+    cm(
+        &s,
+        d,
+        2,
+        &["push", "c", "c.safetensors", "--fingerprint", "one,two"],
+    );
+    cm(
+        &s,
+        d,
+        2,
+        &[
+            "push",
+            "c",
+            "c.safetensors",
+            "--fingerprint",
+            "1,2",
+            "--metadata",
+            "{oops",
+        ],
+    );
+    cm(&s, d, 2, &["pull", "c", "latest"]);
+    cm(&s, d, 2, &["show", "bad name"]);
+    cm(&s, d, 2, &["frobnicate"]);
+    assert!(cm(&s, d, 0, &["merge", "--help"])
+        .stdout
+        .contains("Exit codes"));
+
+    // Nothing listening: 3, with a message that names the URL.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let url = format!("http://127.0.0.1:{port}");
+    let out = run_at(&url, d, &["ls"]);
+    assert_eq!(out.code, 3, "{}", out.stderr);
+    assert!(
+        out.stderr.contains("cannot reach") && out.stderr.contains(&url),
+        "{}",
+        out.stderr
+    );
+    let log = s.log.lock().unwrap().join("\n");
+    assert!(!log.contains("cli-secret"), "the token was logged");
+}
