@@ -508,6 +508,7 @@ fn exit_codes_tell_refusals_usage_errors_and_unreachable_servers_apart() {
     cm(&s, d, 2, &["pull", "c", "latest"]);
     cm(&s, d, 2, &["show", "bad name"]);
     cm(&s, d, 2, &["frobnicate"]);
+    assert_eq!(run_at("https://127.0.0.1:1", d, &["ls"]).code, 2);
     assert!(cm(&s, d, 0, &["merge", "--help"])
         .stdout
         .contains("Exit codes"));

@@ -61,9 +61,11 @@ pub struct Client {
 impl Client {
     pub fn new(url: &str, token: Option<String>) -> Result<Client> {
         let base = url.trim_end_matches('/').to_string();
-        if !(base.starts_with("http://") || base.starts_with("https://")) {
+        // Built without TLS (lean reqwest features): refuse https:// plainly rather than fail
+        // later with a transport error that reads like an unreachable server.
+        if !base.starts_with("http://") {
             return Err(usage(format!(
-                "--url must start with http:// (got `{url}`)"
+                "--url must start with http:// (got `{url}`); this client speaks plain HTTP, so reach a TLS server through a local proxy or tunnel"
             )));
         }
         let http = reqwest::Client::builder()
