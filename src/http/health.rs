@@ -12,10 +12,10 @@ pub async fn healthz() -> &'static str {
 
 pub async fn metrics(State(app): State<AppState>) -> Response {
     let svc = app.svc.clone();
-    let codebooks = tokio::task::spawn_blocking(move || svc.list_codebooks())
+    let (codebooks, memory) = super::blocking(move || (svc.list_codebooks(), svc.memory()))
         .await
         .unwrap_or_default();
-    let mut text = app.metrics.render(&codebooks);
+    let mut text = app.metrics.render(&codebooks, &memory);
     let (hits, misses) = app.svc.merge_cache_stats();
     text.push_str(&format!(
         "# HELP codemerge_merge_cache_hits_total Merges answered from the cache of recent outputs.\n# TYPE codemerge_merge_cache_hits_total counter\ncodemerge_merge_cache_hits_total {hits}\n# HELP codemerge_merge_cache_misses_total Merges computed.\n# TYPE codemerge_merge_cache_misses_total counter\ncodemerge_merge_cache_misses_total {misses}\n"

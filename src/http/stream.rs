@@ -21,7 +21,7 @@ where
 {
     let (tx, rx) = mpsc::channel::<Result<Bytes, std::io::Error>>(DOWNLOAD_DEPTH);
     let handle = tokio::runtime::Handle::current();
-    tokio::task::spawn_blocking(move || {
+    super::blocking(move || {
         let mut emit = |b: Bytes| {
             // Blocking threads may wait on the runtime: the send, bounded by the stall timeout.
             match handle.block_on(tokio::time::timeout(stall, tx.send(Ok(b)))) {
