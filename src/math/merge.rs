@@ -462,16 +462,19 @@ fn sign_consistent_block(
     );
     for (i, x) in xs.iter().enumerate().rev() {
         let fi = i as f64;
-        // Slices of length n: the bounds checks go, and the loop vectorises.
+        // Slices of length n: the bounds checks go, and the loop vectorises. Conditions become
+        // 0/1 factors (LLVM otherwise emits a branch for some of these selects).
         let x = &x[..n];
         for e in 0..n {
             let v = x[e];
-            let (p, q) = (v > 0.0, v < 0.0);
-            pos[e] += p as u8 as f64;
-            neg[e] += q as u8 as f64;
-            first_pos[e] = if p { fi } else { first_pos[e] };
-            first_neg[e] = if q { fi } else { first_neg[e] };
-            first_zero[e] = if !p && !q { fi } else { first_zero[e] };
+            let p = (v > 0.0) as u8 as f64;
+            let q = (v < 0.0) as u8 as f64;
+            let z = 1.0 - p - q;
+            pos[e] += p;
+            neg[e] += q;
+            first_pos[e] += p * (fi - first_pos[e]);
+            first_neg[e] += q * (fi - first_neg[e]);
+            first_zero[e] += z * (fi - first_zero[e]);
         }
     }
     // The majority sign has the largest count; among equal counts the one whose first
@@ -483,9 +486,11 @@ fn sign_consistent_block(
         let kp = pos[e] * (k + 1.0) + (k - first_pos[e]);
         let kn = neg[e] * (k + 1.0) + (k - first_neg[e]);
         let kz = (k - pos[e] - neg[e]) * (k + 1.0) + (k - first_zero[e]);
-        let s = if kp > kn { 1.0 } else { -1.0 };
-        let best = if kp > kn { kp } else { kn };
-        maj[e] = if kz > best { 0.0 } else { s };
+        let p_wins = (kp > kn) as u8 as f64;
+        let best = kn + p_wins * (kp - kn);
+        let s = 2.0 * p_wins - 1.0;
+        let z_wins = (kz > best) as u8 as f64;
+        maj[e] = (1.0 - z_wins) * s;
     }
     let mut kept_w = [0.0f64; BLOCK];
     let kept_w = &mut kept_w[..n];
@@ -495,9 +500,9 @@ fn sign_consistent_block(
         for e in 0..n {
             let v = x[e];
             let sign = (v > 0.0) as u8 as f64 - (v < 0.0) as u8 as f64;
-            let keep = sign == maj[e];
-            merged[e] += if keep { w * v } else { 0.0 };
-            kept_w[e] += if keep { w } else { 0.0 };
+            let keep = (sign == maj[e]) as u8 as f64;
+            merged[e] += keep * (w * v);
+            kept_w[e] += keep * w;
         }
     }
     if renormalize {
