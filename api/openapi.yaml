@@ -268,6 +268,8 @@ paths:
             `invalid_safetensors` (malformed or truncated file), `schema_mismatch` (names the
             first differing tensor), `non_finite_value` (NaN or infinity in a float tensor),
             `invalid_upload`.
+        '429':
+          $ref: '#/components/responses/TooManyUploads'
         '500':
           $ref: '#/components/responses/Internal'
         '507':
@@ -388,6 +390,8 @@ paths:
             `invalid_upload` (a part missing, repeated or unknown; `features` on a codebook
             without `feature_dim`; metadata not a JSON object; an unknown `parent` seq; a bad
             `key`).
+        '429':
+          $ref: '#/components/responses/TooManyUploads'
         '500':
           $ref: '#/components/responses/Internal'
         '507':
@@ -1023,6 +1027,19 @@ components:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
+    TooManyUploads:
+      description: >-
+        `too_many_uploads`: the server is already receiving `--max-concurrent-uploads` uploads
+        (default 16); nothing was read or stored. Retry after the `Retry-After` seconds.
+      headers:
+        Retry-After:
+          description: Seconds to wait before retrying.
+          schema:
+            type: integer
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
   schemas:
     Error:
       description: The one error body of the API, for every 4xx and 5xx the server itself writes.
@@ -1078,6 +1095,7 @@ components:
         - internal
         - data_corrupted
         - insufficient_storage
+        - too_many_uploads
       x-codemerge-status:
         invalid_request: 400
         invalid_name: 400
@@ -1104,6 +1122,7 @@ components:
         internal: 500
         data_corrupted: 500
         insufficient_storage: 507
+        too_many_uploads: 429
     Safetensors:
       description: >-
         A safetensors file: an 8-byte little-endian header length, a JSON header, then the

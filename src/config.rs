@@ -42,6 +42,9 @@ pub struct ServeArgs {
     /// Largest JSON body or small multipart part (fingerprint, features, metadata), in bytes.
     #[arg(long, env = "CODEMERGE_MAX_JSON_BYTES", default_value_t = 64 << 20)]
     pub max_json_bytes: usize,
+    /// Uploads (entries, base) received at once; one more is answered 429 `too_many_uploads`.
+    #[arg(long, env = "CODEMERGE_MAX_CONCURRENT_UPLOADS", default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..4096))]
+    pub max_concurrent_uploads: u64,
     /// Largest safetensors JSON header, in bytes (the reference crate's limit by default).
     #[arg(
         long,

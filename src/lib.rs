@@ -28,6 +28,9 @@ pub fn open_app(
     let svc = Service::open(engines, limits)?;
     let state = AppState {
         svc: svc.clone(),
+        uploads: Arc::new(tokio::sync::Semaphore::new(
+            http_limits.max_concurrent_uploads,
+        )),
         limits: http_limits,
         auth: Arc::new(auth),
         metrics: Arc::new(Metrics::default()),

@@ -44,6 +44,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let http_limits = HttpLimits {
         max_upload_bytes: args.max_upload_bytes,
         max_json_bytes: args.max_json_bytes,
+        max_concurrent_uploads: args.max_concurrent_uploads as usize,
     };
     let data_dir = args.data_dir.clone();
     let (app, _svc) = tokio::task::spawn_blocking(move || {

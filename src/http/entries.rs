@@ -51,6 +51,7 @@ pub async fn create_entry(
     Path(name): Path<String>,
     mut multipart: Multipart,
 ) -> Result<Response, ApiError> {
+    let _permit = app.upload_permit()?;
     let (tx, mut rx) = mpsc::channel::<Msg>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<_, Error> {
@@ -141,6 +142,7 @@ pub async fn put_base(
     Path(name): Path<String>,
     body: Body,
 ) -> Result<Response, ApiError> {
+    let _permit = app.upload_permit()?;
     let (tx, mut rx) = mpsc::channel::<Option<Bytes>>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<Option<(bool, u64)>, Error> {

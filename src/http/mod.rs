@@ -27,6 +27,8 @@ pub struct HttpLimits {
     pub max_upload_bytes: u64,
     /// JSON bodies and small multipart parts.
     pub max_json_bytes: usize,
+    /// Uploads (entries, base) received at once; one more is answered 429.
+    pub max_concurrent_uploads: usize,
 }
 
 impl Default for HttpLimits {
@@ -34,6 +36,7 @@ impl Default for HttpLimits {
         HttpLimits {
             max_upload_bytes: 16 << 30,
             max_json_bytes: 64 << 20,
+            max_concurrent_uploads: 16,
         }
     }
 }
@@ -44,6 +47,20 @@ pub struct AppState {
     pub limits: HttpLimits,
     pub auth: Arc<auth::Auth>,
     pub metrics: Arc<metrics::Metrics>,
+    /// One permit per upload in progress (`max_concurrent_uploads` of them).
+    pub uploads: Arc<tokio::sync::Semaphore>,
+}
+
+impl AppState {
+    /// A permit for one upload, held until its answer; 429 when all are taken. Refusing at
+    /// once (rather than queueing) keeps a burst of large uploads from holding sockets and
+    /// memory while they wait; the client retries after `Retry-After`.
+    pub(crate) fn upload_permit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+        self.uploads
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ApiError::too_many_uploads(self.limits.max_concurrent_uploads))
+    }
 }
 
 /// Every route, as (method, path) in OpenAPI's spelling; `tests/openapi.rs` checks that

@@ -248,3 +248,52 @@ pub fn assert_close(got: &[f32], want: &[f64], tol: f64) {
         );
     }
 }
+
+/// Sends the head of a multipart entry upload (fingerprint `fp`, then `checkpoint`) and the
+/// first `cut` bytes of its body on a raw socket, and returns the socket: an upload in
+/// progress for as long as the socket is held.
+pub fn partial_upload(
+    s: &Server,
+    name: &str,
+    fp: &str,
+    checkpoint: &[u8],
+    cut: usize,
+) -> std::net::TcpStream {
+    use std::io::Write;
+    let boundary = "XcodemergeX";
+    let mut body = Vec::new();
+    body.extend_from_slice(
+        format!(
+            "--{boundary}\r\nContent-Disposition: form-data; name=\"fingerprint\"\r\n\r\n{fp}\r\n"
+        )
+        .as_bytes(),
+    );
+    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"checkpoint\"; filename=\"c\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
+    body.extend_from_slice(checkpoint);
+    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
+    let addr = s.base.trim_start_matches("http://");
+    let mut sock = std::net::TcpStream::connect(addr).unwrap();
+    let head = format!(
+        "POST /v1/codebooks/{name}/entries HTTP/1.1\r\nHost: {addr}\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    sock.write_all(head.as_bytes()).unwrap();
+    sock.write_all(&body[..cut.min(body.len())]).unwrap();
+    sock.flush().unwrap();
+    sock
+}
+
+/// Polls `cond` every 20 ms until it holds or `timeout` passes; returns whether it held. For
+/// server-side effects nothing can be awaited on (a cleanup after a disconnect).
+pub async fn eventually(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        if cond() {
+            return true;
+        }
+        if std::time::Instant::now() > deadline {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
