@@ -58,6 +58,10 @@ pub struct ServeArgs {
     /// Largest `gaussian` projection matrix a codebook may hold in memory, in bytes.
     #[arg(long, env = "CODEMERGE_MAX_PROJECTION_BYTES", default_value_t = 1 << 30)]
     pub max_projection_bytes: usize,
+    /// Free disk an upload must leave, in bytes; below it uploads answer 507. Headroom for the
+    /// index, which must never meet a full disk.
+    #[arg(long, env = "CODEMERGE_MIN_FREE_BYTES", default_value_t = 128 << 20)]
+    pub min_free_bytes: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

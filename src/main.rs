@@ -39,6 +39,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_header_bytes: args.max_header_bytes,
         max_tensors: args.max_tensors,
         max_projection_bytes: args.max_projection_bytes,
+        min_free_bytes: args.min_free_bytes,
         ..Limits::default()
     };
     let http_limits = HttpLimits {

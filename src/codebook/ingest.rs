@@ -39,10 +39,9 @@ pub struct ChunkSink {
     chunk_sizes: BTreeMap<ChunkId, u64>,
     /// Written but not yet durable: published together before the commit.
     staged: Vec<Staged>,
-}
-
-fn sink_err(e: Error) -> SafetensorsError {
-    SafetensorsError::Sink(e.to_string())
+    /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
+    /// reader only carries a message, and a full disk (507) must not turn into a 422.
+    failed: Option<Error>,
 }
 
 impl ChunkSink {
@@ -59,7 +58,15 @@ impl ChunkSink {
             raw_header_bytes: 0,
             chunk_sizes: BTreeMap::new(),
             staged: Vec::new(),
+            failed: None,
         }
+    }
+
+    /// Keeps `e` for [`CheckpointIngest`] and hands the stream reader its message.
+    fn sink_err(&mut self, e: Error) -> SafetensorsError {
+        let msg = e.to_string();
+        self.failed = Some(e);
+        SafetensorsError::Sink(msg)
     }
 
     /// Writes `data` as a chunk (pinned until this upload ends) and returns its id. It becomes
@@ -68,6 +75,9 @@ impl ChunkSink {
         let id = ChunkId::of(data);
         if self.chunk_sizes.contains_key(&id) {
             return Ok(id);
+        }
+        if !self.svc.chunks().contains(&id)? {
+            self.svc.ensure_room(data.len() as u64)?;
         }
         self.pins.add(id);
         self.staged.push(self.svc.chunks().stage(&id, data)?);
@@ -123,12 +133,13 @@ impl TensorSink for ChunkSink {
     ) -> std::result::Result<(), SafetensorsError> {
         if let Some(schema) = &self.schema {
             for t in &header.tensors {
-                schema
-                    .check_tensor(t)
-                    .map_err(|m| sink_err(Error::SchemaMismatch(m)))?;
+                if let Err(m) = schema.check_tensor(t) {
+                    return Err(self.sink_err(Error::SchemaMismatch(m)));
+                }
             }
         }
-        self.raw_header = Some(self.put_chunk(raw_header).map_err(sink_err)?);
+        let id = self.put_chunk(raw_header).map_err(|e| self.sink_err(e))?;
+        self.raw_header = Some(id);
         self.raw_header_bytes = raw_header.len() as u64;
         self.tensors = header
             .tensors
@@ -153,7 +164,7 @@ impl TensorSink for ChunkSink {
             self.buf.extend_from_slice(&bytes[..take]);
             bytes = &bytes[take..];
             if self.buf.len() == CHUNK_BYTES {
-                self.flush(index).map_err(sink_err)?;
+                self.flush(index).map_err(|e| self.sink_err(e))?;
             }
         }
         Ok(())
@@ -164,7 +175,7 @@ impl TensorSink for ChunkSink {
         index: usize,
         _tensor: &TensorInfo,
     ) -> std::result::Result<(), SafetensorsError> {
-        self.flush(index).map_err(sink_err)?;
+        self.flush(index).map_err(|e| self.sink_err(e))?;
         self.buf_start = 0;
         Ok(())
     }
@@ -186,6 +197,14 @@ fn reader_err(e: SafetensorsError) -> Error {
     }
 }
 
+/// The sink's own typed error when it caused `e` (a full disk stays a 507), else the reader's.
+fn typed_err(sink: &mut ChunkSink, e: SafetensorsError) -> Error {
+    match (&e, sink.failed.take()) {
+        (SafetensorsError::Sink(_), Some(typed)) => typed,
+        _ => reader_err(e),
+    }
+}
+
 impl CheckpointIngest {
     pub fn new(svc: Arc<Service>, schema: Option<Arc<Schema>>) -> CheckpointIngest {
         let limits = crate::safetensors::Limits {
@@ -199,12 +218,16 @@ impl CheckpointIngest {
     }
 
     pub fn feed(&mut self, data: &[u8]) -> Result<()> {
-        self.reader.feed(data, &mut self.sink).map_err(reader_err)
+        self.reader
+            .feed(data, &mut self.sink)
+            .map_err(|e| typed_err(&mut self.sink, e))
     }
 
     /// Ends the stream; returns the manifest of what was received.
     pub fn finish(mut self) -> Result<(Manifest, ChunkSink)> {
-        self.reader.finish(&mut self.sink).map_err(reader_err)?;
+        if let Err(e) = self.reader.finish(&mut self.sink) {
+            return Err(typed_err(&mut self.sink, e));
+        }
         let header = self
             .sink
             .raw_header
@@ -215,15 +238,6 @@ impl CheckpointIngest {
             tensors: std::mem::take(&mut self.sink.tensors),
         };
         Ok((manifest, self.sink))
-    }
-}
-
-// A sink error may wrap a typed domain error (schema, NaN); keep its message, pick the code.
-fn classify(e: Error) -> Error {
-    match e {
-        Error::InvalidUpload(m) if m.contains("schema") => Error::SchemaMismatch(m),
-        Error::InvalidUpload(m) if m.contains("NaN or infinite") => Error::NonFinite(m),
-        other => other,
     }
 }
 
@@ -317,7 +331,7 @@ impl EntryUpload {
 
     pub fn checkpoint_data(&mut self, data: &[u8]) -> Result<()> {
         match &mut self.checkpoint {
-            Some(c) => c.feed(data).map_err(classify),
+            Some(c) => c.feed(data),
             None => Err(Error::Internal("checkpoint data before its start".into())),
         }
     }
@@ -327,7 +341,7 @@ impl EntryUpload {
             .checkpoint
             .take()
             .ok_or_else(|| Error::Internal("checkpoint end before its start".into()))?;
-        self.checkpoint_done = Some(c.finish().map_err(classify)?);
+        self.checkpoint_done = Some(c.finish()?);
         Ok(())
     }
 
@@ -592,7 +606,7 @@ impl EntryUpload {
                 }
             }
         }
-        if let Err(e) = sink.publish() {
+        if let Err(e) = sink.publish().and_then(|()| self.svc.ensure_room(0)) {
             state.scores.remove(seq);
             return Err(e);
         }
@@ -715,13 +729,13 @@ impl BaseUpload {
     }
 
     pub fn feed(&mut self, data: &[u8]) -> Result<()> {
-        self.ingest.feed(data).map_err(classify)
+        self.ingest.feed(data)
     }
 
     /// Returns whether this codebook had no base before, and the base's size in bytes.
     pub fn finish(self) -> Result<(bool, u64)> {
         let name = self.cb.name.clone();
-        let (manifest, mut sink) = self.ingest.finish().map_err(classify)?;
+        let (manifest, mut sink) = self.ingest.finish()?;
         let mut state = self.cb.lock();
         let new_schema = Schema::of(
             &manifest
@@ -786,6 +800,7 @@ impl BaseUpload {
         record.base = Some(manifest_id);
         record.base_logical_bytes = manifest.logical_bytes();
         sink.publish()?;
+        self.svc.ensure_room(0)?;
         self.svc.commit(&name, vec![], &deltas, Some(&mut record))?;
         state.record = record;
         if schema_arc.is_some() {

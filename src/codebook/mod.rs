@@ -42,6 +42,11 @@ pub struct Limits {
     pub max_metadata_bytes: usize,
     /// Gaussian projection matrices above this are refused (suggesting srht).
     pub max_projection_bytes: usize,
+    /// Writes that would leave less free disk than this are refused with 507. The headroom is
+    /// for the index: sled 0.34 poisons itself on ENOSPC (every later write fails until a
+    /// restart, and its in-memory tree keeps the failed batch), so it must never meet a full
+    /// disk. Concurrent uploads can overshoot the check by about one chunk each.
+    pub min_free_bytes: u64,
 }
 
 impl Default for Limits {
@@ -51,6 +56,7 @@ impl Default for Limits {
             max_tensors: 100_000,
             max_metadata_bytes: 64 * 1024,
             max_projection_bytes: 1 << 30,
+            min_free_bytes: 128 << 20,
         }
     }
 }
@@ -208,6 +214,23 @@ impl Service {
 
     pub fn chunks(&self) -> &dyn ChunkStore {
         self.chunks.as_ref()
+    }
+
+    /// Err(Full) unless writing `bytes` more leaves `min_free_bytes` free (see [`Limits`]).
+    /// Called before every chunk write and before every commit that adds data; deletes skip it
+    /// (they free space).
+    pub(crate) fn ensure_room(&self, bytes: u64) -> Result<()> {
+        let Some(free) = self.chunks.available_bytes()? else {
+            return Ok(());
+        };
+        let need = bytes.saturating_add(self.limits.min_free_bytes);
+        if free < need {
+            return Err(Error::Store(StoreError::Full(format!(
+                "{free} bytes free, a write of {bytes} needs {need} (--min-free-bytes = {})",
+                self.limits.min_free_bytes
+            ))));
+        }
+        Ok(())
     }
 
     /// Mark-and-sweep over the chunk files: deletes every chunk that no reference count names.
@@ -394,6 +417,7 @@ impl Service {
             stored_bytes: 0,
         };
         let state = State::new(record.clone(), None, &self.limits)?;
+        self.ensure_room(0)?;
         self.index
             .commit(vec![Op::Put(codebook_key(name), json(&record))])?;
         let view = Self::view(&state);

@@ -198,6 +198,28 @@ impl ChunkStore for FsChunkStore {
         Ok(out)
     }
 
+    fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
+        use std::os::unix::ffi::OsStrExt;
+        let path = std::ffi::CString::new(self.root.as_os_str().as_bytes())
+            .map_err(|_| StoreError::Io("the chunk directory's path has a NUL byte".into()))?;
+        let mut st = std::mem::MaybeUninit::<libc::statvfs>::zeroed();
+        // SAFETY: `path` is a valid C string and `st` a writable statvfs for the call to fill.
+        let rc = unsafe { libc::statvfs(path.as_ptr(), st.as_mut_ptr()) };
+        if rc != 0 {
+            return Err(StoreError::from_io(
+                "reading the free space of the chunk directory",
+                std::io::Error::last_os_error(),
+            ));
+        }
+        // SAFETY: statvfs returned 0, so it filled `st`.
+        let st = unsafe { st.assume_init() };
+        // The field types differ across platforms (u32 on some 32-bit ones).
+        #[allow(clippy::unnecessary_cast)]
+        Ok(Some(
+            (st.f_bavail as u64).saturating_mul(st.f_frsize as u64),
+        ))
+    }
+
     fn clean_temporaries(&self) -> Result<usize, StoreError> {
         let io = |e| StoreError::from_io("cleaning chunk temporaries", e);
         let mut n = 0;

@@ -143,6 +143,9 @@ pub trait ChunkStore: Send + Sync + 'static {
     fn contains(&self, id: &ChunkId) -> Result<bool, StoreError>;
     fn remove(&self, id: &ChunkId) -> Result<(), StoreError>;
     fn list(&self) -> Result<Vec<ChunkId>, StoreError>;
+    /// Bytes still free for writes on the store's disk (and the index's, which lives next to
+    /// it in a data directory); None when the engine cannot tell.
+    fn available_bytes(&self) -> Result<Option<u64>, StoreError>;
     /// Removes what interrupted writes left behind (temporary files).
     fn clean_temporaries(&self) -> Result<usize, StoreError>;
 }

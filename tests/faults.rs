@@ -1,0 +1,297 @@
+//! Faults (spec §5, §6): a full disk answers 507 and loses nothing; a corrupted chunk is caught
+//! by its hash and never served; a client that hangs up mid-download or mid-merge stops the
+//! server's work and leaves no pin behind.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::*;
+use serde_json::json;
+
+/// A small tmpfs mounted for one test, unmounted when dropped (also when the test fails).
+struct Tmpfs {
+    path: PathBuf,
+}
+
+impl Tmpfs {
+    /// Mounts a tmpfs of `size` (e.g. "8m") on a fresh directory under `parent`; Err says why not.
+    fn mount(parent: &Path, size: &str) -> Result<Tmpfs, String> {
+        let path = parent.join("tmpfs");
+        std::fs::create_dir_all(&path).map_err(|e| e.to_string())?;
+        let out = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(&path)
+            .output()
+            .map_err(|e| format!("running mount: {e}"))?;
+        if !out.status.success() {
+            return Err(format!(
+                "mount -t tmpfs failed ({}): {}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr).trim()
+            ));
+        }
+        Ok(Tmpfs { path })
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.path).status();
+    }
+}
+
+fn unique_checkpoint(i: usize, floats: usize) -> Vec<u8> {
+    let v: Vec<f32> = (0..floats).map(|j| (i * floats + j) as f32).collect();
+    safetensors_file(&[f32_tensor("w", &v)])
+}
+
+#[tokio::test]
+async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
+    let dir = tempfile::tempdir().unwrap();
+    let fs = match Tmpfs::mount(dir.path(), "8m") {
+        Ok(fs) => fs,
+        Err(why) if std::env::var("CODEMERGE_SKIP_TMPFS").as_deref() == Ok("1") => {
+            eprintln!("SKIPPED (CODEMERGE_SKIP_TMPFS=1): cannot mount a tmpfs: {why}");
+            return;
+        }
+        Err(why) => panic!(
+            "this test needs to mount a small tmpfs (root, mount -t tmpfs) and could not: {why}. \
+             Run it as root, or set CODEMERGE_SKIP_TMPFS=1 to skip it knowingly"
+        ),
+    };
+    let data = fs.path.join("data");
+    // The server is declared after the mount guard, so it is killed before the unmount.
+    let s = Server::start_with(&data, &["--min-free-bytes", "1048576"]);
+    let c = client();
+    create(&c, &s, "full", json!({"fingerprint_dim": 3})).await;
+    create(&c, &s, "small", json!({"fingerprint_dim": 3})).await;
+    let floats = 64 * 1024; // 256 KiB per checkpoint, each one unique
+    let mut stored: Vec<(&str, u64, Vec<u8>)> = Vec::new();
+    let mut refused = None;
+    for i in 0..200 {
+        let ck = unique_checkpoint(i, floats);
+        let (st, body) = upload(
+            &c,
+            &s,
+            "full",
+            entry_form(&[i as f32, 1.0, 0.0], ck.clone()),
+        )
+        .await;
+        match st {
+            201 => stored.push(("full", body["seq"].as_u64().unwrap(), ck)),
+            507 => {
+                assert_eq!(body["error"]["code"], "insufficient_storage", "{body}");
+                refused = Some(i);
+                break;
+            }
+            other => panic!(
+                "upload {i} answered {other}: {body}; log: {:?}",
+                s.log.lock().unwrap()
+            ),
+        }
+    }
+    eprintln!("stored {} entries before 507", stored.len());
+    let refused = refused.expect("the 8 MiB disk filled up and an upload answered 507");
+    assert!(
+        stored.len() >= 3,
+        "several uploads fit before the disk filled"
+    );
+    // Then small ones, until the last bytes are gone too: here the index (sled) rather than
+    // a chunk file may be the write that finds the disk full.
+    let mut small_refused = false;
+    for i in 0..5000 {
+        let ck = unique_checkpoint(10_000 + i, 16);
+        let (st, body) = upload(
+            &c,
+            &s,
+            "small",
+            entry_form(&[i as f32, 0.0, 1.0], ck.clone()),
+        )
+        .await;
+        match st {
+            201 => stored.push(("small", body["seq"].as_u64().unwrap(), ck)),
+            507 => {
+                assert_eq!(body["error"]["code"], "insufficient_storage", "{body}");
+                small_refused = true;
+                break;
+            }
+            other => panic!(
+                "small upload {i} answered {other}: {body}; log: {:?}",
+                s.log.lock().unwrap()
+            ),
+        }
+    }
+    eprintln!("stored {} entries before the second 507", stored.len());
+    assert!(small_refused, "small uploads also fill the disk");
+    let count =
+        |book: &str, stored: &[(&str, u64, Vec<u8>)]| stored.iter().filter(|e| e.0 == book).count();
+    for book in ["full", "small"] {
+        let (_, cb) = get_json(&c, &s, &format!("/v1/codebooks/{book}")).await;
+        assert_eq!(
+            cb["stats"]["entries"],
+            count(book, &stored),
+            "the refused uploads ({refused} and the last small one) are absent"
+        );
+    }
+    assert_eq!(
+        staged_files(&data),
+        0,
+        "the refused upload left no staged chunk"
+    );
+    // Everything acknowledged before is intact, and the server still answers.
+    for (book, seq, ck) in &stored {
+        let got = c
+            .get(s.url(&format!("/v1/codebooks/{book}/entries/{seq}/checkpoint")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(got.status().as_u16(), 200);
+        assert!(
+            got.bytes().await.unwrap() == ck[..],
+            "entry {book}/{seq} changed"
+        );
+    }
+    for book in ["full", "small"] {
+        let (st, lev) = get_json(&c, &s, &format!("/v1/codebooks/{book}/leverage")).await;
+        assert_eq!(st, 200, "{lev}");
+        assert_eq!(lev["n"], count(book, &stored));
+    }
+    // Deleting entries frees room, and uploads work again.
+    for (book, seq, _) in stored.drain(..4) {
+        let r = c
+            .delete(s.url(&format!("/v1/codebooks/{book}/entries/{seq}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 204, "delete on a full disk");
+    }
+    let ck = unique_checkpoint(1000, floats);
+    let (st, body) = upload(&c, &s, "full", entry_form(&[9.0, 1.0, 0.0], ck.clone())).await;
+    assert_eq!(st, 201, "an upload after deletes: {body}");
+    stored.push(("full", body["seq"].as_u64().unwrap(), ck));
+    let ck = unique_checkpoint(99_999, 16);
+    let (st, body) = upload(&c, &s, "small", entry_form(&[9.0, 0.0, 1.0], ck.clone())).await;
+    assert_eq!(st, 201, "a small upload after deletes: {body}");
+    stored.push(("small", body["seq"].as_u64().unwrap(), ck));
+    // And all of it survives a restart.
+    s.kill9();
+    let s = Server::start_with(&data, &["--min-free-bytes", "1048576"]);
+    for book in ["full", "small"] {
+        let (_, cb) = get_json(&c, &s, &format!("/v1/codebooks/{book}")).await;
+        assert_eq!(cb["stats"]["entries"], count(book, &stored));
+    }
+    for (book, seq, ck) in &stored {
+        let got = c
+            .get(s.url(&format!("/v1/codebooks/{book}/entries/{seq}/checkpoint")))
+            .send()
+            .await
+            .unwrap();
+        assert!(
+            got.bytes().await.unwrap() == ck[..],
+            "entry {seq} changed after the restart"
+        );
+    }
+}
+
+/// Fills `dir`'s file system with a ballast file, then frees `leave` bytes of it.
+fn ballast(dir: &Path, leave: u64) -> PathBuf {
+    use std::io::Write;
+    let path = dir.join("ballast");
+    let mut f = std::fs::File::create(&path).unwrap();
+    let block = vec![0xa5u8; 4096];
+    let mut len = 0u64;
+    while f.write_all(&block).is_ok() {
+        len += 4096;
+    }
+    let _ = f.flush();
+    f.set_len(len.saturating_sub(leave)).unwrap();
+    path
+}
+
+#[tokio::test]
+async fn a_disk_full_at_any_point_of_an_upload_answers_507_and_freeing_space_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let fs = match Tmpfs::mount(dir.path(), "16m") {
+        Ok(fs) => fs,
+        Err(why) if std::env::var("CODEMERGE_SKIP_TMPFS").as_deref() == Ok("1") => {
+            eprintln!("SKIPPED (CODEMERGE_SKIP_TMPFS=1): cannot mount a tmpfs: {why}");
+            return;
+        }
+        Err(why) => panic!(
+            "this test needs to mount a small tmpfs (root, mount -t tmpfs) and could not: {why}. \
+             Run it as root, or set CODEMERGE_SKIP_TMPFS=1 to skip it knowingly"
+        ),
+    };
+    let data = fs.path.join("data");
+    const MIN_FREE: u64 = 512 * 1024;
+    let s = Server::start_with(&data, &["--min-free-bytes", &MIN_FREE.to_string()]);
+    let c = client();
+    create(&c, &s, "b", json!({"fingerprint_dim": 3})).await;
+    let mut stored: Vec<(u64, Vec<u8>)> = Vec::new();
+    let mut i = 0usize;
+    let mut next = || {
+        i += 1;
+        (i, unique_checkpoint(i, 1024))
+    };
+    let (n, ck) = next();
+    let (st, body) = upload(&c, &s, "b", entry_form(&[n as f32, 1.0, 0.0], ck.clone())).await;
+    assert_eq!(st, 201, "{body}");
+    stored.push((body["seq"].as_u64().unwrap(), ck));
+    // Leave less and less room, from above the headroom to nothing: the upload is refused at
+    // a different write each time (a staged chunk, the commit), or fits.
+    let mut refusals = 0;
+    for leave_kib in (0..=MIN_FREE / 1024 + 96).rev().step_by(8) {
+        let b = ballast(&fs.path, leave_kib * 1024);
+        let (n, ck) = next();
+        let (st, body) = upload(&c, &s, "b", entry_form(&[n as f32, 1.0, 0.0], ck.clone())).await;
+        match st {
+            201 => stored.push((body["seq"].as_u64().unwrap(), ck)),
+            507 => {
+                assert_eq!(body["error"]["code"], "insufficient_storage");
+                refusals += 1;
+            }
+            other => panic!(
+                "with {leave_kib} KiB free an upload answered {other}: {body}; log: {:?}",
+                s.log.lock().unwrap()
+            ),
+        }
+        std::fs::remove_file(&b).unwrap();
+        // With room again, the server works again, without a restart.
+        let (n, ck) = next();
+        let (st, body) = upload(&c, &s, "b", entry_form(&[n as f32, 1.0, 0.0], ck.clone())).await;
+        assert_eq!(
+            st,
+            201,
+            "after a full disk at {leave_kib} KiB free and space freed again: {body}; log: {:?}",
+            s.log.lock().unwrap()
+        );
+        stored.push((body["seq"].as_u64().unwrap(), ck));
+        let (seq, _) = stored.remove(0);
+        let r = c
+            .delete(s.url(&format!("/v1/codebooks/b/entries/{seq}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(
+            r.status().as_u16(),
+            204,
+            "a delete after the disk was full at {leave_kib} KiB"
+        );
+    }
+    assert!(refusals > 0, "the ballast filled the disk at least once");
+    let (_, cb) = get_json(&c, &s, "/v1/codebooks/b").await;
+    assert_eq!(cb["stats"]["entries"], stored.len());
+    s.kill9();
+    let s = Server::start(&data);
+    for (seq, ck) in &stored {
+        let got = c
+            .get(s.url(&format!("/v1/codebooks/b/entries/{seq}/checkpoint")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(got.status().as_u16(), 200, "entry {seq} after the restart");
+        assert!(got.bytes().await.unwrap() == ck[..], "entry {seq} changed");
+    }
+}
