@@ -6,6 +6,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::Duration;
 
 use common::*;
 use serde_json::json;
@@ -294,4 +295,190 @@ async fn a_disk_full_at_any_point_of_an_upload_answers_507_and_freeing_space_rec
         assert_eq!(got.status().as_u16(), 200, "entry {seq} after the restart");
         assert!(got.bytes().await.unwrap() == ck[..], "entry {seq} changed");
     }
+}
+
+/// A checkpoint of `tensors` tensors of a bit over 4 MiB each: two chunks per tensor.
+fn big_checkpoint(x: f32, tensors: usize) -> Vec<u8> {
+    let ts: Vec<T> = (0..tensors)
+        .map(|i| {
+            let v: Vec<f32> = (0..(4 << 20) / 4 + 1000)
+                .map(|j| x + i as f32 + j as f32 * 1e-6)
+                .collect();
+            f32_tensor(&format!("t{i:02}"), &v)
+        })
+        .collect();
+    safetensors_file(&ts)
+}
+
+#[tokio::test]
+async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "x", json!({"fingerprint_dim": 3})).await;
+    let good: Vec<f32> = (0..16_384).map(|i| i as f32).collect();
+    let bad: Vec<f32> = (0..16_384).map(|i| -(i as f32) - 1.0).collect();
+    let ck1 = safetensors_file(&[f32_tensor("w", &good)]);
+    let ck2 = safetensors_file(&[f32_tensor("w", &bad)]);
+    assert_eq!(
+        upload(&c, &s, "x", entry_form(&[1.0, 0.0, 0.0], ck1.clone()))
+            .await
+            .0,
+        201
+    );
+    assert_eq!(
+        upload(&c, &s, "x", entry_form(&[0.0, 1.0, 0.0], ck2.clone()))
+            .await
+            .0,
+        201
+    );
+    // Flip one byte of entry 2's tensor chunk on disk.
+    let tensor_bytes: Vec<u8> = bad.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let hex = blake3::hash(&tensor_bytes).to_hex().to_string();
+    let path = dir.path().join("chunks").join(&hex[..2]).join(&hex);
+    let mut bytes = std::fs::read(&path).expect("the tensor is one chunk named by its hash");
+    bytes[1000] ^= 0x40;
+    std::fs::write(&path, &bytes).unwrap();
+
+    // The download: small enough to be checked before the answer starts, so a clean 500.
+    let r = c
+        .get(s.url("/v1/codebooks/x/entries/2/checkpoint"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 500);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "data_corrupted");
+    // The intact entry still downloads whole.
+    let r = c
+        .get(s.url("/v1/codebooks/x/entries/1/checkpoint"))
+        .send()
+        .await
+        .unwrap();
+    assert!(r.bytes().await.unwrap() == ck1[..]);
+    // A merge that reads it fails the same way; one that does not still works.
+    for (seqs, must_fail) in [(vec![1, 2], true), (vec![1], false)] {
+        let r = c
+            .post(s.url("/v1/codebooks/x/merge"))
+            .json(&json!({"strategy": "explicit", "seqs": seqs, "weights": "uniform"}))
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        let body = r.bytes().await;
+        match (must_fail, status, body) {
+            (false, 200, Ok(b)) => assert_eq!(read_f32(&b, "w"), good),
+            (true, 200, Err(_)) => {}
+            (true, 500, Ok(b)) => {
+                let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+                assert_eq!(v["error"]["code"], "data_corrupted");
+            }
+            (f, st, b) => panic!(
+                "merge of {seqs:?} (should fail: {f}) answered {st}, body ok: {}",
+                b.is_ok()
+            ),
+        }
+    }
+    assert!(
+        eventually(Duration::from_secs(10), || s
+            .log
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains(&hex) && l.contains("corrupted")))
+        .await,
+        "the log names the corrupted chunk {hex}: {:?}",
+        s.log.lock().unwrap()
+    );
+}
+
+/// merged bytes sent so far, from /metrics.
+async fn merged_bytes(c: &reqwest::Client, s: &Server) -> u64 {
+    let text = c
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix("codemerge_merged_bytes_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("the metric is there")
+}
+
+#[tokio::test]
+async fn a_client_that_hangs_up_mid_download_or_mid_merge_leaves_no_pin_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "d", json!({"fingerprint_dim": 3})).await;
+    // 40 MiB each: more than the socket buffers hold, so the server is mid-stream at the hang-up.
+    let tensors = 10;
+    for (i, fp) in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]].iter().enumerate() {
+        let (st, body) = upload(
+            &c,
+            &s,
+            "d",
+            entry_form(fp, big_checkpoint(100.0 * i as f32, tensors)),
+        )
+        .await;
+        assert_eq!(st, 201, "{body}");
+    }
+    assert!(chunk_files(dir.path()).len() > 4 * tensors);
+
+    // A download read for one piece, then dropped.
+    let mut r = c
+        .get(s.url("/v1/codebooks/d/entries/1/checkpoint"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert!(r.chunk().await.unwrap().is_some());
+    drop(r);
+    // A merge read for one piece, then dropped: the server stops producing it.
+    let before = merged_bytes(&c, &s).await;
+    let mut r = c
+        .post(s.url("/v1/codebooks/d/merge"))
+        .json(&json!({"strategy": "explicit", "seqs": [1, 2], "weights": "uniform"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let len: u64 = r.headers()["content-length"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(r.chunk().await.unwrap().is_some());
+    drop(r);
+    let mut sent = before;
+    let stopped = {
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            sent = merged_bytes(&c, &s).await;
+            if sent != before || std::time::Instant::now() > deadline {
+                break sent != before;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    };
+    assert!(stopped, "the merge job ended after the hang-up");
+    assert!(
+        sent - before < len,
+        "the merge stopped early: {} of {len} bytes",
+        sent - before
+    );
+
+    // Deleting everything now frees every chunk: nothing is pinned by the dead streams.
+    let r = c.delete(s.url("/v1/codebooks/d")).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 204);
+    assert!(
+        eventually(Duration::from_secs(30), || chunk_files(dir.path())
+            .is_empty())
+        .await,
+        "chunks left pinned after the hang-ups: {}",
+        chunk_files(dir.path()).len()
+    );
 }

@@ -55,6 +55,10 @@ impl MergeRequest {
     }
 }
 
+/// Bytes of a download read and checked before its answer starts (see
+/// [`CheckpointStream::prefetch`]).
+const PREFETCH_BYTES: usize = 8 << 20;
+
 /// Bytes to send in order: literal bytes or a stored chunk.
 enum Part {
     Inline(Bytes),
@@ -92,6 +96,24 @@ impl CheckpointStream {
         }
     }
 
+    /// Reads (and hash-checks) the chunks of the first `max_bytes` now, so that a corrupted or
+    /// missing chunk there is an error answer (500 `data_corrupted`) instead of a 200 cut off
+    /// after its headers. Small checkpoints are thus checked whole before the answer starts.
+    pub fn prefetch(&mut self, max_bytes: usize) -> Result<()> {
+        let mut read = 0usize;
+        for p in self.parts.iter_mut() {
+            if read >= max_bytes {
+                break;
+            }
+            if let Part::Chunk(id) = p {
+                let b = Bytes::from(self.svc.chunks().get(id)?);
+                read += b.len();
+                *p = Part::Inline(b);
+            }
+        }
+        Ok(())
+    }
+
     /// Sends the file piece by piece; stops early (Ok) when `emit` says the client is gone.
     pub fn run(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
         for p in &self.parts {
@@ -113,7 +135,10 @@ impl Service {
         let state = cb.lock();
         let entry = state.entry(name, seq)?;
         let manifest: Manifest = load_json_chunk(self.chunks(), &entry.manifest, "manifest")?;
-        Ok(CheckpointStream::of(self, &manifest))
+        let mut stream = CheckpointStream::of(self, &manifest);
+        drop(state);
+        stream.prefetch(PREFETCH_BYTES)?;
+        Ok(stream)
     }
 
     pub fn base(self: &Arc<Self>, name: &str) -> Result<CheckpointStream> {
@@ -124,7 +149,10 @@ impl Service {
             .base
             .ok_or_else(|| Error::BaseNotFound(name.to_string()))?;
         let manifest: Manifest = load_json_chunk(self.chunks(), &id, "manifest")?;
-        Ok(CheckpointStream::of(self, &manifest))
+        let mut stream = CheckpointStream::of(self, &manifest);
+        drop(state);
+        stream.prefetch(PREFETCH_BYTES)?;
+        Ok(stream)
     }
 
     pub fn plan_merge(self: &Arc<Self>, name: &str, req: &MergeRequest) -> Result<MergeJob> {
