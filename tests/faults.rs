@@ -356,26 +356,32 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
         .await
         .unwrap();
     assert!(r.bytes().await.unwrap() == ck1[..]);
-    // A merge that reads it fails the same way; one that does not still works.
+    // A merge that reads it is cut off with an error (its answer has started: the merged
+    // bytes are computed as they are sent), never completed; one that does not still works.
     for (seqs, must_fail) in [(vec![1, 2], true), (vec![1], false)] {
-        let r = c
+        let sent = client()
             .post(s.url("/v1/codebooks/x/merge"))
             .json(&json!({"strategy": "explicit", "seqs": seqs, "weights": "uniform"}))
             .send()
-            .await
-            .unwrap();
-        let status = r.status().as_u16();
-        let body = r.bytes().await;
+            .await;
+        let (status, body) = match sent {
+            Ok(r) => (
+                r.status().as_u16(),
+                r.bytes().await.map_err(|e| e.to_string()),
+            ),
+            // Cut before the response head was flushed.
+            Err(e) => (0, Err(e.to_string())),
+        };
         match (must_fail, status, body) {
             (false, 200, Ok(b)) => assert_eq!(read_f32(&b, "w"), good),
-            (true, 200, Err(_)) => {}
+            (true, 0 | 200, Err(_)) => {}
             (true, 500, Ok(b)) => {
                 let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
                 assert_eq!(v["error"]["code"], "data_corrupted");
             }
             (f, st, b) => panic!(
-                "merge of {seqs:?} (should fail: {f}) answered {st}, body ok: {}",
-                b.is_ok()
+                "merge of {seqs:?} (should fail: {f}) answered {st}: {:?}",
+                b.map(|b| b.len())
             ),
         }
     }
@@ -453,17 +459,15 @@ async fn a_client_that_hangs_up_mid_download_or_mid_merge_leaves_no_pin_behind()
         .unwrap();
     assert!(r.chunk().await.unwrap().is_some());
     drop(r);
-    let mut sent = before;
-    let stopped = {
-        let deadline = std::time::Instant::now() + Duration::from_secs(30);
-        loop {
-            sent = merged_bytes(&c, &s).await;
-            if sent != before || std::time::Instant::now() > deadline {
-                break sent != before;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    let sent = loop {
+        let sent = merged_bytes(&c, &s).await;
+        if sent != before || std::time::Instant::now() > deadline {
+            break sent;
         }
+        tokio::time::sleep(Duration::from_millis(20)).await;
     };
+    let stopped = sent != before;
     assert!(stopped, "the merge job ended after the hang-up");
     assert!(
         sent - before < len,
