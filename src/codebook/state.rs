@@ -174,6 +174,9 @@ pub(crate) struct Scores {
     pending: usize,
     /// Scores for the most recent parameters, valid until the next change.
     cached: Option<(LeverageParams, Vec<f64>)>,
+    /// The most recent top-k answer, valid until the next change: queries between two uploads
+    /// (the serving load) cost a lookup instead of the engine's O(n d + d^2) selection.
+    cached_top: Option<(LeverageParams, usize, Vec<(usize, f64)>)>,
 }
 
 /// Below this many rows the engine is not kept. Balances the engine's O(d^3) builds (amortised
@@ -194,6 +197,7 @@ impl Scores {
             engine: None,
             pending: 0,
             cached: None,
+            cached_top: None,
         }
     }
 
@@ -242,6 +246,7 @@ impl Scores {
         self.z.extend_from_slice(z);
         self.pending += 1;
         self.cached = None;
+        self.cached_top = None;
         Ok(())
     }
 
@@ -251,6 +256,7 @@ impl Scores {
         };
         let d = self.d;
         self.cached = None;
+        self.cached_top = None;
         let n_before = self.seqs.len();
         // Without an engine every row is pending; with one, only the trailing `pending` rows are.
         let unseen = i >= n_before - self.pending;
@@ -341,6 +347,17 @@ impl Scores {
     /// With the codebook's own parameters this is the engine's O(n d)-ish path; otherwise it
     /// scores every row.
     pub fn top(&mut self, params: &LeverageParams, k: usize) -> Result<Vec<(usize, f64)>> {
+        if let Some((p, kk, top)) = &self.cached_top {
+            if p == params && *kk == k {
+                return Ok(top.clone());
+            }
+        }
+        let top = self.top_uncached(params, k)?;
+        self.cached_top = Some((*params, k, top.clone()));
+        Ok(top)
+    }
+
+    fn top_uncached(&mut self, params: &LeverageParams, k: usize) -> Result<Vec<(usize, f64)>> {
         let n = self.seqs.len();
         if self.kept(params) && self.cached.as_ref().is_none_or(|(p, _)| p != params) {
             self.sync()?;
