@@ -53,7 +53,16 @@ async fn an_upload_beyond_the_concurrent_limit_is_answered_429_and_a_freed_slot_
         eventually(Duration::from_secs(30), || staged_files(dir.path()) == 1).await,
         "the server dropped the abandoned upload"
     );
-    let (st, e) = upload(&c, &s, "l", entry_form(&[0.0, 0.0, 1.0], ck.clone())).await;
+    // The slot is given back when the abandoned request's handler returns, a moment after
+    // its staged chunk goes: retry on 429 (as a client told `Retry-After` would) until then.
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    let (st, e) = loop {
+        let (st, e) = upload(&c, &s, "l", entry_form(&[0.0, 0.0, 1.0], ck.clone())).await;
+        if st != 429 || std::time::Instant::now() > deadline {
+            break (st, e);
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
     assert_eq!(st, 201, "{e}");
     assert_eq!(e["seq"], 1);
 }

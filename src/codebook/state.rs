@@ -176,8 +176,11 @@ pub(crate) struct Scores {
     cached: Option<(LeverageParams, Vec<f64>)>,
     /// The most recent top-k answer, valid until the next change: queries between two uploads
     /// (the serving load) cost a lookup instead of the engine's O(n d + d^2) selection.
-    cached_top: Option<(LeverageParams, usize, Vec<(usize, f64)>)>,
+    cached_top: Option<(LeverageParams, usize, Top)>,
 }
+
+/// A top-k answer: (index into `seqs`, score) in selection order.
+type Top = Vec<(usize, f64)>;
 
 /// Below this many rows the engine is not kept. Balances the engine's O(d^3) builds (amortised
 /// over about 0.05 n inserts with `rows`) against a from-scratch dual-form scoring (O(n^2 d)):
