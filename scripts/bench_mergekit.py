@@ -201,9 +201,15 @@ def proc_status(pid, key):
     return 0
 
 
+def cpu_seconds(pid):
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
 def peak_rss_during(pid, fn):
-    """(seconds, peak RSS bytes) of `pid` while fn runs: VmHWM after resetting it (exact), or
-    sampling every 20 ms where /proc/PID/clear_refs cannot be written."""
+    """(seconds, peak RSS bytes, CPU seconds) of `pid` while fn runs: peak = VmHWM after
+    resetting it (exact), or sampling every 20 ms where /proc/PID/clear_refs cannot be written."""
     try:
         with open(f"/proc/{pid}/clear_refs", "w") as f:
             f.write("5")
@@ -223,6 +229,7 @@ def peak_rss_during(pid, fn):
 
     th = threading.Thread(target=sample)
     th.start()
+    cpu = cpu_seconds(pid)
     t = time.perf_counter()
     try:
         fn()
@@ -230,13 +237,14 @@ def peak_rss_during(pid, fn):
         dt = time.perf_counter() - t
         stop.set()
         th.join()
+    cpu = cpu_seconds(pid) - cpu
     if hwm_reset:
         peak[0] = max(peak[0], proc_status(pid, "VmHWM"))
-    return dt, peak[0]
+    return dt, peak[0], cpu
 
 
 def run_mergekit(exe, venv, cfg_path, out_dir, log_path, work):
-    """(seconds, peak RSS bytes) of one mergekit-yaml run."""
+    """(seconds, peak RSS bytes, CPU seconds) of one mergekit-yaml run."""
     env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", HF_DATASETS_OFFLINE="1",
                HF_HOME=os.path.join(work, "hf-home"), PATH=os.path.join(venv, "bin") + ":" + os.environ["PATH"])
     cmd = [exe, cfg_path, out_dir, "--device", "cpu", "--no-copy-tokenizer", "--no-write-model-card"]
@@ -260,7 +268,7 @@ def run_mergekit(exe, venv, cfg_path, out_dir, log_path, work):
             for line in f:
                 if "Maximum resident set size" in line:
                     peak = int(line.split(":")[1]) * 1024
-    return dt, peak
+    return dt, peak, rusage.ru_utime + rusage.ru_stime
 
 
 # ---------------------------------------------------------------------------- comparison
@@ -404,7 +412,7 @@ def main():
                 json.dump(cfg, f, indent=1)  # JSON is YAML
             mk_out = os.path.join(work, f"mergekit-{tag}")
             print(f"# density {density:g}: mergekit ...", flush=True)
-            t_mk, rss_mk = run_mergekit(exe, args.venv, cfg_path, mk_out, os.path.join(work, f"mergekit-{tag}.log"), work)
+            t_mk, rss_mk, cpu_mk = run_mergekit(exe, args.venv, cfg_path, mk_out, os.path.join(work, f"mergekit-{tag}.log"), work)
             mk_idx = {}
             for fn in sorted(os.listdir(mk_out)):
                 if fn.endswith(".safetensors"):
@@ -414,7 +422,7 @@ def main():
             body = {"strategy": "explicit", "seqs": [1, 2, 3], "weights": weights, "method": "ties",
                     "density": density, "scale": 1.0, "renormalize": True}
             print(f"# density {density:g}: codemerge ...", flush=True)
-            t_cm, rss_cm = peak_rss_during(srv.pid, lambda: curl(
+            t_cm, rss_cm, cpu_cm = peak_rss_during(srv.pid, lambda: curl(
                 "-X", "POST", f"{url}/v1/codebooks/mk/merge", "-H", "content-type: application/json",
                 "-d", json.dumps(body), "-o", cm_out))
             cm_idx = st_index(cm_out)
@@ -431,7 +439,7 @@ def main():
             t_cmp = time.perf_counter() - t
             passed = c["unexplained"] == 0
             ok &= passed
-            rows.append((density, t_mk, t_cm, rss_mk, rss_cm, c, examples, passed, t_cmp, t_again))
+            rows.append((density, t_mk, t_cm, rss_mk, rss_cm, c, examples, passed, t_cmp, t_again, cpu_mk, cpu_cm))
             shutil.rmtree(mk_out, ignore_errors=True)
             os.remove(cm_out)
         srv.terminate()
@@ -449,7 +457,7 @@ def main():
               f"{','.join(f'{x:g}' for x in weights)}, {os.cpu_count()} cores")
         print(f"{'density':>7} {'mergekit s':>10} {'codemerge s':>11} {'ratio':>7} {'mergekit RSS':>12} "
               f"{'codemerge RSS':>13}  agreement (|mk-cm| <= 1e-6 (max|input| + |cm|))")
-        for density, t_mk, t_cm, rss_mk, rss_cm, c, _, passed, _, _ in rows:
+        for density, t_mk, t_cm, rss_mk, rss_cm, c, _, passed, _, _, _, _ in rows:
             print(f"{density:7g} {t_mk:10.2f} {t_cm:11.2f} {t_mk / t_cm:6.1f}x {rss_mk / 2**20:8.0f} MiB "
                   f"{rss_cm / 2**20:9.0f} MiB  {c['within']}/{c['total']} within "
                   f"({100 * c['within'] / c['total']:.6f}%), {c['differ']} differ: {'PASS' if passed else 'FAIL'}")
@@ -459,7 +467,7 @@ def main():
         print(f"mergekit's own start-up (python -c 'import mergekit.merge', part of its time above): "
               f"{t_import:.1f} s; 1-minute load average {load0:.1f} at the start, {load1:.1f} after the merges "
               "(a shared machine: ratios are more stable than absolute times)")
-        for density, _, _, _, _, c, examples, passed, t_cmp, t_again in rows:
+        for density, _, _, _, _, c, examples, passed, t_cmp, t_again, cpu_mk, cpu_cm in rows:
             print(f"density {density:g}: of the {c['differ']} differing elements, {c['cut']} have a delta at an "
                   f"ambiguous trim cut, {c['near0']} an elected sum within rounding of 0, {c['both']} both, "
                   f"{c['unexplained']} unexplained ({c['ambiguous_cut']} (checkpoint, element) pairs sit at "
@@ -467,6 +475,8 @@ def main():
             print(f"  vs an f64 numpy evaluation of spec 3.4 (lower index wins at the cut): codemerge "
                   f"{c['cm_vs_ref']} outside tolerance ({c['cm_vs_ref_unexpl']} unexplained), mergekit "
                   f"{c['mk_vs_ref']} ({c['mk_vs_ref_unexpl']} unexplained); comparison took {t_cmp:.0f} s")
+            print(f"  CPU seconds (user + system, less sensitive to a loaded machine than wall time): mergekit "
+                  f"{cpu_mk:.1f}, codemerge server {cpu_cm:.1f}, ratio {cpu_mk / max(cpu_cm, 1e-9):.1f}x")
             if t_again:
                 print(f"  codemerge merge repeated (to /dev/null): {' '.join(f'{x:.2f}' for x in t_again)} s")
             for ex in examples:

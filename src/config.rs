@@ -46,6 +46,9 @@ pub struct ServeArgs {
     /// Largest JSON body or small multipart part (fingerprint, features, metadata), in bytes.
     #[arg(long, env = "CODEMERGE_MAX_JSON_BYTES", default_value_t = 64 << 20)]
     pub max_json_bytes: usize,
+    /// Uploads (entries, base) received at once; one more is answered 429 `too_many_uploads`.
+    #[arg(long, env = "CODEMERGE_MAX_CONCURRENT_UPLOADS", default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..4096))]
+    pub max_concurrent_uploads: u64,
     /// Largest safetensors JSON header, in bytes (the reference crate's limit by default).
     #[arg(
         long,
@@ -69,6 +72,10 @@ pub struct ServeArgs {
     /// Seconds an upload may send nothing, or a download take nothing, before it is ended.
     #[arg(long, env = "CODEMERGE_STALL_TIMEOUT_S", default_value_t = 60)]
     pub stall_timeout_s: u64,
+    /// Free disk an upload must leave, in bytes; below it uploads answer 507. Headroom for the
+    /// index, which must never meet a full disk.
+    #[arg(long, env = "CODEMERGE_MIN_FREE_BYTES", default_value_t = 128 << 20)]
+    pub min_free_bytes: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

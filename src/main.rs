@@ -48,12 +48,14 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_projection_bytes: args.max_projection_bytes,
         merge_cache_bytes: args.merge_cache_bytes,
         memory_budget_bytes: args.memory_budget_bytes,
+        min_free_bytes: args.min_free_bytes,
         ..Limits::default()
     };
     let http_limits = HttpLimits {
         max_upload_bytes: args.max_upload_bytes,
         max_json_bytes: args.max_json_bytes,
         stall_timeout_s: args.stall_timeout_s,
+        max_concurrent_uploads: args.max_concurrent_uploads as usize,
     };
     let data_dir = args.data_dir.clone();
     let (app, _svc) = tokio::task::spawn_blocking(move || {

@@ -69,6 +69,7 @@ pub async fn create_entry(
     Path(name): Path<String>,
     mut multipart: Multipart,
 ) -> Result<Response, ApiError> {
+    let _permit = app.upload_permit()?;
     let stall = Duration::from_secs(app.limits.stall_timeout_s);
     let (tx, mut rx) = mpsc::channel::<Msg>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
@@ -174,6 +175,7 @@ pub async fn put_base(
     Path(name): Path<String>,
     body: Body,
 ) -> Result<Response, ApiError> {
+    let _permit = app.upload_permit()?;
     let stall = Duration::from_secs(app.limits.stall_timeout_s);
     let (tx, mut rx) = mpsc::channel::<Option<Bytes>>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
