@@ -9,26 +9,6 @@ use std::time::{Duration, Instant};
 use common::*;
 use serde_json::json;
 
-/// Sends the first `cut` bytes of a multipart upload on a raw socket and returns the socket.
-fn partial_upload(s: &Server, name: &str, checkpoint: &[u8], cut: usize) -> std::net::TcpStream {
-    let boundary = "XcodemergeX";
-    let mut body = Vec::new();
-    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"fingerprint\"\r\n\r\n[1,2,3]\r\n").as_bytes());
-    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"checkpoint\"; filename=\"c\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
-    body.extend_from_slice(checkpoint);
-    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
-    let addr = s.base.trim_start_matches("http://");
-    let mut sock = std::net::TcpStream::connect(addr).unwrap();
-    let head = format!(
-        "POST /v1/codebooks/{name}/entries HTTP/1.1\r\nHost: {addr}\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n",
-        body.len()
-    );
-    sock.write_all(head.as_bytes()).unwrap();
-    sock.write_all(&body[..cut.min(body.len())]).unwrap();
-    sock.flush().unwrap();
-    sock
-}
-
 fn big_checkpoint_of(x: f32) -> Vec<u8> {
     // 3 tensors of 4 MiB + a bit: several chunks are written before the cut.
     let t = |name: &str, x: f32| f32_tensor(name, &vec![x; (4 << 20) / 4 + 100]);
@@ -47,7 +27,7 @@ async fn a_client_that_vanishes_mid_upload_leaves_no_entry_and_no_chunk() {
     create(&c, &s, "i", json!({"fingerprint_dim": 3})).await;
     let before = chunk_files(dir.path());
     let ck = big_checkpoint();
-    let sock = partial_upload(&s, "i", &ck, ck.len() * 3 / 4);
+    let sock = partial_upload(&s, "i", "[1,2,3]", &ck, ck.len() * 3 / 4);
     // Wait until the server has written chunks of it, then hang up.
     let deadline = Instant::now() + Duration::from_secs(30);
     while staged_files(dir.path()) < 2 && Instant::now() < deadline {
@@ -96,7 +76,7 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
     assert_eq!(st, 201);
     let before = chunk_files(dir.path());
     let ck = big_checkpoint();
-    let _sock = partial_upload(&s, "i", &ck, ck.len() / 2);
+    let _sock = partial_upload(&s, "i", "[1,2,3]", &ck, ck.len() / 2);
     let deadline = Instant::now() + Duration::from_secs(30);
     while staged_files(dir.path()) == 0 && Instant::now() < deadline {
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -144,7 +124,7 @@ async fn a_stalled_upload_is_ended_and_a_stalled_download_lets_go_of_its_chunks(
 
     // An upload that stops sending: answered 408 after the stall timeout, nothing kept.
     let ck = big_checkpoint();
-    let mut sock = partial_upload(&s, "i", &ck, ck.len() / 2);
+    let mut sock = partial_upload(&s, "i", "[1,2,3]", &ck, ck.len() / 2);
     sock.set_read_timeout(Some(Duration::from_secs(30)))
         .unwrap();
     let mut answer = String::new();

@@ -518,15 +518,7 @@ impl EntryUpload {
 
         // The commit: the entry, its fingerprint, its references, the record, evictions.
         let seq = state.record.next_seq;
-        let mut chunks: Vec<ChunkId> = manifest
-            .tensors
-            .iter()
-            .flat_map(|t| t.chunks.iter().copied())
-            .collect();
-        chunks.push(manifest.header);
-        chunks.push(manifest_id);
-        chunks.sort();
-        chunks.dedup();
+        let chunks = manifest.chunk_set(manifest_id);
         let sizes = |id: &ChunkId| sink.chunk_sizes.get(id).copied();
         let mut deltas = RefDeltas::new();
         for id in &chunks {
@@ -758,15 +750,7 @@ impl BaseUpload {
             }
         }
         let manifest_id = sink.put_chunk(&json(&manifest))?;
-        let mut chunks: Vec<ChunkId> = manifest
-            .tensors
-            .iter()
-            .flat_map(|t| t.chunks.iter().copied())
-            .collect();
-        chunks.push(manifest.header);
-        chunks.push(manifest_id);
-        chunks.sort();
-        chunks.dedup();
+        let chunks = manifest.chunk_set(manifest_id);
         for id in &chunks {
             add_refs(
                 &mut deltas,
@@ -778,15 +762,7 @@ impl BaseUpload {
         let created = record.base.is_none();
         if let Some(old) = record.base {
             let old_manifest: Manifest = load_json_chunk(self.svc.chunks(), &old, "manifest")?;
-            let mut old_chunks: Vec<ChunkId> = old_manifest
-                .tensors
-                .iter()
-                .flat_map(|t| t.chunks.iter().copied())
-                .collect();
-            old_chunks.push(old_manifest.header);
-            old_chunks.push(old);
-            old_chunks.sort();
-            old_chunks.dedup();
+            let old_chunks = old_manifest.chunk_set(old);
             for id in old_chunks {
                 let bytes = self
                     .svc

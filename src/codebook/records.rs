@@ -132,6 +132,21 @@ impl Manifest {
     pub fn logical_bytes(&self) -> u64 {
         8 + self.header_bytes + self.tensors.iter().map(|t| t.info.nbytes()).sum::<u64>()
     }
+    /// Every distinct chunk a stored checkpoint references: its data, its header and the
+    /// manifest itself (stored as chunk `id`). What an entry or a base holds and releases.
+    pub fn chunk_set(&self, id: ChunkId) -> Vec<ChunkId> {
+        let mut chunks: Vec<ChunkId> = self
+            .tensors
+            .iter()
+            .flat_map(|t| t.chunks.iter().copied())
+            .collect();
+        chunks.push(self.header);
+        chunks.push(id);
+        chunks.sort();
+        chunks.dedup();
+        chunks
+    }
+
     pub fn tensor(&self, name: &str) -> Option<&StoredTensor> {
         self.tensors.iter().find(|t| t.info.name == name)
     }
