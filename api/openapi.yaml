@@ -149,14 +149,8 @@ paths:
           $ref: '#/components/responses/Conflict'
           description: '`config_conflict`: the codebook exists with another configuration.'
         '413':
-          description: >-
-            Over the server's JSON body limit. Known disagreement with the one error shape: this
-            answer is axum's own, `text/plain` "Failed to buffer the request body: length limit
-            exceeded", not an Error body.
-          content:
-            text/plain:
-              schema:
-                type: string
+          $ref: '#/components/responses/PayloadTooLarge'
+          description: '`payload_too_large`: the body is over the server''s JSON body limit.'
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
@@ -352,18 +346,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/EntryCreated'
         '400':
+          $ref: '#/components/responses/BadRequest'
           description: >-
-            `invalid_name`, or `invalid_request`: the multipart body could not be read or ended
-            early. Known disagreement with the one error shape: a request that is not
-            `multipart/form-data` with a boundary gets axum's own `text/plain` answer ("Invalid
-            `boundary` for `multipart/form-data` request"), not an Error body.
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/Error'
-            text/plain:
-              schema:
-                type: string
+            `invalid_name`, or `invalid_request`: the multipart body (or its boundary) could not
+            be read, or it ended early.
         '401':
           $ref: '#/components/responses/Unauthorized'
         '403':
@@ -379,6 +365,9 @@ paths:
           description: >-
             `payload_too_large`: the body is over the upload limit, a small part over the JSON
             limit, or `metadata` over 64 KiB.
+        '415':
+          $ref: '#/components/responses/UnsupportedMediaType'
+          description: '`unsupported_media_type`: the body is not `multipart/form-data`.'
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
@@ -656,14 +645,8 @@ paths:
           $ref: '#/components/responses/Conflict'
           description: '`codebook_empty`: the codebook has no entries.'
         '413':
-          description: >-
-            Over the server's JSON body limit. Known disagreement with the one error shape: this
-            answer is axum's own, `text/plain` "Failed to buffer the request body: length limit
-            exceeded", not an Error body.
-          content:
-            text/plain:
-              schema:
-                type: string
+          $ref: '#/components/responses/PayloadTooLarge'
+          description: '`payload_too_large`: the body is over the server''s JSON body limit.'
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
@@ -726,14 +709,8 @@ paths:
           $ref: '#/components/responses/Conflict'
           description: '`codebook_empty`: the codebook has no entries.'
         '413':
-          description: >-
-            Over the server's JSON body limit. Known disagreement with the one error shape: this
-            answer is axum's own, `text/plain` "Failed to buffer the request body: length limit
-            exceeded", not an Error body.
-          content:
-            text/plain:
-              schema:
-                type: string
+          $ref: '#/components/responses/PayloadTooLarge'
+          description: '`payload_too_large`: the body is over the server''s JSON body limit.'
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
@@ -1003,6 +980,12 @@ components:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
+    UnsupportedMediaType:
+      description: '`unsupported_media_type`: the body is not of the media type the operation takes.'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
     Unprocessable:
       description: The request is well formed but its content is not acceptable.
       content:
@@ -1050,7 +1033,8 @@ components:
     ErrorCode:
       description: >-
         Every error code, stable; `x-codemerge-status` gives the status each one comes with.
-        `not_found` is the answer to a path that is no route.
+        `not_found` is the answer to a path that is no route; `method_not_allowed` to a method
+        a path does not have (with an `Allow` header listing those it has).
       type: string
       enum:
         - invalid_request
@@ -1058,6 +1042,7 @@ components:
         - unauthorized
         - forbidden
         - not_found
+        - method_not_allowed
         - codebook_not_found
         - entry_not_found
         - base_not_found
@@ -1065,6 +1050,7 @@ components:
         - codebook_empty
         - idempotency_conflict
         - payload_too_large
+        - unsupported_media_type
         - invalid_config
         - invalid_safetensors
         - schema_mismatch
@@ -1084,6 +1070,7 @@ components:
         unauthorized: 401
         forbidden: 403
         not_found: 404
+        method_not_allowed: 405
         codebook_not_found: 404
         entry_not_found: 404
         base_not_found: 404
@@ -1091,6 +1078,7 @@ components:
         codebook_empty: 409
         idempotency_conflict: 409
         payload_too_large: 413
+        unsupported_media_type: 415
         invalid_config: 422
         invalid_safetensors: 422
         schema_mismatch: 422

@@ -547,8 +547,8 @@ fn error_code(a: &Answer) -> Option<String> {
     v.get("error")?.get("code")?.as_str().map(str::to_string)
 }
 
-/// What a request to a path or method the router does not have gets: axum's 405 for a known
-/// path, our fallback's 404 `not_found` otherwise.
+/// What a request to a path or method the router does not have gets: 405 `method_not_allowed`
+/// for a known path, our fallback's 404 `not_found` otherwise.
 fn unrouted(a: &Answer) -> bool {
     a.status == StatusCode::METHOD_NOT_ALLOWED
         || (a.status == StatusCode::NOT_FOUND && error_code(a).as_deref() == Some("not_found"))

@@ -4,14 +4,15 @@
 use std::collections::HashMap;
 
 use axum::body::{Body, Bytes};
-use axum::extract::multipart::MultipartError;
+use axum::extract::multipart::{MultipartError, MultipartRejection};
 use axum::extract::{Multipart, Path, Query, State};
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use futures_util::StreamExt;
 use tokio::sync::mpsc;
 
+use super::error::unsupported_media_type;
 use super::stream::blocking_body;
 use super::{ApiError, AppState};
 use crate::codebook::ingest::{BaseUpload, EntryUpload};
@@ -46,11 +47,35 @@ fn multipart_error(e: MultipartError) -> ApiError {
     ))
 }
 
+/// axum refuses a body that is not `multipart/form-data` with a boundary as a bare 400; the
+/// client sent the wrong kind of body (415), or a multipart one it cannot have meant (400).
+fn multipart_rejection(headers: &HeaderMap, e: MultipartRejection) -> ApiError {
+    let content_type = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    if content_type
+        .to_ascii_lowercase()
+        .starts_with("multipart/form-data")
+    {
+        ApiError::bad_request(format!(
+            "the multipart body could not be read: {}",
+            e.body_text()
+        ))
+    } else {
+        unsupported_media_type(format!(
+            "an entry is uploaded as multipart/form-data with a boundary, not `{content_type}`"
+        ))
+    }
+}
+
 pub async fn create_entry(
     State(app): State<AppState>,
     Path(name): Path<String>,
-    mut multipart: Multipart,
+    headers: HeaderMap,
+    multipart: Result<Multipart, MultipartRejection>,
 ) -> Result<Response, ApiError> {
+    let mut multipart = multipart.map_err(|e| multipart_rejection(&headers, e))?;
     let (tx, mut rx) = mpsc::channel::<Msg>(UPLOAD_DEPTH);
     let svc = app.svc.clone();
     let worker = tokio::task::spawn_blocking(move || -> Result<_, Error> {

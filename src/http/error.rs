@@ -1,8 +1,11 @@
 //! The one place where errors become status codes and the one error body:
 //! `{"error": {"code": "snake_case", "message": "..."}}`. Internal details are logged here,
-//! once, and never sent to clients.
+//! once, and never sent to clients. `error_shape` gives the answers axum writes by itself the
+//! same body.
 
-use axum::http::StatusCode;
+use axum::extract::Request;
+use axum::http::{header, StatusCode};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
@@ -95,4 +98,63 @@ impl From<tokio::task::JoinError> for ApiError {
             "internal error; details are in the server log",
         )
     }
+}
+
+/// axum answers some requests before a handler runs, in `text/plain` or with no body: 405 for a
+/// method the path does not have, and the rejections of its extractors (a body over the limit,
+/// a path segment or query string that does not decode). This rewrites those into the one error
+/// body, keeping their `Allow` header and their text as the message. Every error our handlers
+/// write is JSON already and passes untouched, so this sees only axum's own answers.
+pub async fn error_shape(req: Request, next: Next) -> Response {
+    let method = req.method().clone();
+    let res = next.run(req).await;
+    let status = res.status();
+    let is_json = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|t| t.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return res;
+    }
+    let allow = res.headers().get(header::ALLOW).cloned();
+    // Rejection texts are a line long; a larger body is not one of them and is cut.
+    let text = axum::body::to_bytes(res.into_body(), 4096)
+        .await
+        .map(|b| String::from_utf8_lossy(&b).trim().to_string())
+        .unwrap_or_default();
+    let err = match status {
+        StatusCode::METHOD_NOT_ALLOWED => ApiError::new(
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method_not_allowed",
+            format!("this path has no {method} method; the Allow header lists the ones it has"),
+        ),
+        StatusCode::PAYLOAD_TOO_LARGE => ApiError::too_large(format!(
+            "the request body is over the server's limit for this route ({text})"
+        )),
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => unsupported_media_type(text),
+        s if s.is_server_error() => {
+            tracing::error!(status = s.as_u16(), error = %text, "axum answered a server error");
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "internal",
+                "internal error; details are in the server log",
+            )
+        }
+        // Path and query rejections are 400; any other client error axum might add is one too.
+        _ => ApiError::bad_request(format!("the request could not be read: {text}")),
+    };
+    let mut res = err.into_response();
+    if let Some(allow) = allow {
+        res.headers_mut().insert(header::ALLOW, allow);
+    }
+    res
+}
+
+pub fn unsupported_media_type(message: impl Into<String>) -> ApiError {
+    ApiError::new(
+        StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        "unsupported_media_type",
+        message,
+    )
 }

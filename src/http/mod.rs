@@ -114,6 +114,7 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(health::metrics))
         .nest("/v1", v1)
         .fallback(health::not_found)
+        .layer(axum::middleware::from_fn(error::error_shape))
         .layer(json_limit)
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
