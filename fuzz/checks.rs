@@ -99,10 +99,19 @@ pub fn safetensors_stream(input: &[u8]) -> bool {
     };
     let ours = stream(file, &pieces);
     let whole = stream(file, &[0]);
+    // The kind of error, not its numbers: trailing bytes are refused as soon as they arrive,
+    // so `extra_bytes` counts those of the piece that brought them.
     assert_eq!(
-        ours.as_ref().map(|(h, _)| h),
-        whole.as_ref().map(|(h, _)| h),
-        "the verdict depends on the piece sizes {pieces:?}"
+        ours.as_ref()
+            .map(|(h, _)| h)
+            .map_err(std::mem::discriminant),
+        whole
+            .as_ref()
+            .map(|(h, _)| h)
+            .map_err(std::mem::discriminant),
+        "the verdict depends on the piece sizes {pieces:?}: {:?} vs {:?}",
+        ours.as_ref().err(),
+        whole.as_ref().err()
     );
     let Ok((header, sink)) = ours else {
         return false;

@@ -8,10 +8,11 @@ mod checks;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-/// The seed and regression inputs of one target (fuzz/seeds/T, fuzz/regressions/T).
-fn inputs(target: &str) -> Vec<Vec<u8>> {
+/// The inputs of one target in fuzz/DIR/T: `seeds` (valid ones, the fuzzers' starting points)
+/// or `regressions` (past findings).
+fn inputs(dir: &str, target: &str) -> Vec<Vec<u8>> {
     let mut out = Vec::new();
-    for dir in ["seeds", "regressions"] {
+    {
         let path = format!("{}/fuzz/{dir}/{target}", env!("CARGO_MANIFEST_DIR"));
         let mut files: Vec<_> = std::fs::read_dir(&path)
             .into_iter()
@@ -59,10 +60,18 @@ fn mutate(rng: &mut StdRng, input: &[u8]) -> Vec<u8> {
 
 #[test]
 fn safetensors_stream_holds_on_seeds_regressions_and_mutations() {
-    let seeds = inputs("safetensors_stream");
+    let seeds = inputs("seeds", "safetensors_stream");
     assert!(seeds.len() >= 4, "the seeds are there: {}", seeds.len());
     for s in &seeds {
         assert!(checks::safetensors_stream(s), "a seed is a valid file");
+    }
+    let regressions = inputs("regressions", "safetensors_stream");
+    assert!(
+        !regressions.is_empty(),
+        "the trailing-bytes finding is kept"
+    );
+    for r in &regressions {
+        checks::safetensors_stream(r);
     }
     let mut rng = StdRng::seed_from_u64(0x5afe);
     let mut accepted = 0;
@@ -85,10 +94,13 @@ fn safetensors_stream_holds_on_seeds_regressions_and_mutations() {
 #[test]
 fn entry_upload_holds_on_seeds_regressions_and_mutations() {
     let fixture = checks::UploadFixture::new();
-    let seeds = inputs("entry_upload");
+    let seeds = inputs("seeds", "entry_upload");
     assert!(seeds.len() >= 4, "the seeds are there: {}", seeds.len());
     for s in &seeds {
         assert!(fixture.entry_upload(s), "a seed is a valid upload");
+    }
+    for r in &inputs("regressions", "entry_upload") {
+        fixture.entry_upload(r);
     }
     let mut rng = StdRng::seed_from_u64(0xe27);
     let mut accepted = 0;
