@@ -22,6 +22,8 @@ use crate::math::merge::{merge_chunk, Method, TrimFinder, TrimState};
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
+/// A selection (the fields of [`SelectRequest`], repeated: serde's `flatten` cannot be combined
+/// with `deny_unknown_fields`, and a typo must be a 422, not silently ignored) plus the method.
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MergeRequest {
