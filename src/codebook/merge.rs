@@ -11,7 +11,7 @@ use std::sync::Arc;
 use bytes::Bytes;
 use serde::Deserialize;
 
-use super::config::{validate_density, validate_scale, MethodName, WeightsKind};
+use super::config::{validate_density, validate_scale, MethodName};
 use super::glob::glob_match;
 use super::query::{select_in, SelectRequest, Selected, WeightsSpec};
 use super::records::Manifest;
@@ -215,8 +215,16 @@ impl Service {
             .schema
             .clone()
             .ok_or_else(|| Error::Empty(name.to_string()))?;
+        // Pin every chunk the merge may read before the lock goes: a delete or an eviction
+        // committed after this point must not take a file out from under the stream.
+        let mut pins = self.pins();
+        for (s, m) in selected.iter().zip(&inputs) {
+            pins.extend(&m.chunk_set(state.entry(name, s.seq)?.manifest));
+        }
+        if let (Some(b), Some(id)) = (&base, state.record.base) {
+            pins.extend(&b.chunk_set(id));
+        }
         drop(state);
-        let _ = WeightsKind::Uniform;
 
         // Which tensors, in the schema's order, and where their chunks are.
         let patterns = req.tensors.clone().unwrap_or_default();
@@ -230,7 +238,6 @@ impl Service {
         let base_idx = base.as_ref().map(index);
         let mut plan = Vec::new();
         let mut copied = Vec::new();
-        let mut pins = self.pins();
         for t in &schema.tensors {
             if !patterns.is_empty() && !patterns.iter().any(|p| glob_match(p, &t.name)) {
                 continue;
@@ -253,14 +260,6 @@ impl Service {
                 };
             if float.is_none() {
                 copied.push(t.name.clone());
-                pins.extend(&chunks[0]);
-            } else {
-                for c in &chunks {
-                    pins.extend(c);
-                }
-                if let Some(b) = &base_chunks {
-                    pins.extend(b);
-                }
             }
             plan.push(TensorPlan {
                 name: t.name.clone(),
