@@ -121,36 +121,6 @@ impl ChunkStore for FsChunkStore {
         }
     }
 
-    fn put(&self, id: &ChunkId, data: &[u8]) -> Result<bool, StoreError> {
-        let dest = self.path(id);
-        if dest.exists() {
-            return Ok(false);
-        }
-        let n = self.counter.fetch_add(1, Ordering::Relaxed);
-        let tmp = self
-            .tmp
-            .join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
-        let write = || -> std::io::Result<()> {
-            let mut f = File::create(&tmp)?;
-            f.write_all(data)?;
-            f.sync_all()?;
-            Ok(())
-        };
-        if let Err(e) = write() {
-            let _ = fs::remove_file(&tmp);
-            return Err(StoreError::from_io("writing a chunk", e));
-        }
-        let dir = dest.parent().expect("chunk paths have a parent");
-        fs::create_dir_all(dir)
-            .map_err(|e| StoreError::from_io("creating a chunk directory", e))?;
-        if let Err(e) = fs::rename(&tmp, &dest) {
-            let _ = fs::remove_file(&tmp);
-            return Err(StoreError::from_io("renaming a chunk into place", e));
-        }
-        sync_dir(dir)?;
-        Ok(true)
-    }
-
     fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
         let mut buf = Vec::new();
         match File::open(self.path(id)) {

@@ -125,13 +125,10 @@ pub trait Index: Send + Sync + 'static {
     fn commit(&self, ops: Vec<Op>) -> Result<(), StoreError>;
 }
 
-/// Immutable blobs named by their hash. `put` is durable on return; `get` verifies the hash so a
-/// corrupted chunk is reported, never served.
+/// Immutable blobs named by their hash, written in batches (`stage`, then `publish` makes them
+/// durable and visible); `get` verifies the hash so a corrupted chunk is reported, never served.
 pub trait ChunkStore: Send + Sync + 'static {
-    /// Stores `data` under `id` (which must be `ChunkId::of(data)`). Returns false when the
-    /// chunk was already there and nothing was written.
-    fn put(&self, id: &ChunkId, data: &[u8]) -> Result<bool, StoreError>;
-    /// Writes `data` without waiting for the disk and without making it visible; [`publish`]
+    /// Writes `data` (whose id must be `ChunkId::of(data)`) without waiting for the disk and without making it visible; [`publish`]
     /// makes a batch durable and visible at once (one wait for the disk instead of one per
     /// chunk). A staged chunk that is never published is removed at the next open.
     ///
