@@ -802,6 +802,12 @@ paths:
           in: query
           schema:
             type: number
+        - name: trim
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: string
+            enum: [tensor, model]
         - name: tensors
           in: query
           description: Comma-separated glob patterns (`*`, `?`) of the tensors to output.
@@ -1746,6 +1752,16 @@ components:
         scale:
           description: TIES scale of the mixed delta.
           type: number
+        trim:
+          description: >-
+            Where TIES trims (density < 1): `tensor` keeps the floor(density * numel) largest
+            |delta| of each tensor (mergekit's way); `model` keeps them over all the merged float
+            tensors of a checkpoint together, flat in output order (the TIES reference code's
+            way). `model` cannot rank F64 tensors with F32/F16/BF16 ones (422: restrict
+            `tensors`). Checked for every method.
+          type: string
+          enum: [tensor, model]
+          default: tensor
         tensors:
           description: Glob patterns (`*`, `?`); only matching tensors are output. Default all.
           type: array

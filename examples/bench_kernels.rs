@@ -1,9 +1,28 @@
 //! One core's throughput of the pieces of an upload and a merge (BLAKE3 over a chunk, f32
 //! decode, the merge kernels) and the time of an SRHT projection at the paper's size.
-//! `cargo run --release --example bench_kernels`
+//! `cargo run --release --example bench_kernels` (thread CPU time; `HOT=1` merges the same
+//! L2-resident pieces over and over: the arithmetic alone)
 use codemerge::math::dtype::FloatDtype;
 use codemerge::math::merge::{merge_chunk, Method};
-use std::time::Instant;
+
+/// This thread's CPU time: on a shared machine it varies less than the wall clock (time spent
+/// descheduled does not count).
+struct Instant(f64);
+
+impl Instant {
+    fn now() -> Instant {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: a valid clock id and a valid out-pointer.
+        unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+        Instant(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+    }
+    fn elapsed(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(Instant::now().0 - self.0)
+    }
+}
 
 fn main() {
     let n = 1 << 20; // 4 MiB of f32
@@ -54,18 +73,30 @@ fn main() {
             },
         ),
     ] {
+        // As the server calls it: 128 KiB pieces of each input, which stay in the L2 cache.
+        let piece = 128 << 10;
         let t = Instant::now();
         for _ in 0..reps {
-            merge_chunk(
-                FloatDtype::F32,
-                &m,
-                &refs,
-                &w,
-                Some(&inputs[0]),
-                None,
-                &mut out,
-            )
-            .unwrap();
+            for off in (0..n * 4).step_by(piece) {
+                // HOT=1: the same piece over and over (L2-resident inputs, pure compute).
+                let off = if std::env::var_os("HOT").is_some() {
+                    0
+                } else {
+                    off
+                };
+                let r = off..off + piece;
+                let ins: Vec<&[u8]> = refs.iter().map(|x| &x[r.clone()]).collect();
+                merge_chunk(
+                    FloatDtype::F32,
+                    &m,
+                    &ins,
+                    &w,
+                    Some(&inputs[0][r.clone()]),
+                    None,
+                    &mut out[r],
+                )
+                .unwrap();
+            }
         }
         println!(
             "{name:<17} {:6.2} GiB/s of input",

@@ -20,6 +20,7 @@ is `N passed, M failed`; the exit status is non-zero if any check failed.
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import math
 import os
@@ -321,14 +322,21 @@ def trim_mask(delta: np.ndarray, density: float) -> np.ndarray:
     return mask
 
 
+def ties_deltas(dtype: str, inputs: list[np.ndarray], base: np.ndarray) -> np.ndarray:
+    """K x m: the deltas, taken in the dtype's working precision (f32 for F32/F16/BF16), promoted."""
+    b = to_working(dtype, base).reshape(-1)
+    return np.stack([(to_working(dtype, x).reshape(-1) - b).astype(np.float64) for x in inputs])
+
+
 def ties_ref(dtype: str, inputs: list[np.ndarray], base: np.ndarray, w: np.ndarray, density: float, scale: float,
-             renormalize: bool, exact_weights: bool):
+             renormalize: bool, exact_weights: bool, keep=None):
     """Returns (reference for the elected sign as computed exactly, alternative reference where the
     elected sign is within rounding of 0 or None, the mask of those ambiguous elements).
-    Deltas are taken in the dtype's working precision (f32 for F32/F16/BF16) then promoted."""
-    b = to_working(dtype, base).reshape(-1)
-    D = np.stack([(to_working(dtype, x).reshape(-1) - b).astype(np.float64) for x in inputs])
-    T = np.stack([np.where(trim_mask(d, density), d, 0.0) for d in D])
+    `keep` (K x m) replaces the per-tensor trim (for trim "model")."""
+    D = ties_deltas(dtype, inputs, base)
+    if keep is None:
+        keep = np.stack([trim_mask(d, density) for d in D])
+    T = np.where(keep, D, 0.0)
     K, m = T.shape
     wd = w[:, None] * T
     total = wd.sum(0)
@@ -644,6 +652,11 @@ def merge_cases():
         ("ties d=1 s=0.85 norenorm", {"method": "ties", "density": 1.0, "scale": 0.85, "renormalize": False}),
         ("ties d=0.6 s=0.85", {"method": "ties", "density": 0.6, "scale": 0.85, "renormalize": True}),
         ("ties d=0.6 s=0.85 norenorm", {"method": "ties", "density": 0.6, "scale": 0.85, "renormalize": False}),
+        # One cut over the model (the F32/F16/BF16 tensors: F64 has another key width).
+        ("ties d=0.3 trim=model", {"method": "ties", "density": 0.3, "trim": "model",
+                                   "tensors": ["f32.*", "f16.*", "bf16.*"]}),
+        ("ties d=0.6 s=0.85 trim=model", {"method": "ties", "density": 0.6, "scale": 0.85, "trim": "model",
+                                          "tensors": ["f32.*", "f16.*", "bf16.*"]}),
     ]
     selections = [
         ("leverage k=5", {"strategy": "leverage", "k": 5}),
@@ -701,12 +714,27 @@ def check_merge(ctx, http, srv, label, req, r=None):
 
     idx = [ctx.seqs.index(s) for s in sel]
     inputs = [ctx.ckpts[i] for i in idx]
-    expected_copied = sorted(k for k, v in inputs[0].items() if as_stored(v)[0] not in FLOAT_DTYPES)
+    wanted = {n for n in inputs[0] if not req.get("tensors") or any(fnmatch.fnmatchcase(n, g) for g in req["tensors"])}
+    expected_copied = sorted(k for k, v in inputs[0].items() if k in wanted and as_stored(v)[0] not in FLOAT_DTYPES)
     C.check(f"{label}: codemerge.copied lists the non-float tensors", isinstance(copied, list) and sorted(copied) == expected_copied,
             f"{copied} vs {expected_copied}")
-    C.check(f"{label}: every tensor is in the output", set(out) == set(inputs[0]), f"{sorted(out)}")
+    C.check(f"{label}: every tensor asked for is in the output", set(out) == wanted, f"{sorted(out)}")
 
     method = req.get("method", "sign_consistent")
+    model_keep = {}
+    if method == "ties" and req.get("trim") == "model":
+        # One cut per checkpoint over all its merged float tensors, flat in the output's order
+        # (equal magnitudes at the cut go to the lower flat index across tensors too).
+        hdr = {k: v for k, v in header_of(data).items() if k != "__metadata__"}
+        order = [n for n in sorted(hdr, key=lambda n: hdr[n]["data_offsets"][0]) if hdr[n]["dtype"] in FLOAT_DTYPES]
+        per = {n: ties_deltas(as_stored(inputs[0][n])[0], [as_stored(c[n])[1] for c in inputs],
+                              as_stored(ctx.base[n])[1]) for n in order}
+        flat = np.concatenate([per[n] for n in order], axis=1)
+        keep = np.stack([trim_mask(d, req.get("density", 1.0)) for d in flat])
+        at = 0
+        for n in order:
+            model_keep[n] = keep[:, at:at + per[n].shape[1]]
+            at += per[n].shape[1]
     for tname, tval in inputs[0].items():
         if tname not in out:
             continue
@@ -734,7 +762,8 @@ def check_merge(ctx, http, srv, label, req, r=None):
         else:
             base_arr = as_stored(ctx.base[tname])[1]
             ref, alt, amb = ties_ref(dtype, stored, base_arr, w, req.get("density", 1.0), req.get("scale", 1.0),
-                                     req.get("renormalize", True), exact_weights=req["strategy"] == "explicit")
+                                     req.get("renormalize", True), exact_weights=req["strategy"] == "explicit",
+                                     keep=model_keep.get(tname))
             maxin = max(np.abs(X).max(initial=0.0), np.abs(to_f64(dtype, base_arr)).max(initial=0.0))
         ok = compare_float(dtype, garr, ref, maxin)
         if alt is not None:
@@ -838,6 +867,10 @@ def section_bad_inputs(ctx, http, srv):
         ("unknown strategy (GET)", lambda: http.get(srv.url(f"/v1/codebooks/{NAME}/merged?strategy=best"), timeout=30)),
         ("unknown strategy (select)", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/select"), json={"strategy": "best"}, timeout=30)),
         ("unknown method", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/merge"), json={"method": "dare"}, timeout=30)),
+        ("unknown trim", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/merge"),
+                                           json={"method": "ties", "density": 0.5, "trim": "layer"}, timeout=30)),
+        ("trim model over F64 and F32 tensors", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/merge"),
+                                                                 json={"method": "ties", "density": 0.5, "trim": "model"}, timeout=30)),
         ("density 1.5", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/merge"), json={"method": "ties", "density": 1.5}, timeout=30)),
         ("density 0", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/merge"), json={"method": "ties", "density": 0}, timeout=30)),
         ("k = 0", lambda: http.post(srv.url(f"/v1/codebooks/{NAME}/merge"), json={"k": 0}, timeout=30)),

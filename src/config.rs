@@ -76,6 +76,10 @@ pub struct ServeArgs {
     /// index, which must never meet a full disk.
     #[arg(long, env = "CODEMERGE_MIN_FREE_BYTES", default_value_t = 128 << 20)]
     pub min_free_bytes: u64,
+    /// Seconds during which a chunk whose hash was checked on a read is not hashed again on
+    /// the next reads (merges of the same top-K at every step); 0 hashes every read.
+    #[arg(long, env = "CODEMERGE_VERIFY_WINDOW_SECONDS", default_value_t = 60)]
+    pub verify_window_seconds: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

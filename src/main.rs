@@ -49,6 +49,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         merge_cache_bytes: args.merge_cache_bytes,
         memory_budget_bytes: args.memory_budget_bytes,
         min_free_bytes: args.min_free_bytes,
+        verify_window_s: args.verify_window_seconds,
         ..Limits::default()
     };
     let http_limits = HttpLimits {

@@ -18,9 +18,12 @@ use super::records::Manifest;
 use super::{load_json_chunk, Error, Pins, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::FloatDtype;
 use crate::math::leverage::Normalization;
-use crate::math::merge::{merge_chunk, Method, TrimFinder, TrimState};
+use crate::math::merge::{
+    key_bits, merge_chunk, Method, TrimCut, TrimFinder, TrimPass, TrimState, TRIM_BUCKETS,
+};
+use crate::math::MathError;
 use crate::safetensors::build_header;
-use crate::store::ChunkId;
+use crate::store::{Check, ChunkId, ChunkReader, StoreError};
 
 /// A selection (the fields of [`SelectRequest`], repeated: serde's `flatten` cannot be combined
 /// with `deny_unknown_fields`, and a typo must be a 422, not silently ignored) plus the method.
@@ -39,7 +42,30 @@ pub struct MergeRequest {
     pub renormalize: Option<bool>,
     pub density: Option<f64>,
     pub scale: Option<f64>,
+    pub trim: Option<String>,
     pub tensors: Option<Vec<String>>,
+}
+
+/// Where `ties` trims (request field `trim`): the floor(density * numel) largest |δ| of each
+/// tensor (`tensor`, the default: mergekit's way), or of the checkpoint's merged float tensors
+/// taken together (`model`: the TIES reference code's way, which flattens the model first).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrimScope {
+    Tensor,
+    Model,
+}
+
+impl TrimScope {
+    fn parse(s: Option<&str>) -> Result<TrimScope> {
+        match s {
+            None | Some("tensor") => Ok(TrimScope::Tensor),
+            Some("model") => Ok(TrimScope::Model),
+            Some(other) => Err(Error::InvalidParameter(format!(
+                "unknown trim `{other}`; use \"tensor\" (per tensor, the default) or \"model\" \
+                 (one cut over all merged float tensors)"
+            ))),
+        }
+    }
 }
 
 impl MergeRequest {
@@ -108,7 +134,7 @@ impl CheckpointStream {
                 break;
             }
             if let Part::Chunk(id) = p {
-                let b = Bytes::from(self.svc.chunks().get(id)?);
+                let b = verified(&self.svc, id)?;
                 read += b.len();
                 *p = Part::Inline(b);
             }
@@ -121,7 +147,7 @@ impl CheckpointStream {
         for p in &self.parts {
             let b = match p {
                 Part::Inline(b) => b.clone(),
-                Part::Chunk(id) => Bytes::from(self.svc.chunks().get(id)?),
+                Part::Chunk(id) => verified(&self.svc, id)?,
             };
             if !emit(b) {
                 return Ok(());
@@ -177,6 +203,7 @@ impl Service {
         validate_density(density).map_err(Error::InvalidParameter)?;
         let scale = req.scale.unwrap_or(c.scale);
         validate_scale(scale).map_err(Error::InvalidParameter)?;
+        let trim = TrimScope::parse(req.trim.as_deref())?;
         let method = match method_name {
             MethodName::SignConsistent => Method::SignConsistent { renormalize },
             MethodName::Linear => Method::Linear,
@@ -275,6 +302,11 @@ impl Service {
                 "no tensor matches `tensors` = {patterns:?}"
             )));
         }
+        if trim == TrimScope::Model
+            && matches!(method, Method::Ties { density, .. } if density < 1.0)
+        {
+            check_one_key_width(&plan)?;
+        }
 
         let mut meta = BTreeMap::new();
         let seqs: Vec<u64> = selected.iter().map(|s| s.seq).collect();
@@ -323,6 +355,9 @@ impl Service {
                 }
             }
             h.update(format!("{method:?}").as_bytes());
+            if matches!(method, Method::Ties { density, .. } if density < 1.0) {
+                h.update(format!("{trim:?}").as_bytes());
+            }
             h.update(&prefix);
             h.finalize().to_hex().to_string()
         };
@@ -335,10 +370,31 @@ impl Service {
             selected,
             method_name,
             method,
+            trim,
             prefix,
             plan,
             content_length,
         })
+    }
+}
+
+/// `trim: model` ranks the |δ| of every merged float tensor together, which needs one key
+/// width: F64 magnitudes are not compared with F32/F16/BF16 ones.
+fn check_one_key_width(plan: &[TensorPlan]) -> Result<()> {
+    let mut floats = plan
+        .iter()
+        .filter_map(|t| t.float.map(|f| (t, key_bits(f))));
+    let Some((first, bits)) = floats.next() else {
+        return Ok(());
+    };
+    match floats.find(|(_, b)| *b != bits) {
+        None => Ok(()),
+        Some((other, _)) => Err(Error::InvalidParameter(format!(
+            "trim \"model\" ranks all merged float tensors together, but F64 tensors cannot be \
+             ranked with F32/F16/BF16 ones (`{}` is {}, `{}` is {}); use trim \"tensor\" or \
+             restrict `tensors` to F64 or to the others",
+            first.name, first.dtype, other.name, other.dtype
+        ))),
     }
 }
 
@@ -363,6 +419,7 @@ pub struct MergeJob {
     pub selected: Vec<Selected>,
     pub method_name: MethodName,
     method: Method,
+    trim: TrimScope,
     prefix: Vec<u8>,
     plan: Vec<TensorPlan>,
     pub content_length: u64,
@@ -392,30 +449,30 @@ fn stream_file(
     Ok(())
 }
 
-/// One output chunk's inputs, read (and hash-verified) ahead of the arithmetic.
-enum Task {
-    /// Every input is this chunk: it is the output (the bit-identical rule, no arithmetic).
-    Same(Vec<u8>),
-    /// The K inputs (and the base, for ties) of one chunk of tensor `tensor`.
-    Merge {
-        tensor: usize,
-        inputs: Vec<Vec<u8>>,
-        base: Option<Vec<u8>>,
-    },
-    /// The trim states of tensor `tensor` (ties with density < 1), before its chunks.
-    Trims { states: Vec<TrimState> },
+/// One output chunk, in output order.
+#[derive(Clone, Copy, Debug)]
+enum Piece {
+    /// The first input's chunk is the output: a copied dtype, or every input is the same
+    /// chunk (the bit-identical rule; for ties also the base's), so no arithmetic runs.
+    Copy { tensor: usize, j: usize },
+    /// Chunk `j` of float tensor `tensor` is merged.
+    Merge { tensor: usize, j: usize },
 }
 
-/// Bytes of read-ahead between the reader thread and the arithmetic.
-const READ_AHEAD_BYTES: usize = 48 << 20;
+/// Bytes of each input read at a time while merging a chunk: K + 1 pieces and the kernel's
+/// blocks stay in the core's L2 cache, and the reads do not grow with K.
+fn piece_bytes(inputs: usize) -> usize {
+    let per = (1usize << 20) / (inputs + 1);
+    // A multiple of 8 keeps every dtype's elements whole.
+    per.clamp(16 << 10, 128 << 10) & !7
+}
+
+/// Output chunks that each worker may have done ahead of the one being sent.
+const AHEAD: usize = 2;
 
 impl MergeJob {
     /// Produces the merged safetensors file in order; stops early (Ok) when `emit` says the
     /// client is gone.
-    ///
-    /// Two stages: a reader thread reads and verifies the K chunks of the next output chunks
-    /// (and runs the trim passes of `ties`), while this thread merges the current one, split
-    /// across the cores when no trim state orders the elements.
     pub fn run(mut self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
         if let Some(file) = self.cached.take() {
             return stream_file(file, self.content_length, emit);
@@ -435,186 +492,391 @@ impl MergeJob {
         Ok(())
     }
 
+    fn is_ties(&self) -> bool {
+        matches!(self.method, Method::Ties { .. })
+    }
+
+    /// The output chunks of tensor `ti`, in order.
+    fn pieces(&self, ti: usize) -> impl Iterator<Item = Piece> + '_ {
+        let t = &self.plan[ti];
+        (0..t.chunks[0].len()).map(move |j| {
+            let first = t.chunks[0][j];
+            let all_same = t.chunks.iter().all(|c| c[j] == first);
+            // For ties an unchanged chunk must also be the base's: merged = base exactly.
+            let same =
+                all_same && (!self.is_ties() || t.base.as_ref().map(|b| b[j]) == Some(first));
+            if t.float.is_none() || same {
+                Piece::Copy { tensor: ti, j }
+            } else {
+                Piece::Merge { tensor: ti, j }
+            }
+        })
+    }
+
     /// The merge itself; Ok(false) when the client went away before the end.
+    ///
+    /// Workers (one per core) take the output chunks in turn and each reads its chunk's K
+    /// inputs piece by piece, verifying their hashes, and merges them; this thread sends the
+    /// results in order. `ties` with density < 1 first finds the trimming cuts (per tensor, or
+    /// once over the model) with passes that are parallel too.
     fn compute(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<bool> {
         if !emit(Bytes::from(self.prefix.clone())) {
             return Ok(false);
         }
-        let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
-        let task_bytes = (self.selected.len() + 1) * CHUNK_BYTES;
-        let depth = (READ_AHEAD_BYTES / task_bytes).clamp(1, 4);
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Task>>(depth);
         let threads = std::thread::available_parallelism()
             .map_or(1, |n| n.get())
             .min(8);
-        std::thread::scope(|scope| {
-            let reader = scope.spawn(|| {
-                let r = self.read_tasks(&tx);
-                if let Err(e) = r {
-                    let _ = tx.send(Err(e));
-                }
-                drop(tx);
-            });
-            let mut trims: Option<Vec<TrimState>> = None;
-            let result = (|| -> Result<bool> {
-                for task in rx.iter() {
-                    let out = match task? {
-                        Task::Same(bytes) => bytes,
-                        Task::Trims { states } => {
-                            trims = Some(states);
-                            continue;
-                        }
-                        Task::Merge {
-                            tensor,
-                            inputs,
-                            base,
-                        } => {
-                            let t = &self.plan[tensor];
-                            let dtype = t.float.ok_or_else(|| {
-                                Error::Internal("merge task for a copied tensor".into())
-                            })?;
-                            let refs: Vec<&[u8]> = inputs.iter().map(|b| b.as_slice()).collect();
-                            let mut out = vec![0u8; refs[0].len()];
-                            let split = if trims.is_some() { 1 } else { threads };
-                            merge_parallel(
-                                dtype,
-                                &self.method,
-                                &refs,
-                                &weights,
-                                base.as_deref(),
-                                trims.as_deref_mut(),
-                                &mut out,
-                                split,
-                            )
-                            .map_err(|e| {
-                                Error::Internal(format!("merging tensor `{}`: {e}", t.name))
-                            })?;
-                            out
-                        }
-                    };
-                    if !emit(Bytes::from(out)) {
+        let density = match self.method {
+            Method::Ties { density, .. } if density < 1.0 => Some(density),
+            _ => None,
+        };
+        let Some(density) = density else {
+            let pieces: Vec<Piece> = (0..self.plan.len()).flat_map(|t| self.pieces(t)).collect();
+            return self.run_pieces(&pieces, &HashMap::new(), threads, emit);
+        };
+        match self.trim {
+            TrimScope::Model => {
+                let pieces: Vec<Piece> =
+                    (0..self.plan.len()).flat_map(|t| self.pieces(t)).collect();
+                let trims = self.trim_states(&pieces, density, threads)?;
+                self.run_pieces(&pieces, &trims, threads, emit)
+            }
+            TrimScope::Tensor => {
+                for ti in 0..self.plan.len() {
+                    let pieces: Vec<Piece> = self.pieces(ti).collect();
+                    let trims = self.trim_states(&pieces, density, threads)?;
+                    if !self.run_pieces(&pieces, &trims, threads, emit)? {
                         return Ok(false);
                     }
                 }
                 Ok(true)
-            })();
-            // Dropping the receiver stops the reader at its next send.
-            drop(rx);
-            let _ = reader.join();
-            result
+            }
+        }
+    }
+
+    /// Runs `pieces` on `threads` workers and emits their outputs in order. Worker w takes
+    /// pieces w, w + threads, ... and is at most [`AHEAD`] outputs ahead of the sender, which
+    /// bounds memory whatever the model size; when the sender stops (client gone, or an
+    /// error), the workers stop at their next output.
+    fn run_pieces(
+        &self,
+        pieces: &[Piece],
+        trims: &HashMap<(usize, usize), Vec<TrimState>>,
+        threads: usize,
+        emit: &mut dyn FnMut(Bytes) -> bool,
+    ) -> Result<bool> {
+        let threads = threads.min(pieces.len()).max(1);
+        let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
+        std::thread::scope(|scope| {
+            let mut outputs = Vec::with_capacity(threads);
+            for w in 0..threads {
+                let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Bytes>>(AHEAD);
+                outputs.push(rx);
+                let weights = &weights;
+                scope.spawn(move || {
+                    for piece in pieces.iter().skip(w).step_by(threads) {
+                        let out = self.produce(*piece, trims, weights);
+                        let failed = out.is_err();
+                        if tx.send(out).is_err() || failed {
+                            return;
+                        }
+                    }
+                });
+            }
+            for i in 0..pieces.len() {
+                let out = outputs[i % threads]
+                    .recv()
+                    .map_err(|_| Error::Internal("a merge worker stopped".into()))??;
+                if !emit(out) {
+                    return Ok(false);
+                }
+            }
+            Ok(true)
         })
     }
 
-    /// The reader stage: every output chunk's inputs, in output order.
-    fn read_tasks(&self, tx: &std::sync::mpsc::SyncSender<Result<Task>>) -> Result<()> {
+    /// One output chunk.
+    fn produce(
+        &self,
+        piece: Piece,
+        trims: &HashMap<(usize, usize), Vec<TrimState>>,
+        weights: &[f64],
+    ) -> Result<Bytes> {
         let chunks = self.svc.chunks();
-        let is_ties = matches!(self.method, Method::Ties { .. });
-        let send = |task: Task| tx.send(Ok(task)).is_ok();
-        for (ti, t) in self.plan.iter().enumerate() {
-            if t.float.is_none() {
-                for id in &t.chunks[0] {
-                    if !send(Task::Same(chunks.get(id)?)) {
-                        return Ok(());
+        let (ti, j) = match piece {
+            Piece::Copy { tensor, j } => {
+                return Ok(verified(&self.svc, &self.plan[tensor].chunks[0][j])?);
+            }
+            Piece::Merge { tensor, j } => (tensor, j),
+        };
+        let t = &self.plan[ti];
+        let dtype = t
+            .float
+            .ok_or_else(|| Error::Internal("merge of a copied tensor".into()))?;
+        let mut readers = t
+            .chunks
+            .iter()
+            .map(|c| ChunkReader::open(chunks, &c[j], Check::Recent(&self.svc.recent)))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let mut base = match (&t.base, self.is_ties()) {
+            (Some(b), true) => Some(ChunkReader::open(
+                chunks,
+                &b[j],
+                Check::Recent(&self.svc.recent),
+            )?),
+            _ => None,
+        };
+        let len = readers[0].len();
+        if readers.iter().chain(base.iter()).any(|r| r.len() != len) {
+            return Err(Error::Internal(format!(
+                "chunk {j} of tensor `{}` differs in length between the inputs",
+                t.name
+            )));
+        }
+        let piece = piece_bytes(readers.len()).min(len).max(1);
+        let mut states = trims.get(&(ti, j)).cloned();
+        let mut out = vec![0u8; len];
+        for off in (0..len).step_by(piece) {
+            let n = piece.min(len - off);
+            let ins = readers
+                .iter_mut()
+                .map(|r| r.piece(n))
+                .collect::<std::result::Result<Vec<&[u8]>, _>>()?;
+            let b = base.as_mut().map(|r| r.piece(n)).transpose()?;
+            merge_chunk(
+                dtype,
+                &self.method,
+                &ins,
+                weights,
+                b,
+                states.as_deref_mut(),
+                &mut out[off..off + n],
+            )
+            .map_err(|e| Error::Internal(format!("merging tensor `{}`: {e}", t.name)))?;
+        }
+        for r in readers.into_iter().chain(base) {
+            r.finish()?;
+        }
+        Ok(Bytes::from(out))
+    }
+
+    /// The trim states of every merged piece among `pieces`, one per input, with the cut of
+    /// each input taken over all of them in order (one tensor's chunks, or the model's).
+    ///
+    /// These passes read without verifying hashes: the merge pass reads the same bytes and
+    /// verifies them before any of its output is sent, so a corrupted chunk still fails the
+    /// merge. A chunk equal to the base's has δ = 0 throughout and is counted, not read.
+    fn trim_states(
+        &self,
+        pieces: &[Piece],
+        density: f64,
+        threads: usize,
+    ) -> Result<HashMap<(usize, usize), Vec<TrimState>>> {
+        // The float chunks that count, in flat order; copies of the base count as zeros.
+        let units: Vec<(usize, usize)> = pieces
+            .iter()
+            .filter_map(|p| match *p {
+                Piece::Merge { tensor, j } => Some((tensor, j)),
+                Piece::Copy { tensor, j } if self.plan[tensor].float.is_some() => Some((tensor, j)),
+                Piece::Copy { .. } => None,
+            })
+            .collect();
+        let Some(&(first, _)) = units.first() else {
+            return Ok(HashMap::new());
+        };
+        // One width for all (checked when the merge was planned).
+        let bits = key_bits(self.plan[first].float.expect("float units"));
+        let k = self.selected.len();
+        let elements = |t: usize, j: usize| -> Result<u64> {
+            let size = self.plan[t].float.expect("float units").size() as u64;
+            Ok(self.svc.chunks().len(&self.plan[t].chunks[0][j])? / size)
+        };
+        let counts: Vec<u64> = units
+            .iter()
+            .map(|&(t, j)| elements(t, j))
+            .collect::<Result<_>>()?;
+        let numel: u64 = counts.iter().sum();
+        let mut finders = (0..k)
+            .map(|_| TrimFinder::new(bits, numel, density))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        while finders.iter().any(|f| f.pass_needed()) {
+            let passes: Vec<Option<TrimPass>> = finders.iter().map(|f| f.pass().ok()).collect();
+            let which: Vec<usize> = (0..k).filter(|&i| passes[i].is_some()).collect();
+            // Each thread: one histogram per input, over the chunks it takes.
+            let hists = parallel(
+                threads,
+                units.len(),
+                Vec::<Option<Vec<u64>>>::new,
+                |acc, u| {
+                    if acc.is_empty() {
+                        acc.resize(k, None);
+                    }
+                    let (t, j) = units[u];
+                    self.each_delta(t, j, &which, &mut |i, deltas| {
+                        let pass = passes[i].as_ref().expect("inputs in `which` have a pass");
+                        let hist = acc[i].get_or_insert_with(|| vec![0; TRIM_BUCKETS]);
+                        match deltas {
+                            Deltas::Piece(dtype, x, b) => {
+                                pass.histogram(dtype, x, b, hist).map(|_| ())
+                            }
+                            Deltas::Zeros(n) => {
+                                pass.zeros(n, hist);
+                                Ok(())
+                            }
+                        }
+                    })
+                },
+            )?;
+            for &i in &which {
+                let mut total = vec![0u64; TRIM_BUCKETS];
+                for h in hists.iter().filter_map(|acc| acc.get(i)).flatten() {
+                    for (t, x) in total.iter_mut().zip(h) {
+                        *t += x;
                     }
                 }
+                finders[i].add(&total, numel)?;
+                finders[i].end_pass()?;
+            }
+        }
+        let cuts = finders
+            .into_iter()
+            .map(|f| f.finish())
+            .collect::<std::result::Result<Vec<TrimCut>, _>>()?;
+        // Equal keys straddling a cut: how many each chunk holds decides its state.
+        let mut equal_before: Vec<Vec<u64>> = vec![vec![0; units.len()]; k];
+        for (i, cut) in cuts.iter().enumerate() {
+            if !cut.needs_equal_counts() {
                 continue;
             }
-            if let (Method::Ties { density, .. }, Some(dtype)) = (self.method, t.float) {
-                if density < 1.0 {
-                    let base = t
-                        .base
-                        .as_ref()
-                        .ok_or_else(|| Error::Internal("ties without base chunks".into()))?;
-                    let numel: u64 = t.shape.iter().product();
-                    let mut states = Vec::with_capacity(t.chunks.len());
-                    for input in &t.chunks {
-                        let mut finder = TrimFinder::new(dtype, numel, density)?;
-                        while finder.pass_needed() {
-                            for (j, id) in input.iter().enumerate() {
-                                finder.feed(&chunks.get(id)?, &chunks.get(&base[j])?)?;
-                            }
-                            finder.end_pass()?;
-                        }
-                        states.push(finder.finish()?);
+            let per = parallel(threads, units.len(), Vec::<(usize, u64)>::new, |acc, u| {
+                let (t, j) = units[u];
+                let mut n = 0;
+                self.each_delta(t, j, &[i], &mut |_, deltas| {
+                    match deltas {
+                        Deltas::Piece(dtype, x, b) => n += cut.count_equal(dtype, x, b)?,
+                        Deltas::Zeros(z) if cut.threshold() == 0 => n += z,
+                        Deltas::Zeros(_) => {}
                     }
-                    if !send(Task::Trims { states }) {
-                        return Ok(());
-                    }
-                }
+                    Ok(())
+                })?;
+                acc.push((u, n));
+                Ok(())
+            })?;
+            let mut count = vec![0u64; units.len()];
+            for (u, n) in per.into_iter().flatten() {
+                count[u] = n;
             }
-            for j in 0..t.chunks[0].len() {
-                let first = t.chunks[0][j];
-                let all_same = t.chunks.iter().all(|c| c[j] == first);
-                // The bit-identical rule at chunk granularity: no arithmetic for frozen tensors.
-                // For ties an unchanged chunk equals the base chunk: merged = base exactly.
-                let base_id = t.base.as_ref().map(|b| b[j]);
-                let same = if is_ties {
-                    all_same && Some(first) == base_id
-                } else {
-                    all_same
-                };
-                let task = if same {
-                    Task::Same(chunks.get(&first)?)
-                } else {
-                    let inputs = t
-                        .chunks
-                        .iter()
-                        .map(|c| chunks.get(&c[j]))
-                        .collect::<std::result::Result<Vec<_>, _>>()?;
-                    let base = match base_id {
-                        Some(b) if is_ties => Some(chunks.get(&b)?),
-                        _ => None,
-                    };
-                    Task::Merge {
-                        tensor: ti,
-                        inputs,
-                        base,
-                    }
-                };
-                if !send(task) {
-                    return Ok(());
-                }
+            let mut before = 0;
+            for u in 0..units.len() {
+                equal_before[i][u] = before;
+                before += count[u];
+            }
+        }
+        Ok(units
+            .iter()
+            .enumerate()
+            .map(|(u, &unit)| {
+                let states = cuts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, cut)| cut.state(equal_before[i][u]))
+                    .collect();
+                (unit, states)
+            })
+            .collect())
+    }
+
+    /// Feeds chunk `j` of tensor `t` of each input in `which`, with the base's, to `f` piece
+    /// by piece (the base's piece read once for all); an input whose chunk is the base's has
+    /// δ = 0 throughout and is not read: `f` gets its element count instead.
+    fn each_delta(&self, t: usize, j: usize, which: &[usize], f: &mut DeltaSink) -> Result<()> {
+        let plan = &self.plan[t];
+        let dtype = plan.float.expect("trim units are float");
+        let base = plan
+            .base
+            .as_ref()
+            .ok_or_else(|| Error::Internal("ties without base chunks".into()))?;
+        let chunks = self.svc.chunks();
+        let fail = |e: MathError| Error::Internal(format!("trimming tensor `{}`: {e}", plan.name));
+        let mut read = Vec::with_capacity(which.len());
+        for &i in which {
+            if plan.chunks[i][j] == base[j] {
+                let n = chunks.len(&base[j])? / dtype.size() as u64;
+                f(i, Deltas::Zeros(n)).map_err(fail)?;
+            } else {
+                read.push((
+                    i,
+                    ChunkReader::open(chunks, &plan.chunks[i][j], Check::None)?,
+                ));
+            }
+        }
+        if read.is_empty() {
+            return Ok(());
+        }
+        let mut b = ChunkReader::open(chunks, &base[j], Check::None)?;
+        let len = b.len();
+        let piece = piece_bytes(read.len()).min(len).max(1);
+        for off in (0..len).step_by(piece) {
+            let n = piece.min(len - off);
+            let bp = b.piece(n)?;
+            for (i, x) in read.iter_mut() {
+                f(*i, Deltas::Piece(dtype, x.piece(n)?, bp)).map_err(fail)?;
             }
         }
         Ok(())
     }
 }
 
-/// Merges one chunk on up to `split` threads, each taking a contiguous element range (the rules
-/// are per element, so the halves are independent unless trim states order them: split = 1).
-#[allow(clippy::too_many_arguments)]
-fn merge_parallel(
-    dtype: FloatDtype,
-    method: &Method,
-    inputs: &[&[u8]],
-    weights: &[f64],
-    base: Option<&[u8]>,
-    trims: Option<&mut [TrimState]>,
-    out: &mut [u8],
-    split: usize,
-) -> std::result::Result<(), crate::math::MathError> {
-    let size = dtype.size();
-    let numel = out.len() / size;
-    // Below ~64K elements a thread costs more than it saves.
-    let parts = split.min(numel / 65_536).max(1);
-    if parts == 1 {
-        return merge_chunk(dtype, method, inputs, weights, base, trims, out);
-    }
-    let per = numel.div_ceil(parts) * size;
+/// What [`MergeJob::each_delta`] feeds for one input.
+enum Deltas<'a> {
+    /// A piece of the input's chunk and the same piece of the base's.
+    Piece(FloatDtype, &'a [u8], &'a [u8]),
+    /// A chunk equal to the base's: this many elements with δ = 0.
+    Zeros(u64),
+}
+
+/// The callback of [`MergeJob::each_delta`]: input index and what it feeds.
+type DeltaSink<'a> = dyn FnMut(usize, Deltas) -> std::result::Result<(), MathError> + 'a;
+
+/// A whole chunk, hash-checked unless checked recently, without copying it.
+fn verified(svc: &Service, id: &ChunkId) -> std::result::Result<Bytes, StoreError> {
+    ChunkReader::open(svc.chunks(), id, Check::Recent(&svc.recent))?.whole()
+}
+
+/// Folds items 0..n into one accumulator per thread (threads take the next item as they free
+/// up); returns the accumulators.
+fn parallel<A: Send>(
+    threads: usize,
+    n: usize,
+    init: impl Fn() -> A + Sync,
+    step: impl Fn(&mut A, usize) -> Result<()> + Sync,
+) -> Result<Vec<A>> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
     std::thread::scope(|scope| {
-        let mut handles = Vec::with_capacity(parts);
-        for (p, out_part) in out.chunks_mut(per).enumerate() {
-            let range = p * per..p * per + out_part.len();
-            let ins: Vec<&[u8]> = inputs.iter().map(|i| &i[range.clone()]).collect();
-            let b = base.map(|b| &b[range.clone()]);
-            handles.push(
-                scope.spawn(move || merge_chunk(dtype, method, &ins, weights, b, None, out_part)),
-            );
-        }
-        handles.into_iter().try_for_each(|h| {
-            h.join().unwrap_or(Err(crate::math::MathError::Protocol(
-                "a merge thread panicked",
-            )))
-        })
+        let handles: Vec<_> = (0..threads.min(n).max(1))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut acc = init();
+                    loop {
+                        let item = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if item >= n {
+                            return Ok(acc);
+                        }
+                        if let Err(e) = step(&mut acc, item) {
+                            // The others stop at their next item.
+                            next.store(n, std::sync::atomic::Ordering::Relaxed);
+                            return Err(e);
+                        }
+                    }
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::Internal("a merge thread panicked".into())))
+            })
+            .collect()
     })
 }

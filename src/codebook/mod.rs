@@ -52,6 +52,9 @@ pub struct Limits {
     /// restart, and its in-memory tree keeps the failed batch), so it must never meet a full
     /// disk. Concurrent uploads can overshoot the check by about one chunk each.
     pub min_free_bytes: u64,
+    /// A chunk hashed on a read less than this many seconds ago is not hashed again on the
+    /// next (0: every read is hashed); see [`crate::store::RecentlyVerified`].
+    pub verify_window_s: u64,
 }
 
 impl Default for Limits {
@@ -64,6 +67,7 @@ impl Default for Limits {
             merge_cache_bytes: 1 << 30,
             memory_budget_bytes: 8 << 30,
             min_free_bytes: 128 << 20,
+            verify_window_s: 60,
         }
     }
 }
@@ -91,6 +95,8 @@ pub struct Service {
     pins: Mutex<HashMap<ChunkId, usize>>,
     /// Ticks once per use of a codebook's leverage state (for least-recently-used unloading).
     clock: std::sync::atomic::AtomicU64,
+    /// Chunks hashed recently (reads of them skip the hash for a while).
+    pub(crate) recent: crate::store::RecentlyVerified,
     pub limits: Limits,
 }
 
@@ -214,6 +220,9 @@ impl Service {
             commit_lock: Mutex::new(()),
             pins: Mutex::new(HashMap::new()),
             clock: std::sync::atomic::AtomicU64::new(0),
+            recent: crate::store::RecentlyVerified::new(std::time::Duration::from_secs(
+                limits.verify_window_s,
+            )),
             limits,
         });
         let mut loaded = BTreeMap::new();

@@ -118,6 +118,7 @@ pub async fn merged(
         "renormalize",
         "density",
         "scale",
+        "trim",
         "tensors",
     ];
     if let Some(unknown) = q.keys().find(|k| !KNOWN.contains(&k.as_str())) {
@@ -155,6 +156,7 @@ pub async fn merged(
         renormalize: query_bool(&q, "renormalize")?,
         density: query_f64(&q, "density")?,
         scale: query_f64(&q, "scale")?,
+        trim: q.get("trim").cloned(),
         tensors: q.get("tensors").map(|v| {
             v.split(',')
                 .filter(|s| !s.is_empty())

@@ -1,25 +1,37 @@
 //! Per-element merge kernels (spec §3.4) over chunks of one tensor, plus the bounded-memory
 //! trimming that `ties` needs.
 //!
-//! The server streams a tensor in element-aligned chunks (at most 4 MiB) and calls
-//! [`merge_chunk`] once per chunk with the K selected inputs for the same element range, in
-//! selection order. All arithmetic is f64 (the spec allows >= f32; f64 makes F32 results
-//! essentially exact before the single final round-to-nearest-even into the tensor's dtype).
-//! The one exception is the `ties` difference δ = Θ_i − Θ0, which is taken in the dtype's
-//! working precision as torch/mergekit do: f32 for F32, F16 and BF16 (for F16/BF16 operands
-//! that is exact unless their exponents are very far apart, and then correctly rounded f32), f64
-//! for F64. Trimming ranks exactly those δ, so both passes see the same numbers.
+//! The server streams a tensor in element-aligned pieces and calls [`merge_chunk`] with the K
+//! selected inputs for the same element range, in selection order. All sums are f64 (the spec
+//! allows >= f32; f64 makes F32 results essentially exact before the single final
+//! round-to-nearest-even into the tensor's dtype, whatever the weights). The one exception is
+//! the `ties` difference δ = Θ_i − Θ0, which is taken in the dtype's working precision as
+//! torch/mergekit do: f32 for F32, F16 and BF16 (for F16/BF16 operands that is exact unless
+//! their exponents are very far apart, and then correctly rounded f32), f64 for F64. Trimming
+//! ranks exactly those δ, so both passes see the same numbers.
 //!
-//! Trimming (density < 1) keeps, per tensor and checkpoint, the floor(density * numel) largest
-//! |δ|, equal magnitudes at the cut going to the lower flat index. [`TrimFinder`] finds the cut
-//! without holding the tensor: |δ| is mapped to the bits of its IEEE magnitude (non-negative
-//! floats order like their bit patterns), a u32 key for F32/F16/BF16 and a u64 key for F64, and
-//! an exact radix select runs one pass over the tensor per 16 key bits — 2 passes (u32) or 4
-//! (u64), each a 65,536-bucket histogram of the next 16 bits among the elements whose higher
-//! bits equal the prefix found so far. The result, a [`TrimState`], is the threshold key and how
-//! many elements *equal* to it are still to keep; it advances as the chunks are merged in order.
+//! Speed: the kernels run over blocks of [`BLOCK`] elements that stay in the L1 cache. Each
+//! input's block is decoded once; every loop then runs over the elements of the block with the
+//! checkpoint index outside, and nothing in it branches on the data (weights have near random
+//! signs; a mispredicted branch per input per element costs more than the arithmetic), so LLVM
+//! vectorises it. [`merge_chunk`] runs the same code compiled for AVX2 when the CPU has it
+//! (checked at run time, so one binary serves every x86-64); without FMA contraction both
+//! versions do the same operations in the same order and give the same bits.
+//!
+//! Trimming (density < 1) keeps, per checkpoint, the floor(density * numel) largest |δ| of a
+//! tensor (or, for `trim: model`, of all its float tensors together), equal magnitudes at the
+//! cut going to the lower flat index. [`TrimFinder`] finds the cut without holding the tensor:
+//! |δ| is mapped to the bits of its IEEE magnitude (non-negative floats order like their bit
+//! patterns), a 32-bit key for F32/F16/BF16 and a 64-bit key for F64, and an exact radix select
+//! runs one pass per 16 key bits — 2 passes (32-bit) or 4 (64-bit), each a 65,536-bucket
+//! histogram of the next 16 bits among the elements whose higher bits equal the prefix found so
+//! far. Histograms add, so a pass can be split across threads ([`TrimPass`]). The result, a
+//! [`TrimCut`], gives each chunk an independent [`TrimState`]: the threshold key and how many
+//! elements *equal* to it that chunk still keeps. Only when equal keys straddle the cut does
+//! that depend on the chunks before, and then one more counting pass
+//! ([`TrimCut::count_equal`]) settles it.
 
-use super::dtype::{load_one, store_one, FloatDtype};
+use super::dtype::{round_f64_to_small, FloatDtype};
 use super::MathError;
 
 /// A merge rule of spec §3.4.
@@ -48,24 +60,11 @@ fn check_density(density: f64) -> Result<(), MathError> {
     Ok(())
 }
 
-/// δ = input − base in the dtype's working precision (see the module docs), and the radix key of
-/// |δ|. Shared by [`TrimFinder`] and [`merge_chunk`] so both rank identical numbers.
-#[inline]
-fn delta_and_key(dtype: FloatDtype, x: &[u8], b: &[u8]) -> (f64, u64) {
-    match dtype {
-        FloatDtype::F64 => {
-            let d = load_one(dtype, x) - load_one(dtype, b);
-            (d, d.abs().to_bits())
-        }
-        _ => {
-            // Every narrower dtype widens to f32 exactly.
-            let d = load_one(dtype, x) as f32 - load_one(dtype, b) as f32;
-            (d as f64, d.abs().to_bits() as u64)
-        }
-    }
-}
+/// Elements per block: K decoded blocks of f64 and the kernel's scratch stay in L1.
+pub const BLOCK: usize = 256;
 
-fn key_bits(dtype: FloatDtype) -> u32 {
+/// The radix key width of a dtype's |δ| (see the module docs).
+pub fn key_bits(dtype: FloatDtype) -> u32 {
     if dtype == FloatDtype::F64 {
         64
     } else {
@@ -73,37 +72,111 @@ fn key_bits(dtype: FloatDtype) -> u32 {
     }
 }
 
-/// Which δ of one checkpoint survive trimming, consumed element by element in flat order.
+#[inline(always)]
+fn f32_at(x: &[u8], e: usize) -> f32 {
+    f32::from_le_bytes([x[4 * e], x[4 * e + 1], x[4 * e + 2], x[4 * e + 3]])
+}
+
+/// An F16 or BF16 element widened (exactly) to f32.
+#[inline(always)]
+fn small_at(dtype: FloatDtype, x: &[u8], e: usize) -> f32 {
+    let bits = u16::from_le_bytes([x[2 * e], x[2 * e + 1]]);
+    if dtype == FloatDtype::BF16 {
+        f32::from_bits((bits as u32) << 16)
+    } else {
+        half::f16::from_bits(bits).to_f32()
+    }
+}
+
+/// Encodes `vals` into `out` with a single round-to-nearest-even.
+#[inline(always)]
+fn encode(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) {
+    match dtype {
+        FloatDtype::F64 => {
+            for (v, o) in vals.iter().zip(out.chunks_exact_mut(8)) {
+                o.copy_from_slice(&v.to_le_bytes());
+            }
+        }
+        FloatDtype::F32 => {
+            for (v, o) in vals.iter().zip(out.chunks_exact_mut(4)) {
+                // Rust's `as f32` is IEEE round-to-nearest-even, with overflow to infinity.
+                o.copy_from_slice(&(*v as f32).to_le_bytes());
+            }
+        }
+        FloatDtype::F16 | FloatDtype::BF16 => {
+            let (e, m) = if dtype == FloatDtype::F16 {
+                (5, 10)
+            } else {
+                (8, 7)
+            };
+            for (v, o) in vals.iter().zip(out.chunks_exact_mut(2)) {
+                o.copy_from_slice(&round_f64_to_small(*v, e, m).to_le_bytes());
+            }
+        }
+    }
+}
+
+/// δ = x − b in the working precision (see the module docs) and the radix key of |δ| for the
+/// first `d.len()` elements. Shared by trimming and merging so both rank identical numbers. The
+/// key is the magnitude's bit pattern; its sign bit is clear, so it fits an i64 and compares
+/// with AVX2's signed compares.
+#[inline(always)]
+fn deltas(dtype: FloatDtype, x: &[u8], b: &[u8], d: &mut [f64], key: &mut [i64]) {
+    let n = d.len();
+    let key = &mut key[..n];
+    match dtype {
+        FloatDtype::F64 => {
+            let (x, b) = (&x[..8 * n], &b[..8 * n]);
+            for e in 0..n {
+                let r = 8 * e..8 * e + 8;
+                let xv = f64::from_le_bytes(x[r.clone()].try_into().expect("8 bytes"));
+                let bv = f64::from_le_bytes(b[r].try_into().expect("8 bytes"));
+                let dv = xv - bv;
+                d[e] = dv;
+                key[e] = (dv.to_bits() & !(1u64 << 63)) as i64;
+            }
+        }
+        FloatDtype::F32 => {
+            let (x, b) = (&x[..4 * n], &b[..4 * n]);
+            for e in 0..n {
+                let dv = f32_at(x, e) - f32_at(b, e);
+                d[e] = dv as f64;
+                key[e] = (dv.to_bits() & 0x7FFF_FFFF) as i64;
+            }
+        }
+        FloatDtype::F16 | FloatDtype::BF16 => {
+            for e in 0..n {
+                // Every narrower dtype widens to f32 exactly.
+                let dv = small_at(dtype, x, e) - small_at(dtype, b, e);
+                d[e] = dv as f64;
+                key[e] = (dv.to_bits() & 0x7FFF_FFFF) as i64;
+            }
+        }
+    }
+}
+
+/// Which δ of one checkpoint survive trimming in one chunk, consumed element by element in flat
+/// order: a key above `threshold` is kept, a key equal to it is kept while `equal_left` lasts.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TrimState {
-    keep_all: bool,
-    threshold: u64,
+    threshold: i64,
     equal_left: u64,
 }
 
 impl TrimState {
-    /// Density 1: every δ is kept.
+    /// Density 1: every δ is kept (every key is >= 0).
     pub fn keep_all() -> TrimState {
         TrimState {
-            keep_all: true,
-            threshold: 0,
-            equal_left: 0,
-        }
-    }
-
-    fn keep_none() -> TrimState {
-        // Finite magnitudes never have key u64::MAX, so nothing is above or equal to it.
-        TrimState {
-            keep_all: false,
-            threshold: u64::MAX,
+            threshold: -1,
             equal_left: 0,
         }
     }
 
     /// Decides the next element in flat order.
     #[inline]
-    fn keep(&mut self, key: u64) -> bool {
-        if self.keep_all || key > self.threshold {
+    pub fn keep(&mut self, key: u64) -> bool {
+        let key = key as i64;
+        if key > self.threshold {
             return true;
         }
         if key == self.threshold && self.equal_left > 0 {
@@ -112,21 +185,113 @@ impl TrimState {
         }
         false
     }
+
+    /// Which elements of a block are kept, from their keys (in flat order).
+    #[inline(always)]
+    fn mask<B: Bits>(&mut self, key: &[B::Int], keep: &mut [bool]) {
+        let t = B::key(self.threshold);
+        for (k, m) in key.iter().zip(keep.iter_mut()) {
+            *m = *k > t;
+        }
+        if self.equal_left > 0 {
+            // Rare (equal magnitudes straddling the cut): the flat order decides.
+            for (k, m) in key.iter().zip(keep.iter_mut()) {
+                if *k == t && self.equal_left > 0 {
+                    *m = true;
+                    self.equal_left -= 1;
+                }
+            }
+        }
+    }
 }
 
-/// Exact multi-pass radix select of the trimming cut for one checkpoint of one tensor.
+/// One histogram pass of a [`TrimFinder`], detached so threads can run it on parts of the
+/// tensor and add their histograms.
+#[derive(Clone, Copy, Debug)]
+pub struct TrimPass {
+    key_bits: u32,
+    high_shift: u32,
+    low_shift: u32,
+    prefix: u64,
+}
+
+/// Buckets of a [`TrimPass`] histogram.
+pub const TRIM_BUCKETS: usize = 1 << 16;
+
+impl TrimPass {
+    /// Adds one chunk of a checkpoint (and the matching chunk of the base) to `hist`
+    /// ([`TRIM_BUCKETS`] counters); returns the elements seen.
+    pub fn histogram(
+        &self,
+        dtype: FloatDtype,
+        input: &[u8],
+        base: &[u8],
+        hist: &mut [u64],
+    ) -> Result<u64, MathError> {
+        let numel = check_trim_chunk(dtype, input, base)?;
+        if key_bits(dtype) != self.key_bits {
+            return Err(MathError::Protocol(
+                "TrimPass fed a dtype of another key width",
+            ));
+        }
+        if hist.len() != TRIM_BUCKETS {
+            return Err(MathError::LengthMismatch {
+                what: "trim histogram buckets",
+                expected: TRIM_BUCKETS,
+                actual: hist.len(),
+            });
+        }
+        let size = dtype.size();
+        let (mut d, mut key) = ([0.0f64; BLOCK], [0i64; BLOCK]);
+        for start in (0..numel).step_by(BLOCK) {
+            let n = BLOCK.min(numel - start);
+            let r = start * size..(start + n) * size;
+            deltas(dtype, &input[r.clone()], &base[r], &mut d[..n], &mut key);
+            for &k in &key[..n] {
+                let k = k as u64;
+                // `checked_shr` makes the first pass (shift by the full width) match everything.
+                if k.checked_shr(self.high_shift).unwrap_or(0) == self.prefix {
+                    hist[((k >> self.low_shift) & 0xFFFF) as usize] += 1;
+                }
+            }
+        }
+        Ok(numel as u64)
+    }
+
+    /// Adds `numel` elements whose δ is exactly 0 (a chunk equal to the base's) to `hist`
+    /// without reading them: key 0 matches only the zero prefix, in bucket 0.
+    pub fn zeros(&self, numel: u64, hist: &mut [u64]) {
+        if self.prefix == 0 {
+            hist[0] += numel;
+        }
+    }
+}
+
+fn check_trim_chunk(dtype: FloatDtype, input: &[u8], base: &[u8]) -> Result<usize, MathError> {
+    let size = dtype.size();
+    if input.len() != base.len() || input.len() % size != 0 {
+        return Err(MathError::LengthMismatch {
+            what: "ties trim chunk (input and base bytes, element-aligned)",
+            expected: base.len(),
+            actual: input.len(),
+        });
+    }
+    Ok(input.len() / size)
+}
+
+/// Exact multi-pass radix select of the trimming cut for one checkpoint, over `numel` elements
+/// fed in flat order (one tensor, or a whole model's float tensors one after another).
 ///
 /// ```text
-/// let mut f = TrimFinder::new(dtype, numel, density)?;
+/// let mut f = TrimFinder::new(key_bits, numel, density)?;
 /// while f.pass_needed() {
-///     for each chunk in order { f.feed(input_chunk, base_chunk)?; }
-///     f.end_pass()?;
+///     for each chunk in order { f.feed(dtype, input_chunk, base_chunk)?; }   // or: f.pass() on
+///     f.end_pass()?;                                                        // threads, f.add(..)
 /// }
-/// let state = f.finish()?;
+/// let cut = f.finish()?;
 /// ```
 #[derive(Clone, Debug)]
 pub struct TrimFinder {
-    dtype: FloatDtype,
     numel: u64,
     key_bits: u32,
     passes_done: u32,
@@ -136,26 +301,31 @@ pub struct TrimFinder {
     need: u64,
     fed: u64,
     hist: Vec<u64>,
-    done: Option<TrimState>,
+    done: Option<TrimCut>,
 }
 
 impl TrimFinder {
-    /// A finder for a tensor of `numel` elements; density must be in (0, 1].
-    pub fn new(dtype: FloatDtype, numel: u64, density: f64) -> Result<TrimFinder, MathError> {
+    /// A finder over `numel` elements whose keys are `key_bits` wide (32 or 64, see
+    /// [`key_bits`]); density must be in (0, 1].
+    pub fn new(key_bits: u32, numel: u64, density: f64) -> Result<TrimFinder, MathError> {
         check_density(density)?;
+        if key_bits != 32 && key_bits != 64 {
+            return Err(MathError::Protocol(
+                "TrimFinder keys are 32 or 64 bits wide",
+            ));
+        }
         // floor(density * numel), never above numel even if the product rounds up.
         let keep = ((density * numel as f64).floor() as u64).min(numel);
         let done = if keep == numel {
-            Some(TrimState::keep_all())
+            Some(TrimCut::all())
         } else if keep == 0 {
-            Some(TrimState::keep_none())
+            Some(TrimCut::none())
         } else {
             None
         };
         Ok(TrimFinder {
-            dtype,
             numel,
-            key_bits: key_bits(dtype),
+            key_bits,
             passes_done: 0,
             prefix: 0,
             need: keep,
@@ -163,46 +333,55 @@ impl TrimFinder {
             hist: if done.is_some() {
                 Vec::new()
             } else {
-                vec![0; 1 << 16]
+                vec![0; TRIM_BUCKETS]
             },
             done,
         })
     }
 
-    /// Whether another pass over the tensor is needed.
+    /// Whether another pass over the elements is needed.
     pub fn pass_needed(&self) -> bool {
         self.done.is_none()
     }
 
-    /// One chunk of this checkpoint and the matching chunk of the base, chunks in order.
-    pub fn feed(&mut self, input: &[u8], base: &[u8]) -> Result<(), MathError> {
+    /// The current pass, to run elsewhere and [`add`](Self::add) back.
+    pub fn pass(&self) -> Result<TrimPass, MathError> {
         if self.done.is_some() {
             return Err(MathError::Protocol(
-                "TrimFinder::feed called when no pass is needed",
+                "TrimFinder::pass called when no pass is needed",
             ));
         }
-        let size = self.dtype.size();
-        if input.len() != base.len() || input.len() % size != 0 {
-            return Err(MathError::LengthMismatch {
-                what: "ties trim chunk (input and base bytes, element-aligned)",
-                expected: base.len(),
-                actual: input.len(),
-            });
-        }
         let high_shift = self.key_bits - 16 * self.passes_done;
-        let low_shift = high_shift - 16;
-        for (x, b) in input.chunks_exact(size).zip(base.chunks_exact(size)) {
-            let (_, key) = delta_and_key(self.dtype, x, b);
-            // `checked_shr` makes the first pass (shift by the full width) match everything.
-            if key.checked_shr(high_shift).unwrap_or(0) == self.prefix {
-                self.hist[((key >> low_shift) & 0xFFFF) as usize] += 1;
-            }
-        }
-        self.fed += (input.len() / size) as u64;
+        Ok(TrimPass {
+            key_bits: self.key_bits,
+            high_shift,
+            low_shift: high_shift - 16,
+            prefix: self.prefix,
+        })
+    }
+
+    /// One chunk of this checkpoint and the matching chunk of the base, in this thread.
+    pub fn feed(&mut self, dtype: FloatDtype, input: &[u8], base: &[u8]) -> Result<(), MathError> {
+        let pass = self.pass()?;
+        self.fed += pass.histogram(dtype, input, base, &mut self.hist)?;
         Ok(())
     }
 
-    /// Ends a pass over the whole tensor and narrows the threshold by 16 bits.
+    /// Adds a histogram of `elements` elements made by [`TrimPass::histogram`] elsewhere.
+    pub fn add(&mut self, hist: &[u64], elements: u64) -> Result<(), MathError> {
+        if self.done.is_some() || hist.len() != TRIM_BUCKETS {
+            return Err(MathError::Protocol(
+                "TrimFinder::add needs a full histogram of a pending pass",
+            ));
+        }
+        for (h, x) in self.hist.iter_mut().zip(hist) {
+            *h += x;
+        }
+        self.fed += elements;
+        Ok(())
+    }
+
+    /// Ends a pass over all the elements and narrows the threshold by 16 bits.
     pub fn end_pass(&mut self) -> Result<(), MathError> {
         if self.done.is_some() {
             return Err(MathError::Protocol(
@@ -220,13 +399,13 @@ impl TrimFinder {
         for bucket in (0..self.hist.len()).rev() {
             let count = self.hist[bucket];
             if above + count >= self.need {
-                found = Some(bucket as u64);
+                found = Some((bucket as u64, count));
                 break;
             }
             above += count;
         }
-        let bucket = found.ok_or(MathError::Protocol(
-            "TrimFinder: the tensor changed between passes",
+        let (bucket, count) = found.ok_or(MathError::Protocol(
+            "TrimFinder: the elements changed between passes",
         ))?;
         self.need -= above;
         self.prefix = (self.prefix << 16) | bucket;
@@ -234,38 +413,109 @@ impl TrimFinder {
         self.fed = 0;
         self.hist.iter_mut().for_each(|h| *h = 0);
         if 16 * self.passes_done == self.key_bits {
-            self.done = Some(TrimState {
-                keep_all: false,
-                threshold: self.prefix,
-                equal_left: self.need,
+            self.done = Some(TrimCut {
+                threshold: self.prefix as i64,
+                need_equal: self.need,
+                total_equal: count,
             });
             self.hist = Vec::new();
         }
         Ok(())
     }
 
-    /// The trim state, once no pass is needed.
-    pub fn finish(self) -> Result<TrimState, MathError> {
+    /// The cut, once no pass is needed.
+    pub fn finish(self) -> Result<TrimCut, MathError> {
         self.done.ok_or(MathError::Protocol(
             "TrimFinder::finish called before all passes were made",
         ))
     }
 }
 
-fn class(v: f64) -> i8 {
-    if v > 0.0 {
-        1
-    } else if v < 0.0 {
-        -1
-    } else {
-        // ±0 (and NaN, which uploads reject) count as zero.
-        0
+/// Where trimming cuts one checkpoint: keys above `threshold` are kept, and of the
+/// `total_equal` keys equal to it the first `need_equal` in flat order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrimCut {
+    threshold: i64,
+    need_equal: u64,
+    total_equal: u64,
+}
+
+impl TrimCut {
+    fn all() -> TrimCut {
+        TrimCut {
+            threshold: -1,
+            need_equal: 0,
+            total_equal: 0,
+        }
+    }
+
+    fn none() -> TrimCut {
+        // Keys are magnitudes' bits, never i64::MAX, so nothing is above or equal to it.
+        TrimCut {
+            threshold: i64::MAX,
+            need_equal: 0,
+            total_equal: 0,
+        }
+    }
+
+    /// True when which of the keys equal to the threshold are kept depends on their flat
+    /// position: then each chunk's state needs [`count_equal`](Self::count_equal) of the chunks
+    /// before it.
+    pub fn needs_equal_counts(&self) -> bool {
+        self.need_equal > 0 && self.need_equal < self.total_equal
+    }
+
+    /// The threshold key (for a chunk equal to the base's, every key is 0).
+    pub fn threshold(&self) -> i64 {
+        self.threshold
+    }
+
+    /// How many keys of a chunk equal the threshold.
+    pub fn count_equal(
+        &self,
+        dtype: FloatDtype,
+        input: &[u8],
+        base: &[u8],
+    ) -> Result<u64, MathError> {
+        let numel = check_trim_chunk(dtype, input, base)?;
+        let size = dtype.size();
+        let (mut d, mut key) = ([0.0f64; BLOCK], [0i64; BLOCK]);
+        let mut count = 0u64;
+        for start in (0..numel).step_by(BLOCK) {
+            let n = BLOCK.min(numel - start);
+            let r = start * size..(start + n) * size;
+            deltas(dtype, &input[r.clone()], &base[r], &mut d[..n], &mut key);
+            count += key[..n].iter().filter(|&&k| k == self.threshold).count() as u64;
+        }
+        Ok(count)
+    }
+
+    /// The state of a chunk preceded (in flat order) by `equal_before` keys equal to the
+    /// threshold; `equal_before` is ignored unless [`needs_equal_counts`](Self::needs_equal_counts).
+    pub fn state(&self, equal_before: u64) -> TrimState {
+        if self.need_equal == 0 {
+            TrimState {
+                threshold: self.threshold,
+                equal_left: 0,
+            }
+        } else if self.need_equal == self.total_equal {
+            // Every equal key is kept: key >= t, i.e. key > t - 1 (t >= 0 here).
+            TrimState {
+                threshold: self.threshold - 1,
+                equal_left: 0,
+            }
+        } else {
+            TrimState {
+                threshold: self.threshold,
+                equal_left: self.need_equal.saturating_sub(equal_before),
+            }
+        }
     }
 }
 
 /// Merges one chunk: `inputs` (selection order, equal lengths, element-aligned) with `weights`
 /// into `out`. `base` is needed by `ties`; `trims` (one per input, advanced by this call) is
-/// needed by `ties` with density < 1 and must be fed the chunks of a tensor in order.
+/// needed by `ties` with density < 1, and a chunk's pieces must then come in flat order.
 pub fn merge_chunk(
     dtype: FloatDtype,
     method: &Method,
@@ -313,19 +563,9 @@ pub fn merge_chunk(
             });
         }
     }
-    let mut vals = vec![0.0f64; k];
-    let numel = out.len() / size;
-    match *method {
-        Method::SignConsistent { renormalize } => {
-            blocked(dtype, inputs, numel, out, |xs, n, merged| {
-                sign_consistent_block(xs, n, weights, renormalize, merged)
-            })?;
-        }
-        Method::Linear => {
-            blocked(dtype, inputs, numel, out, |xs, n, merged| {
-                linear_block(xs, n, weights, merged)
-            })?;
-        }
+    let kernel = match *method {
+        Method::SignConsistent { renormalize } => Kernel::SignConsistent { renormalize },
+        Method::Linear => Kernel::Linear,
         Method::Ties {
             density,
             scale,
@@ -340,206 +580,450 @@ pub fn merge_chunk(
                 });
             }
             let base = base.ok_or(MathError::MissingBase)?;
-            let mut keep_all_states;
-            let trims: &mut [TrimState] = match trims {
-                Some(t) => t,
-                None if density >= 1.0 => {
-                    keep_all_states = vec![TrimState::keep_all(); k];
-                    &mut keep_all_states
+            let trims = match trims {
+                Some(t) if t.len() != k => {
+                    return Err(MathError::LengthMismatch {
+                        what: "trim states (one per selected checkpoint)",
+                        expected: k,
+                        actual: t.len(),
+                    })
                 }
+                Some(t) => Some(t),
+                None if density >= 1.0 => None,
                 None => {
                     return Err(MathError::Protocol(
                         "ties with density < 1 needs one TrimState per input (from TrimFinder)",
                     ))
                 }
             };
-            if trims.len() != k {
-                return Err(MathError::LengthMismatch {
-                    what: "trim states (one per selected checkpoint)",
-                    expected: k,
-                    actual: trims.len(),
-                });
-            }
-            let mut kept = vec![false; k];
-            for e in 0..numel {
-                let r = e * size..(e + 1) * size;
-                let b = &base[r.clone()];
-                let mut elected_sum = 0.0;
-                for i in 0..k {
-                    let (d, key) = delta_and_key(dtype, &inputs[i][r.clone()], b);
-                    vals[i] = d;
-                    // Every state must see every element, kept or not, to stay in step.
-                    kept[i] = trims[i].keep(key);
-                    if kept[i] {
-                        elected_sum += weights[i] * d;
-                    }
-                }
-                // An exact zero sum elects +.
-                let elected: i8 = if elected_sum >= 0.0 { 1 } else { -1 };
-                let (mut mixed, mut kept_w, mut any) = (0.0, 0.0, false);
-                for i in 0..k {
-                    if kept[i] && class(vals[i]) == elected {
-                        mixed += weights[i] * vals[i];
-                        kept_w += weights[i];
-                        any = true;
-                    }
-                }
-                if !any {
-                    // Nothing survives: Θ0 exactly, bit for bit (−0.0 included).
-                    out[r.clone()].copy_from_slice(b);
-                    continue;
-                }
-                if renormalize && kept_w != 0.0 {
-                    mixed /= kept_w;
-                }
-                let merged = load_one(dtype, b) + scale * mixed;
-                store_one(dtype, merged, &mut out[r]);
+            Kernel::Ties {
+                base,
+                trims,
+                scale,
+                renormalize,
             }
         }
-    }
+    };
+    dispatch(dtype, kernel, inputs, weights, out);
     Ok(())
 }
 
-/// Elements per block of the blocked kernels: K blocks of f64 stay in L1/L2 cache.
-const BLOCK: usize = 1024;
+/// A validated method with what its kernel needs.
+enum Kernel<'a> {
+    SignConsistent {
+        renormalize: bool,
+    },
+    Linear,
+    Ties {
+        base: &'a [u8],
+        trims: Option<&'a mut [TrimState]>,
+        scale: f64,
+        renormalize: bool,
+    },
+}
 
-/// Runs `kernel` over the chunk in blocks: each input's block is decoded to f64 once (the dtype
-/// dispatch is per block, not per element), the kernel fills `merged`, which is encoded once.
-fn blocked(
+fn dispatch(dtype: FloatDtype, kernel: Kernel, inputs: &[&[u8]], weights: &[f64], out: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && std::env::var_os("NO512").is_none() {
+        // SAFETY: the CPU was just checked to support the feature the function is compiled for.
+        unsafe { run_avx512(dtype, kernel, inputs, weights, out) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU was just checked to support the feature the function is compiled for.
+        unsafe { run_avx2(dtype, kernel, inputs, weights, out) };
+        return;
+    }
+    run(dtype, kernel, inputs, weights, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_avx512(
     dtype: FloatDtype,
+    kernel: Kernel,
     inputs: &[&[u8]],
-    numel: usize,
+    weights: &[f64],
     out: &mut [u8],
-    mut kernel: impl FnMut(&[Vec<f64>], usize, &mut [f64]),
-) -> Result<(), MathError> {
+) {
+    run(dtype, kernel, inputs, weights, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn run_avx2(
+    dtype: FloatDtype,
+    kernel: Kernel,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    out: &mut [u8],
+) {
+    run(dtype, kernel, inputs, weights, out)
+}
+
+/// An element as the kernels see it: the bits of an f32 (F32, and F16/BF16 widened exactly) or
+/// of an f64 (F64). Sign classes come from the bits with signed integer compares (twice the
+/// lanes of f64 compares for the narrow dtypes, and no decoding), values widen to f64 for the
+/// sums.
+trait Bits: Copy + Default + PartialEq + Send {
+    /// Signed integer of the same width, for keys and class tests.
+    type Int: Copy + Default + PartialOrd;
+    /// > 0 (a positive zero is not).
+    fn is_pos(self) -> bool;
+    /// < 0 (a negative zero is not).
+    fn is_neg(self) -> bool;
+    fn value(self) -> f64;
+    /// δ = self − base in the working precision, widened, and the radix key of |δ|.
+    fn delta(self, base: Self) -> (f64, Self::Int);
+    fn key(threshold: i64) -> Self::Int;
+}
+
+impl Bits for u32 {
+    type Int = i32;
+    #[inline(always)]
+    fn is_pos(self) -> bool {
+        (self as i32) > 0
+    }
+    #[inline(always)]
+    fn is_neg(self) -> bool {
+        // Flipping the sign bit makes exactly the negative non-zero values positive.
+        ((self ^ 0x8000_0000) as i32) > 0
+    }
+    #[inline(always)]
+    fn value(self) -> f64 {
+        f32::from_bits(self) as f64
+    }
+    #[inline(always)]
+    fn delta(self, base: u32) -> (f64, i32) {
+        let d = f32::from_bits(self) - f32::from_bits(base);
+        (d as f64, (d.to_bits() & 0x7FFF_FFFF) as i32)
+    }
+    #[inline(always)]
+    fn key(threshold: i64) -> i32 {
+        // Keys are below 0x7F80_0000 (finite magnitudes): clamping keeps every comparison.
+        threshold.clamp(-1, i32::MAX as i64) as i32
+    }
+}
+
+impl Bits for u64 {
+    type Int = i64;
+    #[inline(always)]
+    fn is_pos(self) -> bool {
+        (self as i64) > 0
+    }
+    #[inline(always)]
+    fn is_neg(self) -> bool {
+        ((self ^ (1 << 63)) as i64) > 0
+    }
+    #[inline(always)]
+    fn value(self) -> f64 {
+        f64::from_bits(self)
+    }
+    #[inline(always)]
+    fn delta(self, base: u64) -> (f64, i64) {
+        let d = f64::from_bits(self) - f64::from_bits(base);
+        (d, (d.to_bits() & !(1 << 63)) as i64)
+    }
+    #[inline(always)]
+    fn key(threshold: i64) -> i64 {
+        threshold
+    }
+}
+
+/// The first `out.len()` elements of `x` as f32 bits (F32, F16, BF16; the widening is exact).
+#[inline(always)]
+fn load_bits32(dtype: FloatDtype, x: &[u8], out: &mut [u32]) {
+    let n = out.len();
+    match dtype {
+        FloatDtype::F32 => {
+            for (o, b) in out.iter_mut().zip(x[..4 * n].chunks_exact(4)) {
+                *o = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+        }
+        FloatDtype::BF16 => {
+            for (o, b) in out.iter_mut().zip(x[..2 * n].chunks_exact(2)) {
+                *o = (u16::from_le_bytes([b[0], b[1]]) as u32) << 16;
+            }
+        }
+        _ => {
+            for (e, o) in out.iter_mut().enumerate() {
+                *o = small_at(dtype, x, e).to_bits();
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn load_bits64(x: &[u8], out: &mut [u64]) {
+    let n = out.len();
+    for (o, b) in out.iter_mut().zip(x[..8 * n].chunks_exact(8)) {
+        *o = u64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]);
+    }
+}
+
+/// Elements the kernels handle at once: their accumulators are LANES-wide arrays that LLVM keeps
+/// in vector registers (one zmm of i32, two of f64 with AVX-512) while the inner loop runs over
+/// the K inputs.
+const LANES: usize = 16;
+
+/// The block loop; `#[inline(always)]` down to the kernels so that each ISA's copy of it is
+/// compiled for that ISA throughout.
+#[inline(always)]
+fn run(dtype: FloatDtype, kernel: Kernel, inputs: &[&[u8]], weights: &[f64], out: &mut [u8]) {
+    if dtype == FloatDtype::F64 {
+        run_bits::<u64>(dtype, kernel, inputs, weights, out, |x, o| {
+            load_bits64(x, o)
+        });
+    } else {
+        run_bits::<u32>(dtype, kernel, inputs, weights, out, |x, o| {
+            load_bits32(dtype, x, o)
+        });
+    }
+}
+
+#[inline(always)]
+fn run_bits<B: Bits>(
+    dtype: FloatDtype,
+    mut kernel: Kernel,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    out: &mut [u8],
+    load: impl Fn(&[u8], &mut [B]),
+) {
     let size = dtype.size();
-    let mut xs = vec![vec![0.0f64; BLOCK]; inputs.len()];
-    let mut merged = vec![0.0f64; BLOCK];
-    let mut start = 0;
-    while start < numel {
+    let numel = out.len() / size;
+    let k = inputs.len();
+    let mut xs = vec![[B::default(); BLOCK]; k];
+    let mut base = [B::default(); BLOCK];
+    let mut merged = [0.0f64; BLOCK];
+    let is_ties = matches!(kernel, Kernel::Ties { .. });
+    let mut ties = TiesScratch {
+        ds: vec![[0.0; BLOCK]; if is_ties { k } else { 0 }],
+        keep: vec![[false; BLOCK]; if is_ties { k } else { 0 }],
+    };
+    for start in (0..numel).step_by(BLOCK) {
         let n = BLOCK.min(numel - start);
         let bytes = start * size..(start + n) * size;
         for (x, input) in xs.iter_mut().zip(inputs) {
-            super::dtype::load(dtype, &input[bytes.clone()], &mut x[..n])?;
+            load(&input[bytes.clone()], &mut x[..n]);
         }
-        kernel(&xs, n, &mut merged[..n]);
-        super::dtype::store(dtype, &merged[..n], &mut out[bytes])?;
-        start += n;
+        match &mut kernel {
+            Kernel::SignConsistent { renormalize: true } => {
+                sign_consistent_block::<B, true>(&xs, n, weights, &mut merged)
+            }
+            Kernel::SignConsistent { renormalize: false } => {
+                sign_consistent_block::<B, false>(&xs, n, weights, &mut merged)
+            }
+            Kernel::Linear => linear_block(&xs, n, weights, &mut merged),
+            Kernel::Ties {
+                base: base_bytes,
+                trims,
+                scale,
+                renormalize,
+            } => {
+                load(&base_bytes[bytes.clone()], &mut base[..n]);
+                let trims = trims.as_deref_mut();
+                let (b, s, m) = (&base, *scale, &mut merged);
+                if *renormalize {
+                    ties_block::<B, true>(&xs, b, n, trims, weights, s, &mut ties, m)
+                } else {
+                    ties_block::<B, false>(&xs, b, n, trims, weights, s, &mut ties, m)
+                }
+            }
+        }
+        encode(dtype, &merged[..n], &mut out[bytes]);
     }
-    Ok(())
 }
 
-/// True when every input holds the same bits at `e` (decoding to f64 is injective on the
-/// finite values uploads allow, −0.0 included, so comparing f64 bits compares the inputs).
-#[inline]
-fn identical_at(xs: &[Vec<f64>], e: usize) -> bool {
-    let first = xs[0][e].to_bits();
-    xs[1..].iter().all(|x| x[e].to_bits() == first)
+/// `v` if `keep`, else +0.0, as a bit mask: written as a select, LLVM turns `sum += select`
+/// into a masked store, which is many times slower than this and an unconditional add.
+#[inline(always)]
+fn only(keep: bool, v: f64) -> f64 {
+    f64::from_bits(v.to_bits() & (keep as u64).wrapping_neg())
 }
 
-fn sign_consistent_block(
-    xs: &[Vec<f64>],
+/// The lanes `c..c + LANES` of a block (the block is a whole number of LANES).
+#[inline(always)]
+fn lanes<T>(x: &[T; BLOCK], c: usize) -> &[T; LANES] {
+    x[c..c + LANES]
+        .try_into()
+        .expect("BLOCK is a multiple of LANES")
+}
+
+/// The same, to write (fixed-size, so the per-lane stores carry no bounds checks).
+#[inline(always)]
+fn lanes_mut<T>(x: &mut [T; BLOCK], c: usize) -> &mut [T; LANES] {
+    (&mut x[c..c + LANES])
+        .try_into()
+        .expect("BLOCK is a multiple of LANES")
+}
+
+/// For the first `n` elements (the rest of the block is left over from earlier blocks and
+/// ignored): the rule of spec §3.4 into `merged`, then the bit-identical rule.
+///
+/// One pass over the inputs, in selection order, gathers everything the rule needs: the sign
+/// counts, the first checkpoint of each sign, and the weighted sums of the positive and of the
+/// negative values (with their weights, for renormalising). The majority then picks one sum:
+/// the same additions in the same order as summing the kept values, since the others add ±0.
+/// Conditions are selects and masks (never "update if"; LLVM turns those into masked stores or
+/// even scatters); the class logic runs on i32 lanes for the narrow dtypes.
+#[inline(always)]
+fn sign_consistent_block<B: Bits, const RENORMALIZE: bool>(
+    xs: &[[B; BLOCK]],
     n: usize,
     weights: &[f64],
-    renormalize: bool,
-    merged: &mut [f64],
+    merged: &mut [f64; BLOCK],
 ) {
-    // Laid out for the vectoriser: every loop runs over the elements of the block with the
-    // checkpoint index outside, and nothing in it branches on the data (real weights have near
-    // random signs; a mispredicted branch per input per element would cost more than the maths).
-    let k = xs.len() as f64;
-    let mut pos = [0.0f64; BLOCK];
-    let mut neg = [0.0f64; BLOCK];
-    // Selection-order index of the first positive / negative / zero input, k if none.
-    let mut first_pos = [k; BLOCK];
-    let mut first_neg = [k; BLOCK];
-    let mut first_zero = [k; BLOCK];
-    let (pos, neg) = (&mut pos[..n], &mut neg[..n]);
-    let (first_pos, first_neg, first_zero) = (
-        &mut first_pos[..n],
-        &mut first_neg[..n],
-        &mut first_zero[..n],
-    );
-    for (i, x) in xs.iter().enumerate().rev() {
-        let fi = i as f64;
-        // Slices of length n: the bounds checks go, and the loop vectorises. Conditions become
-        // 0/1 factors (LLVM otherwise emits a branch for some of these selects).
-        let x = &x[..n];
-        for e in 0..n {
-            let v = x[e];
-            let p = (v > 0.0) as u8 as f64;
-            let q = (v < 0.0) as u8 as f64;
-            let z = 1.0 - p - q;
-            pos[e] += p;
-            neg[e] += q;
-            first_pos[e] += p * (fi - first_pos[e]);
-            first_neg[e] += q * (fi - first_neg[e]);
-            first_zero[e] += z * (fi - first_zero[e]);
+    let k = xs.len() as i32;
+    for c in (0..n).step_by(LANES) {
+        let (mut pos, mut neg) = ([0i32; LANES], [0i32; LANES]);
+        // k − (selection-order index of the first positive / negative / zero input), 0 if
+        // none: the largest k − i over the inputs of that sign.
+        let (mut rank_pos, mut rank_neg) = ([0i32; LANES], [0i32; LANES]);
+        let mut rank_zero = [0i32; LANES];
+        let (mut sum_pos, mut sum_neg) = ([0.0f64; LANES], [0.0f64; LANES]);
+        let (mut w_pos, mut w_neg) = ([0.0f64; LANES], [0.0f64; LANES]);
+        let mut same = [true; LANES];
+        let first = lanes(&xs[0], c);
+        for (i, (x, &w)) in xs.iter().zip(weights).enumerate() {
+            let r = k - i as i32;
+            let x = lanes(x, c);
+            for l in 0..LANES {
+                let (p, q) = (x[l].is_pos(), x[l].is_neg());
+                pos[l] += p as i32;
+                neg[l] += q as i32;
+                rank_pos[l] = rank_pos[l].max(r & -(p as i32));
+                rank_neg[l] = rank_neg[l].max(r & -(q as i32));
+                rank_zero[l] = rank_zero[l].max(r & -(!(p | q) as i32));
+                let v = x[l].value();
+                sum_pos[l] += w * v.max(0.0);
+                sum_neg[l] += w * v.min(0.0);
+                if RENORMALIZE {
+                    w_pos[l] += only(p, w);
+                    w_neg[l] += only(q, w);
+                }
+                same[l] &= x[l] == first[l];
+            }
         }
-    }
-    // The majority sign has the largest count; among equal counts the one whose first
-    // checkpoint comes first in selection order (the spec's tie rule) — one comparison key:
-    // count·(k+1) + (k − first).
-    let mut maj = [0.0f64; BLOCK];
-    let maj = &mut maj[..n];
-    for e in 0..n {
-        let kp = pos[e] * (k + 1.0) + (k - first_pos[e]);
-        let kn = neg[e] * (k + 1.0) + (k - first_neg[e]);
-        let kz = (k - pos[e] - neg[e]) * (k + 1.0) + (k - first_zero[e]);
-        let p_wins = (kp > kn) as u8 as f64;
-        let best = kn + p_wins * (kp - kn);
-        let s = 2.0 * p_wins - 1.0;
-        let z_wins = (kz > best) as u8 as f64;
-        maj[e] = (1.0 - z_wins) * s;
-    }
-    let mut kept_w = [0.0f64; BLOCK];
-    let kept_w = &mut kept_w[..n];
-    merged.fill(0.0);
-    for (x, &w) in xs.iter().zip(weights) {
-        let x = &x[..n];
-        for e in 0..n {
-            let v = x[e];
-            let sign = (v > 0.0) as u8 as f64 - (v < 0.0) as u8 as f64;
-            let keep = (sign == maj[e]) as u8 as f64;
-            merged[e] += keep * (w * v);
-            kept_w[e] += keep * w;
-        }
-    }
-    if renormalize {
-        for e in 0..n {
-            merged[e] = if kept_w[e] != 0.0 {
-                merged[e] / kept_w[e]
+        let out = lanes_mut(merged, c);
+        for l in 0..LANES {
+            // The majority sign has the largest count; among equal counts the one whose first
+            // checkpoint comes first in selection order (the spec's tie rule) — one comparison
+            // key, count·(k+1) + rank, distinct between the classes that occur.
+            let kp = pos[l] * (k + 1) + rank_pos[l];
+            let kn = neg[l] * (k + 1) + rank_neg[l];
+            let kz = (k - pos[l] - neg[l]) * (k + 1) + rank_zero[l];
+            let p_wins = kp > kn && kp > kz;
+            let n_wins = kn > kp && kn > kz;
+            let (sum, kept_w) = if p_wins {
+                (sum_pos[l], w_pos[l])
             } else {
-                0.0
+                (sum_neg[l], w_neg[l])
             };
-        }
-    }
-    // The bit-identical rule; re-encoding a value decoded from the dtype gives back its bits.
-    let first = &xs[0][..n];
-    for x in &xs[1..] {
-        let x = &x[..n];
-        for e in 0..n {
-            // Marks differing elements with NaN in a scratch copy would cost more; compare bits.
-            pos[e] = if x[e].to_bits() == first[e].to_bits() {
-                pos[e]
-            } else {
-                f64::NAN
+            let v = match (RENORMALIZE, kept_w != 0.0) {
+                (false, _) => sum,
+                (true, true) => sum / kept_w,
+                // Kept weights summing to 0: the spec's 0.
+                (true, false) => 0.0,
             };
+            // Zero wins: the kept values are all zero, and so is their sum.
+            let v = if p_wins | n_wins { v } else { 0.0 };
+            // The bit-identical rule: widening is exact and re-encoding a widened value gives
+            // back its bits, −0.0 included.
+            out[l] = if same[l] { first[l].value() } else { v };
         }
-    }
-    for e in 0..n {
-        merged[e] = if pos[e].is_nan() { merged[e] } else { first[e] };
     }
 }
 
-fn linear_block(xs: &[Vec<f64>], n: usize, weights: &[f64], merged: &mut [f64]) {
-    for e in 0..n {
-        if identical_at(xs, e) {
-            merged[e] = xs[0][e];
-            continue;
+#[inline(always)]
+fn linear_block<B: Bits>(xs: &[[B; BLOCK]], n: usize, weights: &[f64], merged: &mut [f64; BLOCK]) {
+    for c in (0..n).step_by(LANES) {
+        let mut sum = [0.0f64; LANES];
+        let mut same = [true; LANES];
+        let first = lanes(&xs[0], c);
+        for (x, &w) in xs.iter().zip(weights) {
+            let x = lanes(x, c);
+            for l in 0..LANES {
+                sum[l] += w * x[l].value();
+                same[l] &= x[l] == first[l];
+            }
         }
-        merged[e] = xs.iter().zip(weights).map(|(x, &w)| w * x[e]).sum();
+        let out = lanes_mut(merged, c);
+        for l in 0..LANES {
+            out[l] = if same[l] { first[l].value() } else { sum[l] };
+        }
     }
+}
+
+/// `ties` for the first `n` elements of a block, in whole-block passes (the trim masks are
+/// sequential per input, so the inputs are the outer loop here). `scratch` holds each
+/// input's δ and trim mask between the pass that elects the sign and the one that sums.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn ties_block<B: Bits, const RENORMALIZE: bool>(
+    xs: &[[B; BLOCK]],
+    base: &[B; BLOCK],
+    n: usize,
+    mut trims: Option<&mut [TrimState]>,
+    weights: &[f64],
+    scale: f64,
+    scratch: &mut TiesScratch,
+    merged: &mut [f64; BLOCK],
+) {
+    let mut elected_sum = [0.0f64; BLOCK];
+    for (i, (x, &w)) in xs.iter().zip(weights).enumerate() {
+        let (d, keep) = (&mut scratch.ds[i], &mut scratch.keep[i]);
+        let mut key = [B::Int::default(); BLOCK];
+        for e in 0..BLOCK {
+            d[e] = x[e].delta(base[e]).0;
+        }
+        for e in 0..BLOCK {
+            key[e] = x[e].delta(base[e]).1;
+        }
+        match trims.as_deref_mut() {
+            // Every state must see every element, kept or not, to stay in step.
+            Some(t) => t[i].mask::<B>(&key[..n], &mut keep[..n]),
+            None => *keep = [true; BLOCK],
+        }
+        for e in 0..BLOCK {
+            elected_sum[e] += only(keep[e], w * d[e]);
+        }
+    }
+    let (mut mixed, mut kept_w) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+    let mut any = [false; BLOCK];
+    for ((d, keep), &w) in scratch.ds.iter().zip(&scratch.keep).zip(weights) {
+        for e in 0..BLOCK {
+            // An exact zero sum elects +; a trimmed or zero δ never matches.
+            let hit = keep[e] & (d[e] != 0.0) & ((d[e] > 0.0) == (elected_sum[e] >= 0.0));
+            mixed[e] += only(hit, w * d[e]);
+            if RENORMALIZE {
+                kept_w[e] += only(hit, w);
+            }
+            any[e] |= hit;
+        }
+    }
+    for e in 0..BLOCK {
+        // Renormalising divides by the kept weights, by 1 where they sum to 0.
+        let denom = if RENORMALIZE && kept_w[e] != 0.0 {
+            kept_w[e]
+        } else {
+            1.0
+        };
+        let b = base[e].value();
+        // Nothing survives: Θ0 exactly, bit for bit (−0.0 included).
+        merged[e] = if any[e] {
+            b + scale * (mixed[e] / denom)
+        } else {
+            b
+        };
+    }
+}
+
+/// Per-input working arrays of the ties kernel: δ and which δ survive trimming.
+struct TiesScratch {
+    ds: Vec<[f64; BLOCK]>,
+    keep: Vec<[bool; BLOCK]>,
 }
 
 #[cfg(test)]
@@ -571,32 +1055,44 @@ mod tests {
         let size = dtype.size();
         let n = inputs[0].len();
         let numel = (n / size) as u64;
-        let mut trims: Option<Vec<TrimState>> = None;
+        let mut cuts: Option<Vec<(TrimCut, u64)>> = None;
         if let (Method::Ties { density, .. }, Some(base)) = (method, base) {
-            let mut states = Vec::new();
+            let mut found = Vec::new();
             for input in inputs {
-                let mut f = TrimFinder::new(dtype, numel, *density).unwrap();
+                let mut f = TrimFinder::new(key_bits(dtype), numel, *density).unwrap();
                 while f.pass_needed() {
                     for (x, b) in input.chunks(chunk * size).zip(base.chunks(chunk * size)) {
-                        f.feed(x, b).unwrap();
+                        f.feed(dtype, x, b).unwrap();
                     }
                     f.end_pass().unwrap();
                 }
-                states.push(f.finish().unwrap());
+                found.push((f.finish().unwrap(), 0));
             }
-            trims = Some(states);
+            cuts = Some(found);
         }
         let mut out = vec![0u8; n];
         let mut start = 0;
         while start < n {
             let end = (start + chunk * size).min(n);
             let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[start..end]).collect();
+            let base = base.map(|b| &b[start..end]);
+            // Each chunk gets its own states, as the server's parallel merge does.
+            let mut trims: Option<Vec<TrimState>> = cuts.as_mut().map(|cuts| {
+                cuts.iter_mut()
+                    .zip(&ins)
+                    .map(|((cut, before), x)| {
+                        let state = cut.state(*before);
+                        *before += cut.count_equal(dtype, x, base.unwrap()).unwrap();
+                        state
+                    })
+                    .collect()
+            });
             merge_chunk(
                 dtype,
                 method,
                 &ins,
                 weights,
-                base.map(|b| &b[start..end]),
+                base,
                 trims.as_deref_mut(),
                 &mut out[start..end],
             )
@@ -765,7 +1261,8 @@ mod tests {
             &mut out
         )
         .is_err());
-        assert!(TrimFinder::new(FloatDtype::F32, 10, 1.5).is_err());
+        assert!(TrimFinder::new(32, 10, 1.5).is_err());
+        assert!(TrimFinder::new(16, 10, 0.5).is_err());
     }
 
     #[test]
@@ -820,7 +1317,7 @@ mod tests {
                 let base = enc(dtype, &vec![0.0; n]);
                 let density = [0.01, 0.3, 0.5, 0.7, 0.99][trial % 5];
                 let keep = (density * n as f64).floor() as usize;
-                let mut f = TrimFinder::new(dtype, n as u64, density).unwrap();
+                let mut f = TrimFinder::new(key_bits(dtype), n as u64, density).unwrap();
                 let chunk = 1 + r.below(50) as usize;
                 let mut passes = 0;
                 while f.pass_needed() {
@@ -828,7 +1325,7 @@ mod tests {
                         .chunks(chunk * dtype.size())
                         .zip(base.chunks(chunk * dtype.size()))
                     {
-                        f.feed(a, b).unwrap();
+                        f.feed(dtype, a, b).unwrap();
                     }
                     f.end_pass().unwrap();
                     passes += 1;
@@ -836,7 +1333,7 @@ mod tests {
                 if keep > 0 && keep < n {
                     assert_eq!(passes, if dtype == FloatDtype::F64 { 4 } else { 2 });
                 }
-                let mut state = f.finish().unwrap();
+                let mut state = f.finish().unwrap().state(0);
                 let decoded = dec(dtype, &x);
                 let got: Vec<bool> = decoded
                     .iter()

@@ -8,7 +8,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::{ChunkId, ChunkStore, Staged, StoreError};
+use super::{ChunkBytes, ChunkId, ChunkStore, Staged, StoreError};
 
 pub struct FsChunkStore {
     root: PathBuf,
@@ -27,6 +27,16 @@ impl FsChunkStore {
         };
         store.clean_temporaries()?;
         Ok(store)
+    }
+
+    fn open_chunk(&self, id: &ChunkId) -> Result<File, StoreError> {
+        match File::open(self.path(id)) {
+            Ok(f) => Ok(f),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                Err(StoreError::MissingChunk(*id))
+            }
+            Err(e) => Err(StoreError::from_io("opening a chunk", e)),
+        }
     }
 
     fn path(&self, id: &ChunkId) -> PathBuf {
@@ -138,6 +148,28 @@ impl ChunkStore for FsChunkStore {
         Ok(buf)
     }
 
+    fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
+        let file = self.open_chunk(id)?;
+        let len = file
+            .metadata()
+            .map_err(|e| StoreError::from_io("reading a chunk's length", e))?
+            .len() as usize;
+        if len == 0 {
+            return Ok(Box::new(Vec::new()));
+        }
+        Ok(Box::new(Mapped::of(&file, len)?))
+    }
+
+    fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
+        match fs::metadata(self.path(id)) {
+            Ok(m) => Ok(m.len()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                Err(StoreError::MissingChunk(*id))
+            }
+            Err(e) => Err(StoreError::from_io("reading a chunk's length", e)),
+        }
+    }
+
     fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
         Ok(self.path(id).exists())
     }
@@ -198,5 +230,64 @@ impl ChunkStore for FsChunkStore {
             n += 1;
         }
         Ok(n)
+    }
+}
+
+/// A whole chunk file mapped read-only: merges and downloads read chunks through this instead of
+/// `read`, which saves a copy of every byte (a quarter of a merge's CPU time went to it).
+///
+/// Sound because chunk files are never written after they are renamed into place: they are
+/// only ever unlinked, which leaves existing mappings intact. (A disk error while a mapped page
+/// is read in is a SIGBUS instead of an error return; the same error through `read` would fail
+/// the request either way.)
+struct Mapped {
+    ptr: std::ptr::NonNull<u8>,
+    len: usize,
+}
+
+// SAFETY: the mapping is read-only and owned by this value; sharing `&[u8]` into it across
+// threads is as safe as sharing any immutable byte slice.
+unsafe impl Send for Mapped {}
+unsafe impl Sync for Mapped {}
+
+impl Mapped {
+    fn of(file: &File, len: usize) -> Result<Mapped, StoreError> {
+        use std::os::fd::AsRawFd;
+        // SAFETY: a fresh private read-only mapping of `len` (> 0) bytes of an open file; the
+        // result is checked before use. MAP_POPULATE maps the (usually cached) pages at once
+        // instead of faulting them in one by one.
+        let ptr = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ,
+                libc::MAP_PRIVATE | libc::MAP_POPULATE,
+                file.as_raw_fd(),
+                0,
+            )
+        };
+        if ptr == libc::MAP_FAILED {
+            return Err(StoreError::from_io(
+                "mapping a chunk",
+                std::io::Error::last_os_error(),
+            ));
+        }
+        let ptr = std::ptr::NonNull::new(ptr.cast::<u8>())
+            .ok_or_else(|| StoreError::Io("mapping a chunk returned null".into()))?;
+        Ok(Mapped { ptr, len })
+    }
+}
+
+impl AsRef<[u8]> for Mapped {
+    fn as_ref(&self) -> &[u8] {
+        // SAFETY: `ptr` is a live mapping of `len` readable bytes until `drop`.
+        unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
+    }
+}
+
+impl Drop for Mapped {
+    fn drop(&mut self) {
+        // SAFETY: unmaps exactly the mapping made in `of`; no slice into it outlives `self`.
+        unsafe { libc::munmap(self.ptr.as_ptr().cast(), self.len) };
     }
 }

@@ -13,6 +13,7 @@ mod chunks;
 pub mod migrate;
 mod sled_index;
 
+use std::collections::HashMap;
 use std::fmt;
 use std::path::Path;
 use std::sync::Arc;
@@ -138,6 +139,16 @@ pub trait ChunkStore: Send + Sync + 'static {
     /// Drops staged chunks that will not be published (a failed or repeated upload).
     fn discard(&self, staged: Vec<Staged>);
     fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError>;
+    /// A chunk's bytes without checking its hash, as cheaply as the engine can (the file
+    /// engine maps the file): wrap it in a [`ChunkReader`] to verify while using it. The
+    /// default reads it through `get`.
+    fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
+        Ok(Box::new(self.get(id)?))
+    }
+    /// A chunk's length in bytes.
+    fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
+        Ok(self.load(id)?.as_ref().as_ref().len() as u64)
+    }
     fn contains(&self, id: &ChunkId) -> Result<bool, StoreError>;
     fn remove(&self, id: &ChunkId) -> Result<(), StoreError>;
     fn list(&self) -> Result<Vec<ChunkId>, StoreError>;
@@ -173,4 +184,163 @@ pub fn open_data_dir(dir: &Path, merge_cache_bytes: u64) -> Result<Engines, Stor
         chunks,
         cache,
     })
+}
+
+/// A chunk's bytes, owned or mapped.
+pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
+
+/// Chunks whose hash was checked within the last `window`, so that one read again soon — the
+/// same top-K merged at every adaptation step — is not hashed again: hashing costs as much CPU
+/// as the merge arithmetic. A chunk is hashed on its first read, and again once its check is
+/// older than the window (`--verify-window-seconds`; 0 hashes every read). What this gives
+/// up: corruption that appears on disk within a window of a successful check *and* reaches a
+/// reader (the page cache usually still holds the checked bytes) goes unnoticed until the
+/// next check.
+pub struct RecentlyVerified {
+    window: std::time::Duration,
+    checked: std::sync::Mutex<HashMap<ChunkId, std::time::Instant>>,
+}
+
+/// Entries kept before stale ones are dropped: 65,536 chunks of up to 4 MiB is 256 GiB.
+const RECENT_MAX: usize = 1 << 16;
+
+impl RecentlyVerified {
+    pub fn new(window: std::time::Duration) -> RecentlyVerified {
+        RecentlyVerified {
+            window,
+            checked: Default::default(),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<ChunkId, std::time::Instant>> {
+        self.checked.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Whether `id` needs hashing on this read.
+    pub fn due(&self, id: &ChunkId) -> bool {
+        self.window.is_zero()
+            || self
+                .lock()
+                .get(id)
+                .is_none_or(|at| at.elapsed() >= self.window)
+    }
+
+    /// Records a successful check of `id`.
+    pub fn checked(&self, id: &ChunkId) {
+        if self.window.is_zero() {
+            return;
+        }
+        let mut map = self.lock();
+        if map.len() >= RECENT_MAX {
+            let window = self.window;
+            map.retain(|_, at| at.elapsed() < window);
+            if map.len() >= RECENT_MAX {
+                map.clear();
+            }
+        }
+        map.insert(*id, std::time::Instant::now());
+    }
+}
+
+/// How a [`ChunkReader`] checks what it reads.
+#[derive(Clone, Copy)]
+pub enum Check<'a> {
+    /// Hash unless checked within the window (and record the check).
+    Recent(&'a RecentlyVerified),
+    /// No hash: the bytes are read again, checked, before anything made from them is sent.
+    None,
+}
+
+/// A chunk consumed in pieces of the caller's size, hashed piece by piece when it must be
+/// checked: a K-way merge hashes and merges each piece while it is in the core's cache, and
+/// the hash is compared before anything computed from the chunk is sent.
+pub struct ChunkReader<'a> {
+    id: ChunkId,
+    data: ChunkBytes,
+    at: usize,
+    hasher: Option<(blake3::Hasher, &'a RecentlyVerified)>,
+}
+
+impl<'a> ChunkReader<'a> {
+    pub fn open(
+        store: &dyn ChunkStore,
+        id: &ChunkId,
+        check: Check<'a>,
+    ) -> Result<ChunkReader<'a>, StoreError> {
+        let hasher = match check {
+            Check::Recent(recent) if recent.due(id) => Some((blake3::Hasher::new(), recent)),
+            _ => None,
+        };
+        Ok(ChunkReader {
+            id: *id,
+            data: store.load(id)?,
+            at: 0,
+            hasher,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.data.as_ref().as_ref().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The next `n` bytes of the chunk.
+    pub fn piece(&mut self, n: usize) -> Result<&[u8], StoreError> {
+        let data = self.data.as_ref().as_ref();
+        let piece = data.get(self.at..self.at + n).ok_or_else(|| {
+            StoreError::Io(format!(
+                "reading chunk {}: a piece beyond its {} bytes",
+                self.id,
+                data.len()
+            ))
+        })?;
+        self.at += n;
+        if let Some((h, _)) = &mut self.hasher {
+            h.update(piece);
+        }
+        Ok(piece)
+    }
+
+    /// Checks that the whole chunk was consumed and, when hashing, that it has its hash.
+    pub fn finish(self) -> Result<(), StoreError> {
+        if self.at != self.len() {
+            return Err(StoreError::Io(format!(
+                "chunk {} consumed {} of {} bytes",
+                self.id,
+                self.at,
+                self.len()
+            )));
+        }
+        if let Some((h, recent)) = self.hasher {
+            if ChunkId(*h.finalize().as_bytes()) != self.id {
+                return Err(StoreError::CorruptChunk(self.id));
+            }
+            recent.checked(&self.id);
+        }
+        Ok(())
+    }
+
+    /// The whole chunk as [`Bytes`], checked, without copying it (a mapping is sent as is).
+    pub fn whole(mut self) -> Result<bytes::Bytes, StoreError> {
+        struct Owned(ChunkBytes);
+        impl AsRef<[u8]> for Owned {
+            fn as_ref(&self) -> &[u8] {
+                self.0.as_ref().as_ref()
+            }
+        }
+        let n = self.len();
+        self.piece(n)?;
+        let data = std::mem::replace(&mut self.data, Box::new(Vec::new()));
+        let (id, hasher) = (self.id, self.hasher.take());
+        if let Some((h, recent)) = hasher {
+            if ChunkId(*h.finalize().as_bytes()) != id {
+                return Err(StoreError::CorruptChunk(id));
+            }
+            recent.checked(&id);
+        }
+        Ok(bytes::Bytes::from_owner(Owned(data)))
+    }
 }
