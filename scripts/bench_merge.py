@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Merge and upload benchmarks (issue 4), as ratios against references measured in the same run.
 
-    python3 scripts/bench_merge.py [--gib 1.0] [--k 5] [--bin target/release/codemerge]
+    python3 scripts/bench_merge.py [--gib 1.0] [--k 5] [--bin target/release/codemerge] [--only upload]
 
 Builds nothing: run `cargo build --release` first. Needs numpy and safetensors
 (`pip install -r scripts/requirements-test.txt`). Uses ~(2K+1) x GiB of disk under --work.
@@ -121,6 +121,8 @@ def main():
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--bin", default=os.path.join(ROOT, "target", "release", "codemerge"))
     ap.add_argument("--work", default=None, help="scratch directory (default: a temp dir under /tmp)")
+    ap.add_argument("--only", choices=["upload"], default=None,
+                    help="measure only the uploads (and their cp + fsync reference), not the merges")
     args = ap.parse_args()
     work = args.work or tempfile.mkdtemp(prefix="codemerge-bench-")
     os.makedirs(work, exist_ok=True)
@@ -157,6 +159,19 @@ def main():
             dt, rss = peak_rss_during(srv.pid, up)
             t_up.append(dt)
             rss_upload = max(rss_upload, rss)
+
+        if args.only == "upload":
+            srv.terminate()
+            srv.wait()
+            up_best = min(t_up)
+            print(f"# codemerge upload benchmark: K={args.k}, {args.gib} GiB F32 each, {os.cpu_count()} cores")
+            print(f"{'measure':<44} {'seconds':>8} {'GiB/s':>7} {'ratio':>7}")
+            print(f"{'cp + fsync of one checkpoint (reference)':<44} {t_cp:8.2f} {size / (1 << 30) / t_cp:7.2f} {1.0:7.2f}")
+            print(f"{'upload of one checkpoint (best of K)':<44} {up_best:8.2f} {size / (1 << 30) / up_best:7.2f} {t_cp / up_best:7.2f}")
+            print(f"upload times: {' '.join(f'{t:.2f}' for t in t_up)}")
+            print(f"server peak RSS: upload {rss_upload / (1 << 20):.0f} MiB")
+            print("ratio: upload = cp_time/upload_time (target >= 0.5)")
+            return
 
         # The stored chunks of the K entries, as the merge reads them.
         chunks_dir = os.path.join(data, "chunks")
