@@ -22,14 +22,48 @@ use crate::math::select::top_leverage;
 use crate::safetensors::{
     build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink,
 };
-use crate::store::{ChunkId, Op, Staged};
+use crate::store::{ChunkId, Op, Staged, WRITE_ALIGN};
+
+/// The chunk being filled, kept at a [`WRITE_ALIGN`]ed address so that the chunk store can
+/// write it as it is (direct I/O) rather than copy it first.
+#[derive(Default)]
+struct ChunkBuf {
+    /// Padding up to the aligned address, then the chunk's bytes; allocated once, at first use,
+    /// with room for a whole chunk so it never moves.
+    mem: Vec<u8>,
+    start: usize,
+}
+
+impl ChunkBuf {
+    fn bytes(&self) -> &[u8] {
+        &self.mem[self.start..]
+    }
+
+    fn len(&self) -> usize {
+        self.mem.len() - self.start
+    }
+
+    fn extend(&mut self, data: &[u8]) {
+        if self.mem.capacity() == 0 {
+            self.mem = Vec::with_capacity(CHUNK_BYTES + WRITE_ALIGN);
+            self.start = self.mem.as_ptr().align_offset(WRITE_ALIGN);
+            self.mem.resize(self.start, 0);
+        }
+        debug_assert!(self.len() + data.len() <= CHUNK_BYTES);
+        self.mem.extend_from_slice(data);
+    }
+
+    fn clear(&mut self) {
+        self.mem.truncate(self.start);
+    }
+}
 
 /// Cuts tensors into chunks and writes them as they arrive.
 pub struct ChunkSink {
     svc: Arc<Service>,
     schema: Option<Arc<Schema>>,
     pins: Pins,
-    buf: Vec<u8>,
+    buf: ChunkBuf,
     /// Element offset of `buf` within the current tensor (for NaN messages).
     buf_start: u64,
     tensors: Vec<StoredTensor>,
@@ -51,7 +85,7 @@ impl ChunkSink {
             svc,
             schema,
             pins,
-            buf: Vec::new(),
+            buf: ChunkBuf::default(),
             buf_start: 0,
             tensors: Vec::new(),
             raw_header: None,
@@ -94,12 +128,12 @@ impl ChunkSink {
     }
 
     fn flush(&mut self, index: usize) -> Result<()> {
-        if self.buf.is_empty() {
+        if self.buf.len() == 0 {
             return Ok(());
         }
         let t = &self.tensors[index].info;
         if let Some(dt) = FloatDtype::from_safetensors_name(&t.dtype) {
-            if let Some(i) = first_non_finite(dt, &self.buf) {
+            if let Some(i) = first_non_finite(dt, self.buf.bytes()) {
                 return Err(Error::NonFinite(format!(
                     "tensor `{}` has a NaN or infinite value at element {}; checkpoints must be finite",
                     t.name,
@@ -108,10 +142,11 @@ impl ChunkSink {
             }
             self.buf_start += (self.buf.len() / dt.size()) as u64;
         }
-        let data = std::mem::take(&mut self.buf);
-        let id = self.put_chunk(&data)?;
-        self.buf = data;
-        self.buf.clear();
+        let mut buf = std::mem::take(&mut self.buf);
+        let id = self.put_chunk(buf.bytes());
+        buf.clear();
+        self.buf = buf;
+        let id = id?;
         self.tensors[index].chunks.push(id);
         Ok(())
     }
@@ -161,7 +196,7 @@ impl TensorSink for ChunkSink {
         while !bytes.is_empty() {
             let room = CHUNK_BYTES - self.buf.len();
             let take = room.min(bytes.len());
-            self.buf.extend_from_slice(&bytes[..take]);
+            self.buf.extend(&bytes[..take]);
             bytes = &bytes[take..];
             if self.buf.len() == CHUNK_BYTES {
                 self.flush(index).map_err(|e| self.sink_err(e))?;

@@ -8,7 +8,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::{ChunkId, ChunkStore, Staged, StoreError};
+use super::{ChunkId, ChunkStore, Staged, StoreError, WRITE_ALIGN};
 
 pub struct FsChunkStore {
     root: PathBuf,
@@ -41,6 +41,36 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
         .map_err(|e| StoreError::from_io("syncing a chunk directory", e))
 }
 
+/// Creates `path` holding `data`, not yet synced.
+///
+/// Aligned data (see [`WRITE_ALIGN`]) goes to the disk with direct I/O, which skips the page
+/// cache: a buffered write copies every byte into freshly allocated cache pages, and on a VM
+/// whose host takes back the guest's free memory, first touching those pages costs more than
+/// the disk itself (3 s per GiB against 0.65 s measured, see PERFORMANCE.md). The fsync in
+/// `publish` still makes the file and its size durable. A file system without direct I/O
+/// (EINVAL) gets a buffered write.
+fn write_new(path: &Path, data: &[u8]) -> std::io::Result<()> {
+    #[cfg(target_os = "linux")]
+    if !data.is_empty()
+        && data.len() % WRITE_ALIGN == 0
+        && (data.as_ptr() as usize) % WRITE_ALIGN == 0
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        let direct = fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .custom_flags(libc::O_DIRECT)
+            .open(path)
+            .and_then(|mut f| f.write_all(data));
+        match direct {
+            Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {}
+            done => return done,
+        }
+    }
+    File::create(path)?.write_all(data)
+}
+
 /// Threads that wait on the disk at once in `publish`: concurrent fsyncs share ext4's journal
 /// commits, so a batch costs about one wait instead of one per file.
 const SYNC_THREADS: usize = 8;
@@ -71,7 +101,7 @@ impl ChunkStore for FsChunkStore {
         let tmp = self
             .tmp
             .join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
-        if let Err(e) = File::create(&tmp).and_then(|mut f| f.write_all(data)) {
+        if let Err(e) = write_new(&tmp, data) {
             let _ = fs::remove_file(&tmp);
             return Err(StoreError::from_io("writing a chunk", e));
         }
@@ -198,5 +228,33 @@ impl ChunkStore for FsChunkStore {
             n += 1;
         }
         Ok(n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Aligned data takes the direct-I/O path, the rest the buffered one; both read back whole.
+    #[test]
+    fn aligned_and_unaligned_chunks_read_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = FsChunkStore::open(dir.path()).unwrap();
+        let mut mem = vec![0u8; 3 * WRITE_ALIGN];
+        let start = mem.as_ptr().align_offset(WRITE_ALIGN);
+        for (i, b) in mem.iter_mut().enumerate() {
+            *b = (i % 251) as u8;
+        }
+        let aligned = &mem[start..start + 2 * WRITE_ALIGN];
+        let unaligned = &mem[start + 1..start + 1000];
+        let staged = [aligned, unaligned]
+            .iter()
+            .map(|d| store.stage(&ChunkId::of(d), d).unwrap())
+            .collect();
+        store.publish(staged).unwrap();
+        for d in [aligned, unaligned] {
+            assert_eq!(store.get(&ChunkId::of(d)).unwrap(), d);
+        }
+        assert_eq!(fs::read_dir(dir.path().join("tmp")).unwrap().count(), 0);
     }
 }

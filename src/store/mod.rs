@@ -125,6 +125,10 @@ pub trait Index: Send + Sync + 'static {
     fn commit(&self, ops: Vec<Op>) -> Result<(), StoreError>;
 }
 
+/// [`ChunkStore::stage`] can write data that starts at an address and has a length that are
+/// multiples of this without copying it (direct I/O); other data is written too, with a copy.
+pub const WRITE_ALIGN: usize = 4096;
+
 /// Immutable blobs named by their hash, written in batches (`stage`, then `publish` makes them
 /// durable and visible); `get` verifies the hash so a corrupted chunk is reported, never served.
 pub trait ChunkStore: Send + Sync + 'static {
