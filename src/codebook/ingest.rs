@@ -2,7 +2,8 @@
 //!
 //! The checkpoint arrives in pieces and goes straight through the safetensors stream reader
 //! into [`ChunkSink`], which cuts every tensor into chunks of at most [`CHUNK_BYTES`], checks
-//! float tensors for NaN/inf, and writes each chunk durably before the next piece is read. Only
+//! float tensors for NaN/inf, and writes each chunk on a thread of its own while the next one
+//! arrives (one chunk in flight at most). Every chunk is durable before
 //! [`EntryUpload::finish`] touches the index, in one commit; until then the chunks are held by
 //! pins, so an upload that fails or is cut off leaves nothing a reader sees and nothing kept.
 
@@ -22,7 +23,7 @@ use crate::math::select::top_leverage;
 use crate::safetensors::{
     build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink,
 };
-use crate::store::{ChunkId, Op, Staged, WRITE_ALIGN};
+use crate::store::{ChunkId, Op, Staged, StoreError, WRITE_ALIGN};
 
 /// The chunk being filled, kept at a [`WRITE_ALIGN`]ed address so that the chunk store can
 /// write it as it is (direct I/O) rather than copy it first.
@@ -46,7 +47,8 @@ impl ChunkBuf {
     fn extend(&mut self, data: &[u8]) {
         if self.mem.capacity() == 0 {
             self.mem = Vec::with_capacity(CHUNK_BYTES + WRITE_ALIGN);
-            self.start = self.mem.as_ptr().align_offset(WRITE_ALIGN);
+            let addr = self.mem.as_ptr() as usize;
+            self.start = addr.next_multiple_of(WRITE_ALIGN) - addr;
             self.mem.resize(self.start, 0);
         }
         debug_assert!(self.len() + data.len() <= CHUNK_BYTES);
@@ -57,6 +59,9 @@ impl ChunkBuf {
         self.mem.truncate(self.start);
     }
 }
+
+/// A chunk being staged by a thread of its own, handing its buffer back when done.
+type Writing = std::thread::JoinHandle<(std::result::Result<Staged, StoreError>, ChunkBuf)>;
 
 /// Cuts tensors into chunks and writes them as they arrive.
 pub struct ChunkSink {
@@ -73,6 +78,11 @@ pub struct ChunkSink {
     chunk_sizes: BTreeMap<ChunkId, u64>,
     /// Written but not yet durable: published together before the commit.
     staged: Vec<Staged>,
+    /// The last full chunk, on its way to the store: the disk writes it while the next one is
+    /// received, checked and hashed.
+    writing: Option<Writing>,
+    /// The buffer of the last chunk written, for the next one but one.
+    spare: ChunkBuf,
     /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
     /// reader only carries a message, and a full disk (507) must not turn into a 422.
     failed: Option<Error>,
@@ -92,6 +102,8 @@ impl ChunkSink {
             raw_header_bytes: 0,
             chunk_sizes: BTreeMap::new(),
             staged: Vec::new(),
+            writing: None,
+            spare: ChunkBuf::default(),
             failed: None,
         }
     }
@@ -107,21 +119,46 @@ impl ChunkSink {
     /// durable and visible at [`ChunkSink::publish`].
     pub fn put_chunk(&mut self, data: &[u8]) -> Result<ChunkId> {
         let id = ChunkId::of(data);
+        self.wait_for_write()?;
+        if self.claim(id, data.len())? {
+            self.staged.push(self.svc.chunks().stage(&id, data)?);
+        }
+        Ok(id)
+    }
+
+    /// Pins chunk `id` of `len` bytes for this upload; true when it still has to be written
+    /// (neither this upload nor the store has it). Call with no write in flight, so that the
+    /// free-space check counts every byte written so far.
+    fn claim(&mut self, id: ChunkId, len: usize) -> Result<bool> {
         if self.chunk_sizes.contains_key(&id) {
-            return Ok(id);
+            return Ok(false);
         }
         if !self.svc.chunks().contains(&id)? {
-            self.svc.ensure_room(data.len() as u64)?;
+            self.svc.ensure_room(len as u64)?;
         }
         self.pins.add(id);
-        self.staged.push(self.svc.chunks().stage(&id, data)?);
-        self.chunk_sizes.insert(id, data.len() as u64);
-        Ok(id)
+        self.chunk_sizes.insert(id, len as u64);
+        Ok(true)
+    }
+
+    /// Waits for the chunk in flight, if any, and keeps its buffer as the spare.
+    fn wait_for_write(&mut self) -> Result<()> {
+        let Some(writing) = self.writing.take() else {
+            return Ok(());
+        };
+        let (staged, mut buf) = writing
+            .join()
+            .map_err(|_| Error::Internal("a chunk writer thread panicked".into()))?;
+        buf.clear();
+        self.spare = buf;
+        self.staged.push(staged?);
+        Ok(())
     }
 
     /// Makes every chunk written so far durable and visible: called right before the commit
     /// that references them.
     pub fn publish(&mut self) -> Result<()> {
+        self.wait_for_write()?;
         let staged = std::mem::take(&mut self.staged);
         self.svc.chunks().publish(staged)?;
         Ok(())
@@ -142,12 +179,20 @@ impl ChunkSink {
             }
             self.buf_start += (self.buf.len() / dt.size()) as u64;
         }
-        let mut buf = std::mem::take(&mut self.buf);
-        let id = self.put_chunk(buf.bytes());
-        buf.clear();
-        self.buf = buf;
-        let id = id?;
+        let id = ChunkId::of(self.buf.bytes());
         self.tensors[index].chunks.push(id);
+        self.wait_for_write()?;
+        if !self.claim(id, self.buf.len())? {
+            self.buf.clear();
+            return Ok(());
+        }
+        let buf = std::mem::replace(&mut self.buf, std::mem::take(&mut self.spare));
+        let svc = self.svc.clone();
+        let writing = std::thread::Builder::new()
+            .name("chunk-writer".into())
+            .spawn(move || (svc.chunks().stage(&id, buf.bytes()), buf))
+            .map_err(|e| Error::Internal(format!("starting a chunk writer thread: {e}")))?;
+        self.writing = Some(writing);
         Ok(())
     }
 }
@@ -155,6 +200,7 @@ impl ChunkSink {
 impl Drop for ChunkSink {
     fn drop(&mut self) {
         // Whatever was staged and not published belongs to an upload that did not commit.
+        let _ = self.wait_for_write();
         let staged = std::mem::take(&mut self.staged);
         self.svc.chunks().discard(staged);
     }
