@@ -3,9 +3,9 @@
 //! The checkpoint arrives in pieces and goes straight through the safetensors stream reader
 //! into [`ChunkSink`], which cuts every tensor into chunks of at most [`CHUNK_BYTES`], checks
 //! float tensors for NaN/inf, and writes each chunk on a thread of its own while the next one
-//! arrives (one chunk in flight at most). Every chunk is durable before
-//! [`EntryUpload::finish`] touches the index, in one commit; until then the chunks are held by
-//! pins, so an upload that fails or is cut off leaves nothing a reader sees and nothing kept.
+//! arrives (one chunk in flight at most). Only [`EntryUpload::finish`] touches the index, in one
+//! commit, once every chunk is durable; until then the chunks are held by pins, so an upload
+//! that fails or is cut off leaves nothing a reader sees and nothing kept.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -78,7 +78,7 @@ pub struct ChunkSink {
     chunk_sizes: BTreeMap<ChunkId, u64>,
     /// Written but not yet durable: published together before the commit.
     staged: Vec<Staged>,
-    /// The last full chunk, on its way to the store: the disk writes it while the next one is
+    /// The last chunk cut from a tensor, on its way to the store: the disk writes it while the next one is
     /// received, checked and hashed.
     writing: Option<Writing>,
     /// The buffer of the last chunk written, for the next one but one.
