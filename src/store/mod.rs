@@ -126,6 +126,10 @@ pub trait Index: Send + Sync + 'static {
     fn commit(&self, ops: Vec<Op>) -> Result<(), StoreError>;
 }
 
+/// [`ChunkStore::stage`] can write data that starts at an address and has a length that are
+/// multiples of this without copying it (direct I/O); other data is written too, with a copy.
+pub const WRITE_ALIGN: usize = 4096;
+
 /// Immutable blobs named by their hash, written in batches (`stage`, then `publish` makes them
 /// durable and visible); `get` verifies the hash so a corrupted chunk is reported, never served.
 pub trait ChunkStore: Send + Sync + 'static {
@@ -342,5 +346,81 @@ impl<'a> ChunkReader<'a> {
             recent.checked(&id);
         }
         Ok(bytes::Bytes::from_owner(Owned(data)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    fn store_with(data: &[u8]) -> (tempfile::TempDir, FsChunkStore, ChunkId) {
+        let dir = tempfile::tempdir().unwrap();
+        let store = FsChunkStore::open(dir.path()).unwrap();
+        let id = ChunkId::of(data);
+        let staged = vec![store.stage(&id, data).unwrap()];
+        store.publish(staged).unwrap();
+        (dir, store, id)
+    }
+
+    fn corrupt(dir: &Path, id: &ChunkId) {
+        let hex = id.to_hex();
+        let path = dir.join(&hex[..2]).join(&hex);
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[3] ^= 1;
+        std::fs::write(&path, &bytes).unwrap();
+    }
+
+    /// Read in pieces: the bytes come back; a corrupted chunk fails `finish` (before anything
+    /// made from it would be sent) unless it was checked within the window.
+    #[test]
+    fn chunk_reader_checks_the_hash_unless_checked_recently() {
+        let data: Vec<u8> = (0..10_000u32).map(|i| (i % 253) as u8).collect();
+        let (dir, store, id) = store_with(&data);
+        let always = RecentlyVerified::new(Duration::ZERO);
+        let recent = RecentlyVerified::new(Duration::from_secs(3600));
+        for check in [Check::Recent(&always), Check::Recent(&recent), Check::None] {
+            let mut r = ChunkReader::open(&store, &id, check).unwrap();
+            let mut got = r.piece(4000).unwrap().to_vec();
+            got.extend_from_slice(r.piece(6000).unwrap());
+            assert!(r.piece(1).is_err(), "no piece beyond the end");
+            r.finish().unwrap();
+            assert_eq!(got, data);
+        }
+        assert!(!recent.due(&id) && always.due(&id));
+        corrupt(&store.root, &id);
+        let whole = |check| ChunkReader::open(&store, &id, check).unwrap().whole();
+        assert!(matches!(
+            whole(Check::Recent(&always)),
+            Err(StoreError::CorruptChunk(_))
+        ));
+        // Checked within the window: not hashed again (the documented trade-off).
+        assert!(whole(Check::Recent(&recent)).is_ok());
+        let fresh = RecentlyVerified::new(Duration::from_secs(3600));
+        assert!(matches!(
+            whole(Check::Recent(&fresh)),
+            Err(StoreError::CorruptChunk(_))
+        ));
+        assert!(fresh.due(&id), "a failed check is not recorded");
+        // Consuming less than the whole chunk is an error, not a silent pass.
+        let mut r = ChunkReader::open(&store, &id, Check::None).unwrap();
+        r.piece(10).unwrap();
+        assert!(r.finish().is_err());
+        drop(dir);
+    }
+
+    #[test]
+    fn recently_verified_expires_and_stays_bounded() {
+        let recent = RecentlyVerified::new(Duration::from_millis(50));
+        let a = ChunkId::of(b"a");
+        assert!(recent.due(&a));
+        recent.checked(&a);
+        assert!(!recent.due(&a));
+        std::thread::sleep(Duration::from_millis(60));
+        assert!(recent.due(&a), "a check older than the window is due again");
+        for i in 0..(RECENT_MAX as u32 + 10) {
+            recent.checked(&ChunkId::of(&i.to_le_bytes()));
+        }
+        assert!(recent.lock().len() <= RECENT_MAX);
     }
 }
