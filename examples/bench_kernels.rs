@@ -39,6 +39,7 @@ fn main() {
     let w = vec![0.2; k];
     let mut out = vec![0u8; n * 4];
     let reps = 20;
+    let piece_bytes = 128 << 10;
     let gib = |secs: f64, bytes: usize| bytes as f64 * reps as f64 / secs / (1u64 << 30) as f64;
     let t = Instant::now();
     for _ in 0..reps {
@@ -74,7 +75,7 @@ fn main() {
         ),
     ] {
         // As the server calls it: 128 KiB pieces of each input, which stay in the L2 cache.
-        let piece = 128 << 10;
+        let piece = piece_bytes;
         let t = Instant::now();
         for _ in 0..reps {
             for off in (0..n * 4).step_by(piece) {
@@ -103,6 +104,33 @@ fn main() {
             gib(t.elapsed().as_secs_f64(), n * 4 * k)
         );
     }
+    // One histogram pass of the ties trim (the first: every element counted), as the server
+    // runs it on pieces of a chunk and the base's.
+    let finder = codemerge::math::merge::TrimFinder::new(32, (n * reps) as u64, 0.5).unwrap();
+    let pass = finder.pass().unwrap();
+    let mut hist = vec![0u64; codemerge::math::merge::TRIM_BUCKETS];
+    let t = Instant::now();
+    for _ in 0..reps {
+        for off in (0..n * 4).step_by(piece_bytes) {
+            let off = if std::env::var_os("HOT").is_some() {
+                0
+            } else {
+                off
+            };
+            let r = off..off + piece_bytes;
+            pass.histogram(
+                FloatDtype::F32,
+                &inputs[1][r.clone()],
+                &inputs[0][r],
+                &mut hist,
+            )
+            .unwrap();
+        }
+    }
+    println!(
+        "trim histogram    {:6.2} GiB/s of input",
+        gib(t.elapsed().as_secs_f64(), n * 4)
+    );
     let p = codemerge::math::projection::Projection::new(
         codemerge::math::projection::ProjectionKind::Srht,
         3,

@@ -11,7 +11,9 @@ ratios, not the absolute times):
   upload  : POST of a GiB checkpoint (multipart, streamed) vs `cp` of the same file + fsync.
   merge   : a K-way sign_consistent merge streamed to /dev/null vs `cat` of the same K stored
             chunk sets to /dev/null (the floor: the bytes the merge must read), and vs numpy
-            doing the same merge from the same files (memory-mapped) in f32.
+            doing the same merge from the same files (memory-mapped) in f32. The headline is
+            the server as it starts by default; then, with a merge cache large enough for the
+            output, a merge that also writes it to the cache, and a repeat answered from it.
   memory  : the server's peak resident memory while merging (sampled from /proc).
 """
 import argparse
@@ -30,10 +32,9 @@ import requests
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def start_server(binary, data_dir):
-    # A merge cache large enough for the K-way output, so the "again" row measures a cache hit.
-    p = subprocess.Popen([binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", data_dir,
-                          "--merge-cache-bytes", str(64 << 30)],
+def start_server(binary, data_dir, merge_cache_bytes=None):
+    cache = [] if merge_cache_bytes is None else ["--merge-cache-bytes", str(merge_cache_bytes)]
+    p = subprocess.Popen([binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", data_dir] + cache,
                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     for line in p.stderr:
         if "listen=" in line:
@@ -190,12 +191,27 @@ def main():
                                   f"{url}/v1/codebooks/bench/merge", "-d", json.dumps(body)],
                                  check=True, capture_output=True, text=True).stdout
             assert int(out) > size // 2
-        merge(0)  # warm
-        t_merge, rss_merge = min((peak_rss_during(srv.pid, lambda i=i: merge(i)) for i in range(1, 4)), key=lambda x: x[0])
-        t_cached = best_of(3, lambda: merge(3))
-        t_np = best_of(1, lambda: numpy_sign_consistent(paths, [1.0 / args.k] * args.k))
+        # The server as it starts by default: its merge cache (1 GiB) keeps outputs of at most a
+        # quarter of its size, so this output is streamed and not also written to the cache.
+        merge(0)  # warm: the chunks' first hash check (see --verify-window-seconds) and the page cache
+        t_merges = []
+        rss_merge = 0
+        for i in range(1, 6):
+            dt, rss = peak_rss_during(srv.pid, lambda i=i: merge(i))
+            t_merges.append(dt)
+            rss_merge = max(rss_merge, rss)
+        t_merge = min(t_merges)
         srv.terminate()
         srv.wait()
+        # The same data with a merge cache large enough for the output: a first merge also
+        # writes it to the cache, a repeat is answered from there.
+        srv, url = start_server(args.bin, data, merge_cache_bytes=64 << 30)
+        merge(10)  # warm (the restarted server hashes the chunks once more)
+        t_fill = timed(lambda: merge(11))
+        t_cached = best_of(3, lambda: merge(11))
+        srv.terminate()
+        srv.wait()
+        t_np = best_of(1, lambda: numpy_sign_consistent(paths, [1.0 / args.k] * args.k))
 
         gib_in = args.k * size / (1 << 30)
         print(f"# codemerge merge/upload benchmark: K={args.k}, {args.gib} GiB F32 each, {os.cpu_count()} cores")
@@ -204,9 +220,13 @@ def main():
         up_best = min(t_up)
         print(f"{'upload of one checkpoint (best of K)':<44} {up_best:8.2f} {size / (1 << 30) / up_best:7.2f} {t_cp / up_best:7.2f}")
         print(f"{'cat of the K stored chunk sets (floor)':<44} {t_cat:8.2f} {stored / (1 << 30) / t_cat:7.2f} {1.0:7.2f}")
-        print(f"{'merge, K inputs -> 1 output streamed':<44} {t_merge:8.2f} {gib_in / t_merge:7.2f} {t_cat / t_merge:7.2f}")
+        print(f"{'merge, K inputs -> 1 output streamed (best)':<44} {t_merge:8.2f} {gib_in / t_merge:7.2f} {t_cat / t_merge:7.2f}")
+        med = sorted(t_merges)[len(t_merges) // 2]
+        print(f"{'  the same, median of 5':<44} {med:8.2f} {gib_in / med:7.2f} {t_cat / med:7.2f}")
+        print(f"{'merge also writing the output to the cache':<44} {t_fill:8.2f} {gib_in / t_fill:7.2f} {t_cat / t_fill:7.2f}")
         print(f"{'the same merge again (from the cache)':<44} {t_cached:8.2f} {gib_in / t_cached:7.2f} {t_cat / t_cached:7.2f}")
         print(f"{'numpy merge of the same files (f32)':<44} {t_np:8.2f} {gib_in / t_np:7.2f} {t_np / t_merge:7.2f}x slower")
+        print(f"merge times: {' '.join(f'{x:.2f}' for x in t_merges)}")
         print(f"server peak RSS: upload {rss_upload / (1 << 20):.0f} MiB, merge {rss_merge / (1 << 20):.0f} MiB")
         print("ratios: upload = cp_time/upload_time (target >= 0.5); merge = cat_time/merge_time (target >= 0.5)")
     finally:

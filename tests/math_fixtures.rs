@@ -4,7 +4,7 @@
 
 use codemerge::math::dtype::{load, store, FloatDtype};
 use codemerge::math::leverage::{exact_scores, Gram, LeverageParams, Normalization};
-use codemerge::math::merge::{key_bits, merge_chunk, Method, TrimCut, TrimFinder, TrimState};
+use codemerge::math::merge::{merge_tensor, Method};
 use codemerge::math::rng::Rng;
 use codemerge::math::select;
 use serde::Deserialize;
@@ -114,56 +114,8 @@ fn merge_in_chunks(
     base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Vec<u8> {
-    let size = dtype.size();
-    let len = inputs[0].len();
-    let numel = (len / size) as u64;
-    let step = chunk_elems * size;
-    let mut cuts: Option<Vec<(TrimCut, u64)>> = match (method, base) {
-        (Method::Ties { density, .. }, Some(base)) => Some(
-            inputs
-                .iter()
-                .map(|x| {
-                    let mut f = TrimFinder::new(key_bits(dtype), numel, *density).unwrap();
-                    while f.pass_needed() {
-                        for (a, b) in x.chunks(step).zip(base.chunks(step)) {
-                            f.feed(dtype, a, b).unwrap();
-                        }
-                        f.end_pass().unwrap();
-                    }
-                    (f.finish().unwrap(), 0)
-                })
-                .collect(),
-        ),
-        _ => None,
-    };
-    let mut out = vec![0u8; len];
-    for start in (0..len).step_by(step) {
-        let end = (start + step).min(len);
-        let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[start..end]).collect();
-        let base = base.map(|b| &b[start..end]);
-        // Each chunk its own states (the server merges chunks in parallel).
-        let mut trims: Option<Vec<TrimState>> = cuts.as_mut().map(|cuts| {
-            cuts.iter_mut()
-                .zip(&ins)
-                .map(|((cut, before), x)| {
-                    let state = cut.state(*before);
-                    *before += cut.count_equal(dtype, x, base.unwrap()).unwrap();
-                    state
-                })
-                .collect()
-        });
-        merge_chunk(
-            dtype,
-            method,
-            &ins,
-            weights,
-            base,
-            trims.as_deref_mut(),
-            &mut out[start..end],
-        )
-        .unwrap();
-    }
-    out
+    let ins: Vec<&[u8]> = inputs.iter().map(|x| x.as_slice()).collect();
+    merge_tensor(dtype, method, &ins, weights, base, chunk_elems).unwrap()
 }
 
 #[test]

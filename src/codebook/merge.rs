@@ -467,6 +467,10 @@ fn piece_bytes(inputs: usize) -> usize {
     per.clamp(16 << 10, 128 << 10) & !7
 }
 
+/// Tensors whose trimming passes run together (`ties`, density < 1, per tensor): fewer
+/// barriers, and at most this many (group, input) histograms of 16 KiB per thread.
+const TRIM_BATCH: usize = 16;
+
 /// Output chunks that each worker may have done ahead of the one being sent.
 const AHEAD: usize = 2;
 
@@ -534,24 +538,25 @@ impl MergeJob {
             let pieces: Vec<Piece> = (0..self.plan.len()).flat_map(|t| self.pieces(t)).collect();
             return self.run_pieces(&pieces, &HashMap::new(), threads, emit);
         };
-        match self.trim {
-            TrimScope::Model => {
-                let pieces: Vec<Piece> =
-                    (0..self.plan.len()).flat_map(|t| self.pieces(t)).collect();
-                let trims = self.trim_states(&pieces, density, threads)?;
-                self.run_pieces(&pieces, &trims, threads, emit)
+        // Trimming per tensor runs the passes of up to TRIM_BATCH tensors at once, so the
+        // threads meet at a barrier a few times per batch, not per tensor; `model` is one group.
+        let mut batch: Vec<Piece> = Vec::new();
+        let mut tensors = 0;
+        for ti in 0..self.plan.len() {
+            batch.extend(self.pieces(ti));
+            tensors += 1;
+            let last = ti + 1 == self.plan.len();
+            if !last && (self.trim == TrimScope::Model || tensors < TRIM_BATCH) {
+                continue;
             }
-            TrimScope::Tensor => {
-                for ti in 0..self.plan.len() {
-                    let pieces: Vec<Piece> = self.pieces(ti).collect();
-                    let trims = self.trim_states(&pieces, density, threads)?;
-                    if !self.run_pieces(&pieces, &trims, threads, emit)? {
-                        return Ok(false);
-                    }
-                }
-                Ok(true)
+            let trims = self.trim_states(&batch, density, threads)?;
+            if !self.run_pieces(&batch, &trims, threads, emit)? {
+                return Ok(false);
             }
+            batch.clear();
+            tensors = 0;
         }
+        Ok(true)
     }
 
     /// Runs `pieces` on `threads` workers and emits their outputs in order. Worker w takes
@@ -672,7 +677,8 @@ impl MergeJob {
         density: f64,
         threads: usize,
     ) -> Result<HashMap<(usize, usize), Vec<TrimState>>> {
-        // The float chunks that count, in flat order; copies of the base count as zeros.
+        // The float chunks that count, in flat order; copies of the base count as zeros. Each
+        // belongs to a group with its own cut: its tensor, or the whole model.
         let units: Vec<(usize, usize)> = pieces
             .iter()
             .filter_map(|p| match *p {
@@ -681,40 +687,54 @@ impl MergeJob {
                 Piece::Copy { .. } => None,
             })
             .collect();
-        let Some(&(first, _)) = units.first() else {
-            return Ok(HashMap::new());
-        };
-        // One width for all (checked when the merge was planned).
-        let bits = key_bits(self.plan[first].float.expect("float units"));
+        let mut group_of = Vec::with_capacity(units.len());
+        let mut groups: Vec<(u32, u64)> = Vec::new(); // key bits, elements
+        for (u, &(t, j)) in units.iter().enumerate() {
+            let dtype = self.plan[t].float.expect("float units");
+            let new_group = match self.trim {
+                TrimScope::Model => u == 0,
+                TrimScope::Tensor => u == 0 || units[u - 1].0 != t,
+            };
+            if new_group {
+                // Model: one width for all (checked when the merge was planned).
+                groups.push((key_bits(dtype), 0));
+            }
+            let n = self.svc.chunks().len(&self.plan[t].chunks[0][j])? / dtype.size() as u64;
+            groups.last_mut().expect("a group").1 += n;
+            group_of.push(groups.len() - 1);
+        }
         let k = self.selected.len();
-        let elements = |t: usize, j: usize| -> Result<u64> {
-            let size = self.plan[t].float.expect("float units").size() as u64;
-            Ok(self.svc.chunks().len(&self.plan[t].chunks[0][j])? / size)
-        };
-        let counts: Vec<u64> = units
+        // finders[g * k + i]: input i's cut in group g.
+        let mut finders = groups
             .iter()
-            .map(|&(t, j)| elements(t, j))
-            .collect::<Result<_>>()?;
-        let numel: u64 = counts.iter().sum();
-        let mut finders = (0..k)
-            .map(|_| TrimFinder::new(bits, numel, density))
+            .flat_map(|&(bits, numel)| (0..k).map(move |_| TrimFinder::new(bits, numel, density)))
             .collect::<std::result::Result<Vec<_>, _>>()?;
         while finders.iter().any(|f| f.pass_needed()) {
             let passes: Vec<Option<TrimPass>> = finders.iter().map(|f| f.pass().ok()).collect();
-            let which: Vec<usize> = (0..k).filter(|&i| passes[i].is_some()).collect();
-            // Each thread: one histogram per input, over the chunks it takes.
+            // Each thread: one histogram per (group, input) it meets (at most TRIM_BATCH x K;
+            // threads take the units in order, so the current one is kept last, at hand).
             let hists = parallel(
                 threads,
                 units.len(),
-                Vec::<Option<Vec<u64>>>::new,
+                Vec::<(usize, Vec<u64>)>::new,
                 |acc, u| {
-                    if acc.is_empty() {
-                        acc.resize(k, None);
-                    }
+                    let g = group_of[u];
+                    let which: Vec<usize> =
+                        (0..k).filter(|&i| passes[g * k + i].is_some()).collect();
                     let (t, j) = units[u];
                     self.each_delta(t, j, &which, &mut |i, deltas| {
-                        let pass = passes[i].as_ref().expect("inputs in `which` have a pass");
-                        let hist = acc[i].get_or_insert_with(|| vec![0; TRIM_BUCKETS]);
+                        let f = g * k + i;
+                        let pass = passes[f].as_ref().expect("inputs in `which` have a pass");
+                        if acc.last().is_none_or(|(at, _)| *at != f) {
+                            match acc.iter().position(|(at, _)| *at == f) {
+                                Some(p) => {
+                                    let h = acc.remove(p);
+                                    acc.push(h);
+                                }
+                                None => acc.push((f, vec![0; TRIM_BUCKETS])),
+                            }
+                        }
+                        let hist = &mut acc.last_mut().expect("just pushed").1;
                         match deltas {
                             Deltas::Piece(dtype, x, b) => {
                                 pass.histogram(dtype, x, b, hist).map(|_| ())
@@ -727,15 +747,22 @@ impl MergeJob {
                     })
                 },
             )?;
-            for &i in &which {
-                let mut total = vec![0u64; TRIM_BUCKETS];
-                for h in hists.iter().filter_map(|acc| acc.get(i)).flatten() {
-                    for (t, x) in total.iter_mut().zip(h) {
-                        *t += x;
+            let mut totals: HashMap<usize, Vec<u64>> = HashMap::new();
+            for (f, h) in hists.into_iter().flatten() {
+                match totals.get_mut(&f) {
+                    Some(total) => total.iter_mut().zip(&h).for_each(|(t, x)| *t += x),
+                    None => {
+                        totals.insert(f, h);
                     }
                 }
-                finders[i].add(&total, numel)?;
-                finders[i].end_pass()?;
+            }
+            for (f, finder) in finders.iter_mut().enumerate() {
+                if !finder.pass_needed() {
+                    continue;
+                }
+                let total = totals.remove(&f).unwrap_or_else(|| vec![0; TRIM_BUCKETS]);
+                finder.add(&total, groups[f / k].1)?;
+                finder.end_pass()?;
             }
         }
         let cuts = finders
@@ -743,43 +770,52 @@ impl MergeJob {
             .map(|f| f.finish())
             .collect::<std::result::Result<Vec<TrimCut>, _>>()?;
         // Equal keys straddling a cut: how many each chunk holds decides its state.
-        let mut equal_before: Vec<Vec<u64>> = vec![vec![0; units.len()]; k];
-        for (i, cut) in cuts.iter().enumerate() {
-            if !cut.needs_equal_counts() {
-                continue;
-            }
-            let per = parallel(threads, units.len(), Vec::<(usize, u64)>::new, |acc, u| {
-                let (t, j) = units[u];
-                let mut n = 0;
-                self.each_delta(t, j, &[i], &mut |_, deltas| {
-                    match deltas {
-                        Deltas::Piece(dtype, x, b) => n += cut.count_equal(dtype, x, b)?,
-                        Deltas::Zeros(z) if cut.threshold() == 0 => n += z,
-                        Deltas::Zeros(_) => {}
+        let counting: Vec<usize> = (0..cuts.len())
+            .filter(|&f| cuts[f].needs_equal_counts())
+            .collect();
+        let mut count: HashMap<(usize, usize), u64> = HashMap::new(); // (unit, input)
+        if !counting.is_empty() {
+            let per = parallel(
+                threads,
+                units.len(),
+                Vec::<((usize, usize), u64)>::new,
+                |acc, u| {
+                    let g = group_of[u];
+                    let which: Vec<usize> =
+                        (0..k).filter(|i| counting.contains(&(g * k + i))).collect();
+                    if which.is_empty() {
+                        return Ok(());
                     }
+                    let (t, j) = units[u];
+                    let mut n = vec![0u64; k];
+                    self.each_delta(t, j, &which, &mut |i, deltas| {
+                        let cut = &cuts[g * k + i];
+                        match deltas {
+                            Deltas::Piece(dtype, x, b) => n[i] += cut.count_equal(dtype, x, b)?,
+                            Deltas::Zeros(z) if cut.threshold() == 0 => n[i] += z,
+                            Deltas::Zeros(_) => {}
+                        }
+                        Ok(())
+                    })?;
+                    acc.extend(which.iter().map(|&i| ((u, i), n[i])));
                     Ok(())
-                })?;
-                acc.push((u, n));
-                Ok(())
-            })?;
-            let mut count = vec![0u64; units.len()];
-            for (u, n) in per.into_iter().flatten() {
-                count[u] = n;
-            }
-            let mut before = 0;
-            for u in 0..units.len() {
-                equal_before[i][u] = before;
-                before += count[u];
-            }
+                },
+            )?;
+            count.extend(per.into_iter().flatten());
         }
+        let mut before = vec![0u64; cuts.len()];
         Ok(units
             .iter()
             .enumerate()
             .map(|(u, &unit)| {
-                let states = cuts
-                    .iter()
-                    .enumerate()
-                    .map(|(i, cut)| cut.state(equal_before[i][u]))
+                let g = group_of[u];
+                let states = (0..k)
+                    .map(|i| {
+                        let f = g * k + i;
+                        let state = cuts[f].state(before[f]);
+                        before[f] += count.get(&(u, i)).copied().unwrap_or(0);
+                        state
+                    })
                     .collect();
                 (unit, states)
             })

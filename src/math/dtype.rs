@@ -113,6 +113,14 @@ pub fn load(dtype: FloatDtype, bytes: &[u8], out: &mut [f64]) -> Result<(), Math
 /// dtype's range become ±inf as IEEE rounding prescribes.
 pub fn store(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) -> Result<(), MathError> {
     check_lengths(dtype, out.len(), vals.len())?;
+    encode(dtype, vals, out);
+    Ok(())
+}
+
+/// [`store`] without the length check, inlined into the merge kernels (and so compiled for
+/// their instruction set); encodes min(vals, out elements) elements.
+#[inline(always)]
+pub(crate) fn encode(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) {
     match dtype {
         FloatDtype::F64 => {
             for (v, o) in vals.iter().zip(out.chunks_exact_mut(8)) {
@@ -131,7 +139,6 @@ pub fn store(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) -> Result<(), Math
             }
         }
     }
-    Ok(())
 }
 
 /// Index of the first NaN or ±inf element, used to reject uploads (spec §6). A trailing partial

@@ -23,16 +23,49 @@
 //! cut going to the lower flat index. [`TrimFinder`] finds the cut without holding the tensor:
 //! |δ| is mapped to the bits of its IEEE magnitude (non-negative floats order like their bit
 //! patterns), a 32-bit key for F32/F16/BF16 and a 64-bit key for F64, and an exact radix select
-//! runs one pass per 16 key bits — 2 passes (32-bit) or 4 (64-bit), each a 65,536-bucket
-//! histogram of the next 16 bits among the elements whose higher bits equal the prefix found so
+//! runs one pass per 11 key bits below the (always clear) sign bit — 3 passes (32-bit) or 6
+//! (64-bit), each a 2,048-bucket histogram of the next bits among the elements whose higher
+//! bits equal the prefix found so
 //! far. Histograms add, so a pass can be split across threads ([`TrimPass`]). The result, a
 //! [`TrimCut`], gives each chunk an independent [`TrimState`]: the threshold key and how many
 //! elements *equal* to it that chunk still keeps. Only when equal keys straddle the cut does
 //! that depend on the chunks before, and then one more counting pass
 //! ([`TrimCut::count_equal`]) settles it.
 
-use super::dtype::{round_f64_to_small, FloatDtype};
+use super::dtype::{encode, FloatDtype};
 use super::MathError;
+
+/// Defines `$name`, which runs `$body` (`#[inline(always)]` all the way down) compiled for
+/// AVX-512 or AVX2 when the CPU has it (checked at run time, so one binary serves every x86-64),
+/// else for the baseline. Without FMA contraction every version does the same operations in
+/// the same order and gives the same bits.
+macro_rules! simd_dispatch {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),*) -> $ret:ty = $body:ident;) => {
+        $(#[$m])*
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the feature the function is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
 
 /// A merge rule of spec §3.4.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -72,11 +105,6 @@ pub fn key_bits(dtype: FloatDtype) -> u32 {
     }
 }
 
-#[inline(always)]
-fn f32_at(x: &[u8], e: usize) -> f32 {
-    f32::from_le_bytes([x[4 * e], x[4 * e + 1], x[4 * e + 2], x[4 * e + 3]])
-}
-
 /// An F16 or BF16 element widened (exactly) to f32.
 #[inline(always)]
 fn small_at(dtype: FloatDtype, x: &[u8], e: usize) -> f32 {
@@ -88,68 +116,33 @@ fn small_at(dtype: FloatDtype, x: &[u8], e: usize) -> f32 {
     }
 }
 
-/// Encodes `vals` into `out` with a single round-to-nearest-even.
+/// The radix key of |δ|, δ = x − b in the working precision (see the module docs), for the
+/// first `key.len()` elements: the magnitude's bit pattern, sign bit clear. The same numbers as
+/// the kernels' [`Bits::delta`], so trimming and merging rank identical values.
 #[inline(always)]
-fn encode(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) {
-    match dtype {
-        FloatDtype::F64 => {
-            for (v, o) in vals.iter().zip(out.chunks_exact_mut(8)) {
-                o.copy_from_slice(&v.to_le_bytes());
-            }
-        }
-        FloatDtype::F32 => {
-            for (v, o) in vals.iter().zip(out.chunks_exact_mut(4)) {
-                // Rust's `as f32` is IEEE round-to-nearest-even, with overflow to infinity.
-                o.copy_from_slice(&(*v as f32).to_le_bytes());
-            }
-        }
-        FloatDtype::F16 | FloatDtype::BF16 => {
-            let (e, m) = if dtype == FloatDtype::F16 {
-                (5, 10)
-            } else {
-                (8, 7)
-            };
-            for (v, o) in vals.iter().zip(out.chunks_exact_mut(2)) {
-                o.copy_from_slice(&round_f64_to_small(*v, e, m).to_le_bytes());
-            }
-        }
-    }
-}
-
-/// δ = x − b in the working precision (see the module docs) and the radix key of |δ| for the
-/// first `d.len()` elements. Shared by trimming and merging so both rank identical numbers. The
-/// key is the magnitude's bit pattern; its sign bit is clear, so it fits an i64 and compares
-/// with AVX2's signed compares.
-#[inline(always)]
-fn deltas(dtype: FloatDtype, x: &[u8], b: &[u8], d: &mut [f64], key: &mut [i64]) {
-    let n = d.len();
-    let key = &mut key[..n];
+fn keys(dtype: FloatDtype, x: &[u8], b: &[u8], key: &mut [i64]) {
+    let n = key.len();
     match dtype {
         FloatDtype::F64 => {
             let (x, b) = (&x[..8 * n], &b[..8 * n]);
-            for e in 0..n {
-                let r = 8 * e..8 * e + 8;
-                let xv = f64::from_le_bytes(x[r.clone()].try_into().expect("8 bytes"));
-                let bv = f64::from_le_bytes(b[r].try_into().expect("8 bytes"));
-                let dv = xv - bv;
-                d[e] = dv;
-                key[e] = (dv.to_bits() & !(1u64 << 63)) as i64;
+            for (k, (x, b)) in key.iter_mut().zip(x.chunks_exact(8).zip(b.chunks_exact(8))) {
+                let xv = u64::from_le_bytes(x.try_into().expect("8 bytes"));
+                let bv = u64::from_le_bytes(b.try_into().expect("8 bytes"));
+                *k = xv.delta(bv).1;
             }
         }
         FloatDtype::F32 => {
             let (x, b) = (&x[..4 * n], &b[..4 * n]);
-            for e in 0..n {
-                let dv = f32_at(x, e) - f32_at(b, e);
-                d[e] = dv as f64;
-                key[e] = (dv.to_bits() & 0x7FFF_FFFF) as i64;
+            for (k, (x, b)) in key.iter_mut().zip(x.chunks_exact(4).zip(b.chunks_exact(4))) {
+                let xv = u32::from_le_bytes(x.try_into().expect("4 bytes"));
+                let bv = u32::from_le_bytes(b.try_into().expect("4 bytes"));
+                *k = xv.delta(bv).1 as i64;
             }
         }
         FloatDtype::F16 | FloatDtype::BF16 => {
-            for e in 0..n {
-                // Every narrower dtype widens to f32 exactly.
-                let dv = small_at(dtype, x, e) - small_at(dtype, b, e);
-                d[e] = dv as f64;
-                key[e] = (dv.to_bits() & 0x7FFF_FFFF) as i64;
+            for (e, k) in key.iter_mut().enumerate() {
+                let (xv, bv) = (small_at(dtype, x, e), small_at(dtype, b, e));
+                *k = xv.to_bits().delta(bv.to_bits()).1 as i64;
             }
         }
     }
@@ -215,8 +208,13 @@ pub struct TrimPass {
     prefix: u64,
 }
 
+/// Key bits a pass looks at: its histogram (2,048 u64 counters, 16 KiB) stays in the L1 cache,
+/// where counting is several times faster than in a 65,536-bucket one in L2, and reading the
+/// elements again for a third pass costs less than that.
+const DIGIT_BITS: u32 = 11;
+
 /// Buckets of a [`TrimPass`] histogram.
-pub const TRIM_BUCKETS: usize = 1 << 16;
+pub const TRIM_BUCKETS: usize = 1 << DIGIT_BITS;
 
 impl TrimPass {
     /// Adds one chunk of a checkpoint (and the matching chunk of the base) to `hist`
@@ -241,20 +239,7 @@ impl TrimPass {
                 actual: hist.len(),
             });
         }
-        let size = dtype.size();
-        let (mut d, mut key) = ([0.0f64; BLOCK], [0i64; BLOCK]);
-        for start in (0..numel).step_by(BLOCK) {
-            let n = BLOCK.min(numel - start);
-            let r = start * size..(start + n) * size;
-            deltas(dtype, &input[r.clone()], &base[r], &mut d[..n], &mut key);
-            for &k in &key[..n] {
-                let k = k as u64;
-                // `checked_shr` makes the first pass (shift by the full width) match everything.
-                if k.checked_shr(self.high_shift).unwrap_or(0) == self.prefix {
-                    hist[((k >> self.low_shift) & 0xFFFF) as usize] += 1;
-                }
-            }
-        }
+        histogram(self, dtype, input, base, hist);
         Ok(numel as u64)
     }
 
@@ -264,6 +249,53 @@ impl TrimPass {
         if self.prefix == 0 {
             hist[0] += numel;
         }
+    }
+}
+
+simd_dispatch! {
+    fn histogram(pass: &TrimPass, dtype: FloatDtype, input: &[u8], base: &[u8], hist: &mut [u64]) -> () = histogram_body;
+}
+
+#[inline(always)]
+fn histogram_body(pass: &TrimPass, dtype: FloatDtype, input: &[u8], base: &[u8], hist: &mut [u64]) {
+    let size = dtype.size();
+    let numel = input.len() / size;
+    let hist = &mut hist[..TRIM_BUCKETS];
+    // The first pass counts every element (a magnitude's key has no bit at or above
+    // `high_shift` then); later ones those under the prefix found so far.
+    let all = pass.prefix == 0 && pass.high_shift == pass.key_bits - 1;
+    let digit = (1u64 << (pass.high_shift - pass.low_shift)) - 1;
+    // Neighbouring elements often fall in the same bucket, and one counter incremented back to
+    // back waits for its own store each time: in the first pass, which counts every element,
+    // four interleaved counters per bucket (u32: a piece has far fewer than 2^32 elements) keep
+    // the increments independent. Later passes count few elements.
+    let mut local = [[0u32; TRIM_BUCKETS]; 4];
+    let mut key = [0i64; BLOCK];
+    for start in (0..numel).step_by(BLOCK) {
+        let n = BLOCK.min(numel - start);
+        let r = start * size..(start + n) * size;
+        keys(dtype, &input[r.clone()], &base[r], &mut key[..n]);
+        let bucket = |k: i64| ((k as u64 >> pass.low_shift) & digit) as usize & (TRIM_BUCKETS - 1);
+        if all {
+            let mut quads = key[..n].chunks_exact(4);
+            for q in &mut quads {
+                for (l, &k) in local.iter_mut().zip(q) {
+                    l[bucket(k)] += 1;
+                }
+            }
+            for &k in quads.remainder() {
+                local[0][bucket(k)] += 1;
+            }
+        } else {
+            for &k in &key[..n] {
+                if k as u64 >> pass.high_shift == pass.prefix {
+                    local[0][bucket(k)] += 1;
+                }
+            }
+        }
+    }
+    for (b, h) in hist.iter_mut().enumerate() {
+        *h += local.iter().map(|l| l[b] as u64).sum::<u64>();
     }
 }
 
@@ -295,7 +327,7 @@ pub struct TrimFinder {
     numel: u64,
     key_bits: u32,
     passes_done: u32,
-    /// The high `16 * passes_done` bits of the threshold key.
+    /// The bits of the threshold key above `high_shift`, found so far.
     prefix: u64,
     /// How many elements still to keep among those whose key starts with `prefix`.
     need: u64,
@@ -351,13 +383,20 @@ impl TrimFinder {
                 "TrimFinder::pass called when no pass is needed",
             ));
         }
-        let high_shift = self.key_bits - 16 * self.passes_done;
+        let (high_shift, low_shift) = self.digit();
         Ok(TrimPass {
             key_bits: self.key_bits,
             high_shift,
-            low_shift: high_shift - 16,
+            low_shift,
             prefix: self.prefix,
         })
+    }
+
+    /// The key bits [low, high) of the current pass: DIGIT_BITS at a time from the top
+    /// (the sign bit of a magnitude's key is always 0), the last digit what is left.
+    fn digit(&self) -> (u32, u32) {
+        let high = (self.key_bits - 1).saturating_sub(DIGIT_BITS * self.passes_done);
+        (high, high.saturating_sub(DIGIT_BITS))
     }
 
     /// One chunk of this checkpoint and the matching chunk of the base, in this thread.
@@ -381,7 +420,7 @@ impl TrimFinder {
         Ok(())
     }
 
-    /// Ends a pass over all the elements and narrows the threshold by 16 bits.
+    /// Ends a pass over all the elements and narrows the threshold by one digit.
     pub fn end_pass(&mut self) -> Result<(), MathError> {
         if self.done.is_some() {
             return Err(MathError::Protocol(
@@ -394,9 +433,10 @@ impl TrimFinder {
             ));
         }
         // Largest bucket first: the cut is in the bucket where the running count reaches `need`.
+        let (high, low) = self.digit();
         let mut above = 0u64;
         let mut found = None;
-        for bucket in (0..self.hist.len()).rev() {
+        for bucket in (0..1usize << (high - low)).rev() {
             let count = self.hist[bucket];
             if above + count >= self.need {
                 found = Some((bucket as u64, count));
@@ -408,11 +448,11 @@ impl TrimFinder {
             "TrimFinder: the elements changed between passes",
         ))?;
         self.need -= above;
-        self.prefix = (self.prefix << 16) | bucket;
+        self.prefix = (self.prefix << (high - low)) | bucket;
         self.passes_done += 1;
         self.fed = 0;
         self.hist.iter_mut().for_each(|h| *h = 0);
-        if 16 * self.passes_done == self.key_bits {
+        if low == 0 {
             self.done = Some(TrimCut {
                 threshold: self.prefix as i64,
                 need_equal: self.need,
@@ -479,12 +519,12 @@ impl TrimCut {
     ) -> Result<u64, MathError> {
         let numel = check_trim_chunk(dtype, input, base)?;
         let size = dtype.size();
-        let (mut d, mut key) = ([0.0f64; BLOCK], [0i64; BLOCK]);
+        let mut key = [0i64; BLOCK];
         let mut count = 0u64;
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
             let r = start * size..(start + n) * size;
-            deltas(dtype, &input[r.clone()], &base[r], &mut d[..n], &mut key);
+            keys(dtype, &input[r.clone()], &base[r], &mut key[..n]);
             count += key[..n].iter().filter(|&&k| k == self.threshold).count() as u64;
         }
         Ok(count)
@@ -608,6 +648,60 @@ pub fn merge_chunk(
     Ok(())
 }
 
+/// The server's procedure for one tensor, on bytes in memory: the trimming cuts over the whole
+/// tensor, then [`merge_chunk`] per chunk of `chunk_elems` elements, each chunk with its own
+/// trim states (as the server's parallel workers have them). For tests and benchmarks; the
+/// server streams the chunks from its store instead.
+pub fn merge_tensor(
+    dtype: FloatDtype,
+    method: &Method,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    base: Option<&[u8]>,
+    chunk_elems: usize,
+) -> Result<Vec<u8>, MathError> {
+    let size = dtype.size();
+    let len = inputs.first().map_or(0, |x| x.len());
+    let step = chunk_elems.max(1) * size;
+    let mut cuts: Vec<(TrimCut, u64)> = Vec::new();
+    if let (Method::Ties { density, .. }, Some(base)) = (method, base) {
+        if *density < 1.0 {
+            for input in inputs {
+                let mut f = TrimFinder::new(key_bits(dtype), (len / size) as u64, *density)?;
+                while f.pass_needed() {
+                    for (x, b) in input.chunks(step).zip(base.chunks(step)) {
+                        f.feed(dtype, x, b)?;
+                    }
+                    f.end_pass()?;
+                }
+                cuts.push((f.finish()?, 0));
+            }
+        }
+    }
+    let mut out = vec![0u8; len];
+    for start in (0..len.max(1)).step_by(step) {
+        let end = (start + step).min(len);
+        let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[start..end]).collect();
+        let base = base.map(|b| &b[start..end]);
+        let mut trims = Vec::with_capacity(cuts.len());
+        for ((cut, before), x) in cuts.iter_mut().zip(&ins) {
+            trims.push(cut.state(*before));
+            *before += cut.count_equal(dtype, x, base.ok_or(MathError::MissingBase)?)?;
+        }
+        let trims = (!trims.is_empty()).then_some(&mut trims[..]);
+        merge_chunk(
+            dtype,
+            method,
+            &ins,
+            weights,
+            base,
+            trims,
+            &mut out[start..end],
+        )?;
+    }
+    Ok(out)
+}
+
 /// A validated method with what its kernel needs.
 enum Kernel<'a> {
     SignConsistent {
@@ -622,44 +716,9 @@ enum Kernel<'a> {
     },
 }
 
-fn dispatch(dtype: FloatDtype, kernel: Kernel, inputs: &[&[u8]], weights: &[f64], out: &mut [u8]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") && std::env::var_os("NO512").is_none() {
-        // SAFETY: the CPU was just checked to support the feature the function is compiled for.
-        unsafe { run_avx512(dtype, kernel, inputs, weights, out) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU was just checked to support the feature the function is compiled for.
-        unsafe { run_avx2(dtype, kernel, inputs, weights, out) };
-        return;
-    }
-    run(dtype, kernel, inputs, weights, out);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn run_avx512(
-    dtype: FloatDtype,
-    kernel: Kernel,
-    inputs: &[&[u8]],
-    weights: &[f64],
-    out: &mut [u8],
-) {
-    run(dtype, kernel, inputs, weights, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn run_avx2(
-    dtype: FloatDtype,
-    kernel: Kernel,
-    inputs: &[&[u8]],
-    weights: &[f64],
-    out: &mut [u8],
-) {
-    run(dtype, kernel, inputs, weights, out)
+simd_dispatch! {
+    /// [`run`] compiled for the best instruction set the CPU has.
+    fn dispatch(dtype: FloatDtype, kernel: Kernel, inputs: &[&[u8]], weights: &[f64], out: &mut [u8]) -> () = run;
 }
 
 /// An element as the kernels see it: the bits of an f32 (F32, and F16/BF16 widened exactly) or
@@ -1043,7 +1102,6 @@ mod tests {
         v
     }
 
-    /// Runs a whole tensor through TrimFinder and merge_chunk in chunks of `chunk` elements.
     fn merge_tensor(
         dtype: FloatDtype,
         method: &Method,
@@ -1052,54 +1110,8 @@ mod tests {
         base: Option<&[u8]>,
         chunk: usize,
     ) -> Vec<u8> {
-        let size = dtype.size();
-        let n = inputs[0].len();
-        let numel = (n / size) as u64;
-        let mut cuts: Option<Vec<(TrimCut, u64)>> = None;
-        if let (Method::Ties { density, .. }, Some(base)) = (method, base) {
-            let mut found = Vec::new();
-            for input in inputs {
-                let mut f = TrimFinder::new(key_bits(dtype), numel, *density).unwrap();
-                while f.pass_needed() {
-                    for (x, b) in input.chunks(chunk * size).zip(base.chunks(chunk * size)) {
-                        f.feed(dtype, x, b).unwrap();
-                    }
-                    f.end_pass().unwrap();
-                }
-                found.push((f.finish().unwrap(), 0));
-            }
-            cuts = Some(found);
-        }
-        let mut out = vec![0u8; n];
-        let mut start = 0;
-        while start < n {
-            let end = (start + chunk * size).min(n);
-            let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[start..end]).collect();
-            let base = base.map(|b| &b[start..end]);
-            // Each chunk gets its own states, as the server's parallel merge does.
-            let mut trims: Option<Vec<TrimState>> = cuts.as_mut().map(|cuts| {
-                cuts.iter_mut()
-                    .zip(&ins)
-                    .map(|((cut, before), x)| {
-                        let state = cut.state(*before);
-                        *before += cut.count_equal(dtype, x, base.unwrap()).unwrap();
-                        state
-                    })
-                    .collect()
-            });
-            merge_chunk(
-                dtype,
-                method,
-                &ins,
-                weights,
-                base,
-                trims.as_deref_mut(),
-                &mut out[start..end],
-            )
-            .unwrap();
-            start = end;
-        }
-        out
+        let ins: Vec<&[u8]> = inputs.iter().map(|x| x.as_slice()).collect();
+        super::merge_tensor(dtype, method, &ins, weights, base, chunk).unwrap()
     }
 
     #[test]
@@ -1331,7 +1343,8 @@ mod tests {
                     passes += 1;
                 }
                 if keep > 0 && keep < n {
-                    assert_eq!(passes, if dtype == FloatDtype::F64 { 4 } else { 2 });
+                    // 63 or 31 significant key bits, 11 per pass.
+                    assert_eq!(passes, if dtype == FloatDtype::F64 { 6 } else { 3 });
                 }
                 let mut state = f.finish().unwrap().state(0);
                 let decoded = dec(dtype, &x);
