@@ -426,9 +426,14 @@ def main():
                 "-X", "POST", f"{url}/v1/codebooks/mk/merge", "-H", "content-type: application/json",
                 "-d", json.dumps(body), "-o", cm_out))
             cm_idx = st_index(cm_out)
+            # Repeats (the chunks now in the page cache and hash-checked), written to a file like
+            # the first merge and like mergekit's output.
+            again_out = cm_out + ".again"
             t_again = [peak_rss_during(srv.pid, lambda: curl(
                 "-X", "POST", f"{url}/v1/codebooks/mk/merge", "-H", "content-type: application/json",
-                "-d", json.dumps(body), "-o", "/dev/null"))[0] for _ in range(args.repeat - 1)]
+                "-d", json.dumps(body), "-o", again_out))[0] for _ in range(args.repeat - 1)]
+            if os.path.exists(again_out):
+                os.remove(again_out)
             missing = {n for n, _ in tensors} - set(mk_idx) | {n for n, _ in tensors} - set(cm_idx)
             if missing:
                 raise SystemExit(f"outputs lack tensors: {sorted(missing)[:5]}")
@@ -467,7 +472,7 @@ def main():
         print(f"mergekit's own start-up (python -c 'import mergekit.merge', part of its time above): "
               f"{t_import:.1f} s; 1-minute load average {load0:.1f} at the start, {load1:.1f} after the merges "
               "(a shared machine: ratios are more stable than absolute times)")
-        for density, _, _, _, _, c, examples, passed, t_cmp, t_again, cpu_mk, cpu_cm in rows:
+        for density, t_mk, _, _, _, c, examples, passed, t_cmp, t_again, cpu_mk, cpu_cm in rows:
             print(f"density {density:g}: of the {c['differ']} differing elements, {c['cut']} have a delta at an "
                   f"ambiguous trim cut, {c['near0']} an elected sum within rounding of 0, {c['both']} both, "
                   f"{c['unexplained']} unexplained ({c['ambiguous_cut']} (checkpoint, element) pairs sit at "
@@ -478,7 +483,8 @@ def main():
             print(f"  CPU seconds (user + system, less sensitive to a loaded machine than wall time): mergekit "
                   f"{cpu_mk:.1f}, codemerge server {cpu_cm:.1f}, ratio {cpu_mk / max(cpu_cm, 1e-9):.1f}x")
             if t_again:
-                print(f"  codemerge merge repeated (to /dev/null): {' '.join(f'{x:.2f}' for x in t_again)} s")
+                print(f"  codemerge merge repeated (to a file): {' '.join(f'{x:.2f}' for x in t_again)} s, "
+                      f"best {t_mk / min(t_again):.1f}x mergekit")
             for ex in examples:
                 print("  unexplained:", ex)
     finally:
