@@ -471,6 +471,10 @@ fn piece_bytes(inputs: usize) -> usize {
 /// barriers, and at most this many (group, input) histograms of 16 KiB per thread.
 const TRIM_BATCH: usize = 16;
 
+/// Pieces per worker whose chunks are asked for ahead of the one being merged (about
+/// 2 x (K + 1) chunks of up to 4 MiB per worker on their way from the disk).
+const PREFETCH_AHEAD: usize = 2;
+
 /// Output chunks that each worker may have done ahead of the one being sent.
 const AHEAD: usize = 2;
 
@@ -579,7 +583,12 @@ impl MergeJob {
                 outputs.push(rx);
                 let weights = &weights;
                 scope.spawn(move || {
-                    for piece in pieces.iter().skip(w).step_by(threads) {
+                    for (i, piece) in pieces.iter().enumerate().skip(w).step_by(threads) {
+                        // Chunks not in the page cache (a first merge after uploads, which
+                        // bypass it) are read ahead while this piece is merged.
+                        if let Some(next) = pieces.get(i + PREFETCH_AHEAD * threads) {
+                            self.prefetch(*next);
+                        }
                         let out = self.produce(*piece, trims, weights);
                         let failed = out.is_err();
                         if tx.send(out).is_err() || failed {
@@ -598,6 +607,21 @@ impl MergeJob {
             }
             Ok(true)
         })
+    }
+
+    /// Asks the store to start reading what `piece` will read.
+    fn prefetch(&self, piece: Piece) {
+        let chunks = self.svc.chunks();
+        match piece {
+            Piece::Copy { tensor, j } => chunks.prefetch(&self.plan[tensor].chunks[0][j]),
+            Piece::Merge { tensor, j } => {
+                let t = &self.plan[tensor];
+                let base = t.base.iter().filter(|_| self.is_ties());
+                for c in t.chunks.iter().chain(base) {
+                    chunks.prefetch(&c[j]);
+                }
+            }
+        }
     }
 
     /// One output chunk.
@@ -718,6 +742,9 @@ impl MergeJob {
                 units.len(),
                 Vec::<(usize, Vec<u64>)>::new,
                 |acc, u| {
+                    if let Some(&(t, j)) = units.get(u + PREFETCH_AHEAD * threads) {
+                        self.prefetch(Piece::Merge { tensor: t, j });
+                    }
                     let g = group_of[u];
                     let which: Vec<usize> =
                         (0..k).filter(|&i| passes[g * k + i].is_some()).collect();

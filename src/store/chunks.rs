@@ -190,6 +190,15 @@ impl ChunkStore for FsChunkStore {
         Ok(Box::new(Mapped::of(&file, len)?))
     }
 
+    fn prefetch(&self, id: &ChunkId) {
+        use std::os::fd::AsRawFd;
+        if let Ok(file) = File::open(self.path(id)) {
+            // SAFETY: an open file descriptor; the advice only schedules reads (pages already
+            // cached cost a lookup). A failure just means no read-ahead.
+            unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_WILLNEED) };
+        }
+    }
+
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
         match fs::metadata(self.path(id)) {
             Ok(m) => Ok(m.len()),

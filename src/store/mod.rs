@@ -149,6 +149,9 @@ pub trait ChunkStore: Send + Sync + 'static {
     fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
         Ok(Box::new(self.get(id)?))
     }
+    /// Hints that `id` will be read soon, so the engine can start fetching it (the file engine
+    /// asks the kernel to read it into the page cache in the background). Best effort.
+    fn prefetch(&self, _id: &ChunkId) {}
     /// A chunk's length in bytes.
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
         Ok(self.load(id)?.as_ref().as_ref().len() as u64)
