@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use bytes::Bytes;
-use reqwest::{Method, RequestBuilder, Response, StatusCode};
+use reqwest::{Method, RequestBuilder, Response};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use super::progress::Progress;
@@ -93,10 +93,7 @@ impl Client {
     }
 
     pub async fn json(&self, r: RequestBuilder) -> Result<serde_json::Value> {
-        let resp = self.send(r).await?;
-        resp.json()
-            .await
-            .map_err(|e| CliError::Server(format!("the server's answer is not JSON: {e}")))
+        read_json(self.send(r).await?).await
     }
 
     pub async fn get_json(&self, path: &str) -> Result<serde_json::Value> {
@@ -186,6 +183,13 @@ fn root_cause(e: &(dyn std::error::Error + 'static)) -> String {
     cur.to_string()
 }
 
+/// The body of a successful answer as JSON.
+pub async fn read_json(resp: Response) -> Result<serde_json::Value> {
+    resp.json()
+        .await
+        .map_err(|e| CliError::Server(format!("the server's answer is not JSON: {e}")))
+}
+
 /// A non-2xx answer as an error, with the server's code and message when it sent the standard
 /// error body.
 async fn refusal(resp: Response) -> CliError {
@@ -216,7 +220,7 @@ async fn refusal(resp: Response) -> CliError {
             code,
             message,
         }
-    } else if status == StatusCode::INSUFFICIENT_STORAGE || status.is_server_error() {
+    } else if status.is_server_error() {
         CliError::Server(format!(
             "the server failed: {code}: {message} (HTTP {status})"
         ))

@@ -7,7 +7,7 @@ use reqwest::multipart::{Form, Part};
 use reqwest::Method;
 use serde_json::{json, Map, Value};
 
-use super::client::{file_body, usage, CliError, Client, Result};
+use super::client::{file_body, read_json, usage, Client, Result};
 use super::progress::human_bytes;
 use super::*;
 
@@ -193,10 +193,7 @@ async fn create(a: CreateArgs) -> Result<()> {
     }
     let resp = c.send(c.request(Method::PUT, &path).json(&config)).await?;
     let created = resp.status() == reqwest::StatusCode::CREATED;
-    let v: Value = resp
-        .json()
-        .await
-        .map_err(|e| CliError::Server(format!("the server's answer is not JSON: {e}")))?;
+    let v = read_json(resp).await?;
     if a.server.json {
         print_json(&v);
     } else if created {
@@ -277,10 +274,7 @@ async fn push(a: PushArgs) -> Result<()> {
         )
         .await?;
     let replay = resp.status() == reqwest::StatusCode::OK;
-    let v: Value = resp
-        .json()
-        .await
-        .map_err(|e| CliError::Server(format!("the server's answer is not JSON: {e}")))?;
+    let v = read_json(resp).await?;
     if a.server.json {
         print_json(&v);
         return Ok(());

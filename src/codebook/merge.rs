@@ -161,12 +161,8 @@ impl Service {
     pub fn checkpoint(self: &Arc<Self>, name: &str, seq: u64) -> Result<CheckpointStream> {
         let cb = self.codebook(name)?;
         let state = cb.lock();
-        let entry = state.entry(name, seq)?;
-        let manifest: Manifest = load_json_chunk(self.chunks(), &entry.manifest, "manifest")?;
-        let mut stream = CheckpointStream::of(self, &manifest);
-        drop(state);
-        stream.prefetch(PREFETCH_BYTES)?;
-        Ok(stream)
+        let id = state.entry(name, seq)?.manifest;
+        self.stream_manifest(state, id)
     }
 
     pub fn base(self: &Arc<Self>, name: &str) -> Result<CheckpointStream> {
@@ -176,6 +172,16 @@ impl Service {
             .record
             .base
             .ok_or_else(|| Error::BaseNotFound(name.to_string()))?;
+        self.stream_manifest(state, id)
+    }
+
+    /// The stored checkpoint of manifest `id`, pinned while `state` (the codebook's lock) is
+    /// still held, its first bytes read and checked once the lock is released.
+    fn stream_manifest(
+        self: &Arc<Self>,
+        state: std::sync::MutexGuard<'_, super::state::State>,
+        id: ChunkId,
+    ) -> Result<CheckpointStream> {
         let manifest: Manifest = load_json_chunk(self.chunks(), &id, "manifest")?;
         let mut stream = CheckpointStream::of(self, &manifest);
         drop(state);
@@ -224,13 +230,11 @@ impl Service {
         }
         let selected = select_in(&mut state, name, &sel_req)?;
         let mut inputs = Vec::with_capacity(selected.len());
+        let mut manifest_ids = Vec::with_capacity(selected.len());
         for s in &selected {
-            let e = state.entry(name, s.seq)?;
-            inputs.push(load_json_chunk::<Manifest>(
-                self.chunks(),
-                &e.manifest,
-                "manifest",
-            )?);
+            let id = state.entry(name, s.seq)?.manifest;
+            inputs.push(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?);
+            manifest_ids.push(id);
         }
         let base = match (method_name, state.record.base) {
             (MethodName::Ties, Some(id)) => {
@@ -245,8 +249,8 @@ impl Service {
         // Pin every chunk the merge may read before the lock goes: a delete or an eviction
         // committed after this point must not take a file out from under the stream.
         let mut pins = self.pins();
-        for (s, m) in selected.iter().zip(&inputs) {
-            pins.extend(&m.chunk_set(state.entry(name, s.seq)?.manifest));
+        for (m, id) in inputs.iter().zip(&manifest_ids) {
+            pins.extend(&m.chunk_set(*id));
         }
         if let (Some(b), Some(id)) = (&base, state.record.base) {
             pins.extend(&b.chunk_set(id));
@@ -616,8 +620,7 @@ impl MergeJob {
             Piece::Copy { tensor, j } => chunks.prefetch(&self.plan[tensor].chunks[0][j]),
             Piece::Merge { tensor, j } => {
                 let t = &self.plan[tensor];
-                let base = t.base.iter().filter(|_| self.is_ties());
-                for c in t.chunks.iter().chain(base) {
+                for c in t.chunks.iter().chain(&t.base) {
                     chunks.prefetch(&c[j]);
                 }
             }
@@ -647,13 +650,14 @@ impl MergeJob {
             .iter()
             .map(|c| ChunkReader::open(chunks, &c[j], Check::Recent(&self.svc.recent)))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        let mut base = match (&t.base, self.is_ties()) {
-            (Some(b), true) => Some(ChunkReader::open(
+        // Only ties plans carry the base's chunks.
+        let mut base = match &t.base {
+            Some(b) => Some(ChunkReader::open(
                 chunks,
                 &b[j],
                 Check::Recent(&self.svc.recent),
             )?),
-            _ => None,
+            None => None,
         };
         let len = readers[0].len();
         if readers.iter().chain(base.iter()).any(|r| r.len() != len) {
@@ -713,6 +717,7 @@ impl MergeJob {
             .collect();
         let mut group_of = Vec::with_capacity(units.len());
         let mut groups: Vec<(u32, u64)> = Vec::new(); // key bits, elements
+        let mut numel = Vec::with_capacity(units.len()); // per unit
         for (u, &(t, j)) in units.iter().enumerate() {
             let dtype = self.plan[t].float.expect("float units");
             let new_group = match self.trim {
@@ -726,6 +731,7 @@ impl MergeJob {
             let n = self.svc.chunks().len(&self.plan[t].chunks[0][j])? / dtype.size() as u64;
             groups.last_mut().expect("a group").1 += n;
             group_of.push(groups.len() - 1);
+            numel.push(n);
         }
         let k = self.selected.len();
         // finders[g * k + i]: input i's cut in group g.
@@ -735,12 +741,11 @@ impl MergeJob {
             .collect::<std::result::Result<Vec<_>, _>>()?;
         while finders.iter().any(|f| f.pass_needed()) {
             let passes: Vec<Option<TrimPass>> = finders.iter().map(|f| f.pass().ok()).collect();
-            // Each thread: one histogram per (group, input) it meets (at most TRIM_BATCH x K;
-            // threads take the units in order, so the current one is kept last, at hand).
+            // Each thread: one histogram per (group, input) it meets (at most TRIM_BATCH x K).
             let hists = parallel(
                 threads,
                 units.len(),
-                Vec::<(usize, Vec<u64>)>::new,
+                HashMap::<usize, Vec<u64>>::new,
                 |acc, u| {
                     if let Some(&(t, j)) = units.get(u + PREFETCH_AHEAD * threads) {
                         self.prefetch(Piece::Merge { tensor: t, j });
@@ -749,19 +754,10 @@ impl MergeJob {
                     let which: Vec<usize> =
                         (0..k).filter(|&i| passes[g * k + i].is_some()).collect();
                     let (t, j) = units[u];
-                    self.each_delta(t, j, &which, &mut |i, deltas| {
+                    self.each_delta(t, j, numel[u], &which, &mut |i, deltas| {
                         let f = g * k + i;
                         let pass = passes[f].as_ref().expect("inputs in `which` have a pass");
-                        if acc.last().is_none_or(|(at, _)| *at != f) {
-                            match acc.iter().position(|(at, _)| *at == f) {
-                                Some(p) => {
-                                    let h = acc.remove(p);
-                                    acc.push(h);
-                                }
-                                None => acc.push((f, vec![0; TRIM_BUCKETS])),
-                            }
-                        }
-                        let hist = &mut acc.last_mut().expect("just pushed").1;
+                        let hist = acc.entry(f).or_insert_with(|| vec![0; TRIM_BUCKETS]);
                         match deltas {
                             Deltas::Piece(dtype, x, b) => {
                                 pass.histogram(dtype, x, b, hist).map(|_| ())
@@ -815,7 +811,7 @@ impl MergeJob {
                     }
                     let (t, j) = units[u];
                     let mut n = vec![0u64; k];
-                    self.each_delta(t, j, &which, &mut |i, deltas| {
+                    self.each_delta(t, j, numel[u], &which, &mut |i, deltas| {
                         let cut = &cuts[g * k + i];
                         match deltas {
                             Deltas::Piece(dtype, x, b) => n[i] += cut.count_equal(dtype, x, b)?,
@@ -849,10 +845,17 @@ impl MergeJob {
             .collect())
     }
 
-    /// Feeds chunk `j` of tensor `t` of each input in `which`, with the base's, to `f` piece
-    /// by piece (the base's piece read once for all); an input whose chunk is the base's has
-    /// δ = 0 throughout and is not read: `f` gets its element count instead.
-    fn each_delta(&self, t: usize, j: usize, which: &[usize], f: &mut DeltaSink) -> Result<()> {
+    /// Feeds chunk `j` (of `numel` elements) of tensor `t` of each input in `which`, with the
+    /// base's, to `f` piece by piece (the base's piece read once for all); an input whose chunk
+    /// is the base's has δ = 0 throughout and is not read: `f` gets `numel` instead.
+    fn each_delta(
+        &self,
+        t: usize,
+        j: usize,
+        numel: u64,
+        which: &[usize],
+        f: &mut DeltaSink,
+    ) -> Result<()> {
         let plan = &self.plan[t];
         let dtype = plan.float.expect("trim units are float");
         let base = plan
@@ -864,8 +867,7 @@ impl MergeJob {
         let mut read = Vec::with_capacity(which.len());
         for &i in which {
             if plan.chunks[i][j] == base[j] {
-                let n = chunks.len(&base[j])? / dtype.size() as u64;
-                f(i, Deltas::Zeros(n)).map_err(fail)?;
+                f(i, Deltas::Zeros(numel)).map_err(fail)?;
             } else {
                 read.push((
                     i,

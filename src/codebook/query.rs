@@ -88,7 +88,9 @@ impl Strategy {
     }
 }
 
-fn params_with(state: &State, o: &LeverageOverrides, k: Option<usize>) -> Result<LeverageParams> {
+/// The codebook's leverage parameters with a request's overrides. (A request's k changes how
+/// many are selected, not c: spec §3.2.)
+fn params_with(state: &State, o: &LeverageOverrides) -> Result<LeverageParams> {
     let mut p = state.params();
     if let Some(l) = o.lambda {
         validate_lambda(l).map_err(Error::InvalidParameter)?;
@@ -100,8 +102,6 @@ fn params_with(state: &State, o: &LeverageOverrides, k: Option<usize>) -> Result
     if let Some(c) = o.center {
         p.center = c;
     }
-    // A request's k changes how many are selected, not c (spec §3.2).
-    let _ = k;
     Ok(p)
 }
 
@@ -158,7 +158,7 @@ impl Service {
     ) -> Result<LeverageReport> {
         let cb = self.codebook(name)?;
         let mut state = self.lock_resident(&cb)?;
-        let params = params_with(&state, o, k)?;
+        let params = params_with(&state, o)?;
         let k = check_k(k.unwrap_or(state.record.config.top_k))?;
         let weights = state.record.config.weights;
         let (scores, top_k) = leverage_selection(&mut state, &params, k, weights)?;
@@ -222,7 +222,7 @@ pub(crate) fn select_in(
                 normalization: req.normalization,
                 center: req.center,
             };
-            let params = params_with(state, &o, Some(k))?;
+            let params = params_with(state, &o)?;
             let weights = match &req.weights {
                 Some(WeightsSpec::Kind(w)) => *w,
                 _ => state.record.config.weights,

@@ -146,10 +146,6 @@ impl Manifest {
         chunks.dedup();
         chunks
     }
-
-    pub fn tensor(&self, name: &str) -> Option<&StoredTensor> {
-        self.tensors.iter().find(|t| t.info.name == name)
-    }
 }
 
 /// The tensors every checkpoint of a codebook must have: names, dtypes, shapes, in the order of

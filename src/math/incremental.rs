@@ -135,8 +135,7 @@ impl Incremental {
                 "the incremental engine does not keep centred scores; use exact_scores",
             ));
         }
-        // Validates lambda and top_k, and the block.
-        super::leverage::exact_scores(&[], 0, d, params)?;
+        params.validate()?;
         let mut e = Incremental {
             d,
             params: *params,
@@ -248,14 +247,18 @@ impl Incremental {
     }
 
     fn fresh_inverse(&self) -> Result<DMatrix<f64>, MathError> {
+        Ok(self.shifted_cholesky(self.mu0)?.inverse())
+    }
+
+    /// The Cholesky factor of Z^T Z + mu I.
+    fn shifted_cholesky(&self, mu: f64) -> Result<Cholesky<f64, nalgebra::Dyn>, MathError> {
         let mut a = self.gram.sum_zzt().clone();
         for i in 0..self.d {
-            a[(i, i)] += self.mu0;
+            a[(i, i)] += mu;
         }
-        let chol = Cholesky::new(a).ok_or(MathError::NotPositiveDefinite {
+        Cholesky::new(a).ok_or(MathError::NotPositiveDefinite {
             lambda: self.params.lambda,
-        })?;
-        Ok(chol.inverse())
+        })
     }
 
     /// Recomputes P from the Gram and spot-checks a few kept rows against it.
@@ -465,14 +468,7 @@ impl Incremental {
             }
             if !converged {
                 // Only reachable with a badly drifted P; a direct solve is slow but exact.
-                let mut a = c.clone();
-                for i in 0..d {
-                    a[(i, i)] += mu;
-                }
-                let chol = Cholesky::new(a).ok_or(MathError::NotPositiveDefinite {
-                    lambda: self.params.lambda,
-                })?;
-                let x = chol.solve(&y);
+                let x = self.shifted_cholesky(mu)?.solve(&y);
                 for (j, fj) in f.iter_mut().enumerate() {
                     *fj = y.column(j).dot(&x.column(j));
                 }

@@ -47,7 +47,7 @@ impl LeverageParams {
         }
     }
 
-    fn validate(&self) -> Result<(), MathError> {
+    pub(crate) fn validate(&self) -> Result<(), MathError> {
         if !(self.lambda.is_finite() && self.lambda > 0.0) {
             return Err(MathError::InvalidParameter {
                 name: "lambda",

@@ -157,17 +157,10 @@ pub struct TrimState {
 }
 
 impl TrimState {
-    /// Density 1: every δ is kept (every key is >= 0).
-    pub fn keep_all() -> TrimState {
-        TrimState {
-            threshold: -1,
-            equal_left: 0,
-        }
-    }
-
-    /// Decides the next element in flat order.
-    #[inline]
-    pub fn keep(&mut self, key: u64) -> bool {
+    /// Decides the next element in flat order, one at a time (the tests' reference for
+    /// [`mask`](Self::mask)).
+    #[cfg(test)]
+    fn keep(&mut self, key: u64) -> bool {
         let key = key as i64;
         if key > self.threshold {
             return true;

@@ -76,18 +76,9 @@ pub struct Header {
 }
 
 impl Header {
-    /// The tensor called `name`. A linear scan: for many look-ups build [`Header::name_index`].
+    /// The tensor called `name` (a linear scan).
     pub fn get(&self, name: &str) -> Option<&TensorInfo> {
         self.tensors.iter().find(|t| t.name == name)
-    }
-
-    /// Name → position in `tensors`.
-    pub fn name_index(&self) -> std::collections::HashMap<&str, usize> {
-        self.tensors
-            .iter()
-            .enumerate()
-            .map(|(i, t)| (t.name.as_str(), i))
-            .collect()
     }
 }
 

@@ -163,15 +163,9 @@ impl ChunkStore for FsChunkStore {
 
     fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
         let mut buf = Vec::new();
-        match File::open(self.path(id)) {
-            Ok(mut f) => f
-                .read_to_end(&mut buf)
-                .map_err(|e| StoreError::from_io("reading a chunk", e))?,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Err(StoreError::MissingChunk(*id))
-            }
-            Err(e) => return Err(StoreError::from_io("opening a chunk", e)),
-        };
+        self.open_chunk(id)?
+            .read_to_end(&mut buf)
+            .map_err(|e| StoreError::from_io("reading a chunk", e))?;
         if ChunkId::of(&buf) != *id {
             return Err(StoreError::CorruptChunk(*id));
         }

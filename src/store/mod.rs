@@ -311,8 +311,9 @@ impl<'a> ChunkReader<'a> {
         Ok(piece)
     }
 
-    /// Checks that the whole chunk was consumed and, when hashing, that it has its hash.
-    pub fn finish(self) -> Result<(), StoreError> {
+    /// Checks that the whole chunk was consumed and, when hashing, that it has its hash;
+    /// gives back its bytes.
+    pub fn finish(self) -> Result<ChunkBytes, StoreError> {
         if self.at != self.len() {
             return Err(StoreError::Io(format!(
                 "chunk {} consumed {} of {} bytes",
@@ -327,7 +328,7 @@ impl<'a> ChunkReader<'a> {
             }
             recent.checked(&self.id);
         }
-        Ok(())
+        Ok(self.data)
     }
 
     /// The whole chunk as [`Bytes`], checked, without copying it (a mapping is sent as is).
@@ -338,17 +339,8 @@ impl<'a> ChunkReader<'a> {
                 self.0.as_ref().as_ref()
             }
         }
-        let n = self.len();
-        self.piece(n)?;
-        let data = std::mem::replace(&mut self.data, Box::new(Vec::new()));
-        let (id, hasher) = (self.id, self.hasher.take());
-        if let Some((h, recent)) = hasher {
-            if ChunkId(*h.finalize().as_bytes()) != id {
-                return Err(StoreError::CorruptChunk(id));
-            }
-            recent.checked(&id);
-        }
-        Ok(bytes::Bytes::from_owner(Owned(data)))
+        self.piece(self.len())?;
+        Ok(bytes::Bytes::from_owner(Owned(self.finish()?)))
     }
 }
 
