@@ -77,6 +77,15 @@ async fn concurrent_writers_get_unique_gap_free_seqs_while_readers_see_consisten
             let (s, started, done) = (s.clone(), started.clone(), done.clone());
             tokio::spawn(async move {
                 let c = client();
+                // The merges ask for k = 3 and check they get 3: start once three entries are
+                // in (a merge planned earlier selects fewer, which is right but not this check).
+                loop {
+                    let (_, cb) = get_json(&c, &s, "/v1/codebooks/c").await;
+                    if cb["stats"]["entries"].as_u64().unwrap() >= 3 {
+                        break;
+                    }
+                    tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+                }
                 let (mut merges, mut queries, mut last_n) = (0u64, 0u64, 0u64);
                 while !done.load(Ordering::SeqCst) {
                     if r % 2 == 0 {
