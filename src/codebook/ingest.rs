@@ -643,53 +643,48 @@ impl EntryUpload {
             schema_arc = Some(Arc::new(new_schema));
         }
 
-        // Eviction is decided with the new entry counted, and committed with it.
+        // Eviction is decided with the new entry counted, and committed with it. Whatever
+        // fails from here on takes the new score out again (one rollback for every path).
         state.scores.insert(seq, &z)?;
-        let mut evicted = Vec::new();
-        if let Some(cap) = config.capacity {
-            let over = (state.entries.len() as u64 + 1).saturating_sub(cap) as usize;
-            if over > 0 {
-                let candidates: Vec<u64> = match config.eviction {
-                    Eviction::Oldest => state.entries.keys().take(over).copied().collect(),
-                    Eviction::LowestLeverage => {
-                        let params = state.params();
-                        let scores = match state.scores.scores(&params) {
-                            Ok(s) => s,
-                            Err(e) => {
-                                state.scores.remove(seq);
-                                return Err(e);
-                            }
-                        };
-                        let seqs = state.scores.seqs().to_vec();
-                        // Lowest first: the reverse of the leverage order (which breaks ties by larger seq first).
-                        let order = top_leverage(&seqs, &scores, seqs.len()).unwrap_or_default();
-                        order
-                            .iter()
-                            .rev()
-                            .map(|&i| seqs[i])
-                            .filter(|&s| s != seq)
-                            .take(over)
-                            .collect()
+        let outcome = (|| -> Result<(Vec<u64>, u64)> {
+            let mut evicted = Vec::new();
+            if let Some(cap) = config.capacity {
+                let over = (state.entries.len() as u64 + 1).saturating_sub(cap) as usize;
+                if over > 0 {
+                    let candidates: Vec<u64> = match config.eviction {
+                        Eviction::Oldest => state.entries.keys().take(over).copied().collect(),
+                        Eviction::LowestLeverage => {
+                            let params = state.params();
+                            let scores = state.scores.scores(&params)?;
+                            let seqs = state.scores.seqs().to_vec();
+                            // Lowest first: the reverse of the leverage order (which breaks ties
+                            // by larger seq first).
+                            let order =
+                                top_leverage(&seqs, &scores, seqs.len()).unwrap_or_default();
+                            order
+                                .iter()
+                                .rev()
+                                .map(|&i| seqs[i])
+                                .filter(|&s| s != seq)
+                                .take(over)
+                                .collect()
+                        }
+                    };
+                    for victim in candidates {
+                        let e = state.entries[&victim].clone();
+                        state.delete_ops(&name, &e, self.svc.index(), &mut ops, &mut deltas)?;
+                        evicted.push(victim);
                     }
-                };
-                for victim in candidates {
-                    let e = state.entries[&victim].clone();
-                    state.delete_ops(&name, &e, self.svc.index(), &mut ops, &mut deltas)?;
-                    evicted.push(victim);
                 }
             }
-        }
-        if let Err(e) = sink.publish().and_then(|()| self.svc.ensure_room(0)) {
+            sink.publish()?;
+            self.svc.ensure_room(0)?;
+            let new_bytes = self.svc.commit(&name, ops, &deltas, Some(&mut record))?;
+            Ok((evicted, new_bytes))
+        })();
+        let (evicted, new_bytes) = outcome.inspect_err(|_| {
             state.scores.remove(seq);
-            return Err(e);
-        }
-        let new_bytes = match self.svc.commit(&name, ops, &deltas, Some(&mut record)) {
-            Ok(b) => b,
-            Err(e) => {
-                state.scores.remove(seq);
-                return Err(e);
-            }
-        };
+        })?;
         state.record = record;
         if schema_arc.is_some() {
             state.schema = schema_arc;
