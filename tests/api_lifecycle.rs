@@ -19,23 +19,6 @@ async fn example_codebook(c: &reqwest::Client, s: &Server, name: &str, extra: Va
     }
 }
 
-async fn merge_bytes(
-    c: &reqwest::Client,
-    s: &Server,
-    name: &str,
-    req: Value,
-) -> (reqwest::header::HeaderMap, Vec<u8>) {
-    let r = c
-        .post(s.url(&format!("/v1/codebooks/{name}/merge")))
-        .json(&req)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200, "merge {req}");
-    let headers = r.headers().clone();
-    (headers, r.bytes().await.unwrap().to_vec())
-}
-
 #[tokio::test]
 async fn worked_example_scores_and_selection_match_the_spec() {
     let dir = tempfile::tempdir().unwrap();
@@ -215,29 +198,15 @@ async fn worked_example_merges_match_the_spec_for_every_method() {
     assert_eq!(got.bytes().await.unwrap().to_vec(), posted);
 
     // A repeated merge is answered from the cache: same bytes, one more hit.
-    let hits = || async {
-        let m = c
-            .get(s.url("/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
-        m.lines()
-            .find_map(|l| l.strip_prefix("codemerge_merge_cache_hits_total "))
-            .unwrap()
-            .parse::<u64>()
-            .unwrap()
-    };
+    let hits = || metric(&c, &s, "codemerge_merge_cache_hits_total");
     let before = hits().await;
     let (_, again) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2], "method": "linear"})).await;
     assert_eq!(again, posted);
-    assert_eq!(hits().await, before + 1);
+    assert_eq!(hits().await, before + 1.0);
     // Other weights are another merge.
     let (_, other) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [1, 1, 1], "method": "linear"})).await;
     assert_ne!(other, posted);
-    assert_eq!(hits().await, before + 1);
+    assert_eq!(hits().await, before + 1.0);
 
     // Restricting to some tensors.
     let (_, only) = merge_bytes(&c, &s, "ex", json!({"tensors": ["w*"]})).await;

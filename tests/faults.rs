@@ -400,18 +400,7 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
 
 /// merged bytes sent so far, from /metrics.
 async fn merged_bytes(c: &reqwest::Client, s: &Server) -> u64 {
-    let text = c
-        .get(s.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
-        .find_map(|l| l.strip_prefix("codemerge_merged_bytes_total "))
-        .and_then(|v| v.trim().parse().ok())
-        .expect("the metric is there")
+    metric(c, s, "codemerge_merged_bytes_total").await as u64
 }
 
 #[tokio::test]

@@ -8,18 +8,6 @@ use std::time::{Duration, Instant};
 use common::*;
 use serde_json::json;
 
-/// The value of one series (`name{labels}` exactly as rendered), or None.
-fn series(text: &str, key: &str) -> Option<f64> {
-    text.lines()
-        .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.parse().ok())
-}
-
-async fn scrape(c: &reqwest::Client, s: &Server) -> String {
-    let r = c.get(s.url("/metrics")).send().await.unwrap();
-    assert_eq!(r.status(), 200);
-    r.text().await.unwrap()
-}
-
 fn value(text: &str, key: &str) -> f64 {
     series(text, key).unwrap_or_else(|| panic!("no series `{key}` in:\n{text}"))
 }

@@ -28,7 +28,10 @@ impl Server {
             .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
-            .env("CODEMERGE_LOG", "info")
+            .env(
+                "CODEMERGE_LOG",
+                std::env::var("CODEMERGE_TEST_LOG").unwrap_or("info".into()),
+            )
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
@@ -193,6 +196,43 @@ pub async fn get_json(c: &reqwest::Client, s: &Server, path: &str) -> (u16, serd
     let r = c.get(s.url(path)).send().await.unwrap();
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(serde_json::Value::Null))
+}
+
+/// POSTs a merge request and returns the answer's headers and body; the merge must succeed.
+pub async fn merge_bytes(
+    c: &reqwest::Client,
+    s: &Server,
+    name: &str,
+    req: serde_json::Value,
+) -> (reqwest::header::HeaderMap, Vec<u8>) {
+    let r = c
+        .post(s.url(&format!("/v1/codebooks/{name}/merge")))
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "merge {req}");
+    let headers = r.headers().clone();
+    (headers, r.bytes().await.unwrap().to_vec())
+}
+
+/// The `/metrics` text.
+pub async fn scrape(c: &reqwest::Client, s: &Server) -> String {
+    let r = c.get(s.url("/metrics")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    r.text().await.unwrap()
+}
+
+/// The value of one series (`name{labels}` exactly as rendered), or None.
+pub fn series(text: &str, key: &str) -> Option<f64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// One series' value, scraped now; panics if it is not there.
+pub async fn metric(c: &reqwest::Client, s: &Server, key: &str) -> f64 {
+    let text = scrape(c, s).await;
+    series(&text, key).unwrap_or_else(|| panic!("no series `{key}` in:\n{text}"))
 }
 
 /// Every chunk file in the data directory (for "nothing stored changed" and orphan checks).
