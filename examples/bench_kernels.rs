@@ -131,6 +131,40 @@ fn main() {
         "trim histogram    {:6.2} GiB/s of input",
         gib(t.elapsed().as_secs_f64(), n * 4)
     );
+    // The one-pass trim (TrimBand::collect) with a band placed from a sample of 1 in 128.
+    let mut keys = Vec::new();
+    codemerge::math::merge::trim_keys(FloatDtype::F32, &inputs[1], &inputs[0], &mut keys).unwrap();
+    let mut sample: Vec<i64> = keys.iter().step_by(128).copied().collect();
+    let band =
+        match codemerge::math::merge::TrimBand::plan(n as u64, 0.5, Some(&mut sample)).unwrap() {
+            codemerge::math::merge::TrimPlan::Band(b) => b,
+            codemerge::math::merge::TrimPlan::Cut(_) => unreachable!("density 0.5 needs a band"),
+        };
+    let mut kept = Vec::new();
+    let t = Instant::now();
+    for _ in 0..reps {
+        for off in (0..n * 4).step_by(piece_bytes) {
+            let off = if std::env::var_os("HOT").is_some() {
+                0
+            } else {
+                off
+            };
+            let r = off..off + piece_bytes;
+            kept.clear();
+            band.collect(
+                FloatDtype::F32,
+                &inputs[1][r.clone()],
+                &inputs[0][r],
+                &mut kept,
+            )
+            .unwrap();
+        }
+    }
+    println!(
+        "trim band pass    {:6.2} GiB/s of input ({:.1}% of the keys inside the band)",
+        gib(t.elapsed().as_secs_f64(), n * 4),
+        100.0 * kept.len() as f64 / (piece_bytes / 4) as f64
+    );
     let p = codemerge::math::projection::Projection::new(
         codemerge::math::projection::ProjectionKind::Srht,
         3,

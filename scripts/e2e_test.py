@@ -435,6 +435,9 @@ def make_data(rng: np.random.Generator):
         mixed = np.concatenate([shared_half, rng.standard_normal(20).astype(np.float32)])
         t["f32.mixed"] = mixed  # first half bit-identical across entries, second half not
         t["f32.scalar"] = np.array(rng.standard_normal(), dtype=np.float32)  # shape ()
+        # Over 65,536 elements: ties trimming places its band from a sample (smaller tensors are
+        # held whole), here and in the trim=model group.
+        t["f32.big"] = (rng.standard_normal(150_000) * np.where(rng.random(150_000) < 0.02, 0, 1)).astype(np.float32)
         t["f16.w"] = (rng.standard_normal((5, 9)) * 3).astype(np.float16)
         t["f16.ints"] = rng.integers(-1, 2, size=40).astype(np.float16)
         t["bf16.w"] = bf16(rng.standard_normal(33) * 100)

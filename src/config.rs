@@ -80,6 +80,10 @@ pub struct ServeArgs {
     /// the next reads (merges of the same top-K at every step); 0 hashes every read.
     #[arg(long, env = "CODEMERGE_VERIFY_WINDOW_SECONDS", default_value_t = 60)]
     pub verify_window_seconds: u64,
+    /// Memory a `ties` merge may use for the magnitudes near its trim cuts, in bytes; past
+    /// it, the merge makes more passes over its inputs instead (same output).
+    #[arg(long, env = "CODEMERGE_TRIM_MEMORY_BYTES", default_value_t = 64 << 20)]
+    pub trim_memory_bytes: u64,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]
     pub shutdown_timeout_s: u64,

@@ -50,6 +50,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         memory_budget_bytes: args.memory_budget_bytes,
         min_free_bytes: args.min_free_bytes,
         verify_window_s: args.verify_window_seconds,
+        trim_memory_bytes: args.trim_memory_bytes,
         ..Limits::default()
     };
     let http_limits = HttpLimits {

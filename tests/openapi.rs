@@ -456,7 +456,7 @@ fn every_path_parameter_is_declared_and_every_operation_documents_a_success() {
 /// A small valid safetensors file: one F32 tensor `w` of 3 values.
 fn safetensors_file() -> Vec<u8> {
     let mut header = br#"{"w":{"dtype":"F32","shape":[3],"data_offsets":[0,12]}}"#.to_vec();
-    while header.len() % 8 != 0 {
+    while !header.len().is_multiple_of(8) {
         header.push(b' ');
     }
     let mut out = (header.len() as u64).to_le_bytes().to_vec();

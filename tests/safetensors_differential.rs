@@ -50,7 +50,7 @@ fn random_file(rng: &mut StdRng) -> (Vec<RandomTensor>, Option<BTreeMap<String, 
         let shape: Vec<u64> = loop {
             let rank = rng.gen_range(0..4);
             let shape: Vec<u64> = (0..rank).map(|_| rng.gen_range(0..5)).collect();
-            if shape.iter().product::<u64>() * bits % 8 == 0 {
+            if (shape.iter().product::<u64>() * bits).is_multiple_of(8) {
                 break shape;
             }
         };

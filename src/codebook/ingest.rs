@@ -356,7 +356,7 @@ pub struct EntryUpload {
 /// Decodes a vector part: a JSON array of numbers, or little-endian f32 bytes.
 fn decode_vector(what: &str, bytes: &[u8], binary: bool) -> Result<Vec<f32>> {
     let v: Vec<f32> = if binary {
-        if bytes.len() % 4 != 0 {
+        if !bytes.len().is_multiple_of(4) {
             return Err(Error::InvalidFingerprint(format!(
                 "the {what} part is {} bytes, not a whole number of little-endian f32 values",
                 bytes.len()

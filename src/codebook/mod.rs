@@ -55,6 +55,9 @@ pub struct Limits {
     /// A chunk hashed on a read less than this many seconds ago is not hashed again on the
     /// next (0: every read is hashed); see [`crate::store::RecentlyVerified`].
     pub verify_window_s: u64,
+    /// Memory a `ties` merge may use to hold the magnitudes near its trim cuts (see
+    /// `codebook::merge::trim`); past it, more passes over the inputs instead.
+    pub trim_memory_bytes: u64,
 }
 
 impl Default for Limits {
@@ -68,6 +71,7 @@ impl Default for Limits {
             memory_budget_bytes: 8 << 30,
             min_free_bytes: 128 << 20,
             verify_window_s: 60,
+            trim_memory_bytes: 64 << 20,
         }
     }
 }
@@ -97,7 +101,17 @@ pub struct Service {
     clock: std::sync::atomic::AtomicU64,
     /// Chunks hashed recently (reads of them skip the hash for a while).
     pub(crate) recent: crate::store::RecentlyVerified,
+    /// How the trim cuts of `ties` merges were found, since start.
+    pub(crate) trim_cuts: TrimCuts,
     pub limits: Limits,
+}
+
+/// Trim cuts found by one band pass, and by the radix passes (a band that missed its cut or
+/// outgrew `Limits::trim_memory_bytes`).
+#[derive(Default)]
+pub struct TrimCuts {
+    pub band: std::sync::atomic::AtomicU64,
+    pub passes: std::sync::atomic::AtomicU64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -223,6 +237,7 @@ impl Service {
             recent: crate::store::RecentlyVerified::new(std::time::Duration::from_secs(
                 limits.verify_window_s,
             )),
+            trim_cuts: TrimCuts::default(),
             limits,
         });
         let mut loaded = BTreeMap::new();
@@ -255,6 +270,15 @@ impl Service {
         (
             self.cache.hits.load(Relaxed),
             self.cache.misses.load(Relaxed),
+        )
+    }
+
+    /// Trim cuts found by a band pass and by radix passes since start.
+    pub fn trim_cut_stats(&self) -> (u64, u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        (
+            self.trim_cuts.band.load(Relaxed),
+            self.trim_cuts.passes.load(Relaxed),
         )
     }
 

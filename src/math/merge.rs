@@ -20,17 +20,22 @@
 //!
 //! Trimming (density < 1) keeps, per checkpoint, the floor(density * numel) largest |δ| of a
 //! tensor (or, for `trim: model`, of all its float tensors together), equal magnitudes at the
-//! cut going to the lower flat index. [`TrimFinder`] finds the cut without holding the tensor:
-//! |δ| is mapped to the bits of its IEEE magnitude (non-negative floats order like their bit
-//! patterns), a 32-bit key for F32/F16/BF16 and a 64-bit key for F64, and an exact radix select
-//! runs one pass per 11 key bits below the (always clear) sign bit — 3 passes (32-bit) or 6
-//! (64-bit), each a 2,048-bucket histogram of the next bits among the elements whose higher
-//! bits equal the prefix found so
-//! far. Histograms add, so a pass can be split across threads ([`TrimPass`]). The result, a
-//! [`TrimCut`], gives each chunk an independent [`TrimState`]: the threshold key and how many
+//! cut going to the lower flat index. |δ| is ranked by the bits of its IEEE magnitude
+//! (non-negative floats order like their bit patterns): a 32-bit key for F32/F16/BF16, a
+//! 64-bit key for F64. The cut is found without holding the tensor, in one of two ways that
+//! give the same [`TrimCut`]:
+//! - [`TrimBand`], one pass: a sample places a band of keys around the cut, the pass counts
+//!   the keys above the band and keeps those inside it, and the cut is selected among them in
+//!   memory; it says so when the band missed.
+//! - [`TrimFinder`], an exact radix select: one pass per 11 key bits below the (always clear)
+//!   sign bit — 3 passes (32-bit) or 6 (64-bit), each a 2,048-bucket histogram of the next
+//!   bits among the elements whose higher bits equal the prefix found so far. Histograms add,
+//!   so a pass can be split across threads ([`TrimPass`]).
+//!
+//! A [`TrimCut`] gives each chunk an independent [`TrimState`]: the threshold key and how many
 //! elements *equal* to it that chunk still keeps. Only when equal keys straddle the cut does
-//! that depend on the chunks before, and then one more counting pass
-//! ([`TrimCut::count_equal`]) settles it.
+//! that depend on the chunks before: the band's kept keys tell, or after the radix passes one
+//! more counting pass ([`TrimCut::count_equal`]).
 
 use super::dtype::{encode, FloatDtype};
 use super::MathError;
@@ -294,7 +299,7 @@ fn histogram_body(pass: &TrimPass, dtype: FloatDtype, input: &[u8], base: &[u8],
 
 fn check_trim_chunk(dtype: FloatDtype, input: &[u8], base: &[u8]) -> Result<usize, MathError> {
     let size = dtype.size();
-    if input.len() != base.len() || input.len() % size != 0 {
+    if input.len() != base.len() || !input.len().is_multiple_of(size) {
         return Err(MathError::LengthMismatch {
             what: "ties trim chunk (input and base bytes, element-aligned)",
             expected: base.len(),
@@ -339,8 +344,7 @@ impl TrimFinder {
                 "TrimFinder keys are 32 or 64 bits wide",
             ));
         }
-        // floor(density * numel), never above numel even if the product rounds up.
-        let keep = ((density * numel as f64).floor() as u64).min(numel);
+        let keep = keep_count(numel, density);
         let done = if keep == numel {
             Some(TrimCut::all())
         } else if keep == 0 {
@@ -546,6 +550,328 @@ impl TrimCut {
     }
 }
 
+/// How many of `numel` keys trimming keeps: floor(density * numel), never above numel even if
+/// the product rounds up.
+fn keep_count(numel: u64, density: f64) -> u64 {
+    ((density * numel as f64).floor() as u64).min(numel)
+}
+
+/// What trimming a group of `numel` elements needs: nothing more when density keeps all or
+/// none of them, else one [`TrimBand`] pass.
+#[derive(Clone, Copy, Debug)]
+pub enum TrimPlan {
+    Cut(TrimCut),
+    Band(TrimBand),
+}
+
+/// The cut in one pass instead of [`TrimFinder`]'s three or more: a sample of the keys
+/// estimates where the cut lies; one pass over every element counts the keys above a band
+/// around the estimate and keeps the keys inside it; the cut is then selected among the kept
+/// keys in memory ([`resolve`](Self::resolve)). Exact whatever the sample: when the band
+/// misses the cut (a sample unlike the rest), `resolve` says so and the caller makes the
+/// [`TrimFinder`] passes instead.
+///
+/// The band spans the sample's estimate of the cut's rank plus or minus five standard
+/// deviations of a sample quantile (and 16 ranks), so it holds about 10 / sqrt(sample size)
+/// of the elements: 2% for a sample of 1 in 128 of a million elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrimBand {
+    /// Keys in [lo, hi] are kept, keys above `hi` only counted.
+    lo: i64,
+    hi: i64,
+    /// How many keys trimming keeps (floor(density * numel)).
+    keep: u64,
+}
+
+impl TrimBand {
+    /// The plan for `numel` elements from `sample`, the keys of some of them in any order
+    /// (reordered here); with no sample the band holds every key (for a group small enough to
+    /// hold whole).
+    pub fn plan(
+        numel: u64,
+        density: f64,
+        sample: Option<&mut [i64]>,
+    ) -> Result<TrimPlan, MathError> {
+        check_density(density)?;
+        let keep = keep_count(numel, density);
+        if keep == numel {
+            return Ok(TrimPlan::Cut(TrimCut::all()));
+        }
+        if keep == 0 {
+            return Ok(TrimPlan::Cut(TrimCut::none()));
+        }
+        let (mut lo, mut hi) = (0, i64::MAX);
+        if let Some(s) = sample.filter(|s| !s.is_empty()) {
+            let n = s.len() as f64;
+            let p = keep as f64 / numel as f64;
+            // The cut's rank in the sample (0-based, largest first) and the margin around it.
+            let rank = p * n;
+            let margin = 5.0 * (n * p * (1.0 - p)).sqrt() + 16.0;
+            let mut at = |r: usize| *s.select_nth_unstable_by(r, |a, b| b.cmp(a)).1;
+            if rank - margin >= 0.0 {
+                hi = at((rank - margin) as usize);
+            }
+            if rank + margin < n - 1.0 {
+                lo = at((rank + margin).ceil() as usize);
+            }
+        }
+        Ok(TrimPlan::Band(TrimBand { lo, hi, keep }))
+    }
+
+    /// One chunk of a checkpoint and the matching chunk of the base: appends the keys inside
+    /// the band to `kept`, in flat order, and returns how many keys lie above it.
+    pub fn collect(
+        &self,
+        dtype: FloatDtype,
+        input: &[u8],
+        base: &[u8],
+        kept: &mut Vec<i64>,
+    ) -> Result<u64, MathError> {
+        check_trim_chunk(dtype, input, base)?;
+        Ok(band_collect(self, dtype, input, base, kept))
+    }
+
+    /// Whether the keys of a chunk equal to the base's (all 0, never above the band) are
+    /// inside it.
+    pub fn holds_zero(&self) -> bool {
+        self.lo == 0
+    }
+
+    /// The cut from one pass: `above`, the keys above the band in all chunks, and per chunk in
+    /// flat order the keys inside it (`.0`) plus that chunk's keys 0 inside it not listed
+    /// (`.1`: a chunk equal to the base's). Also returns how many keys equal to the cut each
+    /// chunk holds, which decides each chunk's [`TrimCut::state`]. None when the cut is
+    /// outside the band.
+    pub fn resolve(&self, above: u64, chunks: &[(&[i64], u64)]) -> Option<(TrimCut, Vec<u64>)> {
+        let inside: u64 = chunks.iter().map(|(k, z)| k.len() as u64 + z).sum();
+        if above >= self.keep || above + inside < self.keep {
+            return None;
+        }
+        let threshold = select_desc(chunks, self.keep - above);
+        let greater: u64 = chunks
+            .iter()
+            .map(|(k, _)| k.iter().filter(|&&x| x > threshold).count() as u64)
+            .sum();
+        let equal: Vec<u64> = chunks
+            .iter()
+            .map(|(k, z)| {
+                let listed = k.iter().filter(|&&x| x == threshold).count() as u64;
+                listed + if threshold == 0 { *z } else { 0 }
+            })
+            .collect();
+        let cut = TrimCut {
+            threshold,
+            need_equal: self.keep - above - greater,
+            total_equal: equal.iter().sum(),
+        };
+        Some((cut, equal))
+    }
+}
+
+simd_dispatch! {
+    fn band_collect(band: &TrimBand, dtype: FloatDtype, input: &[u8], base: &[u8], kept: &mut Vec<i64>) -> u64 = band_collect_body;
+}
+
+#[inline(always)]
+fn band_collect_body(
+    band: &TrimBand,
+    dtype: FloatDtype,
+    input: &[u8],
+    base: &[u8],
+    kept: &mut Vec<i64>,
+) -> u64 {
+    if dtype == FloatDtype::F64 {
+        let mut key = [0i64; BLOCK];
+        return band_blocks(dtype, input, base, band.lo, band.hi, &mut key, kept);
+    }
+    // 32-bit keys (at most 0x7FFF_FFFF), twice as many per vector: hi clamped to that.
+    let hi = band.hi.min(i32::MAX as i64) as i32;
+    let mut key = [0i32; BLOCK];
+    band_blocks(dtype, input, base, band.lo as i32, hi, &mut key, kept)
+}
+
+/// The keys of 32-bit (i32) or 64-bit (i64) width, in a block.
+trait BandKey: Copy + Default + Ord + Into<i64> {
+    fn fill(dtype: FloatDtype, x: &[u8], b: &[u8], key: &mut [Self]);
+    /// Appends the keys in [lo, hi] to `kept` with the CPU's compress instruction, if it has one.
+    fn compress(_key: &[Self], _lo: Self, _hi: Self, _kept: &mut Vec<i64>) -> bool {
+        false
+    }
+}
+
+impl BandKey for i32 {
+    #[inline(always)]
+    fn compress(key: &[i32], lo: i32, hi: i32, kept: &mut Vec<i64>) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            unsafe { compress_avx512(key, lo, hi, kept) };
+            return true;
+        }
+        false
+    }
+    #[inline(always)]
+    fn fill(dtype: FloatDtype, x: &[u8], b: &[u8], key: &mut [i32]) {
+        let n = key.len();
+        if dtype == FloatDtype::F32 {
+            let (x, b) = (&x[..4 * n], &b[..4 * n]);
+            for (k, (x, b)) in key.iter_mut().zip(x.chunks_exact(4).zip(b.chunks_exact(4))) {
+                let xv = u32::from_le_bytes(x.try_into().expect("4 bytes"));
+                let bv = u32::from_le_bytes(b.try_into().expect("4 bytes"));
+                *k = xv.delta(bv).1;
+            }
+        } else {
+            for (e, k) in key.iter_mut().enumerate() {
+                let (xv, bv) = (small_at(dtype, x, e), small_at(dtype, b, e));
+                *k = xv.to_bits().delta(bv.to_bits()).1;
+            }
+        }
+    }
+}
+
+impl BandKey for i64 {
+    #[inline(always)]
+    fn fill(dtype: FloatDtype, x: &[u8], b: &[u8], key: &mut [i64]) {
+        keys(dtype, x, b, key)
+    }
+}
+
+/// [`inside_by_mask`] for i32 keys with AVX-512F's compress store: 16 keys compared and the
+/// ones inside stored side by side in a few instructions. Caller: the CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn compress_avx512(key: &[i32], lo: i32, hi: i32, kept: &mut Vec<i64>) {
+    use std::arch::x86_64::*;
+    let mut inside = [0i32; BLOCK];
+    let mut w = 0usize;
+    let (lo_v, hi_v) = (_mm512_set1_epi32(lo), _mm512_set1_epi32(hi));
+    let mut lanes = key.chunks_exact(LANES);
+    for c in &mut lanes {
+        let v = _mm512_loadu_si512(c.as_ptr().cast());
+        let m = _mm512_cmpge_epi32_mask(v, lo_v) & _mm512_cmple_epi32_mask(v, hi_v);
+        _mm512_mask_compressstoreu_epi32(inside.as_mut_ptr().add(w).cast(), m, v);
+        w += m.count_ones() as usize;
+    }
+    for &k in lanes.remainder() {
+        if (k >= lo) & (k <= hi) {
+            inside[w] = k;
+            w += 1;
+        }
+    }
+    kept.extend(inside[..w].iter().map(|&k| k as i64));
+}
+
+/// The band pass, block by block: counting the keys above vectorises, and the keys inside are
+/// appended with AVX-512's compress (i32 keys, when the CPU has it) or [`inside_by_mask`].
+#[inline(always)]
+fn band_blocks<K: BandKey>(
+    dtype: FloatDtype,
+    input: &[u8],
+    base: &[u8],
+    lo: K,
+    hi: K,
+    key: &mut [K; BLOCK],
+    kept: &mut Vec<i64>,
+) -> u64 {
+    let size = dtype.size();
+    let numel = input.len() / size;
+    let mut above = 0u64;
+    for start in (0..numel).step_by(BLOCK) {
+        let n = BLOCK.min(numel - start);
+        let r = start * size..(start + n) * size;
+        K::fill(dtype, &input[r.clone()], &base[r], &mut key[..n]);
+        // A partial block's tail keys are 0 (and never above the band, nor counted inside).
+        key[n..].fill(K::default());
+        let mut up = 0u32;
+        for &k in key.iter() {
+            up += (k > hi) as u32;
+        }
+        above += up as u64;
+        if !K::compress(&key[..n], lo, hi, kept) {
+            inside_by_mask(key, n, lo, hi, kept);
+        }
+    }
+    above
+}
+
+/// Appends the keys in [lo, hi] among the first `n` of a block to `kept`, from a bit mask per
+/// [`LANES`] keys: no branch per key (the keys inside are few and scattered, so a branch per
+/// key would mispredict on each of them).
+#[inline(always)]
+fn inside_by_mask<K: BandKey>(key: &[K; BLOCK], n: usize, lo: K, hi: K, kept: &mut Vec<i64>) {
+    for (c, lanes) in key.chunks_exact(LANES).enumerate() {
+        let mut mask = 0u32;
+        for (l, &k) in lanes.iter().enumerate() {
+            mask |= (((k >= lo) & (k <= hi)) as u32) << l;
+        }
+        // Lanes past `n` are not keys.
+        mask &= (1u32 << n.saturating_sub(c * LANES).min(LANES)) - 1;
+        while mask != 0 {
+            kept.push(lanes[mask.trailing_zeros() as usize].into());
+            mask &= mask - 1;
+        }
+    }
+}
+
+/// Appends the keys of every element of a chunk (and the base's) to `out`: a trimming sample.
+pub fn trim_keys(
+    dtype: FloatDtype,
+    input: &[u8],
+    base: &[u8],
+    out: &mut Vec<i64>,
+) -> Result<(), MathError> {
+    let numel = check_trim_chunk(dtype, input, base)?;
+    let size = dtype.size();
+    let mut key = [0i64; BLOCK];
+    for start in (0..numel).step_by(BLOCK) {
+        let n = BLOCK.min(numel - start);
+        let r = start * size..(start + n) * size;
+        keys(dtype, &input[r.clone()], &base[r], &mut key[..n]);
+        out.extend_from_slice(&key[..n]);
+    }
+    Ok(())
+}
+
+/// The `rank`-th largest (1-based, at most their number) of the non-negative keys in `chunks`
+/// (listed keys, and counts of unlisted zeros): a radix select over the bits where they
+/// differ, 16 at a time, in memory.
+fn select_desc(chunks: &[(&[i64], u64)], rank: u64) -> i64 {
+    let listed = || chunks.iter().flat_map(|(k, _)| k.iter().map(|&x| x as u64));
+    let zeros: u64 = chunks.iter().map(|(_, z)| z).sum();
+    let (mut min, mut max) = if zeros > 0 { (0, 0) } else { (u64::MAX, 0) };
+    for x in listed() {
+        min = min.min(x);
+        max = max.max(x);
+    }
+    // Every key shares the bits above `bits` (keys < 2^63, so bits < 64).
+    let mut bits = 64 - (max ^ min).leading_zeros();
+    let mut prefix = max >> bits;
+    let mut need = rank;
+    while bits > 0 {
+        let width = bits.min(16);
+        let low = bits - width;
+        let mask = (1u64 << width) - 1;
+        let mut hist = vec![0u64; 1 << width];
+        for x in listed().filter(|x| x >> bits == prefix) {
+            hist[((x >> low) & mask) as usize] += 1;
+        }
+        if prefix == 0 {
+            hist[0] += zeros;
+        }
+        let mut digit = 0;
+        for (d, &count) in hist.iter().enumerate().rev() {
+            if count >= need {
+                digit = d as u64;
+                break;
+            }
+            need -= count;
+        }
+        prefix = (prefix << width) | digit;
+        bits = low;
+    }
+    prefix as i64
+}
+
 /// Merges one chunk: `inputs` (selection order, equal lengths, element-aligned) with `weights`
 /// into `out`. `base` is needed by `ties`; `trims` (one per input, advanced by this call) is
 /// needed by `ties` with density < 1, and a chunk's pieces must then come in flat order.
@@ -580,7 +906,7 @@ pub fn merge_chunk(
         });
     }
     let size = dtype.size();
-    if out.len() % size != 0 {
+    if !out.len().is_multiple_of(size) {
         return Err(MathError::LengthMismatch {
             what: "output chunk bytes (a whole number of elements)",
             expected: out.len() - out.len() % size,
@@ -1357,6 +1683,184 @@ mod tests {
                     got,
                     kept_by_sorting(&mags, keep),
                     "{dtype:?} n={n} density={density}"
+                );
+            }
+        }
+    }
+
+    /// Runs a [`TrimBand`] pass over `x` (base 0) cut in chunks of `chunk` elements, the chunks
+    /// whose values are all 0 fed as chunks equal to the base; returns the kept flags, or None
+    /// when the band missed the cut.
+    fn band_kept(
+        dtype: FloatDtype,
+        x: &[u8],
+        chunk: usize,
+        density: f64,
+        sample: Option<&mut [i64]>,
+    ) -> Option<Vec<bool>> {
+        let size = dtype.size();
+        let n = x.len() / size;
+        let zero = vec![0u8; x.len()];
+        let base = enc(dtype, &vec![0.0; n]);
+        let band = match TrimBand::plan(n as u64, density, sample).unwrap() {
+            TrimPlan::Cut(cut) => {
+                let mut state = cut.state(0);
+                let mut key = vec![];
+                trim_keys(dtype, x, &base, &mut key).unwrap();
+                return Some(key.iter().map(|&k| state.keep(k as u64)).collect());
+            }
+            TrimPlan::Band(band) => band,
+        };
+        let mut above = 0;
+        let mut lists: Vec<(Vec<i64>, u64)> = vec![];
+        for (a, b) in x.chunks(chunk * size).zip(base.chunks(chunk * size)) {
+            if a == &zero[..a.len()] {
+                let z = if band.holds_zero() {
+                    (a.len() / size) as u64
+                } else {
+                    0
+                };
+                lists.push((vec![], z));
+            } else {
+                let mut kept = vec![];
+                above += band.collect(dtype, a, b, &mut kept).unwrap();
+                lists.push((kept, 0));
+            }
+        }
+        let view: Vec<(&[i64], u64)> = lists.iter().map(|(k, z)| (&k[..], *z)).collect();
+        let (cut, equal) = band.resolve(above, &view)?;
+        let mut before = 0;
+        let mut got = vec![];
+        for ((a, b), eq) in x
+            .chunks(chunk * size)
+            .zip(base.chunks(chunk * size))
+            .zip(equal)
+        {
+            let mut state = cut.state(before);
+            before += eq;
+            let mut key = vec![];
+            trim_keys(dtype, a, b, &mut key).unwrap();
+            got.extend(key.iter().map(|&k| state.keep(k as u64)));
+        }
+        Some(got)
+    }
+
+    #[test]
+    fn trim_band_matches_sorting_or_says_it_missed() {
+        let mut r = Rng::new(3);
+        let mut misses = 0;
+        for dtype in [
+            FloatDtype::F64,
+            FloatDtype::F32,
+            FloatDtype::F16,
+            FloatDtype::BF16,
+        ] {
+            for trial in 0..40 {
+                let n = 1 + r.below(4000) as usize;
+                // Small integers: many equal magnitudes, and runs of zeros fed as chunks equal
+                // to the base; else continuous values over a wide exponent range.
+                let vals: Vec<f64> = (0..n)
+                    .map(|i| match trial % 3 {
+                        0 => r.below(7) as f64 - 3.0,
+                        1 if (i / 64) % 3 == 0 => 0.0,
+                        1 => r.below(5) as f64 - 2.0,
+                        _ => r.normal() * 2f64.powi(r.below(20) as i32 - 10),
+                    })
+                    .collect();
+                let x = enc(dtype, &vals);
+                let density = [0.01, 0.3, 0.5, 0.7, 0.99][trial % 5];
+                let keep = (density * n as f64).floor() as usize;
+                let mags: Vec<f64> = dec(dtype, &x).iter().map(|v| v.abs()).collect();
+                let want = kept_by_sorting(&mags, keep);
+                let chunk = 64 * (1 + r.below(8) as usize);
+                let label = format!("{dtype:?} n={n} density={density} chunk={chunk}");
+                let mut all = vec![];
+                trim_keys(dtype, &x, &enc(dtype, &vec![0.0; n]), &mut all).unwrap();
+                // No sample: the band holds everything.
+                assert_eq!(
+                    band_kept(dtype, &x, chunk, density, None).as_ref(),
+                    Some(&want),
+                    "{label}"
+                );
+                // A sample of every 5th element: representative, so the band holds the cut.
+                let mut sample: Vec<i64> = all.iter().step_by(5).copied().collect();
+                assert_eq!(
+                    band_kept(dtype, &x, chunk, density, Some(&mut sample)).as_ref(),
+                    Some(&want),
+                    "{label}"
+                );
+                // A sample of the smallest keys only: the band sits below the cut.
+                let mut small = all.clone();
+                small.sort();
+                small.truncate(n / 3 + 1);
+                if keep > 0 && keep < n && small.len() > 40 && small.last() < all.iter().max() {
+                    let got = band_kept(dtype, &x, chunk, density, Some(&mut small));
+                    assert!(got.is_none() || got.as_ref() == Some(&want), "{label}");
+                    misses += got.is_none() as usize;
+                }
+            }
+        }
+        // The unrepresentative samples do make bands that miss (and say so).
+        assert!(misses >= 40, "{misses} misses");
+    }
+
+    /// The two ways of picking the keys inside a band agree (only one of them runs in the band
+    /// pass on a given CPU).
+    #[test]
+    fn band_compress_and_mask_pick_the_same_keys() {
+        let mut r = Rng::new(5);
+        for n in [BLOCK, BLOCK - 1, 17, 16, 1] {
+            for _ in 0..20 {
+                let mut key = [0i32; BLOCK];
+                for k in key[..n].iter_mut() {
+                    *k = r.below(1000) as i32;
+                }
+                let (lo, hi) = (r.below(1000) as i32, r.below(1000) as i32);
+                let (lo, hi) = (lo.min(hi), lo.max(hi));
+                let want: Vec<i64> = key[..n]
+                    .iter()
+                    .filter(|&&k| k >= lo && k <= hi)
+                    .map(|&k| k as i64)
+                    .collect();
+                let mut by_mask = vec![];
+                inside_by_mask(&key, n, lo, hi, &mut by_mask);
+                assert_eq!(by_mask, want);
+                let mut compressed = vec![];
+                if i32::compress(&key[..n], lo, hi, &mut compressed) {
+                    assert_eq!(compressed, want);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn select_desc_matches_sorting() {
+        let mut r = Rng::new(4);
+        for trial in 0..50 {
+            let lists: Vec<(Vec<i64>, u64)> = (0..1 + r.below(5))
+                .map(|_| {
+                    let len = r.below(200) as usize;
+                    let keys = (0..len)
+                        .map(|_| match trial % 3 {
+                            0 => r.below(4) as i64,
+                            1 => r.below(1 << 40) as i64,
+                            _ => (r.below(1 << 62) | (1 << 61)) as i64,
+                        })
+                        .collect();
+                    (keys, r.below(3))
+                })
+                .collect();
+            let mut all: Vec<i64> = lists
+                .iter()
+                .flat_map(|(k, z)| k.iter().copied().chain((0..*z).map(|_| 0)))
+                .collect();
+            all.sort_by(|a, b| b.cmp(a));
+            let view: Vec<(&[i64], u64)> = lists.iter().map(|(k, z)| (&k[..], *z)).collect();
+            for rank in 1..=all.len() {
+                assert_eq!(
+                    select_desc(&view, rank as u64),
+                    all[rank - 1],
+                    "trial {trial} rank {rank}"
                 );
             }
         }

@@ -62,8 +62,8 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
 fn write_new(path: &Path, data: &[u8]) -> std::io::Result<()> {
     #[cfg(target_os = "linux")]
     if !data.is_empty()
-        && data.len() % WRITE_ALIGN == 0
-        && (data.as_ptr() as usize) % WRITE_ALIGN == 0
+        && data.len().is_multiple_of(WRITE_ALIGN)
+        && (data.as_ptr() as usize).is_multiple_of(WRITE_ALIGN)
     {
         use std::os::unix::fs::OpenOptionsExt;
         let direct = fs::OpenOptions::new()
@@ -191,6 +191,22 @@ impl ChunkStore for FsChunkStore {
             // cached cost a lookup). A failure just means no read-ahead.
             unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_WILLNEED) };
         }
+    }
+
+    fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
+        use std::os::unix::fs::FileExt;
+        let file = self.open_chunk(id)?;
+        let mut out = vec![0u8; ranges.iter().map(|r| r.1).sum()];
+        let mut at = 0;
+        for &(off, len) in ranges {
+            file.read_exact_at(&mut out[at..at + len], off)
+                .map_err(|e| match e.kind() {
+                    std::io::ErrorKind::UnexpectedEof => StoreError::CorruptChunk(*id),
+                    _ => StoreError::from_io("reading a chunk", e),
+                })?;
+            at += len;
+        }
+        Ok(out)
     }
 
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {

@@ -152,6 +152,22 @@ pub trait ChunkStore: Send + Sync + 'static {
     /// Hints that `id` will be read soon, so the engine can start fetching it (the file engine
     /// asks the kernel to read it into the page cache in the background). Best effort.
     fn prefetch(&self, _id: &ChunkId) {}
+    /// The bytes at `ranges` (offset, length) of a chunk, one after another, without checking
+    /// its hash: for a trimming sample, which only steers how the exact cut is found. A range
+    /// past the end means the chunk is not what was recorded (CorruptChunk). The file engine
+    /// reads just those bytes; the default loads the chunk.
+    fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
+        let chunk = self.load(id)?;
+        let bytes = chunk.as_ref().as_ref();
+        let mut out = Vec::with_capacity(ranges.iter().map(|r| r.1).sum());
+        for &(off, len) in ranges {
+            let r = usize::try_from(off)
+                .ok()
+                .and_then(|o| bytes.get(o..o.checked_add(len)?));
+            out.extend_from_slice(r.ok_or(StoreError::CorruptChunk(*id))?);
+        }
+        Ok(out)
+    }
     /// A chunk's length in bytes.
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
         Ok(self.load(id)?.as_ref().as_ref().len() as u64)
@@ -364,6 +380,58 @@ mod tests {
         let mut bytes = std::fs::read(&path).unwrap();
         bytes[3] ^= 1;
         std::fs::write(&path, &bytes).unwrap();
+    }
+
+    /// The file engine's ranges and the trait's default (through `load`) agree with slicing;
+    /// a range past the end is a corrupt chunk.
+    #[test]
+    fn read_ranges_reads_exactly_the_ranges() {
+        struct ViaLoad(FsChunkStore);
+        impl ChunkStore for ViaLoad {
+            fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+                self.0.stage(id, data)
+            }
+            fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
+                self.0.publish(staged)
+            }
+            fn discard(&self, staged: Vec<Staged>) {
+                self.0.discard(staged)
+            }
+            fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
+                self.0.get(id)
+            }
+            fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
+                self.0.contains(id)
+            }
+            fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
+                self.0.remove(id)
+            }
+            fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
+                self.0.list()
+            }
+            fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
+                self.0.available_bytes()
+            }
+            fn clean_temporaries(&self) -> Result<usize, StoreError> {
+                self.0.clean_temporaries()
+            }
+        }
+        let data: Vec<u8> = (0..10_000u32).map(|i| (i * 7 % 251) as u8).collect();
+        let (_dir, store, id) = store_with(&data);
+        let ranges = [(0u64, 3usize), (4096, 100), (9_990, 10), (17, 0)];
+        let want: Vec<u8> = ranges
+            .iter()
+            .flat_map(|&(o, n)| data[o as usize..o as usize + n].to_vec())
+            .collect();
+        let default = ViaLoad(store);
+        assert_eq!(default.0.read_ranges(&id, &ranges).unwrap(), want);
+        assert_eq!(default.read_ranges(&id, &ranges).unwrap(), want);
+        for s in [&default as &dyn ChunkStore, &default.0] {
+            assert!(matches!(
+                s.read_ranges(&id, &[(9_995, 10)]),
+                Err(StoreError::CorruptChunk(c)) if c == id
+            ));
+        }
     }
 
     /// Read in pieces: the bytes come back; a corrupted chunk fails `finish` (before anything
