@@ -547,21 +547,25 @@ impl MergeJob {
         };
         // Trimming per tensor runs the passes of up to TRIM_BATCH tensors at once, so the
         // threads meet at a barrier a few times per batch, not per tensor; `model` is one group.
-        let mut batch: Vec<Piece> = Vec::new();
-        let mut tensors = 0;
-        for ti in 0..self.plan.len() {
-            batch.extend(self.pieces(ti));
-            tensors += 1;
-            let last = ti + 1 == self.plan.len();
-            if !last && (self.trim == TrimScope::Model || tensors < TRIM_BATCH) {
-                continue;
+        let tensors: Vec<usize> = (0..self.plan.len()).collect();
+        let per = match self.trim {
+            TrimScope::Model => tensors.len().max(1),
+            TrimScope::Tensor => TRIM_BATCH,
+        };
+        let batches: Vec<Vec<Piece>> = tensors
+            .chunks(per)
+            .map(|ts| ts.iter().flat_map(|&t| self.pieces(t)).collect())
+            .collect();
+        for (b, batch) in batches.iter().enumerate() {
+            // Trimming reads all of a batch before its merge starts: the next batch's chunks
+            // are asked for now, so cold ones come from the disk while this one is computed.
+            for &piece in batches.get(b + 1).into_iter().flatten() {
+                self.prefetch(piece);
             }
-            let trims = self.trim_states(&batch, density, threads)?;
-            if !self.run_pieces(&batch, &trims, threads, emit)? {
+            let trims = self.trim_states(batch, density, threads)?;
+            if !self.run_pieces(batch, &trims, threads, emit)? {
                 return Ok(false);
             }
-            batch.clear();
-            tensors = 0;
         }
         Ok(true)
     }

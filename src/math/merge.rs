@@ -1203,7 +1203,13 @@ fn run_bits<B: Bits>(
                 load(&base_bytes[bytes.clone()], &mut base[..n]);
                 let trims = trims.as_deref_mut();
                 let (b, s, m) = (&base, *scale, &mut merged);
-                if *renormalize {
+                if trims.is_none() {
+                    if *renormalize {
+                        ties_untrimmed_block::<B, true>(&xs, b, n, weights, s, m)
+                    } else {
+                        ties_untrimmed_block::<B, false>(&xs, b, n, weights, s, m)
+                    }
+                } else if *renormalize {
                     ties_block::<B, true>(&xs, b, n, trims, weights, s, &mut ties, m)
                 } else {
                     ties_block::<B, false>(&xs, b, n, trims, weights, s, &mut ties, m)
@@ -1395,6 +1401,59 @@ fn ties_block<B: Bits, const RENORMALIZE: bool>(
         } else {
             b
         };
+    }
+}
+
+/// `ties` with nothing trimmed (density 1): [`ties_block`] with every δ kept, lane by lane
+/// with the sums in registers, and δ taken again in the second pass instead of stored (the
+/// trim masks, which need the inputs as the outer loop, are not needed here). Same operations
+/// in the same order, so the same bits.
+#[inline(always)]
+fn ties_untrimmed_block<B: Bits, const RENORMALIZE: bool>(
+    xs: &[[B; BLOCK]],
+    base: &[B; BLOCK],
+    n: usize,
+    weights: &[f64],
+    scale: f64,
+    merged: &mut [f64; BLOCK],
+) {
+    for c in (0..n).step_by(LANES) {
+        let b = lanes(base, c);
+        let mut elected_sum = [0.0f64; LANES];
+        for (x, &w) in xs.iter().zip(weights) {
+            let x = lanes(x, c);
+            for l in 0..LANES {
+                elected_sum[l] += w * x[l].delta(b[l]).0;
+            }
+        }
+        let (mut mixed, mut kept_w) = ([0.0f64; LANES], [0.0f64; LANES]);
+        let mut any = [false; LANES];
+        for (x, &w) in xs.iter().zip(weights) {
+            let x = lanes(x, c);
+            for l in 0..LANES {
+                let d = x[l].delta(b[l]).0;
+                let hit = (d != 0.0) & ((d > 0.0) == (elected_sum[l] >= 0.0));
+                mixed[l] += only(hit, w * d);
+                if RENORMALIZE {
+                    kept_w[l] += only(hit, w);
+                }
+                any[l] |= hit;
+            }
+        }
+        let out = lanes_mut(merged, c);
+        for l in 0..LANES {
+            let denom = if RENORMALIZE && kept_w[l] != 0.0 {
+                kept_w[l]
+            } else {
+                1.0
+            };
+            let b = b[l].value();
+            out[l] = if any[l] {
+                b + scale * (mixed[l] / denom)
+            } else {
+                b
+            };
+        }
     }
 }
 
@@ -1828,6 +1887,66 @@ mod tests {
                 let mut compressed = vec![];
                 if i32::compress(&key[..n], lo, hi, &mut compressed) {
                     assert_eq!(compressed, want);
+                }
+            }
+        }
+    }
+
+    /// Density 1 runs its own kernel (no trim masks); it must give the bits of the trimming
+    /// kernel keeping everything.
+    #[test]
+    fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
+        let mut r = Rng::new(6);
+        for dtype in [
+            FloatDtype::F64,
+            FloatDtype::F32,
+            FloatDtype::F16,
+            FloatDtype::BF16,
+        ] {
+            for n in [1, 15, 16, 300, 1000] {
+                let k = 1 + r.below(5) as usize;
+                // Small integers: zero deltas, sign ties and sums of exactly 0 are common.
+                let value = |r: &mut Rng| match r.below(3) {
+                    0 => r.below(5) as f64 - 2.0,
+                    1 => -0.0,
+                    _ => r.normal() * 3.0,
+                };
+                let inputs: Vec<Vec<u8>> = (0..k)
+                    .map(|_| enc(dtype, &(0..n).map(|_| value(&mut r)).collect::<Vec<_>>()))
+                    .collect();
+                let base = enc(dtype, &(0..n).map(|_| value(&mut r)).collect::<Vec<_>>());
+                let refs: Vec<&[u8]> = inputs.iter().map(|v| &v[..]).collect();
+                let weights: Vec<f64> = (0..k).map(|_| r.normal()).collect();
+                for renormalize in [true, false] {
+                    let method = Method::Ties {
+                        density: 1.0,
+                        scale: 0.7,
+                        renormalize,
+                    };
+                    let mut untrimmed = vec![0u8; base.len()];
+                    merge_chunk(
+                        dtype,
+                        &method,
+                        &refs,
+                        &weights,
+                        Some(&base),
+                        None,
+                        &mut untrimmed,
+                    )
+                    .unwrap();
+                    let mut all = vec![TrimCut::all().state(0); k];
+                    let mut trimmed = vec![0u8; base.len()];
+                    merge_chunk(
+                        dtype,
+                        &method,
+                        &refs,
+                        &weights,
+                        Some(&base),
+                        Some(&mut all),
+                        &mut trimmed,
+                    )
+                    .unwrap();
+                    assert_eq!(untrimmed, trimmed, "{dtype:?} n={n} k={k} {renormalize}");
                 }
             }
         }

@@ -258,6 +258,11 @@ impl MergeJob {
                 }
             }
         }
+        // The sample touches every chunk: chunks not in the page cache (a first merge after
+        // uploads, which bypass it) are read whole, in order, rather than by small random reads.
+        for u in 0..l.units.len() {
+            self.prefetch_unit(l, u);
+        }
         let chunks = self.svc.chunks();
         let parts = parallel(
             threads,
