@@ -9,6 +9,8 @@
 //! - `cr/{name}\0{chunk}`      → [`RefCount`] of that chunk held by this codebook
 //! - `gr/{chunk}`              → [`RefCount`] over all codebooks; a chunk with none is garbage
 
+use std::collections::HashMap;
+
 use serde::{Deserialize, Serialize};
 
 use super::config::CodebookConfig;
@@ -150,9 +152,19 @@ impl Manifest {
 
 /// The tensors every checkpoint of a codebook must have: names, dtypes, shapes, in the order of
 /// the checkpoint that fixed them.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Schema {
     pub tensors: Vec<SchemaTensor>,
+    /// Position of each name in `tensors`, built on the first lookup: an upload checks each of
+    /// its tensors, so a scan per lookup would be quadratic in the tensor count.
+    #[serde(skip)]
+    by_name: std::sync::OnceLock<HashMap<String, usize>>,
+}
+
+impl PartialEq for Schema {
+    fn eq(&self, other: &Schema) -> bool {
+        self.tensors == other.tensors
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -173,11 +185,16 @@ impl Schema {
                     shape: t.shape.clone(),
                 })
                 .collect(),
+            by_name: Default::default(),
         }
     }
 
     pub fn get(&self, name: &str) -> Option<&SchemaTensor> {
-        self.tensors.iter().find(|t| t.name == name)
+        let by_name = self.by_name.get_or_init(|| {
+            let names = self.tensors.iter().enumerate();
+            names.map(|(i, t)| (t.name.clone(), i)).collect()
+        });
+        by_name.get(name).map(|&i| &self.tensors[i])
     }
 
     /// Checks one uploaded tensor against the schema; the message names the tensor.
