@@ -377,6 +377,7 @@ impl Service {
             prefix,
             plan,
             content_length,
+            buffers: Default::default(),
         })
     }
 }
@@ -426,6 +427,54 @@ pub struct MergeJob {
     prefix: Vec<u8>,
     plan: Vec<TensorPlan>,
     pub content_length: u64,
+    /// Output chunk buffers, reused once sent.
+    buffers: Arc<Buffers>,
+}
+
+/// Output chunk buffers of one merge, reused once the HTTP layer has sent them: a fresh 4 MiB
+/// buffer costs a page fault and the zeroing of every page (on this kind of VM about as much
+/// as merging into it). Holds at most [`Buffers::KEEP`] free buffers; dropped with the merge.
+#[derive(Default)]
+struct Buffers {
+    free: std::sync::Mutex<Vec<Vec<u8>>>,
+}
+
+impl Buffers {
+    /// About the buffers in flight with two workers: each one's [`AHEAD`] queue and the one it
+    /// fills, the one being sent, and what the HTTP layer holds (at most 64 MiB kept free).
+    const KEEP: usize = 16;
+
+    /// A buffer of `len` bytes with unspecified contents (the caller writes all of them).
+    fn take(&self, len: usize) -> Vec<u8> {
+        let reused = self.free.lock().unwrap_or_else(|e| e.into_inner()).pop();
+        let mut buf = reused.unwrap_or_default();
+        if buf.len() != len {
+            buf.clear();
+            buf.resize(len, 0);
+        }
+        buf
+    }
+
+    /// `buf` as Bytes that come back here when the last reference is dropped.
+    fn wrap(self: &Arc<Self>, buf: Vec<u8>) -> Bytes {
+        struct Lent(Vec<u8>, std::sync::Weak<Buffers>);
+        impl AsRef<[u8]> for Lent {
+            fn as_ref(&self) -> &[u8] {
+                &self.0
+            }
+        }
+        impl Drop for Lent {
+            fn drop(&mut self) {
+                if let Some(pool) = self.1.upgrade() {
+                    let mut free = pool.free.lock().unwrap_or_else(|e| e.into_inner());
+                    if free.len() < Buffers::KEEP {
+                        free.push(std::mem::take(&mut self.0));
+                    }
+                }
+            }
+        }
+        Bytes::from_owner(Lent(buf, Arc::downgrade(self)))
+    }
 }
 
 /// Streams a cached output file, checking that it still has the expected length.
@@ -671,7 +720,7 @@ impl MergeJob {
         }
         let piece = piece_bytes(readers.len()).min(len).max(1);
         let mut states = trims.get(&(ti, j)).cloned();
-        let mut out = vec![0u8; len];
+        let mut out = self.buffers.take(len);
         for off in (0..len).step_by(piece) {
             let n = piece.min(len - off);
             let ins = readers
@@ -693,7 +742,7 @@ impl MergeJob {
         for r in readers.into_iter().chain(base) {
             r.finish()?;
         }
-        Ok(Bytes::from(out))
+        Ok(self.buffers.wrap(out))
     }
 }
 
