@@ -95,14 +95,7 @@ async fn a_server_killed_mid_upload_restarts_without_the_entry_or_its_chunks() {
     assert_eq!(staged_files(dir.path()), 0, "and its staged chunks");
     let (_, p) = get_json(&c, &s, "/v1/codebooks/i/entries").await;
     assert_eq!(p["entries"].as_array().unwrap().len(), 1);
-    let got = c
-        .get(s.url("/v1/codebooks/i/entries/1/checkpoint"))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+    let got = get_bytes(&c, &s, "/v1/codebooks/i/entries/1/checkpoint").await;
     assert_eq!(got.to_vec(), big_checkpoint_of(10.0));
 }
 

@@ -118,14 +118,7 @@ async fn worked_example_merges_match_the_spec_for_every_method() {
         .await
         .unwrap();
     assert_eq!(r.status(), 201);
-    let got = c
-        .get(s.url("/v1/codebooks/ex/base"))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+    let got = get_bytes(&c, &s, "/v1/codebooks/ex/base").await;
     assert_eq!(got.to_vec(), base, "the base comes back byte for byte");
 
     let sel = json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2]});
@@ -244,14 +237,7 @@ async fn a_restart_and_a_kill_keep_every_acknowledged_entry_and_answer() {
     let s = Server::start(dir.path());
     let (st, e) = get_json(&c, &s, "/v1/codebooks/ex/entries/6").await;
     assert_eq!(st, 200, "{e}");
-    let got = c
-        .get(s.url("/v1/codebooks/ex/entries/6/checkpoint"))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+    let got = get_bytes(&c, &s, "/v1/codebooks/ex/entries/6/checkpoint").await;
     assert_eq!(got.to_vec(), example_checkpoint(1));
     let (_, fp) = get_json(&c, &s, "/v1/codebooks/ex/entries/6/fingerprint").await;
     assert_eq!(fp["fingerprint"], json!([0.5, 0.5, 0.5]));
@@ -429,14 +415,7 @@ async fn identical_tensors_are_stored_once_and_a_delta_upload_stores_only_what_c
     assert_eq!(st, 201, "{third}");
     assert!(third["stored_bytes"].as_u64().unwrap() < 20_000);
     assert_eq!(third["logical_bytes"], first["logical_bytes"]);
-    let got = c
-        .get(s.url("/v1/codebooks/d/entries/3/checkpoint"))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+    let got = get_bytes(&c, &s, "/v1/codebooks/d/entries/3/checkpoint").await;
     assert_eq!(read_f32(&got, "backbone"), backbone);
     assert_eq!(read_f32(&got, "head"), head(3.0));
     let (_, cb) = get_json(&c, &s, "/v1/codebooks/d").await;

@@ -220,14 +220,7 @@ async fn concurrent_writers_get_unique_gap_free_seqs_while_readers_see_consisten
     // One checkpoint per writer, byte for byte.
     for w in 0..WRITERS {
         let seq = by_writer[&w][PER_WRITER - 1];
-        let got = c
-            .get(s.url(&format!("/v1/codebooks/c/entries/{seq}/checkpoint")))
-            .send()
-            .await
-            .unwrap()
-            .bytes()
-            .await
-            .unwrap();
+        let got = get_bytes(&c, &s, &format!("/v1/codebooks/c/entries/{seq}/checkpoint")).await;
         assert!(got == checkpoint(w, PER_WRITER - 1)[..], "entry {seq}");
     }
 }

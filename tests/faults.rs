@@ -17,6 +17,22 @@ struct Tmpfs {
 }
 
 impl Tmpfs {
+    /// [`mount`](Self::mount), or None when it cannot and CODEMERGE_SKIP_TMPFS=1 says to skip
+    /// the test (knowingly: it prints why); panics otherwise.
+    fn mount_or_skip(parent: &Path, size: &str) -> Option<Tmpfs> {
+        match Tmpfs::mount(parent, size) {
+            Ok(fs) => Some(fs),
+            Err(why) if std::env::var("CODEMERGE_SKIP_TMPFS").as_deref() == Ok("1") => {
+                eprintln!("SKIPPED (CODEMERGE_SKIP_TMPFS=1): cannot mount a tmpfs: {why}");
+                None
+            }
+            Err(why) => panic!(
+                "this test needs to mount a small tmpfs (root, mount -t tmpfs) and could not: {why}. \
+                 Run it as root, or set CODEMERGE_SKIP_TMPFS=1 to skip it knowingly"
+            ),
+        }
+    }
+
     /// Mounts a tmpfs of `size` (e.g. "8m") on a fresh directory under `parent`; Err says why not.
     fn mount(parent: &Path, size: &str) -> Result<Tmpfs, String> {
         let path = parent.join("tmpfs");
@@ -51,16 +67,8 @@ fn unique_checkpoint(i: usize, floats: usize) -> Vec<u8> {
 #[tokio::test]
 async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
     let dir = tempfile::tempdir().unwrap();
-    let fs = match Tmpfs::mount(dir.path(), "8m") {
-        Ok(fs) => fs,
-        Err(why) if std::env::var("CODEMERGE_SKIP_TMPFS").as_deref() == Ok("1") => {
-            eprintln!("SKIPPED (CODEMERGE_SKIP_TMPFS=1): cannot mount a tmpfs: {why}");
-            return;
-        }
-        Err(why) => panic!(
-            "this test needs to mount a small tmpfs (root, mount -t tmpfs) and could not: {why}. \
-             Run it as root, or set CODEMERGE_SKIP_TMPFS=1 to skip it knowingly"
-        ),
+    let Some(fs) = Tmpfs::mount_or_skip(dir.path(), "8m") else {
+        return;
     };
     let data = fs.path.join("data");
     // The server is declared after the mount guard, so it is killed before the unmount.
@@ -214,16 +222,8 @@ fn ballast(dir: &Path, leave: u64) -> PathBuf {
 #[tokio::test]
 async fn a_disk_full_at_any_point_of_an_upload_answers_507_and_freeing_space_recovers() {
     let dir = tempfile::tempdir().unwrap();
-    let fs = match Tmpfs::mount(dir.path(), "16m") {
-        Ok(fs) => fs,
-        Err(why) if std::env::var("CODEMERGE_SKIP_TMPFS").as_deref() == Ok("1") => {
-            eprintln!("SKIPPED (CODEMERGE_SKIP_TMPFS=1): cannot mount a tmpfs: {why}");
-            return;
-        }
-        Err(why) => panic!(
-            "this test needs to mount a small tmpfs (root, mount -t tmpfs) and could not: {why}. \
-             Run it as root, or set CODEMERGE_SKIP_TMPFS=1 to skip it knowingly"
-        ),
+    let Some(fs) = Tmpfs::mount_or_skip(dir.path(), "16m") else {
+        return;
     };
     let data = fs.path.join("data");
     const MIN_FREE: u64 = 512 * 1024;

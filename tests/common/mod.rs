@@ -216,6 +216,13 @@ pub async fn merge_bytes(
     (headers, r.bytes().await.unwrap().to_vec())
 }
 
+/// GETs `path`, which must answer 200, and returns the body.
+pub async fn get_bytes(c: &reqwest::Client, s: &Server, path: &str) -> Vec<u8> {
+    let r = c.get(s.url(path)).send().await.unwrap();
+    assert_eq!(r.status(), 200, "GET {path}");
+    r.bytes().await.unwrap().to_vec()
+}
+
 /// The `/metrics` text.
 pub async fn scrape(c: &reqwest::Client, s: &Server) -> String {
     let r = c.get(s.url("/metrics")).send().await.unwrap();
