@@ -45,6 +45,16 @@ impl FsChunkStore {
     }
 }
 
+/// Asks the kernel to read a file into the page cache in the background. Best effort.
+fn willneed(path: &Path) {
+    use std::os::fd::AsRawFd;
+    if let Ok(file) = File::open(path) {
+        // SAFETY: an open file descriptor; the advice only schedules reads (pages already
+        // cached cost a lookup). A failure just means no read-ahead.
+        unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_WILLNEED) };
+    }
+}
+
 fn sync_dir(dir: &Path) -> Result<(), StoreError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
@@ -149,6 +159,12 @@ impl ChunkStore for FsChunkStore {
             for (tmp, _) in &pending {
                 let _ = fs::remove_file(tmp);
             }
+        } else if !pending.is_empty() {
+            // Direct-I/O writes leave the page cache without the new chunks, and the next merge
+            // (the codebook's newest checkpoint is usually among its top-K) would read them
+            // from the disk. Ask for them back in the background, off the upload's path.
+            let paths: Vec<PathBuf> = pending.into_iter().map(|(_, dest)| dest).collect();
+            std::thread::spawn(move || paths.iter().for_each(|p| willneed(p)));
         }
         result
     }
@@ -185,12 +201,7 @@ impl ChunkStore for FsChunkStore {
     }
 
     fn prefetch(&self, id: &ChunkId) {
-        use std::os::fd::AsRawFd;
-        if let Ok(file) = File::open(self.path(id)) {
-            // SAFETY: an open file descriptor; the advice only schedules reads (pages already
-            // cached cost a lookup). A failure just means no read-ahead.
-            unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_WILLNEED) };
-        }
+        willneed(&self.path(id));
     }
 
     fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
