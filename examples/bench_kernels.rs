@@ -40,6 +40,15 @@ fn main() {
     let mut out = vec![0u8; n * 4];
     let reps = 20;
     let piece_bytes = 128 << 10;
+    // As the server works: 128 KiB pieces of each input, which stay in the L2 cache; with
+    // HOT=1 the same piece over and over (L2-resident inputs, pure compute).
+    let hot = std::env::var_os("HOT").is_some();
+    let pieces = || {
+        (0..n * 4)
+            .step_by(piece_bytes)
+            .map(move |off| if hot { 0 } else { off })
+            .map(move |off| off..off + piece_bytes)
+    };
     let gib = |secs: f64, bytes: usize| bytes as f64 * reps as f64 / secs / (1u64 << 30) as f64;
     let t = Instant::now();
     for _ in 0..reps {
@@ -74,18 +83,9 @@ fn main() {
             },
         ),
     ] {
-        // As the server calls it: 128 KiB pieces of each input, which stay in the L2 cache.
-        let piece = piece_bytes;
         let t = Instant::now();
         for _ in 0..reps {
-            for off in (0..n * 4).step_by(piece) {
-                // HOT=1: the same piece over and over (L2-resident inputs, pure compute).
-                let off = if std::env::var_os("HOT").is_some() {
-                    0
-                } else {
-                    off
-                };
-                let r = off..off + piece;
+            for r in pieces() {
                 let ins: Vec<&[u8]> = refs.iter().map(|x| &x[r.clone()]).collect();
                 merge_chunk(
                     FloatDtype::F32,
@@ -111,13 +111,7 @@ fn main() {
     let mut hist = vec![0u64; codemerge::math::merge::TRIM_BUCKETS];
     let t = Instant::now();
     for _ in 0..reps {
-        for off in (0..n * 4).step_by(piece_bytes) {
-            let off = if std::env::var_os("HOT").is_some() {
-                0
-            } else {
-                off
-            };
-            let r = off..off + piece_bytes;
+        for r in pieces() {
             pass.histogram(
                 FloatDtype::F32,
                 &inputs[1][r.clone()],
@@ -143,13 +137,7 @@ fn main() {
     let mut kept = Vec::new();
     let t = Instant::now();
     for _ in 0..reps {
-        for off in (0..n * 4).step_by(piece_bytes) {
-            let off = if std::env::var_os("HOT").is_some() {
-                0
-            } else {
-                off
-            };
-            let r = off..off + piece_bytes;
+        for r in pieces() {
             kept.clear();
             band.collect(
                 FloatDtype::F32,

@@ -313,7 +313,9 @@ fn big_checkpoint(x: f32, tensors: usize) -> Vec<u8> {
 #[tokio::test]
 async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     let dir = tempfile::tempdir().unwrap();
-    let s = Server::start(dir.path());
+    // A chunk checked within the window is not hashed again, and uploads read their chunks
+    // back (a check) right away: a 1 s window, and the reads below start after it has passed.
+    let s = Server::start_with(dir.path(), &["--verify-window-seconds", "1"]);
     let c = client();
     create(&c, &s, "x", json!({"fingerprint_dim": 3})).await;
     let good: Vec<f32> = (0..16_384).map(|i| i as f32).collect();
@@ -339,6 +341,7 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     let mut bytes = std::fs::read(&path).expect("the tensor is one chunk named by its hash");
     bytes[1000] ^= 0x40;
     std::fs::write(&path, &bytes).unwrap();
+    tokio::time::sleep(Duration::from_millis(1100)).await;
 
     // The download: small enough to be checked before the answer starts, so a clean 500.
     let r = c

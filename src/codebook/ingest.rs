@@ -23,7 +23,7 @@ use crate::math::select::top_leverage;
 use crate::safetensors::{
     build_header, Header, SafetensorsError, StreamReader, TensorInfo, TensorSink,
 };
-use crate::store::{ChunkId, Op, Staged, StoreError, WRITE_ALIGN};
+use crate::store::{Check, ChunkId, ChunkReader, Op, Staged, StoreError, WRITE_ALIGN};
 
 /// The chunk being filled, kept at a [`WRITE_ALIGN`]ed address so that the chunk store can
 /// write it as it is (direct I/O) rather than copy it first.
@@ -78,6 +78,8 @@ pub struct ChunkSink {
     chunk_sizes: BTreeMap<ChunkId, u64>,
     /// Written but not yet durable: published together before the commit.
     staged: Vec<Staged>,
+    /// The chunks this upload wrote (not those the store had), once published.
+    written: Vec<ChunkId>,
     /// The last chunk cut from a tensor, on its way to the store: the disk writes it while the next one is
     /// received, checked and hashed.
     writing: Option<Writing>,
@@ -102,6 +104,7 @@ impl ChunkSink {
             raw_header_bytes: 0,
             chunk_sizes: BTreeMap::new(),
             staged: Vec::new(),
+            written: Vec::new(),
             writing: None,
             spare: ChunkBuf::default(),
             failed: None,
@@ -160,8 +163,37 @@ impl ChunkSink {
     pub fn publish(&mut self) -> Result<()> {
         self.wait_for_write()?;
         let staged = std::mem::take(&mut self.staged);
+        let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
+        let written: Vec<ChunkId> = written.collect();
         self.svc.chunks().publish(staged)?;
+        self.written.extend(written);
         Ok(())
+    }
+
+    /// After the commit: reads the chunks this upload wrote back from the store, checking
+    /// their hashes, on a thread of its own. Direct-I/O writes leave them out of the page
+    /// cache, and the next merge usually includes the newest checkpoint: this brings them in
+    /// and records the check (as any read does, see `store::RecentlyVerified`), off the
+    /// upload's path. A mismatch means the disk gave back other bytes than were written: it is
+    /// logged here, and every read fails the same way until the entry is deleted.
+    pub fn read_back(mut self) {
+        let ids = std::mem::take(&mut self.written);
+        if ids.is_empty() {
+            return;
+        }
+        let svc = self.svc.clone();
+        std::thread::spawn(move || {
+            for id in ids {
+                let read = ChunkReader::open(svc.chunks(), &id, Check::Recent(&svc.recent));
+                match read.and_then(|r| r.whole()) {
+                    // Deleted or evicted meanwhile: nothing to warm.
+                    Ok(_) | Err(StoreError::MissingChunk(_)) => {}
+                    Err(e) => {
+                        tracing::error!(chunk = %id, error = %e, "a chunk read back after its upload failed")
+                    }
+                }
+            }
+        });
     }
 
     fn flush(&mut self, index: usize) -> Result<()> {
@@ -695,7 +727,7 @@ impl EntryUpload {
         let view = EntryView::of(&entry);
         state.entries.insert(seq, entry);
         drop(state);
-        drop(sink);
+        sink.read_back();
         Ok((
             UploadResult {
                 entry: view,
@@ -860,7 +892,7 @@ impl BaseUpload {
             state.schema = schema_arc;
         }
         drop(state);
-        drop(sink);
+        sink.read_back();
         Ok((created, manifest.logical_bytes(), new_bytes))
     }
 }

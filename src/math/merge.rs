@@ -1469,6 +1469,13 @@ mod tests {
     use crate::math::dtype::{load, store};
     use crate::math::rng::Rng;
 
+    const FLOATS: [FloatDtype; 4] = [
+        FloatDtype::F64,
+        FloatDtype::F32,
+        FloatDtype::F16,
+        FloatDtype::BF16,
+    ];
+
     fn enc(dtype: FloatDtype, v: &[f64]) -> Vec<u8> {
         let mut b = vec![0u8; v.len() * dtype.size()];
         store(dtype, v, &mut b).unwrap();
@@ -1585,12 +1592,7 @@ mod tests {
     #[test]
     fn bit_identical_elements_come_out_exactly() {
         // 0.1 with weights summing to 1 would not survive w1*x + w2*x + w3*x exactly.
-        for dtype in [
-            FloatDtype::F64,
-            FloatDtype::F32,
-            FloatDtype::F16,
-            FloatDtype::BF16,
-        ] {
+        for dtype in FLOATS {
             let x = enc(dtype, &[0.1, -0.0, 3.3, 7.0]);
             let y = enc(dtype, &[0.1, -0.0, 3.3, 7.5]);
             let inputs = vec![x.clone(), x.clone(), y];
@@ -1684,12 +1686,7 @@ mod tests {
     #[test]
     fn trim_finder_matches_sorting_across_chunks_with_ties_at_the_cut() {
         let mut r = Rng::new(2);
-        for dtype in [
-            FloatDtype::F64,
-            FloatDtype::F32,
-            FloatDtype::F16,
-            FloatDtype::BF16,
-        ] {
+        for dtype in FLOATS {
             for trial in 0..20 {
                 let n = 1 + r.below(300) as usize;
                 // Small integers give many equal magnitudes (ties at the cut); others are
@@ -1808,12 +1805,7 @@ mod tests {
     fn trim_band_matches_sorting_or_says_it_missed() {
         let mut r = Rng::new(3);
         let mut misses = 0;
-        for dtype in [
-            FloatDtype::F64,
-            FloatDtype::F32,
-            FloatDtype::F16,
-            FloatDtype::BF16,
-        ] {
+        for dtype in FLOATS {
             for trial in 0..40 {
                 let n = 1 + r.below(4000) as usize;
                 // Small integers: many equal magnitudes, and runs of zeros fed as chunks equal
@@ -1897,12 +1889,7 @@ mod tests {
     #[test]
     fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
         let mut r = Rng::new(6);
-        for dtype in [
-            FloatDtype::F64,
-            FloatDtype::F32,
-            FloatDtype::F16,
-            FloatDtype::BF16,
-        ] {
+        for dtype in FLOATS {
             for n in [1, 15, 16, 300, 1000] {
                 let k = 1 + r.below(5) as usize;
                 // Small integers: zero deltas, sign ties and sums of exactly 0 are common.

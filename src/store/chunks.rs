@@ -159,12 +159,6 @@ impl ChunkStore for FsChunkStore {
             for (tmp, _) in &pending {
                 let _ = fs::remove_file(tmp);
             }
-        } else if !pending.is_empty() {
-            // Direct-I/O writes leave the page cache without the new chunks, and the next merge
-            // (the codebook's newest checkpoint is usually among its top-K) would read them
-            // from the disk. Ask for them back in the background, off the upload's path.
-            let paths: Vec<PathBuf> = pending.into_iter().map(|(_, dest)| dest).collect();
-            std::thread::spawn(move || paths.iter().for_each(|p| willneed(p)));
         }
         result
     }

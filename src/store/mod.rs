@@ -215,7 +215,8 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 /// Chunks whose hash was checked within the last `window`, so that one read again soon — the
 /// same top-K merged at every adaptation step — is not hashed again: hashing costs as much CPU
 /// as the merge arithmetic. A chunk is hashed on its first read, and again once its check is
-/// older than the window (`--verify-window-seconds`; 0 hashes every read). What this gives
+/// older than the window (`--verify-window-seconds`; 0 hashes every read); an upload's chunks
+/// are first read, and checked, right after its commit (`ChunkSink::read_back`). What this gives
 /// up: corruption that appears on disk within a window of a successful check *and* reaches a
 /// reader (the page cache usually still holds the checked bytes) goes unnoticed until the
 /// next check.
