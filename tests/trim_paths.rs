@@ -145,7 +145,6 @@ async fn band_and_radix_passes_give_the_same_bytes() {
     // density alone decides (none here: every group has more than 10 elements).
     let cuts = 3.0 * (6.0 * 3.0 + 1.0 + 1.0);
     assert_eq!((band_cuts, passes_there), (cuts, 0.0));
-    // Without trimming memory, only the bands that list no key resolve: checkpoint 0's copy of
-    // the base's `f` tensor (all keys 0, held as a count) in its 4 per-tensor cuts.
-    assert_eq!((radix_cuts, band_there), (cuts - 4.0, 4.0));
+    // Without trimming memory no band is even tried.
+    assert_eq!((radix_cuts, band_there), (cuts, 0.0));
 }

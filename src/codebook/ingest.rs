@@ -165,6 +165,11 @@ impl ChunkSink {
         let staged = std::mem::take(&mut self.staged);
         let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
         let written: Vec<ChunkId> = written.collect();
+        for id in &written {
+            // A check recorded for an earlier file of the same chunk (since removed) does not
+            // vouch for this one: its first read, the read-back below, hashes it.
+            self.svc.recent.forget(id);
+        }
         self.svc.chunks().publish(staged)?;
         self.written.extend(written);
         Ok(())
@@ -182,7 +187,8 @@ impl ChunkSink {
             return;
         }
         let svc = self.svc.clone();
-        std::thread::spawn(move || {
+        // Best effort: without a thread the chunks are checked by their first merge instead.
+        let _ = std::thread::Builder::new().spawn(move || {
             for id in ids {
                 let read = ChunkReader::open(svc.chunks(), &id, Check::Recent(&svc.recent));
                 match read.and_then(|r| r.whole()) {

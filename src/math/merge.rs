@@ -618,6 +618,18 @@ impl TrimBand {
         Ok(TrimPlan::Band(TrimBand { lo, hi, keep }))
     }
 
+    /// The share of `sample` inside the band: about the share of all keys the band pass
+    /// will keep (all of them without a sample).
+    pub fn share(&self, sample: Option<&[i64]>) -> f64 {
+        match sample.filter(|s| !s.is_empty()) {
+            None => 1.0,
+            Some(s) => {
+                let inside = s.iter().filter(|&&k| k >= self.lo && k <= self.hi).count();
+                inside as f64 / s.len() as f64
+            }
+        }
+    }
+
     /// One chunk of a checkpoint and the matching chunk of the base: appends the keys inside
     /// the band to `kept`, in flat order, and returns how many keys lie above it.
     pub fn collect(
@@ -1388,19 +1400,30 @@ fn ties_block<B: Bits, const RENORMALIZE: bool>(
         }
     }
     for e in 0..BLOCK {
-        // Renormalising divides by the kept weights, by 1 where they sum to 0.
-        let denom = if RENORMALIZE && kept_w[e] != 0.0 {
-            kept_w[e]
-        } else {
-            1.0
-        };
-        let b = base[e].value();
-        // Nothing survives: Θ0 exactly, bit for bit (−0.0 included).
-        merged[e] = if any[e] {
-            b + scale * (mixed[e] / denom)
-        } else {
-            b
-        };
+        merged[e] = ties_result::<RENORMALIZE>(any[e], mixed[e], kept_w[e], base[e].value(), scale);
+    }
+}
+
+/// One merged `ties` element from the sums over its surviving δ.
+#[inline(always)]
+fn ties_result<const RENORMALIZE: bool>(
+    any: bool,
+    mixed: f64,
+    kept_w: f64,
+    base: f64,
+    scale: f64,
+) -> f64 {
+    // Renormalising divides by the kept weights, by 1 where they sum to 0.
+    let denom = if RENORMALIZE && kept_w != 0.0 {
+        kept_w
+    } else {
+        1.0
+    };
+    // Nothing survives: Θ0 exactly, bit for bit (−0.0 included).
+    if any {
+        base + scale * (mixed / denom)
+    } else {
+        base
     }
 }
 
@@ -1442,17 +1465,7 @@ fn ties_untrimmed_block<B: Bits, const RENORMALIZE: bool>(
         }
         let out = lanes_mut(merged, c);
         for l in 0..LANES {
-            let denom = if RENORMALIZE && kept_w[l] != 0.0 {
-                kept_w[l]
-            } else {
-                1.0
-            };
-            let b = b[l].value();
-            out[l] = if any[l] {
-                b + scale * (mixed[l] / denom)
-            } else {
-                b
-            };
+            out[l] = ties_result::<RENORMALIZE>(any[l], mixed[l], kept_w[l], b[l].value(), scale);
         }
     }
 }

@@ -249,6 +249,12 @@ impl RecentlyVerified {
                 .is_none_or(|at| at.elapsed() >= self.window)
     }
 
+    /// Drops the record of `id`'s last check: its file was written anew (an upload of bytes
+    /// whose earlier chunk was removed), so its next read must hash it.
+    pub fn forget(&self, id: &ChunkId) {
+        self.lock().remove(id);
+    }
+
     /// Records a successful check of `id`.
     pub fn checked(&self, id: &ChunkId) {
         if self.window.is_zero() {

@@ -35,6 +35,8 @@ const TRIM_WHOLE: u64 = 1 << 16;
 /// under 1% of a pass, and the band then holds about 10 / sqrt(numel / 128) of the elements.
 const SAMPLE_EVERY: u64 = 128;
 const SAMPLE_MIN: u64 = 1 << 14;
+/// Keys at most in one cut's sample (8 MiB): a larger sample narrows the band less and less.
+const SAMPLE_MAX: u64 = 1 << 20;
 /// Elements per sampled run (1 KiB of F32): one small read each from the input and the base.
 const SAMPLE_RUN: u64 = 256;
 
@@ -135,18 +137,30 @@ impl MergeJob {
         equal: &mut EqualCounts,
     ) -> Result<()> {
         let k = self.selected.len();
+        let budget = self.svc.limits.trim_memory_bytes / KEY_BYTES as u64;
         let mut bands: Vec<Option<TrimBand>> = vec![None; cuts.len()];
-        for (f, mut sample) in self.samples(l, threads)?.into_iter().enumerate() {
-            match TrimBand::plan(l.groups[f / k].1, density, sample.as_deref_mut())? {
+        // Bands whose keys the sample says would not fit in the budget (with the ones before
+        // them) go straight to the radix passes.
+        let mut expected = 0.0;
+        for (f, mut sample) in self.samples(l, threads, budget)?.into_iter().enumerate() {
+            let numel = l.groups[f / k].1;
+            match TrimBand::plan(numel, density, sample.as_deref_mut())? {
                 TrimPlan::Cut(cut) => cuts[f] = Some(cut),
-                TrimPlan::Band(band) => bands[f] = Some(band),
+                TrimPlan::Band(band) => {
+                    let keys = band.share(sample.as_deref()) * numel as f64;
+                    if expected + keys <= budget as f64 {
+                        expected += keys;
+                        bands[f] = Some(band);
+                    } else {
+                        self.svc.trim_cuts.passes.fetch_add(1, Relaxed);
+                    }
+                }
             }
         }
         if bands.iter().all(Option::is_none) {
             return Ok(());
         }
-        // A band whose keys outgrow the budget stops collecting and falls back.
-        let budget = self.svc.limits.trim_memory_bytes / KEY_BYTES as u64;
+        // A band whose keys still outgrow the budget stops collecting and falls back.
         let used = AtomicUsize::new(0);
         let over: Vec<AtomicBool> = bands.iter().map(|_| AtomicBool::new(false)).collect();
         // Each thread: keys above each band, and the keys inside it per (unit, input) with the
@@ -158,7 +172,9 @@ impl MergeJob {
         let parts = parallel(threads, l.units.len(), Acc::default, |(above, kept), u| {
             self.prefetch_unit(l, u + PREFETCH_AHEAD * threads);
             let g = l.group_of[u];
-            let which: Vec<usize> = (0..k).filter(|&i| bands[g * k + i].is_some()).collect();
+            let which: Vec<usize> = (0..k)
+                .filter(|&i| bands[g * k + i].is_some() && !over[g * k + i].load(Relaxed))
+                .collect();
             let (t, j) = l.units[u];
             self.each_delta(t, j, l.numel[u], &which, &mut |i, deltas| {
                 let f = g * k + i;
@@ -172,7 +188,7 @@ impl MergeJob {
                         let had = list.len();
                         *above.entry(f).or_default() += band.collect(dtype, x, b, list)?;
                         let grown = list.len() - had;
-                        if (used.fetch_add(grown, Relaxed) + grown) as u64 > budget {
+                        if grown > 0 && (used.fetch_add(grown, Relaxed) + grown) as u64 > budget {
                             over[f].store(true, Relaxed);
                         }
                     }
@@ -232,15 +248,22 @@ impl MergeJob {
     /// A sample of each finder's keys, or None for a group of at most [`TRIM_WHOLE`] elements
     /// (held whole by its band). Runs of [`SAMPLE_RUN`] elements, one in each stretch of the
     /// group at a pseudo-random place (so they do not line up with rows), read on their own.
-    fn samples(&self, l: &Layout, threads: usize) -> Result<Vec<Option<Vec<i64>>>> {
+    fn samples(&self, l: &Layout, threads: usize, budget: u64) -> Result<Vec<Option<Vec<i64>>>> {
         let k = self.selected.len();
+        // The samples are held together: at most SAMPLE_MAX keys each, and half the budget
+        // over all of them.
+        let sampled = l.groups.iter().filter(|g| g.1 > TRIM_WHOLE).count() as u64 * k as u64;
+        let cap = (budget / 2 / sampled.max(1)).clamp(SAMPLE_RUN, SAMPLE_MAX);
         // Per unit: the (first element, elements) of its runs.
         let mut runs: Vec<Vec<(u64, u64)>> = vec![Vec::new(); l.units.len()];
         for (g, (_, n, units)) in l.groups.iter().enumerate() {
             if *n <= TRIM_WHOLE {
                 continue;
             }
-            let count = (n / SAMPLE_EVERY).max(SAMPLE_MIN).div_ceil(SAMPLE_RUN);
+            let count = (n / SAMPLE_EVERY)
+                .max(SAMPLE_MIN)
+                .min(cap)
+                .div_ceil(SAMPLE_RUN);
             let stride = n / count; // >= 4 runs' length, as n > TRIM_WHOLE
             let mut rng = Rng::new(0x7217 + g as u64);
             let (mut u, mut first) = (units.start, 0u64); // a unit and its first element
