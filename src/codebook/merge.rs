@@ -605,9 +605,13 @@ impl MergeJob {
             .chunks(per)
             .map(|ts| ts.iter().flat_map(|&t| self.pieces(t)).collect())
             .collect();
+        // Trimming reads all of a batch before its merge starts: each batch's chunks are asked
+        // for one batch ahead, so cold ones come from the disk while the one before is computed
+        // (see `trim`, whose passes ask for nothing more).
+        for &piece in batches.first().into_iter().flatten() {
+            self.prefetch(piece);
+        }
         for (b, batch) in batches.iter().enumerate() {
-            // Trimming reads all of a batch before its merge starts: the next batch's chunks
-            // are asked for now, so cold ones come from the disk while this one is computed.
             for &piece in batches.get(b + 1).into_iter().flatten() {
                 self.prefetch(piece);
             }

@@ -11,6 +11,10 @@
 //! Both ways give the same cut, so the output never depends on the sample; the metrics count
 //! which way each cut took.
 //!
+//! The caller has asked the store for every chunk of the batch beforehand (the sample touches
+//! them all; read whole and in order, cold ones come faster than by its small reads), so the
+//! passes here ask for nothing more.
+//!
 //! These passes read without verifying hashes: the merge pass reads the same bytes and
 //! verifies them before any of its output is sent, so a corrupted chunk still fails the merge.
 //! A chunk equal to the base's has δ = 0 throughout and is counted, not read.
@@ -19,7 +23,7 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::Relaxed};
 
-use super::{parallel, piece_bytes, MergeJob, Piece, TrimScope, PREFETCH_AHEAD};
+use super::{parallel, piece_bytes, MergeJob, Piece, TrimScope};
 use crate::codebook::{Error, Result};
 use crate::math::dtype::FloatDtype;
 use crate::math::merge::{
@@ -170,7 +174,6 @@ impl MergeJob {
             HashMap<(usize, usize), (Vec<i64>, u64)>,
         );
         let parts = parallel(threads, l.units.len(), Acc::default, |(above, kept), u| {
-            self.prefetch_unit(l, u + PREFETCH_AHEAD * threads);
             let g = l.group_of[u];
             let which: Vec<usize> = (0..k)
                 .filter(|&i| bands[g * k + i].is_some() && !over[g * k + i].load(Relaxed))
@@ -281,11 +284,6 @@ impl MergeJob {
                 }
             }
         }
-        // The sample touches every chunk: chunks not in the page cache (a first merge after
-        // uploads, which bypass it) are read whole, in order, rather than by small random reads.
-        for u in 0..l.units.len() {
-            self.prefetch_unit(l, u);
-        }
         let chunks = self.svc.chunks();
         let parts = parallel(
             threads,
@@ -364,7 +362,6 @@ impl MergeJob {
                 l.units.len(),
                 HashMap::<usize, Vec<u64>>::new,
                 |acc, u| {
-                    self.prefetch_unit(l, u + PREFETCH_AHEAD * threads);
                     let g = l.group_of[u];
                     let which: Vec<usize> =
                         (0..k).filter(|&i| passes[g * k + i].is_some()).collect();
@@ -444,13 +441,6 @@ impl MergeJob {
         )?;
         equal.extend(per.into_iter().flatten());
         Ok(())
-    }
-
-    /// Asks the store to start reading unit `u`'s chunks, if there is such a unit.
-    fn prefetch_unit(&self, l: &Layout, u: usize) {
-        if let Some(&(tensor, j)) = l.units.get(u) {
-            self.prefetch(Piece::Merge { tensor, j });
-        }
     }
 
     /// A float tensor's dtype and the base's chunks of it.
