@@ -1,5 +1,6 @@
 //! The domain's errors. `http::error` is the one place they become status codes.
 
+use crate::math::MathError;
 use crate::store::StoreError;
 
 #[derive(Debug, thiserror::Error)]
@@ -40,15 +41,46 @@ pub enum Error {
     IdempotencyConflict(String),
     #[error("{0}")]
     TooLarge(String),
+    /// The disk is full (or below its headroom): nothing was stored.
+    #[error("{0}")]
+    StorageFull(String),
+    /// A stored chunk is missing or does not match its hash.
+    #[error("{0}")]
+    DataCorrupted(String),
+    /// Any other storage failure.
     #[error(transparent)]
-    Store(#[from] StoreError),
+    Store(StoreError),
     #[error("internal error: {0}")]
     Internal(String),
 }
 
-impl From<crate::math::MathError> for Error {
-    fn from(e: crate::math::MathError) -> Error {
-        Error::InvalidParameter(e.to_string())
+impl From<StoreError> for Error {
+    fn from(e: StoreError) -> Error {
+        match e {
+            StoreError::Full(_) => Error::StorageFull(e.to_string()),
+            StoreError::MissingChunk(_) | StoreError::CorruptChunk(_) => {
+                Error::DataCorrupted(e.to_string())
+            }
+            other => Error::Store(other),
+        }
+    }
+}
+
+/// The maths refuses a parameter a client chose (422), or reports a bug of its caller (500:
+/// a length that disagrees, a non-finite value the domain should have refused before, a
+/// streaming helper used out of order). Call sites that pass client values the maths checks
+/// itself (explicit weights) map its errors to 422 explicitly.
+impl From<MathError> for Error {
+    fn from(e: MathError) -> Error {
+        match e {
+            MathError::InvalidParameter { .. }
+            | MathError::MatrixTooLarge { .. }
+            | MathError::NotPositiveDefinite { .. }
+            | MathError::MissingBase => Error::InvalidParameter(e.to_string()),
+            MathError::LengthMismatch { .. } | MathError::NonFinite { .. } | MathError::Protocol(_) => {
+                Error::Internal(e.to_string())
+            }
+        }
     }
 }
 

@@ -295,10 +295,10 @@ impl Service {
         };
         let need = bytes.saturating_add(self.limits.min_free_bytes);
         if free < need {
-            return Err(Error::Store(StoreError::Full(format!(
-                "{free} bytes free, a write of {bytes} needs {need} (--min-free-bytes = {})",
+            return Err(Error::StorageFull(format!(
+                "the disk is full: {free} bytes free, a write of {bytes} needs {need} (--min-free-bytes = {})",
                 self.limits.min_free_bytes
-            ))));
+            )));
         }
         Ok(())
     }

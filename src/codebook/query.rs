@@ -268,7 +268,9 @@ pub(crate) fn select_in(
                             list.len()
                         )));
                     }
-                    select::normalize_weights(w)?
+                    // Client values: whatever the maths refuses in them is a 422.
+                    select::normalize_weights(w)
+                        .map_err(|e| Error::InvalidParameter(e.to_string()))?
                 }
                 Some(WeightsSpec::Kind(WeightsKind::Leverage)) => {
                     return Err(Error::InvalidParameter(
