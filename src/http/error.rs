@@ -1,53 +1,86 @@
-//! The one place where errors become status codes and the one error body:
-//! `{"error": {"code": "snake_case", "message": "..."}}`. Internal details are logged here,
-//! once, and never sent to clients. `error_shape` gives the answers axum writes by itself the
-//! same body.
+//! The one place where errors become status codes, and the one error body:
+//! `{"error": {"code": "snake_case", "message": "..."}}`. The status of every domain error is
+//! assigned in one exhaustive `match` ([`From<Error>`]); axum's own rejections (path, query,
+//! body) arrive here through the extractors of `extract.rs`. Internal details never reach a
+//! client: an [`ApiError`] leaves them on the response as an [`ErrorDetail`] extension, and the
+//! request middleware (`metrics::record`) logs them once, with the request's id.
 
-use axum::extract::Request;
-use axum::http::{header, StatusCode};
-use axum::middleware::Next;
+use axum::http::StatusCode as S;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
 use crate::codebook::Error;
-use crate::store::StoreError;
 
 #[derive(Debug)]
 pub struct ApiError {
-    pub status: StatusCode,
+    pub status: S,
     pub code: &'static str,
+    /// What the client reads: a sentence it can act on.
     pub message: String,
     /// Sent as `Retry-After` (seconds): the answer to a limit that frees itself (429).
     pub retry_after_s: Option<u64>,
+    /// What went wrong inside, for the server log only.
+    pub detail: Option<String>,
+}
+
+/// The code and inside detail of an error answer, left on the response for the log.
+#[derive(Clone, Debug)]
+pub struct ErrorDetail {
+    pub code: &'static str,
+    pub detail: Option<String>,
 }
 
 impl ApiError {
-    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
+    pub fn new(status: S, code: &'static str, message: impl Into<String>) -> ApiError {
         ApiError {
             status,
             code,
             message: message.into(),
             retry_after_s: None,
+            detail: None,
         }
     }
+
     pub fn bad_request(message: impl Into<String>) -> ApiError {
-        ApiError::new(StatusCode::BAD_REQUEST, "invalid_request", message)
+        ApiError::new(S::BAD_REQUEST, "invalid_request", message)
     }
+
     pub fn unprocessable(code: &'static str, message: impl Into<String>) -> ApiError {
-        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, code, message)
+        ApiError::new(S::UNPROCESSABLE_ENTITY, code, message)
     }
+
     pub fn too_large(message: impl Into<String>) -> ApiError {
-        ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", message)
+        ApiError::new(S::PAYLOAD_TOO_LARGE, "payload_too_large", message)
     }
+
+    pub fn unsupported_media_type(message: impl Into<String>) -> ApiError {
+        ApiError::new(S::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", message)
+    }
+
+    /// 500 with a generic message; `detail` goes to the log.
+    pub fn internal(detail: impl Into<String>) -> ApiError {
+        ApiError::new(
+            S::INTERNAL_SERVER_ERROR,
+            "internal",
+            "internal error; details are in the server log",
+        )
+        .with_detail(detail)
+    }
+
     /// 429: the server is already receiving its configured number of uploads.
     pub fn too_many_uploads(limit: usize) -> ApiError {
         let mut e = ApiError::new(
-            StatusCode::TOO_MANY_REQUESTS,
+            S::TOO_MANY_REQUESTS,
             "too_many_uploads",
             format!("the server is already receiving {limit} uploads, its limit (--max-concurrent-uploads); retry in a moment"),
         );
         e.retry_after_s = Some(1);
         e
+    }
+
+    pub fn with_detail(mut self, detail: impl Into<String>) -> ApiError {
+        self.detail = Some(detail.into());
+        self
     }
 }
 
@@ -59,14 +92,16 @@ impl IntoResponse for ApiError {
             resp.headers_mut()
                 .insert(axum::http::header::RETRY_AFTER, s.into());
         }
+        resp.extensions_mut().insert(ErrorDetail {
+            code: self.code,
+            detail: self.detail,
+        });
         resp
     }
 }
 
 impl From<Error> for ApiError {
     fn from(e: Error) -> ApiError {
-        use StatusCode as S;
-        let msg = e.to_string();
         let (status, code) = match &e {
             Error::InvalidName(_) => (S::BAD_REQUEST, "invalid_name"),
             Error::InvalidConfig(_) => (S::UNPROCESSABLE_ENTITY, "invalid_config"),
@@ -86,93 +121,44 @@ impl From<Error> for ApiError {
             Error::Empty(_) => (S::CONFLICT, "codebook_empty"),
             Error::IdempotencyConflict(_) => (S::CONFLICT, "idempotency_conflict"),
             Error::TooLarge(_) => (S::PAYLOAD_TOO_LARGE, "payload_too_large"),
-            Error::Store(StoreError::Full(_)) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
-            Error::Store(StoreError::CorruptChunk(_) | StoreError::MissingChunk(_)) => {
-                tracing::error!(error = %msg, "stored data failed its integrity check");
-                return ApiError::new(S::INTERNAL_SERVER_ERROR, "data_corrupted", "a stored chunk failed its integrity check; the operator has been told in the server log");
-            }
-            Error::Store(_) | Error::Internal(_) => {
-                tracing::error!(error = %msg, "internal error");
-                return ApiError::new(
-                    S::INTERNAL_SERVER_ERROR,
-                    "internal",
-                    "internal error; details are in the server log",
-                );
-            }
+            Error::StorageFull(_) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
+            Error::DataCorrupted(_) => (S::INTERNAL_SERVER_ERROR, "data_corrupted"),
+            Error::Store(_) | Error::Internal(_) => (S::INTERNAL_SERVER_ERROR, "internal"),
         };
-        if status == S::INSUFFICIENT_STORAGE {
-            return ApiError::new(status, code, "the server's disk is full; nothing was stored. Free space or delete entries, then retry");
+        // What the client reads for the errors whose own text is for the operator.
+        let public = match &e {
+            Error::StorageFull(_) => Some("the server's disk is full; nothing was stored. Free space or delete entries, then retry"),
+            Error::DataCorrupted(_) => Some("a stored chunk failed its integrity check; the operator has been told in the server log"),
+            Error::Store(_) | Error::Internal(_) => Some("internal error; details are in the server log"),
+            _ => None,
+        };
+        match public {
+            Some(message) => ApiError::new(status, code, message).with_detail(e.to_string()),
+            None => ApiError::new(status, code, e.to_string()),
         }
-        ApiError::new(status, code, msg)
     }
 }
 
 impl From<tokio::task::JoinError> for ApiError {
     fn from(e: tokio::task::JoinError) -> ApiError {
-        tracing::error!(error = %e, "a blocking task failed");
-        ApiError::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            "internal",
-            "internal error; details are in the server log",
-        )
+        ApiError::internal(format!("a blocking task failed: {e}"))
     }
 }
 
-/// axum answers some requests before a handler runs, in `text/plain` or with no body: 405 for a
-/// method the path does not have, and the rejections of its extractors (a body over the limit,
-/// a path segment or query string that does not decode). This rewrites those into the one error
-/// body, keeping their `Allow` header and their text as the message. Every error our handlers
-/// write is JSON already and passes untouched, so this sees only axum's own answers.
-pub async fn error_shape(req: Request, next: Next) -> Response {
-    let method = req.method().clone();
-    let res = next.run(req).await;
-    let status = res.status();
-    let is_json = res
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|t| t.starts_with("application/json"));
-    if !(status.is_client_error() || status.is_server_error()) || is_json {
-        return res;
-    }
-    let allow = res.headers().get(header::ALLOW).cloned();
-    // Rejection texts are a line long; a larger body is not one of them and is cut.
-    let text = axum::body::to_bytes(res.into_body(), 4096)
-        .await
-        .map(|b| String::from_utf8_lossy(&b).trim().to_string())
-        .unwrap_or_default();
-    let err = match status {
-        StatusCode::METHOD_NOT_ALLOWED => ApiError::new(
-            StatusCode::METHOD_NOT_ALLOWED,
-            "method_not_allowed",
-            format!("this path has no {method} method; the Allow header lists the ones it has"),
-        ),
-        StatusCode::PAYLOAD_TOO_LARGE => ApiError::too_large(format!(
-            "the request body is over the server's limit for this route ({text})"
-        )),
-        StatusCode::UNSUPPORTED_MEDIA_TYPE => unsupported_media_type(text),
-        s if s.is_server_error() => {
-            tracing::error!(status = s.as_u16(), error = %text, "axum answered a server error");
-            ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                "internal",
-                "internal error; details are in the server log",
-            )
-        }
-        // Path and query rejections are 400; any other client error axum might add is one too.
-        _ => ApiError::bad_request(format!("the request could not be read: {text}")),
-    };
-    let mut res = err.into_response();
-    if let Some(allow) = allow {
-        res.headers_mut().insert(header::ALLOW, allow);
-    }
-    res
-}
-
-pub fn unsupported_media_type(message: impl Into<String>) -> ApiError {
+/// The answer to a method a path does not have (axum adds the `Allow` header).
+pub async fn method_not_allowed(method: axum::http::Method) -> ApiError {
     ApiError::new(
-        StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        "unsupported_media_type",
-        message,
+        S::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("this path has no {method} method; the Allow header lists the ones it has"),
+    )
+}
+
+/// The answer to a path no route has.
+pub async fn not_found() -> ApiError {
+    ApiError::new(
+        S::NOT_FOUND,
+        "not_found",
+        "no such route; the API is described in api/openapi.yaml",
     )
 }

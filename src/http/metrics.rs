@@ -16,6 +16,7 @@ use axum::middleware::Next;
 use axum::response::Response;
 use tracing::Instrument;
 
+use super::error::ErrorDetail;
 use super::AppState;
 use crate::codebook::{CodebookView, MemoryView};
 
@@ -108,10 +109,24 @@ impl Metrics {
             .observe(secs);
     }
 
-    pub fn render(&self, codebooks: &[CodebookView], memory: &[MemoryView]) -> String {
+    /// The Prometheus text of every family: requests, the server's counters, per codebook.
+    pub fn render(
+        &self,
+        codebooks: &[CodebookView],
+        memory: &[MemoryView],
+        server: &ServerCounters,
+    ) -> String {
         let mut out = String::new();
+        self.render_requests(&mut out);
+        self.render_counters(&mut out);
+        render_codebooks(&mut out, codebooks, memory);
+        server.render(&mut out);
+        out
+    }
+
+    fn render_requests(&self, out: &mut String) {
         family(
-            &mut out,
+            out,
             "codemerge_http_requests_total",
             "counter",
             "HTTP requests by method, route template and status.",
@@ -123,7 +138,7 @@ impl Metrics {
             );
         }
         family(
-            &mut out,
+            out,
             "codemerge_http_request_duration_seconds",
             "histogram",
             "Time from a request's arrival to its response headers, by method and route template (a streamed body continues after).",
@@ -147,6 +162,9 @@ impl Metrics {
                 h.sum_s, h.count
             );
         }
+    }
+
+    fn render_counters(&self, out: &mut String) {
         let counters: [(&str, &str, &AtomicU64); 5] = [
             ("codemerge_uploaded_bytes_total", "Checkpoint bytes received by entry and base uploads, committed or not.", &self.uploaded_bytes),
             ("codemerge_stored_bytes_total", "Bytes of chunks committed uploads stored for the first time (deduplication is global).", &self.stored_bytes),
@@ -155,11 +173,11 @@ impl Metrics {
             ("codemerge_merges_total", "Merged checkpoints streamed (finished or cut off by the client).", &self.merges),
         ];
         for (name, help, v) in counters {
-            family(&mut out, name, "counter", help);
+            family(out, name, "counter", help);
             let _ = writeln!(out, "{name} {}", v.load(Ordering::Relaxed));
         }
         family(
-            &mut out,
+            out,
             "codemerge_merge_seconds_total",
             "counter",
             "Seconds spent producing merged checkpoints; merged bytes over this is the merge throughput.",
@@ -169,6 +187,10 @@ impl Metrics {
             "codemerge_merge_seconds_total {}",
             self.merge_ns.load(Ordering::Relaxed) as f64 / 1e9
         );
+    }
+}
+
+fn render_codebooks(out: &mut String, codebooks: &[CodebookView], memory: &[MemoryView]) {
         type Gauge = fn(&CodebookView) -> u64;
         let gauges: [(&str, &str, Gauge); 3] = [
             ("codemerge_codebook_entries", "Entries per codebook.", |c| {
@@ -186,13 +208,13 @@ impl Metrics {
             ),
         ];
         for (name, help, get) in gauges {
-            family(&mut out, name, "gauge", help);
+            family(out, name, "gauge", help);
             for c in codebooks {
                 let _ = writeln!(out, "{name}{{codebook=\"{}\"}} {}", c.name, get(c));
             }
         }
         family(
-            &mut out,
+            out,
             "codemerge_codebook_memory_bytes",
             "gauge",
             "Heap bytes held by a codebook's in-memory state: fingerprints (with seqs and cached scores), the leverage engine, the projection.",
@@ -210,7 +232,26 @@ impl Metrics {
                 );
             }
         }
-        out
+}
+
+/// Counters the service keeps itself: merge cache (hits, misses) and `ties` trim cuts (found
+/// by a band pass, by radix passes).
+pub struct ServerCounters {
+    pub merge_cache: (u64, u64),
+    pub trim_cuts: (u64, u64),
+}
+
+impl ServerCounters {
+    fn render(&self, out: &mut String) {
+        let (hits, misses) = self.merge_cache;
+        family(out, "codemerge_merge_cache_hits_total", "counter", "Merges answered from the cache of recent outputs.");
+        let _ = writeln!(out, "codemerge_merge_cache_hits_total {hits}");
+        family(out, "codemerge_merge_cache_misses_total", "counter", "Merges computed.");
+        let _ = writeln!(out, "codemerge_merge_cache_misses_total {misses}");
+        let (band, passes) = self.trim_cuts;
+        family(out, "codemerge_trim_cuts_total", "counter", "ties trim cuts found, by one band pass or by radix passes (a band that missed or outgrew --trim-memory-bytes).");
+        let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"band\"}} {band}");
+        let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"passes\"}} {passes}");
     }
 }
 
@@ -230,8 +271,8 @@ fn request_id(headers: &HeaderMap) -> String {
 }
 
 /// Middleware, outermost: gives the request an id and a span carrying it (so every log line of
-/// the request has it), logs one line when the response is ready, echoes the id, and counts the
-/// request under its route template (never the raw path, which would make one series per
+/// the request has it), logs one line when the response is ready (and, before it, the inside
+/// detail an error answer carries), echoes the id, and counts the request under its route template (never the raw path, which would make one series per
 /// codebook and seq). Logs no header values (tokens) and no bodies.
 pub async fn record(State(app): State<AppState>, req: Request, next: Next) -> Response {
     let route = req
@@ -247,7 +288,13 @@ pub async fn record(State(app): State<AppState>, req: Request, next: Next) -> Re
     let secs = start.elapsed().as_secs_f64();
     let status = resp.status().as_u16();
     span.in_scope(|| {
-        tracing::info!(http.method = %method, http.route = %route, http.status = status, duration_ms = secs * 1e3, "request");
+        let error = resp.extensions().get::<ErrorDetail>();
+        if let Some(ErrorDetail { code, detail: Some(detail) }) = error {
+            // The one place an error's inside detail is logged (see `http::error`).
+            tracing::error!(error.code = code, error.detail = %detail, "request failed");
+        }
+        let code = error.map(|e| e.code);
+        tracing::info!(http.method = %method, http.route = %route, http.status = status, error.code = code, duration_ms = secs * 1e3, "request");
     });
     if let Ok(v) = HeaderValue::from_str(&id) {
         resp.headers_mut().insert(REQUEST_ID, v);
@@ -266,7 +313,7 @@ mod tests {
         for s in [0.0005, 0.003, 0.003, 100.0] {
             m.observe("GET".into(), "/x".into(), 200, s);
         }
-        let text = m.render(&[], &[]);
+        let text = m.render(&[], &[], &ServerCounters { merge_cache: (0, 0), trim_cuts: (0, 0) });
         let series = |le: &str| {
             let key = format!(
                 "codemerge_http_request_duration_seconds_bucket{{method=\"GET\",route=\"/x\",le=\"{le}\"}} "

@@ -4,9 +4,11 @@
 //! touches `store`.
 
 pub mod auth;
+mod base;
 mod codebooks;
 mod entries;
 pub mod error;
+mod extract;
 mod health;
 mod merges;
 pub mod metrics;
@@ -18,7 +20,7 @@ use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post, put};
 use axum::Router;
 
-use crate::codebook::Service;
+use crate::codebook::{Error, Service};
 pub use error::ApiError;
 
 #[derive(Clone, Debug)]
@@ -64,6 +66,11 @@ impl AppState {
             .try_acquire_owned()
             .map_err(|_| ApiError::too_many_uploads(self.limits.max_concurrent_uploads))
     }
+
+    /// How long an upload may send nothing, or a download take nothing, before it is ended.
+    pub(crate) fn stall(&self) -> std::time::Duration {
+        std::time::Duration::from_secs(self.limits.stall_timeout_s)
+    }
 }
 
 /// Every route, as (method, path) in OpenAPI's spelling; `tests/openapi.rs` checks that
@@ -99,6 +106,17 @@ where
     tokio::task::spawn_blocking(move || span.in_scope(f))
 }
 
+/// Runs one call of the (synchronous, blocking) domain on the blocking pool: what every
+/// handler does between unpacking its request and mapping the result.
+pub(crate) async fn call<F, R>(app: &AppState, f: F) -> Result<R, ApiError>
+where
+    F: FnOnce(&Arc<Service>) -> Result<R, Error> + Send + 'static,
+    R: Send + 'static,
+{
+    let svc = app.svc.clone();
+    Ok(blocking(move || f(&svc)).await??)
+}
+
 pub fn router(state: AppState) -> Router {
     let upload_limit =
         DefaultBodyLimit::max(usize::try_from(state.limits.max_upload_bytes).unwrap_or(usize::MAX));
@@ -113,8 +131,8 @@ pub fn router(state: AppState) -> Router {
         )
         .route(
             "/codebooks/{name}/base",
-            put(entries::put_base)
-                .get(entries::get_base)
+            put(base::put_base)
+                .get(base::get_base)
                 .layer(upload_limit),
         )
         .route(
@@ -143,8 +161,8 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(health::healthz))
         .route("/metrics", get(health::metrics))
         .nest("/v1", v1)
-        .fallback(health::not_found)
-        .layer(axum::middleware::from_fn(error::error_shape))
+        .fallback(error::not_found)
+        .method_not_allowed_fallback(error::method_not_allowed)
         .layer(json_limit)
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
