@@ -16,7 +16,7 @@ info:
     A bank of (fingerprint, checkpoint) pairs per named codebook, ranked by ridge leverage score
     in fingerprint space and merged with sign-consistent, TIES or linear merges. The design rules
     of this file (plural nouns, `<verb>_<resource>` operation ids, one error shape) are in
-    api/README.md; the contract is the project's spec, sections 2 to 7. Every response carries
+    api/README.md; with this file, the README and docs/ are the contract. Every response carries
     an `X-Request-Id` header: the request's own when it is 1 to 128 characters of
     `[A-Za-z0-9._:-]`, else one the server made; the server's log lines for the request carry it.
   license:
@@ -127,7 +127,7 @@ paths:
               $ref: '#/components/schemas/CodebookConfigRequest'
             examples:
               worked_example:
-                summary: The spec's worked example (section 3.6).
+                summary: The worked example of the README's walk with curl.
                 value:
                   fingerprint_dim: 3
                   lambda: 0.5

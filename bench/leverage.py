@@ -1,14 +1,14 @@
 #!/usr/bin/env python3
-"""Leverage benchmark (spec section 8): one adaptation step (insert + top-K query) of codemerge's
-incremental engine against a from-scratch float64 numpy recompute on the same fingerprints in
-the same run, and against one pass over Z (the floor), printed as ratios.
+"""Leverage benchmark: one adaptation step (insert + top-K query) of codemerge's incremental
+engine against a from-scratch float64 numpy recompute on the same fingerprints in the same run,
+and against one pass over Z (the floor), printed as ratios (targets: docs/PERFORMANCE.md).
 
-    python3 scripts/bench_leverage.py [--sizes 1000,10000,100000] [--steps 30]
+    python3 bench/leverage.py [--sizes 1000,10000,100000] [--steps 30]
 
-Builds `examples/bench_leverage.rs` in release mode (CARGO_TARGET_DIR is honoured), writes random
-fingerprints (d' = 1024, N(0, 1/d')) to a temporary file, runs the engine for both
-normalizations, then times numpy on exactly those rows: A = Z^T Z / c + lambda I, Cholesky,
-s_i = |L^-1 z_i|^2, top K. numpy may use every core; the engine uses one.
+Builds `bench/leverage.rs` (the `bench_leverage` example) in release mode (CARGO_TARGET_DIR is
+honoured), writes random fingerprints (d' = 1024, N(0, 1/d')) to a temporary file, runs the
+engine for both normalizations, then times numpy on exactly those rows: A = Z^T Z / c +
+lambda I, Cholesky, s_i = |L^-1 z_i|^2, top K. numpy may use every core; the engine uses one.
 """
 
 import argparse

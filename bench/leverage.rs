@@ -1,6 +1,6 @@
 //! Times one adaptation step (insert + top-K query) of the incremental leverage engine, and the
 //! floor it is measured against: one pass over Z (the f32 Z times f64 u product every insert
-//! needs). Driven by `scripts/bench_leverage.py`, which also times the numpy recompute on the
+//! needs). Driven by `bench/leverage.py`, which also times the numpy recompute on the
 //! same fingerprints; run it rather than this binary.
 //!
 //! Usage: bench_leverage FILE D N STEPS NORMALIZATION(rows|top_k) K

@@ -1,10 +1,11 @@
-//! Serving load (spec §8, issue 5 item 7): starts a server binary on a temporary data
-//! directory, fills a codebook with N entries (d' = 1024 fingerprints, tiny checkpoints), then
-//! runs C concurrent clients for S seconds per phase. Each client sends a share of uploads and
-//! otherwise one kind of query per phase: `GET .../leverage?k=5` (every score: the inspection
-//! path) and `POST .../select {"k": 5}` (the top-K path the §8 target is about). Prints
-//! throughput and latency percentiles per phase and request kind. Run it through
-//! `scripts/load_test.sh`, which builds a release server first.
+//! Serving load (issue 5 item 7): starts a server binary on a temporary data directory, fills
+//! a codebook with N entries (d' = 1024 fingerprints, tiny checkpoints), then runs C concurrent
+//! clients for S seconds per phase. Each client sends a share of uploads and otherwise one kind
+//! of query per phase: `GET .../leverage?k=5` (every score: the inspection path) and
+//! `POST .../select {"k": 5}` (the top-K path of the serving target in docs/PERFORMANCE.md:
+//! p99 <= 50 ms for 64 clients on a 1,000-entry codebook). Prints throughput and latency
+//! percentiles per phase and request kind. Run it through `scripts/load_test.sh`, which builds
+//! a release server first.
 //!
 //! Usage: load SERVER_BIN [--entries N] [--clients C] [--seconds S] [--upload-share F]
 

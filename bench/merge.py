@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
 """Merge and upload benchmarks (issue 4), as ratios against references measured in the same run.
 
-    python3 scripts/bench_merge.py [--gib 1.0] [--k 5] [--bin target/release/codemerge] [--only upload]
+    python3 bench/merge.py [--gib 1.0] [--k 5] [--bin target/release/codemerge] [--only upload]
 
 Builds nothing: run `cargo build --release` first. Needs numpy and safetensors
-(`pip install -r scripts/requirements-test.txt`). Uses ~(2K+1) x GiB of disk under --work.
+(`pip install -r tests/requirements.txt`, or the venv `scripts/test.sh` builds:
+`target/test-venv/bin/python bench/merge.py`). Uses ~(2K+1) x GiB of disk under --work.
 
 What it measures, on one machine in one run (these machines are shared and noisy: compare the
 ratios, not the absolute times):

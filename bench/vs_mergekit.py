@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """codemerge's `ties` against mergekit's on the same merge (issue 4, item 6c).
 
-    python3 scripts/bench_mergekit.py [--mb 673] [--density 0.5 [--density 1.0]]
+    python3 bench/vs_mergekit.py [--mb 673] [--density 0.5 [--density 1.0]]
         [--weights 1,0.6,0.4] [--bin target/release/codemerge] [--venv DIR] [--work DIR] [--keep]
 
 Builds nothing: run `cargo build --release` first. Needs numpy and curl (and /usr/bin/time if
 present). mergekit runs from its own virtual environment: --venv (default
 ~/.cache/codemerge/venv-mergekit) is created with `python3 -m venv` and
-`pip install -r scripts/requirements-mergekit.txt` when it has no `mergekit-yaml` (this is the
+`pip install -r bench/requirements-mergekit.txt` when it has no `mergekit-yaml` (this is the
 only step that uses the network: it pulls torch, several GB). mergekit itself runs with
 HF_HUB_OFFLINE=1. Disk: about 9 x --mb under --work (4 inputs, the server's copy of them, two
 outputs per density); removed at the end unless --keep.
@@ -29,16 +29,19 @@ What it does, in one run on one machine:
      codemerge normalises the weights to sum 1 and mergekit does not, but with renormalize /
      normalize both divide sum_i w_i delta_i [kept] by sum_i w_i [kept], so the weights' scale
      cancels; the default weights (sum 2) test exactly that.
-  4. Every element of every tensor is compared with the spec's F32 tolerance,
+  4. Every element of every tensor is compared with codemerge's F32 tolerance (the one
+     tests/e2e/e2e_test.py holds the server to),
      |mergekit - codemerge| <= 1e-6 (largest input magnitude in the tensor + |codemerge|).
      Elements outside it must be explained, as computed here in numpy from the inputs: either
      (cut) some delta_i's |delta| equals the trim cut of its tensor while only some of the equal
-     magnitudes are kept (the spec gives them to the lower flat index; mergekit's torch.argsort
+     magnitudes are kept (codemerge gives them to the lower flat index; mergekit's torch.argsort
      breaks such ties its own way), or (near 0) the elected sum sum_i w_i delta_i over the trimmed
      deltas is within rounding of 0, |sum| <= 1e-6 sum_i |w_i delta_i| (mergekit sums in f32 with
      unnormalised weights, codemerge in f64, so the elected sign may differ). The comparison
      passes when every differing element is explained; exit status 1 otherwise. Both outputs are
-     also checked against an f64 numpy evaluation of spec section 3.4 (informational).
+     also checked against an f64 numpy evaluation of the ties rule (trim with the lower index
+     winning at the cut, elect, mix, renormalise, scale; tests/e2e/e2e_test.py writes it out)
+     (informational).
 """
 import argparse
 import json
@@ -54,7 +57,7 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-REQUIREMENTS = os.path.join(ROOT, "scripts", "requirements-mergekit.txt")
+REQUIREMENTS = os.path.join(ROOT, "bench", "requirements-mergekit.txt")
 BLOCK = 1 << 22  # elements per generated / compared block
 
 
@@ -290,7 +293,7 @@ def compare(tensors, base_f, ckpt_fs, weights, density, mk_idx, cm_idx):
         cm = st_array(cm_idx[name])
         n = b.size
         max_in = max(float(np.abs(a).max()) for a in [b] + xs)
-        # Trim: δ in f32 as both implementations take it; the spec's kept set (lower index wins
+        # Trim: δ in f32 as both implementations take it; codemerge's kept set (lower index wins
         # at the cut) and the elements whose fate at the cut is up to the tie-break.
         keep, amb = [], np.zeros(n, bool)
         k = int(math.floor(density * n)) if density < 1 else n
@@ -477,7 +480,7 @@ def main():
                   f"ambiguous trim cut, {c['near0']} an elected sum within rounding of 0, {c['both']} both, "
                   f"{c['unexplained']} unexplained ({c['ambiguous_cut']} (checkpoint, element) pairs sit at "
                   f"an ambiguous cut in all)")
-            print(f"  vs an f64 numpy evaluation of spec 3.4 (lower index wins at the cut): codemerge "
+            print(f"  vs an f64 numpy evaluation of the ties rule (lower index wins at the cut): codemerge "
                   f"{c['cm_vs_ref']} outside tolerance ({c['cm_vs_ref_unexpl']} unexplained), mergekit "
                   f"{c['mk_vs_ref']} ({c['mk_vs_ref_unexpl']} unexplained); comparison took {t_cmp:.0f} s")
             print(f"  CPU seconds (user + system, less sensitive to a loaded machine than wall time): mergekit "

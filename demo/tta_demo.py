@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """A real continual test-time adaptation (TTA) run against the codemerge server.
 
-Needs: numpy, safetensors, requests, the client (`pip install -e scripts/codemerge_client`),
+Needs: numpy, safetensors, requests, the client (`pip install -e clients/python`),
 and `pip install scikit-learn matplotlib` (the digits data set ships inside scikit-learn:
 nothing is downloaded at run time). No torch. Runs in about a minute on 2 CPU cores against a
 release build:
 
     cargo build --release
-    python3 scripts/tta_demo.py --bin target/release/codemerge [--seeds 3] [--write-doc]
+    python3 demo/tta_demo.py --bin target/release/codemerge [--seeds 3] [--write-doc]
 
 Setup
 - Source model: scikit-learn's 8x8 digits; an MLP 64 -> 64 (ReLU) -> 10 trained on 1000 clean
@@ -58,7 +58,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(REPO_ROOT, "scripts", "codemerge_client"))
+sys.path.insert(0, os.path.join(REPO_ROOT, "clients", "python"))
 from codemerge_client import Client  # noqa: E402
 
 DOMAINS = ["noise", "blur", "contrast", "occlusion", "salt_pepper", "shift"]
@@ -365,7 +365,7 @@ def main() -> int:
             server.stop()
     runtime = time.time() - t0
     tab = table(results, nb)
-    cmd = "python3 scripts/tta_demo.py " + " ".join(sys.argv[1:])
+    cmd = "python3 demo/tta_demo.py " + " ".join(sys.argv[1:])
     print()
     print(tab)
     print(f"\n{args.seeds} seeds, {len(DOMAINS)} domains x {nb * args.batch} images, batch {args.batch}; runtime {runtime:.0f} s")

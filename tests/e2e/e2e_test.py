@@ -4,17 +4,18 @@
 Checkpoints are written with the Python `safetensors` package (numpy arrays; BF16 bits built
 by hand with round-to-nearest-even, no torch), uploaded to a freshly started server, merged by
 the server, read back with the same package and compared with references computed here, in
-numpy float64, directly from the spec's rules (shared/spec/codemerge.md §3.2-§3.4): leverage
-scores, selection order and weights, sign_consistent (with the tie rule), linear and ties
-(trimming, elected sign, renormalisation, scale). It also checks byte-for-byte round trips of
-stored checkpoints, a set of bad inputs (§6) and a restart on the same data directory.
+numpy float64, directly from the rules (written out above the reference functions below, not
+taken from the Rust code): leverage scores, selection order and weights, sign_consistent (with
+the tie rule), linear and ties (trimming, elected sign, renormalisation, scale). It also checks
+byte-for-byte round trips of stored checkpoints, a set of bad inputs (each answered with its
+documented 4xx, nothing stored) and a restart on the same data directory.
 
-Usage (from the repository root, after `cargo build`):
+Usage (from the repository root, after `cargo build`; `scripts/test.sh` runs it in its venv):
 
-    python3 scripts/e2e_test.py [PATH_TO_CODEMERGE_BINARY] [-v]
+    python3 tests/e2e/e2e_test.py [PATH_TO_CODEMERGE_BINARY] [-v]
 
 The binary defaults to $CODEMERGE_BIN, else target/debug/codemerge under the repository root.
-Needs numpy, safetensors and requests (scripts/requirements-test.txt). The last line printed
+Needs numpy, safetensors and requests (tests/requirements.txt). The last line printed
 is `N passed, M failed`; the exit status is non-zero if any check failed.
 """
 
@@ -41,7 +42,7 @@ import requests
 import safetensors
 import safetensors.numpy as stnp
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 VERBOSE = False
 
 # ----------------------------------------------------------------------------------------------
@@ -256,7 +257,22 @@ def raw_bits(dtype: str, arr: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# References from the spec (§3.2-§3.4)
+# References, in float64, from the rules codemerge implements (the CodeMerge paper's leverage
+# scores and sign-consistent merge, mergekit's TIES semantics; api/openapi.yaml names them):
+# - leverage: rows z_i of Z (centred first with `center`), A = Z^T Z / c + lambda I with c = n
+#   (`rows`) or the codebook's top_k (`top_k`), s_i = z_i^T A^-1 z_i, to a relative 1e-6.
+# - sign_consistent: per element, the majority sign (+, - or 0) of the K values (a tie goes to
+#   the first checkpoint in selection order whose sign is among the tied ones); merged = sum of
+#   w_i x value over the values of that sign; `renormalize` divides by those w_i.
+# - ties, with delta_i = value_i - base: keep each checkpoint's floor(density x numel) largest
+#   |delta_i| of the tensor (equal magnitudes at the cut: the lower flat index); elected sign =
+#   sign of sum_i w_i delta_i (0 counts as +); mixed = sum of w_i delta_i of that sign;
+#   `renormalize` divides by those w_i (1 if none); merged = base + scale x mixed.
+# - linear: sum_i w_i value_i.
+# Tolerance, every method: F32/F64 |merged - exact| <= 1e-6 (largest input magnitude in the
+# tensor + |exact|); F16/BF16 one unit in the last place of the output dtype. With
+# sign_consistent and linear, an element whose K inputs are bit-identical comes out as that
+# value, exactly.
 
 
 def leverage_ref(Z: np.ndarray, lam: float, c: float, center: bool) -> np.ndarray:
@@ -356,7 +372,7 @@ def ties_ref(dtype: str, inputs: list[np.ndarray], base: np.ndarray, w: np.ndarr
         exact_sign[j] = 1.0 if ex >= 0 else -1.0
         products_exact = all(Fraction(float(w[i] * T[i, j])) == fw[i] * Fraction(float(T[i, j])) for i in range(K))
         # Within rounding of 0: another summation order or precision may elect the other sign
-        # (spec §3.4 ties 2.); only strict when every product is exact (dyadic weights, small
+        # (the elected-sign step of ties); only strict when every product is exact (dyadic weights, small
         # integers), where any f64 summation order gives the exact sum.
         if ex != 0 or not (exact_weights and products_exact):
             ambiguous[j] = True
@@ -375,7 +391,7 @@ def ties_ref(dtype: str, inputs: list[np.ndarray], base: np.ndarray, w: np.ndarr
 
 
 def compare_float(dtype: str, got: np.ndarray, ref: np.ndarray, maxin: float) -> np.ndarray:
-    """Per-element pass mask under the spec's tolerance (§3.4 rules for every method)."""
+    """Per-element pass mask under the merge tolerance (the same for every method)."""
     g = to_f64(dtype, got).reshape(-1)
     if dtype in ("F32", "F64"):
         return np.abs(g - ref) <= 1e-6 * (maxin + np.abs(ref))
@@ -794,7 +810,7 @@ def check_merge(ctx, http, srv, label, req, r=None):
 
 
 def section_merges(ctx, http, srv):
-    C.start("3. merges against the spec's rules in numpy")
+    C.start("3. merges against the rules in numpy")
     ctx.merged = {}
     for label, req in merge_cases():
         ctx.merged[label] = (req, check_merge(ctx, http, srv, label, req))

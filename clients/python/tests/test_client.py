@@ -1,15 +1,17 @@
 #!/usr/bin/env python3
-"""Tests of the Python client (scripts/codemerge_client) against the real codemerge binary.
+"""Tests of the Python client (clients/python) against the real codemerge binary.
 
-Usage (from the repository root, after `cargo build` and `pip install -e scripts/codemerge_client`):
+Usage (from the repository root, after `cargo build` and `pip install -e clients/python`;
+`scripts/test.sh` runs it in its venv):
 
-    python3 scripts/test_client.py [PATH_TO_CODEMERGE_BINARY]
+    python3 clients/python/tests/test_client.py [PATH_TO_CODEMERGE_BINARY]
 
 The binary defaults to $CODEMERGE_BIN, else target/debug/codemerge under the repository root.
 Every client call is exercised with numpy arrays; the torch path (state_dicts, bfloat16) runs
 only where `import torch` works and is skipped with a note otherwise. Values are checked against
-references computed here in float64 from the spec's rules. The last line is `N passed, M failed`;
-the exit status is non-zero if any check failed. Runs in a few seconds.
+references computed here in float64 from the rules (tests/e2e/e2e_test.py writes them out). The
+last line is `N passed, M failed`; the exit status is non-zero if any check failed. Runs in a
+few seconds.
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ import numpy as np
 import requests
 import safetensors.numpy as stnp
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(REPO_ROOT, "scripts", "codemerge_client"))  # works without pip install too
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+sys.path.insert(0, os.path.join(REPO_ROOT, "clients", "python"))  # works without pip install too
 
 from codemerge_client import Client, CodemergeError, load_numpy, safetensors_metadata  # noqa: E402
 
@@ -136,7 +138,7 @@ class FlakyAdapter(requests.adapters.HTTPAdapter):
 
 
 # ------------------------------------------------------------------------------------------------
-# References (spec §3.2-§3.4) in float64
+# References in float64 (the rules: the comment above tests/e2e/e2e_test.py's references)
 
 
 def ref_leverage(Z, lam):
@@ -161,7 +163,7 @@ def run(url: str) -> None:
     raises("unknown codebook: 404 codebook_not_found", lambda: c.codebook("nope"), 404, "codebook_not_found")
     raises("merge on an empty codebook: 409 codebook_empty", lambda: c.merged("t-main"), 409, "codebook_empty")
 
-    print("== push, leverage, select (spec worked example)")
+    print("== push, leverage, select (worked example)")
     fps = [[1, 0, 2], [0, 1, 1], [2, 1, 0], [1, 1, 1], [3, 0, 1]]
     ckpts = [
         {"a.weight": rng.standard_normal((4, 3)).astype(np.float32), "b.bias": rng.standard_normal(5)}
@@ -225,7 +227,7 @@ def run(url: str) -> None:
     raises("unknown method: 422 unsupported_method", lambda: c.merged("t-main", method="nope"), 422, "unsupported_method")
     raises("density 0: 422 invalid_parameter", lambda: c.merged("t-main", method="linear", density=0.0), 422, "invalid_parameter")
 
-    print("== base, ties, sign_consistent (spec worked example)")
+    print("== base, ties, sign_consistent (worked example)")
     c.create_codebook("t-ties", fingerprint_dim=2)
     base = {"head.weight": np.array([0.5, -0.5, 1, 0, 2, -1], np.float32)}
     check("put_base first time", c.put_base("t-ties", base)["logical_bytes"] > 0)
