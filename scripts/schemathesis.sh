@@ -1,31 +1,30 @@
 #!/usr/bin/env bash
 # schemathesis against api/openapi.yaml and the live debug server: every generated request
-# (valid and invalid) must get an answer the spec documents — no 5xx, a documented status,
-# content type, headers and body schema, 405 with `Allow` for undocumented methods.
+# (valid and invalid) must get an answer api/openapi.yaml documents — no 5xx, a documented
+# status, content type, headers and body schema, 405 with `Allow` for undocumented methods.
 #
 #   scripts/schemathesis.sh [max-examples per operation, default 25]
 #
-# Installs a pinned schemathesis into a venv under the cargo target dir (once), builds and
-# starts `codemerge serve` on a free loopback port with a temp data dir and an admin token (so
-# the auth checks see 401 without it) holding codebook `fleet` (d' = 3, a base, entries 1 and
-# 2), then runs it with scripts/schemathesis.toml.
+# Installs a pinned schemathesis into a venv under the cargo target dir (once, with
+# scripts/venv.sh; its python, which has `requests` through schemathesis, also stores the test
+# data), builds and starts `codemerge serve` on a free loopback port with a temp data dir and
+# an admin token (so the auth checks see 401 without it) holding codebook `fleet` (d' = 3, a
+# base, entries 1 and 2), then runs it with scripts/schemathesis.toml.
 #
 # Every check runs but two: `positive_data_acceptance` and `negative_data_rejection` judge
 # validation by the schema alone, and the API validates more (and less) than JSON Schema can
 # say, by design: an unknown `seqs` entry or a `lambda` that underflows is 4xx though
 # schema-valid, `1.0` is an integer to JSON Schema but not to the server, and `GET .../entries`
 # ignores unknown query parameters (api/README.md). Neither touches "no 5xx, nothing outside
-# the spec".
+# api/openapi.yaml".
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source scripts/venv.sh
 max_examples="${1:-25}"
 version=4.32.5
 target="${CARGO_TARGET_DIR:-target}"
 venv="$target/schemathesis-venv"
-if ! "$venv/bin/schemathesis" --version 2>/dev/null | grep -q "$version"; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet --disable-pip-version-check "schemathesis==$version"
-fi
+venv_ensure "$venv" "schemathesis==$version" "schemathesis==$version"
 
 cargo build --quiet --bin codemerge
 data="$(mktemp -d)"
@@ -42,7 +41,7 @@ cleanup() {
 }
 trap cleanup EXIT
 
-python3 - "$port" "$token" <<'PY'
+"$venv/bin/python" - "$port" "$token" <<'PY'
 import struct, sys, time, json
 import requests
 url = f"http://127.0.0.1:{sys.argv[1]}"

@@ -1,10 +1,18 @@
 #!/usr/bin/env bash
-# The project's test command: the Rust suite (unit, maths against numpy fixtures, HTTP
-# integration against the real binary), then the Python end-to-end test that writes and reads
-# checkpoints with the `safetensors` package, and the Python client's test. Needs: cargo (nextest if installed), python3 with
-# numpy, safetensors and requests (`pip install -r scripts/requirements-test.txt`).
+# The project's test command. It does its own set-up, so a fresh machine needs only cargo and
+# python3 with its venv module (nextest is used when installed):
+#   1. the Python venv of the tests under the cargo target dir ($CARGO_TARGET_DIR or target/,
+#      test-venv: tests/requirements.txt and the client in clients/python), built once and
+#      rebuilt when either of those files changes (scripts/venv.sh);
+#   2. the Rust suite: unit tests, maths against numpy fixtures, HTTP integration against the
+#      real binary;
+#   3. the Python end-to-end test (tests/e2e/e2e_test.py: checkpoints written and read with the
+#      `safetensors` package, merges checked against numpy) and the client's tests
+#      (clients/python/tests/test_client.py), with the venv's python against the debug binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source scripts/venv.sh
+venv="$(venv_test)"
 
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --no-fail-fast
@@ -13,5 +21,5 @@ else
 fi
 cargo build --bin codemerge
 bin="${CARGO_TARGET_DIR:-target}/debug/codemerge"
-python3 scripts/e2e_test.py "$bin"
-python3 scripts/test_client.py "$bin"
+"$venv/bin/python" tests/e2e/e2e_test.py "$bin"
+"$venv/bin/python" clients/python/tests/test_client.py "$bin"

@@ -1,0 +1,66 @@
+# Python virtual environments under the cargo target dir ($CARGO_TARGET_DIR or target/), so
+# nothing Python is installed outside it (`cargo clean` removes them too) and a fresh machine
+# needs only python3 with its venv module. Sourced by scripts/test.sh and scripts/schemathesis.sh;
+# run directly, it builds the test venv and prints its python, for the benchmark drivers:
+#
+#   py=$(bash scripts/venv.sh) && $py bench/leverage.py
+#
+# venv_ensure DIR KEY PIP_ARGS... makes DIR a venv holding what `pip install PIP_ARGS...`
+# installs, and reuses it while KEY is the one it was built for (KEY: what decides the contents,
+# e.g. the hash of a requirements file or a pinned version). A venv whose KEY changed, whose
+# python no longer runs (python3 upgraded) or whose build was interrupted is built again from
+# scratch. Concurrent runs on the same DIR wait for each other (flock).
+
+venv_hash() { # FILE...: one hash of the files' contents, to use in a KEY
+  python3 -c 'import hashlib, sys
+h = hashlib.sha256()
+for f in sys.argv[1:]:
+    h.update(open(f, "rb").read())
+print(h.hexdigest())' "$@"
+}
+
+venv_ensure() {
+  local dir="$1" key="$2"
+  shift 2
+  mkdir -p "$(dirname "$dir")" || return 1
+  (
+    if command -v flock >/dev/null; then
+      exec 9>"$dir.lock"
+      flock 9
+    fi
+    # The key is written last, so a venv whose pip install did not finish is never reused.
+    if [ "$(cat "$dir/.codemerge-key" 2>/dev/null)" = "$key" ] && "$dir/bin/python" -c '' 2>/dev/null; then
+      exit 0
+    fi
+    # Every step checks its own status: this may run where `set -e` is off (in a `$(...)`).
+    echo "venv: building $dir (pip install $*)" >&2
+    rm -rf "$dir" || exit 1
+    if ! python3 -m venv "$dir" >&2; then
+      echo "venv: python3 -m venv failed; on Debian/Ubuntu: apt-get install python3-venv" >&2
+      exit 1
+    fi
+    "$dir/bin/python" -m pip install --quiet --disable-pip-version-check "$@" >&2 || exit 1
+    printf '%s\n' "$key" >"$dir/.codemerge-key" || exit 1
+  )
+}
+
+# The venv of the Python test suites (tests/e2e, clients/python/tests) and the benchmark
+# drivers (bench/*.py): tests/requirements.txt and the Python client, editable. Run from the
+# repository root; prints the venv's absolute path. The repository's path is part of the key
+# because the client is installed editable: a target dir shared by two clones must not run one
+# clone's tests with the other's client.
+venv_test() {
+  local dir="${CARGO_TARGET_DIR:-target}/test-venv"
+  case "$dir" in /*) ;; *) dir="$PWD/$dir" ;; esac
+  local key
+  key="$(venv_hash tests/requirements.txt clients/python/pyproject.toml)" || return 1
+  venv_ensure "$dir" "$key $PWD" -r tests/requirements.txt -e clients/python || return 1
+  echo "$dir"
+}
+
+if [ "${BASH_SOURCE[0]}" = "$0" ]; then
+  set -euo pipefail
+  cd "$(dirname "$0")/.."
+  venv="$(venv_test)"
+  echo "$venv/bin/python"
+fi
