@@ -208,27 +208,51 @@ async fn push(a: PushArgs) -> Result<()> {
     let c = client(&a.server)?;
     let base = cb_path(&a.codebook)?;
     if a.base {
-        let (body, len) = file_body(&a.file).await?;
-        let v = c
-            .json(
-                c.request(Method::PUT, &format!("{base}/base"))
-                    .header(reqwest::header::CONTENT_LENGTH, len)
-                    .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
-                    .body(body),
-            )
-            .await?;
-        if a.server.json {
-            print_json(&v);
-        } else {
-            println!(
-                "stored the base of {} ({})",
-                a.codebook,
-                human_bytes(u(&v["logical_bytes"]))
-            );
-        }
-        return Ok(());
+        return push_base(&c, &a, &base).await;
     }
-    // Everything small is read and checked before the checkpoint starts streaming.
+    let form = entry_form(&a).await?;
+    let resp = c
+        .send(
+            c.request(Method::POST, &format!("{base}/entries"))
+                .multipart(form),
+        )
+        .await?;
+    let replay = resp.status() == reqwest::StatusCode::OK;
+    let v = read_json(resp).await?;
+    if a.server.json {
+        print_json(&v);
+    } else {
+        report_pushed(&a.codebook, &v, replay);
+    }
+    Ok(())
+}
+
+/// `push --base`: the file is the codebook's base checkpoint, streamed as the raw body.
+async fn push_base(c: &Client, a: &PushArgs, base: &str) -> Result<()> {
+    let (body, len) = file_body(&a.file).await?;
+    let v = c
+        .json(
+            c.request(Method::PUT, &format!("{base}/base"))
+                .header(reqwest::header::CONTENT_LENGTH, len)
+                .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+                .body(body),
+        )
+        .await?;
+    if a.server.json {
+        print_json(&v);
+    } else {
+        println!(
+            "stored the base of {} ({})",
+            a.codebook,
+            human_bytes(u(&v["logical_bytes"]))
+        );
+    }
+    Ok(())
+}
+
+/// The entry upload's multipart form. Everything small is read and checked before the
+/// checkpoint starts streaming, so a bad flag fails before any byte is sent.
+async fn entry_form(a: &PushArgs) -> Result<Form> {
     let mut form = Form::new();
     if let Some(fp) = &a.fingerprint {
         let z = vector_arg("--fingerprint", "fingerprint", fp)?;
@@ -266,30 +290,20 @@ async fn push(a: PushArgs) -> Result<()> {
         .file_name(file_name)
         .mime_str("application/octet-stream")
         .map_err(|e| usage(e.to_string()))?;
-    form = form.part("checkpoint", part);
-    let resp = c
-        .send(
-            c.request(Method::POST, &format!("{base}/entries"))
-                .multipart(form),
-        )
-        .await?;
-    let replay = resp.status() == reqwest::StatusCode::OK;
-    let v = read_json(resp).await?;
-    if a.server.json {
-        print_json(&v);
-        return Ok(());
-    }
+    Ok(form.part("checkpoint", part))
+}
+
+/// One line for a stored (or replayed) entry, and one for the entries its push evicted.
+fn report_pushed(codebook: &str, v: &Value, replay: bool) {
     if replay {
         println!(
-            "entry {} of {} (already pushed with this key; nothing stored)",
+            "entry {} of {codebook} (already pushed with this key; nothing stored)",
             u(&v["seq"]),
-            a.codebook
         );
     } else {
         println!(
-            "entry {} of {}: {}, {} newly stored",
+            "entry {} of {codebook}: {}, {} newly stored",
             u(&v["seq"]),
-            a.codebook,
             human_bytes(u(&v["logical_bytes"])),
             human_bytes(u(&v["stored_bytes"]))
         );
@@ -303,7 +317,6 @@ async fn push(a: PushArgs) -> Result<()> {
     if !evicted.is_empty() {
         println!("evicted entries {}", evicted.join(","));
     }
-    Ok(())
 }
 
 async fn pull(a: PullArgs) -> Result<()> {

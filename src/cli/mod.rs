@@ -91,7 +91,7 @@ pub struct ShowArgs {
 #[derive(Debug, Args)]
 pub struct CreateArgs {
     pub codebook: String,
-    /// The config as JSON, or @FILE to read it from a file (spec §3 fields).
+    /// The config as JSON, or @FILE to read it from a file (the fields of `CodebookConfigRequest` in api/openapi.yaml).
     #[arg(long)]
     pub config: Option<String>,
     /// Sets `preset` (e.g. paper, released) over --config.

@@ -1,6 +1,8 @@
-//! Bearer tokens (spec §7). With no tokens configured every request passes (the server then
-//! listens on loopback only, which `main` enforces). With tokens: a missing or unknown token is
-//! 401, a known token outside its role or codebook patterns is 403. `/healthz` is open.
+//! Bearer tokens. Each operation's least role is its `x-codemerge-role` in api/openapi.yaml
+//! (the openapi test checks this table against it). With no tokens configured every request
+//! passes (the server then listens on loopback only, which `main` enforces). With tokens: a
+//! missing or unknown token is 401, a known token outside its role or codebook patterns is 403.
+//! `/healthz` is open.
 //! Tokens are compared in constant time and never logged.
 
 use axum::extract::{Request, State};
@@ -162,7 +164,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn roles_follow_the_spec_table() {
+    fn roles_follow_the_documented_table() {
         assert_eq!(
             requirement(&Method::PUT, "/v1/codebooks/a"),
             (Role::Admin, Some("a".into()))
