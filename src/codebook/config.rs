@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::math::leverage::Normalization;
+pub use crate::math::leverage::Normalization;
 use crate::math::projection::{ProjectionKind, PROJECTION_VERSION};
 
 pub const DEFAULT_FINGERPRINT_DIM: usize = 1024;

@@ -77,9 +77,9 @@ impl From<MathError> for Error {
             | MathError::MatrixTooLarge { .. }
             | MathError::NotPositiveDefinite { .. }
             | MathError::MissingBase => Error::InvalidParameter(e.to_string()),
-            MathError::LengthMismatch { .. } | MathError::NonFinite { .. } | MathError::Protocol(_) => {
-                Error::Internal(e.to_string())
-            }
+            MathError::LengthMismatch { .. }
+            | MathError::NonFinite { .. }
+            | MathError::Protocol(_) => Error::Internal(e.to_string()),
         }
     }
 }

@@ -85,7 +85,10 @@ async fn read_parts(
         let part = field.name().unwrap_or("").to_string();
         if part == "checkpoint" {
             send!(Msg::CheckpointStart);
-            while let Some(chunk) = stalled(stall, field.chunk()).await?.map_err(multipart_error)? {
+            while let Some(chunk) = stalled(stall, field.chunk())
+                .await?
+                .map_err(multipart_error)?
+            {
                 app.metrics.add_uploaded_bytes(chunk.len() as u64);
                 send!(Msg::CheckpointData(chunk));
             }
@@ -96,7 +99,10 @@ async fn read_parts(
             .content_type()
             .is_some_and(|t| t.starts_with("application/octet-stream"));
         let mut buf = Vec::new();
-        while let Some(chunk) = stalled(stall, field.chunk()).await?.map_err(multipart_error)? {
+        while let Some(chunk) = stalled(stall, field.chunk())
+            .await?
+            .map_err(multipart_error)?
+        {
             if buf.len() + chunk.len() > max_part {
                 return Err(ApiError::too_large(format!(
                     "the `{part}` part is over {max_part} bytes"
@@ -171,8 +177,10 @@ pub async fn list_entries(
             format!("`limit` must be between 1 and 1000, got {limit}"),
         ));
     }
-    let (entries, next) =
-        call(&app, move |svc| svc.list_entries(&name, after, limit as usize)).await?;
+    let (entries, next) = call(&app, move |svc| {
+        svc.list_entries(&name, after, limit as usize)
+    })
+    .await?;
     Ok(Json(serde_json::json!({ "entries": entries, "next": next })).into_response())
 }
 

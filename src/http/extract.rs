@@ -109,7 +109,10 @@ impl From<BytesRejection> for ApiError {
                 e.body_text()
             ));
         }
-        ApiError::bad_request(format!("the request body could not be read: {}", e.body_text()))
+        ApiError::bad_request(format!(
+            "the request body could not be read: {}",
+            e.body_text()
+        ))
     }
 }
 

@@ -11,10 +11,10 @@ use serde::{Deserialize, Deserializer};
 use super::extract::{de, CodebookPath, JsonBody, JsonCode, Path, Query};
 use super::stream::safetensors_response;
 use super::{call, ApiError, AppState};
+use crate::codebook::config::Normalization;
 use crate::codebook::config::WeightsKind;
 use crate::codebook::merge::MergeRequest;
 use crate::codebook::query::{LeverageOverrides, SelectRequest, WeightsSpec};
-use crate::math::leverage::Normalization;
 
 impl JsonCode for SelectRequest {
     const CODE: &'static str = "invalid_parameter";

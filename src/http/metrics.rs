@@ -191,47 +191,47 @@ impl Metrics {
 }
 
 fn render_codebooks(out: &mut String, codebooks: &[CodebookView], memory: &[MemoryView]) {
-        type Gauge = fn(&CodebookView) -> u64;
-        let gauges: [(&str, &str, Gauge); 3] = [
-            ("codemerge_codebook_entries", "Entries per codebook.", |c| {
-                c.stats.entries
-            }),
-            (
-                "codemerge_codebook_stored_bytes",
-                "Bytes of distinct chunks per codebook.",
-                |c| c.stats.stored_bytes,
-            ),
-            (
-                "codemerge_codebook_logical_bytes",
-                "Bytes of checkpoints as served, per codebook.",
-                |c| c.stats.logical_bytes,
-            ),
-        ];
-        for (name, help, get) in gauges {
-            family(out, name, "gauge", help);
-            for c in codebooks {
-                let _ = writeln!(out, "{name}{{codebook=\"{}\"}} {}", c.name, get(c));
-            }
+    type Gauge = fn(&CodebookView) -> u64;
+    let gauges: [(&str, &str, Gauge); 3] = [
+        ("codemerge_codebook_entries", "Entries per codebook.", |c| {
+            c.stats.entries
+        }),
+        (
+            "codemerge_codebook_stored_bytes",
+            "Bytes of distinct chunks per codebook.",
+            |c| c.stats.stored_bytes,
+        ),
+        (
+            "codemerge_codebook_logical_bytes",
+            "Bytes of checkpoints as served, per codebook.",
+            |c| c.stats.logical_bytes,
+        ),
+    ];
+    for (name, help, get) in gauges {
+        family(out, name, "gauge", help);
+        for c in codebooks {
+            let _ = writeln!(out, "{name}{{codebook=\"{}\"}} {}", c.name, get(c));
         }
-        family(
+    }
+    family(
             out,
             "codemerge_codebook_memory_bytes",
             "gauge",
             "Heap bytes held by a codebook's in-memory state: fingerprints (with seqs and cached scores), the leverage engine, the projection.",
         );
-        for m in memory {
-            for (part, v) in [
-                ("fingerprints", m.fingerprint_bytes),
-                ("engine", m.engine_bytes),
-                ("projection", m.projection_bytes),
-            ] {
-                let _ = writeln!(
-                    out,
-                    "codemerge_codebook_memory_bytes{{codebook=\"{}\",part=\"{part}\"}} {v}",
-                    m.name
-                );
-            }
+    for m in memory {
+        for (part, v) in [
+            ("fingerprints", m.fingerprint_bytes),
+            ("engine", m.engine_bytes),
+            ("projection", m.projection_bytes),
+        ] {
+            let _ = writeln!(
+                out,
+                "codemerge_codebook_memory_bytes{{codebook=\"{}\",part=\"{part}\"}} {v}",
+                m.name
+            );
         }
+    }
 }
 
 /// Counters the service keeps itself: merge cache (hits, misses) and `ties` trim cuts (found
@@ -244,9 +244,19 @@ pub struct ServerCounters {
 impl ServerCounters {
     fn render(&self, out: &mut String) {
         let (hits, misses) = self.merge_cache;
-        family(out, "codemerge_merge_cache_hits_total", "counter", "Merges answered from the cache of recent outputs.");
+        family(
+            out,
+            "codemerge_merge_cache_hits_total",
+            "counter",
+            "Merges answered from the cache of recent outputs.",
+        );
         let _ = writeln!(out, "codemerge_merge_cache_hits_total {hits}");
-        family(out, "codemerge_merge_cache_misses_total", "counter", "Merges computed.");
+        family(
+            out,
+            "codemerge_merge_cache_misses_total",
+            "counter",
+            "Merges computed.",
+        );
         let _ = writeln!(out, "codemerge_merge_cache_misses_total {misses}");
         let (band, passes) = self.trim_cuts;
         family(out, "codemerge_trim_cuts_total", "counter", "ties trim cuts found, by one band pass or by radix passes (a band that missed or outgrew --trim-memory-bytes).");
@@ -313,7 +323,14 @@ mod tests {
         for s in [0.0005, 0.003, 0.003, 100.0] {
             m.observe("GET".into(), "/x".into(), 200, s);
         }
-        let text = m.render(&[], &[], &ServerCounters { merge_cache: (0, 0), trim_cuts: (0, 0) });
+        let text = m.render(
+            &[],
+            &[],
+            &ServerCounters {
+                merge_cache: (0, 0),
+                trim_cuts: (0, 0),
+            },
+        );
         let series = |le: &str| {
             let key = format!(
                 "codemerge_http_request_duration_seconds_bucket{{method=\"GET\",route=\"/x\",le=\"{le}\"}} "

@@ -131,9 +131,7 @@ pub fn router(state: AppState) -> Router {
         )
         .route(
             "/codebooks/{name}/base",
-            put(base::put_base)
-                .get(base::get_base)
-                .layer(upload_limit),
+            put(base::put_base).get(base::get_base).layer(upload_limit),
         )
         .route(
             "/codebooks/{name}/entries",
