@@ -2,13 +2,11 @@
 //! by its hash and never served; a client that hangs up mid-download or mid-merge stops the
 //! server's work and leaves no pin behind.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 /// A small tmpfs mounted for one test, unmounted when dropped (also when the test fails).

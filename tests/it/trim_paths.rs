@@ -9,9 +9,7 @@
 //! equal to the base's (counted as zeros, not read) where the cut is 0; and small tensors held
 //! whole.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 use codemerge::math::rng::Rng;

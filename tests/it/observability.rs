@@ -1,11 +1,9 @@
 //! `/metrics` and the request log against the real binary: the counters move by exactly what
 //! the requests did, histograms count every request, and request ids are echoed and logged.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 fn value(text: &str, key: &str) -> f64 {

@@ -1,17 +1,15 @@
 //! Differential tests: codemerge's safetensors reader and writer against the reference crate on
 //! many random files, and on random corruptions of them (same accept/reject verdict).
 
-mod safetensors_util;
-
 use std::collections::{BTreeMap, HashMap};
 
+use crate::common::sink::{file_with_header, reference_verdict, stream};
 use codemerge::safetensors::{build_header, parse_header, Limits};
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
-use safetensors_util::{file_with_header, reference_verdict, stream};
 
 const DTYPES: &[&str] = &[
     "BOOL", "U8", "I8", "F8_E5M2", "F8_E4M3", "F8_E8M0", "I16", "U16", "F16", "BF16", "I32", "U32",

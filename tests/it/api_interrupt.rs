@@ -1,12 +1,10 @@
 //! An upload cut off before its answer leaves nothing a reader sees, and nothing the collector
 //! keeps: neither when the client vanishes nor when the server is killed mid-upload.
 
-mod common;
-
 use std::io::Write;
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 fn big_checkpoint_of(x: f32) -> Vec<u8> {

@@ -1,11 +1,9 @@
 //! Limits answered with a clear status: concurrent uploads beyond `--max-concurrent-uploads`
 //! get 429 `too_many_uploads` with `Retry-After`, and a freed slot takes the next upload.
 
-mod common;
-
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 #[tokio::test]

@@ -13,15 +13,13 @@
 //! `CODEMERGE_CRASH_CYCLES` (default 10) and `CODEMERGE_CRASH_SEED` choose the run;
 //! `scripts/crash_loop.sh` runs long ones.
 
-mod common;
-
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use crate::common::*;
 use codemerge::math::leverage::{exact_scores, LeverageParams, Normalization};
-use common::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use reqwest::multipart::Form;

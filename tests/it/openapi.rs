@@ -18,8 +18,8 @@ use codemerge::http::auth::{Auth, Role, Token};
 use serde_json::Value;
 use tower::ServiceExt;
 
-const SPEC: &str = include_str!("../api/openapi.yaml");
-const ERROR_RS: &str = include_str!("../src/http/error.rs");
+const SPEC: &str = include_str!("../../api/openapi.yaml");
+const ERROR_RS: &str = include_str!("../../src/http/error.rs");
 const METHODS: &[&str] = &[
     "get", "put", "post", "delete", "patch", "head", "options", "trace",
 ];

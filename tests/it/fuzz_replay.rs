@@ -2,7 +2,7 @@
 //! back: every seed and regression input under fuzz/, then a few thousand random inputs made
 //! by mutating the seeds. Long runs with libFuzzer: scripts/fuzz.sh.
 
-#[path = "../fuzz/checks.rs"]
+#[path = "../../fuzz/checks.rs"]
 mod checks;
 
 use rand::rngs::StdRng;

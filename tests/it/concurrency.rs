@@ -2,14 +2,12 @@
 //! and gap-free, no entry is lost, every merge answers a valid file whose selection existed,
 //! and every leverage answer is one consistent state (n never shrinks, seqs in order).
 
-mod common;
-
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
+use crate::common::*;
 use codemerge::math::leverage::{exact_scores, LeverageParams, Normalization};
-use common::*;
 use serde_json::json;
 
 const WRITERS: usize = 16;

@@ -1,6 +1,5 @@
 //! Shared by the `tests/safetensors_*.rs` integration tests: a sink that records everything a
 //! `StreamReader` hands it and checks the callback order the `TensorSink` contract promises.
-#![allow(dead_code)]
 
 use codemerge::safetensors::{
     Header, Limits, SafetensorsError, StreamReader, TensorInfo, TensorSink,

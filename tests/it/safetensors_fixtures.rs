@@ -2,13 +2,11 @@
 //! with codemerge's StreamReader: names, dtypes, shapes, metadata and leading values must match
 //! tests/fixtures/safetensors/expected.json.
 
-mod safetensors_util;
-
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use crate::common::sink::stream;
 use codemerge::safetensors::{dtype_size, Limits};
-use safetensors_util::stream;
 use serde::Deserialize;
 
 #[derive(Deserialize)]

@@ -1,9 +1,7 @@
 //! Spec §6: every bad input gets a 4xx with the one error body and a message, and changes
 //! nothing stored (the codebook, its entries and the chunk files are the same before and after).
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use reqwest::multipart::{Form, Part};
 use serde_json::{json, Value};
 

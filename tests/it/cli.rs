@@ -2,12 +2,10 @@
 //! `codemerge <subcommand>` processes against it, checking what they print, the files they
 //! write (byte for byte) and their exit codes.
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 use serde_json::{json, Value};
 
 struct Out {

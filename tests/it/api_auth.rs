@@ -1,9 +1,7 @@
 //! Spec §7 over HTTP: bearer tokens with roles and codebook patterns, and the refusal to listen
 //! beyond loopback without tokens.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 const TOKENS: &str = r#"[

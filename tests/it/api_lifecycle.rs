@@ -1,9 +1,7 @@
 //! End to end over HTTP against the real binary: the spec's worked examples (§3.6), restarts,
 //! deduplication, deltas, idempotency, eviction and the selection strategies.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::{json, Value};
 
 async fn example_codebook(c: &reqwest::Client, s: &Server, name: &str, extra: Value) {

@@ -2,15 +2,13 @@
 //! error naming the problem, fed whole or byte by byte, and (except where noted) the reference
 //! crate rejects it too.
 
-mod safetensors_util;
-
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+use crate::common::sink::{file_with_header, reference_verdict, stream, CollectSink};
 use codemerge::safetensors::{
     parse_header, Header, Limits, SafetensorsError, StreamReader, TensorInfo, TensorSink,
 };
-use safetensors_util::{file_with_header, reference_verdict, stream, CollectSink};
 
 /// Records the largest single allocation made by the current thread, so a test can show that a
 /// huge declared header length is refused without allocating it.

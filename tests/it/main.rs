@@ -1,0 +1,31 @@
+//! codemerge's integration tests, one crate (one build, one link) with a module per area.
+//!
+//! Most modules drive the real `codemerge` binary over HTTP on a loopback port of its own
+//! (`common::Server`), each test with its own temporary data directory, so tests share no state
+//! and run in parallel; the rest call the library (`codemerge::...`) directly. `common` holds
+//! the helpers: the server, requests, checkpoint files, and a recording `TensorSink`.
+//!
+//! Run one area with its module path: `cargo nextest run -E 'test(/^crash::/)'` or
+//! `cargo test --test it crash::`.
+
+mod common;
+
+mod api_auth;
+mod api_bad_input;
+mod api_errors;
+mod api_interrupt;
+mod api_lifecycle;
+mod api_limits;
+mod cli;
+mod concurrency;
+mod crash;
+mod faults;
+mod fuzz_replay;
+mod math_fixtures;
+mod memory_budget;
+mod observability;
+mod openapi;
+mod safetensors_differential;
+mod safetensors_fixtures;
+mod safetensors_rejections;
+mod trim_paths;
