@@ -21,6 +21,7 @@ mod concurrency;
 mod crash;
 mod faults;
 mod fuzz_replay;
+mod layering;
 mod math_fixtures;
 mod memory_budget;
 mod observability;

@@ -1,12 +1,14 @@
 //! Test support: runs the real `codemerge` binary on an ephemeral loopback port with its own
 //! data directory (`server`), makes the requests the tests share (`requests`), builds and reads
 //! safetensors files (`checkpoints`), and records what a `StreamReader` hands over (`sink`, for
-//! the safetensors tests). Tests take the first three with `use crate::common::*`.
+//! the safetensors tests); `source` lists and reads the crate's own files. Tests take the
+//! first three with `use crate::common::*`.
 
 mod checkpoints;
 mod requests;
 mod server;
 pub mod sink;
+pub mod source;
 
 pub use checkpoints::*;
 pub use requests::*;

@@ -5,7 +5,9 @@
 //! the test fail instead of going unseen.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+
+use crate::common::source::{line_of, rust_files, split_list};
 
 use super::doc::{api, error_statuses};
 
@@ -144,24 +146,6 @@ fn the_error_codes_of_src_http_and_of_the_file_are_the_same() {
     }
 }
 
-/// Every `.rs` file under `dir`, at any depth, in a stable order.
-fn rust_files(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display())) {
-            let path = e.unwrap().path();
-            if path.is_dir() {
-                todo.push(path);
-            } else if path.extension().is_some_and(|x| x == "rs") {
-                out.push(path);
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
 /// Every code a source file names at a [`Producer`], with its status.
 fn sites_in(src: &str, file: &str) -> Vec<Site> {
     let mut out = Vec::new();
@@ -169,7 +153,7 @@ fn sites_in(src: &str, file: &str) -> Vec<Site> {
         let args_from = p.pattern.rfind('(').map_or(p.pattern.len(), |i| i + 1);
         for (i, _) in src.match_indices(p.pattern) {
             let start = i + args_from;
-            let args = call_args(&src[start..]);
+            let (args, _) = split_list(&src[start..]);
             let Some((offset, code)) = args
                 .get(p.code_arg)
                 .and_then(|(o, a)| Some((start + o, literal(a)?)))
@@ -179,7 +163,7 @@ fn sites_in(src: &str, file: &str) -> Vec<Site> {
             let status = match p.status {
                 Status::Is(s) => s,
                 Status::Arg(j) => {
-                    let expr = &args[j].1;
+                    let expr = args[j].1;
                     status_of_constant(expr).unwrap_or_else(|| {
                         panic!(
                             "{file}:{}: `{code}` comes with `{expr}`, not a status this test knows; add it to status_of_constant",
@@ -197,45 +181,6 @@ fn sites_in(src: &str, file: &str) -> Vec<Site> {
         }
     }
     out
-}
-
-/// The arguments of a call whose `(` is just before `text`, split at top-level commas, each
-/// with its offset in `text`; the list ends at the call's `)` or at a `;`.
-fn call_args(text: &str) -> Vec<(usize, String)> {
-    let mut args = Vec::new();
-    let (mut from, mut depth, mut in_str, mut esc) = (0, 0i32, false, false);
-    let mut push = |from: usize, to: usize| {
-        let raw = &text[from..to];
-        let lead = raw.len() - raw.trim_start().len();
-        args.push((from + lead, raw.trim().to_string()));
-    };
-    for (i, c) in text.char_indices() {
-        if in_str {
-            match (esc, c) {
-                (true, _) => esc = false,
-                (false, '\\') => esc = true,
-                (false, '"') => in_str = false,
-                _ => {}
-            }
-            continue;
-        }
-        match c {
-            '"' => in_str = true,
-            '(' | '[' | '{' => depth += 1,
-            ')' | ']' | '}' | ';' if depth == 0 => {
-                push(from, i);
-                return args;
-            }
-            ')' | ']' | '}' => depth -= 1,
-            ',' if depth == 0 => {
-                push(from, i);
-                from = i + 1;
-            }
-            _ => {}
-        }
-    }
-    push(from, text.len());
-    args
 }
 
 fn literal(arg: &str) -> Option<String> {
@@ -274,8 +219,4 @@ fn literal_offsets(src: &str, code: &str) -> Vec<usize> {
             !src[line_start..i].contains("//")
         })
         .collect()
-}
-
-fn line_of(src: &str, offset: usize) -> usize {
-    src[..offset].matches('\n').count() + 1
 }
