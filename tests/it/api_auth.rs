@@ -1,5 +1,6 @@
-//! Spec §7 over HTTP: bearer tokens with roles and codebook patterns, and the refusal to listen
-//! beyond loopback without tokens.
+//! Authentication over HTTP: bearer tokens with roles and codebook patterns (`--tokens` in
+//! README.md, the roles in api/README.md), and the refusal to listen beyond loopback without
+//! tokens.
 
 use crate::common::*;
 use serde_json::json;

@@ -1,5 +1,6 @@
-//! Spec §6: every bad input gets a 4xx with the one error body and a message, and changes
-//! nothing stored (the codebook, its entries and the chunk files are the same before and after).
+//! Every bad input gets a 4xx with the one error body and a message, and changes nothing stored
+//! (README.md's promise; the codes and statuses are api/openapi.yaml's `ErrorCode`): the
+//! codebook, its entries and the chunk files are the same before and after.
 
 use crate::common::*;
 use reqwest::multipart::{Form, Part};

@@ -1,4 +1,4 @@
-//! The one error shape (spec §4, §6) also on the answers axum writes by itself: a method a
+//! The one error shape (api/README.md, "One error shape") also on the answers axum writes by itself: a method a
 //! path does not have, a JSON body over the limit, an entry upload that is not multipart, a
 //! path that does not decode. Each must be `{"error": {"code", "message"}}` with its status.
 

@@ -1,4 +1,5 @@
-//! End to end over HTTP against the real binary: the spec's worked examples (§3.6), restarts,
+//! End to end over HTTP against the real binary: the worked example (the checkpoints of
+//! README.md's walk with curl, five fingerprints) against reference values, restarts,
 //! deduplication, deltas, idempotency, eviction and the selection strategies.
 
 use crate::common::*;
@@ -18,7 +19,7 @@ async fn example_codebook(c: &reqwest::Client, s: &Server, name: &str, extra: Va
 }
 
 #[tokio::test]
-async fn worked_example_scores_and_selection_match_the_spec() {
+async fn worked_example_scores_and_selection_match_the_reference_values() {
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path());
     let c = client();
@@ -103,7 +104,7 @@ async fn worked_example_scores_and_selection_match_the_spec() {
 }
 
 #[tokio::test]
-async fn worked_example_merges_match_the_spec_for_every_method() {
+async fn worked_example_merges_match_the_reference_values_for_every_method() {
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path());
     let c = client();
@@ -490,7 +491,7 @@ async fn capacity_evicts_the_oldest_or_the_lowest_leverage_entry() {
 }
 
 #[tokio::test]
-async fn strategies_recent_random_kmeanspp_and_explicit_select_as_specified() {
+async fn strategies_recent_random_kmeanspp_and_explicit_select_as_documented() {
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path());
     let c = client();

@@ -348,7 +348,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         json!(sent)
     );
     // (The merge counters are recorded by the producer after its last piece, so they may lag
-    // the client by a moment; tests/observability.rs waits for them.)
+    // the client by a moment; the `observability` tests wait for them.)
     assert!(stats["server"]["codemerge_merges_total"].is_u64());
     let out = cm(&s, d, 0, &["stats"]);
     assert!(

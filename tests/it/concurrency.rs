@@ -1,4 +1,4 @@
-//! Many writers into one codebook while readers merge and query it (spec §5): seqs stay unique
+//! Many writers into one codebook while readers merge and query it: seqs stay unique
 //! and gap-free, no entry is lost, every merge answers a valid file whose selection existed,
 //! and every leverage answer is one consistent state (n never shrinks, seqs in order).
 

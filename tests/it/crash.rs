@@ -1,4 +1,4 @@
-//! Crash test (spec §5): the real binary under load from several clients (uploads with shared
+//! Crash test: the real binary under load from several clients (uploads with shared
 //! tensors, delta uploads, deletes, merges, capacity eviction) is `kill -9`ed at random moments
 //! and restarted on the same data directory, many times. After every restart:
 //! - every acknowledged entry is there, its checkpoint byte-identical to what was sent (delta

@@ -1,4 +1,4 @@
-//! Faults (spec §5, §6): a full disk answers 507 and loses nothing; a corrupted chunk is caught
+//! Faults: a full disk answers 507 and loses nothing; a corrupted chunk is caught
 //! by its hash and never served; a client that hangs up mid-download or mid-merge stops the
 //! server's work and leaves no pin behind.
 

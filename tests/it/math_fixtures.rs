@@ -1,5 +1,5 @@
 //! Checks `codemerge::math` against the independent float64 references written by
-//! `scripts/gen_math_fixtures.py` (numpy, and exact rationals for the badly scaled leverage
+//! `tests/fixtures/math/generate.py` (numpy, and exact rationals for the badly scaled leverage
 //! cases), plus property tests of invariants that hold for any input.
 
 use codemerge::math::dtype::{load, store, FloatDtype};
@@ -119,7 +119,7 @@ fn merge_in_chunks(
 }
 
 #[test]
-fn merges_match_float64_reference_within_spec_tolerance() {
+fn merges_match_float64_reference_within_the_merge_tolerance() {
     let cases: Cases<MergeCase> = serde_json::from_str(&fixture("merge.json")).unwrap();
     assert_eq!(cases.cases.len(), 64);
     for c in &cases.cases {
@@ -150,6 +150,8 @@ fn merges_match_float64_reference_within_spec_tolerance() {
             let mut got = vec![0.0; n];
             load(dtype, &out, &mut got).unwrap();
             for (e, (&m, &x)) in got.iter().zip(&c.exact).enumerate() {
+                // The merge tolerance (the one tests/e2e/e2e_test.py and docs/PERFORMANCE.md's
+                // mergekit comparison use).
                 let tol = match dtype {
                     FloatDtype::F32 | FloatDtype::F64 => 1e-6 * (max_in + x.abs()),
                     FloatDtype::F16 | FloatDtype::BF16 => ulp(dtype, x),
@@ -160,7 +162,7 @@ fn merges_match_float64_reference_within_spec_tolerance() {
                     c.name
                 );
                 // f64 arithmetic and one rounding: F32 results are within half an f32 ulp
-                // (plus f64 noise), far tighter than the spec asks.
+                // (plus f64 noise), far tighter than the tolerance above.
                 if dtype == FloatDtype::F32 {
                     let half_ulp = (x as f32).abs().max(f32::MIN_POSITIVE) as f64 * 2f64.powi(-24);
                     assert!(

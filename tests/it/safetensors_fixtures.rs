@@ -1,4 +1,4 @@
-//! Files written by the Python `safetensors` package (scripts/gen_safetensors_fixtures.py) read
+//! Files written by the Python `safetensors` package (tests/fixtures/safetensors/generate.py) read
 //! with codemerge's StreamReader: names, dtypes, shapes, metadata and leading values must match
 //! tests/fixtures/safetensors/expected.json.
 

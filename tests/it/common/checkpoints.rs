@@ -52,8 +52,9 @@ pub fn read_f32(file: &[u8], name: &str) -> Vec<f32> {
         .collect()
 }
 
-/// The spec's worked-example checkpoints (§3.6) and base, one tensor `w`, plus an integer
-/// tensor `steps` that is copied, never merged.
+/// The worked example's checkpoints and base (the numbers of README.md's walk with curl), one
+/// tensor `w`, plus an integer tensor `steps` that is copied, never merged; and five
+/// fingerprints.
 pub const W: [[f32; 6]; 3] = [
     [1.0, -1.0, 1.0, 0.5, 2.0, -1.5],
     [0.0, -0.25, 1.5, -0.5, 2.0, -0.5],

@@ -1,4 +1,4 @@
-//! Shared by the `tests/safetensors_*.rs` integration tests: a sink that records everything a
+//! For the `safetensors_*` tests: a sink that records everything a
 //! `StreamReader` hands it and checks the callback order the `TensorSink` contract promises.
 
 use codemerge::safetensors::{
