@@ -60,9 +60,25 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     let tmp = tempfile::tempdir().unwrap();
     let s = Server::start(&tmp.path().join("data"));
     let d = tmp.path();
+    create_twice(&s, d);
+    let (base, ckpts) = push_base_and_three_entries(&s, d);
+    list(&s, d);
+    show_and_push_back(&s, d);
+    pull(&s, d, &base, &ckpts);
+    let delta = push_a_delta(&s, d, &base);
+    merge(&s, d).await;
+    // The base, the three entries, entry 1 twice more (the keyed retry and the push back from
+    // `show`) and the delta.
+    let sent =
+        base.len() + ckpts.iter().map(Vec::len).sum::<usize>() + 2 * ckpts[0].len() + delta.len();
+    stats(&s, d, sent);
+    remove(&s, d);
+}
 
+/// `create`, and the same again: the second says the codebook exists with this config.
+fn create_twice(s: &Server, d: &Path) {
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -76,7 +92,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     );
     assert_eq!(out.stdout.trim(), "created codebook ex");
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -89,18 +105,22 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         ],
     );
     assert_eq!(out.stdout.trim(), "codebook ex exists with this config");
+}
 
+/// Writes the base and three checkpoints to `d` and pushes them (the fingerprint as a comma
+/// list, a JSON array file and a JSON object file), then retries entry 1 with its key.
+fn push_base_and_three_entries(s: &Server, d: &Path) -> (Vec<u8>, Vec<Vec<u8>>) {
     let base = base_checkpoint();
     std::fs::write(d.join("base.safetensors"), &base).unwrap();
     let ckpts: Vec<Vec<u8>> = (0..3).map(example_checkpoint).collect();
     for (i, c) in ckpts.iter().enumerate() {
         std::fs::write(d.join(format!("step{i}.safetensors")), c).unwrap();
     }
-    cm(&s, d, 0, &["push", "ex", "base.safetensors", "--base"]);
+    cm(s, d, 0, &["push", "ex", "base.safetensors", "--base"]);
 
     // A fingerprint as a comma list, as a JSON array file, and as `show --fingerprint` prints it.
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -118,7 +138,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     assert!(out.stdout.starts_with("entry 1 of ex: "), "{}", out.stdout);
     std::fs::write(d.join("fp2.json"), "[0, 1, 1]").unwrap();
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -133,7 +153,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     assert_eq!(out.json()["seq"], json!(2));
     std::fs::write(d.join("fp3.json"), r#"{"fingerprint": [2, 1, 0]}"#).unwrap();
     cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -146,7 +166,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     );
     // A retried push with the same key returns the first entry and stores nothing.
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -165,8 +185,12 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         out.stdout.trim(),
         "entry 1 of ex (already pushed with this key; nothing stored)"
     );
+    (base, ckpts)
+}
 
-    let out = cm(&s, d, 0, &["ls"]);
+/// `ls` (codebooks, in text and JSON) and `ls ex` (entries, and a page of them).
+fn list(s: &Server, d: &Path) {
+    let out = cm(s, d, 0, &["ls"]);
     let row = out
         .stdout
         .lines()
@@ -174,10 +198,10 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         .expect("a row for ex");
     assert_eq!(row.split_whitespace().nth(1), Some("3"), "{row}");
     assert_eq!(
-        cm(&s, d, 0, &["ls", "--json"]).json()["codebooks"][0]["stats"]["entries"],
+        cm(s, d, 0, &["ls", "--json"]).json()["codebooks"][0]["stats"]["entries"],
         json!(3)
     );
-    let out = cm(&s, d, 0, &["ls", "ex"]);
+    let out = cm(s, d, 0, &["ls", "ex"]);
     let seqs: Vec<&str> = out
         .stdout
         .lines()
@@ -195,7 +219,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         out.stdout
     );
     let page = cm(
-        &s,
+        s,
         d,
         0,
         &["ls", "ex", "--after", "1", "--limit", "1", "--json"],
@@ -203,18 +227,22 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     .json();
     assert_eq!(page["entries"].as_array().unwrap().len(), 1);
     assert_eq!(page["entries"][0]["seq"], json!(2));
+}
 
-    let shown = cm(&s, d, 0, &["show", "ex", "1", "--fingerprint"]).json();
+/// `show` an entry and a codebook; what `show --fingerprint` prints pushes back as a
+/// fingerprint file.
+fn show_and_push_back(s: &Server, d: &Path) {
+    let shown = cm(s, d, 0, &["show", "ex", "1", "--fingerprint"]).json();
     assert_eq!(shown["fingerprint"], json!([1.0, 0.0, 2.0]));
     assert_eq!(shown["metadata"], json!({"frame": 100}));
     assert_eq!(
-        cm(&s, d, 0, &["show", "ex"]).json()["config"]["fingerprint_dim"],
+        cm(s, d, 0, &["show", "ex"]).json()["config"]["fingerprint_dim"],
         json!(3)
     );
     // What `show --fingerprint` prints can be pushed back as a fingerprint file.
     std::fs::write(d.join("shown.json"), shown.to_string()).unwrap();
     let again = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -233,29 +261,33 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         json!(0),
         "the same checkpoint is deduplicated"
     );
+}
 
-    // Downloads are byte for byte what was uploaded; the default names follow the server's.
-    cm(&s, d, 0, &["pull", "ex", "2", "-o", "got2.safetensors"]);
+/// Downloads are byte for byte what was uploaded; the default names follow the server's.
+fn pull(s: &Server, d: &Path, base: &[u8], ckpts: &[Vec<u8>]) {
+    cm(s, d, 0, &["pull", "ex", "2", "-o", "got2.safetensors"]);
     assert_eq!(std::fs::read(d.join("got2.safetensors")).unwrap(), ckpts[1]);
     std::fs::remove_file(d.join("base.safetensors")).unwrap();
-    let out = cm(&s, d, 0, &["pull", "ex", "base"]);
+    let out = cm(s, d, 0, &["pull", "ex", "base"]);
     assert!(
         out.stdout.starts_with("wrote base.safetensors"),
         "{}",
         out.stdout
     );
     assert_eq!(std::fs::read(d.join("base.safetensors")).unwrap(), base);
-    cm(&s, d, 0, &["pull", "ex", "3"]);
+    cm(s, d, 0, &["pull", "ex", "3"]);
     assert_eq!(
         std::fs::read(d.join("entry-3.safetensors")).unwrap(),
         ckpts[2]
     );
+}
 
-    // A delta push: only `w`, the rest inherited from the base.
+/// A delta push: only `w`, the rest inherited from the base. Returns the delta.
+fn push_a_delta(s: &Server, d: &Path, base: &[u8]) -> Vec<u8> {
     let delta = safetensors_file(&[f32_tensor("w", &W[2])]);
     std::fs::write(d.join("delta.safetensors"), &delta).unwrap();
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -271,7 +303,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     );
     let seq = out.json()["seq"].as_u64().unwrap().to_string();
     cm(
-        &s,
+        s,
         d,
         0,
         &["pull", "ex", &seq, "-o", "delta-full.safetensors"],
@@ -279,15 +311,18 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     let full = std::fs::read(d.join("delta-full.safetensors")).unwrap();
     assert_eq!(read_f32(&full, "w"), W[2]);
     let st = safetensors::SafeTensors::deserialize(&full).unwrap();
-    let base_st = safetensors::SafeTensors::deserialize(&base).unwrap();
+    let base_st = safetensors::SafeTensors::deserialize(base).unwrap();
     assert_eq!(
         st.tensor("steps").unwrap().data(),
         base_st.tensor("steps").unwrap().data()
     );
+    delta
+}
 
-    // The merge file is the one the server's GET form gives for the same selection.
+/// The merge file is the one the server's GET form gives for the same selection.
+async fn merge(s: &Server, d: &Path) {
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &[
@@ -326,7 +361,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         .collect();
     assert_close(&read_f32(&merged, "w"), &w, 1e-6);
     let out = cm(
-        &s,
+        s,
         d,
         0,
         &["merge", "ex", "-k", "2", "-o", "top2.safetensors"],
@@ -337,12 +372,13 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
         "{}",
         out.stdout
     );
+}
 
-    // Stats: the codebook's figures and the server's counters (every checkpoint byte sent).
-    let stats = cm(&s, d, 0, &["stats", "--json"]).json();
+/// Stats: the codebook's figures and the server's counters (`sent`: every checkpoint byte
+/// pushed).
+fn stats(s: &Server, d: &Path, sent: usize) {
+    let stats = cm(s, d, 0, &["stats", "--json"]).json();
     assert_eq!(stats["codebooks"][0]["stats"]["entries"], json!(5));
-    let sent =
-        base.len() + ckpts.iter().map(Vec::len).sum::<usize>() + 2 * ckpts[0].len() + delta.len();
     assert_eq!(
         stats["server"]["codemerge_uploaded_bytes_total"],
         json!(sent)
@@ -350,28 +386,30 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     // (The merge counters are recorded by the producer after its last piece, so they may lag
     // the client by a moment; the `observability` tests wait for them.)
     assert!(stats["server"]["codemerge_merges_total"].is_u64());
-    let out = cm(&s, d, 0, &["stats"]);
+    let out = cm(s, d, 0, &["stats"]);
     assert!(
         out.stdout.contains("(all)") && out.stdout.contains("saved by deduplication"),
         "{}",
         out.stdout
     );
+}
 
-    // Removing: an entry, then (only with --yes) the codebook.
+/// Removing: an entry, then (only with --yes) the codebook.
+fn remove(s: &Server, d: &Path) {
     assert_eq!(
-        cm(&s, d, 0, &["rm", "ex", "2"]).stdout.trim(),
+        cm(s, d, 0, &["rm", "ex", "2"]).stdout.trim(),
         "removed entry 2 of ex"
     );
-    let out = cm(&s, d, 1, &["show", "ex", "2"]);
+    let out = cm(s, d, 1, &["show", "ex", "2"]);
     assert!(
         out.stderr.contains("entry_not_found") && out.stderr.contains("HTTP 404"),
         "{}",
         out.stderr
     );
-    cm(&s, d, 2, &["rm", "ex"]);
-    cm(&s, d, 0, &["rm", "ex", "--yes"]);
+    cm(s, d, 2, &["rm", "ex"]);
+    cm(s, d, 0, &["rm", "ex", "--yes"]);
     assert_eq!(
-        cm(&s, d, 0, &["ls", "--json"]).json()["codebooks"],
+        cm(s, d, 0, &["ls", "--json"]).json()["codebooks"],
         json!([])
     );
 }
