@@ -98,6 +98,13 @@ struct Ctx {
     merges_ok: AtomicU64,
 }
 
+impl Ctx {
+    /// Whether the kill has begun: a request failing now has an unknown outcome.
+    fn dying(&self) -> bool {
+        self.killing.load(Ordering::SeqCst)
+    }
+}
+
 fn tensor_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -121,8 +128,7 @@ fn parse_tensors(file: &[u8]) -> Result<Tensors, String> {
 async fn run_client(ctx: Arc<Ctx>, base: String, me: usize, seed: u64) -> Result<(), String> {
     let c = client();
     let mut rng = StdRng::seed_from_u64(seed);
-    let dead = |ctx: &Ctx| ctx.killing.load(Ordering::SeqCst);
-    while !dead(&ctx) {
+    while !ctx.dying() {
         let book = BOOKS[rng.gen_range(0..BOOKS.len())];
         let op = rng.gen_range(0..100);
         let own: Vec<(u64, u64)> = {
@@ -132,148 +138,205 @@ async fn run_client(ctx: Arc<Ctx>, base: String, me: usize, seed: u64) -> Result
                 .filter(|(id, _)| m.sent[id].owner == me)
                 .collect()
         };
-        if op < 15 || own.len() > OWN_MAX {
-            // Delete one of this client's entries.
-            let Some(&(id, seq)) = own.get(rng.gen_range(0..own.len().max(1))) else {
-                continue;
-            };
-            ctx.model.lock().unwrap().sent.get_mut(&id).unwrap().deleted = Deleted::Unknown;
-            let r = c
-                .delete(format!("{base}/v1/codebooks/{book}/entries/{seq}"))
-                .send()
-                .await;
-            let mut m = ctx.model.lock().unwrap();
-            let s = m.sent.get_mut(&id).unwrap();
-            match r.map(|r| r.status().as_u16()) {
-                Ok(204) => s.deleted = Deleted::Yes,
-                // Evicted meanwhile (the upload that did it says so, or is unanswered).
-                Ok(404) if book == "capped" => {}
-                Ok(st) => return Err(format!("DELETE {book}/{seq} answered {st}")),
-                Err(_) if dead(&ctx) => break,
-                Err(e) => return Err(format!("DELETE {book}/{seq} failed while alive: {e}")),
-            }
+        let step = if op < 15 || own.len() > OWN_MAX {
+            delete_one(&ctx, &c, &base, book, &own, &mut rng).await?
         } else if op < 30 {
-            // A merge of the top 3: must answer a valid file while the server lives.
-            let r = c
-                .post(format!("{base}/v1/codebooks/{book}/merge"))
-                .json(&json!({"k": 3}))
-                .send()
-                .await;
-            let r = match r {
-                Ok(r) => r,
-                Err(_) if dead(&ctx) => break,
-                Err(e) => return Err(format!("merge failed while alive: {e}")),
-            };
-            match r.status().as_u16() {
-                200 => match r.bytes().await {
-                    Ok(body) => {
-                        parse_tensors(&body).map_err(|e| format!("merged file invalid: {e}"))?;
-                        ctx.merges_ok.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(_) if dead(&ctx) => break,
-                    Err(e) => return Err(format!("merge body cut while alive: {e}")),
-                },
-                409 => {} // empty codebook
-                st => return Err(format!("merge answered {st}")),
-            }
+            merge_top_3(&ctx, &c, &base, book).await?
         } else {
-            // An upload: full (a shared backbone, so chunks dedupe) or a delta on a live entry.
-            let id = ctx.next_id.fetch_add(1, Ordering::SeqCst);
-            let fingerprint: Vec<f32> = (0..DIM).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
-            let head: Vec<f32> = (0..64).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
-            let head_t = f32_tensor("head", &head);
-            let parent = if op < 45 {
-                let m = ctx.model.lock().unwrap();
-                let live = m.live(book);
-                live.get(rng.gen_range(0..live.len().max(1)))
-                    .map(|&(pid, pseq)| (pseq, m.sent[&pid].tensors.clone()))
-            } else {
-                None
-            };
-            let (file, raw, tensors, parent_seq) = match parent {
-                Some((pseq, mut tensors)) => {
-                    let file = safetensors_file(&[head_t]);
-                    tensors.insert(
-                        "head".into(),
-                        (safetensors::Dtype::F32, vec![64], tensor_bytes(&head)),
-                    );
-                    (file, None, tensors, Some(pseq))
-                }
-                None => {
-                    let bb = &ctx.backbones[rng.gen_range(0..ctx.backbones.len())];
-                    let ts = [
-                        f32_tensor("backbone", bb),
-                        head_t,
-                        i64_tensor("steps", &[id as i64, 7]),
-                    ];
-                    let file = safetensors_file(&ts);
-                    (file.clone(), Some(file), tensors_of(&ts), None)
-                }
-            };
-            let mut form: Form =
-                entry_form(&fingerprint, file).text("metadata", json!({"id": id}).to_string());
-            if let Some(p) = parent_seq {
-                form = form.text("parent", p.to_string());
-            }
-            ctx.model.lock().unwrap().sent.insert(
-                id,
-                Sent {
-                    book,
-                    owner: me,
-                    raw,
-                    tensors,
-                    fingerprint,
-                    fate: Fate::Unknown,
-                    deleted: Deleted::No,
-                },
-            );
-            ctx.model.lock().unwrap().unknown_uploads.insert(book);
-            let r = c
-                .post(format!("{base}/v1/codebooks/{book}/entries"))
-                .multipart(form)
-                .send()
-                .await;
-            let answer = match r {
-                Ok(r) => {
-                    let st = r.status().as_u16();
-                    match r.json::<serde_json::Value>().await {
-                        Ok(v) => Ok((st, v)),
-                        Err(e) => Err(e),
-                    }
-                }
-                Err(e) => Err(e),
-            };
-            let mut m = ctx.model.lock().unwrap();
-            match answer {
-                Ok((201, v)) => {
-                    let seq = v["seq"].as_u64().ok_or("201 without a seq")?;
-                    m.sent.get_mut(&id).unwrap().fate = Fate::Acked(seq);
-                    let evicted: Vec<u64> = v["evicted"]
-                        .as_array()
-                        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
-                        .unwrap_or_default();
-                    if !evicted.is_empty() && book != "capped" {
-                        return Err(format!("{book} has no capacity but evicted {evicted:?}"));
-                    }
-                    for s in m.sent.values_mut() {
-                        if s.book == book
-                            && matches!(s.fate, Fate::Acked(q) if evicted.contains(&q))
-                        {
-                            s.deleted = Deleted::Yes;
-                        }
-                    }
-                }
-                // The parent was deleted or evicted meanwhile.
-                Ok((422, _)) if parent_seq.is_some() => {
-                    m.sent.get_mut(&id).unwrap().fate = Fate::Absent
-                }
-                Ok((st, v)) => return Err(format!("upload to {book} answered {st}: {v}")),
-                Err(_) if dead(&ctx) => break,
-                Err(e) => return Err(format!("upload failed while alive: {e}")),
-            }
+            // A delta on a live entry, or a full upload.
+            upload_one(&ctx, &c, &base, book, me, op < 45, &mut rng).await?
+        };
+        if step == Step::ServerGone {
+            break;
         }
     }
     Ok(())
+}
+
+/// What a client does after one operation.
+#[derive(PartialEq)]
+enum Step {
+    Next,
+    /// The request failed because the server is being killed.
+    ServerGone,
+}
+
+/// Deletes one of this client's entries (`own`), if it has any.
+async fn delete_one(
+    ctx: &Ctx,
+    c: &reqwest::Client,
+    base: &str,
+    book: &str,
+    own: &[(u64, u64)],
+    rng: &mut StdRng,
+) -> Result<Step, String> {
+    let Some(&(id, seq)) = own.get(rng.gen_range(0..own.len().max(1))) else {
+        return Ok(Step::Next);
+    };
+    ctx.model.lock().unwrap().sent.get_mut(&id).unwrap().deleted = Deleted::Unknown;
+    let r = c
+        .delete(format!("{base}/v1/codebooks/{book}/entries/{seq}"))
+        .send()
+        .await;
+    let mut m = ctx.model.lock().unwrap();
+    let s = m.sent.get_mut(&id).unwrap();
+    match r.map(|r| r.status().as_u16()) {
+        Ok(204) => s.deleted = Deleted::Yes,
+        // Evicted meanwhile (the upload that did it says so, or is unanswered).
+        Ok(404) if book == "capped" => {}
+        Ok(st) => return Err(format!("DELETE {book}/{seq} answered {st}")),
+        Err(_) if ctx.dying() => return Ok(Step::ServerGone),
+        Err(e) => return Err(format!("DELETE {book}/{seq} failed while alive: {e}")),
+    }
+    Ok(Step::Next)
+}
+
+/// A merge of the top 3: must answer a valid file while the server lives.
+async fn merge_top_3(
+    ctx: &Ctx,
+    c: &reqwest::Client,
+    base: &str,
+    book: &str,
+) -> Result<Step, String> {
+    let r = c
+        .post(format!("{base}/v1/codebooks/{book}/merge"))
+        .json(&json!({"k": 3}))
+        .send()
+        .await;
+    let r = match r {
+        Ok(r) => r,
+        Err(_) if ctx.dying() => return Ok(Step::ServerGone),
+        Err(e) => return Err(format!("merge failed while alive: {e}")),
+    };
+    match r.status().as_u16() {
+        200 => match r.bytes().await {
+            Ok(body) => {
+                parse_tensors(&body).map_err(|e| format!("merged file invalid: {e}"))?;
+                ctx.merges_ok.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(_) if ctx.dying() => return Ok(Step::ServerGone),
+            Err(e) => return Err(format!("merge body cut while alive: {e}")),
+        },
+        409 => {} // empty codebook
+        st => return Err(format!("merge answered {st}")),
+    }
+    Ok(Step::Next)
+}
+
+/// An upload: full (a shared backbone, so chunks dedupe) or, with `delta` and a live entry to
+/// be its parent, only a new head. Recorded in the model before it is sent, settled by its
+/// answer.
+async fn upload_one(
+    ctx: &Ctx,
+    c: &reqwest::Client,
+    base: &str,
+    book: &'static str,
+    me: usize,
+    delta: bool,
+    rng: &mut StdRng,
+) -> Result<Step, String> {
+    let id = ctx.next_id.fetch_add(1, Ordering::SeqCst);
+    let (sent, form, parent_seq) = new_upload(ctx, book, me, id, delta, rng);
+    {
+        let mut m = ctx.model.lock().unwrap();
+        m.sent.insert(id, sent);
+        m.unknown_uploads.insert(book);
+    }
+    let r = c
+        .post(format!("{base}/v1/codebooks/{book}/entries"))
+        .multipart(form)
+        .send()
+        .await;
+    let answer = match r {
+        Ok(r) => {
+            let st = r.status().as_u16();
+            r.json::<serde_json::Value>().await.map(|v| (st, v))
+        }
+        Err(e) => Err(e),
+    };
+    let mut m = ctx.model.lock().unwrap();
+    match answer {
+        Ok((201, v)) => {
+            let seq = v["seq"].as_u64().ok_or("201 without a seq")?;
+            m.sent.get_mut(&id).unwrap().fate = Fate::Acked(seq);
+            let evicted: Vec<u64> = v["evicted"]
+                .as_array()
+                .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+                .unwrap_or_default();
+            if !evicted.is_empty() && book != "capped" {
+                return Err(format!("{book} has no capacity but evicted {evicted:?}"));
+            }
+            for s in m.sent.values_mut() {
+                if s.book == book && matches!(s.fate, Fate::Acked(q) if evicted.contains(&q)) {
+                    s.deleted = Deleted::Yes;
+                }
+            }
+        }
+        // The parent was deleted or evicted meanwhile.
+        Ok((422, _)) if parent_seq.is_some() => m.sent.get_mut(&id).unwrap().fate = Fate::Absent,
+        Ok((st, v)) => return Err(format!("upload to {book} answered {st}: {v}")),
+        Err(_) if ctx.dying() => return Ok(Step::ServerGone),
+        Err(e) => return Err(format!("upload failed while alive: {e}")),
+    }
+    Ok(Step::Next)
+}
+
+/// A new upload with a random fingerprint and head: what the model records of it (its fate
+/// unknown), its form, and its parent's seq when it is a delta.
+fn new_upload(
+    ctx: &Ctx,
+    book: &'static str,
+    me: usize,
+    id: u64,
+    delta: bool,
+    rng: &mut StdRng,
+) -> (Sent, Form, Option<u64>) {
+    let fingerprint: Vec<f32> = (0..DIM).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    let head: Vec<f32> = (0..64).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+    let head_t = f32_tensor("head", &head);
+    let parent = if delta {
+        let m = ctx.model.lock().unwrap();
+        let live = m.live(book);
+        live.get(rng.gen_range(0..live.len().max(1)))
+            .map(|&(pid, pseq)| (pseq, m.sent[&pid].tensors.clone()))
+    } else {
+        None
+    };
+    let (file, raw, tensors, parent_seq) = match parent {
+        Some((pseq, mut tensors)) => {
+            let file = safetensors_file(&[head_t]);
+            tensors.insert(
+                "head".into(),
+                (safetensors::Dtype::F32, vec![64], tensor_bytes(&head)),
+            );
+            (file, None, tensors, Some(pseq))
+        }
+        None => {
+            let bb = &ctx.backbones[rng.gen_range(0..ctx.backbones.len())];
+            let ts = [
+                f32_tensor("backbone", bb),
+                head_t,
+                i64_tensor("steps", &[id as i64, 7]),
+            ];
+            let file = safetensors_file(&ts);
+            (file.clone(), Some(file), tensors_of(&ts), None)
+        }
+    };
+    let mut form: Form =
+        entry_form(&fingerprint, file).text("metadata", json!({"id": id}).to_string());
+    if let Some(p) = parent_seq {
+        form = form.text("parent", p.to_string());
+    }
+    let sent = Sent {
+        book,
+        owner: me,
+        raw,
+        tensors,
+        fingerprint,
+        fate: Fate::Unknown,
+        deleted: Deleted::No,
+    };
+    (sent, form, parent_seq)
 }
 
 /// Checks every promise against a freshly restarted server and settles unknown outcomes.
@@ -284,133 +347,187 @@ async fn check(ctx: &Ctx, s: &Server, cycle: usize) {
     let mut present_tensors: BTreeSet<[u8; 32]> = BTreeSet::new();
     let mut present_total = 0usize;
     for book in BOOKS {
-        let (st, list) = get_json(&c, s, &format!("/v1/codebooks/{book}/entries?limit=1000")).await;
-        assert_eq!(st, 200, "cycle {cycle}: list {book}");
-        assert!(list["next"].is_null(), "fewer than 1000 entries expected");
-        let mut present: BTreeMap<u64, u64> = BTreeMap::new(); // seq -> id
-        for e in list["entries"].as_array().unwrap() {
-            let seq = e["seq"].as_u64().unwrap();
-            let id = e["metadata"]["id"]
-                .as_u64()
-                .expect("every entry carries its id");
-            present.insert(seq, id);
-        }
-        if book == "capped" {
-            assert!(
-                present.len() <= CAPACITY,
-                "cycle {cycle}: {book} is over its capacity: {}",
-                present.len()
-            );
-        }
+        let present = list_present(&c, s, book, cycle).await;
         // What is there is what was sent, whole.
         for (&seq, &id) in &present {
             let sent = m.sent.get_mut(&id).unwrap_or_else(|| {
                 panic!("cycle {cycle}: entry {seq} of {book} has an id nobody sent")
             });
-            assert_eq!(sent.book, book);
-            match sent.fate {
-                Fate::Acked(q) => assert_eq!(q, seq, "cycle {cycle}: entry id {id} changed seq"),
-                Fate::Unknown => sent.fate = Fate::Acked(seq),
-                Fate::Absent => panic!("cycle {cycle}: a rejected (or earlier absent) upload {id} is in {book} as {seq}"),
-            }
-            assert_ne!(
-                sent.deleted,
-                Deleted::Yes,
-                "cycle {cycle}: deleted entry {book}/{seq} is back"
-            );
-            sent.deleted = Deleted::No;
-            let body = c
-                .get(s.url(&format!("/v1/codebooks/{book}/entries/{seq}/checkpoint")))
-                .send()
-                .await
-                .unwrap();
-            assert_eq!(
-                body.status().as_u16(),
-                200,
-                "cycle {cycle}: download {book}/{seq}"
-            );
-            let body = body.bytes().await.unwrap().to_vec();
-            match &sent.raw {
-                Some(raw) => assert!(
-                    body == *raw,
-                    "cycle {cycle}: {book}/{seq} is not byte-identical to its upload"
-                ),
-                None => assert_eq!(
-                    parse_tensors(&body).expect("a valid file"),
-                    sent.tensors,
-                    "cycle {cycle}: delta entry {book}/{seq} differs from parent + delta"
-                ),
-            }
-            let (_, fp) = get_json(
-                &c,
-                s,
-                &format!("/v1/codebooks/{book}/entries/{seq}/fingerprint"),
-            )
-            .await;
-            let got: Vec<f32> = serde_json::from_value(fp["fingerprint"].clone()).unwrap();
-            assert_eq!(
-                got, sent.fingerprint,
-                "cycle {cycle}: fingerprint of {book}/{seq}"
-            );
+            check_present_entry(&c, s, book, seq, id, sent, cycle).await;
             for (_, _, data) in sent.tensors.values() {
                 present_tensors.insert(*blake3::hash(data).as_bytes());
             }
         }
         present_total += present.len();
-        // What was promised is there.
-        let present_ids: BTreeSet<u64> = present.values().copied().collect();
-        let may_evict = book == "capped" && m.unknown_uploads.contains(book);
-        for (id, sent) in m.sent.iter_mut().filter(|(_, s)| s.book == book) {
-            if present_ids.contains(id) {
-                continue;
-            }
-            match (sent.fate, sent.deleted) {
-                (Fate::Acked(seq), Deleted::No) => {
-                    assert!(
-                        may_evict,
-                        "cycle {cycle}: acknowledged entry {book}/{seq} (id {id}) is lost"
-                    );
-                    sent.deleted = Deleted::Yes;
-                }
-                (Fate::Acked(_), Deleted::Unknown) => sent.deleted = Deleted::Yes,
-                (Fate::Unknown, _) => sent.fate = Fate::Absent,
-                _ => {}
-            }
-        }
-        // Scores: a from-scratch f64 computation on the fingerprints sent, in seq order.
-        let (st, lev) = get_json(&c, s, &format!("/v1/codebooks/{book}/leverage")).await;
-        if present.is_empty() {
-            continue;
-        }
-        assert_eq!(st, 200, "cycle {cycle}: leverage of {book}: {lev}");
-        let z: Vec<f32> = present
-            .values()
-            .flat_map(|id| m.sent[id].fingerprint.clone())
-            .collect();
-        let params = LeverageParams {
-            lambda: 0.5,
-            normalization: Normalization::Rows,
-            center: false,
-            top_k: 5,
-        };
-        let want = exact_scores(&z, present.len(), DIM, &params).unwrap();
-        let got = lev["scores"].as_array().unwrap();
-        assert_eq!(got.len(), present.len());
-        for ((g, w), seq) in got.iter().zip(&want).zip(present.keys()) {
-            assert_eq!(g["seq"].as_u64(), Some(*seq));
-            let g = g["score"].as_f64().unwrap();
-            assert!(
-                (g - w).abs() <= 1e-6 * w.abs().max(1e-12),
-                "cycle {cycle}: score of {book}/{seq}: {g} vs {w}"
-            );
-        }
+        settle_the_missing(&mut m, book, &present, cycle);
+        check_scores(&c, s, &m, book, &present, cycle).await;
     }
     m.unknown_uploads.clear();
     *ctx.model.lock().unwrap() = m;
-    // No orphans: every tensor chunk belongs to a present entry (tensors here are under the
-    // 4 MiB chunk size, so a tensor is one chunk named by its hash); the other files are one
-    // manifest per entry plus a few shared ones: every full upload has the same header (same
-    // shapes), every delta the same rewritten one, both codebooks the same schema.
+    check_no_orphans(s, &present_tensors, present_total, cycle);
+}
+
+/// The entries of `book` after the restart, seq -> the id their metadata carries; a capped
+/// book within its capacity.
+async fn list_present(
+    c: &reqwest::Client,
+    s: &Server,
+    book: &str,
+    cycle: usize,
+) -> BTreeMap<u64, u64> {
+    let (st, list) = get_json(c, s, &format!("/v1/codebooks/{book}/entries?limit=1000")).await;
+    assert_eq!(st, 200, "cycle {cycle}: list {book}");
+    assert!(list["next"].is_null(), "fewer than 1000 entries expected");
+    let mut present: BTreeMap<u64, u64> = BTreeMap::new(); // seq -> id
+    for e in list["entries"].as_array().unwrap() {
+        let seq = e["seq"].as_u64().unwrap();
+        let id = e["metadata"]["id"]
+            .as_u64()
+            .expect("every entry carries its id");
+        present.insert(seq, id);
+    }
+    if book == "capped" {
+        assert!(
+            present.len() <= CAPACITY,
+            "cycle {cycle}: {book} is over its capacity: {}",
+            present.len()
+        );
+    }
+    present
+}
+
+/// A present entry was sent (and not rejected or deleted), and downloads whole: byte for byte,
+/// or tensor for tensor for a delta, with its fingerprint exact. Settles its fate.
+async fn check_present_entry(
+    c: &reqwest::Client,
+    s: &Server,
+    book: &str,
+    seq: u64,
+    id: u64,
+    sent: &mut Sent,
+    cycle: usize,
+) {
+    assert_eq!(sent.book, book);
+    match sent.fate {
+        Fate::Acked(q) => assert_eq!(q, seq, "cycle {cycle}: entry id {id} changed seq"),
+        Fate::Unknown => sent.fate = Fate::Acked(seq),
+        Fate::Absent => panic!(
+            "cycle {cycle}: a rejected (or earlier absent) upload {id} is in {book} as {seq}"
+        ),
+    }
+    assert_ne!(
+        sent.deleted,
+        Deleted::Yes,
+        "cycle {cycle}: deleted entry {book}/{seq} is back"
+    );
+    sent.deleted = Deleted::No;
+    let body = c
+        .get(s.url(&format!("/v1/codebooks/{book}/entries/{seq}/checkpoint")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        body.status().as_u16(),
+        200,
+        "cycle {cycle}: download {book}/{seq}"
+    );
+    let body = body.bytes().await.unwrap().to_vec();
+    match &sent.raw {
+        Some(raw) => assert!(
+            body == *raw,
+            "cycle {cycle}: {book}/{seq} is not byte-identical to its upload"
+        ),
+        None => assert_eq!(
+            parse_tensors(&body).expect("a valid file"),
+            sent.tensors,
+            "cycle {cycle}: delta entry {book}/{seq} differs from parent + delta"
+        ),
+    }
+    let (_, fp) = get_json(
+        c,
+        s,
+        &format!("/v1/codebooks/{book}/entries/{seq}/fingerprint"),
+    )
+    .await;
+    let got: Vec<f32> = serde_json::from_value(fp["fingerprint"].clone()).unwrap();
+    assert_eq!(
+        got, sent.fingerprint,
+        "cycle {cycle}: fingerprint of {book}/{seq}"
+    );
+}
+
+/// What was promised is there: an acknowledged entry of `book` missing after the restart is
+/// lost unless an unanswered upload may have evicted it; unknown outcomes that are missing are
+/// settled as absent or deleted.
+fn settle_the_missing(m: &mut Model, book: &str, present: &BTreeMap<u64, u64>, cycle: usize) {
+    let present_ids: BTreeSet<u64> = present.values().copied().collect();
+    let may_evict = book == "capped" && m.unknown_uploads.contains(book);
+    for (id, sent) in m.sent.iter_mut().filter(|(_, s)| s.book == book) {
+        if present_ids.contains(id) {
+            continue;
+        }
+        match (sent.fate, sent.deleted) {
+            (Fate::Acked(seq), Deleted::No) => {
+                assert!(
+                    may_evict,
+                    "cycle {cycle}: acknowledged entry {book}/{seq} (id {id}) is lost"
+                );
+                sent.deleted = Deleted::Yes;
+            }
+            (Fate::Acked(_), Deleted::Unknown) => sent.deleted = Deleted::Yes,
+            (Fate::Unknown, _) => sent.fate = Fate::Absent,
+            _ => {}
+        }
+    }
+}
+
+/// Scores: a from-scratch f64 computation on the fingerprints sent, in seq order.
+async fn check_scores(
+    c: &reqwest::Client,
+    s: &Server,
+    m: &Model,
+    book: &str,
+    present: &BTreeMap<u64, u64>,
+    cycle: usize,
+) {
+    let (st, lev) = get_json(c, s, &format!("/v1/codebooks/{book}/leverage")).await;
+    if present.is_empty() {
+        return;
+    }
+    assert_eq!(st, 200, "cycle {cycle}: leverage of {book}: {lev}");
+    let z: Vec<f32> = present
+        .values()
+        .flat_map(|id| m.sent[id].fingerprint.clone())
+        .collect();
+    let params = LeverageParams {
+        lambda: 0.5,
+        normalization: Normalization::Rows,
+        center: false,
+        top_k: 5,
+    };
+    let want = exact_scores(&z, present.len(), DIM, &params).unwrap();
+    let got = lev["scores"].as_array().unwrap();
+    assert_eq!(got.len(), present.len());
+    for ((g, w), seq) in got.iter().zip(&want).zip(present.keys()) {
+        assert_eq!(g["seq"].as_u64(), Some(*seq));
+        let g = g["score"].as_f64().unwrap();
+        assert!(
+            (g - w).abs() <= 1e-6 * w.abs().max(1e-12),
+            "cycle {cycle}: score of {book}/{seq}: {g} vs {w}"
+        );
+    }
+}
+
+/// No orphans: every tensor chunk belongs to a present entry (tensors here are under the
+/// 4 MiB chunk size, so a tensor is one chunk named by its hash); the other files are one
+/// manifest per entry plus a few shared ones: every full upload has the same header (same
+/// shapes), every delta the same rewritten one, both codebooks the same schema.
+fn check_no_orphans(
+    s: &Server,
+    present_tensors: &BTreeSet<[u8; 32]>,
+    present_total: usize,
+    cycle: usize,
+) {
     let files: BTreeSet<[u8; 32]> = chunk_files(&s.data_dir)
         .iter()
         .map(|p| {
@@ -423,7 +540,7 @@ async fn check(ctx: &Ctx, s: &Server, cycle: usize) {
         missing, 0,
         "cycle {cycle}: tensor chunks of present entries are missing"
     );
-    let others = files.difference(&present_tensors).count();
+    let others = files.difference(present_tensors).count();
     assert!(
         others <= present_total + 2 * BOOKS.len() + 2,
         "cycle {cycle}: {others} chunk files that no present tensor needs, for {present_total} entries: orphans"
