@@ -14,6 +14,7 @@
 //! `scripts/crash_loop.sh` runs long ones.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -631,7 +632,11 @@ async fn acknowledged_writes_survive_kill_9_and_cut_off_ones_are_whole_or_absent
     );
     assert!(acked > cycles, "the clients got work done between kills");
 
-    // Everything deleted: nothing may be left in the chunk store.
+    delete_everything_and_find_nothing_left(&c, s, dir.path()).await;
+}
+
+/// Everything deleted: nothing may be left in the chunk store, also after a restart.
+async fn delete_everything_and_find_nothing_left(c: &reqwest::Client, s: Server, dir: &Path) {
     for book in BOOKS {
         let r = c
             .delete(s.url(&format!("/v1/codebooks/{book}")))
@@ -641,15 +646,15 @@ async fn acknowledged_writes_survive_kill_9_and_cut_off_ones_are_whole_or_absent
         assert_eq!(r.status().as_u16(), 204);
     }
     assert_eq!(
-        chunk_files(dir.path()),
+        chunk_files(dir),
         Vec::<std::path::PathBuf>::new(),
         "orphan chunks after deleting everything"
     );
     let data_dir = s.data_dir.clone();
     s.kill9();
     let s = Server::start(&data_dir);
-    assert!(chunk_files(dir.path()).is_empty());
-    let (_, list) = get_json(&c, &s, "/v1/codebooks").await;
+    assert!(chunk_files(dir).is_empty());
+    let (_, list) = get_json(c, &s, "/v1/codebooks").await;
     assert_eq!(
         list["codebooks"].as_array().map(|a| a.len()),
         Some(0),

@@ -76,29 +76,13 @@ async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
     create(&c, &s, "small", json!({"fingerprint_dim": 3})).await;
     let floats = 64 * 1024; // 256 KiB per checkpoint, each one unique
     let mut stored: Vec<(&str, u64, Vec<u8>)> = Vec::new();
-    let mut refused = None;
-    for i in 0..200 {
-        let ck = unique_checkpoint(i, floats);
-        let (st, body) = upload(
-            &c,
-            &s,
-            "full",
-            entry_form(&[i as f32, 1.0, 0.0], ck.clone()),
-        )
-        .await;
-        match st {
-            201 => stored.push(("full", body["seq"].as_u64().unwrap(), ck)),
-            507 => {
-                assert_eq!(body["error"]["code"], "insufficient_storage", "{body}");
-                refused = Some(i);
-                break;
-            }
-            other => panic!(
-                "upload {i} answered {other}: {body}; log: {:?}",
-                s.log.lock().unwrap()
-            ),
-        }
-    }
+    let big = Filler {
+        book: "full",
+        first: 0,
+        floats,
+        fingerprint_tail: [1.0, 0.0],
+    };
+    let refused = fill_until_507(&c, &s, &big, 200, &mut stored).await;
     eprintln!("stored {} entries before 507", stored.len());
     let refused = refused.expect("the 8 MiB disk filled up and an upload answered 507");
     assert!(
@@ -107,29 +91,15 @@ async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
     );
     // Then small ones, until the last bytes are gone too: here the index (sled) rather than
     // a chunk file may be the write that finds the disk full.
-    let mut small_refused = false;
-    for i in 0..5000 {
-        let ck = unique_checkpoint(10_000 + i, 16);
-        let (st, body) = upload(
-            &c,
-            &s,
-            "small",
-            entry_form(&[i as f32, 0.0, 1.0], ck.clone()),
-        )
-        .await;
-        match st {
-            201 => stored.push(("small", body["seq"].as_u64().unwrap(), ck)),
-            507 => {
-                assert_eq!(body["error"]["code"], "insufficient_storage", "{body}");
-                small_refused = true;
-                break;
-            }
-            other => panic!(
-                "small upload {i} answered {other}: {body}; log: {:?}",
-                s.log.lock().unwrap()
-            ),
-        }
-    }
+    let small = Filler {
+        book: "small",
+        first: 10_000,
+        floats: 16,
+        fingerprint_tail: [0.0, 1.0],
+    };
+    let small_refused = fill_until_507(&c, &s, &small, 5000, &mut stored)
+        .await
+        .is_some();
     eprintln!("stored {} entries before the second 507", stored.len());
     assert!(small_refused, "small uploads also fill the disk");
     let count =
@@ -148,18 +118,7 @@ async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
         "the refused upload left no staged chunk"
     );
     // Everything acknowledged before is intact, and the server still answers.
-    for (book, seq, ck) in &stored {
-        let got = c
-            .get(s.url(&format!("/v1/codebooks/{book}/entries/{seq}/checkpoint")))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(got.status().as_u16(), 200);
-        assert!(
-            got.bytes().await.unwrap() == ck[..],
-            "entry {book}/{seq} changed"
-        );
-    }
+    check_intact(&c, &s, &stored, "on a full disk").await;
     for book in ["full", "small"] {
         let (st, lev) = get_json(&c, &s, &format!("/v1/codebooks/{book}/leverage")).await;
         assert_eq!(st, 200, "{lev}");
@@ -189,15 +148,64 @@ async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
         let (_, cb) = get_json(&c, &s, &format!("/v1/codebooks/{book}")).await;
         assert_eq!(cb["stats"]["entries"], count(book, &stored));
     }
-    for (book, seq, ck) in &stored {
+    check_intact(&c, &s, &stored, "after the restart").await;
+}
+
+/// Unique checkpoints for one codebook: upload `i` holds `floats` values made from `first + i`,
+/// with the fingerprint `[i, fingerprint_tail]`.
+struct Filler {
+    book: &'static str,
+    first: usize,
+    floats: usize,
+    fingerprint_tail: [f32; 2],
+}
+
+/// Uploads `f`'s checkpoints until one answers 507 `insufficient_storage` (at most `tries`),
+/// keeping the acknowledged ones in `stored`; returns the refused upload's index.
+async fn fill_until_507(
+    c: &reqwest::Client,
+    s: &Server,
+    f: &Filler,
+    tries: usize,
+    stored: &mut Vec<(&'static str, u64, Vec<u8>)>,
+) -> Option<usize> {
+    for i in 0..tries {
+        let ck = unique_checkpoint(f.first + i, f.floats);
+        let [y, z] = f.fingerprint_tail;
+        let (st, body) = upload(c, s, f.book, entry_form(&[i as f32, y, z], ck.clone())).await;
+        match st {
+            201 => stored.push((f.book, body["seq"].as_u64().unwrap(), ck)),
+            507 => {
+                assert_eq!(body["error"]["code"], "insufficient_storage", "{body}");
+                return Some(i);
+            }
+            other => panic!(
+                "{} upload {i} answered {other}: {body}; log: {:?}",
+                f.book,
+                s.log.lock().unwrap()
+            ),
+        }
+    }
+    None
+}
+
+/// Every stored checkpoint downloads byte for byte.
+async fn check_intact(
+    c: &reqwest::Client,
+    s: &Server,
+    stored: &[(&str, u64, Vec<u8>)],
+    when: &str,
+) {
+    for (book, seq, ck) in stored {
         let got = c
             .get(s.url(&format!("/v1/codebooks/{book}/entries/{seq}/checkpoint")))
             .send()
             .await
             .unwrap();
+        assert_eq!(got.status().as_u16(), 200, "entry {book}/{seq} {when}");
         assert!(
             got.bytes().await.unwrap() == ck[..],
-            "entry {seq} changed after the restart"
+            "entry {book}/{seq} changed {when}"
         );
     }
 }

@@ -25,43 +25,7 @@ async fn metrics_count_uploaded_stored_and_deduplicated_bytes_merges_and_latency
     assert_eq!(value(&before, "codemerge_merges_total"), 0.0);
     assert_eq!(value(&before, "codemerge_merge_cache_hits_total"), 0.0);
 
-    let (st, first) = upload(&c, &s, "m", entry_form(&FP[0], ckpt.clone())).await;
-    assert_eq!(st, 201, "{first}");
-    let after_first = scrape(&c, &s).await;
-    assert_eq!(
-        value(&after_first, "codemerge_uploaded_bytes_total"),
-        ckpt.len() as f64,
-        "the uploaded counter moves by the checkpoint's bytes"
-    );
-    assert_eq!(
-        value(&after_first, "codemerge_stored_bytes_total"),
-        first["stored_bytes"].as_f64().unwrap()
-    );
-
-    // The same checkpoint again: nothing new is stored, all of it is saved by deduplication.
-    let (st, second) = upload(&c, &s, "m", entry_form(&FP[1], ckpt.clone())).await;
-    assert_eq!(st, 201, "{second}");
-    assert_eq!(second["stored_bytes"], json!(0));
-    let after_second = scrape(&c, &s).await;
-    assert_eq!(
-        value(&after_second, "codemerge_uploaded_bytes_total"),
-        2.0 * ckpt.len() as f64
-    );
-    assert_eq!(
-        value(&after_second, "codemerge_stored_bytes_total"),
-        value(&after_first, "codemerge_stored_bytes_total")
-    );
-    assert_eq!(
-        value(&after_second, "codemerge_dedup_saved_bytes_total")
-            - value(&after_first, "codemerge_dedup_saved_bytes_total"),
-        second["logical_bytes"].as_f64().unwrap()
-    );
-    // One codebook, nothing deleted: what was stored is what the codebook holds.
-    let (_, cb) = get_json(&c, &s, "/v1/codebooks/m").await;
-    assert_eq!(
-        value(&after_second, "codemerge_stored_bytes_total"),
-        cb["stats"]["stored_bytes"].as_f64().unwrap()
-    );
+    upload_one_checkpoint_twice(&c, &s, &ckpt).await;
 
     // A rejected upload still counts as received, and in the histogram under its own status.
     // The checkpoint part comes first so that all of it is read before the fingerprint fails.
@@ -82,15 +46,7 @@ async fn metrics_count_uploaded_stored_and_deduplicated_bytes_merges_and_latency
     assert_eq!(r.status(), 200);
     let merged = r.bytes().await.unwrap();
 
-    // The merge's producer records after its last piece; the client can see the body first.
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let text = loop {
-        let text = scrape(&c, &s).await;
-        if value(&text, "codemerge_merges_total") == 1.0 || Instant::now() > deadline {
-            break text;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    };
+    let text = scrape_once_the_merge_is_counted(&c, &s).await;
     assert_eq!(value(&text, "codemerge_merges_total"), 1.0);
     assert_eq!(
         value(&text, "codemerge_merged_bytes_total"),
@@ -102,31 +58,91 @@ async fn metrics_count_uploaded_stored_and_deduplicated_bytes_merges_and_latency
         3.0 * ckpt.len() as f64
     );
 
-    // Three uploads: 201, 201, 422; the histogram counts all three.
+    check_the_upload_histogram(&text);
+    check_the_codebook_gauges(&text);
+}
+
+/// Two uploads of one checkpoint: the first stores it, the second stores nothing and all of it
+/// is saved by deduplication; the byte counters move by exactly that.
+async fn upload_one_checkpoint_twice(c: &reqwest::Client, s: &Server, ckpt: &[u8]) {
+    let (st, first) = upload(c, s, "m", entry_form(&FP[0], ckpt.to_vec())).await;
+    assert_eq!(st, 201, "{first}");
+    let after_first = scrape(c, s).await;
+    assert_eq!(
+        value(&after_first, "codemerge_uploaded_bytes_total"),
+        ckpt.len() as f64,
+        "the uploaded counter moves by the checkpoint's bytes"
+    );
+    assert_eq!(
+        value(&after_first, "codemerge_stored_bytes_total"),
+        first["stored_bytes"].as_f64().unwrap()
+    );
+
+    // The same checkpoint again.
+    let (st, second) = upload(c, s, "m", entry_form(&FP[1], ckpt.to_vec())).await;
+    assert_eq!(st, 201, "{second}");
+    assert_eq!(second["stored_bytes"], json!(0));
+    let after_second = scrape(c, s).await;
+    assert_eq!(
+        value(&after_second, "codemerge_uploaded_bytes_total"),
+        2.0 * ckpt.len() as f64
+    );
+    assert_eq!(
+        value(&after_second, "codemerge_stored_bytes_total"),
+        value(&after_first, "codemerge_stored_bytes_total")
+    );
+    assert_eq!(
+        value(&after_second, "codemerge_dedup_saved_bytes_total")
+            - value(&after_first, "codemerge_dedup_saved_bytes_total"),
+        second["logical_bytes"].as_f64().unwrap()
+    );
+    // One codebook, nothing deleted: what was stored is what the codebook holds.
+    let (_, cb) = get_json(c, s, "/v1/codebooks/m").await;
+    assert_eq!(
+        value(&after_second, "codemerge_stored_bytes_total"),
+        cb["stats"]["stored_bytes"].as_f64().unwrap()
+    );
+}
+
+/// The metrics once the merge is counted: its producer records after its last piece, and the
+/// client can see the body first.
+async fn scrape_once_the_merge_is_counted(c: &reqwest::Client, s: &Server) -> String {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let text = scrape(c, s).await;
+        if value(&text, "codemerge_merges_total") == 1.0 || Instant::now() > deadline {
+            return text;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Three uploads: 201, 201, 422; the histogram counts all three.
+fn check_the_upload_histogram(text: &str) {
     let counted = |status: u16| {
         value(
-            &text,
+            text,
             &format!("codemerge_http_requests_total{{{ENTRIES},status=\"{status}\"}}"),
         )
     };
     assert_eq!((counted(201), counted(422)), (2.0, 1.0));
     assert_eq!(
         value(
-            &text,
+            text,
             &format!("codemerge_http_request_duration_seconds_count{{{ENTRIES}}}")
         ),
         3.0
     );
     assert_eq!(
         value(
-            &text,
+            text,
             &format!("codemerge_http_request_duration_seconds_bucket{{{ENTRIES},le=\"+Inf\"}}")
         ),
         3.0
     );
     assert!(
         value(
-            &text,
+            text,
             &format!("codemerge_http_request_duration_seconds_sum{{{ENTRIES}}}")
         ) > 0.0
     );
@@ -145,25 +161,28 @@ async fn metrics_count_uploaded_stored_and_deduplicated_bytes_merges_and_latency
     // The three /metrics scrapes before this one (at least) are counted too.
     assert!(
         value(
-            &text,
+            text,
             "codemerge_http_request_duration_seconds_count{method=\"GET\",route=\"/metrics\"}"
         ) >= 3.0
     );
+}
 
+/// The codebook's gauges: its entries and the memory its fingerprints take.
+fn check_the_codebook_gauges(text: &str) {
     assert_eq!(
-        value(&text, "codemerge_codebook_entries{codebook=\"m\"}"),
+        value(text, "codemerge_codebook_entries{codebook=\"m\"}"),
         2.0
     );
     assert!(
         value(
-            &text,
+            text,
             "codemerge_codebook_memory_bytes{codebook=\"m\",part=\"fingerprints\"}"
         ) >= (2 * 3 * 4) as f64,
         "two 3-dimensional f32 fingerprints at least"
     );
     assert_eq!(
         value(
-            &text,
+            text,
             "codemerge_codebook_memory_bytes{codebook=\"m\",part=\"engine\"}"
         ),
         0.0,
