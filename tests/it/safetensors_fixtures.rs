@@ -1,14 +1,12 @@
-//! Files written by the Python `safetensors` package (scripts/gen_safetensors_fixtures.py) read
+//! Files written by the Python `safetensors` package (tests/fixtures/safetensors/generate.py) read
 //! with codemerge's StreamReader: names, dtypes, shapes, metadata and leading values must match
 //! tests/fixtures/safetensors/expected.json.
-
-mod safetensors_util;
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use crate::common::sink::stream;
 use codemerge::safetensors::{dtype_size, Limits};
-use safetensors_util::stream;
 use serde::Deserialize;
 
 #[derive(Deserialize)]
