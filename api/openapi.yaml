@@ -1,12 +1,5 @@
-# The codemerge HTTP API, v1. Kept in step with the router by tests/openapi.rs.
-#
-# Layout rules (tests/openapi.rs reads this file with a small block-YAML reader, not a YAML
-# crate; keep to them or the test fails and says which line it could not read):
-# - two spaces per level, no tabs; every sequence is indented two spaces under its key;
-# - block mappings and block sequences only; flow collections ([a, b], {}) only on one line;
-# - a long text is a block scalar (`>-` or `|`), never a plain scalar continued on the next line;
-# - no anchors, aliases or multi-document markers.
-# So `paths:` holds path keys at 2 spaces and method keys at 4 spaces.
+# The codemerge HTTP API, v1. Kept in step with the router by the openapi tests
+# (tests/it/openapi/); api/README.md says what they check and what this file must keep to.
 openapi: 3.1.0
 info:
   title: codemerge

@@ -1,5 +1,5 @@
 //! The bodies of the fuzz targets, shared by `fuzz/fuzz_targets/*` (libFuzzer, via
-//! scripts/fuzz.sh) and `tests/fuzz_replay.rs` (stable, in CI). Each takes arbitrary bytes and
+//! scripts/fuzz.sh) and `tests/it/fuzz_replay.rs` (stable, in CI). Each takes arbitrary bytes and
 //! panics only when an invariant breaks; a panic is the finding.
 #![allow(dead_code)]
 

@@ -9,7 +9,7 @@
 #
 # cargo-fuzz needs a nightly compiler; RUSTC_BOOTSTRAP=1 lets the stable one take its flags.
 # New corpus entries go to fuzz/corpus/T (not committed); a crash is written to fuzz/artifacts/T:
-# copy it into fuzz/regressions/T so that tests/fuzz_replay.rs (in CI) replays it from then on.
+# copy it into fuzz/regressions/T so that tests/it/fuzz_replay.rs (in CI) replays it from then on.
 set -euo pipefail
 cd "$(dirname "$0")/../fuzz"
 seconds="${1:-300}"

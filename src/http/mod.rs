@@ -73,7 +73,7 @@ impl AppState {
     }
 }
 
-/// Every route, as (method, path) in OpenAPI's spelling; `tests/openapi.rs` checks that
+/// Every route, as (method, path) in OpenAPI's spelling; `tests/it/openapi/routes.rs` checks that
 /// `api/openapi.yaml` lists exactly these.
 pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/healthz"),

@@ -3,7 +3,7 @@
 //!
 //! Owns the file format only: the 8-byte little-endian header length, the JSON header, and the
 //! rule that tensor bytes follow contiguously. Validation matches the reference `safetensors`
-//! crate (0.6) — the differential tests in `tests/safetensors_*.rs` hold us to that — with one
+//! crate (0.6) — the differential tests in `tests/it/safetensors_*.rs` hold us to that — with one
 //! deliberate difference: a tensor name that appears twice in the header is rejected (the
 //! reference crate silently keeps the last one).
 //!
