@@ -11,6 +11,7 @@ pub mod merge;
 pub mod projection;
 pub mod rng;
 pub mod select;
+mod simd;
 
 use thiserror::Error;
 

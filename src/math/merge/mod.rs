@@ -1,0 +1,302 @@
+//! The merge rules, applied element by element to chunks of one tensor, and the bounded-memory
+//! trimming that `ties` needs.
+//!
+//! The server streams a tensor in element-aligned pieces and calls [`merge_chunk`] with the K
+//! selected inputs x_1..x_K for the same element range, in selection order, and their weights
+//! w_1..w_K. Per element:
+//!
+//! - `sign_consistent` (the rule of the CodeMerge paper, "CodeMerge: Codebook-Guided Model
+//!   Merging for Robust Test-Time Adaptation in Autonomous Driving", arXiv 2505.16524): each x_i
+//!   votes for its sign class, positive, negative or zero (−0.0 is zero). The class with the
+//!   most votes wins; among classes with equal votes, the one whose first member comes first in
+//!   selection order. A sign wins: the sum of w_i x_i over its members, divided by the sum of
+//!   their w_i with `renormalize` (0 when those weights sum to 0). Zero wins: 0.
+//! - `linear`: the sum of w_i x_i.
+//! - `ties` (TIES-merging with mergekit's semantics), from the base Θ0: δ_i = x_i − Θ0; each
+//!   checkpoint keeps its `density` share of largest |δ| ([`TrimFinder`], [`TrimBand`]); the
+//!   elected sign is that of the sum of the kept w_i δ_i (+ for an exact 0); the result is
+//!   Θ0 + scale · the sum of w_i δ_i over the kept non-zero δ_i of the elected sign, divided by
+//!   the sum of their w_i with `renormalize` (by 1 when those sum to 0). Nothing survives: Θ0
+//!   bit for bit.
+//! - Bit-identical inputs (`sign_consistent`, `linear`): when all K inputs hold the same bits at
+//!   an element, that value comes out exactly, whatever the weights.
+//!
+//! Precision: all sums are f64, rounded once to the tensor's dtype (round-to-nearest-even), so
+//! F32 results are essentially exact whatever the weights. The one exception is the `ties`
+//! difference δ, taken in the dtype's working precision as torch and mergekit do: f32 for F32,
+//! F16 and BF16 (exact for F16/BF16 operands unless their exponents are very far apart, and
+//! then correctly rounded), f64 for F64. Trimming ranks exactly those δ.
+//!
+//! Where things are: `kernels` (the block loops, one per rule), `bits` (how an element is read),
+//! `trim` (the cuts), `crate::math::simd` (the choice of instruction set).
+
+mod bits;
+mod kernels;
+mod trim;
+
+#[cfg(test)]
+mod tests;
+
+pub use trim::{
+    key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimState, TRIM_BUCKETS,
+};
+
+use super::dtype::FloatDtype;
+use super::simd;
+use super::MathError;
+
+/// A merge rule (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Method {
+    /// The paper's rule on the weights themselves.
+    SignConsistent { renormalize: bool },
+    /// Weighted sum.
+    Linear,
+    /// TIES-merging with mergekit's semantics; needs a base.
+    Ties {
+        density: f64,
+        scale: f64,
+        renormalize: bool,
+    },
+}
+
+fn check_density(density: f64) -> Result<(), MathError> {
+    if !(density > 0.0 && density <= 1.0) {
+        return Err(MathError::InvalidParameter {
+            name: "density",
+            value: density.to_string(),
+            expected: "density must be in (0, 1]",
+        });
+    }
+    Ok(())
+}
+
+/// Elements per block: K decoded blocks of f64 and the kernel's scratch stay in L1.
+pub const BLOCK: usize = 256;
+
+/// Elements the kernels handle at once: their accumulators are LANES-wide arrays that LLVM keeps
+/// in vector registers (one zmm of i32, two of f64 with AVX-512) while the inner loop runs over
+/// the K inputs.
+const LANES: usize = 16;
+
+/// Merges one chunk: `inputs` (selection order, equal lengths, element-aligned) with `weights`
+/// into `out`. `base` is needed by `ties`; `trims` (one per input, advanced by this call) is
+/// needed by `ties` with density < 1, and a chunk's pieces must then come in flat order.
+pub fn merge_chunk(
+    dtype: FloatDtype,
+    method: &Method,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    base: Option<&[u8]>,
+    trims: Option<&mut [TrimState]>,
+    out: &mut [u8],
+) -> Result<(), MathError> {
+    check_weights(inputs.len(), weights)?;
+    check_lengths(dtype, inputs, base, out)?;
+    let kernel = Kernel::new(method, inputs.len(), base, trims)?;
+    dispatch(dtype, kernel, inputs, weights, out);
+    Ok(())
+}
+
+/// At least one input, and one finite weight per input.
+fn check_weights(k: usize, weights: &[f64]) -> Result<(), MathError> {
+    if k == 0 {
+        return Err(MathError::InvalidParameter {
+            name: "inputs",
+            value: "0 checkpoints".into(),
+            expected: "a merge needs at least one selected checkpoint",
+        });
+    }
+    if weights.len() != k {
+        return Err(MathError::LengthMismatch {
+            what: "merge weights (one per selected checkpoint)",
+            expected: k,
+            actual: weights.len(),
+        });
+    }
+    if let Some(index) = weights.iter().position(|w| !w.is_finite()) {
+        return Err(MathError::NonFinite {
+            what: "merge weights",
+            index,
+        });
+    }
+    Ok(())
+}
+
+/// The output is a whole number of elements, and every input and the base are as long.
+fn check_lengths(
+    dtype: FloatDtype,
+    inputs: &[&[u8]],
+    base: Option<&[u8]>,
+    out: &[u8],
+) -> Result<(), MathError> {
+    let size = dtype.size();
+    if !out.len().is_multiple_of(size) {
+        return Err(MathError::LengthMismatch {
+            what: "output chunk bytes (a whole number of elements)",
+            expected: out.len() - out.len() % size,
+            actual: out.len(),
+        });
+    }
+    for input in inputs.iter().chain(base.iter()) {
+        if input.len() != out.len() {
+            return Err(MathError::LengthMismatch {
+                what: "merge input chunk bytes (every input, base and output alike)",
+                expected: out.len(),
+                actual: input.len(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The server's procedure for one tensor, on bytes in memory: the trimming cuts over the whole
+/// tensor, then [`merge_chunk`] per chunk of `chunk_elems` elements, each chunk with its own
+/// trim states (as the server's parallel workers have them). For tests and benchmarks; the
+/// server streams the chunks from its store instead.
+pub fn merge_tensor(
+    dtype: FloatDtype,
+    method: &Method,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    base: Option<&[u8]>,
+    chunk_elems: usize,
+) -> Result<Vec<u8>, MathError> {
+    let size = dtype.size();
+    let len = inputs.first().map_or(0, |x| x.len());
+    let step = chunk_elems.max(1) * size;
+    let mut cuts: Vec<(TrimCut, u64)> = match (method, base) {
+        (Method::Ties { density, .. }, Some(base)) if *density < 1.0 => {
+            radix_cuts(dtype, inputs, base, *density, chunk_elems.max(1))?
+                .into_iter()
+                .map(|cut| (cut, 0))
+                .collect()
+        }
+        _ => Vec::new(),
+    };
+    let mut out = vec![0u8; len];
+    for start in (0..len.max(1)).step_by(step) {
+        let end = (start + step).min(len);
+        let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[start..end]).collect();
+        let base = base.map(|b| &b[start..end]);
+        let mut trims = Vec::with_capacity(cuts.len());
+        for ((cut, before), x) in cuts.iter_mut().zip(&ins) {
+            trims.push(cut.state(*before));
+            *before += cut.count_equal(dtype, x, base.ok_or(MathError::MissingBase)?)?;
+        }
+        let trims = (!trims.is_empty()).then_some(&mut trims[..]);
+        merge_chunk(
+            dtype,
+            method,
+            &ins,
+            weights,
+            base,
+            trims,
+            &mut out[start..end],
+        )?;
+    }
+    Ok(out)
+}
+
+/// Each input's trimming cut by the exact radix passes, fed in chunks of `chunk_elems`.
+fn radix_cuts(
+    dtype: FloatDtype,
+    inputs: &[&[u8]],
+    base: &[u8],
+    density: f64,
+    chunk_elems: usize,
+) -> Result<Vec<TrimCut>, MathError> {
+    let size = dtype.size();
+    let (numel, step) = (
+        inputs.first().map_or(0, |x| x.len()) / size,
+        chunk_elems * size,
+    );
+    let mut cuts = Vec::with_capacity(inputs.len());
+    for input in inputs {
+        let mut f = TrimFinder::new(key_bits(dtype), numel as u64, density)?;
+        while f.pass_needed() {
+            for (x, b) in input.chunks(step).zip(base.chunks(step)) {
+                f.feed(dtype, x, b)?;
+            }
+            f.end_pass()?;
+        }
+        cuts.push(f.finish()?);
+    }
+    Ok(cuts)
+}
+
+/// A validated method with what its kernel needs.
+enum Kernel<'a> {
+    SignConsistent {
+        renormalize: bool,
+    },
+    Linear,
+    Ties {
+        base: &'a [u8],
+        trims: Option<&'a mut [TrimState]>,
+        scale: f64,
+        renormalize: bool,
+    },
+}
+
+impl<'a> Kernel<'a> {
+    /// Checks what `method` needs for `k` inputs and takes it.
+    fn new(
+        method: &Method,
+        k: usize,
+        base: Option<&'a [u8]>,
+        trims: Option<&'a mut [TrimState]>,
+    ) -> Result<Kernel<'a>, MathError> {
+        let (density, scale, renormalize) = match *method {
+            Method::SignConsistent { renormalize } => {
+                return Ok(Kernel::SignConsistent { renormalize })
+            }
+            Method::Linear => return Ok(Kernel::Linear),
+            Method::Ties {
+                density,
+                scale,
+                renormalize,
+            } => (density, scale, renormalize),
+        };
+        check_density(density)?;
+        if !scale.is_finite() {
+            return Err(MathError::InvalidParameter {
+                name: "scale",
+                value: scale.to_string(),
+                expected: "scale must be a finite number (default 1.0)",
+            });
+        }
+        let base = base.ok_or(MathError::MissingBase)?;
+        let trims = match trims {
+            Some(t) if t.len() != k => {
+                return Err(MathError::LengthMismatch {
+                    what: "trim states (one per selected checkpoint)",
+                    expected: k,
+                    actual: t.len(),
+                })
+            }
+            Some(t) => Some(t),
+            None if density >= 1.0 => None,
+            None => {
+                return Err(MathError::Protocol(
+                    "ties with density < 1 needs one TrimState per input (from TrimFinder)",
+                ))
+            }
+        };
+        Ok(Kernel::Ties {
+            base,
+            trims,
+            scale,
+            renormalize,
+        })
+    }
+}
+
+simd::dispatch! {
+    /// [`kernels::run`] compiled for AVX-512, AVX2 or the baseline, whichever the CPU has. No
+    /// FMA: every copy does the same operations in the same order and gives the same bits.
+    fn dispatch(dtype: FloatDtype, kernel: Kernel, inputs: &[&[u8]], weights: &[f64], out: &mut [u8]);
+    ["avx512f"] => kernels::run,
+    ["avx2"] => kernels::run,
+    _ => kernels::run,
+}
