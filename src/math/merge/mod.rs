@@ -295,7 +295,13 @@ impl<'a> Kernel<'a> {
 simd::dispatch! {
     /// [`kernels::run`] compiled for AVX-512, AVX2 or the baseline, whichever the CPU has. No
     /// FMA: every copy does the same operations in the same order and gives the same bits.
-    fn dispatch(dtype: FloatDtype, kernel: Kernel, inputs: &[&[u8]], weights: &[f64], out: &mut [u8]);
+    fn dispatch(
+        dtype: FloatDtype,
+        kernel: Kernel,
+        inputs: &[&[u8]],
+        weights: &[f64],
+        out: &mut [u8],
+    );
     ["avx512f"] => kernels::run,
     ["avx2"] => kernels::run,
     _ => kernels::run,

@@ -126,7 +126,13 @@ impl TrimBand {
 
 simd::dispatch! {
     /// The band pass over one chunk, for the best instruction set the CPU has.
-    fn band_collect(band: &TrimBand, dtype: FloatDtype, input: &[u8], base: &[u8], kept: &mut Vec<i64>) -> u64;
+    fn band_collect(
+        band: &TrimBand,
+        dtype: FloatDtype,
+        input: &[u8],
+        base: &[u8],
+        kept: &mut Vec<i64>,
+    ) -> u64;
     ["avx512f"] => band_collect_avx512,
     ["avx2"] => band_collect_by_mask,
     _ => band_collect_by_mask,

@@ -63,7 +63,13 @@ impl TrimPass {
 
 simd::dispatch! {
     /// [`histogram_body`] for the best instruction set the CPU has.
-    fn histogram(pass: &TrimPass, dtype: FloatDtype, input: &[u8], base: &[u8], hist: &mut [u64]);
+    fn histogram(
+        pass: &TrimPass,
+        dtype: FloatDtype,
+        input: &[u8],
+        base: &[u8],
+        hist: &mut [u64],
+    );
     ["avx512f"] => histogram_body,
     ["avx2"] => histogram_body,
     _ => histogram_body,

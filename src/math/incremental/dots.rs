@@ -1,0 +1,94 @@
+//! The one pass over Z that every update makes: dot products of each f32 fingerprint row with
+//! one or two f64 vectors, accumulated in f64.
+//!
+//! Sixteen independent accumulators per row keep two FMA ports busy and let the compiler
+//! vectorise; the order of the sums is fixed. The copy for AVX2 with FMA fuses each multiply
+//! and add (one rounding instead of two), so its results can differ from the baseline's in the
+//! last bits; both are far inside the engine's 1e-9 checks, and a test holds each to a plain
+//! f64 sum.
+
+use crate::math::simd;
+
+simd::dispatch! {
+    /// out[i] = z_i . u for the rows of a row-major f32 block, accumulated in f64: one pass
+    /// over Z.
+    pub fn dot_rows(z: &[f32], d: usize, u: &[f64], out: &mut [f64]);
+    ["avx2", "fma"] => dot_rows_body::<true>,
+    _ => dot_rows_body::<false>,
+}
+
+simd::dispatch! {
+    /// Two dot products per row in the same pass: a[i] = z_i . u, b[i] = z_i . v.
+    pub fn dot_rows2(z: &[f32], d: usize, u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]);
+    ["avx2", "fma"] => dot_rows2_body::<true>,
+    _ => dot_rows2_body::<false>,
+}
+
+const LANES: usize = 16;
+
+#[inline(always)]
+fn madd<const FMA: bool>(acc: f64, x: f64, y: f64) -> f64 {
+    if FMA {
+        x.mul_add(y, acc)
+    } else {
+        acc + x * y
+    }
+}
+
+#[inline(always)]
+pub(super) fn dot_rows_body<const FMA: bool>(z: &[f32], d: usize, u: &[f64], out: &mut [f64]) {
+    assert!(u.len() == d && z.len() == out.len() * d);
+    for (row, o) in z.chunks_exact(d).zip(out.iter_mut()) {
+        let mut acc = [0.0f64; LANES];
+        let rc = row.chunks_exact(LANES);
+        let uc = u.chunks_exact(LANES);
+        let (rt, ut) = (rc.remainder(), uc.remainder());
+        for (r, w) in rc.zip(uc) {
+            for l in 0..LANES {
+                acc[l] = madd::<FMA>(acc[l], r[l] as f64, w[l]);
+            }
+        }
+        let mut s = 0.0;
+        for (r, w) in rt.iter().zip(ut) {
+            s = madd::<FMA>(s, *r as f64, *w);
+        }
+        *o = acc.iter().sum::<f64>() + s;
+    }
+}
+
+#[inline(always)]
+fn dot_rows2_body<const FMA: bool>(
+    z: &[f32],
+    d: usize,
+    u: &[f64],
+    v: &[f64],
+    a: &mut [f64],
+    b: &mut [f64],
+) {
+    assert!(u.len() == d && v.len() == d && z.len() == a.len() * d && a.len() == b.len());
+    const H: usize = LANES / 2;
+    for ((row, oa), ob) in z.chunks_exact(d).zip(a.iter_mut()).zip(b.iter_mut()) {
+        let mut acc_a = [0.0f64; H];
+        let mut acc_b = [0.0f64; H];
+        // Zipped exact chunks, not indexing: no bounds checks, so the loop vectorises.
+        let rc = row.chunks_exact(H);
+        let uc = u.chunks_exact(H);
+        let vc = v.chunks_exact(H);
+        let (rt, ut, vt) = (rc.remainder(), uc.remainder(), vc.remainder());
+        for ((r, wu), wv) in rc.zip(uc).zip(vc) {
+            for l in 0..H {
+                let x = r[l] as f64;
+                acc_a[l] = madd::<FMA>(acc_a[l], x, wu[l]);
+                acc_b[l] = madd::<FMA>(acc_b[l], x, wv[l]);
+            }
+        }
+        let (mut sa, mut sb) = (0.0, 0.0);
+        for ((r, wu), wv) in rt.iter().zip(ut).zip(vt) {
+            let x = *r as f64;
+            sa = madd::<FMA>(sa, x, *wu);
+            sb = madd::<FMA>(sb, x, *wv);
+        }
+        *oa = acc_a.iter().sum::<f64>() + sa;
+        *ob = acc_b.iter().sum::<f64>() + sb;
+    }
+}

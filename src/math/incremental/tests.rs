@@ -1,0 +1,227 @@
+//! The engine against [`exact_scores`] after every operation of random insert/delete
+//! sequences, its forced paths (wide drift, near-singular deletes, caught drift), and the dots.
+
+use super::dots::dot_rows_body;
+use super::*;
+use crate::math::leverage::exact_scores;
+
+fn assert_close(got: f64, want: f64, tol: f64, what: &str) {
+    assert!(
+        (got - want).abs() <= tol * want.abs(),
+        "{what}: got {got}, want {want} (rel {:e})",
+        (got - want).abs() / want.abs()
+    );
+}
+
+#[test]
+fn dot_rows_matches_a_plain_f64_sum_on_both_cpu_paths() {
+    let mut r = Rng::new(3);
+    for d in [1, 7, 16, 37, 64] {
+        let n = 5;
+        let z: Vec<f32> = (0..n * d).map(|_| r.normal() as f32).collect();
+        let u: Vec<f64> = (0..d).map(|_| r.normal()).collect();
+        let v: Vec<f64> = (0..d).map(|_| r.normal()).collect();
+        let want =
+            |w: &[f64], i: usize| -> f64 { (0..d).map(|j| z[i * d + j] as f64 * w[j]).sum() };
+        let (mut a, mut a2, mut b2, mut g) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        dot_rows(&z, d, &u, &mut a);
+        dot_rows2(&z, d, &u, &v, &mut a2, &mut b2);
+        dot_rows_body::<false>(&z, d, &u, &mut g);
+        for i in 0..n {
+            let scale: f64 = (0..d).map(|j| (z[i * d + j] as f64 * u[j]).abs()).sum();
+            for got in [a[i], a2[i], g[i]] {
+                assert!((got - want(&u, i)).abs() <= 1e-14 * scale, "d={d}");
+            }
+            let scale_v: f64 = (0..d).map(|j| (z[i * d + j] as f64 * v[j]).abs()).sum();
+            assert!((b2[i] - want(&v, i)).abs() <= 1e-14 * scale_v);
+        }
+    }
+}
+
+#[test]
+fn best_k_orders_like_top_leverage() {
+    let key = [1.0, 3.0, 3.0, 0.5, 2.0, 3.0];
+    let all: Vec<usize> = (0..key.len()).collect();
+    let seqs: Vec<u64> = (0..key.len() as u64).map(|i| 10 + 3 * i).collect();
+    for k in 1..=key.len() + 1 {
+        let want = crate::math::select::top_leverage(&seqs, &key, k).unwrap();
+        assert_eq!(best_k(&all, &key, k), want, "k={k}");
+    }
+}
+
+/// Random fingerprints, some scaled up so that deleting them is a large, high-leverage
+/// downdate, and some exact duplicates (ties at the cut).
+fn random_row(r: &mut Rng, d: usize, step: usize) -> Vec<f32> {
+    let scale = if step % 7 == 3 { 8.0 } else { 1.0 };
+    (0..d).map(|_| (r.normal() * scale) as f32 + 0.2).collect()
+}
+
+fn check_against_exact(
+    e: &mut Incremental,
+    z: &[f32],
+    n: usize,
+    d: usize,
+    k: usize,
+    tol: f64,
+    what: &str,
+) {
+    let want = exact_scores(z, n, d, e.params()).unwrap();
+    let seqs: Vec<u64> = (0..n as u64).collect();
+    let want_top = crate::math::select::top_leverage(&seqs, &want, k).unwrap();
+    let got_top = e.top(z, n, k).unwrap();
+    assert_eq!(got_top.len(), want_top.len(), "{what}");
+    for (&(i, s), &w) in got_top.iter().zip(&want_top) {
+        // Near-ties may legitimately swap within the tolerance; the scores must still agree.
+        if i != w {
+            assert_close(want[i], want[w], 1e-9, &format!("{what}: order near a tie"));
+        }
+        assert_close(s, want[i], tol, &format!("{what}: top score of row {i}"));
+    }
+    if e.params().normalization == Normalization::TopK {
+        // top_k keeps every score current: compare them all without a rebuild.
+        let rebuilds = e.stats().rebuilds;
+        let all = e.scores(z, n).unwrap();
+        assert_eq!(e.stats().rebuilds, rebuilds);
+        for i in 0..n {
+            assert_close(all[i], want[i], tol, &format!("{what}: score {i}"));
+        }
+    }
+}
+
+fn run_sequence(
+    norm: Normalization,
+    seed: u64,
+    d: usize,
+    steps: usize,
+    tuning: Tuning,
+) -> EngineStats {
+    let mut r = Rng::new(seed);
+    let params = LeverageParams {
+        lambda: 1e-2,
+        normalization: norm,
+        center: false,
+        top_k: 3,
+    };
+    let mut z: Vec<f32> = Vec::new();
+    for step in 0..3 {
+        z.extend(random_row(&mut r, d, step));
+    }
+    let mut n = 3;
+    let mut e = Incremental::new(&z, n, d, &params, tuning).unwrap();
+    for step in 0..steps {
+        let delete = n > 4 && r.below(3) == 0;
+        if delete {
+            // Half the deletes take the current best row: the largest downdates.
+            let i = if r.below(2) == 0 {
+                e.top(&z, n, 1).unwrap()[0].0
+            } else {
+                r.below(n as u64) as usize
+            };
+            let row: Vec<f32> = z.drain(i * d..(i + 1) * d).collect();
+            n -= 1;
+            e.remove(&z, n, i, &row).unwrap();
+        } else {
+            let row = if step % 11 == 5 {
+                z[..d].to_vec()
+            } else {
+                random_row(&mut r, d, step)
+            };
+            z.extend(row);
+            n += 1;
+            e.insert(&z, n).unwrap();
+        }
+        let what = format!("{norm:?} seed {seed} step {step} n {n}");
+        check_against_exact(&mut e, &z, n, d, 3, 1e-9, &what);
+    }
+    e.stats()
+}
+
+#[test]
+fn random_insert_delete_sequences_match_exact_scores_after_every_operation() {
+    for norm in [Normalization::TopK, Normalization::Rows] {
+        for (seed, d) in [(1, 5), (2, 12), (3, 24)] {
+            run_sequence(norm, seed, d, 150, Tuning::default());
+        }
+    }
+}
+
+#[test]
+fn wide_shift_drift_and_rare_refreshes_still_give_exact_top_scores() {
+    // Few rebuilds: the `rows` bounds are wide, many candidates, refinement does the work.
+    let tuning = Tuning {
+        refresh_every: 1000,
+        max_shift_drift: 0.6,
+        ..Tuning::default()
+    };
+    let stats = run_sequence(Normalization::Rows, 9, 10, 200, tuning);
+    assert!(stats.rebuilds < 20, "{stats:?}");
+}
+
+#[test]
+fn a_delete_of_a_row_that_holds_its_direction_alone_rebuilds() {
+    // d = 3, lambda tiny: the third row is the only one along e3, so t = y^T P y ~ 1.
+    let params = LeverageParams {
+        lambda: 1e-9,
+        normalization: Normalization::TopK,
+        center: false,
+        top_k: 2,
+    };
+    let mut z = vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0];
+    let mut e = Incremental::new(&z, 4, 3, &params, Tuning::default()).unwrap();
+    let before = e.stats().rebuilds;
+    let row: Vec<f32> = z.drain(6..9).collect();
+    e.remove(&z, 3, 2, &row).unwrap();
+    assert_eq!(e.stats().rebuilds, before + 1);
+    let want = exact_scores(&z, 3, 3, &params).unwrap();
+    let got = e.scores(&z, 3).unwrap();
+    for i in 0..3 {
+        assert_close(got[i], want[i], 1e-9, "after near-singular delete");
+    }
+}
+
+#[test]
+fn drift_past_the_spot_tolerance_is_caught_and_rebuilt() {
+    let params = LeverageParams {
+        lambda: 1e-2,
+        normalization: Normalization::TopK,
+        center: false,
+        top_k: 3,
+    };
+    let mut r = Rng::new(4);
+    let d = 6;
+    let mut z: Vec<f32> = (0..10 * d).map(|_| r.normal() as f32).collect();
+    let tuning = Tuning {
+        refresh_every: 1,
+        spot_checks: 10,
+        ..Tuning::default()
+    };
+    let mut e = Incremental::new(&z, 10, d, &params, tuning).unwrap();
+    // Corrupt every kept score as drift would; the next refresh must notice.
+    for m in &mut e.m1 {
+        *m *= 1.0 + 1e-6;
+    }
+    let before = e.stats().rebuilds;
+    z.extend((0..d).map(|_| r.normal() as f32));
+    e.insert(&z, 11).unwrap();
+    assert_eq!(e.stats().rebuilds, before + 1);
+    let want = exact_scores(&z, 11, d, &params).unwrap();
+    let got = e.scores(&z, 11).unwrap();
+    for i in 0..11 {
+        assert_close(got[i], want[i], 1e-9, "after drift rebuild");
+    }
+}
+
+#[test]
+fn centred_parameters_are_refused() {
+    let params = LeverageParams {
+        lambda: 1e-2,
+        normalization: Normalization::Rows,
+        center: true,
+        top_k: 3,
+    };
+    assert!(matches!(
+        Incremental::new(&[1.0, 2.0], 1, 2, &params, Tuning::default()),
+        Err(MathError::Protocol(_))
+    ));
+}
