@@ -141,8 +141,9 @@ pub(crate) fn encode(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) {
     }
 }
 
-/// Index of the first NaN or ±inf element, used to reject uploads (spec §6). A trailing partial
-/// element is ignored; the safetensors layer has already checked sizes.
+/// Index of the first NaN or ±inf element, used to reject uploads (api/openapi.yaml,
+/// `non_finite_value`). A trailing partial element is ignored; the safetensors layer has
+/// already checked sizes.
 pub fn first_non_finite(dtype: FloatDtype, bytes: &[u8]) -> Option<usize> {
     // Checked on the bit patterns: an all-ones exponent field means NaN or infinity.
     match dtype {

@@ -1,4 +1,5 @@
-//! Ridge leverage scores (spec §3.2): s_i = z_i^T (Z^T Z / c + lambda I)^{-1} z_i, all in f64.
+//! Ridge leverage scores (docs/leverage.md): s_i = z_i^T (Z^T Z / c + lambda I)^{-1} z_i, all in
+//! f64.
 //!
 //! Two entry points:
 //! - [`exact_scores`]: from scratch, the reference any faster path is checked against;
@@ -260,7 +261,7 @@ impl Gram {
     /// With `center`, the centred Gram is formed as sum z z^T - n mu mu^T. That subtraction loses
     /// about log10(|mu|^2 / smallest centred variance) digits; for fingerprints (random
     /// projections, mean comparable to spread) that is a few digits out of 16, well inside the
-    /// 1e-6 the spec asks, and the tests check it against [`exact_scores`] to 1e-9. A caller with
+    /// 1e-6 the README promises, and the tests check it against [`exact_scores`] to 1e-9. A caller with
     /// fingerprints far from the origin can call [`exact_scores`] instead.
     pub fn scores(
         &self,
@@ -325,7 +326,7 @@ mod tests {
     }
 
     #[test]
-    fn worked_example_of_spec_3_6() {
+    fn worked_example() {
         let cases = [
             (
                 Normalization::Rows,

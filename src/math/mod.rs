@@ -1,5 +1,5 @@
 //! Pure, synchronous maths of codemerge: the pinned PRNG, projections, ridge leverage scores,
-//! selection strategies, dtype conversion and the per-element merge kernels (spec §3).
+//! selection strategies, dtype conversion and the per-element merge kernels.
 //!
 //! This module must never import axum, tokio or sled: it is called by the domain layer with
 //! plain slices and returns plain values or a [`MathError`].

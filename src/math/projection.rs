@@ -1,5 +1,6 @@
-//! Fingerprint projections z = P f (spec §3.1), derived only from (kind, seed, dims) through the
-//! pinned [`Rng`], so the same codebook projects identically forever (pinned by golden vectors).
+//! Fingerprint projections z = P f (the paper's random projection of features), derived only
+//! from (kind, seed, dims) through the pinned [`Rng`], so the same codebook projects identically
+//! forever (pinned by golden vectors).
 //!
 //! - `gaussian`: a stored d' x d f32 matrix, entries N(0, 1/d'); row i is drawn from
 //!   `Rng::stream(seed, i)` so rows can be generated independently.

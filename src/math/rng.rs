@@ -1,6 +1,6 @@
 //! The project's pinned pseudo-random generator. Projections are derived from a codebook's seed
-//! and must be identical forever, on every platform (spec §3.1), so nothing here may come from a
-//! crate whose output can change between versions.
+//! and must be identical forever, on every platform (README, "Projection default"), so nothing
+//! here may come from a crate whose output can change between versions.
 //!
 //! Algorithms (all well known, reproduced from their published reference code):
 //! - seeding: SplitMix64 (Steele, Lea, Flood 2014; Vigna's reference `splitmix64.c`),
@@ -14,7 +14,7 @@
 //! Version 1 of this module is pinned by the golden vectors in its tests; any change to a
 //! sequence is a new projection version.
 
-/// Name and version of the generator, to store next to anything derived from a seed (spec §3.1).
+/// Name and version of the generator, to store next to anything derived from a seed.
 pub const ALGORITHM: &str = "splitmix64-xoshiro256starstar-polar/1";
 
 /// The SplitMix64 increment (2^64 / golden ratio).

@@ -1,4 +1,4 @@
-//! Selection strategies and merge weights (spec §3.3).
+//! Selection strategies and merge weights (api/openapi.yaml, `Strategy` and `WeightsKind`).
 //!
 //! Every strategy takes the entries' `seqs` (ascending, parallel to the scores or fingerprint
 //! rows) and returns indices into `seqs` **in selection order**, which the merge rules depend on.
@@ -205,7 +205,7 @@ mod tests {
 
     #[test]
     fn worked_example_leverage_top_3_and_weights() {
-        // Scores of spec §3.6 (rows), seqs 1..5.
+        // The scores of `leverage::tests::worked_example` (rows), seqs 1..5.
         let seqs = [1, 2, 3, 4, 5];
         let s = [2.285206, 1.449733, 2.032392, 1.143591, 2.840213];
         let sel = top_leverage(&seqs, &s, 3).unwrap();
