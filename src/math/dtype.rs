@@ -5,7 +5,7 @@
 //! `half::bf16::from_f64`: half 2.7 converts through f32 when the CPU has F16C (two roundings:
 //! a value just above a halfway point can land on it and then round to even the wrong way) and
 //! its software fallback truncates the low 32 mantissa bits before rounding (which loses the
-//! sticky bit). [`round_f64_to_small`] does the single rounding on the integer bits instead.
+//! sticky bit). `round_f64_to_small` does the single rounding on the integer bits instead.
 
 use super::MathError;
 

@@ -1,8 +1,9 @@
 //! Pure, synchronous maths of codemerge: the pinned PRNG, projections, ridge leverage scores,
 //! selection strategies, dtype conversion and the per-element merge kernels.
 //!
-//! This module must never import axum, tokio or sled: it is called by the domain layer with
-//! plain slices and returns plain values or a [`MathError`].
+//! This module never imports axum, tokio or sled, nor the crate's `http`, `codebook` or `store`:
+//! it is called by the domain layer with plain slices and returns plain values or a
+//! [`MathError`]. The runtime choice of instruction set for its kernels is `simd`.
 
 pub mod dtype;
 pub mod incremental;

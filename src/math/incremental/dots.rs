@@ -10,7 +10,7 @@
 use crate::math::simd;
 
 simd::dispatch! {
-    /// out[i] = z_i . u for the rows of a row-major f32 block, accumulated in f64: one pass
+    /// `out[i] = z_i · u` for the rows of a row-major f32 block, accumulated in f64: one pass
     /// over Z.
     pub fn dot_rows(z: &[f32], d: usize, u: &[f64], out: &mut [f64]);
     ["avx2", "fma"] => dot_rows_body::<true>,
@@ -18,7 +18,7 @@ simd::dispatch! {
 }
 
 simd::dispatch! {
-    /// Two dot products per row in the same pass: a[i] = z_i . u, b[i] = z_i . v.
+    /// Two dot products per row in the same pass: `a[i] = z_i · u`, `b[i] = z_i · v`.
     pub fn dot_rows2(z: &[f32], d: usize, u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]);
     ["avx2", "fma"] => dot_rows2_body::<true>,
     _ => dot_rows2_body::<false>,

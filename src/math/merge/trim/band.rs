@@ -8,12 +8,12 @@ use crate::math::merge::{check_density, BLOCK, LANES};
 use crate::math::simd;
 use crate::math::MathError;
 
-/// The cut in one pass instead of [`TrimFinder`]'s three or more: a sample of the keys
+/// The cut in one pass instead of [`TrimFinder`](super::TrimFinder)'s three or more: a sample of the keys
 /// estimates where the cut lies; one pass over every element counts the keys above a band
 /// around the estimate and keeps the keys inside it; the cut is then selected among the kept
 /// keys in memory ([`resolve`](Self::resolve)). Exact whatever the sample: when the band
 /// misses the cut (a sample unlike the rest), `resolve` says so and the caller makes the
-/// [`TrimFinder`] passes instead.
+/// [`TrimFinder`](super::TrimFinder) passes instead.
 ///
 /// The band spans the sample's estimate of the cut's rank plus or minus five standard
 /// deviations of a sample quantile (and 16 ranks), so it holds about 10 / sqrt(sample size)
