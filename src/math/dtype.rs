@@ -5,7 +5,7 @@
 //! `half::bf16::from_f64`: half 2.7 converts through f32 when the CPU has F16C (two roundings:
 //! a value just above a halfway point can land on it and then round to even the wrong way) and
 //! its software fallback truncates the low 32 mantissa bits before rounding (which loses the
-//! sticky bit). [`round_f64_to_small`] does the single rounding on the integer bits instead.
+//! sticky bit). `round_f64_to_small` does the single rounding on the integer bits instead.
 
 use super::MathError;
 
@@ -141,8 +141,9 @@ pub(crate) fn encode(dtype: FloatDtype, vals: &[f64], out: &mut [u8]) {
     }
 }
 
-/// Index of the first NaN or ±inf element, used to reject uploads (spec §6). A trailing partial
-/// element is ignored; the safetensors layer has already checked sizes.
+/// Index of the first NaN or ±inf element, used to reject uploads (api/openapi.yaml,
+/// `non_finite_value`). A trailing partial element is ignored; the safetensors layer has
+/// already checked sizes.
 pub fn first_non_finite(dtype: FloatDtype, bytes: &[u8]) -> Option<usize> {
     // Checked on the bit patterns: an all-ones exponent field means NaN or infinity.
     match dtype {
