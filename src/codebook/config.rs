@@ -1,5 +1,6 @@
-//! Codebook configuration: the request a client sends, presets (spec §3.5), defaults, and the
-//! resolved form that is stored and compared ("same config again" means same resolved config).
+//! Codebook configuration: the request a client sends, presets (`Preset` in api/openapi.yaml),
+//! defaults (api/README.md), and the resolved form that is stored and compared ("same config
+//! again" means same resolved config).
 
 use serde::{Deserialize, Serialize};
 

@@ -1,5 +1,7 @@
-//! Leverage reports and selections (spec §3.2–3.3): which entries, in which order, with which
-//! weights. Pure maths lives in `math`; this file maps requests onto it.
+//! Leverage reports and selections: which entries, in which order, with which weights (the
+//! ridge leverage selection of the CodeMerge paper, arXiv 2505.16524, and the other strategies
+//! of `POST .../select` in api/openapi.yaml). Pure maths lives in `math`; this file maps
+//! requests onto it.
 
 use serde::{Deserialize, Serialize};
 
@@ -89,7 +91,7 @@ impl Strategy {
 }
 
 /// The codebook's leverage parameters with a request's overrides. (A request's k changes how
-/// many are selected, not c: spec §3.2.)
+/// many are selected, not c: `GET .../leverage` in api/openapi.yaml.)
 fn params_with(state: &State, o: &LeverageOverrides) -> Result<LeverageParams> {
     let mut p = state.params();
     if let Some(l) = o.lambda {
@@ -202,91 +204,104 @@ pub(crate) fn select_in(
         return Err(Error::Empty(name.to_string()));
     }
     let k = check_k(req.k.unwrap_or(state.record.config.top_k))?;
-    let seqs = state.scores.seqs().to_vec();
-    let uniform = |idx: Vec<usize>| {
-        let w = select::uniform_weights(idx.len());
-        idx.into_iter()
-            .zip(w)
-            .map(|(i, w)| Selected {
-                seq: seqs[i],
-                score: None,
-                weight: w,
-            })
-            .collect::<Vec<_>>()
-    };
     let seed = req.seed.unwrap_or(0);
+    let seqs = state.scores.seqs();
     Ok(match strategy {
-        Strategy::Leverage => {
-            let o = LeverageOverrides {
-                lambda: req.lambda,
-                normalization: req.normalization,
-                center: req.center,
-            };
-            let params = params_with(state, &o)?;
-            let weights = match &req.weights {
-                Some(WeightsSpec::Kind(w)) => *w,
-                _ => state.record.config.weights,
-            };
-            leverage_top(state, &params, k, weights)?
+        Strategy::Leverage => requested_leverage_top(state, req, k)?,
+        Strategy::Recent => uniform(seqs, select::recent(seqs, k)?),
+        Strategy::Random => uniform(seqs, select::random(seqs, k, seed)?),
+        Strategy::KmeansPp => {
+            let (z, d) = (state.scores.z(), state.scores.dim());
+            uniform(seqs, select::kmeans_pp(z, d, seqs, k, seed)?)
         }
-        Strategy::Recent => uniform(select::recent(&seqs, k)?),
-        Strategy::Random => uniform(select::random(&seqs, k, seed)?),
-        Strategy::KmeansPp => uniform(select::kmeans_pp(
-            state.scores.z(),
-            state.scores.dim(),
-            &seqs,
-            k,
-            seed,
-        )?),
-        Strategy::Explicit => {
-            let list = req.seqs.clone().unwrap_or_default();
-            if list.is_empty() {
-                return Err(Error::InvalidParameter(
-                    "strategy `explicit` needs a non-empty `seqs` list".into(),
-                ));
-            }
-            let mut seen = std::collections::HashSet::new();
-            for s in &list {
-                if !state.entries.contains_key(s) {
-                    return Err(Error::EntryNotFound {
-                        codebook: name.to_string(),
-                        seq: *s,
-                    });
-                }
-                if !seen.insert(*s) {
-                    return Err(Error::InvalidParameter(format!(
-                        "seq {s} appears twice in `seqs`"
-                    )));
-                }
-            }
-            let w = match &req.weights {
-                Some(WeightsSpec::List(w)) => {
-                    if w.len() != list.len() {
-                        return Err(Error::InvalidParameter(format!(
-                            "`weights` has {} values for {} seqs; give one weight per seq",
-                            w.len(),
-                            list.len()
-                        )));
-                    }
-                    // Client values: whatever the maths refuses in them is a 422.
-                    select::normalize_weights(w)
-                        .map_err(|e| Error::InvalidParameter(e.to_string()))?
-                }
-                Some(WeightsSpec::Kind(WeightsKind::Leverage)) => {
-                    return Err(Error::InvalidParameter(
-                        "with strategy `explicit`, `weights` is a list of numbers".into(),
-                    ))
-                }
-                _ => select::uniform_weights(list.len()),
-            };
-            list.into_iter()
-                .zip(w)
-                .map(|(seq, weight)| Selected {
-                    seq,
-                    score: None,
-                    weight,
-                })
-                .collect()
-        }
+        Strategy::Explicit => explicit(state, name, req)?,
     })
+}
+
+/// The rows `idx` (into `seqs`) with equal weights and no score.
+fn uniform(seqs: &[u64], idx: Vec<usize>) -> Vec<Selected> {
+    let w = select::uniform_weights(idx.len());
+    idx.into_iter()
+        .zip(w)
+        .map(|(i, w)| Selected {
+            seq: seqs[i],
+            score: None,
+            weight: w,
+        })
+        .collect()
+}
+
+/// Strategy `leverage` with the request's overrides and `weights` kind.
+fn requested_leverage_top(
+    state: &mut State,
+    req: &SelectRequest,
+    k: usize,
+) -> Result<Vec<Selected>> {
+    let o = LeverageOverrides {
+        lambda: req.lambda,
+        normalization: req.normalization,
+        center: req.center,
+    };
+    let params = params_with(state, &o)?;
+    let weights = match &req.weights {
+        Some(WeightsSpec::Kind(w)) => *w,
+        _ => state.record.config.weights,
+    };
+    leverage_top(state, &params, k, weights)
+}
+
+/// Strategy `explicit`: the request's seqs, in its order, each once, with its weights
+/// (normalised) or equal ones.
+fn explicit(state: &State, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
+    let list = req.seqs.clone().unwrap_or_default();
+    if list.is_empty() {
+        return Err(Error::InvalidParameter(
+            "strategy `explicit` needs a non-empty `seqs` list".into(),
+        ));
+    }
+    let mut seen = std::collections::HashSet::new();
+    for s in &list {
+        if !state.entries.contains_key(s) {
+            return Err(Error::EntryNotFound {
+                codebook: name.to_string(),
+                seq: *s,
+            });
+        }
+        if !seen.insert(*s) {
+            return Err(Error::InvalidParameter(format!(
+                "seq {s} appears twice in `seqs`"
+            )));
+        }
+    }
+    let w = explicit_weights(req.weights.as_ref(), list.len())?;
+    Ok(list
+        .into_iter()
+        .zip(w)
+        .map(|(seq, weight)| Selected {
+            seq,
+            score: None,
+            weight,
+        })
+        .collect())
+}
+
+/// The weights of an explicit selection of `n` seqs: a list of one per seq, normalised, or
+/// equal weights.
+fn explicit_weights(weights: Option<&WeightsSpec>, n: usize) -> Result<Vec<f64>> {
+    match weights {
+        Some(WeightsSpec::List(w)) => {
+            if w.len() != n {
+                return Err(Error::InvalidParameter(format!(
+                    "`weights` has {} values for {n} seqs; give one weight per seq",
+                    w.len(),
+                )));
+            }
+            // Client values: whatever the maths refuses in them is a 422.
+            select::normalize_weights(w).map_err(|e| Error::InvalidParameter(e.to_string()))
+        }
+        Some(WeightsSpec::Kind(WeightsKind::Leverage)) => Err(Error::InvalidParameter(
+            "with strategy `explicit`, `weights` is a list of numbers".into(),
+        )),
+        _ => Ok(select::uniform_weights(n)),
+    }
 }

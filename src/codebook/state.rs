@@ -380,7 +380,8 @@ impl Scores {
         Ok(s)
     }
 
-    /// The k best rows (indices into `seqs`) in selection order (spec §3.3) with their scores.
+    /// The k best rows (indices into `seqs`) in selection order (highest score first,
+    /// equal scores larger seq first: `GET .../leverage` in api/openapi.yaml) with their scores.
     /// With the codebook's own parameters this is the engine's O(n d)-ish path; otherwise it
     /// scores every row.
     pub fn top(&mut self, params: &LeverageParams, k: usize) -> Result<Vec<(usize, f64)>> {
