@@ -23,7 +23,7 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::Relaxed};
 
-use super::{parallel, piece_bytes, MergeJob, Piece, TrimScope};
+use super::{piece_bytes, MergeJob, Piece, TrimScope};
 use crate::codebook::{Error, Result};
 use crate::math::dtype::FloatDtype;
 use crate::math::merge::{
@@ -61,6 +61,18 @@ struct Layout {
 
 /// How many keys equal to its input's cut each (unit, input) holds.
 type EqualCounts = HashMap<(usize, usize), u64>;
+
+/// The keys a band pass kept inside each band per (unit, input), with the zeros of chunks
+/// equal to the base's that the band holds but that were not listed.
+type Kept = HashMap<(usize, usize), (Vec<i64>, u64)>;
+
+/// What the band pass found, per finder: keys above the band, and whether it outgrew the
+/// budget (and stopped collecting); per (unit, input): the keys inside the band.
+struct BandKeys {
+    above: HashMap<usize, u64>,
+    kept: Kept,
+    over: Vec<AtomicBool>,
+}
 
 impl MergeJob {
     /// The trim states of every merged piece among `pieces`, one per input, with the cut of
@@ -140,11 +152,29 @@ impl MergeJob {
         cuts: &mut [Option<TrimCut>],
         equal: &mut EqualCounts,
     ) -> Result<()> {
-        let k = self.selected.len();
         let budget = self.svc.limits.trim_memory_bytes / KEY_BYTES as u64;
+        let bands = self.plan_bands(l, density, threads, budget, cuts)?;
+        if bands.iter().all(Option::is_none) {
+            return Ok(());
+        }
+        let keys = self.collect_bands(l, &bands, threads, budget)?;
+        self.resolve_bands(l, &bands, &keys, cuts, equal);
+        Ok(())
+    }
+
+    /// Places a band around each cut the sample cannot decide alone (the ones it can go to
+    /// `cuts`). Bands whose keys the sample says would not fit in the budget (with the ones
+    /// before them) go straight to the radix passes: None.
+    fn plan_bands(
+        &self,
+        l: &Layout,
+        density: f64,
+        threads: usize,
+        budget: u64,
+        cuts: &mut [Option<TrimCut>],
+    ) -> Result<Vec<Option<TrimBand>>> {
+        let k = self.selected.len();
         let mut bands: Vec<Option<TrimBand>> = vec![None; cuts.len()];
-        // Bands whose keys the sample says would not fit in the budget (with the ones before
-        // them) go straight to the radix passes.
         let mut expected = 0.0;
         for (f, mut sample) in self.samples(l, threads, budget)?.into_iter().enumerate() {
             let numel = l.groups[f / k].1;
@@ -161,18 +191,24 @@ impl MergeJob {
                 }
             }
         }
-        if bands.iter().all(Option::is_none) {
-            return Ok(());
-        }
-        // A band whose keys still outgrow the budget stops collecting and falls back.
+        Ok(bands)
+    }
+
+    /// The band pass: the keys above each band and those inside it, per (unit, input). A band
+    /// whose keys still outgrow the budget stops collecting and is marked `over`.
+    fn collect_bands(
+        &self,
+        l: &Layout,
+        bands: &[Option<TrimBand>],
+        threads: usize,
+        budget: u64,
+    ) -> Result<BandKeys> {
+        let k = self.selected.len();
         let used = AtomicUsize::new(0);
         let over: Vec<AtomicBool> = bands.iter().map(|_| AtomicBool::new(false)).collect();
         // Each thread: keys above each band, and the keys inside it per (unit, input) with the
         // unlisted zeros of chunks equal to the base's.
-        type Acc = (
-            HashMap<usize, u64>,
-            HashMap<(usize, usize), (Vec<i64>, u64)>,
-        );
+        type Acc = (HashMap<usize, u64>, Kept);
         let parts = parallel(threads, l.units.len(), Acc::default, |(above, kept), u| {
             let g = l.group_of[u];
             let which: Vec<usize> = (0..k)
@@ -201,29 +237,48 @@ impl MergeJob {
                 Ok(())
             })
         })?;
-        let mut above: HashMap<usize, u64> = HashMap::new();
-        let mut kept: HashMap<(usize, usize), (Vec<i64>, u64)> = HashMap::new();
+        let mut keys = BandKeys {
+            above: HashMap::new(),
+            kept: HashMap::new(),
+            over,
+        };
         for (a, part) in parts {
             for (f, n) in a {
-                *above.entry(f).or_default() += n;
+                *keys.above.entry(f).or_default() += n;
             }
-            kept.extend(part); // one thread per unit
+            keys.kept.extend(part); // one thread per unit
         }
+        Ok(keys)
+    }
+
+    /// Selects each band's cut among its keys (into `cuts`, with the equal counts it found);
+    /// a band that missed its cut or outgrew the budget leaves it None for the radix passes.
+    fn resolve_bands(
+        &self,
+        l: &Layout,
+        bands: &[Option<TrimBand>],
+        keys: &BandKeys,
+        cuts: &mut [Option<TrimCut>],
+        equal: &mut EqualCounts,
+    ) {
+        let k = self.selected.len();
         for (f, band) in bands.iter().enumerate() {
             let Some(band) = band else { continue };
             let (g, i) = (f / k, f % k);
-            let resolved = if over[f].load(Relaxed) {
+            let over = keys.over[f].load(Relaxed);
+            let resolved = if over {
                 None
             } else {
                 let units = l.groups[g].2.clone();
                 let chunks: Vec<(&[i64], u64)> = units
                     .clone()
                     .map(|u| {
-                        kept.get(&(u, i))
+                        keys.kept
+                            .get(&(u, i))
                             .map_or((&[][..], 0), |(v, z)| (&v[..], *z))
                     })
                     .collect();
-                band.resolve(above.get(&f).copied().unwrap_or(0), &chunks)
+                band.resolve(keys.above.get(&f).copied().unwrap_or(0), &chunks)
                     .map(|(cut, counts)| (cut, units.zip(counts)))
             };
             let way = match resolved {
@@ -237,7 +292,7 @@ impl MergeJob {
                     tracing::debug!(
                         tensor = %self.plan[t].name,
                         input = i,
-                        outgrew = over[f].load(Relaxed),
+                        outgrew = over,
                         "trim band missed its cut; radix passes instead"
                     );
                     &self.svc.trim_cuts.passes
@@ -245,7 +300,6 @@ impl MergeJob {
             };
             way.fetch_add(1, Relaxed);
         }
-        Ok(())
     }
 
     /// A sample of each finder's keys, or None for a group of at most [`TRIM_WHOLE`] elements
@@ -356,41 +410,7 @@ impl MergeJob {
                 .iter()
                 .map(|f| f.as_ref().and_then(|f| f.pass().ok()))
                 .collect();
-            // Each thread: one histogram per (group, input) it meets (at most TRIM_BATCH x K).
-            let hists = parallel(
-                threads,
-                l.units.len(),
-                HashMap::<usize, Vec<u64>>::new,
-                |acc, u| {
-                    let g = l.group_of[u];
-                    let which: Vec<usize> =
-                        (0..k).filter(|&i| passes[g * k + i].is_some()).collect();
-                    let (t, j) = l.units[u];
-                    self.each_delta(t, j, l.numel[u], &which, &mut |i, deltas| {
-                        let f = g * k + i;
-                        let pass = passes[f].as_ref().expect("inputs in `which` have a pass");
-                        let hist = acc.entry(f).or_insert_with(|| vec![0; TRIM_BUCKETS]);
-                        match deltas {
-                            Deltas::Piece(dtype, x, b) => {
-                                pass.histogram(dtype, x, b, hist).map(|_| ())
-                            }
-                            Deltas::Zeros(n) => {
-                                pass.zeros(n, hist);
-                                Ok(())
-                            }
-                        }
-                    })
-                },
-            )?;
-            let mut totals: HashMap<usize, Vec<u64>> = HashMap::new();
-            for (f, h) in hists.into_iter().flatten() {
-                match totals.get_mut(&f) {
-                    Some(total) => total.iter_mut().zip(&h).for_each(|(t, x)| *t += x),
-                    None => {
-                        totals.insert(f, h);
-                    }
-                }
-            }
+            let mut totals = self.histograms(l, &passes, threads)?;
             for (f, finder) in finders.iter_mut().enumerate() {
                 let Some(finder) = finder.as_mut().filter(|f| f.pass_needed()) else {
                     continue;
@@ -410,9 +430,66 @@ impl MergeJob {
             .into_iter()
             .filter(|&f| cuts[f].is_some_and(|c| c.needs_equal_counts()))
             .collect();
-        if counting.is_empty() {
-            return Ok(());
+        if !counting.is_empty() {
+            self.count_equal(l, threads, cuts, &counting, equal)?;
         }
+        Ok(())
+    }
+
+    /// One radix pass: the histogram of each finder that has a pass, summed over its group.
+    fn histograms(
+        &self,
+        l: &Layout,
+        passes: &[Option<TrimPass>],
+        threads: usize,
+    ) -> Result<HashMap<usize, Vec<u64>>> {
+        let k = self.selected.len();
+        // Each thread: one histogram per (group, input) it meets (at most TRIM_BATCH x K).
+        let hists = parallel(
+            threads,
+            l.units.len(),
+            HashMap::<usize, Vec<u64>>::new,
+            |acc, u| {
+                let g = l.group_of[u];
+                let which: Vec<usize> = (0..k).filter(|&i| passes[g * k + i].is_some()).collect();
+                let (t, j) = l.units[u];
+                self.each_delta(t, j, l.numel[u], &which, &mut |i, deltas| {
+                    let f = g * k + i;
+                    let pass = passes[f].as_ref().expect("inputs in `which` have a pass");
+                    let hist = acc.entry(f).or_insert_with(|| vec![0; TRIM_BUCKETS]);
+                    match deltas {
+                        Deltas::Piece(dtype, x, b) => pass.histogram(dtype, x, b, hist).map(|_| ()),
+                        Deltas::Zeros(n) => {
+                            pass.zeros(n, hist);
+                            Ok(())
+                        }
+                    }
+                })
+            },
+        )?;
+        let mut totals: HashMap<usize, Vec<u64>> = HashMap::new();
+        for (f, h) in hists.into_iter().flatten() {
+            match totals.get_mut(&f) {
+                Some(total) => total.iter_mut().zip(&h).for_each(|(t, x)| *t += x),
+                None => {
+                    totals.insert(f, h);
+                }
+            }
+        }
+        Ok(totals)
+    }
+
+    /// The counting pass: how many keys equal to its cut each (unit, input) of the finders in
+    /// `counting` holds.
+    fn count_equal(
+        &self,
+        l: &Layout,
+        threads: usize,
+        cuts: &[Option<TrimCut>],
+        counting: &[usize],
+        equal: &mut EqualCounts,
+    ) -> Result<()> {
+        let k = self.selected.len();
         let per = parallel(
             threads,
             l.units.len(),
@@ -510,3 +587,41 @@ enum Deltas<'a> {
 
 /// The callback of [`MergeJob::each_delta`]: input index and what it feeds.
 type DeltaSink<'a> = dyn FnMut(usize, Deltas) -> std::result::Result<(), MathError> + 'a;
+
+/// Folds items 0..n into one accumulator per thread (threads take the next item as they free
+/// up); returns the accumulators.
+fn parallel<A: Send>(
+    threads: usize,
+    n: usize,
+    init: impl Fn() -> A + Sync,
+    step: impl Fn(&mut A, usize) -> Result<()> + Sync,
+) -> Result<Vec<A>> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads.min(n).max(1))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut acc = init();
+                    loop {
+                        let item = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if item >= n {
+                            return Ok(acc);
+                        }
+                        if let Err(e) = step(&mut acc, item) {
+                            // The others stop at their next item.
+                            next.store(n, std::sync::atomic::Ordering::Relaxed);
+                            return Err(e);
+                        }
+                    }
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::Internal("a merge thread panicked".into())))
+            })
+            .collect()
+    })
+}
