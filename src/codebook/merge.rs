@@ -20,7 +20,7 @@ use crate::math::dtype::FloatDtype;
 use crate::math::leverage::Normalization;
 use crate::math::merge::{key_bits, merge_chunk, Method, TrimState};
 use crate::safetensors::build_header;
-use crate::store::{Check, ChunkId, ChunkReader, StoreError};
+use crate::store::{Check, ChunkId, ChunkReader};
 
 mod trim;
 
@@ -133,7 +133,7 @@ impl CheckpointStream {
                 break;
             }
             if let Part::Chunk(id) = p {
-                let b = verified(&self.svc, id)?;
+                let b = self.svc.verified_chunk(id)?;
                 read += b.len();
                 *p = Part::Inline(b);
             }
@@ -146,7 +146,7 @@ impl CheckpointStream {
         for p in &self.parts {
             let b = match p {
                 Part::Inline(b) => b.clone(),
-                Part::Chunk(id) => verified(&self.svc, id)?,
+                Part::Chunk(id) => self.svc.verified_chunk(id)?,
             };
             if !emit(b) {
                 return Ok(());
@@ -693,7 +693,7 @@ impl MergeJob {
         let chunks = self.svc.chunks();
         let (ti, j) = match piece {
             Piece::Copy { tensor, j } => {
-                return Ok(verified(&self.svc, &self.plan[tensor].chunks[0][j])?);
+                return Ok(self.svc.verified_chunk(&self.plan[tensor].chunks[0][j])?);
             }
             Piece::Merge { tensor, j } => (tensor, j),
         };
@@ -748,9 +748,4 @@ impl MergeJob {
         }
         Ok(self.buffers.wrap(out))
     }
-}
-
-/// A whole chunk, hash-checked unless checked recently, without copying it.
-fn verified(svc: &Service, id: &ChunkId) -> std::result::Result<Bytes, StoreError> {
-    ChunkReader::open(svc.chunks(), id, Check::Recent(&svc.recent))?.whole()
 }

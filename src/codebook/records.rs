@@ -42,15 +42,46 @@ pub fn idem_key(name: &str, key: &str) -> Vec<u8> {
 pub fn codebook_ref_key(name: &str, id: &ChunkId) -> Vec<u8> {
     scoped("cr", name, &id.0)
 }
+pub const GLOBAL_REF_PREFIX: &[u8] = b"gr/";
 pub fn global_ref_key(id: &ChunkId) -> Vec<u8> {
-    let mut k = b"gr/".to_vec();
+    let mut k = GLOBAL_REF_PREFIX.to_vec();
     k.extend_from_slice(&id.0);
     k
 }
-pub fn chunk_of_global_ref_key(key: &[u8]) -> Option<ChunkId> {
-    key.strip_prefix(b"gr/".as_slice())
+/// The chunk a reference key names: the 32 bytes after its `prefix` ([`GLOBAL_REF_PREFIX`], or
+/// `scope_prefix("cr", name)`).
+pub fn chunk_of_ref_key(prefix: &[u8], key: &[u8]) -> Option<ChunkId> {
+    key.strip_prefix(prefix)
         .and_then(|r| <[u8; 32]>::try_from(r).ok())
         .map(ChunkId)
+}
+
+/// A record as stored: JSON.
+pub fn json<T: Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).expect("records always serialise")
+}
+
+/// A stored record (`what` names it in the error).
+pub fn parse<T: serde::de::DeserializeOwned>(what: &str, v: &[u8]) -> super::Result<T> {
+    serde_json::from_slice(v).map_err(|e| {
+        super::Error::Store(crate::store::StoreError::Index(format!(
+            "unreadable {what}: {e}"
+        )))
+    })
+}
+
+/// A fingerprint as stored under `fp/` (and as a binary upload part sends it): little-endian
+/// f32 values.
+pub fn f32s_to_le(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The little-endian f32 values of `bytes` (a trailing partial value is ignored).
+pub fn f32s_from_le(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

@@ -20,8 +20,9 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use super::chunks::{load_json_chunk, release, RefDeltas};
 use super::records::*;
-use super::{load_json_chunk, parse, Error, Limits, RefDeltas, Result};
+use super::{Error, Limits, Result};
 use crate::math::incremental::{Incremental, Tuning};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::projection::Projection;
@@ -119,15 +120,7 @@ impl State {
         if let Some(key) = &entry.key {
             ops.push(Op::Delete(idem_key(name, key)));
         }
-        for id in &entry.chunks {
-            let bytes = index
-                .get(&global_ref_key(id))?
-                .and_then(|v| RefCount::decode(&v))
-                .map(|r| r.bytes)
-                .unwrap_or(0);
-            super::add_refs(deltas, [(*id, bytes)], -1);
-        }
-        Ok(())
+        release(index, deltas, &entry.chunks)
     }
 
     /// Drops the fingerprints and leverage state (they stay in the index).
@@ -152,10 +145,7 @@ impl State {
         }
         let mut scores = Scores::new(self.record.config.fingerprint_dim, self.params());
         for ((&seq, _), (_, f)) in self.entries.iter().zip(fps.iter()) {
-            let z: Vec<f32> = f
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
+            let z = f32s_from_le(f);
             scores
                 .insert(seq, &z)
                 .map_err(|e| Error::Internal(format!("codebook `{name}` entry {seq}: {e}")))?;

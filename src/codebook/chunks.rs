@@ -1,0 +1,235 @@
+//! Chunk lifetime: reference counts in the index, pins in memory, and the commit that changes
+//! both sides at once.
+//!
+//! A chunk is kept while a reference count (`cr/` per codebook, `gr/` over all of them, see
+//! `records`) or a pin (an upload writing it, a download or merge reading it) holds it. The last
+//! one to let go deletes the file: [`Service::commit`] for a count that drops to zero, [`Pins`]'s
+//! drop for a pin. What a crash left unreferenced is swept at open ([`Service::sweep`]).
+
+use std::collections::{BTreeMap, HashSet};
+use std::sync::Arc;
+
+use bytes::Bytes;
+
+use super::records::*;
+use super::{Error, Result, Service};
+use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, Index, Op, StoreError};
+
+/// Reference-count changes of one commit, per chunk: (delta, chunk bytes).
+pub(crate) type RefDeltas = BTreeMap<ChunkId, (i64, u64)>;
+
+pub(crate) fn add_refs(
+    d: &mut RefDeltas,
+    chunks: impl IntoIterator<Item = (ChunkId, u64)>,
+    by: i64,
+) {
+    for (id, bytes) in chunks {
+        let e = d.entry(id).or_insert((0, bytes));
+        e.0 += by;
+    }
+}
+
+/// The reference count stored under `key` (none stored: zero).
+fn ref_count(index: &dyn Index, key: &[u8]) -> Result<RefCount> {
+    let stored = index.get(key)?;
+    Ok(stored
+        .and_then(|v| RefCount::decode(&v))
+        .unwrap_or_default())
+}
+
+/// Bytes of chunk `id` as its global reference count records them (0: nothing references it).
+pub(crate) fn referenced_bytes(index: &dyn Index, id: &ChunkId) -> Result<u64> {
+    Ok(ref_count(index, &global_ref_key(id))?.bytes)
+}
+
+/// Adds the release of one reference to each of `ids` (an entry or a base going away).
+pub(crate) fn release(index: &dyn Index, deltas: &mut RefDeltas, ids: &[ChunkId]) -> Result<()> {
+    for id in ids {
+        add_refs(deltas, [(*id, referenced_bytes(index, id)?)], -1);
+    }
+    Ok(())
+}
+
+/// Loads and parses a JSON chunk (manifests, schemas).
+pub(crate) fn load_json_chunk<T: serde::de::DeserializeOwned>(
+    chunks: &dyn ChunkStore,
+    id: &ChunkId,
+    what: &str,
+) -> Result<T> {
+    let bytes = chunks.get(id)?;
+    parse(what, &bytes)
+}
+
+/// Pins held by an upload, download or merge; dropping it lets go (and deletes what nothing
+/// else holds).
+pub struct Pins {
+    svc: Arc<Service>,
+    ids: Vec<ChunkId>,
+}
+
+impl Pins {
+    pub fn add(&mut self, id: ChunkId) {
+        self.svc.pin(&[id]);
+        self.ids.push(id);
+    }
+    pub fn extend(&mut self, ids: &[ChunkId]) {
+        self.svc.pin(ids);
+        self.ids.extend_from_slice(ids);
+    }
+}
+
+impl Drop for Pins {
+    fn drop(&mut self) {
+        let ids = std::mem::take(&mut self.ids);
+        self.svc.unpin(&ids);
+    }
+}
+
+impl Service {
+    pub fn pins(self: &Arc<Self>) -> Pins {
+        Pins {
+            svc: self.clone(),
+            ids: Vec::new(),
+        }
+    }
+
+    fn pin(&self, ids: &[ChunkId]) {
+        let mut pins = self.pins.lock().unwrap_or_else(|p| p.into_inner());
+        for id in ids {
+            *pins.entry(*id).or_insert(0) += 1;
+        }
+    }
+
+    fn unpin(&self, ids: &[ChunkId]) {
+        let mut pins = self.pins.lock().unwrap_or_else(|p| p.into_inner());
+        for id in ids {
+            let Some(n) = pins.get_mut(id) else { continue };
+            *n -= 1;
+            if *n == 0 {
+                pins.remove(id);
+                // Written by an upload that never committed, or released while a reader held it.
+                if matches!(self.index.get(&global_ref_key(id)), Ok(None)) {
+                    if let Err(e) = self.chunks.remove(id) {
+                        tracing::warn!(chunk = %id, error = %e, "could not remove an unreferenced chunk; the next start sweeps it");
+                    }
+                }
+            }
+        }
+    }
+
+    /// A whole chunk, hash-checked unless checked recently, without copying it.
+    pub(crate) fn verified_chunk(&self, id: &ChunkId) -> std::result::Result<Bytes, StoreError> {
+        ChunkReader::open(self.chunks(), id, Check::Recent(&self.recent))?.whole()
+    }
+
+    /// Err(Full) unless writing `bytes` more leaves `min_free_bytes` free (see
+    /// [`super::Limits`]). Called before every chunk write and before every commit that adds
+    /// data; deletes skip it (they free space).
+    pub(crate) fn ensure_room(&self, bytes: u64) -> Result<()> {
+        let Some(free) = self.chunks.available_bytes()? else {
+            return Ok(());
+        };
+        let need = bytes.saturating_add(self.limits.min_free_bytes);
+        if free < need {
+            return Err(Error::StorageFull(format!(
+                "the disk is full: {free} bytes free, a write of {bytes} needs {need} (--min-free-bytes = {})",
+                self.limits.min_free_bytes
+            )));
+        }
+        Ok(())
+    }
+
+    /// Mark-and-sweep over the chunk files: deletes every chunk that no reference count names.
+    /// Run at open, when no pins exist.
+    pub(super) fn sweep(&self) -> Result<usize> {
+        let referenced: HashSet<ChunkId> = self
+            .index
+            .scan_prefix(GLOBAL_REF_PREFIX)?
+            .iter()
+            .filter_map(|(k, _)| chunk_of_ref_key(GLOBAL_REF_PREFIX, k))
+            .collect();
+        let mut n = 0;
+        for id in self.chunks.list()? {
+            if !referenced.contains(&id) {
+                self.chunks.remove(&id)?;
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    /// Applies `deltas` to the reference counts of codebook `name` and globally, adds the ops to
+    /// `ops`, updates `record.stored_bytes` (and writes the record, unless it is None: the
+    /// codebook is being deleted), commits atomically, then deletes chunks nothing holds.
+    /// Returns the bytes of chunks that became referenced for the first time.
+    pub(crate) fn commit(
+        &self,
+        name: &str,
+        mut ops: Vec<Op>,
+        deltas: &RefDeltas,
+        record: Option<&mut CodebookRecord>,
+    ) -> Result<u64> {
+        let _guard = self.commit_lock.lock().unwrap_or_else(|p| p.into_inner());
+        let mut new_bytes = 0u64;
+        let mut stored_delta = 0i64;
+        let mut freed = Vec::new();
+        for (id, &(delta, bytes)) in deltas {
+            if delta == 0 {
+                continue;
+            }
+            let ck = codebook_ref_key(name, id);
+            let gk = global_ref_key(id);
+            let (c, g) = (ref_count(self.index(), &ck)?, ref_count(self.index(), &gk)?);
+            let nc = c.count as i64 + delta;
+            let ng = g.count as i64 + delta;
+            if nc < 0 || ng < 0 {
+                return Err(Error::Internal(format!(
+                    "reference count of chunk {id} would go below zero"
+                )));
+            }
+            if c.count == 0 && nc > 0 {
+                stored_delta += bytes as i64;
+            }
+            if c.count > 0 && nc == 0 {
+                stored_delta -= bytes as i64;
+            }
+            if g.count == 0 && ng > 0 {
+                new_bytes += bytes;
+            }
+            if ng == 0 {
+                freed.push(*id);
+            }
+            for (k, n) in [(ck, nc), (gk, ng)] {
+                ops.push(ref_op(k, n, bytes));
+            }
+        }
+        if let Some(record) = record {
+            record.stored_bytes = (record.stored_bytes as i64 + stored_delta).max(0) as u64;
+            ops.push(Op::Put(codebook_key(name), json(record)));
+        }
+        self.index.commit(ops)?;
+        self.remove_freed(&freed);
+        Ok(new_bytes)
+    }
+
+    /// After a commit: deletes the chunks whose last reference it dropped, unless pinned.
+    fn remove_freed(&self, freed: &[ChunkId]) {
+        let pins = self.pins.lock().unwrap_or_else(|p| p.into_inner());
+        for id in freed {
+            if !pins.contains_key(id) {
+                if let Err(e) = self.chunks.remove(id) {
+                    tracing::warn!(chunk = %id, error = %e, "could not remove a freed chunk; the next start sweeps it");
+                }
+            }
+        }
+    }
+}
+
+/// The op that stores reference count `n` of a chunk of `bytes` under `key` (0: none stored).
+fn ref_op(key: Vec<u8>, n: i64, bytes: u64) -> Op {
+    if n == 0 {
+        return Op::Delete(key);
+    }
+    let count = n as u64;
+    Op::Put(key, RefCount { count, bytes }.encode())
+}

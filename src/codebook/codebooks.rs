@@ -1,0 +1,149 @@
+//! Codebooks as a whole: names, create (idempotent for the same resolved config), list, get,
+//! delete, and the view the API answers with.
+
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use super::chunks::{add_refs, RefDeltas};
+use super::records::*;
+use super::state::State;
+use super::{config, time, Codebook, Error, Result, Service};
+use crate::store::Op;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct CodebookView {
+    pub name: String,
+    pub config: config::CodebookConfig,
+    pub stats: Stats,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Stats {
+    pub entries: u64,
+    pub logical_bytes: u64,
+    pub stored_bytes: u64,
+}
+
+impl CodebookView {
+    fn of(state: &State) -> CodebookView {
+        CodebookView {
+            name: state.record.name.clone(),
+            config: state.record.config.clone(),
+            stats: Stats {
+                entries: state.entries.len() as u64,
+                logical_bytes: state.entries.values().map(|e| e.logical_bytes).sum::<u64>()
+                    + state.record.base_logical_bytes,
+                stored_bytes: state.record.stored_bytes,
+            },
+        }
+    }
+}
+
+pub fn validate_name(name: &str) -> Result<()> {
+    let ok = !name.is_empty()
+        && name.len() <= 128
+        && name.as_bytes()[0].is_ascii_alphanumeric()
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'.' || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::InvalidName(format!(
+            "codebook name `{name}` is invalid: use 1 to 128 characters from A-Z a-z 0-9 . _ -, starting with a letter or digit"
+        )))
+    }
+}
+
+impl Service {
+    pub fn codebook(&self, name: &str) -> Result<Arc<Codebook>> {
+        validate_name(name)?;
+        self.codebooks
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(name)
+            .cloned()
+            .ok_or_else(|| Error::CodebookNotFound(name.to_string()))
+    }
+
+    /// Creates a codebook; `Ok((view, true))` when new, `(view, false)` when it existed with
+    /// the same resolved config.
+    pub fn create_codebook(
+        &self,
+        name: &str,
+        request: config::ConfigRequest,
+    ) -> Result<(CodebookView, bool)> {
+        validate_name(name)?;
+        let config = request.resolve().map_err(Error::InvalidConfig)?;
+        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+        if let Some(cb) = map.get(name) {
+            let state = cb.lock();
+            if state.record.config == config {
+                return Ok((CodebookView::of(&state), false));
+            }
+            return Err(Error::ConfigConflict(format!(
+                "codebook `{name}` already exists with a different config; delete it first or use another name (existing: {})",
+                serde_json::to_string(&state.record.config).unwrap_or_default()
+            )));
+        }
+        // Build the projection first: a gaussian over the memory cap is refused before anything is stored.
+        let record = CodebookRecord {
+            name: name.to_string(),
+            config,
+            created_at: time::now_rfc3339(),
+            next_seq: 1,
+            schema: None,
+            base: None,
+            base_logical_bytes: 0,
+            stored_bytes: 0,
+        };
+        let state = State::new(record.clone(), None, &self.limits)?;
+        self.ensure_room(0)?;
+        self.index
+            .commit(vec![Op::Put(codebook_key(name), json(&record))])?;
+        let view = CodebookView::of(&state);
+        map.insert(name.to_string(), Codebook::new(state));
+        Ok((view, true))
+    }
+
+    pub fn list_codebooks(&self) -> Vec<CodebookView> {
+        let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+        map.values()
+            .map(|cb| CodebookView::of(&cb.lock()))
+            .collect()
+    }
+
+    pub fn get_codebook(&self, name: &str) -> Result<CodebookView> {
+        Ok(CodebookView::of(&self.codebook(name)?.lock()))
+    }
+
+    /// Deletes a codebook's records and releases every reference it holds, in one commit.
+    pub fn delete_codebook(&self, name: &str) -> Result<()> {
+        validate_name(name)?;
+        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+        let cb = map
+            .get(name)
+            .cloned()
+            .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
+        let state = cb.lock();
+        let mut ops = vec![Op::Delete(codebook_key(name))];
+        for tag in ["en", "fp", "ik"] {
+            for (k, _) in self.index.scan_prefix(&scope_prefix(tag, name))? {
+                ops.push(Op::Delete(k));
+            }
+        }
+        let mut deltas = RefDeltas::new();
+        let refs = scope_prefix("cr", name);
+        for (k, v) in self.index.scan_prefix(&refs)? {
+            let id =
+                chunk_of_ref_key(&refs, &k).ok_or_else(|| Error::Internal("bad ref key".into()))?;
+            let rc = RefCount::decode(&v).unwrap_or_default();
+            add_refs(&mut deltas, [(id, rc.bytes)], -(rc.count as i64));
+        }
+        self.commit(name, ops, &deltas, None)?;
+        drop(state);
+        map.remove(name);
+        Ok(())
+    }
+}

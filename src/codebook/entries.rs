@@ -1,0 +1,85 @@
+//! A codebook's entries once stored: list (paged by seq), get, the stored fingerprint, delete.
+//! Uploads are in `ingest`, downloads in `download`.
+
+use serde::Serialize;
+
+use super::chunks::RefDeltas;
+use super::records::EntryRecord;
+use super::{Result, Service};
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EntryView {
+    pub seq: u64,
+    pub created_at: String,
+    pub metadata: serde_json::Value,
+    pub logical_bytes: u64,
+}
+
+impl EntryView {
+    pub(crate) fn of(r: &EntryRecord) -> EntryView {
+        EntryView {
+            seq: r.seq,
+            created_at: r.created_at.clone(),
+            metadata: r.metadata.clone(),
+            logical_bytes: r.logical_bytes,
+        }
+    }
+}
+
+impl Service {
+    /// Up to `limit` entries with a seq above `after`, and the seq to continue after when more
+    /// follow.
+    pub fn list_entries(
+        &self,
+        name: &str,
+        after: u64,
+        limit: usize,
+    ) -> Result<(Vec<EntryView>, Option<u64>)> {
+        let cb = self.codebook(name)?;
+        let state = cb.lock();
+        let mut out: Vec<EntryView> = state
+            .entries
+            .range(after.saturating_add(1)..)
+            .take(limit + 1)
+            .map(|(_, e)| EntryView::of(e))
+            .collect();
+        let next = if out.len() > limit {
+            out.pop();
+            out.last().map(|e| e.seq)
+        } else {
+            None
+        };
+        Ok((out, next))
+    }
+
+    pub fn get_entry(&self, name: &str, seq: u64) -> Result<EntryView> {
+        let cb = self.codebook(name)?;
+        let state = cb.lock();
+        state.entry(name, seq).map(EntryView::of)
+    }
+
+    pub fn fingerprint(&self, name: &str, seq: u64) -> Result<Vec<f32>> {
+        let cb = self.codebook(name)?;
+        let state = self.lock_resident(&cb)?;
+        state.entry(name, seq)?;
+        Ok(state
+            .scores
+            .fingerprint(seq)
+            .map(<[f32]>::to_vec)
+            .unwrap_or_default())
+    }
+
+    pub fn delete_entry(&self, name: &str, seq: u64) -> Result<()> {
+        let cb = self.codebook(name)?;
+        let mut state = self.lock_resident(&cb)?;
+        let entry = state.entry(name, seq)?.clone();
+        let mut ops = Vec::new();
+        let mut deltas = RefDeltas::new();
+        state.delete_ops(name, &entry, self.index(), &mut ops, &mut deltas)?;
+        let mut record = state.record.clone();
+        self.commit(name, ops, &deltas, Some(&mut record))?;
+        state.record = record;
+        state.forget(seq);
+        Ok(())
+    }
+}
