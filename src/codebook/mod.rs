@@ -42,9 +42,9 @@ pub use entries::EntryView;
 pub use error::{Error, Result};
 pub use limits::Limits;
 pub use memory::MemoryView;
-// Until ingest and merge import these from their rooms.
-use chunks::{add_refs, load_json_chunk, RefDeltas};
-use records::{json, parse, CodebookRecord, CODEBOOK_PREFIX};
+// Until merge imports it from its room.
+use chunks::load_json_chunk;
+use records::{parse, CodebookRecord, CODEBOOK_PREFIX};
 use state::State;
 
 use crate::store::{ChunkId, ChunkStore, Engines, Index};

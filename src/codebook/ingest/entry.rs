@@ -1,0 +1,417 @@
+//! `POST .../entries`: one entry upload. The multipart parts arrive in any order (`part`,
+//! `checkpoint_*`); [`EntryUpload::finish`] then, under the codebook's lock, makes the
+//! fingerprint, completes a delta upload from its parent, checks the schema, answers a repeated
+//! idempotency key with the entry it made, and commits the entry (record, fingerprint,
+//! references, key) with the evictions it causes, in one commit.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use super::parts::{self, FingerprintPart, Parent};
+use super::schema::{check_or_fix, SchemaFix};
+use super::{CheckpointIngest, ChunkSink};
+use crate::codebook::chunks::{load_json_chunk, RefDeltas};
+use crate::codebook::config::Eviction;
+use crate::codebook::records::*;
+use crate::codebook::state::State;
+use crate::codebook::{time, Codebook, EntryView, Error, Result, Service};
+use crate::math::select::top_leverage;
+use crate::safetensors::build_header;
+use crate::store::{ChunkId, Index, Op};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct UploadResult {
+    #[serde(flatten)]
+    pub entry: EntryView,
+    pub stored_bytes: u64,
+    pub evicted: Vec<u64>,
+}
+
+/// One `POST .../entries`: parts arrive in any order; `finish` validates and commits.
+pub struct EntryUpload {
+    svc: Arc<Service>,
+    cb: Arc<Codebook>,
+    checkpoint: Option<CheckpointIngest>,
+    checkpoint_done: Option<(Manifest, ChunkSink)>,
+    vector: Option<FingerprintPart>,
+    metadata: Option<serde_json::Value>,
+    parent: Option<Parent>,
+    key: Option<String>,
+}
+
+/// An entry ready to commit: its record and fingerprint, the ops and reference changes that
+/// store it, the codebook's record after it, and the schema it fixes (the first checkpoint).
+struct NewEntry {
+    entry: EntryRecord,
+    z: Vec<f32>,
+    ops: Vec<Op>,
+    deltas: RefDeltas,
+    record: CodebookRecord,
+    schema: Option<SchemaFix>,
+}
+
+impl EntryUpload {
+    pub fn new(svc: &Arc<Service>, name: &str) -> Result<EntryUpload> {
+        let cb = svc.codebook(name)?;
+        Ok(EntryUpload {
+            svc: svc.clone(),
+            cb,
+            checkpoint: None,
+            checkpoint_done: None,
+            vector: None,
+            metadata: None,
+            parent: None,
+            key: None,
+        })
+    }
+
+    fn dup(&self, part: &str) -> Error {
+        Error::InvalidUpload(format!(
+            "the `{part}` part appears twice; send each part once"
+        ))
+    }
+
+    pub fn checkpoint_start(&mut self) -> Result<()> {
+        if self.checkpoint.is_some() || self.checkpoint_done.is_some() {
+            return Err(self.dup("checkpoint"));
+        }
+        let schema = self.cb.lock().schema.clone();
+        self.checkpoint = Some(CheckpointIngest::new(self.svc.clone(), schema));
+        Ok(())
+    }
+
+    pub fn checkpoint_data(&mut self, data: &[u8]) -> Result<()> {
+        match &mut self.checkpoint {
+            Some(c) => c.feed(data),
+            None => Err(Error::Internal("checkpoint data before its start".into())),
+        }
+    }
+
+    pub fn checkpoint_end(&mut self) -> Result<()> {
+        let c = self
+            .checkpoint
+            .take()
+            .ok_or_else(|| Error::Internal("checkpoint end before its start".into()))?;
+        self.checkpoint_done = Some(c.finish()?);
+        Ok(())
+    }
+
+    /// A small part (everything but the checkpoint), whole.
+    pub fn part(&mut self, name: &str, binary: bool, bytes: &[u8]) -> Result<()> {
+        match name {
+            "fingerprint" | "features" => {
+                if self.vector.is_some() {
+                    return Err(Error::InvalidUpload(
+                        "send one of `fingerprint` or `features`, once".into(),
+                    ));
+                }
+                self.vector = Some(parts::vector(name, bytes, binary)?);
+            }
+            "metadata" if self.metadata.is_some() => return Err(self.dup(name)),
+            "metadata" => {
+                self.metadata = Some(parts::metadata(bytes, self.svc.limits.max_metadata_bytes)?)
+            }
+            "parent" if self.parent.is_some() => return Err(self.dup(name)),
+            "parent" => self.parent = Some(parts::parent(bytes)?),
+            "key" if self.key.is_some() => return Err(self.dup(name)),
+            "key" => self.key = Some(parts::key(bytes)?),
+            other => {
+                return Err(Error::InvalidUpload(format!(
+                    "unknown part `{other}`; the parts are fingerprint or features, checkpoint, metadata, parent, key"
+                )))
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the upload against the codebook and commits it: `(result, true)` for a new
+    /// entry, `(result, false)` when an idempotency key's earlier upload answers it.
+    pub fn finish(self) -> Result<(UploadResult, bool)> {
+        if self.checkpoint.is_some() {
+            return Err(Error::Internal("checkpoint part not ended".into()));
+        }
+        let (uploaded, mut sink) = self.checkpoint_done.ok_or_else(|| {
+            Error::InvalidUpload("the upload has no `checkpoint` part (a safetensors file)".into())
+        })?;
+        let vector = self.vector.ok_or_else(|| {
+            Error::InvalidUpload(
+                "the upload has neither a `fingerprint` nor a `features` part".into(),
+            )
+        })?;
+
+        // Everything that needs the codebook's current state happens under its lock, so the
+        // parent cannot vanish and seqs come out in order.
+        let (svc, name) = (&self.svc, self.cb.name.as_str());
+        let mut state = svc.lock_resident(&self.cb)?;
+        let z = fingerprint(&state, name, vector)?;
+        let manifest = match &self.parent {
+            None => uploaded,
+            Some(p) => inherit(&mut sink, uploaded, &parent_manifest(svc, &state, name, p)?)?,
+        };
+        let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
+        let manifest_id = sink.put_chunk(&json(&manifest))?;
+        let metadata = self.metadata.unwrap_or_else(|| serde_json::json!({}));
+        let z_bytes = f32s_to_le(&z);
+        let digest = content_digest(&z_bytes, manifest_id, &metadata);
+        if let Some(key) = &self.key {
+            if let Some(entry) = replayed(svc.index(), &state, name, key, &digest)? {
+                let evicted = vec![];
+                return Ok((
+                    UploadResult {
+                        entry,
+                        stored_bytes: 0,
+                        evicted,
+                    },
+                    false,
+                ));
+            }
+        }
+
+        let seq = state.record.next_seq;
+        let entry = EntryRecord {
+            seq,
+            created_at: time::now_rfc3339(),
+            metadata,
+            logical_bytes: manifest.logical_bytes(),
+            manifest: manifest_id,
+            chunks: manifest.chunk_set(manifest_id),
+            key: self.key,
+        };
+        let mut deltas = RefDeltas::new();
+        sink.reference(&mut deltas, &entry.chunks)?;
+        let mut record = state.record.clone();
+        record.next_seq = seq + 1;
+        if let Some(fix) = &schema {
+            fix.record(&mut record, &mut deltas);
+        }
+        let new = NewEntry {
+            ops: entry_ops(name, &entry, z_bytes, digest),
+            entry,
+            z,
+            deltas,
+            record,
+            schema,
+        };
+        let result = new.commit(svc.index(), &mut state, &mut sink, name)?;
+        drop(state);
+        sink.read_back();
+        Ok((result, true))
+    }
+}
+
+impl NewEntry {
+    /// Commits the entry with the evictions it causes (decided with it counted), then applies
+    /// the commit to the codebook's state.
+    fn commit(
+        mut self,
+        index: &dyn Index,
+        state: &mut State,
+        sink: &mut ChunkSink,
+        name: &str,
+    ) -> Result<UploadResult> {
+        let seq = self.entry.seq;
+        // Whatever fails from here on takes the new score out again (one rollback for every
+        // path).
+        state.scores.insert(seq, &self.z)?;
+        let outcome = (|| -> Result<(Vec<u64>, u64)> {
+            let evicted = evict(state, index, name, seq, &mut self.ops, &mut self.deltas)?;
+            let new_bytes = sink.commit(name, self.ops, &self.deltas, &mut self.record)?;
+            Ok((evicted, new_bytes))
+        })();
+        let (evicted, new_bytes) = outcome.inspect_err(|_| {
+            state.scores.remove(seq);
+        })?;
+        state.record = self.record;
+        if let Some(fix) = self.schema {
+            fix.apply(state);
+        }
+        for v in &evicted {
+            state.forget(*v);
+        }
+        let view = EntryView::of(&self.entry);
+        state.entries.insert(seq, self.entry);
+        Ok(UploadResult {
+            entry: view,
+            stored_bytes: new_bytes,
+            evicted,
+        })
+    }
+}
+
+/// The entry's fingerprint: the one sent, or the features projected by the codebook; of the
+/// codebook's `fingerprint_dim`.
+fn fingerprint(state: &State, name: &str, vector: FingerprintPart) -> Result<Vec<f32>> {
+    let z = match vector {
+        FingerprintPart::Fingerprint(z) => z,
+        FingerprintPart::Features(f) => match &state.projection {
+            Some(p) => p.project(&f).map_err(|e| Error::InvalidFingerprint(e.to_string()))?,
+            None => {
+                return Err(Error::InvalidUpload(format!(
+                    "codebook `{name}` has no feature_dim, so it cannot project features; send a `fingerprint` part instead"
+                )))
+            }
+        },
+    };
+    let dim = state.record.config.fingerprint_dim;
+    if z.len() != dim {
+        return Err(Error::InvalidFingerprint(format!(
+            "the fingerprint has {} values; codebook `{name}` expects fingerprint_dim = {dim}",
+            z.len(),
+        )));
+    }
+    Ok(z)
+}
+
+/// The stored checkpoint a delta upload inherits its missing tensors from.
+fn parent_manifest(svc: &Service, state: &State, name: &str, parent: &Parent) -> Result<Manifest> {
+    let id = match parent {
+        Parent::Base => state
+            .record
+            .base
+            .ok_or_else(|| Error::BaseNotFound(name.to_string()))?,
+        Parent::Seq(seq) => {
+            let e = state.entries.get(seq).ok_or_else(|| {
+                Error::InvalidUpload(format!(
+                    "the parent entry {seq} does not exist in codebook `{name}`"
+                ))
+            })?;
+            e.manifest
+        }
+    };
+    load_json_chunk(svc.chunks(), &id, "manifest")
+}
+
+/// Completes a partial upload with the parent's tensors: the result has the parent's tensor
+/// order and a freshly written header (the uploaded header describes only the uploaded part).
+fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Result<Manifest> {
+    let mut own: BTreeMap<String, StoredTensor> = uploaded
+        .tensors
+        .into_iter()
+        .map(|t| (t.info.name.clone(), t))
+        .collect();
+    let mut parts = Vec::with_capacity(parent.tensors.len());
+    for p in &parent.tensors {
+        let t = own.remove(&p.info.name).unwrap_or_else(|| p.clone());
+        // The parent's chunks become ours: pin them until the commit holds a reference.
+        sink.hold(&t.chunks);
+        parts.push(t);
+    }
+    if let Some((name, _)) = own.into_iter().next() {
+        return Err(Error::SchemaMismatch(format!(
+            "tensor `{name}` is not in the parent checkpoint"
+        )));
+    }
+    let layout: Vec<(String, String, Vec<u64>)> = parts
+        .iter()
+        .map(|t| {
+            (
+                t.info.name.clone(),
+                t.info.dtype.clone(),
+                t.info.shape.clone(),
+            )
+        })
+        .collect();
+    let (prefix, infos) =
+        build_header(&layout, None).map_err(|e| Error::Internal(e.to_string()))?;
+    for (t, info) in parts.iter_mut().zip(infos) {
+        t.info = info;
+    }
+    let header = sink.put_chunk(&prefix[8..])?;
+    Ok(Manifest {
+        header,
+        header_bytes: (prefix.len() - 8) as u64,
+        tensors: parts,
+    })
+}
+
+/// What an idempotency key stands for: the fingerprint, the stored checkpoint, the metadata.
+fn content_digest(z_bytes: &[u8], manifest_id: ChunkId, metadata: &serde_json::Value) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(z_bytes);
+    h.update(manifest_id.to_hex().as_bytes());
+    h.update(&json(metadata));
+    h.finalize().to_hex().to_string()
+}
+
+/// The entry an earlier upload with idempotency key `key` made, when there is one: the same
+/// content answers with it; other content is a conflict.
+fn replayed(
+    index: &dyn Index,
+    state: &State,
+    name: &str,
+    key: &str,
+    digest: &str,
+) -> Result<Option<EntryView>> {
+    let Some(v) = index.get(&idem_key(name, key))? else {
+        return Ok(None);
+    };
+    let kr: KeyRecord = parse("idempotency record", &v)?;
+    if kr.digest != digest {
+        return Err(Error::IdempotencyConflict(format!(
+            "idempotency key `{key}` was used for entry {} with other content; use a new key for a new entry",
+            kr.seq
+        )));
+    }
+    Ok(Some(EntryView::of(state.entry(name, kr.seq)?)))
+}
+
+/// The ops that store `entry`, its fingerprint and its idempotency key.
+fn entry_ops(name: &str, entry: &EntryRecord, z_bytes: Vec<u8>, digest: String) -> Vec<Op> {
+    let seq = entry.seq;
+    let mut ops = vec![
+        Op::Put(entry_key(name, seq), json(entry)),
+        Op::Put(fingerprint_key(name, seq), z_bytes),
+    ];
+    if let Some(key) = &entry.key {
+        ops.push(Op::Put(
+            idem_key(name, key),
+            json(&KeyRecord { seq, digest }),
+        ));
+    }
+    ops
+}
+
+/// With the new entry `seq` counted, the entries over the codebook's capacity (the oldest, or
+/// those of lowest leverage), their deletions added to `ops` and `deltas`.
+fn evict(
+    state: &mut State,
+    index: &dyn Index,
+    name: &str,
+    seq: u64,
+    ops: &mut Vec<Op>,
+    deltas: &mut RefDeltas,
+) -> Result<Vec<u64>> {
+    let Some(cap) = state.record.config.capacity else {
+        return Ok(Vec::new());
+    };
+    let over = (state.entries.len() as u64 + 1).saturating_sub(cap) as usize;
+    if over == 0 {
+        return Ok(Vec::new());
+    }
+    let victims: Vec<u64> = match state.record.config.eviction {
+        Eviction::Oldest => state.entries.keys().take(over).copied().collect(),
+        Eviction::LowestLeverage => lowest_leverage(state, seq, over)?,
+    };
+    for victim in &victims {
+        state.delete_ops(name, &state.entries[victim], index, ops, deltas)?;
+    }
+    Ok(victims)
+}
+
+/// The `over` entries of lowest leverage, lowest first, never the new entry `seq`.
+fn lowest_leverage(state: &mut State, seq: u64, over: usize) -> Result<Vec<u64>> {
+    let params = state.params();
+    let scores = state.scores.scores(&params)?;
+    let seqs = state.scores.seqs();
+    // Lowest first: the reverse of the leverage order (which breaks ties by larger seq first).
+    let order = top_leverage(seqs, &scores, seqs.len()).unwrap_or_default();
+    Ok(order
+        .iter()
+        .rev()
+        .map(|&i| seqs[i])
+        .filter(|&s| s != seq)
+        .take(over)
+        .collect())
+}

@@ -1,0 +1,341 @@
+//! [`ChunkSink`]: the end of the safetensors stream reader. Cuts every tensor into chunks of at
+//! most [`CHUNK_BYTES`], checks float tensors for NaN/inf, and writes each chunk on a thread of
+//! its own while the next one arrives (one chunk in flight at most). The chunks stay staged
+//! and pinned until [`ChunkSink::commit`] publishes them with the index commit that
+//! references them; a sink dropped before discards them.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use crate::codebook::chunks::{add_refs, referenced_bytes, Pins, RefDeltas};
+use crate::codebook::records::{CodebookRecord, Manifest, Schema, StoredTensor};
+use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
+use crate::math::dtype::{first_non_finite, FloatDtype};
+use crate::safetensors::{Header, SafetensorsError, TensorInfo, TensorSink};
+use crate::store::{Check, ChunkId, ChunkReader, Op, Staged, StoreError, WRITE_ALIGN};
+
+/// The chunk being filled, kept at a [`WRITE_ALIGN`]ed address so that the chunk store can
+/// write it as it is (direct I/O) rather than copy it first.
+#[derive(Default)]
+struct ChunkBuf {
+    /// Padding up to the aligned address, then the chunk's bytes; allocated once, at first use,
+    /// with room for a whole chunk so it never moves.
+    mem: Vec<u8>,
+    start: usize,
+}
+
+impl ChunkBuf {
+    fn bytes(&self) -> &[u8] {
+        &self.mem[self.start..]
+    }
+
+    fn len(&self) -> usize {
+        self.mem.len() - self.start
+    }
+
+    fn extend(&mut self, data: &[u8]) {
+        if self.mem.capacity() == 0 {
+            self.mem = Vec::with_capacity(CHUNK_BYTES + WRITE_ALIGN);
+            let addr = self.mem.as_ptr() as usize;
+            self.start = addr.next_multiple_of(WRITE_ALIGN) - addr;
+            self.mem.resize(self.start, 0);
+        }
+        debug_assert!(self.len() + data.len() <= CHUNK_BYTES);
+        self.mem.extend_from_slice(data);
+    }
+
+    fn clear(&mut self) {
+        self.mem.truncate(self.start);
+    }
+}
+
+/// A chunk being staged by a thread of its own, handing its buffer back when done.
+type Writing = std::thread::JoinHandle<(std::result::Result<Staged, StoreError>, ChunkBuf)>;
+
+/// Cuts tensors into chunks and writes them as they arrive.
+pub struct ChunkSink {
+    svc: Arc<Service>,
+    schema: Option<Arc<Schema>>,
+    pins: Pins,
+    buf: ChunkBuf,
+    /// Element offset of `buf` within the current tensor (for NaN messages).
+    buf_start: u64,
+    tensors: Vec<StoredTensor>,
+    raw_header: Option<ChunkId>,
+    raw_header_bytes: u64,
+    /// The distinct chunks written or reused, with their sizes.
+    chunk_sizes: BTreeMap<ChunkId, u64>,
+    /// Written but not yet durable: published together before the commit.
+    staged: Vec<Staged>,
+    /// The chunks this upload wrote (not those the store had), once published.
+    written: Vec<ChunkId>,
+    /// The last chunk cut from a tensor, on its way to the store: the disk writes it while the next one is
+    /// received, checked and hashed.
+    writing: Option<Writing>,
+    /// The buffer of the last chunk written, for the next one but one.
+    spare: ChunkBuf,
+    /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
+    /// reader only carries a message, and a full disk (507) must not turn into a 422.
+    failed: Option<Error>,
+}
+
+impl ChunkSink {
+    pub fn new(svc: Arc<Service>, schema: Option<Arc<Schema>>) -> ChunkSink {
+        let pins = svc.pins();
+        ChunkSink {
+            svc,
+            schema,
+            pins,
+            buf: ChunkBuf::default(),
+            buf_start: 0,
+            tensors: Vec::new(),
+            raw_header: None,
+            raw_header_bytes: 0,
+            chunk_sizes: BTreeMap::new(),
+            staged: Vec::new(),
+            written: Vec::new(),
+            writing: None,
+            spare: ChunkBuf::default(),
+            failed: None,
+        }
+    }
+
+    /// Keeps `e` for [`super::CheckpointIngest`] and hands the stream reader its message.
+    fn sink_err(&mut self, e: Error) -> SafetensorsError {
+        let msg = e.to_string();
+        self.failed = Some(e);
+        SafetensorsError::Sink(msg)
+    }
+
+    /// The typed error behind the last `SafetensorsError::Sink` this sink returned, if any.
+    pub(super) fn take_failure(&mut self) -> Option<Error> {
+        self.failed.take()
+    }
+
+    /// The manifest of the checkpoint received, once the stream reader has finished.
+    pub(super) fn take_manifest(&mut self) -> Result<Manifest> {
+        let header = self
+            .raw_header
+            .ok_or_else(|| Error::InvalidSafetensors("the checkpoint has no header".into()))?;
+        Ok(Manifest {
+            header,
+            header_bytes: self.raw_header_bytes,
+            tensors: std::mem::take(&mut self.tensors),
+        })
+    }
+
+    /// Writes `data` as a chunk (pinned until this upload ends) and returns its id. It becomes
+    /// durable and visible at [`ChunkSink::publish`].
+    pub fn put_chunk(&mut self, data: &[u8]) -> Result<ChunkId> {
+        let id = ChunkId::of(data);
+        self.wait_for_write()?;
+        if self.claim(id, data.len())? {
+            self.staged.push(self.svc.chunks().stage(&id, data)?);
+        }
+        Ok(id)
+    }
+
+    /// Pins chunk `id` of `len` bytes for this upload; true when it still has to be written
+    /// (neither this upload nor the store has it). Call with no write in flight, so that the
+    /// free-space check counts every byte written so far.
+    fn claim(&mut self, id: ChunkId, len: usize) -> Result<bool> {
+        if self.chunk_sizes.contains_key(&id) {
+            return Ok(false);
+        }
+        if !self.svc.chunks().contains(&id)? {
+            self.svc.ensure_room(len as u64)?;
+        }
+        self.pins.add(id);
+        self.chunk_sizes.insert(id, len as u64);
+        Ok(true)
+    }
+
+    /// Pins chunks this upload references without writing them (a parent's), until its
+    /// commit holds a reference.
+    pub(super) fn hold(&mut self, ids: &[ChunkId]) {
+        self.pins.extend(ids);
+    }
+
+    /// Adds a reference to each of `ids`, with its bytes as this upload wrote (or found) it,
+    /// else as the index records it (a chunk inherited from a parent).
+    pub(super) fn reference(&self, deltas: &mut RefDeltas, ids: &[ChunkId]) -> Result<()> {
+        for id in ids {
+            let bytes = match self.chunk_sizes.get(id) {
+                Some(&b) => b,
+                None => referenced_bytes(self.svc.index(), id)?,
+            };
+            add_refs(deltas, [(*id, bytes)], 1);
+        }
+        Ok(())
+    }
+
+    /// Waits for the chunk in flight, if any, and keeps its buffer as the spare.
+    fn wait_for_write(&mut self) -> Result<()> {
+        let Some(writing) = self.writing.take() else {
+            return Ok(());
+        };
+        let (staged, mut buf) = writing
+            .join()
+            .map_err(|_| Error::Internal("a chunk writer thread panicked".into()))?;
+        buf.clear();
+        self.spare = buf;
+        self.staged.push(staged?);
+        Ok(())
+    }
+
+    /// Makes every chunk written so far durable and visible: called right before the commit
+    /// that references them.
+    pub fn publish(&mut self) -> Result<()> {
+        self.wait_for_write()?;
+        let staged = std::mem::take(&mut self.staged);
+        let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
+        let written: Vec<ChunkId> = written.collect();
+        for id in &written {
+            // A check recorded for an earlier file of the same chunk (since removed) does not
+            // vouch for this one: its first read, the read-back below, hashes it.
+            self.svc.recent.forget(id);
+        }
+        self.svc.chunks().publish(staged)?;
+        self.written.extend(written);
+        Ok(())
+    }
+
+    /// Publishes every chunk written so far and commits `ops` and `deltas` with `record` (see
+    /// `Service::commit`): the end of every upload. Returns the bytes stored for the first
+    /// time.
+    pub(super) fn commit(
+        &mut self,
+        name: &str,
+        ops: Vec<Op>,
+        deltas: &RefDeltas,
+        record: &mut CodebookRecord,
+    ) -> Result<u64> {
+        self.publish()?;
+        self.svc.ensure_room(0)?;
+        self.svc.commit(name, ops, deltas, Some(record))
+    }
+
+    /// After the commit: reads the chunks this upload wrote back from the store, checking
+    /// their hashes, on a thread of its own. Direct-I/O writes leave them out of the page
+    /// cache, and the next merge usually includes the newest checkpoint: this brings them in
+    /// and records the check (as any read does, see `store::RecentlyVerified`), off the
+    /// upload's path. A mismatch means the disk gave back other bytes than were written: it is
+    /// logged here, and every read fails the same way until the entry is deleted.
+    pub fn read_back(mut self) {
+        let ids = std::mem::take(&mut self.written);
+        if ids.is_empty() {
+            return;
+        }
+        let svc = self.svc.clone();
+        // Best effort: without a thread the chunks are checked by their first merge instead.
+        let _ = std::thread::Builder::new().spawn(move || {
+            for id in ids {
+                let read = ChunkReader::open(svc.chunks(), &id, Check::Recent(&svc.recent));
+                match read.and_then(|r| r.whole()) {
+                    // Deleted or evicted meanwhile: nothing to warm.
+                    Ok(_) | Err(StoreError::MissingChunk(_)) => {}
+                    Err(e) => {
+                        tracing::error!(chunk = %id, error = %e, "a chunk read back after its upload failed")
+                    }
+                }
+            }
+        });
+    }
+
+    fn flush(&mut self, index: usize) -> Result<()> {
+        if self.buf.len() == 0 {
+            return Ok(());
+        }
+        let t = &self.tensors[index].info;
+        if let Some(dt) = FloatDtype::from_safetensors_name(&t.dtype) {
+            if let Some(i) = first_non_finite(dt, self.buf.bytes()) {
+                return Err(Error::NonFinite(format!(
+                    "tensor `{}` has a NaN or infinite value at element {}; checkpoints must be finite",
+                    t.name,
+                    self.buf_start + i as u64
+                )));
+            }
+            self.buf_start += (self.buf.len() / dt.size()) as u64;
+        }
+        let id = ChunkId::of(self.buf.bytes());
+        self.tensors[index].chunks.push(id);
+        self.wait_for_write()?;
+        if !self.claim(id, self.buf.len())? {
+            self.buf.clear();
+            return Ok(());
+        }
+        let buf = std::mem::replace(&mut self.buf, std::mem::take(&mut self.spare));
+        let svc = self.svc.clone();
+        let writing = std::thread::Builder::new()
+            .name("chunk-writer".into())
+            .spawn(move || (svc.chunks().stage(&id, buf.bytes()), buf))
+            .map_err(|e| Error::Internal(format!("starting a chunk writer thread: {e}")))?;
+        self.writing = Some(writing);
+        Ok(())
+    }
+}
+
+impl Drop for ChunkSink {
+    fn drop(&mut self) {
+        // Whatever was staged and not published belongs to an upload that did not commit.
+        let _ = self.wait_for_write();
+        let staged = std::mem::take(&mut self.staged);
+        self.svc.chunks().discard(staged);
+    }
+}
+
+impl TensorSink for ChunkSink {
+    fn header(
+        &mut self,
+        header: &Header,
+        raw_header: &[u8],
+    ) -> std::result::Result<(), SafetensorsError> {
+        if let Some(schema) = &self.schema {
+            for t in &header.tensors {
+                if let Err(m) = schema.check_tensor(t) {
+                    return Err(self.sink_err(Error::SchemaMismatch(m)));
+                }
+            }
+        }
+        let id = self.put_chunk(raw_header).map_err(|e| self.sink_err(e))?;
+        self.raw_header = Some(id);
+        self.raw_header_bytes = raw_header.len() as u64;
+        self.tensors = header
+            .tensors
+            .iter()
+            .map(|t| StoredTensor {
+                info: t.clone(),
+                chunks: Vec::new(),
+            })
+            .collect();
+        Ok(())
+    }
+
+    fn tensor_data(
+        &mut self,
+        index: usize,
+        _tensor: &TensorInfo,
+        mut bytes: &[u8],
+    ) -> std::result::Result<(), SafetensorsError> {
+        while !bytes.is_empty() {
+            let room = CHUNK_BYTES - self.buf.len();
+            let take = room.min(bytes.len());
+            self.buf.extend(&bytes[..take]);
+            bytes = &bytes[take..];
+            if self.buf.len() == CHUNK_BYTES {
+                self.flush(index).map_err(|e| self.sink_err(e))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn tensor_end(
+        &mut self,
+        index: usize,
+        _tensor: &TensorInfo,
+    ) -> std::result::Result<(), SafetensorsError> {
+        self.flush(index).map_err(|e| self.sink_err(e))?;
+        self.buf_start = 0;
+        Ok(())
+    }
+}
