@@ -27,6 +27,7 @@ pub mod time;
 
 mod chunks;
 mod codebooks;
+mod download;
 mod entries;
 mod limits;
 mod memory;
@@ -38,12 +39,11 @@ use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 
 pub use chunks::Pins;
 pub use codebooks::{validate_name, CodebookView, Stats};
+pub use download::CheckpointStream;
 pub use entries::EntryView;
 pub use error::{Error, Result};
 pub use limits::Limits;
 pub use memory::MemoryView;
-// Until merge imports it from its room.
-use chunks::load_json_chunk;
 use records::{parse, CodebookRecord, CODEBOOK_PREFIX};
 use state::State;
 

@@ -1,0 +1,296 @@
+//! Planning a merge: the method and its parameters (the request's, else the codebook's), the
+//! selection, the inputs' manifests and pins on every chunk they name, all under the
+//! codebook's lock; then, without it, the tensors to merge, the output header and the key of
+//! the merge cache.
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+use super::{trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
+use crate::codebook::chunks::load_json_chunk;
+use crate::codebook::config::{validate_density, validate_scale, CodebookConfig, MethodName};
+use crate::codebook::glob::glob_match;
+use crate::codebook::query::{select_in, Selected};
+use crate::codebook::records::{Manifest, Schema};
+use crate::codebook::state::State;
+use crate::codebook::{Error, Pins, Result, Service};
+use crate::math::dtype::FloatDtype;
+use crate::math::merge::{key_bits, Method};
+use crate::safetensors::build_header;
+use crate::store::ChunkId;
+
+/// What a merge reads, gathered under the codebook's lock and pinned before it goes.
+struct Inputs {
+    selected: Vec<Selected>,
+    /// The selected entries' manifests, in selection order.
+    manifests: Vec<Manifest>,
+    /// The base's manifest, for `ties` only.
+    base: Option<Manifest>,
+    schema: Arc<Schema>,
+    pins: Pins,
+}
+
+impl Service {
+    pub fn plan_merge(self: &Arc<Self>, name: &str, req: &MergeRequest) -> Result<MergeJob> {
+        let cb = self.codebook(name)?;
+        let mut state = self.lock_resident(&cb)?;
+        let (method_name, method) = resolve_method(req, &state.record.config)?;
+        let trim = TrimScope::parse(req.trim.as_deref())?;
+        if method_name == MethodName::Ties && state.record.base.is_none() {
+            return Err(Error::BaseRequired(name.to_string()));
+        }
+        let inputs = self.gather(&mut state, name, req, method_name)?;
+        drop(state);
+
+        let patterns = req.tensors.as_deref().unwrap_or_default();
+        let (plan, copied) = tensor_plan(&inputs, patterns)?;
+        if trim == TrimScope::Model && trim_density(&method).is_some() {
+            check_one_key_width(&plan)?;
+        }
+        let (prefix, content_length) =
+            output_header(&inputs.selected, method_name, &copied, &plan)?;
+        let cache_key = cache_key(&inputs, &method, trim, &prefix);
+        let cached = self.cache.get(&cache_key);
+        Ok(MergeJob {
+            cache_key,
+            cached,
+            svc: self.clone(),
+            _pins: inputs.pins,
+            selected: inputs.selected,
+            method_name,
+            method,
+            trim,
+            prefix,
+            plan,
+            content_length,
+            buffers: Default::default(),
+        })
+    }
+
+    /// Under the codebook's lock: the selection, the manifests it names (and the base's, for
+    /// `ties`), the schema, and a pin on every chunk the merge may read, so that a delete or an
+    /// eviction committed once the lock goes does not take a file out from under the stream.
+    fn gather(
+        self: &Arc<Self>,
+        state: &mut State,
+        name: &str,
+        req: &MergeRequest,
+        method_name: MethodName,
+    ) -> Result<Inputs> {
+        let selection = req.selection(state.record.config.weights);
+        let selected = select_in(state, name, &selection)?;
+        let mut manifests = Vec::with_capacity(selected.len());
+        let mut manifest_ids = Vec::with_capacity(selected.len());
+        for s in &selected {
+            let id = state.entry(name, s.seq)?.manifest;
+            manifests.push(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?);
+            manifest_ids.push(id);
+        }
+        let base_id = state
+            .record
+            .base
+            .filter(|_| method_name == MethodName::Ties);
+        let base = match base_id {
+            Some(id) => Some(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?),
+            None => None,
+        };
+        let schema = state
+            .schema
+            .clone()
+            .ok_or_else(|| Error::Empty(name.to_string()))?;
+        let mut pins = self.pins();
+        for (m, id) in manifests.iter().zip(&manifest_ids) {
+            pins.extend(&m.chunk_set(*id));
+        }
+        if let (Some(b), Some(id)) = (&base, base_id) {
+            pins.extend(&b.chunk_set(id));
+        }
+        Ok(Inputs {
+            selected,
+            manifests,
+            base,
+            schema,
+            pins,
+        })
+    }
+}
+
+/// The method and its parameters: the request's, else the codebook's, checked.
+fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName, Method)> {
+    let method_name = match &req.method {
+        None => c.method,
+        Some(m) => MethodName::parse(m).ok_or_else(|| {
+            Error::UnsupportedMethod(format!(
+                "unknown method `{m}`; use sign_consistent, ties or linear"
+            ))
+        })?,
+    };
+    let renormalize = req
+        .renormalize
+        .or(c.renormalize)
+        .unwrap_or(method_name.default_renormalize());
+    let density = req.density.unwrap_or(c.density);
+    validate_density(density).map_err(Error::InvalidParameter)?;
+    let scale = req.scale.unwrap_or(c.scale);
+    validate_scale(scale).map_err(Error::InvalidParameter)?;
+    let method = match method_name {
+        MethodName::SignConsistent => Method::SignConsistent { renormalize },
+        MethodName::Linear => Method::Linear,
+        MethodName::Ties => Method::Ties {
+            density,
+            scale,
+            renormalize,
+        },
+    };
+    Ok((method_name, method))
+}
+
+/// The tensors to produce, in the schema's order (those matching `patterns`, when any), with
+/// where each input's chunks of them are; and the names of those copied from the first input
+/// (not a float dtype).
+fn tensor_plan(inputs: &Inputs, patterns: &[String]) -> Result<(Vec<TensorPlan>, Vec<String>)> {
+    let input_idx: Vec<_> = inputs.manifests.iter().map(chunks_by_tensor).collect();
+    let base_idx = inputs.base.as_ref().map(chunks_by_tensor);
+    let mut plan = Vec::new();
+    let mut copied = Vec::new();
+    for t in &inputs.schema.tensors {
+        if !patterns.is_empty() && !patterns.iter().any(|p| glob_match(p, &t.name)) {
+            continue;
+        }
+        let float = FloatDtype::from_safetensors_name(&t.dtype);
+        let chunks: Vec<Vec<ChunkId>> = input_idx
+            .iter()
+            .map(|m| chunks_of(m, &t.name, "manifest"))
+            .collect::<Result<_>>()?;
+        let base = match (&base_idx, float) {
+            (Some(b), Some(_)) => Some(chunks_of(b, &t.name, "base")?),
+            _ => None,
+        };
+        if float.is_none() {
+            copied.push(t.name.clone());
+        }
+        plan.push(TensorPlan {
+            name: t.name.clone(),
+            dtype: t.dtype.clone(),
+            shape: t.shape.clone(),
+            float,
+            chunks,
+            base,
+        });
+    }
+    if plan.is_empty() {
+        return Err(Error::InvalidParameter(format!(
+            "no tensor matches `tensors` = {patterns:?}"
+        )));
+    }
+    Ok((plan, copied))
+}
+
+fn chunks_by_tensor(m: &Manifest) -> HashMap<String, Vec<ChunkId>> {
+    m.tensors
+        .iter()
+        .map(|t| (t.info.name.clone(), t.chunks.clone()))
+        .collect()
+}
+
+/// The chunks of `tensor` in a stored checkpoint (`what`: its manifest, or the base's).
+fn chunks_of(
+    index: &HashMap<String, Vec<ChunkId>>,
+    tensor: &str,
+    what: &str,
+) -> Result<Vec<ChunkId>> {
+    index
+        .get(tensor)
+        .cloned()
+        .ok_or_else(|| Error::Internal(format!("{what} lacks tensor `{tensor}`")))
+}
+
+/// `trim: model` ranks the |δ| of every merged float tensor together, which needs one key
+/// width: F64 magnitudes are not compared with F32/F16/BF16 ones.
+fn check_one_key_width(plan: &[TensorPlan]) -> Result<()> {
+    let mut floats = plan
+        .iter()
+        .filter_map(|t| t.float.map(|f| (t, key_bits(f))));
+    let Some((first, bits)) = floats.next() else {
+        return Ok(());
+    };
+    match floats.find(|(_, b)| *b != bits) {
+        None => Ok(()),
+        Some((other, _)) => Err(Error::InvalidParameter(format!(
+            "trim \"model\" ranks all merged float tensors together, but F64 tensors cannot be \
+             ranked with F32/F16/BF16 ones (`{}` is {}, `{}` is {}); use trim \"tensor\" or \
+             restrict `tensors` to F64 or to the others",
+            first.name, first.dtype, other.name, other.dtype
+        ))),
+    }
+}
+
+/// The merged file's first bytes (the header's length and the header, whose `__metadata__`
+/// holds the `codemerge.*` keys: README.md, "Decisions the paper leaves open") and the whole
+/// file's length.
+fn output_header(
+    selected: &[Selected],
+    method_name: MethodName,
+    copied: &[String],
+    plan: &[TensorPlan],
+) -> Result<(Vec<u8>, u64)> {
+    let seqs: Vec<u64> = selected.iter().map(|s| s.seq).collect();
+    let weights: Vec<f64> = selected.iter().map(|s| s.weight).collect();
+    let meta = BTreeMap::from([
+        (
+            "codemerge.selected".to_string(),
+            serde_json::to_string(&seqs).unwrap_or_default(),
+        ),
+        (
+            "codemerge.weights".to_string(),
+            serde_json::to_string(&weights).unwrap_or_default(),
+        ),
+        (
+            "codemerge.method".to_string(),
+            method_name.as_str().to_string(),
+        ),
+        (
+            "codemerge.copied".to_string(),
+            serde_json::to_string(&copied).unwrap_or_default(),
+        ),
+    ]);
+    let layout: Vec<(String, String, Vec<u64>)> = plan
+        .iter()
+        .map(|t| (t.name.clone(), t.dtype.clone(), t.shape.clone()))
+        .collect();
+    let (prefix, infos) =
+        build_header(&layout, Some(&meta)).map_err(|e| Error::Internal(e.to_string()))?;
+    let content_length = prefix.len() as u64 + infos.iter().map(|i| i.nbytes()).sum::<u64>();
+    Ok((prefix, content_length))
+}
+
+/// The merge cache's key: everything that determines the output (the inputs' chunks in
+/// selection order with their seqs and weights, the base's chunks, the method with its
+/// parameters, the trim scope when it trims, and the output header).
+fn cache_key(inputs: &Inputs, method: &Method, trim: TrimScope, prefix: &[u8]) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(b"codemerge merge v1\0");
+    for (s, m) in inputs.selected.iter().zip(&inputs.manifests) {
+        h.update(&s.seq.to_le_bytes());
+        h.update(&s.weight.to_bits().to_le_bytes());
+        h.update(m.header.0.as_slice());
+        hash_chunks(&mut h, m);
+    }
+    if let Some(b) = &inputs.base {
+        hash_chunks(&mut h, b);
+    }
+    h.update(format!("{method:?}").as_bytes());
+    if trim_density(method).is_some() {
+        h.update(format!("{trim:?}").as_bytes());
+    }
+    h.update(prefix);
+    h.finalize().to_hex().to_string()
+}
+
+fn hash_chunks(h: &mut blake3::Hasher, m: &Manifest) {
+    for t in &m.tensors {
+        for c in &t.chunks {
+            h.update(&c.0);
+        }
+    }
+}
