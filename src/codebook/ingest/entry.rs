@@ -157,15 +157,13 @@ impl EntryUpload {
         let digest = content_digest(&z_bytes, manifest_id, &metadata);
         if let Some(key) = &self.key {
             if let Some(entry) = replayed(svc.index(), &state, name, key, &digest)? {
-                let evicted = vec![];
-                return Ok((
-                    UploadResult {
-                        entry,
-                        stored_bytes: 0,
-                        evicted,
-                    },
-                    false,
-                ));
+                let (stored_bytes, evicted) = (0, Vec::new());
+                let replay = UploadResult {
+                    entry,
+                    stored_bytes,
+                    evicted,
+                };
+                return Ok((replay, false));
             }
         }
 

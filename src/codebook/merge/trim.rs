@@ -307,37 +307,7 @@ impl MergeJob {
     /// group at a pseudo-random place (so they do not line up with rows), read on their own.
     fn samples(&self, l: &Layout, threads: usize, budget: u64) -> Result<Vec<Option<Vec<i64>>>> {
         let k = self.selected.len();
-        // The samples are held together: at most SAMPLE_MAX keys each, and half the budget
-        // over all of them.
-        let sampled = l.groups.iter().filter(|g| g.1 > TRIM_WHOLE).count() as u64 * k as u64;
-        let cap = (budget / 2 / sampled.max(1)).clamp(SAMPLE_RUN, SAMPLE_MAX);
-        // Per unit: the (first element, elements) of its runs.
-        let mut runs: Vec<Vec<(u64, u64)>> = vec![Vec::new(); l.units.len()];
-        for (g, (_, n, units)) in l.groups.iter().enumerate() {
-            if *n <= TRIM_WHOLE {
-                continue;
-            }
-            let count = (n / SAMPLE_EVERY)
-                .max(SAMPLE_MIN)
-                .min(cap)
-                .div_ceil(SAMPLE_RUN);
-            let stride = n / count; // >= 4 runs' length, as n > TRIM_WHOLE
-            let mut rng = Rng::new(0x7217 + g as u64);
-            let (mut u, mut first) = (units.start, 0u64); // a unit and its first element
-            for r in 0..count {
-                let mut at = r * stride + rng.below(stride - SAMPLE_RUN + 1);
-                let end = at + SAMPLE_RUN;
-                while at < end {
-                    while first + l.numel[u] <= at {
-                        first += l.numel[u];
-                        u += 1;
-                    }
-                    let take = end.min(first + l.numel[u]) - at;
-                    runs[u].push((at - first, take));
-                    at += take;
-                }
-            }
-        }
+        let runs = sample_runs(l, k, budget);
         let chunks = self.svc.chunks();
         let parts = parallel(
             threads,
@@ -575,6 +545,41 @@ impl MergeJob {
         }
         Ok(())
     }
+}
+
+/// Where the sample of each unit is read: per unit, the (first element, elements) of its runs.
+/// The samples are held together: at most [`SAMPLE_MAX`] keys each, and half the budget over
+/// all of them.
+fn sample_runs(l: &Layout, k: usize, budget: u64) -> Vec<Vec<(u64, u64)>> {
+    let sampled = l.groups.iter().filter(|g| g.1 > TRIM_WHOLE).count() as u64 * k as u64;
+    let cap = (budget / 2 / sampled.max(1)).clamp(SAMPLE_RUN, SAMPLE_MAX);
+    let mut runs: Vec<Vec<(u64, u64)>> = vec![Vec::new(); l.units.len()];
+    for (g, (_, n, units)) in l.groups.iter().enumerate() {
+        if *n <= TRIM_WHOLE {
+            continue;
+        }
+        let count = (n / SAMPLE_EVERY)
+            .max(SAMPLE_MIN)
+            .min(cap)
+            .div_ceil(SAMPLE_RUN);
+        let stride = n / count; // >= 4 runs' length, as n > TRIM_WHOLE
+        let mut rng = Rng::new(0x7217 + g as u64);
+        let (mut u, mut first) = (units.start, 0u64); // a unit and its first element
+        for r in 0..count {
+            let mut at = r * stride + rng.below(stride - SAMPLE_RUN + 1);
+            let end = at + SAMPLE_RUN;
+            while at < end {
+                while first + l.numel[u] <= at {
+                    first += l.numel[u];
+                    u += 1;
+                }
+                let take = end.min(first + l.numel[u]) - at;
+                runs[u].push((at - first, take));
+                at += take;
+            }
+        }
+    }
+    runs
 }
 
 /// What [`MergeJob::each_delta`] feeds for one input.
