@@ -34,9 +34,29 @@ const RULES: &[Rule] = &[
         why: "the transport reaches storage only through codebook",
     },
     Rule {
+        files: Files::Under(&["codebook"]),
+        forbidden: &["crate::http", "crate::cli"],
+        why: "the domain knows nothing of the transport",
+    },
+    Rule {
         files: Files::Under(&["math"]),
+        forbidden: &["crate::store", "crate::safetensors", "crate::cli"],
+        why: "math takes plain slices: it neither reads files nor knows their format",
+    },
+    Rule {
+        files: Files::Under(&["safetensors"]),
+        forbidden: &["crate::math", "crate::store", "crate::cli"],
+        why: "the file format stands alone",
+    },
+    Rule {
+        files: Files::Under(&["store"]),
+        forbidden: &["crate::math", "crate::safetensors", "crate::cli"],
+        why: "storage moves opaque bytes: it knows nothing of tensors",
+    },
+    Rule {
+        files: Files::Under(&["math", "safetensors"]),
         forbidden: &["axum", "tokio", "sled"],
-        why: "math is pure computation: no server, no runtime, no disk",
+        why: "math and the file format are pure computation: no server, no runtime, no disk",
     },
     Rule {
         files: Files::NotUnder(&["store"]),
