@@ -121,16 +121,7 @@ async fn read_parts(
 }
 
 fn multipart_error(e: MultipartError) -> ApiError {
-    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        return ApiError::too_large(format!(
-            "the upload is larger than the server's limit: {}",
-            e.body_text()
-        ));
-    }
-    ApiError::bad_request(format!(
-        "the multipart body could not be read: {}",
-        e.body_text()
-    ))
+    ApiError::unreadable_body(e.status(), "the multipart body", &e.body_text())
 }
 
 /// axum refuses a body that is not `multipart/form-data` with a boundary as a bare 400; the

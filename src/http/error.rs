@@ -53,6 +53,16 @@ impl ApiError {
         ApiError::new(S::PAYLOAD_TOO_LARGE, "payload_too_large", message)
     }
 
+    /// A body axum could not read: 413 when it went over a limit, else 400. `what` names the
+    /// body for the message ("the upload", "the request body").
+    pub fn unreadable_body(status: S, what: &str, detail: &str) -> ApiError {
+        if status == S::PAYLOAD_TOO_LARGE {
+            ApiError::too_large(format!("{what} is over the server's limit ({detail})"))
+        } else {
+            ApiError::bad_request(format!("{what} could not be read: {detail}"))
+        }
+    }
+
     pub fn unsupported_media_type(message: impl Into<String>) -> ApiError {
         ApiError::new(S::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", message)
     }

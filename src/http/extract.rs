@@ -5,7 +5,6 @@
 
 use axum::extract::rejection::{BytesRejection, PathRejection, QueryRejection};
 use axum::extract::{FromRequest, FromRequestParts, Request};
-use axum::http::StatusCode;
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
 
@@ -103,16 +102,7 @@ fn parse_json<T: DeserializeOwned + Default>(
 
 impl From<BytesRejection> for ApiError {
     fn from(e: BytesRejection) -> ApiError {
-        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            return ApiError::too_large(format!(
-                "the request body is over the server's limit for this route ({})",
-                e.body_text()
-            ));
-        }
-        ApiError::bad_request(format!(
-            "the request body could not be read: {}",
-            e.body_text()
-        ))
+        ApiError::unreadable_body(e.status(), "the request body", &e.body_text())
     }
 }
 
