@@ -9,7 +9,7 @@
 
 use std::time::Instant;
 
-use codemerge::math::incremental::{dot_rows, Incremental, Tuning};
+use codemerge::math::incremental::{dot_rows, End, Incremental, Tuning};
 use codemerge::math::leverage::{LeverageParams, Normalization};
 
 fn median(v: &mut [f64]) -> f64 {
@@ -71,10 +71,10 @@ fn main() {
         let m = n + s + 1;
         let t = Instant::now();
         engine.insert(&z, m).expect("insert");
-        let top = engine.top(&z, m, k).expect("top");
+        let top = engine.rank(&z, m, k, End::Top, None).expect("top");
         step.push(t.elapsed().as_secs_f64());
-        candidates.push(engine.stats().last_candidates);
-        top_seen += top[0].1;
+        candidates.push(top.candidates);
+        top_seen += top.rows[0].1;
     }
     let after = engine.stats();
     let mean_step = step.iter().sum::<f64>() / steps as f64;

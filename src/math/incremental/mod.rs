@@ -49,8 +49,13 @@ pub struct EngineStats {
     pub rebuilds: usize,
     pub refreshes: usize,
     pub updates: usize,
-    /// Candidates rescored exactly by the last `rows` top-k query.
-    pub last_candidates: usize,
+}
+
+/// A ranking's rows (index, exact score) in order, and how many rows it scored exactly.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ranked {
+    pub rows: Vec<(usize, f64)>,
+    pub candidates: usize,
 }
 
 /// A delete whose row carries this much of its own direction (1 - t below it) rebuilds. A
@@ -347,56 +352,121 @@ impl Incremental {
         self.params.c(self.m1.len())
     }
 
-    /// Every score, in row order. `rows` with a drifted shift rebuilds first (O(n d^2 + d^3):
-    /// the inspection path), after which the kept values are exact.
-    pub fn scores(&mut self, z: &[f32], n: usize) -> Result<Vec<f64>, MathError> {
-        self.check_rows(z, n)?;
+    /// Every score, in row order, exact at the current shift. Read-only, so that readers can
+    /// share one engine: the kept values when the shift has not moved since the last rebuild
+    /// (always for `top_k`), else a scoring from the kept Gram (O(n d^2 + d^3)).
+    pub fn scores(&self, z: &[f32], n: usize) -> Result<Vec<f64>, MathError> {
+        self.check_kept(z, n, "Incremental::scores")?;
         if self.is_rows() && self.shift_for(n) != self.mu0 {
-            self.reshift(z, n)?;
+            return self.gram.scores(z, n, &self.params);
         }
         let c = self.c();
         Ok(self.m1.iter().map(|m| c * m).collect())
     }
 
+    /// Moves the kept values to the current shift if it moved (O(n d^2 + d^3)): for a
+    /// codebook whose row count stays put (at its capacity), after which every score is an
+    /// O(n) read again.
+    pub fn settle(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+        self.check_kept(z, n, "Incremental::settle")?;
+        if self.scores_are_kept() {
+            return Ok(());
+        }
+        self.reshift(z, n)
+    }
+
+    /// Whether [`Self::scores`] is the O(n) read of the kept values.
+    pub fn scores_are_kept(&self) -> bool {
+        !self.is_rows() || self.shift_for(self.m1.len()) == self.mu0
+    }
+
     /// The k best rows in selection order (highest score first; equal scores: later row first,
     /// which is larger seq because rows are kept in seq order), with their exact scores.
-    pub fn top(&mut self, z: &[f32], n: usize, k: usize) -> Result<Vec<(usize, f64)>, MathError> {
-        self.check_rows(z, n)?;
-        if n != self.m1.len() {
-            return Err(protocol(
-                "Incremental::top: z must hold exactly the kept rows",
-            ));
-        }
+    pub fn top(&self, z: &[f32], n: usize, k: usize) -> Result<Vec<(usize, f64)>, MathError> {
+        Ok(self.rank(z, n, k, End::Top, None)?.rows)
+    }
+
+    /// The k rows of lowest score, lowest first (equal scores: earlier row first: the reverse
+    /// of the selection order), never row `exclude`: the eviction choice.
+    pub fn bottom(
+        &self,
+        z: &[f32],
+        n: usize,
+        k: usize,
+        exclude: Option<usize>,
+    ) -> Result<Vec<(usize, f64)>, MathError> {
+        Ok(self.rank(z, n, k, End::Bottom, exclude)?.rows)
+    }
+
+    /// The k rows at one end of the leverage order, with exact scores. With `rows` and a shift
+    /// that moved since the last rebuild, the kept values bound every row's score
+    /// (docs/leverage.md, "The rows top-k"); only the rows whose bounds reach the k-th bound
+    /// are scored exactly.
+    pub fn rank(
+        &self,
+        z: &[f32],
+        n: usize,
+        k: usize,
+        end: End,
+        exclude: Option<usize>,
+    ) -> Result<Ranked, MathError> {
+        self.check_kept(z, n, "Incremental::rank")?;
         let c = self.c();
+        let among: Vec<usize> = (0..n).filter(|&i| Some(i) != exclude).collect();
         let mu = self.shift_for(n);
         if !self.is_rows() || mu == self.mu0 {
-            let all: Vec<usize> = (0..n).collect();
-            let best = best_k(&all, &self.m1, k);
-            return Ok(best.into_iter().map(|i| (i, c * self.m1[i])).collect());
+            let rows = end.best(&among, &self.m1, k);
+            let rows = rows.into_iter().map(|i| (i, c * self.m1[i])).collect();
+            return Ok(Ranked {
+                rows,
+                candidates: 0,
+            });
         }
         let delta = mu - self.mu0;
         let eps = delta.abs() / self.mu0;
         let width = eps * delta.abs() / (1.0 - eps);
-        let bounds = |i: usize| {
+        let (mut lower, mut upper) = (vec![0.0; n], vec![0.0; n]);
+        for i in 0..n {
             let base = self.m1[i] - delta * self.m2[i];
             let guard = BOUND_GUARD * (self.m1[i] + delta.abs() * self.m2[i]);
-            (base - guard, base + width * self.m2[i] + guard)
+            lower[i] = base - guard;
+            upper[i] = base + width * self.m2[i] + guard;
+        }
+        // Top: no row whose upper bound is below the k-th best lower bound can be among the k
+        // best. Bottom: the mirror, with the k-th lowest upper bound.
+        let (cut_key, reach) = match end {
+            End::Top => (&lower, &upper),
+            End::Bottom => (&upper, &lower),
         };
-        let lower: Vec<f64> = (0..n).map(|i| bounds(i).0).collect();
-        let all: Vec<usize> = (0..n).collect();
-        let cut = best_k(&all, &lower, k)
-            .last()
-            .map(|&i| lower[i])
-            .unwrap_or(f64::NEG_INFINITY);
-        let candidates: Vec<usize> = (0..n).filter(|&i| bounds(i).1 >= cut).collect();
-        self.stats.last_candidates = candidates.len();
+        let candidates: Vec<usize> = match end.best(&among, cut_key, k).last() {
+            None => Vec::new(),
+            Some(&at) => {
+                let cut = cut_key[at];
+                among
+                    .iter()
+                    .copied()
+                    .filter(|&i| end.reaches(reach[i], cut))
+                    .collect()
+            }
+        };
         let exact = self.refine(z, &candidates, mu, delta)?;
-        let mut f = vec![f64::NEG_INFINITY; n];
+        let mut f = vec![f64::NAN; n];
         for (&i, &v) in candidates.iter().zip(&exact) {
             f[i] = v;
         }
-        let best = best_k(&candidates, &f, k);
-        Ok(best.into_iter().map(|i| (i, c * f[i])).collect())
+        let rows = end.best(&candidates, &f, k);
+        Ok(Ranked {
+            rows: rows.into_iter().map(|i| (i, c * f[i])).collect(),
+            candidates: candidates.len(),
+        })
+    }
+
+    fn check_kept(&self, z: &[f32], n: usize, what: &'static str) -> Result<(), MathError> {
+        self.check_rows(z, n)?;
+        if n != self.m1.len() {
+            return Err(protocol(what));
+        }
+        Ok(())
     }
 
     /// Exact f_i = z_i^T (C + mu I)^{-1} z_i for the given rows, by preconditioned iterative
@@ -483,15 +553,47 @@ fn columns(block: &[f32], b: usize, d: usize) -> DMatrix<f64> {
     DMatrix::from_iterator(d, b, block.iter().map(|&x| x as f64))
 }
 
-/// The k best of `among` by `key` (highest first, equal: larger index first), in that order.
-/// O(len) selection plus O(k log k) sort; the comparator is the one of `select::top_leverage`.
-pub fn best_k(among: &[usize], key: &[f64], k: usize) -> Vec<usize> {
-    let order = |a: &usize, b: &usize| key[*b].total_cmp(&key[*a]).then_with(|| b.cmp(a));
-    let mut idx = among.to_vec();
-    if k < idx.len() {
-        idx.select_nth_unstable_by(k, order);
-        idx.truncate(k);
+/// One end of the leverage order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum End {
+    /// Highest first, equal keys: larger index first (the selection order of
+    /// `select::top_leverage`).
+    Top,
+    /// Lowest first, equal keys: smaller index first (the reverse of the selection order).
+    Bottom,
+}
+
+impl End {
+    /// The k first of `among` by `key` at this end, in that order. O(len) selection plus
+    /// O(k log k) sort.
+    pub fn best(self, among: &[usize], key: &[f64], k: usize) -> Vec<usize> {
+        let order = |a: &usize, b: &usize| {
+            let o = key[*b].total_cmp(&key[*a]).then_with(|| b.cmp(a));
+            match self {
+                End::Top => o,
+                End::Bottom => o.reverse(),
+            }
+        };
+        let mut idx = among.to_vec();
+        if k < idx.len() {
+            idx.select_nth_unstable_by(k, order);
+            idx.truncate(k);
+        }
+        idx.sort_unstable_by(order);
+        idx
     }
-    idx.sort_unstable_by(order);
-    idx
+
+    /// Whether a row whose score can reach `bound` may still be among the first k, given the
+    /// k-th bound `cut` at this end.
+    fn reaches(self, bound: f64, cut: f64) -> bool {
+        match self {
+            End::Top => bound >= cut,
+            End::Bottom => bound <= cut,
+        }
+    }
+}
+
+/// The k best of `among` by `key` (highest first, equal: larger index first), in that order.
+pub fn best_k(among: &[usize], key: &[f64], k: usize) -> Vec<usize> {
+    End::Top.best(among, key, k)
 }

@@ -40,13 +40,16 @@ fn dot_rows_matches_a_plain_f64_sum_on_both_cpu_paths() {
 }
 
 #[test]
-fn best_k_orders_like_top_leverage() {
+fn best_k_orders_like_top_leverage_and_bottom_reverses_it() {
     let key = [1.0, 3.0, 3.0, 0.5, 2.0, 3.0];
     let all: Vec<usize> = (0..key.len()).collect();
     let seqs: Vec<u64> = (0..key.len() as u64).map(|i| 10 + 3 * i).collect();
+    let everything = crate::math::select::top_leverage(&seqs, &key, key.len()).unwrap();
     for k in 1..=key.len() + 1 {
         let want = crate::math::select::top_leverage(&seqs, &key, k).unwrap();
         assert_eq!(best_k(&all, &key, k), want, "k={k}");
+        let reversed: Vec<usize> = everything.iter().rev().take(k).copied().collect();
+        assert_eq!(End::Bottom.best(&all, &key, k), reversed, "bottom k={k}");
     }
 }
 
@@ -77,6 +80,29 @@ fn check_against_exact(
             assert_close(want[i], want[w], 1e-9, &format!("{what}: order near a tie"));
         }
         assert_close(s, want[i], tol, &format!("{what}: top score of row {i}"));
+    }
+    // The eviction choice: the lowest, never the newest row, lowest first (equal scores:
+    // earlier row first), exactly as reversing the selection order of every row.
+    let newest = n - 1;
+    let want_bottom: Vec<usize> = crate::math::select::top_leverage(&seqs, &want, n)
+        .unwrap()
+        .into_iter()
+        .rev()
+        .filter(|&i| i != newest)
+        .take(2)
+        .collect();
+    let got_bottom = e.bottom(z, n, 2, Some(newest)).unwrap();
+    assert_eq!(got_bottom.len(), want_bottom.len(), "{what}");
+    for (&(i, s), &w) in got_bottom.iter().zip(&want_bottom) {
+        if i != w {
+            assert_close(
+                want[i],
+                want[w],
+                1e-9,
+                &format!("{what}: bottom near a tie"),
+            );
+        }
+        assert_close(s, want[i], tol, &format!("{what}: bottom score of row {i}"));
     }
     if e.params().normalization == Normalization::TopK {
         // top_k keeps every score current: compare them all without a rebuild.
