@@ -76,6 +76,10 @@ impl Pins {
         self.svc.pin(ids);
         self.ids.extend_from_slice(ids);
     }
+    /// Takes over the pins `other` holds.
+    pub fn absorb(&mut self, mut other: Pins) {
+        self.ids.append(&mut other.ids);
+    }
 }
 
 impl Drop for Pins {
@@ -91,6 +95,33 @@ impl Service {
             svc: self.clone(),
             ids: Vec::new(),
         }
+    }
+
+    /// The manifest of stored checkpoint `id` with a pin on every chunk it names, read from a
+    /// snapshot that may be out of date: None when the checkpoint was released meanwhile (read
+    /// again from a newer snapshot). Pinned first, then checked still referenced, so that
+    /// whoever releases it later finds the pins (the commit deletes only after the index says
+    /// nothing holds a chunk, and then only what is not pinned).
+    pub(crate) fn pinned_manifest(
+        self: &Arc<Self>,
+        id: ChunkId,
+    ) -> Result<Option<(Manifest, Pins)>> {
+        let mut pins = self.pins();
+        pins.add(id);
+        if !self.referenced(&id)? {
+            return Ok(None);
+        }
+        let manifest: Manifest = load_json_chunk(self.chunks(), &id, "manifest")?;
+        pins.extend(&manifest.chunk_set(id));
+        // Whoever holds the manifest holds every chunk it names, and they are pinned now.
+        if !self.referenced(&id)? {
+            return Ok(None);
+        }
+        Ok(Some((manifest, pins)))
+    }
+
+    fn referenced(&self, id: &ChunkId) -> Result<bool> {
+        Ok(self.index.get(&global_ref_key(id))?.is_some())
     }
 
     fn pin(&self, ids: &[ChunkId]) {

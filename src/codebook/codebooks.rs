@@ -7,6 +7,7 @@ use serde::Serialize;
 
 use super::chunks::{add_refs, RefDeltas};
 use super::records::*;
+use super::snapshot::Snapshot;
 use super::state::State;
 use super::{config, time, Codebook, Error, Result, Service};
 use crate::store::Op;
@@ -26,7 +27,7 @@ pub struct Stats {
 }
 
 impl CodebookView {
-    fn of(state: &State) -> CodebookView {
+    fn of(state: &Snapshot) -> CodebookView {
         CodebookView {
             name: state.record.name.clone(),
             config: state.record.config.clone(),
@@ -78,7 +79,7 @@ impl Service {
         let config = request.resolve().map_err(Error::InvalidConfig)?;
         let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
         if let Some(cb) = map.get(name) {
-            let state = cb.lock();
+            let state = cb.read();
             if state.record.config == config {
                 return Ok((CodebookView::of(&state), false));
             }
@@ -102,20 +103,21 @@ impl Service {
         self.ensure_room(0)?;
         self.index
             .commit(vec![Op::Put(codebook_key(name), json(&record))])?;
-        let view = CodebookView::of(&state);
-        map.insert(name.to_string(), Codebook::new(state));
+        let cb = Codebook::new(state);
+        let view = CodebookView::of(&cb.read());
+        map.insert(name.to_string(), cb);
         Ok((view, true))
     }
 
     pub fn list_codebooks(&self) -> Vec<CodebookView> {
         let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
         map.values()
-            .map(|cb| CodebookView::of(&cb.lock()))
+            .map(|cb| CodebookView::of(&cb.read()))
             .collect()
     }
 
     pub fn get_codebook(&self, name: &str) -> Result<CodebookView> {
-        Ok(CodebookView::of(&self.codebook(name)?.lock()))
+        Ok(CodebookView::of(&self.codebook(name)?.read()))
     }
 
     /// Deletes a codebook's records and releases every reference it holds, in one commit.
@@ -126,7 +128,7 @@ impl Service {
             .get(name)
             .cloned()
             .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
-        let state = cb.lock();
+        let writer = cb.write();
         let mut ops = vec![Op::Delete(codebook_key(name))];
         for tag in ["en", "fp", "ik"] {
             for (k, _) in self.index.scan_prefix(&scope_prefix(tag, name))? {
@@ -142,7 +144,7 @@ impl Service {
             add_refs(&mut deltas, [(id, rc.bytes)], -(rc.count as i64));
         }
         self.commit(name, ops, &deltas, None)?;
-        drop(state);
+        drop(writer);
         map.remove(name);
         Ok(())
     }

@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::math::leverage::LeverageParams;
 pub use crate::math::leverage::Normalization;
 use crate::math::projection::{ProjectionKind, PROJECTION_VERSION};
 
@@ -106,6 +107,18 @@ pub struct CodebookConfig {
     pub scale: f64,
     pub capacity: Option<u64>,
     pub eviction: Eviction,
+}
+
+impl CodebookConfig {
+    /// The codebook's own leverage parameters (a request may override them).
+    pub fn leverage_params(&self) -> LeverageParams {
+        LeverageParams {
+            lambda: self.lambda,
+            normalization: self.normalization,
+            center: self.center,
+            top_k: self.top_k,
+        }
+    }
 }
 
 impl ConfigRequest {

@@ -2,13 +2,13 @@
 //! header chunk and the tensor chunks in order, each hash-checked as it is read, so a download
 //! gives back the uploaded file byte for byte. Merged checkpoints are in `merge`.
 
-use std::sync::{Arc, MutexGuard};
+use std::sync::Arc;
 
 use bytes::Bytes;
 
-use super::chunks::{load_json_chunk, Pins};
+use super::chunks::Pins;
 use super::records::Manifest;
-use super::state::State;
+use super::snapshot::Snapshot;
 use super::{Error, Result, Service};
 use crate::store::ChunkId;
 
@@ -31,20 +31,16 @@ pub struct CheckpointStream {
 }
 
 impl CheckpointStream {
-    fn of(svc: &Arc<Service>, manifest: &Manifest) -> CheckpointStream {
-        let mut pins = svc.pins();
+    fn of(svc: &Arc<Service>, manifest: &Manifest, pins: Pins) -> CheckpointStream {
         let mut parts = vec![
             Part::Inline(Bytes::copy_from_slice(&manifest.header_bytes.to_le_bytes())),
             Part::Chunk(manifest.header),
         ];
-        let mut ids = vec![manifest.header];
         for t in &manifest.tensors {
             for c in &t.chunks {
                 parts.push(Part::Chunk(*c));
-                ids.push(*c);
             }
         }
-        pins.extend(&ids);
         CheckpointStream {
             content_length: manifest.logical_bytes(),
             parts,
@@ -88,32 +84,29 @@ impl CheckpointStream {
 
 impl Service {
     pub fn checkpoint(self: &Arc<Self>, name: &str, seq: u64) -> Result<CheckpointStream> {
-        let cb = self.codebook(name)?;
-        let state = cb.lock();
-        let id = state.entry(name, seq)?.manifest;
-        self.stream_manifest(state, id)
+        self.stream_stored(name, |s| Ok(s.entry(seq)?.manifest))
     }
 
     pub fn base(self: &Arc<Self>, name: &str) -> Result<CheckpointStream> {
-        let cb = self.codebook(name)?;
-        let state = cb.lock();
-        let id = state
-            .record
-            .base
-            .ok_or_else(|| Error::BaseNotFound(name.to_string()))?;
-        self.stream_manifest(state, id)
+        self.stream_stored(name, |s| {
+            s.record
+                .base
+                .ok_or_else(|| Error::BaseNotFound(name.to_string()))
+        })
     }
 
-    /// The stored checkpoint of manifest `id`, pinned while `state` (the codebook's lock) is
-    /// still held, its first bytes read and checked once the lock is released.
-    fn stream_manifest(
+    /// The stored checkpoint whose manifest `which` names in the newest snapshot, pinned, its
+    /// first bytes read and checked.
+    fn stream_stored(
         self: &Arc<Self>,
-        state: MutexGuard<'_, State>,
-        id: ChunkId,
+        name: &str,
+        which: impl Fn(&Snapshot) -> Result<ChunkId>,
     ) -> Result<CheckpointStream> {
-        let manifest: Manifest = load_json_chunk(self.chunks(), &id, "manifest")?;
-        let mut stream = CheckpointStream::of(self, &manifest);
-        drop(state);
+        let (manifest, pins) = self.read_pinned(name, false, |s| {
+            let id = which(s)?;
+            self.pinned_manifest(id)
+        })?;
+        let mut stream = CheckpointStream::of(self, &manifest, pins);
         stream.prefetch(PREFETCH_BYTES)?;
         Ok(stream)
     }

@@ -35,9 +35,8 @@ impl Service {
         after: u64,
         limit: usize,
     ) -> Result<(Vec<EntryView>, Option<u64>)> {
-        let cb = self.codebook(name)?;
-        let state = cb.lock();
-        let mut out: Vec<EntryView> = state
+        let snapshot = self.codebook(name)?.read();
+        let mut out: Vec<EntryView> = snapshot
             .entries
             .range(after.saturating_add(1)..)
             .take(limit + 1)
@@ -53,17 +52,14 @@ impl Service {
     }
 
     pub fn get_entry(&self, name: &str, seq: u64) -> Result<EntryView> {
-        let cb = self.codebook(name)?;
-        let state = cb.lock();
-        state.entry(name, seq).map(EntryView::of)
+        self.codebook(name)?.read().entry(seq).map(EntryView::of)
     }
 
     pub fn fingerprint(&self, name: &str, seq: u64) -> Result<Vec<f32>> {
-        let cb = self.codebook(name)?;
-        let state = self.lock_resident(&cb)?;
-        state.entry(name, seq)?;
-        Ok(state
-            .scores
+        let snapshot = self.read_resident(&*self.codebook(name)?)?;
+        snapshot.entry(seq)?;
+        Ok(snapshot
+            .scores()?
             .fingerprint(seq)
             .map(<[f32]>::to_vec)
             .unwrap_or_default())
@@ -71,8 +67,8 @@ impl Service {
 
     pub fn delete_entry(&self, name: &str, seq: u64) -> Result<()> {
         let cb = self.codebook(name)?;
-        let mut state = self.lock_resident(&cb)?;
-        let entry = state.entry(name, seq)?.clone();
+        let mut state = self.write_resident(&cb)?;
+        let entry = state.entry(seq)?.clone();
         let mut ops = Vec::new();
         let mut deltas = RefDeltas::new();
         state.delete_ops(name, &entry, self.index(), &mut ops, &mut deltas)?;

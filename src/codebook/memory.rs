@@ -3,14 +3,14 @@
 //! `/metrics` reports.
 //!
 //! The least recently used codebooks lose their state when the budget is exceeded
-//! ([`super::state::State::unload`]); [`Service::lock_resident`] reloads it from the index on
-//! next use.
+//! ([`super::state::State::unload`]); [`Service::read_resident`] and
+//! [`Service::write_resident`] reload it from the index on next use.
 
 use std::sync::atomic::Ordering::Relaxed;
-use std::sync::{Arc, MutexGuard};
+use std::sync::Arc;
 
-use super::state::State;
-use super::{Codebook, Result, Service};
+use super::snapshot::Snapshot;
+use super::{Codebook, Result, Service, Writer};
 
 /// Heap bytes of one codebook's in-memory state (entry records and the schema not counted:
 /// they are small next to these).
@@ -26,28 +26,38 @@ pub struct MemoryView {
 }
 
 impl Service {
-    /// Locks a codebook with its leverage state in memory (reloading it if it was dropped), after
-    /// dropping other codebooks' state if the memory budget is exceeded.
-    pub(crate) fn lock_resident<'a>(&self, cb: &'a Codebook) -> Result<MutexGuard<'a, State>> {
+    /// The newest snapshot of a codebook with its fingerprints in memory (loading them from the
+    /// index under the writer's lock if the budget had dropped them), after dropping other
+    /// codebooks' state if the memory budget is exceeded.
+    pub(crate) fn read_resident(&self, cb: &Codebook) -> Result<Arc<Snapshot>> {
         self.enforce_memory_budget(&cb.name);
-        let mut state = cb.lock();
-        state.ensure_resident(self.index.as_ref())?;
-        cb.last_used
-            .store(self.clock.fetch_add(1, Relaxed) + 1, Relaxed);
-        Ok(state)
+        let mut snapshot = cb.read();
+        if snapshot.scores.is_none() {
+            let mut w = self.write_resident(cb)?;
+            snapshot = w.publish();
+        }
+        self.touch(cb);
+        Ok(snapshot)
     }
 
-    /// Heap bytes of the leverage state held now, over all codebooks (busy ones not counted).
+    /// A codebook's writer's lock with its leverage state in memory.
+    pub(crate) fn write_resident<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
+        self.enforce_memory_budget(&cb.name);
+        let mut w = cb.write();
+        w.ensure_resident(self.index.as_ref())?;
+        self.touch(cb);
+        Ok(w)
+    }
+
+    fn touch(&self, cb: &Codebook) {
+        cb.last_used
+            .store(self.clock.fetch_add(1, Relaxed) + 1, Relaxed);
+    }
+
+    /// Heap bytes of the leverage state held now, over all codebooks (as published).
     pub fn resident_state_bytes(&self) -> u64 {
         let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
-        map.values()
-            .filter_map(|cb| {
-                cb.state
-                    .try_lock()
-                    .ok()
-                    .map(|s| s.scores.heap_bytes() as u64)
-            })
-            .sum()
+        map.values().map(|cb| state_bytes(&cb.read())).sum()
     }
 
     fn enforce_memory_budget(&self, keep: &str) {
@@ -56,27 +66,23 @@ impl Service {
             return;
         }
         let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
-        // Codebooks busy in another request are neither counted nor dropped.
-        let mut resident: Vec<(u64, u64, &Arc<Codebook>)> = map
-            .values()
-            .filter(|cb| cb.name != keep)
-            .filter_map(|cb| {
-                let s = cb.state.try_lock().ok()?;
-                s.resident
-                    .then(|| (cb.last_used.load(Relaxed), s.scores.heap_bytes() as u64, cb))
-            })
-            .collect();
-        let mut total: u64 = resident.iter().map(|r| r.1).sum();
-        if let Some(own) = map.get(keep).and_then(|cb| cb.state.try_lock().ok()) {
-            total += own.scores.heap_bytes() as u64;
+        let mut total = 0;
+        let mut resident: Vec<(u64, u64, &Arc<Codebook>)> = Vec::new();
+        for cb in map.values() {
+            let bytes = state_bytes(&cb.read());
+            total += bytes;
+            if cb.name != keep && bytes > 0 {
+                resident.push((cb.last_used.load(Relaxed), bytes, cb));
+            }
         }
         resident.sort_by_key(|r| r.0);
         for (_, bytes, cb) in resident {
             if total <= budget {
                 break;
             }
-            if let Ok(mut s) = cb.state.try_lock() {
-                s.unload();
+            // Codebooks busy in a write are not dropped; readers keep the snapshot they hold.
+            if let Some(mut w) = cb.try_write() {
+                w.unload();
                 total = total.saturating_sub(bytes);
                 tracing::debug!(codebook.name = %cb.name, freed_bytes = bytes, "dropped a cold codebook's leverage state");
             }
@@ -88,16 +94,26 @@ impl Service {
         let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
         map.values()
             .map(|cb| {
-                let state = cb.lock();
-                let (fingerprint_bytes, engine_bytes) = state.scores.memory_bytes();
+                let snapshot = cb.read();
+                let (fingerprint_bytes, engine_bytes) = snapshot
+                    .scores
+                    .as_ref()
+                    .map_or((0, 0), |s| s.memory_bytes());
                 MemoryView {
                     name: cb.name.clone(),
                     fingerprint_bytes: fingerprint_bytes as u64,
                     engine_bytes: engine_bytes as u64,
-                    projection_bytes: state.projection.as_ref().map_or(0, |p| p.heap_bytes())
-                        as u64,
+                    projection_bytes: snapshot.projection_bytes,
                 }
             })
             .collect()
     }
+}
+
+/// Heap bytes of a snapshot's leverage state (0 when its fingerprints are not in memory).
+fn state_bytes(s: &Snapshot) -> u64 {
+    s.scores.as_ref().map_or(0, |v| {
+        let (fingerprints, engine) = v.memory_bytes();
+        (fingerprints + engine) as u64
+    })
 }

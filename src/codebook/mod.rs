@@ -4,13 +4,15 @@
 //! calls it from blocking tasks. It keeps one [`Codebook`] per name in memory (config, entry
 //! list, fingerprints and leverage state) and the index as the durable truth: every change is
 //! one atomic index commit, made after the chunks it names are on disk, and applied to memory
-//! only after the commit returned.
+//! only after the commit returned. Writers to one codebook serialise on its lock; readers work
+//! on the snapshot the last writer published and never wait for one (`snapshot`).
 //!
 //! The rooms:
 //! - `codebooks`, `entries`: create, list, get and delete codebooks and their entries;
 //! - `ingest`: uploads (entries, the base) from the stream reader to the commit;
 //! - `download`: stored checkpoints streamed back; `merge`: the merge plan and its run;
-//! - `query`: leverage reports and selections; `state`: a codebook's in-memory state;
+//! - `query`: leverage reports and selections; `state`: a codebook's in-memory state, as its
+//!   writer keeps it; `snapshot`: what readers see of it;
 //! - `chunks`: chunk lifetime (reference counts, pins, the commit, the sweep at open);
 //! - `memory`: the memory budget of the leverage state; `limits`: the service's bounds;
 //! - `records`: what is stored in the index and under which keys; `config`: codebook configs;
@@ -31,6 +33,7 @@ mod download;
 mod entries;
 mod limits;
 mod memory;
+mod snapshot;
 mod state;
 
 use std::collections::{BTreeMap, HashMap};
@@ -45,6 +48,7 @@ pub use error::{Error, Result};
 pub use limits::Limits;
 pub use memory::MemoryView;
 use records::{parse, CodebookRecord, CODEBOOK_PREFIX};
+use snapshot::Snapshot;
 use state::State;
 
 use crate::store::{ChunkId, ChunkStore, Engines, Index};
@@ -53,24 +57,81 @@ use crate::store::{ChunkId, ChunkStore, Engines, Index};
 /// checkpoint, so identical tensors share chunks and a merge walks all K inputs chunk by chunk.
 pub const CHUNK_BYTES: usize = 4 << 20;
 
+/// One codebook in memory: its writer's state behind a lock, and the snapshot readers use.
 pub struct Codebook {
     pub name: String,
+    /// Writers (uploads, deletes, loads and unloads of the fingerprints) serialise here.
     state: Mutex<State>,
+    /// The state as of the last change, for readers; swapped by [`Writer`] as it lets go.
+    published: RwLock<Arc<Snapshot>>,
     /// The service's clock at the last use of this codebook's leverage state.
     last_used: AtomicU64,
 }
 
 impl Codebook {
-    fn new(state: State) -> Arc<Codebook> {
+    fn new(mut state: State) -> Arc<Codebook> {
         Arc::new(Codebook {
             name: state.record.name.clone(),
+            published: RwLock::new(Arc::new(state.snapshot())),
             state: Mutex::new(state),
             last_used: Default::default(),
         })
     }
 
-    fn lock(&self) -> MutexGuard<'_, State> {
-        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    /// The newest committed state; never waits for a writer.
+    pub(crate) fn read(&self) -> Arc<Snapshot> {
+        self.published
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// The writer's lock; the state is published when it is let go.
+    pub(crate) fn write(&self) -> Writer<'_> {
+        let state = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        Writer { cb: self, state }
+    }
+
+    /// The writer's lock if no one holds it.
+    pub(crate) fn try_write(&self) -> Option<Writer<'_>> {
+        let state = self.state.try_lock().ok()?;
+        Some(Writer { cb: self, state })
+    }
+}
+
+/// A codebook's state held for a change. Letting go publishes the state as it is then, which
+/// is a committed one: every change is applied to memory only after its commit returned, and
+/// a failed one is rolled back before it returns.
+pub(crate) struct Writer<'a> {
+    cb: &'a Codebook,
+    state: MutexGuard<'a, State>,
+}
+
+impl Writer<'_> {
+    /// Publishes the state now (the lock stays held) and returns the snapshot.
+    pub fn publish(&mut self) -> Arc<Snapshot> {
+        let snapshot = Arc::new(self.state.snapshot());
+        *self.cb.published.write().unwrap_or_else(|p| p.into_inner()) = snapshot.clone();
+        snapshot
+    }
+}
+
+impl std::ops::Deref for Writer<'_> {
+    type Target = State;
+    fn deref(&self) -> &State {
+        &self.state
+    }
+}
+
+impl std::ops::DerefMut for Writer<'_> {
+    fn deref_mut(&mut self) -> &mut State {
+        &mut self.state
+    }
+}
+
+impl Drop for Writer<'_> {
+    fn drop(&mut self) {
+        self.publish();
     }
 }
 

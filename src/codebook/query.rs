@@ -5,8 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::config::{validate_lambda, WeightsKind};
-use super::state::State;
+use super::config::{validate_lambda, CodebookConfig, WeightsKind};
+use super::snapshot::{ScoreView, Snapshot};
 use super::{Error, Result, Service};
 use crate::math::leverage::{LeverageParams, Normalization};
 use crate::math::select;
@@ -92,8 +92,8 @@ impl Strategy {
 
 /// The codebook's leverage parameters with a request's overrides. (A request's k changes how
 /// many are selected, not c: `GET .../leverage` in api/openapi.yaml.)
-fn params_with(state: &State, o: &LeverageOverrides) -> Result<LeverageParams> {
-    let mut p = state.params();
+fn params_with(config: &CodebookConfig, o: &LeverageOverrides) -> Result<LeverageParams> {
+    let mut p = config.leverage_params();
     if let Some(l) = o.lambda {
         validate_lambda(l).map_err(Error::InvalidParameter)?;
         p.lambda = l;
@@ -114,27 +114,15 @@ fn check_k(k: usize) -> Result<usize> {
     Ok(k)
 }
 
-fn leverage_selection(
-    state: &mut State,
-    params: &LeverageParams,
-    k: usize,
-    weights: WeightsKind,
-) -> Result<(Vec<f64>, Vec<Selected>)> {
-    let scores = state.scores.scores(params)?;
-    // Served from the scores just cached.
-    let sel = leverage_top(state, params, k, weights)?;
-    Ok((scores, sel))
-}
-
-/// The top-k selection alone: with the codebook's own parameters, the engine's fast path.
+/// The top-k selection with its weights: with the codebook's own parameters, the engine's
+/// fast path.
 fn leverage_top(
-    state: &mut State,
+    view: &ScoreView,
     params: &LeverageParams,
     k: usize,
     weights: WeightsKind,
 ) -> Result<Vec<Selected>> {
-    let top = state.scores.top(params, k)?;
-    let seqs = state.scores.seqs();
+    let top = view.top(params, k)?;
     let picked: Vec<f64> = top.iter().map(|&(_, s)| s).collect();
     let w = match weights {
         WeightsKind::Leverage => select::leverage_weights(&picked),
@@ -144,7 +132,7 @@ fn leverage_top(
         .iter()
         .zip(w)
         .map(|(&(i, s), w)| Selected {
-            seq: seqs[i],
+            seq: view.seqs()[i],
             score: Some(s),
             weight: w,
         })
@@ -158,21 +146,22 @@ impl Service {
         o: &LeverageOverrides,
         k: Option<usize>,
     ) -> Result<LeverageReport> {
-        let cb = self.codebook(name)?;
-        let mut state = self.lock_resident(&cb)?;
-        let params = params_with(&state, o)?;
-        let k = check_k(k.unwrap_or(state.record.config.top_k))?;
-        let weights = state.record.config.weights;
-        let (scores, top_k) = leverage_selection(&mut state, &params, k, weights)?;
-        let seqs = state.scores.seqs();
+        let snapshot = self.read_resident(&*self.codebook(name)?)?;
+        let config = &snapshot.record.config;
+        let params = params_with(config, o)?;
+        let k = check_k(k.unwrap_or(config.top_k))?;
+        let view = snapshot.scores()?;
+        let scores = view.scores(&params)?;
+        let top_k = leverage_top(view, &params, k, config.weights)?;
         Ok(LeverageReport {
-            n: seqs.len(),
+            n: view.len(),
             lambda: params.lambda,
             normalization: params.normalization,
             center: params.center,
-            scores: seqs
+            scores: view
+                .seqs()
                 .iter()
-                .zip(&scores)
+                .zip(scores.iter())
                 .map(|(&seq, &score)| SeqScore { seq, score })
                 .collect(),
             top_k,
@@ -180,18 +169,13 @@ impl Service {
     }
 
     pub fn select(&self, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
-        let cb = self.codebook(name)?;
-        let mut state = self.lock_resident(&cb)?;
-        select_in(&mut state, name, req)
+        let snapshot = self.read_resident(&*self.codebook(name)?)?;
+        select_in(&snapshot, req)
     }
 }
 
-/// Resolves a selection against a locked codebook state.
-pub(crate) fn select_in(
-    state: &mut State,
-    name: &str,
-    req: &SelectRequest,
-) -> Result<Vec<Selected>> {
+/// Resolves a selection against one snapshot of a codebook.
+pub(crate) fn select_in(snapshot: &Snapshot, req: &SelectRequest) -> Result<Vec<Selected>> {
     let strategy = Strategy::parse(req.strategy.as_deref().unwrap_or("leverage"))?;
     if strategy != Strategy::Explicit
         && (req.seqs.is_some() || matches!(req.weights, Some(WeightsSpec::List(_))))
@@ -200,21 +184,23 @@ pub(crate) fn select_in(
             "`seqs` and a list of `weights` go with strategy `explicit`".into(),
         ));
     }
-    if state.scores.len() == 0 {
-        return Err(Error::Empty(name.to_string()));
+    let view = snapshot.scores()?;
+    let config = &snapshot.record.config;
+    if view.len() == 0 {
+        return Err(Error::Empty(snapshot.record.name.clone()));
     }
-    let k = check_k(req.k.unwrap_or(state.record.config.top_k))?;
+    let k = check_k(req.k.unwrap_or(config.top_k))?;
     let seed = req.seed.unwrap_or(0);
-    let seqs = state.scores.seqs();
+    let seqs = view.seqs();
     Ok(match strategy {
-        Strategy::Leverage => requested_leverage_top(state, req, k)?,
+        Strategy::Leverage => requested_leverage_top(view, config, req, k)?,
         Strategy::Recent => uniform(seqs, select::recent(seqs, k)?),
         Strategy::Random => uniform(seqs, select::random(seqs, k, seed)?),
         Strategy::KmeansPp => {
-            let (z, d) = (state.scores.z(), state.scores.dim());
+            let (z, d) = (view.z(), view.dim());
             uniform(seqs, select::kmeans_pp(z, d, seqs, k, seed)?)
         }
-        Strategy::Explicit => explicit(state, name, req)?,
+        Strategy::Explicit => explicit(snapshot, req)?,
     })
 }
 
@@ -233,7 +219,8 @@ fn uniform(seqs: &[u64], idx: Vec<usize>) -> Vec<Selected> {
 
 /// Strategy `leverage` with the request's overrides and `weights` kind.
 fn requested_leverage_top(
-    state: &mut State,
+    view: &ScoreView,
+    config: &CodebookConfig,
     req: &SelectRequest,
     k: usize,
 ) -> Result<Vec<Selected>> {
@@ -242,17 +229,17 @@ fn requested_leverage_top(
         normalization: req.normalization,
         center: req.center,
     };
-    let params = params_with(state, &o)?;
+    let params = params_with(config, &o)?;
     let weights = match &req.weights {
         Some(WeightsSpec::Kind(w)) => *w,
-        _ => state.record.config.weights,
+        _ => config.weights,
     };
-    leverage_top(state, &params, k, weights)
+    leverage_top(view, &params, k, weights)
 }
 
 /// Strategy `explicit`: the request's seqs, in its order, each once, with its weights
 /// (normalised) or equal ones.
-fn explicit(state: &State, name: &str, req: &SelectRequest) -> Result<Vec<Selected>> {
+fn explicit(snapshot: &Snapshot, req: &SelectRequest) -> Result<Vec<Selected>> {
     let list = req.seqs.clone().unwrap_or_default();
     if list.is_empty() {
         return Err(Error::InvalidParameter(
@@ -261,12 +248,7 @@ fn explicit(state: &State, name: &str, req: &SelectRequest) -> Result<Vec<Select
     }
     let mut seen = std::collections::HashSet::new();
     for s in &list {
-        if !state.entries.contains_key(s) {
-            return Err(Error::EntryNotFound {
-                codebook: name.to_string(),
-                seq: *s,
-            });
-        }
+        snapshot.entry(*s)?;
         if !seen.insert(*s) {
             return Err(Error::InvalidParameter(format!(
                 "seq {s} appears twice in `seqs`"

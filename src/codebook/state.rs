@@ -17,23 +17,23 @@
 //! ([`State::ensure_resident`]); the engine then rebuilds at the first read. At open every
 //! codebook starts unloaded, so a start costs the entry records, not the fingerprints.
 
-use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use super::chunks::{load_json_chunk, release, RefDeltas};
+use super::config::CodebookConfig;
 use super::records::*;
+use super::snapshot::{entry_in, Entries, ScoreView, Snapshot};
 use super::{Error, Limits, Result};
-use crate::math::incremental::{Incremental, Tuning};
+use crate::math::incremental::{End, Incremental, Tuning};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::projection::Projection;
-use crate::math::select::top_leverage;
 use crate::math::MathError;
 use crate::store::{ChunkStore, Index, Op};
 
 pub(crate) struct State {
     pub record: CodebookRecord,
     pub schema: Option<Arc<Schema>>,
-    pub entries: BTreeMap<u64, EntryRecord>,
+    pub entries: Arc<Entries>,
     pub scores: Scores,
     pub projection: Option<Arc<Projection>>,
     /// Whether `scores` holds the codebook's fingerprints (false: dropped to save memory).
@@ -60,17 +60,11 @@ impl State {
             )),
             None => None,
         };
-        let own = LeverageParams {
-            lambda: c.lambda,
-            normalization: c.normalization,
-            center: c.center,
-            top_k: c.top_k,
-        };
-        let scores = Scores::new(c.fingerprint_dim, own);
+        let scores = Scores::of(c);
         Ok(State {
             record,
             schema,
-            entries: BTreeMap::new(),
+            entries: Default::default(),
             scores,
             projection,
             resident: true,
@@ -89,20 +83,34 @@ impl State {
             None => None,
         };
         let mut state = State::new(record, schema, limits)?;
+        let entries = Arc::make_mut(&mut state.entries);
         for (_, e) in index.scan_prefix(&scope_prefix("en", &name))? {
             let entry: EntryRecord = parse("entry record", &e)?;
-            state.entries.insert(entry.seq, entry);
+            entries.insert(entry.seq, Arc::new(entry));
         }
         // Fingerprints load on first use.
         state.unload();
         Ok(state)
     }
 
-    pub fn entry(&self, name: &str, seq: u64) -> Result<&EntryRecord> {
-        self.entries.get(&seq).ok_or_else(|| Error::EntryNotFound {
-            codebook: name.to_string(),
-            seq,
-        })
+    pub fn entry(&self, seq: u64) -> Result<&EntryRecord> {
+        entry_in(&self.entries, &self.record.name, seq)
+    }
+
+    /// What readers see of this state (cheap: it shares the entries, Z and the engine).
+    pub fn snapshot(&mut self) -> Snapshot {
+        Snapshot {
+            record: self.record.clone(),
+            schema: self.schema.clone(),
+            entries: self.entries.clone(),
+            scores: self.resident.then(|| self.scores.view()),
+            projection_bytes: self.projection.as_ref().map_or(0, |p| p.heap_bytes()) as u64,
+        }
+    }
+
+    /// Adds an entry after its commit.
+    pub fn add(&mut self, entry: EntryRecord) {
+        Arc::make_mut(&mut self.entries).insert(entry.seq, Arc::new(entry));
     }
 
     /// The ops and reference changes that remove `entry`, to be committed by the caller.
@@ -125,7 +133,7 @@ impl State {
 
     /// Drops the fingerprints and leverage state (they stay in the index).
     pub fn unload(&mut self) {
-        self.scores = Scores::new(self.record.config.fingerprint_dim, self.params());
+        self.scores = self.empty_scores();
         self.resident = false;
     }
 
@@ -143,7 +151,7 @@ impl State {
                 fps.len()
             )));
         }
-        let mut scores = Scores::new(self.record.config.fingerprint_dim, self.params());
+        let mut scores = self.empty_scores();
         for ((&seq, _), (_, f)) in self.entries.iter().zip(fps.iter()) {
             let z = f32s_from_le(f);
             scores
@@ -157,46 +165,41 @@ impl State {
 
     /// Drops an entry from memory after its deletion was committed.
     pub fn forget(&mut self, seq: u64) {
-        self.entries.remove(&seq);
+        Arc::make_mut(&mut self.entries).remove(&seq);
         self.scores.remove(seq);
     }
 
-    pub fn params(&self) -> LeverageParams {
-        let c = &self.record.config;
-        LeverageParams {
-            lambda: c.lambda,
-            normalization: c.normalization,
-            center: c.center,
-            top_k: c.top_k,
-        }
+    fn empty_scores(&self) -> Scores {
+        Scores::of(&self.record.config)
     }
 }
 
-/// The fingerprint matrix (rows in seq order) and its leverage state.
+/// The fingerprint matrix (rows in seq order) and its leverage state, as the writer keeps
+/// them; readers see them through a [`ScoreView`].
 ///
 /// The codebook's own parameters (center false) are kept current by the incremental engine of
 /// `math::incremental` once the codebook has [`engine_min_rows`] rows; below that, and for
 /// overrides or `center: true`, scores are computed from scratch (the dual form is cheap while
-/// n is small). Inserts only append: the engine takes the new rows in at the next read (a query,
-/// an eviction decision or a delete), so a bulk load at open costs one O(n d^2) build instead of
-/// n updates, and an upload followed by a query costs one O(n d + d^2) update.
+/// n is small). Inserts only append: the engine takes the new rows in at the next eviction
+/// choice or view, so a bulk load at open costs one O(n d^2) build instead of n updates.
+///
+/// Z, the seqs and the engine sit behind `Arc`s that the published view shares: the first
+/// change after a publication copies them (`Arc::make_mut`), which costs about what the change
+/// itself costs (an update passes over Z and P anyway), and readers of the old view keep
+/// theirs untouched.
 pub(crate) struct Scores {
     d: usize,
-    seqs: Vec<u64>,
-    z: Vec<f32>,
+    seqs: Arc<Vec<u64>>,
+    z: Arc<Vec<f32>>,
     own: LeverageParams,
-    engine: Option<Incremental>,
+    /// The codebook's capacity: at it, the engine is kept at the current shift (see `view`).
+    capacity: Option<usize>,
+    engine: Option<Arc<Incremental>>,
     /// Trailing rows of `z` not yet taken into the engine.
     pending: usize,
-    /// Scores for the most recent parameters, valid until the next change.
-    cached: Option<(LeverageParams, Vec<f64>)>,
-    /// The most recent top-k answer, valid until the next change: queries between two uploads
-    /// (the serving load) cost a lookup instead of the engine's O(n d + d^2) selection.
-    cached_top: Option<(LeverageParams, usize, Top)>,
+    /// The view of the current rows, once made; dropped by any change.
+    view: Option<Arc<ScoreView>>,
 }
-
-/// A top-k answer: (index into `seqs`, score) in selection order.
-type Top = Vec<(usize, f64)>;
 
 /// Below this many rows the engine is not kept. Balances the engine's O(d^3) builds (amortised
 /// over about 0.05 n inserts with `rows`) against a from-scratch dual-form scoring (O(n^2 d)):
@@ -207,49 +210,22 @@ pub(crate) fn engine_min_rows(d: usize) -> usize {
 }
 
 impl Scores {
-    pub fn new(d: usize, own: LeverageParams) -> Scores {
+    pub fn new(d: usize, own: LeverageParams, capacity: Option<u64>) -> Scores {
         Scores {
             d,
-            seqs: Vec::new(),
-            z: Vec::new(),
+            seqs: Default::default(),
+            z: Default::default(),
             own,
+            capacity: capacity.map(|c| c as usize),
             engine: None,
             pending: 0,
-            cached: None,
-            cached_top: None,
+            view: None,
         }
     }
 
-    pub fn len(&self) -> usize {
-        self.seqs.len()
-    }
-
-    pub fn seqs(&self) -> &[u64] {
-        &self.seqs
-    }
-
-    pub fn z(&self) -> &[f32] {
-        &self.z
-    }
-
-    pub fn dim(&self) -> usize {
-        self.d
-    }
-
-    /// Heap bytes of the leverage state (Z, seqs and the engine), for the memory figures above.
-    pub fn heap_bytes(&self) -> usize {
-        let (fingerprints, engine) = self.memory_bytes();
-        fingerprints + engine
-    }
-
-    /// (fingerprints: Z, seqs and the cached scores; engine: P, the Gram and per-row vectors),
-    /// in heap bytes. Arithmetic on capacities only, so `/metrics` can ask on every scrape.
-    pub fn memory_bytes(&self) -> (usize, usize) {
-        let cached = self.cached.as_ref().map_or(0, |(_, s)| 8 * s.capacity());
-        (
-            4 * self.z.capacity() + 8 * self.seqs.capacity() + cached,
-            self.engine.as_ref().map_or(0, |e| e.heap_bytes()),
-        )
+    /// No rows yet, for a codebook of config `c`.
+    fn of(c: &CodebookConfig) -> Scores {
+        Scores::new(c.fingerprint_dim, c.leverage_params(), c.capacity)
     }
 
     pub fn insert(&mut self, seq: u64, z: &[f32]) -> Result<()> {
@@ -269,11 +245,10 @@ impl Scores {
             }
             .into());
         }
-        self.seqs.push(seq);
-        self.z.extend_from_slice(z);
+        Arc::make_mut(&mut self.seqs).push(seq);
+        Arc::make_mut(&mut self.z).extend_from_slice(z);
         self.pending += 1;
-        self.cached = None;
-        self.cached_top = None;
+        self.view = None;
         Ok(())
     }
 
@@ -282,8 +257,7 @@ impl Scores {
             return;
         };
         let d = self.d;
-        self.cached = None;
-        self.cached_top = None;
+        self.view = None;
         let n_before = self.seqs.len();
         // Without an engine every row is pending; with one, only the trailing `pending` rows are.
         let unseen = i >= n_before - self.pending;
@@ -291,13 +265,15 @@ impl Scores {
             self.drop_engine();
         }
         let unseen = i >= n_before - self.pending;
-        let row: Vec<f32> = self.z.drain(i * d..(i + 1) * d).collect();
-        self.seqs.remove(i);
+        let row: Vec<f32> = Arc::make_mut(&mut self.z)
+            .drain(i * d..(i + 1) * d)
+            .collect();
+        Arc::make_mut(&mut self.seqs).remove(i);
         let n = n_before - 1;
         if unseen {
             self.pending -= 1;
         } else if let Some(e) = &mut self.engine {
-            if n < engine_min_rows(d) / 2 || e.remove(&self.z, n, i, &row).is_err() {
+            if n < engine_min_rows(d) / 2 || Arc::make_mut(e).remove(&self.z, n, i, &row).is_err() {
                 // Small again, or a rebuild failed: drop the state; it is rebuilt when needed.
                 self.drop_engine();
             }
@@ -307,18 +283,6 @@ impl Scores {
     fn drop_engine(&mut self) {
         self.engine = None;
         self.pending = self.seqs.len();
-    }
-
-    pub fn fingerprint(&self, seq: u64) -> Option<&[f32]> {
-        self.seqs
-            .binary_search(&seq)
-            .ok()
-            .map(|i| &self.z[i * self.d..(i + 1) * self.d])
-    }
-
-    /// Whether the engine can serve `params`.
-    fn kept(&self, params: &LeverageParams) -> bool {
-        *params == self.own && !params.center
     }
 
     /// Brings the engine up to date with every row (building it once the codebook is large
@@ -331,16 +295,12 @@ impl Scores {
         match &mut self.engine {
             None if n < engine_min_rows(self.d) => return Ok(()),
             None => {
-                self.engine = Some(Incremental::new(
-                    &self.z,
-                    n,
-                    self.d,
-                    &self.own,
-                    Tuning::default(),
-                )?);
+                let e = Incremental::new(&self.z, n, self.d, &self.own, Tuning::default())?;
+                self.engine = Some(Arc::new(e));
             }
-            Some(e) if self.pending > self.d / 4 => e.rebuild(&self.z, n)?,
+            Some(e) if self.pending > self.d / 4 => Arc::make_mut(e).rebuild(&self.z, n)?,
             Some(e) => {
+                let e = Arc::make_mut(e);
                 for m in n + 1 - self.pending..=n {
                     e.insert(&self.z[..m * self.d], m)?;
                 }
@@ -350,54 +310,58 @@ impl Scores {
         Ok(())
     }
 
-    /// Scores of every row, in seq order. Cached for the most recent parameters.
-    pub fn scores(&mut self, params: &LeverageParams) -> Result<Vec<f64>> {
-        if let Some((p, s)) = &self.cached {
-            if p == params {
-                return Ok(s.clone());
-            }
+    /// The `k` entries of lowest leverage under the codebook's own parameters, lowest first,
+    /// never entry `keep`: the eviction choice. From the engine's bounds when it is kept (only
+    /// the rows near the bottom are scored exactly), else from every score.
+    pub fn lowest(&mut self, k: usize, keep: u64) -> Result<Vec<u64>> {
+        if self.sync().is_err() {
+            self.drop_engine();
         }
         let n = self.seqs.len();
-        if !params.center {
-            self.sync()?;
-        }
-        let s = match &mut self.engine {
-            Some(e) if *params == self.own && !params.center => e.scores(&self.z, n)?,
-            Some(e) if !params.center => e.gram().scores(&self.z, n, params)?,
-            _ => exact_scores(&self.z, n, self.d, params)?,
+        let exclude = self.seqs.binary_search(&keep).ok();
+        let rows: Vec<usize> = match &self.engine {
+            Some(e) => e
+                .bottom(&self.z, n, k, exclude)?
+                .into_iter()
+                .map(|(i, _)| i)
+                .collect(),
+            _ => {
+                let scores = exact_scores(&self.z, n, self.d, &self.own)?;
+                let among: Vec<usize> = (0..n).filter(|&i| Some(i) != exclude).collect();
+                End::Bottom.best(&among, &scores, k)
+            }
         };
-        self.cached = Some((*params, s.clone()));
-        Ok(s)
+        Ok(rows.into_iter().map(|i| self.seqs[i]).collect())
     }
 
-    /// The k best rows (indices into `seqs`) in selection order (highest score first,
-    /// equal scores larger seq first: `GET .../leverage` in api/openapi.yaml) with their scores.
-    /// With the codebook's own parameters this is the engine's O(n d)-ish path; otherwise it
-    /// scores every row.
-    pub fn top(&mut self, params: &LeverageParams, k: usize) -> Result<Vec<(usize, f64)>> {
-        if let Some((p, kk, top)) = &self.cached_top {
-            if p == params && *kk == k {
-                return Ok(top.clone());
-            }
+    /// The view readers score from: every row taken into the engine first (a failed update
+    /// drops the engine, and the view then scores from scratch). A codebook at its capacity
+    /// keeps its row count, so the engine is moved to its shift once (`rows`: the shift is
+    /// n lambda), and every view after it reads its scores in O(n) instead of each view's
+    /// first reader scoring every row.
+    pub fn view(&mut self) -> Arc<ScoreView> {
+        if let Some(v) = &self.view {
+            return v.clone();
         }
-        let top = self.top_uncached(params, k)?;
-        self.cached_top = Some((*params, k, top.clone()));
-        Ok(top)
-    }
-
-    fn top_uncached(&mut self, params: &LeverageParams, k: usize) -> Result<Vec<(usize, f64)>> {
         let n = self.seqs.len();
-        if self.kept(params) && self.cached.as_ref().is_none_or(|(p, _)| p != params) {
-            self.sync()?;
-            if let Some(e) = &mut self.engine {
-                return Ok(e.top(&self.z, n, k)?);
-            }
+        let at_capacity = self.capacity == Some(n);
+        let settled = self.sync().and_then(|()| match &mut self.engine {
+            Some(e) if at_capacity => Ok(Arc::make_mut(e).settle(&self.z, n)?),
+            _ => Ok(()),
+        });
+        if settled.is_err() {
+            self.drop_engine();
         }
-        let s = self.scores(params)?;
-        Ok(top_leverage(&self.seqs, &s, k)?
-            .into_iter()
-            .map(|i| (i, s[i]))
-            .collect())
+        let engine = self.engine.clone().filter(|_| self.pending == 0);
+        let v = Arc::new(ScoreView::new(
+            self.d,
+            self.own,
+            self.seqs.clone(),
+            self.z.clone(),
+            engine,
+        ));
+        self.view = Some(v.clone());
+        v
     }
 }
 
@@ -406,6 +370,7 @@ mod tests {
     use super::*;
     use crate::math::leverage::Normalization;
     use crate::math::rng::Rng;
+    use crate::math::select::top_leverage;
 
     fn close(got: &[f64], want: &[f64], what: &str) {
         assert_eq!(got.len(), want.len(), "{what}");
@@ -415,9 +380,10 @@ mod tests {
     }
 
     /// Inserts and deletes across the engine threshold (both ways), deletes of rows the engine
-    /// has not taken in yet, and override queries, all checked against a from-scratch score.
+    /// has not taken in yet, eviction choices and override queries, all checked against a
+    /// from-scratch score; and views taken earlier keep answering for their own rows.
     #[test]
-    fn scores_and_top_match_exact_across_engine_build_and_drop() {
+    fn views_and_eviction_choices_match_exact_across_engine_build_and_drop() {
         let d = 4;
         let min = engine_min_rows(d);
         for (normalization, center) in [
@@ -431,18 +397,19 @@ mod tests {
                 center,
                 top_k: 3,
             };
-            let mut s = Scores::new(d, own);
+            let mut s = Scores::new(d, own, None);
             let mut r = Rng::new(11);
             let mut seq = 0;
+            let mut old: Option<(Arc<ScoreView>, Vec<f64>)> = None;
             for step in 0..(4 * min) {
                 let grow = step < 2 * min || step % 3 == 0;
-                if grow || s.len() < 2 {
+                if grow || s.seqs.len() < 2 {
                     seq += 1;
                     let z: Vec<f32> = (0..d).map(|_| r.normal() as f32).collect();
                     s.insert(seq, &z).unwrap();
                 } else {
                     // Oldest, newest (possibly not yet taken in) or random.
-                    let seqs = s.seqs().to_vec();
+                    let seqs = s.seqs.to_vec();
                     let victim = match step % 3 {
                         1 => seqs[0],
                         2 => *seqs.last().unwrap(),
@@ -453,10 +420,25 @@ mod tests {
                 if step % 2 == 0 {
                     continue; // let inserts pile up between reads
                 }
-                let n = s.len();
-                let want = exact_scores(s.z(), n, d, &own).unwrap();
-                let want_top = top_leverage(s.seqs(), &want, 3).unwrap();
-                let got_top = s.top(&own, 3).unwrap();
+                let n = s.seqs.len();
+                let want = exact_scores(&s.z, n, d, &own).unwrap();
+                let seqs = s.seqs.to_vec();
+                if n >= 2 {
+                    // Lowest first, never the newest: the reverse of the selection order.
+                    let newest = *seqs.last().unwrap();
+                    let order = top_leverage(&seqs, &want, n).unwrap();
+                    let want_low: Vec<u64> = order
+                        .iter()
+                        .rev()
+                        .map(|&i| seqs[i])
+                        .filter(|&q| q != newest)
+                        .take(2)
+                        .collect();
+                    assert_eq!(s.lowest(2, newest).unwrap(), want_low, "step {step}");
+                }
+                let view = s.view();
+                let want_top = top_leverage(&seqs, &want, 3).unwrap();
+                let got_top = view.top(&own, 3).unwrap();
                 assert_eq!(
                     got_top.iter().map(|t| t.0).collect::<Vec<_>>(),
                     want_top,
@@ -468,24 +450,64 @@ mod tests {
                     "top",
                 );
                 if step % 5 == 1 {
-                    close(&s.scores(&own).unwrap(), &want, "all scores");
+                    close(&view.scores(&own).unwrap(), &want, "all scores");
                     let other = LeverageParams { lambda: 0.5, ..own };
                     close(
-                        &s.scores(&other).unwrap(),
-                        &exact_scores(s.z(), n, d, &other).unwrap(),
+                        &view.scores(&other).unwrap(),
+                        &exact_scores(&s.z, n, d, &other).unwrap(),
                         "override",
                     );
                 }
+                // A view taken before the last changes still scores its own rows.
+                if let Some((v, w)) = old.take() {
+                    close(&v.scores(&own).unwrap(), &w, "an earlier view");
+                }
+                old = Some((view, want));
                 assert_eq!(
                     s.engine.is_some(),
                     !center && (s.engine.is_some() && n >= min / 2 || n >= min),
                     "step {step} n {n}"
                 );
             }
-            assert!(
-                center || s.heap_bytes() >= 8 * 2 * d * d,
-                "the engine was built"
-            );
+            let (fingerprints, engine) = s.view().memory_bytes();
+            assert!(fingerprints >= 4 * d * s.seqs.len());
+            assert!(center || engine >= 8 * 2 * d * d, "the engine was built");
+        }
+    }
+
+    /// A full codebook evicting on every insert: each view's scores are the engine's kept
+    /// values, ready at publication, and still exact.
+    #[test]
+    fn at_capacity_views_have_their_scores_ready_and_exact() {
+        let d = 4;
+        let own = LeverageParams {
+            lambda: 1e-2,
+            normalization: Normalization::Rows,
+            center: false,
+            top_k: 3,
+        };
+        // Capacities where the growth's last rebuild did and did not fall on the capacity.
+        for cap in (3 * engine_min_rows(d))..(3 * engine_min_rows(d) + 4) {
+            let mut s = Scores::new(d, own, Some(cap as u64));
+            let mut r = Rng::new(5);
+            for seq in 1..=(3 * cap as u64) {
+                let z: Vec<f32> = (0..d).map(|_| r.normal() as f32).collect();
+                s.insert(seq, &z).unwrap();
+                if s.seqs.len() > cap {
+                    for victim in s.lowest(1, seq).unwrap() {
+                        s.remove(victim);
+                    }
+                }
+                // Views while it grows too: the engine is built, and its shift set, below
+                // capacity.
+                let view = s.view();
+                if s.seqs.len() < cap {
+                    continue;
+                }
+                assert!(view.scores_ready(), "cap {cap} seq {seq}");
+                let want = exact_scores(&s.z, cap, d, &own).unwrap();
+                close(&view.scores(&own).unwrap(), &want, "at capacity");
+            }
         }
     }
 }

@@ -20,7 +20,7 @@ pub struct BaseUpload {
 impl BaseUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
         let cb = svc.codebook(name)?;
-        let schema = cb.lock().schema.clone();
+        let schema = cb.read().schema.clone();
         Ok(BaseUpload {
             svc: svc.clone(),
             ingest: CheckpointIngest::new(svc.clone(), schema),
@@ -37,7 +37,7 @@ impl BaseUpload {
     pub fn finish(self) -> Result<(bool, u64, u64)> {
         let name = self.cb.name.as_str();
         let (manifest, mut sink) = self.ingest.finish()?;
-        let mut state = self.cb.lock();
+        let mut state = self.cb.write();
         let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
         let manifest_id = sink.put_chunk(&json(&manifest))?;
         let mut record = state.record.clone();

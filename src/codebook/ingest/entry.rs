@@ -17,7 +17,6 @@ use crate::codebook::config::Eviction;
 use crate::codebook::records::*;
 use crate::codebook::state::State;
 use crate::codebook::{time, Codebook, EntryView, Error, Result, Service};
-use crate::math::select::top_leverage;
 use crate::safetensors::build_header;
 use crate::store::{ChunkId, Index, Op};
 
@@ -77,7 +76,7 @@ impl EntryUpload {
         if self.checkpoint.is_some() || self.checkpoint_done.is_some() {
             return Err(self.dup("checkpoint"));
         }
-        let schema = self.cb.lock().schema.clone();
+        let schema = self.cb.read().schema.clone();
         self.checkpoint = Some(CheckpointIngest::new(self.svc.clone(), schema));
         Ok(())
     }
@@ -144,11 +143,11 @@ impl EntryUpload {
         // Everything that needs the codebook's current state happens under its lock, so the
         // parent cannot vanish and seqs come out in order.
         let (svc, name) = (&self.svc, self.cb.name.as_str());
-        let mut state = svc.lock_resident(&self.cb)?;
+        let mut state = svc.write_resident(&self.cb)?;
         let z = fingerprint(&state, name, vector)?;
         let manifest = match &self.parent {
             None => uploaded,
-            Some(p) => inherit(&mut sink, uploaded, &parent_manifest(svc, &state, name, p)?)?,
+            Some(p) => inherit(&mut sink, uploaded, &parent_manifest(svc, &state, p)?)?,
         };
         let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
         let manifest_id = sink.put_chunk(&json(&manifest))?;
@@ -229,7 +228,7 @@ impl NewEntry {
             state.forget(*v);
         }
         let view = EntryView::of(&self.entry);
-        state.entries.insert(seq, self.entry);
+        state.add(self.entry);
         Ok(UploadResult {
             entry: view,
             stored_bytes: new_bytes,
@@ -263,7 +262,8 @@ fn fingerprint(state: &State, name: &str, vector: FingerprintPart) -> Result<Vec
 }
 
 /// The stored checkpoint a delta upload inherits its missing tensors from.
-fn parent_manifest(svc: &Service, state: &State, name: &str, parent: &Parent) -> Result<Manifest> {
+fn parent_manifest(svc: &Service, state: &State, parent: &Parent) -> Result<Manifest> {
+    let name = &state.record.name;
     let id = match parent {
         Parent::Base => state
             .record
@@ -352,7 +352,7 @@ fn replayed(
             kr.seq
         )));
     }
-    Ok(Some(EntryView::of(state.entry(name, kr.seq)?)))
+    Ok(Some(EntryView::of(state.entry(kr.seq)?)))
 }
 
 /// The ops that store `entry`, its fingerprint and its idempotency key.
@@ -390,26 +390,10 @@ fn evict(
     }
     let victims: Vec<u64> = match state.record.config.eviction {
         Eviction::Oldest => state.entries.keys().take(over).copied().collect(),
-        Eviction::LowestLeverage => lowest_leverage(state, seq, over)?,
+        Eviction::LowestLeverage => state.scores.lowest(over, seq)?,
     };
     for victim in &victims {
         state.delete_ops(name, &state.entries[victim], index, ops, deltas)?;
     }
     Ok(victims)
-}
-
-/// The `over` entries of lowest leverage, lowest first, never the new entry `seq`.
-fn lowest_leverage(state: &mut State, seq: u64, over: usize) -> Result<Vec<u64>> {
-    let params = state.params();
-    let scores = state.scores.scores(&params)?;
-    let seqs = state.scores.seqs();
-    // Lowest first: the reverse of the leverage order (which breaks ties by larger seq first).
-    let order = top_leverage(seqs, &scores, seqs.len()).unwrap_or_default();
-    Ok(order
-        .iter()
-        .rev()
-        .map(|&i| seqs[i])
-        .filter(|&s| s != seq)
-        .take(over)
-        .collect())
 }

@@ -1,25 +1,23 @@
 //! Planning a merge: the method and its parameters (the request's, else the codebook's), the
-//! selection, the inputs' manifests and pins on every chunk they name, all under the
-//! codebook's lock; then, without it, the tensors to merge, the output header and the key of
-//! the merge cache.
+//! selection, the inputs' manifests and pins on every chunk they name, all from one snapshot of
+//! the codebook; then the tensors to merge, the output header and the key of the merge cache.
 
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::{trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
-use crate::codebook::chunks::load_json_chunk;
 use crate::codebook::config::{validate_density, validate_scale, CodebookConfig, MethodName};
 use crate::codebook::glob::glob_match;
 use crate::codebook::query::{select_in, Selected};
 use crate::codebook::records::{Manifest, Schema};
-use crate::codebook::state::State;
+use crate::codebook::snapshot::Snapshot;
 use crate::codebook::{Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
 use crate::math::merge::{key_bits, Method};
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
-/// What a merge reads, gathered under the codebook's lock and pinned before it goes.
+/// What a merge reads, gathered from one snapshot and pinned.
 struct Inputs {
     selected: Vec<Selected>,
     /// The selected entries' manifests, in selection order.
@@ -32,15 +30,18 @@ struct Inputs {
 
 impl Service {
     pub fn plan_merge(self: &Arc<Self>, name: &str, req: &MergeRequest) -> Result<MergeJob> {
-        let cb = self.codebook(name)?;
-        let mut state = self.lock_resident(&cb)?;
-        let (method_name, method) = resolve_method(req, &state.record.config)?;
         let trim = TrimScope::parse(req.trim.as_deref())?;
-        if method_name == MethodName::Ties && state.record.base.is_none() {
-            return Err(Error::BaseRequired(name.to_string()));
-        }
-        let inputs = self.gather(&mut state, name, req, method_name)?;
-        drop(state);
+        let mut resolved = None;
+        let inputs = self.read_pinned(name, true, |snapshot| {
+            let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
+            if method_name == MethodName::Ties && snapshot.record.base.is_none() {
+                return Err(Error::BaseRequired(name.to_string()));
+            }
+            resolved = Some((method_name, method));
+            self.gather(snapshot, req, method_name)
+        })?;
+        let (method_name, method) =
+            resolved.ok_or_else(|| Error::Internal("merge planned without a method".into()))?;
 
         let patterns = req.tensors.as_deref().unwrap_or_default();
         let (plan, copied) = tensor_plan(&inputs, patterns)?;
@@ -67,51 +68,49 @@ impl Service {
         })
     }
 
-    /// Under the codebook's lock: the selection, the manifests it names (and the base's, for
-    /// `ties`), the schema, and a pin on every chunk the merge may read, so that a delete or an
-    /// eviction committed once the lock goes does not take a file out from under the stream.
+    /// From one snapshot: the selection, the manifests it names (and the base's, for `ties`),
+    /// the schema, and a pin on every chunk the merge may read, so that a delete or an eviction
+    /// committed meanwhile does not take a file out from under the stream. None when one of
+    /// them was released before it was pinned (the snapshot went stale).
     fn gather(
         self: &Arc<Self>,
-        state: &mut State,
-        name: &str,
+        snapshot: &Snapshot,
         req: &MergeRequest,
         method_name: MethodName,
-    ) -> Result<Inputs> {
-        let selection = req.selection(state.record.config.weights);
-        let selected = select_in(state, name, &selection)?;
+    ) -> Result<Option<Inputs>> {
+        let selection = req.selection(snapshot.record.config.weights);
+        let selected = select_in(snapshot, &selection)?;
         let mut manifests = Vec::with_capacity(selected.len());
-        let mut manifest_ids = Vec::with_capacity(selected.len());
+        let mut pins = self.pins();
         for s in &selected {
-            let id = state.entry(name, s.seq)?.manifest;
-            manifests.push(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?);
-            manifest_ids.push(id);
+            let id = snapshot.entry(s.seq)?.manifest;
+            let Some((manifest, held)) = self.pinned_manifest(id)? else {
+                return Ok(None);
+            };
+            pins.absorb(held);
+            manifests.push(manifest);
         }
-        let base_id = state
-            .record
-            .base
-            .filter(|_| method_name == MethodName::Ties);
-        let base = match base_id {
-            Some(id) => Some(load_json_chunk::<Manifest>(self.chunks(), &id, "manifest")?),
-            None => None,
+        let base = match snapshot.record.base {
+            Some(id) if method_name == MethodName::Ties => {
+                let Some((manifest, held)) = self.pinned_manifest(id)? else {
+                    return Ok(None);
+                };
+                pins.absorb(held);
+                Some(manifest)
+            }
+            _ => None,
         };
-        let schema = state
+        let schema = snapshot
             .schema
             .clone()
-            .ok_or_else(|| Error::Empty(name.to_string()))?;
-        let mut pins = self.pins();
-        for (m, id) in manifests.iter().zip(&manifest_ids) {
-            pins.extend(&m.chunk_set(*id));
-        }
-        if let (Some(b), Some(id)) = (&base, base_id) {
-            pins.extend(&b.chunk_set(id));
-        }
-        Ok(Inputs {
+            .ok_or_else(|| Error::Empty(snapshot.record.name.clone()))?;
+        Ok(Some(Inputs {
             selected,
             manifests,
             base,
             schema,
             pins,
-        })
+        }))
     }
 }
 

@@ -1,0 +1,269 @@
+//! What readers see: an immutable snapshot of a codebook, published by its writer after every
+//! change, so that reads (leverage, select, the entry listing and GETs, downloads, the merge
+//! plan) never wait for an upload's I/O or an eviction's scoring.
+//!
+//! The writer holds the codebook's lock ([`super::Writer`]), changes its [`State`], and on
+//! letting go swaps a new `Arc<Snapshot>` in (the swap is the only moment readers and writers
+//! touch the same lock, and it copies no data: the snapshot shares the entry map, Z and the
+//! engine through `Arc`s, see [`super::state::Scores`]). An upload publishes after its index
+//! commit and before its answer, so a client's next read sees its own write; a half-done
+//! upload is never in a snapshot.
+//!
+//! Scores are computed once per snapshot and shared by every reader of it: the full score
+//! vector for the codebook's own parameters (an O(n) read of the engine's kept values when its
+//! shift is current, which the writer does at publication), and a small memo of top-k answers
+//! and override scorings.
+//!
+//! Chunks outlive a snapshot only while pinned: a reader pins what it will read, then checks
+//! that the checkpoint is still referenced ([`super::Service::pinned_manifest`]); a stale
+//! snapshot makes it read again from a newer one.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use super::records::{CodebookRecord, EntryRecord, Schema};
+use super::{Error, Result, Service};
+use crate::math::incremental::Incremental;
+use crate::math::leverage::{exact_scores, LeverageParams};
+use crate::math::select::top_leverage;
+use crate::math::MathError;
+
+/// A codebook's entries by seq.
+pub(crate) type Entries = BTreeMap<u64, Arc<EntryRecord>>;
+
+/// One committed state of a codebook.
+pub(crate) struct Snapshot {
+    pub record: CodebookRecord,
+    pub schema: Option<Arc<Schema>>,
+    pub entries: Arc<Entries>,
+    /// None while the fingerprints are not in memory (the memory budget dropped them).
+    pub scores: Option<Arc<ScoreView>>,
+    /// Heap bytes of the codebook's projection matrix, for `/metrics`.
+    pub projection_bytes: u64,
+}
+
+impl Snapshot {
+    pub fn entry(&self, seq: u64) -> Result<&EntryRecord> {
+        entry_in(&self.entries, &self.record.name, seq)
+    }
+
+    /// The view of a snapshot taken with the fingerprints in memory.
+    pub fn scores(&self) -> Result<&ScoreView> {
+        self.scores.as_deref().ok_or_else(|| {
+            Error::Internal(format!(
+                "codebook `{}`: scores read from a snapshot without fingerprints",
+                self.record.name
+            ))
+        })
+    }
+}
+
+pub(crate) fn entry_in<'a>(entries: &'a Entries, name: &str, seq: u64) -> Result<&'a EntryRecord> {
+    entries
+        .get(&seq)
+        .map(|e| &**e)
+        .ok_or_else(|| Error::EntryNotFound {
+            codebook: name.to_string(),
+            seq,
+        })
+}
+
+/// Snapshots a pinning read tries before it reads under the writer's lock.
+const STALE_ATTEMPTS: usize = 4;
+
+impl Service {
+    /// Runs `read` on the newest snapshot of codebook `name` (with its fingerprints in memory
+    /// when `resident`) until the chunks it pins are still referenced (`read` answers None when
+    /// not: the snapshot went stale while it pinned). After a few stale snapshots it reads once
+    /// under the writer's lock, where nothing the snapshot names can be released, so a read
+    /// always ends even while writers evict as fast as it pins.
+    pub(crate) fn read_pinned<T>(
+        &self,
+        name: &str,
+        resident: bool,
+        mut read: impl FnMut(&Snapshot) -> Result<Option<T>>,
+    ) -> Result<T> {
+        for _ in 0..STALE_ATTEMPTS {
+            let cb = self.codebook(name)?;
+            let snapshot = if resident {
+                self.read_resident(&cb)?
+            } else {
+                cb.read()
+            };
+            if let Some(t) = read(&snapshot)? {
+                return Ok(t);
+            }
+        }
+        let cb = self.codebook(name)?;
+        let mut writer = if resident {
+            self.write_resident(&cb)?
+        } else {
+            cb.write()
+        };
+        let snapshot = writer.publish();
+        read(&snapshot)?.ok_or_else(|| {
+            Error::Internal(format!(
+                "codebook `{name}`: a stored checkpoint is not referenced although its entry is committed"
+            ))
+        })
+    }
+}
+
+/// A top-k answer: (index into the seqs, score) in selection order.
+pub(crate) type Top = Vec<(usize, f64)>;
+
+/// Override scorings and top-k answers kept per snapshot (a few: dashboards ask the same).
+const MEMO_SCORES: usize = 4;
+const MEMO_TOPS: usize = 8;
+
+#[derive(Default)]
+struct Memo {
+    scores: Vec<(LeverageParams, Arc<Vec<f64>>)>,
+    tops: Vec<(LeverageParams, usize, Arc<Top>)>,
+}
+
+/// The fingerprints of one snapshot (rows in seq order) and what scores them.
+pub(crate) struct ScoreView {
+    d: usize,
+    own: LeverageParams,
+    seqs: Arc<Vec<u64>>,
+    z: Arc<Vec<f32>>,
+    /// Holds every row; None below the engine's size, for centred codebooks, or after a
+    /// failed update.
+    engine: Option<Arc<Incremental>>,
+    /// Scores for the codebook's own parameters, computed once (concurrent first readers wait
+    /// for the one computing them instead of repeating the work).
+    own_scores: OnceLock<std::result::Result<Arc<Vec<f64>>, MathError>>,
+    memo: Mutex<Memo>,
+}
+
+impl ScoreView {
+    pub fn new(
+        d: usize,
+        own: LeverageParams,
+        seqs: Arc<Vec<u64>>,
+        z: Arc<Vec<f32>>,
+        engine: Option<Arc<Incremental>>,
+    ) -> ScoreView {
+        let view = ScoreView {
+            d,
+            own,
+            seqs,
+            z,
+            engine,
+            own_scores: OnceLock::new(),
+            memo: Mutex::default(),
+        };
+        // The kept values are the scores (an O(n) read): take them now, at publication.
+        if let Some(e) = view.engine.as_ref().filter(|e| e.scores_are_kept()) {
+            let s = e.scores(&view.z, view.len()).map(Arc::new);
+            let _ = view.own_scores.set(s);
+        }
+        view
+    }
+
+    pub fn len(&self) -> usize {
+        self.seqs.len()
+    }
+
+    pub fn seqs(&self) -> &[u64] {
+        &self.seqs
+    }
+
+    pub fn z(&self) -> &[f32] {
+        &self.z
+    }
+
+    pub fn dim(&self) -> usize {
+        self.d
+    }
+
+    pub fn fingerprint(&self, seq: u64) -> Option<&[f32]> {
+        let d = self.d;
+        let i = self.seqs.binary_search(&seq).ok()?;
+        Some(&self.z[i * d..(i + 1) * d])
+    }
+
+    /// (fingerprints: Z, seqs and the own scores; engine: P, the Gram and per-row vectors), in
+    /// heap bytes. Arithmetic on capacities only, so `/metrics` can ask on every scrape.
+    pub fn memory_bytes(&self) -> (usize, usize) {
+        let scores = match self.own_scores.get() {
+            Some(Ok(s)) => 8 * s.capacity(),
+            _ => 0,
+        };
+        (
+            4 * self.z.capacity() + 8 * self.seqs.capacity() + scores,
+            self.engine.as_ref().map_or(0, |e| e.heap_bytes()),
+        )
+    }
+
+    /// Whether the scores for the codebook's own parameters were computed already.
+    #[cfg(test)]
+    pub fn scores_ready(&self) -> bool {
+        self.own_scores.get().is_some()
+    }
+
+    /// Whether the engine serves `params`.
+    fn kept(&self, params: &LeverageParams) -> bool {
+        *params == self.own && !params.center
+    }
+
+    /// Scores of every row, in seq order.
+    pub fn scores(&self, params: &LeverageParams) -> Result<Arc<Vec<f64>>> {
+        let n = self.len();
+        if self.kept(params) {
+            let computed = self.own_scores.get_or_init(|| {
+                let s = match &self.engine {
+                    Some(e) => e.scores(&self.z, n),
+                    None => exact_scores(&self.z, n, self.d, params),
+                };
+                s.map(Arc::new)
+            });
+            return Ok(computed.clone()?);
+        }
+        if let Some(s) = self.memo().scores.iter().find(|m| m.0 == *params) {
+            return Ok(s.1.clone());
+        }
+        let s = Arc::new(match &self.engine {
+            Some(e) if !params.center => e.gram().scores(&self.z, n, params)?,
+            _ => exact_scores(&self.z, n, self.d, params)?,
+        });
+        remember(&mut self.memo().scores, (*params, s.clone()), MEMO_SCORES);
+        Ok(s)
+    }
+
+    /// The k best rows in selection order (highest score first, equal scores larger seq
+    /// first: `GET .../leverage` in api/openapi.yaml) with their scores. With the codebook's
+    /// own parameters and no full scores at hand, the engine's bounds spare scoring every row.
+    pub fn top(&self, params: &LeverageParams, k: usize) -> Result<Arc<Top>> {
+        if let Some(t) = self.memo().tops.iter().find(|m| m.0 == *params && m.1 == k) {
+            return Ok(t.2.clone());
+        }
+        let engine = self.engine.as_ref().filter(|_| self.kept(params));
+        let top = match engine {
+            Some(e) if self.own_scores.get().is_none() => e.top(&self.z, self.len(), k)?,
+            _ => {
+                let s = self.scores(params)?;
+                top_leverage(&self.seqs, &s, k)?
+                    .into_iter()
+                    .map(|i| (i, s[i]))
+                    .collect()
+            }
+        };
+        let top = Arc::new(top);
+        remember(&mut self.memo().tops, (*params, k, top.clone()), MEMO_TOPS);
+        Ok(top)
+    }
+
+    fn memo(&self) -> std::sync::MutexGuard<'_, Memo> {
+        self.memo.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Adds `item` to a small memo, dropping the oldest beyond `cap`.
+fn remember<T>(memo: &mut Vec<T>, item: T, cap: usize) {
+    if memo.len() >= cap {
+        memo.remove(0);
+    }
+    memo.push(item);
+}
