@@ -128,8 +128,8 @@ pub(crate) struct ScoreView {
     own: LeverageParams,
     seqs: Arc<Vec<u64>>,
     z: Arc<Vec<f32>>,
-    /// Holds every row; None below the engine's size, for centred codebooks, or after a
-    /// failed update.
+    /// Holds every row, when the own scores need its bounds (see `Scores::view`); None
+    /// otherwise: override scorings then start from Z.
     engine: Option<Arc<Incremental>>,
     /// Scores for the codebook's own parameters, computed once (concurrent first readers wait
     /// for the one computing them instead of repeating the work).
@@ -138,28 +138,29 @@ pub(crate) struct ScoreView {
 }
 
 impl ScoreView {
+    /// A view of rows `z` (seqs `seqs`), with the scores for the codebook's own parameters
+    /// when the writer has them at hand, and the engine when readers need its bounds.
     pub fn new(
         d: usize,
         own: LeverageParams,
         seqs: Arc<Vec<u64>>,
         z: Arc<Vec<f32>>,
         engine: Option<Arc<Incremental>>,
+        own_scores: Option<Vec<f64>>,
     ) -> ScoreView {
-        let view = ScoreView {
+        let ready = OnceLock::new();
+        if let Some(s) = own_scores {
+            let _ = ready.set(Ok(Arc::new(s)));
+        }
+        ScoreView {
             d,
             own,
             seqs,
             z,
             engine,
-            own_scores: OnceLock::new(),
+            own_scores: ready,
             memo: Mutex::default(),
-        };
-        // The kept values are the scores (an O(n) read): take them now, at publication.
-        if let Some(e) = view.engine.as_ref().filter(|e| e.scores_are_kept()) {
-            let s = e.scores(&view.z, view.len()).map(Arc::new);
-            let _ = view.own_scores.set(s);
         }
-        view
     }
 
     pub fn len(&self) -> usize {

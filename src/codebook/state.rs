@@ -352,13 +352,22 @@ impl Scores {
         if settled.is_err() {
             self.drop_engine();
         }
-        let engine = self.engine.clone().filter(|_| self.pending == 0);
+        // Scores the engine keeps current are read now, in O(n); only when they are not (a
+        // `rows` codebook growing since its last rebuild) does the view share the engine, for
+        // its bounds. Not sharing it spares the copy of P and the Gram at the next change.
+        let engine = self.engine.as_ref().filter(|_| self.pending == 0);
+        let (ready, shared) = match engine {
+            Some(e) if e.scores_are_kept() => (e.scores(&self.z, n).ok(), None),
+            Some(e) => (None, Some(e.clone())),
+            None => (None, None),
+        };
         let v = Arc::new(ScoreView::new(
             self.d,
             self.own,
             self.seqs.clone(),
             self.z.clone(),
-            engine,
+            shared,
+            ready,
         ));
         self.view = Some(v.clone());
         v
