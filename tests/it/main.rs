@@ -29,4 +29,5 @@ mod openapi;
 mod safetensors_differential;
 mod safetensors_fixtures;
 mod safetensors_rejections;
+mod snapshots;
 mod trim_paths;
