@@ -1,0 +1,31 @@
+//! Latency samples and the percentiles the driver prints.
+
+/// The value at quantile `p` of an ascending `sorted` (nearest rank).
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i]
+}
+
+/// Samples in milliseconds, summarised.
+pub struct Summary {
+    pub n: usize,
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl Summary {
+    /// None for no samples.
+    pub fn of(mut ms: Vec<f64>) -> Option<Summary> {
+        if ms.is_empty() {
+            return None;
+        }
+        ms.sort_by(f64::total_cmp);
+        Some(Summary {
+            n: ms.len(),
+            p50: percentile(&ms, 0.5),
+            p99: percentile(&ms, 0.99),
+            max: ms[ms.len() - 1],
+        })
+    }
+}
