@@ -1,16 +1,30 @@
-//! Serving load (issue 5 item 7): starts a server binary on a temporary data directory, fills
-//! a codebook with N entries (d' = 1024 fingerprints, tiny checkpoints), then runs C concurrent
-//! clients for S seconds per phase (`serving`). Each client sends a share of uploads and
-//! otherwise one kind of query per phase: `GET .../leverage?k=5` (every score: the inspection
-//! path) and `POST .../select {"k": 5}` (the top-K path of the serving target in
-//! docs/PERFORMANCE.md: p99 <= 50 ms for 64 clients on a 1,000-entry codebook). Prints
-//! throughput and latency percentiles per phase and request kind. Run it through
-//! `scripts/load_test.sh`, which builds a release server first.
+//! Serving load (issue 5 item 7) and the fleet (issue 12): starts a server binary on a
+//! temporary data directory and drives it over HTTP. Run it through `scripts/load_test.sh`,
+//! which builds a release server first.
 //!
-//! Usage: load SERVER_BIN [--entries N] [--clients C] [--seconds S] [--upload-share F]
+//! Usage: load SERVER_BIN [options]
+//!
+//! - Default, the serving phases (`serving`): fill a codebook with N entries (d' = 1024
+//!   fingerprints, tiny checkpoints), then C concurrent clients for S seconds per phase, each
+//!   sending a share of uploads and otherwise `GET .../leverage?k=5` (every score: the
+//!   inspection path) in the first phase and `POST .../select {"k": 5}` (the top-K path of the
+//!   serving target in docs/PERFORMANCE.md) in the second. Prints throughput and latency
+//!   percentiles per phase and request kind. Options: `--entries N` (1000), `--clients C`
+//!   (64), `--seconds S` (20), `--upload-share F` (0.05).
+//! - `--fleet W` (`fleet`): W workers, each step pushing one checkpoint of `--model-mib M` MiB
+//!   (8; F32, different in every chunk at every step) and then reading `GET .../merged?k=5`
+//!   to its end, `--steps S` (20) steps each; each worker on a codebook of its own, or all on
+//!   one with `--shared`; `--query-clients Q` (0) clients loop `GET .../leverage?k=5`
+//!   meanwhile. Prints step, upload and merge percentiles, the aggregate ingest, and their
+//!   ratios to references measured in the same run: `dd conv=fsync` and `cat` of the same
+//!   checkpoints, and one upload and one merge on the idle server.
 
+#[path = "load/fleet.rs"]
+mod fleet;
 #[path = "load/model.rs"]
 mod model;
+#[path = "load/refs.rs"]
+mod refs;
 #[path = "load/server.rs"]
 mod server;
 #[path = "load/serving.rs"]
@@ -18,6 +32,7 @@ mod serving;
 #[path = "load/stats.rs"]
 mod stats;
 
+use fleet::FleetArgs;
 use server::Server;
 use serving::ServingArgs;
 
@@ -39,11 +54,23 @@ async fn main() {
         .expect("usage: load SERVER_BIN [options]");
     let server = Server::start(&bin);
     let c = reqwest::Client::builder().no_proxy().build().unwrap();
-    let a = ServingArgs {
-        entries: arg(&args, "--entries", 1000),
-        clients: arg(&args, "--clients", 64),
-        seconds: arg(&args, "--seconds", 20.0),
-        upload_share: arg(&args, "--upload-share", 0.05),
-    };
-    serving::run(&c, &server.codebook("load"), &a).await;
+    let workers: usize = arg(&args, "--fleet", 0);
+    if workers > 0 {
+        let a = FleetArgs {
+            workers,
+            model_mib: arg(&args, "--model-mib", 8),
+            steps: arg(&args, "--steps", 20),
+            shared: args.iter().any(|a| a == "--shared"),
+            query_clients: arg(&args, "--query-clients", 0),
+        };
+        fleet::run(&server, &c, &a).await;
+    } else {
+        let a = ServingArgs {
+            entries: arg(&args, "--entries", 1000),
+            clients: arg(&args, "--clients", 64),
+            seconds: arg(&args, "--seconds", 20.0),
+            upload_share: arg(&args, "--upload-share", 0.05),
+        };
+        serving::run(&c, &server.codebook("load"), &a).await;
+    }
 }

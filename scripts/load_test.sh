@@ -5,6 +5,13 @@
 #
 #   scripts/load_test.sh [--entries 1000] [--clients 64] [--seconds 20] [--upload-share 0.05]
 #
+# The fleet (issue 12): W workers, each step pushing one M MiB F32 checkpoint and reading the
+# merged teacher of 5 (`GET .../merged?k=5`), each on its own codebook or all on one with
+# --shared, while Q clients loop `GET .../leverage?k=5`; reported against `dd conv=fsync` and
+# `cat` of the same files and an upload and a merge on the idle server, all in the same run.
+#
+#   scripts/load_test.sh --fleet W [--model-mib 8] [--steps 20] [--shared] [--query-clients 0]
+#
 # The arguments go to the driver, bench/load.rs (--seconds is per phase). The driver is built
 # in the dev profile (dependencies at opt-level 2) so that it reuses the test build; the server
 # is the release binary.

@@ -2,10 +2,14 @@
 //! fingerprints of d' = 1024 as little-endian f32 bytes.
 
 use rand::rngs::StdRng;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use reqwest::multipart::{Form, Part};
 
 pub const DIM: usize = 1024;
+
+/// Every checkpoint of a [`Model`] differs from every other in one value of each run of this
+/// many values (4 KiB), so in every chunk the server cuts (at most 4 MiB).
+const STAMP_STRIDE: usize = 1024;
 
 /// The head of a safetensors file of F32 tensors laid out one after the other: the 8-byte
 /// length and the JSON header, padded with spaces to a multiple of 8.
@@ -62,4 +66,45 @@ pub fn entry_form(fingerprint: Vec<u8>, checkpoint: Vec<u8>) -> Form {
                 .mime_str("application/octet-stream")
                 .unwrap(),
         )
+}
+
+/// The fleet's checkpoints of one size: four F32 tensors of pseudo-random values in
+/// ±[0.5, 1), made once; each checkpoint copies them and stamps its id every
+/// [`STAMP_STRIDE`] values, so that no two share a chunk and nothing deduplicates.
+pub struct Model {
+    file: Vec<u8>,
+    data_start: usize,
+}
+
+impl Model {
+    pub fn new(mib: usize) -> Model {
+        let per_tensor = (mib << 18) / 4;
+        let tensors: Vec<(String, usize)> = (0..4)
+            .map(|t| (format!("layer{t}.weight"), per_tensor))
+            .collect();
+        let mut file = f32_head(&tensors);
+        let data_start = file.len();
+        let mut bits = vec![0u32; 4 * per_tensor];
+        StdRng::seed_from_u64(7).fill(&mut bits[..]);
+        // A sign, a fixed exponent (2^-1) and random mantissa bits: always finite.
+        file.extend(
+            bits.iter()
+                .flat_map(|b| ((b & 0x807f_ffff) | 0x3f00_0000).to_le_bytes()),
+        );
+        Model { file, data_start }
+    }
+
+    /// Checkpoint `id` (< 2^24, so that each stamp is a distinct f32).
+    pub fn checkpoint(&self, id: u64) -> Vec<u8> {
+        let mut file = self.file.clone();
+        let stamp = (id as f32 / 1024.0).to_le_bytes();
+        for at in (self.data_start..file.len()).step_by(4 * STAMP_STRIDE) {
+            file[at..at + 4].copy_from_slice(&stamp);
+        }
+        file
+    }
+
+    pub fn mib(&self) -> f64 {
+        self.file.len() as f64 / (1 << 20) as f64
+    }
 }

@@ -3,6 +3,7 @@
 //! killed when dropped.
 
 use std::io::{BufRead, BufReader};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
@@ -12,8 +13,7 @@ const LOG_FILTER: &str = "warn,codemerge=info,codemerge::http=warn";
 
 pub struct Server {
     child: Child,
-    /// Removed when the server is dropped.
-    _data_dir: tempfile::TempDir,
+    data_dir: tempfile::TempDir,
     /// `http://127.0.0.1:PORT`
     pub base: String,
 }
@@ -48,7 +48,7 @@ impl Server {
             .expect("the server reports its address");
         Server {
             child,
-            _data_dir: data_dir,
+            data_dir,
             base: format!("http://{addr}"),
         }
     }
@@ -56,6 +56,10 @@ impl Server {
     /// The URL of codebook `name`.
     pub fn codebook(&self, name: &str) -> String {
         format!("{}/v1/codebooks/{name}", self.base)
+    }
+
+    pub fn data_dir(&self) -> &Path {
+        self.data_dir.path()
     }
 }
 

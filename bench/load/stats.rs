@@ -29,3 +29,17 @@ impl Summary {
         })
     }
 }
+
+/// The median of a few timings (seconds), for the references measured more than once.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// The machine's load averages (1, 5, 15 minutes) as `uptime` shows them: the machine is
+/// shared, so every report says how busy it was.
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
