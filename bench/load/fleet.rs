@@ -322,6 +322,16 @@ fn report_run(run: &Run, disk: &Disk, idle: &Step, mib: f64) {
         &merge,
         format!("p50 {:.2} of cat", disk.read_s * 1e3 / merge.p50),
     );
+    // Every worker's checkpoint of a round goes to the one disk: no step can be shorter than
+    // W of them written at dd's rate, whatever the server does.
+    let floor_ms = run.steps.len() as f64 * disk.write_s * 1e3;
+    println!(
+        "  disk floor of a step ({} checkpoints at dd's rate): {floor_ms:.1} ms = {:.2}x idle \
+         upload + merge; step p50 {:.2}x the floor",
+        run.steps.len(),
+        floor_ms / (idle.total_s() * 1e3),
+        step.p50 / floor_ms
+    );
     let per_worker: Vec<String> = (run.steps.iter().enumerate())
         .map(|(w, steps)| {
             let v = Summary::of(steps.iter().map(|s| s.total_s() * 1e3).collect()).unwrap();
