@@ -122,6 +122,14 @@ struct Memo {
     tops: Vec<(LeverageParams, usize, Arc<Top>)>,
 }
 
+/// What the writer's engine gives a view: the own scores when it keeps them current, else the
+/// engine itself (for its bounds), and its size.
+pub(crate) struct Kept {
+    pub scores: Option<Vec<f64>>,
+    pub engine: Option<Arc<Incremental>>,
+    pub engine_bytes: usize,
+}
+
 /// The fingerprints of one snapshot (rows in seq order) and what scores them.
 pub(crate) struct ScoreView {
     d: usize,
@@ -131,6 +139,8 @@ pub(crate) struct ScoreView {
     /// Holds every row, when the own scores need its bounds (see `Scores::view`); None
     /// otherwise: override scorings then start from Z.
     engine: Option<Arc<Incremental>>,
+    /// Heap bytes of the writer's engine, shared or not (for the memory budget and `/metrics`).
+    engine_bytes: usize,
     /// Scores for the codebook's own parameters, computed once (concurrent first readers wait
     /// for the one computing them instead of repeating the work).
     own_scores: OnceLock<std::result::Result<Arc<Vec<f64>>, MathError>>,
@@ -138,27 +148,26 @@ pub(crate) struct ScoreView {
 }
 
 impl ScoreView {
-    /// A view of rows `z` (seqs `seqs`), with the scores for the codebook's own parameters
-    /// when the writer has them at hand, and the engine when readers need its bounds.
+    /// A view of rows `z` (seqs `seqs`) with what the writer's engine gives it.
     pub fn new(
         d: usize,
         own: LeverageParams,
         seqs: Arc<Vec<u64>>,
         z: Arc<Vec<f32>>,
-        engine: Option<Arc<Incremental>>,
-        own_scores: Option<Vec<f64>>,
+        kept: Kept,
     ) -> ScoreView {
-        let ready = OnceLock::new();
-        if let Some(s) = own_scores {
-            let _ = ready.set(Ok(Arc::new(s)));
+        let own_scores = OnceLock::new();
+        if let Some(s) = kept.scores {
+            let _ = own_scores.set(Ok(Arc::new(s)));
         }
         ScoreView {
             d,
             own,
             seqs,
             z,
-            engine,
-            own_scores: ready,
+            engine: kept.engine,
+            engine_bytes: kept.engine_bytes,
+            own_scores,
             memo: Mutex::default(),
         }
     }
@@ -194,7 +203,7 @@ impl ScoreView {
         };
         (
             4 * self.z.capacity() + 8 * self.seqs.capacity() + scores,
-            self.engine.as_ref().map_or(0, |e| e.heap_bytes()),
+            self.engine_bytes,
         )
     }
 

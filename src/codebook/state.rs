@@ -22,7 +22,7 @@ use std::sync::Arc;
 use super::chunks::{load_json_chunk, release, RefDeltas};
 use super::config::CodebookConfig;
 use super::records::*;
-use super::snapshot::{entry_in, Entries, ScoreView, Snapshot};
+use super::snapshot::{entry_in, Entries, Kept, ScoreView, Snapshot};
 use super::{Error, Limits, Result};
 use crate::math::incremental::{End, Incremental, Tuning};
 use crate::math::leverage::{exact_scores, LeverageParams};
@@ -356,19 +356,15 @@ impl Scores {
         // `rows` codebook growing since its last rebuild) does the view share the engine, for
         // its bounds. Not sharing it spares the copy of P and the Gram at the next change.
         let engine = self.engine.as_ref().filter(|_| self.pending == 0);
-        let (ready, shared) = match engine {
-            Some(e) if e.scores_are_kept() => (e.scores(&self.z, n).ok(), None),
-            Some(e) => (None, Some(e.clone())),
-            None => (None, None),
+        let kept = Kept {
+            scores: engine
+                .filter(|e| e.scores_are_kept())
+                .and_then(|e| e.scores(&self.z, n).ok()),
+            engine: engine.filter(|e| !e.scores_are_kept()).cloned(),
+            engine_bytes: engine.map_or(0, |e| e.heap_bytes()),
         };
-        let v = Arc::new(ScoreView::new(
-            self.d,
-            self.own,
-            self.seqs.clone(),
-            self.z.clone(),
-            shared,
-            ready,
-        ));
+        let (seqs, z) = (self.seqs.clone(), self.z.clone());
+        let v = Arc::new(ScoreView::new(self.d, self.own, seqs, z, kept));
         self.view = Some(v.clone());
         v
     }
