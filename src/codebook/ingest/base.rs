@@ -37,6 +37,8 @@ impl BaseUpload {
     pub fn finish(self) -> Result<(bool, u64, u64)> {
         let name = self.cb.name.as_str();
         let (manifest, mut sink) = self.ingest.finish()?;
+        // Durable before the lock, as for an entry (`EntryUpload::finish`).
+        sink.publish()?;
         let mut state = self.cb.write();
         let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
         let manifest_id = sink.put_chunk(&json(&manifest))?;

@@ -140,6 +140,10 @@ impl EntryUpload {
             )
         })?;
 
+        // The tensors' chunks are made durable first, outside the codebook's lock, so that
+        // uploads to one codebook overlap their fsyncs; they stay pinned (and unreferenced, so
+        // a crash leaves them to the sweep at open) until the commit.
+        sink.publish()?;
         // Everything that needs the codebook's current state happens under its lock, so the
         // parent cannot vanish and seqs come out in order.
         let (svc, name) = (&self.svc, self.cb.name.as_str());

@@ -1,8 +1,10 @@
 //! [`ChunkSink`]: the end of the safetensors stream reader. Cuts every tensor into chunks of at
 //! most [`CHUNK_BYTES`], checks float tensors for NaN/inf, and writes each chunk on a thread of
 //! its own while the next one arrives (one chunk in flight at most). The chunks stay staged
-//! and pinned until [`ChunkSink::commit`] publishes them with the index commit that
-//! references them; a sink dropped before discards them.
+//! and pinned until [`ChunkSink::publish`] makes them durable (an upload does so before it
+//! takes the codebook's lock) and [`ChunkSink::commit`] references them; a sink dropped before
+//! the commit discards what is staged and lets go of what is published, which the last pin
+//! deletes (or the sweep at open, after a crash).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
