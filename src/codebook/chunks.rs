@@ -3,8 +3,8 @@
 //!
 //! A chunk is kept while a reference count (`cr/` per codebook, `gr/` over all of them, see
 //! `records`) or a pin (an upload writing it, a download or merge reading it) holds it. The last
-//! one to let go deletes the file: [`Service::commit`] for a count that drops to zero, [`Pins`]'s
-//! drop for a pin. What a crash left unreferenced is swept at open ([`Service::sweep`]).
+//! one to let go deletes the file: the [`Freed`] of [`Service::commit`] for a count that drops
+//! to zero, [`Pins`]'s drop for a pin. What a crash left unreferenced is swept at open ([`Service::sweep`]).
 
 use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
@@ -191,15 +191,17 @@ impl Service {
 
     /// Applies `deltas` to the reference counts of codebook `name` and globally, adds the ops to
     /// `ops`, updates `record.stored_bytes` (and writes the record, unless it is None: the
-    /// codebook is being deleted), commits atomically, then deletes chunks nothing holds.
-    /// Returns the bytes of chunks that became referenced for the first time.
+    /// codebook is being deleted) and commits atomically. Returns the bytes of chunks that
+    /// became referenced for the first time, and the chunks whose last reference went: they are
+    /// deleted when the [`Freed`] is dropped, which callers do after letting go of the
+    /// codebook's lock (deleting a checkpoint's files takes tens of milliseconds).
     pub(crate) fn commit(
         &self,
         name: &str,
         mut ops: Vec<Op>,
         deltas: &RefDeltas,
         record: Option<&mut CodebookRecord>,
-    ) -> Result<u64> {
+    ) -> Result<(u64, Freed<'_>)> {
         let _guard = self.commit_lock.lock().unwrap_or_else(|p| p.into_inner());
         let mut new_bytes = 0u64;
         let mut stored_delta = 0i64;
@@ -239,18 +241,36 @@ impl Service {
             ops.push(Op::Put(codebook_key(name), json(record)));
         }
         self.index.commit(ops)?;
-        self.remove_freed(&freed);
-        Ok(new_bytes)
+        Ok((
+            new_bytes,
+            Freed {
+                svc: self,
+                ids: freed,
+            },
+        ))
     }
+}
 
-    /// After a commit: deletes the chunks whose last reference it dropped, unless pinned.
-    fn remove_freed(&self, freed: &[ChunkId]) {
-        let pins = self.pins.lock().unwrap_or_else(|p| p.into_inner());
-        for id in freed {
-            if !pins.contains_key(id) {
-                if let Err(e) = self.chunks.remove(id) {
-                    tracing::warn!(chunk = %id, error = %e, "could not remove a freed chunk; the next start sweeps it");
-                }
+/// Chunks a commit left without a reference, deleted on drop unless something holds them by
+/// then: a pin, or a reference a later commit added (another upload of the same bytes). Both
+/// are checked under the pins' lock, which an upload takes to pin a chunk before it writes one,
+/// so a file written meanwhile is never deleted. The lock is taken per chunk, so a reader
+/// pinning meanwhile waits for one file's deletion at most.
+pub(crate) struct Freed<'a> {
+    svc: &'a Service,
+    ids: Vec<ChunkId>,
+}
+
+impl Drop for Freed<'_> {
+    fn drop(&mut self) {
+        let svc = self.svc;
+        for id in &self.ids {
+            let pins = svc.pins.lock().unwrap_or_else(|p| p.into_inner());
+            if pins.contains_key(id) || !matches!(svc.index.get(&global_ref_key(id)), Ok(None)) {
+                continue;
+            }
+            if let Err(e) = svc.chunks.remove(id) {
+                tracing::warn!(chunk = %id, error = %e, "could not remove a freed chunk; the next start sweeps it");
             }
         }
     }

@@ -143,9 +143,11 @@ impl Service {
             let rc = RefCount::decode(&v).unwrap_or_default();
             add_refs(&mut deltas, [(id, rc.bytes)], -(rc.count as i64));
         }
-        self.commit(name, ops, &deltas, None)?;
+        let (_, freed) = self.commit(name, ops, &deltas, None)?;
         drop(writer);
         map.remove(name);
+        drop(map);
+        drop(freed);
         Ok(())
     }
 }

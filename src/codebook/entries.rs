@@ -73,9 +73,11 @@ impl Service {
         let mut deltas = RefDeltas::new();
         state.delete_ops(name, &entry, self.index(), &mut ops, &mut deltas)?;
         let mut record = state.record.clone();
-        self.commit(name, ops, &deltas, Some(&mut record))?;
+        let (_, freed) = self.commit(name, ops, &deltas, Some(&mut record))?;
         state.record = record;
         state.forget(seq);
+        drop(state);
+        drop(freed);
         Ok(())
     }
 }

@@ -56,12 +56,13 @@ impl BaseUpload {
         }
         record.base = Some(manifest_id);
         record.base_logical_bytes = manifest.logical_bytes();
-        let new_bytes = sink.commit(name, vec![], &deltas, &mut record)?;
+        let (new_bytes, freed) = sink.commit(name, vec![], &deltas, &mut record)?;
         state.record = record;
         if let Some(fix) = schema {
             fix.apply(&mut state);
         }
         drop(state);
+        drop(freed);
         sink.read_back();
         Ok((created, manifest.logical_bytes(), new_bytes))
     }

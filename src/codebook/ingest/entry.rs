@@ -12,7 +12,7 @@ use serde::Serialize;
 use super::parts::{self, FingerprintPart, Parent};
 use super::schema::{check_or_fix, SchemaFix};
 use super::{CheckpointIngest, ChunkSink};
-use crate::codebook::chunks::{load_json_chunk, RefDeltas};
+use crate::codebook::chunks::{load_json_chunk, Freed, RefDeltas};
 use crate::codebook::config::Eviction;
 use crate::codebook::records::*;
 use crate::codebook::state::State;
@@ -195,8 +195,10 @@ impl EntryUpload {
             record,
             schema,
         };
-        let result = new.commit(svc.index(), &mut state, &mut sink, name)?;
+        let (result, freed) = new.commit(svc.index(), &mut state, &mut sink, name)?;
+        // Published as the lock goes; the evicted entries' files are deleted after it.
         drop(state);
+        drop(freed);
         sink.read_back();
         Ok((result, true))
     }
@@ -205,23 +207,23 @@ impl EntryUpload {
 impl NewEntry {
     /// Commits the entry with the evictions it causes (decided with it counted), then applies
     /// the commit to the codebook's state.
-    fn commit(
+    fn commit<'s>(
         mut self,
         index: &dyn Index,
         state: &mut State,
-        sink: &mut ChunkSink,
+        sink: &'s mut ChunkSink,
         name: &str,
-    ) -> Result<UploadResult> {
+    ) -> Result<(UploadResult, Freed<'s>)> {
         let seq = self.entry.seq;
         // Whatever fails from here on takes the new score out again (one rollback for every
         // path).
         state.scores.insert(seq, &self.z)?;
-        let outcome = (|| -> Result<(Vec<u64>, u64)> {
-            let evicted = evict(state, index, name, seq, &mut self.ops, &mut self.deltas)?;
-            let new_bytes = sink.commit(name, self.ops, &self.deltas, &mut self.record)?;
-            Ok((evicted, new_bytes))
-        })();
-        let (evicted, new_bytes) = outcome.inspect_err(|_| {
+        let evicted = evict(state, index, name, seq, &mut self.ops, &mut self.deltas);
+        let committed = evicted.and_then(|evicted| {
+            let (new_bytes, freed) = sink.commit(name, self.ops, &self.deltas, &mut self.record)?;
+            Ok((evicted, new_bytes, freed))
+        });
+        let (evicted, new_bytes, freed) = committed.inspect_err(|_| {
             state.scores.remove(seq);
         })?;
         state.record = self.record;
@@ -233,11 +235,12 @@ impl NewEntry {
         }
         let view = EntryView::of(&self.entry);
         state.add(self.entry);
-        Ok(UploadResult {
+        let result = UploadResult {
             entry: view,
             stored_bytes: new_bytes,
             evicted,
-        })
+        };
+        Ok((result, freed))
     }
 }
 

@@ -9,7 +9,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use crate::codebook::chunks::{add_refs, referenced_bytes, Pins, RefDeltas};
+use crate::codebook::chunks::{add_refs, referenced_bytes, Freed, Pins, RefDeltas};
 use crate::codebook::records::{CodebookRecord, Manifest, Schema, StoredTensor};
 use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::{first_non_finite, FloatDtype};
@@ -204,14 +204,14 @@ impl ChunkSink {
 
     /// Publishes every chunk written so far and commits `ops` and `deltas` with `record` (see
     /// `Service::commit`): the end of every upload. Returns the bytes stored for the first
-    /// time.
+    /// time and the chunks it freed.
     pub(super) fn commit(
         &mut self,
         name: &str,
         ops: Vec<Op>,
         deltas: &RefDeltas,
         record: &mut CodebookRecord,
-    ) -> Result<u64> {
+    ) -> Result<(u64, Freed<'_>)> {
         self.publish()?;
         self.svc.ensure_room(0)?;
         self.svc.commit(name, ops, deltas, Some(record))
