@@ -9,7 +9,7 @@
 
 use std::time::Instant;
 
-use codemerge::math::incremental::{dot_rows, End, Incremental, Tuning};
+use codemerge::math::incremental::{dot_rows, rows_of, End, Incremental, Row, Tuning};
 use codemerge::math::leverage::{LeverageParams, Normalization};
 
 fn median(v: &mut [f64]) -> f64 {
@@ -44,8 +44,8 @@ fn main() {
         center: false,
         top_k: k,
     };
-    let mut z: Vec<f32> = Vec::with_capacity((n + steps) * d);
-    z.extend_from_slice(&all[..n * d]);
+    let mut z: Vec<Row> = Vec::with_capacity(n + steps);
+    z.extend(rows_of(&all[..n * d], d));
 
     let t = Instant::now();
     let mut engine = Incremental::new(&z, n, d, &params, Tuning::default()).expect("build");
@@ -57,7 +57,7 @@ fn main() {
     let mut floor = Vec::new();
     for _ in 0..7 {
         let t = Instant::now();
-        dot_rows(&z, d, &u, &mut out);
+        dot_rows(&z, &u, &mut out);
         floor.push(t.elapsed().as_secs_f64());
     }
     let checksum: f64 = out.iter().sum();
@@ -67,7 +67,7 @@ fn main() {
     let before = engine.stats();
     let mut top_seen = 0.0;
     for s in 0..steps {
-        z.extend_from_slice(&all[(n + s) * d..(n + s + 1) * d]);
+        z.push(Row::from(&all[(n + s) * d..(n + s + 1) * d]));
         let m = n + s + 1;
         let t = Instant::now();
         engine.insert(&z, m).expect("insert");

@@ -197,8 +197,8 @@ pub(crate) fn select_in(snapshot: &Snapshot, req: &SelectRequest) -> Result<Vec<
         Strategy::Recent => uniform(seqs, select::recent(seqs, k)?),
         Strategy::Random => uniform(seqs, select::random(seqs, k, seed)?),
         Strategy::KmeansPp => {
-            let (z, d) = (view.z(), view.dim());
-            uniform(seqs, select::kmeans_pp(z, d, seqs, k, seed)?)
+            let (z, d) = (view.z_block(), view.dim());
+            uniform(seqs, select::kmeans_pp(&z, d, seqs, k, seed)?)
         }
         Strategy::Explicit => explicit(snapshot, req)?,
     })

@@ -23,7 +23,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use super::records::{CodebookRecord, EntryRecord, Schema};
 use super::{Error, Result, Service};
-use crate::math::incremental::Incremental;
+use crate::math::incremental::{flatten, Incremental, Row};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::select::top_leverage;
 use crate::math::MathError;
@@ -67,6 +67,9 @@ pub(crate) fn entry_in<'a>(entries: &'a Entries, name: &str, seq: u64) -> Result
             seq,
         })
 }
+
+/// Heap bytes a row costs besides its values: its pointer in the list and the `Arc`'s counts.
+const ROW_OVERHEAD: usize = 32;
 
 /// Snapshots a pinning read tries before it reads under the writer's lock.
 const STALE_ATTEMPTS: usize = 4;
@@ -135,7 +138,7 @@ pub(crate) struct ScoreView {
     d: usize,
     own: LeverageParams,
     seqs: Arc<Vec<u64>>,
-    z: Arc<Vec<f32>>,
+    z: Arc<Vec<Row>>,
     /// Holds every row, when the own scores need its bounds (see `Scores::view`); None
     /// otherwise: override scorings then start from Z.
     engine: Option<Arc<Incremental>>,
@@ -153,7 +156,7 @@ impl ScoreView {
         d: usize,
         own: LeverageParams,
         seqs: Arc<Vec<u64>>,
-        z: Arc<Vec<f32>>,
+        z: Arc<Vec<Row>>,
         kept: Kept,
     ) -> ScoreView {
         let own_scores = OnceLock::new();
@@ -180,8 +183,9 @@ impl ScoreView {
         &self.seqs
     }
 
-    pub fn z(&self) -> &[f32] {
-        &self.z
+    /// Z as one row-major block, copied (for the scorings and selections that take one).
+    pub fn z_block(&self) -> Vec<f32> {
+        flatten(&self.z)
     }
 
     pub fn dim(&self) -> usize {
@@ -189,9 +193,8 @@ impl ScoreView {
     }
 
     pub fn fingerprint(&self, seq: u64) -> Option<&[f32]> {
-        let d = self.d;
         let i = self.seqs.binary_search(&seq).ok()?;
-        Some(&self.z[i * d..(i + 1) * d])
+        Some(&self.z[i])
     }
 
     /// (fingerprints: Z, seqs and the own scores; engine: P, the Gram and per-row vectors), in
@@ -202,7 +205,7 @@ impl ScoreView {
             _ => 0,
         };
         (
-            4 * self.z.capacity() + 8 * self.seqs.capacity() + scores,
+            (4 * self.d + ROW_OVERHEAD) * self.z.len() + 8 * self.seqs.capacity() + scores,
             self.engine_bytes,
         )
     }
@@ -225,7 +228,7 @@ impl ScoreView {
             let computed = self.own_scores.get_or_init(|| {
                 let s = match &self.engine {
                     Some(e) => e.scores(&self.z, n),
-                    None => exact_scores(&self.z, n, self.d, params),
+                    None => exact_scores(&self.z_block(), n, self.d, params),
                 };
                 s.map(Arc::new)
             });
@@ -235,8 +238,8 @@ impl ScoreView {
             return Ok(s.1.clone());
         }
         let s = Arc::new(match &self.engine {
-            Some(e) if !params.center => e.gram().scores(&self.z, n, params)?,
-            _ => exact_scores(&self.z, n, self.d, params)?,
+            Some(e) if !params.center => e.gram().scores(&self.z_block(), n, params)?,
+            _ => exact_scores(&self.z_block(), n, self.d, params)?,
         });
         remember(&mut self.memo().scores, (*params, s.clone()), MEMO_SCORES);
         Ok(s)

@@ -24,7 +24,7 @@ use super::config::CodebookConfig;
 use super::records::*;
 use super::snapshot::{entry_in, Entries, Kept, ScoreView, Snapshot};
 use super::{Error, Limits, Result};
-use crate::math::incremental::{End, Incremental, Tuning};
+use crate::math::incremental::{flatten, End, Incremental, Row, Tuning};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::projection::Projection;
 use crate::math::MathError;
@@ -190,7 +190,7 @@ impl State {
 pub(crate) struct Scores {
     d: usize,
     seqs: Arc<Vec<u64>>,
-    z: Arc<Vec<f32>>,
+    z: Arc<Vec<Row>>,
     own: LeverageParams,
     /// The codebook's capacity: at it, the engine is kept at the current shift (see `view`).
     capacity: Option<usize>,
@@ -246,7 +246,7 @@ impl Scores {
             .into());
         }
         Arc::make_mut(&mut self.seqs).push(seq);
-        Arc::make_mut(&mut self.z).extend_from_slice(z);
+        Arc::make_mut(&mut self.z).push(Row::from(z));
         self.pending += 1;
         self.view = None;
         Ok(())
@@ -265,9 +265,7 @@ impl Scores {
             self.drop_engine();
         }
         let unseen = i >= n_before - self.pending;
-        let row: Vec<f32> = Arc::make_mut(&mut self.z)
-            .drain(i * d..(i + 1) * d)
-            .collect();
+        let row = Arc::make_mut(&mut self.z).remove(i);
         Arc::make_mut(&mut self.seqs).remove(i);
         let n = n_before - 1;
         if unseen {
@@ -302,7 +300,7 @@ impl Scores {
             Some(e) => {
                 let e = Arc::make_mut(e);
                 for m in n + 1 - self.pending..=n {
-                    e.insert(&self.z[..m * self.d], m)?;
+                    e.insert(&self.z[..m], m)?;
                 }
             }
         }
@@ -326,7 +324,7 @@ impl Scores {
                 .map(|(i, _)| i)
                 .collect(),
             _ => {
-                let scores = exact_scores(&self.z, n, self.d, &self.own)?;
+                let scores = exact_scores(&flatten(&self.z), n, self.d, &self.own)?;
                 let among: Vec<usize> = (0..n).filter(|&i| Some(i) != exclude).collect();
                 End::Bottom.best(&among, &scores, k)
             }
@@ -426,7 +424,7 @@ mod tests {
                     continue; // let inserts pile up between reads
                 }
                 let n = s.seqs.len();
-                let want = exact_scores(&s.z, n, d, &own).unwrap();
+                let want = exact_scores(&flatten(&s.z), n, d, &own).unwrap();
                 let seqs = s.seqs.to_vec();
                 if n >= 2 {
                     // Lowest first, never the newest: the reverse of the selection order.
@@ -459,7 +457,7 @@ mod tests {
                     let other = LeverageParams { lambda: 0.5, ..own };
                     close(
                         &view.scores(&other).unwrap(),
-                        &exact_scores(&s.z, n, d, &other).unwrap(),
+                        &exact_scores(&flatten(&s.z), n, d, &other).unwrap(),
                         "override",
                     );
                 }
@@ -510,7 +508,7 @@ mod tests {
                     continue;
                 }
                 assert!(view.scores_ready(), "cap {cap} seq {seq}");
-                let want = exact_scores(&s.z, cap, d, &own).unwrap();
+                let want = exact_scores(&flatten(&s.z), cap, d, &own).unwrap();
                 close(&view.scores(&own).unwrap(), &want, "at capacity");
             }
         }

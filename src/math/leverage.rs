@@ -192,19 +192,45 @@ impl Gram {
     /// compute-bound O(n d^2) and n passes over the d x d matrix).
     pub fn from_rows(z: &[f32], n: usize, d: usize) -> Result<Self, MathError> {
         check_block(z, n, d)?;
+        Ok(Gram::of_rows(z.chunks_exact(d), n, d))
+    }
+
+    /// The Gram of a list of rows (each of d values), as [`Gram::from_rows`].
+    pub fn from_row_list<R: AsRef<[f32]>>(rows: &[R], d: usize) -> Result<Self, MathError> {
+        if let Some(r) = rows.iter().find(|r| r.as_ref().len() != d) {
+            return Err(MathError::LengthMismatch {
+                what: "fingerprint",
+                expected: d,
+                actual: r.as_ref().len(),
+            });
+        }
+        Ok(Gram::of_rows(
+            rows.iter().map(|r| r.as_ref()),
+            rows.len(),
+            d,
+        ))
+    }
+
+    fn of_rows<'a>(mut rows: impl Iterator<Item = &'a [f32]>, n: usize, d: usize) -> Self {
         let mut g = Gram::new(d);
         const BLOCK_ROWS: usize = 256;
-        for block in z.chunks(BLOCK_ROWS * d) {
-            let b = block.len() / d;
+        let mut left = n;
+        while left > 0 {
+            let b = BLOCK_ROWS.min(left);
+            let block = rows
+                .by_ref()
+                .take(b)
+                .flat_map(|r| r.iter().map(|&v| v as f64));
             // Columns are rows of Z, so x * x^T is this block's sum of z z^T.
-            let x = DMatrix::from_iterator(d, b, block.iter().map(|&v| v as f64));
+            let x = DMatrix::from_iterator(d, b, block);
             g.sum_zzt.gemm(1.0, &x, &x.transpose(), 1.0);
             for col in x.column_iter() {
                 g.sum_z += col;
             }
+            left -= b;
         }
         g.count = n;
-        Ok(g)
+        g
     }
 
     /// Rows currently included.

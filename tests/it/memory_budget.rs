@@ -21,9 +21,12 @@ fn checkpoint(x: f32) -> Vec<u8> {
 fn a_dropped_codebook_is_rebuilt_with_the_same_scores_and_memory_stays_in_budget() {
     let dir = tempfile::tempdir().unwrap();
     let d = 64;
-    let per_codebook = 40 * (4 * d + 8); // fingerprints and seqs of 40 entries
+    // 40 entries: each a fingerprint (4 d bytes, and 32 for its place in the row list and
+    // its reference counts), a seq and a score (8 bytes each).
+    let per_codebook = 40 * (4 * d + 32 + 8 + 8);
+    let limits_budget = (per_codebook * 3 / 2) as u64;
     let limits = Limits {
-        memory_budget_bytes: (per_codebook * 3 / 2) as u64,
+        memory_budget_bytes: limits_budget,
         ..Limits::default()
     };
     let (_app, svc) =
@@ -65,11 +68,17 @@ fn a_dropped_codebook_is_rebuilt_with_the_same_scores_and_memory_stays_in_budget
                 first[i],
                 "round {round}, {name}: a rebuilt codebook scores the same"
             );
+            // The codebook in use is never dropped; the others are kept within the budget.
             let held = svc.resident_state_bytes();
+            let in_use = svc
+                .memory()
+                .into_iter()
+                .find(|m| m.name == *name)
+                .map(|m| m.fingerprint_bytes + m.engine_bytes)
+                .unwrap();
             assert!(
-                held <= (2 * per_codebook) as u64,
-                "held {held} bytes with a budget of {}",
-                per_codebook * 3 / 2
+                in_use > 0 && held <= limits_budget + in_use,
+                "held {held} bytes with a budget of {limits_budget} and {in_use} in use"
             );
         }
     }

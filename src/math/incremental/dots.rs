@@ -7,19 +7,20 @@
 //! last bits; both are far inside the engine's 1e-9 checks, and a test holds each to a plain
 //! f64 sum.
 
+use super::Row;
 use crate::math::simd;
 
 simd::dispatch! {
-    /// `out[i] = z_i · u` for the rows of a row-major f32 block, accumulated in f64: one pass
-    /// over Z.
-    pub fn dot_rows(z: &[f32], d: usize, u: &[f64], out: &mut [f64]);
+    /// `out[i] = z_i · u` for the f32 rows `z` (each of `u.len()` values), accumulated in f64:
+    /// one pass over Z.
+    pub fn dot_rows(z: &[Row], u: &[f64], out: &mut [f64]);
     ["avx2", "fma"] => dot_rows_body::<true>,
     _ => dot_rows_body::<false>,
 }
 
 simd::dispatch! {
     /// Two dot products per row in the same pass: `a[i] = z_i · u`, `b[i] = z_i · v`.
-    pub fn dot_rows2(z: &[f32], d: usize, u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]);
+    pub fn dot_rows2(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]);
     ["avx2", "fma"] => dot_rows2_body::<true>,
     _ => dot_rows2_body::<false>,
 }
@@ -36,9 +37,9 @@ fn madd<const FMA: bool>(acc: f64, x: f64, y: f64) -> f64 {
 }
 
 #[inline(always)]
-pub(super) fn dot_rows_body<const FMA: bool>(z: &[f32], d: usize, u: &[f64], out: &mut [f64]) {
-    assert!(u.len() == d && z.len() == out.len() * d);
-    for (row, o) in z.chunks_exact(d).zip(out.iter_mut()) {
+pub(super) fn dot_rows_body<const FMA: bool>(z: &[Row], u: &[f64], out: &mut [f64]) {
+    assert!(z.len() == out.len() && z.iter().all(|r| r.len() == u.len()));
+    for (row, o) in z.iter().zip(out.iter_mut()) {
         let mut acc = [0.0f64; LANES];
         let rc = row.chunks_exact(LANES);
         let uc = u.chunks_exact(LANES);
@@ -57,17 +58,12 @@ pub(super) fn dot_rows_body<const FMA: bool>(z: &[f32], d: usize, u: &[f64], out
 }
 
 #[inline(always)]
-fn dot_rows2_body<const FMA: bool>(
-    z: &[f32],
-    d: usize,
-    u: &[f64],
-    v: &[f64],
-    a: &mut [f64],
-    b: &mut [f64],
-) {
-    assert!(u.len() == d && v.len() == d && z.len() == a.len() * d && a.len() == b.len());
+fn dot_rows2_body<const FMA: bool>(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]) {
+    let d = u.len();
+    assert!(v.len() == d && z.len() == a.len() && a.len() == b.len());
+    assert!(z.iter().all(|r| r.len() == d));
     const H: usize = LANES / 2;
-    for ((row, oa), ob) in z.chunks_exact(d).zip(a.iter_mut()).zip(b.iter_mut()) {
+    for ((row, oa), ob) in z.iter().zip(a.iter_mut()).zip(b.iter_mut()) {
         let mut acc_a = [0.0f64; H];
         let mut acc_b = [0.0f64; H];
         // Zipped exact chunks, not indexing: no bounds checks, so the loop vectorises.

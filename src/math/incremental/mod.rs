@@ -13,11 +13,27 @@ mod tests;
 
 pub use dots::{dot_rows, dot_rows2};
 
+use std::sync::Arc;
+
 use nalgebra::{Cholesky, DMatrix, DVector};
 
 use super::leverage::{Gram, LeverageParams, Normalization};
 use super::rng::Rng;
 use super::MathError;
+
+/// One fingerprint row. The engine reads Z as a list of rows, so that a codebook's snapshots
+/// can share them: a change copies the list (a pointer per row), never the fingerprints.
+pub type Row = Arc<[f32]>;
+
+/// The rows of a row-major n x d block.
+pub fn rows_of(z: &[f32], d: usize) -> Vec<Row> {
+    z.chunks_exact(d).map(Row::from).collect()
+}
+
+/// The rows as one row-major block (for the from-scratch scorings, which take one).
+pub fn flatten(z: &[Row]) -> Vec<f32> {
+    z.iter().flat_map(|r| r.iter().copied()).collect()
+}
 
 /// Knobs of the engine; the defaults are what the server uses, tests turn them to force paths.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -99,9 +115,9 @@ fn protocol(msg: &'static str) -> MathError {
 }
 
 impl Incremental {
-    /// Builds the state for the n rows of `z` (row-major n x d) from scratch.
+    /// Builds the state for the n rows of `z` from scratch.
     pub fn new(
-        z: &[f32],
+        z: &[Row],
         n: usize,
         d: usize,
         params: &LeverageParams,
@@ -174,28 +190,35 @@ impl Incremental {
         self.params.c(n.max(1)) * self.params.lambda
     }
 
-    fn check_rows(&self, z: &[f32], n: usize) -> Result<(), MathError> {
-        if z.len() != n * self.d {
+    fn check_rows(&self, z: &[Row], n: usize) -> Result<(), MathError> {
+        if z.len() != n {
             return Err(MathError::LengthMismatch {
-                what: "fingerprint block (n rows of d values, row-major)",
-                expected: n * self.d,
+                what: "fingerprint rows",
+                expected: n,
                 actual: z.len(),
+            });
+        }
+        if let Some(r) = z.iter().find(|r| r.len() != self.d) {
+            return Err(MathError::LengthMismatch {
+                what: "fingerprint",
+                expected: self.d,
+                actual: r.len(),
             });
         }
         Ok(())
     }
 
     /// Everything from Z at mu0 = the current shift: Gram, P, m1, m2. O(n d^2 + d^3).
-    pub fn rebuild(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+    pub fn rebuild(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.check_rows(z, n)?;
-        self.gram = Gram::from_rows(z, n, self.d)?;
+        self.gram = Gram::from_row_list(z, self.d)?;
         self.reshift(z, n)
     }
 
     /// Moves mu0 to the current shift with the kept Gram (whose drift is a rounding of running
     /// sums, ~1e-16 per update): P, m1, m2 from it. O(d^3 + n d^2), a third cheaper than
     /// [`Self::rebuild`].
-    fn reshift(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+    fn reshift(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.mu0 = self.shift_for(n);
         self.p = self.fresh_inverse()?;
         self.m1 = vec![0.0; n];
@@ -208,7 +231,7 @@ impl Incremental {
         let mut start = 0;
         while start < n {
             let b = BLOCK_ROWS.min(n - start);
-            let x = columns(&z[start * d..(start + b) * d], b, d);
+            let x = columns(&z[start..start + b], d);
             let y = &self.p * &x;
             for j in 0..b {
                 self.m1[start + j] = x.column(j).dot(&y.column(j));
@@ -239,13 +262,13 @@ impl Incremental {
     }
 
     /// Recomputes P from the Gram and spot-checks a few kept rows against it.
-    fn refresh(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+    fn refresh(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.p = self.fresh_inverse()?;
         self.since_refresh = 0;
         self.stats.refreshes += 1;
         for _ in 0..self.tuning.spot_checks.min(n) {
             let i = self.spot.below(n as u64) as usize;
-            let y = vector(&z[i * self.d..(i + 1) * self.d]);
+            let y = vector(&z[i]);
             let py = &self.p * &y;
             let m1 = y.dot(&py);
             let mut drift = rel(self.m1[i], m1);
@@ -260,7 +283,7 @@ impl Incremental {
     }
 
     /// After any update: scheduled refresh, and for `rows` a rebuild once the shift drifted.
-    fn maintain(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+    fn maintain(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.stats.updates += 1;
         self.since_refresh += 1;
         if self.is_rows() {
@@ -276,22 +299,21 @@ impl Incremental {
     }
 
     /// The last row of `z` (n rows in all) was just appended: take it in.
-    pub fn insert(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+    pub fn insert(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.check_rows(z, n)?;
         if n != self.m1.len() + 1 {
             return Err(protocol(
                 "Incremental::insert: z must hold the kept rows plus one",
             ));
         }
-        let d = self.d;
-        let row = &z[(n - 1) * d..];
+        let row = &z[n - 1];
         self.gram.add(row)?;
         let y = vector(row);
         let u = &self.p * &y;
         let t = y.dot(&u);
         let g = 1.0 / (1.0 + t);
         let uu = u.norm_squared();
-        self.rank1(&z[..(n - 1) * d], &u, g, uu);
+        self.rank1(&z[..n - 1], &u, g, uu);
         self.m1.push(t * g);
         if self.is_rows() {
             self.m2.push(uu * g * g);
@@ -301,7 +323,7 @@ impl Incremental {
 
     /// Row `i` of the previous block was removed; `z` (n rows) is the block without it and `row`
     /// the removed fingerprint.
-    pub fn remove(&mut self, z: &[f32], n: usize, i: usize, row: &[f32]) -> Result<(), MathError> {
+    pub fn remove(&mut self, z: &[Row], n: usize, i: usize, row: &[f32]) -> Result<(), MathError> {
         self.check_rows(z, n)?;
         if n + 1 != self.m1.len() || i > n || row.len() != self.d {
             return Err(protocol(
@@ -326,20 +348,20 @@ impl Incremental {
     }
 
     /// P -= g u u^T and the matching m1/m2 updates over the rows of `z`.
-    fn rank1(&mut self, z: &[f32], u: &DVector<f64>, g: f64, uu: f64) {
-        let n = z.len() / self.d;
+    fn rank1(&mut self, z: &[Row], u: &DVector<f64>, g: f64, uu: f64) {
+        let n = z.len();
         let mut a = vec![0.0; n];
         if self.is_rows() {
             let v = &self.p * u;
             let mut b = vec![0.0; n];
-            dot_rows2(z, self.d, u.as_slice(), v.as_slice(), &mut a, &mut b);
+            dot_rows2(z, u.as_slice(), v.as_slice(), &mut a, &mut b);
             for i in 0..n {
                 let ai = a[i];
                 self.m1[i] -= g * ai * ai;
                 self.m2[i] += g * ai * (g * uu * ai - 2.0 * b[i]);
             }
         } else {
-            dot_rows(z, self.d, u.as_slice(), &mut a);
+            dot_rows(z, u.as_slice(), &mut a);
             for (m, ai) in self.m1.iter_mut().zip(&a) {
                 *m -= g * ai * ai;
             }
@@ -355,10 +377,10 @@ impl Incremental {
     /// Every score, in row order, exact at the current shift. Read-only, so that readers can
     /// share one engine: the kept values when the shift has not moved since the last rebuild
     /// (always for `top_k`), else a scoring from the kept Gram (O(n d^2 + d^3)).
-    pub fn scores(&self, z: &[f32], n: usize) -> Result<Vec<f64>, MathError> {
+    pub fn scores(&self, z: &[Row], n: usize) -> Result<Vec<f64>, MathError> {
         self.check_kept(z, n, "Incremental::scores")?;
         if self.is_rows() && self.shift_for(n) != self.mu0 {
-            return self.gram.scores(z, n, &self.params);
+            return self.gram.scores(&flatten(z), n, &self.params);
         }
         let c = self.c();
         Ok(self.m1.iter().map(|m| c * m).collect())
@@ -367,7 +389,7 @@ impl Incremental {
     /// Moves the kept values to the current shift if it moved (O(n d^2 + d^3)): for a
     /// codebook whose row count stays put (at its capacity), after which every score is an
     /// O(n) read again.
-    pub fn settle(&mut self, z: &[f32], n: usize) -> Result<(), MathError> {
+    pub fn settle(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.check_kept(z, n, "Incremental::settle")?;
         if self.scores_are_kept() {
             return Ok(());
@@ -382,7 +404,7 @@ impl Incremental {
 
     /// The k best rows in selection order (highest score first; equal scores: later row first,
     /// which is larger seq because rows are kept in seq order), with their exact scores.
-    pub fn top(&self, z: &[f32], n: usize, k: usize) -> Result<Vec<(usize, f64)>, MathError> {
+    pub fn top(&self, z: &[Row], n: usize, k: usize) -> Result<Vec<(usize, f64)>, MathError> {
         Ok(self.rank(z, n, k, End::Top, None)?.rows)
     }
 
@@ -390,7 +412,7 @@ impl Incremental {
     /// of the selection order), never row `exclude`: the eviction choice.
     pub fn bottom(
         &self,
-        z: &[f32],
+        z: &[Row],
         n: usize,
         k: usize,
         exclude: Option<usize>,
@@ -404,7 +426,7 @@ impl Incremental {
     /// are scored exactly.
     pub fn rank(
         &self,
-        z: &[f32],
+        z: &[Row],
         n: usize,
         k: usize,
         end: End,
@@ -461,7 +483,7 @@ impl Incremental {
         })
     }
 
-    fn check_kept(&self, z: &[f32], n: usize, what: &'static str) -> Result<(), MathError> {
+    fn check_kept(&self, z: &[Row], n: usize, what: &'static str) -> Result<(), MathError> {
         self.check_rows(z, n)?;
         if n != self.m1.len() {
             return Err(protocol(what));
@@ -473,7 +495,7 @@ impl Incremental {
     /// refinement (docs/leverage.md, "The rows top-k").
     fn refine(
         &self,
-        z: &[f32],
+        z: &[Row],
         rows: &[usize],
         mu: f64,
         delta: f64,
@@ -482,7 +504,7 @@ impl Incremental {
         let mut out = Vec::with_capacity(rows.len());
         for chunk in rows.chunks(BLOCK_ROWS) {
             let m = chunk.len();
-            let y = DMatrix::from_fn(d, m, |r, j| z[chunk[j] * d + r] as f64);
+            let y = DMatrix::from_fn(d, m, |r, j| z[chunk[j]][r] as f64);
             let precondition = |r: &DMatrix<f64>| {
                 let pr = thin_product(&self.p, r);
                 let ppr = thin_product(&self.p, &pr);
@@ -548,9 +570,13 @@ fn vector(row: &[f32]) -> DVector<f64> {
     DVector::from_iterator(row.len(), row.iter().map(|&x| x as f64))
 }
 
-/// The b rows of a row-major block as the columns of a d x b f64 matrix.
-fn columns(block: &[f32], b: usize, d: usize) -> DMatrix<f64> {
-    DMatrix::from_iterator(d, b, block.iter().map(|&x| x as f64))
+/// Rows as the columns of a d x b f64 matrix.
+fn columns(rows: &[Row], d: usize) -> DMatrix<f64> {
+    DMatrix::from_iterator(
+        d,
+        rows.len(),
+        rows.iter().flat_map(|r| r.iter().map(|&x| x as f64)),
+    )
 }
 
 /// One end of the leverage order.

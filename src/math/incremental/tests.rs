@@ -25,9 +25,10 @@ fn dot_rows_matches_a_plain_f64_sum_on_both_cpu_paths() {
             |w: &[f64], i: usize| -> f64 { (0..d).map(|j| z[i * d + j] as f64 * w[j]).sum() };
         let (mut a, mut a2, mut b2, mut g) =
             (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        dot_rows(&z, d, &u, &mut a);
-        dot_rows2(&z, d, &u, &v, &mut a2, &mut b2);
-        dot_rows_body::<false>(&z, d, &u, &mut g);
+        let rows = rows_of(&z, d);
+        dot_rows(&rows, &u, &mut a);
+        dot_rows2(&rows, &u, &v, &mut a2, &mut b2);
+        dot_rows_body::<false>(&rows, &u, &mut g);
         for i in 0..n {
             let scale: f64 = (0..d).map(|j| (z[i * d + j] as f64 * u[j]).abs()).sum();
             for got in [a[i], a2[i], g[i]] {
@@ -62,14 +63,14 @@ fn random_row(r: &mut Rng, d: usize, step: usize) -> Vec<f32> {
 
 fn check_against_exact(
     e: &mut Incremental,
-    z: &[f32],
+    z: &[Row],
     n: usize,
     d: usize,
     k: usize,
     tol: f64,
     what: &str,
 ) {
-    let want = exact_scores(z, n, d, e.params()).unwrap();
+    let want = exact_scores(&flatten(z), n, d, e.params()).unwrap();
     let seqs: Vec<u64> = (0..n as u64).collect();
     let want_top = crate::math::select::top_leverage(&seqs, &want, k).unwrap();
     let got_top = e.top(z, n, k).unwrap();
@@ -129,9 +130,9 @@ fn run_sequence(
         center: false,
         top_k: 3,
     };
-    let mut z: Vec<f32> = Vec::new();
+    let mut z: Vec<Row> = Vec::new();
     for step in 0..3 {
-        z.extend(random_row(&mut r, d, step));
+        z.push(random_row(&mut r, d, step).into());
     }
     let mut n = 3;
     let mut e = Incremental::new(&z, n, d, &params, tuning).unwrap();
@@ -144,16 +145,16 @@ fn run_sequence(
             } else {
                 r.below(n as u64) as usize
             };
-            let row: Vec<f32> = z.drain(i * d..(i + 1) * d).collect();
+            let row = z.remove(i);
             n -= 1;
             e.remove(&z, n, i, &row).unwrap();
         } else {
             let row = if step % 11 == 5 {
-                z[..d].to_vec()
+                z[0].to_vec()
             } else {
                 random_row(&mut r, d, step)
             };
-            z.extend(row);
+            z.push(row.into());
             n += 1;
             e.insert(&z, n).unwrap();
         }
@@ -194,13 +195,13 @@ fn a_delete_of_a_row_that_holds_its_direction_alone_rebuilds() {
         top_k: 2,
     };
     let mut z = vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0];
-    let mut e = Incremental::new(&z, 4, 3, &params, Tuning::default()).unwrap();
+    let mut e = Incremental::new(&rows_of(&z, 3), 4, 3, &params, Tuning::default()).unwrap();
     let before = e.stats().rebuilds;
     let row: Vec<f32> = z.drain(6..9).collect();
-    e.remove(&z, 3, 2, &row).unwrap();
+    e.remove(&rows_of(&z, 3), 3, 2, &row).unwrap();
     assert_eq!(e.stats().rebuilds, before + 1);
     let want = exact_scores(&z, 3, 3, &params).unwrap();
-    let got = e.scores(&z, 3).unwrap();
+    let got = e.scores(&rows_of(&z, 3), 3).unwrap();
     for i in 0..3 {
         assert_close(got[i], want[i], 1e-9, "after near-singular delete");
     }
@@ -222,17 +223,17 @@ fn drift_past_the_spot_tolerance_is_caught_and_rebuilt() {
         spot_checks: 10,
         ..Tuning::default()
     };
-    let mut e = Incremental::new(&z, 10, d, &params, tuning).unwrap();
+    let mut e = Incremental::new(&rows_of(&z, d), 10, d, &params, tuning).unwrap();
     // Corrupt every kept score as drift would; the next refresh must notice.
     for m in &mut e.m1 {
         *m *= 1.0 + 1e-6;
     }
     let before = e.stats().rebuilds;
     z.extend((0..d).map(|_| r.normal() as f32));
-    e.insert(&z, 11).unwrap();
+    e.insert(&rows_of(&z, d), 11).unwrap();
     assert_eq!(e.stats().rebuilds, before + 1);
     let want = exact_scores(&z, 11, d, &params).unwrap();
-    let got = e.scores(&z, 11).unwrap();
+    let got = e.scores(&rows_of(&z, d), 11).unwrap();
     for i in 0..11 {
         assert_close(got[i], want[i], 1e-9, "after drift rebuild");
     }
@@ -247,7 +248,7 @@ fn centred_parameters_are_refused() {
         top_k: 3,
     };
     assert!(matches!(
-        Incremental::new(&[1.0, 2.0], 1, 2, &params, Tuning::default()),
+        Incremental::new(&rows_of(&[1.0, 2.0], 2), 1, 2, &params, Tuning::default()),
         Err(MathError::Protocol(_))
     ));
 }
