@@ -2,9 +2,10 @@
 //! the leverage state that keeps queries cheap. Rebuilt from the index at open.
 //!
 //! Memory of the leverage state, d = fingerprint_dim (d' = 1024 in the figures):
-//! - per entry: the fingerprint, 4 d bytes (4 KiB), its seq (8 B), and once the engine is kept
-//!   m1 (8 B) and, for `normalization: rows`, m2 (8 B): 4,120 B per entry at d' = 1024, so
-//!   100,000 entries hold about 412 MB; a cached full score vector adds 8 B per entry.
+//! - per entry: the fingerprint, 4 d bytes (4 KiB) and 32 B for its place in the row list and
+//!   its `Arc`, its seq (8 B), and once the engine is kept m1 (8 B) and, for
+//!   `normalization: rows`, m2 (8 B): 4,152 B per entry at d' = 1024, so 100,000 entries hold
+//!   about 415 MB; a snapshot's full score vector adds 8 B per entry.
 //! - per codebook, once it has [`engine_min_rows`] entries (280 at d' = 1024) and center is
 //!   false: P = (C + mu0 I)^-1 and the Gram C, both f64 d x d, 16 d^2 bytes = 16 MiB, plus
 //!   transient buffers while a rebuild runs (about 20 MiB at d' = 1024: a Cholesky copy, its
@@ -183,10 +184,10 @@ impl State {
 /// n is small). Inserts only append: the engine takes the new rows in at the next eviction
 /// choice or view, so a bulk load at open costs one O(n d^2) build instead of n updates.
 ///
-/// Z, the seqs and the engine sit behind `Arc`s that the published view shares: the first
-/// change after a publication copies them (`Arc::make_mut`), which costs about what the change
-/// itself costs (an update passes over Z and P anyway), and readers of the old view keep
-/// theirs untouched.
+/// Z (a list of shared rows), the seqs and the engine sit behind `Arc`s that the published
+/// view shares: the first change after a publication copies the lists (a pointer per row, a
+/// seq per entry; never a fingerprint) and, when the view holds it, the engine (`Arc::make_mut`;
+/// see `view` for when it does), and readers of the old view keep theirs untouched.
 pub(crate) struct Scores {
     d: usize,
     seqs: Arc<Vec<u64>>,
