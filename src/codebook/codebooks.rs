@@ -128,7 +128,7 @@ impl Service {
             .get(name)
             .cloned()
             .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
-        let writer = cb.write();
+        let mut writer = cb.write()?;
         let mut ops = vec![Op::Delete(codebook_key(name))];
         for tag in ["en", "fp", "ik"] {
             for (k, _) in self.index.scan_prefix(&scope_prefix(tag, name))? {
@@ -144,6 +144,7 @@ impl Service {
             add_refs(&mut deltas, [(id, rc.bytes)], -(rc.count as i64));
         }
         let (_, freed) = self.commit(name, ops, &deltas, None)?;
+        writer.deleted = true;
         drop(writer);
         map.remove(name);
         drop(map);

@@ -43,7 +43,7 @@ impl Service {
     /// A codebook's writer's lock with its leverage state in memory.
     pub(crate) fn write_resident<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
         self.enforce_memory_budget(&cb.name);
-        let mut w = cb.write();
+        let mut w = cb.write()?;
         w.ensure_resident(self.index.as_ref())?;
         self.touch(cb);
         Ok(w)

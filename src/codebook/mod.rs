@@ -86,16 +86,20 @@ impl Codebook {
             .clone()
     }
 
-    /// The writer's lock; the state is published when it is let go.
-    pub(crate) fn write(&self) -> Writer<'_> {
+    /// The writer's lock; the state is published when it is let go. A codebook deleted since
+    /// the caller found it is not found.
+    pub(crate) fn write(&self) -> Result<Writer<'_>> {
         let state = self.state.lock().unwrap_or_else(|p| p.into_inner());
-        Writer { cb: self, state }
+        if state.deleted {
+            return Err(Error::CodebookNotFound(self.name.clone()));
+        }
+        Ok(Writer { cb: self, state })
     }
 
-    /// The writer's lock if no one holds it.
+    /// The writer's lock if no one holds it (and the codebook was not deleted).
     pub(crate) fn try_write(&self) -> Option<Writer<'_>> {
         let state = self.state.try_lock().ok()?;
-        Some(Writer { cb: self, state })
+        (!state.deleted).then_some(Writer { cb: self, state })
     }
 }
 
@@ -131,7 +135,10 @@ impl std::ops::DerefMut for Writer<'_> {
 
 impl Drop for Writer<'_> {
     fn drop(&mut self) {
-        self.publish();
+        // A panic may have left the state mid-change: publish nothing from it.
+        if !std::thread::panicking() {
+            self.publish();
+        }
     }
 }
 

@@ -101,7 +101,7 @@ impl Service {
         let mut writer = if resident {
             self.write_resident(&cb)?
         } else {
-            cb.write()
+            cb.write()?
         };
         let snapshot = writer.publish();
         read(&snapshot)?.ok_or_else(|| {

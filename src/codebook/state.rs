@@ -39,6 +39,9 @@ pub(crate) struct State {
     pub projection: Option<Arc<Projection>>,
     /// Whether `scores` holds the codebook's fingerprints (false: dropped to save memory).
     pub resident: bool,
+    /// Set by the codebook's deletion, under its lock: a writer that found the codebook before
+    /// it went must not commit into it (that would write its record again).
+    pub deleted: bool,
 }
 
 impl State {
@@ -69,6 +72,7 @@ impl State {
             scores,
             projection,
             resident: true,
+            deleted: false,
         })
     }
 
@@ -202,6 +206,20 @@ pub(crate) struct Scores {
     view: Option<Arc<ScoreView>>,
 }
 
+/// Appends to a list a published view may share: a shared list is copied with room for just
+/// the new item (`Arc::make_mut` would copy it at its length and the push then reallocate it
+/// at twice that: two copies, and the list kept at twice its size).
+fn push_shared<T: Clone>(list: &mut Arc<Vec<T>>, item: T) {
+    if let Some(own) = Arc::get_mut(list) {
+        own.push(item);
+        return;
+    }
+    let mut copy = Vec::with_capacity(list.len() + 1);
+    copy.extend_from_slice(list);
+    copy.push(item);
+    *list = Arc::new(copy);
+}
+
 /// Below this many rows the engine is not kept. Balances the engine's O(d^3) builds (amortised
 /// over about 0.05 n inserts with `rows`) against a from-scratch dual-form scoring (O(n^2 d)):
 /// n^3 ~ 20 d^2, about 280 rows at d = 1024. It also keeps the 16 MiB fixed cost off small
@@ -246,8 +264,8 @@ impl Scores {
             }
             .into());
         }
-        Arc::make_mut(&mut self.seqs).push(seq);
-        Arc::make_mut(&mut self.z).push(Row::from(z));
+        push_shared(&mut self.seqs, seq);
+        push_shared(&mut self.z, Row::from(z));
         self.pending += 1;
         self.view = None;
         Ok(())
@@ -509,6 +527,8 @@ mod tests {
                     continue;
                 }
                 assert!(view.scores_ready(), "cap {cap} seq {seq}");
+                // Each change copied the shared lists once, at their size.
+                assert!(s.z.capacity() <= cap + 1 && s.seqs.capacity() <= cap + 1);
                 let want = exact_scores(&flatten(&s.z), cap, d, &own).unwrap();
                 close(&view.scores(&own).unwrap(), &want, "at capacity");
             }

@@ -588,3 +588,41 @@ async fn features_are_projected_with_the_codebooks_seed() {
     let norm_f: f64 = features.iter().map(|v| (*v as f64).powi(2)).sum();
     assert!(norm_z > 0.2 * norm_f && norm_z < 5.0 * norm_f);
 }
+
+/// An upload that started before its codebook was deleted finishes with 404 and does not bring
+/// the codebook back, in memory or after a restart.
+#[tokio::test]
+async fn an_upload_finishing_after_its_codebook_was_deleted_is_404_and_stores_nothing() {
+    use std::io::{Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "gone", json!({"fingerprint_dim": 3})).await;
+    let (fp, file) = ("[1.0, 2.0, 3.0]", example_checkpoint(0));
+    let cut = 200;
+    let mut sock = partial_upload(&s, "gone", fp, &file, cut);
+    let st = c.delete(s.url("/v1/codebooks/gone")).send().await.unwrap();
+    assert_eq!(st.status(), 204);
+    sock.write_all(&entry_body(fp, &file)[cut..]).unwrap();
+    // Keep-alive: read what arrives until the server goes quiet.
+    sock.set_read_timeout(Some(std::time::Duration::from_secs(2)))
+        .unwrap();
+    let mut answer = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !answer.ends_with(b"}") {
+        match sock.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => answer.extend_from_slice(&buf[..n]),
+        }
+    }
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 404"), "{answer}");
+    assert!(answer.contains("codebook_not_found"), "{answer}");
+    assert_eq!(get_json(&c, &s, "/v1/codebooks/gone").await.0, 404);
+    assert!(s.stop().success());
+    let s = Server::start(dir.path());
+    let (st, list) = get_json(&c, &s, "/v1/codebooks").await;
+    assert_eq!(st, 200);
+    assert_eq!(list["codebooks"], json!([]), "{list}");
+    assert!(chunk_files(dir.path()).is_empty());
+}

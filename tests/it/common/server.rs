@@ -115,18 +115,10 @@ pub fn staged_files(data_dir: &Path) -> usize {
     std::fs::read_dir(data_dir.join("chunks").join("tmp")).map_or(0, |d| d.count())
 }
 
-/// Sends the head of a multipart entry upload (fingerprint `fp`, then `checkpoint`) and the
-/// first `cut` bytes of its body on a raw socket, and returns the socket: an upload in
-/// progress for as long as the socket is held.
-pub fn partial_upload(
-    s: &Server,
-    name: &str,
-    fp: &str,
-    checkpoint: &[u8],
-    cut: usize,
-) -> std::net::TcpStream {
-    use std::io::Write;
-    let boundary = "XcodemergeX";
+/// The multipart body of an entry upload (fingerprint `fp`, then `checkpoint`), with
+/// boundary [`BOUNDARY`].
+pub fn entry_body(fp: &str, checkpoint: &[u8]) -> Vec<u8> {
+    let boundary = BOUNDARY;
     let mut body = Vec::new();
     body.extend_from_slice(
         format!(
@@ -137,10 +129,27 @@ pub fn partial_upload(
     body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"checkpoint\"; filename=\"c\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
     body.extend_from_slice(checkpoint);
     body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
+    body
+}
+
+pub const BOUNDARY: &str = "XcodemergeX";
+
+/// Sends the head of a multipart entry upload ([`entry_body`]) and the first `cut` bytes of its
+/// body on a raw socket, and returns the socket: an upload in progress for as long as the
+/// socket is held.
+pub fn partial_upload(
+    s: &Server,
+    name: &str,
+    fp: &str,
+    checkpoint: &[u8],
+    cut: usize,
+) -> std::net::TcpStream {
+    use std::io::Write;
+    let body = entry_body(fp, checkpoint);
     let addr = s.base.trim_start_matches("http://");
     let mut sock = std::net::TcpStream::connect(addr).unwrap();
     let head = format!(
-        "POST /v1/codebooks/{name}/entries HTTP/1.1\r\nHost: {addr}\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n",
+        "POST /v1/codebooks/{name}/entries HTTP/1.1\r\nHost: {addr}\r\nContent-Type: multipart/form-data; boundary={BOUNDARY}\r\nContent-Length: {}\r\n\r\n",
         body.len()
     );
     sock.write_all(head.as_bytes()).unwrap();
