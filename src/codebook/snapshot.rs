@@ -19,7 +19,7 @@
 //! snapshot makes it read again from a newer one.
 
 use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 
 use super::records::{CodebookRecord, EntryRecord, Schema};
 use super::{Error, Result, Service};
@@ -131,6 +131,8 @@ pub(crate) struct Kept {
     pub scores: Option<Vec<f64>>,
     pub engine: Option<Arc<Incremental>>,
     pub engine_bytes: usize,
+    /// Shared by every view of the codebook: see [`ScoreView::scores`].
+    pub rescoring: Arc<Mutex<()>>,
 }
 
 /// The fingerprints of one snapshot (rows in seq order) and what scores them.
@@ -148,6 +150,7 @@ pub(crate) struct ScoreView {
     /// for the one computing them instead of repeating the work).
     own_scores: OnceLock<std::result::Result<Arc<Vec<f64>>, MathError>>,
     memo: Mutex<Memo>,
+    rescoring: Arc<Mutex<()>>,
 }
 
 impl ScoreView {
@@ -172,6 +175,7 @@ impl ScoreView {
             engine_bytes: kept.engine_bytes,
             own_scores,
             memo: Mutex::default(),
+            rescoring: kept.rescoring,
         }
     }
 
@@ -221,11 +225,15 @@ impl ScoreView {
         *params == self.own && !params.center
     }
 
-    /// Scores of every row, in seq order.
+    /// Scores of every row, in seq order. A scoring of every row (O(n d^2 + d^3) once the
+    /// engine is kept) runs one at a time per codebook, whichever snapshots its readers hold:
+    /// readers of a codebook that changes faster than it can be rescored queue for a core
+    /// instead of taking all of them from its writer.
     pub fn scores(&self, params: &LeverageParams) -> Result<Arc<Vec<f64>>> {
         let n = self.len();
         if self.kept(params) {
             let computed = self.own_scores.get_or_init(|| {
+                let _one = lock(&self.rescoring);
                 let s = match &self.engine {
                     Some(e) => e.scores(&self.z, n),
                     None => exact_scores(&self.z_block(), n, self.d, params),
@@ -234,8 +242,19 @@ impl ScoreView {
             });
             return Ok(computed.clone()?);
         }
-        if let Some(s) = self.memo().scores.iter().find(|m| m.0 == *params) {
-            return Ok(s.1.clone());
+        let memoised = || {
+            let memo = self.memo();
+            memo.scores
+                .iter()
+                .find(|m| m.0 == *params)
+                .map(|m| m.1.clone())
+        };
+        if let Some(s) = memoised() {
+            return Ok(s);
+        }
+        let _one = lock(&self.rescoring);
+        if let Some(s) = memoised() {
+            return Ok(s);
         }
         let s = Arc::new(match &self.engine {
             Some(e) if !params.center => e.gram().scores(&self.z_block(), n, params)?,
@@ -268,9 +287,13 @@ impl ScoreView {
         Ok(top)
     }
 
-    fn memo(&self) -> std::sync::MutexGuard<'_, Memo> {
-        self.memo.lock().unwrap_or_else(|p| p.into_inner())
+    fn memo(&self) -> MutexGuard<'_, Memo> {
+        lock(&self.memo)
     }
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// Adds `item` to a small memo, dropping the oldest beyond `cap`.

@@ -18,7 +18,7 @@
 //! ([`State::ensure_resident`]); the engine then rebuilds at the first read. At open every
 //! codebook starts unloaded, so a start costs the entry records, not the fingerprints.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use super::chunks::{load_json_chunk, release, RefDeltas};
 use super::config::CodebookConfig;
@@ -204,6 +204,8 @@ pub(crate) struct Scores {
     pending: usize,
     /// The view of the current rows, once made; dropped by any change.
     view: Option<Arc<ScoreView>>,
+    /// Held by a view's reader while it scores every row (see `ScoreView::scores`).
+    rescoring: Arc<Mutex<()>>,
 }
 
 /// Appends to a list a published view may share: a shared list is copied with room for just
@@ -239,6 +241,7 @@ impl Scores {
             engine: None,
             pending: 0,
             view: None,
+            rescoring: Default::default(),
         }
     }
 
@@ -379,6 +382,7 @@ impl Scores {
                 .and_then(|e| e.scores(&self.z, n).ok()),
             engine: engine.filter(|e| !e.scores_are_kept()).cloned(),
             engine_bytes: engine.map_or(0, |e| e.heap_bytes()),
+            rescoring: self.rescoring.clone(),
         };
         let (seqs, z) = (self.seqs.clone(), self.z.clone());
         let v = Arc::new(ScoreView::new(self.d, self.own, seqs, z, kept));
