@@ -139,11 +139,18 @@ impl Service {
             if *n == 0 {
                 pins.remove(id);
                 // Written by an upload that never committed, or released while a reader held it.
-                if matches!(self.index.get(&global_ref_key(id)), Ok(None)) {
-                    if let Err(e) = self.chunks.remove(id) {
-                        tracing::warn!(chunk = %id, error = %e, "could not remove an unreferenced chunk; the next start sweeps it");
-                    }
-                }
+                self.remove_unreferenced(id);
+            }
+        }
+    }
+
+    /// Deletes chunk `id`'s file unless the index still references it (an index that cannot
+    /// be read keeps it too: the next start sweeps what is left). Called with the pins' lock
+    /// held and `id` unpinned, so no upload can be writing it meanwhile.
+    fn remove_unreferenced(&self, id: &ChunkId) {
+        if matches!(self.index.get(&global_ref_key(id)), Ok(None)) {
+            if let Err(e) = self.chunks.remove(id) {
+                tracing::warn!(chunk = %id, error = %e, "could not remove an unreferenced chunk; the next start sweeps it");
             }
         }
     }
@@ -263,14 +270,10 @@ pub(crate) struct Freed<'a> {
 
 impl Drop for Freed<'_> {
     fn drop(&mut self) {
-        let svc = self.svc;
         for id in &self.ids {
-            let pins = svc.pins.lock().unwrap_or_else(|p| p.into_inner());
-            if pins.contains_key(id) || !matches!(svc.index.get(&global_ref_key(id)), Ok(None)) {
-                continue;
-            }
-            if let Err(e) = svc.chunks.remove(id) {
-                tracing::warn!(chunk = %id, error = %e, "could not remove a freed chunk; the next start sweeps it");
+            let pins = self.svc.pins.lock().unwrap_or_else(|p| p.into_inner());
+            if !pins.contains_key(id) {
+                self.svc.remove_unreferenced(id);
             }
         }
     }

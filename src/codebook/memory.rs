@@ -30,12 +30,11 @@ impl Service {
     /// index under the writer's lock if the budget had dropped them), after dropping other
     /// codebooks' state if the memory budget is exceeded.
     pub(crate) fn read_resident(&self, cb: &Codebook) -> Result<Arc<Snapshot>> {
-        self.enforce_memory_budget(&cb.name);
-        let mut snapshot = cb.read();
+        let snapshot = cb.read();
         if snapshot.scores.is_none() {
-            let mut w = self.write_resident(cb)?;
-            snapshot = w.publish();
+            return Ok(self.write_resident(cb)?.publish());
         }
+        self.enforce_memory_budget(&cb.name);
         self.touch(cb);
         Ok(snapshot)
     }

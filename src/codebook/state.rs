@@ -138,7 +138,7 @@ impl State {
 
     /// Drops the fingerprints and leverage state (they stay in the index).
     pub fn unload(&mut self) {
-        self.scores = self.empty_scores();
+        self.scores = Scores::of(&self.record.config);
         self.resident = false;
     }
 
@@ -156,7 +156,7 @@ impl State {
                 fps.len()
             )));
         }
-        let mut scores = self.empty_scores();
+        let mut scores = Scores::of(&self.record.config);
         for ((&seq, _), (_, f)) in self.entries.iter().zip(fps.iter()) {
             let z = f32s_from_le(f);
             scores
@@ -172,10 +172,6 @@ impl State {
     pub fn forget(&mut self, seq: u64) {
         Arc::make_mut(&mut self.entries).remove(&seq);
         self.scores.remove(seq);
-    }
-
-    fn empty_scores(&self) -> Scores {
-        Scores::of(&self.record.config)
     }
 }
 

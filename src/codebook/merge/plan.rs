@@ -30,18 +30,15 @@ struct Inputs {
 
 impl Service {
     pub fn plan_merge(self: &Arc<Self>, name: &str, req: &MergeRequest) -> Result<MergeJob> {
-        let mut resolved = None;
-        let inputs = self.read_pinned(name, true, |snapshot| {
+        let (method_name, method, trim, inputs) = self.read_pinned(name, true, |snapshot| {
             let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
             let trim = TrimScope::parse(req.trim.as_deref())?;
             if method_name == MethodName::Ties && snapshot.record.base.is_none() {
                 return Err(Error::BaseRequired(name.to_string()));
             }
-            resolved = Some((method_name, method, trim));
-            self.gather(snapshot, req, method_name)
+            let inputs = self.gather(snapshot, req, method_name)?;
+            Ok(inputs.map(|i| (method_name, method, trim, i)))
         })?;
-        let (method_name, method, trim) =
-            resolved.ok_or_else(|| Error::Internal("merge planned without a method".into()))?;
 
         let patterns = req.tensors.as_deref().unwrap_or_default();
         let (plan, copied) = tensor_plan(&inputs, patterns)?;
