@@ -270,6 +270,8 @@ paths:
           $ref: '#/components/responses/TooManyUploads'
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
         '507':
           $ref: '#/components/responses/InsufficientStorage'
     get:
@@ -294,6 +296,8 @@ paths:
           description: '`codebook_not_found`, `base_not_found`.'
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/entries:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -387,6 +391,8 @@ paths:
           $ref: '#/components/responses/TooManyUploads'
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
         '507':
           $ref: '#/components/responses/InsufficientStorage'
     get:
@@ -518,6 +524,8 @@ paths:
           description: '`codebook_not_found`, `entry_not_found`.'
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/entries/{seq}/fingerprint:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -727,6 +735,8 @@ paths:
             a non-finite `scale`, `tensors` matching no tensor).
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/merged:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -835,6 +845,8 @@ paths:
             a value that does not parse.
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
 components:
   securitySchemes:
     bearerAuth:
@@ -1060,6 +1072,22 @@ components:
         application/json:
           schema:
             $ref: '#/components/schemas/Error'
+    Unavailable:
+      description: >-
+        `chunks_unavailable`: the server cannot reach its chunk store (with `--chunks
+        s3://...`, the object store is down or refusing); nothing was stored. Retry after the
+        `Retry-After` seconds: service resumes by itself when the store is back.
+      headers:
+        Retry-After:
+          description: Seconds to wait before retrying.
+          schema:
+            type: integer
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Error'
     TooManyUploads:
       description: >-
         `too_many_uploads`: the server is already receiving `--max-concurrent-uploads` uploads
@@ -1132,6 +1160,7 @@ components:
         - internal
         - data_corrupted
         - insufficient_storage
+        - chunks_unavailable
         - too_many_uploads
       x-codemerge-status:
         invalid_request: 400
@@ -1162,6 +1191,7 @@ components:
         internal: 500
         data_corrupted: 500
         insufficient_storage: 507
+        chunks_unavailable: 503
         too_many_uploads: 429
     Safetensors:
       description: >-

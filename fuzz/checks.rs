@@ -199,7 +199,7 @@ impl UploadFixture {
         let dir = tempfile::tempdir().expect("a temp dir");
         let data_dir = dir.path().join("data");
         let (_, svc) = codemerge::open_app(
-            &data_dir,
+            &codemerge::store::Storage::embedded(&data_dir),
             Default::default(),
             Default::default(),
             Default::default(),

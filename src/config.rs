@@ -31,9 +31,18 @@ pub struct ServeArgs {
     /// Address to listen on. A non-loopback address needs --tokens (or --insecure).
     #[arg(long, env = "CODEMERGE_LISTEN", default_value = "127.0.0.1:7070")]
     pub listen: SocketAddr,
-    /// Where the index (sled) and the chunk files live.
+    /// Where the index (sled) and the chunk files live; with --chunks, the index and the
+    /// local caches.
     #[arg(long, env = "CODEMERGE_DATA_DIR", default_value = "./codemerge-data")]
     pub data_dir: PathBuf,
+    /// Keep the chunks in an S3 bucket, `s3://BUCKET/PREFIX`, instead of the data directory.
+    /// The server and credentials come from the standard AWS environment (AWS_ENDPOINT_URL,
+    /// AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION; AWS_ALLOW_HTTP=true for http).
+    #[arg(long, env = "CODEMERGE_CHUNKS", value_parser = crate::store::Bucket::parse)]
+    pub chunks: Option<crate::store::Bucket>,
+    /// Bytes of chunks kept in local files in front of --chunks (recently written and read).
+    #[arg(long, env = "CODEMERGE_CHUNK_CACHE_BYTES", default_value_t = 4 << 30)]
+    pub chunk_cache_bytes: u64,
     /// JSON list of bearer tokens: [{"token": "...", "role": "admin|writer|reader", "codebooks": ["glob", ...]}].
     #[arg(long, env = "CODEMERGE_TOKENS_FILE")]
     pub tokens: Option<PathBuf>,

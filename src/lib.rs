@@ -13,20 +13,19 @@ pub mod math;
 pub mod safetensors;
 pub mod store;
 
-use std::path::Path;
 use std::sync::Arc;
 
 use codebook::{Limits, Service};
 use http::{auth::Auth, metrics::Metrics, AppState, HttpLimits};
 
-/// Opens a data directory and builds the app around it: what `main` serves and tests drive.
+/// Opens the storage and builds the app around it: what `main` serves and tests drive.
 pub fn open_app(
-    data_dir: &Path,
+    storage: &store::Storage,
     limits: Limits,
     http_limits: HttpLimits,
     auth: Auth,
 ) -> Result<(axum::Router, Arc<Service>), codebook::Error> {
-    let engines = store::open_data_dir(data_dir, limits.merge_cache_bytes)?;
+    let engines = store::open(storage, limits.merge_cache_bytes)?;
     let svc = Service::open(engines, limits)?;
     let state = AppState {
         svc: svc.clone(),

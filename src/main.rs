@@ -59,16 +59,21 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         stall_timeout_s: args.stall_timeout_s,
         max_concurrent_uploads: args.max_concurrent_uploads as usize,
     };
-    let data_dir = args.data_dir.clone();
+    let storage = codemerge::store::Storage {
+        data_dir: args.data_dir.clone(),
+        chunks: args.chunks.clone(),
+        chunk_cache_bytes: args.chunk_cache_bytes,
+    };
     let (app, _svc) = tokio::task::spawn_blocking(move || {
-        codemerge::open_app(&data_dir, limits, http_limits, auth)
+        codemerge::open_app(&storage, limits, http_limits, auth)
     })
     .await?
     .with_context(|| format!("opening the data directory {}", args.data_dir.display()))?;
     let listener = tokio::net::TcpListener::bind(args.listen)
         .await
         .with_context(|| format!("binding {}", args.listen))?;
-    tracing::info!(listen = %listener.local_addr()?, data_dir = %args.data_dir.display(), tokens = args.tokens.is_some(), "codemerge is serving");
+    let chunks = args.chunks.as_ref().map_or("files".into(), |b| b.url());
+    tracing::info!(listen = %listener.local_addr()?, data_dir = %args.data_dir.display(), %chunks, tokens = args.tokens.is_some(), "codemerge is serving");
 
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let server = axum::serve(listener, app).with_graceful_shutdown(async move {

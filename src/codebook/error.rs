@@ -47,6 +47,10 @@ pub enum Error {
     /// A stored chunk is missing or does not match its hash.
     #[error("{0}")]
     DataCorrupted(String),
+    /// The chunk store cannot be reached now (an object store's server down): nothing was
+    /// stored, and the same request may succeed later.
+    #[error("{0}")]
+    ChunksUnavailable(String),
     /// Any other storage failure.
     #[error(transparent)]
     Store(StoreError),
@@ -58,6 +62,7 @@ impl From<StoreError> for Error {
     fn from(e: StoreError) -> Error {
         match e {
             StoreError::Full(_) => Error::StorageFull(e.to_string()),
+            StoreError::Unavailable(_) => Error::ChunksUnavailable(e.to_string()),
             StoreError::MissingChunk(_) | StoreError::CorruptChunk(_) => {
                 Error::DataCorrupted(e.to_string())
             }

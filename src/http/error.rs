@@ -17,7 +17,8 @@ pub struct ApiError {
     pub code: &'static str,
     /// What the client reads: a sentence it can act on.
     pub message: String,
-    /// Sent as `Retry-After` (seconds): the answer to a limit that frees itself (429).
+    /// Sent as `Retry-After` (seconds): the answer to a limit that frees itself (429) or a
+    /// store that is down (503).
     pub retry_after_s: Option<u64>,
     /// What went wrong inside, for the server log only.
     pub detail: Option<String>,
@@ -110,6 +111,10 @@ impl IntoResponse for ApiError {
     }
 }
 
+/// `Retry-After` of a 503: a store's client retries for a few seconds before it gives up, so
+/// one more second is a fair first wait.
+const RETRY_UNAVAILABLE_S: u64 = 1;
+
 impl From<Error> for ApiError {
     fn from(e: Error) -> ApiError {
         let (status, code) = match &e {
@@ -133,19 +138,25 @@ impl From<Error> for ApiError {
             Error::TooLarge(_) => (S::PAYLOAD_TOO_LARGE, "payload_too_large"),
             Error::StorageFull(_) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
             Error::DataCorrupted(_) => (S::INTERNAL_SERVER_ERROR, "data_corrupted"),
+            Error::ChunksUnavailable(_) => (S::SERVICE_UNAVAILABLE, "chunks_unavailable"),
             Error::Store(_) | Error::Internal(_) => (S::INTERNAL_SERVER_ERROR, "internal"),
         };
         // What the client reads for the errors whose own text is for the operator.
         let public = match &e {
             Error::StorageFull(_) => Some("the server's disk is full; nothing was stored. Free space or delete entries, then retry"),
             Error::DataCorrupted(_) => Some("a stored chunk failed its integrity check; the operator has been told in the server log"),
+            Error::ChunksUnavailable(_) => Some("the server cannot reach its chunk store; nothing was stored. Retry in a moment"),
             Error::Store(_) | Error::Internal(_) => Some("internal error; details are in the server log"),
             _ => None,
         };
-        match public {
+        let mut answer = match public {
             Some(message) => ApiError::new(status, code, message).with_detail(e.to_string()),
             None => ApiError::new(status, code, e.to_string()),
+        };
+        if status == S::SERVICE_UNAVAILABLE {
+            answer.retry_after_s = Some(RETRY_UNAVAILABLE_S);
         }
+        answer
     }
 }
 

@@ -183,15 +183,7 @@ impl ChunkStore for FsChunkStore {
     }
 
     fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
-        let file = self.open_chunk(id)?;
-        let len = file
-            .metadata()
-            .map_err(|e| StoreError::from_io("reading a chunk's length", e))?
-            .len() as usize;
-        if len == 0 {
-            return Ok(Box::new(Vec::new()));
-        }
-        Ok(Box::new(Mapped::of(&file, len)?))
+        map_whole(&self.open_chunk(id)?)
     }
 
     fn prefetch(&self, id: &ChunkId) {
@@ -199,19 +191,7 @@ impl ChunkStore for FsChunkStore {
     }
 
     fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
-        use std::os::unix::fs::FileExt;
-        let file = self.open_chunk(id)?;
-        let mut out = vec![0u8; ranges.iter().map(|r| r.1).sum()];
-        let mut at = 0;
-        for &(off, len) in ranges {
-            file.read_exact_at(&mut out[at..at + len], off)
-                .map_err(|e| match e.kind() {
-                    std::io::ErrorKind::UnexpectedEof => StoreError::CorruptChunk(*id),
-                    _ => StoreError::from_io("reading a chunk", e),
-                })?;
-            at += len;
-        }
-        Ok(out)
+        read_ranges_of(&self.open_chunk(id)?, id, ranges)
     }
 
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
@@ -285,6 +265,38 @@ impl ChunkStore for FsChunkStore {
         }
         Ok(n)
     }
+}
+
+/// The bytes at `ranges` of chunk file `file` (see [`super::ChunkStore::read_ranges`]).
+pub(super) fn read_ranges_of(
+    file: &File,
+    id: &ChunkId,
+    ranges: &[(u64, usize)],
+) -> Result<Vec<u8>, StoreError> {
+    use std::os::unix::fs::FileExt;
+    let mut out = vec![0u8; ranges.iter().map(|r| r.1).sum()];
+    let mut at = 0;
+    for &(off, len) in ranges {
+        file.read_exact_at(&mut out[at..at + len], off)
+            .map_err(|e| match e.kind() {
+                std::io::ErrorKind::UnexpectedEof => StoreError::CorruptChunk(*id),
+                _ => StoreError::from_io("reading a chunk", e),
+            })?;
+        at += len;
+    }
+    Ok(out)
+}
+
+/// The whole of a chunk file, mapped (see [`Mapped`]).
+pub(super) fn map_whole(file: &File) -> Result<ChunkBytes, StoreError> {
+    let len = file
+        .metadata()
+        .map_err(|e| StoreError::from_io("reading a chunk's length", e))?
+        .len() as usize;
+    if len == 0 {
+        return Ok(Box::new(Vec::new()));
+    }
+    Ok(Box::new(Mapped::of(file, len)?))
 }
 
 /// A whole chunk file mapped read-only: merges and downloads read chunks through this instead of

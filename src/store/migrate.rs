@@ -7,6 +7,8 @@ use super::{Index, Op, StoreError};
 
 pub const FORMAT_VERSION: u32 = 1;
 const VERSION_KEY: &[u8] = b"meta/format";
+/// Where the index's chunks are: `files` (the data directory's `chunks/`) or a bucket's URL.
+const CHUNKS_KEY: &[u8] = b"meta/chunks";
 
 /// One upgrade step: from `from` to `from + 1`.
 struct Step {
@@ -17,6 +19,42 @@ struct Step {
 /// The steps, in order. Version 1 is the first format, so there is nothing to upgrade yet; a
 /// future `Step { from: 1, run: v1_to_v2 }` goes here with its `migrations/0002-*.md`.
 const STEPS: &[Step] = &[];
+
+/// Checks that the index's chunks are at `given` (`files` or `s3://BUCKET/PREFIX`), and records
+/// it in a new index. An index from before this record has its chunks in files. Opening an
+/// index with chunks elsewhere would read missing chunks and sweep the wrong store, so it is
+/// refused with the location the index was made with.
+pub fn check_chunk_location(index: &dyn Index, given: &str) -> Result<(), StoreError> {
+    let record = || index.commit(vec![Op::Put(CHUNKS_KEY.to_vec(), given.into())]);
+    let found = match index.get(CHUNKS_KEY)? {
+        Some(v) => String::from_utf8_lossy(&v).into_owned(),
+        None if has_data(index)? => "files".to_string(),
+        None => return record(),
+    };
+    if found == given {
+        return match index.get(CHUNKS_KEY)? {
+            Some(_) => Ok(()),
+            None => record(),
+        };
+    }
+    let hint = match found.as_str() {
+        "files" => "start without --chunks (the chunk files are in the data directory)".into(),
+        url => format!("start with --chunks {url}"),
+    };
+    Err(StoreError::Location {
+        found,
+        given: given.to_string(),
+        hint,
+    })
+}
+
+/// Whether the index holds anything beyond its `meta/` records.
+fn has_data(index: &dyn Index) -> Result<bool, StoreError> {
+    Ok(index
+        .scan_prefix(b"")?
+        .iter()
+        .any(|(k, _)| !k.starts_with(b"meta/")))
+}
 
 pub fn check_and_upgrade(index: &dyn Index) -> Result<(), StoreError> {
     let found = match index.get(VERSION_KEY)? {

@@ -1,24 +1,29 @@
 //! Storage: the only module that knows how bytes reach the disk.
 //!
-//! Two engines sit behind two small traits so that either can be replaced (an S3 object store
-//! for chunks, PostgreSQL for the index) without touching the rest of the server:
-//! - [`Index`]: an ordered key-value map with atomic, durable multi-key commits (sled here).
-//! - [`ChunkStore`]: immutable content-addressed blobs (files here, named by their BLAKE3 hash).
+//! Two engines sit behind two small traits so that either can be replaced without touching the
+//! rest of the server:
+//! - [`Index`]: an ordered key-value map with atomic, durable multi-key commits (sled).
+//! - [`ChunkStore`]: immutable content-addressed blobs named by their BLAKE3 hash: files in the
+//!   data directory ([`FsChunkStore`], the default), or objects in an S3 bucket
+//!   ([`ObjectChunkStore`], `--chunks s3://BUCKET/PREFIX`) with a bounded local cache.
 //!
 //! This module never imports `http` or `codebook`; it knows nothing of codebooks or tensors.
 //! Key layout and record types are the domain's business; see `codebook::records`.
 
 pub mod cache;
+mod chunk_cache;
 mod chunks;
 pub mod migrate;
+mod object;
 mod sled_index;
 
 use std::collections::HashMap;
 use std::fmt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use chunks::FsChunkStore;
+pub use object::{Bucket, ObjectChunkStore};
 pub use sled_index::SledIndex;
 
 #[derive(Debug, thiserror::Error)]
@@ -35,6 +40,15 @@ pub enum StoreError {
         supported: u32,
         hint: String,
     },
+    #[error("the data directory's chunks are {found}, not {given}: {hint}")]
+    Location {
+        found: String,
+        given: String,
+        hint: String,
+    },
+    /// The chunk store could not be reached (an object store's server down or refusing).
+    #[error("the chunk store is unavailable: {0}")]
+    Unavailable(String),
     #[error("storage i/o error: {0}")]
     Io(String),
     #[error("index error: {0}")]
@@ -182,22 +196,59 @@ pub trait ChunkStore: Send + Sync + 'static {
     fn clean_temporaries(&self) -> Result<usize, StoreError>;
 }
 
-/// The engines of a data directory: `index/` (sled), `chunks/` (files) and `cache/` (recent
-/// merge outputs).
+/// The engines a server runs on: the index (sled in `index/`), the chunks, and `cache/`
+/// (recent merge outputs).
 pub struct Engines {
     pub index: Arc<dyn Index>,
     pub chunks: Arc<dyn ChunkStore>,
     pub cache: Arc<cache::FileCache>,
 }
 
-/// Opens (or creates) the data directory, checks its format version and runs pending
-/// migration steps.
-pub fn open_data_dir(dir: &Path, merge_cache_bytes: u64) -> Result<Engines, StoreError> {
+/// Where a server keeps what it stores.
+#[derive(Clone, Debug)]
+pub struct Storage {
+    /// The index, the merge cache, and the chunks unless `chunks` names a bucket (then only
+    /// the local chunk cache, `chunk-cache/`).
+    pub data_dir: PathBuf,
+    pub chunks: Option<Bucket>,
+    /// Bound of the local chunk cache in front of a bucket.
+    pub chunk_cache_bytes: u64,
+}
+
+impl Storage {
+    /// Everything in `data_dir`: the embedded default.
+    pub fn embedded(data_dir: &Path) -> Storage {
+        Storage {
+            data_dir: data_dir.to_path_buf(),
+            chunks: None,
+            chunk_cache_bytes: 0,
+        }
+    }
+
+    /// How the index records where its chunks are.
+    fn chunks_name(&self) -> String {
+        self.chunks.as_ref().map_or("files".into(), Bucket::url)
+    }
+}
+
+/// Opens (or creates) the storage, checks its format version and runs pending migration
+/// steps, and checks that the chunks are where the index was made with.
+pub fn open(storage: &Storage, merge_cache_bytes: u64) -> Result<Engines, StoreError> {
+    let dir = &storage.data_dir;
     std::fs::create_dir_all(dir)
         .map_err(|e| StoreError::from_io("creating the data directory", e))?;
     let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
-    let chunks: Arc<dyn ChunkStore> = Arc::new(FsChunkStore::open(&dir.join("chunks"))?);
     migrate::check_and_upgrade(index.as_ref())?;
+    migrate::check_chunk_location(index.as_ref(), &storage.chunks_name())?;
+    let chunks: Arc<dyn ChunkStore> = match &storage.chunks {
+        None => Arc::new(FsChunkStore::open(&dir.join("chunks"))?),
+        Some(bucket) => Arc::new(ObjectChunkStore::s3(
+            bucket,
+            &[],
+            &dir.join("chunk-cache"),
+            storage.chunk_cache_bytes,
+        )?),
+    };
     let cache = Arc::new(cache::FileCache::open(
         &dir.join("cache"),
         merge_cache_bytes,

@@ -16,9 +16,14 @@ fn app(dir: &std::path::Path) -> axum::Router {
         max_json_bytes: JSON_LIMIT_BYTES,
         ..HttpLimits::default()
     };
-    codemerge::open_app(dir, Default::default(), limits, Auth::default())
-        .expect("the app opens")
-        .0
+    codemerge::open_app(
+        &codemerge::store::Storage::embedded(dir),
+        Default::default(),
+        limits,
+        Auth::default(),
+    )
+    .expect("the app opens")
+    .0
 }
 
 struct Answer {

@@ -60,8 +60,8 @@ const RULES: &[Rule] = &[
     },
     Rule {
         files: Files::NotUnder(&["store"]),
-        forbidden: &["sled"],
-        why: "the index engine is store's own business (store::Index is the interface)",
+        forbidden: &["sled", "object_store"],
+        why: "the engines are store's own business (store::Index and store::ChunkStore are the interfaces)",
     },
 ];
 

@@ -29,8 +29,13 @@ fn a_dropped_codebook_is_rebuilt_with_the_same_scores_and_memory_stays_in_budget
         memory_budget_bytes: limits_budget,
         ..Limits::default()
     };
-    let (_app, svc) =
-        codemerge::open_app(dir.path(), limits, Default::default(), Default::default()).unwrap();
+    let (_app, svc) = codemerge::open_app(
+        &codemerge::store::Storage::embedded(dir.path()),
+        limits,
+        Default::default(),
+        Default::default(),
+    )
+    .unwrap();
     let mut rng = Rng::new(7);
     let names = ["cold-a", "cold-b", "cold-c"];
     for name in names {

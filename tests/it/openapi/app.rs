@@ -133,7 +133,12 @@ pub fn in_run_order() -> Vec<(&'static str, &'static str)> {
 }
 
 pub fn app_in(dir: &Path, auth: Auth) -> axum::Router {
-    let (app, _svc) = codemerge::open_app(dir, Default::default(), Default::default(), auth)
-        .expect("the app opens");
+    let (app, _svc) = codemerge::open_app(
+        &codemerge::store::Storage::embedded(dir),
+        Default::default(),
+        Default::default(),
+        auth,
+    )
+    .expect("the app opens");
     app
 }
