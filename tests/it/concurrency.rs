@@ -35,8 +35,17 @@ fn checkpoint(w: usize, i: usize) -> Vec<u8> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn concurrent_writers_get_unique_gap_free_seqs_while_readers_see_consistent_states() {
+    writers_and_readers(Engine::Files).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_writers_and_readers_with_chunks_on_s3() {
+    writers_and_readers(Engine::s3()).await
+}
+
+async fn writers_and_readers(engine: Engine) {
     let dir = tempfile::tempdir().unwrap();
-    let s = Arc::new(Server::start(dir.path()));
+    let s = Arc::new(engine.start(dir.path()));
     let c = client();
     create(&c, &s, "c", json!({"fingerprint_dim": DIM, "lambda": 0.1})).await;
     // A first entry, so merges have something to select from the start.

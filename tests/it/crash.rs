@@ -14,7 +14,6 @@
 //! `scripts/crash_loop.sh` runs long ones.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -341,7 +340,7 @@ fn new_upload(
 }
 
 /// Checks every promise against a freshly restarted server and settles unknown outcomes.
-async fn check(ctx: &Ctx, s: &Server, cycle: usize) {
+async fn check(ctx: &Ctx, engine: &Engine, s: &Server, cycle: usize) {
     let c = client();
     // The clients are done: the model is taken out for the check and put back after it.
     let mut m = std::mem::take(&mut *ctx.model.lock().unwrap());
@@ -365,7 +364,7 @@ async fn check(ctx: &Ctx, s: &Server, cycle: usize) {
     }
     m.unknown_uploads.clear();
     *ctx.model.lock().unwrap() = m;
-    check_no_orphans(s, &present_tensors, present_total, cycle);
+    check_no_orphans(engine, s, &present_tensors, present_total, cycle);
 }
 
 /// The entries of `book` after the restart, seq -> the id their metadata carries; a capped
@@ -524,12 +523,14 @@ async fn check_scores(
 /// manifest per entry plus a few shared ones: every full upload has the same header (same
 /// shapes), every delta the same rewritten one, both codebooks the same schema.
 fn check_no_orphans(
+    engine: &Engine,
     s: &Server,
     present_tensors: &BTreeSet<[u8; 32]>,
     present_total: usize,
     cycle: usize,
 ) {
-    let files: BTreeSet<[u8; 32]> = chunk_files(&s.data_dir)
+    let files: BTreeSet<[u8; 32]> = engine
+        .chunk_files(&s.data_dir)
         .iter()
         .map(|p| {
             let h = blake3::Hash::from_hex(p.file_name().unwrap().to_str().unwrap()).unwrap();
@@ -547,7 +548,7 @@ fn check_no_orphans(
         "cycle {cycle}: {others} chunk files that no present tensor needs, for {present_total} entries: orphans"
     );
     assert_eq!(
-        staged_files(&s.data_dir),
+        engine.staged_files(&s.data_dir),
         0,
         "cycle {cycle}: staged chunks survived the restart"
     );
@@ -562,6 +563,17 @@ fn env_u64(name: &str, default: u64) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acknowledged_writes_survive_kill_9_and_cut_off_ones_are_whole_or_absent() {
+    crash_run(Engine::Files).await
+}
+
+/// The same with the chunks in a bucket of a real S3 server: a PUT cut off by the kill leaves
+/// no object an entry names, and objects no commit came to reference are swept.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn acknowledged_writes_survive_kill_9_with_chunks_on_s3() {
+    crash_run(Engine::s3()).await
+}
+
+async fn crash_run(engine: Engine) {
     let cycles = env_u64("CODEMERGE_CRASH_CYCLES", 10) as usize;
     let seed = env_u64("CODEMERGE_CRASH_SEED", 0x5eed_c0de);
     eprintln!("crash test: {cycles} cycles, CODEMERGE_CRASH_SEED={seed}");
@@ -577,7 +589,7 @@ async fn acknowledged_writes_survive_kill_9_and_cut_off_ones_are_whole_or_absent
         merges_ok: AtomicU64::new(0),
     });
     let mut kills = Vec::new();
-    let mut s = Server::start(dir.path());
+    let mut s = engine.start(dir.path());
     let c = client();
     create(
         &c,
@@ -610,8 +622,8 @@ async fn acknowledged_writes_survive_kill_9_and_cut_off_ones_are_whole_or_absent
                 panic!("cycle {cycle}: {e}");
             }
         }
-        s = Server::start(&data_dir);
-        check(&ctx, &s, cycle).await;
+        s = engine.start(&data_dir);
+        check(&ctx, &engine, &s, cycle).await;
     }
     let (acked, unknown_whole, unknown_absent) = {
         let m = ctx.model.lock().unwrap();
@@ -632,11 +644,11 @@ async fn acknowledged_writes_survive_kill_9_and_cut_off_ones_are_whole_or_absent
     );
     assert!(acked > cycles, "the clients got work done between kills");
 
-    delete_everything_and_find_nothing_left(&c, s, dir.path()).await;
+    delete_everything_and_find_nothing_left(&c, &engine, s).await;
 }
 
 /// Everything deleted: nothing may be left in the chunk store, also after a restart.
-async fn delete_everything_and_find_nothing_left(c: &reqwest::Client, s: Server, dir: &Path) {
+async fn delete_everything_and_find_nothing_left(c: &reqwest::Client, engine: &Engine, s: Server) {
     for book in BOOKS {
         let r = c
             .delete(s.url(&format!("/v1/codebooks/{book}")))
@@ -645,15 +657,16 @@ async fn delete_everything_and_find_nothing_left(c: &reqwest::Client, s: Server,
             .unwrap();
         assert_eq!(r.status().as_u16(), 204);
     }
+    let dir = s.data_dir.clone();
     assert_eq!(
-        chunk_files(dir),
+        engine.chunk_files(&dir),
         Vec::<std::path::PathBuf>::new(),
         "orphan chunks after deleting everything"
     );
     let data_dir = s.data_dir.clone();
     s.kill9();
-    let s = Server::start(&data_dir);
-    assert!(chunk_files(dir).is_empty());
+    let s = engine.start(&data_dir);
+    assert!(engine.chunk_files(&dir).is_empty());
     let (_, list) = get_json(c, &s, "/v1/codebooks").await;
     assert_eq!(
         list["codebooks"].as_array().map(|a| a.len()),

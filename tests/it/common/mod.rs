@@ -1,17 +1,20 @@
 //! Test support: runs the real `codemerge` binary on an ephemeral loopback port with its own
 //! data directory (`server`), makes the requests the tests share (`requests`), builds and reads
 //! safetensors files (`checkpoints`), and records what a `StreamReader` hands over (`sink`, for
-//! the safetensors tests); `source` lists and reads the crate's own files, and `leverage`
+//! the safetensors tests); `s3` runs a real S3 server and `engine` starts a server on files or on it; `source` lists and reads the crate's own files, and `leverage`
 //! scores fingerprints in f64, the reference the server's answers are checked against. Tests
 //! take the first three with `use crate::common::*`.
 
 mod checkpoints;
+mod engine;
 pub mod leverage;
 mod requests;
+pub mod s3;
 mod server;
 pub mod sink;
 pub mod source;
 
 pub use checkpoints::*;
+pub use engine::Engine;
 pub use requests::*;
 pub use server::*;

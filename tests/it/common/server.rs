@@ -21,10 +21,16 @@ impl Server {
     }
 
     pub fn start_with(data_dir: &Path, extra: &[&str]) -> Server {
+        Server::start_env(data_dir, extra, &[])
+    }
+
+    /// [`Server::start_with`] with environment variables (the AWS settings of an S3 server).
+    pub fn start_env(data_dir: &Path, extra: &[&str], env: &[(&str, String)]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_codemerge"))
             .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .env(
                 "CODEMERGE_LOG",
                 std::env::var("CODEMERGE_TEST_LOG").unwrap_or("info".into()),

@@ -1,0 +1,240 @@
+//! A server with its chunks in an S3 bucket (`--chunks s3://...`, a real `s3s-fs` server),
+//! over HTTP: it answers what a server on files answers, byte for byte, and stores the same
+//! chunks; with the object store down, writes are 503 `chunks_unavailable` with `Retry-After`
+//! and store nothing, reads of cached chunks and merges go on, and service resumes by itself
+//! when the store is back; a data directory refuses to open on chunks other than its own.
+
+use crate::common::s3::{S3Server, BUCKET};
+use crate::common::*;
+use serde_json::{json, Value};
+
+/// Checkpoints with a frozen tensor (the same bytes in every entry: one shared chunk), a
+/// tensor over the 4 MiB chunk size (two chunks), and a small moving one.
+fn checkpoint(i: usize) -> Vec<u8> {
+    let frozen: Vec<f32> = (0..3000).map(|j| j as f32 * 0.25).collect();
+    let big: Vec<f32> = (0..1_200_000)
+        .map(|j| ((j * 7 + i * 13) % 101) as f32 - 50.0)
+        .collect();
+    let head: Vec<f32> = (0..16).map(|j| (i * 16 + j) as f32 * 0.5 - 3.0).collect();
+    safetensors_file(&[
+        f32_tensor("backbone.frozen", &frozen),
+        f32_tensor("backbone.big", &big),
+        f32_tensor("head", &head),
+    ])
+}
+
+/// The life of a codebook on `s`: create, base, four entries, a `ties` and a
+/// `sign_consistent` merge, every download, a delete. Returns every answer's bytes.
+async fn life(c: &reqwest::Client, s: &Server) -> Vec<Vec<u8>> {
+    create(
+        c,
+        s,
+        "car",
+        json!({"preset": "paper", "fingerprint_dim": 3, "lambda": 0.5}),
+    )
+    .await;
+    let r = c
+        .put(s.url("/v1/codebooks/car/base"))
+        .body(checkpoint(99))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    for (i, fp) in FP.iter().enumerate().take(4) {
+        let (st, body) = upload(c, s, "car", entry_form(fp, checkpoint(i))).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    let mut answers = Vec::new();
+    for method in ["ties", "sign_consistent"] {
+        answers.push(
+            merge_bytes(c, s, "car", json!({"k": 3, "method": method}))
+                .await
+                .1,
+        );
+    }
+    for seq in 1..=4 {
+        let got = get_bytes(c, s, &format!("/v1/codebooks/car/entries/{seq}/checkpoint")).await;
+        assert!(
+            got == checkpoint(seq as usize - 1),
+            "entry {seq} byte for byte"
+        );
+        answers.push(got);
+    }
+    answers.push(get_bytes(c, s, "/v1/codebooks/car/base").await);
+    let r = c
+        .delete(s.url("/v1/codebooks/car/entries/2"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    answers
+}
+
+fn names(files: &[std::path::PathBuf]) -> Vec<String> {
+    files
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect()
+}
+
+#[tokio::test]
+async fn a_server_on_s3_answers_and_stores_what_a_server_on_files_does() {
+    let c = client();
+    let (files_dir, s3_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let files = Engine::Files;
+    let on_files = files.start(files_dir.path());
+    let s3 = Engine::s3();
+    let on_s3 = s3.start(s3_dir.path());
+    let want = life(&c, &on_files).await;
+    assert_eq!(
+        life(&c, &on_s3).await,
+        want,
+        "the same answers, byte for byte"
+    );
+    let stored = names(&files.chunk_files(files_dir.path()));
+    assert!(stored.len() > 8, "{stored:?}");
+    assert_eq!(
+        names(&s3.chunk_files(s3_dir.path())),
+        stored,
+        "the same chunks"
+    );
+    assert!(files_dir.path().join("chunks").exists());
+    assert!(
+        !s3_dir.path().join("chunks").exists(),
+        "no chunk files beside the bucket"
+    );
+
+    // A restart on an empty data directory's cache reads everything back from the bucket.
+    let data_dir = on_s3.data_dir.clone();
+    on_s3.kill9();
+    let again = s3.start(&data_dir);
+    let got = get_bytes(&c, &again, "/v1/codebooks/car/entries/4/checkpoint").await;
+    assert!(got == checkpoint(3));
+    let merged = merge_bytes(&c, &again, "car", json!({"k": 3, "method": "ties"}))
+        .await
+        .1;
+    let merged_files = merge_bytes(&c, &on_files, "car", json!({"k": 3, "method": "ties"}))
+        .await
+        .1;
+    assert!(merged == merged_files);
+
+    for s in [&on_files, &again] {
+        let r = c.delete(s.url("/v1/codebooks/car")).send().await.unwrap();
+        assert_eq!(r.status(), 204);
+    }
+    assert!(files.chunk_files(files_dir.path()).is_empty());
+    assert!(
+        s3.chunk_files(s3_dir.path()).is_empty(),
+        "deleting the codebook empties the bucket"
+    );
+}
+
+async fn entry_count(c: &reqwest::Client, s: &Server) -> usize {
+    let (st, list) = get_json(c, s, "/v1/codebooks/car/entries").await;
+    assert_eq!(st, 200);
+    list["entries"].as_array().unwrap().len()
+}
+
+#[tokio::test]
+async fn with_the_object_store_down_writes_are_503_reads_of_cached_chunks_go_on_and_it_recovers() {
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let mut s3 = S3Server::start();
+    let url = format!("s3://{BUCKET}/p");
+    let s = Server::start_env(dir.path(), &["--chunks", &url], &s3.env());
+    create(&c, &s, "car", json!({"fingerprint_dim": 3, "lambda": 0.5})).await;
+    for (i, fp) in FP.iter().enumerate().take(3) {
+        assert_eq!(
+            upload(&c, &s, "car", entry_form(fp, checkpoint(i))).await.0,
+            201
+        );
+    }
+    let merged = merge_bytes(&c, &s, "car", json!({"k": 2})).await.1;
+    let objects = s3.objects("p");
+
+    s3.stop();
+    let r = c
+        .post(s.url("/v1/codebooks/car/entries"))
+        .multipart(entry_form(&FP[3], checkpoint(3)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(r.headers()["retry-after"], "1");
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "chunks_unavailable", "{body}");
+    assert_eq!(entry_count(&c, &s).await, 3, "nothing stored");
+    // The entries' chunks are in the local cache (written through): downloads, and merges
+    // that the merge cache holds or that need only cached chunks, are still served.
+    let got = get_bytes(&c, &s, "/v1/codebooks/car/entries/3/checkpoint").await;
+    assert!(got == checkpoint(2));
+    assert!(merge_bytes(&c, &s, "car", json!({"k": 2})).await.1 == merged);
+    assert_eq!(
+        merge_bytes(&c, &s, "car", json!({"k": 3})).await.0["content-type"],
+        "application/octet-stream"
+    );
+    let (st, _) = get_json(&c, &s, "/v1/codebooks/car/leverage").await;
+    assert_eq!(st, 200, "scores need no chunks");
+
+    s3.resume();
+    assert_eq!(s3.objects("p"), objects, "the failed upload left no object");
+    let (st, body) = upload(&c, &s, "car", entry_form(&FP[3], checkpoint(3))).await;
+    assert_eq!((st, body["seq"].clone()), (201, json!(4)), "{body}");
+    assert_eq!(entry_count(&c, &s).await, 4);
+}
+
+/// What `serve` prints and its exit status when it refuses to start.
+fn refused(dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(dir)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "serve must refuse {args:?}");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[tokio::test]
+async fn a_data_directory_opens_only_on_the_chunks_it_was_made_with() {
+    let c = client();
+    let s3 = S3Server::start();
+    let (files_dir, s3_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    for (dir, args) in [
+        (&files_dir, vec![]),
+        (&s3_dir, vec!["--chunks", "s3://codemerge-test/a"]),
+    ] {
+        let s = Server::start_env(dir.path(), &args, &s3.env());
+        create(&c, &s, "car", json!({"fingerprint_dim": 3})).await;
+        s.stop();
+    }
+    let msg = refused(
+        files_dir.path(),
+        &["--chunks", "s3://codemerge-test/a"],
+        &s3.env(),
+    );
+    assert!(msg.contains("start without --chunks"), "{msg}");
+    for other in ["s3://codemerge-test/b", "s3://other/a"] {
+        let msg = refused(s3_dir.path(), &["--chunks", other], &s3.env());
+        assert!(
+            msg.contains("start with --chunks s3://codemerge-test/a"),
+            "{msg}"
+        );
+    }
+    let msg = refused(s3_dir.path(), &[], &[]);
+    assert!(
+        msg.contains("start with --chunks s3://codemerge-test/a"),
+        "{msg}"
+    );
+    let msg = refused(files_dir.path(), &["--chunks", "gs://bucket/x"], &[]);
+    assert!(msg.contains("s3://BUCKET/PREFIX"), "{msg}");
+    // The refusals changed nothing: both still open on their own chunks.
+    for (dir, args) in [
+        (&files_dir, vec![]),
+        (&s3_dir, vec!["--chunks", "s3://codemerge-test/a/"]),
+    ] {
+        let s = Server::start_env(dir.path(), &args, &s3.env());
+        assert_eq!(get_json(&c, &s, "/v1/codebooks/car").await.0, 200);
+    }
+}
