@@ -21,9 +21,22 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP server.
     Serve(ServeArgs),
+    /// Move a data directory's chunk files into an S3 bucket, each checked byte for byte; then
+    /// serve it with --chunks. Run with the server stopped.
+    Move(MoveArgs),
     /// The client subcommands: they talk to a server at --url (CODEMERGE_URL).
     #[command(flatten)]
     Client(crate::cli::ClientCommand),
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct MoveArgs {
+    /// The data directory whose chunks move (its index stays there).
+    #[arg(long, env = "CODEMERGE_DATA_DIR", default_value = "./codemerge-data")]
+    pub data_dir: PathBuf,
+    /// Where they go, `s3://BUCKET/PREFIX` (an empty prefix); S3 settings as for `serve`.
+    #[arg(long, env = "CODEMERGE_CHUNKS", value_parser = crate::store::Bucket::parse)]
+    pub chunks: crate::store::Bucket,
 }
 
 #[derive(Debug, Clone, clap::Args)]

@@ -1,12 +1,13 @@
-//! The `codemerge` binary: parse the config, then either serve (open the data directory,
-//! serve, shut down on SIGTERM or Ctrl-C) or run a client subcommand (`codemerge::cli`).
+//! The `codemerge` binary: parse the config, then serve (open the data directory, serve, shut
+//! down on SIGTERM or Ctrl-C), move a data directory's chunks into a bucket, or run a client
+//! subcommand (`codemerge::cli`).
 
 use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::Parser;
 use codemerge::codebook::Limits;
-use codemerge::config::{Cli, Command, ServeArgs};
+use codemerge::config::{Cli, Command, MoveArgs, ServeArgs};
 use codemerge::http::{auth::Auth, HttpLimits};
 
 #[tokio::main]
@@ -16,8 +17,30 @@ async fn main() -> anyhow::Result<()> {
             init_tracing();
             serve(args).await
         }
+        Command::Move(args) => {
+            init_tracing();
+            move_chunks(args).await
+        }
         Command::Client(cmd) => std::process::exit(codemerge::cli::run(cmd).await),
     }
+}
+
+async fn move_chunks(args: MoveArgs) -> anyhow::Result<()> {
+    let (dir, bucket) = (args.data_dir.clone(), args.chunks.clone());
+    let moved =
+        tokio::task::spawn_blocking(move || codemerge::codebook::move_chunks(&dir, &bucket))
+            .await?
+            .with_context(|| format!("moving the chunks of {}", args.data_dir.display()))?;
+    let url = args.chunks.url();
+    println!(
+        "moved {} chunks ({} bytes) to {url}, each read back and compared byte for byte.\n\
+         Serve this data directory with --chunks {url} from now on. The files under {} are no \
+         longer read: remove them once satisfied.",
+        moved.chunks,
+        moved.bytes,
+        args.data_dir.join("chunks").display()
+    );
+    Ok(())
 }
 
 fn init_tracing() {

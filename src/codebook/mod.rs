@@ -16,6 +16,7 @@
 //! - `chunks`: chunk lifetime (reference counts, pins, the commit, the sweep at open);
 //! - `memory`: the memory budget of the leverage state; `limits`: the service's bounds;
 //! - `records`: what is stored in the index and under which keys; `config`: codebook configs;
+//! - `relocate`: `codemerge move`, a data directory's chunks into a bucket;
 //! - `error`: the domain's errors, which `http::error` maps to status codes.
 
 pub mod config;
@@ -33,6 +34,7 @@ mod download;
 mod entries;
 mod limits;
 mod memory;
+mod relocate;
 mod snapshot;
 mod state;
 
@@ -48,6 +50,7 @@ pub use error::{Error, Result};
 pub use limits::Limits;
 pub use memory::MemoryView;
 use records::{parse, CodebookRecord, CODEBOOK_PREFIX};
+pub use relocate::{move_chunks, Moved};
 use snapshot::Snapshot;
 use state::State;
 

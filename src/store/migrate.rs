@@ -9,6 +9,8 @@ pub const FORMAT_VERSION: u32 = 1;
 const VERSION_KEY: &[u8] = b"meta/format";
 /// Where the index's chunks are: `files` (the data directory's `chunks/`) or a bucket's URL.
 const CHUNKS_KEY: &[u8] = b"meta/chunks";
+/// Where an unfinished `codemerge move` is taking them.
+const MOVING_KEY: &[u8] = b"meta/moving";
 
 /// One upgrade step: from `from` to `from + 1`.
 struct Step {
@@ -46,6 +48,26 @@ pub fn check_chunk_location(index: &dyn Index, given: &str) -> Result<(), StoreE
         given: given.to_string(),
         hint,
     })
+}
+
+/// Where a `codemerge move` that has not finished was taking the index's chunks.
+pub fn moving_to(index: &dyn Index) -> Result<Option<String>, StoreError> {
+    Ok(index
+        .get(MOVING_KEY)?
+        .map(|v| String::from_utf8_lossy(&v).into_owned()))
+}
+
+/// Records that a move of the index's chunks to `url` begins.
+pub fn begin_move(index: &dyn Index, url: &str) -> Result<(), StoreError> {
+    index.commit(vec![Op::Put(MOVING_KEY.to_vec(), url.into())])
+}
+
+/// Records that the index's chunks are now at `url`, the move done (once they are all there).
+pub fn finish_move(index: &dyn Index, url: &str) -> Result<(), StoreError> {
+    index.commit(vec![
+        Op::Put(CHUNKS_KEY.to_vec(), url.into()),
+        Op::Delete(MOVING_KEY.to_vec()),
+    ])
 }
 
 /// Whether the index holds anything beyond its `meta/` records.

@@ -238,3 +238,113 @@ async fn a_data_directory_opens_only_on_the_chunks_it_was_made_with() {
         assert_eq!(get_json(&c, &s, "/v1/codebooks/car").await.0, 200);
     }
 }
+
+/// `codemerge move` with the AWS environment of `s3`: its exit status and what it printed.
+fn move_chunks(dir: &std::path::Path, to: &str, s3: &S3Server) -> (bool, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["move", "--data-dir"])
+        .arg(dir)
+        .args(["--chunks", to])
+        .envs(s3.env())
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+#[tokio::test]
+async fn move_takes_a_data_directory_onto_s3_byte_for_byte() {
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let want = life(&c, &s).await;
+    let merged = merge_bytes(&c, &s, "car", json!({"k": 3, "method": "ties"}))
+        .await
+        .1;
+    let local = chunk_files(dir.path());
+    let files = names(&local);
+    s.stop();
+    let s3 = S3Server::start();
+
+    // Into a prefix that holds someone else's chunks: refused, nothing changes.
+    let other = tempfile::tempdir().unwrap();
+    let o = Server::start_env(
+        other.path(),
+        &["--chunks", "s3://codemerge-test/taken"],
+        &s3.env(),
+    );
+    life(&c, &o).await;
+    o.stop();
+    let (ok, text) = move_chunks(dir.path(), "s3://codemerge-test/taken", &s3);
+    assert!(!ok && text.contains("move into an empty prefix"), "{text}");
+    assert_eq!(
+        get_json(&c, &Server::start(dir.path()), "/v1/codebooks/car")
+            .await
+            .0,
+        200
+    );
+
+    // A damaged chunk file stops the move half-way: the directory still opens on its files,
+    // and once the file is whole again the move resumes into the prefix it had begun to fill.
+    let whole = std::fs::read(&local[0]).unwrap();
+    let mut damaged = whole.clone();
+    damaged[0] ^= 1;
+    std::fs::write(&local[0], &damaged).unwrap();
+    let (ok, text) = move_chunks(dir.path(), "s3://codemerge-test/moved", &s3);
+    assert!(!ok && text.contains("corrupted"), "{text}");
+    assert!(
+        !s3.objects("moved/chunks").is_empty(),
+        "the other chunks were copied"
+    );
+    assert_eq!(
+        get_json(&c, &Server::start(dir.path()), "/v1/codebooks/car")
+            .await
+            .0,
+        200
+    );
+    std::fs::write(&local[0], &whole).unwrap();
+    let (ok, text) = move_chunks(dir.path(), "s3://codemerge-test/moved", &s3);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains(&format!("moved {} chunks", files.len())),
+        "{text}"
+    );
+    let objects = s3.objects("moved/chunks");
+    assert_eq!(names(&objects), files, "every chunk, under its name");
+    for (object, file) in objects.iter().zip(&local) {
+        assert!(std::fs::read(object).unwrap() == std::fs::read(file).unwrap());
+    }
+    // The data directory now opens only on the bucket (a second move is refused and says so),
+    // where it answers what it answered on files.
+    let (ok, text) = move_chunks(dir.path(), "s3://codemerge-test/moved", &s3);
+    assert!(
+        !ok && text.contains("start with --chunks s3://codemerge-test/moved"),
+        "{text}"
+    );
+    let text = refused(dir.path(), &[], &[]);
+    assert!(
+        text.contains("start with --chunks s3://codemerge-test/moved"),
+        "{text}"
+    );
+    std::fs::remove_dir_all(dir.path().join("chunks")).unwrap();
+    let on_s3 = Server::start_env(
+        dir.path(),
+        &["--chunks", "s3://codemerge-test/moved"],
+        &s3.env(),
+    );
+    for (seq, got) in (1..=4).zip(&want[2..6]) {
+        if seq == 2 {
+            continue; // deleted by `life`
+        }
+        let path = format!("/v1/codebooks/car/entries/{seq}/checkpoint");
+        assert!(&get_bytes(&c, &on_s3, &path).await == got, "entry {seq}");
+    }
+    assert!(get_bytes(&c, &on_s3, "/v1/codebooks/car/base").await == want[6]);
+    let after = merge_bytes(&c, &on_s3, "car", json!({"k": 3, "method": "ties"}))
+        .await
+        .1;
+    assert!(after == merged, "the same merge");
+    let (st, body) = upload(&c, &on_s3, "car", entry_form(&FP[4], checkpoint(4))).await;
+    assert_eq!((st, body["seq"].clone()), (201, json!(5)), "{body}");
+}

@@ -1,0 +1,88 @@
+//! `codemerge move`: an embedded data directory's chunks into an S3 bucket, for a user who
+//! outgrows one disk and keeps everything. Run with the server stopped (the index is opened
+//! exclusively, so a running server makes it fail at once).
+//!
+//! Every chunk the index references is read from its file (hash-checked), written to the
+//! bucket, read back from the bucket and compared byte for byte; only when all of them are
+//! there does the index's record of where its chunks are (`meta/chunks`) change, in one
+//! commit. An interrupted move changes nothing a server would read: run it again (chunks
+//! already in the bucket are not written twice). The chunk files stay where they were, unread
+//! from then on, for the operator to remove once satisfied.
+//!
+//! The prefix must be empty, unless it is where an interrupted move of this index was going:
+//! two indexes over one prefix would delete each other's chunks.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use super::records::{chunk_of_ref_key, GLOBAL_REF_PREFIX};
+use super::{Error, Result};
+use crate::store::{self, Bucket, ChunkId, ChunkStore, ObjectChunkStore, StoreError};
+
+/// What a move did.
+pub struct Moved {
+    pub chunks: usize,
+    pub bytes: u64,
+}
+
+/// Chunks copied at once: each copy waits on the network twice (write, read back).
+const THREADS: usize = 8;
+
+pub fn move_chunks(data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
+    let engines = store::open(&store::Storage::embedded(data_dir), 0)?;
+    let remote = ObjectChunkStore::s3(bucket, &[], &data_dir.join("chunk-cache"), 0)?;
+    let referenced: BTreeSet<ChunkId> = engines
+        .index
+        .scan_prefix(GLOBAL_REF_PREFIX)?
+        .iter()
+        .filter_map(|(k, _)| chunk_of_ref_key(GLOBAL_REF_PREFIX, k))
+        .collect();
+    let url = bucket.url();
+    let index = engines.index.as_ref();
+    let resumed = store::migrate::moving_to(index)?.is_some_and(|to| to == url);
+    let present = remote.list()?.len();
+    if present > 0 && !resumed {
+        return Err(Error::InvalidConfig(format!(
+            "{url} already holds {present} chunks; move into an empty prefix"
+        )));
+    }
+    store::migrate::begin_move(index, &url)?;
+    let ids: Vec<ChunkId> = referenced.into_iter().collect();
+    let bytes = AtomicU64::new(0);
+    let per = ids.len().div_ceil(THREADS).max(1);
+    std::thread::scope(|scope| {
+        let copies: Vec<_> = ids
+            .chunks(per)
+            .map(|part| {
+                let (from, to, bytes) = (engines.chunks.as_ref(), &remote, &bytes);
+                scope.spawn(move || part.iter().try_for_each(|id| copy(from, to, id, bytes)))
+            })
+            .collect();
+        copies.into_iter().try_for_each(|h| {
+            h.join()
+                .unwrap_or_else(|_| Err(Error::Internal("a copying thread panicked".into())))
+        })
+    })?;
+    store::migrate::finish_move(index, &url)?;
+    Ok(Moved {
+        chunks: ids.len(),
+        bytes: bytes.into_inner(),
+    })
+}
+
+/// Copies chunk `id` and checks the copy: read back from the bucket, the same bytes.
+fn copy(
+    from: &dyn ChunkStore,
+    to: &ObjectChunkStore,
+    id: &ChunkId,
+    bytes: &AtomicU64,
+) -> Result<()> {
+    let data = from.get(id)?;
+    to.publish(vec![to.stage(id, &data)?])?;
+    if to.get(id)? != data {
+        return Err(StoreError::CorruptChunk(*id).into());
+    }
+    bytes.fetch_add(data.len() as u64, Ordering::Relaxed);
+    Ok(())
+}
