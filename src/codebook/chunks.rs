@@ -1,54 +1,21 @@
-//! Chunk lifetime: reference counts in the index, pins in memory, and the commit that changes
-//! both sides at once.
+//! Chunk lifetime: reference counts in the metadata, pins in memory, and the commit that
+//! changes both sides at once.
 //!
-//! A chunk is kept while a reference count (`cr/` per codebook, `gr/` over all of them, see
-//! `records`) or a pin (an upload writing it, a download or merge reading it) holds it. The last
-//! one to let go deletes the file: the [`Freed`] of [`Service::commit`] for a count that drops
-//! to zero, [`Pins`]'s drop for a pin. What a crash left unreferenced is swept at open ([`Service::sweep`]).
+//! A chunk is kept while a reference count (per codebook and over all of them, kept by the
+//! `metadata` engine) or a pin (an upload writing it, a download or merge reading it) holds it.
+//! The last one to let go deletes the chunk: the [`Freed`] of [`Service::commit`] for a count
+//! that drops to zero, [`Pins`]'s drop for a pin. What a crash left unreferenced is swept at
+//! open ([`Service::sweep`]).
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::HashSet;
 use std::sync::Arc;
 
 use bytes::Bytes;
 
+use super::metadata::Change;
 use super::records::*;
 use super::{Error, Result, Service};
-use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, Index, Op, StoreError};
-
-/// Reference-count changes of one commit, per chunk: (delta, chunk bytes).
-pub(crate) type RefDeltas = BTreeMap<ChunkId, (i64, u64)>;
-
-pub(crate) fn add_refs(
-    d: &mut RefDeltas,
-    chunks: impl IntoIterator<Item = (ChunkId, u64)>,
-    by: i64,
-) {
-    for (id, bytes) in chunks {
-        let e = d.entry(id).or_insert((0, bytes));
-        e.0 += by;
-    }
-}
-
-/// The reference count stored under `key` (none stored: zero).
-fn ref_count(index: &dyn Index, key: &[u8]) -> Result<RefCount> {
-    let stored = index.get(key)?;
-    Ok(stored
-        .and_then(|v| RefCount::decode(&v))
-        .unwrap_or_default())
-}
-
-/// Bytes of chunk `id` as its global reference count records them (0: nothing references it).
-pub(crate) fn referenced_bytes(index: &dyn Index, id: &ChunkId) -> Result<u64> {
-    Ok(ref_count(index, &global_ref_key(id))?.bytes)
-}
-
-/// Adds the release of one reference to each of `ids` (an entry or a base going away).
-pub(crate) fn release(index: &dyn Index, deltas: &mut RefDeltas, ids: &[ChunkId]) -> Result<()> {
-    for id in ids {
-        add_refs(deltas, [(*id, referenced_bytes(index, id)?)], -1);
-    }
-    Ok(())
-}
+use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, StoreError};
 
 /// Loads and parses a JSON chunk (manifests, schemas).
 pub(crate) fn load_json_chunk<T: serde::de::DeserializeOwned>(
@@ -121,7 +88,7 @@ impl Service {
     }
 
     fn referenced(&self, id: &ChunkId) -> Result<bool> {
-        Ok(self.index.get(&global_ref_key(id))?.is_some())
+        self.metadata.referenced(id)
     }
 
     fn pin(&self, ids: &[ChunkId]) {
@@ -144,11 +111,11 @@ impl Service {
         }
     }
 
-    /// Deletes chunk `id`'s file unless the index still references it (an index that cannot
-    /// be read keeps it too: the next start sweeps what is left). Called with the pins' lock
-    /// held and `id` unpinned, so no upload can be writing it meanwhile.
+    /// Deletes chunk `id` unless the metadata still references it (metadata that cannot be
+    /// read keeps it too: the next start sweeps what is left). Called with the pins' lock held
+    /// and `id` unpinned, so no upload can be writing it meanwhile.
     fn remove_unreferenced(&self, id: &ChunkId) {
-        if matches!(self.index.get(&global_ref_key(id)), Ok(None)) {
+        if matches!(self.metadata.referenced(id), Ok(false)) {
             if let Err(e) = self.chunks.remove(id) {
                 tracing::warn!(chunk = %id, error = %e, "could not remove an unreferenced chunk; the next start sweeps it");
             }
@@ -177,15 +144,10 @@ impl Service {
         Ok(())
     }
 
-    /// Mark-and-sweep over the chunk files: deletes every chunk that no reference count names.
-    /// Run at open, when no pins exist.
+    /// Mark-and-sweep over the chunk store: deletes every chunk that no reference count
+    /// names. Run at open, when no pins exist.
     pub(super) fn sweep(&self) -> Result<usize> {
-        let referenced: HashSet<ChunkId> = self
-            .index
-            .scan_prefix(GLOBAL_REF_PREFIX)?
-            .iter()
-            .filter_map(|(k, _)| chunk_of_ref_key(GLOBAL_REF_PREFIX, k))
-            .collect();
+        let referenced: HashSet<ChunkId> = self.metadata.referenced_chunks()?.into_iter().collect();
         let mut n = 0;
         for id in self.chunks.list()? {
             if !referenced.contains(&id) {
@@ -196,65 +158,23 @@ impl Service {
         Ok(n)
     }
 
-    /// Applies `deltas` to the reference counts of codebook `name` and globally, adds the ops to
-    /// `ops`, updates `record.stored_bytes` (and writes the record, unless it is None: the
-    /// codebook is being deleted) and commits atomically. Returns the bytes of chunks that
-    /// became referenced for the first time, and the chunks whose last reference went: they are
-    /// deleted when the [`Freed`] is dropped, which callers do after letting go of the
-    /// codebook's lock (deleting a checkpoint's files takes tens of milliseconds).
+    /// Commits `change` with `record` as the codebook's new record (see
+    /// `Metadata::commit`). Returns the bytes of chunks that became referenced for the first
+    /// time, and the chunks whose last reference went: they are deleted when the [`Freed`] is
+    /// dropped, which callers do after letting go of the codebook's lock (deleting a
+    /// checkpoint's chunks takes tens of milliseconds).
     pub(crate) fn commit(
         &self,
-        name: &str,
-        mut ops: Vec<Op>,
-        deltas: &RefDeltas,
-        record: Option<&mut CodebookRecord>,
+        record: &mut CodebookRecord,
+        change: Change,
     ) -> Result<(u64, Freed<'_>)> {
-        let _guard = self.commit_lock.lock().unwrap_or_else(|p| p.into_inner());
-        let mut new_bytes = 0u64;
-        let mut stored_delta = 0i64;
-        let mut freed = Vec::new();
-        for (id, &(delta, bytes)) in deltas {
-            if delta == 0 {
-                continue;
-            }
-            let ck = codebook_ref_key(name, id);
-            let gk = global_ref_key(id);
-            let (c, g) = (ref_count(self.index(), &ck)?, ref_count(self.index(), &gk)?);
-            let nc = c.count as i64 + delta;
-            let ng = g.count as i64 + delta;
-            if nc < 0 || ng < 0 {
-                return Err(Error::Internal(format!(
-                    "reference count of chunk {id} would go below zero"
-                )));
-            }
-            if c.count == 0 && nc > 0 {
-                stored_delta += bytes as i64;
-            }
-            if c.count > 0 && nc == 0 {
-                stored_delta -= bytes as i64;
-            }
-            if g.count == 0 && ng > 0 {
-                new_bytes += bytes;
-            }
-            if ng == 0 {
-                freed.push(*id);
-            }
-            for (k, n) in [(ck, nc), (gk, ng)] {
-                ops.push(ref_op(k, n, bytes));
-            }
-        }
-        if let Some(record) = record {
-            record.stored_bytes = (record.stored_bytes as i64 + stored_delta).max(0) as u64;
-            ops.push(Op::Put(codebook_key(name), json(record)));
-        }
-        self.index.commit(ops)?;
-        Ok((
-            new_bytes,
-            Freed {
-                svc: self,
-                ids: freed,
-            },
-        ))
+        let done = self.metadata.commit(record, change)?;
+        Ok((done.new_bytes, self.freed(done.freed)))
+    }
+
+    /// The chunks of a commit to delete once the caller lets go of its locks.
+    pub(crate) fn freed(&self, ids: Vec<ChunkId>) -> Freed<'_> {
+        Freed { svc: self, ids }
     }
 }
 
@@ -277,13 +197,4 @@ impl Drop for Freed<'_> {
             }
         }
     }
-}
-
-/// The op that stores reference count `n` of a chunk of `bytes` under `key` (0: none stored).
-fn ref_op(key: Vec<u8>, n: i64, bytes: u64) -> Op {
-    if n == 0 {
-        return Op::Delete(key);
-    }
-    let count = n as u64;
-    Op::Put(key, RefCount { count, bytes }.encode())
 }

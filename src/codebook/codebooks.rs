@@ -5,12 +5,11 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
-use super::chunks::{add_refs, RefDeltas};
+use super::metadata::Change;
 use super::records::*;
 use super::snapshot::Snapshot;
 use super::state::State;
 use super::{config, time, Codebook, Error, Result, Service};
-use crate::store::Op;
 
 #[derive(Clone, Debug, Serialize)]
 pub struct CodebookView {
@@ -101,8 +100,8 @@ impl Service {
         };
         let state = State::new(record.clone(), None, &self.limits)?;
         self.ensure_room(0)?;
-        self.index
-            .commit(vec![Op::Put(codebook_key(name), json(&record))])?;
+        let mut stored = record.clone();
+        self.metadata.commit(&mut stored, Change::default())?;
         let cb = Codebook::new(state);
         let view = CodebookView::of(&cb.read());
         map.insert(name.to_string(), cb);
@@ -129,21 +128,7 @@ impl Service {
             .cloned()
             .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
         let mut writer = cb.write()?;
-        let mut ops = vec![Op::Delete(codebook_key(name))];
-        for tag in ["en", "fp", "ik"] {
-            for (k, _) in self.index.scan_prefix(&scope_prefix(tag, name))? {
-                ops.push(Op::Delete(k));
-            }
-        }
-        let mut deltas = RefDeltas::new();
-        let refs = scope_prefix("cr", name);
-        for (k, v) in self.index.scan_prefix(&refs)? {
-            let id =
-                chunk_of_ref_key(&refs, &k).ok_or_else(|| Error::Internal("bad ref key".into()))?;
-            let rc = RefCount::decode(&v).unwrap_or_default();
-            add_refs(&mut deltas, [(id, rc.bytes)], -(rc.count as i64));
-        }
-        let (_, freed) = self.commit(name, ops, &deltas, None)?;
+        let freed = self.freed(self.metadata.delete_codebook(name)?.freed);
         writer.deleted = true;
         drop(writer);
         map.remove(name);

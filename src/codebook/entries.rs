@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 
-use super::chunks::RefDeltas;
+use super::metadata::Change;
 use super::records::EntryRecord;
 use super::{Result, Service};
 
@@ -69,11 +69,10 @@ impl Service {
         let cb = self.codebook(name)?;
         let mut state = self.write_resident(&cb)?;
         let entry = state.entry(seq)?.clone();
-        let mut ops = Vec::new();
-        let mut deltas = RefDeltas::new();
-        state.delete_ops(name, &entry, self.index(), &mut ops, &mut deltas)?;
+        let mut change = Change::default();
+        change.remove(&entry);
         let mut record = state.record.clone();
-        let (_, freed) = self.commit(name, ops, &deltas, Some(&mut record))?;
+        let (_, freed) = self.commit(&mut record, change)?;
         state.record = record;
         state.forget(seq);
         drop(state);

@@ -43,7 +43,7 @@ impl Service {
     pub(crate) fn write_resident<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
         self.enforce_memory_budget(&cb.name);
         let mut w = cb.write()?;
-        w.ensure_resident(self.index.as_ref())?;
+        w.ensure_resident(self.metadata())?;
         self.touch(cb);
         Ok(w)
     }

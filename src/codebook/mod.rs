@@ -15,7 +15,9 @@
 //!   writer keeps it; `snapshot`: what readers see of it;
 //! - `chunks`: chunk lifetime (reference counts, pins, the commit, the sweep at open);
 //! - `memory`: the memory budget of the leverage state; `limits`: the service's bounds;
-//! - `records`: what is stored in the index and under which keys; `config`: codebook configs;
+//! - `metadata`: the durable records behind one trait (entries, fingerprints, keys, reference
+//!   counts) and the one atomic commit; `records`: the records, and their keys in an index;
+//!   `config`: codebook configs;
 //! - `relocate`: `codemerge move`, a data directory's chunks into a bucket;
 //! - `error`: the domain's errors, which `http::error` maps to status codes.
 
@@ -24,6 +26,7 @@ pub mod error;
 pub mod glob;
 pub mod ingest;
 pub mod merge;
+pub mod metadata;
 pub mod query;
 pub mod records;
 pub mod time;
@@ -49,12 +52,13 @@ pub use entries::EntryView;
 pub use error::{Error, Result};
 pub use limits::Limits;
 pub use memory::MemoryView;
-use records::{parse, CodebookRecord, CODEBOOK_PREFIX};
+use metadata::{KvMetadata, Metadata};
+
 pub use relocate::{move_chunks, Moved};
 use snapshot::Snapshot;
 use state::State;
 
-use crate::store::{ChunkId, ChunkStore, Engines, Index};
+use crate::store::{ChunkId, ChunkStore, Engines};
 
 /// Tensors are cut into chunks of at most this many bytes, at the same offsets in every
 /// checkpoint, so identical tensors share chunks and a merge walks all K inputs chunk by chunk.
@@ -146,12 +150,10 @@ impl Drop for Writer<'_> {
 }
 
 pub struct Service {
-    index: Arc<dyn Index>,
+    metadata: Arc<dyn Metadata>,
     chunks: Arc<dyn ChunkStore>,
     pub(crate) cache: Arc<crate::store::cache::FileCache>,
     codebooks: RwLock<BTreeMap<String, Arc<Codebook>>>,
-    /// Serialises the read-modify-write of reference counts shared across codebooks.
-    commit_lock: Mutex<()>,
     pins: Mutex<HashMap<ChunkId, usize>>,
     /// Ticks once per use of a codebook's leverage state (for least-recently-used unloading).
     clock: AtomicU64,
@@ -171,15 +173,27 @@ pub struct TrimCuts {
 }
 
 impl Service {
-    /// Opens the service over the store: loads every codebook's record and entries (their
-    /// fingerprints load on first use), then sweeps chunks an interrupted write left behind.
+    /// Opens the service over the store's engines, its metadata in the index (the embedded
+    /// default).
     pub fn open(engines: Engines, limits: Limits) -> Result<Arc<Service>> {
+        let metadata = Arc::new(KvMetadata::new(engines.index));
+        Service::open_on(metadata, engines.chunks, engines.cache, limits)
+    }
+
+    /// Opens the service over `metadata` and `chunks`: loads every codebook's record and
+    /// entries (their fingerprints load on first use), then sweeps chunks an interrupted write
+    /// left behind.
+    pub fn open_on(
+        metadata: Arc<dyn Metadata>,
+        chunks: Arc<dyn ChunkStore>,
+        cache: Arc<crate::store::cache::FileCache>,
+        limits: Limits,
+    ) -> Result<Arc<Service>> {
         let svc = Arc::new(Service {
-            index: engines.index,
-            chunks: engines.chunks,
-            cache: engines.cache,
+            metadata,
+            chunks,
+            cache,
             codebooks: RwLock::new(BTreeMap::new()),
-            commit_lock: Mutex::new(()),
             pins: Mutex::new(HashMap::new()),
             clock: AtomicU64::new(0),
             recent: crate::store::RecentlyVerified::new(std::time::Duration::from_secs(
@@ -189,9 +203,8 @@ impl Service {
             limits,
         });
         let mut loaded = BTreeMap::new();
-        for (_, v) in svc.index.scan_prefix(CODEBOOK_PREFIX)? {
-            let record: CodebookRecord = parse("codebook record", &v)?;
-            let state = State::load(svc.index.as_ref(), svc.chunks.as_ref(), record, &svc.limits)?;
+        for record in svc.metadata.codebooks()? {
+            let state = State::load(svc.metadata(), svc.chunks.as_ref(), record, &svc.limits)?;
             loaded.insert(state.record.name.clone(), Codebook::new(state));
         }
         *svc.codebooks.write().unwrap_or_else(|p| p.into_inner()) = loaded;
@@ -227,7 +240,7 @@ impl Service {
         self.chunks.as_ref()
     }
 
-    pub(crate) fn index(&self) -> &dyn Index {
-        self.index.as_ref()
+    pub(crate) fn metadata(&self) -> &dyn Metadata {
+        self.metadata.as_ref()
     }
 }

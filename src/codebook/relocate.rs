@@ -12,11 +12,10 @@
 //! The prefix must be empty, unless it is where an interrupted move of this index was going:
 //! two indexes over one prefix would delete each other's chunks.
 
-use std::collections::BTreeSet;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::records::{chunk_of_ref_key, GLOBAL_REF_PREFIX};
+use super::metadata::{KvMetadata, Metadata};
 use super::{Error, Result};
 use crate::store::{self, Bucket, ChunkId, ChunkStore, ObjectChunkStore, StoreError};
 
@@ -32,12 +31,9 @@ const THREADS: usize = 8;
 pub fn move_chunks(data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
     let engines = store::open(&store::Storage::embedded(data_dir), 0)?;
     let remote = ObjectChunkStore::s3(bucket, &[], &data_dir.join("chunk-cache"), 0)?;
-    let referenced: BTreeSet<ChunkId> = engines
-        .index
-        .scan_prefix(GLOBAL_REF_PREFIX)?
-        .iter()
-        .filter_map(|(k, _)| chunk_of_ref_key(GLOBAL_REF_PREFIX, k))
-        .collect();
+    let metadata = KvMetadata::new(engines.index.clone());
+    let mut ids = metadata.referenced_chunks()?;
+    ids.sort();
     let url = bucket.url();
     let index = engines.index.as_ref();
     let resumed = store::migrate::moving_to(index)?.is_some_and(|to| to == url);
@@ -48,7 +44,6 @@ pub fn move_chunks(data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
         )));
     }
     store::migrate::begin_move(index, &url)?;
-    let ids: Vec<ChunkId> = referenced.into_iter().collect();
     let bytes = AtomicU64::new(0);
     let per = ids.len().div_ceil(THREADS).max(1);
     std::thread::scope(|scope| {

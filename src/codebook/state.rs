@@ -20,8 +20,9 @@
 
 use std::sync::{Arc, Mutex};
 
-use super::chunks::{load_json_chunk, release, RefDeltas};
+use super::chunks::load_json_chunk;
 use super::config::CodebookConfig;
+use super::metadata::Metadata;
 use super::records::*;
 use super::snapshot::{entry_in, Entries, Kept, ScoreView, Snapshot};
 use super::{Error, Limits, Result};
@@ -29,7 +30,7 @@ use crate::math::incremental::{flatten, End, Incremental, Row, Tuning};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::projection::Projection;
 use crate::math::MathError;
-use crate::store::{ChunkStore, Index, Op};
+use crate::store::ChunkStore;
 
 pub(crate) struct State {
     pub record: CodebookRecord,
@@ -77,7 +78,7 @@ impl State {
     }
 
     pub fn load(
-        index: &dyn Index,
+        metadata: &dyn Metadata,
         chunks: &dyn ChunkStore,
         record: CodebookRecord,
         limits: &Limits,
@@ -89,8 +90,7 @@ impl State {
         };
         let mut state = State::new(record, schema, limits)?;
         let entries = Arc::make_mut(&mut state.entries);
-        for (_, e) in index.scan_prefix(&scope_prefix("en", &name))? {
-            let entry: EntryRecord = parse("entry record", &e)?;
+        for entry in metadata.entries(&name)? {
             entries.insert(entry.seq, Arc::new(entry));
         }
         // Fingerprints load on first use.
@@ -118,37 +118,19 @@ impl State {
         Arc::make_mut(&mut self.entries).insert(entry.seq, Arc::new(entry));
     }
 
-    /// The ops and reference changes that remove `entry`, to be committed by the caller.
-    pub fn delete_ops(
-        &self,
-        name: &str,
-        entry: &EntryRecord,
-        index: &dyn Index,
-        ops: &mut Vec<Op>,
-        deltas: &mut RefDeltas,
-    ) -> Result<()> {
-        ops.push(Op::Delete(entry_key(name, entry.seq)));
-        ops.push(Op::Delete(fingerprint_key(name, entry.seq)));
-        // Its idempotency key goes with it: the key may then name a new entry.
-        if let Some(key) = &entry.key {
-            ops.push(Op::Delete(idem_key(name, key)));
-        }
-        release(index, deltas, &entry.chunks)
-    }
-
-    /// Drops the fingerprints and leverage state (they stay in the index).
+    /// Drops the fingerprints and leverage state (they stay in the metadata).
     pub fn unload(&mut self) {
         self.scores = Scores::of(&self.record.config);
         self.resident = false;
     }
 
-    /// Reloads the fingerprints from the index if they were dropped.
-    pub fn ensure_resident(&mut self, index: &dyn Index) -> Result<()> {
+    /// Reloads the fingerprints from the metadata if they were dropped.
+    pub fn ensure_resident(&mut self, metadata: &dyn Metadata) -> Result<()> {
         if self.resident {
             return Ok(());
         }
         let name = self.record.name.clone();
-        let fps = index.scan_prefix(&scope_prefix("fp", &name))?;
+        let fps = metadata.fingerprints(&name)?;
         if fps.len() != self.entries.len() {
             return Err(Error::Internal(format!(
                 "codebook `{name}`: {} entries but {} fingerprints in the index",
@@ -157,10 +139,14 @@ impl State {
             )));
         }
         let mut scores = Scores::of(&self.record.config);
-        for ((&seq, _), (_, f)) in self.entries.iter().zip(fps.iter()) {
-            let z = f32s_from_le(f);
+        for ((&seq, _), (fp_seq, z)) in self.entries.iter().zip(fps.iter()) {
+            if seq != *fp_seq {
+                return Err(Error::Internal(format!(
+                    "codebook `{name}`: entry {seq} has no fingerprint in the metadata"
+                )));
+            }
             scores
-                .insert(seq, &z)
+                .insert(seq, z)
                 .map_err(|e| Error::Internal(format!("codebook `{name}` entry {seq}: {e}")))?;
         }
         self.scores = scores;

@@ -6,7 +6,8 @@ use std::sync::Arc;
 
 use super::schema::check_or_fix;
 use super::CheckpointIngest;
-use crate::codebook::chunks::{load_json_chunk, release, RefDeltas};
+use crate::codebook::chunks::load_json_chunk;
+use crate::codebook::metadata::{release, Change};
 use crate::codebook::records::{json, Manifest};
 use crate::codebook::{Codebook, Result, Service};
 
@@ -35,7 +36,6 @@ impl BaseUpload {
     /// Returns whether this codebook had no base before, the base's size in bytes, and the
     /// bytes of chunks it stored for the first time.
     pub fn finish(self) -> Result<(bool, u64, u64)> {
-        let name = self.cb.name.as_str();
         let (manifest, mut sink) = self.ingest.finish()?;
         // Durable before the lock, as for an entry (`EntryUpload::finish`).
         sink.publish()?;
@@ -43,20 +43,20 @@ impl BaseUpload {
         let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
         let manifest_id = sink.put_chunk(&json(&manifest))?;
         let mut record = state.record.clone();
-        let mut deltas = RefDeltas::new();
+        let mut change = Change::default();
         if let Some(fix) = &schema {
-            fix.record(&mut record, &mut deltas);
+            fix.record(&mut record, &mut change.refs);
         }
-        sink.reference(&mut deltas, &manifest.chunk_set(manifest_id))?;
+        sink.reference(&mut change.refs, &manifest.chunk_set(manifest_id));
         // Release the previous base's references.
         let created = record.base.is_none();
         if let Some(old) = record.base {
             let old_manifest: Manifest = load_json_chunk(self.svc.chunks(), &old, "manifest")?;
-            release(self.svc.index(), &mut deltas, &old_manifest.chunk_set(old))?;
+            release(&mut change.refs, &old_manifest.chunk_set(old));
         }
         record.base = Some(manifest_id);
         record.base_logical_bytes = manifest.logical_bytes();
-        let (new_bytes, freed) = sink.commit(name, vec![], &deltas, &mut record)?;
+        let (new_bytes, freed) = sink.commit(&mut record, change)?;
         state.record = record;
         if let Some(fix) = schema {
             fix.apply(&mut state);

@@ -12,13 +12,14 @@ use serde::Serialize;
 use super::parts::{self, FingerprintPart, Parent};
 use super::schema::{check_or_fix, SchemaFix};
 use super::{CheckpointIngest, ChunkSink};
-use crate::codebook::chunks::{load_json_chunk, Freed, RefDeltas};
+use crate::codebook::chunks::{load_json_chunk, Freed};
 use crate::codebook::config::Eviction;
+use crate::codebook::metadata::{Added, Change, Metadata};
 use crate::codebook::records::*;
 use crate::codebook::state::State;
 use crate::codebook::{time, Codebook, EntryView, Error, Result, Service};
 use crate::safetensors::build_header;
-use crate::store::{ChunkId, Index, Op};
+use crate::store::ChunkId;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct UploadResult {
@@ -45,8 +46,8 @@ pub struct EntryUpload {
 struct NewEntry {
     entry: EntryRecord,
     z: Vec<f32>,
-    ops: Vec<Op>,
-    deltas: RefDeltas,
+    /// The entry's commit: it added, with the references it takes (evictions join it).
+    change: Change,
     record: CodebookRecord,
     schema: Option<SchemaFix>,
 }
@@ -159,7 +160,7 @@ impl EntryUpload {
         let z_bytes = f32s_to_le(&z);
         let digest = content_digest(&z_bytes, manifest_id, &metadata);
         if let Some(key) = &self.key {
-            if let Some(entry) = replayed(svc.index(), &state, name, key, &digest)? {
+            if let Some(entry) = replayed(svc.metadata(), &state, name, key, &digest)? {
                 let (stored_bytes, evicted) = (0, Vec::new());
                 let replay = UploadResult {
                     entry,
@@ -180,22 +181,26 @@ impl EntryUpload {
             chunks: manifest.chunk_set(manifest_id),
             key: self.key,
         };
-        let mut deltas = RefDeltas::new();
-        sink.reference(&mut deltas, &entry.chunks)?;
+        let mut change = Change::default();
+        sink.reference(&mut change.refs, &entry.chunks);
         let mut record = state.record.clone();
         record.next_seq = seq + 1;
         if let Some(fix) = &schema {
-            fix.record(&mut record, &mut deltas);
+            fix.record(&mut record, &mut change.refs);
         }
+        change.added.push(Added {
+            entry: entry.clone(),
+            fingerprint: z.clone(),
+            digest: Some(digest),
+        });
         let new = NewEntry {
-            ops: entry_ops(name, &entry, z_bytes, digest),
             entry,
             z,
-            deltas,
+            change,
             record,
             schema,
         };
-        let (result, freed) = new.commit(svc.index(), &mut state, &mut sink, name)?;
+        let (result, freed) = new.commit(&mut state, &mut sink)?;
         // Published as the lock goes; the evicted entries' files are deleted after it.
         drop(state);
         drop(freed);
@@ -209,18 +214,16 @@ impl NewEntry {
     /// the commit to the codebook's state.
     fn commit<'s>(
         mut self,
-        index: &dyn Index,
         state: &mut State,
         sink: &'s mut ChunkSink,
-        name: &str,
     ) -> Result<(UploadResult, Freed<'s>)> {
         let seq = self.entry.seq;
         // Whatever fails from here on takes the new score out again (one rollback for every
         // path).
         state.scores.insert(seq, &self.z)?;
-        let evicted = evict(state, index, name, seq, &mut self.ops, &mut self.deltas);
+        let evicted = evict(state, seq, &mut self.change);
         let committed = evicted.and_then(|evicted| {
-            let (new_bytes, freed) = sink.commit(name, self.ops, &self.deltas, &mut self.record)?;
+            let (new_bytes, freed) = sink.commit(&mut self.record, self.change)?;
             Ok((evicted, new_bytes, freed))
         });
         let (evicted, new_bytes, freed) = committed.inspect_err(|_| {
@@ -343,16 +346,15 @@ fn content_digest(z_bytes: &[u8], manifest_id: ChunkId, metadata: &serde_json::V
 /// The entry an earlier upload with idempotency key `key` made, when there is one: the same
 /// content answers with it; other content is a conflict.
 fn replayed(
-    index: &dyn Index,
+    metadata: &dyn Metadata,
     state: &State,
     name: &str,
     key: &str,
     digest: &str,
 ) -> Result<Option<EntryView>> {
-    let Some(v) = index.get(&idem_key(name, key))? else {
+    let Some(kr) = metadata.key_use(name, key)? else {
         return Ok(None);
     };
-    let kr: KeyRecord = parse("idempotency record", &v)?;
     if kr.digest != digest {
         return Err(Error::IdempotencyConflict(format!(
             "idempotency key `{key}` was used for entry {} with other content; use a new key for a new entry",
@@ -362,32 +364,9 @@ fn replayed(
     Ok(Some(EntryView::of(state.entry(kr.seq)?)))
 }
 
-/// The ops that store `entry`, its fingerprint and its idempotency key.
-fn entry_ops(name: &str, entry: &EntryRecord, z_bytes: Vec<u8>, digest: String) -> Vec<Op> {
-    let seq = entry.seq;
-    let mut ops = vec![
-        Op::Put(entry_key(name, seq), json(entry)),
-        Op::Put(fingerprint_key(name, seq), z_bytes),
-    ];
-    if let Some(key) = &entry.key {
-        ops.push(Op::Put(
-            idem_key(name, key),
-            json(&KeyRecord { seq, digest }),
-        ));
-    }
-    ops
-}
-
 /// With the new entry `seq` counted, the entries over the codebook's capacity (the oldest, or
-/// those of lowest leverage), their deletions added to `ops` and `deltas`.
-fn evict(
-    state: &mut State,
-    index: &dyn Index,
-    name: &str,
-    seq: u64,
-    ops: &mut Vec<Op>,
-    deltas: &mut RefDeltas,
-) -> Result<Vec<u64>> {
+/// those of lowest leverage), their removals added to `change`.
+fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
     let Some(cap) = state.record.config.capacity else {
         return Ok(Vec::new());
     };
@@ -400,7 +379,7 @@ fn evict(
         Eviction::LowestLeverage => state.scores.lowest(over, seq)?,
     };
     for victim in &victims {
-        state.delete_ops(name, &state.entries[victim], index, ops, deltas)?;
+        change.remove(&state.entries[victim]);
     }
     Ok(victims)
 }

@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use super::ChunkSink;
-use crate::codebook::chunks::{add_refs, RefDeltas};
+use crate::codebook::metadata::{add_refs, RefDeltas};
 use crate::codebook::records::{json, CodebookRecord, Manifest, Schema};
 use crate::codebook::state::State;
 use crate::codebook::{Error, Result};

@@ -9,12 +9,13 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use crate::codebook::chunks::{add_refs, referenced_bytes, Freed, Pins, RefDeltas};
+use crate::codebook::chunks::{Freed, Pins};
+use crate::codebook::metadata::{add_refs, Change, RefDeltas};
 use crate::codebook::records::{CodebookRecord, Manifest, Schema, StoredTensor};
 use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::{first_non_finite, FloatDtype};
 use crate::safetensors::{Header, SafetensorsError, TensorInfo, TensorSink};
-use crate::store::{Check, ChunkId, ChunkReader, Op, Staged, StoreError, WRITE_ALIGN};
+use crate::store::{Check, ChunkId, ChunkReader, Staged, StoreError, WRITE_ALIGN};
 
 /// The chunk being filled, kept at a [`WRITE_ALIGN`]ed address so that the chunk store can
 /// write it as it is (direct I/O) rather than copy it first.
@@ -158,17 +159,13 @@ impl ChunkSink {
         self.pins.extend(ids);
     }
 
-    /// Adds a reference to each of `ids`, with its bytes as this upload wrote (or found) it,
-    /// else as the index records it (a chunk inherited from a parent).
-    pub(super) fn reference(&self, deltas: &mut RefDeltas, ids: &[ChunkId]) -> Result<()> {
-        for id in ids {
-            let bytes = match self.chunk_sizes.get(id) {
-                Some(&b) => b,
-                None => referenced_bytes(self.svc.index(), id)?,
-            };
-            add_refs(deltas, [(*id, bytes)], 1);
-        }
-        Ok(())
+    /// Adds a reference to each of `ids`, with its bytes as this upload wrote (or found) it;
+    /// a chunk inherited from a parent is already referenced, and the metadata knows its size.
+    pub(super) fn reference(&self, deltas: &mut RefDeltas, ids: &[ChunkId]) {
+        let sized = ids
+            .iter()
+            .map(|id| (*id, self.chunk_sizes.get(id).copied().unwrap_or(0)));
+        add_refs(deltas, sized, 1);
     }
 
     /// Waits for the chunk in flight, if any, and keeps its buffer as the spare.
@@ -202,19 +199,17 @@ impl ChunkSink {
         Ok(())
     }
 
-    /// Publishes every chunk written so far and commits `ops` and `deltas` with `record` (see
+    /// Publishes every chunk written so far and commits `change` with `record` (see
     /// `Service::commit`): the end of every upload. Returns the bytes stored for the first
     /// time and the chunks it freed.
     pub(super) fn commit(
         &mut self,
-        name: &str,
-        ops: Vec<Op>,
-        deltas: &RefDeltas,
         record: &mut CodebookRecord,
+        change: Change,
     ) -> Result<(u64, Freed<'_>)> {
         self.publish()?;
         self.svc.ensure_room(0)?;
-        self.svc.commit(name, ops, deltas, Some(record))
+        self.svc.commit(record, change)
     }
 
     /// After the commit: reads the chunks this upload wrote back from the store, checking
