@@ -48,6 +48,11 @@ pub struct ServeArgs {
     /// local caches.
     #[arg(long, env = "CODEMERGE_DATA_DIR", default_value = "./codemerge-data")]
     pub data_dir: PathBuf,
+    /// Keep the metadata (codebooks, entries, fingerprints, reference counts) in PostgreSQL,
+    /// `postgres://USER[:PASSWORD]@HOST:PORT/DB` (PGPASSWORD is read too), instead of the
+    /// index in the data directory. Its tables are created and migrated at start.
+    #[arg(long, env = "CODEMERGE_METADATA")]
+    pub metadata: Option<String>,
     /// Keep the chunks in an S3 bucket, `s3://BUCKET/PREFIX`, instead of the data directory.
     /// The server and credentials come from the standard AWS environment (AWS_ENDPOINT_URL,
     /// AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION; AWS_ALLOW_HTTP=true for http).

@@ -1,7 +1,8 @@
 //! codemerge: a checkpoint store and model-merging server.
 //!
 //! A request reads top to bottom: `http` (transport) → `codebook` (the domain) → `math` (pure
-//! maths) and `store` (bytes on disk), with `safetensors` for the file format. `math`, `store`
+//! maths) and `store` (bytes on disk), with `safetensors` for the file format; `pg` is the
+//! domain's metadata in PostgreSQL, plugged in under `codebook` through its `Metadata` trait. `math`, `store`
 //! and `safetensors` never import `http` or `codebook`; `http` never touches `store`. `cli` is
 //! the other side of the wire: the client subcommands, talking HTTP to a server.
 
@@ -10,6 +11,7 @@ pub mod codebook;
 pub mod config;
 pub mod http;
 pub mod math;
+pub mod pg;
 pub mod safetensors;
 pub mod store;
 
@@ -25,8 +27,14 @@ pub fn open_app(
     http_limits: HttpLimits,
     auth: Auth,
 ) -> Result<(axum::Router, Arc<Service>), codebook::Error> {
-    let engines = store::open(storage, limits.merge_cache_bytes)?;
-    let svc = Service::open(engines, limits)?;
+    let svc = match &storage.metadata {
+        None => Service::open(store::open(storage, limits.merge_cache_bytes)?, limits)?,
+        Some(url) => {
+            let metadata = Arc::new(pg::open(url, &storage.chunks_name())?);
+            let (chunks, cache) = store::open_chunks(storage, limits.merge_cache_bytes)?;
+            Service::open_on(metadata, chunks, cache, limits)?
+        }
+    };
     let state = AppState {
         svc: svc.clone(),
         uploads: Arc::new(tokio::sync::Semaphore::new(

@@ -84,6 +84,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let storage = codemerge::store::Storage {
         data_dir: args.data_dir.clone(),
+        metadata: args.metadata.clone(),
         chunks: args.chunks.clone(),
         chunk_cache_bytes: args.chunk_cache_bytes,
     };

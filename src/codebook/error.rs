@@ -51,6 +51,10 @@ pub enum Error {
     /// stored, and the same request may succeed later.
     #[error("{0}")]
     ChunksUnavailable(String),
+    /// The metadata's database cannot be reached now: nothing was stored, and the same
+    /// request may succeed later.
+    #[error("{0}")]
+    MetadataUnavailable(String),
     /// Any other storage failure.
     #[error(transparent)]
     Store(StoreError),

@@ -139,6 +139,7 @@ impl From<Error> for ApiError {
             Error::StorageFull(_) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
             Error::DataCorrupted(_) => (S::INTERNAL_SERVER_ERROR, "data_corrupted"),
             Error::ChunksUnavailable(_) => (S::SERVICE_UNAVAILABLE, "chunks_unavailable"),
+            Error::MetadataUnavailable(_) => (S::SERVICE_UNAVAILABLE, "metadata_unavailable"),
             Error::Store(_) | Error::Internal(_) => (S::INTERNAL_SERVER_ERROR, "internal"),
         };
         // What the client reads for the errors whose own text is for the operator.
@@ -146,6 +147,7 @@ impl From<Error> for ApiError {
             Error::StorageFull(_) => Some("the server's disk is full; nothing was stored. Free space or delete entries, then retry"),
             Error::DataCorrupted(_) => Some("a stored chunk failed its integrity check; the operator has been told in the server log"),
             Error::ChunksUnavailable(_) => Some("the server cannot reach its chunk store; nothing was stored. Retry in a moment"),
+            Error::MetadataUnavailable(_) => Some("the server cannot reach its metadata database; nothing was stored. Retry in a moment"),
             Error::Store(_) | Error::Internal(_) => Some("internal error; details are in the server log"),
             _ => None,
         };

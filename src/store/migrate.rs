@@ -39,15 +39,20 @@ pub fn check_chunk_location(index: &dyn Index, given: &str) -> Result<(), StoreE
             None => record(),
         };
     }
+    Err(wrong_location(found, given))
+}
+
+/// The refusal to open metadata whose chunks are at `found` on chunks at `given`.
+pub fn wrong_location(found: String, given: &str) -> StoreError {
     let hint = match found.as_str() {
         "files" => "start without --chunks (the chunk files are in the data directory)".into(),
         url => format!("start with --chunks {url}"),
     };
-    Err(StoreError::Location {
+    StoreError::Location {
         found,
         given: given.to_string(),
         hint,
-    })
+    }
 }
 
 /// Where a `codemerge move` that has not finished was taking the index's chunks.

@@ -15,6 +15,7 @@ mod chunk_cache;
 mod chunks;
 pub mod migrate;
 mod object;
+pub mod runtime;
 mod sled_index;
 
 use std::collections::HashMap;
@@ -40,7 +41,7 @@ pub enum StoreError {
         supported: u32,
         hint: String,
     },
-    #[error("the data directory's chunks are {found}, not {given}: {hint}")]
+    #[error("the stored chunks are at {found}, not {given}: {hint}")]
     Location {
         found: String,
         given: String,
@@ -207,9 +208,11 @@ pub struct Engines {
 /// Where a server keeps what it stores.
 #[derive(Clone, Debug)]
 pub struct Storage {
-    /// The index, the merge cache, and the chunks unless `chunks` names a bucket (then only
-    /// the local chunk cache, `chunk-cache/`).
+    /// The index (unless `metadata` names a database), the merge cache, and the chunks unless
+    /// `chunks` names a bucket (then only the local chunk cache, `chunk-cache/`).
     pub data_dir: PathBuf,
+    /// A PostgreSQL URL for the metadata, instead of the index in `data_dir` (`crate::pg`).
+    pub metadata: Option<String>,
     pub chunks: Option<Bucket>,
     /// Bound of the local chunk cache in front of a bucket.
     pub chunk_cache_bytes: u64,
@@ -220,13 +223,14 @@ impl Storage {
     pub fn embedded(data_dir: &Path) -> Storage {
         Storage {
             data_dir: data_dir.to_path_buf(),
+            metadata: None,
             chunks: None,
             chunk_cache_bytes: 0,
         }
     }
 
-    /// How the index records where its chunks are.
-    fn chunks_name(&self) -> String {
+    /// How the metadata records where its chunks are.
+    pub fn chunks_name(&self) -> String {
         self.chunks.as_ref().map_or("files".into(), Bucket::url)
     }
 }
@@ -240,6 +244,23 @@ pub fn open(storage: &Storage, merge_cache_bytes: u64) -> Result<Engines, StoreE
     let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
     migrate::check_and_upgrade(index.as_ref())?;
     migrate::check_chunk_location(index.as_ref(), &storage.chunks_name())?;
+    let (chunks, cache) = open_chunks(storage, merge_cache_bytes)?;
+    Ok(Engines {
+        index,
+        chunks,
+        cache,
+    })
+}
+
+/// The chunk store and the merge cache of `storage`, without the index (for metadata kept
+/// elsewhere).
+pub fn open_chunks(
+    storage: &Storage,
+    merge_cache_bytes: u64,
+) -> Result<(Arc<dyn ChunkStore>, Arc<cache::FileCache>), StoreError> {
+    let dir = &storage.data_dir;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| StoreError::from_io("creating the data directory", e))?;
     let chunks: Arc<dyn ChunkStore> = match &storage.chunks {
         None => Arc::new(FsChunkStore::open(&dir.join("chunks"))?),
         Some(bucket) => Arc::new(ObjectChunkStore::s3(
@@ -253,11 +274,7 @@ pub fn open(storage: &Storage, merge_cache_bytes: u64) -> Result<Engines, StoreE
         &dir.join("cache"),
         merge_cache_bytes,
     )?);
-    Ok(Engines {
-        index,
-        chunks,
-        cache,
-    })
+    Ok((chunks, cache))
 }
 
 /// A chunk's bytes, owned or mapped.

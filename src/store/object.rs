@@ -17,8 +17,7 @@
 //!   the next request tries again, so service resumes by itself when the server is back.
 //!
 //! The domain code is synchronous; the object store's client is async. Requests run on a small
-//! runtime of this store's own, and a caller waits for each on a channel, which works from any
-//! thread (a plain one, tokio's blocking pool, even an async one).
+//! runtime of this store's own (`store::runtime`).
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -33,6 +32,7 @@ use object_store::path::Path;
 use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
 
 use super::chunk_cache::ChunkCache;
+use super::runtime::Runtime;
 use super::{ChunkBytes, ChunkId, ChunkStore, Staged, StoreError};
 
 /// Where chunks live in a bucket: `s3://BUCKET/PREFIX` (PREFIX may be empty).
@@ -85,7 +85,7 @@ pub struct ObjectChunkStore {
     url: String,
     cache: Arc<ChunkCache>,
     fetching: Arc<Mutex<HashMap<ChunkId, Fetch>>>,
-    rt: Option<tokio::runtime::Runtime>,
+    rt: Runtime,
 }
 
 /// Each request is retried with backoff for at most this long before the client hears 503.
@@ -129,11 +129,7 @@ impl ObjectChunkStore {
         cache_dir: &LocalPath,
         cache_bytes: u64,
     ) -> Result<ObjectChunkStore, StoreError> {
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .thread_name("object-store")
-            .enable_all()
-            .build()
+        let rt = Runtime::new("object-store", 2)
             .map_err(|e| StoreError::from_io("starting the object store's runtime", e))?;
         let root = Path::parse(&bucket.prefix)
             .map_err(|e| StoreError::Io(format!("the chunk prefix: {e}")))?
@@ -144,7 +140,7 @@ impl ObjectChunkStore {
             url: bucket.url(),
             cache: Arc::new(ChunkCache::open(cache_dir, cache_bytes)?),
             fetching: Default::default(),
-            rt: Some(rt),
+            rt,
         })
     }
 
@@ -154,16 +150,7 @@ impl ObjectChunkStore {
 
     /// Runs `fut` on the store's runtime and waits for it.
     fn run<T: Send + 'static>(&self, fut: impl Future<Output = T> + Send + 'static) -> T {
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
-        let rt = self
-            .rt
-            .as_ref()
-            .expect("the runtime lives as long as the store");
-        rt.spawn(async move {
-            let _ = tx.send(fut.await);
-        });
-        rx.recv()
-            .expect("the object store's runtime runs its tasks")
+        self.rt.run(fut)
     }
 
     fn unavailable(&self, what: &str, e: impl std::fmt::Display) -> StoreError {
@@ -215,21 +202,8 @@ impl ObjectChunkStore {
         .shared();
         fetching.insert(id, fetch.clone());
         // Runs whether or not anyone waits for it (a prefetch does not).
-        let rt = self
-            .rt
-            .as_ref()
-            .expect("the runtime lives as long as the store");
-        rt.spawn(fetch.clone());
+        self.rt.spawn(fetch.clone());
         fetch
-    }
-}
-
-impl Drop for ObjectChunkStore {
-    fn drop(&mut self) {
-        // Dropping a runtime may block, which an async context forbids; this does not.
-        if let Some(rt) = self.rt.take() {
-            rt.shutdown_background();
-        }
     }
 }
 

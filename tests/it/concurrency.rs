@@ -43,6 +43,11 @@ async fn concurrent_writers_and_readers_with_chunks_on_s3() {
     writers_and_readers(Engine::s3()).await
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_writers_and_readers_on_postgres_and_s3() {
+    writers_and_readers(Engine::pg_s3()).await
+}
+
 async fn writers_and_readers(engine: Engine) {
     let dir = tempfile::tempdir().unwrap();
     let s = Arc::new(engine.start(dir.path()));

@@ -573,6 +573,13 @@ async fn acknowledged_writes_survive_kill_9_with_chunks_on_s3() {
     crash_run(Engine::s3()).await
 }
 
+/// And with the metadata in PostgreSQL too: a transaction cut off by the kill is rolled back
+/// whole, and the server started again reads what was committed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn acknowledged_writes_survive_kill_9_on_postgres_and_s3() {
+    crash_run(Engine::pg_s3()).await
+}
+
 async fn crash_run(engine: Engine) {
     let cycles = env_u64("CODEMERGE_CRASH_CYCLES", 10) as usize;
     let seed = env_u64("CODEMERGE_CRASH_SEED", 0x5eed_c0de);

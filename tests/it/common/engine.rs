@@ -4,12 +4,15 @@
 
 use std::path::{Path, PathBuf};
 
+use super::pg::PgServer;
 use super::s3::{S3Server, BUCKET};
 use super::{chunk_files, staged_files, Server};
 
 pub enum Engine {
     Files,
     S3(S3Server),
+    /// The fleet's engine set: metadata in PostgreSQL, chunks on S3.
+    PgS3(PgServer, S3Server),
 }
 
 /// The prefix of the bucket a test's server keeps its chunks under.
@@ -19,6 +22,11 @@ impl Engine {
     /// A new S3 server with an empty bucket.
     pub fn s3() -> Engine {
         Engine::S3(S3Server::start())
+    }
+
+    /// A new PostgreSQL cluster and a new S3 server.
+    pub fn pg_s3() -> Engine {
+        Engine::PgS3(PgServer::start(), S3Server::start())
     }
 
     pub fn start(&self, data_dir: &Path) -> Server {
@@ -36,6 +44,14 @@ impl Engine {
                     .collect();
                 Server::start_env(data_dir, &args, &s3.env())
             }
+            Engine::PgS3(pg, s3) => {
+                let (chunks, metadata) = (format!("s3://{BUCKET}/{PREFIX}"), pg.url());
+                let args: Vec<&str> = ["--chunks", &chunks, "--metadata", &metadata]
+                    .into_iter()
+                    .chain(extra.iter().copied())
+                    .collect();
+                Server::start_env(data_dir, &args, &s3.env())
+            }
         }
     }
 
@@ -44,7 +60,7 @@ impl Engine {
     pub fn chunk_files(&self, data_dir: &Path) -> Vec<PathBuf> {
         match self {
             Engine::Files => chunk_files(data_dir),
-            Engine::S3(s3) => s3.objects(&format!("{PREFIX}/chunks")),
+            Engine::S3(s3) | Engine::PgS3(_, s3) => s3.objects(&format!("{PREFIX}/chunks")),
         }
     }
 
@@ -53,7 +69,7 @@ impl Engine {
     pub fn staged_files(&self, data_dir: &Path) -> usize {
         match self {
             Engine::Files => staged_files(data_dir),
-            Engine::S3(_) => 0,
+            Engine::S3(_) | Engine::PgS3(..) => 0,
         }
     }
 }

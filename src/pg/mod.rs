@@ -1,0 +1,226 @@
+//! The metadata in PostgreSQL (`--metadata postgres://USER@HOST:PORT/DB`): the records of
+//! `codebook::records` as tables (`migrations/postgres/`), every change one transaction
+//! (`metadata.rs`), reference counts updated in SQL so that concurrent commits never lose one.
+//!
+//! - Connections: `tokio-postgres` on a small runtime of its own (`store::runtime`), a pool
+//!   that keeps idle connections and opens new ones on demand; a closed connection is dropped
+//!   and the next request connects again, so service resumes by itself when the server is
+//!   back. An unreachable server, or one shutting down or refusing connections, is
+//!   `Error::MetadataUnavailable` (503 `metadata_unavailable`); any other database error is a
+//!   bug here (500).
+//! - At open: the migrations are applied (`migrate.rs`), the chunk location is checked as for
+//!   an index (`meta` row `chunks`), and the server takes a session advisory lock so a second
+//!   server on the same database refuses to start: several replicas need their leverage state
+//!   kept as a cache of the database's, which is not built yet.
+//!
+//! This module may use `codebook` (its records and the `Metadata` trait it implements) and
+//! `store` (the runtime); nothing below it knows it exists.
+
+mod metadata;
+mod migrate;
+
+use std::future::Future;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio_postgres::{Client, NoTls};
+
+use crate::codebook::{Error, Result};
+use crate::store::runtime::Runtime;
+
+pub use metadata::PgMetadata;
+
+/// The advisory lock key of "a codebook server uses this database" (ASCII "cmrg").
+const SERVER_LOCK: i64 = 0x636d_7267;
+
+/// The pool's state, shared with the connections it lends.
+struct Inner {
+    config: tokio_postgres::Config,
+    idle: Mutex<Vec<Client>>,
+}
+
+/// A connection lent by the pool; back to it when dropped, unless it closed.
+pub(crate) struct Conn {
+    client: Option<Client>,
+    inner: Arc<Inner>,
+}
+
+impl std::ops::Deref for Conn {
+    type Target = Client;
+    fn deref(&self) -> &Client {
+        self.client.as_ref().expect("lent until drop")
+    }
+}
+
+impl std::ops::DerefMut for Conn {
+    fn deref_mut(&mut self) -> &mut Client {
+        self.client.as_mut().expect("lent until drop")
+    }
+}
+
+impl Drop for Conn {
+    fn drop(&mut self) {
+        if let Some(c) = self.client.take().filter(|c| !c.is_closed()) {
+            self.inner
+                .idle
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(c);
+        }
+    }
+}
+
+impl Inner {
+    async fn conn(self: Arc<Self>) -> std::result::Result<Conn, tokio_postgres::Error> {
+        let idle = {
+            let mut idle = self.idle.lock().unwrap_or_else(|p| p.into_inner());
+            idle.retain(|c| !c.is_closed());
+            idle.pop()
+        };
+        let client = match idle {
+            Some(c) => c,
+            None => {
+                let (client, connection) = self.config.connect(NoTls).await?;
+                tokio::spawn(async move {
+                    let _ = connection.await;
+                });
+                client
+            }
+        };
+        Ok(Conn {
+            client: Some(client),
+            inner: self,
+        })
+    }
+}
+
+/// A pool of connections to one database, with the runtime they run on.
+pub struct Pg {
+    inner: Arc<Inner>,
+    /// Where it points, for messages (the URL without a password).
+    url: String,
+    rt: Runtime,
+    /// The connection holding [`SERVER_LOCK`], kept for the server's life.
+    lock: Mutex<Option<Conn>>,
+}
+
+impl Pg {
+    /// A pool for `url` (`postgres://USER[:PASSWORD]@HOST:PORT/DB`; `PGPASSWORD` is read when
+    /// the URL has no password).
+    pub fn new(url: &str) -> Result<Pg> {
+        let mut config: tokio_postgres::Config = url.parse().map_err(|e| {
+            Error::InvalidConfig(format!(
+                "--metadata {url:?} is not a PostgreSQL URL (postgres://USER@HOST:PORT/DB): {e}"
+            ))
+        })?;
+        if config.get_password().is_none() {
+            if let Ok(p) = std::env::var("PGPASSWORD") {
+                config.password(p);
+            }
+        }
+        config
+            .connect_timeout(Duration::from_secs(2))
+            .application_name("codemerge");
+        let rt = Runtime::new("postgres", 2)
+            .map_err(|e| Error::Internal(format!("starting the PostgreSQL runtime: {e}")))?;
+        Ok(Pg {
+            inner: Arc::new(Inner {
+                config,
+                idle: Mutex::new(Vec::new()),
+            }),
+            url: redact(url),
+            rt,
+            lock: Mutex::new(None),
+        })
+    }
+
+    /// Runs `f` with a connection of the pool and waits for it; `what` names the step in errors.
+    pub(crate) fn run<T, F, Fut>(&self, what: &str, f: F) -> Result<T>
+    where
+        T: Send + 'static,
+        F: FnOnce(Conn) -> Fut + Send + 'static,
+        Fut: Future<Output = std::result::Result<T, tokio_postgres::Error>> + Send + 'static,
+    {
+        let inner = self.inner.clone();
+        let done = self.rt.run(async move { f(inner.conn().await?).await });
+        done.map_err(|e| self.error(what, e))
+    }
+
+    /// An unreachable or unavailable server (connection errors, SQLSTATE classes 08, 53 and
+    /// 57: connection exception, insufficient resources, operator intervention such as a
+    /// shutdown) is `MetadataUnavailable`; anything else a database error of this code's.
+    fn error(&self, what: &str, e: tokio_postgres::Error) -> Error {
+        let class = e.as_db_error().map(|d| d.code().code()[..2].to_string());
+        let text = match e.as_db_error() {
+            Some(d) => format!("{what}: {}", d.message()),
+            None => format!("{what}: {e}"),
+        };
+        match class.as_deref() {
+            None | Some("08") | Some("53") | Some("57") => {
+                Error::MetadataUnavailable(format!("PostgreSQL at {}: {text}", self.url))
+            }
+            _ => Error::Internal(format!("PostgreSQL at {}: {text}", self.url)),
+        }
+    }
+
+    /// Takes the server lock, or says who holds it.
+    fn lock_server(&self) -> Result<()> {
+        let inner = self.inner.clone();
+        let (conn, got) = self
+            .rt
+            .run(async move {
+                let conn = inner.conn().await?;
+                let row = conn
+                    .query_one("SELECT pg_try_advisory_lock($1)", &[&SERVER_LOCK])
+                    .await?;
+                Ok::<_, tokio_postgres::Error>((conn, row.get::<_, bool>(0)))
+            })
+            .map_err(|e| self.error("taking the server lock", e))?;
+        if !got {
+            return Err(Error::InvalidConfig(format!(
+                "another codemerge server uses the metadata at {}; several servers on one database are not supported yet",
+                self.url
+            )));
+        }
+        // Kept out of the pool: the lock lives as long as this session.
+        *self.lock.lock().unwrap_or_else(|p| p.into_inner()) = Some(conn);
+        Ok(())
+    }
+}
+
+/// `url` without its password.
+fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => {
+            let userinfo = &url[s + 3..at];
+            let user = userinfo.split(':').next().unwrap_or("");
+            format!("{}{}@{}", &url[..s + 3], user, &url[at + 1..])
+        }
+        _ => url.to_string(),
+    }
+}
+
+/// Opens the metadata at `url`: connects, applies pending migrations, checks that the chunks
+/// are `chunks` (`files` or a bucket's URL) and takes the server lock.
+pub fn open(url: &str, chunks: &str) -> Result<PgMetadata> {
+    let pg = Pg::new(url)?;
+    migrate::apply(&pg)?;
+    migrate::check_chunk_location(&pg, chunks)?;
+    pg.lock_server()?;
+    Ok(PgMetadata::new(pg))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn passwords_stay_out_of_messages() {
+        assert_eq!(
+            super::redact("postgres://cm:s3cret@db:5432/fleet"),
+            "postgres://cm@db:5432/fleet"
+        );
+        assert_eq!(
+            super::redact("postgres://cm@db:5432/fleet"),
+            "postgres://cm@db:5432/fleet"
+        );
+    }
+}
