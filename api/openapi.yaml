@@ -163,6 +163,8 @@ paths:
             gaussian projection would be larger than the server's limit.
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
         '507':
           $ref: '#/components/responses/InsufficientStorage'
     get:
@@ -212,6 +214,8 @@ paths:
           description: '`codebook_not_found`.'
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
         '507':
           $ref: '#/components/responses/InsufficientStorage'
   /v1/codebooks/{name}/base:
@@ -493,6 +497,8 @@ paths:
           description: '`codebook_not_found`, `entry_not_found`.'
         '500':
           $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
         '507':
           $ref: '#/components/responses/InsufficientStorage'
   /v1/codebooks/{name}/entries/{seq}/checkpoint:
@@ -1075,8 +1081,10 @@ components:
     Unavailable:
       description: >-
         `chunks_unavailable`: the server cannot reach its chunk store (with `--chunks
-        s3://...`, the object store is down or refusing); nothing was stored. Retry after the
-        `Retry-After` seconds: service resumes by itself when the store is back.
+        s3://...`, the object store is down or refusing); `metadata_unavailable`: it cannot
+        reach its metadata database (with `--metadata postgres://...`). Nothing was stored.
+        Retry after the `Retry-After` seconds: service resumes by itself when the store is
+        back.
       headers:
         Retry-After:
           description: Seconds to wait before retrying.
@@ -1161,6 +1169,7 @@ components:
         - data_corrupted
         - insufficient_storage
         - chunks_unavailable
+        - metadata_unavailable
         - too_many_uploads
       x-codemerge-status:
         invalid_request: 400
@@ -1192,6 +1201,7 @@ components:
         data_corrupted: 500
         insufficient_storage: 507
         chunks_unavailable: 503
+        metadata_unavailable: 503
         too_many_uploads: 429
     Safetensors:
       description: >-

@@ -4,10 +4,11 @@
 #   1. the Python venv of the tests under the cargo target dir ($CARGO_TARGET_DIR or target/,
 #      test-venv: tests/requirements.txt and the client in clients/python), built once and
 #      rebuilt when either of those files changes (scripts/venv.sh);
-#   2. the S3 server the object-storage tests run against (s3s-fs, built once into the target
-#      dir: scripts/test_servers.sh);
+#   2. the servers the storage tests run against (scripts/test_servers.sh): s3s-fs, an S3
+#      server built once into the target dir, and PostgreSQL's server binaries (Debian's
+#      postgresql package, installed with apt-get when missing);
 #   3. the Rust suite: unit tests, maths against numpy fixtures, HTTP integration against the
-#      real binary, on local files and on the S3 server;
+#      real binary, on the embedded engines and on PostgreSQL + S3;
 #   4. the Python end-to-end test (tests/e2e/e2e_test.py: checkpoints written and read with the
 #      `safetensors` package, merges checked against numpy) and the client's tests
 #      (clients/python/tests/test_client.py), with the venv's python against the debug binary.
@@ -17,6 +18,7 @@ source scripts/venv.sh
 source scripts/test_servers.sh
 venv="$(venv_test)"
 s3s_fs_ensure
+pg_ensure
 
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --no-fail-fast

@@ -1,6 +1,6 @@
-# The servers the tests run against, installed under the cargo target dir ($CARGO_TARGET_DIR
-# or target/) so a fresh machine needs only cargo: sourced by scripts/test.sh. Each is built
-# once (cargo install --locked, pinned) and reused while its version stays the same.
+# The servers the tests run against, sourced by scripts/test.sh. s3s-fs is built under the
+# cargo target dir ($CARGO_TARGET_DIR or target/) once (cargo install --locked, pinned) and
+# reused while its version stays the same; PostgreSQL comes from Debian's package.
 #
 #   s3s_fs_ensure   s3s-fs, a real S3 server over a directory (objects as files), for the
 #                   tests of chunks on object storage (tests/it/common/s3.rs): about 2 minutes
@@ -26,4 +26,30 @@ s3s_fs_ensure() {
     printf '%s\n' "$S3S_FS_VERSION" >"$root/.s3s-fs-version"
   ) || return 1
   export CODEMERGE_TEST_S3S_FS="$bin"
+}
+
+#   pg_ensure       PostgreSQL's server binaries (initdb, postgres, pg_isready), for the tests
+#                   of the metadata in PostgreSQL (tests/it/common/pg.rs; each test makes its
+#                   own cluster on a loopback port). Debian's postgresql package when they are
+#                   missing (apt-get, as root). Exports CODEMERGE_TEST_PG_BIN.
+pg_ensure() {
+  local bin
+  bin="$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)"
+  if [ -z "$bin" ] || [ ! -x "$bin/initdb" ]; then
+    if [ "$(id -u)" != 0 ]; then
+      echo "test servers: PostgreSQL's server binaries are missing; install Debian's postgresql package" >&2
+      return 1
+    fi
+    echo "test servers: installing Debian's postgresql package" >&2
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q postgresql >&2 \
+      || { apt-get update -q >&2 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q postgresql >&2; } \
+      || return 1
+    bin="$(ls -d /usr/lib/postgresql/*/bin | sort -V | tail -n 1)"
+  fi
+  # The tests run the server as the postgres user when they run as root (initdb refuses root).
+  if [ "$(id -u)" = 0 ] && ! id postgres >/dev/null 2>&1; then
+    echo "test servers: the postgres user is missing (it comes with the postgresql package)" >&2
+    return 1
+  fi
+  export CODEMERGE_TEST_PG_BIN="$bin"
 }

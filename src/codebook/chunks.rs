@@ -14,6 +14,7 @@ use bytes::Bytes;
 
 use super::metadata::Change;
 use super::records::*;
+use super::snapshot::Snapshot;
 use super::{Error, Result, Service};
 use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, StoreError};
 
@@ -66,29 +67,32 @@ impl Service {
 
     /// The manifest of stored checkpoint `id` with a pin on every chunk it names, read from a
     /// snapshot that may be out of date: None when the checkpoint was released meanwhile (read
-    /// again from a newer snapshot). Pinned first, then checked still referenced, so that
-    /// whoever releases it later finds the pins (the commit deletes only after the index says
-    /// nothing holds a chunk, and then only what is not pinned).
+    /// again from a newer snapshot). Pinned first, then checked still `held` by the codebook's
+    /// newest snapshot, so that whoever releases it later finds the pins: a release publishes
+    /// its snapshot before it deletes, and deletes only what is not pinned. The check is in
+    /// memory, so reads never wait for the metadata's engine.
     pub(crate) fn pinned_manifest(
         self: &Arc<Self>,
         id: ChunkId,
+        held: impl Fn() -> bool,
     ) -> Result<Option<(Manifest, Pins)>> {
         let mut pins = self.pins();
         pins.add(id);
-        if !self.referenced(&id)? {
+        if !held() {
             return Ok(None);
         }
         let manifest: Manifest = load_json_chunk(self.chunks(), &id, "manifest")?;
         pins.extend(&manifest.chunk_set(id));
         // Whoever holds the manifest holds every chunk it names, and they are pinned now.
-        if !self.referenced(&id)? {
+        if !held() {
             return Ok(None);
         }
         Ok(Some((manifest, pins)))
     }
 
-    fn referenced(&self, id: &ChunkId) -> Result<bool> {
-        self.metadata.referenced(id)
+    /// Codebook `name`'s newest snapshot; None once it is deleted.
+    pub(crate) fn newest(&self, name: &str) -> Option<Arc<Snapshot>> {
+        self.codebook(name).ok().map(|cb| cb.read())
     }
 
     fn pin(&self, ids: &[ChunkId]) {

@@ -104,7 +104,11 @@ impl Service {
     ) -> Result<CheckpointStream> {
         let (manifest, pins) = self.read_pinned(name, false, |s| {
             let id = which(s)?;
-            self.pinned_manifest(id)
+            let held = || {
+                self.newest(name)
+                    .is_some_and(|n| which(&n).ok() == Some(id))
+            };
+            self.pinned_manifest(id, held)
         })?;
         let mut stream = CheckpointStream::of(self, &manifest, pins);
         stream.prefetch(PREFETCH_BYTES)?;

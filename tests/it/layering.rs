@@ -59,6 +59,16 @@ const RULES: &[Rule] = &[
         why: "math and the file format are pure computation: no server, no runtime, no disk",
     },
     Rule {
+        files: Files::Under(&["pg"]),
+        forbidden: &["crate::http", "crate::cli"],
+        why: "the metadata's database engine plugs in under the domain, never above it",
+    },
+    Rule {
+        files: Files::Under(&["codebook", "store", "math", "safetensors", "http", "cli"]),
+        forbidden: &["crate::pg", "tokio_postgres"],
+        why: "only pg knows PostgreSQL; the domain sees it through codebook::metadata::Metadata",
+    },
+    Rule {
         files: Files::NotUnder(&["store"]),
         forbidden: &["sled", "object_store"],
         why: "the engines are store's own business (store::Index and store::ChunkStore are the interfaces)",

@@ -28,6 +28,7 @@ mod memory_budget;
 mod object_chunks;
 mod observability;
 mod openapi;
+mod postgres;
 mod safetensors_differential;
 mod safetensors_fixtures;
 mod safetensors_rejections;

@@ -79,9 +79,14 @@ impl Service {
         let selected = select_in(snapshot, &selection)?;
         let mut manifests = Vec::with_capacity(selected.len());
         let mut pins = self.pins();
+        let name = snapshot.record.name.as_str();
         for s in &selected {
             let id = snapshot.entry(s.seq)?.manifest;
-            let Some((manifest, held)) = self.pinned_manifest(id)? else {
+            let held = || {
+                let newest = self.newest(name);
+                newest.is_some_and(|n| n.entries.get(&s.seq).map(|e| e.manifest) == Some(id))
+            };
+            let Some((manifest, held)) = self.pinned_manifest(id, held)? else {
                 return Ok(None);
             };
             pins.absorb(held);
@@ -89,7 +94,8 @@ impl Service {
         }
         let base = match snapshot.record.base {
             Some(id) if method_name == MethodName::Ties => {
-                let Some((manifest, held)) = self.pinned_manifest(id)? else {
+                let held = || self.newest(name).is_some_and(|n| n.record.base == Some(id));
+                let Some((manifest, held)) = self.pinned_manifest(id, held)? else {
                     return Ok(None);
                 };
                 pins.absorb(held);

@@ -9,6 +9,7 @@
 mod checkpoints;
 mod engine;
 pub mod leverage;
+pub mod life;
 pub mod pg;
 mod requests;
 pub mod s3;

@@ -1,0 +1,276 @@
+//! A server with its metadata in PostgreSQL (`--metadata`, a real cluster per test) and its
+//! chunks on S3: it answers what the embedded server answers, byte for byte, with the same
+//! stored bytes; the tables hold exactly what it stores (the chunks table is the set of stored
+//! objects, every count is the number of holders); PostgreSQL stopped is 503
+//! `metadata_unavailable` for writes while reads go on, and service resumes by itself; the
+//! schema is created from an empty database, a newer one is refused, and so is a second
+//! server on the same database.
+
+use std::collections::BTreeMap;
+
+use serde_json::{json, Value};
+
+use crate::common::life::{checkpoint, life};
+use crate::common::pg::PgServer;
+use crate::common::*;
+
+/// The rows of a query, on a connection of the test's own.
+async fn sql(pg: &PgServer, query: &str) -> Vec<tokio_postgres::Row> {
+    let (client, conn) = tokio_postgres::connect(&pg.url(), tokio_postgres::NoTls)
+        .await
+        .unwrap();
+    tokio::spawn(conn);
+    client.query(query, &[]).await.unwrap()
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+async fn stats(c: &reqwest::Client, s: &Server) -> Value {
+    get_json(c, s, "/v1/codebooks/car").await.1["stats"].clone()
+}
+
+#[tokio::test]
+async fn a_server_on_postgres_and_s3_answers_what_the_embedded_one_does() {
+    let c = client();
+    let (files_dir, pg_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let files = Engine::Files;
+    let embedded = files.start(files_dir.path());
+    let fleet = Engine::pg_s3();
+    let on_pg = fleet.start(pg_dir.path());
+    let want = life(&c, &embedded).await;
+    assert_eq!(
+        life(&c, &on_pg).await,
+        want,
+        "the same answers, byte for byte"
+    );
+    assert_eq!(stats(&c, &on_pg).await, stats(&c, &embedded).await);
+    assert!(
+        !pg_dir.path().join("index").exists(),
+        "no index beside the database"
+    );
+
+    let Engine::PgS3(pg, _) = &fleet else {
+        unreachable!()
+    };
+    // The chunks table is the set of stored objects; each count is the number of holders.
+    let rows = sql(pg, "SELECT id, refs FROM chunks ORDER BY id").await;
+    let ids: Vec<String> = rows.iter().map(|r| hex(r.get(0))).collect();
+    let stored: Vec<String> = fleet
+        .chunk_files(pg_dir.path())
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(ids, stored);
+    let mine = sql(
+        pg,
+        "SELECT chunk, refs FROM codebook_chunks WHERE codebook = 'car'",
+    )
+    .await;
+    let global: BTreeMap<String, i64> = rows.iter().map(|r| (hex(r.get(0)), r.get(1))).collect();
+    assert_eq!(mine.len(), global.len(), "one codebook holds every chunk");
+    for r in &mine {
+        assert_eq!(global[&hex(r.get(0))], r.get::<_, i64>(1));
+    }
+    // The base and three entries (one of four deleted) share the frozen tensor's chunk.
+    let frozen: Vec<u8> = (0..3000)
+        .flat_map(|j| (j as f32 * 0.25).to_le_bytes())
+        .collect();
+    assert_eq!(global[&blake3::hash(&frozen).to_hex().to_string()], 4);
+    let entries = sql(pg, "SELECT seq FROM entries ORDER BY seq").await;
+    let seqs: Vec<i64> = entries.iter().map(|r| r.get(0)).collect();
+    assert_eq!(seqs, [1, 3, 4]);
+
+    // A restart on an empty data directory serves the same from the database and the bucket.
+    let data_dir = on_pg.data_dir.clone();
+    on_pg.kill9();
+    std::fs::remove_dir_all(&data_dir).unwrap();
+    let again = fleet.start(&data_dir);
+    let merged = merge_bytes(&c, &again, "car", json!({"k": 3, "method": "ties"}))
+        .await
+        .1;
+    let merged_files = merge_bytes(&c, &embedded, "car", json!({"k": 3, "method": "ties"}))
+        .await
+        .1;
+    assert!(merged == merged_files);
+    let (_, lev) = get_json(&c, &again, "/v1/codebooks/car/leverage").await;
+    let (_, lev_files) = get_json(&c, &embedded, "/v1/codebooks/car/leverage").await;
+    assert_eq!(lev["scores"], lev_files["scores"]);
+
+    let r = c
+        .delete(again.url("/v1/codebooks/car"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    for table in [
+        "codebooks",
+        "entries",
+        "idempotency_keys",
+        "chunks",
+        "codebook_chunks",
+    ] {
+        let n: i64 = sql(pg, &format!("SELECT count(*) FROM {table}")).await[0].get(0);
+        assert_eq!(n, 0, "{table} is empty after the delete");
+    }
+    assert!(fleet.chunk_files(&data_dir).is_empty());
+}
+
+#[tokio::test]
+async fn with_postgres_down_writes_are_503_reads_go_on_and_it_recovers() {
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let mut fleet = Engine::pg_s3();
+    let s = fleet.start(dir.path());
+    create(&c, &s, "car", json!({"fingerprint_dim": 3, "lambda": 0.5})).await;
+    for (i, fp) in FP.iter().enumerate().take(3) {
+        assert_eq!(
+            upload(&c, &s, "car", entry_form(fp, checkpoint(i))).await.0,
+            201
+        );
+    }
+    let Engine::PgS3(pg, _) = &mut fleet else {
+        unreachable!()
+    };
+    pg.stop();
+
+    let r = c
+        .post(s.url("/v1/codebooks/car/entries"))
+        .multipart(entry_form(&FP[3], checkpoint(3)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            r.status().as_u16(),
+            r.headers()["retry-after"].to_str().unwrap()
+        ),
+        (503, "1")
+    );
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "metadata_unavailable", "{body}");
+    let r = c
+        .put(s.url("/v1/codebooks/truck"))
+        .json(&json!({"fingerprint_dim": 3}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    let r = c
+        .delete(s.url("/v1/codebooks/car/entries/1"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    // Reads need no database: scores, listings, downloads and merges go on.
+    let (st, lev) = get_json(&c, &s, "/v1/codebooks/car/leverage").await;
+    assert_eq!((st, lev["scores"].as_array().map(Vec::len)), (200, Some(3)));
+    assert!(get_bytes(&c, &s, "/v1/codebooks/car/entries/2/checkpoint").await == checkpoint(1));
+    merge_bytes(&c, &s, "car", json!({"k": 2})).await;
+
+    pg.resume();
+    let (st, body) = upload(&c, &s, "car", entry_form(&FP[3], checkpoint(3))).await;
+    assert_eq!((st, body["seq"].clone()), (201, json!(4)), "{body}");
+    let r = c
+        .delete(s.url("/v1/codebooks/car/entries/1"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    let (_, list) = get_json(&c, &s, "/v1/codebooks/car/entries").await;
+    let seqs: Vec<u64> = list["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["seq"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seqs, [2, 3, 4], "nothing the outage refused was stored");
+    let rows = sql(pg, "SELECT seq FROM entries ORDER BY seq").await;
+    assert_eq!(
+        rows.iter().map(|r| r.get::<_, i64>(0)).collect::<Vec<_>>(),
+        [2, 3, 4]
+    );
+}
+
+/// `serve` on `pg` with `args`: it must refuse to start; returns what it printed.
+fn refused(pg: &PgServer, dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--metadata",
+            &pg.url(),
+            "--data-dir",
+        ])
+        .arg(dir)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "serve must refuse {args:?}");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[tokio::test]
+async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_chunks() {
+    let c = client();
+    let pg = PgServer::start();
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start_with(dir.path(), &["--metadata", &pg.url()]);
+    create(&c, &s, "car", json!({"fingerprint_dim": 3})).await;
+    let versions = sql(&pg, "SELECT version, name FROM schema_migrations").await;
+    assert_eq!(versions.len(), 1);
+    assert_eq!(
+        (versions[0].get::<_, i32>(0), versions[0].get::<_, &str>(1)),
+        (1, "0001-initial.sql")
+    );
+
+    let other = tempfile::tempdir().unwrap();
+    let msg = refused(&pg, other.path(), &[], &[]);
+    assert!(
+        msg.contains("another codemerge server uses the metadata"),
+        "{msg}"
+    );
+    s.stop();
+
+    // Its chunks are files: a start on a bucket is refused.
+    let s3 = crate::common::s3::S3Server::start();
+    let msg = refused(
+        &pg,
+        dir.path(),
+        &["--chunks", "s3://codemerge-test/x"],
+        &s3.env(),
+    );
+    assert!(msg.contains("start without --chunks"), "{msg}");
+    // A restart applies nothing twice and finds what was there.
+    let s = Server::start_with(dir.path(), &["--metadata", &pg.url()]);
+    assert_eq!(get_json(&c, &s, "/v1/codebooks/car").await.0, 200);
+    assert_eq!(
+        sql(&pg, "SELECT version FROM schema_migrations")
+            .await
+            .len(),
+        1
+    );
+    s.stop();
+
+    // A schema from a newer release is refused, not guessed at.
+    sql(
+        &pg,
+        "INSERT INTO schema_migrations (version, name) VALUES (99, 'future.sql')",
+    )
+    .await;
+    let msg = refused(&pg, dir.path(), &[], &[]);
+    assert!(msg.contains("version 99"), "{msg}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["serve", "--metadata", "mysql://x", "--data-dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let msg = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && msg.contains("not a PostgreSQL URL"),
+        "{msg}"
+    );
+}
