@@ -35,8 +35,13 @@ pub fn open_app(
             Service::open_on(metadata, chunks, cache, limits)?
         }
     };
+    Ok((app_on(svc.clone(), http_limits, auth), svc))
+}
+
+/// The app around an opened service (a test may open one on metadata of its own).
+pub fn app_on(svc: Arc<Service>, http_limits: HttpLimits, auth: Auth) -> axum::Router {
     let state = AppState {
-        svc: svc.clone(),
+        svc,
         uploads: Arc::new(tokio::sync::Semaphore::new(
             http_limits.max_concurrent_uploads,
         )),
@@ -44,5 +49,5 @@ pub fn open_app(
         auth: Arc::new(auth),
         metrics: Arc::new(Metrics::default()),
     };
-    Ok((http::router(state), svc))
+    http::router(state)
 }

@@ -172,7 +172,14 @@ impl Service {
         record: &mut CodebookRecord,
         change: Change,
     ) -> Result<(u64, Freed<'_>)> {
-        let done = self.metadata.commit(record, change)?;
+        let done = self.metadata.commit(record, change).inspect_err(|e| {
+            if matches!(e, Error::MetadataUnavailable(_)) {
+                if let Ok(cb) = self.codebook(&record.name) {
+                    cb.uncertain
+                        .store(true, std::sync::atomic::Ordering::SeqCst);
+                }
+            }
+        })?;
         Ok((done.new_bytes, self.freed(done.freed)))
     }
 

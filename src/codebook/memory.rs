@@ -42,7 +42,7 @@ impl Service {
     /// A codebook's writer's lock with its leverage state in memory.
     pub(crate) fn write_resident<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
         self.enforce_memory_budget(&cb.name);
-        let mut w = cb.write()?;
+        let mut w = self.writer(cb)?;
         w.ensure_resident(self.metadata())?;
         self.touch(cb);
         Ok(w)

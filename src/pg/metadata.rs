@@ -227,6 +227,18 @@ impl Metadata for PgMetadata {
             .collect()
     }
 
+    fn codebook(&self, name: &str) -> Result<Option<CodebookRecord>> {
+        let name = name.to_string();
+        let row = self.pg.run("reading a codebook", move |c| async move {
+            c.query_opt(
+                "SELECT record::text FROM codebooks WHERE name = $1",
+                &[&name],
+            )
+            .await
+        })?;
+        row.map(|r| parse("codebook record", r.get(0))).transpose()
+    }
+
     fn entries(&self, name: &str) -> Result<Vec<EntryRecord>> {
         let name = name.to_string();
         let rows = self.pg.run("reading the entries", move |c| async move {

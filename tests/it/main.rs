@@ -34,3 +34,4 @@ mod safetensors_fixtures;
 mod safetensors_rejections;
 mod snapshots;
 mod trim_paths;
+mod uncertain_commits;

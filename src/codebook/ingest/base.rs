@@ -39,7 +39,7 @@ impl BaseUpload {
         let (manifest, mut sink) = self.ingest.finish()?;
         // Durable before the lock, as for an entry (`EntryUpload::finish`).
         sink.publish()?;
-        let mut state = self.cb.write()?;
+        let mut state = self.svc.writer(&self.cb)?;
         let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
         let manifest_id = sink.put_chunk(&json(&manifest))?;
         let mut record = state.record.clone();

@@ -103,6 +103,11 @@ impl Metadata for KvMetadata {
             .collect()
     }
 
+    fn codebook(&self, name: &str) -> Result<Option<CodebookRecord>> {
+        let record = self.index.get(&codebook_key(name))?;
+        record.map(|v| parse("codebook record", &v)).transpose()
+    }
+
     fn entries(&self, name: &str) -> Result<Vec<EntryRecord>> {
         let records = self.index.scan_prefix(&scope_prefix("en", name))?;
         records

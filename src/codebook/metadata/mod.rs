@@ -80,6 +80,8 @@ pub struct KeyUse {
 pub trait Metadata: Send + Sync + 'static {
     /// Every codebook's record.
     fn codebooks(&self) -> Result<Vec<CodebookRecord>>;
+    /// Codebook `name`'s record, if it exists.
+    fn codebook(&self, name: &str) -> Result<Option<CodebookRecord>>;
     /// The entries of codebook `name`, seq ascending.
     fn entries(&self, name: &str) -> Result<Vec<EntryRecord>>;
     /// The fingerprints of codebook `name`'s entries, seq ascending.
