@@ -4,7 +4,7 @@
 //! and store nothing, reads of cached chunks and merges go on, and service resumes by itself
 //! when the store is back; a data directory refuses to open on chunks other than its own.
 
-use crate::common::life::{checkpoint, life};
+use crate::common::life::{checkpoint, life, twins};
 use crate::common::s3::{S3Server, BUCKET};
 use crate::common::*;
 use serde_json::{json, Value};
@@ -19,17 +19,10 @@ fn names(files: &[std::path::PathBuf]) -> Vec<String> {
 #[tokio::test]
 async fn a_server_on_s3_answers_and_stores_what_a_server_on_files_does() {
     let c = client();
-    let (files_dir, s3_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let files = Engine::Files;
-    let on_files = files.start(files_dir.path());
     let s3 = Engine::s3();
-    let on_s3 = s3.start(s3_dir.path());
-    let want = life(&c, &on_files).await;
-    assert_eq!(
-        life(&c, &on_s3).await,
-        want,
-        "the same answers, byte for byte"
-    );
+    let t = twins(&c, &s3).await;
+    let (files, files_dir, on_files) = (Engine::Files, &t.embedded_dir, &t.embedded);
+    let (s3_dir, on_s3) = (&t.other_dir, t.other);
     let stored = names(&files.chunk_files(files_dir.path()));
     assert!(stored.len() > 8, "{stored:?}");
     assert_eq!(
@@ -52,12 +45,12 @@ async fn a_server_on_s3_answers_and_stores_what_a_server_on_files_does() {
     let merged = merge_bytes(&c, &again, "car", json!({"k": 3, "method": "ties"}))
         .await
         .1;
-    let merged_files = merge_bytes(&c, &on_files, "car", json!({"k": 3, "method": "ties"}))
+    let merged_files = merge_bytes(&c, on_files, "car", json!({"k": 3, "method": "ties"}))
         .await
         .1;
     assert!(merged == merged_files);
 
-    for s in [&on_files, &again] {
+    for s in [on_files, &again] {
         let r = c.delete(s.url("/v1/codebooks/car")).send().await.unwrap();
         assert_eq!(r.status(), 204);
     }

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use serde_json::{json, Value};
 
-use crate::common::life::{checkpoint, life};
+use crate::common::life::{checkpoint, twins};
 use crate::common::pg::PgServer;
 use crate::common::*;
 
@@ -34,18 +34,10 @@ async fn stats(c: &reqwest::Client, s: &Server) -> Value {
 #[tokio::test]
 async fn a_server_on_postgres_and_s3_answers_what_the_embedded_one_does() {
     let c = client();
-    let (files_dir, pg_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let files = Engine::Files;
-    let embedded = files.start(files_dir.path());
     let fleet = Engine::pg_s3();
-    let on_pg = fleet.start(pg_dir.path());
-    let want = life(&c, &embedded).await;
-    assert_eq!(
-        life(&c, &on_pg).await,
-        want,
-        "the same answers, byte for byte"
-    );
-    assert_eq!(stats(&c, &on_pg).await, stats(&c, &embedded).await);
+    let t = twins(&c, &fleet).await;
+    let (embedded, pg_dir, on_pg) = (&t.embedded, &t.other_dir, t.other);
+    assert_eq!(stats(&c, &on_pg).await, stats(&c, embedded).await);
     assert!(
         !pg_dir.path().join("index").exists(),
         "no index beside the database"
@@ -90,12 +82,12 @@ async fn a_server_on_postgres_and_s3_answers_what_the_embedded_one_does() {
     let merged = merge_bytes(&c, &again, "car", json!({"k": 3, "method": "ties"}))
         .await
         .1;
-    let merged_files = merge_bytes(&c, &embedded, "car", json!({"k": 3, "method": "ties"}))
+    let merged_files = merge_bytes(&c, embedded, "car", json!({"k": 3, "method": "ties"}))
         .await
         .1;
     assert!(merged == merged_files);
     let (_, lev) = get_json(&c, &again, "/v1/codebooks/car/leverage").await;
-    let (_, lev_files) = get_json(&c, &embedded, "/v1/codebooks/car/leverage").await;
+    let (_, lev_files) = get_json(&c, embedded, "/v1/codebooks/car/leverage").await;
     assert_eq!(lev["scores"], lev_files["scores"]);
 
     let r = c
@@ -179,12 +171,7 @@ async fn with_postgres_down_writes_are_503_reads_go_on_and_it_recovers() {
         .unwrap();
     assert_eq!(r.status(), 204);
     let (_, list) = get_json(&c, &s, "/v1/codebooks/car/entries").await;
-    let seqs: Vec<u64> = list["entries"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["seq"].as_u64().unwrap())
-        .collect();
+    let seqs = seqs_of(&list["entries"]);
     assert_eq!(seqs, [2, 3, 4], "nothing the outage refused was stored");
     let rows = sql(pg, "SELECT seq FROM entries ORDER BY seq").await;
     assert_eq!(

@@ -105,12 +105,7 @@ async fn a_commit_whose_answer_was_lost_is_read_back_before_the_next_change() {
         .json()
         .await
         .unwrap();
-    let seqs: Vec<u64> = list["entries"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["seq"].as_u64().unwrap())
-        .collect();
+    let seqs = seqs_of(&list["entries"]);
     assert_eq!(seqs, [1, 2, 3]);
     // Its checkpoint and its scores are there; deleting it releases what it holds.
     let got = c

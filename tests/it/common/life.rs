@@ -66,3 +66,30 @@ pub async fn life(c: &reqwest::Client, s: &Server) -> Vec<Vec<u8>> {
     assert_eq!(r.status(), 204);
     answers
 }
+
+/// A server on the embedded engines and one on `other`, each with its own data directory,
+/// after the same [`life`], whose answers must be the same byte for byte.
+pub struct Twins {
+    pub embedded: Server,
+    pub embedded_dir: tempfile::TempDir,
+    pub other: Server,
+    pub other_dir: tempfile::TempDir,
+}
+
+pub async fn twins(c: &reqwest::Client, other: &Engine) -> Twins {
+    let (embedded_dir, other_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let embedded = Engine::Files.start(embedded_dir.path());
+    let on_other = other.start(other_dir.path());
+    let want = life(c, &embedded).await;
+    assert_eq!(
+        life(c, &on_other).await,
+        want,
+        "the same answers, byte for byte"
+    );
+    Twins {
+        embedded,
+        embedded_dir,
+        other: on_other,
+        other_dir,
+    }
+}

@@ -98,3 +98,9 @@ pub async fn metric(c: &reqwest::Client, s: &Server, key: &str) -> f64 {
     let text = scrape(c, s).await;
     series(&text, key).unwrap_or_else(|| panic!("no series `{key}` in:\n{text}"))
 }
+
+/// The seqs of a JSON list of entries (`entries` of a listing, `selected` of a selection).
+pub fn seqs_of(list: &serde_json::Value) -> Vec<u64> {
+    let items = list.as_array().expect("a JSON list");
+    items.iter().map(|e| e["seq"].as_u64().unwrap()).collect()
+}
