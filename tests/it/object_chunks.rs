@@ -115,19 +115,6 @@ async fn with_the_object_store_down_writes_are_503_reads_of_cached_chunks_go_on_
     assert_eq!(entry_count(&c, &s).await, 4);
 }
 
-/// What `serve` prints and its exit status when it refuses to start.
-fn refused(dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> String {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
-        .arg(dir)
-        .args(args)
-        .envs(env.iter().map(|(k, v)| (k, v)))
-        .output()
-        .unwrap();
-    assert!(!out.status.success(), "serve must refuse {args:?}");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
 #[tokio::test]
 async fn a_data_directory_opens_only_on_the_chunks_it_was_made_with() {
     let c = client();
@@ -141,25 +128,25 @@ async fn a_data_directory_opens_only_on_the_chunks_it_was_made_with() {
         create(&c, &s, "car", json!({"fingerprint_dim": 3})).await;
         s.stop();
     }
-    let msg = refused(
+    let msg = refused_to_serve(
         files_dir.path(),
         &["--chunks", "s3://codemerge-test/a"],
         &s3.env(),
     );
     assert!(msg.contains("start without --chunks"), "{msg}");
     for other in ["s3://codemerge-test/b", "s3://other/a"] {
-        let msg = refused(s3_dir.path(), &["--chunks", other], &s3.env());
+        let msg = refused_to_serve(s3_dir.path(), &["--chunks", other], &s3.env());
         assert!(
             msg.contains("start with --chunks s3://codemerge-test/a"),
             "{msg}"
         );
     }
-    let msg = refused(s3_dir.path(), &[], &[]);
+    let msg = refused_to_serve(s3_dir.path(), &[], &[]);
     assert!(
         msg.contains("start with --chunks s3://codemerge-test/a"),
         "{msg}"
     );
-    let msg = refused(files_dir.path(), &["--chunks", "gs://bucket/x"], &[]);
+    let msg = refused_to_serve(files_dir.path(), &["--chunks", "gs://bucket/x"], &[]);
     assert!(msg.contains("s3://BUCKET/PREFIX"), "{msg}");
     // The refusals changed nothing: both still open on their own chunks.
     for (dir, args) in [
@@ -254,7 +241,7 @@ async fn move_takes_a_data_directory_onto_s3_byte_for_byte() {
         !ok && text.contains("start with --chunks s3://codemerge-test/moved"),
         "{text}"
     );
-    let text = refused(dir.path(), &[], &[]);
+    let text = refused_to_serve(dir.path(), &[], &[]);
     assert!(
         text.contains("start with --chunks s3://codemerge-test/moved"),
         "{text}"

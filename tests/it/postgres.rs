@@ -182,22 +182,12 @@ async fn with_postgres_down_writes_are_503_reads_go_on_and_it_recovers() {
 
 /// `serve` on `pg` with `args`: it must refuse to start; returns what it printed.
 fn refused(pg: &PgServer, dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> String {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
-        .args([
-            "serve",
-            "--listen",
-            "127.0.0.1:0",
-            "--metadata",
-            &pg.url(),
-            "--data-dir",
-        ])
-        .arg(dir)
-        .args(args)
-        .envs(env.iter().map(|(k, v)| (k, v)))
-        .output()
-        .unwrap();
-    assert!(!out.status.success(), "serve must refuse {args:?}");
-    String::from_utf8_lossy(&out.stderr).into_owned()
+    let url = pg.url();
+    let with: Vec<&str> = ["--metadata", url.as_str()]
+        .into_iter()
+        .chain(args.iter().copied())
+        .collect();
+    refused_to_serve(dir, &with, env)
 }
 
 #[tokio::test]

@@ -178,3 +178,17 @@ pub async fn eventually(timeout: Duration, mut cond: impl FnMut() -> bool) -> bo
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
+
+/// Runs `serve` on `dir` with `args` and `env`, which must refuse to start; returns what it
+/// printed.
+pub fn refused_to_serve(dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(dir)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "serve must refuse {args:?}");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
