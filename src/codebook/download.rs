@@ -16,6 +16,10 @@ use crate::store::ChunkId;
 /// [`CheckpointStream::prefetch`]).
 const PREFETCH_BYTES: usize = 8 << 20;
 
+/// Chunks a download asks the store for ahead of the one it sends: with chunks in an object
+/// store, a download then waits on several requests at once instead of one after the other.
+const READ_AHEAD: usize = 4;
+
 /// Bytes to send in order: literal bytes or a stored chunk.
 enum Part {
     Inline(Bytes),
@@ -53,6 +57,9 @@ impl CheckpointStream {
     /// missing chunk there is an error answer (500 `data_corrupted`) instead of a 200 cut off
     /// after its headers. Small checkpoints are thus checked whole before the answer starts.
     pub fn prefetch(&mut self, max_bytes: usize) -> Result<()> {
+        for i in 0..READ_AHEAD {
+            self.read_ahead(i);
+        }
         let mut read = 0usize;
         for p in self.parts.iter_mut() {
             if read >= max_bytes {
@@ -69,7 +76,8 @@ impl CheckpointStream {
 
     /// Sends the file piece by piece; stops early (Ok) when `emit` says the client is gone.
     pub fn run(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
-        for p in &self.parts {
+        for (i, p) in self.parts.iter().enumerate() {
+            self.read_ahead(i + READ_AHEAD);
             let b = match p {
                 Part::Inline(b) => b.clone(),
                 Part::Chunk(id) => self.svc.verified_chunk(id)?,
@@ -79,6 +87,16 @@ impl CheckpointStream {
             }
         }
         Ok(())
+    }
+}
+
+impl CheckpointStream {
+    /// Asks the chunk store to start reading part `i` if it is a chunk (an object store
+    /// fetches it into its cache meanwhile; the file engine asks the kernel to read ahead).
+    fn read_ahead(&self, i: usize) {
+        if let Some(Part::Chunk(id)) = self.parts.get(i) {
+            self.svc.chunks().prefetch(id);
+        }
     }
 }
 
