@@ -21,8 +21,9 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP server.
     Serve(ServeArgs),
-    /// Move a data directory's chunk files into an S3 bucket, each checked byte for byte; then
-    /// serve it with --chunks. Run with the server stopped.
+    /// Move a data directory's chunk files into an S3 bucket and/or its index into PostgreSQL,
+    /// each read back and compared; then serve with --chunks / --metadata. Run with the server
+    /// stopped.
     Move(MoveArgs),
     /// The client subcommands: they talk to a server at --url (CODEMERGE_URL).
     #[command(flatten)]
@@ -30,13 +31,18 @@ pub enum Command {
 }
 
 #[derive(Debug, Clone, clap::Args)]
+#[group(id = "to", required = true, multiple = true, args = ["chunks", "metadata"])]
 pub struct MoveArgs {
-    /// The data directory whose chunks move (its index stays there).
+    /// The data directory to move from.
     #[arg(long, env = "CODEMERGE_DATA_DIR", default_value = "./codemerge-data")]
     pub data_dir: PathBuf,
-    /// Where they go, `s3://BUCKET/PREFIX` (an empty prefix); S3 settings as for `serve`.
+    /// Move the chunks to `s3://BUCKET/PREFIX` (an empty prefix); S3 settings as for `serve`.
     #[arg(long, env = "CODEMERGE_CHUNKS", value_parser = crate::store::Bucket::parse)]
-    pub chunks: crate::store::Bucket,
+    pub chunks: Option<crate::store::Bucket>,
+    /// Move the index to `postgres://USER@HOST:PORT/DB` (a database with no codebooks), after
+    /// the chunks when both are given.
+    #[arg(long, env = "CODEMERGE_METADATA")]
+    pub metadata: Option<String>,
 }
 
 #[derive(Debug, Clone, clap::Args)]

@@ -19,27 +19,55 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Move(args) => {
             init_tracing();
-            move_chunks(args).await
+            move_data(args).await
         }
         Command::Client(cmd) => std::process::exit(codemerge::cli::run(cmd).await),
     }
 }
 
-async fn move_chunks(args: MoveArgs) -> anyhow::Result<()> {
-    let (dir, bucket) = (args.data_dir.clone(), args.chunks.clone());
-    let moved =
-        tokio::task::spawn_blocking(move || codemerge::codebook::move_chunks(&dir, &bucket))
-            .await?
-            .with_context(|| format!("moving the chunks of {}", args.data_dir.display()))?;
-    let url = args.chunks.url();
-    println!(
-        "moved {} chunks ({} bytes) to {url}, each read back and compared byte for byte.\n\
-         Serve this data directory with --chunks {url} from now on. The files under {} are no \
-         longer read: remove them once satisfied.",
-        moved.chunks,
-        moved.bytes,
-        args.data_dir.join("chunks").display()
-    );
+/// `codemerge move`: the chunks first (the index then records the bucket), then the index.
+async fn move_data(args: MoveArgs) -> anyhow::Result<()> {
+    let dir = args.data_dir.clone();
+    let (chunks, metadata) = (args.chunks.clone(), args.metadata.clone());
+    let said = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<String>> {
+        let index = codemerge::store::open_index(&dir)
+            .with_context(|| format!("opening the index of {}", dir.display()))?;
+        let mut said = Vec::new();
+        if let Some(bucket) = &chunks {
+            let moved = codemerge::codebook::move_chunks(&index, &dir, bucket)
+                .with_context(|| format!("moving the chunks of {}", dir.display()))?;
+            said.push(format!(
+                "moved {} chunks ({} bytes) to {}, each read back and compared byte for byte. The files under {} are no longer read: remove them once satisfied.",
+                moved.chunks,
+                moved.bytes,
+                bucket.url(),
+                dir.join("chunks").display()
+            ));
+        }
+        if let Some(url) = &metadata {
+            let moved = codemerge::pg::move_in(&index, url)
+                .with_context(|| format!("moving the index of {}", dir.display()))?;
+            said.push(format!(
+                "moved {} codebooks ({} entries) to the database, read back and compared. The index under {} is no longer read.",
+                moved.codebooks,
+                moved.entries,
+                dir.join("index").display()
+            ));
+        }
+        Ok(said)
+    })
+    .await??;
+    for line in said {
+        println!("{line}");
+    }
+    let mut flags = Vec::new();
+    if let Some(url) = &args.metadata {
+        flags.push(format!("--metadata {url}"));
+    }
+    if let Some(b) = &args.chunks {
+        flags.push(format!("--chunks {}", b.url()));
+    }
+    println!("Serve it with {} from now on.", flags.join(" "));
     Ok(())
 }
 

@@ -14,10 +14,13 @@
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
 use super::metadata::{KvMetadata, Metadata};
 use super::{Error, Result};
-use crate::store::{self, Bucket, ChunkId, ChunkStore, ObjectChunkStore, StoreError};
+use crate::store::{
+    self, Bucket, ChunkId, ChunkStore, FsChunkStore, Index, ObjectChunkStore, StoreError,
+};
 
 /// What a move did.
 pub struct Moved {
@@ -28,14 +31,17 @@ pub struct Moved {
 /// Chunks copied at once: each copy waits on the network twice (write, read back).
 const THREADS: usize = 8;
 
-pub fn move_chunks(data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
-    let engines = store::open(&store::Storage::embedded(data_dir), 0)?;
+/// Moves the chunks of the data directory `data_dir`, whose index (opened with
+/// `store::open_index`) is `index`, into `bucket`.
+pub fn move_chunks(index: &Arc<dyn Index>, data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
+    store::migrate::check_chunk_location(index.as_ref(), "files")?;
+    let files = FsChunkStore::open(&data_dir.join("chunks"))?;
     let remote = ObjectChunkStore::s3(bucket, &[], &data_dir.join("chunk-cache"), 0)?;
-    let metadata = KvMetadata::new(engines.index.clone());
+    let metadata = KvMetadata::new(index.clone());
     let mut ids = metadata.referenced_chunks()?;
     ids.sort();
     let url = bucket.url();
-    let index = engines.index.as_ref();
+    let index = index.as_ref();
     let resumed = store::migrate::moving_to(index)?.is_some_and(|to| to == url);
     let present = remote.list()?.len();
     if present > 0 && !resumed {
@@ -50,7 +56,7 @@ pub fn move_chunks(data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
         let copies: Vec<_> = ids
             .chunks(per)
             .map(|part| {
-                let (from, to, bytes) = (engines.chunks.as_ref(), &remote, &bytes);
+                let (from, to, bytes) = (&files as &dyn ChunkStore, &remote, &bytes);
                 scope.spawn(move || part.iter().try_for_each(|id| copy(from, to, id, bytes)))
             })
             .collect();

@@ -16,12 +16,42 @@ use crate::codebook::{Error, Result};
 use crate::store::ChunkId;
 
 pub struct PgMetadata {
-    pg: Pg,
+    pub(super) pg: Pg,
 }
 
 impl PgMetadata {
     pub(super) fn new(pg: Pg) -> PgMetadata {
         PgMetadata { pg }
+    }
+
+    /// The chunks codebook `name` holds and how many references it holds on each.
+    pub fn references(&self, name: &str) -> Result<Vec<(ChunkId, u64)>> {
+        let name = name.to_string();
+        let rows = self
+            .pg
+            .run("reading a codebook's references", move |c| async move {
+                c.query(
+                    "SELECT chunk, refs FROM codebook_chunks WHERE codebook = $1",
+                    &[&name],
+                )
+                .await
+            })?;
+        rows.iter()
+            .map(|r| Ok((chunk_id(r.get(0))?, r.get::<_, i64>(1) as u64)))
+            .collect()
+    }
+
+    /// Every referenced chunk: references over all codebooks, and its bytes.
+    pub fn chunk_counts(&self) -> Result<Vec<(ChunkId, u64, u64)>> {
+        let rows = self.pg.run("reading the chunk counts", |c| async move {
+            c.query("SELECT id, refs, bytes FROM chunks", &[]).await
+        })?;
+        rows.iter()
+            .map(|r| {
+                let (refs, bytes): (i64, i64) = (r.get(1), r.get(2));
+                Ok((chunk_id(r.get(0))?, refs as u64, bytes as u64))
+            })
+            .collect()
     }
 }
 
@@ -171,7 +201,7 @@ async fn count(
 
 /// Writes `change`'s entries and keys for codebook `name`: the removed first, so a key an
 /// evicted entry held may name the new one.
-async fn write_entries(
+pub(super) async fn write_entries(
     tx: &Transaction<'_>,
     name: &str,
     change: &Change,
@@ -202,7 +232,7 @@ async fn write_entries(
 }
 
 /// Stores `record` as its codebook's row (created if new), counting one more version.
-async fn put_record(
+pub(super) async fn put_record(
     tx: &Transaction<'_>,
     record: &CodebookRecord,
 ) -> std::result::Result<(), tokio_postgres::Error> {

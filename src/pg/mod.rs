@@ -16,6 +16,7 @@
 //! This module may use `codebook` (its records and the `Metadata` trait it implements) and
 //! `store` (the runtime); nothing below it knows it exists.
 
+mod import;
 mod metadata;
 mod migrate;
 
@@ -28,6 +29,7 @@ use tokio_postgres::{Client, NoTls};
 use crate::codebook::{Error, Result};
 use crate::store::runtime::Runtime;
 
+pub use import::{move_in, MovedMetadata};
 pub use metadata::PgMetadata;
 
 /// The advisory lock key of "a codebook server uses this database" (ASCII "cmrg").
@@ -205,6 +207,24 @@ fn redact(url: &str) -> String {
 pub fn open(url: &str, chunks: &str) -> Result<PgMetadata> {
     let pg = Pg::new(url)?;
     migrate::apply(&pg)?;
+    migrate::check_chunk_location(&pg, chunks)?;
+    pg.lock_server()?;
+    Ok(PgMetadata::new(pg))
+}
+
+/// [`open`] for a move into the database, which must hold no codebook yet.
+fn open_empty(url: &str, chunks: &str) -> Result<PgMetadata> {
+    let pg = Pg::new(url)?;
+    migrate::apply(&pg)?;
+    let n = pg.run("counting the codebooks", |c| async move {
+        let row = c.query_one("SELECT count(*) FROM codebooks", &[]).await?;
+        Ok(row.get::<_, i64>(0))
+    })?;
+    if n > 0 {
+        return Err(Error::InvalidConfig(format!(
+            "the database already holds {n} codebooks; move into an empty one"
+        )));
+    }
     migrate::check_chunk_location(&pg, chunks)?;
     pg.lock_server()?;
     Ok(PgMetadata::new(pg))

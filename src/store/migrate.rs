@@ -11,6 +11,9 @@ const VERSION_KEY: &[u8] = b"meta/format";
 const CHUNKS_KEY: &[u8] = b"meta/chunks";
 /// Where an unfinished `codemerge move` is taking them.
 const MOVING_KEY: &[u8] = b"meta/moving";
+/// The PostgreSQL URL `codemerge move` took this index's metadata to: the index is then only
+/// a record of that, and refuses to be served.
+const MOVED_KEY: &[u8] = b"meta/metadata-moved";
 
 /// One upgrade step: from `from` to `from + 1`.
 struct Step {
@@ -52,6 +55,29 @@ pub fn wrong_location(found: String, given: &str) -> StoreError {
         found,
         given: given.to_string(),
         hint,
+    }
+}
+
+/// Where the index's chunks are: `files` or a bucket's URL.
+pub fn chunk_location(index: &dyn Index) -> Result<String, StoreError> {
+    Ok(index
+        .get(CHUNKS_KEY)?
+        .map_or("files".into(), |v| String::from_utf8_lossy(&v).into_owned()))
+}
+
+/// Records that the index's metadata now lives at `url` (a database).
+pub fn mark_metadata_moved(index: &dyn Index, url: &str) -> Result<(), StoreError> {
+    index.commit(vec![Op::Put(MOVED_KEY.to_vec(), url.into())])
+}
+
+/// Refuses an index whose metadata was moved to a database: serving it would fork the
+/// codebooks in two.
+pub fn check_not_moved(index: &dyn Index) -> Result<(), StoreError> {
+    match index.get(MOVED_KEY)? {
+        None => Ok(()),
+        Some(url) => Err(StoreError::Moved(
+            String::from_utf8_lossy(&url).into_owned(),
+        )),
     }
 }
 

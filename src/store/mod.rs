@@ -47,6 +47,8 @@ pub enum StoreError {
         given: String,
         hint: String,
     },
+    #[error("this data directory's metadata was moved to {0}: start with --metadata {0}")]
+    Moved(String),
     /// The chunk store could not be reached (an object store's server down or refusing).
     #[error("the chunk store is unavailable: {0}")]
     Unavailable(String),
@@ -238,11 +240,7 @@ impl Storage {
 /// Opens (or creates) the storage, checks its format version and runs pending migration
 /// steps, and checks that the chunks are where the index was made with.
 pub fn open(storage: &Storage, merge_cache_bytes: u64) -> Result<Engines, StoreError> {
-    let dir = &storage.data_dir;
-    std::fs::create_dir_all(dir)
-        .map_err(|e| StoreError::from_io("creating the data directory", e))?;
-    let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
-    migrate::check_and_upgrade(index.as_ref())?;
+    let index = open_index(&storage.data_dir)?;
     migrate::check_chunk_location(index.as_ref(), &storage.chunks_name())?;
     let (chunks, cache) = open_chunks(storage, merge_cache_bytes)?;
     Ok(Engines {
@@ -250,6 +248,17 @@ pub fn open(storage: &Storage, merge_cache_bytes: u64) -> Result<Engines, StoreE
         chunks,
         cache,
     })
+}
+
+/// The index of data directory `dir` (created if new), upgraded to the current format; refused
+/// if its metadata was moved to a database.
+pub fn open_index(dir: &Path) -> Result<Arc<dyn Index>, StoreError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| StoreError::from_io("creating the data directory", e))?;
+    let index: Arc<dyn Index> = Arc::new(SledIndex::open(&dir.join("index"))?);
+    migrate::check_and_upgrade(index.as_ref())?;
+    migrate::check_not_moved(index.as_ref())?;
+    Ok(index)
 }
 
 /// The chunk store and the merge cache of `storage`, without the index (for metadata kept

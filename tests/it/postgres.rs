@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use serde_json::{json, Value};
 
-use crate::common::life::{checkpoint, twins};
+use crate::common::life::{checkpoint, life, twins};
 use crate::common::pg::PgServer;
 use crate::common::*;
 
@@ -250,4 +250,99 @@ async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_
         !out.status.success() && msg.contains("not a PostgreSQL URL"),
         "{msg}"
     );
+}
+
+/// `codemerge move` of `dir` with `args` and the AWS environment of `s3`.
+fn move_data(dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> (bool, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["move", "--data-dir"])
+        .arg(dir)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+#[tokio::test]
+async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    life(&c, &s).await;
+    let keyed = || entry_form(&FP[4], checkpoint(9)).text("key", "job-7-step-9");
+    let (st, first) = upload(&c, &s, "car", keyed()).await;
+    assert_eq!(st, 201);
+    let ask = json!({"k": 3, "method": "ties"});
+    let merged = merge_bytes(&c, &s, "car", ask.clone()).await.1;
+    let (_, lev) = get_json(&c, &s, "/v1/codebooks/car/leverage").await;
+    let (_, listed) = get_json(&c, &s, "/v1/codebooks/car/entries").await;
+    let before = stats(&c, &s).await;
+    s.stop();
+
+    let (pg, s3) = (PgServer::start(), crate::common::s3::S3Server::start());
+    let (to_pg, to_s3) = (
+        pg.url(),
+        format!("s3://{}/moved", crate::common::s3::BUCKET),
+    );
+    let (ok, text) = move_data(
+        dir.path(),
+        &["--chunks", &to_s3, "--metadata", &to_pg],
+        &s3.env(),
+    );
+    assert!(ok, "{text}");
+    assert!(text.contains("moved 1 codebooks (4 entries)"), "{text}");
+    // The index is a record of the move now: served alone, or moved again, it refuses.
+    let msg = refused_to_serve(dir.path(), &["--chunks", &to_s3], &s3.env());
+    assert!(
+        msg.contains(&format!("metadata was moved to {to_pg}")),
+        "{msg}"
+    );
+    let (ok, text) = move_data(dir.path(), &["--metadata", &to_pg], &[]);
+    assert!(!ok && text.contains("was moved"), "{text}");
+
+    // A server on an empty data directory answers what the embedded one did.
+    let fresh = tempfile::tempdir().unwrap();
+    let on_pg = Server::start_env(
+        fresh.path(),
+        &["--metadata", &to_pg, "--chunks", &to_s3],
+        &s3.env(),
+    );
+    assert_eq!(stats(&c, &on_pg).await, before);
+    assert_eq!(
+        get_json(&c, &on_pg, "/v1/codebooks/car/entries").await.1,
+        listed
+    );
+    assert_eq!(
+        get_json(&c, &on_pg, "/v1/codebooks/car/leverage").await.1["scores"],
+        lev["scores"]
+    );
+    assert!(merge_bytes(&c, &on_pg, "car", ask).await.1 == merged);
+    for seq in [1, 3, 4] {
+        let got = get_bytes(
+            &c,
+            &on_pg,
+            &format!("/v1/codebooks/car/entries/{seq}/checkpoint"),
+        )
+        .await;
+        assert!(got == checkpoint(seq as usize - 1), "entry {seq}");
+    }
+    // The idempotency key came along; seqs go on where they were.
+    let (st, again) = upload(&c, &on_pg, "car", keyed()).await;
+    assert_eq!((st, again["seq"].clone()), (200, first["seq"].clone()));
+    let (st, next) = upload(&c, &on_pg, "car", entry_form(&FP[0], checkpoint(8))).await;
+    assert_eq!((st, next["seq"].clone()), (201, json!(6)));
+    on_pg.stop();
+
+    // Another directory into the same database: refused, the database unchanged.
+    let other = tempfile::tempdir().unwrap();
+    let o = Server::start(other.path());
+    create(&c, &o, "bus", json!({"fingerprint_dim": 3})).await;
+    o.stop();
+    let (ok, text) = move_data(other.path(), &["--metadata", &to_pg], &[]);
+    assert!(!ok && text.contains("already holds 1 codebooks"), "{text}");
+    let n: i64 = sql(&pg, "SELECT count(*) FROM codebooks").await[0].get(0);
+    assert_eq!(n, 1);
 }

@@ -94,6 +94,30 @@ fn ref_op(key: Vec<u8>, n: i64, bytes: u64) -> Op {
     Op::Put(key, RefCount { count, bytes }.encode())
 }
 
+impl KvMetadata {
+    /// The chunks codebook `name` holds and how many references it holds on each.
+    pub fn references(&self, name: &str) -> Result<Vec<(ChunkId, u64)>> {
+        let prefix = scope_prefix("cr", name);
+        self.counts(&prefix)
+            .map(|v| v.into_iter().map(|(id, rc)| (id, rc.count)).collect())
+    }
+
+    /// Every referenced chunk: references over all codebooks, and its bytes.
+    pub fn chunk_counts(&self) -> Result<Vec<(ChunkId, RefCount)>> {
+        self.counts(GLOBAL_REF_PREFIX)
+    }
+
+    fn counts(&self, prefix: &[u8]) -> Result<Vec<(ChunkId, RefCount)>> {
+        let mut out = Vec::new();
+        for (k, v) in self.index.scan_prefix(prefix)? {
+            let id = chunk_of_ref_key(prefix, &k)
+                .ok_or_else(|| Error::Internal("bad ref key".into()))?;
+            out.push((id, RefCount::decode(&v).unwrap_or_default()));
+        }
+        Ok(out)
+    }
+}
+
 impl Metadata for KvMetadata {
     fn codebooks(&self) -> Result<Vec<CodebookRecord>> {
         let records = self.index.scan_prefix(CODEBOOK_PREFIX)?;
@@ -188,11 +212,7 @@ impl Metadata for KvMetadata {
             }
         }
         let mut deltas = RefDeltas::new();
-        let refs = scope_prefix("cr", name);
-        for (k, v) in self.index.scan_prefix(&refs)? {
-            let id =
-                chunk_of_ref_key(&refs, &k).ok_or_else(|| Error::Internal("bad ref key".into()))?;
-            let rc = RefCount::decode(&v).unwrap_or_default();
+        for (id, rc) in self.counts(&scope_prefix("cr", name))? {
             add_refs(&mut deltas, [(id, rc.bytes)], -(rc.count as i64));
         }
         self.apply(name, ops, &deltas, None)
