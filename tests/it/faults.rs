@@ -346,7 +346,12 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     let path = dir.path().join("chunks").join(&hex[..2]).join(&hex);
     let mut bytes = std::fs::read(&path).expect("the tensor is one chunk named by its hash");
     bytes[1000] ^= 0x40;
-    std::fs::write(&path, &bytes).unwrap();
+    // Replaced by a rename, not rewritten in place: the upload's read-back may still have
+    // the file mapped, and truncating a mapped file is a SIGBUS for the server, not the bit
+    // flip this test is about.
+    let flipped = path.with_extension("flipped");
+    std::fs::write(&flipped, &bytes).unwrap();
+    std::fs::rename(&flipped, &path).unwrap();
     tokio::time::sleep(Duration::from_millis(1100)).await;
 
     // The download: small enough to be checked before the answer starts, so a clean 500.
