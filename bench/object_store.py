@@ -25,8 +25,8 @@ the absolute rates; every pair is measured interleaved, the two servers taking t
                at start), its first merge; next to it the files server's first merge after a
                restart (which hashes every chunk once, as the cold one does).
   cold GET   : the S3 server restarted once more, a GET of each of the K entries' checkpoints
-               to /dev/null: the object store's read rate through codemerge (a download reads
-               one chunk at a time). Then s3s-fs's own read rate: GETs of the bucket's objects
+               to /dev/null: the object store's read rate through codemerge (a download asks for
+               4 chunks ahead of the one it sends). Then s3s-fs's own read rate: GETs of the bucket's objects
                straight from it (curl, signed), one and eight at a time, and `cat` of their
                files (warm in the page cache: dropping it needs root), its disk's floor.
 CPU seconds (user + system, from /proc/PID/stat) of the codemerge server and of s3s-fs are

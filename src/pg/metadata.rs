@@ -89,57 +89,75 @@ struct Counted {
 
 type Rows = std::result::Result<Vec<tokio_postgres::Row>, tokio_postgres::Error>;
 
+/// Runs `sql` unless `skip` (its arrays are empty): a commit makes as few round trips as its
+/// change needs.
+async fn query_unless(
+    skip: bool,
+    tx: &Transaction<'_>,
+    sql: &str,
+    params: &[&(dyn tokio_postgres::types::ToSql + Sync)],
+) -> Rows {
+    if skip {
+        return Ok(Vec::new());
+    }
+    tx.query(sql, params).await
+}
+
 /// Adds the references that go up (a row is created for a chunk's first) and takes away
 /// those that go down (their rows must exist: a release of a chunk nothing holds is a bug,
 /// as is a count below 0, which the check constraint refuses). Returns the rows as they are
 /// now: (chunk, refs) and, for the global counts, bytes.
 async fn add_global(tx: &Transaction<'_>, deltas: &RefDeltas) -> Rows {
     let (ids, ds, bs) = columns(deltas, true);
-    let mut rows = tx
-        .query(
-            "INSERT INTO chunks (id, refs, bytes)
-             SELECT * FROM unnest($1::bytea[], $2::bigint[], $3::bigint[])
-             ON CONFLICT (id) DO UPDATE SET refs = chunks.refs + EXCLUDED.refs
-             RETURNING id, refs, bytes",
-            &[&ids, &ds, &bs],
-        )
-        .await?;
+    let mut rows = query_unless(
+        ids.is_empty(),
+        tx,
+        "INSERT INTO chunks (id, refs, bytes)
+         SELECT * FROM unnest($1::bytea[], $2::bigint[], $3::bigint[])
+         ON CONFLICT (id) DO UPDATE SET refs = chunks.refs + EXCLUDED.refs
+         RETURNING id, refs, bytes",
+        &[&ids, &ds, &bs],
+    )
+    .await?;
     let (ids, ds, _) = columns(deltas, false);
-    rows.extend(
-        tx.query(
-            "UPDATE chunks SET refs = chunks.refs + d.delta
-             FROM unnest($1::bytea[], $2::bigint[]) AS d (id, delta)
-             WHERE chunks.id = d.id
-             RETURNING chunks.id, chunks.refs, chunks.bytes",
-            &[&ids, &ds],
-        )
-        .await?,
-    );
+    let down = query_unless(
+        ids.is_empty(),
+        tx,
+        "UPDATE chunks SET refs = chunks.refs + d.delta
+         FROM unnest($1::bytea[], $2::bigint[]) AS d (id, delta)
+         WHERE chunks.id = d.id
+         RETURNING chunks.id, chunks.refs, chunks.bytes",
+        &[&ids, &ds],
+    )
+    .await?;
+    rows.extend(down);
     Ok(rows)
 }
 
 async fn add_codebook(tx: &Transaction<'_>, name: &str, deltas: &RefDeltas) -> Rows {
     let (ids, ds, _) = columns(deltas, true);
-    let mut rows = tx
-        .query(
-            "INSERT INTO codebook_chunks (codebook, chunk, refs)
-             SELECT $1, * FROM unnest($2::bytea[], $3::bigint[])
-             ON CONFLICT (codebook, chunk) DO UPDATE SET refs = codebook_chunks.refs + EXCLUDED.refs
-             RETURNING chunk, refs",
-            &[&name, &ids, &ds],
-        )
-        .await?;
+    let mut rows = query_unless(
+        ids.is_empty(),
+        tx,
+        "INSERT INTO codebook_chunks (codebook, chunk, refs)
+         SELECT $1, * FROM unnest($2::bytea[], $3::bigint[])
+         ON CONFLICT (codebook, chunk) DO UPDATE SET refs = codebook_chunks.refs + EXCLUDED.refs
+         RETURNING chunk, refs",
+        &[&name, &ids, &ds],
+    )
+    .await?;
     let (ids, ds, _) = columns(deltas, false);
-    rows.extend(
-        tx.query(
-            "UPDATE codebook_chunks SET refs = codebook_chunks.refs + d.delta
-             FROM unnest($2::bytea[], $3::bigint[]) AS d (chunk, delta)
-             WHERE codebook_chunks.codebook = $1 AND codebook_chunks.chunk = d.chunk
-             RETURNING codebook_chunks.chunk, codebook_chunks.refs",
-            &[&name, &ids, &ds],
-        )
-        .await?,
-    );
+    let down = query_unless(
+        ids.is_empty(),
+        tx,
+        "UPDATE codebook_chunks SET refs = codebook_chunks.refs + d.delta
+         FROM unnest($2::bytea[], $3::bigint[]) AS d (chunk, delta)
+         WHERE codebook_chunks.codebook = $1 AND codebook_chunks.chunk = d.chunk
+         RETURNING codebook_chunks.chunk, codebook_chunks.refs",
+        &[&name, &ids, &ds],
+    )
+    .await?;
+    rows.extend(down);
     Ok(rows)
 }
 
@@ -173,6 +191,7 @@ async fn count(
         }
         size.insert(id, bytes);
     }
+    let mut released = false;
     for row in &mine {
         let (id, refs): (Vec<u8>, i64) = (row.get(0), row.get(1));
         let (d, bytes) = (delta[&id], size[&id]);
@@ -181,17 +200,12 @@ async fn count(
             (o, 0) if o > 0 => counted.stored_delta -= bytes,
             _ => {}
         }
+        released |= refs == 0;
     }
-    tx.execute(
-        "DELETE FROM codebook_chunks WHERE codebook = $1 AND refs = 0",
-        &[&name],
-    )
-    .await?;
-    tx.execute(
-        "DELETE FROM chunks WHERE id = ANY($1) AND refs = 0",
-        &[&gone],
-    )
-    .await?;
+    let sql = "DELETE FROM codebook_chunks WHERE codebook = $1 AND refs = 0";
+    query_unless(!released, tx, sql, &[&name]).await?;
+    let sql = "DELETE FROM chunks WHERE id = ANY($1) AND refs = 0";
+    query_unless(gone.is_empty(), tx, sql, &[&gone]).await?;
     counted.freed = gone
         .iter()
         .filter_map(|id| <[u8; 32]>::try_from(&id[..]).ok().map(ChunkId))
@@ -207,11 +221,8 @@ pub(super) async fn write_entries(
     change: &Change,
 ) -> std::result::Result<(), tokio_postgres::Error> {
     let removed: Vec<i64> = change.removed.iter().map(|r| r.0 as i64).collect();
-    tx.execute(
-        "DELETE FROM entries WHERE codebook = $1 AND seq = ANY($2)",
-        &[&name, &removed],
-    )
-    .await?;
+    let sql = "DELETE FROM entries WHERE codebook = $1 AND seq = ANY($2)";
+    query_unless(removed.is_empty(), tx, sql, &[&name, &removed]).await?;
     for a in &change.added {
         let seq = a.entry.seq as i64;
         let record = String::from_utf8(json(&a.entry)).expect("JSON is UTF-8");
@@ -343,20 +354,15 @@ impl Metadata for PgMetadata {
             .pg
             .run("committing a change", move |mut c| async move {
                 let tx = c.transaction().await?;
-                // The row first: the others refer to it.
-                put_record(&tx, &rec).await?;
+                // Entries and references refer to the codebook's row, which its creation (a
+                // commit with no other change) wrote; the record goes last, with its stored bytes.
                 write_entries(&tx, &rec.name, &change).await?;
                 let Some(counted) = count(&tx, &rec.name, &change.refs).await? else {
                     return Ok(None); // rolled back as `tx` drops
                 };
                 let mut rec = rec;
                 rec.stored_bytes = (rec.stored_bytes as i64 + counted.stored_delta).max(0) as u64;
-                let text = String::from_utf8(json(&rec)).expect("JSON is UTF-8");
-                tx.execute(
-                    "UPDATE codebooks SET record = $2::text::jsonb WHERE name = $1",
-                    &[&rec.name, &text],
-                )
-                .await?;
+                put_record(&tx, &rec).await?;
                 tx.commit().await?;
                 Ok(Some((rec, counted)))
             })?;
