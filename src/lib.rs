@@ -30,8 +30,9 @@ pub fn open_app(
     let svc = match &storage.metadata {
         None => Service::open(store::open(storage, limits.merge_cache_bytes)?, limits)?,
         Some(url) => {
-            let metadata = Arc::new(pg::open(url, &storage.chunks_name())?);
             let (chunks, cache) = store::open_chunks(storage, limits.merge_cache_bytes)?;
+            let empty = || Ok(chunks.list()?.is_empty());
+            let metadata = Arc::new(pg::open(url, &storage.chunks_name(), &empty)?);
             Service::open_on(metadata, chunks, cache, limits)?
         }
     };

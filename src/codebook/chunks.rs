@@ -14,7 +14,6 @@ use bytes::Bytes;
 
 use super::metadata::Change;
 use super::records::*;
-use super::snapshot::Snapshot;
 use super::{Error, Result, Service};
 use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, StoreError};
 
@@ -70,7 +69,7 @@ impl Service {
     /// again from a newer snapshot). Pinned first, then checked still `held` by the codebook's
     /// newest snapshot, so that whoever releases it later finds the pins: a release publishes
     /// its snapshot before it deletes, and deletes only what is not pinned. The check is in
-    /// memory, so reads never wait for the metadata's engine.
+    /// memory, so reads make no query of the metadata's engine of their own.
     pub(crate) fn pinned_manifest(
         self: &Arc<Self>,
         id: ChunkId,
@@ -88,11 +87,6 @@ impl Service {
             return Ok(None);
         }
         Ok(Some((manifest, pins)))
-    }
-
-    /// Codebook `name`'s newest snapshot; None once it is deleted.
-    pub(crate) fn newest(&self, name: &str) -> Option<Arc<Snapshot>> {
-        self.codebook(name).ok().map(|cb| cb.read())
     }
 
     fn pin(&self, ids: &[ChunkId]) {
@@ -172,14 +166,7 @@ impl Service {
         record: &mut CodebookRecord,
         change: Change,
     ) -> Result<(u64, Freed<'_>)> {
-        let done = self.metadata.commit(record, change).inspect_err(|e| {
-            if matches!(e, Error::MetadataUnavailable(_)) {
-                if let Ok(cb) = self.codebook(&record.name) {
-                    cb.uncertain
-                        .store(true, std::sync::atomic::Ordering::SeqCst);
-                }
-            }
-        })?;
+        let done = self.metadata.commit(record, change)?;
         Ok((done.new_bytes, self.freed(done.freed)))
     }
 

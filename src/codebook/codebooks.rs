@@ -127,9 +127,20 @@ impl Service {
             .get(name)
             .cloned()
             .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
-        let mut writer = cb.write()?;
-        let freed = self.freed(self.metadata.delete_codebook(name)?.freed);
-        writer.deleted = true;
+        let mut writer = match self.writer(&cb) {
+            Ok(w) => w,
+            // The metadata has it no more: an earlier delete whose answer was lost happened.
+            Err(Error::CodebookNotFound(_)) => {
+                map.remove(name);
+                return Ok(());
+            }
+            Err(e) => return Err(e),
+        };
+        let deleted = self.metadata.delete_codebook(name);
+        writer.note_failed(&deleted);
+        let freed = self.freed(deleted?.freed);
+        // Published empty: nothing it held is vouched for any more.
+        writer.clear();
         drop(writer);
         map.remove(name);
         drop(map);

@@ -120,11 +120,11 @@ impl Service {
         name: &str,
         which: impl Fn(&Snapshot) -> Result<ChunkId>,
     ) -> Result<CheckpointStream> {
-        let (manifest, pins) = self.read_pinned(name, false, |s| {
+        let (manifest, pins) = self.read_pinned(name, false, |cb, s| {
             let id = which(s)?;
             let held = || {
-                self.newest(name)
-                    .is_some_and(|n| which(&n).ok() == Some(id))
+                let newest = cb.read();
+                !newest.uncertain && which(&newest).ok() == Some(id)
             };
             self.pinned_manifest(id, held)
         })?;

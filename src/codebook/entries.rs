@@ -72,7 +72,9 @@ impl Service {
         let mut change = Change::default();
         change.remove(&entry);
         let mut record = state.record.clone();
-        let (_, freed) = self.commit(&mut record, change)?;
+        let committed = self.commit(&mut record, change);
+        state.note_failed(&committed);
+        let (_, freed) = committed?;
         state.record = record;
         state.forget(seq);
         drop(state);

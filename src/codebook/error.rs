@@ -55,6 +55,10 @@ pub enum Error {
     /// request may succeed later.
     #[error("{0}")]
     MetadataUnavailable(String),
+    /// The metadata's engine went away while committing: the change may or may not have been
+    /// stored (the writer reads the codebook again before its next change).
+    #[error("{0}")]
+    CommitUncertain(String),
     /// Any other storage failure.
     #[error(transparent)]
     Store(StoreError),

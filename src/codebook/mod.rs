@@ -42,7 +42,7 @@ mod snapshot;
 mod state;
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 
 pub use chunks::Pins;
@@ -73,10 +73,6 @@ pub struct Codebook {
     published: RwLock<Arc<Snapshot>>,
     /// The service's clock at the last use of this codebook's leverage state.
     last_used: AtomicU64,
-    /// A commit's outcome is unknown (the metadata's engine went away during it): the next
-    /// writer reads the codebook again from the metadata before it changes anything
-    /// ([`Service::writer`]).
-    uncertain: AtomicBool,
 }
 
 impl Codebook {
@@ -86,7 +82,6 @@ impl Codebook {
             published: RwLock::new(Arc::new(state.snapshot())),
             state: Mutex::new(state),
             last_used: Default::default(),
-            uncertain: Default::default(),
         })
     }
 
@@ -253,11 +248,9 @@ impl Service {
     /// outcome was left unknown: memory may not know of a commit that happened, and must never
     /// build on one that did not.
     pub(crate) fn writer<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
-        use std::sync::atomic::Ordering::SeqCst;
         let mut w = cb.write()?;
-        if cb.uncertain.swap(false, SeqCst) {
-            self.reread(&mut w)
-                .inspect_err(|_| cb.uncertain.store(true, SeqCst))?;
+        if w.uncertain {
+            self.reread(&mut w)?;
         }
         Ok(w)
     }
@@ -265,7 +258,7 @@ impl Service {
     fn reread(&self, w: &mut Writer<'_>) -> Result<()> {
         let name = w.record.name.clone();
         let Some(record) = self.metadata.codebook(&name)? else {
-            w.deleted = true;
+            w.clear();
             return Err(Error::CodebookNotFound(name));
         };
         tracing::info!(codebook = %name, "re-read from the metadata after a commit of unknown outcome");

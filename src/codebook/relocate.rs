@@ -34,7 +34,8 @@ const THREADS: usize = 8;
 /// Moves the chunks of the data directory `data_dir`, whose index (opened with
 /// `store::open_index`) is `index`, into `bucket`.
 pub fn move_chunks(index: &Arc<dyn Index>, data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
-    store::migrate::check_chunk_location(index.as_ref(), "files")?;
+    // An index with data and no record has its chunks in files; a new one has none to move.
+    store::migrate::check_chunk_location(index.as_ref(), "files", &|| Ok(true))?;
     let files = FsChunkStore::open(&data_dir.join("chunks"))?;
     let remote = ObjectChunkStore::s3(bucket, &[], &data_dir.join("chunk-cache"), 0)?;
     let metadata = KvMetadata::new(index.clone());

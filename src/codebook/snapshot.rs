@@ -15,14 +15,14 @@
 //! and override scorings.
 //!
 //! Chunks outlive a snapshot only while pinned: a reader pins what it will read, then checks
-//! that the checkpoint is still referenced ([`super::Service::pinned_manifest`]); a stale
+//! that the checkpoint is still held by the newest snapshot ([`super::Service::pinned_manifest`]); a stale
 //! snapshot makes it read again from a newer one.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 
 use super::records::{CodebookRecord, EntryRecord, Schema};
-use super::{Error, Result, Service};
+use super::{Codebook, Error, Result, Service};
 use crate::math::incremental::{flatten, Incremental, Row};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::select::top_leverage;
@@ -40,6 +40,9 @@ pub(crate) struct Snapshot {
     pub scores: Option<Arc<ScoreView>>,
     /// Heap bytes of the codebook's projection matrix, for `/metrics`.
     pub projection_bytes: u64,
+    /// A commit's outcome is unknown, so memory may name chunks the metadata released: what a
+    /// reader pins from this snapshot is not vouched for (see `Service::pinned_manifest`).
+    pub uncertain: bool,
 }
 
 impl Snapshot {
@@ -76,7 +79,7 @@ const STALE_ATTEMPTS: usize = 4;
 
 impl Service {
     /// Runs `read` on the newest snapshot of codebook `name` (with its fingerprints in memory
-    /// when `resident`) until the chunks it pins are still referenced (`read` answers None when
+    /// when `resident`) until the chunks it pins are still held (`read` answers None when
     /// not: the snapshot went stale while it pinned). After a few stale snapshots it reads once
     /// under the writer's lock, where nothing the snapshot names can be released, so a read
     /// always ends even while writers evict as fast as it pins.
@@ -84,7 +87,7 @@ impl Service {
         &self,
         name: &str,
         resident: bool,
-        mut read: impl FnMut(&Snapshot) -> Result<Option<T>>,
+        mut read: impl FnMut(&Codebook, &Snapshot) -> Result<Option<T>>,
     ) -> Result<T> {
         for _ in 0..STALE_ATTEMPTS {
             let cb = self.codebook(name)?;
@@ -93,7 +96,7 @@ impl Service {
             } else {
                 cb.read()
             };
-            if let Some(t) = read(&snapshot)? {
+            if let Some(t) = read(&cb, &snapshot)? {
                 return Ok(t);
             }
         }
@@ -101,10 +104,10 @@ impl Service {
         let mut writer = if resident {
             self.write_resident(&cb)?
         } else {
-            cb.write()?
+            self.writer(&cb)?
         };
         let snapshot = writer.publish();
-        read(&snapshot)?.ok_or_else(|| {
+        read(&cb, &snapshot)?.ok_or_else(|| {
             Error::Internal(format!(
                 "codebook `{name}`: a stored checkpoint is not referenced although its entry is committed"
             ))

@@ -43,6 +43,9 @@ pub(crate) struct State {
     /// Set by the codebook's deletion, under its lock: a writer that found the codebook before
     /// it went must not commit into it (that would write its record again).
     pub deleted: bool,
+    /// A commit's outcome is unknown (the metadata's engine went away during it): the next
+    /// writer reads the codebook again from the metadata first (`Service::writer`).
+    pub uncertain: bool,
 }
 
 impl State {
@@ -74,6 +77,7 @@ impl State {
             projection,
             resident: true,
             deleted: false,
+            uncertain: false,
         })
     }
 
@@ -110,7 +114,22 @@ impl State {
             entries: self.entries.clone(),
             scores: self.resident.then(|| self.scores.view()),
             projection_bytes: self.projection.as_ref().map_or(0, |p| p.heap_bytes()) as u64,
+            uncertain: self.uncertain,
         }
+    }
+
+    /// Notes a commit that failed with `r`: one whose answer was lost may have happened.
+    pub fn note_failed<T>(&mut self, r: &Result<T>) {
+        if matches!(r, Err(Error::CommitUncertain(_))) {
+            self.uncertain = true;
+        }
+    }
+
+    /// Empties what readers see of a deleted codebook: nothing it held is vouched for.
+    pub fn clear(&mut self) {
+        self.entries = Default::default();
+        self.record.base = None;
+        self.deleted = true;
     }
 
     /// Adds an entry after its commit.

@@ -17,11 +17,22 @@ use crate::store::ChunkId;
 
 pub struct PgMetadata {
     pub(super) pg: Pg,
+    /// One commit at a time from this server. Commits of different codebooks that share
+    /// chunks would otherwise lock the same count rows in different orders, and PostgreSQL
+    /// would abort one of them as a deadlock.
+    commit_lock: std::sync::Mutex<()>,
 }
 
 impl PgMetadata {
     pub(super) fn new(pg: Pg) -> PgMetadata {
-        PgMetadata { pg }
+        PgMetadata {
+            pg,
+            commit_lock: Default::default(),
+        }
+    }
+
+    fn one_at_a_time(&self) -> std::sync::MutexGuard<'_, ()> {
+        self.commit_lock.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// The chunks codebook `name` holds and how many references it holds on each.
@@ -349,6 +360,7 @@ impl Metadata for PgMetadata {
     }
 
     fn commit(&self, record: &mut CodebookRecord, change: Change) -> Result<Committed> {
+        let _one = self.one_at_a_time();
         let rec = record.clone();
         let done = self
             .pg
@@ -363,10 +375,11 @@ impl Metadata for PgMetadata {
                 let mut rec = rec;
                 rec.stored_bytes = (rec.stored_bytes as i64 + counted.stored_delta).max(0) as u64;
                 put_record(&tx, &rec).await?;
-                tx.commit().await?;
-                Ok(Some((rec, counted)))
+                Ok(Some(tx.commit().await.map(|()| (rec, counted))))
             })?;
-        let (rec, counted) = done.ok_or_else(unheld)?;
+        let (rec, counted) = done
+            .ok_or_else(unheld)?
+            .map_err(|e| uncertain("a commit", e))?;
         *record = rec;
         Ok(Committed {
             new_bytes: counted.new_bytes,
@@ -375,6 +388,7 @@ impl Metadata for PgMetadata {
     }
 
     fn delete_codebook(&self, name: &str) -> Result<Committed> {
+        let _one = self.one_at_a_time();
         let name = name.to_string();
         let freed = self
             .pg
@@ -398,14 +412,24 @@ impl Metadata for PgMetadata {
                 };
                 tx.execute("DELETE FROM codebooks WHERE name = $1", &[&name])
                     .await?;
-                tx.commit().await?;
-                Ok(Some(counted.freed))
+                Ok(Some(tx.commit().await.map(|()| counted.freed)))
             })?;
+        let freed = freed
+            .ok_or_else(unheld)?
+            .map_err(|e| uncertain("a codebook's deletion", e))?;
         Ok(Committed {
             new_bytes: 0,
-            freed: freed.ok_or_else(unheld)?,
+            freed,
         })
     }
+}
+
+/// The COMMIT of `what` failed: the connection may have gone after the server committed, so
+/// whether it happened is unknown. (A failure before it rolls the transaction back.)
+fn uncertain(what: &str, e: tokio_postgres::Error) -> Error {
+    Error::CommitUncertain(format!(
+        "PostgreSQL: {what} may or may not have been committed: {e}"
+    ))
 }
 
 /// A commit released a reference the metadata does not hold: a bug, and nothing was committed.

@@ -6,6 +6,7 @@
 
 use super::Pg;
 use crate::codebook::{Error, Result};
+use crate::store::StoreError;
 
 /// (version, file, SQL), in order.
 const MIGRATIONS: &[(i32, &str, &str)] = &[(
@@ -55,10 +56,24 @@ pub(super) fn apply(pg: &Pg) -> Result<()> {
 }
 
 /// As `store::migrate::check_chunk_location`, in the `meta` table: records `given` in a new
-/// database, refuses one whose chunks are elsewhere.
-pub(super) fn check_chunk_location(pg: &Pg, given: &str) -> Result<()> {
+/// database, refuses one whose chunks are elsewhere, and a new one on a chunk store that is
+/// not `empty`.
+pub(super) fn check_chunk_location(
+    pg: &Pg,
+    given: &str,
+    empty: &dyn Fn() -> std::result::Result<bool, StoreError>,
+) -> Result<()> {
+    let recorded = pg.run("checking where the chunks are", |c| async move {
+        let row = c
+            .query_opt("SELECT value FROM meta WHERE key = 'chunks'", &[])
+            .await?;
+        Ok(row.map(|r| r.get::<_, String>(0)))
+    })?;
+    if recorded.is_none() && !empty()? {
+        return Err(StoreError::Foreign(given.to_string()).into());
+    }
     let want = given.to_string();
-    let found = pg.run("checking where the chunks are", move |c| async move {
+    let found = pg.run("recording where the chunks are", move |c| async move {
         c.execute(
             "INSERT INTO meta (key, value) VALUES ('chunks', $1) ON CONFLICT (key) DO NOTHING",
             &[&want],

@@ -120,8 +120,12 @@ impl Pg {
                 config.password(p);
             }
         }
+        // A statement that hangs (a half-open connection, a lock held elsewhere) fails instead
+        // of holding a codebook's writer for good; keepalives find dead connections.
         config
             .connect_timeout(Duration::from_secs(2))
+            .keepalives_idle(Duration::from_secs(10))
+            .options("-c statement_timeout=30000")
             .application_name("codemerge");
         let rt = Runtime::new("postgres", 2)
             .map_err(|e| Error::Internal(format!("starting the PostgreSQL runtime: {e}")))?;
@@ -148,20 +152,28 @@ impl Pg {
         done.map_err(|e| self.error(what, e))
     }
 
-    /// An unreachable or unavailable server (connection errors, SQLSTATE classes 08, 53 and
-    /// 57: connection exception, insufficient resources, operator intervention such as a
-    /// shutdown) is `MetadataUnavailable`; anything else a database error of this code's.
+    /// An unreachable or unavailable server is `MetadataUnavailable`: a connection that could
+    /// not be made or was lost (an I/O error, a closed connection), SQLSTATE classes 08, 53 and
+    /// 57 (connection exception, insufficient resources, operator intervention such as a
+    /// shutdown or a statement timeout) and 40 (a serialization failure or deadlock: retry).
+    /// Anything else (a constraint, a type the code got wrong) is a bug of this code's.
     fn error(&self, what: &str, e: tokio_postgres::Error) -> Error {
-        let class = e.as_db_error().map(|d| d.code().code()[..2].to_string());
         let text = match e.as_db_error() {
             Some(d) => format!("{what}: {}", d.message()),
             None => format!("{what}: {e}"),
         };
-        match class.as_deref() {
-            None | Some("08") | Some("53") | Some("57") => {
-                Error::MetadataUnavailable(format!("PostgreSQL at {}: {text}", self.url))
-            }
-            _ => Error::Internal(format!("PostgreSQL at {}: {text}", self.url)),
+        let lost = e.is_closed()
+            || std::error::Error::source(&e).is_some_and(|s| s.is::<std::io::Error>())
+            || e.to_string().contains("timeout");
+        let unavailable = match e.as_db_error() {
+            Some(d) => ["08", "53", "57", "40"].contains(&&d.code().code()[..2]),
+            None => lost,
+        };
+        let text = format!("PostgreSQL at {}: {text}", self.url);
+        if unavailable {
+            Error::MetadataUnavailable(text)
+        } else {
+            Error::Internal(text)
         }
     }
 
@@ -203,11 +215,16 @@ fn redact(url: &str) -> String {
 }
 
 /// Opens the metadata at `url`: connects, applies pending migrations, checks that the chunks
-/// are `chunks` (`files` or a bucket's URL) and takes the server lock.
-pub fn open(url: &str, chunks: &str) -> Result<PgMetadata> {
+/// are `chunks` (`files` or a bucket's URL; a new database only on an `empty` chunk store) and
+/// takes the server lock.
+pub fn open(
+    url: &str,
+    chunks: &str,
+    empty: &dyn Fn() -> std::result::Result<bool, crate::store::StoreError>,
+) -> Result<PgMetadata> {
     let pg = Pg::new(url)?;
     migrate::apply(&pg)?;
-    migrate::check_chunk_location(&pg, chunks)?;
+    migrate::check_chunk_location(&pg, chunks, empty)?;
     pg.lock_server()?;
     Ok(PgMetadata::new(pg))
 }
@@ -225,7 +242,8 @@ fn open_empty(url: &str, chunks: &str) -> Result<PgMetadata> {
             "the database already holds {n} codebooks; move into an empty one"
         )));
     }
-    migrate::check_chunk_location(&pg, chunks)?;
+    // The chunks it will reference are there already: they were moved with this index.
+    migrate::check_chunk_location(&pg, chunks, &|| Ok(true))?;
     pg.lock_server()?;
     Ok(PgMetadata::new(pg))
 }

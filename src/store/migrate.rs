@@ -28,12 +28,19 @@ const STEPS: &[Step] = &[];
 /// Checks that the index's chunks are at `given` (`files` or `s3://BUCKET/PREFIX`), and records
 /// it in a new index. An index from before this record has its chunks in files. Opening an
 /// index with chunks elsewhere would read missing chunks and sweep the wrong store, so it is
-/// refused with the location the index was made with.
-pub fn check_chunk_location(index: &dyn Index, given: &str) -> Result<(), StoreError> {
+/// refused with the location the index was made with. A new index is refused on a chunk
+/// store that is not `empty`: those chunks belong to other metadata, and the sweep at start
+/// would delete every one of them.
+pub fn check_chunk_location(
+    index: &dyn Index,
+    given: &str,
+    empty: &dyn Fn() -> Result<bool, StoreError>,
+) -> Result<(), StoreError> {
     let record = || index.commit(vec![Op::Put(CHUNKS_KEY.to_vec(), given.into())]);
     let found = match index.get(CHUNKS_KEY)? {
         Some(v) => String::from_utf8_lossy(&v).into_owned(),
         None if has_data(index)? => "files".to_string(),
+        None if !empty()? => return Err(StoreError::Foreign(given.to_string())),
         None => return record(),
     };
     if found == given {

@@ -49,6 +49,8 @@ pub enum StoreError {
     },
     #[error("this data directory's metadata was moved to {0}: start with --metadata {0}")]
     Moved(String),
+    #[error("the chunks at {0} belong to other metadata: this metadata is new and references none of them, so its sweep at start would delete them all. Start with the metadata that owns them, or give an empty prefix")]
+    Foreign(String),
     /// The chunk store could not be reached (an object store's server down or refusing).
     #[error("the chunk store is unavailable: {0}")]
     Unavailable(String),
@@ -241,8 +243,9 @@ impl Storage {
 /// steps, and checks that the chunks are where the index was made with.
 pub fn open(storage: &Storage, merge_cache_bytes: u64) -> Result<Engines, StoreError> {
     let index = open_index(&storage.data_dir)?;
-    migrate::check_chunk_location(index.as_ref(), &storage.chunks_name())?;
     let (chunks, cache) = open_chunks(storage, merge_cache_bytes)?;
+    let empty = || Ok(chunks.list()?.is_empty());
+    migrate::check_chunk_location(index.as_ref(), &storage.chunks_name(), &empty)?;
     Ok(Engines {
         index,
         chunks,

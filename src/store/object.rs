@@ -75,6 +75,9 @@ type Fetch = Shared<BoxFuture<'static, Result<Bytes, FetchError>>>;
 #[derive(Clone, Debug)]
 enum FetchError {
     Missing,
+    /// The bytes the server sent do not have the chunk's hash (they are never cached or
+    /// handed out: a reader that checked the chunk recently would not hash them again).
+    Corrupt,
     Unavailable(String),
 }
 
@@ -184,12 +187,11 @@ impl ObjectChunkStore {
                 Err(e) => Err(e),
             };
             let got = match got {
-                Ok(b) => {
-                    if ChunkId::of(&b) == id {
-                        cache.insert(&id, &b);
-                    }
+                Ok(b) if ChunkId::of(&b) == id => {
+                    cache.insert(&id, &b);
                     Ok(b)
                 }
+                Ok(_) => Err(FetchError::Corrupt),
                 Err(object_store::Error::NotFound { .. }) => Err(FetchError::Missing),
                 Err(e) => Err(FetchError::Unavailable(format!(
                     "reading a chunk at {url}: {e}"
@@ -249,6 +251,7 @@ impl ChunkStore for ObjectChunkStore {
         match self.run(self.fetch(id)) {
             Ok(b) => Ok(Box::new(b)),
             Err(FetchError::Missing) => Err(StoreError::MissingChunk(*id)),
+            Err(FetchError::Corrupt) => Err(StoreError::CorruptChunk(*id)),
             Err(FetchError::Unavailable(e)) => Err(StoreError::Unavailable(e)),
         }
     }

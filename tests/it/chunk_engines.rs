@@ -140,11 +140,17 @@ fn a_damaged_object_is_corrupt_not_served() {
     std::fs::write(&objects[0], &bytes).unwrap();
 
     let reader = object_store(&s3, "p", &dir.path().join("r"), 64 << 20);
+    // Even for a reader whose window says the chunk was checked a moment ago (so it would not
+    // hash it again), the damaged bytes are refused where they arrive.
+    let recent = RecentlyVerified::new(std::time::Duration::from_secs(3600));
+    recent.checked(&id);
+    let always = RecentlyVerified::new(std::time::Duration::ZERO);
     for _ in 0..2 {
         assert!(matches!(reader.get(&id), Err(StoreError::CorruptChunk(_))));
-        let always = RecentlyVerified::new(std::time::Duration::ZERO);
-        let r = ChunkReader::open(&reader, &id, Check::Recent(&always)).unwrap();
-        assert!(matches!(r.whole(), Err(StoreError::CorruptChunk(_))));
+        for check in [Check::Recent(&always), Check::Recent(&recent), Check::None] {
+            let r = ChunkReader::open(&reader, &id, check).and_then(|r| r.whole());
+            assert!(matches!(r, Err(StoreError::CorruptChunk(_))));
+        }
     }
 }
 

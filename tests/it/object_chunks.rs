@@ -267,3 +267,56 @@ async fn move_takes_a_data_directory_onto_s3_byte_for_byte() {
     let (st, body) = upload(&c, &on_s3, "car", entry_form(&FP[4], checkpoint(4))).await;
     assert_eq!((st, body["seq"].clone()), (201, json!(5)), "{body}");
 }
+
+/// New metadata (an index or a database) references nothing, so its sweep at start would
+/// delete every chunk of a prefix that other metadata owns: it refuses to start there, and
+/// the owner's chunks stay.
+#[tokio::test]
+async fn new_metadata_refuses_a_prefix_that_holds_chunks() {
+    let c = client();
+    let s3 = S3Server::start();
+    let owner = tempfile::tempdir().unwrap();
+    let url = format!("s3://{BUCKET}/owned");
+    let s = Server::start_env(owner.path(), &["--chunks", &url], &s3.env());
+    create(&c, &s, "car", json!({"fingerprint_dim": 3})).await;
+    assert_eq!(
+        upload(&c, &s, "car", entry_form(&FP[0], checkpoint(0)))
+            .await
+            .0,
+        201
+    );
+    s.stop();
+    let objects = s3.objects("owned");
+    assert!(!objects.is_empty());
+
+    let stranger = tempfile::tempdir().unwrap();
+    let msg = refused_to_serve(stranger.path(), &["--chunks", &url], &s3.env());
+    assert!(msg.contains("belong to other metadata"), "{msg}");
+    let pg = crate::common::pg::PgServer::start();
+    let msg = refused_to_serve(
+        stranger.path(),
+        &["--chunks", &url, "--metadata", &pg.url()],
+        &s3.env(),
+    );
+    assert!(msg.contains("belong to other metadata"), "{msg}");
+    // The same for a new index on a data directory whose chunk files outlived its index.
+    let files = tempfile::tempdir().unwrap();
+    let s = Server::start(files.path());
+    create(&c, &s, "car", json!({"fingerprint_dim": 3})).await;
+    assert_eq!(
+        upload(&c, &s, "car", entry_form(&FP[0], checkpoint(0)))
+            .await
+            .0,
+        201
+    );
+    s.stop();
+    std::fs::remove_dir_all(files.path().join("index")).unwrap();
+    let msg = refused_to_serve(files.path(), &[], &[]);
+    assert!(msg.contains("belong to other metadata"), "{msg}");
+    assert!(!chunk_files(files.path()).is_empty());
+
+    assert_eq!(s3.objects("owned"), objects, "nothing was swept");
+    let s = Server::start_env(owner.path(), &["--chunks", &url], &s3.env());
+    let got = get_bytes(&c, &s, "/v1/codebooks/car/entries/1/checkpoint").await;
+    assert!(got == checkpoint(0));
+}

@@ -47,7 +47,7 @@ impl Metadata for LosesAnAnswer {
     fn commit(&self, record: &mut CodebookRecord, change: Change) -> Result<Committed> {
         let done = self.inner.commit(record, change)?;
         if self.lose.swap(false, Ordering::SeqCst) {
-            return Err(Error::MetadataUnavailable("the answer was lost".into()));
+            return Err(Error::CommitUncertain("the answer was lost".into()));
         }
         Ok(done)
     }

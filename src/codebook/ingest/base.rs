@@ -56,7 +56,9 @@ impl BaseUpload {
         }
         record.base = Some(manifest_id);
         record.base_logical_bytes = manifest.logical_bytes();
-        let (new_bytes, freed) = sink.commit(&mut record, change)?;
+        let committed = sink.commit(&mut record, change);
+        state.note_failed(&committed);
+        let (new_bytes, freed) = committed?;
         state.record = record;
         if let Some(fix) = schema {
             fix.apply(&mut state);

@@ -226,6 +226,7 @@ impl NewEntry {
             let (new_bytes, freed) = sink.commit(&mut self.record, self.change)?;
             Ok((evicted, new_bytes, freed))
         });
+        state.note_failed(&committed);
         let (evicted, new_bytes, freed) = committed.inspect_err(|_| {
             state.scores.remove(seq);
         })?;

@@ -11,7 +11,7 @@ use crate::codebook::glob::glob_match;
 use crate::codebook::query::{select_in, Selected};
 use crate::codebook::records::{Manifest, Schema};
 use crate::codebook::snapshot::Snapshot;
-use crate::codebook::{Error, Pins, Result, Service};
+use crate::codebook::{Codebook, Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
 use crate::math::merge::{key_bits, Method};
 use crate::safetensors::build_header;
@@ -30,15 +30,16 @@ struct Inputs {
 
 impl Service {
     pub fn plan_merge(self: &Arc<Self>, name: &str, req: &MergeRequest) -> Result<MergeJob> {
-        let (method_name, method, trim, inputs) = self.read_pinned(name, true, |snapshot| {
-            let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
-            let trim = TrimScope::parse(req.trim.as_deref())?;
-            if method_name == MethodName::Ties && snapshot.record.base.is_none() {
-                return Err(Error::BaseRequired(name.to_string()));
-            }
-            let inputs = self.gather(snapshot, req, method_name)?;
-            Ok(inputs.map(|i| (method_name, method, trim, i)))
-        })?;
+        let (method_name, method, trim, inputs) =
+            self.read_pinned(name, true, |cb, snapshot| {
+                let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
+                let trim = TrimScope::parse(req.trim.as_deref())?;
+                if method_name == MethodName::Ties && snapshot.record.base.is_none() {
+                    return Err(Error::BaseRequired(name.to_string()));
+                }
+                let inputs = self.gather(cb, snapshot, req, method_name)?;
+                Ok(inputs.map(|i| (method_name, method, trim, i)))
+            })?;
 
         let patterns = req.tensors.as_deref().unwrap_or_default();
         let (plan, copied) = tensor_plan(&inputs, patterns)?;
@@ -71,6 +72,7 @@ impl Service {
     /// them was released before it was pinned (the snapshot went stale).
     fn gather(
         self: &Arc<Self>,
+        cb: &Codebook,
         snapshot: &Snapshot,
         req: &MergeRequest,
         method_name: MethodName,
@@ -79,12 +81,11 @@ impl Service {
         let selected = select_in(snapshot, &selection)?;
         let mut manifests = Vec::with_capacity(selected.len());
         let mut pins = self.pins();
-        let name = snapshot.record.name.as_str();
         for s in &selected {
             let id = snapshot.entry(s.seq)?.manifest;
             let held = || {
-                let newest = self.newest(name);
-                newest.is_some_and(|n| n.entries.get(&s.seq).map(|e| e.manifest) == Some(id))
+                let n = cb.read();
+                !n.uncertain && n.entries.get(&s.seq).map(|e| e.manifest) == Some(id)
             };
             let Some((manifest, held)) = self.pinned_manifest(id, held)? else {
                 return Ok(None);
@@ -94,7 +95,10 @@ impl Service {
         }
         let base = match snapshot.record.base {
             Some(id) if method_name == MethodName::Ties => {
-                let held = || self.newest(name).is_some_and(|n| n.record.base == Some(id));
+                let held = || {
+                    let n = cb.read();
+                    !n.uncertain && n.record.base == Some(id)
+                };
                 let Some((manifest, held)) = self.pinned_manifest(id, held)? else {
                     return Ok(None);
                 };
