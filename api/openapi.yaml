@@ -562,6 +562,8 @@ paths:
         '404':
           $ref: '#/components/responses/NotFound'
           description: '`codebook_not_found`, `entry_not_found`.'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/leverage:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -603,6 +605,8 @@ paths:
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: '`invalid_parameter`: a value that does not parse, `k` = 0, `lambda` <= 0.'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/select:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -676,6 +680,8 @@ paths:
             `k` = 0, `lambda` <= 0, `seqs` or a weight list without strategy `explicit`, an empty
             or repeated `seqs`, a weight count that differs from `seqs`, negative or all-zero
             weights).
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/merge:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -1082,9 +1088,12 @@ components:
       description: >-
         `chunks_unavailable`: the server cannot reach its chunk store (with `--chunks
         s3://...`, the object store is down or refusing); `metadata_unavailable`: it cannot
-        reach its metadata database (with `--metadata postgres://...`). Nothing was stored.
+        reach its metadata database (with `--metadata postgres://...`). Nothing was stored,
+        except when the database went away during the commit itself (the message says so):
+        then the change may have been stored, so retry uploads with the same idempotency key.
         Retry after the `Retry-After` seconds: service resumes by itself when the store is
-        back.
+        back. Reads answer it only for a codebook whose last commit's outcome is unknown,
+        until the database can be read again.
       headers:
         Retry-After:
           description: Seconds to wait before retrying.
