@@ -158,18 +158,9 @@ async fn a_data_directory_opens_only_on_the_chunks_it_was_made_with() {
     }
 }
 
-/// `codemerge move` with the AWS environment of `s3`: its exit status and what it printed.
+/// `codemerge move --chunks to` with the AWS environment of `s3`.
 fn move_chunks(dir: &std::path::Path, to: &str, s3: &S3Server) -> (bool, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
-        .args(["move", "--data-dir"])
-        .arg(dir)
-        .args(["--chunks", to])
-        .envs(s3.env())
-        .output()
-        .unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
+    run_move(dir, &["--chunks", to], &s3.env())
 }
 
 #[tokio::test]

@@ -252,20 +252,6 @@ async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_
     );
 }
 
-/// `codemerge move` of `dir` with `args` and the AWS environment of `s3`.
-fn move_data(dir: &std::path::Path, args: &[&str], env: &[(&str, String)]) -> (bool, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_codemerge"))
-        .args(["move", "--data-dir"])
-        .arg(dir)
-        .args(args)
-        .envs(env.iter().map(|(k, v)| (k, v)))
-        .output()
-        .unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
-}
-
 #[tokio::test]
 async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
     let c = client();
@@ -287,7 +273,7 @@ async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
         pg.url(),
         format!("s3://{}/moved", crate::common::s3::BUCKET),
     );
-    let (ok, text) = move_data(
+    let (ok, text) = run_move(
         dir.path(),
         &["--chunks", &to_s3, "--metadata", &to_pg],
         &s3.env(),
@@ -300,7 +286,7 @@ async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
         msg.contains(&format!("metadata was moved to {to_pg}")),
         "{msg}"
     );
-    let (ok, text) = move_data(dir.path(), &["--metadata", &to_pg], &[]);
+    let (ok, text) = run_move(dir.path(), &["--metadata", &to_pg], &[]);
     assert!(!ok && text.contains("was moved"), "{text}");
 
     // A server on an empty data directory answers what the embedded one did.
@@ -341,7 +327,7 @@ async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
     let o = Server::start(other.path());
     create(&c, &o, "bus", json!({"fingerprint_dim": 3})).await;
     o.stop();
-    let (ok, text) = move_data(other.path(), &["--metadata", &to_pg], &[]);
+    let (ok, text) = run_move(other.path(), &["--metadata", &to_pg], &[]);
     assert!(!ok && text.contains("already holds 1 codebooks"), "{text}");
     let n: i64 = sql(&pg, "SELECT count(*) FROM codebooks").await[0].get(0);
     assert_eq!(n, 1);

@@ -192,3 +192,17 @@ pub fn refused_to_serve(dir: &std::path::Path, args: &[&str], env: &[(&str, Stri
     assert!(!out.status.success(), "serve must refuse {args:?}");
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
+
+/// `codemerge move` of `dir` with `args` and `env`: whether it succeeded, and what it printed.
+pub fn run_move(dir: &Path, args: &[&str], env: &[(&str, String)]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_codemerge"))
+        .args(["move", "--data-dir"])
+        .arg(dir)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
