@@ -132,6 +132,23 @@ impl Service {
         let Some(free) = self.chunks.available_bytes()? else {
             return Ok(());
         };
+        self.check_free(free, bytes)
+    }
+
+    /// [`Service::ensure_room`] for chunk `id` of `bytes`, unless the store has it already.
+    /// Asks the store whether it has it only when the store has a free-space bound: for an
+    /// object store that question is a request of its own, and its answer would change nothing.
+    pub(crate) fn ensure_room_for(&self, id: &ChunkId, bytes: u64) -> Result<()> {
+        let Some(free) = self.chunks.available_bytes()? else {
+            return Ok(());
+        };
+        if self.chunks.contains(id)? {
+            return Ok(());
+        }
+        self.check_free(free, bytes)
+    }
+
+    fn check_free(&self, free: u64, bytes: u64) -> Result<()> {
         let need = bytes.saturating_add(self.limits.min_free_bytes);
         if free < need {
             return Err(Error::StorageFull(format!(

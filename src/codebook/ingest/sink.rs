@@ -145,9 +145,7 @@ impl ChunkSink {
         if self.chunk_sizes.contains_key(&id) {
             return Ok(false);
         }
-        if !self.svc.chunks().contains(&id)? {
-            self.svc.ensure_room(len as u64)?;
-        }
+        self.svc.ensure_room_for(&id, len as u64)?;
         self.pins.add(id);
         self.chunk_sizes.insert(id, len as u64);
         Ok(true)
