@@ -67,6 +67,11 @@ pub struct ServeArgs {
     /// Bytes of chunks kept in local files in front of --chunks (recently written and read).
     #[arg(long, env = "CODEMERGE_CHUNK_CACHE_BYTES", default_value_t = 4 << 30)]
     pub chunk_cache_bytes: u64,
+    /// With --metadata: seconds a chunk is kept after its last reference went (and an upload's
+    /// lease on its chunks lasts), so that merges and downloads other replicas started keep
+    /// reading. 0 deletes at once (one server only).
+    #[arg(long, env = "CODEMERGE_CHUNK_GRACE_S", default_value_t = 3600)]
+    pub chunk_grace_s: u64,
     /// JSON list of bearer tokens: [{"token": "...", "role": "admin|writer|reader", "codebooks": ["glob", ...]}].
     #[arg(long, env = "CODEMERGE_TOKENS_FILE")]
     pub tokens: Option<PathBuf>,

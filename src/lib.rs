@@ -32,7 +32,14 @@ pub fn open_app(
         Some(url) => {
             let (chunks, cache) = store::open_chunks(storage, limits.merge_cache_bytes)?;
             let empty = || Ok(chunks.list()?.is_empty());
-            let metadata = Arc::new(pg::open(url, &storage.chunks_name(), &empty)?);
+            let grace = std::time::Duration::from_secs(storage.chunk_grace_s);
+            let metadata = Arc::new(pg::open(
+                url,
+                &storage.chunks_name(),
+                &empty,
+                grace,
+                &storage.data_dir,
+            )?);
             Service::open_on(metadata, chunks, cache, limits)?
         }
     };

@@ -115,6 +115,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         metadata: args.metadata.clone(),
         chunks: args.chunks.clone(),
         chunk_cache_bytes: args.chunk_cache_bytes,
+        chunk_grace_s: args.chunk_grace_s,
     };
     let (app, _svc) = tokio::task::spawn_blocking(move || {
         codemerge::open_app(&storage, limits, http_limits, auth)

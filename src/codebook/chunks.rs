@@ -6,6 +6,11 @@
 //! The last one to let go deletes the chunk: the [`Freed`] of [`Service::commit`] for a count
 //! that drops to zero, [`Pins`]'s drop for a pin. What a crash left unreferenced is swept at
 //! open ([`Service::sweep`]).
+//!
+//! A metadata that several servers share keeps chunks longer, since pins are this server's
+//! alone: a chunk no reference holds is deleted by the sweep after a grace period, and an
+//! upload leases its chunks before it writes them ([`Service::lease`]; see `replica` and
+//! `crate::pg`). Pins then only keep this server's sweep off what it reads.
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -103,8 +108,11 @@ impl Service {
             *n -= 1;
             if *n == 0 {
                 pins.remove(id);
-                // Written by an upload that never committed, or released while a reader held it.
-                self.remove_unreferenced(id);
+                // Written by an upload that never committed, or released while a reader held
+                // it (a shared metadata's sweep deletes those after their grace).
+                if self.metadata.shared().is_none() {
+                    self.remove_unreferenced(id);
+                }
             }
         }
     }
@@ -159,9 +167,36 @@ impl Service {
         Ok(())
     }
 
+    /// Leases chunk `id` of `bytes` for an upload that is about to write it or find it stored,
+    /// when the metadata is shared (see `Shared::lease`).
+    pub(crate) fn lease(&self, id: &ChunkId, bytes: u64) -> Result<()> {
+        match self.metadata.shared() {
+            Some(shared) => shared.lease(&[(*id, bytes)]),
+            None => Ok(()),
+        }
+    }
+
+    /// Ends the leases an upload took (see [`Service::lease`]) as it ends; a failure leaves
+    /// them to run out by their time.
+    pub(crate) fn end_leases(&self, ids: &[ChunkId]) {
+        let Some(shared) = self.metadata.shared() else {
+            return;
+        };
+        if ids.is_empty() {
+            return;
+        }
+        if let Err(e) = shared.end_leases(ids) {
+            tracing::warn!(error = %e, "could not end an upload's leases; they run out by their time");
+        }
+    }
+
     /// Mark-and-sweep over the chunk store: deletes every chunk that no reference count
-    /// names. Run at open, when no pins exist.
+    /// names. Run at open, when no pins exist. A shared metadata's chunks are swept by their
+    /// rows instead (other servers may be writing chunks their rows lease).
     pub(super) fn sweep(&self) -> Result<usize> {
+        if self.metadata.shared().is_some() {
+            return self.sweep_shared();
+        }
         let referenced: HashSet<ChunkId> = self.metadata.referenced_chunks()?.into_iter().collect();
         let mut n = 0;
         for id in self.chunks.list()? {
@@ -205,6 +240,15 @@ pub(crate) struct Freed<'a> {
 
 impl Drop for Freed<'_> {
     fn drop(&mut self) {
+        if let Some(shared) = self.svc.metadata.shared() {
+            // Kept for the grace period; with none, swept now.
+            if !self.ids.is_empty() && shared.grace().is_zero() {
+                if let Err(e) = self.svc.sweep_shared() {
+                    tracing::warn!(error = %e, "the chunk sweep failed; it runs again soon");
+                }
+            }
+            return;
+        }
         for id in &self.ids {
             let pins = self.svc.pins.lock().unwrap_or_else(|p| p.into_inner());
             if !pins.contains_key(id) {

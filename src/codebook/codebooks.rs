@@ -57,14 +57,16 @@ pub fn validate_name(name: &str) -> Result<()> {
 }
 
 impl Service {
+    /// Codebook `name`, current with the metadata (see `replica` for a shared one).
     pub fn codebook(&self, name: &str) -> Result<Arc<Codebook>> {
         validate_name(name)?;
-        self.codebooks
+        let known = self
+            .codebooks
             .read()
             .unwrap_or_else(|p| p.into_inner())
             .get(name)
-            .cloned()
-            .ok_or_else(|| Error::CodebookNotFound(name.to_string()))
+            .cloned();
+        self.current(name, known)
     }
 
     /// Creates a codebook; `Ok((view, true))` when new, `(view, false)` when it existed with
@@ -76,10 +78,25 @@ impl Service {
     ) -> Result<(CodebookView, bool)> {
         validate_name(name)?;
         let config = request.resolve().map_err(Error::InvalidConfig)?;
+        // Another server may create it meanwhile: its commit then refuses ours as stale, and
+        // the next round finds it.
+        self.retry_stale(|| self.create_once(name, &config))
+    }
+
+    fn create_once(
+        &self,
+        name: &str,
+        config: &config::CodebookConfig,
+    ) -> Result<(CodebookView, bool)> {
+        let existing = match self.codebook(name) {
+            Ok(cb) => Some(cb),
+            Err(Error::CodebookNotFound(_)) => None,
+            Err(e) => return Err(e),
+        };
         let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
-        if let Some(cb) = map.get(name) {
+        if let Some(cb) = existing.as_ref().or_else(|| map.get(name)) {
             let state = cb.read();
-            if state.record.config == config {
+            if state.record.config == *config {
                 return Ok((CodebookView::of(&state), false));
             }
             return Err(Error::ConfigConflict(format!(
@@ -88,27 +105,35 @@ impl Service {
             )));
         }
         // Build the projection first: a gaussian over the memory cap is refused before anything is stored.
-        let record = CodebookRecord {
+        let mut record = CodebookRecord {
             name: name.to_string(),
-            config,
+            config: config.clone(),
             created_at: time::now_rfc3339(),
             next_seq: 1,
             schema: None,
             base: None,
             base_logical_bytes: 0,
             stored_bytes: 0,
+            version: None,
         };
-        let state = State::new(record.clone(), None, &self.limits)?;
+        let probe = State::new(record.clone(), None, &self.limits)?;
         self.ensure_room(0)?;
-        let mut stored = record.clone();
-        self.metadata.commit(&mut stored, Change::default())?;
+        self.metadata.commit(&mut record, Change::default())?;
+        let state = State { record, ..probe };
         let cb = Codebook::new(state);
         let view = CodebookView::of(&cb.read());
         map.insert(name.to_string(), cb);
         Ok((view, true))
     }
 
-    pub fn list_codebooks(&self) -> Vec<CodebookView> {
+    /// Every codebook (current with the metadata, for a shared one).
+    pub fn list_codebooks(&self) -> Result<Vec<CodebookView>> {
+        self.sync_codebooks()?;
+        Ok(self.known_codebooks())
+    }
+
+    /// The codebooks this server holds in memory, as they are (for its metrics).
+    pub fn known_codebooks(&self) -> Vec<CodebookView> {
         let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
         map.values()
             .map(|cb| CodebookView::of(&cb.read()))
@@ -121,7 +146,8 @@ impl Service {
 
     /// Deletes a codebook's records and releases every reference it holds, in one commit.
     pub fn delete_codebook(&self, name: &str) -> Result<()> {
-        validate_name(name)?;
+        // Current first: another server may have created it, or deleted it.
+        self.codebook(name)?;
         let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
         let cb = map
             .get(name)

@@ -5,7 +5,7 @@ use serde::Serialize;
 
 use super::metadata::Change;
 use super::records::EntryRecord;
-use super::{Result, Service};
+use super::{Codebook, Result, Service};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct EntryView {
@@ -67,7 +67,11 @@ impl Service {
 
     pub fn delete_entry(&self, name: &str, seq: u64) -> Result<()> {
         let cb = self.codebook(name)?;
-        let mut state = self.write_resident(&cb)?;
+        self.retry_stale(|| self.delete_entry_of(&cb, seq))
+    }
+
+    fn delete_entry_of(&self, cb: &Codebook, seq: u64) -> Result<()> {
+        let mut state = self.write_resident(cb)?;
         let entry = state.entry(seq)?.clone();
         let mut change = Change::default();
         change.remove(&entry);

@@ -59,6 +59,11 @@ pub enum Error {
     /// stored (the writer reads the codebook again before its next change).
     #[error("{0}")]
     CommitUncertain(String),
+    /// Another server committed to the codebook since this one read it: nothing was stored;
+    /// the writer catches up and computes its change again (`Service::retry_stale`). Only
+    /// after many such rounds does it reach a client, as 503.
+    #[error("{0}")]
+    Stale(String),
     /// Any other storage failure.
     #[error(transparent)]
     Store(StoreError),

@@ -10,7 +10,7 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 
 use super::snapshot::Snapshot;
-use super::{Codebook, Result, Service, Writer};
+use super::{Codebook, Error, Result, Service, Writer};
 
 /// Heap bytes of one codebook's in-memory state (entry records and the schema not counted:
 /// they are small next to these).
@@ -43,7 +43,15 @@ impl Service {
     pub(crate) fn write_resident<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
         self.enforce_memory_budget(&cb.name);
         let mut w = self.writer(cb)?;
-        w.ensure_resident(self.metadata())?;
+        // Behind a shared metadata that moved on while the fingerprints were read: catch up.
+        let mut rounds = 0;
+        loop {
+            match w.ensure_resident(self.metadata()) {
+                Err(Error::Stale(_)) if rounds < 3 => self.catch_up_if_behind(&mut w)?,
+                done => break done?,
+            }
+            rounds += 1;
+        }
         self.touch(cb);
         Ok(w)
     }

@@ -19,6 +19,8 @@
 //!   counts) and the one atomic commit; `records`: the records, and their keys in an index;
 //!   `config`: codebook configs;
 //! - `relocate`: `codemerge move`, a data directory's chunks into a bucket;
+//! - `replica`: codebooks as caches of a metadata other servers share (version checks,
+//!   catch-up, retries of stale commits, the chunk sweep);
 //! - `error`: the domain's errors, which `http::error` maps to status codes.
 
 pub mod config;
@@ -38,6 +40,7 @@ mod entries;
 mod limits;
 mod memory;
 mod relocate;
+mod replica;
 mod snapshot;
 mod state;
 
@@ -155,6 +158,9 @@ pub struct Service {
     pub(crate) cache: Arc<crate::store::cache::FileCache>,
     codebooks: RwLock<BTreeMap<String, Arc<Codebook>>>,
     pins: Mutex<HashMap<ChunkId, usize>>,
+    /// Held by a shared metadata's sweep: one at a time, so that one started after a change
+    /// finds every row that change left due (none is being deleted by another of ours).
+    sweeping: Mutex<()>,
     /// Ticks once per use of a codebook's leverage state (for least-recently-used unloading).
     clock: AtomicU64,
     /// Chunks hashed recently (reads of them skip the hash for a while).
@@ -195,6 +201,7 @@ impl Service {
             cache,
             codebooks: RwLock::new(BTreeMap::new()),
             pins: Mutex::new(HashMap::new()),
+            sweeping: Mutex::new(()),
             clock: AtomicU64::new(0),
             recent: crate::store::RecentlyVerified::new(std::time::Duration::from_secs(
                 limits.verify_window_s,
@@ -204,11 +211,14 @@ impl Service {
         });
         let mut loaded = BTreeMap::new();
         for record in svc.metadata.codebooks()? {
-            let state = State::load(svc.metadata(), svc.chunks.as_ref(), record, &svc.limits)?;
-            loaded.insert(state.record.name.clone(), Codebook::new(state));
+            // One that another server deleted meanwhile is not loaded.
+            if let Some(state) = svc.load_state(&record.name)? {
+                loaded.insert(state.record.name.clone(), Codebook::new(state));
+            }
         }
         *svc.codebooks.write().unwrap_or_else(|p| p.into_inner()) = loaded;
         let swept = svc.sweep()?;
+        svc.start_sweeper();
         if swept > 0 {
             tracing::info!(
                 chunks.swept = swept,
@@ -251,18 +261,35 @@ impl Service {
         let mut w = cb.write()?;
         if w.uncertain {
             self.reread(&mut w)?;
+        } else {
+            self.catch_up_if_behind(&mut w)?;
         }
         Ok(w)
     }
 
     fn reread(&self, w: &mut Writer<'_>) -> Result<()> {
         let name = w.record.name.clone();
-        let Some(record) = self.metadata.codebook(&name)? else {
+        let Some(state) = self.load_state(&name)? else {
             w.clear();
             return Err(Error::CodebookNotFound(name));
         };
-        tracing::info!(codebook = %name, "re-read from the metadata after a commit of unknown outcome");
-        **w = State::load(self.metadata(), self.chunks(), record, &self.limits)?;
+        tracing::info!(codebook = %name, "re-read from the metadata");
+        **w = state;
         Ok(())
+    }
+
+    /// Codebook `name`'s state as the metadata has it (at one version, for a shared one).
+    fn load_state(&self, name: &str) -> Result<Option<State>> {
+        let (record, entries) = match self.metadata.shared() {
+            Some(shared) => match shared.load(name)? {
+                Some(l) => (l.record, l.entries),
+                None => return Ok(None),
+            },
+            None => match self.metadata.codebook(name)? {
+                Some(record) => (record, self.metadata.entries(name)?),
+                None => return Ok(None),
+            },
+        };
+        State::load(self.chunks(), record, entries, &self.limits).map(Some)
     }
 }

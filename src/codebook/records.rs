@@ -98,6 +98,18 @@ pub struct CodebookRecord {
     pub base_logical_bytes: u64,
     /// Bytes of the distinct chunks this codebook references.
     pub stored_bytes: u64,
+    /// Where the record is in a shared metadata's history (`metadata::Shared`): set when read
+    /// from one and by each commit to it. Not part of the stored JSON.
+    #[serde(skip)]
+    pub version: Option<Version>,
+}
+
+/// Where a codebook is in a shared metadata's history: its incarnation (a codebook deleted and
+/// created again under its name is a new one) and the commits made to it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Version {
+    pub incarnation: i64,
+    pub commits: i64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

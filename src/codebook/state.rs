@@ -81,25 +81,51 @@ impl State {
         })
     }
 
+    /// The state of a codebook with `record` and `entries` (seq ascending), its fingerprints
+    /// not loaded.
     pub fn load(
-        metadata: &dyn Metadata,
         chunks: &dyn ChunkStore,
         record: CodebookRecord,
+        entries: Vec<EntryRecord>,
         limits: &Limits,
     ) -> Result<State> {
-        let name = record.name.clone();
-        let schema = match &record.schema {
-            Some(id) => Some(Arc::new(load_json_chunk::<Schema>(chunks, id, "schema")?)),
-            None => None,
-        };
+        let schema = load_schema(chunks, &record)?;
         let mut state = State::new(record, schema, limits)?;
-        let entries = Arc::make_mut(&mut state.entries);
-        for entry in metadata.entries(&name)? {
-            entries.insert(entry.seq, Arc::new(entry));
+        let map = Arc::make_mut(&mut state.entries);
+        for entry in entries {
+            map.insert(entry.seq, Arc::new(entry));
         }
         // Fingerprints load on first use.
         state.unload();
         Ok(state)
+    }
+
+    /// Brings the state to `record`'s version: the entries another server removed and added
+    /// since (added ones seq ascending, above every seq known here), and the schema it fixed.
+    pub fn apply(
+        &mut self,
+        chunks: &dyn ChunkStore,
+        record: CodebookRecord,
+        added: Vec<(EntryRecord, Vec<f32>)>,
+        removed: &[u64],
+    ) -> Result<()> {
+        if record.schema != self.record.schema {
+            self.schema = load_schema(chunks, &record)?;
+        }
+        for &seq in removed {
+            self.forget(seq);
+        }
+        for (entry, z) in added {
+            if self.entries.contains_key(&entry.seq) {
+                continue;
+            }
+            if self.resident {
+                self.scores.insert(entry.seq, &z)?;
+            }
+            self.add(entry);
+        }
+        self.record = record;
+        Ok(())
     }
 
     pub fn entry(&self, seq: u64) -> Result<&EntryRecord> {
@@ -143,29 +169,31 @@ impl State {
         self.resident = false;
     }
 
-    /// Reloads the fingerprints from the metadata if they were dropped.
+    /// Reloads the fingerprints from the metadata if they were dropped. A shared metadata may
+    /// be ahead of this state: fingerprints of entries it does not know yet are left out, and
+    /// an entry whose fingerprint is gone (removed by another server) is `Error::Stale`.
     pub fn ensure_resident(&mut self, metadata: &dyn Metadata) -> Result<()> {
         if self.resident {
             return Ok(());
         }
         let name = self.record.name.clone();
-        let fps = metadata.fingerprints(&name)?;
+        let mut fps = metadata.fingerprints(&name)?;
+        fps.retain(|(seq, _)| self.entries.contains_key(seq));
         if fps.len() != self.entries.len() {
-            return Err(Error::Internal(format!(
-                "codebook `{name}`: {} entries but {} fingerprints in the index",
+            let msg = format!(
+                "codebook `{name}`: {} entries but {} of their fingerprints in the metadata",
                 self.entries.len(),
                 fps.len()
-            )));
+            );
+            return Err(match metadata.shared() {
+                Some(_) => Error::Stale(msg),
+                None => Error::Internal(msg),
+            });
         }
         let mut scores = Scores::of(&self.record.config);
-        for ((&seq, _), (fp_seq, z)) in self.entries.iter().zip(fps.iter()) {
-            if seq != *fp_seq {
-                return Err(Error::Internal(format!(
-                    "codebook `{name}`: entry {seq} has no fingerprint in the metadata"
-                )));
-            }
+        for (seq, z) in &fps {
             scores
-                .insert(seq, z)
+                .insert(*seq, z)
                 .map_err(|e| Error::Internal(format!("codebook `{name}` entry {seq}: {e}")))?;
         }
         self.scores = scores;
@@ -177,6 +205,14 @@ impl State {
     pub fn forget(&mut self, seq: u64) {
         Arc::make_mut(&mut self.entries).remove(&seq);
         self.scores.remove(seq);
+    }
+}
+
+/// The schema `record` names, read from its chunk.
+fn load_schema(chunks: &dyn ChunkStore, record: &CodebookRecord) -> Result<Option<Arc<Schema>>> {
+    match &record.schema {
+        Some(id) => Ok(Some(Arc::new(load_json_chunk(chunks, id, "schema")?))),
+        None => Ok(None),
     }
 }
 

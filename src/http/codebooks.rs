@@ -36,7 +36,7 @@ pub async fn list_codebooks(
     State(app): State<AppState>,
     scope: Option<Extension<Scope>>,
 ) -> Result<Response, ApiError> {
-    let mut all = call(&app, |svc| Ok(svc.list_codebooks())).await?;
+    let mut all = call(&app, |svc| svc.list_codebooks()).await?;
     if let Some(Extension(scope)) = scope {
         all.retain(|c| scope.allows(&c.name));
     }

@@ -139,7 +139,7 @@ impl From<Error> for ApiError {
             Error::StorageFull(_) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
             Error::DataCorrupted(_) => (S::INTERNAL_SERVER_ERROR, "data_corrupted"),
             Error::ChunksUnavailable(_) => (S::SERVICE_UNAVAILABLE, "chunks_unavailable"),
-            Error::MetadataUnavailable(_) | Error::CommitUncertain(_) => {
+            Error::MetadataUnavailable(_) | Error::CommitUncertain(_) | Error::Stale(_) => {
                 (S::SERVICE_UNAVAILABLE, "metadata_unavailable")
             }
             Error::Store(_) | Error::Internal(_) => (S::INTERNAL_SERVER_ERROR, "internal"),
@@ -151,6 +151,7 @@ impl From<Error> for ApiError {
             Error::ChunksUnavailable(_) => Some("the server cannot reach its chunk store; nothing was stored. Retry in a moment"),
             Error::MetadataUnavailable(_) => Some("the server cannot reach its metadata database; nothing was stored. Retry in a moment"),
             Error::CommitUncertain(_) => Some("the server lost its metadata database while storing this; it may or may not be stored. Retry in a moment with the same idempotency key (an upload without one may then be stored twice)"),
+            Error::Stale(_) => Some("other servers kept changing this codebook while this one tried to store the change; nothing was stored. Retry in a moment"),
             Error::Store(_) | Error::Internal(_) => Some("internal error; details are in the server log"),
             _ => None,
         };

@@ -18,7 +18,7 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
             trim_cuts: svc.trim_cut_stats(),
         };
         app.metrics
-            .render(&svc.list_codebooks(), &svc.memory(), &server)
+            .render(&svc.known_codebooks(), &svc.memory(), &server)
     })
     .await
     .unwrap_or_default();

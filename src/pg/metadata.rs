@@ -1,9 +1,17 @@
 //! [`Metadata`] on the tables of `migrations/postgres/`: one transaction per commit.
 //!
 //! Reference counts change in SQL (`refs = refs + delta`), so commits that share chunks count
-//! right without a lock of this process's: the row locks of the upserts order them. A count
-//! that reaches 0 has its row deleted in the same commit, which reports the chunk as freed; a
-//! count below 0 fails the commit (a check constraint), which then changes nothing.
+//! right without a lock of this process's: the row locks of the updates order them. A count
+//! goes up only on a row that exists and is not being deleted (an upload leased it, or it is
+//! referenced already); one that reaches 0 keeps its row for the grace period (`leases.rs`),
+//! and the commit reports the chunk as freed; a count below 0 fails the commit (a check
+//! constraint), which then changes nothing.
+//!
+//! Every commit to a codebook first moves its row from the version the change was computed
+//! on to the next (`advance`): a commit computed on an older version changes nothing and is
+//! `Error::Stale`, so commits of several servers to one codebook apply in one order, each on
+//! the state the one before it left. The seqs a commit removes go to `removed_entries`, from
+//! which servers behind catch up (`replica.rs`).
 
 use std::collections::HashMap;
 
@@ -11,12 +19,21 @@ use tokio_postgres::Transaction;
 
 use super::Pg;
 use crate::codebook::metadata::{Change, Committed, KeyUse, Metadata, RefDeltas};
-use crate::codebook::records::{f32s_from_le, f32s_to_le, json, CodebookRecord, EntryRecord};
+use crate::codebook::records::{
+    f32s_from_le, f32s_to_le, json, CodebookRecord, EntryRecord, Version,
+};
 use crate::codebook::{Error, Result};
 use crate::store::ChunkId;
 
 pub struct PgMetadata {
     pub(super) pg: Pg,
+    /// How long chunks no reference holds are kept, and uploads' leases last (`leases.rs`).
+    pub(super) grace: std::time::Duration,
+    /// This server holds the database alone (its chunks are its own files): no other server
+    /// writes, so its codebooks in memory need no version checks.
+    pub(super) alone: bool,
+    /// Who this server is in `chunk_leases`.
+    pub(super) holder: String,
     /// One commit at a time from this server. Commits of different codebooks that share
     /// chunks would otherwise lock the same count rows in different orders, and PostgreSQL
     /// would abort one of them as a deadlock.
@@ -24,9 +41,17 @@ pub struct PgMetadata {
 }
 
 impl PgMetadata {
-    pub(super) fn new(pg: Pg) -> PgMetadata {
+    pub(super) fn new(
+        pg: Pg,
+        grace: std::time::Duration,
+        alone: bool,
+        holder: String,
+    ) -> PgMetadata {
         PgMetadata {
             pg,
+            grace,
+            alone,
+            holder,
             commit_lock: Default::default(),
         }
     }
@@ -55,7 +80,8 @@ impl PgMetadata {
     /// Every referenced chunk: references over all codebooks, and its bytes.
     pub fn chunk_counts(&self) -> Result<Vec<(ChunkId, u64, u64)>> {
         let rows = self.pg.run("reading the chunk counts", |c| async move {
-            c.query("SELECT id, refs, bytes FROM chunks", &[]).await
+            c.query("SELECT id, refs, bytes FROM chunks WHERE refs > 0", &[])
+                .await
         })?;
         rows.iter()
             .map(|r| {
@@ -66,11 +92,24 @@ impl PgMetadata {
     }
 }
 
-fn parse<T: serde::de::DeserializeOwned>(what: &str, text: &str) -> Result<T> {
+/// The columns of a codebook's row that [`record_of`] reads.
+pub(super) const RECORD: &str = "record::text, incarnation, version";
+
+/// A codebook's record from the [`RECORD`] columns of its row, with its version.
+pub(super) fn record_of(row: &tokio_postgres::Row) -> Result<CodebookRecord> {
+    let mut record: CodebookRecord = parse("codebook record", row.get(0))?;
+    record.version = Some(Version {
+        incarnation: row.get(1),
+        commits: row.get(2),
+    });
+    Ok(record)
+}
+
+pub(super) fn parse<T: serde::de::DeserializeOwned>(what: &str, text: &str) -> Result<T> {
     crate::codebook::records::parse(what, text.as_bytes())
 }
 
-fn chunk_id(bytes: &[u8]) -> Result<ChunkId> {
+pub(super) fn chunk_id(bytes: &[u8]) -> Result<ChunkId> {
     <[u8; 32]>::try_from(bytes)
         .map(ChunkId)
         .map_err(|_| Error::Internal("a chunk id in the metadata is not 32 bytes".into()))
@@ -78,7 +117,7 @@ fn chunk_id(bytes: &[u8]) -> Result<ChunkId> {
 
 /// The chunks of `deltas` whose count goes up (`up`) or down, as arrays for `unnest`: ids,
 /// deltas, bytes.
-fn columns(deltas: &RefDeltas, up: bool) -> (Vec<Vec<u8>>, Vec<i64>, Vec<i64>) {
+pub(super) fn columns(deltas: &RefDeltas, up: bool) -> (Vec<Vec<u8>>, Vec<i64>, Vec<i64>) {
     let some = deltas.iter().filter(|(_, d)| (d.0 > 0) == up && d.0 != 0);
     let (mut ids, mut ds, mut bs) = (Vec::new(), Vec::new(), Vec::new());
     for (id, &(d, b)) in some {
@@ -114,31 +153,34 @@ async fn query_unless(
     tx.query(sql, params).await
 }
 
-/// Adds the references that go up (a row is created for a chunk's first) and takes away
-/// those that go down (their rows must exist: a release of a chunk nothing holds is a bug,
-/// as is a count below 0, which the check constraint refuses). Returns the rows as they are
-/// now: (chunk, refs) and, for the global counts, bytes.
-async fn add_global(tx: &Transaction<'_>, deltas: &RefDeltas) -> Rows {
-    let (ids, ds, bs) = columns(deltas, true);
+/// Adds the references that go up (their rows must exist and not be being deleted: an
+/// upload leased them, or something references them) and takes away those that go down
+/// (their rows must exist: a release of a chunk nothing holds is a bug, as is a count below
+/// 0, which the check constraint refuses); a count that reaches 0 is kept `grace_s` seconds.
+/// Returns the rows as they are now, (chunk, refs, bytes): those that went up, then down.
+async fn add_global(tx: &Transaction<'_>, deltas: &RefDeltas, grace_s: f64) -> Rows {
+    let (ids, ds, _) = columns(deltas, true);
     let mut rows = query_unless(
         ids.is_empty(),
         tx,
-        "INSERT INTO chunks (id, refs, bytes)
-         SELECT * FROM unnest($1::bytea[], $2::bigint[], $3::bigint[])
-         ON CONFLICT (id) DO UPDATE SET refs = chunks.refs + EXCLUDED.refs
-         RETURNING id, refs, bytes",
-        &[&ids, &ds, &bs],
+        "UPDATE chunks SET refs = chunks.refs + d.delta
+         FROM unnest($1::bytea[], $2::bigint[]) AS d (id, delta)
+         WHERE chunks.id = d.id AND chunks.deleting_since IS NULL
+         RETURNING chunks.id, chunks.refs, chunks.bytes",
+        &[&ids, &ds],
     )
     .await?;
     let (ids, ds, _) = columns(deltas, false);
     let down = query_unless(
         ids.is_empty(),
         tx,
-        "UPDATE chunks SET refs = chunks.refs + d.delta
+        "UPDATE chunks SET refs = chunks.refs + d.delta,
+             keep_until = CASE WHEN chunks.refs + d.delta = 0
+                 THEN now() + make_interval(secs => $3) ELSE chunks.keep_until END
          FROM unnest($1::bytea[], $2::bigint[]) AS d (id, delta)
          WHERE chunks.id = d.id
          RETURNING chunks.id, chunks.refs, chunks.bytes",
-        &[&ids, &ds],
+        &[&ids, &ds, &grace_s],
     )
     .await?;
     rows.extend(down);
@@ -172,22 +214,40 @@ async fn add_codebook(tx: &Transaction<'_>, name: &str, deltas: &RefDeltas) -> R
     Ok(rows)
 }
 
-/// Applies `deltas` to the global counts and to `name`'s, deletes the rows that reached 0.
-/// None when a release named a chunk without a row (nothing may then be committed).
+/// Why a commit's counts could not be applied (nothing may then be committed).
+enum Uncounted {
+    /// A reference went up on a chunk with no live row: its lease ran out before the commit.
+    Gone,
+    /// A release named a chunk without a row: a bug.
+    Unheld,
+}
+
+/// Applies `deltas` to the global counts and to `name`'s, deletes `name`'s rows that reached
+/// 0 (the global ones stay for the grace period, `grace_s`).
 async fn count(
     tx: &Transaction<'_>,
     name: &str,
     deltas: &RefDeltas,
-) -> std::result::Result<Option<Counted>, tokio_postgres::Error> {
+    grace_s: f64,
+) -> std::result::Result<std::result::Result<Counted, Uncounted>, tokio_postgres::Error> {
     let delta: HashMap<Vec<u8>, i64> = deltas
         .iter()
         .filter(|(_, d)| d.0 != 0)
         .map(|(id, d)| (id.0.to_vec(), d.0))
         .collect();
-    let global = add_global(tx, deltas).await?;
+    let global = add_global(tx, deltas, grace_s).await?;
+    let ups = delta.values().filter(|&&d| d > 0).count();
+    if global
+        .iter()
+        .filter(|r| delta[&r.get::<_, Vec<u8>>(0)] > 0)
+        .count()
+        != ups
+    {
+        return Ok(Err(Uncounted::Gone));
+    }
     let mine = add_codebook(tx, name, deltas).await?;
     if global.len() != delta.len() || mine.len() != delta.len() {
-        return Ok(None);
+        return Ok(Err(Uncounted::Unheld));
     }
     let mut counted = Counted::default();
     let mut size = HashMap::new();
@@ -215,13 +275,11 @@ async fn count(
     }
     let sql = "DELETE FROM codebook_chunks WHERE codebook = $1 AND refs = 0";
     query_unless(!released, tx, sql, &[&name]).await?;
-    let sql = "DELETE FROM chunks WHERE id = ANY($1) AND refs = 0";
-    query_unless(gone.is_empty(), tx, sql, &[&gone]).await?;
     counted.freed = gone
         .iter()
         .filter_map(|id| <[u8; 32]>::try_from(&id[..]).ok().map(ChunkId))
         .collect();
-    Ok(Some(counted))
+    Ok(Ok(counted))
 }
 
 /// Writes `change`'s entries and keys for codebook `name`: the removed first, so a key an
@@ -253,42 +311,110 @@ pub(super) async fn write_entries(
     Ok(())
 }
 
-/// Stores `record` as its codebook's row (created if new), counting one more version.
+/// Stores `record` as its codebook's row (created if new).
 pub(super) async fn put_record(
     tx: &Transaction<'_>,
     record: &CodebookRecord,
 ) -> std::result::Result<(), tokio_postgres::Error> {
-    let text = String::from_utf8(json(record)).expect("JSON is UTF-8");
     tx.execute(
         "INSERT INTO codebooks (name, record) VALUES ($1, $2::text::jsonb)
-         ON CONFLICT (name) DO UPDATE SET record = EXCLUDED.record, version = codebooks.version + 1",
-        &[&record.name, &text],
+         ON CONFLICT (name) DO UPDATE SET record = EXCLUDED.record",
+        &[&record.name, &record_text(record)],
     )
     .await?;
+    Ok(())
+}
+
+fn record_text(record: &CodebookRecord) -> String {
+    String::from_utf8(json(record)).expect("JSON is UTF-8")
+}
+
+/// Moves codebook `rec.name`'s row to the version after `rec.version` (a new codebook's row
+/// is created, at version 0). None when the row is not at `rec.version` (another server
+/// committed first, or created it first): the commit must not happen.
+async fn advance(
+    tx: &Transaction<'_>,
+    rec: &CodebookRecord,
+) -> std::result::Result<Option<Version>, tokio_postgres::Error> {
+    let row = match rec.version {
+        None => {
+            tx.query_opt(
+                "INSERT INTO codebooks (name, record) VALUES ($1, $2::text::jsonb)
+                 ON CONFLICT (name) DO NOTHING RETURNING incarnation, version",
+                &[&rec.name, &record_text(rec)],
+            )
+            .await?
+        }
+        Some(v) => {
+            tx.query_opt(
+                "UPDATE codebooks SET version = version + 1
+                 WHERE name = $1 AND incarnation = $2 AND version = $3
+                 RETURNING incarnation, version",
+                &[&rec.name, &v.incarnation, &v.commits],
+            )
+            .await?
+        }
+    };
+    Ok(row.map(|r| Version {
+        incarnation: r.get(0),
+        commits: r.get(1),
+    }))
+}
+
+/// Versions whose removals are kept in `removed_entries` (a server further behind loads the
+/// codebook whole); pruned every `PRUNE_EVERY` versions.
+const KEEP_REMOVALS: i64 = 1000;
+const PRUNE_EVERY: i64 = 100;
+
+/// Logs the seqs `change` removes under `version`, and prunes the log now and then.
+async fn log_removals(
+    tx: &Transaction<'_>,
+    name: &str,
+    version: Version,
+    change: &Change,
+) -> std::result::Result<(), tokio_postgres::Error> {
+    let removed: Vec<i64> = change.removed.iter().map(|r| r.0 as i64).collect();
+    let sql = "INSERT INTO removed_entries (codebook, version, seq)
+               SELECT $1, $2, unnest($3::bigint[])";
+    query_unless(
+        removed.is_empty(),
+        tx,
+        sql,
+        &[&name, &version.commits, &removed],
+    )
+    .await?;
+    if version.commits % PRUNE_EVERY == 0 && version.commits > KEEP_REMOVALS {
+        let from = version.commits - KEEP_REMOVALS;
+        tx.execute(
+            "DELETE FROM removed_entries WHERE codebook = $1 AND version <= $2",
+            &[&name, &from],
+        )
+        .await?;
+        tx.execute(
+            "UPDATE codebooks SET removals_from = $2 WHERE name = $1",
+            &[&name, &from],
+        )
+        .await?;
+    }
     Ok(())
 }
 
 impl Metadata for PgMetadata {
     fn codebooks(&self) -> Result<Vec<CodebookRecord>> {
         let rows = self.pg.run("reading the codebooks", |c| async move {
-            c.query("SELECT record::text FROM codebooks ORDER BY name", &[])
-                .await
+            let sql = format!("SELECT {RECORD} FROM codebooks ORDER BY name");
+            c.query(&sql, &[]).await
         })?;
-        rows.iter()
-            .map(|r| parse("codebook record", r.get(0)))
-            .collect()
+        rows.iter().map(record_of).collect()
     }
 
     fn codebook(&self, name: &str) -> Result<Option<CodebookRecord>> {
         let name = name.to_string();
         let row = self.pg.run("reading a codebook", move |c| async move {
-            c.query_opt(
-                "SELECT record::text FROM codebooks WHERE name = $1",
-                &[&name],
-            )
-            .await
+            let sql = format!("SELECT {RECORD} FROM codebooks WHERE name = $1");
+            c.query_opt(&sql, &[&name]).await
         })?;
-        row.map(|r| parse("codebook record", r.get(0))).transpose()
+        row.as_ref().map(record_of).transpose()
     }
 
     fn entries(&self, name: &str) -> Result<Vec<EntryRecord>> {
@@ -344,7 +470,7 @@ impl Metadata for PgMetadata {
         let row = self
             .pg
             .run("reading a chunk's references", move |c| async move {
-                c.query_opt("SELECT 1 FROM chunks WHERE id = $1", &[&id])
+                c.query_opt("SELECT 1 FROM chunks WHERE id = $1 AND refs > 0", &[&id])
                     .await
             })?;
         Ok(row.is_some())
@@ -354,31 +480,48 @@ impl Metadata for PgMetadata {
         let rows = self
             .pg
             .run("listing the referenced chunks", |c| async move {
-                c.query("SELECT id FROM chunks", &[]).await
+                c.query("SELECT id FROM chunks WHERE refs > 0", &[]).await
             })?;
         rows.iter().map(|r| chunk_id(r.get(0))).collect()
+    }
+
+    fn shared(&self) -> Option<&dyn crate::codebook::metadata::Shared> {
+        Some(self)
     }
 
     fn commit(&self, record: &mut CodebookRecord, change: Change) -> Result<Committed> {
         let _one = self.one_at_a_time();
         let rec = record.clone();
+        let grace_s = self.grace.as_secs_f64();
         let done = self
             .pg
             .run("committing a change", move |mut c| async move {
                 let tx = c.transaction().await?;
-                // Entries and references refer to the codebook's row, which its creation (a
-                // commit with no other change) wrote; the record goes last, with its stored bytes.
+                // The codebook's row first: it orders commits to one codebook, and a commit
+                // computed on an older version stops here. Entries and references refer to
+                // it; the record goes last, with its stored bytes. A refusal rolls back as
+                // `tx` drops.
+                let Some(version) = advance(&tx, &rec).await? else {
+                    return Ok(Err(Refused::Stale));
+                };
                 write_entries(&tx, &rec.name, &change).await?;
-                let Some(counted) = count(&tx, &rec.name, &change.refs).await? else {
-                    return Ok(None); // rolled back as `tx` drops
+                log_removals(&tx, &rec.name, version, &change).await?;
+                let counted = match count(&tx, &rec.name, &change.refs, grace_s).await? {
+                    Ok(counted) => counted,
+                    Err(u) => return Ok(Err(Refused::Uncounted(u))),
                 };
                 let mut rec = rec;
                 rec.stored_bytes = (rec.stored_bytes as i64 + counted.stored_delta).max(0) as u64;
-                put_record(&tx, &rec).await?;
-                Ok(Some(tx.commit().await.map(|()| (rec, counted))))
+                rec.version = Some(version);
+                tx.execute(
+                    "UPDATE codebooks SET record = $2::text::jsonb WHERE name = $1",
+                    &[&rec.name, &record_text(&rec)],
+                )
+                .await?;
+                Ok(Ok(tx.commit().await.map(|()| (rec, counted))))
             })?;
         let (rec, counted) = done
-            .ok_or_else(unheld)?
+            .map_err(|r| r.error(&record.name))?
             .map_err(|e| uncertain("a commit", e))?;
         *record = rec;
         Ok(Committed {
@@ -390,6 +533,7 @@ impl Metadata for PgMetadata {
     fn delete_codebook(&self, name: &str) -> Result<Committed> {
         let _one = self.one_at_a_time();
         let name = name.to_string();
+        let grace_s = self.grace.as_secs_f64();
         let freed = self
             .pg
             .run("deleting a codebook", move |mut c| async move {
@@ -407,7 +551,7 @@ impl Metadata for PgMetadata {
                         deltas.insert(ChunkId(id), (-refs, 0));
                     }
                 }
-                let Some(counted) = count(&tx, &name, &deltas).await? else {
+                let Ok(counted) = count(&tx, &name, &deltas, grace_s).await? else {
                     return Ok(None);
                 };
                 tx.execute("DELETE FROM codebooks WHERE name = $1", &[&name])
@@ -430,6 +574,26 @@ fn uncertain(what: &str, e: tokio_postgres::Error) -> Error {
     Error::CommitUncertain(format!(
         "PostgreSQL: {what} may or may not have been committed: {e}"
     ))
+}
+
+/// Why a commit was not made (and nothing changed).
+enum Refused {
+    Stale,
+    Uncounted(Uncounted),
+}
+
+impl Refused {
+    fn error(self, name: &str) -> Error {
+        match self {
+            Refused::Stale => Error::Stale(format!(
+                "codebook `{name}` changed on another server since this one read it"
+            )),
+            Refused::Uncounted(Uncounted::Gone) => Error::ChunksUnavailable(
+                "a chunk of this upload was deleted before its commit: the upload took longer than --chunk-grace-s, and its lease on the chunk ran out. Send it again".into(),
+            ),
+            Refused::Uncounted(Uncounted::Unheld) => unheld(),
+        }
+    }
 }
 
 /// A commit released a reference the metadata does not hold: a bug, and nothing was committed.

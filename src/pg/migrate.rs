@@ -9,11 +9,18 @@ use crate::codebook::{Error, Result};
 use crate::store::StoreError;
 
 /// (version, file, SQL), in order.
-const MIGRATIONS: &[(i32, &str, &str)] = &[(
-    1,
-    "0001-initial.sql",
-    include_str!("../../migrations/postgres/0001-initial.sql"),
-)];
+const MIGRATIONS: &[(i32, &str, &str)] = &[
+    (
+        1,
+        "0001-initial.sql",
+        include_str!("../../migrations/postgres/0001-initial.sql"),
+    ),
+    (
+        2,
+        "0002-replicas.sql",
+        include_str!("../../migrations/postgres/0002-replicas.sql"),
+    ),
+];
 
 /// The advisory lock key of "migrating" (ASCII "cmmi").
 const MIGRATE_LOCK: i64 = 0x636d_6d69;

@@ -8,17 +8,23 @@
 //!   back. An unreachable server, or one shutting down or refusing connections, is
 //!   `Error::MetadataUnavailable` (503 `metadata_unavailable`); any other database error is a
 //!   bug here (500).
-//! - At open: the migrations are applied (`migrate.rs`), the chunk location is checked as for
-//!   an index (`meta` row `chunks`), and the server takes a session advisory lock so a second
-//!   server on the same database refuses to start: several replicas need their leverage state
-//!   kept as a cache of the database's, which is not built yet.
+//! - At open: the migrations are applied (`migrate.rs`) and the chunk location is checked as
+//!   for an index (`meta` row `chunks`).
+//! - Several servers (replicas) may share one database when the chunks are in a bucket: each
+//!   keeps its codebooks in memory as caches of a version and catches up before it answers
+//!   (`replica.rs`), commits to one codebook apply in one order (`metadata.rs`), and chunks
+//!   outlive their last reference by a grace period, with leases for uploads (`leases.rs`).
+//!   With chunks in a server's own files the database is that server's alone: it takes a
+//!   session advisory lock, so a second server on the database refuses to start.
 //!
 //! This module may use `codebook` (its records and the `Metadata` trait it implements) and
 //! `store` (the runtime); nothing below it knows it exists.
 
 mod import;
+mod leases;
 mod metadata;
 mod migrate;
+mod replica;
 
 use std::future::Future;
 use std::sync::{Arc, Mutex};
@@ -192,7 +198,7 @@ impl Pg {
             .map_err(|e| self.error("taking the server lock", e))?;
         if !got {
             return Err(Error::InvalidConfig(format!(
-                "another codemerge server uses the metadata at {}; several servers on one database are not supported yet",
+                "another codemerge server uses the metadata at {}, and this one's chunks are its own files; servers that share a database keep their chunks in a bucket (--chunks s3://BUCKET/PREFIX)",
                 self.url
             )));
         }
@@ -215,18 +221,45 @@ fn redact(url: &str) -> String {
 }
 
 /// Opens the metadata at `url`: connects, applies pending migrations, checks that the chunks
-/// are `chunks` (`files` or a bucket's URL; a new database only on an `empty` chunk store) and
-/// takes the server lock.
+/// are `chunks` (`files` or a bucket's URL; a new database only on an `empty` chunk store) and,
+/// for chunks in files, takes the server lock. `grace`: how long chunks outlive their last
+/// reference (see `leases.rs`).
 pub fn open(
     url: &str,
     chunks: &str,
     empty: &dyn Fn() -> std::result::Result<bool, crate::store::StoreError>,
+    grace: Duration,
+    data_dir: &std::path::Path,
 ) -> Result<PgMetadata> {
     let pg = Pg::new(url)?;
     migrate::apply(&pg)?;
     migrate::check_chunk_location(&pg, chunks, empty)?;
-    pg.lock_server()?;
-    Ok(PgMetadata::new(pg))
+    let alone = chunks == "files";
+    if alone {
+        pg.lock_server()?;
+    }
+    let metadata = PgMetadata::new(pg, grace, alone, holder_id(data_dir)?);
+    metadata.drop_own_leases()?;
+    Ok(metadata)
+}
+
+/// This server's id among those sharing the database: random, made once and kept in its
+/// data directory (`server-id`), so a restart on the directory is the same server.
+fn holder_id(data_dir: &std::path::Path) -> Result<String> {
+    let path = data_dir.join("server-id");
+    let io = |e: std::io::Error| Error::Internal(format!("{}: {e}", path.display()));
+    match std::fs::read_to_string(&path) {
+        Ok(id) if !id.trim().is_empty() => return Ok(id.trim().to_string()),
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(io(e)),
+    }
+    // Lost, it is made anew: the old one's leases then run out by their time.
+    let id = format!("{:016x}", rand::random::<u64>());
+    std::fs::create_dir_all(data_dir)
+        .and_then(|()| std::fs::write(&path, &id))
+        .map_err(io)?;
+    Ok(id)
 }
 
 /// [`open`] for a move into the database, which must hold no codebook yet.
@@ -245,7 +278,7 @@ fn open_empty(url: &str, chunks: &str) -> Result<PgMetadata> {
     // The chunks it will reference are there already: they were moved with this index.
     migrate::check_chunk_location(&pg, chunks, &|| Ok(true))?;
     pg.lock_server()?;
-    Ok(PgMetadata::new(pg))
+    Ok(PgMetadata::new(pg, Duration::ZERO, true, "move".into()))
 }
 
 #[cfg(test)]

@@ -220,6 +220,9 @@ pub struct Storage {
     pub chunks: Option<Bucket>,
     /// Bound of the local chunk cache in front of a bucket.
     pub chunk_cache_bytes: u64,
+    /// With the metadata in a database: seconds a chunk outlives its last reference (see
+    /// `crate::pg`).
+    pub chunk_grace_s: u64,
 }
 
 impl Storage {
@@ -230,6 +233,7 @@ impl Storage {
             metadata: None,
             chunks: None,
             chunk_cache_bytes: 0,
+            chunk_grace_s: 0,
         }
     }
 

@@ -197,11 +197,15 @@ async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start_with(dir.path(), &["--metadata", &pg.url()]);
     create(&c, &s, "car", json!({"fingerprint_dim": 3})).await;
-    let versions = sql(&pg, "SELECT version, name FROM schema_migrations").await;
-    assert_eq!(versions.len(), 1);
+    let versions = sql(
+        &pg,
+        "SELECT version, name FROM schema_migrations ORDER BY version",
+    )
+    .await;
+    let versions: Vec<(i32, &str)> = versions.iter().map(|r| (r.get(0), r.get(1))).collect();
     assert_eq!(
-        (versions[0].get::<_, i32>(0), versions[0].get::<_, &str>(1)),
-        (1, "0001-initial.sql")
+        versions,
+        [(1, "0001-initial.sql"), (2, "0002-replicas.sql")]
     );
 
     let other = tempfile::tempdir().unwrap();
@@ -228,7 +232,7 @@ async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_
         sql(&pg, "SELECT version FROM schema_migrations")
             .await
             .len(),
-        1
+        2
     );
     s.stop();
 

@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use super::schema::check_or_fix;
-use super::CheckpointIngest;
+use super::{CheckpointIngest, ChunkSink};
 use crate::codebook::chunks::load_json_chunk;
 use crate::codebook::metadata::{release, Change};
 use crate::codebook::records::{json, Manifest};
@@ -39,33 +39,45 @@ impl BaseUpload {
         let (manifest, mut sink) = self.ingest.finish()?;
         // Durable before the lock, as for an entry (`EntryUpload::finish`).
         sink.publish()?;
-        let mut state = self.svc.writer(&self.cb)?;
-        let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
-        let manifest_id = sink.put_chunk(&json(&manifest))?;
-        let mut record = state.record.clone();
-        let mut change = Change::default();
-        if let Some(fix) = &schema {
-            fix.record(&mut record, &mut change.refs);
-        }
-        sink.reference(&mut change.refs, &manifest.chunk_set(manifest_id));
-        // Release the previous base's references.
-        let created = record.base.is_none();
-        if let Some(old) = record.base {
-            let old_manifest: Manifest = load_json_chunk(self.svc.chunks(), &old, "manifest")?;
-            release(&mut change.refs, &old_manifest.chunk_set(old));
-        }
-        record.base = Some(manifest_id);
-        record.base_logical_bytes = manifest.logical_bytes();
-        let committed = sink.commit(&mut record, change);
-        state.note_failed(&committed);
-        let (new_bytes, freed) = committed?;
-        state.record = record;
-        if let Some(fix) = schema {
-            fix.apply(&mut state);
-        }
-        drop(state);
-        drop(freed);
+        let (svc, cb) = (&self.svc, &self.cb);
+        let (created, new_bytes) = svc.retry_stale(|| commit(svc, cb, &manifest, &mut sink))?;
         sink.read_back();
         Ok((created, manifest.logical_bytes(), new_bytes))
     }
+}
+
+/// Commits `manifest` as the codebook's base under its lock, releasing the previous one's
+/// references: whether it had none before, and the bytes stored for the first time.
+fn commit(
+    svc: &Service,
+    cb: &Codebook,
+    manifest: &Manifest,
+    sink: &mut ChunkSink,
+) -> Result<(bool, u64)> {
+    let mut state = svc.writer(cb)?;
+    let schema = check_or_fix(state.schema.as_deref(), manifest, sink)?;
+    let manifest_id = sink.put_chunk(&json(manifest))?;
+    let mut record = state.record.clone();
+    let mut change = Change::default();
+    if let Some(fix) = &schema {
+        fix.record(&mut record, &mut change.refs);
+    }
+    sink.reference(&mut change.refs, &manifest.chunk_set(manifest_id));
+    let created = record.base.is_none();
+    if let Some(old) = record.base {
+        let old_manifest: Manifest = load_json_chunk(svc.chunks(), &old, "manifest")?;
+        release(&mut change.refs, &old_manifest.chunk_set(old));
+    }
+    record.base = Some(manifest_id);
+    record.base_logical_bytes = manifest.logical_bytes();
+    let committed = sink.commit(&mut record, change);
+    state.note_failed(&committed);
+    let (new_bytes, freed) = committed?;
+    state.record = record;
+    if let Some(fix) = schema {
+        fix.apply(&mut state);
+    }
+    drop(state);
+    drop(freed);
+    Ok((created, new_bytes))
 }

@@ -145,20 +145,55 @@ impl EntryUpload {
         // uploads to one codebook overlap their fsyncs; they stay pinned (and unreferenced, so
         // a crash leaves them to the sweep at open) until the commit.
         sink.publish()?;
-        // Everything that needs the codebook's current state happens under its lock, so the
-        // parent cannot vanish and seqs come out in order.
-        let (svc, name) = (&self.svc, self.cb.name.as_str());
-        let mut state = svc.write_resident(&self.cb)?;
-        let z = fingerprint(&state, name, vector)?;
-        let manifest = match &self.parent {
-            None => uploaded,
-            Some(p) => inherit(&mut sink, uploaded, &parent_manifest(svc, &state, p)?)?,
+        let ready = Ready {
+            svc: &self.svc,
+            cb: &self.cb,
+            vector,
+            uploaded,
+            metadata: self.metadata.unwrap_or_else(|| serde_json::json!({})),
+            parent: self.parent,
+            key: self.key,
         };
-        let schema = check_or_fix(state.schema.as_deref(), &manifest, &mut sink)?;
+        // Another server's commit to the codebook meanwhile makes ours stale: run it again on
+        // the state caught up.
+        let (result, fresh) = self.svc.retry_stale(|| ready.commit(&mut sink))?;
+        if fresh {
+            sink.read_back();
+        }
+        Ok((result, fresh))
+    }
+}
+
+/// An upload whose parts all arrived and whose chunks are durable: what its commit needs.
+struct Ready<'a> {
+    svc: &'a Arc<Service>,
+    cb: &'a Codebook,
+    vector: FingerprintPart,
+    uploaded: Manifest,
+    metadata: serde_json::Value,
+    parent: Option<Parent>,
+    key: Option<String>,
+}
+
+impl Ready<'_> {
+    /// Everything that needs the codebook's current state, under its lock (so the parent
+    /// cannot vanish and seqs come out in order): `(result, true)` for a new entry.
+    fn commit(&self, sink: &mut ChunkSink) -> Result<(UploadResult, bool)> {
+        let (svc, name) = (self.svc, self.cb.name.as_str());
+        let mut state = svc.write_resident(self.cb)?;
+        let z = fingerprint(&state, name, &self.vector)?;
+        let manifest = match &self.parent {
+            None => self.uploaded.clone(),
+            Some(p) => inherit(
+                sink,
+                self.uploaded.clone(),
+                &parent_manifest(svc, &state, p)?,
+            )?,
+        };
+        let schema = check_or_fix(state.schema.as_deref(), &manifest, sink)?;
         let manifest_id = sink.put_chunk(&json(&manifest))?;
-        let metadata = self.metadata.unwrap_or_else(|| serde_json::json!({}));
         let z_bytes = f32s_to_le(&z);
-        let digest = content_digest(&z_bytes, manifest_id, &metadata);
+        let digest = content_digest(&z_bytes, manifest_id, &self.metadata);
         if let Some(key) = &self.key {
             if let Some(entry) = replayed(svc.metadata(), &state, name, key, &digest)? {
                 let (stored_bytes, evicted) = (0, Vec::new());
@@ -175,11 +210,11 @@ impl EntryUpload {
         let entry = EntryRecord {
             seq,
             created_at: time::now_rfc3339(),
-            metadata,
+            metadata: self.metadata.clone(),
             logical_bytes: manifest.logical_bytes(),
             manifest: manifest_id,
             chunks: manifest.chunk_set(manifest_id),
-            key: self.key,
+            key: self.key.clone(),
         };
         let mut change = Change::default();
         sink.reference(&mut change.refs, &entry.chunks);
@@ -200,11 +235,10 @@ impl EntryUpload {
             record,
             schema,
         };
-        let (result, freed) = new.commit(&mut state, &mut sink)?;
+        let (result, freed) = new.commit(&mut state, sink)?;
         // Published as the lock goes; the evicted entries' files are deleted after it.
         drop(state);
         drop(freed);
-        sink.read_back();
         Ok((result, true))
     }
 }
@@ -250,11 +284,11 @@ impl NewEntry {
 
 /// The entry's fingerprint: the one sent, or the features projected by the codebook; of the
 /// codebook's `fingerprint_dim`.
-fn fingerprint(state: &State, name: &str, vector: FingerprintPart) -> Result<Vec<f32>> {
+fn fingerprint(state: &State, name: &str, vector: &FingerprintPart) -> Result<Vec<f32>> {
     let z = match vector {
-        FingerprintPart::Fingerprint(z) => z,
+        FingerprintPart::Fingerprint(z) => z.clone(),
         FingerprintPart::Features(f) => match &state.projection {
-            Some(p) => p.project(&f).map_err(|e| Error::InvalidFingerprint(e.to_string()))?,
+            Some(p) => p.project(f).map_err(|e| Error::InvalidFingerprint(e.to_string()))?,
             None => {
                 return Err(Error::InvalidUpload(format!(
                     "codebook `{name}` has no feature_dim, so it cannot project features; send a `fingerprint` part instead"
@@ -362,7 +396,17 @@ fn replayed(
             kr.seq
         )));
     }
-    Ok(Some(EntryView::of(state.entry(kr.seq)?)))
+    match state.entry(kr.seq) {
+        Ok(entry) => Ok(Some(EntryView::of(entry))),
+        // Another server committed it since this copy caught up: catch up and look again.
+        Err(Error::EntryNotFound { .. }) if metadata.shared().is_some() => {
+            Err(Error::Stale(format!(
+                "idempotency key `{key}` names entry {}, which this server has not seen yet",
+                kr.seq
+            )))
+        }
+        Err(e) => Err(e),
+    }
 }
 
 /// With the new entry `seq` counted, the entries over the codebook's capacity (the oldest, or

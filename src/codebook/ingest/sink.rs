@@ -80,6 +80,10 @@ pub struct ChunkSink {
     /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
     /// reader only carries a message, and a full disk (507) must not turn into a 422.
     failed: Option<Error>,
+    /// The metadata could not be reached to lease a chunk: nothing more is written, the rest
+    /// of the body is read (so the client gets the answer, not a broken pipe) and the error is
+    /// the upload's at [`ChunkSink::publish`].
+    unleased: Option<Error>,
 }
 
 impl ChunkSink {
@@ -100,6 +104,7 @@ impl ChunkSink {
             writing: None,
             spare: ChunkBuf::default(),
             failed: None,
+            unleased: None,
         }
     }
 
@@ -145,6 +150,18 @@ impl ChunkSink {
         if self.chunk_sizes.contains_key(&id) {
             return Ok(false);
         }
+        if self.unleased.is_some() {
+            return Ok(false);
+        }
+        // Before the store is asked whether it has the chunk: what it answers holds until the
+        // commit.
+        match self.svc.lease(&id, len as u64) {
+            Err(e @ Error::MetadataUnavailable(_)) => {
+                self.unleased = Some(e);
+                return Ok(false);
+            }
+            leased => leased?,
+        }
         self.svc.ensure_room_for(&id, len as u64)?;
         self.pins.add(id);
         self.chunk_sizes.insert(id, len as u64);
@@ -183,6 +200,9 @@ impl ChunkSink {
     /// Makes every chunk written so far durable and visible: called right before the commit
     /// that references them.
     pub fn publish(&mut self) -> Result<()> {
+        if let Some(e) = self.unleased.take() {
+            return Err(e);
+        }
         self.wait_for_write()?;
         let staged = std::mem::take(&mut self.staged);
         let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
@@ -276,6 +296,9 @@ impl Drop for ChunkSink {
         let _ = self.wait_for_write();
         let staged = std::mem::take(&mut self.staged);
         self.svc.chunks().discard(staged);
+        // Committed, references hold them now; if not, they are garbage.
+        let leased: Vec<ChunkId> = self.chunk_sizes.keys().copied().collect();
+        self.svc.end_leases(&leased);
     }
 }
 

@@ -9,7 +9,10 @@
 //! (`records` names the keys); an engine on a database keeps the same records as tables.
 //!
 //! Callers hold the codebook's writer lock for a change to that codebook, so an engine only
-//! has to make changes of different codebooks agree on the chunk counts they share.
+//! has to make changes of different codebooks agree on the chunk counts they share. An engine
+//! that other servers write too ([`Shared`]) also refuses a commit computed on a version of
+//! the codebook that is no longer the newest ([`super::Error::Stale`]): the caller catches up and
+//! computes it again.
 
 mod kv;
 
@@ -17,9 +20,10 @@ use std::collections::BTreeMap;
 
 pub use kv::KvMetadata;
 
+pub use super::records::Version;
 use super::records::{CodebookRecord, EntryRecord};
 use super::Result;
-use crate::store::ChunkId;
+use crate::store::{ChunkId, StoreError};
 
 /// Reference-count changes of one commit, per chunk: (delta, chunk bytes). The bytes matter
 /// for a chunk referenced for the first time; for one already referenced the engine keeps
@@ -78,6 +82,10 @@ pub struct KeyUse {
 }
 
 pub trait Metadata: Send + Sync + 'static {
+    /// The engine's side for several servers, when it has one.
+    fn shared(&self) -> Option<&dyn Shared> {
+        None
+    }
     /// Every codebook's record.
     fn codebooks(&self) -> Result<Vec<CodebookRecord>>;
     /// Codebook `name`'s record, if it exists.
@@ -93,9 +101,66 @@ pub trait Metadata: Send + Sync + 'static {
     /// Every chunk something references.
     fn referenced_chunks(&self) -> Result<Vec<ChunkId>>;
     /// Applies `change` and stores `record` as codebook `record.name`'s record, atomically and
-    /// durably; `record.stored_bytes` is updated by the reference changes first.
+    /// durably; `record.stored_bytes` is updated by the reference changes first. A [`Shared`]
+    /// engine commits only onto `record.version` (None: a new codebook) and sets it to the
+    /// version made; else `Error::Stale`, and nothing changed.
     fn commit(&self, record: &mut CodebookRecord, change: Change) -> Result<Committed>;
     /// Deletes codebook `name` with its entries, fingerprints and keys, releasing every
     /// reference it holds, atomically and durably.
     fn delete_codebook(&self, name: &str) -> Result<Committed>;
+}
+
+/// A codebook as a [`Shared`] engine has it at one version, read in one transaction.
+pub struct Loaded {
+    pub record: CodebookRecord,
+    pub version: Version,
+    pub entries: Vec<EntryRecord>,
+}
+
+/// What a server whose copy of a codebook is at an older version applies to catch up.
+pub enum CatchUp {
+    /// The codebook is gone.
+    Gone,
+    /// Too far behind (the log of removals was pruned) or a new incarnation: load it whole.
+    Reload,
+    /// The newest `record` and `version`, the entries added since (seq ascending, with their
+    /// fingerprints) and the seqs removed since.
+    Apply {
+        record: Box<CodebookRecord>,
+        version: Version,
+        added: Vec<(EntryRecord, Vec<f32>)>,
+        removed: Vec<u64>,
+    },
+}
+
+/// An engine that several servers may share (PostgreSQL): each server's codebooks in memory
+/// are caches of a version of it, and chunks outlive their last reference by a grace period
+/// so that another server's reads and uploads never lose one (see `crate::pg`).
+pub trait Shared: Send + Sync {
+    /// Whether other servers may be writing (false for a server that holds the database alone).
+    fn others(&self) -> bool;
+    /// How long a chunk no reference holds is kept (and an upload's lease on one lasts).
+    fn grace(&self) -> std::time::Duration;
+    /// Codebook `name`'s current version, if it exists: one cheap query.
+    fn version(&self, name: &str) -> Result<Option<Version>>;
+    /// Every codebook's name and version.
+    fn versions(&self) -> Result<Vec<(String, Version)>>;
+    /// Codebook `name` whole, at one version.
+    fn load(&self, name: &str) -> Result<Option<Loaded>>;
+    /// What to apply to a copy of codebook `name` at version `from` whose next seq is
+    /// `next_seq`, to bring it to the newest.
+    fn catch_up(&self, name: &str, from: Version, next_seq: u64) -> Result<CatchUp>;
+    /// Leases chunks an upload is about to write or find stored (with their bytes) for the
+    /// grace period: no sweep deletes them meanwhile, and the commit that references them
+    /// needs their rows. Waits while a sweep is deleting one.
+    fn lease(&self, chunks: &[(ChunkId, u64)]) -> Result<()>;
+    /// Ends one lease of this server's on each of `chunks` (its upload committed or failed).
+    fn end_leases(&self, chunks: &[ChunkId]) -> Result<()>;
+    /// Deletes the chunks whose grace ran out, except those `keep` names (pinned by this
+    /// server), with `remove` (the chunk store's delete); returns how many went.
+    fn sweep(
+        &self,
+        keep: &dyn Fn(&ChunkId) -> bool,
+        remove: &dyn Fn(&ChunkId) -> std::result::Result<(), StoreError>,
+    ) -> Result<usize>;
 }

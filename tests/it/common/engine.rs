@@ -46,8 +46,11 @@ impl Engine {
             }
             Engine::PgS3(pg, s3) => {
                 let (chunks, metadata) = (format!("s3://{BUCKET}/{PREFIX}"), pg.url());
+                // No grace: freed chunks go at once, as on the other engine sets (the replica
+                // tests set one).
                 let args: Vec<&str> = ["--chunks", &chunks, "--metadata", &metadata]
                     .into_iter()
+                    .chain(["--chunk-grace-s", "0"])
                     .chain(extra.iter().copied())
                     .collect();
                 Server::start_env(data_dir, &args, &s3.env())

@@ -1,0 +1,209 @@
+//! Codebooks as caches of a metadata that other servers share (`metadata::Shared`).
+//!
+//! Each codebook in memory is a copy of one version. Before a request uses it, one cheap
+//! query compares that version with the database's ([`Service::codebook`]); a copy that is
+//! behind catches up under its writer's lock by applying what changed (entries added and
+//! removed since, the new record), never by a rebuild: the leverage engine takes the new rows
+//! in as it does a local upload's. So a request answered by this server sees every write
+//! another server acknowledged before the request arrived (read-your-writes across servers).
+//! A codebook this server has not seen is loaded; one that is gone is dropped.
+//!
+//! Writers catch up first, then compute their change; the commit is refused if another
+//! server committed meanwhile (`Error::Stale`), and [`Service::retry_stale`] runs the change
+//! again on the caught-up state. Seqs, capacity and evictions are therefore decided on the
+//! newest state, one commit after another.
+//!
+//! Chunks that no reference holds are deleted by the sweep ([`Service::sweep_shared`]), run
+//! by a thread of every server after the grace period (see `crate::pg`'s leases); chunks
+//! this server has pinned are left for a later sweep.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::metadata::{CatchUp, Shared};
+use super::{Codebook, Error, Result, Service, Writer};
+
+/// Rounds a change computed on a stale copy is run again before the client gets a 503.
+const STALE_ROUNDS: usize = 20;
+
+impl Service {
+    /// The shared engine, if other servers may be writing to it.
+    fn others(&self) -> Option<&dyn Shared> {
+        self.metadata.shared().filter(|s| s.others())
+    }
+
+    /// Codebook `name` as of the metadata's newest version: `known` (this server's copy) when
+    /// it is current or after it caught up, loaded when this server had none.
+    pub(super) fn current(
+        &self,
+        name: &str,
+        known: Option<Arc<Codebook>>,
+    ) -> Result<Arc<Codebook>> {
+        let Some(shared) = self.others() else {
+            return known.ok_or_else(|| Error::CodebookNotFound(name.to_string()));
+        };
+        let version = shared.version(name)?;
+        match (known, version) {
+            (None, None) => Err(Error::CodebookNotFound(name.to_string())),
+            (Some(cb), None) => {
+                self.drop_codebook(&cb);
+                Err(Error::CodebookNotFound(name.to_string()))
+            }
+            (Some(cb), Some(v)) if cb.read().record.version == Some(v) => Ok(cb),
+            (Some(cb), Some(_)) => match self.writer(&cb).map(drop) {
+                Ok(()) => Ok(cb),
+                // Deleted, and created again since: a new incarnation.
+                Err(Error::CodebookNotFound(_)) => {
+                    self.forget(&cb);
+                    self.load_codebook(name)
+                }
+                Err(e) => Err(e),
+            },
+            (None, Some(_)) => self.load_codebook(name),
+        }
+    }
+
+    /// Brings the writer's copy to the newest version, if another server moved it on. A
+    /// codebook gone from the metadata is cleared (its map entry goes at the next lookup: the
+    /// map's lock is never taken under a writer's).
+    pub(super) fn catch_up_if_behind(&self, w: &mut Writer<'_>) -> Result<()> {
+        let Some(shared) = self.others() else {
+            return Ok(());
+        };
+        let name = w.record.name.clone();
+        let Some(from) = w.record.version else {
+            return self.reread(w);
+        };
+        if shared.version(&name)? == Some(from) {
+            return Ok(());
+        }
+        match shared.catch_up(&name, from, w.record.next_seq)? {
+            CatchUp::Gone => {
+                w.clear();
+                Err(Error::CodebookNotFound(name))
+            }
+            CatchUp::Reload => self.reread(w),
+            CatchUp::Apply {
+                record,
+                added,
+                removed,
+                ..
+            } => w.apply(self.chunks(), *record, added, &removed),
+        }
+    }
+
+    /// Loads codebook `name` (created by another server) into the map, unless a request
+    /// loaded it meanwhile.
+    fn load_codebook(&self, name: &str) -> Result<Arc<Codebook>> {
+        let state = self
+            .load_state(name)?
+            .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
+        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+        let cb = map
+            .entry(name.to_string())
+            .or_insert_with(|| Codebook::new(state));
+        Ok(cb.clone())
+    }
+
+    /// Drops this server's copy of a codebook another server deleted.
+    fn drop_codebook(&self, cb: &Arc<Codebook>) {
+        if let Ok(mut w) = cb.write() {
+            w.clear();
+        }
+        self.forget(cb);
+    }
+
+    /// Takes `cb` out of the map, unless another copy replaced it there.
+    fn forget(&self, cb: &Arc<Codebook>) {
+        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+        if map.get(&cb.name).is_some_and(|c| Arc::ptr_eq(c, cb)) {
+            map.remove(&cb.name);
+        }
+    }
+
+    /// Brings the map to the metadata's list of codebooks (for a listing): loads the new,
+    /// drops the gone, catches up the rest.
+    pub(super) fn sync_codebooks(&self) -> Result<()> {
+        let Some(shared) = self.others() else {
+            return Ok(());
+        };
+        let versions = shared.versions()?;
+        let known: Vec<Arc<Codebook>> = {
+            let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+            map.values().cloned().collect()
+        };
+        for cb in &known {
+            if !versions.iter().any(|(name, _)| *name == cb.name) {
+                self.drop_codebook(cb);
+            }
+        }
+        for (name, version) in versions {
+            let cb = self
+                .codebooks
+                .read()
+                .unwrap_or_else(|p| p.into_inner())
+                .get(&name)
+                .cloned();
+            let fresh = match cb {
+                Some(cb) if cb.read().record.version == Some(version) => continue,
+                Some(cb) => self.writer(&cb).map(drop),
+                None => self.load_codebook(&name).map(drop),
+            };
+            match fresh {
+                // Deleted since the list was read.
+                Ok(()) | Err(Error::CodebookNotFound(_)) => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs `change` until it is not refused as stale (each round catches up first, as
+    /// every writer does), at most [`STALE_ROUNDS`] times.
+    pub(crate) fn retry_stale<T>(&self, mut change: impl FnMut() -> Result<T>) -> Result<T> {
+        let mut round = 0;
+        loop {
+            match change() {
+                Err(Error::Stale(_)) if round + 1 < STALE_ROUNDS => round += 1,
+                done => return done,
+            }
+        }
+    }
+
+    /// Deletes the chunks whose grace ran out (a shared engine's sweep), except those this
+    /// server has pinned.
+    pub(crate) fn sweep_shared(&self) -> Result<usize> {
+        let Some(shared) = self.metadata.shared() else {
+            return Ok(0);
+        };
+        let _one = self.sweeping.lock().unwrap_or_else(|p| p.into_inner());
+        let pinned: std::collections::HashSet<_> = {
+            let pins = self.pins.lock().unwrap_or_else(|p| p.into_inner());
+            pins.keys().copied().collect()
+        };
+        let chunks = self.chunks();
+        shared.sweep(&|id| pinned.contains(id), &|id| chunks.remove(id))
+    }
+
+    /// Starts the thread that sweeps a shared engine's chunks every quarter of the grace
+    /// period (between 0.25 s and a minute), for as long as the service lives.
+    pub(super) fn start_sweeper(self: &Arc<Self>) {
+        let Some(shared) = self.metadata.shared() else {
+            return;
+        };
+        let every = (shared.grace() / 4).clamp(Duration::from_millis(250), Duration::from_secs(60));
+        let svc = Arc::downgrade(self);
+        let spawned = std::thread::Builder::new()
+            .name("chunk-sweep".into())
+            .spawn(move || loop {
+                std::thread::sleep(every);
+                let Some(svc) = svc.upgrade() else { return };
+                if let Err(e) = svc.sweep_shared() {
+                    tracing::warn!(error = %e, "the chunk sweep failed; it runs again soon");
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::error!(error = %e, "could not start the chunk sweep; unreferenced chunks stay until a restart");
+        }
+    }
+}
