@@ -29,6 +29,7 @@ mod object_chunks;
 mod observability;
 mod openapi;
 mod postgres;
+mod replicas;
 mod safetensors_differential;
 mod safetensors_fixtures;
 mod safetensors_rejections;

@@ -11,17 +11,8 @@ use std::collections::BTreeMap;
 use serde_json::{json, Value};
 
 use crate::common::life::{checkpoint, life, twins};
-use crate::common::pg::PgServer;
+use crate::common::pg::{sql, PgServer};
 use crate::common::*;
-
-/// The rows of a query, on a connection of the test's own.
-async fn sql(pg: &PgServer, query: &str) -> Vec<tokio_postgres::Row> {
-    let (client, conn) = tokio_postgres::connect(&pg.url(), tokio_postgres::NoTls)
-        .await
-        .unwrap();
-    tokio::spawn(conn);
-    client.query(query, &[]).await.unwrap()
-}
 
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()

@@ -1,7 +1,9 @@
 //! The engine set a test's server runs on: chunks in files (the embedded default) or in a
 //! bucket of a real S3 server. Suites that take an [`Engine`] run once per engine set, so one
-//! suite holds every engine to the same promises.
+//! suite holds every engine to the same promises. [`Engine::replicas`] starts several servers
+//! on one engine set, each with a data directory of its own, as a fleet runs them.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::pg::PgServer;
@@ -64,6 +66,32 @@ impl Engine {
         }
     }
 
+    /// The bucket's chunks by name (their hash), with the file s3s-fs keeps each in.
+    pub fn bucket(&self) -> BTreeMap<String, PathBuf> {
+        let files = match self {
+            Engine::Files => panic!("chunks in files have no bucket"),
+            Engine::S3(s3) | Engine::PgS3(_, s3) => s3.objects(&format!("{PREFIX}/chunks")),
+        };
+        files
+            .into_iter()
+            .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), p))
+            .collect()
+    }
+
+    /// A server with a new, empty data directory of its own.
+    pub fn replica(&self, extra: &[&str]) -> Replica {
+        let dir = tempfile::tempdir().unwrap();
+        Replica {
+            server: self.start_with(dir.path(), extra),
+            _dir: dir,
+        }
+    }
+
+    /// `n` servers on these engines, each with `extra` and a data directory of its own.
+    pub fn replicas(&self, n: usize, extra: &[&str]) -> Vec<Replica> {
+        (0..n).map(|_| self.replica(extra)).collect()
+    }
+
     /// Chunks written but not yet published. An object store has no staging (a PUT is
     /// published when it returns): its leftovers are objects, which `chunk_files` counts.
     pub fn staged_files(&self, data_dir: &Path) -> usize {
@@ -71,5 +99,27 @@ impl Engine {
             Engine::Files => staged_files(data_dir),
             Engine::S3(_) | Engine::PgS3(..) => 0,
         }
+    }
+}
+
+/// One of several servers on the same engines, and its data directory (with PostgreSQL and
+/// S3, only its local caches), removed after the server is killed.
+pub struct Replica {
+    pub server: Server,
+    _dir: tempfile::TempDir,
+}
+
+impl Replica {
+    /// SIGKILL: no shutdown code runs.
+    pub fn kill9(self) {
+        self.server.kill9()
+    }
+}
+
+impl std::ops::Deref for Replica {
+    type Target = Server;
+
+    fn deref(&self) -> &Server {
+        &self.server
     }
 }

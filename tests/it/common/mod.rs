@@ -18,6 +18,6 @@ pub mod sink;
 pub mod source;
 
 pub use checkpoints::*;
-pub use engine::Engine;
+pub use engine::{Engine, Replica};
 pub use requests::*;
 pub use server::*;

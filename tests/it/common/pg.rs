@@ -171,3 +171,12 @@ impl Drop for PgServer {
         self.stop();
     }
 }
+
+/// The rows of a query on `pg`, on a connection of the test's own.
+pub async fn sql(pg: &PgServer, query: &str) -> Vec<tokio_postgres::Row> {
+    let (client, conn) = tokio_postgres::connect(&pg.url(), tokio_postgres::NoTls)
+        .await
+        .unwrap();
+    tokio::spawn(conn);
+    client.query(query, &[]).await.unwrap()
+}

@@ -1,5 +1,5 @@
 //! The HTTP calls the tests make again and again: create a codebook, upload an entry, GET
-//! JSON or bytes, merge, scrape `/metrics`.
+//! JSON or bytes, DELETE, merge, scrape `/metrics`.
 
 use reqwest::multipart::{Form, Part};
 
@@ -53,6 +53,12 @@ pub async fn get_json(c: &reqwest::Client, s: &Server, path: &str) -> (u16, serd
     let r = c.get(s.url(path)).send().await.unwrap();
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(serde_json::Value::Null))
+}
+
+/// DELETEs `path` and returns the status.
+pub async fn delete(c: &reqwest::Client, s: &Server, path: &str) -> u16 {
+    let r = c.delete(s.url(path)).send().await.unwrap();
+    r.status().as_u16()
 }
 
 /// POSTs a merge request and returns the answer's headers and body; the merge must succeed.

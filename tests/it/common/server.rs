@@ -167,9 +167,17 @@ pub fn partial_upload(
 /// Polls `cond` every 20 ms until it holds or `timeout` passes; returns whether it held. For
 /// server-side effects nothing can be awaited on (a cleanup after a disconnect).
 pub async fn eventually(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    eventually_async(timeout, || std::future::ready(cond())).await
+}
+
+/// [`eventually`] with a condition that must itself await (a request, a query).
+pub async fn eventually_async<F: std::future::Future<Output = bool>>(
+    timeout: Duration,
+    mut cond: impl FnMut() -> F,
+) -> bool {
     let deadline = std::time::Instant::now() + timeout;
     loop {
-        if cond() {
+        if cond().await {
             return true;
         }
         if std::time::Instant::now() > deadline {
