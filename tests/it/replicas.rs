@@ -564,7 +564,7 @@ async fn idempotency_keys_creates_and_deletes_hold_across_replicas() {
     // To two replicas at once: one entry, which both answers name, 201 and 200.
     let pairs = (1..=6).map(|j| twice(&c, all[j % 3], all[(j + 1) % 3], j));
     let mut seqs = BTreeSet::new();
-    for (j, [(sa, a), (sb, b)]) in join_all(pairs).await.into_iter().enumerate() {
+    for (j, [(sa, a), (sb, b)]) in (1..).zip(join_all(pairs).await) {
         assert_eq!(
             BTreeSet::from([sa, sb]),
             BTreeSet::from([200, 201]),
