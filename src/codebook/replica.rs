@@ -6,7 +6,9 @@
 //! removed since, the new record), never by a rebuild: the leverage engine takes the new rows
 //! in as it does a local upload's. So a request answered by this server sees every write
 //! another server acknowledged before the request arrived (read-your-writes across servers).
-//! A codebook this server has not seen is loaded; one that is gone is dropped.
+//! A codebook this server has not seen is loaded; one that is gone is dropped. While the
+//! database cannot be reached, a server cannot know its copy is current, so it answers 503
+//! (`metadata_unavailable`) to reads as to writes.
 //!
 //! Writers catch up first, then compute their change; the commit is refused if another
 //! server committed meanwhile (`Error::Stale`), and [`Service::retry_stale`] runs the change

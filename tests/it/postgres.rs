@@ -101,7 +101,7 @@ async fn a_server_on_postgres_and_s3_answers_what_the_embedded_one_does() {
 }
 
 #[tokio::test]
-async fn with_postgres_down_writes_are_503_reads_go_on_and_it_recovers() {
+async fn with_postgres_down_requests_are_503_and_it_recovers() {
     let c = client();
     let dir = tempfile::tempdir().unwrap();
     let mut fleet = Engine::pg_s3();
@@ -146,11 +146,20 @@ async fn with_postgres_down_writes_are_503_reads_go_on_and_it_recovers() {
         .await
         .unwrap();
     assert_eq!(r.status(), 503);
-    // Reads need no database: scores, listings, downloads and merges go on.
-    let (st, lev) = get_json(&c, &s, "/v1/codebooks/car/leverage").await;
-    assert_eq!((st, lev["scores"].as_array().map(Vec::len)), (200, Some(3)));
-    assert!(get_bytes(&c, &s, "/v1/codebooks/car/entries/2/checkpoint").await == checkpoint(1));
-    merge_bytes(&c, &s, "car", json!({"k": 2})).await;
+    // Other servers may share the database, so without it a read cannot know its copy is
+    // current: reads are 503 too, never an answer that may miss a write.
+    for path in [
+        "/v1/codebooks/car/leverage",
+        "/v1/codebooks/car/entries",
+        "/v1/codebooks",
+    ] {
+        let (st, body) = get_json(&c, &s, path).await;
+        assert_eq!(
+            (st, body["error"]["code"].as_str()),
+            (503, Some("metadata_unavailable")),
+            "{path}"
+        );
+    }
 
     pg.resume();
     let (st, body) = upload(&c, &s, "car", entry_form(&FP[3], checkpoint(3))).await;

@@ -285,14 +285,28 @@ async fn assert_scores_are(c: &reqwest::Client, all: &[&Server], name: &str, wan
     assert_scores(&got, want, 1e-6, "the f64 reference");
 }
 
-/// Every server's answer to `POST .../select` with `req`: the same JSON; returns it.
+/// Every server's answer to `POST .../select` with `req`: the same seqs in the same order,
+/// scores and weights the same to 1e-9 relative (replicas whose leverage engines took the
+/// rows in by different paths differ in the last bits); returns the first.
 async fn same_selection(c: &reqwest::Client, all: &[&Server], name: &str, req: Value) -> Value {
     let mut answers = Vec::new();
     for s in all {
         answers.push(select(c, s, name, &req).await);
     }
     assert_eq!(answers[0].0, 200, "{}", answers[0].1);
-    assert!(answers.iter().all(|a| *a == answers[0]), "{answers:?}");
+    let picked = |a: &Value, key: &str| -> Vec<(u64, f64)> {
+        let selected = a["selected"].as_array().expect("a selection");
+        selected
+            .iter()
+            .map(|e| (e["seq"].as_u64().unwrap(), e[key].as_f64().unwrap()))
+            .collect()
+    };
+    for (st, a) in &answers[1..] {
+        assert_eq!(*st, 200, "{a}");
+        for key in ["score", "weight"] {
+            assert_scores(&picked(a, key), &picked(&answers[0].1, key), 1e-9, key);
+        }
+    }
     answers.swap_remove(0).1
 }
 
@@ -644,7 +658,7 @@ async fn a_replica_killed_mid_upload_loses_nothing_and_a_new_one_on_an_empty_dir
     let sock = half_upload(&c, &victim, "big").await;
     let all = servers(&rs);
     let writers = join_all((0..4).map(|w| write(&c, &all, "c", w, 2, false)));
-    let (written, ()) = tokio::join!(writers, async { victim.kill9() });
+    let (written, victim_dir) = tokio::join!(writers, async { victim.kill9() });
     drop(sock);
     by_writer.extend(written);
     assert_gap_free(&by_writer);
@@ -654,7 +668,11 @@ async fn a_replica_killed_mid_upload_loses_nothing_and_a_new_one_on_an_empty_dir
     let list = same_json(&c, &all, "/v1/codebooks/big/entries").await;
     assert_eq!(list["entries"], json!([]), "no partial entry");
     assert_counts_exact(&fleet).await;
+    // The dead upload's chunks are leased (for an hour at least) by the killed server; it
+    // drops its old leases when it starts again on its data directory.
+    let restarted = fleet.replica_on(victim_dir, &QUICK_GRACE);
     assert_bucket_settles(&fleet, 1.0).await;
+    drop(restarted);
 
     // A replica on a new, empty data directory serves everything as the others do.
     let fresh = fleet.replica(&QUICK_GRACE);

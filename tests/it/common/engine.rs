@@ -50,9 +50,13 @@ impl Engine {
                 let (chunks, metadata) = (format!("s3://{BUCKET}/{PREFIX}"), pg.url());
                 // No grace: freed chunks go at once, as on the other engine sets (the replica
                 // tests set one).
+                let grace: &[&str] = match extra.contains(&"--chunk-grace-s") {
+                    true => &[],
+                    false => &["--chunk-grace-s", "0"],
+                };
                 let args: Vec<&str> = ["--chunks", &chunks, "--metadata", &metadata]
                     .into_iter()
-                    .chain(["--chunk-grace-s", "0"])
+                    .chain(grace.iter().copied())
                     .chain(extra.iter().copied())
                     .collect();
                 Server::start_env(data_dir, &args, &s3.env())
@@ -83,10 +87,14 @@ impl Engine {
 
     /// A server with a new, empty data directory of its own.
     pub fn replica(&self, extra: &[&str]) -> Replica {
-        let dir = tempfile::tempdir().unwrap();
+        self.replica_on(tempfile::tempdir().unwrap(), extra)
+    }
+
+    /// A server on data directory `dir` (a killed replica's, to restart it).
+    pub fn replica_on(&self, dir: tempfile::TempDir, extra: &[&str]) -> Replica {
         Replica {
             server: self.start_with(dir.path(), extra),
-            _dir: dir,
+            dir,
         }
     }
 
@@ -109,13 +117,14 @@ impl Engine {
 /// S3, only its local caches), removed after the server is killed.
 pub struct Replica {
     pub server: Server,
-    _dir: tempfile::TempDir,
+    dir: tempfile::TempDir,
 }
 
 impl Replica {
-    /// SIGKILL: no shutdown code runs.
-    pub fn kill9(self) {
-        self.server.kill9()
+    /// SIGKILL: no shutdown code runs. Returns its data directory, to restart it on.
+    pub fn kill9(self) -> tempfile::TempDir {
+        self.server.kill9();
+        self.dir
     }
 }
 
