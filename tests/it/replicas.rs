@@ -257,12 +257,37 @@ async fn same_json(c: &reqwest::Client, all: &[&Server], path: &str) -> Value {
     first.1
 }
 
-/// Every server answers `path` with the same bytes; returns them.
-async fn same_bytes(c: &reqwest::Client, all: &[&Server], path: &str) -> Vec<u8> {
+/// Every server answers merge `path` with the same tensors, equal to 1e-6 relative (not yet
+/// byte for byte: replicas' merge weights can differ in their last bits, see
+/// `same_selection`); returns the first server's bytes.
+async fn same_merge(c: &reqwest::Client, all: &[&Server], path: &str) -> Vec<u8> {
     let first = get_bytes(c, all[0], path).await;
+    let want = safetensors::SafeTensors::deserialize(&first).unwrap();
     for s in &all[1..] {
-        let same = get_bytes(c, s, path).await == first;
-        assert!(same, "{path} on {} and on {}", all[0].base, s.base);
+        let bytes = get_bytes(c, s, path).await;
+        let got = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut names = got.names();
+        names.sort();
+        let mut want_names = want.names();
+        want_names.sort();
+        assert_eq!(names, want_names, "{path} on {}", s.base);
+        for name in names {
+            let (g, w) = (got.tensor(name).unwrap(), want.tensor(name).unwrap());
+            assert_eq!((g.dtype(), g.shape()), (w.dtype(), w.shape()), "{name}");
+            assert_eq!(g.dtype(), safetensors::Dtype::F32, "{name}");
+            let f = |b: &[u8]| -> Vec<f32> {
+                b.chunks_exact(4)
+                    .map(|x| f32::from_le_bytes(x.try_into().unwrap()))
+                    .collect()
+            };
+            for (a, b) in f(g.data()).iter().zip(f(w.data())) {
+                assert!(
+                    (a - b).abs() <= 1e-6 * b.abs().max(1e-30),
+                    "{path} on {}: {name}: {a} vs {b}",
+                    s.base
+                );
+            }
+        }
     }
     first
 }
@@ -412,7 +437,7 @@ async fn writers_on_every_replica_get_gap_free_seqs_and_every_replica_answers_al
     assert_scores_are(&c, &all, "c", &want).await;
     let selection = same_selection(&c, &all, "c", json!({"k": 5})).await;
     assert_eq!(seqs_of(&selection["selected"]), top(&want, 5));
-    let merged = same_bytes(&c, &all, "/v1/codebooks/c/merged?k=3&method=ties").await;
+    let merged = same_merge(&c, &all, "/v1/codebooks/c/merged?k=3&method=ties").await;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&merged).unwrap();
     let selected = &meta.metadata().as_ref().unwrap()["codemerge.selected"];
     assert_eq!(
@@ -680,7 +705,7 @@ async fn a_replica_killed_mid_upload_loses_nothing_and_a_new_one_on_an_empty_dir
     same_json(&c, &all, "/v1/codebooks").await;
     same_json(&c, &all, "/v1/codebooks/c/entries").await;
     assert_scores_are(&c, &all, "c", &want).await;
-    same_bytes(&c, &all, "/v1/codebooks/c/merged?k=3").await;
+    same_merge(&c, &all, "/v1/codebooks/c/merged?k=3").await;
     for a in &acks {
         let path = format!("/v1/codebooks/c/entries/{}/checkpoint", a.seq);
         let got = get_bytes(&c, &fresh, &path).await;

@@ -80,10 +80,10 @@ pub struct ChunkSink {
     /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
     /// reader only carries a message, and a full disk (507) must not turn into a 422.
     failed: Option<Error>,
-    /// The metadata could not be reached to lease a chunk: nothing more is written, the rest
+    /// The chunk store or the metadata could not be reached: nothing more is written, the rest
     /// of the body is read (so the client gets the answer, not a broken pipe) and the error is
     /// the upload's at [`ChunkSink::publish`].
-    unleased: Option<Error>,
+    unavailable: Option<Error>,
 }
 
 impl ChunkSink {
@@ -104,7 +104,7 @@ impl ChunkSink {
             writing: None,
             spare: ChunkBuf::default(),
             failed: None,
-            unleased: None,
+            unavailable: None,
         }
     }
 
@@ -138,9 +138,24 @@ impl ChunkSink {
         let id = ChunkId::of(data);
         self.wait_for_write()?;
         if self.claim(id, data.len())? {
-            self.staged.push(self.svc.chunks().stage(&id, data)?);
+            match self.svc.chunks().stage(&id, data) {
+                Ok(staged) => self.staged.push(staged),
+                Err(e) => self.hold_back(e.into())?,
+            }
         }
         Ok(id)
+    }
+
+    /// Keeps the error of an engine that cannot be reached for the end of the upload (see
+    /// `unavailable`); any other error is the upload's now.
+    fn hold_back(&mut self, e: Error) -> Result<()> {
+        match e {
+            Error::MetadataUnavailable(_) | Error::ChunksUnavailable(_) => {
+                self.unavailable.get_or_insert(e);
+                Ok(())
+            }
+            e => Err(e),
+        }
     }
 
     /// Pins chunk `id` of `len` bytes for this upload; true when it still has to be written
@@ -150,21 +165,22 @@ impl ChunkSink {
         if self.chunk_sizes.contains_key(&id) {
             return Ok(false);
         }
-        if self.unleased.is_some() {
+        if self.unavailable.is_some() {
             return Ok(false);
         }
         // Before the store is asked whether it has the chunk: what it answers holds until the
         // commit.
-        match self.svc.lease(&id, len as u64) {
-            Err(e @ Error::MetadataUnavailable(_)) => {
-                self.unleased = Some(e);
-                return Ok(false);
-            }
-            leased => leased?,
+        if let Err(e) = self.svc.lease(&id, len as u64) {
+            self.hold_back(e)?;
+            return Ok(false);
         }
-        self.svc.ensure_room_for(&id, len as u64)?;
-        self.pins.add(id);
+        // Listed now, so that its lease ends with this upload whatever happens next.
         self.chunk_sizes.insert(id, len as u64);
+        if let Err(e) = self.svc.ensure_room_for(&id, len as u64) {
+            self.hold_back(e)?;
+            return Ok(false);
+        }
+        self.pins.add(id);
         Ok(true)
     }
 
@@ -193,17 +209,20 @@ impl ChunkSink {
             .map_err(|_| Error::Internal("a chunk writer thread panicked".into()))?;
         buf.clear();
         self.spare = buf;
-        self.staged.push(staged?);
+        match staged {
+            Ok(staged) => self.staged.push(staged),
+            Err(e) => self.hold_back(e.into())?,
+        }
         Ok(())
     }
 
     /// Makes every chunk written so far durable and visible: called right before the commit
     /// that references them.
     pub fn publish(&mut self) -> Result<()> {
-        if let Some(e) = self.unleased.take() {
+        self.wait_for_write()?;
+        if let Some(e) = self.unavailable.take() {
             return Err(e);
         }
-        self.wait_for_write()?;
         let staged = std::mem::take(&mut self.staged);
         let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
         let written: Vec<ChunkId> = written.collect();
