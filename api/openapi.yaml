@@ -1243,7 +1243,7 @@ components:
         - rows
         - top_k
     WeightsKind:
-      description: '`leverage`: w_i = s_i / sum of the selected s. `uniform`: 1/k.'
+      description: '`leverage`: w_i = s_i / sum of the selected s, each rounded to 40 significant bits and the weights then scaled to sum to 1 (so that servers whose scores agree to the last few bits give the same weights). `uniform`: 1/k.'
       type: string
       enum:
         - leverage

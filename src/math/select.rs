@@ -159,13 +159,34 @@ pub fn kmeans_pp(
 }
 
 /// w_i = s_i / sum s over the selected scores (the paper); uniform if the sum is 0.
+///
+/// Each w_i is rounded to [`WEIGHT_BITS`] significant bits and the weights are then scaled to
+/// sum to 1. Servers whose leverage engines reached the same scores by different paths
+/// (incremental updates, a rebuild) agree on them to about 1e-15 but not bit for bit; rounded,
+/// their weights are the same bits (unless a weight falls within that noise of a rounding
+/// boundary: about 2^-12 per weight), and so are their merges.
 pub fn leverage_weights(scores_of_selected: &[f64]) -> Vec<f64> {
     let total: f64 = scores_of_selected.iter().sum();
-    if total > 0.0 && total.is_finite() {
-        scores_of_selected.iter().map(|s| s / total).collect()
-    } else {
-        uniform_weights(scores_of_selected.len())
+    if !(total > 0.0 && total.is_finite()) {
+        return uniform_weights(scores_of_selected.len());
     }
+    let rounded: Vec<f64> = scores_of_selected
+        .iter()
+        .map(|s| round_to_bits(s / total, WEIGHT_BITS))
+        .collect();
+    let sum: f64 = rounded.iter().sum();
+    rounded.iter().map(|w| w / sum).collect()
+}
+
+/// Significant bits kept of a leverage weight: 1e-12 relative, far below what a merge of f32
+/// or narrower tensors can show, far above the last-bit noise of the scores.
+pub const WEIGHT_BITS: u32 = 40;
+
+/// `x` (finite, >= 0) rounded to `bits` significant bits, to nearest (ties away from 0).
+fn round_to_bits(x: f64, bits: u32) -> f64 {
+    let drop = 52 - bits;
+    let half = 1u64 << (drop - 1);
+    f64::from_bits((x.to_bits() + half) & !((1u64 << drop) - 1))
 }
 
 /// 1/k each.
@@ -214,6 +235,25 @@ mod tests {
         for (g, want) in w.iter().zip([0.396799, 0.319260, 0.283940]) {
             assert!((g - want).abs() < 1e-6, "{w:?}");
         }
+    }
+
+    /// Scores that differ in their last bits give the same weights, bit for bit.
+    #[test]
+    fn leverage_weights_do_not_carry_the_last_bits_of_the_scores() {
+        let s: [f64; 3] = [2.840213, 2.285206, 2.032392];
+        let nudged: Vec<f64> = s.iter().map(|x| f64::from_bits(x.to_bits() + 3)).collect();
+        let (w, v) = (leverage_weights(&s), leverage_weights(&nudged));
+        assert_eq!(w, v);
+        for (g, x) in w.iter().zip(s) {
+            let want = x / s.iter().sum::<f64>();
+            assert!((g - want).abs() <= 2e-12 * want, "{g} vs {want}");
+        }
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        assert_eq!(round_to_bits(1.0 + 2f64.powi(-45), 40), 1.0);
+        assert_eq!(
+            round_to_bits(1.0 + 2f64.powi(-41), 40),
+            1.0 + 2f64.powi(-40)
+        );
     }
 
     #[test]

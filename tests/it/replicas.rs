@@ -257,39 +257,84 @@ async fn same_json(c: &reqwest::Client, all: &[&Server], path: &str) -> Value {
     first.1
 }
 
-/// Every server answers merge `path` with the same tensors, equal to 1e-6 relative (not yet
-/// byte for byte: replicas' merge weights can differ in their last bits, see
-/// `same_selection`); returns the first server's bytes.
+/// Every server answers merge `path` with the same weights (to 1e-9 relative) and the same
+/// tensors (to 1e-6), and with the same bytes where its weights are the same bits, which the
+/// rounding of leverage weights makes all but certain (`math::select::leverage_weights`);
+/// returns the first server's bytes.
 async fn same_merge(c: &reqwest::Client, all: &[&Server], path: &str) -> Vec<u8> {
-    let first = get_bytes(c, all[0], path).await;
-    let want = safetensors::SafeTensors::deserialize(&first).unwrap();
+    let merge = |s: &Server| {
+        let url = s.url(path);
+        async move {
+            let r = c.get(url).send().await.unwrap();
+            assert_eq!(r.status(), 200, "{path}");
+            let weights = r.headers()["x-codemerge-weights"]
+                .to_str()
+                .unwrap()
+                .to_string();
+            (weights, r.bytes().await.unwrap().to_vec())
+        }
+    };
+    let (want_w, first) = merge(all[0]).await;
+    let floats = |w: &str| -> Vec<f64> { w.split(',').map(|x| x.parse().unwrap()).collect() };
+    let mut identical = 0;
     for s in &all[1..] {
-        let bytes = get_bytes(c, s, path).await;
-        let got = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let mut names = got.names();
+        let (w, bytes) = merge(s).await;
+        for (g, x) in floats(&w).iter().zip(floats(&want_w)) {
+            assert!(
+                (g - x).abs() <= 1e-9 * x,
+                "{path} on {}: weights {w} vs {want_w}",
+                s.base
+            );
+        }
+        if w == want_w {
+            assert!(
+                bytes == first,
+                "{path} on {}: the same weights, other bytes",
+                s.base
+            );
+            identical += 1;
+        }
+        assert_tensors_close(&bytes, &first, &format!("{path} on {}", s.base));
+    }
+    assert!(
+        identical > 0,
+        "{path}: no two replicas had the same weights"
+    );
+    first
+}
+
+/// Two safetensors files of the same F32 tensors, equal to 1e-6 relative.
+fn assert_tensors_close(got: &[u8], want: &[u8], what: &str) {
+    let (got, want) = (
+        safetensors::SafeTensors::deserialize(got).unwrap(),
+        safetensors::SafeTensors::deserialize(want).unwrap(),
+    );
+    let sorted = |t: &safetensors::SafeTensors| {
+        let mut names: Vec<String> = t.names().into_iter().map(str::to_string).collect();
         names.sort();
-        let mut want_names = want.names();
-        want_names.sort();
-        assert_eq!(names, want_names, "{path} on {}", s.base);
-        for name in names {
-            let (g, w) = (got.tensor(name).unwrap(), want.tensor(name).unwrap());
-            assert_eq!((g.dtype(), g.shape()), (w.dtype(), w.shape()), "{name}");
-            assert_eq!(g.dtype(), safetensors::Dtype::F32, "{name}");
-            let f = |b: &[u8]| -> Vec<f32> {
-                b.chunks_exact(4)
-                    .map(|x| f32::from_le_bytes(x.try_into().unwrap()))
-                    .collect()
-            };
-            for (a, b) in f(g.data()).iter().zip(f(w.data())) {
-                assert!(
-                    (a - b).abs() <= 1e-6 * b.abs().max(1e-30),
-                    "{path} on {}: {name}: {a} vs {b}",
-                    s.base
-                );
-            }
+        names
+    };
+    assert_eq!(sorted(&got), sorted(&want), "{what}");
+    let f = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|x| f32::from_le_bytes(x.try_into().unwrap()))
+            .collect()
+    };
+    for name in sorted(&want) {
+        let (g, w) = (got.tensor(&name).unwrap(), want.tensor(&name).unwrap());
+        assert_eq!(
+            (g.dtype(), g.shape()),
+            (w.dtype(), w.shape()),
+            "{what}: {name}"
+        );
+        assert_eq!(g.dtype(), safetensors::Dtype::F32, "{what}: {name}");
+        for (a, b) in f(g.data()).iter().zip(f(w.data())) {
+            assert!(
+                (a - b).abs() <= 1e-6 * b.abs().max(1e-30),
+                "{what}: {name}: {a} vs {b}"
+            );
         }
     }
-    first
 }
 
 /// Every server's scores of `name`: the same entries, the same scores to 1e-9 relative.
