@@ -2,16 +2,16 @@
 //! chunks on S3: it answers what the embedded server answers, byte for byte, with the same
 //! stored bytes; the tables hold exactly what it stores (the chunks table is the set of stored
 //! objects, every count is the number of holders); PostgreSQL stopped is 503
-//! `metadata_unavailable` for writes while reads go on, and service resumes by itself; the
-//! schema is created from an empty database, a newer one is refused, and so is a second
-//! server on the same database.
+//! `metadata_unavailable`, and service resumes by itself; the
+//! schema is created from an empty database and upgraded from version 1, a newer one is
+//! refused, and so is a second server on a database whose chunks are its files.
 
 use std::collections::BTreeMap;
 
 use serde_json::{json, Value};
 
 use crate::common::life::{checkpoint, life, twins};
-use crate::common::pg::{sql, PgServer};
+use crate::common::pg::{sql, sql_batch, PgServer};
 use crate::common::*;
 
 fn hex(bytes: &[u8]) -> String {
@@ -335,4 +335,79 @@ async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
     assert!(!ok && text.contains("already holds 1 codebooks"), "{text}");
     let n: i64 = sql(&pg, "SELECT count(*) FROM codebooks").await[0].get(0);
     assert_eq!(n, 1);
+}
+
+/// What migration 0002 added, taken away again: the database as version 1 left it (rows
+/// of chunks at 0 references did not exist then).
+const BACK_TO_VERSION_1: &str = "
+    DROP TABLE chunk_leases;
+    DROP TABLE removed_entries;
+    DELETE FROM chunks WHERE refs = 0;
+    ALTER TABLE chunks DROP COLUMN keep_until, DROP COLUMN deleting_since;
+    ALTER TABLE codebooks DROP COLUMN incarnation, DROP COLUMN removals_from;
+    DELETE FROM schema_migrations WHERE version = 2;";
+
+/// A database of version 1 with codebooks in it is upgraded at start: the server answers what
+/// it answered before, and changes it as it would a new one (evictions, deletes, creates).
+#[tokio::test]
+async fn a_database_of_version_1_is_upgraded_and_serves_what_it_held() {
+    let c = client();
+    let fleet = Engine::pg_s3();
+    let dir = tempfile::tempdir().unwrap();
+    let s = fleet.start(dir.path());
+    let answers = life(&c, &s).await;
+    let before = (
+        get_json(&c, &s, "/v1/codebooks/car/entries").await.1,
+        get_json(&c, &s, "/v1/codebooks/car/leverage").await.1,
+    );
+    s.stop();
+    let Engine::PgS3(pg, _) = &fleet else {
+        unreachable!()
+    };
+    sql_batch(pg, BACK_TO_VERSION_1).await;
+    let versions = sql(pg, "SELECT version FROM schema_migrations").await;
+    assert_eq!(versions.len(), 1, "the database is at version 1");
+
+    let s = fleet.start(dir.path());
+    let versions = sql(pg, "SELECT version FROM schema_migrations ORDER BY version").await;
+    let versions: Vec<i32> = versions.iter().map(|r| r.get(0)).collect();
+    assert_eq!(versions, [1, 2]);
+    let after = (
+        get_json(&c, &s, "/v1/codebooks/car/entries").await.1,
+        get_json(&c, &s, "/v1/codebooks/car/leverage").await.1,
+    );
+    assert_eq!(after, before);
+    for seq in [1, 3, 4] {
+        let got = get_bytes(
+            &c,
+            &s,
+            &format!("/v1/codebooks/car/entries/{seq}/checkpoint"),
+        )
+        .await;
+        assert!(
+            got == answers[1 + seq as usize],
+            "entry {seq} byte for byte"
+        );
+    }
+    // Changes go on from the versions the upgrade gave the rows.
+    let (st, body) = upload(&c, &s, "car", entry_form(&FP[4], checkpoint(4))).await;
+    assert_eq!((st, body["seq"].clone()), (201, json!(5)), "{body}");
+    let r = c
+        .delete(s.url("/v1/codebooks/car/entries/1"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    let (_, list) = get_json(&c, &s, "/v1/codebooks/car/entries").await;
+    assert_eq!(seqs_of(&list["entries"]), [3, 4, 5]);
+    let logged = sql(pg, "SELECT seq FROM removed_entries").await;
+    assert_eq!(
+        logged
+            .iter()
+            .map(|r| r.get::<_, i64>(0))
+            .collect::<Vec<_>>(),
+        [1]
+    );
+    create(&c, &s, "truck", json!({"fingerprint_dim": 3})).await;
+    s.stop();
 }

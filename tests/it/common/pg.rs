@@ -180,3 +180,12 @@ pub async fn sql(pg: &PgServer, query: &str) -> Vec<tokio_postgres::Row> {
     tokio::spawn(conn);
     client.query(query, &[]).await.unwrap()
 }
+
+/// Runs `statements` (several, separated by `;`) on `pg`, on a connection of the test's own.
+pub async fn sql_batch(pg: &PgServer, statements: &str) {
+    let (client, conn) = tokio_postgres::connect(&pg.url(), tokio_postgres::NoTls)
+        .await
+        .unwrap();
+    tokio::spawn(conn);
+    client.batch_execute(statements).await.unwrap()
+}
