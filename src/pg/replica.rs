@@ -7,13 +7,22 @@
 //! knows (seqs only grow) and the seqs the commits since removed (`removed_entries`). A copy
 //! of an older incarnation, or older than the log keeps, is loaded whole instead.
 
-use tokio_postgres::{IsolationLevel, Row};
+use tokio_postgres::{Client, IsolationLevel, Row, Transaction};
 
 use super::metadata::{parse, record_of, PgMetadata, RECORD};
 use crate::codebook::metadata::{CatchUp, Loaded, Shared};
 use crate::codebook::records::{f32s_from_le, EntryRecord, Version};
 use crate::codebook::Result;
 use crate::store::{ChunkId, StoreError};
+
+/// A read-only transaction that sees one snapshot of the database.
+async fn snapshot(c: &mut Client) -> std::result::Result<Transaction<'_>, tokio_postgres::Error> {
+    c.build_transaction()
+        .isolation_level(IsolationLevel::RepeatableRead)
+        .read_only(true)
+        .start()
+        .await
+}
 
 fn version_of(row: &Row, at: usize) -> Version {
     Version {
@@ -71,12 +80,7 @@ impl Shared for PgMetadata {
     fn load(&self, name: &str) -> Result<Option<Loaded>> {
         let name = name.to_string();
         let read = self.pg.run("loading a codebook", move |mut c| async move {
-            let tx = c
-                .build_transaction()
-                .isolation_level(IsolationLevel::RepeatableRead)
-                .read_only(true)
-                .start()
-                .await?;
+            let tx = snapshot(&mut c).await?;
             let sql = format!("SELECT {RECORD} FROM codebooks WHERE name = $1");
             let Some(record) = tx.query_opt(&sql, &[&name]).await? else {
                 return Ok(None);
@@ -105,12 +109,7 @@ impl Shared for PgMetadata {
         let read = self
             .pg
             .run("catching up with a codebook", move |mut c| async move {
-                let tx = c
-                    .build_transaction()
-                    .isolation_level(IsolationLevel::RepeatableRead)
-                    .read_only(true)
-                    .start()
-                    .await?;
+                let tx = snapshot(&mut c).await?;
                 let sql = format!("SELECT {RECORD}, removals_from FROM codebooks WHERE name = $1");
                 let Some(row) = tx.query_opt(&sql, &[&name]).await? else {
                     return Ok(Read::Gone);
