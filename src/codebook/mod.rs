@@ -76,6 +76,8 @@ pub struct Codebook {
     published: RwLock<Arc<Snapshot>>,
     /// The service's clock at the last use of this codebook's leverage state.
     last_used: AtomicU64,
+    /// Its version checks against a shared metadata (`replica`).
+    checks: replica::Checks,
 }
 
 impl Codebook {
@@ -85,6 +87,7 @@ impl Codebook {
             published: RwLock::new(Arc::new(state.snapshot())),
             state: Mutex::new(state),
             last_used: Default::default(),
+            checks: Default::default(),
         })
     }
 

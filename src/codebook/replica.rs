@@ -10,6 +10,11 @@
 //! database cannot be reached, a server cannot know its copy is current, so it answers 503
 //! (`metadata_unavailable`) to reads as to writes.
 //!
+//! The version checks of one codebook are shared ([`Checks`]): a request waits for the
+//! answer of a check that started after it arrived, and the requests that arrive while one
+//! runs share the next, so a busy codebook costs the database one query per round trip, not
+//! one per request.
+//!
 //! Writers catch up first, then compute their change; the commit is refused if another
 //! server committed meanwhile (`Error::Stale`), and [`Service::retry_stale`] runs the change
 //! again on the caught-up state. Seqs, capacity and evictions are therefore decided on the
@@ -19,10 +24,10 @@
 //! by a thread of every server after the grace period (see `crate::pg`'s leases); chunks
 //! this server has pinned are left for a later sweep.
 
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use super::metadata::{CatchUp, Shared};
+use super::metadata::{CatchUp, Shared, Version};
 use super::{Codebook, Error, Result, Service, Writer};
 
 /// Rounds a change computed on a stale copy is run again before the client gets a 503.
@@ -44,7 +49,10 @@ impl Service {
         let Some(shared) = self.others() else {
             return known.ok_or_else(|| Error::CodebookNotFound(name.to_string()));
         };
-        let version = shared.version(name)?;
+        let version = match &known {
+            Some(cb) => cb.checks.check(|| shared.version(name))?,
+            None => shared.version(name)?,
+        };
         match (known, version) {
             (None, None) => Err(Error::CodebookNotFound(name.to_string())),
             (Some(cb), None) => {
@@ -76,7 +84,7 @@ impl Service {
         let Some(from) = w.record.version else {
             return self.reread(w);
         };
-        if shared.version(&name)? == Some(from) {
+        if w.cb.checks.check(|| shared.version(&name))? == Some(from) {
             return Ok(());
         }
         match shared.catch_up(&name, from, w.record.next_seq)? {
@@ -207,5 +215,165 @@ impl Service {
         if let Err(e) = spawned {
             tracing::error!(error = %e, "could not start the chunk sweep; unreferenced chunks stay until a restart");
         }
+    }
+}
+
+/// The version checks of one codebook, shared by the requests that need one at the same time.
+/// A request uses the answer of a check that started after it arrived (so the answer covers
+/// every write acknowledged before it did); one check runs at a time, and those who arrive
+/// while it runs share the next.
+#[derive(Default)]
+pub(crate) struct Checks {
+    state: Mutex<CheckState>,
+    finished: Condvar,
+}
+
+#[derive(Default)]
+struct CheckState {
+    /// Checks started so far; they are numbered in that order, and finish in it.
+    started: u64,
+    /// The number of the last check that finished, and its answer.
+    finished: u64,
+    answer: Option<std::result::Result<Option<Version>, Error>>,
+    running: bool,
+}
+
+impl Checks {
+    /// The codebook's version by a check that started after this call did: `query`'s answer,
+    /// run here or by another caller.
+    pub(crate) fn check(
+        &self,
+        query: impl FnOnce() -> Result<Option<Version>>,
+    ) -> Result<Option<Version>> {
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        let need = s.started + 1;
+        let mut query = Some(query);
+        loop {
+            if s.finished >= need {
+                return match &s.answer {
+                    Some(Ok(v)) => Ok(*v),
+                    Some(Err(e)) => Err(again(e)),
+                    None => Err(Error::Internal(
+                        "a version check finished without an answer".into(),
+                    )),
+                };
+            }
+            if !s.running {
+                let Some(query) = query.take() else {
+                    return Err(Error::Internal("a version check ran twice".into()));
+                };
+                s.running = true;
+                s.started += 1;
+                let mine = s.started;
+                drop(s);
+                let running = Running { checks: self };
+                let answer = query();
+                std::mem::forget(running);
+                s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+                (s.running, s.finished, s.answer) = (false, mine, Some(answer));
+                self.finished.notify_all();
+                continue;
+            }
+            s = self.finished.wait(s).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+}
+
+/// Lets the waiters go if a check's query panics (they then start one of their own).
+struct Running<'a> {
+    checks: &'a Checks,
+}
+
+impl Drop for Running<'_> {
+    fn drop(&mut self) {
+        let mut s = self.checks.state.lock().unwrap_or_else(|p| p.into_inner());
+        s.running = false;
+        self.checks.finished.notify_all();
+    }
+}
+
+/// A check's error again, for each request that shares it.
+fn again(e: &Error) -> Error {
+    match e {
+        Error::MetadataUnavailable(m) => Error::MetadataUnavailable(m.clone()),
+        other => Error::Internal(other.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicU64, Ordering::SeqCst};
+    use std::sync::mpsc;
+
+    use super::*;
+
+    fn v(commits: i64) -> Option<Version> {
+        Some(Version {
+            incarnation: 1,
+            commits,
+        })
+    }
+
+    /// A request that arrives while a check runs does not take that check's answer (it may
+    /// predate a write acknowledged before the request): it gets the next one's.
+    #[test]
+    fn a_check_that_started_before_a_request_does_not_answer_it() {
+        let checks = Arc::new(Checks::default());
+        let (started, go) = (mpsc::channel(), mpsc::channel::<()>());
+        let first = {
+            let (checks, started) = (checks.clone(), started.0);
+            let go = go.1;
+            std::thread::spawn(move || {
+                checks.check(|| {
+                    started.send(()).unwrap();
+                    go.recv().unwrap();
+                    Ok(v(1))
+                })
+            })
+        };
+        started.1.recv().unwrap();
+        let second = {
+            let checks = checks.clone();
+            std::thread::spawn(move || checks.check(|| Ok(v(2))))
+        };
+        // Let the second request wait on the running check, then end it.
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        go.0.send(()).unwrap();
+        assert_eq!(first.join().unwrap().unwrap(), v(1));
+        assert_eq!(second.join().unwrap().unwrap(), v(2));
+    }
+
+    /// Requests that arrive together share checks: far fewer queries than requests, and each
+    /// request an answer at least as new as the last write before it arrived.
+    #[test]
+    fn requests_at_once_share_checks_and_see_every_earlier_write() {
+        let checks = Arc::new(Checks::default());
+        let (writes, queries) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+        let threads: Vec<_> = (0..16)
+            .map(|_| {
+                let (checks, writes, queries) = (checks.clone(), writes.clone(), queries.clone());
+                std::thread::spawn(move || {
+                    for _ in 0..50 {
+                        let before = writes.fetch_add(1, SeqCst) + 1;
+                        let got = checks
+                            .check(|| {
+                                queries.fetch_add(1, SeqCst);
+                                std::thread::sleep(std::time::Duration::from_millis(1));
+                                Ok(v(writes.load(SeqCst) as i64))
+                            })
+                            .unwrap();
+                        assert!(got.unwrap().commits as u64 >= before);
+                    }
+                })
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        let q = queries.load(SeqCst);
+        assert!(q < 16 * 50 / 2, "{q} queries for 800 requests");
+        // An error is every sharer's.
+        let e = checks.check(|| Err(Error::MetadataUnavailable("down".into())));
+        assert!(matches!(e, Err(Error::MetadataUnavailable(m)) if m == "down"));
     }
 }
