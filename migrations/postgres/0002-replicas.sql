@@ -31,11 +31,12 @@ CREATE INDEX chunks_unreferenced ON chunks (keep_until) WHERE refs = 0;
 
 -- Uploads' leases on the chunks they write or find stored, by server (the id in its data
 -- directory, so a server restarted on it drops the leases of the uploads it was killed in):
--- how many of its uploads hold one, until when at the latest.
+-- how many of its uploads hold one (0: none any more; the sweep deletes the row), until when
+-- at the latest.
 CREATE TABLE chunk_leases (
     chunk  bytea NOT NULL REFERENCES chunks (id) ON DELETE CASCADE,
     holder text NOT NULL,
-    uploads integer NOT NULL CHECK (uploads > 0),
+    uploads integer NOT NULL CHECK (uploads >= 0),
     until  timestamptz NOT NULL,
     PRIMARY KEY (chunk, holder)
 );

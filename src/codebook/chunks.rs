@@ -171,7 +171,7 @@ impl Service {
     /// when the metadata is shared (see `Shared::lease`).
     pub(crate) fn lease(&self, id: &ChunkId, bytes: u64) -> Result<()> {
         match self.metadata.shared() {
-            Some(shared) => shared.lease(&[(*id, bytes)]),
+            Some(shared) => shared.lease(id, bytes),
             None => Ok(()),
         }
     }

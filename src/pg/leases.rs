@@ -34,43 +34,52 @@ const LEASE_WAIT: Duration = Duration::from_secs(10);
 /// object deletions.
 const SWEEP_BATCH: i64 = 100;
 
+/// A transaction whose commit does not wait for the disk (`synchronous_commit = off`): for
+/// leases, whose loss in a crash of the database is safe (the row and lease are both gone, and
+/// the upload's commit then finds no row and fails: the client sends it again). Spares an
+/// upload a flush per chunk.
+async fn unflushed(
+    c: &mut tokio_postgres::Client,
+) -> std::result::Result<tokio_postgres::Transaction<'_>, tokio_postgres::Error> {
+    let tx = c.transaction().await?;
+    tx.batch_execute("SET LOCAL synchronous_commit TO off")
+        .await?;
+    Ok(tx)
+}
+
 impl PgMetadata {
-    pub(super) fn lease_chunks(&self, chunks: &[(ChunkId, u64)]) -> Result<()> {
+    /// Leases chunk `id` of `bytes` for one upload of this server's, in one statement: its
+    /// row (new, or a no-op update that locks an existing one, so that a sweep marking it
+    /// waits for this lease or this lease for the sweep), then the lease.
+    pub(super) fn lease_chunk(&self, id: &ChunkId, bytes: u64) -> Result<()> {
         let deadline = std::time::Instant::now() + LEASE_WAIT;
         loop {
-            let ids: Vec<Vec<u8>> = chunks.iter().map(|(id, _)| id.0.to_vec()).collect();
-            let bytes: Vec<i64> = chunks.iter().map(|(_, b)| *b as i64).collect();
+            let (id, bytes) = (id.0.to_vec(), bytes as i64);
             let (holder, lease_s) = (self.holder.clone(), self.lease().as_secs_f64());
-            let got = self.pg.run("leasing chunks", move |mut c| async move {
-                let tx = c.transaction().await?;
-                // The row first (a new one, or a no-op update that locks an existing one, so
-                // that a sweep marking it waits for this lease or this lease for the sweep).
-                let rows = tx
-                    .query(
-                        "INSERT INTO chunks (id, refs, bytes, keep_until)
-                         SELECT id, 0, b, now() FROM unnest($1::bytea[], $2::bigint[]) AS u (id, b)
+            let row = self.pg.run("leasing a chunk", move |mut c| async move {
+                let tx = unflushed(&mut c).await?;
+                let row = tx
+                    .query_one(
+                        "WITH live AS (
+                         INSERT INTO chunks (id, refs, bytes, keep_until) VALUES ($1, 0, $2, now())
                          ON CONFLICT (id) DO UPDATE SET refs = chunks.refs
                              WHERE chunks.deleting_since IS NULL
-                         RETURNING id",
-                        &[&ids, &bytes],
+                         RETURNING id
+                     ), leased AS (
+                         INSERT INTO chunk_leases (chunk, holder, uploads, until)
+                         SELECT id, $3, 1, now() + make_interval(secs => $4) FROM live
+                         ON CONFLICT (chunk, holder) DO UPDATE
+                             SET uploads = chunk_leases.uploads + 1, until = EXCLUDED.until
+                         RETURNING chunk
+                     )
+                     SELECT count(*) FROM leased",
+                        &[&id, &bytes, &holder, &lease_s],
                     )
                     .await?;
-                if rows.len() != ids.len() {
-                    return Ok(false); // rolled back as `tx` drops
-                }
-                tx.execute(
-                    "INSERT INTO chunk_leases (chunk, holder, uploads, until)
-                     SELECT id, $2, 1, now() + make_interval(secs => $3)
-                     FROM unnest($1::bytea[]) AS u (id)
-                     ON CONFLICT (chunk, holder) DO UPDATE
-                         SET uploads = chunk_leases.uploads + 1, until = EXCLUDED.until",
-                    &[&ids, &holder, &lease_s],
-                )
-                .await?;
                 tx.commit().await?;
-                Ok(true)
+                Ok(row)
             })?;
-            if got {
+            if row.get::<_, i64>(0) == 1 {
                 return Ok(());
             }
             if std::time::Instant::now() > deadline {
@@ -87,12 +96,7 @@ impl PgMetadata {
         let ids: Vec<Vec<u8>> = chunks.iter().map(|id| id.0.to_vec()).collect();
         let holder = self.holder.clone();
         self.pg.run("ending leases", move |mut c| async move {
-            let tx = c.transaction().await?;
-            tx.execute(
-                "DELETE FROM chunk_leases WHERE holder = $2 AND chunk = ANY($1) AND uploads = 1",
-                &[&ids, &holder],
-            )
-            .await?;
+            let tx = unflushed(&mut c).await?;
             tx.execute(
                 "UPDATE chunk_leases SET uploads = uploads - 1 WHERE holder = $2 AND chunk = ANY($1)",
                 &[&ids, &holder],
@@ -146,8 +150,11 @@ impl PgMetadata {
     ) -> Result<(usize, usize)> {
         let rows = self.pg.run("marking chunks to sweep", |mut c| async move {
             let tx = c.transaction().await?;
-            tx.execute("DELETE FROM chunk_leases WHERE until < now()", &[])
-                .await?;
+            tx.execute(
+                "DELETE FROM chunk_leases WHERE until < now() OR uploads = 0",
+                &[],
+            )
+            .await?;
             // Lock the candidates first; then, in a statement of its own (which sees every
             // lease committed before it), mark those no lease holds. A lease that comes
             // later waits on the row lock and then finds the row marked.
@@ -164,7 +171,7 @@ impl PgMetadata {
                 .query(
                     "UPDATE chunks SET deleting_since = now()
                      WHERE id = ANY($1) AND refs = 0 AND (deleting_since IS NOT NULL
-                       OR NOT EXISTS (SELECT 1 FROM chunk_leases l WHERE l.chunk = chunks.id))
+                       OR NOT EXISTS (SELECT 1 FROM chunk_leases l WHERE l.chunk = chunks.id AND l.uploads > 0))
                      RETURNING id",
                     &[&due],
                 )

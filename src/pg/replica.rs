@@ -152,8 +152,8 @@ impl Shared for PgMetadata {
         })
     }
 
-    fn lease(&self, chunks: &[(ChunkId, u64)]) -> Result<()> {
-        self.lease_chunks(chunks)
+    fn lease(&self, id: &ChunkId, bytes: u64) -> Result<()> {
+        self.lease_chunk(id, bytes)
     }
 
     fn end_leases(&self, chunks: &[ChunkId]) -> Result<()> {

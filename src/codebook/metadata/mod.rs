@@ -150,10 +150,10 @@ pub trait Shared: Send + Sync {
     /// What to apply to a copy of codebook `name` at version `from` whose next seq is
     /// `next_seq`, to bring it to the newest.
     fn catch_up(&self, name: &str, from: Version, next_seq: u64) -> Result<CatchUp>;
-    /// Leases chunks an upload is about to write or find stored (with their bytes) for the
-    /// grace period: no sweep deletes them meanwhile, and the commit that references them
-    /// needs their rows. Waits while a sweep is deleting one.
-    fn lease(&self, chunks: &[(ChunkId, u64)]) -> Result<()>;
+    /// Leases chunk `id` (of `bytes`) that an upload is about to write or find stored: no
+    /// sweep deletes it meanwhile, and the commit that references it needs its row. Waits
+    /// while a sweep is deleting it.
+    fn lease(&self, id: &ChunkId, bytes: u64) -> Result<()>;
     /// Ends one lease of this server's on each of `chunks` (its upload committed or failed).
     fn end_leases(&self, chunks: &[ChunkId]) -> Result<()>;
     /// Deletes the chunks whose grace ran out, except those `keep` names (pinned by this
