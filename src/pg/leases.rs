@@ -181,9 +181,13 @@ impl PgMetadata {
         })?;
         let (candidates, rows) = rows;
         let (mut gone, mut back) = (Vec::new(), Vec::new());
+        let mut failed = false;
         for row in &rows {
             let id = chunk_id(row.get(0))?;
-            let removed = !keep(&id) && remove(&id).is_ok();
+            // After one failed delete (the store unreachable) the rest wait for the next
+            // sweep instead of each retrying for seconds.
+            let removed =
+                !failed && !keep(&id) && remove(&id).inspect_err(|_| failed = true).is_ok();
             if removed { &mut gone } else { &mut back }.push(id.0.to_vec());
         }
         let n = gone.len();
