@@ -73,6 +73,20 @@ impl Service {
         }
     }
 
+    /// Codebook `name` for an upload: as [`Service::codebook`] finds it, or this server's copy
+    /// while the metadata cannot be reached. The upload then reads its whole body and fails
+    /// at its commit (which catches up under the writer's lock first); failing before would
+    /// cut the client off mid-body, and it would hear a broken pipe instead of the 503.
+    pub(crate) fn codebook_to_upload(&self, name: &str) -> Result<Arc<Codebook>> {
+        match self.codebook(name) {
+            Err(Error::MetadataUnavailable(m)) => {
+                let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+                map.get(name).cloned().ok_or(Error::MetadataUnavailable(m))
+            }
+            found => found,
+        }
+    }
+
     /// Brings the writer's copy to the newest version, if another server moved it on. A
     /// codebook gone from the metadata is cleared (its map entry goes at the next lookup: the
     /// map's lock is never taken under a writer's).
@@ -102,17 +116,26 @@ impl Service {
         }
     }
 
-    /// Loads codebook `name` (created by another server) into the map, unless a request
-    /// loaded it meanwhile.
+    /// Loads codebook `name` (created by another server) into the map. If another request
+    /// put a copy there meanwhile, that copy is used, caught up first: it may have been read
+    /// before this request arrived.
     fn load_codebook(&self, name: &str) -> Result<Arc<Codebook>> {
         let state = self
             .load_state(name)?
             .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
-        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
-        let cb = map
-            .entry(name.to_string())
-            .or_insert_with(|| Codebook::new(state));
-        Ok(cb.clone())
+        let (cb, theirs) = {
+            let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+            match map.entry(name.to_string()) {
+                std::collections::btree_map::Entry::Occupied(e) => (e.get().clone(), true),
+                std::collections::btree_map::Entry::Vacant(e) => {
+                    (e.insert(Codebook::new(state)).clone(), false)
+                }
+            }
+        };
+        if theirs {
+            drop(self.writer(&cb)?);
+        }
+        Ok(cb)
     }
 
     /// Drops this server's copy of a codebook another server deleted.

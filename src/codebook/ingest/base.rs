@@ -20,7 +20,7 @@ pub struct BaseUpload {
 
 impl BaseUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
-        let cb = svc.codebook(name)?;
+        let cb = svc.codebook_to_upload(name)?;
         let schema = cb.read().schema.clone();
         Ok(BaseUpload {
             svc: svc.clone(),

@@ -54,7 +54,7 @@ struct NewEntry {
 
 impl EntryUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<EntryUpload> {
-        let cb = svc.codebook(name)?;
+        let cb = svc.codebook_to_upload(name)?;
         Ok(EntryUpload {
             svc: svc.clone(),
             cb,
