@@ -97,6 +97,8 @@ paths:
                 $ref: '#/components/schemas/CodebookList'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -190,6 +192,8 @@ paths:
         '404':
           $ref: '#/components/responses/NotFound'
           description: '`codebook_not_found`.'
+        '503':
+          $ref: '#/components/responses/Unavailable'
     delete:
       operationId: delete_codebook
       tags:
@@ -446,6 +450,8 @@ paths:
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: '`invalid_parameter`: `after` or `limit` is not a non-negative integer, or `limit` is outside 1..1000.'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/entries/{seq}:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -473,6 +479,8 @@ paths:
         '404':
           $ref: '#/components/responses/NotFound'
           description: '`codebook_not_found`, `entry_not_found`.'
+        '503':
+          $ref: '#/components/responses/Unavailable'
     delete:
       operationId: delete_entry
       tags:
@@ -1092,8 +1100,10 @@ components:
         except when the database went away during the commit itself (the message says so):
         then the change may have been stored, so retry uploads with the same idempotency key.
         Retry after the `Retry-After` seconds: service resumes by itself when the store is
-        back. Reads answer it only for a codebook whose last commit's outcome is unknown,
-        until the database can be read again.
+        back. Reads answer `metadata_unavailable` too on a server whose chunks are in a bucket
+        (other replicas may share the database, so without it a server cannot know its copy of
+        the codebook is current), and on any server for a codebook whose last commit's outcome
+        is unknown, until the database can be read again.
       headers:
         Retry-After:
           description: Seconds to wait before retrying.
