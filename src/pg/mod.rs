@@ -44,13 +44,37 @@ const SERVER_LOCK: i64 = 0x636d_7267;
 /// The pool's state, shared with the connections it lends.
 struct Inner {
     config: tokio_postgres::Config,
-    idle: Mutex<Vec<Client>>,
+    idle: Mutex<Vec<(Client, Prepared)>>,
 }
+
+/// Statements a connection has prepared, by their SQL.
+type Prepared = std::collections::HashMap<&'static str, tokio_postgres::Statement>;
 
 /// A connection lent by the pool; back to it when dropped, unless it closed.
 pub(crate) struct Conn {
     client: Option<Client>,
+    prepared: Prepared,
     inner: Arc<Inner>,
+}
+
+impl Conn {
+    /// Runs `sql` as a statement this connection prepares once: for the queries of every
+    /// request (a version check), which then cost one round trip, not two, and no planning.
+    pub(crate) async fn query_prepared(
+        &mut self,
+        sql: &'static str,
+        params: &[&(dyn tokio_postgres::types::ToSql + Sync)],
+    ) -> std::result::Result<Vec<tokio_postgres::Row>, tokio_postgres::Error> {
+        let statement = match self.prepared.get(sql) {
+            Some(s) => s.clone(),
+            None => {
+                let s = self.prepare(sql).await?;
+                self.prepared.insert(sql, s.clone());
+                s
+            }
+        };
+        self.query(&statement, params).await
+    }
 }
 
 impl std::ops::Deref for Conn {
@@ -69,11 +93,12 @@ impl std::ops::DerefMut for Conn {
 impl Drop for Conn {
     fn drop(&mut self) {
         if let Some(c) = self.client.take().filter(|c| !c.is_closed()) {
+            let prepared = std::mem::take(&mut self.prepared);
             self.inner
                 .idle
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
-                .push(c);
+                .push((c, prepared));
         }
     }
 }
@@ -82,21 +107,22 @@ impl Inner {
     async fn conn(self: Arc<Self>) -> std::result::Result<Conn, tokio_postgres::Error> {
         let idle = {
             let mut idle = self.idle.lock().unwrap_or_else(|p| p.into_inner());
-            idle.retain(|c| !c.is_closed());
+            idle.retain(|(c, _)| !c.is_closed());
             idle.pop()
         };
-        let client = match idle {
-            Some(c) => c,
+        let (client, prepared) = match idle {
+            Some(found) => found,
             None => {
                 let (client, connection) = self.config.connect(NoTls).await?;
                 tokio::spawn(async move {
                     let _ = connection.await;
                 });
-                client
+                (client, Prepared::new())
             }
         };
         Ok(Conn {
             client: Some(client),
+            prepared,
             inner: self,
         })
     }

@@ -55,16 +55,16 @@ impl Shared for PgMetadata {
 
     fn version(&self, name: &str) -> Result<Option<Version>> {
         let name = name.to_string();
-        let row = self
+        let rows = self
             .pg
-            .run("reading a codebook's version", move |c| async move {
-                c.query_opt(
+            .run("reading a codebook's version", move |mut c| async move {
+                c.query_prepared(
                     "SELECT incarnation, version FROM codebooks WHERE name = $1",
                     &[&name],
                 )
                 .await
             })?;
-        Ok(row.map(|r| version_of(&r, 0)))
+        Ok(rows.first().map(|r| version_of(r, 0)))
     }
 
     fn versions(&self) -> Result<Vec<(String, Version)>> {
