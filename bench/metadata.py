@@ -67,9 +67,11 @@ def start_pg(pg_bin, work):
     raise SystemExit("postgres did not start")
 
 
-def start_server(binary, data_dir, extra=()):
+def start_server(binary, data_dir, extra=(), env=None):
+    """`codemerge serve` on a free loopback port, with `env` added to the environment."""
     p = subprocess.Popen([binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", data_dir, *extra],
-                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                         env={**os.environ, **(env or {})})
     for line in p.stderr:
         if "listen=" in line:
             addr = line.split("listen=")[1].split()[0]

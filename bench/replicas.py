@@ -22,33 +22,19 @@ import argparse
 import glob
 import multiprocessing
 import os
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
 import requests
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from metadata import DIM, checkpoint, start_pg  # noqa: E402
+from metadata import DIM, checkpoint, start_pg, start_server  # noqa: E402
 from object_store import BUCKET, S3Server  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TARGET = os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target"))
-
-
-def start_server(binary, data_dir, extra, env):
-    p = subprocess.Popen([binary, "serve", "--listen", "127.0.0.1:0", "--data-dir", data_dir, *extra],
-                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                         env={**os.environ, **env})
-    for line in p.stderr:
-        if "listen=" in line:
-            addr = line.split("listen=")[1].split()[0]
-            threading.Thread(target=lambda: [None for _ in p.stderr], daemon=True).start()
-            return p, f"http://{addr}"
-    raise SystemExit("server did not start")
 
 
 def fill(url, n):
@@ -111,7 +97,7 @@ def main():
         try:
             shared = ["--metadata", pg_url, "--chunks", f"s3://{BUCKET}/run"]
             replicas = [start_server(args.bin, os.path.join(work, f"r{i}"), shared, s3.env()) for i in range(3)]
-            alone = start_server(args.bin, os.path.join(work, "files"), ["--metadata", alone_url], {})
+            alone = start_server(args.bin, os.path.join(work, "files"), ["--metadata", alone_url])
             procs = [p for p, _ in replicas] + [alone[0], s3.proc, pg, alone_pg]
             fill(replicas[0][1], args.entries)
             fill(alone[1], args.entries)
