@@ -47,7 +47,7 @@ impl Service {
         let mut rounds = 0;
         loop {
             match w.ensure_resident(self.metadata()) {
-                Err(Error::Stale(_)) if rounds < 3 => self.catch_up_if_behind(&mut w)?,
+                Err(Error::Stale(_)) if rounds < 3 => self.catch_up_if_behind(&mut w, None)?,
                 done => break done?,
             }
             rounds += 1;

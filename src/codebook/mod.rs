@@ -261,11 +261,21 @@ impl Service {
     /// outcome was left unknown: memory may not know of a commit that happened, and must never
     /// build on one that did not.
     pub(crate) fn writer<'a>(&self, cb: &'a Codebook) -> Result<Writer<'a>> {
+        self.writer_seen(cb, None)
+    }
+
+    /// [`Service::writer`] for a caller that has just read the codebook's version in a shared
+    /// metadata (`seen`), which spares the check its catch-up would make.
+    pub(crate) fn writer_seen<'a>(
+        &self,
+        cb: &'a Codebook,
+        seen: Option<metadata::Version>,
+    ) -> Result<Writer<'a>> {
         let mut w = cb.write()?;
         if w.uncertain {
             self.reread(&mut w)?;
         } else {
-            self.catch_up_if_behind(&mut w)?;
+            self.catch_up_if_behind(&mut w, seen)?;
         }
         Ok(w)
     }

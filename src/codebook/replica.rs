@@ -60,7 +60,7 @@ impl Service {
                 Err(Error::CodebookNotFound(name.to_string()))
             }
             (Some(cb), Some(v)) if cb.read().record.version == Some(v) => Ok(cb),
-            (Some(cb), Some(_)) => match self.writer(&cb).map(drop) {
+            (Some(cb), Some(v)) => match self.writer_seen(&cb, Some(v)).map(drop) {
                 Ok(()) => Ok(cb),
                 // Deleted, and created again since: a new incarnation.
                 Err(Error::CodebookNotFound(_)) => {
@@ -87,10 +87,15 @@ impl Service {
         }
     }
 
-    /// Brings the writer's copy to the newest version, if another server moved it on. A
-    /// codebook gone from the metadata is cleared (its map entry goes at the next lookup: the
-    /// map's lock is never taken under a writer's).
-    pub(super) fn catch_up_if_behind(&self, w: &mut Writer<'_>) -> Result<()> {
+    /// Brings the writer's copy to the newest version, if another server moved it on: the
+    /// version `seen` by a check the caller just made, or one made here. A codebook gone from
+    /// the metadata is cleared (its map entry goes at the next lookup: the map's lock is never
+    /// taken under a writer's).
+    pub(super) fn catch_up_if_behind(
+        &self,
+        w: &mut Writer<'_>,
+        seen: Option<Version>,
+    ) -> Result<()> {
         let Some(shared) = self.others() else {
             return Ok(());
         };
@@ -98,7 +103,11 @@ impl Service {
         let Some(from) = w.record.version else {
             return self.reread(w);
         };
-        if w.cb.checks.check(|| shared.version(&name))? == Some(from) {
+        let newest = match seen {
+            Some(v) => Some(v),
+            None => w.cb.checks.check(|| shared.version(&name))?,
+        };
+        if newest == Some(from) {
             return Ok(());
         }
         match shared.catch_up(&name, from, w.record.next_seq)? {
@@ -179,7 +188,7 @@ impl Service {
                 .cloned();
             let fresh = match cb {
                 Some(cb) if cb.read().record.version == Some(version) => continue,
-                Some(cb) => self.writer(&cb).map(drop),
+                Some(cb) => self.writer_seen(&cb, Some(version)).map(drop),
                 None => self.load_codebook(&name).map(drop),
             };
             match fresh {
