@@ -29,6 +29,9 @@ pub(super) trait Bits: Copy + Default + PartialEq + Send {
     /// δ = self − base in the working precision, widened, and the radix key of |δ|.
     fn delta(self, base: Self) -> (f64, Self::Int);
     fn key(threshold: i64) -> Self::Int;
+    /// The blocks as 32-bit bits, when that is what they are (for the kernels written for
+    /// those alone).
+    fn as_bits32<const N: usize>(blocks: &[[Self; N]]) -> Option<&[[u32; N]]>;
 }
 
 impl Bits for u32 {
@@ -56,6 +59,10 @@ impl Bits for u32 {
         // Keys are below 0x7F80_0000 (finite magnitudes): clamping keeps every comparison.
         threshold.clamp(-1, i32::MAX as i64) as i32
     }
+    #[inline(always)]
+    fn as_bits32<const N: usize>(blocks: &[[u32; N]]) -> Option<&[[u32; N]]> {
+        Some(blocks)
+    }
 }
 
 impl Bits for u64 {
@@ -80,6 +87,10 @@ impl Bits for u64 {
     #[inline(always)]
     fn key(threshold: i64) -> i64 {
         threshold
+    }
+    #[inline(always)]
+    fn as_bits32<const N: usize>(_: &[[u64; N]]) -> Option<&[[u32; N]]> {
+        None
     }
 }
 

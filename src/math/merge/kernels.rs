@@ -5,15 +5,19 @@
 //! checkpoint index outside, and nothing in it branches on the data (weights have near random
 //! signs; a mispredicted branch per input per element costs more than the arithmetic), so LLVM
 //! vectorises it. Everything here is `#[inline(always)]` down from [`run`], so that each copy
-//! `simd::dispatch!` makes of it is compiled for its instruction set throughout.
+//! `simd::dispatch!` makes of it is compiled for its instruction set throughout. The two rules
+//! LLVM does not vectorise well, `sign_consistent` and untrimmed `ties` on 32-bit bits, have
+//! AVX2 blocks of their own (`super::avx2`), which the AVX2 copy of [`run`] uses.
 
 use super::bits::{load_bits32, load_bits64, Bits};
 use super::{Kernel, TrimState, BLOCK, LANES};
 use crate::math::dtype::{encode, FloatDtype};
 
 /// The block loop over one chunk: decode each input's block, run the rule, encode the result.
+/// `AVX2`: take `sign_consistent` on 32-bit bits from `super::avx2` (only the copy that
+/// `simd::dispatch!` runs on CPUs with AVX2 may say true).
 #[inline(always)]
-pub(super) fn run(
+pub(super) fn run<const AVX2: bool>(
     dtype: FloatDtype,
     kernel: Kernel,
     inputs: &[&[u8]],
@@ -21,18 +25,18 @@ pub(super) fn run(
     out: &mut [u8],
 ) {
     if dtype == FloatDtype::F64 {
-        run_bits::<u64>(dtype, kernel, inputs, weights, out, |x, o| {
+        run_bits::<u64, AVX2>(dtype, kernel, inputs, weights, out, |x, o| {
             load_bits64(x, o)
         });
     } else {
-        run_bits::<u32>(dtype, kernel, inputs, weights, out, |x, o| {
+        run_bits::<u32, AVX2>(dtype, kernel, inputs, weights, out, |x, o| {
             load_bits32(dtype, x, o)
         });
     }
 }
 
 #[inline(always)]
-fn run_bits<B: Bits>(
+fn run_bits<B: Bits, const AVX2: bool>(
     dtype: FloatDtype,
     mut kernel: Kernel,
     inputs: &[&[u8]],
@@ -58,11 +62,8 @@ fn run_bits<B: Bits>(
             load(&input[bytes.clone()], &mut x[..n]);
         }
         match &mut kernel {
-            Kernel::SignConsistent { renormalize: true } => {
-                sign_consistent_block::<B, true>(&xs, n, weights, &mut merged)
-            }
-            Kernel::SignConsistent { renormalize: false } => {
-                sign_consistent_block::<B, false>(&xs, n, weights, &mut merged)
+            Kernel::SignConsistent { renormalize } => {
+                sign_consistent::<B, AVX2>(&xs, n, weights, *renormalize, &mut merged)
             }
             Kernel::Linear => linear_block(&xs, n, weights, &mut merged),
             Kernel::Ties {
@@ -75,11 +76,7 @@ fn run_bits<B: Bits>(
                 let trims = trims.as_deref_mut();
                 let (b, s, m) = (&base, *scale, &mut merged);
                 if trims.is_none() {
-                    if *renormalize {
-                        ties_untrimmed_block::<B, true>(&xs, b, n, weights, s, m)
-                    } else {
-                        ties_untrimmed_block::<B, false>(&xs, b, n, weights, s, m)
-                    }
+                    ties_untrimmed::<B, AVX2>(&xs, b, n, weights, s, *renormalize, m)
                 } else if *renormalize {
                     ties_block::<B, true>(&xs, b, n, trims, weights, s, &mut ties, m)
                 } else {
@@ -114,6 +111,36 @@ fn lanes_mut<T>(x: &mut [T; BLOCK], c: usize) -> &mut [T; LANES] {
         .expect("BLOCK is a multiple of LANES")
 }
 
+/// The `sign_consistent` block: the AVX2 one for 32-bit bits when `AVX2`, else the portable one.
+#[inline(always)]
+fn sign_consistent<B: Bits, const AVX2: bool>(
+    xs: &[[B; BLOCK]],
+    n: usize,
+    weights: &[f64],
+    renormalize: bool,
+    merged: &mut [f64; BLOCK],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if let (true, Some(xs)) = (AVX2, B::as_bits32(xs)) {
+        use super::avx2::sign_consistent_block32;
+        // SAFETY: only the copy of `run` that `simd::dispatch!` compiles for, and runs on, CPUs
+        // with AVX2 is instantiated with AVX2 = true.
+        unsafe {
+            if renormalize {
+                sign_consistent_block32::<true>(xs, n, weights, merged)
+            } else {
+                sign_consistent_block32::<false>(xs, n, weights, merged)
+            }
+        }
+        return;
+    }
+    if renormalize {
+        sign_consistent_block::<B, true>(xs, n, weights, merged)
+    } else {
+        sign_consistent_block::<B, false>(xs, n, weights, merged)
+    }
+}
+
 /// For the first `n` elements (the rest of the block is left over from earlier blocks and
 /// ignored): the `sign_consistent` rule into `merged`, then the bit-identical rule.
 ///
@@ -124,7 +151,7 @@ fn lanes_mut<T>(x: &mut [T; BLOCK], c: usize) -> &mut [T; LANES] {
 /// Conditions are selects and masks (never "update if"; LLVM turns those into masked stores or
 /// even scatters); the class logic runs on i32 lanes for the narrow dtypes.
 #[inline(always)]
-fn sign_consistent_block<B: Bits, const RENORMALIZE: bool>(
+pub(super) fn sign_consistent_block<B: Bits, const RENORMALIZE: bool>(
     xs: &[[B; BLOCK]],
     n: usize,
     weights: &[f64],
@@ -286,12 +313,48 @@ fn ties_result<const RENORMALIZE: bool>(
     }
 }
 
+/// The untrimmed `ties` block: the AVX2 one for 32-bit bits when `AVX2`, else the portable one.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn ties_untrimmed<B: Bits, const AVX2: bool>(
+    xs: &[[B; BLOCK]],
+    base: &[B; BLOCK],
+    n: usize,
+    weights: &[f64],
+    scale: f64,
+    renormalize: bool,
+    merged: &mut [f64; BLOCK],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if let (true, Some(xs), Some([base])) = (
+        AVX2,
+        B::as_bits32(xs),
+        B::as_bits32(std::slice::from_ref(base)),
+    ) {
+        use super::avx2::ties_untrimmed_block32;
+        // SAFETY: as in `sign_consistent`.
+        unsafe {
+            if renormalize {
+                ties_untrimmed_block32::<true>(xs, base, n, weights, scale, merged)
+            } else {
+                ties_untrimmed_block32::<false>(xs, base, n, weights, scale, merged)
+            }
+        }
+        return;
+    }
+    if renormalize {
+        ties_untrimmed_block::<B, true>(xs, base, n, weights, scale, merged)
+    } else {
+        ties_untrimmed_block::<B, false>(xs, base, n, weights, scale, merged)
+    }
+}
+
 /// `ties` with nothing trimmed (density 1): [`ties_block`] with every δ kept, lane by lane
 /// with the sums in registers, and δ taken again in the second pass instead of stored (the
 /// trim masks, which need the inputs as the outer loop, are not needed here). Same operations
 /// in the same order, so the same bits.
 #[inline(always)]
-fn ties_untrimmed_block<B: Bits, const RENORMALIZE: bool>(
+pub(super) fn ties_untrimmed_block<B: Bits, const RENORMALIZE: bool>(
     xs: &[[B; BLOCK]],
     base: &[B; BLOCK],
     n: usize,

@@ -27,9 +27,12 @@
 //! F16 and BF16 (exact for F16/BF16 operands unless their exponents are very far apart, and
 //! then correctly rounded), f64 for F64. Trimming ranks exactly those δ.
 //!
-//! Where things are: `kernels` (the block loops, one per rule), `bits` (how an element is read),
+//! Where things are: `kernels` (the block loops, one per rule), `avx2` (the one block written
+//! with intrinsics), `bits` (how an element is read),
 //! `trim` (the cuts), `crate::math::simd` (the choice of instruction set).
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 mod bits;
 mod kernels;
 mod trim;
@@ -302,7 +305,7 @@ simd::dispatch! {
         weights: &[f64],
         out: &mut [u8],
     );
-    ["avx512f"] => kernels::run,
-    ["avx2"] => kernels::run,
-    _ => kernels::run,
+    ["avx512f"] => kernels::run::<false>,
+    ["avx2"] => kernels::run::<true>,
+    _ => kernels::run::<false>,
 }

@@ -262,3 +262,106 @@ fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
         }
     }
 }
+
+/// The AVX2 blocks must give the portable blocks' bits, on the cases where they could part:
+/// zeros of both signs, sign ties, elements equal in every input (and to the base), zero and
+/// negative weights, kept weights summing to 0, and a block not filled to its end.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn avx2_blocks_match_the_portable_ones() {
+    assert!(
+        std::arch::is_x86_feature_detected!("avx2"),
+        "this test runs the AVX2 kernel: it needs an AVX2 CPU, as CI's machines have"
+    );
+    let mut r = Rng::new(17);
+    let value = |r: &mut Rng| -> f32 {
+        match r.below(5) {
+            0 => r.below(5) as f32 - 2.0,
+            1 => -0.0,
+            2 => 1e-42 * (r.below(3) as f32 - 1.0),
+            _ => (r.normal() * 3.0) as f32,
+        }
+    };
+    for round in 0..200 {
+        let k = 1 + r.below(7) as usize;
+        let n = [BLOCK, 1, 13, 100, 255][round % 5];
+        let mut xs = vec![[0u32; BLOCK]; k];
+        for e in 0..BLOCK {
+            let shared = value(&mut r).to_bits();
+            for x in xs.iter_mut() {
+                // A third of the elements hold the same bits in every input.
+                x[e] = if e % 3 == 0 {
+                    shared
+                } else {
+                    value(&mut r).to_bits()
+                };
+            }
+        }
+        let weights: Vec<f64> = (0..k)
+            .map(|_| match r.below(4) {
+                0 => 0.0,
+                1 => 1.0,
+                2 => -1.0,
+                _ => r.normal(),
+            })
+            .collect();
+        let mut base = [0u32; BLOCK];
+        for (e, b) in base.iter_mut().enumerate() {
+            *b = if e % 6 == 0 {
+                xs[0][e]
+            } else {
+                value(&mut r).to_bits()
+            };
+        }
+        let scale = [1.0, 0.5, -2.0][round % 3];
+        let (mut portable, mut avx2) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+        let (mut t_portable, mut t_avx2) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+        for renormalize in [true, false] {
+            use super::avx2::ties_untrimmed_block32 as ties32;
+            use super::kernels::ties_untrimmed_block as ties;
+            // SAFETY: the CPU has AVX2 (asserted above).
+            unsafe {
+                if renormalize {
+                    ties32::<true>(&xs, &base, n, &weights, scale, &mut t_avx2)
+                } else {
+                    ties32::<false>(&xs, &base, n, &weights, scale, &mut t_avx2)
+                }
+            }
+            if renormalize {
+                ties::<u32, true>(&xs, &base, n, &weights, scale, &mut t_portable)
+            } else {
+                ties::<u32, false>(&xs, &base, n, &weights, scale, &mut t_portable)
+            }
+            // SAFETY: the CPU has AVX2 (asserted above).
+            unsafe {
+                if renormalize {
+                    super::avx2::sign_consistent_block32::<true>(&xs, n, &weights, &mut avx2)
+                } else {
+                    super::avx2::sign_consistent_block32::<false>(&xs, n, &weights, &mut avx2)
+                }
+            }
+            if renormalize {
+                super::kernels::sign_consistent_block::<u32, true>(&xs, n, &weights, &mut portable)
+            } else {
+                super::kernels::sign_consistent_block::<u32, false>(&xs, n, &weights, &mut portable)
+            }
+            for e in 0..n {
+                assert_eq!(
+                    t_avx2[e].to_bits(),
+                    t_portable[e].to_bits(),
+                    "ties, round {round} element {e}: avx2 {} portable {} (k {k}, renormalize {renormalize}, scale {scale})",
+                    t_avx2[e],
+                    t_portable[e],
+                );
+                assert_eq!(
+                    avx2[e].to_bits(),
+                    portable[e].to_bits(),
+                    "round {round} element {e}: avx2 {} portable {} (k {k}, renormalize {renormalize}, inputs {:?}, weights {weights:?})",
+                    avx2[e],
+                    portable[e],
+                    xs.iter().map(|x| f32::from_bits(x[e])).collect::<Vec<_>>()
+                );
+            }
+        }
+    }
+}
