@@ -702,9 +702,13 @@ paths:
         Selects as `select` does, then streams the merged checkpoint as safetensors with an
         exact Content-Length. Float tensors (F64, F32, F16, BF16) are merged; tensors of any
         other dtype are copied from the first selected checkpoint and listed in
-        `codemerge.copied`. The output's `__metadata__` holds `codemerge.selected` (a JSON list
-        of seqs in selection order), `codemerge.weights` (a JSON list), `codemerge.method` and
-        `codemerge.copied` (a JSON list of tensor names). A failure after the headers are sent
+        `codemerge.copied`. The output's `__metadata__` is the first selected checkpoint's
+        (e.g. `format: pt`, which transformers checks), less its `codemerge.*` keys, plus
+        `codemerge.method`, `codemerge.selected` (a JSON list of seqs in selection order),
+        `codemerge.weights` (a JSON list), `codemerge.copied` (a JSON list of tensor names) and
+        the parameters that decided the result, each JSON text: `codemerge.renormalize` for
+        `sign_consistent`; `codemerge.renormalize`, `codemerge.density`, `codemerge.scale` and
+        `codemerge.trim` for `ties`. A failure after the headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader
@@ -1351,8 +1355,9 @@ components:
           default: sign_consistent
         renormalize:
           description: >-
-            Default `renormalize` of merges. When neither the request, the codebook nor its
-            preset says, the method decides: true for `ties`, false otherwise.
+            Default `renormalize` of merges with the codebook's own `method`. A request for
+            another method, and any request when neither the codebook nor its preset says, gets
+            the method's default: true for `ties`, false otherwise.
           type: boolean
         density:
           description: TIES trim density (released preset 0.9).
@@ -1795,8 +1800,8 @@ components:
           $ref: '#/components/schemas/Method'
         renormalize:
           description: >-
-            Divide by the sum of the kept weights; default the codebook's, else true for
-            `ties` and false otherwise.
+            Divide by the sum of the kept weights; default the codebook's when this is the
+            codebook's method, else true for `ties` and false otherwise.
           type: boolean
         density:
           description: TIES trim density; checked for every method.

@@ -12,7 +12,7 @@
 //! upload leases its chunks before it writes them ([`Service::lease`]; see `replica` and
 //! `crate::pg`). Pins then only keep this server's sweep off what it reads.
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
 
 use bytes::Bytes;
@@ -20,6 +20,7 @@ use bytes::Bytes;
 use super::metadata::Change;
 use super::records::*;
 use super::{Error, Result, Service};
+use crate::safetensors::{parse_header, Limits};
 use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, StoreError};
 
 /// Loads and parses a JSON chunk (manifests, schemas).
@@ -131,6 +132,19 @@ impl Service {
     /// A whole chunk, hash-checked unless checked recently, without copying it.
     pub(crate) fn verified_chunk(&self, id: &ChunkId) -> std::result::Result<Bytes, StoreError> {
         ChunkReader::open(self.chunks(), id, Check::Recent(&self.recent))?.whole()
+    }
+
+    /// The `__metadata__` of a stored checkpoint's header, empty when it has none. The header
+    /// was checked when it was uploaded, so no limit applies here.
+    pub(crate) fn file_metadata(&self, m: &Manifest) -> Result<BTreeMap<String, String>> {
+        let raw = self.verified_chunk(&m.header)?;
+        let limits = Limits {
+            max_header_bytes: u64::MAX,
+            max_tensors: usize::MAX,
+        };
+        let header = parse_header(&raw, &limits)
+            .map_err(|e| Error::Internal(format!("a stored header no longer parses: {e}")))?;
+        Ok(header.metadata.unwrap_or_default())
     }
 
     /// Err(Full) unless writing `bytes` more leaves `min_free_bytes` free (see

@@ -101,6 +101,7 @@ pub struct CodebookConfig {
     pub top_k: usize,
     pub weights: WeightsKind,
     pub method: MethodName,
+    /// For merges with `method` (a request for another method gets that method's default).
     /// None: the method's own default (see [`MethodName::default_renormalize`]).
     pub renormalize: Option<bool>,
     pub density: f64,

@@ -103,6 +103,90 @@ async fn worked_example_scores_and_selection_match_the_reference_values() {
     assert!((r["selected"][0]["weight"].as_f64().unwrap() - 1.0 / 3.0).abs() < 1e-12);
 }
 
+/// The `__metadata__` of a merged file (`with` adds to the request): its keys and values.
+async fn merged_metadata(
+    c: &reqwest::Client,
+    s: &Server,
+    with: Value,
+) -> (Vec<u8>, std::collections::HashMap<String, String>) {
+    let mut req = json!({"strategy": "explicit", "seqs": [2, 1, 3], "weights": [3, 5, 2]});
+    req.as_object_mut()
+        .unwrap()
+        .extend(with.as_object().unwrap().clone());
+    let (_, bytes) = merge_bytes(c, s, "hf", req).await;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().clone().unwrap_or_default();
+    (bytes, meta)
+}
+
+/// A merged file keeps what loaders check in its first selected input's `__metadata__`
+/// (transformers refuses a file without `format: pt`), drops the `codemerge.*` keys an input
+/// had, and names every parameter that decided it. The paper preset's `renormalize: false` is
+/// a setting of its own method: a `ties` request gets TIES' default, true.
+#[tokio::test]
+async fn merged_files_keep_the_first_inputs_metadata_and_name_every_parameter() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    let cfg = json!({"fingerprint_dim": 3, "lambda": 0.5, "preset": "paper"});
+    create(&c, &s, "hf", cfg).await;
+    for (i, fp) in FP.iter().take(3).enumerate() {
+        let source = format!("checkpoint {i}");
+        let meta = [
+            ("format", "pt"),
+            ("source", source.as_str()),
+            ("codemerge.method", "linear"),
+        ];
+        let tensors = [f32_tensor("w", &W[i]), i64_tensor("steps", &[i as i64, 7])];
+        let file = safetensors_file_with(&tensors, &meta);
+        let (st, body) = upload(&c, &s, "hf", entry_form(fp, file)).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    let base = safetensors_file(&[f32_tensor("w", &BASE), i64_tensor("steps", &[0, 0])]);
+    let r = c
+        .put(s.url("/v1/codebooks/hf/base"))
+        .body(base)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+
+    let (bytes, meta) = merged_metadata(&c, &s, json!({"method": "ties"})).await;
+    // Renormalised: the values of the worked example's default `ties` (seq 2 first changes
+    // only the order of the sums).
+    let want = [0.928571, 0.05, 1.5, 0.428571, 2.0, -1.642857];
+    assert_close(&read_f32(&bytes, "w"), &want, 1e-6);
+    let expect = [
+        ("format", "pt"),
+        ("source", "checkpoint 1"),
+        ("codemerge.method", "ties"),
+        ("codemerge.selected", "[2,1,3]"),
+        ("codemerge.weights", "[0.3,0.5,0.2]"),
+        ("codemerge.copied", "[\"steps\"]"),
+        ("codemerge.renormalize", "true"),
+        ("codemerge.density", "1.0"),
+        ("codemerge.scale", "1.0"),
+        ("codemerge.trim", "tensor"),
+    ];
+    let want_meta: std::collections::HashMap<String, String> = expect
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    assert_eq!(meta, want_meta);
+
+    let (_, meta) = merged_metadata(&c, &s, json!({"density": 0.5, "trim": "model"})).await;
+    assert_eq!(meta["codemerge.method"], "sign_consistent");
+    assert_eq!(
+        meta["codemerge.renormalize"], "false",
+        "the paper preset's own method"
+    );
+    assert!(!meta.contains_key("codemerge.density"), "{meta:?}");
+    let (_, meta) = merged_metadata(&c, &s, json!({"method": "linear"})).await;
+    assert_eq!(meta["codemerge.method"], "linear");
+    assert!(!meta.contains_key("codemerge.renormalize"), "{meta:?}");
+    assert_eq!(meta["format"], "pt");
+}
+
 #[tokio::test]
 async fn worked_example_merges_match_the_reference_values_for_every_method() {
     let dir = tempfile::tempdir().unwrap();

@@ -57,6 +57,13 @@ pub enum TrimScope {
 }
 
 impl TrimScope {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrimScope::Tensor => "tensor",
+            TrimScope::Model => "model",
+        }
+    }
+
     fn parse(s: Option<&str>) -> Result<TrimScope> {
         match s {
             None | Some("tensor") => Ok(TrimScope::Tensor),

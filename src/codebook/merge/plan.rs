@@ -46,8 +46,19 @@ impl Service {
         if trim == TrimScope::Model && trim_density(&method).is_some() {
             check_one_key_width(&plan)?;
         }
-        let (prefix, content_length) =
-            output_header(&inputs.selected, method_name, &copied, &plan)?;
+        let source = match inputs.manifests.first() {
+            Some(m) => self.file_metadata(m)?,
+            None => BTreeMap::new(),
+        };
+        let meta = output_metadata(
+            source,
+            &inputs.selected,
+            method_name,
+            &method,
+            trim,
+            &copied,
+        );
+        let (prefix, content_length) = output_header(&meta, &plan)?;
         let cache_key = cache_key(&inputs, &method, trim, &prefix);
         let cached = self.cache.get(&cache_key);
         Ok(MergeJob {
@@ -121,7 +132,10 @@ impl Service {
     }
 }
 
-/// The method and its parameters: the request's, else the codebook's, checked.
+/// The method and its parameters: the request's, else the codebook's, checked. The codebook's
+/// `renormalize` (its own, or its preset's) is a setting of the codebook's `method`: a request
+/// that names another method gets that method's default unless it says `renormalize` itself,
+/// since the two methods' defaults differ (false for the paper's rule, true for mergekit's TIES).
 fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName, Method)> {
     let method_name = match &req.method {
         None => c.method,
@@ -131,9 +145,10 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
             ))
         })?,
     };
+    let codebooks = c.renormalize.filter(|_| method_name == c.method);
     let renormalize = req
         .renormalize
-        .or(c.renormalize)
+        .or(codebooks)
         .unwrap_or(method_name.default_renormalize());
     let density = req.density.unwrap_or(c.density);
     validate_density(density).map_err(Error::InvalidParameter)?;
@@ -231,41 +246,59 @@ fn check_one_key_width(plan: &[TensorPlan]) -> Result<()> {
     }
 }
 
-/// The merged file's first bytes (the header's length and the header, whose `__metadata__`
-/// holds the `codemerge.*` keys: README.md, "Decisions the paper leaves open") and the whole
-/// file's length.
-fn output_header(
+/// The merged file's `__metadata__`: the first selected input's (what loaders check, such as
+/// transformers' `from_pretrained` with its `format: pt`), less any `codemerge.*` keys it had
+/// (an input that is itself a merge), then this merge's `codemerge.*` keys, each JSON text: the
+/// selection and weights, every parameter of the method that decided the result
+/// (`renormalize` for `sign_consistent`; `renormalize`, `density`, `scale` and `trim` for
+/// `ties`), and the tensors copied.
+fn output_metadata(
+    mut source: BTreeMap<String, String>,
     selected: &[Selected],
     method_name: MethodName,
+    method: &Method,
+    trim: TrimScope,
     copied: &[String],
-    plan: &[TensorPlan],
-) -> Result<(Vec<u8>, u64)> {
+) -> BTreeMap<String, String> {
+    source.retain(|k, _| !k.starts_with("codemerge."));
+    let json = |v: serde_json::Value| v.to_string();
     let seqs: Vec<u64> = selected.iter().map(|s| s.seq).collect();
     let weights: Vec<f64> = selected.iter().map(|s| s.weight).collect();
-    let meta = BTreeMap::from([
-        (
-            "codemerge.selected".to_string(),
-            serde_json::to_string(&seqs).unwrap_or_default(),
-        ),
-        (
-            "codemerge.weights".to_string(),
-            serde_json::to_string(&weights).unwrap_or_default(),
-        ),
-        (
-            "codemerge.method".to_string(),
-            method_name.as_str().to_string(),
-        ),
-        (
-            "codemerge.copied".to_string(),
-            serde_json::to_string(&copied).unwrap_or_default(),
-        ),
-    ]);
+    let mut keys = vec![
+        ("method", method_name.as_str().to_string()),
+        ("selected", json(seqs.into())),
+        ("weights", json(weights.into())),
+        ("copied", json(copied.into())),
+    ];
+    match *method {
+        Method::SignConsistent { renormalize } => {
+            keys.push(("renormalize", json(renormalize.into())))
+        }
+        Method::Linear => {}
+        Method::Ties {
+            density,
+            scale,
+            renormalize,
+        } => keys.extend([
+            ("renormalize", json(renormalize.into())),
+            ("density", json(density.into())),
+            ("scale", json(scale.into())),
+            ("trim", trim.as_str().to_string()),
+        ]),
+    }
+    source.extend(keys.into_iter().map(|(k, v)| (format!("codemerge.{k}"), v)));
+    source
+}
+
+/// The merged file's first bytes (the header's length and the header with `meta` as its
+/// `__metadata__`) and the whole file's length.
+fn output_header(meta: &BTreeMap<String, String>, plan: &[TensorPlan]) -> Result<(Vec<u8>, u64)> {
     let layout: Vec<(String, String, Vec<u64>)> = plan
         .iter()
         .map(|t| (t.name.clone(), t.dtype.clone(), t.shape.clone()))
         .collect();
     let (prefix, infos) =
-        build_header(&layout, Some(&meta)).map_err(|e| Error::Internal(e.to_string()))?;
+        build_header(&layout, Some(meta)).map_err(|e| Error::Internal(e.to_string()))?;
     let content_length = prefix.len() as u64 + infos.iter().map(|i| i.nbytes()).sum::<u64>();
     Ok((prefix, content_length))
 }

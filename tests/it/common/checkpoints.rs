@@ -29,6 +29,11 @@ pub fn i64_tensor(name: &str, values: &[i64]) -> T {
 
 /// Serialises with the reference crate.
 pub fn safetensors_file(tensors: &[T]) -> Vec<u8> {
+    safetensors_file_with(tensors, &[])
+}
+
+/// Serialises with the reference crate, with `metadata` as the `__metadata__` (none if empty).
+pub fn safetensors_file_with(tensors: &[T], metadata: &[(&str, &str)]) -> Vec<u8> {
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
         .map(|t| {
@@ -38,7 +43,13 @@ pub fn safetensors_file(tensors: &[T]) -> Vec<u8> {
             )
         })
         .collect();
-    safetensors::serialize(views, None).unwrap()
+    let metadata = (!metadata.is_empty()).then(|| {
+        metadata
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
+    });
+    safetensors::serialize(views, metadata).unwrap()
 }
 
 /// Reads an F32 tensor of a safetensors file with the reference crate.
