@@ -377,7 +377,10 @@ paths:
           description: '`codebook_not_found`, or `base_not_found` (`parent` is `base` and the codebook has none).'
         '409':
           $ref: '#/components/responses/Conflict'
-          description: '`idempotency_conflict`: `key` was used for an entry with other content.'
+          description: >-
+            `idempotency_conflict`: `key` was used for an entry with other content;
+            `capacity_pinned`: the codebook is at its capacity and every entry is pinned, so
+            none can be evicted.
         '413':
           $ref: '#/components/responses/PayloadTooLarge'
           description: >-
@@ -481,6 +484,54 @@ paths:
           description: '`codebook_not_found`, `entry_not_found`.'
         '503':
           $ref: '#/components/responses/Unavailable'
+    patch:
+      operationId: patch_entry
+      tags:
+        - entries
+      summary: Pin or unpin an entry.
+      description: >-
+        A pinned entry is never evicted: when the codebook is at its `capacity`, eviction takes
+        the next candidate (the next oldest, or the next lowest leverage) instead, and an
+        upload that would need an eviction while every entry is pinned answers 409
+        `capacity_pinned` and stores nothing. A pinned entry can still be deleted. Setting the
+        value it already has changes nothing and answers the entry.
+      x-codemerge-role: writer
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/EntryPatch'
+      responses:
+        '200':
+          description: The entry, as it is now.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Entry'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`.'
+        '413':
+          $ref: '#/components/responses/PayloadTooLarge'
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `invalid_parameter`: the body is not JSON, lacks `pinned`, has an unknown field, or
+            `pinned` is not a boolean.
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
     delete:
       operationId: delete_entry
       tags:
@@ -1175,6 +1226,7 @@ components:
         - config_conflict
         - codebook_empty
         - idempotency_conflict
+        - capacity_pinned
         - request_timeout
         - payload_too_large
         - unsupported_media_type
@@ -1207,6 +1259,7 @@ components:
         config_conflict: 409
         codebook_empty: 409
         idempotency_conflict: 409
+        capacity_pinned: 409
         request_timeout: 408
         payload_too_large: 413
         unsupported_media_type: 415
@@ -1506,6 +1559,7 @@ components:
         - created_at
         - metadata
         - logical_bytes
+        - pinned
       properties:
         seq:
           type: integer
@@ -1522,6 +1576,17 @@ components:
           description: Size of the checkpoint as served.
           type: integer
           minimum: 0
+        pinned:
+          description: Never evicted (see `PATCH /v1/codebooks/{name}/entries/{seq}`).
+          type: boolean
+    EntryPatch:
+      type: object
+      additionalProperties: false
+      required:
+        - pinned
+      properties:
+        pinned:
+          type: boolean
     EntryCreated:
       description: The new (or, for an idempotent replay, the first) entry.
       type: object
@@ -1531,6 +1596,7 @@ components:
         - created_at
         - metadata
         - logical_bytes
+        - pinned
         - stored_bytes
         - evicted
       properties:
@@ -1546,6 +1612,9 @@ components:
         logical_bytes:
           type: integer
           minimum: 0
+        pinned:
+          description: False for a new entry; an idempotent replay answers the first entry as it is now.
+          type: boolean
         stored_bytes:
           description: New bytes this upload added to the store (chunks nobody held before).
           type: integer

@@ -13,6 +13,7 @@ pub struct EntryView {
     pub created_at: String,
     pub metadata: serde_json::Value,
     pub logical_bytes: u64,
+    pub pinned: bool,
 }
 
 impl EntryView {
@@ -22,6 +23,7 @@ impl EntryView {
             created_at: r.created_at.clone(),
             metadata: r.metadata.clone(),
             logical_bytes: r.logical_bytes,
+            pinned: r.pinned,
         }
     }
 }
@@ -63,6 +65,33 @@ impl Service {
             .fingerprint(seq)
             .map(<[f32]>::to_vec)
             .unwrap_or_default())
+    }
+
+    /// Pins or unpins entry `seq` (a pinned entry is never evicted); the entry as it is now.
+    pub fn set_pinned(&self, name: &str, seq: u64, pinned: bool) -> Result<EntryView> {
+        let cb = self.codebook(name)?;
+        self.retry_stale(|| self.set_pinned_of(&cb, seq, pinned))
+    }
+
+    fn set_pinned_of(&self, cb: &Codebook, seq: u64, pinned: bool) -> Result<EntryView> {
+        let mut state = self.write_resident(cb)?;
+        let mut entry = state.entry(seq)?.clone();
+        if entry.pinned == pinned {
+            return Ok(EntryView::of(&entry));
+        }
+        entry.pinned = pinned;
+        let change = Change {
+            updated: vec![entry.clone()],
+            ..Change::default()
+        };
+        let mut record = state.record.clone();
+        let committed = self.commit(&mut record, change);
+        state.note_failed(&committed);
+        committed?;
+        state.record = record;
+        let view = EntryView::of(&entry);
+        state.add(entry);
+        Ok(view)
     }
 
     pub fn delete_entry(&self, name: &str, seq: u64) -> Result<()> {

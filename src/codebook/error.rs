@@ -39,6 +39,9 @@ pub enum Error {
     Empty(String),
     #[error("{0}")]
     IdempotencyConflict(String),
+    /// An upload into a full codebook none of whose entries may be evicted (all pinned).
+    #[error("{0}")]
+    CapacityPinned(String),
     #[error("{0}")]
     TooLarge(String),
     /// The disk is full (or below its headroom): nothing was stored.

@@ -125,6 +125,14 @@ pub struct EntryRecord {
     /// The idempotency key it was created with; deleted with it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub key: Option<String>,
+    /// Never evicted (`PATCH .../entries/{seq}`); an explicit delete still removes it. Absent
+    /// from the stored JSON when false, so records written before pins existed read as unpinned.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub pinned: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

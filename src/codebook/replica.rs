@@ -120,8 +120,9 @@ impl Service {
                 record,
                 added,
                 removed,
+                updated,
                 ..
-            } => w.apply(self.chunks(), *record, added, &removed),
+            } => w.apply(self.chunks(), *record, added, &removed, updated),
         }
     }
 

@@ -101,19 +101,26 @@ impl State {
     }
 
     /// Brings the state to `record`'s version: the entries another server removed and added
-    /// since (added ones seq ascending, above every seq known here), and the schema it fixed.
+    /// since (added ones seq ascending, above every seq known here), those whose record it
+    /// replaced (pins), and the schema it fixed.
     pub fn apply(
         &mut self,
         chunks: &dyn ChunkStore,
         record: CodebookRecord,
         added: Vec<(EntryRecord, Vec<f32>)>,
         removed: &[u64],
+        updated: Vec<EntryRecord>,
     ) -> Result<()> {
         if record.schema != self.record.schema {
             self.schema = load_schema(chunks, &record)?;
         }
         for &seq in removed {
             self.forget(seq);
+        }
+        for entry in updated {
+            if self.entries.contains_key(&entry.seq) {
+                self.add(entry);
+            }
         }
         for (entry, z) in added {
             if self.entries.contains_key(&entry.seq) {

@@ -186,6 +186,10 @@ mod tests {
             (Role::Writer, Some("a".into()))
         );
         assert_eq!(
+            requirement(&Method::PATCH, "/v1/codebooks/a/entries/3"),
+            (Role::Writer, Some("a".into()))
+        );
+        assert_eq!(
             requirement(&Method::POST, "/v1/codebooks/a/merge"),
             (Role::Reader, Some("a".into()))
         );

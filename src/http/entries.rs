@@ -1,5 +1,5 @@
 //! `/v1/codebooks/{name}/entries…`: the upload of an entry (multipart parts streamed into a
-//! blocking worker), the download of its checkpoint, and the small reads.
+//! blocking worker), the download of its checkpoint, the small reads, and pins.
 
 use axum::body::Bytes;
 use axum::extract::multipart::{MultipartError, MultipartRejection};
@@ -11,7 +11,7 @@ use serde::Deserialize;
 use tokio::sync::mpsc::Sender;
 
 use super::codebooks::created_or_ok;
-use super::extract::{de, CodebookPath, EntryPath, Path, Query};
+use super::extract::{de, CodebookPath, EntryPath, JsonBody, JsonCode, Path, Query};
 use super::stream::{safetensors_response, stalled, upload};
 use super::{call, ApiError, AppState};
 use crate::codebook::ingest::EntryUpload;
@@ -180,6 +180,32 @@ pub async fn get_entry(
     Path(EntryPath { name, seq }): Path<EntryPath>,
 ) -> Result<Response, ApiError> {
     let entry = call(&app, move |svc| svc.get_entry(&name, seq)).await?;
+    Ok(Json(entry).into_response())
+}
+
+/// The body of `PATCH .../entries/{seq}`.
+#[derive(Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EntryPatch {
+    pinned: Option<bool>,
+}
+
+impl JsonCode for EntryPatch {
+    const CODE: &'static str = "invalid_parameter";
+}
+
+pub async fn patch_entry(
+    State(app): State<AppState>,
+    Path(EntryPath { name, seq }): Path<EntryPath>,
+    JsonBody(patch): JsonBody<EntryPatch>,
+) -> Result<Response, ApiError> {
+    let pinned = patch.pinned.ok_or_else(|| {
+        ApiError::unprocessable(
+            "invalid_parameter",
+            r#"the body must set `pinned`: {"pinned": true} keeps the entry from eviction, {"pinned": false} lets it go"#,
+        )
+    })?;
+    let entry = call(&app, move |svc| svc.set_pinned(&name, seq, pinned)).await?;
     Ok(Json(entry).into_response())
 }
 

@@ -135,6 +135,7 @@ impl From<Error> for ApiError {
             Error::BaseRequired(_) => (S::UNPROCESSABLE_ENTITY, "base_required"),
             Error::Empty(_) => (S::CONFLICT, "codebook_empty"),
             Error::IdempotencyConflict(_) => (S::CONFLICT, "idempotency_conflict"),
+            Error::CapacityPinned(_) => (S::CONFLICT, "capacity_pinned"),
             Error::TooLarge(_) => (S::PAYLOAD_TOO_LARGE, "payload_too_large"),
             Error::StorageFull(_) => (S::INSUFFICIENT_STORAGE, "insufficient_storage"),
             Error::DataCorrupted(_) => (S::INTERNAL_SERVER_ERROR, "data_corrupted"),

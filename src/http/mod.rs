@@ -87,6 +87,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("post", "/v1/codebooks/{name}/entries"),
     ("get", "/v1/codebooks/{name}/entries"),
     ("get", "/v1/codebooks/{name}/entries/{seq}"),
+    ("patch", "/v1/codebooks/{name}/entries/{seq}"),
     ("delete", "/v1/codebooks/{name}/entries/{seq}"),
     ("get", "/v1/codebooks/{name}/entries/{seq}/checkpoint"),
     ("get", "/v1/codebooks/{name}/entries/{seq}/fingerprint"),
@@ -141,7 +142,9 @@ pub fn router(state: AppState) -> Router {
         )
         .route(
             "/codebooks/{name}/entries/{seq}",
-            get(entries::get_entry).delete(entries::delete_entry),
+            get(entries::get_entry)
+                .patch(entries::patch_entry)
+                .delete(entries::delete_entry),
         )
         .route(
             "/codebooks/{name}/entries/{seq}/checkpoint",

@@ -113,7 +113,8 @@ fn import(pg: &PgMetadata, books: Vec<Book>, counts: Vec<(ChunkId, RefCount)>) -
         .await?;
         for b in &books {
             put_record(&tx, &b.record).await?;
-            write_entries(&tx, &b.record.name, &b.change).await?;
+            // A new codebook's row is at version 0, and nothing it holds has changed since.
+            write_entries(&tx, &b.record.name, 0, &b.change).await?;
             let ids: Vec<Vec<u8>> = b.refs.iter().map(|(id, _)| id.0.to_vec()).collect();
             let refs: Vec<i64> = b.refs.iter().map(|(_, n)| *n as i64).collect();
             tx.execute(

@@ -283,12 +283,23 @@ async fn count(
 }
 
 /// Writes `change`'s entries and keys for codebook `name`: the removed first, so a key an
-/// evicted entry held may name the new one.
+/// evicted entry held may name the new one. An updated record is marked with the version
+/// (`commits`) that changed it, for the catch-up of other servers' copies.
 pub(super) async fn write_entries(
     tx: &Transaction<'_>,
     name: &str,
+    commits: i64,
     change: &Change,
 ) -> std::result::Result<(), tokio_postgres::Error> {
+    for e in &change.updated {
+        let record = String::from_utf8(json(e)).expect("JSON is UTF-8");
+        tx.execute(
+            "UPDATE entries SET record = $3::text::jsonb, changed_at = $4
+             WHERE codebook = $1 AND seq = $2",
+            &[&name, &(e.seq as i64), &record, &commits],
+        )
+        .await?;
+    }
     let removed: Vec<i64> = change.removed.iter().map(|r| r.0 as i64).collect();
     let sql = "DELETE FROM entries WHERE codebook = $1 AND seq = ANY($2)";
     query_unless(removed.is_empty(), tx, sql, &[&name, &removed]).await?;
@@ -504,7 +515,7 @@ impl Metadata for PgMetadata {
                 let Some(version) = advance(&tx, &rec).await? else {
                     return Ok(Err(Refused::Stale));
                 };
-                write_entries(&tx, &rec.name, &change).await?;
+                write_entries(&tx, &rec.name, version.commits, &change).await?;
                 log_removals(&tx, &rec.name, version, &change).await?;
                 let counted = match count(&tx, &rec.name, &change.refs, grace_s).await? {
                     Ok(counted) => counted,

@@ -20,6 +20,11 @@ const MIGRATIONS: &[(i32, &str, &str)] = &[
         "0002-replicas.sql",
         include_str!("../../migrations/postgres/0002-replicas.sql"),
     ),
+    (
+        3,
+        "0003-pins.sql",
+        include_str!("../../migrations/postgres/0003-pins.sql"),
+    ),
 ];
 
 /// The advisory lock key of "migrating" (ASCII "cmmi").

@@ -4,8 +4,9 @@
 //! database (a repeatable-read transaction), so a copy never mixes two versions.
 //!
 //! A catch-up applies what changed since the copy's version: the entries above the seqs it
-//! knows (seqs only grow) and the seqs the commits since removed (`removed_entries`). A copy
-//! of an older incarnation, or older than the log keeps, is loaded whole instead.
+//! knows (seqs only grow), the seqs the commits since removed (`removed_entries`), and the
+//! entries below them whose record a commit since replaced (a pin: `entries.changed_at`). A
+//! copy of an older incarnation, or older than the log keeps, is loaded whole instead.
 
 use tokio_postgres::{Client, IsolationLevel, Row, Transaction};
 
@@ -41,7 +42,7 @@ fn entries_of(rows: &[Row]) -> Result<Vec<EntryRecord>> {
 enum Read {
     Gone,
     Reload,
-    Apply(Row, Vec<Row>, Vec<Row>),
+    Apply(Row, Vec<Row>, Vec<Row>, Vec<Row>),
 }
 
 impl Shared for PgMetadata {
@@ -132,12 +133,19 @@ impl Shared for PgMetadata {
                         &[&name, &(next_seq as i64)],
                     )
                     .await?;
-                Ok(Read::Apply(row, added, removed))
+                let updated = tx
+                    .query(
+                        "SELECT record::text FROM entries
+                     WHERE codebook = $1 AND seq < $2 AND changed_at > $3 ORDER BY seq",
+                        &[&name, &(next_seq as i64), &from.commits],
+                    )
+                    .await?;
+                Ok(Read::Apply(row, added, removed, updated))
             })?;
-        let (row, added, removed) = match read {
+        let (row, added, removed, updated) = match read {
             Read::Gone => return Ok(CatchUp::Gone),
             Read::Reload => return Ok(CatchUp::Reload),
-            Read::Apply(row, added, removed) => (row, added, removed),
+            Read::Apply(row, added, removed, updated) => (row, added, removed, updated),
         };
         let record = record_of(&row)?;
         let added = added
@@ -149,6 +157,7 @@ impl Shared for PgMetadata {
             record: Box::new(record),
             added,
             removed: removed.iter().map(|r| r.get::<_, i64>(0) as u64).collect(),
+            updated: entries_of(&updated)?,
         })
     }
 

@@ -28,6 +28,7 @@ mod memory_budget;
 mod object_chunks;
 mod observability;
 mod openapi;
+mod pins;
 mod postgres;
 mod replicas;
 mod safetensors_differential;

@@ -205,7 +205,11 @@ async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_
     let versions: Vec<(i32, &str)> = versions.iter().map(|r| (r.get(0), r.get(1))).collect();
     assert_eq!(
         versions,
-        [(1, "0001-initial.sql"), (2, "0002-replicas.sql")]
+        [
+            (1, "0001-initial.sql"),
+            (2, "0002-replicas.sql"),
+            (3, "0003-pins.sql")
+        ]
     );
 
     let other = tempfile::tempdir().unwrap();
@@ -337,9 +341,11 @@ async fn move_takes_an_embedded_data_directory_into_postgres_and_s3() {
     assert_eq!(n, 1);
 }
 
-/// What migration 0002 added, taken away again: the database as version 1 left it (rows
-/// of chunks at 0 references did not exist then).
+/// What migrations 0003 and 0002 added, taken away again: the database as version 1 left it
+/// (rows of chunks at 0 references did not exist then).
 const BACK_TO_VERSION_1: &str = "
+    ALTER TABLE entries DROP COLUMN changed_at;
+    DELETE FROM schema_migrations WHERE version = 3;
     DROP TABLE chunk_leases;
     DROP TABLE removed_entries;
     DELETE FROM chunks WHERE refs = 0;
@@ -371,7 +377,7 @@ async fn a_database_of_version_1_is_upgraded_and_serves_what_it_held() {
     let s = fleet.start(dir.path());
     let versions = sql(pg, "SELECT version FROM schema_migrations ORDER BY version").await;
     let versions: Vec<i32> = versions.iter().map(|r| r.get(0)).collect();
-    assert_eq!(versions, [1, 2]);
+    assert_eq!(versions, [1, 2, 3]);
     let after = (
         get_json(&c, &s, "/v1/codebooks/car/entries").await.1,
         get_json(&c, &s, "/v1/codebooks/car/leverage").await.1,

@@ -215,6 +215,7 @@ impl Ready<'_> {
             manifest: manifest_id,
             chunks: manifest.chunk_set(manifest_id),
             key: self.key.clone(),
+            pinned: false,
         };
         let mut change = Change::default();
         sink.reference(&mut change.refs, &entry.chunks);
@@ -410,7 +411,9 @@ fn replayed(
 }
 
 /// With the new entry `seq` counted, the entries over the codebook's capacity (the oldest, or
-/// those of lowest leverage), their removals added to `change`.
+/// those of lowest leverage, never a pinned one), their removals added to `change`. The
+/// lowest `over` unpinned entries are among the lowest `over + pinned` of all, so the engine
+/// ranks that many and the pinned ones are passed over.
 fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
     let Some(cap) = state.record.config.capacity else {
         return Ok(Vec::new());
@@ -419,9 +422,27 @@ fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
     if over == 0 {
         return Ok(Vec::new());
     }
+    let pinned = state.entries.values().filter(|e| e.pinned).count();
+    if state.entries.len() - pinned < over {
+        return Err(Error::CapacityPinned(format!(
+            "codebook `{}` is at its capacity of {cap} and {pinned} of its {} entries are pinned, \
+             so none can be evicted to make room; unpin one (PATCH \
+             /v1/codebooks/{}/entries/{{seq}} with {{\"pinned\": false}}) or delete one",
+            state.record.name,
+            state.entries.len(),
+            state.record.name
+        )));
+    }
+    let unpinned = |seqs: Vec<u64>| -> Vec<u64> {
+        let free = seqs.into_iter().filter(|s| !state.entries[s].pinned);
+        free.take(over).collect()
+    };
     let victims: Vec<u64> = match state.record.config.eviction {
-        Eviction::Oldest => state.entries.keys().take(over).copied().collect(),
-        Eviction::LowestLeverage => state.scores.lowest(over, seq)?,
+        Eviction::Oldest => unpinned(state.entries.keys().copied().collect()),
+        Eviction::LowestLeverage => {
+            let lowest = state.scores.lowest(over + pinned, seq)?;
+            unpinned(lowest)
+        }
     };
     for victim in &victims {
         change.remove(&state.entries[victim]);

@@ -194,6 +194,9 @@ impl Metadata for KvMetadata {
                 ops.push(Op::Put(idem_key(&name, key), json(&kr)));
             }
         }
+        for entry in &change.updated {
+            ops.push(Op::Put(entry_key(&name, entry.seq), json(entry)));
+        }
         for (seq, key) in change.removed {
             ops.push(Op::Delete(entry_key(&name, seq)));
             ops.push(Op::Delete(fingerprint_key(&name, seq)));

@@ -57,6 +57,8 @@ pub struct Change {
     pub added: Vec<Added>,
     /// Entries removed: seq and idempotency key (which goes with the entry).
     pub removed: Vec<(u64, Option<String>)>,
+    /// Entries whose record is replaced (same seq, same fingerprint and chunks): a pin.
+    pub updated: Vec<EntryRecord>,
     pub refs: RefDeltas,
 }
 
@@ -124,12 +126,13 @@ pub enum CatchUp {
     /// Too far behind (the log of removals was pruned) or a new incarnation: load it whole.
     Reload,
     /// The newest `record` and `version`, the entries added since (seq ascending, with their
-    /// fingerprints) and the seqs removed since.
+    /// fingerprints), the seqs removed since, and the older entries whose record changed since.
     Apply {
         record: Box<CodebookRecord>,
         version: Version,
         added: Vec<(EntryRecord, Vec<f32>)>,
         removed: Vec<u64>,
+        updated: Vec<EntryRecord>,
     },
 }
 
