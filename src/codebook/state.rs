@@ -18,6 +18,7 @@
 //! ([`State::ensure_resident`]); the engine then rebuilds at the first read. At open every
 //! codebook starts unloaded, so a start costs the entry records, not the fingerprints.
 
+use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
 
 use super::chunks::load_json_chunk;
@@ -26,7 +27,7 @@ use super::metadata::Metadata;
 use super::records::*;
 use super::snapshot::{entry_in, Entries, Kept, ScoreView, Snapshot};
 use super::{Error, Limits, Result};
-use crate::math::incremental::{flatten, End, Incremental, Row, Tuning};
+use crate::math::incremental::{flatten, End, FreshInverse, Incremental, Row, Tuning};
 use crate::math::leverage::{exact_scores, LeverageParams};
 use crate::math::projection::Projection;
 use crate::math::MathError;
@@ -250,6 +251,8 @@ pub(crate) struct Scores {
     view: Option<Arc<ScoreView>>,
     /// Held by a view's reader while it scores every row (see `ScoreView::scores`).
     rescoring: Arc<Mutex<()>>,
+    /// The engine's refresh of P, computing on a thread of its own (see `tend_refresh`).
+    refresh: Option<Receiver<FreshInverse>>,
 }
 
 /// Appends to a list a published view may share: a shared list is copied with room for just
@@ -286,6 +289,7 @@ impl Scores {
             pending: 0,
             view: None,
             rescoring: Default::default(),
+            refresh: None,
         }
     }
 
@@ -342,11 +346,52 @@ impl Scores {
                 self.drop_engine();
             }
         }
+        self.tend_refresh();
     }
 
     fn drop_engine(&mut self) {
         self.engine = None;
         self.pending = self.seqs.len();
+        self.refresh = None;
+    }
+
+    /// Takes in a refresh of the engine's P that finished on its thread, and hands a due one
+    /// to a new thread: the O(d^3) inversion (about 0.45 s at d = 1024, every d updates) runs
+    /// off the writer's lock, and under it only the replay of the updates made meanwhile
+    /// (`Incremental::finish_refresh`, O(d^2) each). Called after every change of the engine.
+    fn tend_refresh(&mut self) {
+        let n = self.seqs.len();
+        let Some(e) = &mut self.engine else {
+            return;
+        };
+        if self.pending > 0 {
+            return;
+        }
+        if let Some(rx) = &self.refresh {
+            match rx.try_recv() {
+                Err(TryRecvError::Empty) => return,
+                Err(TryRecvError::Disconnected) => self.refresh = None,
+                Ok(fresh) => {
+                    self.refresh = None;
+                    if Arc::make_mut(e).finish_refresh(fresh, &self.z, n).is_err() {
+                        self.drop_engine();
+                        return;
+                    }
+                }
+            }
+        }
+        if !e.refresh_due() {
+            return;
+        }
+        let Some(job) = Arc::make_mut(e).start_refresh() else {
+            return;
+        };
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let thread = std::thread::Builder::new().name("leverage-refresh".into());
+        // Without a thread the engine refreshes inline once the refresh is overdue.
+        if thread.spawn(move || tx.send(job.run())).is_ok() {
+            self.refresh = Some(rx);
+        }
     }
 
     /// Brings the engine up to date with every row (building it once the codebook is large
@@ -359,7 +404,11 @@ impl Scores {
         match &mut self.engine {
             None if n < engine_min_rows(self.d) => return Ok(()),
             None => {
-                let e = Incremental::new(&self.z, n, self.d, &self.own, Tuning::default())?;
+                let tuning = Tuning {
+                    refresh_elsewhere: true,
+                    ..Tuning::default()
+                };
+                let e = Incremental::new(&self.z, n, self.d, &self.own, tuning)?;
                 self.engine = Some(Arc::new(e));
             }
             Some(e) if self.pending > self.d / 4 => Arc::make_mut(e).rebuild(&self.z, n)?,
@@ -371,6 +420,7 @@ impl Scores {
             }
         }
         self.pending = 0;
+        self.tend_refresh();
         Ok(())
     }
 

@@ -46,7 +46,13 @@ pub struct Tuning {
     pub spot_tolerance: f64,
     /// Rows rescored exactly at each refresh.
     pub spot_checks: usize,
+    /// The caller computes refreshes elsewhere ([`Incremental::start_refresh`]): a due refresh
+    /// runs inline only once it is `OVERDUE` times late (a job that never came back).
+    pub refresh_elsewhere: bool,
 }
+
+/// With [`Tuning::refresh_elsewhere`], a refresh this many periods late runs inline.
+const OVERDUE: usize = 4;
 
 impl Default for Tuning {
     fn default() -> Self {
@@ -55,6 +61,7 @@ impl Default for Tuning {
             max_shift_drift: 0.05,
             spot_tolerance: 1e-9,
             spot_checks: 4,
+            refresh_elsewhere: false,
         }
     }
 }
@@ -106,8 +113,48 @@ pub struct Incremental {
     /// Empty for `top_k`.
     m2: Vec<f64>,
     since_refresh: usize,
+    /// The updates since a refresh was handed out ([`Incremental::start_refresh`]), to replay
+    /// on its result; None when none is out (or a rebuild made it moot).
+    log: Option<RefreshLog>,
+    /// Counts the refreshes handed out, so a result is taken in only by the state it was for.
+    epoch: u64,
     spot: Rng,
     stats: EngineStats,
+}
+
+/// The rows inserted (true) and removed (false), in order, since refresh `epoch` was handed out.
+#[derive(Clone, Debug)]
+struct RefreshLog {
+    epoch: u64,
+    updates: Vec<(Row, bool)>,
+}
+
+/// A refresh of P to compute away from the engine (off the codebook's lock):
+/// (C + mu0 I)^{-1} from a copy of the Gram as it was when handed out. O(d^3).
+pub struct RefreshJob {
+    shifted: DMatrix<f64>,
+    lambda: f64,
+    epoch: u64,
+}
+
+/// The result of a [`RefreshJob`], for [`Incremental::finish_refresh`].
+pub struct FreshInverse {
+    p: Result<DMatrix<f64>, MathError>,
+    epoch: u64,
+}
+
+impl RefreshJob {
+    pub fn run(self) -> FreshInverse {
+        let p = Cholesky::new(self.shifted).map(|c| c.inverse()).ok_or(
+            MathError::NotPositiveDefinite {
+                lambda: self.lambda,
+            },
+        );
+        FreshInverse {
+            p,
+            epoch: self.epoch,
+        }
+    }
 }
 
 fn protocol(msg: &'static str) -> MathError {
@@ -139,6 +186,8 @@ impl Incremental {
             m1: Vec::new(),
             m2: Vec::new(),
             since_refresh: 0,
+            log: None,
+            epoch: 0,
             spot: Rng::stream(0x5eed_1e7e, d as u64),
             stats: EngineStats::default(),
         };
@@ -242,6 +291,8 @@ impl Incremental {
             start += b;
         }
         self.since_refresh = 0;
+        // A refresh handed out before is of another shift or Gram: its result is dropped.
+        self.log = None;
         self.stats.rebuilds += 1;
         Ok(())
     }
@@ -252,20 +303,90 @@ impl Incremental {
 
     /// The Cholesky factor of Z^T Z + mu I.
     fn shifted_cholesky(&self, mu: f64) -> Result<Cholesky<f64, nalgebra::Dyn>, MathError> {
+        Cholesky::new(self.shifted(mu)).ok_or(MathError::NotPositiveDefinite {
+            lambda: self.params.lambda,
+        })
+    }
+
+    /// Z^T Z + mu I, from the kept Gram.
+    fn shifted(&self, mu: f64) -> DMatrix<f64> {
         let mut a = self.gram.sum_zzt().clone();
         for i in 0..self.d {
             a[(i, i)] += mu;
         }
-        Cholesky::new(a).ok_or(MathError::NotPositiveDefinite {
-            lambda: self.params.lambda,
-        })
+        a
     }
 
     /// Recomputes P from the Gram and spot-checks a few kept rows against it.
     fn refresh(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.p = self.fresh_inverse()?;
         self.since_refresh = 0;
+        self.log = None;
         self.stats.refreshes += 1;
+        self.spot_check(z, n)
+    }
+
+    /// Whether [`Self::start_refresh`] would hand a refresh out.
+    pub fn refresh_due(&self) -> bool {
+        self.log.is_none() && self.since_refresh >= self.refresh_every()
+    }
+
+    /// The refresh that is due, to run elsewhere (see [`Tuning::refresh_elsewhere`]); None
+    /// when none is due or one is out. The updates made until its result is taken in
+    /// ([`Self::finish_refresh`]) are logged, to be replayed on it.
+    pub fn start_refresh(&mut self) -> Option<RefreshJob> {
+        if !self.refresh_due() {
+            return None;
+        }
+        self.epoch += 1;
+        self.log = Some(RefreshLog {
+            epoch: self.epoch,
+            updates: Vec::new(),
+        });
+        Some(RefreshJob {
+            shifted: self.shifted(self.mu0),
+            lambda: self.params.lambda,
+            epoch: self.epoch,
+        })
+    }
+
+    /// Takes in a refresh computed elsewhere: the updates logged since it was handed out are
+    /// replayed on it as rank-1 changes (O(d^2) each), then a few kept rows are spot-checked
+    /// against it, as an inline refresh does. A result for an older state (a rebuild came
+    /// between) is dropped, and so is one whose replay meets a near-singular delete (the
+    /// engine's own P stays).
+    pub fn finish_refresh(
+        &mut self,
+        fresh: FreshInverse,
+        z: &[Row],
+        n: usize,
+    ) -> Result<(), MathError> {
+        self.check_kept(z, n, "Incremental::finish_refresh")?;
+        match &self.log {
+            Some(log) if log.epoch == fresh.epoch => {}
+            _ => return Ok(()),
+        }
+        let log = self.log.take().expect("matched above");
+        let mut p = fresh.p?;
+        for (row, inserted) in &log.updates {
+            let y = vector(row);
+            let u = &p * &y;
+            let t = y.dot(&u);
+            let g = match inserted {
+                true => 1.0 / (1.0 + t),
+                false if 1.0 - t < NEAR_SINGULAR => return Ok(()),
+                false => -1.0 / (1.0 - t),
+            };
+            p.ger(-g, &u, &u, 1.0);
+        }
+        self.p = p;
+        self.since_refresh = log.updates.len();
+        self.stats.refreshes += 1;
+        self.spot_check(z, n)
+    }
+
+    /// Rescores a few kept rows exactly against P; a drift beyond the tolerance rebuilds.
+    fn spot_check(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         for _ in 0..self.tuning.spot_checks.min(n) {
             let i = self.spot.below(n as u64) as usize;
             let y = vector(&z[i]);
@@ -292,10 +413,21 @@ impl Incremental {
                 return self.reshift(z, n);
             }
         }
-        if self.since_refresh >= self.refresh_every() {
+        let due = match self.tuning.refresh_elsewhere {
+            true => OVERDUE * self.refresh_every(),
+            false => self.refresh_every(),
+        };
+        if self.since_refresh >= due {
             self.refresh(z, n)?;
         }
         Ok(())
+    }
+
+    /// Notes an update for the replay on a refresh that is out.
+    fn log_update(&mut self, row: &Row, inserted: bool) {
+        if let Some(log) = &mut self.log {
+            log.updates.push((row.clone(), inserted));
+        }
     }
 
     /// The last row of `z` (n rows in all) was just appended: take it in.
@@ -318,6 +450,7 @@ impl Incremental {
         if self.is_rows() {
             self.m2.push(uu * g * g);
         }
+        self.log_update(&z[n - 1], true);
         self.maintain(z, n)
     }
 
@@ -344,6 +477,7 @@ impl Incremental {
         let g = -1.0 / (1.0 - t);
         let uu = u.norm_squared();
         self.rank1(z, &u, g, uu);
+        self.log_update(&Row::from(row), false);
         self.maintain(z, n)
     }
 

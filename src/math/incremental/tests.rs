@@ -123,6 +123,19 @@ fn run_sequence(
     steps: usize,
     tuning: Tuning,
 ) -> EngineStats {
+    run_with_refreshes(norm, seed, d, steps, tuning, None)
+}
+
+/// [`run_sequence`], with refreshes handed out and taken in `delay` operations later (None:
+/// the engine refreshes inline), as a codebook's thread does.
+fn run_with_refreshes(
+    norm: Normalization,
+    seed: u64,
+    d: usize,
+    steps: usize,
+    tuning: Tuning,
+    delay: Option<usize>,
+) -> EngineStats {
     let mut r = Rng::new(seed);
     let params = LeverageParams {
         lambda: 1e-2,
@@ -136,6 +149,7 @@ fn run_sequence(
     }
     let mut n = 3;
     let mut e = Incremental::new(&z, n, d, &params, tuning).unwrap();
+    let mut out: Option<(RefreshJob, usize)> = None;
     for step in 0..steps {
         let delete = n > 4 && r.below(3) == 0;
         if delete {
@@ -158,6 +172,18 @@ fn run_sequence(
             n += 1;
             e.insert(&z, n).unwrap();
         }
+        if let Some(delay) = delay {
+            match out.take() {
+                Some((job, at)) if step >= at + delay => {
+                    // The replay leaves P agreeing with the kept values: no spot check fails.
+                    let rebuilds = e.stats().rebuilds;
+                    e.finish_refresh(job.run(), &z, n).unwrap();
+                    assert_eq!(e.stats().rebuilds, rebuilds, "seed {seed} step {step}");
+                }
+                Some(held) => out = Some(held),
+                None => out = e.start_refresh().map(|job| (job, step)),
+            }
+        }
         let what = format!("{norm:?} seed {seed} step {step} n {n}");
         check_against_exact(&mut e, &z, n, d, 3, 1e-9, &what);
     }
@@ -169,6 +195,26 @@ fn random_insert_delete_sequences_match_exact_scores_after_every_operation() {
     for norm in [Normalization::TopK, Normalization::Rows] {
         for (seed, d) in [(1, 5), (2, 12), (3, 24)] {
             run_sequence(norm, seed, d, 150, Tuning::default());
+        }
+    }
+}
+
+#[test]
+fn refreshes_computed_elsewhere_and_taken_in_later_keep_every_score_exact() {
+    // A wide shift drift: with `rows` the small codebook would otherwise rebuild (and so
+    // reset the refresh count) every few operations.
+    let tuning = Tuning {
+        refresh_every: 7,
+        refresh_elsewhere: true,
+        max_shift_drift: 0.6,
+        ..Tuning::default()
+    };
+    for norm in [Normalization::TopK, Normalization::Rows] {
+        for (seed, d, delay) in [(4, 6, 0), (5, 12, 3), (6, 9, 11)] {
+            let stats = run_with_refreshes(norm, seed, d, 150, tuning, Some(delay));
+            // 150 operations with a refresh due every 7: most are taken in from elsewhere
+            // (rebuilds reset the count, and with a delay of 11 some run inline, overdue).
+            assert!(stats.refreshes >= 5, "{norm:?} seed {seed}: {stats:?}");
         }
     }
 }
