@@ -1,11 +1,15 @@
 //! The HTTP side of the CLI: one client for a server URL and token, the mapping of every
 //! failure to a fixed exit code, and streamed uploads and downloads (a checkpoint is never held
 //! in memory whole: files go out as a stream of 1 MiB reads and come back chunk by chunk).
+//! Local files are looked at, opened or created before their request is sent, so a file
+//! problem is a usage error (exit 2) found before the server sees anything, never a failure of
+//! the request.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use bytes::Bytes;
+use reqwest::header::HeaderMap;
 use reqwest::{Method, RequestBuilder, Response};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
@@ -116,55 +120,81 @@ impl Client {
         }
     }
 
-    /// Streams the body of a successful response into `out` (through `out.partial`, renamed
-    /// when complete, so a cut-off transfer never leaves a file that looks whole). Returns the
-    /// bytes written.
-    pub async fn download(&self, resp: Response, out: &Path) -> Result<u64> {
-        let expected = resp.content_length();
+    /// Sends `r` and streams the body of its successful answer into `out`, through
+    /// `out.partial`: created before the request is sent, so an output that cannot be written
+    /// fails before the server does any work, and renamed when complete, so a cut-off transfer
+    /// never leaves a file that looks whole. Nothing is left behind on a failure.
+    pub async fn download(&self, r: RequestBuilder, out: &Path) -> Result<Downloaded> {
         let partial = partial_path(out);
-        let mut file = tokio::fs::File::create(&partial)
-            .await
-            .map_err(|e| usage(format!("cannot create {}: {e}", partial.display())))?;
-        let mut progress = Progress::new("downloading", expected);
-        let mut resp = resp;
-        let mut written = 0u64;
+        let file = create_partial(out, &partial).await?;
         let result = async {
-            while let Some(chunk) = resp.chunk().await.map_err(|e| {
-                CliError::Server(format!(
-                    "the download was cut off after {written} bytes: {}",
-                    root_cause(&e)
+            let resp = self.send(r).await?;
+            let headers = resp.headers().clone();
+            let bytes = write_body(resp, file, &partial).await?;
+            tokio::fs::rename(&partial, out).await.map_err(|e| {
+                usage(format!(
+                    "cannot move the download to {}: {e}",
+                    out.display()
                 ))
-            })? {
-                file.write_all(&chunk)
-                    .await
-                    .map_err(|e| usage(format!("cannot write {}: {e}", partial.display())))?;
-                written += chunk.len() as u64;
-                progress.add(chunk.len());
-            }
-            file.flush()
-                .await
-                .map_err(|e| usage(format!("cannot write {}: {e}", partial.display())))?;
-            if let Some(n) = expected.filter(|&n| n != written) {
-                return Err(CliError::Server(format!(
-                    "the server announced {n} bytes but sent {written}"
-                )));
-            }
-            Ok(())
+            })?;
+            Ok(Downloaded { headers, bytes })
         }
         .await;
-        progress.finish();
-        drop(file);
-        if let Err(e) = result {
+        if result.is_err() {
             let _ = tokio::fs::remove_file(&partial).await;
-            return Err(e);
         }
-        tokio::fs::rename(&partial, out).await.map_err(|e| {
-            usage(format!(
-                "cannot move the download to {}: {e}",
-                out.display()
+        result
+    }
+}
+
+/// What a download wrote: the answer's headers and the bytes written.
+pub struct Downloaded {
+    pub headers: HeaderMap,
+    pub bytes: u64,
+}
+
+/// The `.partial` file of a download to `out`; `out` itself must not be a directory.
+async fn create_partial(out: &Path, partial: &Path) -> Result<tokio::fs::File> {
+    if tokio::fs::metadata(out).await.is_ok_and(|m| m.is_dir()) {
+        return Err(usage(format!(
+            "{} is a directory; the output (-o) is a file path",
+            out.display()
+        )));
+    }
+    tokio::fs::File::create(partial)
+        .await
+        .map_err(|e| usage(format!("cannot create {}: {e}", partial.display())))
+}
+
+/// Writes the body of `resp` into `file` chunk by chunk; a body shorter than its
+/// Content-Length is a transfer cut off. Returns the bytes written.
+async fn write_body(mut resp: Response, mut file: tokio::fs::File, partial: &Path) -> Result<u64> {
+    let expected = resp.content_length();
+    let cannot_write =
+        |e: std::io::Error| usage(format!("cannot write {}: {e}", partial.display()));
+    let mut progress = Progress::new("downloading", expected);
+    let mut written = 0u64;
+    let copied = async {
+        while let Some(chunk) = resp.chunk().await.map_err(|e| {
+            CliError::Server(format!(
+                "the download was cut off after {written} bytes: {}",
+                root_cause(&e)
             ))
-        })?;
-        Ok(written)
+        })? {
+            file.write_all(&chunk).await.map_err(cannot_write)?;
+            written += chunk.len() as u64;
+            progress.add(chunk.len());
+        }
+        file.flush().await.map_err(cannot_write)
+    }
+    .await;
+    progress.finish();
+    copied?;
+    match expected {
+        Some(n) if n != written => Err(CliError::Server(format!(
+            "the server announced {n} bytes but sent {written}"
+        ))),
+        _ => Ok(written),
     }
 }
 
@@ -229,16 +259,25 @@ async fn refusal(resp: Response) -> CliError {
     }
 }
 
-/// A file as a streamed request body, read 1 MiB at a time, with its length.
+/// The checkpoint file at `path` as a streamed request body, read 1 MiB at a time, with its
+/// length. It is looked at and opened here, before any request is made, so a path that is
+/// missing, unreadable or not a regular file is a usage error, not a failed upload.
 pub async fn file_body(path: &Path) -> Result<(reqwest::Body, u64)> {
-    let file = tokio::fs::File::open(path)
-        .await
-        .map_err(|e| usage(format!("cannot open {}: {e}", path.display())))?;
-    let len = file
-        .metadata()
-        .await
-        .map_err(|e| usage(format!("cannot read {}: {e}", path.display())))?
-        .len();
+    let cannot_read = |e: std::io::Error| usage(format!("cannot read {}: {e}", path.display()));
+    let meta = tokio::fs::metadata(path).await.map_err(cannot_read)?;
+    if !meta.is_file() {
+        let what = if meta.is_dir() {
+            "a directory"
+        } else {
+            "not a regular file"
+        };
+        return Err(usage(format!(
+            "{} is {what}; push takes one .safetensors file",
+            path.display()
+        )));
+    }
+    let file = tokio::fs::File::open(path).await.map_err(cannot_read)?;
+    let len = meta.len();
     let progress = Progress::new("uploading", Some(len));
     let stream = futures_util::stream::unfold(
         (file, progress, false),

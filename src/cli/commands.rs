@@ -335,8 +335,7 @@ async fn pull(a: PullArgs) -> Result<()> {
         )
     };
     let out = a.output.unwrap_or_else(|| PathBuf::from(default_out));
-    let resp = c.send(c.request(Method::GET, &path)).await?;
-    let n = c.download(resp, &out).await?;
+    let n = c.download(c.request(Method::GET, &path), &out).await?.bytes;
     if a.server.json {
         print_json(&json!({"output": out, "bytes": n}));
     } else {
@@ -374,14 +373,12 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("density", json!(a.density));
     put("scale", json!(a.scale));
     put("tensors", json!(a.tensors));
-    let resp = c
-        .send(
-            c.request(Method::POST, &format!("{base}/merge"))
-                .json(&Value::Object(req)),
-        )
+    let merge = c.request(Method::POST, &format!("{base}/merge"));
+    let got = c
+        .download(merge.json(&Value::Object(req)), &a.output)
         .await?;
     let header = |h: &str| {
-        resp.headers()
+        got.headers
             .get(h)
             .and_then(|v| v.to_str().ok())
             .unwrap_or("")
@@ -392,7 +389,7 @@ async fn merge(a: MergeArgs) -> Result<()> {
         header("x-codemerge-weights"),
         header("x-codemerge-method"),
     );
-    let n = c.download(resp, &a.output).await?;
+    let n = got.bytes;
     if a.server.json {
         let list = |s: &str| -> Vec<Value> {
             s.split(',')

@@ -566,3 +566,73 @@ fn exit_codes_tell_refusals_usage_errors_and_unreachable_servers_apart() {
     let log = s.log.lock().unwrap().join("\n");
     assert!(!log.contains("cli-secret"), "the token was logged");
 }
+
+/// A local file problem is a usage error (exit 2) whose message names the file and says what
+/// is wrong, found before anything is sent: a directory or a missing file to push (as an entry
+/// or as the base), and a download into a directory or into a folder that does not exist.
+#[tokio::test]
+async fn local_file_problems_are_usage_errors_found_before_anything_is_sent() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Server::start(&tmp.path().join("data"));
+    let d = tmp.path();
+    cm(&s, d, 0, &["create", "c", "--fingerprint-dim", "2"]);
+    // A directory of shards, as `save_pretrained` writes them.
+    std::fs::create_dir(d.join("shards")).unwrap();
+    std::fs::write(
+        d.join("shards/model-00001-of-00001.safetensors"),
+        example_checkpoint(0),
+    )
+    .unwrap();
+    let is_dir = "shards is a directory; push takes one .safetensors file";
+    let missing = "cannot read missing.safetensors: No such file or directory";
+    let out_dir = "shards is a directory; the output (-o) is a file path";
+    let no_folder = "cannot create nowhere/m.safetensors.partial: No such file or directory";
+    let cases: [(&[&str], &str); 7] = [
+        (&["push", "c", "shards", "--fingerprint", "1,2"], is_dir),
+        (&["push", "c", "shards", "--base"], is_dir),
+        (
+            &["push", "c", "missing.safetensors", "--fingerprint", "1,2"],
+            missing,
+        ),
+        (&["push", "c", "missing.safetensors", "--base"], missing),
+        (&["pull", "c", "1", "-o", "shards"], out_dir),
+        (&["merge", "c", "-o", "shards"], out_dir),
+        (&["merge", "c", "-o", "nowhere/m.safetensors"], no_folder),
+    ];
+    for (args, message) in cases {
+        let out = cm(&s, d, 2, args);
+        assert!(
+            out.stderr.contains(message),
+            "codemerge {args:?}: {}",
+            out.stderr
+        );
+    }
+    // The server received none of those requests, and stored nothing.
+    let metrics = client()
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let sent: Vec<&str> = metrics
+        .lines()
+        .filter(|l| l.starts_with("codemerge_http_requests_total{"))
+        .filter(|l| {
+            ["/entries", "/base", "/merge"]
+                .iter()
+                .any(|r| l.contains(r))
+        })
+        .collect();
+    assert!(sent.is_empty(), "requests reached the server: {sent:?}");
+    let shown = cm(&s, d, 0, &["show", "c"]).json();
+    assert_eq!(shown["stats"]["entries"], json!(0));
+    assert_eq!(shown["stats"]["logical_bytes"], json!(0));
+    let mut left: Vec<String> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["data", "shards"], "no .partial file is left behind");
+}
