@@ -22,10 +22,11 @@ Exit codes (client subcommands):
 
 #[derive(Debug, Clone, Args)]
 pub struct ServerOpts {
-    /// The server's base URL.
+    /// The server's base URL: this flag, else CODEMERGE_URL, else the default.
     #[arg(long, env = "CODEMERGE_URL", default_value = "http://127.0.0.1:7070")]
     pub url: String,
-    /// Bearer token, for a server with tokens configured. Never printed.
+    /// Bearer token, for a server with tokens configured (default: none, no Authorization
+    /// header). Never printed.
     #[arg(long, env = "CODEMERGE_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// Print the server's JSON answers (one document on stdout) instead of text.
@@ -66,10 +67,10 @@ pub enum ClientCommand {
 pub struct LsArgs {
     /// A codebook: list its entries instead of the codebooks.
     pub codebook: Option<String>,
-    /// Entries with a seq above this only.
+    /// Entries with a seq above this only (default: 0, from the first).
     #[arg(long, requires = "codebook")]
     pub after: Option<u64>,
-    /// At most this many entries.
+    /// At most this many entries (default: all).
     #[arg(long, requires = "codebook")]
     pub limit: Option<u64>,
     #[command(flatten)]
@@ -91,42 +92,50 @@ pub struct ShowArgs {
 #[derive(Debug, Args)]
 pub struct CreateArgs {
     pub codebook: String,
-    /// The config as JSON, or @FILE to read it from a file (the fields of `CodebookConfigRequest` in api/openapi.yaml).
+    /// The config as JSON, or @FILE to read it from a file (the fields of
+    /// `CodebookConfigRequest` in api/openapi.yaml; default: `{}`, every field the server's
+    /// default).
     #[arg(long)]
     pub config: Option<String>,
-    /// Sets `preset` (e.g. paper, released) over --config.
+    /// Sets `preset` (e.g. paper, released) over --config (default: --config's, else none).
     #[arg(long)]
     pub preset: Option<String>,
-    /// Sets `fingerprint_dim` over --config.
+    /// Sets `fingerprint_dim` over --config (default: --config's, else the server's, 1024).
     #[arg(long)]
     pub fingerprint_dim: Option<u64>,
-    /// Sets `feature_dim` over --config (entries may then be pushed with --features).
+    /// Sets `feature_dim` over --config, so that entries may be pushed with --features
+    /// (default: --config's, else none).
     #[arg(long)]
     pub feature_dim: Option<u64>,
     #[command(flatten)]
     pub server: ServerOpts,
 }
 
+/// A push needs exactly one of a fingerprint, features or `--base`.
 #[derive(Debug, Args)]
+#[group(id = "kind", required = true, multiple = false, args = ["fingerprint", "features", "base"])]
 pub struct PushArgs {
     pub codebook: String,
     /// The safetensors checkpoint to upload (streamed).
     pub file: PathBuf,
     /// The fingerprint: a JSON file (an array, or `{"fingerprint": [...]}` as `show
-    /// --fingerprint` prints it), or a comma-separated list of numbers.
-    #[arg(long, conflicts_with_all = ["features", "base"], required_unless_present_any = ["features", "base"])]
+    /// --fingerprint` prints it), or a comma-separated list of numbers (required, unless
+    /// --features or --base is given).
+    #[arg(long)]
     pub fingerprint: Option<String>,
     /// Features to be projected by the server (codebooks with `feature_dim`): a JSON file or a
-    /// comma-separated list of numbers.
+    /// comma-separated list of numbers (required instead of --fingerprint for such codebooks).
     #[arg(long, conflicts_with = "base")]
     pub features: Option<String>,
-    /// Metadata: a JSON object, or @FILE.
+    /// Metadata: a JSON object, or @FILE (default: `{}`).
     #[arg(long, conflicts_with = "base")]
     pub metadata: Option<String>,
-    /// A seq, or `base`: tensors missing from FILE are inherited from it.
+    /// A seq, or `base`: tensors missing from FILE are inherited from it (default: none, FILE
+    /// is the whole checkpoint).
     #[arg(long, conflicts_with = "base")]
     pub parent: Option<String>,
-    /// Idempotency key: pushing again with the same key and content returns the first entry.
+    /// Idempotency key: pushing again with the same key and content returns the first entry
+    /// (default: none, every push is a new entry).
     #[arg(long, conflicts_with = "base")]
     pub key: Option<String>,
     /// Store FILE as the codebook's base checkpoint instead of as an entry.
@@ -141,7 +150,7 @@ pub struct PullArgs {
     pub codebook: String,
     /// An entry's seq, or `base`.
     pub what: String,
-    /// Where to write it; default `entry-<seq>.safetensors` or `base.safetensors`.
+    /// Where to write it (default: `entry-<seq>.safetensors` or `base.safetensors`).
     #[arg(short, long)]
     pub output: Option<PathBuf>,
     #[command(flatten)]
@@ -154,39 +163,45 @@ pub struct MergeArgs {
     /// Where to write the merged checkpoint.
     #[arg(short, long, default_value = "merged.safetensors")]
     pub output: PathBuf,
-    /// Selection strategy: leverage, recent, random, kmeans++, explicit, ... (default: the
-    /// codebook's).
+    /// Selection strategy: leverage, recent, random, kmeans++, explicit (default: leverage).
     #[arg(long)]
     pub strategy: Option<String>,
-    /// How many entries to merge.
+    /// How many entries to merge (default: the codebook's `top_k`).
     #[arg(short, long)]
     pub k: Option<u64>,
-    /// Seed for the random strategies.
+    /// Seed of the random and kmeans++ strategies (default: 0).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Seqs for `explicit`, comma-separated.
+    /// Seqs for `explicit`, comma-separated, in the order to use (default: none).
     #[arg(long, value_delimiter = ',')]
     pub seqs: Option<Vec<u64>>,
-    /// `leverage`, `uniform`, or comma-separated numbers (one per selected entry).
+    /// `leverage`, `uniform`, or comma-separated numbers, one per selected entry (default: the
+    /// codebook's `weights`).
     #[arg(long)]
     pub weights: Option<String>,
+    /// Ridge lambda of the leverage scores (default: the codebook's).
     #[arg(long)]
     pub lambda: Option<f64>,
-    /// `rows` or `top_k`.
+    /// Leverage normalisation, `rows` or `top_k` (default: the codebook's).
     #[arg(long)]
     pub normalization: Option<String>,
+    /// Centre the fingerprints before scoring (default: the codebook's).
     #[arg(long)]
     pub center: Option<bool>,
-    /// Merge method: sign_consistent, ties, linear, ...
+    /// Merge method: sign_consistent, ties, linear (default: the codebook's).
     #[arg(long)]
     pub method: Option<String>,
+    /// Divide by the sum of the kept weights (default: the codebook's for its own method,
+    /// else true for ties and false otherwise).
     #[arg(long)]
     pub renormalize: Option<bool>,
+    /// TIES trim density, in (0, 1] (default: the codebook's).
     #[arg(long)]
     pub density: Option<f64>,
+    /// TIES scale of the mixed delta (default: the codebook's).
     #[arg(long)]
     pub scale: Option<f64>,
-    /// Only these tensors (names or globs), comma-separated.
+    /// Only these tensors (names or globs), comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     pub tensors: Option<Vec<String>>,
     #[command(flatten)]

@@ -636,3 +636,52 @@ async fn local_file_problems_are_usage_errors_found_before_anything_is_sent() {
     left.sort();
     assert_eq!(left, ["data", "shards"], "no .partial file is left behind");
 }
+
+/// Every client subcommand's `--help` says, for each option that takes a value, what it is when
+/// not given (or that it is required), and its usage line names only what is required: the
+/// server's URL has a default and stays under `[OPTIONS]`.
+#[test]
+fn help_gives_every_option_its_default() {
+    let tmp = tempfile::tempdir().unwrap();
+    for sub in [
+        "ls", "show", "create", "push", "pull", "merge", "rm", "stats",
+    ] {
+        let out = run_at("http://127.0.0.1:1", tmp.path(), &[sub, "--help"]);
+        assert_eq!(out.code, 0, "{sub} --help: {}", out.stderr);
+        let usage = out
+            .stdout
+            .lines()
+            .find(|l| l.starts_with("Usage:"))
+            .unwrap();
+        assert!(
+            usage.contains("[OPTIONS]") && !usage.contains("--url"),
+            "{sub}: {usage}"
+        );
+        for option in help_options(&out.stdout) {
+            let takes_value = option.split("  ").next().unwrap().contains('<');
+            assert!(
+                !takes_value || option.contains("default") || option.contains("required"),
+                "{sub} --help does not say what this is when not given: {option}"
+            );
+        }
+    }
+}
+
+/// The entries of the `Options:` list of a `--help`, each with its help text joined into one
+/// line.
+fn help_options(help: &str) -> Vec<String> {
+    let mut options: Vec<String> = Vec::new();
+    for line in help
+        .lines()
+        .skip_while(|l| *l != "Options:")
+        .skip(1)
+        .take_while(|l| !l.is_empty())
+    {
+        if line.trim_start().starts_with('-') {
+            options.push(line.trim().to_string());
+        } else {
+            options.last_mut().unwrap().push_str(line);
+        }
+    }
+    options
+}
