@@ -21,12 +21,21 @@ Transfers:
 Retries: pushes always carry an idempotency ``key`` (a uuid4 unless given), so a push retried
 after a connection error or a 5xx answer returns the first entry (200) instead of making a
 second one. Reads, selections and merges, which change nothing, are retried the same way.
+
+Local files are a local matter: a checkpoint path is looked at and opened, and a download's
+temporary file created, before the first request. A path that is missing, unreadable or a
+directory raises ``OSError`` (``FileNotFoundError``, ``PermissionError``, ``IsADirectoryError``)
+at once, and a file that fails or shrinks while it is being sent raises ``OSError`` too: never
+retried, never a ``CodemergeError``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
+import stat
 import time
 import uuid
 from dataclasses import dataclass
@@ -82,12 +91,32 @@ def _is_torch_tensor(v: Any) -> bool:
     return type(v).__module__.startswith("torch") and hasattr(v, "detach")
 
 
-def _serialize(tensors: Tensors) -> Union[bytes, memoryview, str]:
-    """Bytes of a safetensors file for `tensors` (or the path of one, to stream from disk)."""
+#: What a push or put_base sends as the checkpoint: bytes, or a safetensors file opened for it.
+_Payload = Union[bytes, memoryview, BinaryIO]
+
+
+@contextlib.contextmanager
+def _checkpoint(tensors: Tensors) -> Iterator[_Payload]:
+    """The checkpoint to send: the bytes of `tensors`, or, for a path, the file opened here,
+    before the first attempt, and closed when the block ends. A path that is missing,
+    unreadable or not a regular file raises OSError at once: a local error, never retried."""
+    if not isinstance(tensors, (str, os.PathLike)):
+        yield _serialize(tensors)
+        return
+    path = os.fspath(tensors)
+    mode = os.stat(path).st_mode  # FileNotFoundError, PermissionError
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(errno.EISDIR, "Is a directory; push and put_base take one .safetensors file", path)
+    if not stat.S_ISREG(mode):
+        raise OSError(errno.EINVAL, "Not a regular file; push and put_base take one .safetensors file", path)
+    with open(path, "rb") as f:
+        yield f
+
+
+def _serialize(tensors: Tensors) -> Union[bytes, memoryview]:
+    """Bytes of a safetensors file for `tensors` (anything but a path)."""
     if isinstance(tensors, (bytes, bytearray, memoryview)):
         return memoryview(tensors)
-    if isinstance(tensors, (str, os.PathLike)):
-        return os.fspath(tensors)
     if not isinstance(tensors, Mapping):
         raise TypeError("tensors must be a dict of arrays, a torch state_dict, safetensors bytes or a path")
     if any(_is_torch_tensor(v) for v in tensors.values()):
@@ -115,16 +144,22 @@ def _vector_bytes(v: Vector) -> bytes:
 class _MultipartBody:
     """A multipart/form-data body read from a list of segments without joining them.
 
-    Segments are bytes-like objects or file paths (streamed). ``len()`` is exact, so requests
-    sends a Content-Length. A fresh instance is made for each attempt of a retried request.
+    Segments are bytes-like objects or open files (streamed from their start). ``len()`` is
+    exact, so requests sends a Content-Length. A fresh instance is made for each attempt of a
+    retried request. A file that fails or ends early while it is read is kept in
+    ``local_error``: requests reports it as a connection error, and ``Client._request`` raises
+    it instead of retrying.
     """
 
-    def __init__(self, segments: List[Union[bytes, memoryview, str]]) -> None:
+    def __init__(self, segments: List[_Payload]) -> None:
         self._segments = segments
-        self._len = sum(os.path.getsize(s) if isinstance(s, str) else len(s) for s in segments)
+        self._lens = [
+            len(s) if isinstance(s, (bytes, bytearray, memoryview)) else os.fstat(s.fileno()).st_size for s in segments
+        ]
+        self._len = sum(self._lens)
         self._i = 0
         self._off = 0
-        self._file: Optional[BinaryIO] = None
+        self.local_error: Optional[OSError] = None
 
     def __len__(self) -> int:
         return self._len
@@ -141,37 +176,36 @@ class _MultipartBody:
             size = self._len
         out = bytearray()
         while len(out) < size and self._i < len(self._segments):
-            seg = self._segments[self._i]
-            want = size - len(out)
-            if isinstance(seg, str):
-                if self._file is None:
-                    self._file = open(seg, "rb")
-                chunk = self._file.read(want)
-                if not chunk:
-                    self._file.close()
-                    self._file = None
-                    self._i += 1
-                    continue
-                out += chunk
-            else:
+            seg, seg_len = self._segments[self._i], self._lens[self._i]
+            want = min(size - len(out), seg_len - self._off)
+            if isinstance(seg, (bytes, bytearray, memoryview)):
                 chunk = seg[self._off : self._off + want]
-                out += chunk
-                self._off += len(chunk)
-                if self._off >= len(seg):
-                    self._i += 1
-                    self._off = 0
+            else:
+                chunk = self._read_file(seg, want, seg_len)
+            out += chunk
+            self._off += len(chunk)
+            if self._off >= seg_len:
+                self._i += 1
+                self._off = 0
         return bytes(out)
 
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+    def _read_file(self, f: BinaryIO, want: int, size: int) -> bytes:
+        try:
+            if self._off == 0:
+                f.seek(0)
+            chunk = f.read(want)
+            if want and not chunk:
+                raise OSError(errno.EIO, f"the file ended after {self._off} of its {size} bytes while it was sent", f.name)
+        except OSError as e:
+            self.local_error = e
+            raise
+        return chunk
 
 
 def _multipart(parts: List[tuple]) -> tuple:
     """(body segments, content type) for parts of (name, content type, payload)."""
     boundary = "codemerge-" + uuid.uuid4().hex
-    segs: List[Union[bytes, memoryview, str]] = []
+    segs: List[_Payload] = []
     for name, ctype, payload in parts:
         filename = '; filename="checkpoint.safetensors"' if name == "checkpoint" else ""
         segs.append(
@@ -323,6 +357,9 @@ class Client:
             try:
                 resp = self.session.request(method, self.url + path, **kw)
             except (requests.ConnectionError, requests.Timeout) as e:
+                local = getattr(kw.get("data"), "local_error", None)
+                if local is not None:
+                    raise local from e
                 last = e
                 continue
             if resp.status_code in _RETRY_STATUS and attempt + 1 < attempts:
@@ -387,14 +424,14 @@ class Client:
 
     def put_base(self, name: str, tensors: Tensors) -> Dict[str, Any]:
         """Store or replace the base checkpoint (the source model; needed by ``ties``)."""
-        data = _serialize(tensors)
-        return self._json(
-            "PUT",
-            self._cb(name, "base"),
-            retry=True,
-            body_factory=lambda: _MultipartBody([data]),
-            headers={"Content-Type": "application/octet-stream"},
-        )
+        with _checkpoint(tensors) as data:
+            return self._json(
+                "PUT",
+                self._cb(name, "base"),
+                retry=True,
+                body_factory=lambda: _MultipartBody([data]),
+                headers={"Content-Type": "application/octet-stream"},
+            )
 
     def base(self, name: str) -> Dict[str, np.ndarray]:
         """The base checkpoint as numpy arrays."""
@@ -427,7 +464,6 @@ class Client:
         if (fingerprint is None) == (features is None):
             raise ValueError("pass exactly one of fingerprint= or features=")
         key = key or str(uuid.uuid4())
-        data = _serialize(tensors)
         parts: List[tuple] = []
         if fingerprint is not None:
             parts.append(("fingerprint", "application/octet-stream", _vector_bytes(fingerprint)))
@@ -438,15 +474,15 @@ class Client:
         if parent is not None:
             parts.append(("parent", "text/plain", str(parent).encode()))
         parts.append(("key", "text/plain", key.encode()))
-        parts.append(("checkpoint", "application/octet-stream", data))
-        segs, ctype = _multipart(parts)
-        return self._json(
-            "POST",
-            self._cb(name, "entries"),
-            retry=True,
-            body_factory=lambda: _MultipartBody(segs),
-            headers={"Content-Type": ctype},
-        )
+        with _checkpoint(tensors) as data:
+            segs, ctype = _multipart(parts + [("checkpoint", "application/octet-stream", data)])
+            return self._json(
+                "POST",
+                self._cb(name, "entries"),
+                retry=True,
+                body_factory=lambda: _MultipartBody(segs),
+                headers={"Content-Type": ctype},
+            )
 
     def push_delta(
         self,
@@ -598,18 +634,24 @@ class Client:
         with_response: bool = False,
         **kw: Any,
     ) -> Any:
+        """Streams the answer into `dest` through a temporary file, created before the request
+        (a destination that cannot be written raises OSError before the server does any work)
+        and renamed into place once complete."""
         dest = os.fspath(dest)
+        if os.path.isdir(dest):
+            raise IsADirectoryError(errno.EISDIR, "Is a directory; the destination is a file path", dest)
         tmp = f"{dest}.part-{uuid.uuid4().hex[:8]}"
-        resp = self._request(method, path, retry=True, stream=True, **kw)
         n = 0
         try:
-            with resp, open(tmp, "wb") as f:
-                try:
-                    for chunk in resp.iter_content(chunk_size=1 << 20):
-                        f.write(chunk)
-                        n += len(chunk)
-                except requests.RequestException as e:
-                    raise _truncated(resp, n, e) from e
+            with open(tmp, "wb") as f:
+                resp = self._request(method, path, retry=True, stream=True, **kw)
+                with resp:
+                    try:
+                        for chunk in resp.iter_content(chunk_size=1 << 20):
+                            f.write(chunk)
+                            n += len(chunk)
+                    except requests.RequestException as e:
+                        raise _truncated(resp, n, e) from e
             _check_length(resp, n)
             os.replace(tmp, dest)
         except BaseException:

@@ -137,6 +137,42 @@ class FlakyAdapter(requests.adapters.HTTPAdapter):
         return super().send(request, **kw)
 
 
+class CountingAdapter(requests.adapters.HTTPAdapter):
+    """Counts every request sent through it; `before(request)`, if given, runs before each."""
+
+    def __init__(self, before=None):
+        super().__init__()
+        self.before = before
+        self.calls = 0
+
+    def send(self, request, **kw):
+        self.calls += 1
+        if self.before is not None:
+            self.before(request)
+        return super().send(request, **kw)
+
+
+def counted_client(url: str, before=None):
+    """A client that retries (3 times) through a CountingAdapter; returns both."""
+    adapter = CountingAdapter(before)
+    s = requests.Session()
+    s.mount("http://", adapter)
+    return Client(url, session=s, retries=3, backoff=0.01), adapter
+
+
+def raises_local(name: str, fn, adapter: CountingAdapter, exc: type, text: str, calls: int = 0) -> None:
+    """`fn()` raises `exc` (an OSError) whose message holds `text`, after `calls` requests."""
+    try:
+        fn()
+    except exc as e:
+        check(name, text in str(e) and adapter.calls == calls, f"{type(e).__name__}: {e}; requests sent: {adapter.calls}")
+        return
+    except Exception as e:  # noqa: BLE001
+        check(name, False, f"raised {type(e).__name__}: {e}")
+        return
+    check(name, False, "no exception")
+
+
 # ------------------------------------------------------------------------------------------------
 # References in float64 (the rules: the comment above tests/e2e/e2e_test.py's references)
 
@@ -306,6 +342,9 @@ def run(url: str) -> None:
     dead = Client("http://127.0.0.1:9", retries=1, backoff=0.01, timeout=2)
     raises("no server: connection_error", lambda: dead.list_codebooks(), 0, "connection_error")
 
+    print("== local file errors: raised at once, never retried, nothing sent")
+    local_file_errors(c, url, os.path.dirname(path), ck, fpath)
+
     print("== a body cut short is an error")
     srv = http.server.HTTPServer(("127.0.0.1", 0), _ShortHandler)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
@@ -345,6 +384,40 @@ class _ShortHandler(http.server.BaseHTTPRequestHandler):
 
     def log_message(self, *a):
         pass
+
+
+def local_file_errors(c: Client, url: str, tmp: str, ck, fpath: str) -> None:
+    """A checkpoint path that is a directory or missing, and a download into a directory or a
+    missing folder, raise OSError before any request; a file that shrinks while it is sent
+    raises OSError after one attempt; a retried push from a file sends it whole again."""
+    shards = os.path.join(tmp, "shards")
+    os.mkdir(shards)
+    stnp.save_file(ck, os.path.join(shards, "model-00001-of-00001.safetensors"))
+    missing = os.path.join(tmp, "missing.safetensors")
+    n0 = c.codebook("t-delta")["stats"]["entries"]
+    is_dir = "Is a directory; push and put_base take one .safetensors file"
+    lc, sent = counted_client(url)
+    raises_local("push(a directory): IsADirectoryError", lambda: lc.push("t-delta", shards, features=np.ones(50)), sent, IsADirectoryError, is_dir)
+    raises_local("put_base(a directory): IsADirectoryError", lambda: lc.put_base("t-delta", shards), sent, IsADirectoryError, is_dir)
+    raises_local("push(a missing file): FileNotFoundError", lambda: lc.push("t-delta", missing, features=np.ones(50)), sent, FileNotFoundError, "missing.safetensors")
+    raises_local("merged_to_file(a directory)", lambda: lc.merged_to_file("t-delta", shards, k=1), sent, IsADirectoryError, "Is a directory")
+    raises_local("merged_to_file(a missing folder)", lambda: lc.merged_to_file("t-delta", os.path.join(tmp, "nowhere", "m.st"), k=1), sent, FileNotFoundError, "nowhere")
+    check("the local errors stored nothing", c.codebook("t-delta")["stats"]["entries"] == n0)
+
+    shrinking = os.path.join(tmp, "shrinking.safetensors")
+    stnp.save_file(ck, shrinking)
+    lc, sent = counted_client(url, before=lambda _req: os.truncate(shrinking, 100))
+    raises_local("a file that shrinks while sent: OSError, not retried", lambda: lc.push("t-delta", shrinking, features=np.ones(50)), sent, OSError, "ended after 100 of its", calls=1)
+    check("the shrunk file stored nothing", c.codebook("t-delta")["stats"]["entries"] == n0)
+
+    flaky = FlakyAdapter("lost", fail=1)
+    s = requests.Session()
+    s.mount("http://", flaky)
+    e = Client(url, session=s, retries=3, backoff=0.01).push("t-delta", fpath, features=np.ones(50))
+    with open(fpath, "rb") as f:
+        whole = f.read()
+    check("a retried push from a file sends it whole again", flaky.calls == 2 and bytes(c.checkpoint_bytes("t-delta", e["seq"])) == whole, f"calls={flaky.calls}")
+    check("the files are left as they were", sorted(os.listdir(shards)) == ["model-00001-of-00001.safetensors"] and not os.path.exists(os.path.join(tmp, "nowhere")))
 
 
 def torch_checks(c: Client) -> None:
