@@ -19,6 +19,8 @@ pub async fn run(cmd: ClientCommand) -> Result<()> {
         ClientCommand::Push(a) => push(a).await,
         ClientCommand::Pull(a) => pull(a).await,
         ClientCommand::Merge(a) => merge(a).await,
+        ClientCommand::Pin(a) => pin(a, true).await,
+        ClientCommand::Unpin(a) => pin(a, false).await,
         ClientCommand::Rm(a) => rm(a).await,
         ClientCommand::Stats(a) => stats(a).await,
     }
@@ -137,15 +139,21 @@ async fn ls(a: LsArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{:>8}  {:<25} {:>12}  METADATA",
-        "SEQ", "CREATED_AT", "LOGICAL"
+        "{:>8}  {:<25} {:>12}  {:<6}  METADATA",
+        "SEQ", "CREATED_AT", "LOGICAL", "PINNED"
     );
     for e in &all {
+        let pinned = if e["pinned"].as_bool() == Some(true) {
+            "yes"
+        } else {
+            ""
+        };
         println!(
-            "{:>8}  {:<25} {:>12}  {}",
+            "{:>8}  {:<25} {:>12}  {:<6}  {}",
             u(&e["seq"]),
             e["created_at"].as_str().unwrap_or(""),
             human_bytes(u(&e["logical_bytes"])),
+            pinned,
             e["metadata"]
         );
     }
@@ -407,6 +415,22 @@ async fn merge(a: MergeArgs) -> Result<()> {
             a.output.display(),
             human_bytes(n)
         );
+    }
+    Ok(())
+}
+
+async fn pin(a: PinArgs, pinned: bool) -> Result<()> {
+    let c = client(&a.server)?;
+    let path = format!("{}/entries/{}", cb_path(&a.codebook)?, a.seq);
+    let r = c
+        .request(Method::PATCH, &path)
+        .json(&json!({ "pinned": pinned }));
+    let entry = c.json(r).await?;
+    if a.server.json {
+        print_json(&entry);
+    } else {
+        let state = if pinned { "pinned" } else { "unpinned" };
+        println!("{state} entry {} of {}", a.seq, a.codebook);
     }
     Ok(())
 }

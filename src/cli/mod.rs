@@ -1,4 +1,5 @@
-//! The client subcommands (`ls`, `show`, `create`, `push`, `pull`, `merge`, `rm`, `stats`):
+//! The client subcommands (`ls`, `show`, `create`, `push`, `pull`, `merge`, `pin`, `unpin`,
+//! `rm`, `stats`):
 //! parse the arguments, make the HTTP calls, print. Thin on purpose: every rule lives in the
 //! server; this module never imports `codebook`, `store` or `http`.
 
@@ -55,6 +56,12 @@ pub enum ClientCommand {
     /// Select entries and download their merge to a file.
     #[command(after_help = EXIT_CODES_HELP)]
     Merge(MergeArgs),
+    /// Pin an entry: eviction never takes it (an explicit `rm` still does).
+    #[command(after_help = EXIT_CODES_HELP)]
+    Pin(PinArgs),
+    /// Unpin an entry: eviction may take it again.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Unpin(PinArgs),
     /// Remove an entry, or a whole codebook (with --yes).
     #[command(after_help = EXIT_CODES_HELP)]
     Rm(RmArgs),
@@ -204,6 +211,15 @@ pub struct MergeArgs {
     /// Only these tensors (names or globs), comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     pub tensors: Option<Vec<String>>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct PinArgs {
+    pub codebook: String,
+    /// The entry's seq.
+    pub seq: u64,
     #[command(flatten)]
     pub server: ServerOpts,
 }

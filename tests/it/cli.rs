@@ -63,6 +63,7 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     create_twice(&s, d);
     let (base, ckpts) = push_base_and_three_entries(&s, d);
     list(&s, d);
+    pin_and_unpin(&s, d);
     show_and_push_back(&s, d);
     pull(&s, d, &base, &ckpts);
     let delta = push_a_delta(&s, d, &base);
@@ -227,6 +228,31 @@ fn list(s: &Server, d: &Path) {
     .json();
     assert_eq!(page["entries"].as_array().unwrap().len(), 1);
     assert_eq!(page["entries"][0]["seq"], json!(2));
+}
+
+/// `pin` shows in `ls` and `show`; `unpin` takes it back; an unknown seq is the server's 404.
+fn pin_and_unpin(s: &Server, d: &Path) {
+    let out = cm(s, d, 0, &["pin", "ex", "1"]);
+    assert_eq!(out.stdout.trim(), "pinned entry 1 of ex");
+    let out = cm(s, d, 0, &["ls", "ex"]);
+    let pinned: Vec<bool> = out
+        .stdout
+        .lines()
+        .skip(1)
+        .map(|l| l.split_whitespace().nth(4) == Some("yes"))
+        .collect();
+    assert_eq!(pinned, [true, false, false], "{}", out.stdout);
+    assert_eq!(
+        cm(s, d, 0, &["show", "ex", "1"]).json()["pinned"],
+        json!(true)
+    );
+    let entry = cm(s, d, 0, &["unpin", "ex", "1", "--json"]).json();
+    assert_eq!(
+        (&entry["seq"], &entry["pinned"]),
+        (&json!(1), &json!(false))
+    );
+    let out = cm(s, d, 1, &["pin", "ex", "9"]);
+    assert!(out.stderr.contains("entry_not_found"), "{}", out.stderr);
 }
 
 /// `show` an entry and a codebook; what `show --fingerprint` prints pushes back as a

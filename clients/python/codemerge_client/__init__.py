@@ -511,8 +511,14 @@ class Client:
             after = int(page["next"])
 
     def entry(self, name: str, seq: int) -> Dict[str, Any]:
-        """One entry's ``{seq, created_at, metadata, logical_bytes}``."""
+        """One entry's ``{seq, created_at, metadata, logical_bytes, pinned}``."""
         return self._json("GET", self._cb(name, "entries", seq), retry=True)
+
+    def pin(self, name: str, seq: int, pinned: bool = True) -> Dict[str, Any]:
+        """Pin an entry (eviction never takes it; ``delete_entry`` still does), or unpin it
+        with ``pinned=False``; returns the entry. Setting it again is a no-op, so it is retried."""
+        body = {"pinned": bool(pinned)}
+        return self._json("PATCH", self._cb(name, "entries", seq), retry=True, json=body)
 
     def delete_entry(self, name: str, seq: int) -> None:
         """Delete an entry (its seq is never reused)."""

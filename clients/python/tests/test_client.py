@@ -308,6 +308,10 @@ def run(url: str) -> None:
     listed = [e["seq"] for e in c.list_entries("t-delta", limit=2)]
     check("list_entries pages through everything", listed == [1, 2, 3, 4, 5, 6, 7], str(listed))
     check("list_entries after=", [e["seq"] for e in c.list_entries("t-delta", after=5, limit=1)] == [6, 7])
+    check("pin() answers the pinned entry", c.pin("t-delta", 3)["pinned"] is True)
+    check("the pin shows in entry()", c.entry("t-delta", 3)["pinned"] is True)
+    check("pin(pinned=False) unpins", c.pin("t-delta", 3, pinned=False)["pinned"] is False)
+    raises("pin of an unknown seq: 404", lambda: c.pin("t-delta", 99), 404, "entry_not_found")
     c.delete_entry("t-delta", 2)
     raises("deleted entry: 404 entry_not_found", lambda: c.entry("t-delta", 2), 404, "entry_not_found")
     check("delete removes it from the listing", 2 not in [e["seq"] for e in c.list_entries("t-delta")])
