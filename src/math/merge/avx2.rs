@@ -5,7 +5,7 @@
 //! code; these keep eight elements in registers from the loads to the stores.
 //!
 //! Each does the operations of its portable block, in the same order and without FMA, so the
-//! two give the same bits (`tests::avx2_blocks_match_the_portable_ones`). For
+//! two give the same bits (`tests::avx2_blocks_give_the_bytes_of_the_portable_kernels`). For
 //! `sign_consistent`:
 //! - the class of an element from its bits with signed 32-bit compares (> 0 positive; with the
 //!   sign bit flipped, > 0 negative; else zero, −0.0 included), counts and first ranks as i32;

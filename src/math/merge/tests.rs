@@ -263,103 +263,85 @@ fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
     }
 }
 
-/// The AVX2 blocks must give the portable blocks' bits, on the cases where they could part:
-/// zeros of both signs, sign ties, elements equal in every input (and to the base), zero and
-/// negative weights, kept weights summing to 0, and a block not filled to its end.
+/// The AVX2 copy of the kernels (AVX2 blocks for `sign_consistent` and untrimmed `ties` on
+/// 32-bit bits) must give the bytes of the portable kernels, on the cases where they could
+/// part: zeros of both signs, subnormals, sign ties, elements equal in every input (and to
+/// the base), zero and negative weights, kept weights summing to 0, partial blocks.
 #[cfg(target_arch = "x86_64")]
 #[test]
-fn avx2_blocks_match_the_portable_ones() {
+fn avx2_blocks_give_the_bytes_of_the_portable_kernels() {
     assert!(
         std::arch::is_x86_feature_detected!("avx2"),
-        "this test runs the AVX2 kernel: it needs an AVX2 CPU, as CI's machines have"
+        "this test runs the AVX2 kernels: it needs an AVX2 CPU, as CI's machines have"
     );
     let mut r = Rng::new(17);
-    let value = |r: &mut Rng| -> f32 {
-        match r.below(5) {
-            0 => r.below(5) as f32 - 2.0,
-            1 => -0.0,
-            2 => 1e-42 * (r.below(3) as f32 - 1.0),
-            _ => (r.normal() * 3.0) as f32,
-        }
+    let value = |r: &mut Rng| match r.below(5) {
+        0 => r.below(5) as f64 - 2.0,
+        1 => -0.0,
+        2 => 1e-42 * (r.below(3) as f64 - 1.0),
+        _ => r.normal() * 3.0,
     };
     for round in 0..200 {
-        let k = 1 + r.below(7) as usize;
-        let n = [BLOCK, 1, 13, 100, 255][round % 5];
-        let mut xs = vec![[0u32; BLOCK]; k];
-        for e in 0..BLOCK {
-            let shared = value(&mut r).to_bits();
-            for x in xs.iter_mut() {
-                // A third of the elements hold the same bits in every input.
-                x[e] = if e % 3 == 0 {
-                    shared
+        let dtype = [FloatDtype::F32, FloatDtype::BF16, FloatDtype::F16][round % 3];
+        let (k, n) = (
+            1 + r.below(7) as usize,
+            [256, 1, 13, 100, 300, 1000][round % 6],
+        );
+        // A third of the elements hold the same value in every input; a sixth of the base's
+        // equal the first input's.
+        let shared: Vec<f64> = (0..n).map(|_| value(&mut r)).collect();
+        let input = |r: &mut Rng| -> Vec<f64> {
+            let own = |e: usize| {
+                if e.is_multiple_of(3) {
+                    shared[e]
                 } else {
-                    value(&mut r).to_bits()
-                };
-            }
-        }
-        let weights: Vec<f64> = (0..k)
-            .map(|_| match r.below(4) {
-                0 => 0.0,
-                1 => 1.0,
-                2 => -1.0,
-                _ => r.normal(),
+                    value(r)
+                }
+            };
+            (0..n).map(own).collect()
+        };
+        let values: Vec<Vec<f64>> = (0..k).map(|_| input(&mut r)).collect();
+        let base: Vec<f64> = (0..n)
+            .map(|e| {
+                if e % 6 == 0 {
+                    values[0][e]
+                } else {
+                    value(&mut r)
+                }
             })
             .collect();
-        let mut base = [0u32; BLOCK];
-        for (e, b) in base.iter_mut().enumerate() {
-            *b = if e % 6 == 0 {
-                xs[0][e]
-            } else {
-                value(&mut r).to_bits()
-            };
-        }
+        let (inputs, base) = (
+            values.iter().map(|v| enc(dtype, v)).collect::<Vec<_>>(),
+            enc(dtype, &base),
+        );
+        let refs: Vec<&[u8]> = inputs.iter().map(|x| &x[..]).collect();
+        let weight = |r: &mut Rng| [0.0, 1.0, -1.0, r.normal()][r.below(4) as usize];
+        let weights: Vec<f64> = (0..k).map(|_| weight(&mut r)).collect();
         let scale = [1.0, 0.5, -2.0][round % 3];
-        let (mut portable, mut avx2) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
-        let (mut t_portable, mut t_avx2) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
         for renormalize in [true, false] {
-            use super::avx2::ties_untrimmed_block32 as ties32;
-            use super::kernels::ties_untrimmed_block as ties;
-            // SAFETY: the CPU has AVX2 (asserted above).
-            unsafe {
-                if renormalize {
-                    ties32::<true>(&xs, &base, n, &weights, scale, &mut t_avx2)
-                } else {
-                    ties32::<false>(&xs, &base, n, &weights, scale, &mut t_avx2)
-                }
-            }
-            if renormalize {
-                ties::<u32, true>(&xs, &base, n, &weights, scale, &mut t_portable)
-            } else {
-                ties::<u32, false>(&xs, &base, n, &weights, scale, &mut t_portable)
-            }
-            // SAFETY: the CPU has AVX2 (asserted above).
-            unsafe {
-                if renormalize {
-                    super::avx2::sign_consistent_block32::<true>(&xs, n, &weights, &mut avx2)
-                } else {
-                    super::avx2::sign_consistent_block32::<false>(&xs, n, &weights, &mut avx2)
-                }
-            }
-            if renormalize {
-                super::kernels::sign_consistent_block::<u32, true>(&xs, n, &weights, &mut portable)
-            } else {
-                super::kernels::sign_consistent_block::<u32, false>(&xs, n, &weights, &mut portable)
-            }
-            for e in 0..n {
+            let ties = Method::Ties {
+                density: 1.0,
+                scale,
+                renormalize,
+            };
+            for method in [Method::SignConsistent { renormalize }, ties] {
+                let mut fast = vec![0u8; base.len()];
+                merge_chunk(
+                    dtype,
+                    &method,
+                    &refs,
+                    &weights,
+                    Some(&base),
+                    None,
+                    &mut fast,
+                )
+                .unwrap();
+                let kernel = Kernel::new(&method, k, Some(&base), None).unwrap();
+                let mut portable = vec![0u8; base.len()];
+                super::kernels::run::<false>(dtype, kernel, &refs, &weights, &mut portable);
                 assert_eq!(
-                    t_avx2[e].to_bits(),
-                    t_portable[e].to_bits(),
-                    "ties, round {round} element {e}: avx2 {} portable {} (k {k}, renormalize {renormalize}, scale {scale})",
-                    t_avx2[e],
-                    t_portable[e],
-                );
-                assert_eq!(
-                    avx2[e].to_bits(),
-                    portable[e].to_bits(),
-                    "round {round} element {e}: avx2 {} portable {} (k {k}, renormalize {renormalize}, inputs {:?}, weights {weights:?})",
-                    avx2[e],
-                    portable[e],
-                    xs.iter().map(|x| f32::from_bits(x[e])).collect::<Vec<_>>()
+                    fast, portable,
+                    "round {round}: {dtype:?} {method:?} k {k} n {n} weights {weights:?}"
                 );
             }
         }
