@@ -90,7 +90,7 @@ pub(super) fn sign_consistent_block32<const RENORMALIZE: bool>(
             let sum = _mm256_blendv_pd(sum_neg[h], sum_pos[h], p_wins[h]);
             let v = if RENORMALIZE {
                 let kept_w = _mm256_blendv_pd(w_neg[h], w_pos[h], p_wins[h]);
-                let some = _mm256_cmp_pd::<_CMP_NEQ_OQ>(kept_w, zero);
+                let some = _mm256_cmp_pd::<_CMP_NEQ_UQ>(kept_w, zero);
                 // Kept weights summing to 0: the rule's +0.0.
                 _mm256_and_pd(_mm256_div_pd(sum, kept_w), some)
             } else {
@@ -165,7 +165,7 @@ pub(super) fn ties_untrimmed_block32<const RENORMALIZE: bool>(
         for (x, &w) in xs.iter().zip(weights) {
             let (d, w) = (delta(x), _mm256_set1_pd(w));
             for h in 0..2 {
-                let nonzero = _mm256_cmp_pd::<_CMP_NEQ_OQ>(d[h], zero);
+                let nonzero = _mm256_cmp_pd::<_CMP_NEQ_UQ>(d[h], zero);
                 let positive = _mm256_cmp_pd::<_CMP_GT_OQ>(d[h], zero);
                 // Non-zero, and of the elected sign.
                 let hit = _mm256_andnot_pd(_mm256_xor_pd(positive, plus[h]), nonzero);
@@ -180,7 +180,7 @@ pub(super) fn ties_untrimmed_block32<const RENORMALIZE: bool>(
         for h in 0..2 {
             // Renormalising divides by the kept weights, by 1 where they sum to 0.
             let denom = if RENORMALIZE {
-                let some = _mm256_cmp_pd::<_CMP_NEQ_OQ>(kept_w[h], zero);
+                let some = _mm256_cmp_pd::<_CMP_NEQ_UQ>(kept_w[h], zero);
                 _mm256_blendv_pd(one, kept_w[h], some)
             } else {
                 one

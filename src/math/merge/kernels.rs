@@ -7,17 +7,44 @@
 //! vectorises it. Everything here is `#[inline(always)]` down from [`run`], so that each copy
 //! `simd::dispatch!` makes of it is compiled for its instruction set throughout. The two rules
 //! LLVM does not vectorise well, `sign_consistent` and untrimmed `ties` on 32-bit bits, have
-//! AVX2 blocks of their own (`super::avx2`), which the AVX2 copy of [`run`] uses.
+//! AVX2 blocks of their own (`super::avx2`), which [`run_avx2`] uses; the AVX-512 copy keeps
+//! the portable blocks (16 lanes in 32 registers; not measured here, these machines have no
+//! AVX-512).
 
 use super::bits::{load_bits32, load_bits64, Bits};
 use super::{Kernel, TrimState, BLOCK, LANES};
 use crate::math::dtype::{encode, FloatDtype};
 
-/// The block loop over one chunk: decode each input's block, run the rule, encode the result.
-/// `AVX2`: take `sign_consistent` on 32-bit bits from `super::avx2` (only the copy that
-/// `simd::dispatch!` runs on CPUs with AVX2 may say true).
+/// [`run`] with the portable blocks only.
 #[inline(always)]
-pub(super) fn run<const AVX2: bool>(
+pub(super) fn run_portable(
+    dtype: FloatDtype,
+    kernel: Kernel,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    out: &mut [u8],
+) {
+    run::<false>(dtype, kernel, inputs, weights, out)
+}
+
+/// [`run`] with the AVX2 blocks where there are some: compiled for AVX2, so a caller off an
+/// AVX2 function must say `unsafe` (and `simd::dispatch!` calls it only on AVX2 CPUs).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub(super) fn run_avx2(
+    dtype: FloatDtype,
+    kernel: Kernel,
+    inputs: &[&[u8]],
+    weights: &[f64],
+    out: &mut [u8],
+) {
+    run::<true>(dtype, kernel, inputs, weights, out)
+}
+
+/// The block loop over one chunk: decode each input's block, run the rule, encode the result.
+/// `AVX2`: take the blocks of `super::avx2`; private, so that only [`run_avx2`] says true.
+#[inline(always)]
+fn run<const AVX2: bool>(
     dtype: FloatDtype,
     kernel: Kernel,
     inputs: &[&[u8]],
@@ -123,8 +150,7 @@ fn sign_consistent<B: Bits, const AVX2: bool>(
     #[cfg(target_arch = "x86_64")]
     if let (true, Some(xs)) = (AVX2, B::as_bits32(xs)) {
         use super::avx2::sign_consistent_block32;
-        // SAFETY: only the copy of `run` that `simd::dispatch!` compiles for, and runs on, CPUs
-        // with AVX2 is instantiated with AVX2 = true.
+        // SAFETY: AVX2 = true only in `run_avx2`, an AVX2 function: the CPU has AVX2.
         unsafe {
             if renormalize {
                 sign_consistent_block32::<true>(xs, n, weights, merged)
@@ -332,7 +358,7 @@ fn ties_untrimmed<B: Bits, const AVX2: bool>(
         B::as_bits32(std::slice::from_ref(base)),
     ) {
         use super::avx2::ties_untrimmed_block32;
-        // SAFETY: as in `sign_consistent`.
+        // SAFETY: AVX2 = true only in `run_avx2`, an AVX2 function: the CPU has AVX2.
         unsafe {
             if renormalize {
                 ties_untrimmed_block32::<true>(xs, base, n, weights, scale, merged)

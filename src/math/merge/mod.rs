@@ -305,7 +305,7 @@ simd::dispatch! {
         weights: &[f64],
         out: &mut [u8],
     );
-    ["avx512f"] => kernels::run::<false>,
-    ["avx2"] => kernels::run::<true>,
-    _ => kernels::run::<false>,
+    ["avx512f"] => kernels::run_portable,
+    ["avx2"] => kernels::run_avx2,
+    _ => kernels::run_portable,
 }

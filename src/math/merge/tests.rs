@@ -338,7 +338,7 @@ fn avx2_blocks_give_the_bytes_of_the_portable_kernels() {
                 .unwrap();
                 let kernel = Kernel::new(&method, k, Some(&base), None).unwrap();
                 let mut portable = vec![0u8; base.len()];
-                super::kernels::run::<false>(dtype, kernel, &refs, &weights, &mut portable);
+                super::kernels::run_portable(dtype, kernel, &refs, &weights, &mut portable);
                 assert_eq!(
                     fast, portable,
                     "round {round}: {dtype:?} {method:?} k {k} n {n} weights {weights:?}"
