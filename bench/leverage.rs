@@ -71,7 +71,7 @@ fn main() {
         let m = n + s + 1;
         let t = Instant::now();
         engine.insert(&z, m).expect("insert");
-        let top = engine.rank(&z, m, k, End::Top, None).expect("top");
+        let top = engine.rank(&z, m, k, End::Top, &|_| false).expect("top");
         step.push(t.elapsed().as_secs_f64());
         candidates.push(top.candidates);
         top_seen += top.rows[0].1;

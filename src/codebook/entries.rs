@@ -74,7 +74,8 @@ impl Service {
     }
 
     fn set_pinned_of(&self, cb: &Codebook, seq: u64, pinned: bool) -> Result<EntryView> {
-        let mut state = self.write_resident(cb)?;
+        // The fingerprints are not needed: a codebook whose were dropped is not reloaded.
+        let mut state = self.writer(cb)?;
         let mut entry = state.entry(seq)?.clone();
         if entry.pinned == pinned {
             return Ok(EntryView::of(&entry));

@@ -425,23 +425,25 @@ impl Scores {
     }
 
     /// The `k` entries of lowest leverage under the codebook's own parameters, lowest first,
-    /// never entry `keep`: the eviction choice. From the engine's bounds when it is kept (only
-    /// the rows near the bottom are scored exactly), else from every score.
-    pub fn lowest(&mut self, k: usize, keep: u64) -> Result<Vec<u64>> {
+    /// never one `keep` says (the new entry, pinned ones): the eviction choice. From the
+    /// engine's bounds when it is kept (only the rows near the bottom are scored exactly),
+    /// else from every score.
+    pub fn lowest(&mut self, k: usize, keep: impl Fn(u64) -> bool) -> Result<Vec<u64>> {
         if self.sync().is_err() {
             self.drop_engine();
         }
         let n = self.seqs.len();
-        let exclude = self.seqs.binary_search(&keep).ok();
+        let seqs = &self.seqs;
+        let exclude = |i: usize| keep(seqs[i]);
         let rows: Vec<usize> = match &self.engine {
             Some(e) => e
-                .bottom(&self.z, n, k, exclude)?
+                .bottom(&self.z, n, k, &exclude)?
                 .into_iter()
                 .map(|(i, _)| i)
                 .collect(),
             _ => {
                 let scores = exact_scores(&flatten(&self.z), n, self.d, &self.own)?;
-                let among: Vec<usize> = (0..n).filter(|&i| Some(i) != exclude).collect();
+                let among: Vec<usize> = (0..n).filter(|&i| !exclude(i)).collect();
                 End::Bottom.best(&among, &scores, k)
             }
         };
@@ -554,7 +556,11 @@ mod tests {
                         .filter(|&q| q != newest)
                         .take(2)
                         .collect();
-                    assert_eq!(s.lowest(2, newest).unwrap(), want_low, "step {step}");
+                    assert_eq!(
+                        s.lowest(2, |q| q == newest).unwrap(),
+                        want_low,
+                        "step {step}"
+                    );
                 }
                 let view = s.view();
                 let want_top = top_leverage(&seqs, &want, 3).unwrap();
@@ -614,7 +620,7 @@ mod tests {
                 let z: Vec<f32> = (0..d).map(|_| r.normal() as f32).collect();
                 s.insert(seq, &z).unwrap();
                 if s.seqs.len() > cap {
-                    for victim in s.lowest(1, seq).unwrap() {
+                    for victim in s.lowest(1, |q| q == seq).unwrap() {
                         s.remove(victim);
                     }
                 }

@@ -411,9 +411,7 @@ fn replayed(
 }
 
 /// With the new entry `seq` counted, the entries over the codebook's capacity (the oldest, or
-/// those of lowest leverage, never a pinned one), their removals added to `change`. The
-/// lowest `over` unpinned entries are among the lowest `over + pinned` of all, so the engine
-/// ranks that many and the pinned ones are passed over.
+/// those of lowest leverage, never a pinned one), their removals added to `change`.
 fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
     let Some(cap) = state.record.config.capacity else {
         return Ok(Vec::new());
@@ -433,15 +431,15 @@ fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
             state.record.name
         )));
     }
-    let unpinned = |seqs: Vec<u64>| -> Vec<u64> {
-        let free = seqs.into_iter().filter(|s| !state.entries[s].pinned);
-        free.take(over).collect()
-    };
+    let entries = &state.entries;
     let victims: Vec<u64> = match state.record.config.eviction {
-        Eviction::Oldest => unpinned(state.entries.keys().copied().collect()),
+        Eviction::Oldest => {
+            let unpinned = entries.values().filter(|e| !e.pinned);
+            unpinned.take(over).map(|e| e.seq).collect()
+        }
         Eviction::LowestLeverage => {
-            let lowest = state.scores.lowest(over + pinned, seq)?;
-            unpinned(lowest)
+            let keep = |s: u64| s == seq || entries.get(&s).is_some_and(|e| e.pinned);
+            state.scores.lowest(over, keep)?
         }
     };
     for victim in &victims {

@@ -539,17 +539,17 @@ impl Incremental {
     /// The k best rows in selection order (highest score first; equal scores: later row first,
     /// which is larger seq because rows are kept in seq order), with their exact scores.
     pub fn top(&self, z: &[Row], n: usize, k: usize) -> Result<Vec<(usize, f64)>, MathError> {
-        Ok(self.rank(z, n, k, End::Top, None)?.rows)
+        Ok(self.rank(z, n, k, End::Top, &|_| false)?.rows)
     }
 
     /// The k rows of lowest score, lowest first (equal scores: earlier row first: the reverse
-    /// of the selection order), never row `exclude`: the eviction choice.
+    /// of the selection order), never a row `exclude` says: the eviction choice.
     pub fn bottom(
         &self,
         z: &[Row],
         n: usize,
         k: usize,
-        exclude: Option<usize>,
+        exclude: &dyn Fn(usize) -> bool,
     ) -> Result<Vec<(usize, f64)>, MathError> {
         Ok(self.rank(z, n, k, End::Bottom, exclude)?.rows)
     }
@@ -564,11 +564,11 @@ impl Incremental {
         n: usize,
         k: usize,
         end: End,
-        exclude: Option<usize>,
+        exclude: &dyn Fn(usize) -> bool,
     ) -> Result<Ranked, MathError> {
         self.check_kept(z, n, "Incremental::rank")?;
         let c = self.c();
-        let among: Vec<usize> = (0..n).filter(|&i| Some(i) != exclude).collect();
+        let among: Vec<usize> = (0..n).filter(|&i| !exclude(i)).collect();
         let mu = self.shift_for(n);
         if !self.is_rows() || mu == self.mu0 {
             let rows = end.best(&among, &self.m1, k);

@@ -92,7 +92,7 @@ fn check_against_exact(
         .filter(|&i| i != newest)
         .take(2)
         .collect();
-    let got_bottom = e.bottom(z, n, 2, Some(newest)).unwrap();
+    let got_bottom = e.bottom(z, n, 2, &|i| i == newest).unwrap();
     assert_eq!(got_bottom.len(), want_bottom.len(), "{what}");
     for (&(i, s), &w) in got_bottom.iter().zip(&want_bottom) {
         if i != w {
