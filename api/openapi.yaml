@@ -754,12 +754,14 @@ paths:
         exact Content-Length. Float tensors (F64, F32, F16, BF16) are merged; tensors of any
         other dtype are copied from the first selected checkpoint and listed in
         `codemerge.copied`. The output's `__metadata__` is the first selected checkpoint's
-        (e.g. `format: pt`, which transformers checks), less its `codemerge.*` keys, plus
+        (e.g. `format: pt`, which transformers checks; carried when that checkpoint's header is
+        at most 1 MiB and its `__metadata__` at most 64 KiB), less its `codemerge.*` keys, plus
         `codemerge.method`, `codemerge.selected` (a JSON list of seqs in selection order),
         `codemerge.weights` (a JSON list), `codemerge.copied` (a JSON list of tensor names) and
         the parameters that decided the result, each JSON text: `codemerge.renormalize` for
-        `sign_consistent`; `codemerge.renormalize`, `codemerge.density`, `codemerge.scale` and
-        `codemerge.trim` for `ties`. A failure after the headers are sent
+        `sign_consistent`; `codemerge.renormalize`, `codemerge.density` and `codemerge.scale`
+        for `ties`, and `codemerge.trim` when it trims (density < 1). A failure after the
+        headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader

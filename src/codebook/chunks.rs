@@ -134,17 +134,25 @@ impl Service {
         ChunkReader::open(self.chunks(), id, Check::Recent(&self.recent))?.whole()
     }
 
-    /// The `__metadata__` of a stored checkpoint's header, empty when it has none. The header
-    /// was checked when it was uploaded, so no limit applies here.
-    pub(crate) fn file_metadata(&self, m: &Manifest) -> Result<BTreeMap<String, String>> {
+    /// The `__metadata__` of a stored checkpoint's header (empty when it has none), or None
+    /// when the header is over `max_header_bytes` (it is then not read). The header passed the
+    /// upload's checks, so no other limit applies here.
+    pub(crate) fn file_metadata(
+        &self,
+        m: &Manifest,
+        max_header_bytes: u64,
+    ) -> Result<Option<BTreeMap<String, String>>> {
+        if m.header_bytes > max_header_bytes {
+            return Ok(None);
+        }
         let raw = self.verified_chunk(&m.header)?;
         let limits = Limits {
-            max_header_bytes: u64::MAX,
+            max_header_bytes,
             max_tensors: usize::MAX,
         };
         let header = parse_header(&raw, &limits)
             .map_err(|e| Error::Internal(format!("a stored header no longer parses: {e}")))?;
-        Ok(header.metadata.unwrap_or_default())
+        Ok(Some(header.metadata.unwrap_or_default()))
     }
 
     /// Err(Full) unless writing `bytes` more leaves `min_free_bytes` free (see

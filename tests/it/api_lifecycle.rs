@@ -166,7 +166,6 @@ async fn merged_files_keep_the_first_inputs_metadata_and_name_every_parameter() 
         ("codemerge.renormalize", "true"),
         ("codemerge.density", "1.0"),
         ("codemerge.scale", "1.0"),
-        ("codemerge.trim", "tensor"),
     ];
     let want_meta: std::collections::HashMap<String, String> = expect
         .iter()
@@ -174,6 +173,10 @@ async fn merged_files_keep_the_first_inputs_metadata_and_name_every_parameter() 
         .collect();
     assert_eq!(meta, want_meta);
 
+    let trimmed = json!({"method": "ties", "density": 0.5, "trim": "model"});
+    let (_, meta) = merged_metadata(&c, &s, trimmed).await;
+    assert_eq!(meta["codemerge.trim"], "model");
+    assert_eq!(meta["codemerge.density"], "0.5");
     let (_, meta) = merged_metadata(&c, &s, json!({"density": 0.5, "trim": "model"})).await;
     assert_eq!(meta["codemerge.method"], "sign_consistent");
     assert_eq!(
@@ -185,6 +188,23 @@ async fn merged_files_keep_the_first_inputs_metadata_and_name_every_parameter() 
     assert_eq!(meta["codemerge.method"], "linear");
     assert!(!meta.contains_key("codemerge.renormalize"), "{meta:?}");
     assert_eq!(meta["format"], "pt");
+
+    // A `__metadata__` over 64 KiB is not carried; the merge still names what it computed.
+    let big = "x".repeat(70 << 10);
+    let tensors = [f32_tensor("w", &W[0]), i64_tensor("steps", &[9, 7])];
+    let file = safetensors_file_with(&tensors, &[("format", "pt"), ("big", &big)]);
+    let (st, body) = upload(&c, &s, "hf", entry_form(&FP[3], file)).await;
+    assert_eq!(st, 201, "{body}");
+    let req = json!({"strategy": "explicit", "seqs": [4], "weights": [1]});
+    let (_, bytes) = merge_bytes(&c, &s, "hf", req).await;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().clone().unwrap_or_default();
+    assert!(
+        !meta.contains_key("big") && !meta.contains_key("format"),
+        "{:?}",
+        meta.keys()
+    );
+    assert_eq!(meta["codemerge.selected"], "[4]");
 }
 
 #[tokio::test]

@@ -236,7 +236,7 @@ async fn the_schema_is_made_once_and_a_database_opens_for_one_server_on_its_own_
         sql(&pg, "SELECT version FROM schema_migrations")
             .await
             .len(),
-        2
+        3
     );
     s.stop();
 

@@ -17,6 +17,12 @@ use crate::math::merge::{key_bits, Method};
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
+/// Largest input header whose `__metadata__` a merged file carries (see
+/// `Service::carried_metadata`).
+const CARRIED_HEADER_BYTES: u64 = 1 << 20;
+/// Largest `__metadata__` (keys and values) a merged file carries from its first input.
+const CARRIED_METADATA_BYTES: usize = 64 << 10;
+
 /// What a merge reads, gathered from one snapshot and pinned.
 struct Inputs {
     selected: Vec<Selected>,
@@ -46,10 +52,7 @@ impl Service {
         if trim == TrimScope::Model && trim_density(&method).is_some() {
             check_one_key_width(&plan)?;
         }
-        let source = match inputs.manifests.first() {
-            Some(m) => self.file_metadata(m)?,
-            None => BTreeMap::new(),
-        };
+        let source = self.carried_metadata(inputs.manifests.first())?;
         let meta = output_metadata(
             source,
             &inputs.selected,
@@ -74,6 +77,25 @@ impl Service {
             plan,
             content_length,
             buffers: Default::default(),
+        })
+    }
+
+    /// The first input's `__metadata__` that the merged file carries: all of it when its
+    /// header is at most [`CARRIED_HEADER_BYTES`] and the metadata's text at most
+    /// [`CARRIED_METADATA_BYTES`], else none, so that an upload with a huge header makes no
+    /// merge re-read it nor pushes the merged header past its limit.
+    fn carried_metadata(&self, first: Option<&Manifest>) -> Result<BTreeMap<String, String>> {
+        let Some(m) = first else {
+            return Ok(BTreeMap::new());
+        };
+        let Some(meta) = self.file_metadata(m, CARRIED_HEADER_BYTES)? else {
+            return Ok(BTreeMap::new());
+        };
+        let text: usize = meta.iter().map(|(k, v)| k.len() + v.len()).sum();
+        Ok(if text <= CARRIED_METADATA_BYTES {
+            meta
+        } else {
+            BTreeMap::new()
         })
     }
 
@@ -250,8 +272,8 @@ fn check_one_key_width(plan: &[TensorPlan]) -> Result<()> {
 /// transformers' `from_pretrained` with its `format: pt`), less any `codemerge.*` keys it had
 /// (an input that is itself a merge), then this merge's `codemerge.*` keys, each JSON text: the
 /// selection and weights, every parameter of the method that decided the result
-/// (`renormalize` for `sign_consistent`; `renormalize`, `density`, `scale` and `trim` for
-/// `ties`), and the tensors copied.
+/// (`renormalize` for `sign_consistent`; `renormalize`, `density`, `scale` for `ties`, and
+/// `trim` when it trims), and the tensors copied.
 fn output_metadata(
     mut source: BTreeMap<String, String>,
     selected: &[Selected],
@@ -279,12 +301,17 @@ fn output_metadata(
             density,
             scale,
             renormalize,
-        } => keys.extend([
-            ("renormalize", json(renormalize.into())),
-            ("density", json(density.into())),
-            ("scale", json(scale.into())),
-            ("trim", trim.as_str().to_string()),
-        ]),
+        } => {
+            keys.extend([
+                ("renormalize", json(renormalize.into())),
+                ("density", json(density.into())),
+                ("scale", json(scale.into())),
+            ]);
+            // Where the trim ranks matters only when it trims (as for the cache key).
+            if trim_density(method).is_some() {
+                keys.push(("trim", trim.as_str().to_string()));
+            }
+        }
     }
     source.extend(keys.into_iter().map(|(k, v)| (format!("codemerge.{k}"), v)));
     source
