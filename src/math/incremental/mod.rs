@@ -371,11 +371,8 @@ impl Incremental {
         for (row, inserted) in &log.updates {
             let y = vector(row);
             let u = &p * &y;
-            let t = y.dot(&u);
-            let g = match inserted {
-                true => 1.0 / (1.0 + t),
-                false if 1.0 - t < NEAR_SINGULAR => return Ok(()),
-                false => -1.0 / (1.0 - t),
+            let Some(g) = gain(y.dot(&u), *inserted) else {
+                return Ok(());
             };
             p.ger(-g, &u, &u, 1.0);
         }
@@ -443,7 +440,7 @@ impl Incremental {
         let y = vector(row);
         let u = &self.p * &y;
         let t = y.dot(&u);
-        let g = 1.0 / (1.0 + t);
+        let g = gain(t, true).expect("an insert always has a gain");
         let uu = u.norm_squared();
         self.rank1(&z[..n - 1], &u, g, uu);
         self.m1.push(t * g);
@@ -470,11 +467,9 @@ impl Incremental {
         }
         let y = vector(row);
         let u = &self.p * &y;
-        let t = y.dot(&u);
-        if 1.0 - t < NEAR_SINGULAR {
+        let Some(g) = gain(y.dot(&u), false) else {
             return self.rebuild(z, n);
-        }
-        let g = -1.0 / (1.0 - t);
+        };
         let uu = u.norm_squared();
         self.rank1(z, &u, g, uu);
         self.log_update(&Row::from(row), false);
@@ -694,6 +689,17 @@ fn thin_product(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
         }
     }
     out
+}
+
+/// The Sherman-Morrison gain g of a rank-1 change of P for the row y with t = y^T P y: the new
+/// P is P - g (P y)(P y)^T, g = 1 / (1 + t) for an insert and -1 / (1 - t) for a delete. None
+/// for a delete whose row carries almost all of its own direction ([`NEAR_SINGULAR`]).
+fn gain(t: f64, inserted: bool) -> Option<f64> {
+    match inserted {
+        true => Some(1.0 / (1.0 + t)),
+        false if 1.0 - t < NEAR_SINGULAR => None,
+        false => Some(-1.0 / (1.0 - t)),
+    }
 }
 
 fn rel(kept: f64, exact: f64) -> f64 {
