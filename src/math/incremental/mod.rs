@@ -420,10 +420,10 @@ impl Incremental {
         Ok(())
     }
 
-    /// Notes an update for the replay on a refresh that is out.
-    fn log_update(&mut self, row: &Row, inserted: bool) {
+    /// Notes an update for the replay on a refresh that is out; `row` is called only then.
+    fn log_update(&mut self, row: impl FnOnce() -> Row, inserted: bool) {
         if let Some(log) = &mut self.log {
-            log.updates.push((row.clone(), inserted));
+            log.updates.push((row(), inserted));
         }
     }
 
@@ -447,7 +447,7 @@ impl Incremental {
         if self.is_rows() {
             self.m2.push(uu * g * g);
         }
-        self.log_update(&z[n - 1], true);
+        self.log_update(|| z[n - 1].clone(), true);
         self.maintain(z, n)
     }
 
@@ -472,7 +472,7 @@ impl Incremental {
         };
         let uu = u.norm_squared();
         self.rank1(z, &u, g, uu);
-        self.log_update(&Row::from(row), false);
+        self.log_update(|| Row::from(row), false);
         self.maintain(z, n)
     }
 
