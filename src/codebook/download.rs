@@ -35,7 +35,7 @@ pub struct CheckpointStream {
 }
 
 impl CheckpointStream {
-    fn of(svc: &Arc<Service>, manifest: &Manifest, pins: Pins) -> CheckpointStream {
+    pub(crate) fn of(svc: &Arc<Service>, manifest: &Manifest, pins: Pins) -> CheckpointStream {
         let mut parts = vec![
             Part::Inline(Bytes::copy_from_slice(&manifest.header_bytes.to_le_bytes())),
             Part::Chunk(manifest.header),

@@ -27,6 +27,13 @@ pub enum Error {
     NonFinite(String),
     #[error("{0}")]
     InvalidUpload(String),
+    /// A codebook archive that is cut short, corrupted or not laid out as the server writes
+    /// them.
+    #[error("{0}")]
+    InvalidArchive(String),
+    /// An import into a name that is taken.
+    #[error("{0}")]
+    CodebookExists(String),
     #[error("{0}")]
     InvalidParameter(String),
     #[error("{0}")]

@@ -23,6 +23,7 @@
 //!   catch-up, retries of stale commits, the chunk sweep);
 //! - `error`: the domain's errors, which `http::error` maps to status codes.
 
+pub mod archive;
 pub mod config;
 pub mod error;
 pub mod glob;

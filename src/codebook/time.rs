@@ -32,8 +32,47 @@ pub fn format_unix_millis(ms: i64) -> String {
     )
 }
 
+/// Whether `t` is a timestamp as [`format_unix_millis`] writes them
+/// (`YYYY-MM-DDTHH:MM:SS.mmmZ`, fields in their ranges).
+pub fn is_rfc3339_millis(t: &str) -> bool {
+    let b = t.as_bytes();
+    let shape = b.len() == 24
+        && b.iter().enumerate().all(|(i, &c)| match i {
+            4 | 7 => c == b'-',
+            10 => c == b'T',
+            13 | 16 => c == b':',
+            19 => c == b'.',
+            23 => c == b'Z',
+            _ => c.is_ascii_digit(),
+        });
+    let field = |r: std::ops::Range<usize>| t[r].parse::<u32>().unwrap_or(u32::MAX);
+    shape
+        && (1..=12).contains(&field(5..7))
+        && (1..=31).contains(&field(8..10))
+        && field(11..13) < 24
+        && field(14..16) < 60
+        && field(17..19) < 61
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn timestamps_are_recognised_by_shape_and_range() {
+        assert!(super::is_rfc3339_millis(&super::now_rfc3339()));
+        assert!(super::is_rfc3339_millis("2026-12-18T09:00:00.000Z"));
+        for bad in [
+            "",
+            "2026-12-18T09:00:00Z",
+            "2026-13-18T09:00:00.000Z",
+            "2026-12-18T24:00:00.000Z",
+            "2026-12-18 09:00:00.000Z",
+            "2026-12-18T09:00:00.000+",
+            "２026-12-18T09:00:00.000Z",
+        ] {
+            assert!(!super::is_rfc3339_millis(bad), "{bad}");
+        }
+    }
+
     #[test]
     fn known_instants_format_as_rfc3339() {
         assert_eq!(super::format_unix_millis(0), "1970-01-01T00:00:00.000Z");

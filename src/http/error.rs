@@ -129,6 +129,8 @@ impl From<Error> for ApiError {
             Error::InvalidFingerprint(_) => (S::UNPROCESSABLE_ENTITY, "invalid_fingerprint"),
             Error::NonFinite(_) => (S::UNPROCESSABLE_ENTITY, "non_finite_value"),
             Error::InvalidUpload(_) => (S::UNPROCESSABLE_ENTITY, "invalid_upload"),
+            Error::InvalidArchive(_) => (S::UNPROCESSABLE_ENTITY, "invalid_archive"),
+            Error::CodebookExists(_) => (S::CONFLICT, "codebook_exists"),
             Error::InvalidParameter(_) => (S::UNPROCESSABLE_ENTITY, "invalid_parameter"),
             Error::UnsupportedStrategy(_) => (S::UNPROCESSABLE_ENTITY, "unsupported_strategy"),
             Error::UnsupportedMethod(_) => (S::UNPROCESSABLE_ENTITY, "unsupported_method"),

@@ -34,13 +34,20 @@ fn typed_err(sink: &mut ChunkSink, e: SafetensorsError) -> Error {
 
 impl CheckpointIngest {
     pub fn new(svc: Arc<Service>, schema: Option<Arc<Schema>>) -> CheckpointIngest {
+        let sink = ChunkSink::new(svc, schema);
+        CheckpointIngest::into_sink(sink)
+    }
+
+    /// The next checkpoint of an upload of several (an archive), into the same `sink`: its
+    /// chunks, pins and leases gather there until the one commit.
+    pub(super) fn into_sink(sink: ChunkSink) -> CheckpointIngest {
         let limits = crate::safetensors::Limits {
-            max_header_bytes: svc.limits.max_header_bytes,
-            max_tensors: svc.limits.max_tensors,
+            max_header_bytes: sink.svc().limits.max_header_bytes,
+            max_tensors: sink.svc().limits.max_tensors,
         };
         CheckpointIngest {
             reader: StreamReader::new(limits),
-            sink: ChunkSink::new(svc, schema),
+            sink,
         }
     }
 

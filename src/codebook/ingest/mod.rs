@@ -7,6 +7,7 @@
 //! or is cut off leaves nothing a reader sees and nothing kept. `schema` holds the schema check
 //! both uploads share, `parts` the decoding of an entry's small parts.
 
+mod archive;
 mod base;
 mod checkpoint;
 mod entry;
@@ -14,6 +15,7 @@ mod parts;
 mod schema;
 mod sink;
 
+pub use archive::{ArchiveImport, Imported};
 pub use base::BaseUpload;
 pub use checkpoint::CheckpointIngest;
 pub use entry::{EntryUpload, UploadResult};

@@ -48,6 +48,10 @@ impl SchemaFix {
         add_refs(deltas, [(self.id, self.bytes)], 1);
     }
 
+    pub fn schema(&self) -> Arc<Schema> {
+        self.schema.clone()
+    }
+
     /// After the commit: the codebook's schema in memory.
     pub fn apply(self, state: &mut State) {
         state.schema = Some(self.schema);

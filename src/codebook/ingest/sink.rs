@@ -120,10 +120,20 @@ impl ChunkSink {
         self.failed.take()
     }
 
+    pub(super) fn svc(&self) -> &Arc<Service> {
+        &self.svc
+    }
+
+    /// The schema the next checkpoint's tensors are checked against as its header arrives.
+    pub(super) fn expect_schema(&mut self, schema: Arc<Schema>) {
+        self.schema = Some(schema);
+    }
+
     /// The manifest of the checkpoint received, once the stream reader has finished.
     pub(super) fn take_manifest(&mut self) -> Result<Manifest> {
         let header = self
             .raw_header
+            .take()
             .ok_or_else(|| Error::InvalidSafetensors("the checkpoint has no header".into()))?;
         Ok(Manifest {
             header,

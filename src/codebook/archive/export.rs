@@ -1,0 +1,169 @@
+//! `GET .../archive`: one snapshot of a codebook streamed as an archive (see the parent
+//! module for the layout). Every checkpoint is pinned before the answer starts, so the
+//! archive is the snapshot's state whole; its bytes are read as they are sent.
+
+use std::sync::Arc;
+
+use bytes::Bytes;
+
+use super::tar;
+use super::{Descriptor, EntryDescriptor, EntryPart, BASE, DESCRIPTOR, FORMAT, VERSION};
+use crate::codebook::download::CheckpointStream;
+use crate::codebook::records::{f32s_to_le, json, CodebookRecord};
+use crate::codebook::snapshot::{Entries, ScoreView, Snapshot};
+use crate::codebook::{Codebook, Error, Result, Service};
+
+/// An archive ready to stream: `Content-Length` is known before the first byte.
+pub struct ArchiveStream {
+    pub content_length: u64,
+    record: CodebookRecord,
+    entries: Arc<Entries>,
+    scores: Arc<ScoreView>,
+    base: Option<CheckpointStream>,
+    /// One per entry, seq ascending.
+    checkpoints: Vec<CheckpointStream>,
+}
+
+impl Service {
+    /// Codebook `name`'s newest state as an archive, every chunk it names pinned.
+    pub fn archive(self: &Arc<Self>, name: &str) -> Result<ArchiveStream> {
+        let mut stream = self.read_pinned(name, true, |cb, s| self.pin_all(cb, s))?;
+        stream.content_length =
+            stream.members().map(tar::member_len).sum::<u64>() + tar::END.len() as u64;
+        Ok(stream)
+    }
+
+    /// Every checkpoint of snapshot `s`, pinned; None when one was released meanwhile.
+    fn pin_all(self: &Arc<Self>, cb: &Codebook, s: &Snapshot) -> Result<Option<ArchiveStream>> {
+        let base = match s.record.base {
+            None => None,
+            Some(id) => {
+                let held = || cb.read().record.base == Some(id);
+                match self.pinned_manifest(id, held)? {
+                    Some((m, pins)) => Some(CheckpointStream::of(self, &m, pins)),
+                    None => return Ok(None),
+                }
+            }
+        };
+        let mut checkpoints = Vec::with_capacity(s.entries.len());
+        for (seq, e) in s.entries.iter() {
+            let id = e.manifest;
+            let held = || {
+                let newest = cb.read();
+                !newest.uncertain && newest.entries.get(seq).map(|e| e.manifest) == Some(id)
+            };
+            match self.pinned_manifest(id, held)? {
+                Some((m, pins)) => checkpoints.push(CheckpointStream::of(self, &m, pins)),
+                None => return Ok(None),
+            }
+        }
+        Ok(Some(ArchiveStream {
+            content_length: 0,
+            record: s.record.clone(),
+            entries: s.entries.clone(),
+            scores: s.scores.clone().ok_or_else(|| {
+                Error::Internal("an archive read from a snapshot without fingerprints".into())
+            })?,
+            base,
+            checkpoints,
+        }))
+    }
+}
+
+impl ArchiveStream {
+    fn descriptor(&self) -> Vec<u8> {
+        let r = &self.record;
+        json(&Descriptor {
+            format: FORMAT.into(),
+            version: VERSION,
+            config: r.config.clone(),
+            created_at: r.created_at.clone(),
+            next_seq: r.next_seq,
+            base: self.base.is_some(),
+            entries: self.entries.len() as u64,
+        })
+    }
+
+    /// The sizes of the members, in archive order.
+    fn members(&self) -> impl Iterator<Item = u64> + '_ {
+        let fingerprint = 4 * self.record.config.fingerprint_dim as u64;
+        let per_entry = self
+            .entries
+            .values()
+            .zip(&self.checkpoints)
+            .flat_map(move |(e, c)| {
+                let entry = json(&EntryDescriptor::of(e)).len() as u64;
+                [entry, fingerprint, c.content_length]
+            });
+        std::iter::once(self.descriptor().len() as u64)
+            .chain(self.base.iter().map(|b| b.content_length))
+            .chain(per_entry)
+    }
+
+    /// Sends the archive piece by piece; stops early (Ok) when `emit` says the client is gone.
+    pub fn run(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
+        let mut out = Sender { emit, gone: false };
+        out.small(DESCRIPTOR, self.descriptor());
+        if let Some(b) = self.base {
+            out.checkpoint(BASE, b)?;
+        }
+        for ((seq, e), stream) in self.entries.iter().zip(self.checkpoints) {
+            out.small(
+                &EntryPart::Entry.member(*seq),
+                json(&EntryDescriptor::of(e)),
+            );
+            let z = self.scores.fingerprint(*seq).unwrap_or_default();
+            out.small(&EntryPart::Fingerprint.member(*seq), f32s_to_le(z));
+            out.checkpoint(&EntryPart::Checkpoint.member(*seq), stream)?;
+            if out.gone {
+                return Ok(());
+            }
+        }
+        out.send(Bytes::from_static(&tar::END));
+        Ok(())
+    }
+}
+
+/// The client's side of a running archive: stops sending once it is gone.
+struct Sender<'a> {
+    emit: &'a mut dyn FnMut(Bytes) -> bool,
+    gone: bool,
+}
+
+impl Sender<'_> {
+    fn send(&mut self, b: Bytes) {
+        if !self.gone && !(self.emit)(b) {
+            self.gone = true;
+        }
+    }
+
+    /// A member held in memory, with its header and padding.
+    fn small(&mut self, name: &str, data: Vec<u8>) {
+        let size = data.len() as u64;
+        self.send(Bytes::copy_from_slice(&tar::header(name, size)));
+        self.send(Bytes::from(data));
+        self.pad(size);
+    }
+
+    /// A stored checkpoint, streamed from its chunks.
+    fn checkpoint(&mut self, name: &str, stream: CheckpointStream) -> Result<()> {
+        let size = stream.content_length;
+        self.send(Bytes::copy_from_slice(&tar::header(name, size)));
+        if self.gone {
+            return Ok(());
+        }
+        stream.run(&mut |b| {
+            self.send(b);
+            !self.gone
+        })?;
+        self.pad(size);
+        Ok(())
+    }
+
+    fn pad(&mut self, size: u64) {
+        let n = tar::padding(size);
+        if n > 0 {
+            self.send(Bytes::from(vec![0u8; n]));
+        }
+    }
+}

@@ -1,0 +1,493 @@
+//! `PUT .../archive`: a codebook created from an archive (the layout is in
+//! `codebook::archive`). Members are checked as they arrive, in the order the layout fixes:
+//! the descriptor first (format, version, config, counts), then the base, then each entry's
+//! record, fingerprint and checkpoint, seqs ascending below the descriptor's next seq. The
+//! checkpoints go through the same stream reader and chunk sink as any upload (one sink for
+//! the whole archive, so chunks shared between entries are written once), against the
+//! schema the first of them fixes. Nothing is visible until [`ArchiveImport::finish`]: one
+//! commit creates the codebook with every entry, and an archive refused at any point leaves
+//! only unreferenced chunks, which its pins' drop deletes.
+
+use std::sync::Arc;
+
+use super::parts;
+use super::schema::{check_or_fix, SchemaFix};
+use super::{CheckpointIngest, ChunkSink};
+use crate::codebook::archive::tar::{self, Member, TarError, Visitor};
+use crate::codebook::archive::{
+    entry_member, Descriptor, EntryDescriptor, EntryPart, BASE, DESCRIPTOR, FORMAT, VERSION,
+};
+use crate::codebook::codebooks::validate_name;
+use crate::codebook::metadata::{Added, Change};
+use crate::codebook::records::{json, CodebookRecord, EntryRecord, Manifest};
+use crate::codebook::state::State;
+use crate::codebook::{time, Codebook, Error, Result, Service};
+use crate::math::projection::PROJECTION_VERSION;
+use crate::store::ChunkId;
+
+/// Largest `codebook.json` read (a config is a few hundred bytes).
+const MAX_DESCRIPTOR_BYTES: u64 = 1 << 20;
+
+/// What an import made: the codebook's name, its entries and the bytes it stored for the
+/// first time.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Imported {
+    pub name: String,
+    pub entries: u64,
+    pub logical_bytes: u64,
+    pub stored_bytes: u64,
+}
+
+/// One `PUT .../archive`: fed the body in pieces, then finished.
+pub struct ArchiveImport {
+    reader: tar::Reader,
+    at: Importing,
+}
+
+/// Where the import is in the archive's layout.
+enum Next {
+    Descriptor,
+    /// The base (when the descriptor promised one), an entry's record or the end.
+    BaseOrEntry,
+    /// The given part of entry `seq`, whose record came.
+    Part(u64, EntryPart),
+    Finished,
+}
+
+/// The member being read.
+enum Reading {
+    Small { name: String, bytes: Vec<u8> },
+    Checkpoint(Box<CheckpointIngest>),
+}
+
+/// An entry whose record and fingerprint arrived, waiting for its checkpoint.
+struct Pending {
+    described: EntryDescriptor,
+    fingerprint: Vec<f32>,
+}
+
+struct Importing {
+    svc: Arc<Service>,
+    name: String,
+    /// Largest checkpoint accepted (the server's limit for one upload).
+    max_checkpoint_bytes: u64,
+    next: Next,
+    descriptor: Option<Descriptor>,
+    reading: Option<Reading>,
+    /// The one sink every checkpoint goes into (None while a checkpoint has it).
+    sink: Option<ChunkSink>,
+    schema: Option<SchemaFix>,
+    base: Option<(ChunkId, Manifest)>,
+    pending: Option<Pending>,
+    added: Vec<Added>,
+}
+
+impl ArchiveImport {
+    pub fn new(svc: &Arc<Service>, name: &str, max_checkpoint_bytes: u64) -> Result<ArchiveImport> {
+        validate_name(name)?;
+        let at = Importing {
+            svc: svc.clone(),
+            name: name.to_string(),
+            max_checkpoint_bytes,
+            next: Next::Descriptor,
+            descriptor: None,
+            reading: None,
+            sink: Some(ChunkSink::new(svc.clone(), None)),
+            schema: None,
+            base: None,
+            pending: None,
+            added: Vec::new(),
+        };
+        at.refuse_existing()?;
+        Ok(ArchiveImport {
+            reader: tar::Reader::default(),
+            at,
+        })
+    }
+
+    pub fn feed(&mut self, data: &[u8]) -> Result<()> {
+        self.reader.feed(data, &mut self.at)
+    }
+
+    /// The body ended: checks the archive is whole and creates the codebook.
+    pub fn finish(self) -> Result<Imported> {
+        self.reader.finish().map_err(Error::from)?;
+        self.at.commit()
+    }
+}
+
+impl From<TarError> for Error {
+    fn from(e: TarError) -> Error {
+        Error::InvalidArchive(e.0)
+    }
+}
+
+fn invalid(msg: String) -> Error {
+    Error::InvalidArchive(msg)
+}
+
+impl Visitor for Importing {
+    type Error = Error;
+
+    fn start(&mut self, m: &Member) -> Result<()> {
+        let checkpoint = match (&self.next, m.name.as_str()) {
+            (Next::Descriptor, DESCRIPTOR) => self.small_ok(m, MAX_DESCRIPTOR_BYTES)?,
+            (Next::BaseOrEntry, BASE) if self.promised_base() && self.base.is_none() => true,
+            (Next::BaseOrEntry, _) if self.promised_base() && self.base.is_none() => {
+                return Err(invalid(format!(
+                    "`{}` comes where the archive's `{BASE}` should (its {DESCRIPTOR} says it has a base)",
+                    m.name
+                )))
+            }
+            (Next::BaseOrEntry, name) => match entry_member(name) {
+                Some((_, EntryPart::Entry)) => self.small_ok(m, self.max_entry_json())?,
+                _ => return Err(self.out_of_order(m)),
+            },
+            (Next::Part(seq, part), name) if entry_member(name) == Some((*seq, *part)) => {
+                match part {
+                    EntryPart::Fingerprint => self.small_ok(m, self.fingerprint_bytes())?,
+                    _ => true,
+                }
+            }
+            _ => return Err(self.out_of_order(m)),
+        };
+        self.reading = Some(if checkpoint {
+            self.check_checkpoint_size(m)?;
+            let mut sink = self
+                .sink
+                .take()
+                .expect("the sink is back between checkpoints");
+            if let Some(fix) = &self.schema {
+                sink.expect_schema(fix.schema());
+            }
+            Reading::Checkpoint(Box::new(CheckpointIngest::into_sink(sink)))
+        } else {
+            Reading::Small {
+                name: m.name.clone(),
+                bytes: Vec::with_capacity(m.size as usize),
+            }
+        });
+        Ok(())
+    }
+
+    fn data(&mut self, bytes: &[u8]) -> Result<()> {
+        match self.reading.as_mut().expect("data comes inside a member") {
+            Reading::Small { bytes: b, .. } => {
+                b.extend_from_slice(bytes);
+                Ok(())
+            }
+            Reading::Checkpoint(c) => c.feed(bytes),
+        }
+    }
+
+    fn end(&mut self) -> Result<()> {
+        match self.reading.take().expect("a member ends after it starts") {
+            Reading::Small { name, bytes } => self.small_member(&name, &bytes),
+            Reading::Checkpoint(c) => self.checkpoint_member(*c),
+        }
+    }
+
+    fn finished(&mut self) -> Result<()> {
+        let Some(d) = &self.descriptor else {
+            return Err(invalid(format!(
+                "the archive is empty: it has no `{DESCRIPTOR}`"
+            )));
+        };
+        match self.next {
+            Next::BaseOrEntry if !(d.base && self.base.is_none()) => {}
+            _ => {
+                return Err(invalid(
+                    "the archive ends in the middle of an entry or before its base".into(),
+                ))
+            }
+        }
+        if self.added.len() as u64 != d.entries {
+            return Err(invalid(format!(
+                "the archive holds {} entries but its {DESCRIPTOR} says {}",
+                self.added.len(),
+                d.entries
+            )));
+        }
+        self.next = Next::Finished;
+        Ok(())
+    }
+}
+
+/// The checks and steps behind the visitor.
+impl Importing {
+    fn refuse_existing(&self) -> Result<()> {
+        match self.svc.codebook(&self.name) {
+            Ok(_) => Err(Error::CodebookExists(format!(
+                "codebook `{}` already exists; import under another name, or delete it first",
+                self.name
+            ))),
+            Err(Error::CodebookNotFound(_)) => Ok(()),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn descriptor(&self) -> &Descriptor {
+        self.descriptor
+            .as_ref()
+            .expect("members after the descriptor")
+    }
+
+    fn promised_base(&self) -> bool {
+        self.descriptor().base
+    }
+
+    fn max_entry_json(&self) -> u64 {
+        // The metadata, and room for the rest of the record.
+        self.svc.limits.max_metadata_bytes as u64 + 4096
+    }
+
+    fn fingerprint_bytes(&self) -> u64 {
+        4 * self.descriptor().config.fingerprint_dim as u64
+    }
+
+    /// A small member of at most `max` bytes (a fingerprint: exactly its size); false, as it is
+    /// not a checkpoint.
+    fn small_ok(&self, m: &Member, max: u64) -> Result<bool> {
+        let exact = entry_member(&m.name).is_some_and(|(_, p)| p == EntryPart::Fingerprint);
+        if exact && m.size != max {
+            return Err(invalid(format!(
+                "`{}` is {} bytes; fingerprint_dim {} needs {max} (little-endian f32)",
+                m.name,
+                m.size,
+                max / 4
+            )));
+        }
+        if m.size > max {
+            return Err(invalid(format!(
+                "`{}` is {} bytes; at most {max} are allowed",
+                m.name, m.size
+            )));
+        }
+        Ok(false)
+    }
+
+    fn check_checkpoint_size(&self, m: &Member) -> Result<()> {
+        let limit = self.max_checkpoint_bytes;
+        if m.size > limit {
+            return Err(Error::TooLarge(format!(
+                "`{}` is {} bytes, larger than the server's limit of {limit} bytes for one checkpoint",
+                m.name, m.size
+            )));
+        }
+        Ok(())
+    }
+
+    fn out_of_order(&self, m: &Member) -> Error {
+        let expected = match &self.next {
+            Next::Descriptor => format!("`{DESCRIPTOR}` first"),
+            Next::BaseOrEntry => "an entry's `entries/{seq}/entry.json` or the end".to_string(),
+            Next::Part(seq, part) => format!("`{}`", part.member(*seq)),
+            Next::Finished => "nothing".to_string(),
+        };
+        invalid(format!(
+            "unexpected member `{}`: the archive should have {expected} there (see the archive layout in api/README.md)",
+            m.name
+        ))
+    }
+
+    fn small_member(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
+        match self.next {
+            Next::Descriptor => {
+                self.descriptor = Some(self.parse_descriptor(bytes)?);
+                self.next = Next::BaseOrEntry;
+            }
+            Next::Part(seq, EntryPart::Fingerprint) => {
+                let fingerprint = match parts::vector(name, bytes, true)? {
+                    parts::FingerprintPart::Fingerprint(z)
+                    | parts::FingerprintPart::Features(z) => z,
+                };
+                let pending = self
+                    .pending
+                    .as_mut()
+                    .expect("a fingerprint follows its record");
+                pending.fingerprint = fingerprint;
+                self.next = Next::Part(seq, EntryPart::Checkpoint);
+            }
+            _ => {
+                let described = self.parse_entry(name, bytes)?;
+                self.next = Next::Part(described.seq, EntryPart::Fingerprint);
+                self.pending = Some(Pending {
+                    described,
+                    fingerprint: Vec::new(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn parse_descriptor(&self, bytes: &[u8]) -> Result<Descriptor> {
+        let d: Descriptor = serde_json::from_slice(bytes)
+            .map_err(|e| invalid(format!("`{DESCRIPTOR}` is not a codebook descriptor: {e}")))?;
+        if d.format != FORMAT || d.version != VERSION {
+            return Err(invalid(format!(
+                "`{DESCRIPTOR}` says format `{}` version {}; this server reads `{FORMAT}` version {VERSION}",
+                d.format, d.version
+            )));
+        }
+        let c = &d.config;
+        c.validate().map_err(Error::InvalidConfig)?;
+        if c.projection_version != PROJECTION_VERSION {
+            return Err(Error::InvalidConfig(format!(
+                "the archive's codebook uses projection version {}; this server has version {PROJECTION_VERSION}",
+                c.projection_version
+            )));
+        }
+        check_time(DESCRIPTOR, &d.created_at)?;
+        if let Some(cap) = c.capacity.filter(|&cap| d.entries > cap) {
+            return Err(invalid(format!(
+                "the archive holds {} entries, over its codebook's capacity of {cap}",
+                d.entries
+            )));
+        }
+        // A projection the server cannot build is refused before anything is stored.
+        State::new(self.record_of(&d), None, &self.svc.limits)?;
+        Ok(d)
+    }
+
+    fn parse_entry(&self, name: &str, bytes: &[u8]) -> Result<EntryDescriptor> {
+        let e: EntryDescriptor = serde_json::from_slice(bytes)
+            .map_err(|err| invalid(format!("`{name}` is not an entry record: {err}")))?;
+        let (seq, _) = entry_member(name).expect("checked at the member's start");
+        if e.seq != seq {
+            return Err(invalid(format!("`{name}` says seq {}", e.seq)));
+        }
+        let last = self.added.last().map(|a| a.entry.seq).unwrap_or(0);
+        if seq <= last {
+            let what = if seq == last { "twice" } else { "out of order" };
+            return Err(invalid(format!(
+                "entry {seq} appears {what}: entries come once each, seq ascending"
+            )));
+        }
+        let next_seq = self.descriptor().next_seq;
+        if seq >= next_seq {
+            return Err(invalid(format!(
+                "entry {seq} is not below the next seq {next_seq} that `{DESCRIPTOR}` gives"
+            )));
+        }
+        parts::metadata(&json(&e.metadata), self.svc.limits.max_metadata_bytes)?;
+        check_time(name, &e.created_at)?;
+        Ok(e)
+    }
+
+    /// A checkpoint ended: checked against the schema (the first fixes it), its manifest
+    /// stored and made durable, and the sink taken back.
+    fn checkpoint_member(&mut self, ingest: CheckpointIngest) -> Result<()> {
+        let (manifest, mut sink) = ingest.finish()?;
+        let result = self.keep_checkpoint(manifest, &mut sink);
+        self.sink = Some(sink);
+        result
+    }
+
+    fn keep_checkpoint(&mut self, manifest: Manifest, sink: &mut ChunkSink) -> Result<()> {
+        let current = self.schema.as_ref().map(|f| f.schema());
+        if let Some(fix) = check_or_fix(current.as_deref(), &manifest, sink)? {
+            self.schema = Some(fix);
+        }
+        let id = sink.put_chunk(&json(&manifest))?;
+        sink.publish()?;
+        let Some(p) = self.pending.take() else {
+            self.base = Some((id, manifest));
+            return Ok(());
+        };
+        let entry = EntryRecord {
+            seq: p.described.seq,
+            created_at: p.described.created_at,
+            metadata: p.described.metadata,
+            logical_bytes: manifest.logical_bytes(),
+            manifest: id,
+            chunks: manifest.chunk_set(id),
+            key: None,
+            pinned: p.described.pinned,
+        };
+        self.added.push(Added {
+            entry,
+            fingerprint: p.fingerprint,
+            digest: None,
+        });
+        self.next = Next::BaseOrEntry;
+        Ok(())
+    }
+
+    /// The new codebook's record, before its base and schema.
+    fn record_of(&self, d: &Descriptor) -> CodebookRecord {
+        CodebookRecord {
+            name: self.name.clone(),
+            config: d.config.clone(),
+            created_at: d.created_at.clone(),
+            next_seq: d.next_seq,
+            schema: None,
+            base: None,
+            base_logical_bytes: 0,
+            stored_bytes: 0,
+            version: None,
+        }
+    }
+
+    /// Creates the codebook with everything the archive held, in one commit.
+    fn commit(mut self) -> Result<Imported> {
+        if !matches!(self.next, Next::Finished) {
+            return Err(invalid("the archive has no end marker".into()));
+        }
+        let mut sink = self.sink.take().expect("no checkpoint is open at the end");
+        let mut record = self.record_of(self.descriptor.as_ref().expect("read"));
+        let mut change = Change::default();
+        if let Some(fix) = &self.schema {
+            fix.record(&mut record, &mut change.refs);
+        }
+        if let Some((id, m)) = &self.base {
+            record.base = Some(*id);
+            record.base_logical_bytes = m.logical_bytes();
+            sink.reference(&mut change.refs, &m.chunk_set(*id));
+        }
+        let entries: Vec<EntryRecord> = self.added.iter().map(|a| a.entry.clone()).collect();
+        for e in &entries {
+            sink.reference(&mut change.refs, &e.chunks);
+        }
+        change.added = std::mem::take(&mut self.added);
+        let logical_bytes =
+            entries.iter().map(|e| e.logical_bytes).sum::<u64>() + record.base_logical_bytes;
+        let svc = &self.svc;
+        let mut map = svc.codebooks.write().unwrap_or_else(|p| p.into_inner());
+        if map.contains_key(&self.name) {
+            return Err(Error::CodebookExists(format!(
+                "codebook `{}` was created while the archive was read; nothing was imported",
+                self.name
+            )));
+        }
+        let (stored_bytes, freed) = match sink.commit(&mut record, change) {
+            // Another server created it meanwhile (a new codebook commits onto no version).
+            Err(Error::Stale(_)) => {
+                return Err(Error::CodebookExists(format!(
+                    "codebook `{}` was created on another server while the archive was read; nothing was imported",
+                    self.name
+                )))
+            }
+            other => other?,
+        };
+        drop(freed);
+        let count = entries.len() as u64;
+        let state = State::load(svc.chunks(), record, entries, &svc.limits)?;
+        map.insert(self.name.clone(), Codebook::new(state));
+        Ok(Imported {
+            name: self.name,
+            entries: count,
+            logical_bytes,
+            stored_bytes,
+        })
+    }
+}
+
+/// A creation time as the server writes them (RFC 3339, UTC, milliseconds).
+fn check_time(member: &str, t: &str) -> Result<()> {
+    if time::is_rfc3339_millis(t) {
+        return Ok(());
+    }
+    Err(invalid(format!(
+        "`{member}` has created_at `{t}`; times are RFC 3339 in UTC with milliseconds, like 2026-12-18T09:00:00.000Z"
+    )))
+}
