@@ -924,6 +924,110 @@ paths:
           $ref: '#/components/responses/Internal'
         '503':
           $ref: '#/components/responses/Unavailable'
+  /v1/codebooks/{name}/archive:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    get:
+      operationId: get_archive
+      tags:
+        - codebooks
+      summary: Download the whole codebook as one archive.
+      description: >-
+        A POSIX tar of the codebook's newest state, streamed: `codebook.json` (format, version,
+        config, creation time, next seq, whether a base follows, the number of entries), then
+        `base.safetensors` when there is a base, then for each entry in ascending seq
+        `entries/{seq}/entry.json` (seq, created_at, metadata, pinned),
+        `entries/{seq}/fingerprint.f32` (little-endian f32) and
+        `entries/{seq}/checkpoint.safetensors` (byte for byte as uploaded). Every member has
+        mode 0644, owner 0 and time 0, so the same state always gives the same bytes. The
+        state is one snapshot, held whole while it streams; uploads go on meanwhile.
+        Idempotency keys and the merge cache are not in it.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The archive, streamed.
+          headers:
+            X-Request-Id:
+              $ref: '#/components/headers/XRequestId'
+            Content-Length:
+              $ref: '#/components/headers/ContentLength'
+            Content-Disposition:
+              $ref: '#/components/headers/ContentDisposition'
+          content:
+            application/x-tar:
+              schema:
+                $ref: '#/components/schemas/Archive'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
+    put:
+      operationId: put_archive
+      tags:
+        - codebooks
+      summary: Create a codebook from an archive.
+      description: >-
+        The body is an archive as `GET .../archive` writes it (from this server or another,
+        whatever its storage engines), streamed; its content type is not looked at. It creates
+        codebook `{name}` with the archive's config, creation time and next seq, its base, and
+        its entries with their seqs, records, fingerprints and byte-identical checkpoints; the
+        scores follow from the fingerprints. Members are checked as they arrive and must come in
+        the layout's order; the codebook is created in one commit at the end, so an archive
+        that is cut short, corrupted or refused creates nothing. Each checkpoint is held to the
+        upload limit; the archive as a whole is not. Needs the admin role, as creating a
+        codebook does.
+      x-codemerge-role: admin
+      requestBody:
+        required: true
+        content:
+          application/x-tar:
+            schema:
+              $ref: '#/components/schemas/Archive'
+      responses:
+        '201':
+          description: The codebook is created.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ArchiveImported'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: the body could not be read or ended early.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: '`codebook_exists`: a codebook of that name exists; nothing was imported.'
+        '413':
+          $ref: '#/components/responses/PayloadTooLarge'
+          description: '`payload_too_large`: a checkpoint in the archive is over the server''s upload limit.'
+        '422':
+          $ref: '#/components/responses/Unprocessable'
+          description: >-
+            `invalid_archive` (not a tar, cut short, corrupted, a member out of the layout's
+            order or of the wrong size, a seq twice, counts that disagree), `invalid_config`,
+            `invalid_safetensors`, `schema_mismatch`, `non_finite_value`, `invalid_upload`
+            (metadata that is not an object).
+        '429':
+          $ref: '#/components/responses/TooManyUploads'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
+        '507':
+          $ref: '#/components/responses/InsufficientStorage'
 components:
   securitySchemes:
     bearerAuth:
@@ -1238,6 +1342,8 @@ components:
         - invalid_fingerprint
         - non_finite_value
         - invalid_upload
+        - invalid_archive
+        - codebook_exists
         - invalid_parameter
         - unsupported_strategy
         - unsupported_method
@@ -1271,6 +1377,8 @@ components:
         invalid_fingerprint: 422
         non_finite_value: 422
         invalid_upload: 422
+        invalid_archive: 422
+        codebook_exists: 409
         invalid_parameter: 422
         unsupported_strategy: 422
         unsupported_method: 422
@@ -1694,6 +1802,33 @@ components:
             - fingerprint
         - required:
             - features
+    Archive:
+      description: A codebook archive (a POSIX tar; the layout is under `GET .../archive`).
+      type: string
+      contentMediaType: application/x-tar
+    ArchiveImported:
+      type: object
+      additionalProperties: false
+      required:
+        - name
+        - entries
+        - logical_bytes
+        - stored_bytes
+      properties:
+        name:
+          type: string
+        entries:
+          description: Entries created.
+          type: integer
+          minimum: 0
+        logical_bytes:
+          description: Bytes of the base and the entries' checkpoints.
+          type: integer
+          minimum: 0
+        stored_bytes:
+          description: Bytes of chunks stored for the first time (the rest were already held).
+          type: integer
+          minimum: 0
     BaseStored:
       type: object
       additionalProperties: false

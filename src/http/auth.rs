@@ -110,7 +110,8 @@ fn requirement(method: &Method, path: &str) -> (Role, Option<String>) {
     let role = match (method, sub) {
         (&Method::GET, _) | (&Method::HEAD, _) => Role::Reader,
         (&Method::POST, "select") | (&Method::POST, "merge") => Role::Reader,
-        (&Method::PUT, "") | (&Method::DELETE, "") => Role::Admin,
+        // Creating a codebook (from a config or from an archive) and deleting one.
+        (&Method::PUT, "") | (&Method::DELETE, "") | (&Method::PUT, "archive") => Role::Admin,
         _ => Role::Writer,
     };
     (role, name)
@@ -191,6 +192,14 @@ mod tests {
         );
         assert_eq!(
             requirement(&Method::POST, "/v1/codebooks/a/merge"),
+            (Role::Reader, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::PUT, "/v1/codebooks/a/archive"),
+            (Role::Admin, Some("a".into()))
+        );
+        assert_eq!(
+            requirement(&Method::GET, "/v1/codebooks/a/archive"),
             (Role::Reader, Some("a".into()))
         );
         assert_eq!(

@@ -3,6 +3,7 @@
 //! Handlers unpack the request, call `codebook::Service`, and map the result. This module never
 //! touches `store`.
 
+mod archive;
 pub mod auth;
 mod base;
 mod codebooks;
@@ -95,6 +96,8 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("post", "/v1/codebooks/{name}/select"),
     ("post", "/v1/codebooks/{name}/merge"),
     ("get", "/v1/codebooks/{name}/merged"),
+    ("get", "/v1/codebooks/{name}/archive"),
+    ("put", "/v1/codebooks/{name}/archive"),
 ];
 
 /// `spawn_blocking` inside the request's span, so the domain's log lines carry its request id.
@@ -157,7 +160,13 @@ pub fn router(state: AppState) -> Router {
         .route("/codebooks/{name}/leverage", get(merges::get_leverage))
         .route("/codebooks/{name}/select", post(merges::select))
         .route("/codebooks/{name}/merge", post(merges::merge))
-        .route("/codebooks/{name}/merged", get(merges::merged));
+        .route("/codebooks/{name}/merged", get(merges::merged))
+        .route(
+            "/codebooks/{name}/archive",
+            get(archive::get_archive)
+                .put(archive::put_archive)
+                .layer(DefaultBodyLimit::disable()),
+        );
     Router::new()
         .route("/healthz", get(health::healthz))
         .route("/metrics", get(health::metrics))

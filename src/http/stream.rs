@@ -11,9 +11,10 @@ use axum::body::Body;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
+use futures_util::StreamExt;
 use tokio::sync::mpsc;
 
-use super::{blocking, ApiError};
+use super::{blocking, ApiError, AppState};
 use crate::codebook::{Error, Service};
 
 /// Pieces in flight between the producer thread and the socket: bounded memory per download.
@@ -120,4 +121,76 @@ pub async fn stalled<T>(stall: Duration, f: impl Future<Output = T>) -> Result<T
             ),
         )
     })
+}
+
+/// An upload whose body is one file, taken in pieces (the base, an archive).
+pub trait RawUpload: Sized {
+    type Done: Send + 'static;
+    fn feed(&mut self, data: &[u8]) -> Result<(), Error>;
+    fn finish(self) -> Result<Self::Done, Error>;
+}
+
+/// Reads a raw body of at most `limit` bytes (`what` names it in the 413) into the upload
+/// that `start` makes on a blocking thread, and finishes it at the body's end.
+pub async fn raw_upload<U, S>(
+    app: &AppState,
+    body: Body,
+    what: &'static str,
+    limit: u64,
+    start: S,
+) -> Result<U::Done, ApiError>
+where
+    U: RawUpload,
+    S: FnOnce(&Arc<Service>) -> Result<U, Error> + Send + 'static,
+{
+    // Some(piece) of the body, then None at its end.
+    let consume = move |svc: &_, rx: &mut mpsc::Receiver<Option<Bytes>>| {
+        let mut up = start(svc)?;
+        while let Some(msg) = rx.blocking_recv() {
+            match msg {
+                Some(b) => up.feed(&b)?,
+                None => return up.finish().map(Some),
+            }
+        }
+        Ok(None)
+    };
+    upload(&app.svc, consume, |tx| read_raw(app, body, tx, what, limit)).await
+}
+
+async fn read_raw(
+    app: &AppState,
+    body: Body,
+    tx: mpsc::Sender<Option<Bytes>>,
+    what: &str,
+    limit: u64,
+) -> Result<(), ApiError> {
+    let too_large = || {
+        ApiError::too_large(format!(
+            "{what} is larger than the server's limit of {limit} bytes"
+        ))
+    };
+    let mut stream = body.into_data_stream();
+    let mut total = 0u64;
+    while let Some(chunk) = stalled(app.stall(), stream.next()).await? {
+        let chunk = chunk.map_err(|e| {
+            let over_limit = std::error::Error::source(&e)
+                .is_some_and(|s| s.to_string().contains("length limit"))
+                || e.to_string().contains("length limit");
+            if over_limit {
+                too_large()
+            } else {
+                ApiError::bad_request(format!("the body could not be read: {e}"))
+            }
+        })?;
+        total += chunk.len() as u64;
+        app.metrics.add_uploaded_bytes(chunk.len() as u64);
+        if total > limit {
+            return Err(too_large());
+        }
+        if tx.send(Some(chunk)).await.is_err() {
+            return Ok(());
+        }
+    }
+    let _ = tx.send(None).await;
+    Ok(())
 }

@@ -16,6 +16,7 @@ mod api_errors;
 mod api_interrupt;
 mod api_lifecycle;
 mod api_limits;
+mod archives;
 mod chunk_engines;
 mod cli;
 mod concurrency;

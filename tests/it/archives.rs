@@ -1,0 +1,541 @@
+//! Codebook archives (`GET`/`PUT /v1/codebooks/{name}/archive`): a codebook exported from the
+//! embedded engines and imported into PostgreSQL + S3 comes back with the same seqs, records,
+//! byte-identical checkpoints and base, and scores that agree with a float64 computation of
+//! their own; it survives `kill -9`, and exporting it again gives the same bytes. Cut,
+//! corrupted and hostile archives are 4xx, create nothing and leave no chunk behind.
+//!
+//! The tar files are read and written here by code of this file's own (ustar, octal sizes),
+//! not the server's.
+
+use serde_json::{json, Value};
+
+use crate::common::leverage::rows_leverage;
+use crate::common::*;
+
+/// Members of a ustar archive, in order (name, bytes); panics on anything else.
+fn members(tar: &[u8]) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    while tar[at..at + 512].iter().any(|&b| b != 0) {
+        let h = &tar[at..at + 512];
+        let name = String::from_utf8(h[..100].split(|&b| b == 0).next().unwrap().to_vec()).unwrap();
+        let size_text = std::str::from_utf8(&h[124..135]).unwrap();
+        let size = usize::from_str_radix(size_text, 8).unwrap();
+        assert_eq!(&h[257..263], b"ustar\0");
+        out.push((name, tar[at + 512..at + 512 + size].to_vec()));
+        at += 512 + size.div_ceil(512) * 512;
+    }
+    assert!(tar[at..].iter().all(|&b| b == 0) && tar.len() - at >= 1024);
+    out
+}
+
+/// A ustar header for `name` claiming `size` bytes, of tar type `kind`.
+fn header(name: &str, size: usize, kind: u8) -> Vec<u8> {
+    let mut h = vec![0u8; 512];
+    h[..name.len()].copy_from_slice(name.as_bytes());
+    h[100..107].copy_from_slice(b"0000644");
+    h[108..115].copy_from_slice(b"0000000");
+    h[116..123].copy_from_slice(b"0000000");
+    h[124..135].copy_from_slice(format!("{size:011o}").as_bytes());
+    h[136..147].copy_from_slice(b"00000000000");
+    h[156] = kind;
+    h[257..265].copy_from_slice(b"ustar\x0000");
+    h[148..156].fill(b' ');
+    let sum: u32 = h.iter().map(|&b| u32::from(b)).sum();
+    h[148..155].copy_from_slice(format!("{sum:06o}\0").as_bytes());
+    h
+}
+
+/// A tar of `members`, each a regular file whose header tells its true size.
+fn tar(members: &[(String, Vec<u8>)]) -> Vec<u8> {
+    let mut out = Vec::new();
+    for (name, data) in members {
+        out.extend(header(name, data.len(), b'0'));
+        out.extend_from_slice(data);
+        out.resize(out.len().next_multiple_of(512), 0);
+    }
+    out.resize(out.len() + 1024, 0);
+    out
+}
+
+async fn get_archive(c: &reqwest::Client, s: &Server, name: &str) -> Vec<u8> {
+    let r = c
+        .get(s.url(&format!("/v1/codebooks/{name}/archive")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(r.headers()["content-type"], "application/x-tar");
+    let len: usize = r.headers()["content-length"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let body = r.bytes().await.unwrap().to_vec();
+    assert_eq!(body.len(), len);
+    body
+}
+
+async fn put_archive(c: &reqwest::Client, s: &Server, name: &str, body: Vec<u8>) -> (u16, Value) {
+    let url = s.url(&format!("/v1/codebooks/{name}/archive"));
+    let r = c.put(url).body(body).send().await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+/// A codebook with a base, evictions (so seqs have gaps), pins and metadata; returns the
+/// fingerprints pushed, by seq.
+async fn fill(c: &reqwest::Client, s: &Server, name: &str) -> Vec<(u64, Vec<f32>)> {
+    let cfg = json!({"fingerprint_dim": 3, "capacity": 4, "lambda": 0.01});
+    create(c, s, name, cfg).await;
+    let base = safetensors_file(&[
+        f32_tensor("w", &[0.5, -1.0, 2.0]),
+        i64_tensor("steps", &[7]),
+    ]);
+    let r = c
+        .put(s.url(&format!("/v1/codebooks/{name}/base")))
+        .body(base)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let mut pushed = Vec::new();
+    for i in 1..=7u64 {
+        let x = i as f32;
+        let z = vec![x.sin(), (2.0 * x).cos(), 1.0 + 0.1 * x];
+        let file = safetensors_file(&[
+            f32_tensor("w", &[x, -x, 0.25 * x]),
+            i64_tensor("steps", &[7]),
+        ]);
+        let form = entry_form(&z, file).text("metadata", json!({"step": i}).to_string());
+        let (st, body) = upload(c, s, name, form).await;
+        assert_eq!(st, 201, "{body}");
+        pushed.push((i, z));
+        if i == 2 {
+            let url = s.url(&format!("/v1/codebooks/{name}/entries/2"));
+            let r = c
+                .patch(url)
+                .json(&json!({"pinned": true}))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status().as_u16(), 200);
+        }
+    }
+    pushed
+}
+
+async fn scores(c: &reqwest::Client, s: &Server, name: &str) -> Vec<(u64, f64)> {
+    let (st, body) = get_json(c, s, &format!("/v1/codebooks/{name}/leverage")).await;
+    assert_eq!(st, 200, "{body}");
+    let pair = |e: &Value| (e["seq"].as_u64().unwrap(), e["score"].as_f64().unwrap());
+    body["scores"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(pair)
+        .collect()
+}
+
+async fn entries(c: &reqwest::Client, s: &Server, name: &str) -> Value {
+    let (st, body) = get_json(c, s, &format!("/v1/codebooks/{name}/entries")).await;
+    assert_eq!(st, 200);
+    body["entries"].clone()
+}
+
+#[tokio::test]
+async fn a_codebook_moves_from_the_embedded_engines_to_postgres_and_s3_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let origin = Server::start(dir.path());
+    let c = client();
+    let pushed = fill(&c, &origin, "run").await;
+    let archive = get_archive(&c, &origin, "run").await;
+
+    // The layout, read with this file's own tar reader.
+    let m = members(&archive);
+    let names: Vec<&str> = m.iter().map(|(n, _)| n.as_str()).collect();
+    let kept = seqs_of(&entries(&c, &origin, "run").await);
+    assert_eq!(kept.len(), 4);
+    assert!(
+        kept.contains(&2),
+        "the pinned entry is never evicted: {kept:?}"
+    );
+    let mut want = vec!["codebook.json".to_string(), "base.safetensors".to_string()];
+    for seq in &kept {
+        for f in ["entry.json", "fingerprint.f32", "checkpoint.safetensors"] {
+            want.push(format!("entries/{seq}/{f}"));
+        }
+    }
+    assert_eq!(names, want);
+    let descriptor: Value = serde_json::from_slice(&m[0].1).unwrap();
+    assert_eq!(descriptor["next_seq"], 8);
+    assert_eq!(descriptor["entries"], 4);
+
+    let engine = Engine::pg_s3();
+    let fleet_dir = tempfile::tempdir().unwrap();
+    let fleet = engine.start(fleet_dir.path());
+    let (st, body) = put_archive(&c, &fleet, "moved", archive.clone()).await;
+    assert_eq!(st, 201, "{body}");
+    assert_eq!(
+        (body["name"].as_str(), body["entries"].as_u64()),
+        (Some("moved"), Some(4))
+    );
+
+    // kill -9 right after the 201: the import was durable.
+    fleet.kill9();
+    let fleet = engine.start(fleet_dir.path());
+    assert_same_codebook(&c, (&origin, "run"), (&fleet, "moved"), &kept).await;
+
+    // Scores against float64 of this suite's own, from the fingerprints pushed.
+    let rows: Vec<&[f32]> = kept
+        .iter()
+        .map(|s| pushed.iter().find(|(q, _)| q == s).unwrap().1.as_slice())
+        .collect();
+    let want = rows_leverage(&rows, 0.01);
+    for ((seq, got), w) in scores(&c, &fleet, "moved").await.iter().zip(&want) {
+        assert!((got - w).abs() <= 1e-9 * w.abs(), "seq {seq}: {got} vs {w}");
+    }
+
+    // The same state exports to the same bytes; seqs go on from the origin's next seq.
+    assert_eq!(get_archive(&c, &fleet, "moved").await, archive);
+    let file = safetensors_file(&[f32_tensor("w", &[1.0, 2.0, 3.0]), i64_tensor("steps", &[7])]);
+    let (st, body) = upload(&c, &fleet, "moved", entry_form(&[0.0, 1.0, 2.0], file)).await;
+    assert_eq!((st, body["seq"].as_u64()), (201, Some(8)), "{body}");
+
+    // A name that is taken: 409, and the codebook there is untouched.
+    let (st, body) = put_archive(&c, &fleet, "moved", archive).await;
+    assert_eq!(
+        (st, body["error"]["code"].as_str()),
+        (409, Some("codebook_exists")),
+        "{body}"
+    );
+    assert_eq!(
+        entries(&c, &fleet, "moved").await.as_array().unwrap().len(),
+        4
+    );
+}
+
+/// Codebook `a` on one server and `b` on another hold the same config, entries, checkpoints,
+/// base and scores.
+async fn assert_same_codebook(
+    c: &reqwest::Client,
+    a: (&Server, &str),
+    b: (&Server, &str),
+    seqs: &[u64],
+) {
+    let (_, ca) = get_json(c, a.0, &format!("/v1/codebooks/{}", a.1)).await;
+    let (_, cb) = get_json(c, b.0, &format!("/v1/codebooks/{}", b.1)).await;
+    assert_eq!(ca["config"], cb["config"]);
+    assert_eq!(ca["stats"]["logical_bytes"], cb["stats"]["logical_bytes"]);
+    assert_eq!(entries(c, a.0, a.1).await, entries(c, b.0, b.1).await);
+    let base = |n: &str| format!("/v1/codebooks/{n}/base");
+    assert_eq!(
+        get_bytes(c, a.0, &base(a.1)).await,
+        get_bytes(c, b.0, &base(b.1)).await
+    );
+    for seq in seqs {
+        let path = |n: &str| format!("/v1/codebooks/{n}/entries/{seq}/checkpoint");
+        assert_eq!(
+            get_bytes(c, a.0, &path(a.1)).await,
+            get_bytes(c, b.0, &path(b.1)).await
+        );
+    }
+    let (sa, sb) = (scores(c, a.0, a.1).await, scores(c, b.0, b.1).await);
+    assert_eq!(sa.len(), sb.len());
+    for ((qa, xa), (qb, xb)) in sa.iter().zip(&sb) {
+        assert_eq!(qa, qb);
+        assert!(
+            (xa - xb).abs() <= 1e-12 * xa.abs(),
+            "seq {qa}: {xa} vs {xb}"
+        );
+    }
+}
+
+/// Replaces member `name`'s bytes with what `f` makes of them.
+fn with(
+    m: &[(String, Vec<u8>)],
+    name: &str,
+    f: impl Fn(&[u8]) -> Vec<u8>,
+) -> Vec<(String, Vec<u8>)> {
+    let mut out = m.to_vec();
+    let i = out
+        .iter()
+        .position(|(n, _)| n == name)
+        .unwrap_or_else(|| panic!("no {name}"));
+    out[i].1 = f(&out[i].1);
+    out
+}
+
+/// The descriptor with `key` set to `value`.
+fn descriptor_with(m: &[(String, Vec<u8>)], key: &str, value: Value) -> Vec<u8> {
+    tar(&with(m, "codebook.json", |b| {
+        let mut d: Value = serde_json::from_slice(b).unwrap();
+        d[key] = value.clone();
+        d.to_string().into_bytes()
+    }))
+}
+
+/// The archive with member `at`'s header claiming `size` bytes (its data unchanged).
+fn lying_size(m: &[(String, Vec<u8>)], at: usize, size: usize) -> Vec<u8> {
+    let mut out = Vec::new();
+    for (i, (name, data)) in m.iter().enumerate() {
+        out.extend(header(name, if i == at { size } else { data.len() }, b'0'));
+        out.extend_from_slice(data);
+        out.resize(out.len().next_multiple_of(512), 0);
+    }
+    out.resize(out.len() + 1024, 0);
+    out
+}
+
+/// Hostile variants of a valid archive `a` (members `m`, first entry `e1`, second `e2`):
+/// (what, archive, status, error code).
+fn hostile(
+    a: &[u8],
+    m: &[(String, Vec<u8>)],
+    e1: u64,
+    e2: u64,
+) -> Vec<(&'static str, Vec<u8>, u16, &'static str)> {
+    let entry = |seq: u64, f: &str| format!("entries/{seq}/{f}");
+    let ckpt = m
+        .iter()
+        .position(|(n, _)| *n == entry(e1, "checkpoint.safetensors"))
+        .unwrap();
+    let renamed = |from: &str, to: &str| {
+        let mut r = m.to_vec();
+        r.iter_mut()
+            .filter(|(n, _)| n == from)
+            .for_each(|(n, _)| *n = to.to_string());
+        tar(&r)
+    };
+    let first_entry: Vec<_> = m
+        .iter()
+        .filter(|(n, _)| n.starts_with(&format!("entries/{e1}/")))
+        .cloned()
+        .collect();
+    let mut twice = m[..2].to_vec();
+    twice.extend(first_entry.iter().cloned());
+    twice.extend(first_entry.iter().cloned());
+    let mut swapped = m[..2].to_vec();
+    swapped.extend(
+        m.iter()
+            .filter(|(n, _)| n.starts_with(&format!("entries/{e2}/")))
+            .cloned(),
+    );
+    swapped.extend(first_entry.iter().cloned());
+    let mut link = m.to_vec();
+    link.truncate(1);
+    let mut link_tar = tar(&link);
+    link_tar.truncate(link_tar.len() - 1024);
+    link_tar.extend(header("base.safetensors", 0, b'2'));
+    link_tar.resize(link_tar.len() + 1024, 0);
+    let nan = f32::NAN.to_le_bytes();
+    let other_schema =
+        safetensors_file(&[f32_tensor("v", &[1.0, 2.0, 3.0]), i64_tensor("steps", &[7])]);
+    let mut corrupted = a.to_vec();
+    // A letter of the base's member name, in the header after the descriptor's.
+    corrupted[512 + m[0].1.len().next_multiple_of(512) + 3] ^= 0x20;
+    let ia = "invalid_archive";
+    vec![
+        ("an empty body", Vec::new(), 422, ia),
+        (
+            "not a tar",
+            b"hello, this is not an archive".repeat(40),
+            422,
+            ia,
+        ),
+        ("a cut in a checkpoint", a[..a.len() / 2].to_vec(), 422, ia),
+        ("no end marker", a[..a.len() - 1024].to_vec(), 422, ia),
+        ("a corrupted header", corrupted, 422, ia),
+        (
+            "a path outside",
+            renamed(
+                &entry(e1, "entry.json"),
+                &format!("../entries/{e1}/entry.json"),
+            ),
+            422,
+            ia,
+        ),
+        (
+            "an absolute path",
+            renamed("codebook.json", "/codebook.json"),
+            422,
+            ia,
+        ),
+        ("a seq twice", tar(&twice), 422, ia),
+        ("seqs out of order", tar(&swapped), 422, ia),
+        ("a symlink", link_tar, 422, ia),
+        (
+            "a short fingerprint",
+            tar(&with(m, &entry(e1, "fingerprint.f32"), |b| b[..8].to_vec())),
+            422,
+            ia,
+        ),
+        (
+            "a NaN fingerprint",
+            tar(&with(m, &entry(e1, "fingerprint.f32"), |b| {
+                [&nan, &b[4..]].concat()
+            })),
+            422,
+            "non_finite_value",
+        ),
+        (
+            "a size that says more",
+            lying_size(m, ckpt, m[ckpt].1.len() + 700),
+            422,
+            "invalid_safetensors",
+        ),
+        (
+            "a size that says less",
+            lying_size(m, ckpt, m[ckpt].1.len() - 8),
+            422,
+            "invalid_safetensors",
+        ),
+        (
+            "another schema",
+            tar(&with(m, &entry(e2, "checkpoint.safetensors"), |_| {
+                other_schema.clone()
+            })),
+            422,
+            "schema_mismatch",
+        ),
+        (
+            "a seq the record denies",
+            tar(&with(m, &entry(e1, "entry.json"), |b| {
+                let mut e: Value = serde_json::from_slice(b).unwrap();
+                e["seq"] = json!(e1 + 100);
+                e.to_string().into_bytes()
+            })),
+            422,
+            ia,
+        ),
+        (
+            "a seq past next_seq",
+            descriptor_with(m, "next_seq", json!(e1)),
+            422,
+            ia,
+        ),
+        (
+            "another format version",
+            descriptor_with(m, "version", json!(2)),
+            422,
+            ia,
+        ),
+        (
+            "an unknown descriptor field",
+            descriptor_with(m, "owner", json!("me")),
+            422,
+            ia,
+        ),
+        (
+            "more entries promised",
+            descriptor_with(m, "entries", json!(9)),
+            422,
+            ia,
+        ),
+        (
+            "an invalid config",
+            descriptor_with(m, "config", {
+                let d: Value = serde_json::from_slice(&m[0].1).unwrap();
+                let mut c = d["config"].clone();
+                c["fingerprint_dim"] = json!(0);
+                c
+            }),
+            422,
+            "invalid_config",
+        ),
+        (
+            "a base promised but absent",
+            tar(&m
+                .iter()
+                .filter(|(n, _)| n != "base.safetensors")
+                .cloned()
+                .collect::<Vec<_>>()),
+            422,
+            ia,
+        ),
+    ]
+}
+
+#[tokio::test]
+async fn cut_corrupted_and_hostile_archives_create_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let origin = Server::start(dir.path());
+    let c = client();
+    fill(&c, &origin, "run").await;
+    let archive = get_archive(&c, &origin, "run").await;
+    let m = members(&archive);
+    let kept = seqs_of(&entries(&c, &origin, "run").await);
+
+    let empty_dir = tempfile::tempdir().unwrap();
+    let s = Server::start(empty_dir.path());
+    for (what, body, status, code) in hostile(&archive, &m, kept[0], kept[1]) {
+        let (st, answer) = put_archive(&c, &s, "x", body).await;
+        assert_eq!(
+            (st, answer["error"]["code"].as_str()),
+            (status, Some(code)),
+            "{what}: {answer}"
+        );
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(message.len() > 20, "{what}: {message}");
+        assert_eq!(get_json(&c, &s, "/v1/codebooks/x").await.0, 404, "{what}");
+        assert_eq!(
+            chunk_files(empty_dir.path()).len(),
+            0,
+            "{what} left chunks behind"
+        );
+    }
+    // After all that, the archive itself imports.
+    let (st, body) = put_archive(&c, &s, "x", archive).await;
+    assert_eq!(st, 201, "{body}");
+    assert_eq!(seqs_of(&entries(&c, &s, "x").await), kept);
+}
+
+#[tokio::test]
+async fn readers_export_and_only_admins_import() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = dir.path().join("tokens.json");
+    let t = json!([
+        {"token": "r-secret", "role": "reader"},
+        {"token": "w-secret", "role": "writer"},
+        {"token": "a-secret", "role": "admin"},
+    ]);
+    std::fs::write(&tokens, t.to_string()).unwrap();
+    let s = Server::start_with(
+        &dir.path().join("data"),
+        &["--tokens", tokens.to_str().unwrap()],
+    );
+    let c = client();
+    let r = c
+        .put(s.url("/v1/codebooks/a"))
+        .bearer_auth("a-secret")
+        .json(&json!({"fingerprint_dim": 2}));
+    assert_eq!(r.send().await.unwrap().status().as_u16(), 201);
+    let get = |token: &'static str| {
+        c.get(s.url("/v1/codebooks/a/archive"))
+            .bearer_auth(token)
+            .send()
+    };
+    let archive = get("r-secret").await.unwrap();
+    assert_eq!(archive.status().as_u16(), 200);
+    let archive = archive.bytes().await.unwrap().to_vec();
+    assert_eq!(
+        members(&archive).len(),
+        1,
+        "an empty codebook is its descriptor alone"
+    );
+    let put = |token: &'static str| {
+        c.put(s.url("/v1/codebooks/b/archive"))
+            .bearer_auth(token)
+            .body(archive.clone())
+            .send()
+    };
+    assert_eq!(put("r-secret").await.unwrap().status().as_u16(), 403);
+    assert_eq!(put("w-secret").await.unwrap().status().as_u16(), 403);
+    assert_eq!(put("a-secret").await.unwrap().status().as_u16(), 201);
+    let unauth = c
+        .get(s.url("/v1/codebooks/a/archive"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(unauth.status().as_u16(), 401);
+}
