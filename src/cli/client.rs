@@ -262,7 +262,7 @@ async fn refusal(resp: Response) -> CliError {
 /// The checkpoint file at `path` as a streamed request body, read 1 MiB at a time, with its
 /// length. It is looked at and opened here, before any request is made, so a path that is
 /// missing, unreadable or not a regular file is a usage error, not a failed upload.
-pub async fn file_body(path: &Path) -> Result<(reqwest::Body, u64)> {
+pub async fn file_body(path: &Path, takes: &str) -> Result<(reqwest::Body, u64)> {
     let cannot_read = |e: std::io::Error| usage(format!("cannot read {}: {e}", path.display()));
     let meta = tokio::fs::metadata(path).await.map_err(cannot_read)?;
     if !meta.is_file() {
@@ -271,10 +271,7 @@ pub async fn file_body(path: &Path) -> Result<(reqwest::Body, u64)> {
         } else {
             "not a regular file"
         };
-        return Err(usage(format!(
-            "{} is {what}; push takes one .safetensors file",
-            path.display()
-        )));
+        return Err(usage(format!("{} is {what}; {takes}", path.display())));
     }
     let file = tokio::fs::File::open(path).await.map_err(cannot_read)?;
     let len = meta.len();

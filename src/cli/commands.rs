@@ -18,6 +18,8 @@ pub async fn run(cmd: ClientCommand) -> Result<()> {
         ClientCommand::Create(a) => create(a).await,
         ClientCommand::Push(a) => push(a).await,
         ClientCommand::Pull(a) => pull(a).await,
+        ClientCommand::Export(a) => export(a).await,
+        ClientCommand::Import(a) => import(a).await,
         ClientCommand::Merge(a) => merge(a).await,
         ClientCommand::Pin(a) => pin(a, true).await,
         ClientCommand::Unpin(a) => pin(a, false).await,
@@ -237,7 +239,7 @@ async fn push(a: PushArgs) -> Result<()> {
 
 /// `push --base`: the file is the codebook's base checkpoint, streamed as the raw body.
 async fn push_base(c: &Client, a: &PushArgs, base: &str) -> Result<()> {
-    let (body, len) = file_body(&a.file).await?;
+    let (body, len) = file_body(&a.file, "push takes one .safetensors file").await?;
     let v = c
         .json(
             c.request(Method::PUT, &format!("{base}/base"))
@@ -288,7 +290,7 @@ async fn entry_form(a: &PushArgs) -> Result<Form> {
     if let Some(k) = &a.key {
         form = form.text("key", k.clone());
     }
-    let (body, len) = file_body(&a.file).await?;
+    let (body, len) = file_body(&a.file, "push takes one .safetensors file").await?;
     let file_name = a
         .file
         .file_name()
@@ -344,12 +346,70 @@ async fn pull(a: PullArgs) -> Result<()> {
     };
     let out = a.output.unwrap_or_else(|| PathBuf::from(default_out));
     let n = c.download(c.request(Method::GET, &path), &out).await?.bytes;
-    if a.server.json {
+    report_written(a.server.json, &out, n);
+    Ok(())
+}
+
+/// What a download wrote, as text or (`--json`) JSON.
+fn report_written(as_json: bool, out: &Path, n: u64) {
+    if as_json {
         print_json(&json!({"output": out, "bytes": n}));
     } else {
         println!("wrote {} ({})", out.display(), human_bytes(n));
     }
+}
+
+async fn export(a: ExportArgs) -> Result<()> {
+    let c = client(&a.server)?;
+    let path = format!("{}/archive", cb_path(&a.codebook)?);
+    let out = a
+        .output
+        .unwrap_or_else(|| PathBuf::from(format!("{}.tar", a.codebook)));
+    let n = c.download(c.request(Method::GET, &path), &out).await?.bytes;
+    report_written(a.server.json, &out, n);
     Ok(())
+}
+
+async fn import(a: ImportArgs) -> Result<()> {
+    let c = client(&a.server)?;
+    let name = match &a.name {
+        Some(n) => n.clone(),
+        None => archive_name(&a.file)?,
+    };
+    let path = format!("{}/archive", cb_path(&name)?);
+    let (body, len) = file_body(&a.file, "import takes one archive file").await?;
+    let v = c
+        .json(
+            c.request(Method::PUT, &path)
+                .header(reqwest::header::CONTENT_LENGTH, len)
+                .header(reqwest::header::CONTENT_TYPE, "application/x-tar")
+                .body(body),
+        )
+        .await?;
+    if a.server.json {
+        print_json(&v);
+    } else {
+        println!(
+            "imported {name}: {} entries ({}, {} newly stored)",
+            u(&v["entries"]),
+            human_bytes(u(&v["logical_bytes"])),
+            human_bytes(u(&v["stored_bytes"]))
+        );
+    }
+    Ok(())
+}
+
+/// The codebook name an archive file gives when `--name` does not: its name without `.tar`.
+fn archive_name(file: &Path) -> Result<String> {
+    let stem = file.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    let name = stem.strip_suffix(".tar").unwrap_or(stem);
+    if name.is_empty() {
+        return Err(usage(format!(
+            "cannot tell a codebook name from {}; give one with --name",
+            file.display()
+        )));
+    }
+    Ok(name.to_string())
 }
 
 async fn merge(a: MergeArgs) -> Result<()> {

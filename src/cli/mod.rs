@@ -1,5 +1,5 @@
 //! The client subcommands (`ls`, `show`, `create`, `push`, `pull`, `merge`, `pin`, `unpin`,
-//! `rm`, `stats`):
+//! `rm`, `stats`, `export`, `import`):
 //! parse the arguments, make the HTTP calls, print. Thin on purpose: every rule lives in the
 //! server; this module never imports `codebook`, `store` or `http`.
 
@@ -68,6 +68,13 @@ pub enum ClientCommand {
     /// Storage figures per codebook and the server's upload, deduplication and merge counters.
     #[command(after_help = EXIT_CODES_HELP)]
     Stats(StatsArgs),
+    /// Download a whole codebook (config, base, entries with their fingerprints and
+    /// checkpoints) as one archive file.
+    #[command(after_help = EXIT_CODES_HELP)]
+    Export(ExportArgs),
+    /// Create a codebook from an archive file made by `export` (on this server or another).
+    #[command(after_help = EXIT_CODES_HELP)]
+    Import(ImportArgs),
 }
 
 #[derive(Debug, Args)]
@@ -240,6 +247,27 @@ pub struct RmArgs {
 pub struct StatsArgs {
     /// Only this codebook.
     pub codebook: Option<String>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    pub codebook: String,
+    /// Where to write the archive (default: `<codebook>.tar`).
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    #[command(flatten)]
+    pub server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    /// An archive written by `codemerge export` (or `GET .../archive`).
+    pub file: PathBuf,
+    /// The name of the codebook to create (default: the archive file's name without `.tar`).
+    #[arg(long)]
+    pub name: Option<String>,
     #[command(flatten)]
     pub server: ServerOpts,
 }

@@ -73,7 +73,29 @@ async fn create_push_ls_show_pull_merge_stats_rm_round_trip() {
     let sent =
         base.len() + ckpts.iter().map(Vec::len).sum::<usize>() + 2 * ckpts[0].len() + delta.len();
     stats(&s, d, sent);
+    export_and_import(&s, d, &ckpts);
     remove(&s, d);
+}
+
+/// `export` to a file and `import` it under a new name: the same entries, byte for byte; a
+/// taken name is refused (1), a missing file is a usage error (2).
+fn export_and_import(s: &Server, d: &Path, ckpts: &[Vec<u8>]) {
+    let out = cm(s, d, 0, &["export", "ex"]);
+    assert!(out.stdout.starts_with("wrote ex.tar ("), "{}", out.stdout);
+    let out = cm(s, d, 0, &["import", "ex.tar", "--name", "ex2"]);
+    assert!(out.stdout.starts_with("imported ex2: "), "{}", out.stdout);
+    let listing = |name: &str| cm(s, d, 0, &["ls", name, "--json"]).json()["entries"].clone();
+    assert_eq!(listing("ex"), listing("ex2"));
+    cm(s, d, 0, &["pull", "ex2", "2", "-o", "again2.safetensors"]);
+    assert_eq!(
+        std::fs::read(d.join("again2.safetensors")).unwrap(),
+        ckpts[1]
+    );
+    // The file's name names the codebook by default: `ex` exists.
+    let out = cm(s, d, 1, &["import", "ex.tar"]);
+    assert!(out.stderr.contains("codebook_exists"), "{}", out.stderr);
+    cm(s, d, 2, &["import", "missing.tar"]);
+    cm(s, d, 0, &["rm", "ex2", "--yes"]);
 }
 
 /// `create`, and the same again: the second says the codebook exists with this config.
@@ -670,7 +692,7 @@ async fn local_file_problems_are_usage_errors_found_before_anything_is_sent() {
 fn help_gives_every_option_its_default() {
     let tmp = tempfile::tempdir().unwrap();
     for sub in [
-        "ls", "show", "create", "push", "pull", "merge", "rm", "stats",
+        "ls", "show", "create", "push", "pull", "merge", "rm", "stats", "export", "import",
     ] {
         let out = run_at("http://127.0.0.1:1", tmp.path(), &[sub, "--help"]);
         assert_eq!(out.code, 0, "{sub} --help: {}", out.stderr);
