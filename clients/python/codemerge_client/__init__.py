@@ -103,12 +103,20 @@ def _checkpoint(tensors: Tensors) -> Iterator[_Payload]:
     if not isinstance(tensors, (str, os.PathLike)):
         yield _serialize(tensors)
         return
-    path = os.fspath(tensors)
+    with _open_file(tensors, "push and put_base take one .safetensors file") as f:
+        yield f
+
+
+@contextlib.contextmanager
+def _open_file(path: Union[str, "os.PathLike[str]"], takes: str) -> Iterator[BinaryIO]:
+    """The regular file at `path`, open for reading; OSError at once otherwise (`takes` says
+    what was expected)."""
+    path = os.fspath(path)
     mode = os.stat(path).st_mode  # FileNotFoundError, PermissionError
     if stat.S_ISDIR(mode):
-        raise IsADirectoryError(errno.EISDIR, "Is a directory; push and put_base take one .safetensors file", path)
+        raise IsADirectoryError(errno.EISDIR, f"Is a directory; {takes}", path)
     if not stat.S_ISREG(mode):
-        raise OSError(errno.EINVAL, "Not a regular file; push and put_base take one .safetensors file", path)
+        raise OSError(errno.EINVAL, f"Not a regular file; {takes}", path)
     with open(path, "rb") as f:
         yield f
 
@@ -548,6 +556,27 @@ class Client:
     def checkpoint_to_file(self, name: str, seq: int, path: Union[str, "os.PathLike[str]"]) -> int:
         """Stream an entry's checkpoint to `path`; returns the bytes written."""
         return self._download_to_file("GET", self._cb(name, "entries", seq, "checkpoint"), path)
+
+    # -- archives -------------------------------------------------------------------------------
+
+    def export_to_file(self, name: str, path: Union[str, "os.PathLike[str]"]) -> int:
+        """Stream the whole codebook (config, base, entries with fingerprints and checkpoints)
+        as one archive to `path`; returns the bytes written."""
+        return self._download_to_file("GET", self._cb(name, "archive"), path)
+
+    def import_archive(self, name: str, path: Union[str, "os.PathLike[str]"]) -> Dict[str, Any]:
+        """Create codebook `name` from an archive file made by ``export_to_file`` (on this
+        server or another); returns ``{name, entries, logical_bytes, stored_bytes}``. Retried
+        like an upload: if an answer is lost after the import committed, the retry raises
+        ``codebook_exists`` although the codebook was imported."""
+        with _open_file(path, "import_archive takes one archive file") as f:
+            return self._json(
+                "PUT",
+                self._cb(name, "archive"),
+                retry=True,
+                body_factory=lambda: _MultipartBody([f]),
+                headers={"Content-Type": "application/x-tar"},
+            )
 
     # -- queries --------------------------------------------------------------------------------
 

@@ -23,6 +23,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tarfile
 import tempfile
 import threading
 import time
@@ -346,6 +347,26 @@ def run(url: str) -> None:
     dead = Client("http://127.0.0.1:9", retries=1, backoff=0.01, timeout=2)
     raises("no server: connection_error", lambda: dead.list_codebooks(), 0, "connection_error")
 
+    print("== archives")
+    tar_path = os.path.join(os.path.dirname(path), "t-delta.tar")
+    n = c.export_to_file("t-delta", tar_path)
+    check("export_to_file writes the whole archive", n == os.path.getsize(tar_path) and n > 0)
+    with tarfile.open(tar_path) as t:
+        names = t.getnames()
+    seqs = [e["seq"] for e in c.list_entries("t-delta")]
+    want = ["codebook.json"] + [f"entries/{q}/{f}" for q in seqs for f in ("entry.json", "fingerprint.f32", "checkpoint.safetensors")]
+    check("the archive is a tar Python's tarfile reads, in the documented layout", names == want, str(names[:5]))
+    got = c.import_archive("t-copy", tar_path)
+    check("import_archive creates the codebook", got["name"] == "t-copy" and got["entries"] == len(seqs), str(got))
+    check("the copy has the same entries", list(c.list_entries("t-copy")) == list(c.list_entries("t-delta")))
+    check("and the same checkpoints", all(bytes(c.checkpoint_bytes("t-copy", q)) == bytes(c.checkpoint_bytes("t-delta", q)) for q in seqs))
+    check("and the same scores", c.leverage("t-copy")["scores"] == c.leverage("t-delta")["scores"])
+    raises("import into a taken name: 409", lambda: c.import_archive("t-copy", tar_path), 409, "codebook_exists")
+    raises("import of a cut archive: 422", lambda: c.import_archive("t-cut", _cut_copy(tar_path)), 422, "invalid_archive")
+    lc, sent = counted_client(url)
+    raises_local("import_archive(a directory)", lambda: lc.import_archive("t-x", os.path.dirname(path)), sent, IsADirectoryError, "import_archive takes one archive file")
+    c.delete_codebook("t-copy")
+
     print("== local file errors: raised at once, never retried, nothing sent")
     local_file_errors(c, url, os.path.dirname(path), ck, fpath)
 
@@ -371,6 +392,14 @@ def run(url: str) -> None:
         c.delete_codebook(name)
     raises("deleted codebook: 404", lambda: c.codebook("t-main"), 404, "codebook_not_found")
     shutil.rmtree(os.path.dirname(path), ignore_errors=True)
+
+
+def _cut_copy(path: str) -> str:
+    """A copy of the file at `path` without its last 1,500 bytes."""
+    cut = path + ".cut"
+    with open(path, "rb") as f, open(cut, "wb") as g:
+        g.write(f.read()[:-1500])
+    return cut
 
 
 class _ShortHandler(http.server.BaseHTTPRequestHandler):
