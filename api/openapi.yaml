@@ -1517,6 +1517,7 @@ components:
         - entries
         - logical_bytes
         - stored_bytes
+        - last_upload_at
       properties:
         entries:
           type: integer
@@ -1529,6 +1530,14 @@ components:
           description: Bytes this codebook's chunks take on disk, each chunk once.
           type: integer
           minimum: 0
+        last_upload_at:
+          description: >-
+            The newest entry's `created_at` (RFC 3339, UTC, milliseconds); null when the
+            codebook has no entries.
+          type:
+            - string
+            - 'null'
+          format: date-time
     Codebook:
       type: object
       additionalProperties: false

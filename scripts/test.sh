@@ -29,3 +29,4 @@ cargo build --bin codemerge
 bin="${CARGO_TARGET_DIR:-target}/debug/codemerge"
 "$venv/bin/python" tests/e2e/e2e_test.py "$bin"
 "$venv/bin/python" clients/python/tests/test_client.py "$bin"
+bash scripts/ui_test.sh "$bin"

@@ -23,6 +23,9 @@ pub struct Stats {
     pub entries: u64,
     pub logical_bytes: u64,
     pub stored_bytes: u64,
+    /// The newest entry's `created_at` (RFC 3339 strings of one format sort as times); None
+    /// when the codebook has no entries.
+    pub last_upload_at: Option<String>,
 }
 
 impl CodebookView {
@@ -35,6 +38,7 @@ impl CodebookView {
                 logical_bytes: state.entries.values().map(|e| e.logical_bytes).sum::<u64>()
                     + state.record.base_logical_bytes,
                 stored_bytes: state.record.stored_bytes,
+                last_upload_at: state.entries.values().map(|e| &e.created_at).max().cloned(),
             },
         }
     }

@@ -2,7 +2,7 @@
 //! (the openapi test checks this table against it). With no tokens configured every request
 //! passes (the server then listens on loopback only, which `main` enforces). With tokens: a
 //! missing or unknown token is 401, a known token outside its role or codebook patterns is 403.
-//! `/healthz` is open.
+//! `/healthz` and the dashboard's assets (`/ui`, which then asks for a token) are open.
 //! Tokens are compared in constant time and never logged.
 
 use axum::extract::{Request, State};
@@ -117,7 +117,8 @@ fn requirement(method: &Method, path: &str) -> (Role, Option<String>) {
 }
 
 pub async fn require_token(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
-    if !app.auth.enabled() || req.uri().path() == "/healthz" {
+    let path = req.uri().path();
+    if !app.auth.enabled() || path == "/healthz" || super::ui::is_asset(path) {
         return next.run(req).await;
     }
     let presented = req

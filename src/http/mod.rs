@@ -13,6 +13,7 @@ mod health;
 mod merges;
 pub mod metrics;
 mod stream;
+mod ui;
 
 use std::sync::Arc;
 
@@ -74,7 +75,8 @@ impl AppState {
 }
 
 /// Every route, as (method, path) in OpenAPI's spelling; `tests/it/openapi/routes.rs` checks that
-/// `api/openapi.yaml` lists exactly these.
+/// `api/openapi.yaml` lists exactly these. The dashboard's pages (`ui`) are not API and are not
+/// listed.
 pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/healthz"),
     ("get", "/metrics"),
@@ -162,6 +164,7 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(health::healthz))
         .route("/metrics", get(health::metrics))
         .nest("/v1", v1)
+        .merge(ui::routes())
         .fallback(error::not_found)
         .method_not_allowed_fallback(error::method_not_allowed)
         .layer(json_limit)
