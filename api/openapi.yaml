@@ -1518,6 +1518,7 @@ components:
         - logical_bytes
         - stored_bytes
         - last_upload_at
+        - base_bytes
       properties:
         entries:
           type: integer
@@ -1538,6 +1539,14 @@ components:
             - string
             - 'null'
           format: date-time
+        base_bytes:
+          description: >-
+            Bytes of the base checkpoint as served (counted in `logical_bytes`); null when the
+            codebook has no base.
+          type:
+            - integer
+            - 'null'
+          minimum: 0
     Codebook:
       type: object
       additionalProperties: false

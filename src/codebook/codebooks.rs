@@ -26,6 +26,8 @@ pub struct Stats {
     /// The newest entry's `created_at` (RFC 3339 strings of one format sort as times); None
     /// when the codebook has no entries.
     pub last_upload_at: Option<String>,
+    /// The base checkpoint's bytes as served (part of `logical_bytes`); None without a base.
+    pub base_bytes: Option<u64>,
 }
 
 impl CodebookView {
@@ -39,6 +41,7 @@ impl CodebookView {
                     + state.record.base_logical_bytes,
                 stored_bytes: state.record.stored_bytes,
                 last_upload_at: state.entries.values().map(|e| &e.created_at).max().cloned(),
+                base_bytes: state.record.base.map(|_| state.record.base_logical_bytes),
             },
         }
     }

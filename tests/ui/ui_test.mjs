@@ -175,8 +175,7 @@ async function openPage(browser) {
   page.on("request", (r) => page.requests.push(r.url()));
   page.on("pageerror", (e) => page.errors.push(String(e)));
   page.on("console", (m) => {
-    // Chromium logs every non-2xx fetch as "Failed to load resource"; the 401s and the 404 of
-    // a base that is not there are expected.
+    // Chromium logs every non-2xx fetch as "Failed to load resource"; the 401s are expected.
     if (m.type() === "error" && !m.text().startsWith("Failed to load resource")) page.errors.push(m.text());
   });
   return page;
@@ -215,14 +214,15 @@ async function openServer(browser) {
     await server.createCodebook("empty", { fingerprint_dim: DIM });
     const alpha = await fill(server, "alpha", 5, 1);
     await fill(server, "beta", 2, 100, true);
-    await server.api("PUT", "/v1/codebooks/alpha/base", safetensors(numbers(999, 8)));
+    const base = safetensors(numbers(999, 8));
+    await server.api("PUT", "/v1/codebooks/alpha/base", base);
 
     const page = await openPage(browser);
     await page.goto(`${server.base}/ui`);
     await overviewChecks(page, server);
     await shoot(page, "overview");
     await page.click('tr.codebook[data-name="alpha"] a');
-    await codebookChecks(page, server, alpha);
+    await codebookChecks(page, server, alpha, base);
     await followsARun(page, server, alpha);
     await shoot(page, "codebook");
     equal("a checkpoint downloads from its link", (await download(page, 'tr.entry[data-seq="2"] a.download')).equals(alpha.get(2)), true);
@@ -261,7 +261,7 @@ async function expectedTop(server, name) {
   return lev.top_k.map((t) => [String(t.seq), t.weight.toFixed(4)]).sort();
 }
 
-async function codebookChecks(page, server, alpha) {
+async function codebookChecks(page, server, alpha, base) {
   await eventually("the codebook page plots one point per entry", () => count(page, "#leverage-plot circle.pt"), 5);
   equal("the top-K (k = 2) are marked", await count(page, "#leverage-plot circle.pt.top"), 2);
   const want = await expectedTop(server, "alpha");
@@ -277,8 +277,17 @@ async function codebookChecks(page, server, alpha) {
   const config = await rowsText(page, "#config tr", ["th", "td"]);
   check("the configuration is shown", config.some(([k, v]) => k === "top_k" && v === "2"), JSON.stringify(config));
   const summary = await page.locator("#summary").textContent();
-  check("the base is shown with a download", summary.includes("base") && (await count(page, '#summary a[href$="/base"]')) === 1);
-  check("the merged teacher has a download", (await count(page, '#summary a[href$="/merged"]')) === 1);
+  check("the base is shown with its size", summary.includes(`base${base.length} B download`), summary);
+  equal("the base downloads from its link", (await download(page, '#summary a[href$="/base"]')).equals(base), true);
+  const lev = await server.json("GET", "/v1/codebooks/alpha/leverage");
+  equal("the merged teacher downloads from its link, a merge of the top-K",
+    mergedSelection(await download(page, '#summary a[href$="/merged"]')), JSON.stringify(lev.top_k.map((t) => t.seq)));
+}
+
+/** The `codemerge.selected` of a merged checkpoint's header. */
+function mergedSelection(file) {
+  const len = Number(file.readBigUInt64LE(0));
+  return JSON.parse(file.subarray(8, 8 + len).toString("utf8")).__metadata__["codemerge.selected"];
 }
 
 /** While the page is open, a run pushes an entry and pins one: the page follows by itself. */

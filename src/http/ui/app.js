@@ -262,28 +262,17 @@ function codebooksSection(codebooks, memory) {
 
 async function codebookView(name) {
   const path = codebookPath(name);
-  const [view, leverage, base, m] = await Promise.all([
-    getJson(path), getJson(`${path}/leverage`), baseSize(path), readMetrics(),
+  const [view, leverage, m] = await Promise.all([
+    getJson(path), getJson(`${path}/leverage`), readMetrics(),
   ]);
   const entries = await newestEntries(path, leverage.scores);
   return [
     serverPanel(m),
-    summarySection(view, base, m.memory[name] || 0),
+    summarySection(view, m.memory[name] || 0),
     plotSection(leverage),
     entriesSection(view, entries, leverage),
     configSection(view.config),
   ];
-}
-
-/** The base checkpoint's size (a HEAD of it), or null when the codebook has none. */
-async function baseSize(path) {
-  try {
-    const resp = await request("HEAD", `${path}/base`);
-    return Number(resp.headers.get("Content-Length"));
-  } catch (e) {
-    if (e.status === 404) return null;
-    throw e;
-  }
 }
 
 /** The newest ENTRY_ROWS entries: one page, after the seq just before them. */
@@ -293,7 +282,7 @@ async function newestEntries(path, scores) {
   return page.entries;
 }
 
-function summarySection(view, base, memory) {
+function summarySection(view, memory) {
   const s = view.stats;
   const file = (what) => `${view.name}-${what}.safetensors`;
   const row = (label, ...value) => el("tr", {}, el("th", {}, label), el("td", {}, ...value));
@@ -304,14 +293,17 @@ function summarySection(view, base, memory) {
     row("deduplicated (logical − stored)", bytes(deduplicated(s))),
     row("memory of the leverage state", bytes(memory)),
     row("last upload", time(s.last_upload_at)),
-    row("base", base === null ? "none" : [bytes(base), " ", downloadLink(`${codebookPath(view.name)}/base`, file("base"), "download")]),
+    row("base", s.base_bytes === null ? "none" : [bytes(s.base_bytes), " ", downloadLink(`${codebookPath(view.name)}/base`, file("base"), "download")]),
     row("merged teacher", s.entries === 0 ? "no entries yet" : [
       `${view.config.method} of the top ${view.config.top_k} `,
       downloadLink(`${codebookPath(view.name)}/merged`, file("merged"), "download"),
     ]))));
 }
 
-/** seq → weight of the current top-K (the codebook's own leverage selection). */
+/**
+ * seq → weight of the current top-K: the codebook's own leverage selection, the one
+ * `POST .../select` with `{}` answers and the merged teacher merges.
+ */
 const topWeights = (leverage) => new Map(leverage.top_k.map((t) => [t.seq, t.weight]));
 
 function plotSection(leverage) {
@@ -428,7 +420,8 @@ function show(r, nodes) {
 }
 
 async function refresh() {
-  if (state.busy || (!$("login").hidden && document.querySelector("header").hidden)) return;
+  // Nothing to read while the tab is hidden, or while only the token prompt is up.
+  if (state.busy || document.hidden || (!$("login").hidden && document.querySelector("header").hidden)) return;
   state.busy = true;
   const r = route();
   try {
@@ -462,6 +455,7 @@ function start() {
   });
   $("token-button").addEventListener("click", () => showLogin("", false));
   window.addEventListener("hashchange", refresh);
+  document.addEventListener("visibilitychange", refresh);
   refresh();
   setInterval(refresh, REFRESH_MS);
 }
