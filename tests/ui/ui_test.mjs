@@ -62,6 +62,15 @@ async function eventually(name, probe, want) {
 // ---------------------------------------------------------------------------------------------
 // The server and its API
 
+/** The servers running, stopped on the way out whatever ends the test. */
+const running = new Set();
+for (const signal of ["SIGINT", "SIGTERM"]) {
+  process.on(signal, () => {
+    for (const server of running) server.stop();
+    process.exit(1);
+  });
+}
+
 class Server {
   constructor(tokens) {
     this.dir = mkdtempSync(path.join(os.tmpdir(), "codemerge-ui-"));
@@ -73,6 +82,7 @@ class Server {
     }
     this.log = [];
     this.proc = spawn(binary, args, { stdio: ["ignore", "ignore", "pipe"], env: { ...process.env, CODEMERGE_LOG: "info" } });
+    running.add(this);
   }
 
   /** Resolves when the server logs `listen=ADDR`. */
@@ -125,6 +135,7 @@ class Server {
   }
 
   stop() {
+    running.delete(this);
     this.proc.kill("SIGTERM");
     rmSync(this.dir, { recursive: true, force: true });
   }
@@ -226,6 +237,7 @@ async function openServer(browser) {
     await followsARun(page, server, alpha);
     await shoot(page, "codebook");
     equal("a checkpoint downloads from its link", (await download(page, 'tr.entry[data-seq="2"] a.download')).equals(alpha.get(2)), true);
+    await unknownCodebooks(page);
     pageStayedHome(page, server);
     await page.context().close();
   } finally {
@@ -302,6 +314,17 @@ async function followsARun(page, server, alpha) {
   const want = await expectedTop(server, "alpha");
   await eventually("the marks follow the new top-K",
     async () => (await rowsText(page, "tr.entry.top", [".seq", ".weight"])).sort(), want);
+}
+
+/** A codebook that is not there, or a name that is no name: the API's error, nothing else. */
+async function unknownCodebooks(page) {
+  for (const [hash, code] of [["#/codebook/nope", "codebook_not_found"], ["#/codebook/%zz", "invalid_name"]]) {
+    await page.evaluate((h) => { location.hash = h; }, hash);
+    await eventually(`${hash} says ${code}`, async () => (await page.locator("#status").textContent()).includes(code), true);
+    equal(`${hash} shows no other codebook's page`, await count(page, "#main section"), 0);
+  }
+  await page.evaluate(() => { location.hash = "#/"; });
+  await eventually("back on the list", () => count(page, "tr.codebook"), 3);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -384,7 +384,14 @@ function configSection(config) {
 
 function route() {
   const m = /^#\/codebook\/(.+)$/.exec(location.hash);
-  return m ? { key: location.hash, name: decodeURIComponent(m[1]) } : { key: "#/", name: null };
+  if (!m) return { key: "#/", name: null };
+  let name = m[1];
+  try {
+    name = decodeURIComponent(name);
+  } catch (_) {
+    // A hand-typed `%` that is no escape: the name as written (the API then says 400 or 404).
+  }
+  return { key: location.hash, name };
 }
 
 const $ = (id) => document.getElementById(id);
