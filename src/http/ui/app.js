@@ -9,6 +9,8 @@ const REFRESH_MS = 3000;
 const TOKEN_KEY = "codemerge.token";
 /** Rows of a codebook's entries table: the newest ones (one page of `GET .../entries`). */
 const ENTRY_ROWS = 1000;
+/** Entries up to which the plot draws every one as a point (past it, only the top-K). */
+const PLOT_POINTS = 2000;
 const ENTRIES_ROUTE = "/v1/codebooks/{name}/entries";
 const SVG_NS = "http://www.w3.org/2000/svg";
 
@@ -315,7 +317,7 @@ function plotSection(leverage) {
     el("ol", { id: "top-k" }, picked));
 }
 
-/** The scores over seq as an SVG scatter; the top-K are the larger, labelled points. */
+/** The scores over seq as an SVG line and points; the top-K are the larger, labelled points. */
 function leveragePlot(scores, weights) {
   const W = 820;
   const H = 260;
@@ -340,7 +342,10 @@ function leveragePlot(scores, weights) {
     svg("text", { class: "axis", x: pad.left - 6, y: pad.top + 4, "text-anchor": "end" }, number(yMax)),
     svg("text", { class: "axis", x: pad.left - 6, y: H - pad.bottom, "text-anchor": "end" }, number(yMin)),
     svg("polyline", { class: "trace", points: scores.map((s) => `${x(s.seq)},${y(s.score)}`).join(" ") }));
-  for (const s of scores) {
+  // Past PLOT_POINTS entries the line alone shows the rest: tens of thousands of circles
+  // redrawn every few seconds would make the page crawl.
+  const points = scores.length <= PLOT_POINTS ? scores : scores.filter((s) => weights.has(s.seq));
+  for (const s of points) {
     const w = weights.get(s.seq);
     const tip = `seq ${s.seq}: score ${number(s.score)}${w === undefined ? "" : `, weight ${w.toFixed(4)}`}`;
     plot.append(svg("circle", { class: w === undefined ? "pt" : "pt top", "data-seq": s.seq, cx: x(s.seq), cy: y(s.score), r: w === undefined ? 3 : 6 },
