@@ -297,7 +297,7 @@ function summarySection(view, memory) {
     row("last upload", time(s.last_upload_at)),
     row("base", s.base_bytes === null ? "none" : [bytes(s.base_bytes), " ", downloadLink(`${codebookPath(view.name)}/base`, file("base"), "download")]),
     row("merged teacher", s.entries === 0 ? "no entries yet" : [
-      `${view.config.method} of the top ${view.config.top_k} `,
+      `${view.config.method} of the top ${Math.min(view.config.top_k, s.entries)} `,
       downloadLink(`${codebookPath(view.name)}/merged`, file("merged"), "download"),
     ]))));
 }
@@ -317,44 +317,69 @@ function plotSection(leverage) {
     el("ol", { id: "top-k" }, picked));
 }
 
+const PLOT = { W: 820, H: 260, left: 60, right: 20, top: 24, bottom: 36 };
+
 /** The scores over seq as an SVG line and points; the top-K are the larger, labelled points. */
 function leveragePlot(scores, weights) {
-  const W = 820;
-  const H = 260;
-  const pad = { left: 60, right: 20, top: 24, bottom: 36 };
-  const plot = svg("svg", { id: "leverage-plot", viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": "leverage score by seq" });
+  const plot = svg("svg", { id: "leverage-plot", viewBox: `0 0 ${PLOT.W} ${PLOT.H}`, role: "img", "aria-label": "leverage score by seq" });
   if (!scores.length) {
-    plot.append(svg("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "axis" }, "no entries"));
+    plot.append(svg("text", { x: PLOT.W / 2, y: PLOT.H / 2, "text-anchor": "middle", class: "axis" }, "no entries"));
     return plot;
   }
-  const lo = scores[0].seq;
-  const hi = scores[scores.length - 1].seq;
-  const yMax = Math.max(...scores.map((s) => s.score)) || 1;
-  const yMin = Math.min(0, ...scores.map((s) => s.score));
-  const x = (seq) => (hi === lo ? (pad.left + W - pad.right) / 2
-    : pad.left + ((seq - lo) / (hi - lo)) * (W - pad.left - pad.right));
-  const y = (v) => H - pad.bottom - ((v - yMin) / (yMax - yMin)) * (H - pad.top - pad.bottom);
-  plot.append(
-    svg("line", { class: "axis-line", x1: pad.left, y1: H - pad.bottom, x2: W - pad.right, y2: H - pad.bottom }),
-    svg("line", { class: "axis-line", x1: pad.left, y1: pad.top, x2: pad.left, y2: H - pad.bottom }),
-    svg("text", { class: "axis", x: pad.left, y: H - 12, "text-anchor": "start" }, `seq ${lo}`),
-    svg("text", { class: "axis", x: W - pad.right, y: H - 12, "text-anchor": "end" }, `seq ${hi}`),
-    svg("text", { class: "axis", x: pad.left - 6, y: pad.top + 4, "text-anchor": "end" }, number(yMax)),
-    svg("text", { class: "axis", x: pad.left - 6, y: H - pad.bottom, "text-anchor": "end" }, number(yMin)),
-    svg("polyline", { class: "trace", points: scores.map((s) => `${x(s.seq)},${y(s.score)}`).join(" ") }));
+  const scale = plotScale(scores);
+  plot.append(...axes(scale),
+    svg("polyline", { class: "trace", points: scores.map((s) => `${scale.x(s.seq)},${scale.y(s.score)}`).join(" ") }));
   // Past PLOT_POINTS entries the line alone shows the rest: tens of thousands of circles
   // redrawn every few seconds would make the page crawl.
   const points = scores.length <= PLOT_POINTS ? scores : scores.filter((s) => weights.has(s.seq));
-  for (const s of points) {
-    const w = weights.get(s.seq);
-    const tip = `seq ${s.seq}: score ${number(s.score)}${w === undefined ? "" : `, weight ${w.toFixed(4)}`}`;
-    plot.append(svg("circle", { class: w === undefined ? "pt" : "pt top", "data-seq": s.seq, cx: x(s.seq), cy: y(s.score), r: w === undefined ? 3 : 6 },
-      svg("title", {}, tip)));
-    if (w !== undefined) {
-      plot.append(svg("text", { class: "top-label", x: x(s.seq), y: y(s.score) - 10, "text-anchor": "middle" }, `${s.seq}: ${w.toFixed(3)}`));
-    }
-  }
+  for (const s of points) plot.append(...mark(s, weights.get(s.seq), scale));
   return plot;
+}
+
+/**
+ * seq → x over the seqs' range; score → y over the scores' range with a margin (scores often
+ * differ in the third digit: an axis from 0 would flatten them).
+ */
+function plotScale(scores) {
+  const lo = scores[0].seq;
+  const hi = scores[scores.length - 1].seq;
+  const values = scores.map((s) => s.score);
+  const min = Math.min(...values);
+  const max = Math.max(...values);
+  const margin = max > min ? (max - min) * 0.08 : Math.abs(max) * 0.1 || 1;
+  const [yMin, yMax] = [min - margin, max + margin];
+  const width = PLOT.W - PLOT.left - PLOT.right;
+  const height = PLOT.H - PLOT.top - PLOT.bottom;
+  return {
+    lo, hi, min, max,
+    x: (seq) => PLOT.left + (hi === lo ? width / 2 : ((seq - lo) / (hi - lo)) * width),
+    y: (v) => PLOT.top + ((yMax - v) / (yMax - yMin)) * height,
+  };
+}
+
+function axes(scale) {
+  const { W, H, left, right, top, bottom } = PLOT;
+  const label = (x, y, anchor, text) => svg("text", { class: "axis", x, y, "text-anchor": anchor }, text);
+  return [
+    svg("line", { class: "axis-line", x1: left, y1: H - bottom, x2: W - right, y2: H - bottom }),
+    svg("line", { class: "axis-line", x1: left, y1: top, x2: left, y2: H - bottom }),
+    label(left, H - 12, "start", `seq ${scale.lo}`),
+    label(W - right, H - 12, "end", `seq ${scale.hi}`),
+    label(left - 6, scale.y(scale.max) + 4, "end", number(scale.max)),
+    label(left - 6, scale.y(scale.min) + 4, "end", number(scale.min)),
+  ];
+}
+
+/** One entry's point, and for one of the top-K its seq and weight beside it. */
+function mark(s, weight, scale) {
+  const [cx, cy] = [scale.x(s.seq), scale.y(s.score)];
+  const tip = `seq ${s.seq}: score ${number(s.score)}${weight === undefined ? "" : `, weight ${weight.toFixed(4)}`}`;
+  const top = weight !== undefined;
+  const point = svg("circle", { class: top ? "pt top" : "pt", "data-seq": s.seq, cx, cy, r: top ? 6 : 3 }, svg("title", {}, tip));
+  if (!top) return [point];
+  // Anchored inwards near the plot's edges, so the label stays inside it.
+  const anchor = cx > PLOT.W - 80 ? "end" : cx < PLOT.left + 40 ? "start" : "middle";
+  return [point, svg("text", { class: "top-label", x: cx, y: cy - 10, "text-anchor": anchor }, `${s.seq}: ${weight.toFixed(3)}`)];
 }
 
 function entriesSection(view, entries, leverage) {
