@@ -230,7 +230,7 @@ async function openServer(browser) {
 
     const page = await openPage(browser);
     await page.goto(`${server.base}/ui`);
-    await overviewChecks(page, server);
+    await overviewChecks(page, server, base);
     await shoot(page, "overview");
     await page.click('tr.codebook[data-name="alpha"] a');
     await codebookChecks(page, server, alpha, base);
@@ -245,8 +245,14 @@ async function openServer(browser) {
   }
 }
 
-async function overviewChecks(page, server) {
+async function overviewChecks(page, server, base) {
   const { codebooks } = await server.json("GET", "/v1/codebooks");
+  const newest = async (name) => (await server.json("GET", `/v1/codebooks/${name}/entries`)).entries
+    .map((e) => e.created_at).sort().pop() ?? null;
+  equal("stats.last_upload_at is the newest entry's created_at, null when empty",
+    codebooks.map((c) => c.stats.last_upload_at), [await newest("alpha"), await newest("beta"), null]);
+  equal("stats.base_bytes is the base's size, null without one",
+    codebooks.map((c) => c.stats.base_bytes), [base.length, null, null]);
   await eventually("the list shows every codebook with its entry count",
     () => rowsText(page, "tr.codebook", [".name", ".entries"]),
     [["alpha", "5"], ["beta", "2"], ["empty", "0"]]);
