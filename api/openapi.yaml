@@ -1625,6 +1625,8 @@ components:
         - entries
         - logical_bytes
         - stored_bytes
+        - last_upload_at
+        - base_bytes
       properties:
         entries:
           type: integer
@@ -1636,6 +1638,22 @@ components:
         stored_bytes:
           description: Bytes this codebook's chunks take on disk, each chunk once.
           type: integer
+          minimum: 0
+        last_upload_at:
+          description: >-
+            The newest entry's `created_at` (RFC 3339, UTC, milliseconds); null when the
+            codebook has no entries.
+          type:
+            - string
+            - 'null'
+          format: date-time
+        base_bytes:
+          description: >-
+            Bytes of the base checkpoint as served (counted in `logical_bytes`); null when the
+            codebook has no base.
+          type:
+            - integer
+            - 'null'
           minimum: 0
     Codebook:
       type: object
