@@ -10,7 +10,9 @@
 //!   inspection path) in the first phase and `POST .../select {"k": 5}` (the top-K path of the
 //!   serving target in docs/PERFORMANCE.md) in the second. Prints throughput and latency
 //!   percentiles per phase and request kind. Options: `--entries N` (1000), `--clients C`
-//!   (64), `--seconds S` (20), `--upload-share F` (0.05).
+//!   (64), `--seconds S` (20), `--upload-share F` (0.05), `--data-dir DIR` (the server's
+//!   data directory, kept: a second run on it skips the fill when the codebook already holds N
+//!   entries, which is how the 100,000-entry figure is taken without an hour's fill each time).
 //! - `--fleet W` (`fleet`): W workers, each step pushing one checkpoint of `--model-mib M` MiB
 //!   (8; F32, different in every chunk at every step) and then reading `GET .../merged?k=5`
 //!   to its end, `--steps S` (20) steps each; each worker on a codebook of its own, or all on
@@ -52,7 +54,12 @@ async fn main() {
         .get(1)
         .cloned()
         .expect("usage: load SERVER_BIN [options]");
-    let server = Server::start(&bin);
+    let data_dir = args
+        .iter()
+        .position(|a| a == "--data-dir")
+        .and_then(|i| args.get(i + 1))
+        .map(std::path::PathBuf::from);
+    let server = Server::start(&bin, data_dir);
     let c = reqwest::Client::builder().no_proxy().build().unwrap();
     let workers: usize = arg(&args, "--fleet", 0);
     if workers > 0 {

@@ -1,9 +1,9 @@
 //! The server under load: the given `codemerge` binary serving on 127.0.0.1:0 from a temporary
-//! data directory, with its per-request log off so that only its warnings reach the terminal;
-//! killed when dropped.
+//! data directory (or a given one, kept), with its per-request log off so that only its
+//! warnings reach the terminal; killed when dropped.
 
 use std::io::{BufRead, BufReader};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
@@ -11,16 +11,26 @@ use std::time::Duration;
 /// `codemerge`; the request log is `codemerge::http`).
 const LOG_FILTER: &str = "warn,codemerge=info,codemerge::http=warn";
 
+/// Where the server keeps its data: removed at the end, or the caller's.
+enum DataDir {
+    Temporary(tempfile::TempDir),
+    Kept(PathBuf),
+}
+
 pub struct Server {
     child: Child,
-    data_dir: tempfile::TempDir,
+    data_dir: DataDir,
     /// `http://127.0.0.1:PORT`
     pub base: String,
 }
 
 impl Server {
-    pub fn start(bin: &str) -> Server {
-        let data_dir = tempfile::tempdir().unwrap();
+    /// Serves from `data_dir` (kept afterwards), or from a temporary directory.
+    pub fn start(bin: &str, data_dir: Option<PathBuf>) -> Server {
+        let data_dir = match data_dir {
+            Some(dir) => DataDir::Kept(dir),
+            None => DataDir::Temporary(tempfile::tempdir().unwrap()),
+        };
         let mut child = Command::new(bin)
             .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir.path())
@@ -60,6 +70,15 @@ impl Server {
 
     pub fn data_dir(&self) -> &Path {
         self.data_dir.path()
+    }
+}
+
+impl DataDir {
+    fn path(&self) -> &Path {
+        match self {
+            DataDir::Temporary(t) => t.path(),
+            DataDir::Kept(p) => p,
+        }
     }
 }
 

@@ -28,14 +28,23 @@ struct Stats {
 }
 
 pub async fn run(c: &reqwest::Client, base: &str, a: &ServingArgs) {
-    let r = c
-        .put(base)
-        .json(&serde_json::json!({"fingerprint_dim": DIM, "capacity": a.entries}))
-        .send()
-        .await
-        .unwrap();
-    assert!(r.status().is_success(), "create: {}", r.status());
-    fill(c, base, a.entries).await;
+    if held(c, base).await == Some(a.entries) {
+        // A kept data directory from an earlier run: its first all-scores read is timed apart.
+        let t = Instant::now();
+        let r = c.get(format!("{base}/leverage?k=5")).send().await.unwrap();
+        assert!(r.status().is_success(), "leverage: {}", r.status());
+        let first_s = t.elapsed().as_secs_f64();
+        println!("reused the {} entries already held; first GET leverage?k=5 after the start {first_s:.2} s", a.entries);
+    } else {
+        let r = c
+            .put(base)
+            .json(&serde_json::json!({"fingerprint_dim": DIM, "capacity": a.entries}))
+            .send()
+            .await
+            .unwrap();
+        assert!(r.status().is_success(), "create: {}", r.status());
+        fill(c, base, a.entries).await;
+    }
     for (phase, query) in [
         ("leverage", "GET leverage?k=5"),
         ("select", "POST select k=5"),
@@ -63,6 +72,16 @@ pub async fn run(c: &reqwest::Client, base: &str, a: &ServingArgs) {
         );
         report(&stats.lock().unwrap(), wall);
     }
+}
+
+/// How many entries the codebook holds, if it exists.
+async fn held(c: &reqwest::Client, base: &str) -> Option<u64> {
+    let r = c.get(base).send().await.unwrap();
+    if !r.status().is_success() {
+        return None;
+    }
+    let v: serde_json::Value = r.json().await.unwrap();
+    v["stats"]["entries"].as_u64()
 }
 
 /// N uploads, 16 at a time.
