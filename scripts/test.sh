@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The project's test command. It does its own set-up, so a fresh machine needs only cargo and
-# python3 with its venv module (nextest is used when installed):
+# The project's test command. It does its own set-up, so a fresh machine needs only cargo,
+# python3 with its venv module, and node with npm (nextest is used when installed):
 #   1. the Python venv of the tests under the cargo target dir ($CARGO_TARGET_DIR or target/,
 #      test-venv: tests/requirements.txt and the client in clients/python), built once and
 #      rebuilt when either of those files changes (scripts/venv.sh);
@@ -11,7 +11,9 @@
 #      real binary, on the embedded engines and on PostgreSQL + S3;
 #   4. the Python end-to-end test (tests/e2e/e2e_test.py: checkpoints written and read with the
 #      `safetensors` package, merges checked against numpy) and the client's tests
-#      (clients/python/tests/test_client.py), with the venv's python against the debug binary.
+#      (clients/python/tests/test_client.py), with the venv's python against the debug binary;
+#   5. the dashboard's test in headless Chromium (scripts/ui_test.sh: Debian's chromium,
+#      installed with apt-get when missing, and playwright-core from npm into the target dir).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/venv.sh

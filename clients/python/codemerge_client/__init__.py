@@ -417,7 +417,8 @@ class Client:
         return self._json("PUT", self._cb(name), retry=True, json=config)
 
     def codebook(self, name: str) -> Dict[str, Any]:
-        """``{name, config, stats: {entries, logical_bytes, stored_bytes}}`` of one codebook."""
+        """``{name, config, stats}`` of one codebook; ``stats`` holds ``entries``, ``logical_bytes``,
+        ``stored_bytes``, ``base_bytes`` and ``last_upload_at`` (api/openapi.yaml)."""
         return self._json("GET", self._cb(name), retry=True)
 
     def list_codebooks(self) -> List[Dict[str, Any]]:
