@@ -95,13 +95,13 @@ impl Service {
         name: &str,
         config: &config::CodebookConfig,
     ) -> Result<(CodebookView, bool)> {
+        let _naming = self.naming.lock().unwrap_or_else(|p| p.into_inner());
         let existing = match self.codebook(name) {
             Ok(cb) => Some(cb),
             Err(Error::CodebookNotFound(_)) => None,
             Err(e) => return Err(e),
         };
-        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
-        if let Some(cb) = existing.as_ref().or_else(|| map.get(name)) {
+        if let Some(cb) = existing.or_else(|| self.known(name)) {
             let state = cb.read();
             if state.record.config == *config {
                 return Ok((CodebookView::of(&state), false));
@@ -127,10 +127,21 @@ impl Service {
         self.ensure_room(0)?;
         self.metadata.commit(&mut record, Change::default())?;
         let state = State { record, ..probe };
-        let cb = Codebook::new(state);
-        let view = CodebookView::of(&cb.read());
-        map.insert(name.to_string(), cb);
-        Ok((view, true))
+        let cb = self.insert_new(Codebook::new(state));
+        Ok((CodebookView::of(&cb.read()), true))
+    }
+
+    /// Codebook `name` as this server holds it in memory, if it does.
+    pub(super) fn known(&self, name: &str) -> Option<Arc<Codebook>> {
+        let map = self.codebooks.read().unwrap_or_else(|p| p.into_inner());
+        map.get(name).cloned()
+    }
+
+    /// Puts a codebook just created (by a commit under the naming lock) into the map; a copy
+    /// that a read loaded from a shared metadata meanwhile, of the same commit, is kept instead.
+    pub(super) fn insert_new(&self, cb: Arc<Codebook>) -> Arc<Codebook> {
+        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+        map.entry(cb.name.clone()).or_insert(cb).clone()
     }
 
     /// Every codebook (current with the metadata, for a shared one).
@@ -153,18 +164,21 @@ impl Service {
 
     /// Deletes a codebook's records and releases every reference it holds, in one commit.
     pub fn delete_codebook(&self, name: &str) -> Result<()> {
+        let _naming = self.naming.lock().unwrap_or_else(|p| p.into_inner());
         // Current first: another server may have created it, or deleted it.
         self.codebook(name)?;
-        let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
-        let cb = map
-            .get(name)
-            .cloned()
+        let cb = self
+            .known(name)
             .ok_or_else(|| Error::CodebookNotFound(name.to_string()))?;
+        let remove = || {
+            let mut map = self.codebooks.write().unwrap_or_else(|p| p.into_inner());
+            map.remove(name);
+        };
         let mut writer = match self.writer(&cb) {
             Ok(w) => w,
             // The metadata has it no more: an earlier delete whose answer was lost happened.
             Err(Error::CodebookNotFound(_)) => {
-                map.remove(name);
+                remove();
                 return Ok(());
             }
             Err(e) => return Err(e),
@@ -175,8 +189,7 @@ impl Service {
         // Published empty: nothing it held is vouched for any more.
         writer.clear();
         drop(writer);
-        map.remove(name);
-        drop(map);
+        remove();
         drop(freed);
         Ok(())
     }

@@ -161,6 +161,10 @@ pub struct Service {
     chunks: Arc<dyn ChunkStore>,
     pub(crate) cache: Arc<crate::store::cache::FileCache>,
     codebooks: RwLock<BTreeMap<String, Arc<Codebook>>>,
+    /// Held while a name is taken or given up (create, import, delete): those run one at a
+    /// time, and the map's lock is taken only to insert or remove, never through a commit, so
+    /// a long one (an import of many entries) stalls no request to other codebooks.
+    naming: Mutex<()>,
     pins: Mutex<HashMap<ChunkId, usize>>,
     /// Held by a shared metadata's sweep: one at a time, so that one started after a change
     /// finds every row that change left due (none is being deleted by another of ours).
@@ -204,6 +208,7 @@ impl Service {
             chunks,
             cache,
             codebooks: RwLock::new(BTreeMap::new()),
+            naming: Mutex::new(()),
             pins: Mutex::new(HashMap::new()),
             sweeping: Mutex::new(()),
             clock: AtomicU64::new(0),

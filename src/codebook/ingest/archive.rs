@@ -452,8 +452,8 @@ impl Importing {
         let logical_bytes =
             entries.iter().map(|e| e.logical_bytes).sum::<u64>() + record.base_logical_bytes;
         let svc = &self.svc;
-        let mut map = svc.codebooks.write().unwrap_or_else(|p| p.into_inner());
-        if map.contains_key(&self.name) {
+        let _naming = svc.naming.lock().unwrap_or_else(|p| p.into_inner());
+        if svc.known(&self.name).is_some() {
             return Err(Error::CodebookExists(format!(
                 "codebook `{}` was created while the archive was read; nothing was imported",
                 self.name
@@ -472,7 +472,7 @@ impl Importing {
         drop(freed);
         let count = entries.len() as u64;
         let state = State::load(svc.chunks(), record, entries, &svc.limits)?;
-        map.insert(self.name.clone(), Codebook::new(state));
+        svc.insert_new(Codebook::new(state));
         Ok(Imported {
             name: self.name,
             entries: count,
