@@ -18,8 +18,12 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The codebook's stats but its last upload time (the twins' uploads are seconds apart).
 async fn stats(c: &reqwest::Client, s: &Server) -> Value {
-    get_json(c, s, "/v1/codebooks/car").await.1["stats"].clone()
+    let mut stats = get_json(c, s, "/v1/codebooks/car").await.1["stats"].clone();
+    let at = stats.as_object_mut().unwrap().remove("last_upload_at");
+    assert!(at.is_some_and(|t| t.is_string()), "an upload time");
+    stats
 }
 
 #[tokio::test]
