@@ -3,7 +3,7 @@
 //! `cargo run --release --example bench_kernels` (thread CPU time; `HOT=1` merges the same
 //! L2-resident pieces over and over: the arithmetic alone)
 use codemerge::math::dtype::FloatDtype;
-use codemerge::math::merge::{merge_chunk, Method};
+use codemerge::math::merge::{merge_chunk, ChunkState, Method};
 
 /// This thread's CPU time: on a shared machine it varies less than the wall clock (time spent
 /// descheduled does not count).
@@ -93,7 +93,7 @@ fn main() {
                     &ins,
                     &w,
                     Some(&inputs[0][r.clone()]),
-                    None,
+                    ChunkState::default(),
                     &mut out[r],
                 )
                 .unwrap();

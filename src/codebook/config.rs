@@ -26,34 +26,67 @@ pub enum WeightsKind {
     Uniform,
 }
 
+/// The merge methods (README, "Merge methods"; api/openapi.yaml, `Method`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MethodName {
     SignConsistent,
     Ties,
     Linear,
+    TaskArithmetic,
+    DareLinear,
+    DareTies,
 }
 
 impl MethodName {
+    pub const ALL: [MethodName; 6] = [
+        MethodName::SignConsistent,
+        MethodName::Ties,
+        MethodName::Linear,
+        MethodName::TaskArithmetic,
+        MethodName::DareLinear,
+        MethodName::DareTies,
+    ];
+
     pub fn parse(s: &str) -> Option<MethodName> {
-        match s {
-            "sign_consistent" => Some(MethodName::SignConsistent),
-            "ties" => Some(MethodName::Ties),
-            "linear" => Some(MethodName::Linear),
-            _ => None,
-        }
+        MethodName::ALL.into_iter().find(|m| m.as_str() == s)
     }
     pub fn as_str(&self) -> &'static str {
         match self {
             MethodName::SignConsistent => "sign_consistent",
             MethodName::Ties => "ties",
             MethodName::Linear => "linear",
+            MethodName::TaskArithmetic => "task_arithmetic",
+            MethodName::DareLinear => "dare_linear",
+            MethodName::DareTies => "dare_ties",
         }
     }
     /// `renormalize` when neither the request nor the codebook says: the paper normalises over
     /// all K for sign_consistent; TIES (mergekit) divides by the kept weights.
     pub fn default_renormalize(&self) -> bool {
         matches!(self, MethodName::Ties)
+    }
+    /// Whether the method merges deltas against the codebook's base.
+    pub fn needs_base(&self) -> bool {
+        !matches!(self, MethodName::SignConsistent | MethodName::Linear)
+    }
+    /// mergekit's task-vector family, whose parameters are mergekit's `normalize` (and, for
+    /// DARE, `rescale`) instead of `renormalize`.
+    pub fn is_task_vector(&self) -> bool {
+        self.needs_base() && *self != MethodName::Ties
+    }
+    /// Whether the method drops elements at random (DARE), with `rescale` and `seed`.
+    pub fn is_dare(&self) -> bool {
+        matches!(self, MethodName::DareLinear | MethodName::DareTies)
+    }
+    /// mergekit 0.1.5's default `normalize`: false for task_arithmetic, dare_linear and
+    /// dare_ties.
+    pub fn default_normalize(&self) -> bool {
+        false
+    }
+    /// mergekit 0.1.5's default `rescale` of the DARE methods: true.
+    pub fn default_rescale(&self) -> bool {
+        true
     }
 }
 

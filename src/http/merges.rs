@@ -102,8 +102,12 @@ pub struct MergedQuery {
     method: Option<String>,
     #[serde(default, deserialize_with = "de::boolean")]
     renormalize: Option<bool>,
+    #[serde(default, deserialize_with = "de::boolean")]
+    normalize: Option<bool>,
     #[serde(default, deserialize_with = "de::number")]
     density: Option<f64>,
+    #[serde(default, deserialize_with = "de::boolean")]
+    rescale: Option<bool>,
     #[serde(default, deserialize_with = "de::number")]
     scale: Option<f64>,
     trim: Option<String>,
@@ -140,7 +144,9 @@ impl From<MergedQuery> for MergeRequest {
             center: q.center,
             method: q.method,
             renormalize: q.renormalize,
+            normalize: q.normalize,
             density: q.density,
+            rescale: q.rescale,
             scale: q.scale,
             trim: q.trim,
             tensors: q.tensors,

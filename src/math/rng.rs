@@ -20,8 +20,9 @@ pub const ALGORITHM: &str = "splitmix64-xoshiro256starstar-polar/1";
 /// The SplitMix64 increment (2^64 / golden ratio).
 const GOLDEN_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
 
-/// One SplitMix64 step: advances `state` and returns the mixed output.
-fn splitmix64(state: &mut u64) -> u64 {
+/// One SplitMix64 step: advances `state` and returns the mixed output (also the counter-based
+/// draw of `math::merge`'s DARE mask).
+pub(crate) fn splitmix64(state: &mut u64) -> u64 {
     *state = state.wrapping_add(GOLDEN_GAMMA);
     let mut z = *state;
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);

@@ -115,7 +115,7 @@ fn merge_in_chunks(
     chunk_elems: usize,
 ) -> Vec<u8> {
     let ins: Vec<&[u8]> = inputs.iter().map(|x| x.as_slice()).collect();
-    merge_tensor(dtype, method, &ins, weights, base, chunk_elems).unwrap()
+    merge_tensor(dtype, method, "fixture", &ins, weights, base, chunk_elems).unwrap()
 }
 
 #[test]

@@ -2,11 +2,13 @@
 //! (`plan`), which then runs without it, chunk by chunk (`run`): where all inputs share a chunk
 //! (a frozen tensor) the chunk is sent as it is and no arithmetic runs; elsewhere the K chunks
 //! are read, merged by `math::merge` and sent. Memory is a few chunks, whatever the model size.
-//! `ties` with density < 1 first finds its trim cuts (`trim`); output buffers are reused
-//! (`buffers`). The methods are those of the CodeMerge paper ("CodeMerge: Codebook-Guided Model
-//! Merging for Robust Test-Time Adaptation in Autonomous Driving", arXiv 2505.16524) and
-//! mergekit's TIES; api/openapi.yaml says what a request may set.
+//! `ties` with density < 1 first finds its trim cuts (`trim`), and the DARE methods with
+//! density < 1 their masks' rescaling (`dare`); output buffers are reused (`buffers`). The
+//! methods are those of the CodeMerge paper ("CodeMerge: Codebook-Guided Model Merging for
+//! Robust Test-Time Adaptation in Autonomous Driving", arXiv 2505.16524), mergekit's TIES and
+//! its task-vector family; api/openapi.yaml says what a request may set.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use serde::Deserialize;
@@ -16,10 +18,11 @@ use super::query::{SelectRequest, Selected, WeightsSpec};
 use super::{Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
 use crate::math::leverage::Normalization;
-use crate::math::merge::Method;
+use crate::math::merge::{Method, TrimState};
 use crate::store::ChunkId;
 
 mod buffers;
+mod dare;
 mod plan;
 mod run;
 mod trim;
@@ -41,7 +44,9 @@ pub struct MergeRequest {
     pub center: Option<bool>,
     pub method: Option<String>,
     pub renormalize: Option<bool>,
+    pub normalize: Option<bool>,
     pub density: Option<f64>,
+    pub rescale: Option<bool>,
     pub scale: Option<f64>,
     pub trim: Option<String>,
     pub tensors: Option<Vec<String>>,
@@ -103,6 +108,15 @@ fn trim_density(method: &Method) -> Option<f64> {
         Method::Ties { density, .. } if density < 1.0 => Some(density),
         _ => None,
     }
+}
+
+/// What the passes before a batch's merge found, per merged chunk or tensor.
+#[derive(Default)]
+struct Prepared {
+    /// `ties` with density < 1: each (tensor, chunk)'s trim states, one per input.
+    trims: HashMap<(usize, usize), Vec<TrimState>>,
+    /// The DARE methods with density < 1: per tensor.
+    dare: HashMap<usize, dare::DareTensor>,
 }
 
 /// One output tensor: its header fields and, per input, the chunks it is merged from.

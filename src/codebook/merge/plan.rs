@@ -8,12 +8,12 @@ use std::sync::Arc;
 use super::{trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
 use crate::codebook::config::{validate_density, validate_scale, CodebookConfig, MethodName};
 use crate::codebook::glob::glob_match;
-use crate::codebook::query::{select_in, Selected};
+use crate::codebook::query::{select_in, Selected, WeightsSpec};
 use crate::codebook::records::{Manifest, Schema};
 use crate::codebook::snapshot::Snapshot;
 use crate::codebook::{Codebook, Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
-use crate::math::merge::{key_bits, Method};
+use crate::math::merge::{key_bits, Method, Sparsify, TaskVector, DARE_MASK};
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
@@ -28,7 +28,7 @@ struct Inputs {
     selected: Vec<Selected>,
     /// The selected entries' manifests, in selection order.
     manifests: Vec<Manifest>,
-    /// The base's manifest, for `ties` only.
+    /// The base's manifest, for the methods on deltas only.
     base: Option<Manifest>,
     schema: Arc<Schema>,
     pins: Pins,
@@ -40,10 +40,10 @@ impl Service {
             self.read_pinned(name, true, |cb, snapshot| {
                 let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
                 let trim = TrimScope::parse(req.trim.as_deref())?;
-                if method_name == MethodName::Ties && snapshot.record.base.is_none() {
+                if method_name.needs_base() && snapshot.record.base.is_none() {
                     return Err(Error::BaseRequired(name.to_string()));
                 }
-                let inputs = self.gather(cb, snapshot, req, method_name)?;
+                let inputs = self.gather(cb, snapshot, req, &method)?;
                 Ok(inputs.map(|i| (method_name, method, trim, i)))
             })?;
 
@@ -99,7 +99,8 @@ impl Service {
         })
     }
 
-    /// From one snapshot: the selection, the manifests it names (and the base's, for `ties`),
+    /// From one snapshot: the selection, the manifests it names (and the base's, for the
+    /// methods on deltas),
     /// the schema, and a pin on every chunk the merge may read, so that a delete or an eviction
     /// committed meanwhile does not take a file out from under the stream. None when one of
     /// them was released before it was pinned (the snapshot went stale).
@@ -108,10 +109,18 @@ impl Service {
         cb: &Codebook,
         snapshot: &Snapshot,
         req: &MergeRequest,
-        method_name: MethodName,
+        method: &Method,
     ) -> Result<Option<Inputs>> {
         let selection = req.selection(snapshot.record.config.weights);
-        let selected = select_in(snapshot, &selection)?;
+        let mut selected = select_in(snapshot, &selection)?;
+        if weights_as_sent(method) {
+            if let Some(WeightsSpec::List(sent)) = &req.weights {
+                // The selection checked them (one per seq, finite, >= 0, not all 0).
+                for (s, &w) in selected.iter_mut().zip(sent) {
+                    s.weight = w;
+                }
+            }
+        }
         let mut manifests = Vec::with_capacity(selected.len());
         let mut pins = self.pins();
         for s in &selected {
@@ -127,7 +136,7 @@ impl Service {
             manifests.push(manifest);
         }
         let base = match snapshot.record.base {
-            Some(id) if method_name == MethodName::Ties => {
+            Some(id) if method.needs_base() => {
                 let held = || {
                     let n = cb.read();
                     !n.uncertain && n.record.base == Some(id)
@@ -158,34 +167,82 @@ impl Service {
 /// `renormalize` (its own, or its preset's) is a setting of the codebook's `method`: a request
 /// that names another method gets that method's default unless it says `renormalize` itself,
 /// since the two methods' defaults differ (false for the paper's rule, true for mergekit's TIES).
+/// Each method takes only its own parameters among `renormalize`, `normalize` and `rescale`.
 fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName, Method)> {
     let method_name = match &req.method {
         None => c.method,
         Some(m) => MethodName::parse(m).ok_or_else(|| {
-            Error::UnsupportedMethod(format!(
-                "unknown method `{m}`; use sign_consistent, ties or linear"
-            ))
+            let names: Vec<&str> = MethodName::ALL.iter().map(|m| m.as_str()).collect();
+            Error::UnsupportedMethod(format!("unknown method `{m}`; use {}", names.join(", ")))
         })?,
     };
-    let codebooks = c.renormalize.filter(|_| method_name == c.method);
-    let renormalize = req
-        .renormalize
-        .or(codebooks)
-        .unwrap_or(method_name.default_renormalize());
+    check_parameters_of(req, method_name)?;
     let density = req.density.unwrap_or(c.density);
     validate_density(density).map_err(Error::InvalidParameter)?;
     let scale = req.scale.unwrap_or(c.scale);
     validate_scale(scale).map_err(Error::InvalidParameter)?;
+    let renormalize = || {
+        let codebooks = c.renormalize.filter(|_| method_name == c.method);
+        req.renormalize
+            .or(codebooks)
+            .unwrap_or(method_name.default_renormalize())
+    };
+    let dare = Sparsify::Dare {
+        density,
+        rescale: req.rescale.unwrap_or(method_name.default_rescale()),
+        seed: req.seed.unwrap_or(0),
+    };
+    let task = |sparsify, consensus| {
+        Method::TaskVector(TaskVector {
+            sparsify,
+            consensus,
+            scale,
+            normalize: req.normalize.unwrap_or(method_name.default_normalize()),
+        })
+    };
     let method = match method_name {
-        MethodName::SignConsistent => Method::SignConsistent { renormalize },
+        MethodName::SignConsistent => Method::SignConsistent {
+            renormalize: renormalize(),
+        },
         MethodName::Linear => Method::Linear,
         MethodName::Ties => Method::Ties {
             density,
             scale,
-            renormalize,
+            renormalize: renormalize(),
         },
+        MethodName::TaskArithmetic => task(Sparsify::None, false),
+        MethodName::DareLinear => task(dare, false),
+        MethodName::DareTies => task(dare, true),
     };
     Ok((method_name, method))
+}
+
+/// A 422 for a parameter the method does not have: `renormalize` belongs to `sign_consistent`
+/// and `ties`, `normalize` to the task-vector family (mergekit's name), `rescale` to DARE.
+fn check_parameters_of(req: &MergeRequest, m: MethodName) -> Result<()> {
+    let refused = [
+        (
+            "renormalize",
+            req.renormalize.is_some() && m.is_task_vector(),
+        ),
+        ("normalize", req.normalize.is_some() && !m.is_task_vector()),
+        ("rescale", req.rescale.is_some() && !m.is_dare()),
+    ];
+    match refused.iter().find(|(_, r)| *r) {
+        None => Ok(()),
+        Some((name, _)) => Err(Error::InvalidParameter(format!(
+            "method {} has no parameter `{name}` (`renormalize` is for sign_consistent and \
+             ties; `normalize` for task_arithmetic, dare_linear and dare_ties; `rescale` for \
+             dare_linear and dare_ties)",
+            m.as_str()
+        ))),
+    }
+}
+
+/// Whether an explicit list of `weights` is used as sent rather than normalised to sum 1: for
+/// the task-vector family without `normalize`, as mergekit takes weights.
+fn weights_as_sent(method: &Method) -> bool {
+    matches!(method, Method::TaskVector(tv) if !tv.normalize)
 }
 
 /// The tensors to produce, in the schema's order (those matching `patterns`, when any), with
@@ -273,7 +330,9 @@ fn check_one_key_width(plan: &[TensorPlan]) -> Result<()> {
 /// (an input that is itself a merge), then this merge's `codemerge.*` keys, each JSON text: the
 /// selection and weights, every parameter of the method that decided the result
 /// (`renormalize` for `sign_consistent`; `renormalize`, `density`, `scale` for `ties`, and
-/// `trim` when it trims), and the tensors copied.
+/// `trim` when it trims; `normalize` and `scale` for the task-vector family, with `density`
+/// and `rescale` for DARE, and `seed` and `mask` (the mask's version) when it drops), and the
+/// tensors copied.
 fn output_metadata(
     mut source: BTreeMap<String, String>,
     selected: &[Selected],
@@ -310,6 +369,25 @@ fn output_metadata(
             // Where the trim ranks matters only when it trims (as for the cache key).
             if trim_density(method).is_some() {
                 keys.push(("trim", trim.as_str().to_string()));
+            }
+        }
+        Method::TaskVector(tv) => {
+            keys.extend([
+                ("normalize", json(tv.normalize.into())),
+                ("scale", json(tv.scale.into())),
+            ]);
+            if let Sparsify::Dare {
+                density, rescale, ..
+            } = tv.sparsify
+            {
+                keys.extend([
+                    ("density", json(density.into())),
+                    ("rescale", json(rescale.into())),
+                ]);
+            }
+            // The seed and the mask matter only when something is dropped.
+            if let Some((_, _, seed)) = method.dare() {
+                keys.extend([("seed", json(seed.into())), ("mask", DARE_MASK.to_string())]);
             }
         }
     }

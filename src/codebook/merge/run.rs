@@ -2,17 +2,16 @@
 //! core (at most 8) and sent as it comes, or streamed from the merge cache when an earlier run
 //! left the same output there.
 
-use std::collections::HashMap;
-
 use bytes::Bytes;
 
-use super::{piece_bytes, trim_density, MergeJob, Piece, TrimScope};
+use super::{piece_bytes, trim_density, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
-use crate::math::merge::{merge_chunk, Method, TrimState};
+use crate::math::merge::{merge_chunk, ChunkState};
 use crate::store::{Check, ChunkReader, StoreError};
 
-/// Tensors whose trimming passes run together (`ties`, density < 1, per tensor): fewer
-/// barriers, and at most this many (group, input) histograms of 16 KiB per thread.
+/// Tensors whose passes run together (`ties` trimming per tensor, DARE's norms): fewer
+/// barriers, and at most this many (tensor, input) histograms of 16 KiB (trimming) or norms of
+/// 64 KiB (DARE) per thread.
 const TRIM_BATCH: usize = 16;
 
 /// Pieces per worker whose chunks are asked for ahead of the one being merged (about
@@ -44,19 +43,15 @@ impl MergeJob {
         Ok(())
     }
 
-    fn is_ties(&self) -> bool {
-        matches!(self.method, Method::Ties { .. })
-    }
-
     /// The output chunks of tensor `ti`, in order.
     fn pieces(&self, ti: usize) -> impl Iterator<Item = Piece> + '_ {
         let t = &self.plan[ti];
         (0..t.chunks[0].len()).map(move |j| {
             let first = t.chunks[0][j];
             let all_same = t.chunks.iter().all(|c| c[j] == first);
-            // For ties an unchanged chunk must also be the base's: merged = base exactly.
-            let same =
-                all_same && (!self.is_ties() || t.base.as_ref().map(|b| b[j]) == Some(first));
+            // On deltas an unchanged chunk must also be the base's: merged = base exactly.
+            let same = all_same
+                && (!self.method.needs_base() || t.base.as_ref().map(|b| b[j]) == Some(first));
             if t.float.is_none() || same {
                 Piece::Copy { tensor: ti, j }
             } else {
@@ -70,7 +65,8 @@ impl MergeJob {
     /// Workers (one per core) take the output chunks in turn and each reads its chunk's K
     /// inputs piece by piece, verifying their hashes, and merges them; this thread sends the
     /// results in order. `ties` with density < 1 first finds the trimming cuts (per tensor, or
-    /// once over the model) with passes that are parallel too.
+    /// once over the model), and the DARE methods with density < 1 their rescaling, with
+    /// passes that are parallel too.
     fn compute(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<bool> {
         if !emit(Bytes::from(self.prefix.clone())) {
             return Ok(false);
@@ -78,22 +74,22 @@ impl MergeJob {
         let threads = std::thread::available_parallelism()
             .map_or(1, |n| n.get())
             .min(8);
-        let Some(density) = trim_density(&self.method) else {
-            let pieces: Vec<Piece> = (0..self.plan.len()).flat_map(|t| self.pieces(t)).collect();
-            return self.run_pieces(&pieces, &HashMap::new(), threads, emit);
-        };
-        // Trimming per tensor runs the passes of up to TRIM_BATCH tensors at once, so the
-        // threads meet at a barrier a few times per batch, not per tensor; `model` is one group.
         let tensors: Vec<usize> = (0..self.plan.len()).collect();
-        let per = match self.trim {
-            TrimScope::Model => tensors.len().max(1),
-            TrimScope::Tensor => TRIM_BATCH,
+        // Passes per tensor run those of up to TRIM_BATCH tensors at once, so the threads meet
+        // at a barrier a few times per batch, not per tensor; `model` is one group.
+        let per = match (trim_density(&self.method), self.method.dare(), self.trim) {
+            (None, None, _) => {
+                let pieces: Vec<Piece> = tensors.iter().flat_map(|&t| self.pieces(t)).collect();
+                return self.run_pieces(&pieces, &Prepared::default(), threads, emit);
+            }
+            (Some(_), _, TrimScope::Model) => tensors.len().max(1),
+            _ => TRIM_BATCH,
         };
         let batches: Vec<Vec<Piece>> = tensors
             .chunks(per)
             .map(|ts| ts.iter().flat_map(|&t| self.pieces(t)).collect())
             .collect();
-        // Trimming reads all of a batch before its merge starts: each batch's chunks are asked
+        // The passes read all of a batch before its merge starts: each batch's chunks are asked
         // for one batch ahead, so cold ones come from the disk while the one before is computed
         // (see `trim`, whose passes ask for nothing more).
         for &piece in batches.first().into_iter().flatten() {
@@ -103,12 +99,24 @@ impl MergeJob {
             for &piece in batches.get(b + 1).into_iter().flatten() {
                 self.prefetch(piece);
             }
-            let trims = self.trim_states(batch, density, threads)?;
-            if !self.run_pieces(batch, &trims, threads, emit)? {
+            let prepared = self.prepare(batch, threads)?;
+            if !self.run_pieces(batch, &prepared, threads, emit)? {
                 return Ok(false);
             }
         }
         Ok(true)
+    }
+
+    /// The passes a batch needs before its merge: the trim cuts or the DARE rescaling.
+    fn prepare(&self, batch: &[Piece], threads: usize) -> Result<Prepared> {
+        let mut prepared = Prepared::default();
+        if let Some(density) = trim_density(&self.method) {
+            prepared.trims = self.trim_states(batch, density, threads)?;
+        }
+        if let Some(dare) = self.method.dare() {
+            prepared.dare = self.dare_tensors(batch, dare, threads)?;
+        }
+        Ok(prepared)
     }
 
     /// Runs `pieces` on `threads` workers and emits their outputs in order. Worker w takes
@@ -118,7 +126,7 @@ impl MergeJob {
     fn run_pieces(
         &self,
         pieces: &[Piece],
-        trims: &HashMap<(usize, usize), Vec<TrimState>>,
+        prepared: &Prepared,
         threads: usize,
         emit: &mut dyn FnMut(Bytes) -> bool,
     ) -> Result<bool> {
@@ -137,7 +145,7 @@ impl MergeJob {
                         if let Some(next) = pieces.get(i + PREFETCH_AHEAD * threads) {
                             self.prefetch(*next);
                         }
-                        let out = self.produce(*piece, trims, weights);
+                        let out = self.produce(*piece, prepared, weights);
                         let failed = out.is_err();
                         if tx.send(out).is_err() || failed {
                             return;
@@ -172,12 +180,7 @@ impl MergeJob {
     }
 
     /// One output chunk.
-    fn produce(
-        &self,
-        piece: Piece,
-        trims: &HashMap<(usize, usize), Vec<TrimState>>,
-        weights: &[f64],
-    ) -> Result<Bytes> {
+    fn produce(&self, piece: Piece, prepared: &Prepared, weights: &[f64]) -> Result<Bytes> {
         let chunks = self.svc.chunks();
         let (ti, j) = match piece {
             Piece::Copy { tensor, j } => {
@@ -194,7 +197,7 @@ impl MergeJob {
             .iter()
             .map(|c| ChunkReader::open(chunks, &c[j], Check::Recent(&self.svc.recent)))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        // Only ties plans carry the base's chunks.
+        // Only the plans of methods on deltas carry the base's chunks.
         let mut base = match &t.base {
             Some(b) => Some(ChunkReader::open(
                 chunks,
@@ -211,7 +214,8 @@ impl MergeJob {
             )));
         }
         let piece = piece_bytes(readers.len()).min(len).max(1);
-        let mut states = trims.get(&(ti, j)).cloned();
+        let mut states = prepared.trims.get(&(ti, j)).cloned();
+        let dare = prepared.dare.get(&ti);
         let mut out = self.buffers.take(len);
         for off in (0..len).step_by(piece) {
             let n = piece.min(len - off);
@@ -226,7 +230,10 @@ impl MergeJob {
                 &ins,
                 weights,
                 b,
-                states.as_deref_mut(),
+                ChunkState {
+                    trims: states.as_deref_mut(),
+                    dare: dare.map(|d| d.chunk(j, off / dtype.size())),
+                },
                 &mut out[off..off + n],
             )
             .map_err(|e| Error::Internal(format!("merging tensor `{}`: {e}", t.name)))?;

@@ -12,6 +12,7 @@
 //! AVX-512).
 
 use super::bits::{load_bits32, load_bits64, Bits};
+use super::task::task_block;
 use super::{Kernel, TrimState, BLOCK, LANES};
 use crate::math::dtype::{encode, FloatDtype};
 
@@ -77,10 +78,12 @@ fn run_bits<B: Bits, const AVX2: bool>(
     let mut xs = vec![[B::default(); BLOCK]; k];
     let mut base = [B::default(); BLOCK];
     let mut merged = [0.0f64; BLOCK];
+    let per_input = |yes: bool| if yes { k } else { 0 };
     let is_ties = matches!(kernel, Kernel::Ties { .. });
+    let is_task = matches!(kernel, Kernel::Task { .. });
     let mut ties = TiesScratch {
-        ds: vec![[0.0; BLOCK]; if is_ties { k } else { 0 }],
-        keep: vec![[false; BLOCK]; if is_ties { k } else { 0 }],
+        ds: vec![[0.0; BLOCK]; per_input(is_ties || is_task)],
+        keep: vec![[false; BLOCK]; per_input(is_ties)],
     };
     for start in (0..numel).step_by(BLOCK) {
         let n = BLOCK.min(numel - start);
@@ -110,6 +113,13 @@ fn run_bits<B: Bits, const AVX2: bool>(
                     ties_block::<B, false>(&xs, b, n, trims, weights, s, &mut ties, m)
                 }
             }
+            Kernel::Task {
+                base: base_bytes,
+                task,
+            } => {
+                load(&base_bytes[bytes.clone()], &mut base[..n]);
+                task_block(&xs, &base, start, weights, task, &mut ties.ds, &mut merged)
+            }
         }
         encode(dtype, &merged[..n], &mut out[bytes]);
     }
@@ -118,7 +128,7 @@ fn run_bits<B: Bits, const AVX2: bool>(
 /// `v` if `keep`, else +0.0, as a bit mask: written as a select, LLVM turns `sum += select`
 /// into a masked store, which is many times slower than this and an unconditional add.
 #[inline(always)]
-fn only(keep: bool, v: f64) -> f64 {
+pub(super) fn only(keep: bool, v: f64) -> f64 {
     f64::from_bits(v.to_bits() & (keep as u64).wrapping_neg())
 }
 
@@ -318,7 +328,7 @@ fn ties_block<B: Bits, const RENORMALIZE: bool>(
 
 /// One merged `ties` element from the sums over its surviving δ.
 #[inline(always)]
-fn ties_result<const RENORMALIZE: bool>(
+pub(super) fn ties_result<const RENORMALIZE: bool>(
     any: bool,
     mixed: f64,
     kept_w: f64,
@@ -418,7 +428,8 @@ pub(super) fn ties_untrimmed_block<B: Bits, const RENORMALIZE: bool>(
     }
 }
 
-/// Per-input working arrays of the ties kernel: δ and which δ survive trimming.
+/// Per-input working arrays of the ties kernel: δ and which δ survive trimming (the
+/// task-vector kernel keeps its w_i δ_i in `ds`).
 struct TiesScratch {
     ds: Vec<[f64; BLOCK]>,
     keep: Vec<[bool; BLOCK]>,

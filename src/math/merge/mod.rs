@@ -18,28 +18,45 @@
 //!   Θ0 + scale · the sum of w_i δ_i over the kept non-zero δ_i of the elected sign, divided by
 //!   the sum of their w_i with `renormalize` (by 1 when those sum to 0). Nothing survives: Θ0
 //!   bit for bit.
+//! - The task-vector family ([`TaskVector`], mergekit 0.1.5's generalised task arithmetic),
+//!   from the base Θ0: δ_i = x_i − Θ0, sparsified ([`Sparsify`]), then weighted: d_i = w_i δ_i.
+//!   `task_arithmetic`: Θ0 + scale · Σ d_i, divided by Σ w_i with `normalize` (by 1 when
+//!   |Σ w_i| < 1e-8, as mergekit). `dare_linear`: the same after DARE's drop (`dare`: each δ_i
+//!   element kept with probability `density` by the pinned DARE mask v1, the kept ones rescaled
+//!   by ‖δ_i‖₁ / ‖kept δ_i‖₁ over the tensor with `rescale`). `dare_ties`: the same drop, then
+//!   TIES's election: the sign of Σ d_i (+ for an exact 0), and Θ0 + scale · the sum of the
+//!   non-zero d_i of that sign, divided by the sum of their w_i with `normalize` (by 1 when
+//!   those sum to 0). Every d_i zero (or dropped): Θ0 bit for bit.
 //! - Bit-identical inputs (`sign_consistent`, `linear`): when all K inputs hold the same bits at
 //!   an element, that value comes out exactly, whatever the weights.
 //!
 //! Precision: all sums are f64, rounded once to the tensor's dtype (round-to-nearest-even), so
-//! F32 results are essentially exact whatever the weights. The one exception is the `ties`
-//! difference δ, taken in the dtype's working precision as torch and mergekit do: f32 for F32,
-//! F16 and BF16 (exact for F16/BF16 operands unless their exponents are very far apart, and
-//! then correctly rounded), f64 for F64. Trimming ranks exactly those δ.
+//! F32 results are essentially exact whatever the weights. The one exception is the
+//! difference δ of `ties` and the task-vector family, taken in the dtype's working precision as
+//! torch and mergekit do: f32 for F32, F16 and BF16 (exact for F16/BF16 operands unless their
+//! exponents are very far apart, and then correctly rounded), f64 for F64. Trimming ranks
+//! exactly those δ, and DARE's norms sum exactly those |δ|. (mergekit keeps BF16 deltas, the
+//! DARE rescaling and the sums in BF16; codemerge keeps them in f64 until the one rounding.)
 //!
-//! Where things are: `kernels` (the block loops, one per rule), `avx2` (the one block written
-//! with intrinsics), `bits` (how an element is read),
-//! `trim` (the cuts), `crate::math::simd` (the choice of instruction set).
+//! Where things are: `kernels` (the block loops, one per rule), `task` (the task-vector
+//! family's block), `dare` (the DARE mask v1 and the exact norms), `avx2` (the one block
+//! written with intrinsics), `bits` (how an element is read), `trim` (the cuts),
+//! `crate::math::simd` (the choice of instruction set).
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 mod bits;
+mod dare;
 mod kernels;
+mod task;
 mod trim;
 
 #[cfg(test)]
+mod task_tests;
+#[cfg(test)]
 mod tests;
 
+pub use dare::{keep_threshold, name_hash, DareMask, DareNorms, L1Sum, DARE_MASK};
 pub use trim::{
     key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimState, TRIM_BUCKETS,
 };
@@ -61,6 +78,90 @@ pub enum Method {
         scale: f64,
         renormalize: bool,
     },
+    /// mergekit's task-vector family (`task_arithmetic`, `dare_linear`, `dare_ties`); needs a
+    /// base.
+    TaskVector(TaskVector),
+}
+
+/// A method of mergekit's generalised task arithmetic: each δ_i sparsified, weighted, then
+/// summed (optionally after TIES's sign election), normalised, scaled and added to the base.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TaskVector {
+    pub sparsify: Sparsify,
+    /// TIES's sign election by the sum of the w_i δ_i, and the disjoint sum of the agreeing
+    /// ones; else the plain sum.
+    pub consensus: bool,
+    /// The scale of the merged task vector (mergekit's `lambda`).
+    pub scale: f64,
+    /// Divide by the sum of the weights (with consensus: of the agreeing ones), mergekit's
+    /// `normalize`.
+    pub normalize: bool,
+}
+
+/// How each task vector is thinned before it is weighted.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sparsify {
+    /// Every δ_i as it is (`task_arithmetic`).
+    None,
+    /// DARE's random drop with the pinned mask ([`dare`]): keep each element with probability
+    /// `density`, masks drawn from `seed`, kept values rescaled to the L1 norm with `rescale`.
+    Dare {
+        density: f64,
+        rescale: bool,
+        seed: u64,
+    },
+}
+
+impl Method {
+    /// Whether the method works on deltas against a base.
+    pub fn needs_base(&self) -> bool {
+        matches!(self, Method::Ties { .. } | Method::TaskVector(_))
+    }
+
+    /// DARE's (density, rescale, seed) when it drops anything (density < 1).
+    pub fn dare(&self) -> Option<(f64, bool, u64)> {
+        match *self {
+            Method::TaskVector(TaskVector {
+                sparsify:
+                    Sparsify::Dare {
+                        density,
+                        rescale,
+                        seed,
+                    },
+                ..
+            }) if density < 1.0 => Some((density, rescale, seed)),
+            _ => None,
+        }
+    }
+}
+
+/// What a chunk's merge needs beyond its bytes, for the methods that need it.
+#[derive(Debug, Default)]
+pub struct ChunkState<'a> {
+    /// `ties` with density < 1: one per input, advanced by the call (pieces in flat order).
+    pub trims: Option<&'a mut [TrimState]>,
+    /// The DARE methods with density < 1.
+    pub dare: Option<DareChunk<'a>>,
+}
+
+impl<'a> ChunkState<'a> {
+    pub fn trims(trims: &'a mut [TrimState]) -> Self {
+        ChunkState {
+            trims: Some(trims),
+            dare: None,
+        }
+    }
+}
+
+/// Where a chunk sits in its tensor for the DARE mask, and each input's mask and rescaling.
+#[derive(Clone, Copy, Debug)]
+pub struct DareChunk<'a> {
+    /// One per input, for this tensor ([`DareMask::per_input`]).
+    pub masks: &'a [DareMask],
+    /// One per input: [`DareNorms::factor`] over the whole tensor with `rescale`, else 1.
+    pub factors: &'a [f64],
+    /// Flat index in the tensor of the chunk's first element.
+    pub first: u64,
 }
 
 fn check_density(density: f64) -> Result<(), MathError> {
@@ -83,20 +184,21 @@ pub const BLOCK: usize = 256;
 const LANES: usize = 16;
 
 /// Merges one chunk: `inputs` (selection order, equal lengths, element-aligned) with `weights`
-/// into `out`. `base` is needed by `ties`; `trims` (one per input, advanced by this call) is
-/// needed by `ties` with density < 1, and a chunk's pieces must then come in flat order.
+/// into `out`. `base` is needed by the methods on deltas ([`Method::needs_base`]); `state`
+/// carries what a trimming `ties` (one trim state per input, advanced by this call, pieces in
+/// flat order) or a dropping DARE method needs.
 pub fn merge_chunk(
     dtype: FloatDtype,
     method: &Method,
     inputs: &[&[u8]],
     weights: &[f64],
     base: Option<&[u8]>,
-    trims: Option<&mut [TrimState]>,
+    state: ChunkState,
     out: &mut [u8],
 ) -> Result<(), MathError> {
     check_weights(inputs.len(), weights)?;
     check_lengths(dtype, inputs, base, out)?;
-    let kernel = Kernel::new(method, inputs.len(), base, trims)?;
+    let kernel = Kernel::new(method, inputs.len(), weights, base, state)?;
     dispatch(dtype, kernel, inputs, weights, out);
     Ok(())
 }
@@ -153,13 +255,15 @@ fn check_lengths(
     Ok(())
 }
 
-/// The server's procedure for one tensor, on bytes in memory: the trimming cuts over the whole
-/// tensor, then [`merge_chunk`] per chunk of `chunk_elems` elements, each chunk with its own
-/// trim states (as the server's parallel workers have them). For tests and benchmarks; the
-/// server streams the chunks from its store instead.
+/// The server's procedure for one tensor (named `name`, which the DARE masks depend on), on
+/// bytes in memory: the trimming cuts or the DARE norms over the whole tensor, then
+/// [`merge_chunk`] per chunk of `chunk_elems` elements, each chunk with its own trim states (as
+/// the server's parallel workers have them). For tests and benchmarks; the server streams the
+/// chunks from its store instead.
 pub fn merge_tensor(
     dtype: FloatDtype,
     method: &Method,
+    name: &str,
     inputs: &[&[u8]],
     weights: &[f64],
     base: Option<&[u8]>,
@@ -167,15 +271,20 @@ pub fn merge_tensor(
 ) -> Result<Vec<u8>, MathError> {
     let size = dtype.size();
     let len = inputs.first().map_or(0, |x| x.len());
-    let step = chunk_elems.max(1) * size;
+    let chunk_elems = chunk_elems.max(1);
+    let step = chunk_elems * size;
     let mut cuts: Vec<(TrimCut, u64)> = match (method, base) {
         (Method::Ties { density, .. }, Some(base)) if *density < 1.0 => {
-            radix_cuts(dtype, inputs, base, *density, chunk_elems.max(1))?
+            radix_cuts(dtype, inputs, base, *density, chunk_elems)?
                 .into_iter()
                 .map(|cut| (cut, 0))
                 .collect()
         }
         _ => Vec::new(),
+    };
+    let dare = match (method.dare(), base) {
+        (Some(dare), Some(base)) => Some(dare_tensor(dtype, dare, name, inputs, base, step)?),
+        _ => None,
     };
     let mut out = vec![0u8; len];
     for start in (0..len.max(1)).step_by(step) {
@@ -187,18 +296,54 @@ pub fn merge_tensor(
             trims.push(cut.state(*before));
             *before += cut.count_equal(dtype, x, base.ok_or(MathError::MissingBase)?)?;
         }
-        let trims = (!trims.is_empty()).then_some(&mut trims[..]);
+        let state = ChunkState {
+            trims: (!trims.is_empty()).then_some(&mut trims[..]),
+            dare: dare.as_ref().map(|(masks, factors)| DareChunk {
+                masks,
+                factors,
+                first: (start / size) as u64,
+            }),
+        };
         merge_chunk(
             dtype,
             method,
             &ins,
             weights,
             base,
-            trims,
+            state,
             &mut out[start..end],
         )?;
     }
     Ok(out)
+}
+
+/// Each input's DARE mask of tensor `name` and its rescaling factor (1 without `rescale`),
+/// the norms fed in pieces of `step` bytes.
+fn dare_tensor(
+    dtype: FloatDtype,
+    (density, rescale, seed): (f64, bool, u64),
+    name: &str,
+    inputs: &[&[u8]],
+    base: &[u8],
+    step: usize,
+) -> Result<(Vec<DareMask>, Vec<f64>), MathError> {
+    check_density(density)?;
+    let masks = DareMask::per_input(seed, inputs.len(), name);
+    let threshold = keep_threshold(density);
+    let mut factors = vec![1.0; inputs.len()];
+    for (f, (mask, x)) in factors
+        .iter_mut()
+        .zip(masks.iter().zip(inputs))
+        .filter(|_| rescale)
+    {
+        let mut norms = DareNorms::default();
+        for (j, (x, b)) in x.chunks(step).zip(base.chunks(step)).enumerate() {
+            let first = (j * step / dtype.size()) as u64;
+            norms.feed(dtype, mask, threshold, first, x, b)?;
+        }
+        *f = norms.factor();
+    }
+    Ok((masks, factors))
 }
 
 /// Each input's trimming cut by the exact radix passes, fed in chunks of `chunk_elems`.
@@ -240,6 +385,10 @@ enum Kernel<'a> {
         scale: f64,
         renormalize: bool,
     },
+    Task {
+        base: &'a [u8],
+        task: task::TaskKernel<'a>,
+    },
 }
 
 impl<'a> Kernel<'a> {
@@ -247,51 +396,71 @@ impl<'a> Kernel<'a> {
     fn new(
         method: &Method,
         k: usize,
+        weights: &[f64],
         base: Option<&'a [u8]>,
-        trims: Option<&'a mut [TrimState]>,
+        state: ChunkState<'a>,
     ) -> Result<Kernel<'a>, MathError> {
-        let (density, scale, renormalize) = match *method {
-            Method::SignConsistent { renormalize } => {
-                return Ok(Kernel::SignConsistent { renormalize })
-            }
-            Method::Linear => return Ok(Kernel::Linear),
+        match *method {
+            Method::SignConsistent { renormalize } => Ok(Kernel::SignConsistent { renormalize }),
+            Method::Linear => Ok(Kernel::Linear),
             Method::Ties {
                 density,
                 scale,
                 renormalize,
-            } => (density, scale, renormalize),
-        };
-        check_density(density)?;
-        if !scale.is_finite() {
-            return Err(MathError::InvalidParameter {
-                name: "scale",
-                value: scale.to_string(),
-                expected: "scale must be a finite number (default 1.0)",
-            });
-        }
-        let base = base.ok_or(MathError::MissingBase)?;
-        let trims = match trims {
-            Some(t) if t.len() != k => {
-                return Err(MathError::LengthMismatch {
-                    what: "trim states (one per selected checkpoint)",
-                    expected: k,
-                    actual: t.len(),
+            } => {
+                check_density(density)?;
+                check_scale(scale)?;
+                let base = base.ok_or(MathError::MissingBase)?;
+                let trims = ties_trims(density, k, state.trims)?;
+                Ok(Kernel::Ties {
+                    base,
+                    trims,
+                    scale,
+                    renormalize,
                 })
             }
-            Some(t) => Some(t),
-            None if density >= 1.0 => None,
-            None => {
-                return Err(MathError::Protocol(
-                    "ties with density < 1 needs one TrimState per input (from TrimFinder)",
-                ))
+            Method::TaskVector(tv) => {
+                if let Sparsify::Dare { density, .. } = tv.sparsify {
+                    check_density(density)?;
+                }
+                check_scale(tv.scale)?;
+                let base = base.ok_or(MathError::MissingBase)?;
+                let dare = method.dare().map(|_| state.dare);
+                let task = task::TaskKernel::new(&tv, k, weights, dare)?;
+                Ok(Kernel::Task { base, task })
             }
-        };
-        Ok(Kernel::Ties {
-            base,
-            trims,
-            scale,
-            renormalize,
-        })
+        }
+    }
+}
+
+fn check_scale(scale: f64) -> Result<(), MathError> {
+    if !scale.is_finite() {
+        return Err(MathError::InvalidParameter {
+            name: "scale",
+            value: scale.to_string(),
+            expected: "scale must be a finite number (default 1.0)",
+        });
+    }
+    Ok(())
+}
+
+/// The trim states a `ties` kernel takes: one per input when it trims (density < 1).
+fn ties_trims(
+    density: f64,
+    k: usize,
+    trims: Option<&mut [TrimState]>,
+) -> Result<Option<&mut [TrimState]>, MathError> {
+    match trims {
+        Some(t) if t.len() != k => Err(MathError::LengthMismatch {
+            what: "trim states (one per selected checkpoint)",
+            expected: k,
+            actual: t.len(),
+        }),
+        Some(t) => Ok(Some(t)),
+        None if density >= 1.0 => Ok(None),
+        None => Err(MathError::Protocol(
+            "ties with density < 1 needs one TrimState per input (from TrimFinder)",
+        )),
     }
 }
 

@@ -32,7 +32,7 @@ fn merge_tensor(
     chunk: usize,
 ) -> Vec<u8> {
     let ins: Vec<&[u8]> = inputs.iter().map(|x| x.as_slice()).collect();
-    super::merge_tensor(dtype, method, &ins, weights, base, chunk).unwrap()
+    super::merge_tensor(dtype, method, "t", &ins, weights, base, chunk).unwrap()
 }
 
 #[test]
@@ -155,27 +155,53 @@ fn ties_without_base_or_bad_parameters_is_an_error() {
         scale: 1.0,
         renormalize: true,
     };
-    let r = merge_chunk(FloatDtype::F32, &m, &[&x], &[1.0], None, None, &mut out);
+    let r = merge_chunk(
+        FloatDtype::F32,
+        &m,
+        &[&x],
+        &[1.0],
+        None,
+        ChunkState::default(),
+        &mut out,
+    );
     assert_eq!(r, Err(MathError::MissingBase));
     let m = Method::Ties {
         density: 0.0,
         scale: 1.0,
         renormalize: true,
     };
-    assert!(merge_chunk(FloatDtype::F32, &m, &[&x], &[1.0], Some(&x), None, &mut out).is_err());
+    assert!(merge_chunk(
+        FloatDtype::F32,
+        &m,
+        &[&x],
+        &[1.0],
+        Some(&x),
+        ChunkState::default(),
+        &mut out
+    )
+    .is_err());
     let m = Method::Ties {
         density: 0.5,
         scale: 1.0,
         renormalize: true,
     };
-    assert!(merge_chunk(FloatDtype::F32, &m, &[&x], &[1.0], Some(&x), None, &mut out).is_err());
+    assert!(merge_chunk(
+        FloatDtype::F32,
+        &m,
+        &[&x],
+        &[1.0],
+        Some(&x),
+        ChunkState::default(),
+        &mut out
+    )
+    .is_err());
     assert!(merge_chunk(
         FloatDtype::F32,
         &Method::Linear,
         &[&x],
         &[],
         None,
-        None,
+        ChunkState::default(),
         &mut out
     )
     .is_err());
@@ -185,7 +211,7 @@ fn ties_without_base_or_bad_parameters_is_an_error() {
         &[&x[..2]],
         &[1.0],
         None,
-        None,
+        ChunkState::default(),
         &mut out
     )
     .is_err());
@@ -241,7 +267,7 @@ fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
                     &refs,
                     &weights,
                     Some(&base),
-                    None,
+                    ChunkState::default(),
                     &mut untrimmed,
                 )
                 .unwrap();
@@ -253,7 +279,7 @@ fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
                     &refs,
                     &weights,
                     Some(&base),
-                    Some(&mut all),
+                    ChunkState::trims(&mut all),
                     &mut trimmed,
                 )
                 .unwrap();
@@ -332,11 +358,12 @@ fn avx2_blocks_give_the_bytes_of_the_portable_kernels() {
                     &refs,
                     &weights,
                     Some(&base),
-                    None,
+                    ChunkState::default(),
                     &mut fast,
                 )
                 .unwrap();
-                let kernel = Kernel::new(&method, k, Some(&base), None).unwrap();
+                let kernel =
+                    Kernel::new(&method, k, &weights, Some(&base), ChunkState::default()).unwrap();
                 let mut portable = vec![0u8; base.len()];
                 super::kernels::run_portable(dtype, kernel, &refs, &weights, &mut portable);
                 assert_eq!(

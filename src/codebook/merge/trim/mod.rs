@@ -116,7 +116,10 @@ impl MergeJob {
     }
 
     /// A float tensor's dtype and the base's chunks of it.
-    fn float_and_base(&self, t: usize) -> Result<(FloatDtype, &[crate::store::ChunkId])> {
+    pub(super) fn float_and_base(
+        &self,
+        t: usize,
+    ) -> Result<(FloatDtype, &[crate::store::ChunkId])> {
         let plan = &self.plan[t];
         let dtype = plan.float.expect("trim units are float");
         let base = plan
@@ -127,13 +130,13 @@ impl MergeJob {
     }
 
     fn trim_error(&self, t: usize, e: MathError) -> Error {
-        Error::Internal(format!("trimming tensor `{}`: {e}", self.plan[t].name))
+        Error::Internal(format!("a pass over tensor `{}`: {e}", self.plan[t].name))
     }
 
     /// Feeds chunk `j` (of `numel` elements) of tensor `t` of each input in `which`, with the
     /// base's, to `f` piece by piece (the base's piece read once for all); an input whose chunk
     /// is the base's has δ = 0 throughout and is not read: `f` gets `numel` instead.
-    fn each_delta(
+    pub(super) fn each_delta(
         &self,
         t: usize,
         j: usize,
@@ -173,7 +176,7 @@ impl MergeJob {
 }
 
 /// What [`MergeJob::each_delta`] feeds for one input.
-enum Deltas<'a> {
+pub(super) enum Deltas<'a> {
     /// A piece of the input's chunk and the same piece of the base's.
     Piece(FloatDtype, &'a [u8], &'a [u8]),
     /// A chunk equal to the base's: this many elements with δ = 0.
@@ -181,11 +184,11 @@ enum Deltas<'a> {
 }
 
 /// The callback of [`MergeJob::each_delta`]: input index and what it feeds.
-type DeltaSink<'a> = dyn FnMut(usize, Deltas) -> std::result::Result<(), MathError> + 'a;
+pub(super) type DeltaSink<'a> = dyn FnMut(usize, Deltas) -> std::result::Result<(), MathError> + 'a;
 
 /// Folds items 0..n into one accumulator per thread (threads take the next item as they free
 /// up); returns the accumulators.
-fn parallel<A: Send>(
+pub(super) fn parallel<A: Send>(
     threads: usize,
     n: usize,
     init: impl Fn() -> A + Sync,

@@ -1,0 +1,217 @@
+//! DARE's random drop (Yu et al., "Language Models are Super Mario: Absorbing Abilities from
+//! Homologous Models as a Free Lunch", arXiv 2311.03099) as mergekit 0.1.5 applies it: each
+//! element of a task vector δ_i is kept with probability `density`, and with `rescale` the kept
+//! values are multiplied by ‖δ_i‖₁ / ‖kept δ_i‖₁ over the tensor (mergekit's L1 rescaling; 1
+//! when either norm is below 1e-7, as there).
+//!
+//! The mask is the pinned DARE mask v1, a counter-based draw per element, so it is the same
+//! whatever pieces a tensor is cut into and in whatever order they are merged:
+//! - the tensor's name hashes to t = FNV-1a 64 of its UTF-8 bytes;
+//! - input i (0-based, selection order) of a request with `seed` s has the key
+//!   `Rng::stream(Rng::stream(s, i).next_u64(), t).next_u64()` (`crate::math::rng`);
+//! - element e (flat index in the tensor) draws u_e = the SplitMix64 output from state
+//!   key + e·γ (γ = 0x9E3779B97F4A7C15: the e-th output of SplitMix64 seeded with the key);
+//! - it is kept when (u_e >> 11) < ⌈density · 2^53⌉, i.e. when the top 53 bits as a uniform
+//!   number in [0, 1) are below `density`. Density 1 keeps everything and rescales nothing
+//!   (mergekit returns δ unchanged).
+//!
+//! The golden values in the tests pin it; any change is a new mask version.
+//!
+//! The norms are exact: [`L1Sum`] sums the integer significands of |δ| per binary exponent, so
+//! they too do not depend on the order of the pieces, and the factor is one f64 division.
+
+use super::bits::{load_bits32, load_bits64, Bits};
+use super::BLOCK;
+use crate::math::dtype::FloatDtype;
+use crate::math::rng::{splitmix64, Rng};
+use crate::math::MathError;
+
+/// Name and version of the mask, recorded in the merged file's metadata.
+pub const DARE_MASK: &str = "dare-mask/1";
+
+/// Below this, mergekit leaves the masked δ unscaled (its `eps`).
+const RESCALE_EPS: f64 = 1e-7;
+
+/// The SplitMix64 increment, as in `crate::math::rng`.
+const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// FNV-1a 64 of a tensor's name: the tensor's part of its masks' keys.
+pub fn name_hash(name: &str) -> u64 {
+    name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3)
+    })
+}
+
+/// Input `input`'s mask over one tensor (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DareMask {
+    key: u64,
+}
+
+impl DareMask {
+    pub fn new(seed: u64, input: usize, tensor: &str) -> DareMask {
+        let per_input = Rng::stream(seed, input as u64).next_u64();
+        DareMask {
+            key: Rng::stream(per_input, name_hash(tensor)).next_u64(),
+        }
+    }
+
+    /// One mask per input, in selection order.
+    pub fn per_input(seed: u64, inputs: usize, tensor: &str) -> Vec<DareMask> {
+        (0..inputs)
+            .map(|i| DareMask::new(seed, i, tensor))
+            .collect()
+    }
+
+    /// The 64 random bits of element `e`.
+    #[inline(always)]
+    pub fn draw(&self, e: u64) -> u64 {
+        let mut state = self.key.wrapping_add(e.wrapping_mul(GAMMA));
+        splitmix64(&mut state)
+    }
+
+    /// Whether element `e` is kept, for a [`keep_threshold`].
+    #[inline(always)]
+    pub fn keeps(&self, e: u64, threshold: u64) -> bool {
+        (self.draw(e) >> 11) < threshold
+    }
+}
+
+/// ⌈density · 2^53⌉: the draws whose top 53 bits are below it are kept (density in (0, 1]).
+pub fn keep_threshold(density: f64) -> u64 {
+    (density * (1u64 << 53) as f64).ceil() as u64
+}
+
+/// An exact Σ|v| over f64 values (finite ones): per binary exponent, the sum of the integer
+/// significands, in u128 (room for 2^75 values at any exponent). Sums of the same values in
+/// any order, merged with [`L1Sum::absorb`] in any order, are equal.
+#[derive(Clone, Debug, PartialEq)]
+pub struct L1Sum {
+    bins: Vec<u128>,
+}
+
+impl Default for L1Sum {
+    fn default() -> Self {
+        L1Sum {
+            bins: vec![0; 2048],
+        }
+    }
+}
+
+impl L1Sum {
+    #[inline(always)]
+    pub fn add(&mut self, v: f64) {
+        let bits = v.to_bits() & !(1 << 63);
+        let exp = (bits >> 52) as usize;
+        let significand = (bits & ((1 << 52) - 1)) | (((exp != 0) as u64) << 52);
+        self.bins[exp & 2047] += significand as u128;
+    }
+
+    pub fn absorb(&mut self, other: &L1Sum) {
+        for (a, b) in self.bins.iter_mut().zip(&other.bins) {
+            *a += b;
+        }
+    }
+
+    /// The sum as an f64: each exponent's total scaled, added from the smallest exponent up.
+    pub fn value(&self) -> f64 {
+        let mut sum = 0.0;
+        for (exp, &total) in self.bins.iter().enumerate() {
+            if total != 0 {
+                // A subnormal's significand counts units of 2^-1074, as exponent 1's does.
+                sum += total as f64 * pow2(exp.max(1) as i32 - 1075);
+            }
+        }
+        sum
+    }
+}
+
+/// 2^p exactly, for p in -1074..=1023.
+fn pow2(p: i32) -> f64 {
+    if p >= -1022 {
+        f64::from_bits(((p + 1023) as u64) << 52)
+    } else {
+        f64::from_bits(1 << (p + 1074))
+    }
+}
+
+/// One input's norms over a tensor, before and after its mask: fed piece by piece, in any
+/// order, then [`DareNorms::factor`] is its rescaling.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DareNorms {
+    pub all: L1Sum,
+    pub kept: L1Sum,
+}
+
+impl DareNorms {
+    /// Adds the elements `first..` of the tensor: `x` and `base` are the same piece of the
+    /// input and of the base; δ is taken as the merge kernels take it.
+    pub fn feed(
+        &mut self,
+        dtype: FloatDtype,
+        mask: &DareMask,
+        threshold: u64,
+        first: u64,
+        x: &[u8],
+        base: &[u8],
+    ) -> Result<(), MathError> {
+        if x.len() != base.len() || !x.len().is_multiple_of(dtype.size()) {
+            return Err(MathError::LengthMismatch {
+                what: "DARE norm piece bytes (input and base alike, whole elements)",
+                expected: base.len() - base.len() % dtype.size(),
+                actual: x.len(),
+            });
+        }
+        if dtype == FloatDtype::F64 {
+            self.feed_bits::<u64>(dtype, mask, threshold, first, x, base, load_bits64);
+        } else {
+            let load = |b: &[u8], o: &mut [u32]| load_bits32(dtype, b, o);
+            self.feed_bits::<u32>(dtype, mask, threshold, first, x, base, load);
+        }
+        Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn feed_bits<B: Bits>(
+        &mut self,
+        dtype: FloatDtype,
+        mask: &DareMask,
+        threshold: u64,
+        first: u64,
+        x: &[u8],
+        base: &[u8],
+        load: impl Fn(&[u8], &mut [B]),
+    ) {
+        let size = dtype.size();
+        let (mut xs, mut bs) = ([B::default(); BLOCK], [B::default(); BLOCK]);
+        let numel = x.len() / size;
+        for start in (0..numel).step_by(BLOCK) {
+            let n = BLOCK.min(numel - start);
+            let bytes = start * size..(start + n) * size;
+            load(&x[bytes.clone()], &mut xs[..n]);
+            load(&base[bytes], &mut bs[..n]);
+            for e in 0..n {
+                let d = xs[e].delta(bs[e]).0;
+                self.all.add(d);
+                if mask.keeps(first + (start + e) as u64, threshold) {
+                    self.kept.add(d);
+                }
+            }
+        }
+    }
+
+    pub fn absorb(&mut self, other: &DareNorms) {
+        self.all.absorb(&other.all);
+        self.kept.absorb(&other.kept);
+    }
+
+    /// ‖δ‖₁ / ‖kept δ‖₁, or 1 when either is below mergekit's 1e-7.
+    pub fn factor(&self) -> f64 {
+        let (all, kept) = (self.all.value(), self.kept.value());
+        if all < RESCALE_EPS || kept < RESCALE_EPS {
+            1.0
+        } else {
+            all / kept
+        }
+    }
+}

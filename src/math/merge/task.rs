@@ -1,0 +1,173 @@
+//! The block of mergekit's task-vector family (`task_arithmetic`, `dare_linear`, `dare_ties`;
+//! the rules are in the parent module's docs): per input, δ_i in the working precision, the
+//! DARE mask and rescaling, the weight; then the plain sum or TIES's election and disjoint
+//! sum, the normalisation and the scale. Like `kernels`, loops run over whole blocks with
+//! the inputs outside and no data-dependent branches.
+
+use super::bits::Bits;
+use super::kernels::{only, ties_result};
+use super::{DareChunk, DareMask, TaskVector, BLOCK};
+use crate::math::MathError;
+
+/// Below this |Σ w_i| mergekit divides by 1 instead (its linear guard).
+const WEIGHT_SUM_EPS: f64 = 1e-8;
+
+/// A validated task-vector method for one chunk.
+pub(super) struct TaskKernel<'a> {
+    consensus: bool,
+    scale: f64,
+    normalize: bool,
+    /// Σ w_i (guarded), the divisor of the plain sum with `normalize`.
+    weight_sum: f64,
+    dare: Option<DareBlock<'a>>,
+}
+
+/// The DARE drop of a chunk: masks, factors and where the chunk starts.
+struct DareBlock<'a> {
+    masks: &'a [DareMask],
+    factors: &'a [f64],
+    first: u64,
+    threshold: u64,
+}
+
+impl<'a> TaskKernel<'a> {
+    /// `dare`: None when nothing is dropped (density 1 or no DARE), else the chunk's state,
+    /// which must then be there.
+    pub(super) fn new(
+        tv: &TaskVector,
+        k: usize,
+        weights: &[f64],
+        dare: Option<Option<DareChunk<'a>>>,
+    ) -> Result<TaskKernel<'a>, MathError> {
+        let dare = match (dare, tv.sparsify) {
+            (None, _) => None,
+            (Some(None), _) => {
+                return Err(MathError::Protocol(
+                    "a DARE method with density < 1 needs the chunk's masks (ChunkState::dare)",
+                ))
+            }
+            (Some(Some(c)), super::Sparsify::Dare { density, .. }) => {
+                for (what, len) in [
+                    ("DARE masks", c.masks.len()),
+                    ("DARE factors", c.factors.len()),
+                ] {
+                    if len != k {
+                        return Err(MathError::LengthMismatch {
+                            what,
+                            expected: k,
+                            actual: len,
+                        });
+                    }
+                }
+                Some(DareBlock {
+                    masks: c.masks,
+                    factors: c.factors,
+                    first: c.first,
+                    threshold: super::keep_threshold(density),
+                })
+            }
+            (Some(Some(_)), super::Sparsify::None) => None,
+        };
+        let sum: f64 = weights.iter().sum();
+        Ok(TaskKernel {
+            consensus: tv.consensus,
+            scale: tv.scale,
+            normalize: tv.normalize,
+            weight_sum: if sum.abs() < WEIGHT_SUM_EPS { 1.0 } else { sum },
+            dare,
+        })
+    }
+}
+
+/// The first `n` elements of a block starting at element `start` of the chunk; `wd` holds
+/// each input's w_i δ_i (dropped and rescaled) between the passes.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(super) fn task_block<B: Bits>(
+    xs: &[[B; BLOCK]],
+    base: &[B; BLOCK],
+    start: usize,
+    weights: &[f64],
+    t: &TaskKernel,
+    wd: &mut [[f64; BLOCK]],
+    merged: &mut [f64; BLOCK],
+) {
+    for (i, (x, &w)) in xs.iter().zip(weights).enumerate() {
+        let d = &mut wd[i];
+        for e in 0..BLOCK {
+            d[e] = x[e].delta(base[e]).0;
+        }
+        if let Some(m) = &t.dare {
+            let (mask, r, at) = (&m.masks[i], m.factors[i], m.first + start as u64);
+            for (e, v) in d.iter_mut().enumerate() {
+                // mergekit: (δ · mask) · (‖δ‖₁ / ‖δ · mask‖₁), then the weight.
+                *v = only(mask.keeps(at + e as u64, m.threshold), *v) * r;
+            }
+        }
+        for v in d.iter_mut() {
+            *v *= w;
+        }
+    }
+    match (t.consensus, t.normalize) {
+        (true, true) => elected_sum::<B, true>(wd, base, weights, t.scale, merged),
+        (true, false) => elected_sum::<B, false>(wd, base, weights, t.scale, merged),
+        (false, normalize) => {
+            let div = if normalize { t.weight_sum } else { 1.0 };
+            plain_sum(wd, base, div, t.scale, merged)
+        }
+    }
+}
+
+/// base + scale · (Σ w_i δ_i) / div; Θ0 bit for bit where every w_i δ_i is 0.
+#[inline(always)]
+fn plain_sum<B: Bits>(
+    wd: &[[f64; BLOCK]],
+    base: &[B; BLOCK],
+    div: f64,
+    scale: f64,
+    merged: &mut [f64; BLOCK],
+) {
+    let (mut mixed, mut any) = ([0.0f64; BLOCK], [false; BLOCK]);
+    for d in wd {
+        for e in 0..BLOCK {
+            mixed[e] += d[e];
+            any[e] |= d[e] != 0.0;
+        }
+    }
+    for e in 0..BLOCK {
+        merged[e] = ties_result::<true>(any[e], mixed[e], div, base[e].value(), scale);
+    }
+}
+
+/// TIES's election by the sign of Σ w_i δ_i (+ for an exact 0), the sum of the agreeing
+/// non-zero w_i δ_i, divided by their weights with `NORMALIZE` (by 1 when those sum to 0).
+#[inline(always)]
+fn elected_sum<B: Bits, const NORMALIZE: bool>(
+    wd: &[[f64; BLOCK]],
+    base: &[B; BLOCK],
+    weights: &[f64],
+    scale: f64,
+    merged: &mut [f64; BLOCK],
+) {
+    let mut elected = [0.0f64; BLOCK];
+    for d in wd {
+        for e in 0..BLOCK {
+            elected[e] += d[e];
+        }
+    }
+    let (mut mixed, mut kept_w) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+    let mut any = [false; BLOCK];
+    for (d, &w) in wd.iter().zip(weights) {
+        for e in 0..BLOCK {
+            let hit = (d[e] != 0.0) & ((d[e] > 0.0) == (elected[e] >= 0.0));
+            mixed[e] += only(hit, d[e]);
+            if NORMALIZE {
+                kept_w[e] += only(hit, w);
+            }
+            any[e] |= hit;
+        }
+    }
+    for e in 0..BLOCK {
+        merged[e] = ties_result::<NORMALIZE>(any[e], mixed[e], kept_w[e], base[e].value(), scale);
+    }
+}
