@@ -378,7 +378,9 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("center", json!(a.center));
     put("method", json!(a.method));
     put("renormalize", json!(a.renormalize));
+    put("normalize", json!(a.normalize));
     put("density", json!(a.density));
+    put("rescale", json!(a.rescale));
     put("scale", json!(a.scale));
     put("tensors", json!(a.tensors));
     let merge = c.request(Method::POST, &format!("{base}/merge"));

@@ -176,7 +176,7 @@ pub struct MergeArgs {
     /// How many entries to merge (default: the codebook's `top_k`).
     #[arg(short, long)]
     pub k: Option<u64>,
-    /// Seed of the random and kmeans++ strategies (default: 0).
+    /// Seed of the random and kmeans++ strategies and of DARE's masks (default: 0).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Seqs for `explicit`, comma-separated, in the order to use (default: none).
@@ -195,17 +195,28 @@ pub struct MergeArgs {
     /// Centre the fingerprints before scoring (default: the codebook's).
     #[arg(long)]
     pub center: Option<bool>,
-    /// Merge method: sign_consistent, ties, linear (default: the codebook's).
+    /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties
+    /// (default: the codebook's).
     #[arg(long)]
     pub method: Option<String>,
-    /// Divide by the sum of the kept weights (default: the codebook's for its own method,
-    /// else true for ties and false otherwise).
+    /// sign_consistent and ties: divide by the sum of the kept weights (default: the
+    /// codebook's for its own method, else true for ties and false otherwise).
     #[arg(long)]
     pub renormalize: Option<bool>,
-    /// TIES trim density, in (0, 1] (default: the codebook's).
+    /// task_arithmetic, dare_linear, dare_ties: mergekit's `normalize`, divide by the sum of
+    /// the weights (of the agreeing ones for dare_ties); without it explicit --weights are used
+    /// as given (default: false).
+    #[arg(long)]
+    pub normalize: Option<bool>,
+    /// The density of ties (share kept by magnitude) and of DARE (probability of keeping an
+    /// element), in (0, 1] (default: the codebook's).
     #[arg(long)]
     pub density: Option<f64>,
-    /// TIES scale of the mixed delta (default: the codebook's).
+    /// dare_linear, dare_ties: rescale the kept deltas to the L1 norm of the whole delta
+    /// (default: true).
+    #[arg(long)]
+    pub rescale: Option<bool>,
+    /// Scale of the merged delta, mergekit's `lambda` (default: the codebook's).
     #[arg(long)]
     pub scale: Option<f64>,
     /// Only these tensors (names or globs), comma-separated (default: all).

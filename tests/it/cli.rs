@@ -398,6 +398,22 @@ async fn merge(s: &Server, d: &Path) {
         "{}",
         out.stdout
     );
+    // The task-vector parameters reach the server as the GET form's.
+    let args = "--method dare_ties --density 0.5 --seed 3 --normalize true --rescale false \
+                --scale 0.8 -o dare.safetensors";
+    let mut dare = vec!["merge", "ex", "--strategy", "explicit", "--seqs", "1,2"];
+    dare.extend(args.split_whitespace());
+    cm(s, d, 0, &dare);
+    let query = "/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2&method=dare_ties\
+                 &density=0.5&seed=3&normalize=true&rescale=false&scale=0.8";
+    let want = client().get(s.url(query)).send().await.unwrap();
+    assert_eq!(want.status(), 200);
+    let dare = std::fs::read(d.join("dare.safetensors")).unwrap();
+    assert_eq!(dare, want.bytes().await.unwrap().to_vec());
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&dare).unwrap();
+    let meta = meta.metadata().clone().unwrap();
+    assert_eq!(meta["codemerge.rescale"], "false");
+    assert_eq!(meta["codemerge.seed"], "3");
 }
 
 /// Stats: the codebook's figures and the server's counters (`sent`: every checkpoint byte

@@ -35,5 +35,6 @@ mod safetensors_differential;
 mod safetensors_fixtures;
 mod safetensors_rejections;
 mod snapshots;
+mod task_vector_merges;
 mod trim_paths;
 mod uncertain_commits;
