@@ -760,8 +760,11 @@ paths:
         `codemerge.weights` (a JSON list), `codemerge.copied` (a JSON list of tensor names) and
         the parameters that decided the result, each JSON text: `codemerge.renormalize` for
         `sign_consistent`; `codemerge.renormalize`, `codemerge.density` and `codemerge.scale`
-        for `ties`, and `codemerge.trim` when it trims (density < 1). A failure after the
-        headers are sent
+        for `ties`, and `codemerge.trim` when it trims (density < 1); `codemerge.normalize`
+        and `codemerge.scale` for `task_arithmetic`, `dare_linear` and `dare_ties`, with
+        `codemerge.density` and `codemerge.rescale` for the DARE methods, and
+        `codemerge.seed` and `codemerge.mask` (`dare-mask/1`, the mask's version) when they
+        drop anything (density < 1). A failure after the headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader
@@ -785,6 +788,20 @@ paths:
                     - 2
                   method: ties
                   density: 0.5
+              dare_ties:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 1
+                    - 2
+                    - 3
+                  weights:
+                    - 1
+                    - 0.6
+                    - 0.4
+                  method: dare_ties
+                  density: 0.3
+                  seed: 7
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -807,9 +824,12 @@ paths:
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
-            `unsupported_strategy`, `unsupported_method`, `base_required` (`ties` on a codebook
-            without a base), `invalid_parameter` (as for select, and `density` outside (0, 1],
-            a non-finite `scale`, `tensors` matching no tensor).
+            `unsupported_strategy`, `unsupported_method`, `base_required` (`ties`,
+            `task_arithmetic`, `dare_linear` or `dare_ties` on a codebook without a base),
+            `invalid_parameter` (as for select, and `density` outside (0, 1], a non-finite
+            `scale`, `tensors` matching no tensor, a parameter the method does not have:
+            `renormalize` with the task-vector methods, `normalize` with the others,
+            `rescale` with any but the DARE methods).
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -836,7 +856,7 @@ paths:
         - $ref: '#/components/parameters/K'
         - name: seed
           in: query
-          description: Seed of `random` and `kmeans++`.
+          description: Seed of `random` and `kmeans++`, and of the DARE masks.
           schema:
             type: integer
             format: int64
@@ -874,12 +894,22 @@ paths:
           in: query
           schema:
             type: boolean
+        - name: normalize
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: boolean
         - name: density
           in: query
           schema:
             type: number
             exclusiveMinimum: 0
             maximum: 1
+        - name: rescale
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: boolean
         - name: scale
           in: query
           schema:
@@ -1320,12 +1350,18 @@ components:
     Method:
       description: >-
         `sign_consistent` (the paper), `ties` (TIES-merging with mergekit's semantics; needs a
-        base), `linear`.
+        base), `linear`, and mergekit's task-vector family, each on deltas against the base
+        (README.md, "Merge methods"): `task_arithmetic` (base + scale times the weighted sum
+        of the deltas), `dare_linear` (the same after DARE's random drop and rescaling),
+        `dare_ties` (DARE's drop, then TIES's sign election and disjoint sum).
       type: string
       enum:
         - sign_consistent
         - ties
         - linear
+        - task_arithmetic
+        - dare_linear
+        - dare_ties
     Strategy:
       description: >-
         `leverage` (highest scores; score and weights as the codebook's or request's
@@ -1415,13 +1451,13 @@ components:
             the method's default: true for `ties`, false otherwise.
           type: boolean
         density:
-          description: TIES trim density (released preset 0.9).
+          description: Default `density` of merges (`ties`, `dare_linear`, `dare_ties`; released preset 0.9).
           type: number
           exclusiveMinimum: 0
           maximum: 1
           default: 1
         scale:
-          description: TIES scale of the mixed delta (released preset 0.85).
+          description: Default `scale` of merges on deltas (released preset 0.85).
           type: number
           default: 1
         capacity:
@@ -1847,6 +1883,11 @@ components:
           type: integer
           minimum: 1
         seed:
+          description: >-
+            Seed of the `random` and `kmeans++` strategies and of the DARE masks (the pinned
+            DARE mask v1: each element's draw depends only on the seed, the input's place in
+            the selection, the tensor's name and the element's index, so the same request gives
+            the same bytes on every run and replica).
           type: integer
           format: int64
           minimum: 0
@@ -1871,16 +1912,40 @@ components:
           $ref: '#/components/schemas/Method'
         renormalize:
           description: >-
-            Divide by the sum of the kept weights; default the codebook's when this is the
-            codebook's method, else true for `ties` and false otherwise.
+            `sign_consistent` and `ties` only: divide by the sum of the kept weights; default
+            the codebook's when this is the codebook's method, else true for `ties` and false
+            for `sign_consistent`. The weights are those of the selection (summing to 1).
+          type: boolean
+        normalize:
+          description: >-
+            `task_arithmetic`, `dare_linear` and `dare_ties` only (mergekit's `normalize`, and
+            its default, false): divide the weighted sum of the deltas by the sum of the
+            weights (`dare_ties`: of the weights of the deltas that agree with the elected
+            sign). Without it an explicit list of `weights` is used as sent, not normalised to
+            sum 1, as mergekit takes weights (the list is still checked: one per seq, finite,
+            >= 0, not all 0); leverage and uniform weights sum to 1 either way. With it, the
+            list is normalised as for every other method, which changes nothing after the
+            division.
           type: boolean
         density:
-          description: TIES trim density; checked for every method.
+          description: >-
+            `ties`: the share of each delta kept by magnitude; `dare_linear`, `dare_ties`: the
+            probability of keeping each element (1 keeps everything and rescales nothing).
+            Checked for every method.
           type: number
           exclusiveMinimum: 0
           maximum: 1
+        rescale:
+          description: >-
+            `dare_linear` and `dare_ties` only (default true, mergekit's): multiply each
+            input's kept deltas by the L1 norm of its whole delta over the L1 norm of the kept
+            ones, per tensor (mergekit 0.1.5's rescaling; about 1/density; none when either norm
+            is below 1e-7).
+          type: boolean
         scale:
-          description: TIES scale of the mixed delta.
+          description: >-
+            The scale of the merged delta: TIES's, and mergekit's `lambda` for the task-vector
+            methods.
           type: number
         trim:
           description: >-

@@ -595,10 +595,14 @@ class Client:
     def merged_bytes(self, name: str, **merge_request: Any) -> MergedBytes:
         """``POST .../merge``; the merged safetensors bytes and the selection it used.
 
-        `merge_request` holds the fields of ``MergeRequest``: ``strategy``, ``k``, ``seed``,
-        ``seqs``, ``weights``, ``lambda_``, ``normalization``, ``center``, ``method``
-        (``sign_consistent``, ``ties``, ``linear``), ``renormalize``, ``density``, ``scale``,
-        ``tensors`` (glob patterns). Defaults are the codebook's.
+        `merge_request` holds the fields of ``MergeRequest``: ``strategy``, ``k``, ``seed``
+        (also the seed of DARE's masks), ``seqs``, ``weights``, ``lambda_``, ``normalization``,
+        ``center``, ``method`` (``sign_consistent``, ``ties``, ``linear``, ``task_arithmetic``,
+        ``dare_linear``, ``dare_ties``), ``renormalize`` (sign_consistent, ties), ``normalize``
+        (the task-vector methods, mergekit's; without it explicit weights are used as sent),
+        ``density``, ``rescale`` (the DARE methods), ``scale`` (mergekit's ``lambda``),
+        ``trim``, ``tensors`` (glob patterns). Defaults are the codebook's, and mergekit's for
+        ``normalize`` (False) and ``rescale`` (True).
         """
         resp = self._request(
             "POST", self._cb(name, "merge"), retry=True, json=_merge_body(merge_request), stream=True

@@ -279,6 +279,15 @@ def run(url: str) -> None:
         "ties density 0.5, scale 0.85, no renormalize",
         close(c.merged("t-ties", **ex3, method="ties", density=0.5, scale=0.85, renormalize=False)["head.weight"], [0.7125, -0.7125, 1.1275, 0.2125, 2, -1.17], 1e-5),
     )
+    ta = c.merged_bytes("t-ties", strategy="explicit", seqs=[1, 2, 3], weights=[1, 1, 1], method="task_arithmetic", scale=0.5)
+    ta_ref = base["head.weight"] + 0.5 * sum(np.array(th, np.float64) - base["head.weight"] for th in thetas)
+    check("task_arithmetic takes the weights as sent", close(load_numpy(ta.data)["head.weight"], ta_ref, 1e-5) and close(ta.weights, [1, 1, 1]))
+    dare = dict(strategy="explicit", seqs=[1, 2, 3], method="dare_ties", density=0.5, seed=3, normalize=True, rescale=False)
+    d1 = c.merged_bytes("t-ties", **dare)
+    meta = safetensors_metadata(d1.data)
+    check("dare_ties passes seed, normalize and rescale", (meta.get("codemerge.seed"), meta.get("codemerge.normalize"), meta.get("codemerge.rescale")) == ("3", "true", "false"), str(meta))
+    check("dare_ties again: the same bytes", bytes(c.merged_bytes("t-ties", **dare).data) == bytes(d1.data))
+    raises("renormalize with task_arithmetic: 422 invalid_parameter", lambda: c.merged("t-ties", method="task_arithmetic", renormalize=True), 422, "invalid_parameter")
     raises("schema mismatch: 422 schema_mismatch", lambda: c.push("t-ties", {"head.weight": np.zeros(5, np.float32)}, fingerprint=[0, 0]), 422, "schema_mismatch")
     raises("wrong fingerprint length: 422 invalid_fingerprint", lambda: c.push("t-ties", base, fingerprint=[1, 2, 3]), 422, "invalid_fingerprint")
     raises("NaN fingerprint: 422 non_finite_value", lambda: c.push("t-ties", base, fingerprint=[np.nan, 1]), 422, "non_finite_value")

@@ -1,0 +1,209 @@
+#!/usr/bin/env python3
+"""codemerge's task-vector merges against mergekit's on the same inputs (issue 18).
+
+    python3 bench/vs_mergekit_methods.py [--mb 50] [--weights 1,0.6,0.4]
+        [--bin target/release/codemerge] [--venv DIR] [--work DIR] [--keep]
+
+The models, the server and mergekit's runs are bench/vs_mergekit.py's (same requirements,
+same venv, same llama layout: a base and three F32 checkpoints base + delta_i with partly
+shared signs and 2% exact zeros). Each case runs mergekit-yaml and the same merge through
+POST .../merge, then compares every element of every tensor with codemerge's F32 tolerance,
+|mergekit - codemerge| <= 1e-6 (largest input magnitude in the tensor + |codemerge|), and
+reports the largest difference, time and peak memory of both.
+
+Cases:
+  - task_arithmetic, normalize false (mergekit's default; codemerge takes the explicit
+    weights as sent) and lambda 1; and normalize true with lambda 0.7 (scale 0.7).
+  - dare_linear and dare_ties at density 1: DARE draws nothing, so these are the
+    deterministic structure of the DARE methods (mergekit's masks come from torch's RNG and
+    cannot be reproduced; codemerge's from its pinned mask, so elementwise comparison at
+    density < 1 is meaningless). dare_ties elects signs like TIES: an element whose elected
+    sum is within rounding of 0 (|sum| <= 1e-6 sum |w_i delta_i|) may differ and is counted
+    as explained, as in bench/vs_mergekit.py.
+  - dare_linear at density 0.3 (rescale true): only statistics, which both must share: the
+    share of elements whose merged delta is non-zero, and the L1 norm of the merged delta
+    relative to the undropped one (mergekit's L1 rescaling keeps each input's norm).
+Exit status 1 when an element outside the tolerance is not explained, or the statistics
+disagree by more than 1% (absolute) of the share or 2% of the norm.
+"""
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import vs_mergekit as vm  # noqa: E402  (the models, processes and file readers)
+
+
+CASES = [
+    # (tag, mergekit method, mergekit parameters, codemerge request)
+    ("task_arithmetic", "task_arithmetic", {"normalize": False, "lambda": 1.0},
+     {"method": "task_arithmetic"}),
+    ("task_arithmetic normalize, lambda 0.7", "task_arithmetic", {"normalize": True, "lambda": 0.7},
+     {"method": "task_arithmetic", "normalize": True, "scale": 0.7}),
+    ("dare_linear density 1", "dare_linear", {"density": 1.0},
+     {"method": "dare_linear", "density": 1.0}),
+    ("dare_ties density 1", "dare_ties", {"density": 1.0},
+     {"method": "dare_ties", "density": 1.0}),
+    ("dare_linear density 0.3 (statistics)", "dare_linear", {"density": 0.3},
+     {"method": "dare_linear", "density": 0.3, "seed": 1}),
+]
+
+
+def mergekit_config(dirs, method, params, weights):
+    per_model = {k: v for k, v in params.items() if k == "density"}
+    shared = {k: v for k, v in params.items() if k != "density"}
+    return {"merge_method": method, "base_model": dirs[0],
+            "models": [{"model": d, "parameters": {"weight": w, **per_model}}
+                       for d, w in zip(dirs[1:], weights)],
+            "parameters": shared, "dtype": "float32"}
+
+
+def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
+    """Elementwise: counts, the largest |mk - cm|, and (with `elected`) the differing elements
+    explained by an elected sum within rounding of 0."""
+    w = np.asarray(weights, np.float64)
+    base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
+    c = dict(total=0, differ=0, near0=0, max_abs=0.0, max_rel=0.0)
+    for name, _ in tensors:
+        b = vm.st_array(base_idx[name])
+        xs = [vm.st_array(ix[name]) for ix in ck_idx]
+        mk, cm = vm.st_array(mk_idx[name]), vm.st_array(cm_idx[name])
+        max_in = max(float(np.abs(a).max()) for a in [b] + xs)
+        for s in range(0, b.size, vm.BLOCK):
+            e = min(b.size, s + vm.BLOCK)
+            a32, c32 = mk[s:e].astype(np.float64), cm[s:e].astype(np.float64)
+            diff = np.abs(a32 - c32)
+            tol = 1e-6 * (max_in + np.abs(c32))
+            out = diff > tol
+            if elected:
+                wd = np.stack([wi * (x[s:e] - b[s:e]).astype(np.float64) for wi, x in zip(w, xs)])
+                near0 = np.abs(wd.sum(0)) <= 1e-6 * np.abs(wd).sum(0)
+                c["near0"] += int((out & near0).sum())
+                out &= ~near0
+            c["total"] += e - s
+            c["differ"] += int(out.sum())
+            c["max_abs"] = max(c["max_abs"], float(diff.max()))
+            c["max_rel"] = max(c["max_rel"], float((diff / (max_in + np.abs(c32))).max()))
+    return c
+
+
+def dare_statistics(tensors, base_f, ckpt_fs, weights, out_idx):
+    """(share of elements with a non-zero merged delta, L1 of the merged delta over the L1 of
+    the undropped linear combination)."""
+    w = np.asarray(weights, np.float64)
+    base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
+    changed = total = 0
+    l1_out = l1_full = 0.0
+    for name, _ in tensors:
+        b = vm.st_array(base_idx[name])
+        xs = [vm.st_array(ix[name]) for ix in ck_idx]
+        o = vm.st_array(out_idx[name])
+        for s in range(0, b.size, vm.BLOCK):
+            e = min(b.size, s + vm.BLOCK)
+            d_out = o[s:e].astype(np.float64) - b[s:e]
+            full = sum(wi * (x[s:e] - b[s:e]).astype(np.float64) for wi, x in zip(w, xs))
+            changed += int((o[s:e] != b[s:e]).sum())
+            total += e - s
+            l1_out += float(np.abs(d_out).sum())
+            l1_full += float(np.abs(full).sum())
+    return changed / total, l1_out / l1_full
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--mb", type=float, default=50.0, help="size of each checkpoint in MB (10^6 bytes)")
+    ap.add_argument("--weights", default="1,0.6,0.4", help="the three checkpoints' weights, in order")
+    ap.add_argument("--bin", default=os.path.join(vm.ROOT, "target", "release", "codemerge"))
+    ap.add_argument("--venv", default=os.path.expanduser("~/.cache/codemerge/venv-mergekit"))
+    ap.add_argument("--work", default=None, help="scratch directory (default: a temp dir under /tmp)")
+    ap.add_argument("--keep", action="store_true", help="keep the scratch directory")
+    ap.add_argument("--seed", type=int, default=4)
+    args = ap.parse_args()
+    weights = [float(x) for x in args.weights.split(",")]
+    if len(weights) != 3:
+        raise SystemExit("--weights takes three numbers")
+
+    exe, mk_version, torch_version = vm.ensure_venv(args.venv)
+    work = args.work or tempfile.mkdtemp(prefix="codemerge-mergekit-methods-")
+    os.makedirs(work, exist_ok=True)
+    srv, ok, rows = None, True, []
+    try:
+        hidden, inter, layers, vocab = vm.llama_dims(args.mb)
+        tensors = vm.llama_tensors(hidden, inter, layers, vocab)
+        params = sum(math.prod(s) for _, s in tensors)
+        dirs = [os.path.join(work, n) for n in ("base", "ckpt1", "ckpt2", "ckpt3")]
+        vm.write_models(dirs, tensors, vm.llama_config(hidden, inter, layers, vocab), args.seed)
+        files = [os.path.join(d, "model.safetensors") for d in dirs]
+        size = os.path.getsize(files[0])
+
+        srv, url = vm.start_server(args.bin, os.path.join(work, "data"))
+        vm.curl("-X", "PUT", f"{url}/v1/codebooks/mk", "-H", "content-type: application/json",
+                "-d", json.dumps({"fingerprint_dim": 4}))
+        vm.curl("-X", "PUT", f"{url}/v1/codebooks/mk/base", "--data-binary", f"@{files[0]}", "-o", "/dev/null")
+        for i, f in enumerate(files[1:]):
+            vm.curl("-X", "POST", f"{url}/v1/codebooks/mk/entries",
+                    "-F", f"fingerprint={json.dumps([float(i + 1), 1.0, 0.5, 0.25])}", "-F", f"checkpoint=@{f}")
+
+        for n, (tag, method, mk_params, cm_req) in enumerate(CASES):
+            cfg_path = os.path.join(work, f"mergekit-{n}.yml")
+            with open(cfg_path, "w") as f:
+                json.dump(mergekit_config(dirs, method, mk_params, weights), f, indent=1)
+            mk_out = os.path.join(work, f"mergekit-{n}")
+            print(f"# {tag}: mergekit ...", flush=True)
+            t_mk, rss_mk, _ = vm.run_mergekit(exe, args.venv, cfg_path, mk_out, os.path.join(work, f"mergekit-{n}.log"), work)
+            mk_idx = {}
+            for fn in sorted(os.listdir(mk_out)):
+                if fn.endswith(".safetensors"):
+                    mk_idx.update(vm.st_index(os.path.join(mk_out, fn)))
+            body = {"strategy": "explicit", "seqs": [1, 2, 3], "weights": weights, **cm_req}
+            cm_out = os.path.join(work, f"codemerge-{n}.safetensors")
+            print(f"# {tag}: codemerge ...", flush=True)
+            t_cm, rss_cm, _ = vm.peak_rss_during(srv.pid, lambda: vm.curl(
+                "-X", "POST", f"{url}/v1/codebooks/mk/merge", "-H", "content-type: application/json",
+                "-d", json.dumps(body), "-o", cm_out))
+            cm_idx = vm.st_index(cm_out)
+            if cm_req.get("density", 1.0) < 1.0:
+                mk_stats = dare_statistics(tensors, files[0], files[1:], weights, mk_idx)
+                cm_stats = dare_statistics(tensors, files[0], files[1:], weights, cm_idx)
+                passed = abs(mk_stats[0] - cm_stats[0]) <= 0.01 and abs(mk_stats[1] / cm_stats[1] - 1) <= 0.02
+                result = (f"changed share mergekit {mk_stats[0]:.4f} codemerge {cm_stats[0]:.4f}; "
+                          f"L1 of merged delta / undropped mergekit {mk_stats[1]:.4f} codemerge {cm_stats[1]:.4f}")
+            else:
+                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, method == "dare_ties")
+                passed = c["differ"] == 0
+                result = (f"max |mk-cm| {c['max_abs']:.3g} (relative to max|input| + |cm|: {c['max_rel']:.3g}); "
+                          f"{c['total'] - c['differ'] - c['near0']}/{c['total']} within, {c['near0']} at an elected "
+                          f"sum within rounding of 0, {c['differ']} unexplained")
+            ok &= passed
+            rows.append((tag, t_mk, t_cm, rss_mk, rss_cm, result, passed))
+            shutil.rmtree(mk_out, ignore_errors=True)
+            os.remove(cm_out)
+        print()
+        print(f"# codemerge vs mergekit {mk_version} (torch {torch_version}): base + 3 checkpoints of "
+              f"{size / 1e6:.0f} MB F32 ({params / 1e6:.1f}M params), weights {args.weights}, {os.cpu_count()} cores")
+        for tag, t_mk, t_cm, rss_mk, rss_cm, result, passed in rows:
+            print(f"{tag}: mergekit {t_mk:.2f} s {rss_mk / 2**20:.0f} MiB, codemerge {t_cm:.2f} s "
+                  f"{rss_cm / 2**20:.0f} MiB ({t_mk / t_cm:.1f}x): {result}: {'PASS' if passed else 'FAIL'}")
+    finally:
+        if srv is not None:
+            srv.terminate()
+            srv.wait()
+        if args.keep:
+            print(f"# kept {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    t0 = time.perf_counter()
+    code = main()
+    print(f"# {time.perf_counter() - t0:.0f} s in all")
+    sys.exit(code)
