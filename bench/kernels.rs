@@ -3,7 +3,10 @@
 //! `cargo run --release --example bench_kernels` (thread CPU time; `HOT=1` merges the same
 //! L2-resident pieces over and over: the arithmetic alone)
 use codemerge::math::dtype::FloatDtype;
-use codemerge::math::merge::{merge_chunk, ChunkState, Method};
+use codemerge::math::merge::{
+    keep_threshold, merge_chunk, ChunkState, DareChunk, DareMask, DareNorms, Method, Sparsify,
+    TaskVector,
+};
 
 /// This thread's CPU time: on a shared machine it varies less than the wall clock (time spent
 /// descheduled does not count).
@@ -68,6 +71,20 @@ fn main() {
         "decode f32        {:6.2} GiB/s",
         gib(t.elapsed().as_secs_f64(), n * 4)
     );
+    let dare = Sparsify::Dare {
+        density: 0.3,
+        rescale: true,
+        seed: 1,
+    };
+    let task = |sparsify| {
+        Method::TaskVector(TaskVector {
+            sparsify,
+            consensus: false,
+            scale: 1.0,
+            normalize: false,
+        })
+    };
+    let (masks, factors) = (DareMask::per_input(1, k, "bench"), vec![1.25; k]);
     for (name, m) in [
         (
             "sign_consistent",
@@ -82,18 +99,28 @@ fn main() {
                 renormalize: true,
             },
         ),
+        ("task_arithmetic", task(Sparsify::None)),
+        ("dare_linear 0.3", task(dare)),
     ] {
         let t = Instant::now();
         for _ in 0..reps {
             for r in pieces() {
                 let ins: Vec<&[u8]> = refs.iter().map(|x| &x[r.clone()]).collect();
+                let state = ChunkState {
+                    trims: None,
+                    dare: Some(DareChunk {
+                        masks: &masks,
+                        factors: &factors,
+                        first: (r.start / 4) as u64,
+                    }),
+                };
                 merge_chunk(
                     FloatDtype::F32,
                     &m,
                     &ins,
                     &w,
                     Some(&inputs[0][r.clone()]),
-                    ChunkState::default(),
+                    state,
                     &mut out[r],
                 )
                 .unwrap();
@@ -104,6 +131,25 @@ fn main() {
             gib(t.elapsed().as_secs_f64(), n * 4 * k)
         );
     }
+    // DARE's norms pass: every input's |δ| summed, and the kept ones (density 0.3).
+    let t = Instant::now();
+    let mut norms = DareNorms::new(FloatDtype::F32);
+    for _ in 0..reps {
+        for r in pieces() {
+            for (x, mask) in refs.iter().zip(&masks) {
+                let (first, b) = ((r.start / 4) as u64, &inputs[0][r.clone()]);
+                let threshold = keep_threshold(0.3);
+                norms
+                    .feed(FloatDtype::F32, mask, threshold, first, &x[r.clone()], b)
+                    .unwrap();
+            }
+        }
+    }
+    std::hint::black_box(norms.factor());
+    println!(
+        "DARE norms pass   {:6.2} GiB/s of input",
+        gib(t.elapsed().as_secs_f64(), n * 4 * k)
+    );
     // One histogram pass of the ties trim (the first: every element counted), as the server
     // runs it on pieces of a chunk and the base's.
     let finder = codemerge::math::merge::TrimFinder::new(32, (n * reps) as u64, 0.5).unwrap();

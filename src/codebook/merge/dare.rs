@@ -9,7 +9,7 @@
 //! bytes before any output is sent), and an input's chunk equal to the base's adds nothing
 //! (δ = 0) and is not read.
 
-use std::collections::HashMap;
+use std::collections::hash_map::{Entry, HashMap};
 
 use super::trim::{parallel, Deltas};
 use super::{MergeJob, Piece};
@@ -117,14 +117,17 @@ impl MergeJob {
                 };
                 let first = d.starts[j] + read[i];
                 read[i] += (x.len() / dtype.size()) as u64;
-                let norms = acc.entry((t, i)).or_default();
+                let norms = acc.entry((t, i)).or_insert_with(|| DareNorms::new(dtype));
                 norms.feed(dtype, &d.masks[i], threshold, first, x, b)
             })
         })?;
         let mut total = Norms::new();
-        for acc in per_thread {
-            for (key, norms) in acc {
-                total.entry(key).or_default().absorb(&norms);
+        for (key, norms) in per_thread.into_iter().flatten() {
+            match total.entry(key) {
+                Entry::Occupied(mut sum) => sum.get_mut().absorb(&norms),
+                Entry::Vacant(slot) => {
+                    slot.insert(norms);
+                }
             }
         }
         Ok(total)

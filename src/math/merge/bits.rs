@@ -20,7 +20,7 @@ pub(super) fn small_at(dtype: FloatDtype, x: &[u8], e: usize) -> f32 {
 /// sums.
 pub(super) trait Bits: Copy + Default + PartialEq + Send {
     /// Signed integer of the same width, for keys and class tests.
-    type Int: Copy + Default + PartialOrd;
+    type Int: Copy + Default + PartialOrd + Into<i64>;
     /// > 0 (a positive zero is not).
     fn is_pos(self) -> bool;
     /// < 0 (a negative zero is not).

@@ -17,8 +17,9 @@
 //!
 //! The golden values in the tests pin it; any change is a new mask version.
 //!
-//! The norms are exact: [`L1Sum`] sums the integer significands of |δ| per binary exponent, so
-//! they too do not depend on the order of the pieces, and the factor is one f64 division.
+//! The norms are exact: [`L1Sum`] sums the integer significands of |δ| (in the working
+//! precision) per binary exponent, so they too do not depend on the order of the pieces, and
+//! the factor is one f64 division.
 
 use super::bits::{load_bits32, load_bits64, Bits};
 use super::BLOCK;
@@ -82,29 +83,60 @@ pub fn keep_threshold(density: f64) -> u64 {
     (density * (1u64 << 53) as f64).ceil() as u64
 }
 
-/// An exact Σ|v| over f64 values (finite ones): per binary exponent, the sum of the integer
-/// significands, in u128 (room for 2^75 values at any exponent). Sums of the same values in
-/// any order, merged with [`L1Sum::absorb`] in any order, are equal.
+/// An exact Σ|v| over the values of one float width (f32 or f64 magnitudes, by their bits): per
+/// binary exponent, the sum of the integer significands in u64 (an f64 significand split in
+/// two, its low [`SPLIT`] bits and the rest; room for 2^37 values at any exponent). Sums of the
+/// same values in any order, merged with [`L1Sum::absorb`] in any order, are equal. 2 KiB for
+/// f32 magnitudes, 32 KiB for f64 ones.
 #[derive(Clone, Debug, PartialEq)]
 pub struct L1Sum {
-    bins: Vec<u128>,
+    /// Fraction bits of the width: 23 or 52.
+    frac: u32,
+    /// Bins per exponent: 1 for f32 (a 24-bit significand fits), 2 for f64.
+    stride: usize,
+    bins: Vec<u64>,
 }
 
-impl Default for L1Sum {
-    fn default() -> Self {
-        L1Sum {
-            bins: vec![0; 2048],
-        }
-    }
-}
+/// Where an f64 significand is split between its two bins.
+const SPLIT: u32 = 26;
 
 impl L1Sum {
+    /// For magnitudes of `key_bits`-bit floats (32 or 64, as [`super::key_bits`] says).
+    pub fn new(key_bits: u32) -> L1Sum {
+        let (frac, stride) = if key_bits == 32 { (23, 1) } else { (52, 2) };
+        L1Sum {
+            frac,
+            stride,
+            bins: vec![0; stride << (key_bits - 1 - frac)],
+        }
+    }
+
+    /// Adds the magnitude whose bits (sign bit clear) are `bits`.
     #[inline(always)]
-    pub fn add(&mut self, v: f64) {
-        let bits = v.to_bits() & !(1 << 63);
-        let exp = (bits >> 52) as usize;
-        let significand = (bits & ((1 << 52) - 1)) | (((exp != 0) as u64) << 52);
-        self.bins[exp & 2047] += significand as u128;
+    pub fn add_bits(&mut self, bits: u64) {
+        let (at, significand) = self.place(bits);
+        self.add_at(at, significand);
+    }
+
+    /// The bin of a magnitude's exponent and its integer significand.
+    #[inline(always)]
+    fn place(&self, bits: u64) -> (usize, u64) {
+        let exp = (bits >> self.frac) as usize;
+        let significand = (bits & ((1 << self.frac) - 1)) | (((exp != 0) as u64) << self.frac);
+        (
+            (exp * self.stride).min(self.bins.len() - self.stride),
+            significand,
+        )
+    }
+
+    #[inline(always)]
+    fn add_at(&mut self, at: usize, significand: u64) {
+        if self.stride == 1 {
+            self.bins[at] += significand;
+        } else {
+            self.bins[at] += significand & ((1 << SPLIT) - 1);
+            self.bins[at + 1] += significand >> SPLIT;
+        }
     }
 
     pub fn absorb(&mut self, other: &L1Sum) {
@@ -115,12 +147,16 @@ impl L1Sum {
 
     /// The sum as an f64: each exponent's total scaled, added from the smallest exponent up.
     pub fn value(&self) -> f64 {
+        let exponents = self.bins.len() / self.stride;
+        let unit = (exponents / 2 - 1) as i32 + self.frac as i32;
         let mut sum = 0.0;
-        for (exp, &total) in self.bins.iter().enumerate() {
-            if total != 0 {
-                // A subnormal's significand counts units of 2^-1074, as exponent 1's does.
-                sum += total as f64 * pow2(exp.max(1) as i32 - 1075);
-            }
+        for (exp, bins) in self.bins.chunks(self.stride).enumerate() {
+            let total = match *bins {
+                [low, high] => low as f64 + high as f64 * (1u64 << SPLIT) as f64,
+                _ => bins[0] as f64,
+            };
+            // A subnormal's significand counts the units of exponent 1's.
+            sum += total * pow2(exp.max(1) as i32 - unit);
         }
         sum
     }
@@ -135,17 +171,40 @@ fn pow2(p: i32) -> f64 {
     }
 }
 
-/// One input's norms over a tensor, before and after its mask: fed piece by piece, in any
-/// order, then [`DareNorms::factor`] is its rescaling.
-#[derive(Clone, Debug, Default, PartialEq)]
+/// Interleaved partial sums per kind (dropped, kept): consecutive elements add to different
+/// bins, so the additions do not wait on one another.
+const LANES: usize = 4;
+
+/// One input's norms over a tensor, of the dropped and of the kept |δ|: fed piece by piece, in
+/// any order, then [`DareNorms::factor`] is its rescaling.
+#[derive(Clone, Debug, PartialEq)]
 pub struct DareNorms {
-    pub all: L1Sum,
-    pub kept: L1Sum,
+    /// Lane l's sum of the dropped |δ| is part 2l, of the kept ones part 2l + 1.
+    parts: Vec<L1Sum>,
 }
 
 impl DareNorms {
+    pub fn new(dtype: FloatDtype) -> DareNorms {
+        DareNorms {
+            parts: vec![L1Sum::new(super::key_bits(dtype)); 2 * LANES],
+        }
+    }
+
+    /// The exact ‖δ‖₁ and ‖kept δ‖₁.
+    pub fn sums(&self) -> (L1Sum, L1Sum) {
+        let (mut all, mut kept) = (self.parts[0].clone(), self.parts[1].clone());
+        for (part, sum) in self.parts.iter().enumerate().skip(1) {
+            all.absorb(sum);
+            if part % 2 == 1 && part > 1 {
+                kept.absorb(sum);
+            }
+        }
+        (all, kept)
+    }
+
     /// Adds the elements `first..` of the tensor: `x` and `base` are the same piece of the
-    /// input and of the base; δ is taken as the merge kernels take it.
+    /// input and of the base, of the `dtype` this was made for; δ is taken as the merge
+    /// kernels take it.
     pub fn feed(
         &mut self,
         dtype: FloatDtype,
@@ -190,24 +249,28 @@ impl DareNorms {
             let bytes = start * size..(start + n) * size;
             load(&x[bytes.clone()], &mut xs[..n]);
             load(&base[bytes], &mut bs[..n]);
+            let at = first + start as u64;
+            let mut kept = [false; BLOCK];
+            for (e, k) in kept.iter_mut().enumerate() {
+                *k = mask.keeps(at + e as u64, threshold);
+            }
             for e in 0..n {
-                let d = xs[e].delta(bs[e]).0;
-                self.all.add(d);
-                if mask.keeps(first + (start + e) as u64, threshold) {
-                    self.kept.add(d);
-                }
+                let magnitude = xs[e].delta(bs[e]).1.into() as u64;
+                self.parts[2 * (e % LANES) + kept[e] as usize].add_bits(magnitude);
             }
         }
     }
 
     pub fn absorb(&mut self, other: &DareNorms) {
-        self.all.absorb(&other.all);
-        self.kept.absorb(&other.kept);
+        for (a, b) in self.parts.iter_mut().zip(&other.parts) {
+            a.absorb(b);
+        }
     }
 
     /// ‖δ‖₁ / ‖kept δ‖₁, or 1 when either is below mergekit's 1e-7.
     pub fn factor(&self) -> f64 {
-        let (all, kept) = (self.all.value(), self.kept.value());
+        let (all, kept) = self.sums();
+        let (all, kept) = (all.value(), kept.value());
         if all < RESCALE_EPS || kept < RESCALE_EPS {
             1.0
         } else {

@@ -336,7 +336,7 @@ fn dare_tensor(
         .zip(masks.iter().zip(inputs))
         .filter(|_| rescale)
     {
-        let mut norms = DareNorms::default();
+        let mut norms = DareNorms::new(dtype);
         for (j, (x, b)) in x.chunks(step).zip(base.chunks(step)).enumerate() {
             let first = (j * step / dtype.size()) as u64;
             norms.feed(dtype, mask, threshold, first, x, b)?;
@@ -425,8 +425,7 @@ impl<'a> Kernel<'a> {
                 }
                 check_scale(tv.scale)?;
                 let base = base.ok_or(MathError::MissingBase)?;
-                let dare = method.dare().map(|_| state.dare);
-                let task = task::TaskKernel::new(&tv, k, weights, dare)?;
+                let task = task::TaskKernel::new(&tv, k, weights, state.dare)?;
                 Ok(Kernel::Task { base, task })
             }
         }

@@ -6,7 +6,7 @@
 
 use super::bits::Bits;
 use super::kernels::{only, ties_result};
-use super::{DareChunk, DareMask, TaskVector, BLOCK};
+use super::{keep_threshold, DareChunk, DareMask, Sparsify, TaskVector, BLOCK};
 use crate::math::MathError;
 
 /// Below this |Σ w_i| mergekit divides by 1 instead (its linear guard).
@@ -31,42 +31,18 @@ struct DareBlock<'a> {
 }
 
 impl<'a> TaskKernel<'a> {
-    /// `dare`: None when nothing is dropped (density 1 or no DARE), else the chunk's state,
-    /// which must then be there.
+    /// `chunk`: the chunk's DARE state, which a DARE method that drops (density < 1) needs.
     pub(super) fn new(
         tv: &TaskVector,
         k: usize,
         weights: &[f64],
-        dare: Option<Option<DareChunk<'a>>>,
+        chunk: Option<DareChunk<'a>>,
     ) -> Result<TaskKernel<'a>, MathError> {
-        let dare = match (dare, tv.sparsify) {
-            (None, _) => None,
-            (Some(None), _) => {
-                return Err(MathError::Protocol(
-                    "a DARE method with density < 1 needs the chunk's masks (ChunkState::dare)",
-                ))
+        let dare = match tv.sparsify {
+            Sparsify::Dare { density, .. } if density < 1.0 => {
+                Some(DareBlock::new(chunk, k, density)?)
             }
-            (Some(Some(c)), super::Sparsify::Dare { density, .. }) => {
-                for (what, len) in [
-                    ("DARE masks", c.masks.len()),
-                    ("DARE factors", c.factors.len()),
-                ] {
-                    if len != k {
-                        return Err(MathError::LengthMismatch {
-                            what,
-                            expected: k,
-                            actual: len,
-                        });
-                    }
-                }
-                Some(DareBlock {
-                    masks: c.masks,
-                    factors: c.factors,
-                    first: c.first,
-                    threshold: super::keep_threshold(density),
-                })
-            }
-            (Some(Some(_)), super::Sparsify::None) => None,
+            _ => None,
         };
         let sum: f64 = weights.iter().sum();
         Ok(TaskKernel {
@@ -75,6 +51,32 @@ impl<'a> TaskKernel<'a> {
             normalize: tv.normalize,
             weight_sum: if sum.abs() < WEIGHT_SUM_EPS { 1.0 } else { sum },
             dare,
+        })
+    }
+}
+
+impl<'a> DareBlock<'a> {
+    fn new(chunk: Option<DareChunk<'a>>, k: usize, density: f64) -> Result<Self, MathError> {
+        let c = chunk.ok_or(MathError::Protocol(
+            "a DARE method with density < 1 needs the chunk's masks (ChunkState::dare)",
+        ))?;
+        for (what, len) in [
+            ("DARE masks", c.masks.len()),
+            ("DARE factors", c.factors.len()),
+        ] {
+            if len != k {
+                return Err(MathError::LengthMismatch {
+                    what,
+                    expected: k,
+                    actual: len,
+                });
+            }
+        }
+        Ok(DareBlock {
+            masks: c.masks,
+            factors: c.factors,
+            first: c.first,
+            threshold: keep_threshold(density),
         })
     }
 }

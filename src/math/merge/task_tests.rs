@@ -371,29 +371,50 @@ fn dare_needs_its_chunk_state_and_a_base() {
     ));
 }
 
-/// The exact norms do not depend on the order of the values.
+/// The exact norms do not depend on the order of the values, at either width.
 #[test]
 fn l1_sums_are_exact_in_any_order() {
     let mut r = Rng::new(3);
     let values: Vec<f64> = (0..10_000)
         .map(|i| r.normal() * [1e-30, 1.0, 1e20, 1e-310][i % 4])
         .collect();
-    let (mut forward, mut backward, mut halves) =
-        (L1Sum::default(), L1Sum::default(), L1Sum::default());
-    values.iter().for_each(|v| forward.add(*v));
-    values.iter().rev().for_each(|v| backward.add(*v));
-    let mut second = L1Sum::default();
-    values[..5000].iter().for_each(|v| halves.add(*v));
-    values[5000..].iter().for_each(|v| second.add(*v));
-    halves.absorb(&second);
-    assert_eq!(forward, backward);
-    assert_eq!(forward, halves);
-    let plain: f64 = values.iter().map(|v| v.abs()).sum();
-    assert!((forward.value() - plain).abs() <= 1e-12 * plain);
-    let mut tiny = L1Sum::default();
-    tiny.add(-f64::from_bits(3));
-    tiny.add(f64::MIN_POSITIVE);
+    for width in [32, 64] {
+        let m: Vec<u64> = values
+            .iter()
+            .map(|v| match width {
+                32 => (v.abs() as f32).to_bits() as u64,
+                _ => v.abs().to_bits(),
+            })
+            .collect();
+        let sum_of = |bits: &[u64], reversed: bool| {
+            let mut s = L1Sum::new(width);
+            let mut add = |b: &u64| s.add_bits(*b);
+            if reversed {
+                bits.iter().rev().for_each(&mut add);
+            } else {
+                bits.iter().for_each(&mut add);
+            }
+            s
+        };
+        let forward = sum_of(&m, false);
+        assert_eq!(forward, sum_of(&m, true));
+        let mut halves = sum_of(&m[..5000], true);
+        halves.absorb(&sum_of(&m[5000..], false));
+        assert_eq!(forward, halves);
+        let plain: f64 = match width {
+            32 => m.iter().map(|b| f32::from_bits(*b as u32) as f64).sum(),
+            _ => m.iter().map(|b| f64::from_bits(*b)).sum(),
+        };
+        assert!((forward.value() - plain).abs() <= 1e-12 * plain, "{width}");
+    }
+    let mut tiny = L1Sum::new(64);
+    tiny.add_bits(3);
+    tiny.add_bits(f64::MIN_POSITIVE.to_bits());
     assert_eq!(tiny.value(), f64::from_bits(3) + f64::MIN_POSITIVE);
+    let mut tiny32 = L1Sum::new(32);
+    tiny32.add_bits(1);
+    tiny32.add_bits(1.5f32.to_bits() as u64);
+    assert_eq!(tiny32.value(), f32::from_bits(1) as f64 + 1.5);
 }
 
 /// GOLDEN VALUES of the DARE mask v1 (computed once by this implementation, and reproduced by
