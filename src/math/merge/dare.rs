@@ -254,10 +254,31 @@ impl DareNorms {
             for (e, k) in kept.iter_mut().enumerate() {
                 *k = mask.keeps(at + e as u64, threshold);
             }
+            let mut magnitudes = [0u64; BLOCK];
             for e in 0..n {
-                let magnitude = xs[e].delta(bs[e]).1.into() as u64;
-                self.parts[2 * (e % LANES) + kept[e] as usize].add_bits(magnitude);
+                magnitudes[e] = xs[e].delta(bs[e]).1.into() as u64;
             }
+            self.add_block(&magnitudes[..n], &kept);
+        }
+    }
+
+    /// Adds `magnitudes` (bits) to the dropped or kept sums of their lanes. For f32 ones (one
+    /// bin per exponent) the loop is written out over the parts' bins; f64 ones take
+    /// [`L1Sum::add_bits`].
+    #[inline(always)]
+    fn add_block(&mut self, magnitudes: &[u64], kept: &[bool; BLOCK]) {
+        let part = |e: usize| 2 * (e % LANES) + kept[e] as usize;
+        if self.parts[0].stride != 1 {
+            for (e, &m) in magnitudes.iter().enumerate() {
+                self.parts[part(e)].add_bits(m);
+            }
+            return;
+        }
+        let mut bins: Vec<&mut [u64]> = self.parts.iter_mut().map(|p| &mut p.bins[..]).collect();
+        for (e, &m) in magnitudes.iter().enumerate() {
+            let exp = (m >> 23) as usize;
+            let significand = (m & ((1 << 23) - 1)) | (((exp != 0) as u64) << 23);
+            bins[part(e)][exp & 255] += significand;
         }
     }
 
