@@ -11,7 +11,7 @@ use crate::store::{Check, ChunkReader, StoreError};
 
 /// Tensors whose passes run together (`ties` trimming per tensor, DARE's norms): fewer
 /// barriers, and at most this many (tensor, input) histograms of 16 KiB (trimming) or norms of
-/// 64 KiB (DARE) per thread.
+/// 16 KiB (DARE; 256 KiB for F64) per thread.
 const TRIM_BATCH: usize = 16;
 
 /// Pieces per worker whose chunks are asked for ahead of the one being merged (about
