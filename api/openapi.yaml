@@ -1017,7 +1017,8 @@ paths:
           $ref: '#/components/responses/Unprocessable'
           description: >-
             `invalid_archive` (not a tar, cut short, corrupted, a member out of the layout's
-            order or of the wrong size, a seq twice, counts that disagree), `invalid_config`,
+            order or of the wrong size, a seq twice, counts that disagree, a next seq below 1
+            or above 2^62), `invalid_config`,
             `invalid_safetensors`, `schema_mismatch`, `non_finite_value`, `invalid_upload`
             (metadata that is not an object).
         '429':

@@ -539,3 +539,59 @@ async fn readers_export_and_only_admins_import() {
         .unwrap();
     assert_eq!(unauth.status().as_u16(), 401);
 }
+
+/// The descriptor of an empty codebook's archive with `next_seq` set to `next`.
+async fn empty_with_next_seq(c: &reqwest::Client, s: &Server, next: u64) -> Vec<u8> {
+    create(c, s, "empty", json!({"fingerprint_dim": 2})).await;
+    let m = members(&get_archive(c, s, "empty").await);
+    descriptor_with(&m, "next_seq", json!(next))
+}
+
+#[tokio::test]
+async fn a_next_seq_no_server_could_have_written_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    // Seqs start at 1 (seq 0 names no member an import reads) and stay in i64 (PostgreSQL's
+    // bigint); the next upload's seq is next_seq, and the one after it next_seq + 1.
+    for next in [0, i64::MAX as u64 + 1, u64::MAX] {
+        let body = empty_with_next_seq(&c, &s, next).await;
+        let (st, answer) = put_archive(&c, &s, "x", body).await;
+        assert_eq!(
+            (st, answer["error"]["code"].as_str()),
+            (422, Some("invalid_archive")),
+            "next_seq {next}: {answer}"
+        );
+        assert_eq!(get_json(&c, &s, "/v1/codebooks/x").await.0, 404);
+    }
+    // A next seq past the entries (evicted ones) is kept: the next upload takes it.
+    let body = empty_with_next_seq(&c, &s, 1000).await;
+    let (st, answer) = put_archive(&c, &s, "x", body).await;
+    assert_eq!(st, 201, "{answer}");
+    let file = safetensors_file(&[f32_tensor("w", &[1.0])]);
+    let (st, entry) = upload(&c, &s, "x", entry_form(&[1.0, 0.5], file)).await;
+    assert_eq!((st, entry["seq"].as_u64()), (201, Some(1000)), "{entry}");
+}
+
+#[tokio::test]
+async fn metadata_the_server_accepted_comes_back_through_an_archive() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "run", json!({"fingerprint_dim": 2})).await;
+    // 64 KiB of metadata as sent; the server keeps the numbers, and writes 1e15 back as
+    // 1000000000000000.0.
+    let numbers = vec!["1e15"; 60 * 1024 / 5].join(",");
+    let metadata = format!("{{\"a\":[{numbers}]}}");
+    assert!(metadata.len() <= 64 * 1024);
+    let file = safetensors_file(&[f32_tensor("w", &[1.0])]);
+    let form = entry_form(&[1.0, 0.5], file).text("metadata", metadata);
+    let (st, body) = upload(&c, &s, "run", form).await;
+    assert_eq!(st, 201, "{body}");
+    let archive = get_archive(&c, &s, "run").await;
+    let (st, answer) = put_archive(&c, &s, "copy", archive).await;
+    assert_eq!(st, 201, "{answer}");
+    let (_, original) = get_json(&c, &s, "/v1/codebooks/run/entries/1").await;
+    let (_, copy) = get_json(&c, &s, "/v1/codebooks/copy/entries/1").await;
+    assert_eq!(copy["metadata"], original["metadata"]);
+}

@@ -28,6 +28,16 @@ use crate::store::ChunkId;
 /// Largest `codebook.json` read (a config is a few hundred bytes).
 const MAX_DESCRIPTOR_BYTES: u64 = 1 << 20;
 
+/// Largest next seq read: seqs start at 1 and count uploads, and this is far above any a
+/// server reaches (one upload a nanosecond for a century), with room for the next seqs
+/// below `i64::MAX` (PostgreSQL stores them as bigint).
+const MAX_NEXT_SEQ: u64 = 1 << 62;
+
+/// How many times longer than the bytes an upload sent the server may write its metadata back:
+/// it writes numbers out (`1e15` as `1000000000000000.0`, 4.5 times as long) and nothing else
+/// longer, so an archive's metadata is held to this many times the upload limit.
+const METADATA_REWRITTEN: usize = 5;
+
 /// What an import made: the codebook's name, its entries and the bytes it stored for the
 /// first time.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -236,9 +246,14 @@ impl Importing {
         self.descriptor().base
     }
 
+    /// The metadata as the exporting server wrote it (see [`METADATA_REWRITTEN`]).
+    fn max_metadata(&self) -> usize {
+        METADATA_REWRITTEN * self.svc.limits.max_metadata_bytes
+    }
+
     fn max_entry_json(&self) -> u64 {
         // The metadata, and room for the rest of the record.
-        self.svc.limits.max_metadata_bytes as u64 + 4096
+        self.max_metadata() as u64 + 4096
     }
 
     fn fingerprint_bytes(&self) -> u64 {
@@ -338,6 +353,12 @@ impl Importing {
             )));
         }
         check_time(DESCRIPTOR, &d.created_at)?;
+        if !(1..=MAX_NEXT_SEQ).contains(&d.next_seq) {
+            return Err(invalid(format!(
+                "`{DESCRIPTOR}` says next seq {}; seqs start at 1, and a server's stay below {MAX_NEXT_SEQ}",
+                d.next_seq
+            )));
+        }
         if let Some(cap) = c.capacity.filter(|&cap| d.entries > cap) {
             return Err(invalid(format!(
                 "the archive holds {} entries, over its codebook's capacity of {cap}",
@@ -369,7 +390,7 @@ impl Importing {
                 "entry {seq} is not below the next seq {next_seq} that `{DESCRIPTOR}` gives"
             )));
         }
-        parts::metadata(&json(&e.metadata), self.svc.limits.max_metadata_bytes)?;
+        parts::metadata(&json(&e.metadata), self.max_metadata())?;
         check_time(name, &e.created_at)?;
         Ok(e)
     }
@@ -490,4 +511,34 @@ fn check_time(member: &str, t: &str) -> Result<()> {
     Err(invalid(format!(
         "`{member}` has created_at `{t}`; times are RFC 3339 in UTC with milliseconds, like 2026-12-18T09:00:00.000Z"
     )))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn metadata_written_back_stays_within_its_bound() {
+        let sent = [
+            "1e15",
+            "-1e15",
+            "1E15",
+            "9e15",
+            "1e-5",
+            "1e-6",
+            "1.5e-7",
+            "5e-324",
+            "0.1e1",
+            "1e16",
+            "1.7976931348623157e308",
+            "123456789012345678901234567890",
+            "\"\\u0041\\/\"",
+        ];
+        for sent in sent {
+            let v: serde_json::Value = serde_json::from_str(sent).unwrap();
+            let written = serde_json::to_string(&v).unwrap();
+            assert!(
+                written.len() <= super::METADATA_REWRITTEN * sent.len(),
+                "{sent} -> {written}"
+            );
+        }
+    }
 }
