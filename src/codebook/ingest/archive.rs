@@ -473,6 +473,10 @@ impl Importing {
         let logical_bytes =
             entries.iter().map(|e| e.logical_bytes).sum::<u64>() + record.base_logical_bytes;
         let svc = &self.svc;
+        let count = entries.len() as u64;
+        // Built before the commit, so that nothing after it can fail: a committed import is
+        // always in the map and answered 201 (not a 5xx for a codebook that exists on disk).
+        let mut state = State::load(svc.chunks(), record.clone(), entries, &svc.limits)?;
         let _naming = svc.naming.lock().unwrap_or_else(|p| p.into_inner());
         if svc.known(&self.name).is_some() {
             return Err(Error::CodebookExists(format!(
@@ -491,8 +495,7 @@ impl Importing {
             other => other?,
         };
         drop(freed);
-        let count = entries.len() as u64;
-        let state = State::load(svc.chunks(), record, entries, &svc.limits)?;
+        state.record = record;
         svc.insert_new(Codebook::new(state));
         Ok(Imported {
             name: self.name,
