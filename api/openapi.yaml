@@ -934,7 +934,8 @@ paths:
       summary: Download the whole codebook as one archive.
       description: >-
         A POSIX tar of the codebook's newest state, streamed: `codebook.json` (format, version,
-        config, creation time, next seq, whether a base follows, the number of entries), then
+        config, creation time, next seq, whether a base follows, the number of entries, and
+        the schema once a checkpoint fixed it, even if that checkpoint is gone), then
         `base.safetensors` when there is a base, then for each entry in ascending seq
         `entries/{seq}/entry.json` (seq, created_at, metadata, pinned),
         `entries/{seq}/fingerprint.f32` (little-endian f32) and

@@ -595,3 +595,38 @@ async fn metadata_the_server_accepted_comes_back_through_an_archive() {
     let (_, copy) = get_json(&c, &s, "/v1/codebooks/copy/entries/1").await;
     assert_eq!(copy["metadata"], original["metadata"]);
 }
+
+#[tokio::test]
+async fn the_schema_outlives_the_entries_that_fixed_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "run", json!({"fingerprint_dim": 2})).await;
+    let file = safetensors_file(&[f32_tensor("w", &[1.0, 2.0])]);
+    let (st, body) = upload(&c, &s, "run", entry_form(&[1.0, 0.5], file)).await;
+    assert_eq!(st, 201, "{body}");
+    assert_eq!(delete(&c, &s, "/v1/codebooks/run/entries/1").await, 204);
+    let archive = get_archive(&c, &s, "run").await;
+    let (st, answer) = put_archive(&c, &s, "copy", archive).await;
+    assert_eq!(st, 201, "{answer}");
+    // The first checkpoint fixed the schema; its entry is gone, the schema is not.
+    let other = || safetensors_file(&[f32_tensor("v", &[1.0])]);
+    for name in ["run", "copy"] {
+        let (st, body) = upload(&c, &s, name, entry_form(&[1.0, 0.5], other())).await;
+        assert_eq!(
+            (st, body["error"]["code"].as_str()),
+            (422, Some("schema_mismatch")),
+            "{name}: {body}"
+        );
+    }
+    // A schema that names a tensor twice is none a checkpoint fixes.
+    let m = members(&get_archive(&c, &s, "run").await);
+    let w = json!({"name": "w", "dtype": "F32", "shape": [2]});
+    let twice = descriptor_with(&m, "schema", json!({"tensors": [w, w]}));
+    let (st, answer) = put_archive(&c, &s, "twice", twice).await;
+    assert_eq!(
+        (st, answer["error"]["code"].as_str()),
+        (422, Some("invalid_archive")),
+        "{answer}"
+    );
+}

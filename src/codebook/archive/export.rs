@@ -9,7 +9,7 @@ use bytes::Bytes;
 use super::tar;
 use super::{Descriptor, EntryDescriptor, EntryPart, BASE, DESCRIPTOR, FORMAT, VERSION};
 use crate::codebook::download::CheckpointStream;
-use crate::codebook::records::{f32s_to_le, json, CodebookRecord};
+use crate::codebook::records::{f32s_to_le, json, CodebookRecord, Schema};
 use crate::codebook::snapshot::{Entries, ScoreView, Snapshot};
 use crate::codebook::{Codebook, Error, Result, Service};
 
@@ -17,6 +17,7 @@ use crate::codebook::{Codebook, Error, Result, Service};
 pub struct ArchiveStream {
     pub content_length: u64,
     record: CodebookRecord,
+    schema: Option<Arc<Schema>>,
     entries: Arc<Entries>,
     scores: Arc<ScoreView>,
     base: Option<CheckpointStream>,
@@ -60,6 +61,7 @@ impl Service {
         Ok(Some(ArchiveStream {
             content_length: 0,
             record: s.record.clone(),
+            schema: s.schema.clone(),
             entries: s.entries.clone(),
             scores: s.scores.clone().ok_or_else(|| {
                 Error::Internal("an archive read from a snapshot without fingerprints".into())
@@ -81,6 +83,7 @@ impl ArchiveStream {
             next_seq: r.next_seq,
             base: self.base.is_some(),
             entries: self.entries.len() as u64,
+            schema: self.schema.as_deref().cloned(),
         })
     }
 

@@ -6,7 +6,7 @@
 //!
 //! | member | what |
 //! |---|---|
-//! | `codebook.json` | [`Descriptor`]: format and version, the codebook's config, creation time, next seq, whether a base follows, how many entries |
+//! | `codebook.json` | [`Descriptor`]: format and version, the codebook's config, creation time, next seq, whether a base follows, how many entries, and its schema once a checkpoint fixed it (that checkpoint may be gone) |
 //! | `base.safetensors` | the base checkpoint, when there is one |
 //! | `entries/{seq}/entry.json` | [`EntryDescriptor`]: seq, creation time, metadata, pinned |
 //! | `entries/{seq}/fingerprint.f32` | the fingerprint, little-endian f32 |
@@ -33,7 +33,7 @@ pub use export::ArchiveStream;
 use serde::{Deserialize, Serialize};
 
 use super::config::CodebookConfig;
-use super::records::EntryRecord;
+use super::records::{EntryRecord, Schema};
 
 /// `format` of every archive's descriptor.
 pub const FORMAT: &str = "codemerge-archive";
@@ -54,6 +54,9 @@ pub struct Descriptor {
     pub next_seq: u64,
     pub base: bool,
     pub entries: u64,
+    /// The tensors every checkpoint must have; absent until a checkpoint fixed them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub schema: Option<Schema>,
 }
 
 /// `entries/{seq}/entry.json`.

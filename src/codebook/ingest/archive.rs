@@ -19,7 +19,7 @@ use crate::codebook::archive::{
 };
 use crate::codebook::codebooks::validate_name;
 use crate::codebook::metadata::{Added, Change};
-use crate::codebook::records::{json, CodebookRecord, EntryRecord, Manifest};
+use crate::codebook::records::{json, CodebookRecord, EntryRecord, Manifest, Schema};
 use crate::codebook::state::State;
 use crate::codebook::{time, Codebook, Error, Result, Service};
 use crate::math::projection::PROJECTION_VERSION;
@@ -308,7 +308,15 @@ impl Importing {
     fn small_member(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
         match self.next {
             Next::Descriptor => {
-                self.descriptor = Some(self.parse_descriptor(bytes)?);
+                let mut d = self.parse_descriptor(bytes)?;
+                if let Some(schema) = d.schema.take() {
+                    let sink = self
+                        .sink
+                        .as_mut()
+                        .expect("no checkpoint before the descriptor");
+                    self.schema = Some(SchemaFix::store(schema, sink)?);
+                }
+                self.descriptor = Some(d);
                 self.next = Next::BaseOrEntry;
             }
             Next::Part(seq, EntryPart::Fingerprint) => {
@@ -353,6 +361,7 @@ impl Importing {
             )));
         }
         check_time(DESCRIPTOR, &d.created_at)?;
+        check_schema(d.schema.as_ref())?;
         if !(1..=MAX_NEXT_SEQ).contains(&d.next_seq) {
             return Err(invalid(format!(
                 "`{DESCRIPTOR}` says next seq {}; seqs start at 1, and a server's stay below {MAX_NEXT_SEQ}",
@@ -474,8 +483,10 @@ impl Importing {
             entries.iter().map(|e| e.logical_bytes).sum::<u64>() + record.base_logical_bytes;
         let svc = &self.svc;
         let count = entries.len() as u64;
-        // Built before the commit, so that nothing after it can fail: a committed import is
-        // always in the map and answered 201 (not a 5xx for a codebook that exists on disk).
+        // Built before the commit (its schema's chunk published, to be read), so that nothing
+        // after it can fail: a committed import is always in the map and answered 201 (not a
+        // 5xx for a codebook that exists on disk).
+        sink.publish()?;
         let mut state = State::load(svc.chunks(), record.clone(), entries, &svc.limits)?;
         let _naming = svc.naming.lock().unwrap_or_else(|p| p.into_inner());
         if svc.known(&self.name).is_some() {
@@ -503,6 +514,21 @@ impl Importing {
             logical_bytes,
             stored_bytes,
         })
+    }
+}
+
+/// A schema as a checkpoint fixes them: each tensor named once.
+fn check_schema(schema: Option<&Schema>) -> Result<()> {
+    let Some(schema) = schema else {
+        return Ok(());
+    };
+    let mut names = std::collections::HashSet::new();
+    match schema.tensors.iter().find(|t| !names.insert(&t.name)) {
+        Some(t) => Err(invalid(format!(
+            "`{DESCRIPTOR}` has a schema that names tensor `{}` twice",
+            t.name
+        ))),
+        None => Ok(()),
     }
 }
 

@@ -32,16 +32,21 @@ pub(super) fn check_or_fix(
         check_complete(schema, &got)?;
         return Ok(None);
     }
-    let chunk = json(&got);
-    let id = sink.put_chunk(&chunk)?;
-    Ok(Some(SchemaFix {
-        id,
-        bytes: chunk.len() as u64,
-        schema: Arc::new(got),
-    }))
+    SchemaFix::store(got, sink).map(Some)
 }
 
 impl SchemaFix {
+    /// Writes `schema`'s chunk, for the upload that fixes it.
+    pub fn store(schema: Schema, sink: &mut ChunkSink) -> Result<SchemaFix> {
+        let chunk = json(&schema);
+        let id = sink.put_chunk(&chunk)?;
+        Ok(SchemaFix {
+            id,
+            bytes: chunk.len() as u64,
+            schema: Arc::new(schema),
+        })
+    }
+
     /// Names the schema in the record the upload commits, with a reference to its chunk.
     pub fn record(&self, record: &mut CodebookRecord, deltas: &mut RefDeltas) {
         record.schema = Some(self.id);
