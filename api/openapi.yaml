@@ -1013,7 +1013,7 @@ paths:
           description: '`codebook_exists`: a codebook of that name exists; nothing was imported.'
         '413':
           $ref: '#/components/responses/PayloadTooLarge'
-          description: '`payload_too_large`: a checkpoint in the archive is over the server''s upload limit.'
+          description: '`payload_too_large`: a checkpoint in the archive is over the server''s upload limit, or an entry''s metadata far over its limit.'
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
