@@ -630,3 +630,54 @@ async fn the_schema_outlives_the_entries_that_fixed_it() {
         "{answer}"
     );
 }
+
+#[tokio::test]
+async fn an_export_outlives_the_evictions_of_what_it_sends() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(
+        &c,
+        &s,
+        "run",
+        json!({"fingerprint_dim": 2, "capacity": 3, "eviction": "oldest"}),
+    )
+    .await;
+    let file = |i: u64| {
+        let values: Vec<f32> = (0..1 << 22).map(|j| (i * 7 + j) as f32).collect();
+        safetensors_file(&[f32_tensor("w", &values)])
+    };
+    let z = |i: u64| vec![(i as f32).sin(), (i as f32).cos()];
+    for i in 1..=3 {
+        let (st, body) = upload(&c, &s, "run", entry_form(&z(i), file(i))).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    // The answer starts (its snapshot pinned; 48 MiB, more than the server and the socket
+    // buffer), then every entry in it is evicted.
+    let mut answer = c
+        .get(s.url("/v1/codebooks/run/archive"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status().as_u16(), 200);
+    let len = answer.content_length().unwrap() as usize;
+    let mut body = answer.chunk().await.unwrap().unwrap().to_vec();
+    for i in 4..=6 {
+        let (st, up) = upload(&c, &s, "run", entry_form(&z(i), file(i))).await;
+        assert_eq!(st, 201, "{up}");
+    }
+    assert_eq!(seqs_of(&entries(&c, &s, "run").await), vec![4, 5, 6]);
+    while let Some(piece) = answer.chunk().await.unwrap() {
+        body.extend_from_slice(&piece);
+    }
+    assert_eq!(body.len(), len);
+    let m = members(&body);
+    for seq in 1..=3u64 {
+        let name = format!("entries/{seq}/checkpoint.safetensors");
+        let got = &m.iter().find(|(n, _)| *n == name).unwrap().1;
+        assert!(*got == file(seq), "{name} is not what was uploaded");
+    }
+    let (st, answer) = put_archive(&c, &s, "old", body).await;
+    assert_eq!(st, 201, "{answer}");
+    assert_eq!(seqs_of(&entries(&c, &s, "old").await), vec![1, 2, 3]);
+}
