@@ -444,6 +444,25 @@ fn hostile(
             "invalid_config",
         ),
         (
+            "an empty checkpoint",
+            tar(&with(m, &entry(e1, "checkpoint.safetensors"), |_| {
+                Vec::new()
+            })),
+            422,
+            "invalid_safetensors",
+        ),
+        (
+            "a member after the end marker",
+            {
+                let mut after = a.to_vec();
+                after.extend(header("extra", 0, b'0'));
+                after.resize(after.len() + 1024, 0);
+                after
+            },
+            422,
+            ia,
+        ),
+        (
             "a base promised but absent",
             tar(&m
                 .iter()
