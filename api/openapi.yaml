@@ -964,7 +964,8 @@ paths:
       summary: Download the whole codebook as one archive.
       description: >-
         A POSIX tar of the codebook's newest state, streamed: `codebook.json` (format, version,
-        config, creation time, next seq, whether a base follows, the number of entries), then
+        config, creation time, next seq, whether a base follows, the number of entries, and
+        the schema once a checkpoint fixed it, even if that checkpoint is gone), then
         `base.safetensors` when there is a base, then for each entry in ascending seq
         `entries/{seq}/entry.json` (seq, created_at, metadata, pinned),
         `entries/{seq}/fingerprint.f32` (little-endian f32) and
@@ -1042,12 +1043,13 @@ paths:
           description: '`codebook_exists`: a codebook of that name exists; nothing was imported.'
         '413':
           $ref: '#/components/responses/PayloadTooLarge'
-          description: '`payload_too_large`: a checkpoint in the archive is over the server''s upload limit.'
+          description: '`payload_too_large`: a checkpoint in the archive is over the server''s upload limit, or an entry''s metadata far over its limit.'
         '422':
           $ref: '#/components/responses/Unprocessable'
           description: >-
             `invalid_archive` (not a tar, cut short, corrupted, a member out of the layout's
-            order or of the wrong size, a seq twice, counts that disagree), `invalid_config`,
+            order or of the wrong size, a seq twice, counts that disagree, a next seq below 1
+            or above 2^62), `invalid_config`,
             `invalid_safetensors`, `schema_mismatch`, `non_finite_value`, `invalid_upload`
             (metadata that is not an object).
         '429':

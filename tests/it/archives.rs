@@ -444,6 +444,25 @@ fn hostile(
             "invalid_config",
         ),
         (
+            "an empty checkpoint",
+            tar(&with(m, &entry(e1, "checkpoint.safetensors"), |_| {
+                Vec::new()
+            })),
+            422,
+            "invalid_safetensors",
+        ),
+        (
+            "a member after the end marker",
+            {
+                let mut after = a.to_vec();
+                after.extend(header("extra", 0, b'0'));
+                after.resize(after.len() + 1024, 0);
+                after
+            },
+            422,
+            ia,
+        ),
+        (
             "a base promised but absent",
             tar(&m
                 .iter()
@@ -538,4 +557,146 @@ async fn readers_export_and_only_admins_import() {
         .await
         .unwrap();
     assert_eq!(unauth.status().as_u16(), 401);
+}
+
+/// The descriptor of an empty codebook's archive with `next_seq` set to `next`.
+async fn empty_with_next_seq(c: &reqwest::Client, s: &Server, next: u64) -> Vec<u8> {
+    create(c, s, "empty", json!({"fingerprint_dim": 2})).await;
+    let m = members(&get_archive(c, s, "empty").await);
+    descriptor_with(&m, "next_seq", json!(next))
+}
+
+#[tokio::test]
+async fn a_next_seq_no_server_could_have_written_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    // Seqs start at 1 (seq 0 names no member an import reads) and stay in i64 (PostgreSQL's
+    // bigint); the next upload's seq is next_seq, and the one after it next_seq + 1.
+    for next in [0, i64::MAX as u64 + 1, u64::MAX] {
+        let body = empty_with_next_seq(&c, &s, next).await;
+        let (st, answer) = put_archive(&c, &s, "x", body).await;
+        assert_eq!(
+            (st, answer["error"]["code"].as_str()),
+            (422, Some("invalid_archive")),
+            "next_seq {next}: {answer}"
+        );
+        assert_eq!(get_json(&c, &s, "/v1/codebooks/x").await.0, 404);
+    }
+    // A next seq past the entries (evicted ones) is kept: the next upload takes it.
+    let body = empty_with_next_seq(&c, &s, 1000).await;
+    let (st, answer) = put_archive(&c, &s, "x", body).await;
+    assert_eq!(st, 201, "{answer}");
+    let file = safetensors_file(&[f32_tensor("w", &[1.0])]);
+    let (st, entry) = upload(&c, &s, "x", entry_form(&[1.0, 0.5], file)).await;
+    assert_eq!((st, entry["seq"].as_u64()), (201, Some(1000)), "{entry}");
+}
+
+#[tokio::test]
+async fn metadata_the_server_accepted_comes_back_through_an_archive() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "run", json!({"fingerprint_dim": 2})).await;
+    // 64 KiB of metadata as sent; the server keeps the numbers, and writes 1e15 back as
+    // 1000000000000000.0.
+    let numbers = vec!["1e15"; 60 * 1024 / 5].join(",");
+    let metadata = format!("{{\"a\":[{numbers}]}}");
+    assert!(metadata.len() <= 64 * 1024);
+    let file = safetensors_file(&[f32_tensor("w", &[1.0])]);
+    let form = entry_form(&[1.0, 0.5], file).text("metadata", metadata);
+    let (st, body) = upload(&c, &s, "run", form).await;
+    assert_eq!(st, 201, "{body}");
+    let archive = get_archive(&c, &s, "run").await;
+    let (st, answer) = put_archive(&c, &s, "copy", archive).await;
+    assert_eq!(st, 201, "{answer}");
+    let (_, original) = get_json(&c, &s, "/v1/codebooks/run/entries/1").await;
+    let (_, copy) = get_json(&c, &s, "/v1/codebooks/copy/entries/1").await;
+    assert_eq!(copy["metadata"], original["metadata"]);
+}
+
+#[tokio::test]
+async fn the_schema_outlives_the_entries_that_fixed_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "run", json!({"fingerprint_dim": 2})).await;
+    let file = safetensors_file(&[f32_tensor("w", &[1.0, 2.0])]);
+    let (st, body) = upload(&c, &s, "run", entry_form(&[1.0, 0.5], file)).await;
+    assert_eq!(st, 201, "{body}");
+    assert_eq!(delete(&c, &s, "/v1/codebooks/run/entries/1").await, 204);
+    let archive = get_archive(&c, &s, "run").await;
+    let (st, answer) = put_archive(&c, &s, "copy", archive).await;
+    assert_eq!(st, 201, "{answer}");
+    // The first checkpoint fixed the schema; its entry is gone, the schema is not.
+    let other = || safetensors_file(&[f32_tensor("v", &[1.0])]);
+    for name in ["run", "copy"] {
+        let (st, body) = upload(&c, &s, name, entry_form(&[1.0, 0.5], other())).await;
+        assert_eq!(
+            (st, body["error"]["code"].as_str()),
+            (422, Some("schema_mismatch")),
+            "{name}: {body}"
+        );
+    }
+    // A schema that names a tensor twice is none a checkpoint fixes.
+    let m = members(&get_archive(&c, &s, "run").await);
+    let w = json!({"name": "w", "dtype": "F32", "shape": [2]});
+    let twice = descriptor_with(&m, "schema", json!({"tensors": [w, w]}));
+    let (st, answer) = put_archive(&c, &s, "twice", twice).await;
+    assert_eq!(
+        (st, answer["error"]["code"].as_str()),
+        (422, Some("invalid_archive")),
+        "{answer}"
+    );
+}
+
+#[tokio::test]
+async fn an_export_outlives_the_evictions_of_what_it_sends() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(
+        &c,
+        &s,
+        "run",
+        json!({"fingerprint_dim": 2, "capacity": 3, "eviction": "oldest"}),
+    )
+    .await;
+    let file = |i: u64| {
+        let values: Vec<f32> = (0..1 << 22).map(|j| (i * 7 + j) as f32).collect();
+        safetensors_file(&[f32_tensor("w", &values)])
+    };
+    let z = |i: u64| vec![(i as f32).sin(), (i as f32).cos()];
+    for i in 1..=3 {
+        let (st, body) = upload(&c, &s, "run", entry_form(&z(i), file(i))).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    // The answer starts (its snapshot pinned; 48 MiB, more than the server and the socket
+    // buffer), then every entry in it is evicted.
+    let mut answer = c
+        .get(s.url("/v1/codebooks/run/archive"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status().as_u16(), 200);
+    let len = answer.content_length().unwrap() as usize;
+    let mut body = answer.chunk().await.unwrap().unwrap().to_vec();
+    for i in 4..=6 {
+        let (st, up) = upload(&c, &s, "run", entry_form(&z(i), file(i))).await;
+        assert_eq!(st, 201, "{up}");
+    }
+    assert_eq!(seqs_of(&entries(&c, &s, "run").await), vec![4, 5, 6]);
+    while let Some(piece) = answer.chunk().await.unwrap() {
+        body.extend_from_slice(&piece);
+    }
+    assert_eq!(body.len(), len);
+    let m = members(&body);
+    for seq in 1..=3u64 {
+        let name = format!("entries/{seq}/checkpoint.safetensors");
+        let got = &m.iter().find(|(n, _)| *n == name).unwrap().1;
+        assert!(*got == file(seq), "{name} is not what was uploaded");
+    }
+    let (st, answer) = put_archive(&c, &s, "old", body).await;
+    assert_eq!(st, 201, "{answer}");
+    assert_eq!(seqs_of(&entries(&c, &s, "old").await), vec![1, 2, 3]);
 }
