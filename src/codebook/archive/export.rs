@@ -115,7 +115,9 @@ impl ArchiveStream {
                 &EntryPart::Entry.member(*seq),
                 json(&EntryDescriptor::of(e)),
             );
-            let z = self.scores.fingerprint(*seq).unwrap_or_default();
+            let z = self.scores.fingerprint(*seq).ok_or_else(|| {
+                Error::Internal(format!("entry {seq} has no fingerprint in its snapshot"))
+            })?;
             out.small(&EntryPart::Fingerprint.member(*seq), f32s_to_le(z));
             out.checkpoint(&EntryPart::Checkpoint.member(*seq), stream)?;
             if out.gone {

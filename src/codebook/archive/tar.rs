@@ -18,6 +18,10 @@ pub const BLOCK: usize = 512;
 /// The end of an archive: two zero blocks.
 pub const END: [u8; 2 * BLOCK] = [0; 2 * BLOCK];
 
+/// Zeros accepted after the end marker: tar pads an archive to a whole record (20 blocks), so
+/// an upload that goes on with zeros beyond that is refused rather than read forever.
+const MAX_TRAILING_ZEROS: u64 = 20 * BLOCK as u64;
+
 /// Largest size the 11 octal digits of the ustar size field hold.
 const MAX_OCTAL_SIZE: u64 = (1 << 33) - 1;
 
@@ -117,6 +121,8 @@ pub struct Reader {
     block: Vec<u8>,
     /// Bytes read so far, for messages.
     offset: u64,
+    /// Zero bytes read after the end marker.
+    trailing: u64,
 }
 
 impl Default for Reader {
@@ -125,6 +131,7 @@ impl Default for Reader {
             step: Step::Header,
             block: Vec::with_capacity(BLOCK),
             offset: 0,
+            trailing: 0,
         }
     }
 }
@@ -173,14 +180,21 @@ impl Reader {
                 }
                 Ok(take)
             }
-            Step::Done => match data.iter().position(|&b| b != 0) {
-                None => Ok(data.len()),
-                Some(i) => Err(TarError(format!(
-                    "the archive has data after its end marker, at byte {}",
-                    self.offset + i as u64
-                ))
-                .into()),
-            },
+            Step::Done => {
+                if let Some(i) = data.iter().position(|&b| b != 0) {
+                    let at = self.offset + i as u64;
+                    let msg = format!("the archive has data after its end marker, at byte {at}");
+                    return Err(TarError(msg).into());
+                }
+                self.trailing += data.len() as u64;
+                if self.trailing > MAX_TRAILING_ZEROS {
+                    return Err(TarError(format!(
+                        "the archive goes on with zeros past its end marker for more than {MAX_TRAILING_ZEROS} bytes (tar pads to a record of 10,240 bytes at most)"
+                    ))
+                    .into());
+                }
+                Ok(data.len())
+            }
             Step::Header | Step::SecondZero => {
                 let take = (BLOCK - self.block.len()).min(data.len());
                 self.block.extend_from_slice(&data[..take]);
@@ -445,10 +459,13 @@ mod tests {
         trailing.extend_from_slice(&[0, 0, 1]);
         let err = read_in_pieces(&trailing, 512).err().unwrap();
         assert!(err.0.contains("after its end marker"), "{}", err.0);
-        // Zero padding after the end marker (tar pads to a record) is fine.
+        // Zero padding after the end marker (tar pads to a record) is fine, up to a record.
         let mut padded = bytes.clone();
-        padded.resize(bytes.len() + 8 * BLOCK, 0);
+        padded.resize(bytes.len() + 18 * BLOCK, 0);
         assert!(read_in_pieces(&padded, 512).unwrap().finished);
+        padded.resize(bytes.len() + 21 * BLOCK, 0);
+        let err = read_in_pieces(&padded, 512).err().unwrap();
+        assert!(err.0.contains("zeros past its end marker"), "{}", err.0);
     }
 
     #[test]
