@@ -1021,7 +1021,7 @@ paths:
       requestBody:
         required: true
         content:
-          application/x-tar:
+          application/octet-stream:
             schema:
               $ref: '#/components/schemas/Archive'
       responses:
@@ -1859,9 +1859,12 @@ components:
         - required:
             - features
     Archive:
-      description: A codebook archive (a POSIX tar; the layout is under `GET .../archive`).
+      description: >-
+        A codebook archive (a POSIX tar; the layout is under `GET .../archive`). Sent with any
+        content type (`application/x-tar` is the right one; it is described here as
+        `application/octet-stream`, the raw body it is read as).
       type: string
-      contentMediaType: application/x-tar
+      contentMediaType: application/octet-stream
     ArchiveImported:
       type: object
       additionalProperties: false
