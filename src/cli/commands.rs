@@ -239,15 +239,9 @@ async fn push(a: PushArgs) -> Result<()> {
 
 /// `push --base`: the file is the codebook's base checkpoint, streamed as the raw body.
 async fn push_base(c: &Client, a: &PushArgs, base: &str) -> Result<()> {
-    let (body, len) = file_body(&a.file, "push takes one .safetensors file").await?;
-    let v = c
-        .json(
-            c.request(Method::PUT, &format!("{base}/base"))
-                .header(reqwest::header::CONTENT_LENGTH, len)
-                .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
-                .body(body),
-        )
-        .await?;
+    let path = format!("{base}/base");
+    let takes = "push takes one .safetensors file";
+    let v = put_file(c, &path, &a.file, "application/octet-stream", takes).await?;
     if a.server.json {
         print_json(&v);
     } else {
@@ -350,6 +344,24 @@ async fn pull(a: PullArgs) -> Result<()> {
     Ok(())
 }
 
+/// PUTs the file at `file` to `path` as a raw, streamed body (`takes` says what a path that is
+/// not a regular file should have been); the server's JSON answer.
+async fn put_file(
+    c: &Client,
+    path: &str,
+    file: &Path,
+    content_type: &str,
+    takes: &str,
+) -> Result<Value> {
+    let (body, len) = file_body(file, takes).await?;
+    let r = c
+        .request(Method::PUT, path)
+        .header(reqwest::header::CONTENT_LENGTH, len)
+        .header(reqwest::header::CONTENT_TYPE, content_type)
+        .body(body);
+    c.json(r).await
+}
+
 /// What a download wrote, as text or (`--json`) JSON.
 fn report_written(as_json: bool, out: &Path, n: u64) {
     if as_json {
@@ -377,15 +389,8 @@ async fn import(a: ImportArgs) -> Result<()> {
         None => archive_name(&a.file)?,
     };
     let path = format!("{}/archive", cb_path(&name)?);
-    let (body, len) = file_body(&a.file, "import takes one archive file").await?;
-    let v = c
-        .json(
-            c.request(Method::PUT, &path)
-                .header(reqwest::header::CONTENT_LENGTH, len)
-                .header(reqwest::header::CONTENT_TYPE, "application/x-tar")
-                .body(body),
-        )
-        .await?;
+    let takes = "import takes one archive file";
+    let v = put_file(&c, &path, &a.file, "application/x-tar", takes).await?;
     if a.server.json {
         print_json(&v);
     } else {
