@@ -6,6 +6,11 @@
 //! and add (one rounding instead of two), so its results can differ from the baseline's in the
 //! last bits; both are far inside the engine's 1e-9 checks, and a test holds each to a plain
 //! f64 sum.
+//!
+//! Past a few MB of rows ([`PARALLEL_VALUES`]) the pass runs on every core, each on a band of
+//! rows ([`dot_rows_par`], [`dot_rows2_par`]): at 100,000 rows of d' = 1024 it reads 400 MB per
+//! update, and one core cannot take in memory at the rate the cores together can. Each row's
+//! sums are computed as on one thread, so the results are the same bits.
 
 use super::Row;
 use crate::math::simd;
@@ -26,6 +31,49 @@ simd::dispatch! {
 }
 
 const LANES: usize = 16;
+
+/// Values of Z (rows times their length) from which a pass is split over the cores: 4 Mi f32
+/// values (16 MB), a few milliseconds of dots, against a few tens of microseconds to start a
+/// thread.
+pub const PARALLEL_VALUES: usize = 1 << 22;
+
+/// How many bands a pass over `values` values of Z is cut into.
+fn bands(rows: usize, values: usize) -> usize {
+    if values < PARALLEL_VALUES {
+        return 1;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    cores.min(values / PARALLEL_VALUES).min(rows).max(1)
+}
+
+/// [`dot_rows`] on every core for a large Z.
+pub fn dot_rows_par(z: &[Row], u: &[f64], out: &mut [f64]) {
+    let n = bands(z.len(), z.len() * u.len());
+    if n == 1 {
+        return dot_rows(z, u, out);
+    }
+    let band = z.len().div_ceil(n);
+    std::thread::scope(|s| {
+        for (zb, ob) in z.chunks(band).zip(out.chunks_mut(band)) {
+            s.spawn(move || dot_rows(zb, u, ob));
+        }
+    });
+}
+
+/// [`dot_rows2`] on every core for a large Z.
+pub fn dot_rows2_par(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]) {
+    let n = bands(z.len(), z.len() * u.len());
+    if n == 1 {
+        return dot_rows2(z, u, v, a, b);
+    }
+    let band = z.len().div_ceil(n);
+    std::thread::scope(|s| {
+        let outs = a.chunks_mut(band).zip(b.chunks_mut(band));
+        for (zb, (ab, bb)) in z.chunks(band).zip(outs) {
+            s.spawn(move || dot_rows2(zb, u, v, ab, bb));
+        }
+    });
+}
 
 #[inline(always)]
 fn madd<const FMA: bool>(acc: f64, x: f64, y: f64) -> f64 {

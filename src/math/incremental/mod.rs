@@ -11,7 +11,7 @@ mod dots;
 #[cfg(test)]
 mod tests;
 
-pub use dots::{dot_rows, dot_rows2};
+pub use dots::{dot_rows, dot_rows2, dot_rows2_par, dot_rows_par};
 
 use std::sync::Arc;
 
@@ -483,14 +483,14 @@ impl Incremental {
         if self.is_rows() {
             let v = &self.p * u;
             let mut b = vec![0.0; n];
-            dot_rows2(z, u.as_slice(), v.as_slice(), &mut a, &mut b);
+            dot_rows2_par(z, u.as_slice(), v.as_slice(), &mut a, &mut b);
             for i in 0..n {
                 let ai = a[i];
                 self.m1[i] -= g * ai * ai;
                 self.m2[i] += g * ai * (g * uu * ai - 2.0 * b[i]);
             }
         } else {
-            dot_rows(z, u.as_slice(), &mut a);
+            dot_rows_par(z, u.as_slice(), &mut a);
             for (m, ai) in self.m1.iter_mut().zip(&a) {
                 *m -= g * ai * ai;
             }

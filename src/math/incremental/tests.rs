@@ -14,6 +14,30 @@ fn assert_close(got: f64, want: f64, tol: f64, what: &str) {
 }
 
 #[test]
+fn the_passes_over_every_core_give_the_bits_of_one() {
+    let mut r = Rng::new(11);
+    let d = 1024;
+    // Past the threshold, with a row count no core count divides evenly.
+    let n = super::dots::PARALLEL_VALUES / d * 3 + 7;
+    let z: Vec<f32> = (0..n * d).map(|_| r.normal() as f32).collect();
+    let rows = rows_of(&z, d);
+    let u: Vec<f64> = (0..d).map(|_| r.normal()).collect();
+    let v: Vec<f64> = (0..d).map(|_| r.normal()).collect();
+    let (mut a, mut b, mut pa, mut pb) = (vec![0.0; n], vec![0.0; n], vec![1.0; n], vec![1.0; n]);
+    dot_rows2(&rows, &u, &v, &mut a, &mut b);
+    dot_rows2_par(&rows, &u, &v, &mut pa, &mut pb);
+    assert!(a.iter().zip(&pa).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert!(b.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()));
+    let (mut one, mut par) = (vec![0.0; n], vec![1.0; n]);
+    dot_rows(&rows, &u, &mut one);
+    dot_rows_par(&rows, &u, &mut par);
+    assert!(one
+        .iter()
+        .zip(&par)
+        .all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+#[test]
 fn dot_rows_matches_a_plain_f64_sum_on_both_cpu_paths() {
     let mut r = Rng::new(3);
     for d in [1, 7, 16, 37, 64] {
