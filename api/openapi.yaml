@@ -232,7 +232,9 @@ paths:
       summary: Store or replace the base checkpoint.
       description: >-
         The body is the base checkpoint (the source model, needed by `ties`), a raw safetensors
-        file, streamed; its content type is not looked at. The first checkpoint a codebook
+        file, streamed; or, sent as `multipart/form-data`, a checkpoint directory's `checkpoint`
+        and `file` parts as an entry upload takes them (a sharded checkpoint, its index and side
+        files; `GET .../base/files` gives them back). The first checkpoint a codebook
         stores (this one or an entry's) fixes its schema; later ones must match it exactly. A
         new base replaces the previous one, whose chunks are freed if nothing else holds them.
       x-codemerge-role: writer
@@ -242,6 +244,14 @@ paths:
           application/octet-stream:
             schema:
               $ref: '#/components/schemas/Safetensors'
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/CheckpointDirectory'
+            encoding:
+              checkpoint:
+                contentType: application/octet-stream
+              file:
+                contentType: application/octet-stream
       responses:
         '201':
           description: The codebook had no base; this one is stored.
@@ -315,7 +325,11 @@ paths:
         - entries
       summary: Add an entry.
       description: >-
-        A multipart upload; parts may come in any order and each at most once. The checkpoint
+        A multipart upload; parts may come in any order and each at most once, except
+        `checkpoint` and `file`: a checkpoint directory as `save_pretrained` writes it (a
+        sharded checkpoint, its `model.safetensors.index.json`, `config.json`, tokenizer files)
+        is one entry, sent as one named `checkpoint` part per `.safetensors` file and one named
+        `file` part per other file (see `EntryUpload`). The checkpoint
         streams to disk as it arrives; the entry (fingerprint, checkpoint, metadata, score
         state, evictions) commits atomically at the end, or nothing is stored. With `key`, the
         same key and the same content again answer 200 with the first entry (nothing new is
@@ -334,6 +348,8 @@ paths:
               features:
                 contentType: application/json, application/octet-stream
               checkpoint:
+                contentType: application/octet-stream
+              file:
                 contentType: application/octet-stream
               metadata:
                 contentType: application/json
@@ -572,7 +588,9 @@ paths:
       description: >-
         The stored checkpoint as safetensors. A full upload comes back byte for byte; one
         uploaded with `parent` comes back complete (inherited tensors included), with a header
-        the server wrote.
+        the server wrote. A sharded checkpoint comes back as one file of all its shards'
+        tensors, in shard order, with a header the server wrote (the first shard's
+        `__metadata__` kept); `GET .../files` gives back the shards themselves.
       x-codemerge-role: reader
       responses:
         '200':
@@ -954,6 +972,127 @@ paths:
           $ref: '#/components/responses/Internal'
         '503':
           $ref: '#/components/responses/Unavailable'
+  /v1/codebooks/{name}/entries/{seq}/files:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+      - $ref: '#/components/parameters/Seq'
+    get:
+      operationId: list_entry_files
+      tags:
+        - entries
+      summary: The files an entry's checkpoint was uploaded as.
+      description: >-
+        Its shards (`kind: safetensors`) in upload order, then its other files (`kind: file`:
+        an index, `config.json`, tokenizer files). A checkpoint uploaded as one unnamed file is
+        one `model.safetensors`.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The files.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/FileList'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
+  /v1/codebooks/{name}/entries/{seq}/files/{file}:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+      - $ref: '#/components/parameters/Seq'
+      - $ref: '#/components/parameters/FileName'
+    get:
+      operationId: get_entry_file
+      tags:
+        - entries
+      summary: One file of an entry's checkpoint, byte for byte as uploaded.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          $ref: '#/components/responses/StoredFile'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`, or `invalid_request`: `seq` is not a non-negative integer.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `entry_not_found`, `file_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
+  /v1/codebooks/{name}/base/files:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+    get:
+      operationId: list_base_files
+      tags:
+        - entries
+      summary: The files the base checkpoint was uploaded as.
+      description: As for an entry (`GET .../entries/{seq}/files`).
+      x-codemerge-role: reader
+      responses:
+        '200':
+          description: The files.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/FileList'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `base_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
+  /v1/codebooks/{name}/base/files/{file}:
+    parameters:
+      - $ref: '#/components/parameters/CodebookName'
+      - $ref: '#/components/parameters/FileName'
+    get:
+      operationId: get_base_file
+      tags:
+        - entries
+      summary: One file of the base checkpoint, byte for byte as uploaded.
+      x-codemerge-role: reader
+      responses:
+        '200':
+          $ref: '#/components/responses/StoredFile'
+        '400':
+          $ref: '#/components/responses/BadRequest'
+          description: '`invalid_name`.'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Forbidden'
+        '404':
+          $ref: '#/components/responses/NotFound'
+          description: '`codebook_not_found`, `base_not_found`, `file_not_found`.'
+        '500':
+          $ref: '#/components/responses/Internal'
+        '503':
+          $ref: '#/components/responses/Unavailable'
   /v1/codebooks/{name}/archive:
     parameters:
       - $ref: '#/components/parameters/CodebookName'
@@ -998,6 +1137,11 @@ paths:
         '404':
           $ref: '#/components/responses/NotFound'
           description: '`codebook_not_found`.'
+        '409':
+          $ref: '#/components/responses/Conflict'
+          description: >-
+            `not_archivable`: a checkpoint of the codebook is stored as several files (a
+            checkpoint directory), which archives do not hold yet.
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -1085,6 +1229,14 @@ components:
       schema:
         type: string
         pattern: '^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$'
+    FileName:
+      name: file
+      in: path
+      required: true
+      description: A file name as `GET .../files` lists it.
+      schema:
+        type: string
+        pattern: '^[A-Za-z0-9_-][A-Za-z0-9._-]{0,254}$'
     Seq:
       name: seq
       in: path
@@ -1162,6 +1314,20 @@ components:
       schema:
         $ref: '#/components/schemas/Method'
   responses:
+    StoredFile:
+      description: A stored file, streamed.
+      headers:
+        X-Request-Id:
+          $ref: '#/components/headers/XRequestId'
+        Content-Length:
+          $ref: '#/components/headers/ContentLength'
+        Content-Disposition:
+          $ref: '#/components/headers/ContentDisposition'
+      content:
+        application/octet-stream:
+          schema:
+            type: string
+            format: binary
     SafetensorsFile:
       description: A safetensors file, streamed.
       headers:
@@ -1361,6 +1527,8 @@ components:
         - codebook_not_found
         - entry_not_found
         - base_not_found
+        - file_not_found
+        - not_archivable
         - config_conflict
         - codebook_empty
         - idempotency_conflict
@@ -1396,6 +1564,8 @@ components:
         codebook_not_found: 404
         entry_not_found: 404
         base_not_found: 404
+        file_not_found: 404
+        not_archivable: 409
         config_conflict: 409
         codebook_empty: 409
         idempotency_conflict: 409
@@ -1838,9 +2008,14 @@ components:
         checkpoint:
           description: >-
             A safetensors file matching the codebook's schema, or, with `parent`, a subset of
-            its tensors (the rest are inherited from the parent).
+            its tensors (the rest are inherited from the parent). A sharded checkpoint is sent
+            as several `checkpoint` parts, one per shard, each with its file name
+            (`filename="model-00001-of-00002.safetensors"`); their tensors together must
+            match the schema, each tensor in one shard. A single part's file name is not kept.
           type: string
           contentMediaType: application/octet-stream
+        file:
+          $ref: '#/components/schemas/SideFiles'
         metadata:
           description: A JSON object, at most 64 KiB; default `{}`.
           type: object
@@ -1858,6 +2033,58 @@ components:
             - fingerprint
         - required:
             - features
+    SideFiles:
+      description: >-
+        The other files of a checkpoint directory, one `file` part each, named by its
+        `filename` (1 to 255 characters of `A-Z a-z 0-9 . _ -`, not starting with `.`, unique
+        in the upload): at most 64 MiB each, 256 MiB in all, 1024 files with the shards.
+        One named `*.safetensors.index.json` is the index: its `weight_map` must map exactly
+        the shards' tensors, each to the shard holding it. Not with `parent`.
+      type: array
+      items:
+        type: string
+        contentMediaType: application/octet-stream
+    CheckpointDirectory:
+      description: A checkpoint put as files (`PUT .../base` as multipart).
+      type: object
+      required:
+        - checkpoint
+      properties:
+        checkpoint:
+          description: >-
+            One part per `.safetensors` file, each named by its `filename` when there are
+            several or any `file` part.
+          type: string
+          contentMediaType: application/octet-stream
+        file:
+          $ref: '#/components/schemas/SideFiles'
+    FileList:
+      type: object
+      additionalProperties: false
+      required:
+        - files
+      properties:
+        files:
+          type: array
+          items:
+            type: object
+            additionalProperties: false
+            required:
+              - name
+              - bytes
+              - kind
+            properties:
+              name:
+                type: string
+              bytes:
+                type: integer
+                format: int64
+                minimum: 0
+              kind:
+                type: string
+                enum:
+                  - safetensors
+                  - file
     Archive:
       description: >-
         A codebook archive (a POSIX tar; the layout is under `GET .../archive`). Sent with any

@@ -212,7 +212,7 @@ impl UploadFixture {
         base.finish().expect("the base");
         let mut up = EntryUpload::new(&svc, "fz").unwrap();
         up.part("fingerprint", false, b"[1, 0, 2]").unwrap();
-        up.checkpoint_start().unwrap();
+        up.checkpoint_start(None).unwrap();
         up.checkpoint_data(&checkpoint([1.0, -1.0, 2.0])).unwrap();
         up.checkpoint_end().unwrap();
         up.finish().expect("entry 1");
@@ -275,7 +275,7 @@ impl UploadFixture {
             let bytes = &input[4..(4 + len).min(input.len())];
             input = &input[4 + bytes.len()..];
             if name == "checkpoint" {
-                up.checkpoint_start()?;
+                up.checkpoint_start(None)?;
                 for piece in bytes.chunks(usize::from(flags >> 1) + 1) {
                     up.checkpoint_data(piece)?;
                 }

@@ -3,11 +3,12 @@
 
 use std::path::{Path, PathBuf};
 
-use reqwest::multipart::{Form, Part};
+use reqwest::multipart::Form;
 use reqwest::Method;
 use serde_json::{json, Map, Value};
 
-use super::client::{file_body, read_json, usage, Client, Result};
+use super::client::{self, file_body, read_json, usage, Client, Result};
+use super::dir;
 use super::progress::human_bytes;
 use super::*;
 
@@ -240,8 +241,14 @@ async fn push(a: PushArgs) -> Result<()> {
 /// `push --base`: the file is the codebook's base checkpoint, streamed as the raw body.
 async fn push_base(c: &Client, a: &PushArgs, base: &str) -> Result<()> {
     let path = format!("{base}/base");
-    let takes = "push takes one .safetensors file";
-    let v = put_file(c, &path, &a.file, "application/octet-stream", takes).await?;
+    let v = if tokio::fs::metadata(&a.file).await.is_ok_and(|m| m.is_dir()) {
+        let form = dir::checkpoint_parts(Form::new(), &a.file).await?;
+        c.json(c.request(Method::PUT, &path).multipart(form))
+            .await?
+    } else {
+        let takes = "push takes a .safetensors file or a checkpoint directory";
+        put_file(c, &path, &a.file, "application/octet-stream", takes).await?
+    };
     if a.server.json {
         print_json(&v);
     } else {
@@ -284,17 +291,7 @@ async fn entry_form(a: &PushArgs) -> Result<Form> {
     if let Some(k) = &a.key {
         form = form.text("key", k.clone());
     }
-    let (body, len) = file_body(&a.file, "push takes one .safetensors file").await?;
-    let file_name = a
-        .file
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "checkpoint.safetensors".into());
-    let part = Part::stream_with_length(body, len)
-        .file_name(file_name)
-        .mime_str("application/octet-stream")
-        .map_err(|e| usage(e.to_string()))?;
-    Ok(form.part("checkpoint", part))
+    dir::checkpoint_parts(form, &a.file).await
 }
 
 /// One line for a stored (or replayed) entry, and one for the entries its push evicted.
@@ -323,22 +320,46 @@ fn report_pushed(codebook: &str, v: &Value, replay: bool) {
     }
 }
 
+/// `pull`: one file, or (for a checkpoint stored as several files, or `-o DIR`) a directory
+/// of its files as they were pushed.
 async fn pull(a: PullArgs) -> Result<()> {
     let c = client(&a.server)?;
     let base = cb_path(&a.codebook)?;
-    let (path, default_out) = if a.what == "base" {
-        (format!("{base}/base"), "base.safetensors".to_string())
+    let (stored, default_name) = if a.what == "base" {
+        (format!("{base}/base"), "base".to_string())
     } else {
         let seq: u64 = a
             .what
             .parse()
             .map_err(|_| usage(format!("expected an entry seq or `base`, got `{}`", a.what)))?;
-        (
-            format!("{base}/entries/{seq}/checkpoint"),
-            format!("entry-{seq}.safetensors"),
-        )
+        (format!("{base}/entries/{seq}"), format!("entry-{seq}"))
     };
-    let out = a.output.unwrap_or_else(|| PathBuf::from(default_out));
+    let to_dir = match &a.output {
+        Some(out) => dir::is_dir_arg(out).await,
+        None => dir::stored_files(&c, &stored).await?.len() > 1,
+    };
+    if to_dir {
+        let out = a.output.unwrap_or_else(|| PathBuf::from(&default_name));
+        let (files, n) = dir::pull_files(&c, &stored, &out, |_, _| true).await?;
+        if a.server.json {
+            print_json(&json!({"output": out, "files": files, "bytes": n}));
+        } else {
+            println!(
+                "wrote {files} files into {} ({})",
+                out.display(),
+                human_bytes(n)
+            );
+        }
+        return Ok(());
+    }
+    let path = if a.what == "base" {
+        stored
+    } else {
+        format!("{stored}/checkpoint")
+    };
+    let out = a
+        .output
+        .unwrap_or_else(|| PathBuf::from(format!("{default_name}.safetensors")));
     let n = c.download(c.request(Method::GET, &path), &out).await?.bytes;
     report_written(a.server.json, &out, n);
     Ok(())
@@ -448,10 +469,15 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("rescale", json!(a.rescale));
     put("scale", json!(a.scale));
     put("tensors", json!(a.tensors));
-    let merge = c.request(Method::POST, &format!("{base}/merge"));
-    let got = c
-        .download(merge.json(&Value::Object(req)), &a.output)
-        .await?;
+    let merge = c
+        .request(Method::POST, &format!("{base}/merge"))
+        .json(&Value::Object(req));
+    let got = if a.shard_size.is_some() || dir::is_dir_arg(&a.output).await {
+        let max = dir::parse_size(a.shard_size.as_deref().unwrap_or(DEFAULT_SHARD_SIZE))?;
+        merge_into_dir(&c, &base, merge, &a.output, max).await?
+    } else {
+        c.download(merge, &a.output).await?
+    };
     let header = |h: &str| {
         got.headers
             .get(h)
@@ -484,6 +510,34 @@ async fn merge(a: MergeArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// `merge -o DIR`'s shard size when `--shard-size` is not given: `save_pretrained`'s default.
+const DEFAULT_SHARD_SIZE: &str = "5GB";
+
+/// A merge written as a checkpoint directory: shards of at most `max` data bytes (an index
+/// when several), and the first selected entry's side files.
+async fn merge_into_dir(
+    c: &Client,
+    base: &str,
+    merge: reqwest::RequestBuilder,
+    out: &Path,
+    max: u64,
+) -> Result<client::Downloaded> {
+    let resp = c.send(merge).await?;
+    let headers = resp.headers().clone();
+    let mut bytes = dir::write_sharded(resp, out, max).await?;
+    let selected = headers
+        .get("x-codemerge-selected")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|s| s.split(',').next())
+        .and_then(|s| s.trim().parse::<u64>().ok());
+    if let Some(first) = selected {
+        let side = |name: &str, kind: &str| kind == "file" && !name.ends_with(".index.json");
+        let stored = format!("{base}/entries/{first}");
+        bytes += dir::pull_files(c, &stored, out, side).await?.1;
+    }
+    Ok(client::Downloaded { headers, bytes })
 }
 
 async fn pin(a: PinArgs, pinned: bool) -> Result<()> {

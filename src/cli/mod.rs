@@ -5,6 +5,7 @@
 
 mod client;
 mod commands;
+mod dir;
 mod progress;
 
 use std::path::PathBuf;
@@ -130,7 +131,9 @@ pub struct CreateArgs {
 #[group(id = "kind", required = true, multiple = false, args = ["fingerprint", "features", "base"])]
 pub struct PushArgs {
     pub codebook: String,
-    /// The safetensors checkpoint to upload (streamed).
+    /// The checkpoint to upload (streamed): a .safetensors file, or a directory as
+    /// `save_pretrained` writes it (shards, their index, config and tokenizer files), stored as
+    /// one entry.
     pub file: PathBuf,
     /// The fingerprint: a JSON file (an array, or `{"fingerprint": [...]}` as `show
     /// --fingerprint` prints it), or a comma-separated list of numbers (required, unless
@@ -164,7 +167,9 @@ pub struct PullArgs {
     pub codebook: String,
     /// An entry's seq, or `base`.
     pub what: String,
-    /// Where to write it (default: `entry-<seq>.safetensors` or `base.safetensors`).
+    /// Where to write it: a file, or a directory (an existing one, or a path ending in `/`)
+    /// to get the files it was pushed as (default: `entry-<seq>.safetensors` or
+    /// `base.safetensors`; `entry-<seq>/` or `base/` for a checkpoint pushed as several files).
     #[arg(short, long)]
     pub output: Option<PathBuf>,
     #[command(flatten)]
@@ -174,9 +179,15 @@ pub struct PullArgs {
 #[derive(Debug, Args)]
 pub struct MergeArgs {
     pub codebook: String,
-    /// Where to write the merged checkpoint.
+    /// Where to write the merged checkpoint: a file, or a directory (an existing one, a path
+    /// ending in `/`, or with --shard-size) of shards, their index and the first selected
+    /// entry's side files.
     #[arg(short, long, default_value = "merged.safetensors")]
     pub output: PathBuf,
+    /// Largest shard of a merge written as a directory, in tensor bytes: 5GB, 500MB, 2GiB
+    /// (default: 5GB when the output is a directory).
+    #[arg(long)]
+    pub shard_size: Option<String>,
     /// Selection strategy: leverage, recent, random, kmeans++, explicit (default: leverage).
     #[arg(long)]
     pub strategy: Option<String>,

@@ -7,9 +7,12 @@ use std::sync::Arc;
 use bytes::Bytes;
 
 use super::chunks::Pins;
-use super::records::Manifest;
+use serde::Serialize;
+
+use super::records::{Manifest, StoredTensor};
 use super::snapshot::Snapshot;
 use super::{Error, Result, Service};
+use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
 /// Bytes of a download read and checked before its answer starts (see
@@ -35,22 +38,60 @@ pub struct CheckpointStream {
 }
 
 impl CheckpointStream {
-    pub(crate) fn of(svc: &Arc<Service>, manifest: &Manifest, pins: Pins) -> CheckpointStream {
-        let mut parts = vec![
-            Part::Inline(Bytes::copy_from_slice(&manifest.header_bytes.to_le_bytes())),
-            Part::Chunk(manifest.header),
-        ];
-        for t in &manifest.tensors {
-            for c in &t.chunks {
-                parts.push(Part::Chunk(*c));
-            }
-        }
+    /// `parts` with the exact length of what they send, pinned by `pins`.
+    fn new(svc: &Arc<Service>, parts: Vec<Part>, content_length: u64, pins: Pins) -> Self {
         CheckpointStream {
-            content_length: manifest.logical_bytes(),
+            content_length,
             parts,
             svc: svc.clone(),
             _pins: pins,
         }
+    }
+
+    /// A stored checkpoint as one safetensors file: the file it was uploaded as, or for a
+    /// sharded one every shard's tensors after one header written for them (the first
+    /// shard's `__metadata__` kept, as a merge keeps it).
+    pub(crate) fn of(svc: &Arc<Service>, manifest: &Manifest, pins: Pins) -> Result<Self> {
+        let mut parts = Vec::with_capacity(2 + manifest.tensors.len());
+        let mut length = data_bytes(&manifest.tensors);
+        if manifest.single_file() {
+            length += 8 + manifest.header_bytes;
+            parts.push(Part::Inline(Bytes::copy_from_slice(
+                &manifest.header_bytes.to_le_bytes(),
+            )));
+            parts.push(Part::Chunk(manifest.header));
+        } else {
+            let meta = svc.carried_metadata(Some(manifest))?;
+            let layout: Vec<_> = manifest.tensors.iter().map(|t| t.info.layout()).collect();
+            let (prefix, _) =
+                build_header(&layout, Some(&meta)).map_err(|e| Error::Internal(e.to_string()))?;
+            length += prefix.len() as u64;
+            parts.push(Part::Inline(Bytes::from(prefix)));
+        }
+        parts.extend(chunks_of(&manifest.tensors));
+        Ok(CheckpointStream::new(svc, parts, length, pins))
+    }
+
+    /// One file of a stored checkpoint (`GET .../files/{file}`), byte for byte as uploaded.
+    fn file(svc: &Arc<Service>, manifest: &Manifest, file: &str, pins: Pins) -> Result<Self> {
+        let side = manifest.files.iter().flat_map(|f| f.side.iter());
+        if let Some(f) = side.into_iter().find(|f| f.name == file) {
+            let parts = f.chunks.iter().map(|c| Part::Chunk(*c)).collect();
+            return Ok(CheckpointStream::new(svc, parts, f.bytes, pins));
+        }
+        let shards = manifest.shards();
+        let Some((_, header, header_bytes, tensors)) = shards.iter().find(|s| s.0 == file) else {
+            return Err(Error::FileNotFound(format!(
+                "the checkpoint has no file `{file}`; GET its `files` to list them"
+            )));
+        };
+        let mut parts = vec![
+            Part::Inline(Bytes::copy_from_slice(&header_bytes.to_le_bytes())),
+            Part::Chunk(*header),
+        ];
+        parts.extend(chunks_of(tensors));
+        let length = 8 + header_bytes + data_bytes(tensors);
+        Ok(CheckpointStream::new(svc, parts, length, pins))
     }
 
     /// Reads (and hash-checks) the chunks of the first `max_bytes` now, so that a corrupted or
@@ -100,36 +141,107 @@ impl CheckpointStream {
     }
 }
 
+fn data_bytes(tensors: &[StoredTensor]) -> u64 {
+    tensors.iter().map(|t| t.info.nbytes()).sum()
+}
+
+fn chunks_of(tensors: &[StoredTensor]) -> impl Iterator<Item = Part> + '_ {
+    tensors
+        .iter()
+        .flat_map(|t| t.chunks.iter().map(|c| Part::Chunk(*c)))
+}
+
+/// A file of a stored checkpoint, as `GET .../files` lists it.
+#[derive(Clone, Debug, Serialize)]
+pub struct FileView {
+    pub name: String,
+    pub bytes: u64,
+    /// `safetensors` (a shard, or the one file) or `file` (the index, a config, ...).
+    pub kind: &'static str,
+}
+
+/// The files of a stored checkpoint: its shards, then the side files, in upload order; one
+/// `model.safetensors` for a checkpoint uploaded as one unnamed file.
+pub fn file_list(manifest: &Manifest) -> Vec<FileView> {
+    let shards = manifest
+        .shards()
+        .into_iter()
+        .map(|(name, _, hb, t)| FileView {
+            name: name.to_string(),
+            bytes: 8 + hb + data_bytes(t),
+            kind: "safetensors",
+        });
+    let side = manifest.files.iter().flat_map(|f| &f.side);
+    let side = side.map(|f| FileView {
+        name: f.name.clone(),
+        bytes: f.bytes,
+        kind: "file",
+    });
+    shards.chain(side).collect()
+}
+
+/// Which stored checkpoint of a codebook: an entry's or the base.
+#[derive(Clone, Copy)]
+pub enum Stored {
+    Entry(u64),
+    Base,
+}
+
+impl Stored {
+    fn manifest(self, name: &str, s: &Snapshot) -> Result<ChunkId> {
+        match self {
+            Stored::Entry(seq) => Ok(s.entry(seq)?.manifest),
+            Stored::Base => s
+                .record
+                .base
+                .ok_or_else(|| Error::BaseNotFound(name.to_string())),
+        }
+    }
+}
+
 impl Service {
     pub fn checkpoint(self: &Arc<Self>, name: &str, seq: u64) -> Result<CheckpointStream> {
-        self.stream_stored(name, |s| Ok(s.entry(seq)?.manifest))
+        let (manifest, pins) = self.pinned_stored(name, Stored::Entry(seq))?;
+        self.prefetched(CheckpointStream::of(self, &manifest, pins)?)
     }
 
     pub fn base(self: &Arc<Self>, name: &str) -> Result<CheckpointStream> {
-        self.stream_stored(name, |s| {
-            s.record
-                .base
-                .ok_or_else(|| Error::BaseNotFound(name.to_string()))
-        })
+        let (manifest, pins) = self.pinned_stored(name, Stored::Base)?;
+        self.prefetched(CheckpointStream::of(self, &manifest, pins)?)
     }
 
-    /// The stored checkpoint whose manifest `which` names in the newest snapshot, pinned, its
-    /// first bytes read and checked.
-    fn stream_stored(
+    /// The files of a stored checkpoint (`GET .../files`).
+    pub fn files(self: &Arc<Self>, name: &str, which: Stored) -> Result<Vec<FileView>> {
+        let (manifest, _pins) = self.pinned_stored(name, which)?;
+        Ok(file_list(&manifest))
+    }
+
+    /// One file of a stored checkpoint (`GET .../files/{file}`).
+    pub fn file(
         self: &Arc<Self>,
         name: &str,
-        which: impl Fn(&Snapshot) -> Result<ChunkId>,
+        which: Stored,
+        file: &str,
     ) -> Result<CheckpointStream> {
-        let (manifest, pins) = self.read_pinned(name, false, |cb, s| {
-            let id = which(s)?;
-            let held = || {
-                let newest = cb.read();
-                !newest.uncertain && which(&newest).ok() == Some(id)
-            };
-            self.pinned_manifest(id, held)
-        })?;
-        let mut stream = CheckpointStream::of(self, &manifest, pins);
+        let (manifest, pins) = self.pinned_stored(name, which)?;
+        self.prefetched(CheckpointStream::file(self, &manifest, file, pins)?)
+    }
+
+    fn prefetched(&self, mut stream: CheckpointStream) -> Result<CheckpointStream> {
         stream.prefetch(PREFETCH_BYTES)?;
         Ok(stream)
+    }
+
+    /// The manifest of the stored checkpoint `which` in the newest snapshot, pinned with every
+    /// chunk it names.
+    fn pinned_stored(self: &Arc<Self>, name: &str, which: Stored) -> Result<(Manifest, Pins)> {
+        self.read_pinned(name, false, |cb, s| {
+            let id = which.manifest(name, s)?;
+            let held = || {
+                let newest = cb.read();
+                !newest.uncertain && which.manifest(name, &newest).ok() == Some(id)
+            };
+            self.pinned_manifest(id, held)
+        })
     }
 }

@@ -17,6 +17,12 @@ pub enum Error {
     EntryNotFound { codebook: String, seq: u64 },
     #[error("codebook `{0}` has no base checkpoint; store one with PUT /v1/codebooks/{0}/base")]
     BaseNotFound(String),
+    /// A stored checkpoint has no file of that name (`GET .../files/{file}`).
+    #[error("{0}")]
+    FileNotFound(String),
+    /// A codebook the archive format cannot hold yet (checkpoints stored as several files).
+    #[error("{0}")]
+    NotArchivable(String),
     #[error("{0}")]
     InvalidSafetensors(String),
     #[error("{0}")]

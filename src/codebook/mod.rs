@@ -36,7 +36,7 @@ pub mod time;
 
 mod chunks;
 mod codebooks;
-mod download;
+pub mod download;
 mod entries;
 mod limits;
 mod memory;

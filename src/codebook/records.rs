@@ -163,6 +163,10 @@ impl RefCount {
     }
 }
 
+/// The name a checkpoint uploaded as one unnamed file has among files (`GET .../files`), the
+/// name `save_pretrained` gives an unsharded model.
+pub const DEFAULT_FILE_NAME: &str = "model.safetensors";
+
 /// A stored checkpoint: how to rebuild its safetensors bytes from chunks.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Manifest {
@@ -170,8 +174,44 @@ pub struct Manifest {
     /// the uploaded file byte for byte.
     pub header: ChunkId,
     pub header_bytes: u64,
-    /// In data-offset order.
+    /// In data-offset order (for several files: file after file).
     pub tensors: Vec<StoredTensor>,
+    /// The files a checkpoint uploaded as a directory came in (shards, an index, side files);
+    /// none for one unnamed safetensors file. Absent from the JSON then, so manifests written
+    /// before files existed read as they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub files: Option<Files>,
+}
+
+/// A checkpoint stored as named files: what `save_pretrained` writes, a sharded safetensors
+/// checkpoint (`model-00001-of-00002.safetensors`, ..., and its `.index.json`) or a single
+/// one, with the small files a loader needs beside it (`config.json`, tokenizer files). The
+/// manifest's `tensors` are the shards' tensors, shard after shard, and its `header` is the
+/// first shard's, so that merges, schemas and the carried `__metadata__` see one checkpoint.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Files {
+    /// The safetensors files, in upload order; each holds the next `tensors` of the manifest.
+    pub shards: Vec<Shard>,
+    /// Every other file (the index among them), in upload order, byte for byte.
+    pub side: Vec<SideFile>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Shard {
+    pub name: String,
+    /// Its raw JSON header, as [`Manifest::header`] is for a single file.
+    pub header: ChunkId,
+    pub header_bytes: u64,
+    /// How many of the manifest's tensors it holds.
+    pub tensors: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SideFile {
+    pub name: String,
+    pub bytes: u64,
+    /// Its bytes in order, in chunks of at most the chunk size.
+    pub chunks: Vec<ChunkId>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -182,9 +222,40 @@ pub struct StoredTensor {
 }
 
 impl Manifest {
+    /// The bytes it was uploaded as: its file, or all its files.
     pub fn logical_bytes(&self) -> u64 {
-        8 + self.header_bytes + self.tensors.iter().map(|t| t.info.nbytes()).sum::<u64>()
+        let data = self.tensors.iter().map(|t| t.info.nbytes()).sum::<u64>();
+        match &self.files {
+            None => 8 + self.header_bytes + data,
+            Some(f) => {
+                let headers = f.shards.iter().map(|s| 8 + s.header_bytes).sum::<u64>();
+                headers + data + f.side.iter().map(|s| s.bytes).sum::<u64>()
+            }
+        }
     }
+
+    /// The bytes of one safetensors file with every tensor: the stored file itself, unless
+    /// the checkpoint is several shards (then `consolidated_prefix`'s length plus the data).
+    pub fn single_file(&self) -> bool {
+        self.files.as_ref().is_none_or(|f| f.shards.len() == 1)
+    }
+
+    /// The shards with their tensors: for one file, itself.
+    pub fn shards(&self) -> Vec<(&str, ChunkId, u64, &[StoredTensor])> {
+        let Some(files) = &self.files else {
+            let one = (DEFAULT_FILE_NAME, self.header, self.header_bytes);
+            return vec![(one.0, one.1, one.2, &self.tensors[..])];
+        };
+        let mut rest = &self.tensors[..];
+        let mut out = Vec::with_capacity(files.shards.len());
+        for s in &files.shards {
+            let (own, after) = rest.split_at(s.tensors.min(rest.len()));
+            out.push((s.name.as_str(), s.header, s.header_bytes, own));
+            rest = after;
+        }
+        out
+    }
+
     /// Every distinct chunk a stored checkpoint references: its data, its header and the
     /// manifest itself (stored as chunk `id`). What an entry or a base holds and releases.
     pub fn chunk_set(&self, id: ChunkId) -> Vec<ChunkId> {
@@ -194,6 +265,10 @@ impl Manifest {
             .flat_map(|t| t.chunks.iter().copied())
             .collect();
         chunks.push(self.header);
+        if let Some(f) = &self.files {
+            chunks.extend(f.shards.iter().map(|s| s.header));
+            chunks.extend(f.side.iter().flat_map(|s| s.chunks.iter().copied()));
+        }
         chunks.push(id);
         chunks.sort();
         chunks.dedup();

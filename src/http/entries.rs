@@ -1,33 +1,20 @@
 //! `/v1/codebooks/{name}/entries…`: the upload of an entry (multipart parts streamed into a
 //! blocking worker), the download of its checkpoint, the small reads, and pins.
 
-use axum::body::Bytes;
-use axum::extract::multipart::{MultipartError, MultipartRejection};
+use axum::extract::multipart::MultipartRejection;
 use axum::extract::{Multipart, State};
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Deserialize;
-use tokio::sync::mpsc::Sender;
 
 use super::codebooks::created_or_ok;
 use super::extract::{de, CodebookPath, EntryPath, JsonBody, JsonCode, Path, Query};
-use super::stream::{safetensors_response, stalled, upload};
+use super::multipart::{multipart_rejection, multipart_upload, Parts};
+use super::stream::safetensors_response;
 use super::{call, ApiError, AppState};
-use crate::codebook::ingest::EntryUpload;
-
-/// What the body reader hands the upload's worker, in the order the parts arrive.
-enum Msg {
-    CheckpointStart,
-    CheckpointData(Bytes),
-    CheckpointEnd,
-    Part {
-        name: String,
-        binary: bool,
-        bytes: Bytes,
-    },
-    Finish,
-}
+use crate::codebook::ingest::{EntryUpload, UploadResult};
+use crate::codebook::Error;
 
 pub async fn create_entry(
     State(app): State<AppState>,
@@ -37,24 +24,8 @@ pub async fn create_entry(
 ) -> Result<Response, ApiError> {
     let multipart = multipart.map_err(|e| multipart_rejection(&headers, e))?;
     let _permit = app.upload_permit()?;
-    let consume = move |svc: &_, rx: &mut tokio::sync::mpsc::Receiver<Msg>| {
-        let mut up = EntryUpload::new(svc, &name)?;
-        while let Some(msg) = rx.blocking_recv() {
-            match msg {
-                Msg::CheckpointStart => up.checkpoint_start()?,
-                Msg::CheckpointData(b) => up.checkpoint_data(&b)?,
-                Msg::CheckpointEnd => up.checkpoint_end()?,
-                Msg::Part {
-                    name,
-                    binary,
-                    bytes,
-                } => up.part(&name, binary, &bytes)?,
-                Msg::Finish => return up.finish().map(Some),
-            }
-        }
-        Ok(None) // the client went away: nothing is committed, pins are dropped.
-    };
-    let (result, created) = upload(&app.svc, consume, |tx| read_parts(&app, multipart, tx)).await?;
+    let start = move |svc: &_| EntryUpload::new(svc, &name);
+    let (result, created) = multipart_upload(&app, multipart, start).await?;
     if created {
         app.metrics
             .add_committed_upload(result.entry.logical_bytes, result.stored_bytes);
@@ -62,87 +33,31 @@ pub async fn create_entry(
     Ok((created_or_ok(created), Json(result)).into_response())
 }
 
-/// Reads the multipart body part by part: the checkpoint streamed, the small parts whole.
-async fn read_parts(
-    app: &AppState,
-    mut multipart: Multipart,
-    tx: Sender<Msg>,
-) -> Result<(), ApiError> {
-    let stall = app.stall();
-    let max_part = app.limits.max_json_bytes;
-    // A failed send means the worker stopped: its own error is the answer.
-    macro_rules! send {
-        ($msg:expr) => {
-            if tx.send($msg).await.is_err() {
-                return Ok(());
-            }
-        };
+impl Parts for EntryUpload {
+    type Done = (UploadResult, bool);
+    fn checkpoint_start(&mut self, file_name: Option<String>) -> Result<(), Error> {
+        EntryUpload::checkpoint_start(self, file_name)
     }
-    while let Some(mut field) = stalled(stall, multipart.next_field())
-        .await?
-        .map_err(multipart_error)?
-    {
-        let part = field.name().unwrap_or("").to_string();
-        if part == "checkpoint" {
-            send!(Msg::CheckpointStart);
-            while let Some(chunk) = stalled(stall, field.chunk())
-                .await?
-                .map_err(multipart_error)?
-            {
-                app.metrics.add_uploaded_bytes(chunk.len() as u64);
-                send!(Msg::CheckpointData(chunk));
-            }
-            send!(Msg::CheckpointEnd);
-            continue;
-        }
-        let binary = field
-            .content_type()
-            .is_some_and(|t| t.starts_with("application/octet-stream"));
-        let mut buf = Vec::new();
-        while let Some(chunk) = stalled(stall, field.chunk())
-            .await?
-            .map_err(multipart_error)?
-        {
-            if buf.len() + chunk.len() > max_part {
-                return Err(ApiError::too_large(format!(
-                    "the `{part}` part is over {max_part} bytes"
-                )));
-            }
-            buf.extend_from_slice(&chunk);
-        }
-        send!(Msg::Part {
-            name: part,
-            binary,
-            bytes: Bytes::from(buf),
-        });
+    fn checkpoint_data(&mut self, data: &[u8]) -> Result<(), Error> {
+        EntryUpload::checkpoint_data(self, data)
     }
-    send!(Msg::Finish);
-    Ok(())
-}
-
-fn multipart_error(e: MultipartError) -> ApiError {
-    ApiError::unreadable_body(e.status(), "the multipart body", &e.body_text())
-}
-
-/// axum refuses a body that is not `multipart/form-data` with a boundary as a bare 400; the
-/// client sent the wrong kind of body (415), or a multipart one it cannot have meant (400).
-fn multipart_rejection(headers: &HeaderMap, e: MultipartRejection) -> ApiError {
-    let content_type = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    if content_type
-        .to_ascii_lowercase()
-        .starts_with("multipart/form-data")
-    {
-        ApiError::bad_request(format!(
-            "the multipart body could not be read: {}",
-            e.body_text()
-        ))
-    } else {
-        ApiError::unsupported_media_type(format!(
-            "an entry is uploaded as multipart/form-data with a boundary, not `{content_type}`"
-        ))
+    fn checkpoint_end(&mut self) -> Result<(), Error> {
+        EntryUpload::checkpoint_end(self)
+    }
+    fn file_start(&mut self, file_name: Option<String>) -> Result<(), Error> {
+        EntryUpload::file_start(self, file_name)
+    }
+    fn file_data(&mut self, data: &[u8]) -> Result<(), Error> {
+        EntryUpload::file_data(self, data)
+    }
+    fn file_end(&mut self) -> Result<(), Error> {
+        EntryUpload::file_end(self)
+    }
+    fn part(&mut self, name: &str, binary: bool, bytes: &[u8]) -> Result<(), Error> {
+        EntryUpload::part(self, name, binary, bytes)
+    }
+    fn finish(self) -> Result<Self::Done, Error> {
+        EntryUpload::finish(self)
     }
 }
 

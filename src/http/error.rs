@@ -124,6 +124,8 @@ impl From<Error> for ApiError {
             Error::CodebookNotFound(_) => (S::NOT_FOUND, "codebook_not_found"),
             Error::EntryNotFound { .. } => (S::NOT_FOUND, "entry_not_found"),
             Error::BaseNotFound(_) => (S::NOT_FOUND, "base_not_found"),
+            Error::FileNotFound(_) => (S::NOT_FOUND, "file_not_found"),
+            Error::NotArchivable(_) => (S::CONFLICT, "not_archivable"),
             Error::InvalidSafetensors(_) => (S::UNPROCESSABLE_ENTITY, "invalid_safetensors"),
             Error::SchemaMismatch(_) => (S::UNPROCESSABLE_ENTITY, "schema_mismatch"),
             Error::InvalidFingerprint(_) => (S::UNPROCESSABLE_ENTITY, "invalid_fingerprint"),

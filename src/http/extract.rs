@@ -31,6 +31,21 @@ pub struct EntryPath {
     pub seq: u64,
 }
 
+/// `/v1/codebooks/{name}/entries/{seq}/files/{file}`.
+#[derive(Deserialize)]
+pub struct EntryFilePath {
+    pub name: String,
+    pub seq: u64,
+    pub file: String,
+}
+
+/// `/v1/codebooks/{name}/base/files/{file}`.
+#[derive(Deserialize)]
+pub struct BaseFilePath {
+    pub name: String,
+    pub file: String,
+}
+
 impl From<PathRejection> for ApiError {
     fn from(e: PathRejection) -> ApiError {
         use axum::extract::path::ErrorKind;

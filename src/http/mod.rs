@@ -10,9 +10,11 @@ mod codebooks;
 mod entries;
 pub mod error;
 mod extract;
+mod files;
 mod health;
 mod merges;
 pub mod metrics;
+mod multipart;
 mod stream;
 mod ui;
 
@@ -94,6 +96,10 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("delete", "/v1/codebooks/{name}/entries/{seq}"),
     ("get", "/v1/codebooks/{name}/entries/{seq}/checkpoint"),
     ("get", "/v1/codebooks/{name}/entries/{seq}/fingerprint"),
+    ("get", "/v1/codebooks/{name}/entries/{seq}/files"),
+    ("get", "/v1/codebooks/{name}/entries/{seq}/files/{file}"),
+    ("get", "/v1/codebooks/{name}/base/files"),
+    ("get", "/v1/codebooks/{name}/base/files/{file}"),
     ("get", "/v1/codebooks/{name}/leverage"),
     ("post", "/v1/codebooks/{name}/select"),
     ("post", "/v1/codebooks/{name}/merge"),
@@ -158,6 +164,19 @@ pub fn router(state: AppState) -> Router {
         .route(
             "/codebooks/{name}/entries/{seq}/fingerprint",
             get(entries::get_fingerprint),
+        )
+        .route(
+            "/codebooks/{name}/entries/{seq}/files",
+            get(files::list_entry_files),
+        )
+        .route(
+            "/codebooks/{name}/entries/{seq}/files/{file}",
+            get(files::get_entry_file),
+        )
+        .route("/codebooks/{name}/base/files", get(files::list_base_files))
+        .route(
+            "/codebooks/{name}/base/files/{file}",
+            get(files::get_base_file),
         )
         .route("/codebooks/{name}/leverage", get(merges::get_leverage))
         .route("/codebooks/{name}/select", post(merges::select))

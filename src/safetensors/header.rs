@@ -53,6 +53,11 @@ pub struct TensorInfo {
 }
 
 impl TensorInfo {
+    /// Its name, dtype and shape, as `build_header` takes them.
+    pub fn layout(&self) -> (String, String, Vec<u64>) {
+        (self.name.clone(), self.dtype.clone(), self.shape.clone())
+    }
+
     /// Number of elements (1 for a scalar `[]`). Saturates at `u64::MAX`, which cannot happen for
     /// a `TensorInfo` from [`parse_header`] or `build_header`: they reject overflowing shapes.
     pub fn numel(&self) -> u64 {

@@ -640,28 +640,29 @@ async fn local_file_problems_are_usage_errors_found_before_anything_is_sent() {
     let s = Server::start(&tmp.path().join("data"));
     let d = tmp.path();
     cm(&s, d, 0, &["create", "c", "--fingerprint-dim", "2"]);
-    // A directory of shards, as `save_pretrained` writes them.
-    std::fs::create_dir(d.join("shards")).unwrap();
-    std::fs::write(
-        d.join("shards/model-00001-of-00001.safetensors"),
-        example_checkpoint(0),
-    )
-    .unwrap();
-    let is_dir = "shards is a directory; push takes one .safetensors file";
+    // A directory with no safetensors file in it (a checkpoint directory needs one).
+    std::fs::create_dir(d.join("notes")).unwrap();
+    std::fs::write(d.join("notes/config.json"), b"{}").unwrap();
+    let no_checkpoint = "notes holds no .safetensors file";
     let missing = "cannot read missing.safetensors: No such file or directory";
-    let out_dir = "shards is a directory; the output (-o) is a file path";
     let no_folder = "cannot create nowhere/m.safetensors.partial: No such file or directory";
-    let cases: [(&[&str], &str); 7] = [
-        (&["push", "c", "shards", "--fingerprint", "1,2"], is_dir),
-        (&["push", "c", "shards", "--base"], is_dir),
+    let bad_size = "--shard-size must be a size such as 5GB";
+    let cases: [(&[&str], &str); 6] = [
+        (
+            &["push", "c", "notes", "--fingerprint", "1,2"],
+            no_checkpoint,
+        ),
+        (&["push", "c", "notes", "--base"], no_checkpoint),
         (
             &["push", "c", "missing.safetensors", "--fingerprint", "1,2"],
             missing,
         ),
         (&["push", "c", "missing.safetensors", "--base"], missing),
-        (&["pull", "c", "1", "-o", "shards"], out_dir),
-        (&["merge", "c", "-o", "shards"], out_dir),
         (&["merge", "c", "-o", "nowhere/m.safetensors"], no_folder),
+        (
+            &["merge", "c", "-o", "m", "--shard-size", "5parsecs"],
+            bad_size,
+        ),
     ];
     for (args, message) in cases {
         let out = cm(&s, d, 2, args);
@@ -698,7 +699,7 @@ async fn local_file_problems_are_usage_errors_found_before_anything_is_sent() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     left.sort();
-    assert_eq!(left, ["data", "shards"], "no .partial file is left behind");
+    assert_eq!(left, ["data", "notes"], "no .partial file is left behind");
 }
 
 /// Every client subcommand's `--help` says, for each option that takes a value, what it is when

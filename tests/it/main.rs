@@ -35,6 +35,7 @@ mod replicas;
 mod safetensors_differential;
 mod safetensors_fixtures;
 mod safetensors_rejections;
+mod sharded;
 mod snapshots;
 mod task_vector_merges;
 mod trim_paths;

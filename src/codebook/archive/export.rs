@@ -8,8 +8,9 @@ use bytes::Bytes;
 
 use super::tar;
 use super::{Descriptor, EntryDescriptor, EntryPart, BASE, DESCRIPTOR, FORMAT, VERSION};
+use crate::codebook::chunks::Pins;
 use crate::codebook::download::CheckpointStream;
-use crate::codebook::records::{f32s_to_le, json, CodebookRecord, Schema};
+use crate::codebook::records::{f32s_to_le, json, CodebookRecord, Manifest, Schema};
 use crate::codebook::snapshot::{Entries, ScoreView, Snapshot};
 use crate::codebook::{Codebook, Error, Result, Service};
 
@@ -41,7 +42,7 @@ impl Service {
             Some(id) => {
                 let held = || cb.read().record.base == Some(id);
                 match self.pinned_manifest(id, held)? {
-                    Some((m, pins)) => Some(CheckpointStream::of(self, &m, pins)),
+                    Some((m, pins)) => Some(archivable(self, &m, pins, "the base")?),
                     None => return Ok(None),
                 }
             }
@@ -54,7 +55,10 @@ impl Service {
                 !newest.uncertain && newest.entries.get(seq).map(|e| e.manifest) == Some(id)
             };
             match self.pinned_manifest(id, held)? {
-                Some((m, pins)) => checkpoints.push(CheckpointStream::of(self, &m, pins)),
+                Some((m, pins)) => {
+                    let what = format!("entry {seq}");
+                    checkpoints.push(archivable(self, &m, pins, &what)?)
+                }
                 None => return Ok(None),
             }
         }
@@ -70,6 +74,22 @@ impl Service {
             checkpoints,
         }))
     }
+}
+
+/// The checkpoint member of a stored checkpoint (`what`), which must be one file.
+fn archivable(
+    svc: &Arc<Service>,
+    m: &Manifest,
+    pins: Pins,
+    what: &str,
+) -> Result<CheckpointStream> {
+    if m.files.is_some() {
+        return Err(Error::NotArchivable(format!(
+            "{what} is stored as several files (a checkpoint directory), which archives cannot \
+             hold yet; pull its files with GET .../files instead"
+        )));
+    }
+    CheckpointStream::of(svc, m, pins)
 }
 
 impl ArchiveStream {

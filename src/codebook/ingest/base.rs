@@ -1,42 +1,63 @@
 //! `PUT .../base`: the base checkpoint (the source model `ties` merges from), a raw
-//! safetensors body. A new base replaces an earlier one (whose references it releases in the
-//! same commit) and must match the schema, or fixes it.
+//! safetensors body, or a checkpoint directory's `checkpoint` and `file` parts (`files`). A
+//! new base replaces an earlier one (whose references it releases in the same commit) and
+//! must match the schema, or fixes it.
 
 use std::sync::Arc;
 
+use super::files::Received;
 use super::schema::check_or_fix;
-use super::{CheckpointIngest, ChunkSink};
+use super::ChunkSink;
 use crate::codebook::chunks::load_json_chunk;
 use crate::codebook::metadata::{release, Change};
 use crate::codebook::records::{json, Manifest};
 use crate::codebook::{Codebook, Result, Service};
 
-/// `PUT .../base`: a raw safetensors body. Replaces an earlier base; must match the schema.
+/// `PUT .../base`. Replaces an earlier base; must match the schema.
 pub struct BaseUpload {
     svc: Arc<Service>,
     cb: Arc<Codebook>,
-    ingest: CheckpointIngest,
+    /// The parts received (for a raw body: one unnamed checkpoint).
+    pub files: Received,
 }
 
 impl BaseUpload {
-    pub fn new(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
+    /// A base upload of parts (`files`).
+    pub fn parts(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
         let cb = svc.codebook_to_upload(name)?;
         let schema = cb.read().schema.clone();
         Ok(BaseUpload {
             svc: svc.clone(),
-            ingest: CheckpointIngest::new(svc.clone(), schema),
+            files: Received::new(svc.clone(), schema),
             cb,
         })
     }
 
+    /// A base upload of one raw safetensors body (`feed`).
+    pub fn new(svc: &Arc<Service>, name: &str) -> Result<BaseUpload> {
+        let mut up = BaseUpload::parts(svc, name)?;
+        up.files.checkpoint_start(None)?;
+        Ok(up)
+    }
+
     pub fn feed(&mut self, data: &[u8]) -> Result<()> {
-        self.ingest.feed(data)
+        self.files.checkpoint_data(data)
+    }
+
+    /// A small part: the base takes none.
+    pub fn part(&mut self, name: &str) -> Result<()> {
+        Err(crate::codebook::Error::InvalidUpload(format!(
+            "a base upload takes only `checkpoint` and `file` parts, not `{name}`"
+        )))
     }
 
     /// Returns whether this codebook had no base before, the base's size in bytes, and the
     /// bytes of chunks it stored for the first time.
-    pub fn finish(self) -> Result<(bool, u64, u64)> {
-        let (manifest, mut sink) = self.ingest.finish()?;
+    pub fn finish(mut self) -> Result<(bool, u64, u64)> {
+        if self.files.in_checkpoint() {
+            self.files.checkpoint_end()?;
+        }
+        let (manifest, mut sink) = self.files.finish()?;
         // Durable before the lock, as for an entry (`EntryUpload::finish`).
         sink.publish()?;
         let (svc, cb) = (&self.svc, &self.cb);

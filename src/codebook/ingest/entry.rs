@@ -9,9 +9,10 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
+use super::files::Received;
 use super::parts::{self, FingerprintPart, Parent};
 use super::schema::{check_or_fix, SchemaFix};
-use super::{CheckpointIngest, ChunkSink};
+use super::ChunkSink;
 use crate::codebook::chunks::{load_json_chunk, Freed};
 use crate::codebook::config::Eviction;
 use crate::codebook::metadata::{Added, Change, Metadata};
@@ -33,8 +34,7 @@ pub struct UploadResult {
 pub struct EntryUpload {
     svc: Arc<Service>,
     cb: Arc<Codebook>,
-    checkpoint: Option<CheckpointIngest>,
-    checkpoint_done: Option<(Manifest, ChunkSink)>,
+    files: Received,
     vector: Option<FingerprintPart>,
     metadata: Option<serde_json::Value>,
     parent: Option<Parent>,
@@ -55,11 +55,11 @@ struct NewEntry {
 impl EntryUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<EntryUpload> {
         let cb = svc.codebook_to_upload(name)?;
+        let schema = cb.read().schema.clone();
         Ok(EntryUpload {
             svc: svc.clone(),
+            files: Received::new(svc.clone(), schema),
             cb,
-            checkpoint: None,
-            checkpoint_done: None,
             vector: None,
             metadata: None,
             parent: None,
@@ -73,29 +73,30 @@ impl EntryUpload {
         ))
     }
 
-    pub fn checkpoint_start(&mut self) -> Result<()> {
-        if self.checkpoint.is_some() || self.checkpoint_done.is_some() {
-            return Err(self.dup("checkpoint"));
-        }
-        let schema = self.cb.read().schema.clone();
-        self.checkpoint = Some(CheckpointIngest::new(self.svc.clone(), schema));
-        Ok(())
+    /// A `checkpoint` part begins (one of several for a sharded checkpoint, each named).
+    pub fn checkpoint_start(&mut self, file_name: Option<String>) -> Result<()> {
+        self.files.checkpoint_start(file_name)
     }
 
     pub fn checkpoint_data(&mut self, data: &[u8]) -> Result<()> {
-        match &mut self.checkpoint {
-            Some(c) => c.feed(data),
-            None => Err(Error::Internal("checkpoint data before its start".into())),
-        }
+        self.files.checkpoint_data(data)
     }
 
     pub fn checkpoint_end(&mut self) -> Result<()> {
-        let c = self
-            .checkpoint
-            .take()
-            .ok_or_else(|| Error::Internal("checkpoint end before its start".into()))?;
-        self.checkpoint_done = Some(c.finish()?);
-        Ok(())
+        self.files.checkpoint_end()
+    }
+
+    /// A `file` part begins: a file of the checkpoint's directory (`files`).
+    pub fn file_start(&mut self, file_name: Option<String>) -> Result<()> {
+        self.files.file_start(file_name)
+    }
+
+    pub fn file_data(&mut self, data: &[u8]) -> Result<()> {
+        self.files.file_data(data)
+    }
+
+    pub fn file_end(&mut self) -> Result<()> {
+        self.files.file_end()
     }
 
     /// A small part (everything but the checkpoint), whole.
@@ -119,7 +120,7 @@ impl EntryUpload {
             "key" => self.key = Some(parts::key(bytes)?),
             other => {
                 return Err(Error::InvalidUpload(format!(
-                    "unknown part `{other}`; the parts are fingerprint or features, checkpoint, metadata, parent, key"
+                    "unknown part `{other}`; the parts are fingerprint or features, checkpoint, file, metadata, parent, key"
                 )))
             }
         }
@@ -129,12 +130,14 @@ impl EntryUpload {
     /// Checks the upload against the codebook and commits it: `(result, true)` for a new
     /// entry, `(result, false)` when an idempotency key's earlier upload answers it.
     pub fn finish(self) -> Result<(UploadResult, bool)> {
-        if self.checkpoint.is_some() {
-            return Err(Error::Internal("checkpoint part not ended".into()));
+        if self.parent.is_some() && self.files.is_directory() {
+            return Err(Error::InvalidUpload(
+                "a delta upload (`parent`) is one safetensors file; send a directory's files \
+                 without `parent`"
+                    .into(),
+            ));
         }
-        let (uploaded, mut sink) = self.checkpoint_done.ok_or_else(|| {
-            Error::InvalidUpload("the upload has no `checkpoint` part (a safetensors file)".into())
-        })?;
+        let (uploaded, mut sink) = self.files.finish()?;
         let vector = self.vector.ok_or_else(|| {
             Error::InvalidUpload(
                 "the upload has neither a `fingerprint` nor a `features` part".into(),
@@ -367,6 +370,7 @@ fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Resul
         header,
         header_bytes: (prefix.len() - 8) as u64,
         tensors: parts,
+        files: None,
     })
 }
 

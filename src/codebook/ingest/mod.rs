@@ -11,6 +11,7 @@ mod archive;
 mod base;
 mod checkpoint;
 mod entry;
+pub mod files;
 mod parts;
 mod schema;
 mod sink;

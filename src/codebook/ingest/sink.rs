@@ -139,6 +139,7 @@ impl ChunkSink {
             header,
             header_bytes: self.raw_header_bytes,
             tensors: std::mem::take(&mut self.tensors),
+            files: None,
         })
     }
 

@@ -84,7 +84,10 @@ impl Service {
     /// header is at most [`CARRIED_HEADER_BYTES`] and the metadata's text at most
     /// [`CARRIED_METADATA_BYTES`], else none, so that an upload with a huge header makes no
     /// merge re-read it nor pushes the merged header past its limit.
-    fn carried_metadata(&self, first: Option<&Manifest>) -> Result<BTreeMap<String, String>> {
+    pub(crate) fn carried_metadata(
+        &self,
+        first: Option<&Manifest>,
+    ) -> Result<BTreeMap<String, String>> {
         let Some(m) = first else {
             return Ok(BTreeMap::new());
         };
