@@ -3,19 +3,35 @@
     from codemerge_client import Client
     c = Client("http://127.0.0.1:7070")
     c.create_codebook("run-1", preset="paper", feature_dim=64, fingerprint_dim=32)
-    c.push("run-1", {"head.weight": w}, features=f)        # numpy arrays or a torch state_dict
+    c.push("run-1", {"head.weight": w}, features=f)        # numpy arrays, a state_dict or a module
     teacher = c.merged("run-1", k=5)                      # dict[str, np.ndarray]
+    c.merged_into("run-1", model, k=5)                    # straight into a torch module
 
-Depends on numpy, safetensors and requests; torch is used only when the caller passes torch
-tensors or asks for torch tensors back (``merged_state_dict``, ``checkpoint_state_dict``).
+Depends on numpy, safetensors and requests; torch (the ``torch`` extra) is used only when the
+caller passes torch tensors or a module, asks for torch tensors back (``merged_state_dict``,
+``checkpoint_state_dict``, ``merged_into``), or downloads a checkpoint holding a dtype numpy
+lacks (below).
+
+What comes back: ``merged``, ``checkpoint`` and ``base`` give numpy arrays when numpy holds
+every dtype of the file, and torch tensors (all of them, so one dict has one kind) when the
+file holds one that numpy lacks (BF16, F8_*) and torch is installed; without torch that is a
+ValueError before the tensors are read. The ``*_state_dict`` forms always give torch tensors.
+The dict forms put back the names a torch push left out as ties (``_torch``'s docs), as the
+same array; the ``*_bytes`` and ``*_to_file`` forms are the file as stored.
 
 Transfers:
 
 - Up: the checkpoint is serialised once (``safetensors.numpy.save`` / ``safetensors.torch.save``,
   the one copy safetensors needs; or a safetensors file on disk, which is streamed from the
   file) and sent as a multipart body that references those bytes without copying them again.
+- Up from torch: a state_dict or an ``nn.Module`` (its state_dict) with tied weights sends each
+  tied tensor once and records the ties in ``__metadata__`` (``_torch``'s docs say which name
+  is kept), as ``save_pretrained`` does; ``format: pt`` is recorded too.
 - Down: ``merged_to_file`` / ``checkpoint_to_file`` stream to disk with ``iter_content``; the
-  in-memory forms read the body once and hand it to safetensors. A body shorter than its
+  dict forms (``merged``, ``merged_state_dict``, ``merged_into``, ``checkpoint``, ``base``...)
+  parse the safetensors header from the first bytes, allocate each tensor and copy the body
+  into it as it arrives (``_stream``), so they hold the tensors plus one 1 MiB chunk, never the
+  body beside them; ``*_bytes`` read the body into one buffer. A body shorter than its
   Content-Length (the server cut a failing merge short) raises ``CodemergeError``.
 
 Retries: pushes always carry an idempotency ``key`` (a uuid4 unless given), so a push retried
@@ -45,12 +61,14 @@ import numpy as np
 import requests
 import safetensors.numpy as _stnp
 
+from . import _stream, _torch
+
 __all__ = ["Client", "CodemergeError", "MergedBytes", "load_numpy", "safetensors_metadata", "__version__"]
 __version__ = "0.1.0"
 
-#: A checkpoint as the client accepts it: a dict of numpy arrays, a torch state_dict, the bytes
-#: of a safetensors file, or the path of one.
-Tensors = Union[Mapping[str, Any], bytes, bytearray, memoryview, str, "os.PathLike[str]"]
+#: A checkpoint as the client accepts it: a dict of numpy arrays, a torch state_dict or
+#: ``nn.Module``, the bytes of a safetensors file, or the path of one.
+Tensors = Union[Mapping[str, Any], "torch.nn.Module", bytes, bytearray, memoryview, str, "os.PathLike[str]"]
 #: A fingerprint or feature vector: anything numpy turns into a 1-D float array.
 Vector = Union[np.ndarray, Sequence[float]]
 
@@ -88,7 +106,7 @@ class MergedBytes:
 
 
 def _is_torch_tensor(v: Any) -> bool:
-    return type(v).__module__.startswith("torch") and hasattr(v, "detach")
+    return _torch.is_tensor(v)
 
 
 #: What a push or put_base sends as the checkpoint: bytes, or a safetensors file opened for it.
@@ -125,20 +143,13 @@ def _serialize(tensors: Tensors) -> Union[bytes, memoryview]:
     """Bytes of a safetensors file for `tensors` (anything but a path)."""
     if isinstance(tensors, (bytes, bytearray, memoryview)):
         return memoryview(tensors)
+    if _torch.is_module(tensors):
+        tensors = tensors.state_dict()  # type: ignore[union-attr]
     if not isinstance(tensors, Mapping):
-        raise TypeError("tensors must be a dict of arrays, a torch state_dict, safetensors bytes or a path")
+        raise TypeError("tensors must be a dict of arrays, a torch state_dict or nn.Module, safetensors bytes or a path")
     if any(_is_torch_tensor(v) for v in tensors.values()):
-        # safetensors.torch keeps bfloat16 and the other torch-only dtypes exactly.
-        import torch  # noqa: F401  (present, since a torch tensor was passed)
-        import safetensors.torch as _stt
-
-        out = {}
-        for k, v in tensors.items():
-            if _is_torch_tensor(v):
-                out[k] = v.detach().cpu().contiguous()
-            else:
-                out[k] = torch.from_numpy(np.ascontiguousarray(v))
-        return _stt.save(out)
+        # safetensors.torch keeps bfloat16 and the other torch-only dtypes exactly; ties go once.
+        return _torch.serialize(tensors)
     return _stnp.save({k: np.ascontiguousarray(v) for k, v in tensors.items()})
 
 
@@ -266,10 +277,54 @@ def _read_all(resp: requests.Response) -> bytearray:
     return buf
 
 
-_NP_DTYPES = {
-    "F64": "<f8", "F32": "<f4", "F16": "<f2", "I64": "<i8", "I32": "<i4", "I16": "<i2", "I8": "i1",
-    "U64": "<u8", "U32": "<u4", "U16": "<u2", "U8": "u1", "BOOL": "?",
-}
+_NP_DTYPES = _stream.NP_DTYPES
+
+
+def _read_tensors(resp: requests.Response, want: str) -> Dict[str, Any]:
+    """The tensors of a streamed safetensors response, each allocated once and filled as the
+    bytes arrive (``_stream``), with the ties its metadata records put back. `want` is
+    ``"torch"`` or ``"auto"`` (numpy when it holds every dtype, else torch when installed)."""
+    got = 0
+
+    def chunks() -> Iterator[bytes]:
+        nonlocal got
+        try:
+            for chunk in resp.iter_content(chunk_size=1 << 20):
+                got += len(chunk)
+                yield chunk
+        except requests.RequestException as e:
+            raise _truncated(resp, got, e) from e
+
+    with resp:
+        try:
+            tensors, meta = _stream.read(chunks(), lambda entries: _allocator(entries, want))
+        except EOFError:
+            raise _truncated(resp, got) from None
+        except _stream.FormatError as e:
+            # A body cut short can look malformed (its header cut): a short body is the cause.
+            for chunk in chunks():
+                pass
+            if str(got) != resp.headers.get("Content-Length", str(got)):
+                raise _truncated(resp, got, e) from e
+            raise
+    _check_length(resp, got)
+    return _stream.restore_ties(tensors, meta)
+
+
+def _allocator(entries: List[tuple], want: str) -> _stream.Allocator:
+    if want == "torch":
+        return _torch.allocate
+    lacking = [(n, i["dtype"]) for n, i in entries if i["dtype"] not in _NP_DTYPES]
+    if not lacking:
+        return _stream.numpy_allocate
+    if _torch.available():
+        return _torch.allocate
+    name, dtype = lacking[0]
+    raise ValueError(
+        f"tensor `{name}` has dtype {dtype}, which numpy cannot hold; install torch "
+        "(pip install 'codemerge-client[torch]') to get torch tensors, or download the bytes "
+        "(merged_bytes, checkpoint_bytes, *_to_file)"
+    )
 
 
 def load_numpy(buf: Union[bytes, bytearray, memoryview]) -> Dict[str, np.ndarray]:
@@ -432,7 +487,8 @@ class Client:
     # -- base -----------------------------------------------------------------------------------
 
     def put_base(self, name: str, tensors: Tensors) -> Dict[str, Any]:
-        """Store or replace the base checkpoint (the source model; needed by ``ties``)."""
+        """Store or replace the base checkpoint (the source model; needed by ``ties``);
+        `tensors` as for ``push``."""
         with _checkpoint(tensors) as data:
             return self._json(
                 "PUT",
@@ -442,9 +498,10 @@ class Client:
                 headers={"Content-Type": "application/octet-stream"},
             )
 
-    def base(self, name: str) -> Dict[str, np.ndarray]:
-        """The base checkpoint as numpy arrays."""
-        return load_numpy(self._download("GET", self._cb(name, "base")))
+    def base(self, name: str) -> Dict[str, Any]:
+        """The base checkpoint: numpy arrays, or torch tensors when it holds a dtype numpy
+        lacks (the module's docs)."""
+        return self._download_tensors("GET", self._cb(name, "base"), "auto")
 
     # -- entries --------------------------------------------------------------------------------
 
@@ -463,8 +520,9 @@ class Client:
 
         Exactly one of `fingerprint` (``fingerprint_dim`` numbers) or `features`
         (``feature_dim`` numbers; the server projects them) is required; both are sent as
-        little-endian f32. `tensors` is a dict of numpy arrays, a torch state_dict, safetensors
-        bytes or the path of a safetensors file. With `parent` (a seq or ``"base"``), `tensors`
+        little-endian f32. `tensors` is a dict of numpy arrays, a torch state_dict or
+        ``nn.Module`` (tied tensors sent once, the ties in ``__metadata__``: the module's docs),
+        safetensors bytes or the path of a safetensors file. With `parent` (a seq or ``"base"``), `tensors`
         may hold only the changed tensors; the rest are inherited. `key` is the idempotency
         key (a uuid4 when not given): the push is retried with it on connection errors and 5xx
         answers, and the server answers a repeat with the first entry, so no retry duplicates
@@ -540,19 +598,19 @@ class Client:
             dtype=np.float32,
         )
 
-    def checkpoint(self, name: str, seq: int) -> Dict[str, np.ndarray]:
-        """An entry's checkpoint as numpy arrays."""
-        return load_numpy(self.checkpoint_bytes(name, seq))
+    def checkpoint(self, name: str, seq: int) -> Dict[str, Any]:
+        """An entry's checkpoint: numpy arrays, or torch tensors when it holds a dtype numpy
+        lacks (the module's docs)."""
+        return self._download_tensors("GET", self._cb(name, "entries", seq, "checkpoint"), "auto")
 
     def checkpoint_bytes(self, name: str, seq: int) -> bytearray:
         """An entry's checkpoint, the safetensors bytes as stored."""
         return self._download("GET", self._cb(name, "entries", seq, "checkpoint"))
 
     def checkpoint_state_dict(self, name: str, seq: int) -> Dict[str, Any]:
-        """An entry's checkpoint as torch tensors (needs torch; keeps bfloat16)."""
-        import safetensors.torch as _stt
-
-        return _stt.load(bytes(self.checkpoint_bytes(name, seq)))
+        """An entry's checkpoint as torch tensors (needs torch; keeps bfloat16), with the
+        names a push left out as ties put back."""
+        return self._download_tensors("GET", self._cb(name, "entries", seq, "checkpoint"), "torch")
 
     def checkpoint_to_file(self, name: str, seq: int, path: Union[str, "os.PathLike[str]"]) -> int:
         """Stream an entry's checkpoint to `path`; returns the bytes written."""
@@ -641,15 +699,30 @@ class Client:
         selected, weights, method = _selection_from_headers(resp)
         return MergedBytes(data, selected, weights, method)
 
-    def merged(self, name: str, **merge_request: Any) -> Dict[str, np.ndarray]:
-        """The merged checkpoint as numpy arrays (see ``merged_bytes`` for the fields)."""
-        return load_numpy(self.merged_bytes(name, **merge_request).data)
+    def merged(self, name: str, **merge_request: Any) -> Dict[str, Any]:
+        """The merged checkpoint as numpy arrays, or torch tensors when it holds a dtype numpy
+        lacks (the module's docs; see ``merged_bytes`` for the fields)."""
+        return self._merged_tensors(name, merge_request, "auto")
 
     def merged_state_dict(self, name: str, **merge_request: Any) -> Dict[str, Any]:
-        """The merged checkpoint as torch tensors (needs torch; keeps bfloat16)."""
-        import safetensors.torch as _stt
+        """The merged checkpoint as torch tensors (needs torch; keeps bfloat16), with the
+        names the inputs left out as ties put back; it costs the tensors and one 1 MiB chunk."""
+        return self._merged_tensors(name, merge_request, "torch")
 
-        return _stt.load(bytes(self.merged_bytes(name, **merge_request).data))
+    def merged_into(self, name: str, module: Any, strict: bool = True, **merge_request: Any) -> Any:
+        """Load a merge into the torch `module` (see ``merged_bytes`` for the fields); returns
+        what ``module.load_state_dict(..., strict=strict)`` returns.
+
+        The merge is read into tensors of its own (``merged_state_dict``) and then copied into
+        the module, so a download that fails leaves the module as it was; the peak is the
+        module plus the merge once. Names the module ties to a merged name (the same storage)
+        are filled in from it, as are those the file records as ties, so a tied module loads
+        with ``strict=True`` and keeps its ties: ``load_state_dict`` copies into the existing
+        parameters. Dtypes are converted by ``copy_`` (a BF16 merge into an F32 module)."""
+        if not _torch.is_module(module):
+            raise TypeError("merged_into takes a torch nn.Module; merged_state_dict gives the tensors")
+        state_dict = _torch.fill_module_ties(self.merged_state_dict(name, **merge_request), module)
+        return module.load_state_dict(state_dict, strict=strict)
 
     def merged_to_file(self, name: str, path: Union[str, "os.PathLike[str]"], **merge_request: Any) -> MergedBytes:
         """Stream the merged checkpoint to `path` without holding it in memory. Returns the
@@ -665,6 +738,12 @@ class Client:
 
     def _download(self, method: str, path: str, **kw: Any) -> bytearray:
         return _read_all(self._request(method, path, retry=True, stream=True, **kw))
+
+    def _download_tensors(self, method: str, path: str, want: str, **kw: Any) -> Dict[str, Any]:
+        return _read_tensors(self._request(method, path, retry=True, stream=True, **kw), want)
+
+    def _merged_tensors(self, name: str, merge_request: Mapping[str, Any], want: str) -> Dict[str, Any]:
+        return self._download_tensors("POST", self._cb(name, "merge"), want, json=_merge_body(merge_request))
 
     def _download_to_file(
         self,

@@ -7,8 +7,9 @@ Usage (from the repository root, after `cargo build` and `pip install -e clients
     python3 clients/python/tests/test_client.py [PATH_TO_CODEMERGE_BINARY]
 
 The binary defaults to $CODEMERGE_BIN, else target/debug/codemerge under the repository root.
-Every client call is exercised with numpy arrays; the torch path (state_dicts, bfloat16) runs
-only where `import torch` works and is skipped with a note otherwise. Values are checked against
+Every client call is exercised with numpy arrays; the torch side (state_dicts, modules, ties,
+bfloat16) is tests/test_torch.py's, run in a venv with torch. Here, without torch, a download
+holding BF16 is checked to raise ValueError before its tensors are read. Values are checked against
 references computed here in float64 from the rules (tests/e2e/e2e_test.py writes them out). The
 last line is `N passed, M failed`; the exit status is non-zero if any check failed. Runs in a
 few seconds.
@@ -17,6 +18,7 @@ few seconds.
 from __future__ import annotations
 
 import http.server
+import json
 import os
 import re
 import shutil
@@ -388,13 +390,8 @@ def run(url: str) -> None:
     check("no partial file left behind", not any(f.startswith("short.st") for f in os.listdir(os.path.dirname(path))))
     srv.shutdown()
 
-    print("== torch")
-    try:
-        import torch  # noqa: F401
-    except Exception:
-        print("  note: torch is not importable here; the torch path (state_dicts, bfloat16) is skipped")
-    else:
-        torch_checks(c)
+    print("== a dtype numpy lacks")
+    bf16_checks(c)
 
     print("== delete codebooks")
     for name in ("t-main", "t-ties", "t-delta"):
@@ -462,27 +459,35 @@ def local_file_errors(c: Client, url: str, tmp: str, ck, fpath: str) -> None:
     check("the files are left as they were", sorted(os.listdir(shards)) == ["model-00001-of-00001.safetensors"] and not os.path.exists(os.path.join(tmp, "nowhere")))
 
 
-def torch_checks(c: Client) -> None:
-    import torch
+def _bf16_file(bits: np.ndarray) -> bytes:
+    """A safetensors file of one BF16 tensor `h` with the given uint16 bit patterns, by hand."""
+    data = np.ascontiguousarray(bits, dtype="<u2").tobytes()
+    header = json.dumps({"h": {"dtype": "BF16", "shape": [len(bits)], "data_offsets": [0, len(data)]}}).encode()
+    return len(header).to_bytes(8, "little") + header + data
 
-    torch.manual_seed(0)
-    c.create_codebook("t-torch", fingerprint_dim=2)
-    sds = [
-        {"w": torch.randn(4, 3), "h": torch.randn(6).to(torch.bfloat16), "steps": torch.tensor([i], dtype=torch.int64)}
-        for i in range(2)
-    ]
-    for i, sd in enumerate(sds):
-        c.push("t-torch", sd, fingerprint=torch.tensor([float(i), 1.0]))
-    back = c.checkpoint_state_dict("t-torch", 1)
-    check("torch: bf16 round trip", back["h"].dtype == torch.bfloat16 and torch.equal(back["h"], sds[0]["h"]))
-    m = c.merged_state_dict("t-torch", strategy="explicit", seqs=[1, 2], weights=[0.25, 0.75], method="linear")
-    ref = 0.25 * sds[0]["w"].double() + 0.75 * sds[1]["w"].double()
-    check("torch: linear merge of an f32 tensor", torch.allclose(m["w"].double(), ref, atol=1e-6))
-    refh = (0.25 * sds[0]["h"].double() + 0.75 * sds[1]["h"].double()).to(torch.bfloat16)
-    diff = (m["h"].float() - refh.float()).abs().max().item()
-    check("torch: bf16 merge within one ulp", m["h"].dtype == torch.bfloat16 and diff <= refh.float().abs().max().item() * 2**-7, str(diff))
-    check("torch: int tensor copied from the first", torch.equal(m["steps"], sds[0]["steps"]))
-    c.delete_codebook("t-torch")
+
+def bf16_checks(c: Client) -> None:
+    """Without torch, checkpoint() and merged() of a BF16 file raise ValueError naming the way
+    out (the bytes forms still work); with torch they give torch tensors."""
+    bits = np.array([0x3F80, 0xC000, 0x3E80], np.uint16)  # 1.0, -2.0, 0.25
+    file = _bf16_file(bits)
+    c.create_codebook("t-bf16", fingerprint_dim=1)
+    c.push("t-bf16", file, fingerprint=[1.0])
+    check("the BF16 bytes come back as pushed", bytes(c.checkpoint_bytes("t-bf16", 1)) == file)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        for label, fn in (("checkpoint()", lambda: c.checkpoint("t-bf16", 1)), ("merged()", lambda: c.merged("t-bf16", k=1))):
+            try:
+                fn()
+                check(f"{label} of BF16 without torch: ValueError", False, "no exception")
+            except ValueError as e:
+                check(f"{label} of BF16 without torch: ValueError saying to install torch", "BF16" in str(e) and "install torch" in str(e), str(e))
+    else:
+        got = c.checkpoint("t-bf16", 1)["h"]
+        check("checkpoint() of BF16 with torch: a bfloat16 tensor", str(got.dtype) == "torch.bfloat16" and got.float().tolist() == [1.0, -2.0, 0.25])
+    check("the client still works after a refused download", c.entry("t-bf16", 1)["seq"] == 1)
+    c.delete_codebook("t-bf16")
 
 
 def main() -> int:
