@@ -2,12 +2,14 @@
 """The Python client's peak memory when it downloads a checkpoint or a merge as torch tensors.
 
     python3 bench/client_memory.py [--mib 400] [--bin target/debug/codemerge] [--client DIR ...]
+        [--call NAME ...]
 
 Needs torch (the venv of scripts/venv.sh's venv_torch) and a built binary. Starts a server,
 pushes two BF16 checkpoints of --mib MiB each (8 tensors), then, for each --client folder (the
 folder holding a `codemerge_client` package; default this checkout's clients/python; pass an
 older checkout's to compare), runs in a fresh subprocess each of
-`checkpoint_state_dict`, `merged_state_dict` (linear, two inputs) and `merged` and prints how
+`checkpoint_state_dict`, `merged_state_dict` (linear, two inputs), `merged` and `merged_into`
+(a module of the same tensors, allocated and resident before the call) and prints how
 much its peak resident memory rose over the resident memory just before the call
 (/proc/self/status VmHWM after the call minus VmRSS before: what the call held at its peak,
 torch's allocations included, which tracemalloc does not see), as a multiple of the
@@ -24,6 +26,8 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
+CALLS = ("checkpoint_state_dict", "merged_state_dict", "merged", "merged_into")
+
 CHILD = r"""
 import os, sys
 sys.path.insert(0, sys.argv[1])
@@ -37,8 +41,17 @@ def status(key):
 
 c = Client(sys.argv[2], timeout=600)
 call = sys.argv[3]
+if call == "merged_into":  # a module of the checkpoint's names, its memory touched (resident)
+    module = torch.nn.Module()
+    for j in range(8):
+        layer = torch.nn.Module()
+        layer.weight = torch.nn.Parameter(torch.zeros(int(sys.argv[4]), dtype=torch.bfloat16), requires_grad=False)
+        module.add_module(f"layer{j}", layer)
 rss0 = status("VmRSS")
-if call == "checkpoint_state_dict":
+if call == "merged_into":
+    c.merged_into("mem", module, strategy="explicit", seqs=[1, 2], weights=[0.5, 0.5], method="linear")
+    out = module.state_dict()
+elif call == "checkpoint_state_dict":
     out = c.checkpoint_state_dict("mem", 1)
 elif call == "merged_state_dict":
     out = c.merged_state_dict("mem", strategy="explicit", seqs=[1, 2], weights=[0.5, 0.5], method="linear")
@@ -55,6 +68,7 @@ def main() -> int:
     ap.add_argument("--mib", type=int, default=400)
     ap.add_argument("--bin", default=os.path.join(os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target")), "debug", "codemerge"))
     ap.add_argument("--client", action="append", help="a folder holding a codemerge_client package")
+    ap.add_argument("--call", action="append", choices=CALLS, help="the calls to measure (default: all)")
     args = ap.parse_args()
     clients = args.client or [os.path.join(ROOT, "clients", "python")]
 
@@ -77,9 +91,12 @@ def main() -> int:
         model_bytes = args.mib << 20
         print(f"model: {model_bytes / (1 << 20):.0f} MiB BF16 (8 tensors); peak RSS rise of the call / model size")
         for client in clients:
-            for call in ("checkpoint_state_dict", "merged_state_dict", "merged"):
+            for call in args.call or CALLS:
                 out = subprocess.run(
-                    [sys.executable, "-c", CHILD, client, server.url, call], capture_output=True, text=True, check=False
+                    [sys.executable, "-c", CHILD, client, server.url, call, str(per_tensor)],
+                    capture_output=True,
+                    text=True,
+                    check=False,
                 )
                 if out.returncode != 0:
                     print(f"  {client} {call}: failed: {out.stderr.strip().splitlines()[-1:]}")
