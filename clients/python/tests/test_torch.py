@@ -264,7 +264,69 @@ def shared_view_checks(c: Client) -> None:
     c.delete_codebook("t-views")
 
 
-def run(url: str) -> None:
+def codemerge_cli(binary: str, url: str, *args: str) -> str:
+    """Runs `codemerge ARGS` against `url`; its stdout (a failure is a failed check)."""
+    import subprocess
+
+    env = dict(os.environ, CODEMERGE_URL=url, NO_PROXY="*")
+    env.pop("CODEMERGE_TOKEN", None)
+    out = subprocess.run([binary, *args], env=env, capture_output=True, text=True)
+    check(f"codemerge {' '.join(args[:2])} ... exits 0", out.returncode == 0, out.stderr[-500:])
+    return out.stdout
+
+
+def same_files(a: str, b: str, names) -> bool:
+    def read(d, n):
+        with open(os.path.join(d, n), "rb") as f:
+            return f.read()
+
+    return all(read(a, n) == read(b, n) for n in names)
+
+
+def sharded_checks(c: Client, tmp: str, binary: str) -> None:
+    """save_pretrained directories with small shards (a BF16 GPT-2 with tied embeddings) go up
+    with the CLI as one entry each, come back file for file, and a merge written as a sharded
+    directory loads with from_pretrained and runs with the reference weights."""
+    import transformers
+
+    models = [tiny_gpt2(s) for s in (21, 22, 23)]
+    sds = [{k: v.clone() for k, v in m.state_dict().items()} for m in models]
+    dirs = []
+    for i, m in enumerate(models):
+        d = os.path.join(tmp, f"hf-{i}")
+        m.save_pretrained(d, max_shard_size="20KB")
+        dirs.append(d)
+    files = sorted(os.listdir(dirs[0]))
+    shards = [f for f in files if f.endswith(".safetensors")]
+    check("save_pretrained wrote several shards and an index", len(shards) > 1 and "model.safetensors.index.json" in files, str(files))
+    c.create_codebook("t-hf", fingerprint_dim=4)
+    for i, d in enumerate(dirs):
+        fp = ",".join("1" if j == i else "0" for j in range(4))
+        codemerge_cli(binary, c.url, "push", "t-hf", d, "--fingerprint", fp)
+    pulled = os.path.join(tmp, "pulled")
+    codemerge_cli(binary, c.url, "pull", "t-hf", "2", "-o", pulled + "/")
+    check("pull gives back every file of the directory byte for byte", sorted(os.listdir(pulled)) == files and same_files(pulled, dirs[1], files), str(sorted(os.listdir(pulled))))
+
+    w = [0.5, 0.3, 0.2]
+    merged = os.path.join(tmp, "merged")
+    codemerge_cli(binary, c.url, "merge", "t-hf", "--strategy", "explicit", "--seqs", "1,2,3", "--weights", "0.5,0.3,0.2", "--method", "linear", "-o", merged, "--shard-size", "20KB")
+    out_files = sorted(os.listdir(merged))
+    check("the merged directory: shards, an index, the first entry's config", "model.safetensors.index.json" in out_files and sum(f.endswith(".safetensors") for f in out_files) > 1 and "config.json" in out_files, str(out_files))
+    check("its config is the first entry's, byte for byte", same_files(merged, dirs[0], ["config.json"]))
+    loaded = transformers.GPT2LMHeadModel.from_pretrained(merged, torch_dtype=torch.bfloat16).eval()
+    got = loaded.state_dict()
+    bad = [k for k in sds[0] if not same_bits(got[k], linear_ref(sds, w, k))]
+    check("from_pretrained of the merged shards: every tensor = the float64 reference rounded to BF16", not bad, str(bad[:5]))
+    check("from_pretrained ties lm_head to the embeddings again", loaded.lm_head.weight.data_ptr() == loaded.transformer.wte.weight.data_ptr())
+    ref_model = tiny_gpt2(98)
+    ref_model.load_state_dict({k: linear_ref(sds, w, k) for k in sds[0]})
+    ids = torch.tensor([[1, 5, 9, 2, 7]])
+    with torch.no_grad():
+        check("the loaded merge runs with the reference's logits", torch.equal(loaded(ids).logits, ref_model(ids).logits))
+    c.delete_codebook("t-hf")
+
+
+def run(url: str, binary: str) -> None:
     c = Client(url, timeout=60)
     tmp = tempfile.mkdtemp(prefix="cm-torch-")
     print("== torch dtypes")
@@ -275,6 +337,8 @@ def run(url: str) -> None:
     gpt2_checks(c, tmp)
     print("== tensors sharing memory")
     shared_view_checks(c)
+    print("== save_pretrained directories with shards, through the CLI")
+    sharded_checks(c, tmp, binary)
 
 
 def main() -> int:
@@ -286,7 +350,7 @@ def main() -> int:
     t0 = time.time()
     server = tc.Server(binary)
     try:
-        run(server.url)
+        run(server.url, binary)
     except Exception:  # noqa: BLE001
         traceback.print_exc()
         check("the test ran to its end", False)
