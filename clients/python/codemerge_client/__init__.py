@@ -38,10 +38,14 @@ Retries: pushes always carry an idempotency ``key`` (a uuid4 unless given), so a
 after a connection error or a 5xx answer returns the first entry (200) instead of making a
 second one. Reads, selections and merges, which change nothing, are retried the same way.
 
+Checkpoint directories (``save_pretrained``'s: shards, index, config, tokenizer files) are
+one entry: ``push`` and ``put_base`` take the directory's path, ``files`` and ``pull_files``
+give its files back, ``merged_to_dir`` writes a merge as such a directory (``_dirs``).
+
 Local files are a local matter: a checkpoint path is looked at and opened, and a download's
-temporary file created, before the first request. A path that is missing, unreadable or a
-directory raises ``OSError`` (``FileNotFoundError``, ``PermissionError``, ``IsADirectoryError``)
-at once, and a file that fails or shrinks while it is being sent raises ``OSError`` too: never
+temporary file created, before the first request. A path that is missing, unreadable, or a
+directory with no safetensors file raises ``OSError`` (``FileNotFoundError``,
+``PermissionError``, ``IsADirectoryError`` for a download into a directory) at once, and a file that fails or shrinks while it is being sent raises ``OSError`` too: never
 retried, never a ``CodemergeError``.
 """
 
@@ -61,7 +65,7 @@ import numpy as np
 import requests
 import safetensors.numpy as _stnp
 
-from . import _stream, _torch
+from . import _dirs, _stream, _torch
 
 __all__ = ["Client", "CodemergeError", "MergedBytes", "load_numpy", "safetensors_metadata", "__version__"]
 __version__ = "0.1.0"
@@ -111,6 +115,22 @@ def _is_torch_tensor(v: Any) -> bool:
 
 #: What a push or put_base sends as the checkpoint: bytes, or a safetensors file opened for it.
 _Payload = Union[bytes, memoryview, BinaryIO]
+
+
+@contextlib.contextmanager
+def _checkpoint_parts(tensors: Tensors) -> Iterator[List[tuple]]:
+    """The multipart parts (name, content type, payload, file name) of a checkpoint: one
+    `checkpoint` part, or for a checkpoint directory (``save_pretrained``'s: shards, index,
+    config and tokenizer files) one part per file (``_dirs``), every file opened here."""
+    octet = "application/octet-stream"
+    if not _dirs.is_dir(tensors):
+        with _checkpoint(tensors) as data:
+            yield [("checkpoint", octet, data, "checkpoint.safetensors")]
+        return
+    with contextlib.ExitStack() as stack:
+        files = _dirs.dir_files(tensors)
+        opened = [stack.enter_context(_open_file(full, "a checkpoint directory holds files")) for _, _, full in files]
+        yield [(part, octet, f, name) for (part, name, _), f in zip(files, opened)]
 
 
 @contextlib.contextmanager
@@ -222,11 +242,12 @@ class _MultipartBody:
 
 
 def _multipart(parts: List[tuple]) -> tuple:
-    """(body segments, content type) for parts of (name, content type, payload)."""
+    """(body segments, content type) for parts of (name, content type, payload[, file name])."""
     boundary = "codemerge-" + uuid.uuid4().hex
     segs: List[_Payload] = []
-    for name, ctype, payload in parts:
-        filename = '; filename="checkpoint.safetensors"' if name == "checkpoint" else ""
+    for part in parts:
+        name, ctype, payload = part[:3]
+        filename = f'; filename="{part[3]}"' if len(part) > 3 else ""
         segs.append(
             (
                 f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"{filename}\r\n"
@@ -488,7 +509,14 @@ class Client:
 
     def put_base(self, name: str, tensors: Tensors) -> Dict[str, Any]:
         """Store or replace the base checkpoint (the source model; needed by ``ties``);
-        `tensors` as for ``push``."""
+        `tensors` as for ``push``, a checkpoint directory included."""
+        if _dirs.is_dir(tensors):
+            with _checkpoint_parts(tensors) as parts:
+                segs, ctype = _multipart(parts)
+                return self._json(
+                    "PUT", self._cb(name, "base"), retry=True,
+                    body_factory=lambda: _MultipartBody(segs), headers={"Content-Type": ctype},
+                )
         with _checkpoint(tensors) as data:
             return self._json(
                 "PUT",
@@ -522,7 +550,9 @@ class Client:
         (``feature_dim`` numbers; the server projects them) is required; both are sent as
         little-endian f32. `tensors` is a dict of numpy arrays, a torch state_dict or
         ``nn.Module`` (tied tensors sent once, the ties in ``__metadata__``: the module's docs),
-        safetensors bytes or the path of a safetensors file. With `parent` (a seq or ``"base"``), `tensors`
+        safetensors bytes, the path of a safetensors file, or the path of a checkpoint directory
+        as ``save_pretrained`` writes it (its shards, index, config and tokenizer files: one
+        entry, given back by ``pull_files``). With `parent` (a seq or ``"base"``), `tensors`
         may hold only the changed tensors; the rest are inherited. `key` is the idempotency
         key (a uuid4 when not given): the push is retried with it on connection errors and 5xx
         answers, and the server answers a repeat with the first entry, so no retry duplicates
@@ -541,8 +571,8 @@ class Client:
         if parent is not None:
             parts.append(("parent", "text/plain", str(parent).encode()))
         parts.append(("key", "text/plain", key.encode()))
-        with _checkpoint(tensors) as data:
-            segs, ctype = _multipart(parts + [("checkpoint", "application/octet-stream", data)])
+        with _checkpoint_parts(tensors) as checkpoint:
+            segs, ctype = _multipart(parts + checkpoint)
             return self._json(
                 "POST",
                 self._cb(name, "entries"),
@@ -615,6 +645,51 @@ class Client:
     def checkpoint_to_file(self, name: str, seq: int, path: Union[str, "os.PathLike[str]"]) -> int:
         """Stream an entry's checkpoint to `path`; returns the bytes written."""
         return self._download_to_file("GET", self._cb(name, "entries", seq, "checkpoint"), path)
+
+    def files(self, name: str, seq: Union[int, str]) -> List[Dict[str, Any]]:
+        """The files entry `seq` (or ``"base"``) was pushed as: ``[{name, bytes, kind}]``,
+        shards (``kind: safetensors``) first; one ``model.safetensors`` for a single file."""
+        return self._json("GET", self._stored(name, seq) + "/files", retry=True)["files"]
+
+    def pull_files(self, name: str, seq: Union[int, str], dest: Union[str, "os.PathLike[str]"]) -> int:
+        """Write every file entry `seq` (or ``"base"``) was pushed as into directory `dest`,
+        byte for byte; returns the bytes written."""
+        return self._pull_files(self._stored(name, seq), os.fspath(dest), lambda f: True)
+
+    def merged_to_dir(
+        self, name: str, dest: Union[str, "os.PathLike[str]"], shard_size: Union[int, str] = "5GB", **merge_request: Any
+    ) -> MergedBytes:
+        """Stream the merge into directory `dest` as ``save_pretrained`` writes a model: shards
+        of at most `shard_size` bytes of tensor data (``"5GB"``, ``"500MB"``, ``"2GiB"`` or
+        bytes; a larger tensor alone), an index when there are several, and the first selected
+        entry's side files (config, tokenizer; not its index), so ``from_pretrained(dest)``
+        loads it. Returns the selection (``data`` is empty)."""
+        dest = os.fspath(dest)
+        max_bytes = _dirs.parse_size(shard_size)
+        resp = self._request("POST", self._cb(name, "merge"), retry=True, stream=True, json=_merge_body(merge_request))
+        with resp:
+            try:
+                _dirs.write_sharded(resp.iter_content(chunk_size=1 << 20), dest, max_bytes)
+            except (requests.RequestException, _stream.FormatError) as e:
+                raise _truncated(resp, 0, e) from e
+        selected, weights, method = _selection_from_headers(resp)
+        if selected:
+            side = lambda f: f["kind"] == "file" and not f["name"].endswith(".index.json")  # noqa: E731
+            self._pull_files(self._stored(name, selected[0]), dest, side)
+        return MergedBytes(bytearray(), selected, weights, method)
+
+    def _stored(self, name: str, seq: Union[int, str]) -> str:
+        return self._cb(name, "base") if seq == "base" else self._cb(name, "entries", int(seq))
+
+    def _pull_files(self, stored: str, dest: str, keep: Any) -> int:
+        os.makedirs(dest, exist_ok=True)
+        n = 0
+        for f in self._json("GET", stored + "/files", retry=True)["files"]:
+            if keep(f):
+                if "/" in f["name"] or f["name"].startswith("."):
+                    raise CodemergeError(200, "bad_file_name", f"the server listed a file named {f['name']!r}")
+                n += self._download_to_file("GET", f"{stored}/files/{f['name']}", os.path.join(dest, f["name"]))
+        return n
 
     # -- archives -------------------------------------------------------------------------------
 

@@ -381,6 +381,9 @@ def run(url: str) -> None:
     print("== local file errors: raised at once, never retried, nothing sent")
     local_file_errors(c, url, os.path.dirname(path), ck, fpath)
 
+    print("== checkpoint directories: shards, index and side files as one entry")
+    directory_checks(c, tempfile.mkdtemp(prefix="cm-dirs-"))
+
     print("== a body cut short is an error")
     srv = http.server.HTTPServer(("127.0.0.1", 0), _ShortHandler)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
@@ -425,6 +428,45 @@ class _ShortHandler(http.server.BaseHTTPRequestHandler):
         pass
 
 
+def directory_checks(c: Client, tmp: str) -> None:
+    """A checkpoint directory (two shards, their index, a config) pushed as one entry, listed
+    and pulled file for file, and merged into shards that hold the float64 reference."""
+    c.create_codebook("t-dirs", fingerprint_dim=2)
+    names = ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"]
+    tensors = []
+    for i in range(2):
+        d = os.path.join(tmp, f"dir{i}")
+        os.mkdir(d)
+        t = {"a": np.arange(6, dtype=np.float32) * (i + 1), "b": np.full(3, 0.5 - i, np.float32), "c": np.linspace(-1, 1, 5).astype(np.float32) + i}
+        tensors.append(t)
+        stnp.save_file({"a": t["a"], "b": t["b"]}, os.path.join(d, names[0]), metadata={"format": "pt"})
+        stnp.save_file({"c": t["c"]}, os.path.join(d, names[1]), metadata={"format": "pt"})
+        with open(os.path.join(d, "model.safetensors.index.json"), "w") as f:
+            json.dump({"metadata": {"total_size": 56}, "weight_map": {"a": names[0], "b": names[0], "c": names[1]}}, f)
+        with open(os.path.join(d, "config.json"), "w") as f:
+            f.write('{"model": %d}' % i)
+        c.push("t-dirs", d, fingerprint=[1.0, float(i)])
+    listed = c.files("t-dirs", 1)
+    check("files(): the shards, then the other files, with their sizes", [f["name"] for f in listed] == names + ["config.json", "model.safetensors.index.json"] and listed[0]["kind"] == "safetensors" and listed[2]["kind"] == "file", str(listed))
+    out = os.path.join(tmp, "pulled")
+    n = c.pull_files("t-dirs", 2, out)
+    same = all(open(os.path.join(out, f["name"]), "rb").read() == open(os.path.join(tmp, "dir1", f["name"]), "rb").read() for f in listed)
+    check("pull_files gives back every file byte for byte", same and n == sum(f["bytes"] for f in listed), f"{n} bytes")
+    merged = os.path.join(tmp, "merged-dir")
+    m = c.merged_to_dir("t-dirs", merged, shard_size=30, strategy="explicit", seqs=[1, 2], weights=[0.25, 0.75], method="linear")
+    files = sorted(os.listdir(merged))
+    index = json.load(open(os.path.join(merged, "model.safetensors.index.json")))
+    got = {}
+    for shard in set(index["weight_map"].values()):
+        got.update(stnp.load_file(os.path.join(merged, shard)))
+    want = {k: 0.25 * tensors[0][k].astype(np.float64) + 0.75 * tensors[1][k].astype(np.float64) for k in "abc"}
+    check("merged_to_dir: shards of at most 30 data bytes, indexed, the first entry's config", m.selected == [1, 2] and "config.json" in files and len(index["weight_map"]) == 3 and open(os.path.join(merged, "config.json")).read() == '{"model": 0}', str(files))
+    check("merged_to_dir: the shards hold the float64 reference", all(np.allclose(got[k], want[k], rtol=0, atol=1e-6) for k in "abc"))
+    c.put_base("t-dirs", os.path.join(tmp, "dir0"))
+    check("put_base of a directory: its files under base", [f["name"] for f in c.files("t-dirs", "base")] == [f["name"] for f in listed])
+    c.delete_codebook("t-dirs")
+
+
 def local_file_errors(c: Client, url: str, tmp: str, ck, fpath: str) -> None:
     """A checkpoint path that is a directory or missing, and a download into a directory or a
     missing folder, raise OSError before any request; a file that shrinks while it is sent
@@ -432,12 +474,16 @@ def local_file_errors(c: Client, url: str, tmp: str, ck, fpath: str) -> None:
     shards = os.path.join(tmp, "shards")
     os.mkdir(shards)
     stnp.save_file(ck, os.path.join(shards, "model-00001-of-00001.safetensors"))
+    notes = os.path.join(tmp, "notes")
+    os.mkdir(notes)
+    with open(os.path.join(notes, "config.json"), "w") as f:
+        f.write("{}")
     missing = os.path.join(tmp, "missing.safetensors")
     n0 = c.codebook("t-delta")["stats"]["entries"]
-    is_dir = "Is a directory; push and put_base take one .safetensors file"
+    no_checkpoint = "the directory holds no .safetensors file"
     lc, sent = counted_client(url)
-    raises_local("push(a directory): IsADirectoryError", lambda: lc.push("t-delta", shards, features=np.ones(50)), sent, IsADirectoryError, is_dir)
-    raises_local("put_base(a directory): IsADirectoryError", lambda: lc.put_base("t-delta", shards), sent, IsADirectoryError, is_dir)
+    raises_local("push(a directory without a checkpoint): OSError", lambda: lc.push("t-delta", notes, features=np.ones(50)), sent, OSError, no_checkpoint)
+    raises_local("put_base(a directory without a checkpoint): OSError", lambda: lc.put_base("t-delta", notes), sent, OSError, no_checkpoint)
     raises_local("push(a missing file): FileNotFoundError", lambda: lc.push("t-delta", missing, features=np.ones(50)), sent, FileNotFoundError, "missing.safetensors")
     raises_local("merged_to_file(a directory)", lambda: lc.merged_to_file("t-delta", shards, k=1), sent, IsADirectoryError, "Is a directory")
     raises_local("merged_to_file(a missing folder)", lambda: lc.merged_to_file("t-delta", os.path.join(tmp, "nowhere", "m.st"), k=1), sent, FileNotFoundError, "nowhere")
