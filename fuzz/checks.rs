@@ -212,9 +212,11 @@ impl UploadFixture {
         base.finish().expect("the base");
         let mut up = EntryUpload::new(&svc, "fz").unwrap();
         up.part("fingerprint", false, b"[1, 0, 2]").unwrap();
-        up.checkpoint_start(None).unwrap();
-        up.checkpoint_data(&checkpoint([1.0, -1.0, 2.0])).unwrap();
-        up.checkpoint_end().unwrap();
+        up.files.checkpoint_start(None).unwrap();
+        up.files
+            .checkpoint_data(&checkpoint([1.0, -1.0, 2.0]))
+            .unwrap();
+        up.files.checkpoint_end().unwrap();
         up.finish().expect("entry 1");
         UploadFixture {
             _dir: dir,
@@ -275,11 +277,11 @@ impl UploadFixture {
             let bytes = &input[4..(4 + len).min(input.len())];
             input = &input[4 + bytes.len()..];
             if name == "checkpoint" {
-                up.checkpoint_start(None)?;
+                up.files.checkpoint_start(None)?;
                 for piece in bytes.chunks(usize::from(flags >> 1) + 1) {
-                    up.checkpoint_data(piece)?;
+                    up.files.checkpoint_data(piece)?;
                 }
-                up.checkpoint_end()?;
+                up.files.checkpoint_end()?;
             } else {
                 up.part(name, flags & 1 == 1, bytes)?;
             }

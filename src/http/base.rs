@@ -12,6 +12,7 @@ use super::extract::{CodebookPath, Path};
 use super::multipart::{multipart_rejection, multipart_upload, Parts};
 use super::stream::{raw_upload, safetensors_response, RawUpload};
 use super::{call, ApiError, AppState};
+use crate::codebook::ingest::files::Received;
 use crate::codebook::ingest::BaseUpload;
 use crate::codebook::Error;
 
@@ -46,23 +47,8 @@ pub async fn put_base(
 
 impl Parts for BaseUpload {
     type Done = (bool, u64, u64);
-    fn checkpoint_start(&mut self, file_name: Option<String>) -> Result<(), Error> {
-        self.files.checkpoint_start(file_name)
-    }
-    fn checkpoint_data(&mut self, data: &[u8]) -> Result<(), Error> {
-        self.files.checkpoint_data(data)
-    }
-    fn checkpoint_end(&mut self) -> Result<(), Error> {
-        self.files.checkpoint_end()
-    }
-    fn file_start(&mut self, file_name: Option<String>) -> Result<(), Error> {
-        self.files.file_start(file_name)
-    }
-    fn file_data(&mut self, data: &[u8]) -> Result<(), Error> {
-        self.files.file_data(data)
-    }
-    fn file_end(&mut self) -> Result<(), Error> {
-        self.files.file_end()
+    fn files(&mut self) -> &mut Received {
+        &mut self.files
     }
     fn part(&mut self, name: &str, _binary: bool, _bytes: &[u8]) -> Result<(), Error> {
         BaseUpload::part(self, name)

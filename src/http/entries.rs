@@ -13,6 +13,7 @@ use super::extract::{de, CodebookPath, EntryPath, JsonBody, JsonCode, Path, Quer
 use super::multipart::{multipart_rejection, multipart_upload, Parts};
 use super::stream::safetensors_response;
 use super::{call, ApiError, AppState};
+use crate::codebook::ingest::files::Received;
 use crate::codebook::ingest::{EntryUpload, UploadResult};
 use crate::codebook::Error;
 
@@ -35,23 +36,8 @@ pub async fn create_entry(
 
 impl Parts for EntryUpload {
     type Done = (UploadResult, bool);
-    fn checkpoint_start(&mut self, file_name: Option<String>) -> Result<(), Error> {
-        EntryUpload::checkpoint_start(self, file_name)
-    }
-    fn checkpoint_data(&mut self, data: &[u8]) -> Result<(), Error> {
-        EntryUpload::checkpoint_data(self, data)
-    }
-    fn checkpoint_end(&mut self) -> Result<(), Error> {
-        EntryUpload::checkpoint_end(self)
-    }
-    fn file_start(&mut self, file_name: Option<String>) -> Result<(), Error> {
-        EntryUpload::file_start(self, file_name)
-    }
-    fn file_data(&mut self, data: &[u8]) -> Result<(), Error> {
-        EntryUpload::file_data(self, data)
-    }
-    fn file_end(&mut self) -> Result<(), Error> {
-        EntryUpload::file_end(self)
+    fn files(&mut self) -> &mut Received {
+        &mut self.files
     }
     fn part(&mut self, name: &str, binary: bool, bytes: &[u8]) -> Result<(), Error> {
         EntryUpload::part(self, name, binary, bytes)

@@ -4,8 +4,10 @@
 //! small and read whole (at most the JSON body limit).
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::body::Bytes;
+use axum::extract::multipart::Field;
 use axum::extract::multipart::{MultipartError, MultipartRejection};
 use axum::extract::Multipart;
 use axum::http::{header, HeaderMap};
@@ -13,6 +15,7 @@ use tokio::sync::mpsc::{Receiver, Sender};
 
 use super::stream::{stalled, upload};
 use super::{ApiError, AppState};
+use crate::codebook::ingest::files::Received;
 use crate::codebook::{Error, Service};
 
 /// What the body reader hands the upload's worker, in the order the parts arrive.
@@ -33,15 +36,10 @@ enum Msg {
     Finish,
 }
 
-/// An upload that takes multipart parts.
+/// An upload that takes multipart parts: its checkpoint and file parts go to `files`.
 pub trait Parts: Sized {
     type Done: Send + 'static;
-    fn checkpoint_start(&mut self, file_name: Option<String>) -> Result<(), Error>;
-    fn checkpoint_data(&mut self, data: &[u8]) -> Result<(), Error>;
-    fn checkpoint_end(&mut self) -> Result<(), Error>;
-    fn file_start(&mut self, file_name: Option<String>) -> Result<(), Error>;
-    fn file_data(&mut self, data: &[u8]) -> Result<(), Error>;
-    fn file_end(&mut self) -> Result<(), Error>;
+    fn files(&mut self) -> &mut Received;
     /// A small part, whole.
     fn part(&mut self, name: &str, binary: bool, bytes: &[u8]) -> Result<(), Error>;
     fn finish(self) -> Result<Self::Done, Error>;
@@ -62,12 +60,12 @@ where
         let mut up = start(svc)?;
         while let Some(msg) = rx.blocking_recv() {
             match msg {
-                Msg::CheckpointStart(f) => up.checkpoint_start(f)?,
-                Msg::CheckpointData(b) => up.checkpoint_data(&b)?,
-                Msg::CheckpointEnd => up.checkpoint_end()?,
-                Msg::FileStart(f) => up.file_start(f)?,
-                Msg::FileData(b) => up.file_data(&b)?,
-                Msg::FileEnd => up.file_end()?,
+                Msg::CheckpointStart(f) => up.files().checkpoint_start(f)?,
+                Msg::CheckpointData(b) => up.files().checkpoint_data(&b)?,
+                Msg::CheckpointEnd => up.files().checkpoint_end()?,
+                Msg::FileStart(f) => up.files().file_start(f)?,
+                Msg::FileData(b) => up.files().file_data(&b)?,
+                Msg::FileEnd => up.files().file_end()?,
                 Msg::Part {
                     name,
                     binary,
@@ -89,15 +87,24 @@ async fn read_parts(
 ) -> Result<(), ApiError> {
     let stall = app.stall();
     let max_part = app.limits.max_json_bytes;
-    // A failed send means the worker stopped: its own error is the answer.
+    // A failed send means the worker stopped: its own error is the answer, which the client
+    // reads best once it has sent its body (see `drain`).
+    let mut left = DRAIN_BYTES;
     macro_rules! send {
         ($msg:expr) => {
             if tx.send($msg).await.is_err() {
+                drain(stall, multipart, left).await;
                 return Ok(());
             }
         };
+        ($msg:expr, $field:expr, $parts:lifetime) => {
+            if tx.send($msg).await.is_err() {
+                left = drain_field(stall, &mut $field, left).await;
+                break $parts;
+            }
+        };
     }
-    while let Some(mut field) = stalled(stall, multipart.next_field())
+    'parts: while let Some(mut field) = stalled(stall, multipart.next_field())
         .await?
         .map_err(multipart_error)?
     {
@@ -105,21 +112,29 @@ async fn read_parts(
         if part == "checkpoint" || part == "file" {
             let file_name = field.file_name().map(str::to_string);
             let checkpoint = part == "checkpoint";
-            send!(if checkpoint {
-                Msg::CheckpointStart(file_name)
-            } else {
-                Msg::FileStart(file_name)
-            });
+            send!(
+                if checkpoint {
+                    Msg::CheckpointStart(file_name)
+                } else {
+                    Msg::FileStart(file_name)
+                },
+                field,
+                'parts
+            );
             while let Some(chunk) = stalled(stall, field.chunk())
                 .await?
                 .map_err(multipart_error)?
             {
                 app.metrics.add_uploaded_bytes(chunk.len() as u64);
-                send!(if checkpoint {
-                    Msg::CheckpointData(chunk)
-                } else {
-                    Msg::FileData(chunk)
-                });
+                send!(
+                    if checkpoint {
+                        Msg::CheckpointData(chunk)
+                    } else {
+                        Msg::FileData(chunk)
+                    },
+                    field,
+                    'parts
+                );
             }
             send!(if checkpoint {
                 Msg::CheckpointEnd
@@ -149,8 +164,38 @@ async fn read_parts(
             bytes: Bytes::from(buf),
         });
     }
-    send!(Msg::Finish);
+    if !tx.is_closed() {
+        send!(Msg::Finish);
+        return Ok(());
+    }
+    drain(stall, multipart, left).await;
     Ok(())
+}
+
+/// Bytes of a refused upload's body read and dropped before the answer goes out.
+const DRAIN_BYTES: usize = 16 << 20;
+
+/// Reads what is left of a refused upload's body, up to [`DRAIN_BYTES`]: a server that
+/// answers and closes while the client is still sending resets the connection, and the client
+/// may then never read the answer. A longer rest is left unread (the connection closes).
+async fn drain(stall: Duration, mut multipart: Multipart, mut left: usize) {
+    while let Ok(Ok(Some(mut field))) = stalled(stall, multipart.next_field()).await {
+        left = drain_field(stall, &mut field, left).await;
+        if left == 0 {
+            return;
+        }
+    }
+}
+
+/// Reads and drops the rest of `field`, up to `left` bytes; what is left of `left`.
+async fn drain_field(stall: Duration, field: &mut Field<'_>, mut left: usize) -> usize {
+    while let Ok(Ok(Some(chunk))) = stalled(stall, field.chunk()).await {
+        match left.checked_sub(chunk.len()) {
+            Some(l) => left = l,
+            None => return 0,
+        }
+    }
+    left
 }
 
 fn multipart_error(e: MultipartError) -> ApiError {

@@ -51,9 +51,9 @@ fn a_dropped_codebook_is_rebuilt_with_the_same_scores_and_memory_stays_in_budget
                 serde_json::to_string(&z).unwrap().as_bytes(),
             )
             .unwrap();
-            up.checkpoint_start(None).unwrap();
-            up.checkpoint_data(&checkpoint(i as f32)).unwrap();
-            up.checkpoint_end().unwrap();
+            up.files.checkpoint_start(None).unwrap();
+            up.files.checkpoint_data(&checkpoint(i as f32)).unwrap();
+            up.files.checkpoint_end().unwrap();
             up.finish().unwrap();
         }
     }

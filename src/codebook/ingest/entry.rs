@@ -34,7 +34,8 @@ pub struct UploadResult {
 pub struct EntryUpload {
     svc: Arc<Service>,
     cb: Arc<Codebook>,
-    files: Received,
+    /// The checkpoint and file parts (`files`).
+    pub files: Received,
     vector: Option<FingerprintPart>,
     metadata: Option<serde_json::Value>,
     parent: Option<Parent>,
@@ -71,32 +72,6 @@ impl EntryUpload {
         Error::InvalidUpload(format!(
             "the `{part}` part appears twice; send each part once"
         ))
-    }
-
-    /// A `checkpoint` part begins (one of several for a sharded checkpoint, each named).
-    pub fn checkpoint_start(&mut self, file_name: Option<String>) -> Result<()> {
-        self.files.checkpoint_start(file_name)
-    }
-
-    pub fn checkpoint_data(&mut self, data: &[u8]) -> Result<()> {
-        self.files.checkpoint_data(data)
-    }
-
-    pub fn checkpoint_end(&mut self) -> Result<()> {
-        self.files.checkpoint_end()
-    }
-
-    /// A `file` part begins: a file of the checkpoint's directory (`files`).
-    pub fn file_start(&mut self, file_name: Option<String>) -> Result<()> {
-        self.files.file_start(file_name)
-    }
-
-    pub fn file_data(&mut self, data: &[u8]) -> Result<()> {
-        self.files.file_data(data)
-    }
-
-    pub fn file_end(&mut self) -> Result<()> {
-        self.files.file_end()
     }
 
     /// A small part (everything but the checkpoint), whole.
