@@ -36,16 +36,24 @@ pub enum MethodName {
     TaskArithmetic,
     DareLinear,
     DareTies,
+    Breadcrumbs,
+    BreadcrumbsTies,
+    Della,
+    DellaLinear,
 }
 
 impl MethodName {
-    pub const ALL: [MethodName; 6] = [
+    pub const ALL: [MethodName; 10] = [
         MethodName::SignConsistent,
         MethodName::Ties,
         MethodName::Linear,
         MethodName::TaskArithmetic,
         MethodName::DareLinear,
         MethodName::DareTies,
+        MethodName::Breadcrumbs,
+        MethodName::BreadcrumbsTies,
+        MethodName::Della,
+        MethodName::DellaLinear,
     ];
 
     pub fn parse(s: &str) -> Option<MethodName> {
@@ -59,6 +67,10 @@ impl MethodName {
             MethodName::TaskArithmetic => "task_arithmetic",
             MethodName::DareLinear => "dare_linear",
             MethodName::DareTies => "dare_ties",
+            MethodName::Breadcrumbs => "breadcrumbs",
+            MethodName::BreadcrumbsTies => "breadcrumbs_ties",
+            MethodName::Della => "della",
+            MethodName::DellaLinear => "della_linear",
         }
     }
     /// `renormalize` when neither the request nor the codebook says: the paper normalises over
@@ -79,12 +91,21 @@ impl MethodName {
     pub fn is_dare(&self) -> bool {
         matches!(self, MethodName::DareLinear | MethodName::DareTies)
     }
-    /// mergekit 0.1.5's default `normalize`: false for task_arithmetic, dare_linear and
-    /// dare_ties.
-    pub fn default_normalize(&self) -> bool {
-        false
+    /// Whether the method cuts by magnitude rank (Model Breadcrumbs), with `gamma`.
+    pub fn is_breadcrumbs(&self) -> bool {
+        matches!(self, MethodName::Breadcrumbs | MethodName::BreadcrumbsTies)
     }
-    /// mergekit 0.1.5's default `rescale` of the DARE methods: true.
+    /// Whether the method drops by magnitude-ranked chance (DELLA), with `epsilon`, `rescale`
+    /// and `seed`.
+    pub fn is_della(&self) -> bool {
+        matches!(self, MethodName::Della | MethodName::DellaLinear)
+    }
+    /// mergekit 0.1.5's default `normalize`: true for della, false for the rest of the
+    /// task-vector family.
+    pub fn default_normalize(&self) -> bool {
+        *self == MethodName::Della
+    }
+    /// mergekit 0.1.5's default `rescale` of the DARE and DELLA methods: true.
     pub fn default_rescale(&self) -> bool {
         true
     }

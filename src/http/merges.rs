@@ -110,6 +110,10 @@ pub struct MergedQuery {
     rescale: Option<bool>,
     #[serde(default, deserialize_with = "de::number")]
     scale: Option<f64>,
+    #[serde(default, deserialize_with = "de::number")]
+    gamma: Option<f64>,
+    #[serde(default, deserialize_with = "de::number")]
+    epsilon: Option<f64>,
     trim: Option<String>,
     #[serde(default, deserialize_with = "de::names")]
     tensors: Option<Vec<String>>,
@@ -148,6 +152,8 @@ impl From<MergedQuery> for MergeRequest {
             density: q.density,
             rescale: q.rescale,
             scale: q.scale,
+            gamma: q.gamma,
+            epsilon: q.epsilon,
             trim: q.trim,
             tensors: q.tensors,
         }

@@ -75,7 +75,7 @@ impl MergeJob {
     }
 
     /// The flat index of the first element of each chunk of float tensor `t`, then its count.
-    fn chunk_starts(&self, t: usize) -> Result<Vec<u64>> {
+    pub(super) fn chunk_starts(&self, t: usize) -> Result<Vec<u64>> {
         let plan = &self.plan[t];
         let size = plan.float.expect("float tensors").size() as u64;
         let mut starts = Vec::with_capacity(plan.chunks[0].len() + 1);

@@ -2,8 +2,9 @@
 //! (`plan`), which then runs without it, chunk by chunk (`run`): where all inputs share a chunk
 //! (a frozen tensor) the chunk is sent as it is and no arithmetic runs; elsewhere the K chunks
 //! are read, merged by `math::merge` and sent. Memory is a few chunks, whatever the model size.
-//! `ties` with density < 1 first finds its trim cuts (`trim`), and the DARE methods with
-//! density < 1 their masks' rescaling (`dare`); output buffers are reused (`buffers`). The
+//! `ties` and breadcrumbs with density < 1 first find their magnitude cuts (`trim`), the DARE
+//! methods with density < 1 their masks' rescaling (`dare`), DELLA its ranks and rescaling
+//! (`della`); output buffers are reused (`buffers`). The
 //! methods are those of the CodeMerge paper ("CodeMerge: Codebook-Guided Model Merging for
 //! Robust Test-Time Adaptation in Autonomous Driving", arXiv 2505.16524), mergekit's TIES and
 //! its task-vector family; api/openapi.yaml says what a request may set.
@@ -23,6 +24,7 @@ use crate::store::ChunkId;
 
 mod buffers;
 mod dare;
+mod della;
 mod plan;
 mod run;
 mod trim;
@@ -48,6 +50,8 @@ pub struct MergeRequest {
     pub density: Option<f64>,
     pub rescale: Option<bool>,
     pub scale: Option<f64>,
+    pub gamma: Option<f64>,
+    pub epsilon: Option<f64>,
     pub trim: Option<String>,
     pub tensors: Option<Vec<String>>,
 }
@@ -113,10 +117,13 @@ fn trim_density(method: &Method) -> Option<f64> {
 /// What the passes before a batch's merge found, per merged chunk or tensor.
 #[derive(Default)]
 struct Prepared {
-    /// `ties` with density < 1: each (tensor, chunk)'s trim states, one per input.
+    /// The methods with magnitude cuts (`ties`, breadcrumbs) with density < 1: each (tensor,
+    /// chunk)'s trim states, one per input and cut.
     trims: HashMap<(usize, usize), Vec<TrimState>>,
     /// The DARE methods with density < 1: per tensor.
     dare: HashMap<usize, dare::DareTensor>,
+    /// The DELLA methods with density < 1: per tensor.
+    della: HashMap<usize, della::DellaTensor>,
 }
 
 /// One output tensor: its header fields and, per input, the chunks it is merged from.

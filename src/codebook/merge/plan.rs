@@ -13,7 +13,10 @@ use crate::codebook::records::{Manifest, Schema};
 use crate::codebook::snapshot::Snapshot;
 use crate::codebook::{Codebook, Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
-use crate::math::merge::{key_bits, Method, Sparsify, TaskVector, DARE_MASK};
+use crate::math::merge::{
+    check_della, key_bits, DellaGroups, Method, Sparsify, TaskVector, DARE_MASK, DELLA_MASK,
+    DELLA_SLAB_MAX,
+};
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
@@ -49,6 +52,9 @@ impl Service {
 
         let patterns = req.tensors.as_deref().unwrap_or_default();
         let (plan, copied) = tensor_plan(&inputs, patterns)?;
+        if method.della().is_some() {
+            check_della_slabs(&plan)?;
+        }
         if trim == TrimScope::Model && trim_density(&method).is_some() {
             check_one_key_width(&plan)?;
         }
@@ -187,11 +193,7 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
             .or(codebooks)
             .unwrap_or(method_name.default_renormalize())
     };
-    let dare = Sparsify::Dare {
-        density,
-        rescale: req.rescale.unwrap_or(method_name.default_rescale()),
-        seed: req.seed.unwrap_or(0),
-    };
+    let (dare, crumbs, della) = sparsifications(req, method_name, density)?;
     let task = |sparsify, consensus| {
         Method::TaskVector(TaskVector {
             sparsify,
@@ -213,12 +215,63 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
         MethodName::TaskArithmetic => task(Sparsify::None, false),
         MethodName::DareLinear => task(dare, false),
         MethodName::DareTies => task(dare, true),
+        MethodName::Breadcrumbs => task(crumbs, false),
+        MethodName::BreadcrumbsTies => task(crumbs, true),
+        MethodName::Della => task(della, true),
+        MethodName::DellaLinear => task(della, false),
     };
     Ok((method_name, method))
 }
 
+/// The sparsification of each task-vector method, from the request's parameters (checked) and
+/// the defaults: DARE's, breadcrumbs', DELLA's.
+fn sparsifications(
+    req: &MergeRequest,
+    method_name: MethodName,
+    density: f64,
+) -> Result<(Sparsify, Sparsify, Sparsify)> {
+    let (rescale, seed) = (
+        req.rescale.unwrap_or(method_name.default_rescale()),
+        req.seed.unwrap_or(0),
+    );
+    let dare = Sparsify::Dare {
+        density,
+        rescale,
+        seed,
+    };
+    let gamma = req.gamma.unwrap_or(DEFAULT_GAMMA);
+    if !(0.0..=1.0).contains(&gamma) {
+        return Err(Error::InvalidParameter(format!(
+            "gamma must be in [0, 1] (the share of largest |delta| breadcrumbs drops), got {gamma}"
+        )));
+    }
+    let crumbs = Sparsify::Breadcrumbs { density, gamma };
+    let epsilon = req.epsilon.unwrap_or(DEFAULT_EPSILON);
+    if method_name.is_della() {
+        check_della(density, epsilon).map_err(|_| {
+            Error::InvalidParameter(format!(
+                "epsilon must be >= 0 with density - epsilon > 0 and density + epsilon < 1 \
+                 (got density {density}, epsilon {epsilon}); lower epsilon or move density"
+            ))
+        })?;
+    }
+    let della = Sparsify::Della {
+        density,
+        epsilon,
+        rescale,
+        seed,
+    };
+    Ok((dare, crumbs, della))
+}
+
+/// mergekit 0.1.5's default `gamma` (breadcrumbs) and `epsilon` (DELLA).
+const DEFAULT_GAMMA: f64 = 0.01;
+const DEFAULT_EPSILON: f64 = 0.15;
+
 /// A 422 for a parameter the method does not have: `renormalize` belongs to `sign_consistent`
-/// and `ties`, `normalize` to the task-vector family (mergekit's name), `rescale` to DARE.
+/// and `ties`, `normalize` to the task-vector family (mergekit's name), `rescale` to DARE and
+/// DELLA, `gamma` to breadcrumbs, `epsilon` to DELLA, `trim` to `ties`. (mergekit also has
+/// `rescale` for breadcrumbs, off by default; codemerge does not offer it.)
 fn check_parameters_of(req: &MergeRequest, m: MethodName) -> Result<()> {
     let refused = [
         (
@@ -226,17 +279,41 @@ fn check_parameters_of(req: &MergeRequest, m: MethodName) -> Result<()> {
             req.renormalize.is_some() && m.is_task_vector(),
         ),
         ("normalize", req.normalize.is_some() && !m.is_task_vector()),
-        ("rescale", req.rescale.is_some() && !m.is_dare()),
+        (
+            "rescale",
+            req.rescale.is_some() && !(m.is_dare() || m.is_della()),
+        ),
+        ("gamma", req.gamma.is_some() && !m.is_breadcrumbs()),
+        ("epsilon", req.epsilon.is_some() && !m.is_della()),
+        ("trim", req.trim.is_some() && m != MethodName::Ties),
     ];
     match refused.iter().find(|(_, r)| *r) {
         None => Ok(()),
         Some((name, _)) => Err(Error::InvalidParameter(format!(
             "method {} has no parameter `{name}` (`renormalize` is for sign_consistent and \
-             ties; `normalize` for task_arithmetic, dare_linear and dare_ties; `rescale` for \
-             dare_linear and dare_ties)",
+             ties; `normalize` for task_arithmetic, dare_*, breadcrumbs* and della*; `rescale` \
+             for dare_linear, dare_ties, della and della_linear; `gamma` for breadcrumbs and \
+             breadcrumbs_ties; `epsilon` for della and della_linear; `trim` for ties)",
             m.as_str()
         ))),
     }
+}
+
+/// DELLA ranks |δ| in slabs held whole (`math::merge::della`): a tensor whose slab is larger
+/// than `DELLA_SLAB_MAX` elements is refused.
+fn check_della_slabs(plan: &[TensorPlan]) -> Result<()> {
+    for t in plan.iter().filter(|t| t.float.is_some()) {
+        let slab = DellaGroups::of_shape(&t.shape).slab();
+        if slab > DELLA_SLAB_MAX {
+            return Err(Error::InvalidParameter(format!(
+                "della ranks |delta| along dim 1 in runs of dims 1.. held whole, at most \
+                 {DELLA_SLAB_MAX} elements; tensor `{}` (shape {:?}) has {slab}: leave it out \
+                 with `tensors`",
+                t.name, t.shape
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Whether an explicit list of `weights` is used as sent rather than normalised to sum 1: for
@@ -330,9 +407,8 @@ fn check_one_key_width(plan: &[TensorPlan]) -> Result<()> {
 /// (an input that is itself a merge), then this merge's `codemerge.*` keys, each JSON text: the
 /// selection and weights, every parameter of the method that decided the result
 /// (`renormalize` for `sign_consistent`; `renormalize`, `density`, `scale` for `ties`, and
-/// `trim` when it trims; `normalize` and `scale` for the task-vector family, with `density`
-/// and `rescale` for DARE, and `seed` and `mask` (the mask's version) when it drops), and the
-/// tensors copied.
+/// `trim` when it trims; `normalize` and `scale` for the task-vector family, with the
+/// parameters of its sparsification, [`sparsify_metadata`]), and the tensors copied.
 fn output_metadata(
     mut source: BTreeMap<String, String>,
     selected: &[Selected],
@@ -376,23 +452,53 @@ fn output_metadata(
                 ("normalize", json(tv.normalize.into())),
                 ("scale", json(tv.scale.into())),
             ]);
-            if let Sparsify::Dare {
-                density, rescale, ..
-            } = tv.sparsify
-            {
-                keys.extend([
-                    ("density", json(density.into())),
-                    ("rescale", json(rescale.into())),
-                ]);
-            }
-            // The seed and the mask matter only when something is dropped.
-            if let Some((_, _, seed)) = method.dare() {
-                keys.extend([("seed", json(seed.into())), ("mask", DARE_MASK.to_string())]);
-            }
+            keys.extend(sparsify_metadata(method, &tv.sparsify));
         }
     }
     source.extend(keys.into_iter().map(|(k, v)| (format!("codemerge.{k}"), v)));
     source
+}
+
+/// The `codemerge.*` keys of a task vector's sparsification: `density` and `rescale` for DARE,
+/// `density` and `gamma` for breadcrumbs, `density`, `epsilon` and `rescale` for DELLA; `seed`
+/// and `mask` (the mask's version) when DARE or DELLA drops.
+fn sparsify_metadata(method: &Method, sparsify: &Sparsify) -> Vec<(&'static str, String)> {
+    let json = |v: serde_json::Value| v.to_string();
+    let mut keys = Vec::new();
+    match *sparsify {
+        Sparsify::None => {}
+        Sparsify::Dare {
+            density, rescale, ..
+        } => keys.extend([
+            ("density", json(density.into())),
+            ("rescale", json(rescale.into())),
+        ]),
+        Sparsify::Breadcrumbs { density, gamma } => keys.extend([
+            ("density", json(density.into())),
+            ("gamma", json(gamma.into())),
+        ]),
+        Sparsify::Della {
+            density,
+            epsilon,
+            rescale,
+            ..
+        } => keys.extend([
+            ("density", json(density.into())),
+            ("epsilon", json(epsilon.into())),
+            ("rescale", json(rescale.into())),
+        ]),
+    }
+    // The seed and the mask matter only when something is dropped.
+    if let Some((_, _, seed)) = method.dare() {
+        keys.extend([("seed", json(seed.into())), ("mask", DARE_MASK.to_string())]);
+    }
+    if let Some(((_, _, seed), _)) = method.della() {
+        keys.extend([
+            ("seed", json(seed.into())),
+            ("mask", DELLA_MASK.to_string()),
+        ]);
+    }
+    keys
 }
 
 /// The merged file's first bytes (the header's length and the header with `meta` as its

@@ -4,12 +4,12 @@
 
 use bytes::Bytes;
 
-use super::{piece_bytes, trim_density, MergeJob, Piece, Prepared, TrimScope};
+use super::{piece_bytes, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
 use crate::math::merge::{merge_chunk, ChunkState};
 use crate::store::{Check, ChunkReader, StoreError};
 
-/// Tensors whose passes run together (`ties` trimming per tensor, DARE's norms): fewer
+/// Tensors whose passes run together (magnitude cuts per tensor, DARE's and DELLA's norms): fewer
 /// barriers, and at most this many (tensor, input) histograms of 16 KiB (trimming) or norms of
 /// 16 KiB (DARE; 256 KiB for F64) per thread.
 const TRIM_BATCH: usize = 16;
@@ -77,12 +77,14 @@ impl MergeJob {
         let tensors: Vec<usize> = (0..self.plan.len()).collect();
         // Passes per tensor run those of up to TRIM_BATCH tensors at once, so the threads meet
         // at a barrier a few times per batch, not per tensor; `model` is one group.
-        let per = match (trim_density(&self.method), self.method.dare(), self.trim) {
-            (None, None, _) => {
+        let cuts = !self.method.trim_shares().is_empty();
+        let drops = self.method.dare().is_some() || self.method.della().is_some();
+        let per = match (cuts, drops, self.trim) {
+            (false, false, _) => {
                 let pieces: Vec<Piece> = tensors.iter().flat_map(|&t| self.pieces(t)).collect();
                 return self.run_pieces(&pieces, &Prepared::default(), threads, emit);
             }
-            (Some(_), _, TrimScope::Model) => tensors.len().max(1),
+            (true, _, TrimScope::Model) => tensors.len().max(1),
             _ => TRIM_BATCH,
         };
         let batches: Vec<Vec<Piece>> = tensors
@@ -107,14 +109,20 @@ impl MergeJob {
         Ok(true)
     }
 
-    /// The passes a batch needs before its merge: the trim cuts or the DARE rescaling.
+    /// The passes a batch needs before its merge: the magnitude cuts (each cut's states after
+    /// the previous one's, K per cut) or the DARE rescaling.
     fn prepare(&self, batch: &[Piece], threads: usize) -> Result<Prepared> {
         let mut prepared = Prepared::default();
-        if let Some(density) = trim_density(&self.method) {
-            prepared.trims = self.trim_states(batch, density, threads)?;
+        for share in self.method.trim_shares() {
+            for (unit, states) in self.trim_states(batch, share, threads)? {
+                prepared.trims.entry(unit).or_default().extend(states);
+            }
         }
         if let Some(dare) = self.method.dare() {
             prepared.dare = self.dare_tensors(batch, dare, threads)?;
+        }
+        if let Some(della) = self.method.della() {
+            prepared.della = self.della_tensors(batch, della, threads)?;
         }
         Ok(prepared)
     }
@@ -216,6 +224,8 @@ impl MergeJob {
         let piece = piece_bytes(readers.len()).min(len).max(1);
         let mut states = prepared.trims.get(&(ti, j)).cloned();
         let dare = prepared.dare.get(&ti);
+        let della = prepared.della.get(&ti);
+        let kept = della.map(|d| self.della_bits(ti, j, d)).transpose()?;
         let mut out = self.buffers.take(len);
         for off in (0..len).step_by(piece) {
             let n = piece.min(len - off);
@@ -233,6 +243,9 @@ impl MergeJob {
                 ChunkState {
                     trims: states.as_deref_mut(),
                     dare: dare.map(|d| d.chunk(j, off / dtype.size())),
+                    della: della
+                        .zip(kept.as_ref())
+                        .map(|(d, k)| d.chunk(k, off / dtype.size())),
                 },
                 &mut out[off..off + n],
             )

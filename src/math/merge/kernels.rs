@@ -118,7 +118,8 @@ fn run_bits<B: Bits, const AVX2: bool>(
                 task,
             } => {
                 load(&base_bytes[bytes.clone()], &mut base[..n]);
-                task_block(&xs, &base, start, weights, task, &mut ties.ds, &mut merged)
+                let at = (start, n);
+                task_block(&xs, &base, at, weights, task, &mut ties.ds, &mut merged)
             }
         }
         encode(dtype, &merged[..n], &mut out[bytes]);

@@ -26,7 +26,19 @@
 //!   by ‖δ_i‖₁ / ‖kept δ_i‖₁ over the tensor with `rescale`). `dare_ties`: the same drop, then
 //!   TIES's election: the sign of Σ d_i (+ for an exact 0), and Θ0 + scale · the sum of the
 //!   non-zero d_i of that sign, divided by the sum of their w_i with `normalize` (by 1 when
-//!   those sum to 0). Every d_i zero (or dropped): Θ0 bit for bit.
+//!   those sum to 0). `breadcrumbs` (Model Breadcrumbs, mergekit's `magnitude_outliers`):
+//!   per tensor of n elements, t = ⌊density·n⌋, o = ⌊gamma·n⌋, each δ_i's min(o, n − t)
+//!   largest |δ| dropped and the next t kept (density 1: δ_i as it is), then the plain sum;
+//!   `breadcrumbs_ties`: the same cuts, then TIES's election as for `dare_ties`. The two cuts
+//!   ([`TrimShare::Breadcrumbs`]) are found like `ties`'s, and equal |δ| at a cut go the same
+//!   way: ranked from the largest down, the lower flat index first (so of equal magnitudes
+//!   straddling the upper cut the lower indices are dropped, straddling the lower cut the
+//!   lower indices kept). mergekit ranks with torch's default sort, which is not stable: its
+//!   order among equal magnitudes is torch's own, so at such ties the two may keep different
+//!   elements of the same magnitude, as for TIES. `della`, `della_linear`: DELLA's drop
+//!   ([`della`]: kept with a chance by the rank of |δ| in its row, the pinned DELLA mask v1,
+//!   the L1 rescaling with `rescale`), then TIES's election (`della`) or the plain sum.
+//!   Every d_i zero (or dropped): Θ0 bit for bit.
 //! - Bit-identical inputs (`sign_consistent`, `linear`): when all K inputs hold the same bits at
 //!   an element, that value comes out exactly, whatever the weights.
 //!
@@ -39,7 +51,8 @@
 //! DARE rescaling and the sums in BF16; codemerge keeps them in f64 until the one rounding.)
 //!
 //! Where things are: `kernels` (the block loops, one per rule), `task` (the task-vector
-//! family's block), `dare` (the DARE mask v1 and the exact norms), `avx2` (the one block
+//! family's block), `dare` (the DARE mask v1 and the exact norms), `della` (DELLA's ranks and
+//! mask), `avx2` (the one block
 //! written with intrinsics), `bits` (how an element is read), `trim` (the cuts),
 //! `crate::math::simd` (the choice of instruction set).
 
@@ -47,18 +60,25 @@
 mod avx2;
 mod bits;
 mod dare;
+mod della;
 mod kernels;
 mod task;
 mod trim;
 
+#[cfg(test)]
+mod rank_tests;
 #[cfg(test)]
 mod task_tests;
 #[cfg(test)]
 mod tests;
 
 pub use dare::{keep_threshold, name_hash, DareMask, DareNorms, L1Sum, DARE_MASK};
+pub use della::{
+    check_della, della_keeps, DellaDrop, DellaGroups, DellaNorms, DELLA_MASK, DELLA_SLAB_MAX,
+};
 pub use trim::{
-    key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimState, TRIM_BUCKETS,
+    key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimShare, TrimState,
+    TRIM_BUCKETS,
 };
 
 use super::dtype::FloatDtype;
@@ -110,12 +130,61 @@ pub enum Sparsify {
         rescale: bool,
         seed: u64,
     },
+    /// Model Breadcrumbs (mergekit's `magnitude_outliers`, [`breadcrumbs`]): per tensor, drop
+    /// the `gamma` share of largest |δ| and keep the `density` share below them.
+    Breadcrumbs { density: f64, gamma: f64 },
+    /// DELLA's magnitude-ranked drop (mergekit's `della_magprune`, [`della`]): keep
+    /// probabilities from density − epsilon to density + epsilon by the rank of |δ|, masks
+    /// drawn from `seed`, kept values rescaled to the L1 norm with `rescale`.
+    Della {
+        density: f64,
+        epsilon: f64,
+        rescale: bool,
+        seed: u64,
+    },
 }
 
 impl Method {
     /// Whether the method works on deltas against a base.
     pub fn needs_base(&self) -> bool {
         matches!(self, Method::Ties { .. } | Method::TaskVector(_))
+    }
+
+    /// The magnitude cuts a tensor needs before its merge, per input: `ties`'s one (density
+    /// < 1), or breadcrumbs' two, the one below the kept band then the one above it
+    /// (density < 1); [`ChunkState::trims`] holds their states in that order, K per cut.
+    pub fn trim_shares(&self) -> Vec<TrimShare> {
+        match *self {
+            Method::Ties { density, .. } if density < 1.0 => vec![TrimShare::Density(density)],
+            Method::TaskVector(TaskVector {
+                sparsify: Sparsify::Breadcrumbs { density, gamma },
+                ..
+            }) if density < 1.0 => [false, true]
+                .map(|outliers| TrimShare::Breadcrumbs {
+                    density,
+                    gamma,
+                    outliers,
+                })
+                .to_vec(),
+            _ => Vec::new(),
+        }
+    }
+
+    /// DELLA's ((density, epsilon, seed), rescale) when it drops anything (density < 1).
+    pub fn della(&self) -> Option<((f64, f64, u64), bool)> {
+        match *self {
+            Method::TaskVector(TaskVector {
+                sparsify:
+                    Sparsify::Della {
+                        density,
+                        epsilon,
+                        rescale,
+                        seed,
+                    },
+                ..
+            }) if density < 1.0 => Some(((density, epsilon, seed), rescale)),
+            _ => None,
+        }
     }
 
     /// DARE's (density, rescale, seed) when it drops anything (density < 1).
@@ -138,17 +207,20 @@ impl Method {
 /// What a chunk's merge needs beyond its bytes, for the methods that need it.
 #[derive(Debug, Default)]
 pub struct ChunkState<'a> {
-    /// `ties` with density < 1: one per input, advanced by the call (pieces in flat order).
+    /// The methods with magnitude cuts ([`Method::trim_shares`]): one per input and cut,
+    /// advanced by the call (pieces in flat order).
     pub trims: Option<&'a mut [TrimState]>,
     /// The DARE methods with density < 1.
     pub dare: Option<DareChunk<'a>>,
+    /// The DELLA methods with density < 1.
+    pub della: Option<DellaChunk<'a>>,
 }
 
 impl<'a> ChunkState<'a> {
     pub fn trims(trims: &'a mut [TrimState]) -> Self {
         ChunkState {
             trims: Some(trims),
-            dare: None,
+            ..Default::default()
         }
     }
 }
@@ -162,6 +234,17 @@ pub struct DareChunk<'a> {
     pub factors: &'a [f64],
     /// Flat index in the tensor of the chunk's first element.
     pub first: u64,
+}
+
+/// Which elements of a piece each input keeps after DELLA's drop, and its rescaling.
+#[derive(Clone, Copy, Debug)]
+pub struct DellaChunk<'a> {
+    /// One per input: bit `offset + e` says whether element e of the piece is kept
+    /// ([`della_keeps`]).
+    pub kept: &'a [Vec<u64>],
+    /// One per input: [`DellaNorms::factor`] over the whole tensor with `rescale`, else 1.
+    pub factors: &'a [f64],
+    pub offset: usize,
 }
 
 fn check_density(density: f64) -> Result<(), MathError> {
@@ -269,30 +352,50 @@ pub fn merge_tensor(
     base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Result<Vec<u8>, MathError> {
+    let numel = (inputs.first().map_or(0, |x| x.len()) / dtype.size()) as u64;
+    let tensor = (name, &[numel][..]);
+    merge_shaped(dtype, method, tensor, inputs, weights, base, chunk_elems)
+}
+
+/// [`merge_tensor`] of a tensor of shape `shape` (which DELLA's ranks depend on).
+pub fn merge_shaped(
+    dtype: FloatDtype,
+    method: &Method,
+    (name, shape): (&str, &[u64]),
+    inputs: &[&[u8]],
+    weights: &[f64],
+    base: Option<&[u8]>,
+    chunk_elems: usize,
+) -> Result<Vec<u8>, MathError> {
     let size = dtype.size();
     let len = inputs.first().map_or(0, |x| x.len());
     let chunk_elems = chunk_elems.max(1);
     let step = chunk_elems * size;
-    let mut cuts: Vec<(TrimCut, u64)> = match (method, base) {
-        (Method::Ties { density, .. }, Some(base)) if *density < 1.0 => {
-            radix_cuts(dtype, inputs, base, *density, chunk_elems)?
-                .into_iter()
-                .map(|cut| (cut, 0))
-                .collect()
-        }
-        _ => Vec::new(),
-    };
+    let mut cuts: Vec<(TrimCut, u64)> = Vec::new();
+    for share in method.trim_shares() {
+        let base = base.ok_or(MathError::MissingBase)?;
+        let found = radix_cuts(dtype, inputs, base, share, chunk_elems)?;
+        cuts.extend(found.into_iter().map(|cut| (cut, 0)));
+    }
     let dare = match (method.dare(), base) {
         (Some(dare), Some(base)) => Some(dare_tensor(dtype, dare, name, inputs, base, step)?),
+        _ => None,
+    };
+    let della = match (method.della(), base) {
+        (Some(della), Some(base)) => Some(della_tensor(dtype, della, (name, shape), inputs, base)?),
         _ => None,
     };
     let mut out = vec![0u8; len];
     for start in (0..len.max(1)).step_by(step) {
         let end = (start + step).min(len);
         let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[start..end]).collect();
+        let kept = match &della {
+            Some((drops, _)) => della_bits(dtype, drops, inputs, base, start..end)?,
+            None => Vec::new(),
+        };
         let base = base.map(|b| &b[start..end]);
         let mut trims = Vec::with_capacity(cuts.len());
-        for ((cut, before), x) in cuts.iter_mut().zip(&ins) {
+        for ((cut, before), x) in cuts.iter_mut().zip(ins.iter().cycle()) {
             trims.push(cut.state(*before));
             *before += cut.count_equal(dtype, x, base.ok_or(MathError::MissingBase)?)?;
         }
@@ -302,6 +405,11 @@ pub fn merge_tensor(
                 masks,
                 factors,
                 first: (start / size) as u64,
+            }),
+            della: della.as_ref().map(|(_, factors)| DellaChunk {
+                kept: &kept,
+                factors,
+                offset: 0,
             }),
         };
         merge_chunk(
@@ -315,6 +423,56 @@ pub fn merge_tensor(
         )?;
     }
     Ok(out)
+}
+
+/// Each input's DELLA drop of tensor `name` and its rescaling factor (1 without `rescale`).
+fn della_tensor(
+    dtype: FloatDtype,
+    (params, rescale): ((f64, f64, u64), bool),
+    (name, shape): (&str, &[u64]),
+    inputs: &[&[u8]],
+    base: &[u8],
+) -> Result<(Vec<DellaDrop>, Vec<f64>), MathError> {
+    check_della(params.0, params.1)?;
+    let drops = DellaDrop::per_input(params, inputs.len(), name, shape);
+    let numel = (base.len() / dtype.size()) as u64;
+    let mut factors = vec![1.0; inputs.len()];
+    for (f, (drop, x)) in factors.iter_mut().zip(drops.iter().zip(inputs)) {
+        if rescale {
+            let mut norms = DellaNorms::new(dtype);
+            let mut bits = Vec::new();
+            let range = (0, numel);
+            della_keeps(dtype, drop, 0, x, base, range, &mut bits, Some(&mut norms))?;
+            *f = norms.factor();
+        }
+    }
+    Ok((drops, factors))
+}
+
+/// Each input's DELLA bits of the elements in byte range `bytes` of the tensor, from the
+/// whole slabs around them.
+fn della_bits(
+    dtype: FloatDtype,
+    drops: &[DellaDrop],
+    inputs: &[&[u8]],
+    base: Option<&[u8]>,
+    bytes: std::ops::Range<usize>,
+) -> Result<Vec<Vec<u64>>, MathError> {
+    let base = base.ok_or(MathError::MissingBase)?;
+    let size = dtype.size() as u64;
+    let (from, to) = (bytes.start as u64 / size, bytes.end as u64 / size);
+    let numel = base.len() as u64 / size;
+    let mut kept = Vec::with_capacity(drops.len());
+    for (drop, x) in drops.iter().zip(inputs) {
+        let slab = drop.groups.slab();
+        let (first, last) = (from / slab * slab, to.div_ceil(slab) * slab);
+        let r = (first * size) as usize..(last.min(numel) * size) as usize;
+        let mut bits = Vec::new();
+        let (x, b) = (&x[r.clone()], &base[r]);
+        della_keeps(dtype, drop, first, x, b, (from, to), &mut bits, None)?;
+        kept.push(bits);
+    }
+    Ok(kept)
 }
 
 /// Each input's DARE mask of tensor `name` and its rescaling factor (1 without `rescale`),
@@ -346,12 +504,12 @@ fn dare_tensor(
     Ok((masks, factors))
 }
 
-/// Each input's trimming cut by the exact radix passes, fed in chunks of `chunk_elems`.
+/// Each input's cut of `share` by the exact radix passes, fed in chunks of `chunk_elems`.
 fn radix_cuts(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
-    density: f64,
+    share: TrimShare,
     chunk_elems: usize,
 ) -> Result<Vec<TrimCut>, MathError> {
     let size = dtype.size();
@@ -361,7 +519,7 @@ fn radix_cuts(
     );
     let mut cuts = Vec::with_capacity(inputs.len());
     for input in inputs {
-        let mut f = TrimFinder::new(key_bits(dtype), numel as u64, density)?;
+        let mut f = TrimFinder::new(key_bits(dtype), numel as u64, share)?;
         while f.pass_needed() {
             for (x, b) in input.chunks(step).zip(base.chunks(step)) {
                 f.feed(dtype, x, b)?;
@@ -420,12 +578,27 @@ impl<'a> Kernel<'a> {
                 })
             }
             Method::TaskVector(tv) => {
-                if let Sparsify::Dare { density, .. } = tv.sparsify {
-                    check_density(density)?;
+                match tv.sparsify {
+                    Sparsify::Dare { density, .. } => check_density(density)?,
+                    Sparsify::Breadcrumbs { density, gamma } => {
+                        TrimShare::Breadcrumbs {
+                            density,
+                            gamma,
+                            outliers: true,
+                        }
+                        .check()?;
+                    }
+                    Sparsify::Della {
+                        density, epsilon, ..
+                    } => check_della(density, epsilon)?,
+                    Sparsify::None => {}
                 }
                 check_scale(tv.scale)?;
                 let base = base.ok_or(MathError::MissingBase)?;
-                let task = task::TaskKernel::new(&tv, k, weights, state.dare)?;
+                let cuts = method.trim_shares().len();
+                let trims = cut_states(cuts, k, state.trims)?;
+                let chunk = (state.dare, state.della);
+                let task = task::TaskKernel::new(&tv, k, weights, chunk, trims)?;
                 Ok(Kernel::Task { base, task })
             }
         }
@@ -441,6 +614,26 @@ fn check_scale(scale: f64) -> Result<(), MathError> {
         });
     }
     Ok(())
+}
+
+/// The trim states of a breadcrumbs kernel: `cuts` (0 or 2) per input.
+fn cut_states(
+    cuts: usize,
+    k: usize,
+    trims: Option<&mut [TrimState]>,
+) -> Result<Option<&mut [TrimState]>, MathError> {
+    match trims {
+        None if cuts == 0 => Ok(None),
+        Some(t) if t.len() == cuts * k => Ok(Some(t)),
+        Some(t) => Err(MathError::LengthMismatch {
+            what: "trim states (one per selected checkpoint and cut)",
+            expected: cuts * k,
+            actual: t.len(),
+        }),
+        None => Err(MathError::Protocol(
+            "breadcrumbs with density < 1 needs two TrimStates per input (from TrimFinder)",
+        )),
+    }
 }
 
 /// The trim states a `ties` kernel takes: one per input when it trims (density < 1).

@@ -1,12 +1,16 @@
-//! The block of mergekit's task-vector family (`task_arithmetic`, `dare_linear`, `dare_ties`;
-//! the rules are in the parent module's docs): per input, δ_i in the working precision, the
-//! DARE mask and rescaling, the weight; then the plain sum or TIES's election and disjoint
+//! The block of mergekit's task-vector family (`task_arithmetic`, `dare_linear`, `dare_ties`,
+//! `breadcrumbs`, `breadcrumbs_ties`; the rules are in the parent module's docs): per input,
+//! δ_i in the working precision, the DARE mask and rescaling or breadcrumbs' two cuts, the
+//! weight; then the plain sum or TIES's election and disjoint
 //! sum, the normalisation and the scale. Like `kernels`, loops run over whole blocks with
 //! the inputs outside and no data-dependent branches.
 
 use super::bits::Bits;
+use super::della::bit;
 use super::kernels::{only, ties_result};
-use super::{keep_threshold, DareChunk, DareMask, Sparsify, TaskVector, BLOCK};
+use super::{
+    keep_threshold, DareChunk, DareMask, DellaChunk, Sparsify, TaskVector, TrimState, BLOCK,
+};
 use crate::math::MathError;
 
 /// Below this |Σ w_i| mergekit divides by 1 instead (its linear guard).
@@ -20,6 +24,10 @@ pub(super) struct TaskKernel<'a> {
     /// Σ w_i (guarded), the divisor of the plain sum with `normalize`.
     weight_sum: f64,
     dare: Option<DareBlock<'a>>,
+    della: Option<DellaChunk<'a>>,
+    /// Breadcrumbs with density < 1: per input its state of the cut below the kept band
+    /// (the first K), then of the one above it (the next K).
+    crumbs: Option<&'a mut [TrimState]>,
 }
 
 /// The DARE drop of a chunk: masks, factors and where the chunk starts.
@@ -36,12 +44,17 @@ impl<'a> TaskKernel<'a> {
         tv: &TaskVector,
         k: usize,
         weights: &[f64],
-        chunk: Option<DareChunk<'a>>,
+        (chunk, della): (Option<DareChunk<'a>>, Option<DellaChunk<'a>>),
+        crumbs: Option<&'a mut [TrimState]>,
     ) -> Result<TaskKernel<'a>, MathError> {
         let dare = match tv.sparsify {
             Sparsify::Dare { density, .. } if density < 1.0 => {
                 Some(DareBlock::new(chunk, k, density)?)
             }
+            _ => None,
+        };
+        let della = match tv.sparsify {
+            Sparsify::Della { density, .. } if density < 1.0 => Some(della_chunk(della, k)?),
             _ => None,
         };
         let sum: f64 = weights.iter().sum();
@@ -51,8 +64,30 @@ impl<'a> TaskKernel<'a> {
             normalize: tv.normalize,
             weight_sum: if sum.abs() < WEIGHT_SUM_EPS { 1.0 } else { sum },
             dare,
+            della,
+            crumbs,
         })
     }
+}
+
+/// The chunk's DELLA state, which a DELLA method that drops (density < 1) needs.
+fn della_chunk(della: Option<DellaChunk>, k: usize) -> Result<DellaChunk, MathError> {
+    let c = della.ok_or(MathError::Protocol(
+        "a DELLA method with density < 1 needs the chunk's kept bits (ChunkState::della)",
+    ))?;
+    for (what, len) in [
+        ("DELLA bits", c.kept.len()),
+        ("DELLA factors", c.factors.len()),
+    ] {
+        if len != k {
+            return Err(MathError::LengthMismatch {
+                what,
+                expected: k,
+                actual: len,
+            });
+        }
+    }
+    Ok(c)
 }
 
 impl<'a> DareBlock<'a> {
@@ -81,23 +116,36 @@ impl<'a> DareBlock<'a> {
     }
 }
 
-/// The first `n` elements of a block starting at element `start` of the chunk; `wd` holds
-/// each input's w_i δ_i (dropped and rescaled) between the passes.
+/// The first `n` elements of a block starting at element `start` of the chunk (the cuts'
+/// states see exactly those); `wd` holds each input's w_i δ_i (dropped and rescaled) between
+/// the passes.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 pub(super) fn task_block<B: Bits>(
     xs: &[[B; BLOCK]],
     base: &[B; BLOCK],
-    start: usize,
+    (start, n): (usize, usize),
     weights: &[f64],
-    t: &TaskKernel,
+    t: &mut TaskKernel,
     wd: &mut [[f64; BLOCK]],
     merged: &mut [f64; BLOCK],
 ) {
+    let k = xs.len();
     for (i, (x, &w)) in xs.iter().zip(weights).enumerate() {
         let d = &mut wd[i];
         for e in 0..BLOCK {
             d[e] = x[e].delta(base[e]).0;
+        }
+        if let Some(c) = &t.della {
+            let (kept, r, at) = (&c.kept[i], c.factors[i], c.offset + start);
+            for (e, v) in d.iter_mut().enumerate().take(n) {
+                // mergekit: (δ · mask) · (‖δ‖₁ / ‖δ · mask‖₁), then the weight.
+                *v = only(bit(kept, at + e), *v) * r;
+            }
+        }
+        if let Some(states) = t.crumbs.as_deref_mut() {
+            let (below, above) = states.split_at_mut(k);
+            crumbs_block(x, base, n, &mut below[i], &mut above[i], d);
         }
         if let Some(m) = &t.dare {
             let (mask, r, at) = (&m.masks[i], m.factors[i], m.first + start as u64);
@@ -117,6 +165,30 @@ pub(super) fn task_block<B: Bits>(
             let div = if normalize { t.weight_sum } else { 1.0 };
             plain_sum(wd, base, div, t.scale, merged)
         }
+    }
+}
+
+/// Breadcrumbs' drop of one input's δ over the first `n` elements: kept when inside the cut
+/// below the kept band and not inside the one above it (the outliers). Both states see every
+/// element, kept or not, to stay in step.
+#[inline(always)]
+fn crumbs_block<B: Bits>(
+    x: &[B; BLOCK],
+    base: &[B; BLOCK],
+    n: usize,
+    below: &mut TrimState,
+    above: &mut TrimState,
+    d: &mut [f64; BLOCK],
+) {
+    let mut key = [B::Int::default(); BLOCK];
+    for e in 0..BLOCK {
+        key[e] = x[e].delta(base[e]).1;
+    }
+    let (mut inside, mut outlier) = ([false; BLOCK], [false; BLOCK]);
+    below.mask::<B>(&key[..n], &mut inside[..n]);
+    above.mask::<B>(&key[..n], &mut outlier[..n]);
+    for e in 0..BLOCK {
+        d[e] = only(inside[e] & !outlier[e], d[e]);
     }
 }
 

@@ -8,7 +8,7 @@ use super::*;
 use crate::math::rng::Rng;
 
 /// SplitMix64's output from `state` (Vigna's `splitmix64.c`), transcribed for the reference.
-fn splitmix_ref(state: u64) -> u64 {
+pub(super) fn splitmix_ref(state: u64) -> u64 {
     let mut z = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -16,7 +16,7 @@ fn splitmix_ref(state: u64) -> u64 {
 }
 
 /// The DARE mask v1 of the module docs, written again: is element `e` of input `i` kept?
-fn kept_ref(seed: u64, i: usize, tensor: &str, e: u64, density: f64) -> bool {
+pub(super) fn kept_ref(seed: u64, i: usize, tensor: &str, e: u64, density: f64) -> bool {
     let mut t: u64 = 0xCBF2_9CE4_8422_2325;
     for b in tensor.bytes() {
         t = (t ^ b as u64).wrapping_mul(0x100_0000_01B3);
@@ -27,7 +27,7 @@ fn kept_ref(seed: u64, i: usize, tensor: &str, e: u64, density: f64) -> bool {
 }
 
 /// δ as torch takes it: in f32 for the narrow dtypes, in f64 for F64.
-fn delta_ref(dtype: FloatDtype, x: f64, b: f64) -> f64 {
+pub(super) fn delta_ref(dtype: FloatDtype, x: f64, b: f64) -> f64 {
     match dtype {
         FloatDtype::F64 => x - b,
         _ => (x as f32 - b as f32) as f64,
@@ -67,7 +67,12 @@ fn reference(
             }
         }
     }
-    (0..n)
+    combine_ref(tv, &ds, base, w)
+}
+
+/// The weighting, election, normalisation and scale of the family, on sparsified deltas.
+pub(super) fn combine_ref(tv: &TaskVector, ds: &[Vec<f64>], base: &[f64], w: &[f64]) -> Vec<f64> {
+    (0..base.len())
         .map(|e| {
             let wd: Vec<f64> = ds.iter().zip(w).map(|(d, w)| w * d[e]).collect();
             let (mixed, divisor) = if tv.consensus {
@@ -87,7 +92,7 @@ fn reference(
 }
 
 /// The spacing of `dtype`'s values around `x`.
-fn ulp(dtype: FloatDtype, x: f64) -> f64 {
+pub(super) fn ulp(dtype: FloatDtype, x: f64) -> f64 {
     let bits = match dtype {
         FloatDtype::F64 => 52,
         FloatDtype::F32 => 23,
@@ -116,7 +121,7 @@ fn task(sparsify: Sparsify, consensus: bool, scale: f64, normalize: bool) -> Met
 }
 
 /// Random inputs near a base, with zero deltas and sign disagreements.
-fn inputs(r: &mut Rng, k: usize, n: usize) -> (Vec<Vec<f64>>, Vec<f64>) {
+pub(super) fn inputs(r: &mut Rng, k: usize, n: usize) -> (Vec<Vec<f64>>, Vec<f64>) {
     let base: Vec<f64> = (0..n).map(|_| r.normal() * 0.05).collect();
     let xs = (0..k)
         .map(|_| {

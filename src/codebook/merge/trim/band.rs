@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::Relaxed};
 use super::{parallel, Deltas, EqualCounts, Layout};
 use crate::codebook::merge::MergeJob;
 use crate::codebook::Result;
-use crate::math::merge::{trim_keys, TrimBand, TrimCut, TrimPlan};
+use crate::math::merge::{trim_keys, TrimBand, TrimCut, TrimPlan, TrimShare};
 use crate::math::rng::Rng;
 
 /// Groups of at most this many elements need no sample: their band holds every key.
@@ -37,18 +37,18 @@ struct BandKeys {
 }
 
 impl MergeJob {
-    /// The cuts one [`TrimBand`] pass finds (and those density alone decides); the others
+    /// The cuts one [`TrimBand`] pass finds (and those the share alone decides); the others
     /// stay None.
     pub(super) fn band_cuts(
         &self,
         l: &Layout,
-        density: f64,
+        share: TrimShare,
         threads: usize,
         cuts: &mut [Option<TrimCut>],
         equal: &mut EqualCounts,
     ) -> Result<()> {
         let budget = self.svc.limits.trim_memory_bytes / KEY_BYTES as u64;
-        let bands = self.plan_bands(l, density, threads, budget, cuts)?;
+        let bands = self.plan_bands(l, share, threads, budget, cuts)?;
         if bands.iter().all(Option::is_none) {
             return Ok(());
         }
@@ -63,7 +63,7 @@ impl MergeJob {
     fn plan_bands(
         &self,
         l: &Layout,
-        density: f64,
+        share: TrimShare,
         threads: usize,
         budget: u64,
         cuts: &mut [Option<TrimCut>],
@@ -73,7 +73,7 @@ impl MergeJob {
         let mut expected = 0.0;
         for (f, mut sample) in self.samples(l, threads, budget)?.into_iter().enumerate() {
             let numel = l.groups[f / k].1;
-            match TrimBand::plan(numel, density, sample.as_deref_mut())? {
+            match TrimBand::plan(numel, share, sample.as_deref_mut())? {
                 TrimPlan::Cut(cut) => cuts[f] = Some(cut),
                 TrimPlan::Band(band) => {
                     let keys = band.share(sample.as_deref()) * numel as f64;

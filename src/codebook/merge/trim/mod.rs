@@ -25,7 +25,7 @@ use std::ops::Range;
 use super::{piece_bytes, MergeJob, Piece, TrimScope};
 use crate::codebook::{Error, Result};
 use crate::math::dtype::FloatDtype;
-use crate::math::merge::{key_bits, TrimCut, TrimState};
+use crate::math::merge::{key_bits, TrimCut, TrimShare, TrimState};
 use crate::math::MathError;
 use crate::store::{Check, ChunkReader};
 
@@ -49,19 +49,19 @@ type EqualCounts = HashMap<(usize, usize), u64>;
 
 impl MergeJob {
     /// The trim states of every merged piece among `pieces`, one per input, with the cut of
-    /// each input taken over its group in flat order.
+    /// each input (keeping its `share`) taken over its group in flat order.
     pub(super) fn trim_states(
         &self,
         pieces: &[Piece],
-        density: f64,
+        share: TrimShare,
         threads: usize,
     ) -> Result<HashMap<(usize, usize), Vec<TrimState>>> {
         let layout = self.layout(pieces)?;
         let k = self.selected.len();
         let mut cuts: Vec<Option<TrimCut>> = vec![None; layout.groups.len() * k];
         let mut equal = EqualCounts::new();
-        self.band_cuts(&layout, density, threads, &mut cuts, &mut equal)?;
-        self.radix_cuts(&layout, density, threads, &mut cuts, &mut equal)?;
+        self.band_cuts(&layout, share, threads, &mut cuts, &mut equal)?;
+        self.radix_cuts(&layout, share, threads, &mut cuts, &mut equal)?;
         let mut before = vec![0u64; cuts.len()];
         let mut states = HashMap::with_capacity(layout.units.len());
         for (u, &unit) in layout.units.iter().enumerate() {

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use super::{parallel, Deltas, EqualCounts, Layout};
 use crate::codebook::merge::MergeJob;
 use crate::codebook::Result;
-use crate::math::merge::{TrimCut, TrimFinder, TrimPass, TRIM_BUCKETS};
+use crate::math::merge::{TrimCut, TrimFinder, TrimPass, TrimShare, TRIM_BUCKETS};
 
 impl MergeJob {
     /// The exact radix passes for the cuts still None, then the counting pass for those whose
@@ -14,7 +14,7 @@ impl MergeJob {
     pub(super) fn radix_cuts(
         &self,
         l: &Layout,
-        density: f64,
+        share: TrimShare,
         threads: usize,
         cuts: &mut [Option<TrimCut>],
         equal: &mut EqualCounts,
@@ -25,7 +25,7 @@ impl MergeJob {
             .enumerate()
             .map(|(f, cut)| match cut {
                 Some(_) => Ok(None),
-                None => TrimFinder::new(l.groups[f / k].0, l.groups[f / k].1, density).map(Some),
+                None => TrimFinder::new(l.groups[f / k].0, l.groups[f / k].1, share).map(Some),
             })
             .collect::<std::result::Result<Vec<_>, _>>()?;
         let found: Vec<usize> = (0..finders.len())

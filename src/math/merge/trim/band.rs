@@ -1,10 +1,10 @@
 //! The cut in one pass: [`TrimBand`] keeps the keys in a band around a sampled estimate of the
 //! cut and selects the cut among them in memory ([`select_desc`]).
 
-use super::{check_trim_chunk, keep_count, keys, TrimCut, TrimPlan};
+use super::{check_trim_chunk, keys, TrimCut, TrimPlan, TrimShare};
 use crate::math::dtype::FloatDtype;
 use crate::math::merge::bits::{small_at, Bits};
-use crate::math::merge::{check_density, BLOCK, LANES};
+use crate::math::merge::{BLOCK, LANES};
 use crate::math::simd;
 use crate::math::MathError;
 
@@ -33,11 +33,12 @@ impl TrimBand {
     /// hold whole).
     pub fn plan(
         numel: u64,
-        density: f64,
+        share: impl Into<TrimShare>,
         sample: Option<&mut [i64]>,
     ) -> Result<TrimPlan, MathError> {
-        check_density(density)?;
-        let keep = keep_count(numel, density);
+        let share = share.into();
+        share.check()?;
+        let keep = share.keep(numel);
         if keep == numel {
             return Ok(TrimPlan::Cut(TrimCut::all()));
         }

@@ -1,6 +1,7 @@
 //! Trimming for `ties` (density < 1): per checkpoint, the floor(density · numel) largest |δ| of
 //! a tensor (or, for `trim: model`, of all its float tensors together) are kept, equal
-//! magnitudes at the cut going to the lower flat index.
+//! magnitudes at the cut going to the lower flat index. Breadcrumbs makes two such cuts per
+//! checkpoint and tensor ([`TrimShare`]), the same way.
 //!
 //! |δ| is ranked by the bits of its IEEE magnitude (non-negative floats order like their bit
 //! patterns): a 32-bit key for F32/F16/BF16, a 64-bit key for F64. The cut is found without
@@ -28,7 +29,7 @@ pub use band::TrimBand;
 pub use radix::{TrimFinder, TrimPass, TRIM_BUCKETS};
 
 use super::bits::{small_at, Bits};
-use super::BLOCK;
+use super::{check_density, BLOCK};
 use crate::math::dtype::FloatDtype;
 use crate::math::MathError;
 
@@ -199,6 +200,73 @@ impl TrimCut {
 /// the product rounds up.
 fn keep_count(numel: u64, density: f64) -> u64 {
     ((density * numel as f64).floor() as u64).min(numel)
+}
+
+/// How many of a group's largest keys a cut keeps (equal keys at the cut to the lower flat
+/// index, as for every cut).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum TrimShare {
+    /// floor(density · numel): `ties`'s trim.
+    Density(f64),
+    /// One of the two cuts of Model Breadcrumbs (mergekit's `magnitude_outliers`) over n keys,
+    /// with t = floor(density · n) and o = floor(gamma · n): the top min(o, n − t) when
+    /// `outliers` (the cut above the kept band: those are dropped), else the top
+    /// min(o + t, n) (the cut below it). An element is kept when it is inside the second and
+    /// not inside the first: the t keys below the min(o, n − t) largest.
+    Breadcrumbs {
+        density: f64,
+        gamma: f64,
+        outliers: bool,
+    },
+}
+
+impl From<f64> for TrimShare {
+    fn from(density: f64) -> TrimShare {
+        TrimShare::Density(density)
+    }
+}
+
+impl TrimShare {
+    /// Density in (0, 1], gamma in [0, 1].
+    pub fn check(&self) -> Result<(), MathError> {
+        match *self {
+            TrimShare::Density(density) => check_density(density),
+            TrimShare::Breadcrumbs { density, gamma, .. } => {
+                check_density(density)?;
+                check_gamma(gamma)
+            }
+        }
+    }
+
+    /// How many of `numel` keys the cut keeps.
+    pub fn keep(&self, numel: u64) -> u64 {
+        match *self {
+            TrimShare::Density(density) => keep_count(numel, density),
+            TrimShare::Breadcrumbs {
+                density,
+                gamma,
+                outliers,
+            } => {
+                let (t, o) = (keep_count(numel, density), keep_count(numel, gamma));
+                if outliers {
+                    o.min(numel - t)
+                } else {
+                    (o + t).min(numel)
+                }
+            }
+        }
+    }
+}
+
+pub(in crate::math::merge) fn check_gamma(gamma: f64) -> Result<(), MathError> {
+    if !(0.0..=1.0).contains(&gamma) {
+        return Err(MathError::InvalidParameter {
+            name: "gamma",
+            value: gamma.to_string(),
+            expected: "gamma must be in [0, 1] (the share of largest |delta| dropped)",
+        });
+    }
+    Ok(())
 }
 
 /// What trimming a group of `numel` elements needs: nothing more when density keeps all or

@@ -1,9 +1,9 @@
 //! The exact cut by radix select: [`TrimFinder`] makes one histogram pass ([`TrimPass`]) per
 //! 11 key bits, narrowing the threshold by one digit each time.
 
-use super::{check_trim_chunk, keep_count, key_bits, keys, TrimCut};
+use super::{check_trim_chunk, key_bits, keys, TrimCut, TrimShare};
 use crate::math::dtype::FloatDtype;
-use crate::math::merge::{check_density, BLOCK};
+use crate::math::merge::BLOCK;
 use crate::math::simd;
 use crate::math::MathError;
 
@@ -145,15 +145,21 @@ pub struct TrimFinder {
 
 impl TrimFinder {
     /// A finder over `numel` elements whose keys are `key_bits` wide (32 or 64, see
-    /// [`key_bits`]); density must be in (0, 1].
-    pub fn new(key_bits: u32, numel: u64, density: f64) -> Result<TrimFinder, MathError> {
-        check_density(density)?;
+    /// [`key_bits`]), keeping the largest `share` of them (a density in (0, 1], or a
+    /// [`TrimShare`]).
+    pub fn new(
+        key_bits: u32,
+        numel: u64,
+        share: impl Into<TrimShare>,
+    ) -> Result<TrimFinder, MathError> {
+        let share = share.into();
+        share.check()?;
         if key_bits != 32 && key_bits != 64 {
             return Err(MathError::Protocol(
                 "TrimFinder keys are 32 or 64 bits wide",
             ));
         }
-        let keep = keep_count(numel, density);
+        let keep = share.keep(numel);
         let done = if keep == numel {
             Some(TrimCut::all())
         } else if keep == 0 {
