@@ -31,6 +31,7 @@ mod observability;
 mod openapi;
 mod pins;
 mod postgres;
+mod rank_merges;
 mod replicas;
 mod safetensors_differential;
 mod safetensors_fixtures;
