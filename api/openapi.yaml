@@ -761,10 +761,11 @@ paths:
         the parameters that decided the result, each JSON text: `codemerge.renormalize` for
         `sign_consistent`; `codemerge.renormalize`, `codemerge.density` and `codemerge.scale`
         for `ties`, and `codemerge.trim` when it trims (density < 1); `codemerge.normalize`
-        and `codemerge.scale` for `task_arithmetic`, `dare_linear` and `dare_ties`, with
-        `codemerge.density` and `codemerge.rescale` for the DARE methods, and
-        `codemerge.seed` and `codemerge.mask` (`dare-mask/1`, the mask's version) when they
-        drop anything (density < 1). A failure after the headers are sent
+        and `codemerge.scale` for the task-vector methods, with `codemerge.density` and
+        `codemerge.rescale` for the DARE methods, `codemerge.density` and `codemerge.gamma`
+        for breadcrumbs, `codemerge.density`, `codemerge.epsilon` and `codemerge.rescale` for
+        DELLA, and `codemerge.seed` and `codemerge.mask` (`dare-mask/1` or `della-mask/1`,
+        the mask's version) when DARE or DELLA drops anything (density < 1). A failure after the headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader
@@ -825,11 +826,15 @@ paths:
           $ref: '#/components/responses/Unprocessable'
           description: >-
             `unsupported_strategy`, `unsupported_method`, `base_required` (`ties`,
-            `task_arithmetic`, `dare_linear` or `dare_ties` on a codebook without a base),
+            or a task-vector method on a codebook without a base),
             `invalid_parameter` (as for select, and `density` outside (0, 1], a non-finite
-            `scale`, `tensors` matching no tensor, a parameter the method does not have:
-            `renormalize` with the task-vector methods, `normalize` with the others,
-            `rescale` with any but the DARE methods).
+            `scale`, `gamma` outside [0, 1], an `epsilon` below 0 or putting density ±
+            epsilon outside (0, 1) (DELLA with density < 1), a tensor too large for DELLA's
+            ranks (a slab of dims 1.. over 4 Mi elements), `tensors` matching no tensor, a
+            parameter the method does not have: `renormalize` with the task-vector methods,
+            `normalize` with the others, `rescale` with any but the DARE and DELLA methods,
+            `gamma` with any but breadcrumbs, `epsilon` with any but DELLA, `trim` with any
+            but `ties`).
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -910,6 +915,19 @@ paths:
           description: As in MergeRequest.
           schema:
             type: boolean
+        - name: gamma
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: number
+            minimum: 0
+            maximum: 1
+        - name: epsilon
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: number
+            minimum: 0
         - name: scale
           in: query
           schema:
@@ -1463,7 +1481,12 @@ components:
         base), `linear`, and mergekit's task-vector family, each on deltas against the base
         (README.md, "Merge methods"): `task_arithmetic` (base + scale times the weighted sum
         of the deltas), `dare_linear` (the same after DARE's random drop and rescaling),
-        `dare_ties` (DARE's drop, then TIES's sign election and disjoint sum).
+        `dare_ties` (DARE's drop, then TIES's sign election and disjoint sum),
+        `breadcrumbs` (Model Breadcrumbs: each delta's `gamma` share of largest magnitudes
+        dropped, the `density` share below them kept, then task arithmetic),
+        `breadcrumbs_ties` (the same cuts, then TIES's election), `della` (DELLA: a drop by
+        magnitude rank with chances density ± epsilon, rescaled, then TIES's election),
+        `della_linear` (DELLA's drop, then task arithmetic).
       type: string
       enum:
         - sign_consistent
@@ -1472,6 +1495,10 @@ components:
         - task_arithmetic
         - dare_linear
         - dare_ties
+        - breadcrumbs
+        - breadcrumbs_ties
+        - della
+        - della_linear
     Strategy:
       description: >-
         `leverage` (highest scores; score and weights as the codebook's or request's
@@ -2076,8 +2103,8 @@ components:
           type: boolean
         normalize:
           description: >-
-            `task_arithmetic`, `dare_linear` and `dare_ties` only (mergekit's `normalize`, and
-            its default, false): divide the weighted sum of the deltas by the sum of the
+            The task-vector methods only (mergekit's `normalize`, and its default: false,
+            true for `della`): divide the weighted sum of the deltas by the sum of the
             weights (`dare_ties`: of the weights of the deltas that agree with the elected
             sign). Without it an explicit list of `weights` is used as sent, not normalised to
             sum 1, as mergekit takes weights (the list is still checked: one per seq, finite,
@@ -2088,14 +2115,15 @@ components:
         density:
           description: >-
             `ties`: the share of each delta kept by magnitude; `dare_linear`, `dare_ties`: the
-            probability of keeping each element (1 keeps everything and rescales nothing).
-            Checked for every method.
+            probability of keeping each element (1 keeps everything and rescales nothing);
+            breadcrumbs: the share kept below the dropped outliers; DELLA: the mean chance of
+            keeping an element. Checked for every method.
           type: number
           exclusiveMinimum: 0
           maximum: 1
         rescale:
           description: >-
-            `dare_linear` and `dare_ties` only (default true, mergekit's): multiply each
+            The DARE and DELLA methods only (default true, mergekit's): multiply each
             input's kept deltas by the L1 norm of its whole delta over the L1 norm of the kept
             ones, per tensor (mergekit 0.1.5's rescaling; about 1/density; none when either norm
             is below 1e-7).
@@ -2105,6 +2133,24 @@ components:
             The scale of the merged delta: TIES's, and mergekit's `lambda` for the task-vector
             methods.
           type: number
+        gamma:
+          description: >-
+            `breadcrumbs` and `breadcrumbs_ties` only (default 0.01, mergekit's): per tensor,
+            each input's floor(gamma * numel) largest |delta| are dropped (fewer when
+            density leaves less room) before the floor(density * numel) below them are kept.
+            Equal magnitudes at a cut go by flat index, the lower first from the largest down.
+          type: number
+          minimum: 0
+          maximum: 1
+        epsilon:
+          description: >-
+            `della` and `della_linear` only (default 0.15, mergekit's): each element is kept
+            with a chance from density - epsilon (smallest |delta| of its row, ranked along
+            dim 1) to density + epsilon (largest), drawn by the pinned DELLA mask v1 from the
+            request's `seed`; density - epsilon must be > 0 and density + epsilon < 1 when
+            density < 1.
+          type: number
+          minimum: 0
         trim:
           description: >-
             Where TIES trims (density < 1): `tensor` keeps the floor(density * numel) largest

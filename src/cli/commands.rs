@@ -446,6 +446,8 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("normalize", json!(a.normalize));
     put("density", json!(a.density));
     put("rescale", json!(a.rescale));
+    put("gamma", json!(a.gamma));
+    put("epsilon", json!(a.epsilon));
     put("scale", json!(a.scale));
     put("tensors", json!(a.tensors));
     let merge = c.request(Method::POST, &format!("{base}/merge"));

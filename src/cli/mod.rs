@@ -202,8 +202,8 @@ pub struct MergeArgs {
     /// Centre the fingerprints before scoring (default: the codebook's).
     #[arg(long)]
     pub center: Option<bool>,
-    /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties
-    /// (default: the codebook's).
+    /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties,
+    /// breadcrumbs, breadcrumbs_ties, della, della_linear (default: the codebook's).
     #[arg(long)]
     pub method: Option<String>,
     /// sign_consistent and ties: divide by the sum of the kept weights (default: the
@@ -219,10 +219,18 @@ pub struct MergeArgs {
     /// element), in (0, 1] (default: the codebook's).
     #[arg(long)]
     pub density: Option<f64>,
-    /// dare_linear, dare_ties: rescale the kept deltas to the L1 norm of the whole delta
-    /// (default: true).
+    /// dare_linear, dare_ties, della, della_linear: rescale the kept deltas to the L1 norm of
+    /// the whole delta (default: true).
     #[arg(long)]
     pub rescale: Option<bool>,
+    /// breadcrumbs, breadcrumbs_ties: the share of largest |delta| dropped, in [0, 1]
+    /// (default: 0.01, mergekit's).
+    #[arg(long)]
+    pub gamma: Option<f64>,
+    /// della, della_linear: keep chances run from density - epsilon to density + epsilon by
+    /// magnitude rank (default: 0.15, mergekit's).
+    #[arg(long)]
+    pub epsilon: Option<f64>,
     /// Scale of the merged delta, mergekit's `lambda` (default: the codebook's).
     #[arg(long)]
     pub scale: Option<f64>,

@@ -626,13 +626,16 @@ class Client:
         """``POST .../merge``; the merged safetensors bytes and the selection it used.
 
         `merge_request` holds the fields of ``MergeRequest``: ``strategy``, ``k``, ``seed``
-        (also the seed of DARE's masks), ``seqs``, ``weights``, ``lambda_``, ``normalization``,
-        ``center``, ``method`` (``sign_consistent``, ``ties``, ``linear``, ``task_arithmetic``,
-        ``dare_linear``, ``dare_ties``), ``renormalize`` (sign_consistent, ties), ``normalize``
-        (the task-vector methods, mergekit's; without it explicit weights are used as sent),
-        ``density``, ``rescale`` (the DARE methods), ``scale`` (mergekit's ``lambda``),
-        ``trim``, ``tensors`` (glob patterns). Defaults are the codebook's, and mergekit's for
-        ``normalize`` (False) and ``rescale`` (True).
+        (also the seed of DARE's and DELLA's masks), ``seqs``, ``weights``, ``lambda_``,
+        ``normalization``, ``center``, ``method`` (``sign_consistent``, ``ties``, ``linear``,
+        ``task_arithmetic``, ``dare_linear``, ``dare_ties``, ``breadcrumbs``,
+        ``breadcrumbs_ties``, ``della``, ``della_linear``), ``renormalize`` (sign_consistent,
+        ties), ``normalize`` (the task-vector methods, mergekit's; without it explicit weights
+        are used as sent), ``density``, ``rescale`` (the DARE and DELLA methods), ``gamma``
+        (breadcrumbs), ``epsilon`` (DELLA), ``scale`` (mergekit's ``lambda``), ``trim`` (ties),
+        ``tensors`` (glob patterns). Defaults are the codebook's, and mergekit's for
+        ``normalize`` (False; True for della), ``rescale`` (True), ``gamma`` (0.01) and
+        ``epsilon`` (0.15).
         """
         resp = self._request(
             "POST", self._cb(name, "merge"), retry=True, json=_merge_body(merge_request), stream=True
