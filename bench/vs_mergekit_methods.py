@@ -23,6 +23,13 @@ Cases:
   - dare_linear at density 0.3 (rescale true): only statistics, which both must share: the
     share of elements whose merged delta is non-zero, and the L1 norm of the merged delta
     relative to the undropped one (mergekit's L1 rescaling keeps each input's norm).
+  - breadcrumbs and breadcrumbs_ties at density 0.3, gamma 0.05: elementwise. An element where
+    some input's |delta| equals the value at one of its two cuts (mergekit's sorted |delta| at
+    the first or last kept position) may differ (the two break ties between equal magnitudes
+    differently) and is counted as explained, as is an elected sum within rounding of 0 for
+    breadcrumbs_ties.
+  - della (normalize true, TIES's election) and della_linear at density 0.4, epsilon 0.1:
+    statistics, as for DARE (both draw from their own generators).
 Exit status 1 when an element outside the tolerance is not explained, or the statistics
 disagree by more than 1% (absolute) of the share or 2% of the norm.
 """
@@ -53,21 +60,48 @@ CASES = [
      {"method": "dare_ties", "density": 1.0}),
     ("dare_linear density 0.3 (statistics)", "dare_linear", {"density": 0.3},
      {"method": "dare_linear", "density": 0.3, "seed": 1}),
+    ("breadcrumbs density 0.3 gamma 0.05", "breadcrumbs", {"density": 0.3, "gamma": 0.05},
+     {"method": "breadcrumbs", "density": 0.3, "gamma": 0.05}),
+    ("breadcrumbs_ties density 0.3 gamma 0.05", "breadcrumbs_ties", {"density": 0.3, "gamma": 0.05},
+     {"method": "breadcrumbs_ties", "density": 0.3, "gamma": 0.05}),
+    ("della density 0.4 epsilon 0.1 (statistics)", "della", {"density": 0.4, "epsilon": 0.1},
+     {"method": "della", "density": 0.4, "epsilon": 0.1, "seed": 1}),
+    ("della_linear density 0.4 epsilon 0.1 (statistics)", "della_linear", {"density": 0.4, "epsilon": 0.1},
+     {"method": "della_linear", "density": 0.4, "epsilon": 0.1, "seed": 1}),
 ]
+
+# Methods whose masks are random: compared by statistics only.
+RANDOM = {"dare_linear", "dare_ties", "della", "della_linear"}
+# Per-model parameters in mergekit's configuration.
+PER_MODEL = {"density", "gamma", "epsilon"}
 
 
 def mergekit_config(dirs, method, params, weights):
-    per_model = {k: v for k, v in params.items() if k == "density"}
-    shared = {k: v for k, v in params.items() if k != "density"}
+    per_model = {k: v for k, v in params.items() if k in PER_MODEL}
+    shared = {k: v for k, v in params.items() if k not in PER_MODEL}
     return {"merge_method": method, "base_model": dirs[0],
             "models": [{"model": d, "parameters": {"weight": w, **per_model}}
                        for d, w in zip(dirs[1:], weights)],
             "parameters": shared, "dtype": "float32"}
 
 
-def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
-    """Elementwise: counts, the largest |mk - cm|, and (with `elected`) the differing elements
-    explained by an elected sum within rounding of 0."""
+def cut_values(d, density, gamma):
+    """mergekit's magnitude_outliers on one delta: the |delta| at the first and last kept
+    positions of its ascending sort (where equal magnitudes straddling a cut make the two
+    differ)."""
+    n = d.size
+    target, top = int(density * n), int(gamma * n)
+    bot = max(0, n - target - top)
+    if target == 0:
+        return []
+    a = np.sort(np.abs(d.astype(np.float32)).ravel())
+    return [a[bot], a[bot + target - 1]]
+
+
+def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=None):
+    """Elementwise: counts, the largest |mk - cm|, and the differing elements explained (with
+    `elected`) by an elected sum within rounding of 0 or (with `crumbs`, (density, gamma)) by an
+    input's |delta| at one of its breadcrumbs cuts."""
     w = np.asarray(weights, np.float64)
     base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
     c = dict(total=0, differ=0, near0=0, max_abs=0.0, max_rel=0.0)
@@ -76,6 +110,7 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
         xs = [vm.st_array(ix[name]) for ix in ck_idx]
         mk, cm = vm.st_array(mk_idx[name]), vm.st_array(cm_idx[name])
         max_in = max(float(np.abs(a).max()) for a in [b] + xs)
+        cuts = [cut_values(x - b, *crumbs) for x in xs] if crumbs else None
         for s in range(0, b.size, vm.BLOCK):
             e = min(b.size, s + vm.BLOCK)
             a32, c32 = mk[s:e].astype(np.float64), cm[s:e].astype(np.float64)
@@ -87,6 +122,14 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
                 near0 = np.abs(wd.sum(0)) <= 1e-6 * np.abs(wd).sum(0)
                 c["near0"] += int((out & near0).sum())
                 out &= ~near0
+            if cuts:
+                at = np.zeros(e - s, bool)
+                for x, cv in zip(xs, cuts):
+                    mag = np.abs(x[s:e] - b[s:e])
+                    for v in cv:
+                        at |= mag == v
+                c["at_cut"] = c.get("at_cut", 0) + int((out & at).sum())
+                out &= ~at
             c["total"] += e - s
             c["differ"] += int(out.sum())
             c["max_abs"] = max(c["max_abs"], float(diff.max()))
@@ -169,18 +212,21 @@ def main():
                 "-X", "POST", f"{url}/v1/codebooks/mk/merge", "-H", "content-type: application/json",
                 "-d", json.dumps(body), "-o", cm_out))
             cm_idx = vm.st_index(cm_out)
-            if cm_req.get("density", 1.0) < 1.0:
+            if method in RANDOM and cm_req.get("density", 1.0) < 1.0:
                 mk_stats = dare_statistics(tensors, files[0], files[1:], weights, mk_idx)
                 cm_stats = dare_statistics(tensors, files[0], files[1:], weights, cm_idx)
                 passed = abs(mk_stats[0] - cm_stats[0]) <= 0.01 and abs(mk_stats[1] / cm_stats[1] - 1) <= 0.02
                 result = (f"changed share mergekit {mk_stats[0]:.4f} codemerge {cm_stats[0]:.4f}; "
                           f"L1 of merged delta / undropped mergekit {mk_stats[1]:.4f} codemerge {cm_stats[1]:.4f}")
             else:
-                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, method == "dare_ties")
+                elected = method in ("dare_ties", "breadcrumbs_ties")
+                crumbs = (mk_params["density"], mk_params["gamma"]) if "gamma" in mk_params else None
+                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, elected, crumbs)
                 passed = c["differ"] == 0
+                at_cut = c.get("at_cut", 0)
                 result = (f"max |mk-cm| {c['max_abs']:.3g} (relative to max|input| + |cm|: {c['max_rel']:.3g}); "
-                          f"{c['total'] - c['differ'] - c['near0']}/{c['total']} within, {c['near0']} at an elected "
-                          f"sum within rounding of 0, {c['differ']} unexplained")
+                          f"{c['total'] - c['differ'] - c['near0'] - at_cut}/{c['total']} within, {c['near0']} at an "
+                          f"elected sum within rounding of 0, {at_cut} at a cut tie, {c['differ']} unexplained")
             ok &= passed
             rows.append((tag, t_mk, t_cm, rss_mk, rss_cm, result, passed))
             shutil.rmtree(mk_out, ignore_errors=True)
