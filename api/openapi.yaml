@@ -830,7 +830,7 @@ paths:
             `invalid_parameter` (as for select, and `density` outside (0, 1], a non-finite
             `scale`, `gamma` outside [0, 1], an `epsilon` below 0 or putting density ±
             epsilon outside (0, 1) (DELLA with density < 1), a tensor too large for DELLA's
-            ranks (a slab of dims 1.. over 4 Mi elements), `tensors` matching no tensor, a
+            ranks (a slab of dims 1.. over 262,144 elements), `tensors` matching no tensor, a
             parameter the method does not have: `renormalize` with the task-vector methods,
             `normalize` with the others, `rescale` with any but the DARE and DELLA methods,
             `gamma` with any but breadcrumbs, `epsilon` with any but DELLA, `trim` with any

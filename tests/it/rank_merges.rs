@@ -287,3 +287,52 @@ async fn bad_rank_merge_parameters_are_422_and_change_nothing() {
     )
     .await;
 }
+
+/// DELLA holds a slab (here a 1-D tensor's one row) whole to rank it: past 262,144 elements the
+/// merge is refused before anything is read, and leaving the tensor out merges the rest.
+#[tokio::test]
+async fn della_refuses_a_slab_too_large_to_rank_and_merges_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    create(&c, &s, "long", json!({"fingerprint_dim": 3})).await;
+    let long = |seed: u64| -> Vec<f32> {
+        let mut r = Rng::new(seed);
+        (0..300_000).map(|_| (r.normal() * 0.02) as f32).collect()
+    };
+    for (i, fp) in FP.iter().enumerate().take(2) {
+        let file = safetensors_file(&[f32_tensor("w", &W[i]), f32_tensor("long", &long(i as u64))]);
+        let (st, body) = upload(&c, &s, "long", entry_form(fp, file)).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    let base = safetensors_file(&[f32_tensor("w", &BASE), f32_tensor("long", &long(9))]);
+    let r = c
+        .put(s.url("/v1/codebooks/long/base"))
+        .body(base)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let req = json!({"method": "della", "density": 0.5});
+    let r = c
+        .post(s.url("/v1/codebooks/long/merge"))
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let body: Value = r.json().await.unwrap();
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("`long`") && msg.contains("tensors"), "{msg}");
+    let req = json!({"method": "della", "density": 0.5, "tensors": ["w"]});
+    let (_, bytes) = merge_bytes(&c, &s, "long", req).await;
+    assert_eq!(read_f32(&bytes, "w").len(), 6);
+    // Breadcrumbs' cuts need no slab: the same tensor merges.
+    merge_bytes(
+        &c,
+        &s,
+        "long",
+        json!({"method": "breadcrumbs", "density": 0.5}),
+    )
+    .await;
+}

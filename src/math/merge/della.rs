@@ -43,9 +43,12 @@ pub const DELLA_MASK: &str = "della-mask/1";
 /// The stream of the request's seed that DELLA's masks are drawn from.
 const DELLA_STREAM: u64 = 0xDE11A;
 
-/// Largest slab (elements ranked together, see the module docs) DELLA ranks: 4 Mi elements, 32
-/// MiB of keys and sorted copies per input being ranked.
-pub const DELLA_SLAB_MAX: u64 = 1 << 22;
+/// Largest slab (elements ranked together, see the module docs) DELLA ranks: 256 Ki elements.
+/// A thread ranking one holds its keys, a group's copy and its sorted copy (6 MiB), besides
+/// the chunk and the slabs around it (about 6 MiB of F32 per input and the base): under 16 MiB
+/// a thread, 128 MiB for the server's 8 merge threads, whatever the model. Rows of a 2-D tensor
+/// (the usual slab) are far shorter.
+pub const DELLA_SLAB_MAX: u64 = 1 << 18;
 
 /// How a tensor's elements are grouped for ranking (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
