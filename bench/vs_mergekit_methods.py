@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """codemerge's task-vector merges against mergekit's on the same inputs (issue 18).
 
-    python3 bench/vs_mergekit_methods.py [--mb 50] [--weights 1,0.6,0.4]
+    python3 bench/vs_mergekit_methods.py [--mb 50] [--weights 1,0.6,0.4] [--only WORD,...]
         [--bin target/release/codemerge] [--venv DIR] [--work DIR] [--keep]
 
 The models, the server and mergekit's runs are bench/vs_mergekit.py's (same requirements,
@@ -168,7 +168,9 @@ def main():
     ap.add_argument("--work", default=None, help="scratch directory (default: a temp dir under /tmp)")
     ap.add_argument("--keep", action="store_true", help="keep the scratch directory")
     ap.add_argument("--seed", type=int, default=4)
+    ap.add_argument("--only", default=None, help="run only the cases whose tag contains one of these words")
     args = ap.parse_args()
+    only = args.only.split(",") if args.only else None
     weights = [float(x) for x in args.weights.split(",")]
     if len(weights) != 3:
         raise SystemExit("--weights takes three numbers")
@@ -195,6 +197,8 @@ def main():
                     "-F", f"fingerprint={json.dumps([float(i + 1), 1.0, 0.5, 0.25])}", "-F", f"checkpoint=@{f}")
 
         for n, (tag, method, mk_params, cm_req) in enumerate(CASES):
+            if only and not any(word in tag for word in only):
+                continue
             cfg_path = os.path.join(work, f"mergekit-{n}.yml")
             with open(cfg_path, "w") as f:
                 json.dump(mergekit_config(dirs, method, mk_params, weights), f, indent=1)
