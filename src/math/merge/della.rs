@@ -44,7 +44,7 @@ pub const DELLA_MASK: &str = "della-mask/1";
 const DELLA_STREAM: u64 = 0xDE11A;
 
 /// Largest slab (elements ranked together, see the module docs) DELLA ranks: 256 Ki elements.
-/// A thread ranking one holds its keys, a group's copy and its sorted copy (6 MiB), besides
+/// A thread ranking one holds its keys and a group's sorted (key, place) pairs (6 MiB), besides
 /// the chunk and the slabs around it (about 6 MiB of F32 per input and the base): under 16 MiB
 /// a thread, 128 MiB for the server's 8 merge threads, whatever the model. Rows of a 2-D tensor
 /// (the usual slab) are far shorter.
@@ -202,8 +202,10 @@ pub fn della_keeps(
     bits.clear();
     bits.resize((to - from).div_ceil(64) as usize, 0);
     let mut keys = Vec::new();
-    let (mut group, mut sorted) = (Vec::new(), Vec::new());
+    // (key, place in the group), sorted: equal keys form runs whose mean rank is their middle.
+    let mut order: Vec<(i64, u32)> = Vec::new();
     let size = dtype.size();
+    let stride = drop.groups.stride as usize;
     let first_slab = (from - slab_first) / slab;
     let last_slab = (to - slab_first).div_ceil(slab);
     for s in first_slab..last_slab {
@@ -212,30 +214,33 @@ pub fn della_keeps(
         let bytes = start as usize * size..end as usize * size;
         keys.clear();
         trim_keys(dtype, &x[bytes.clone()], &base[bytes], &mut keys)?;
-        let stride = drop.groups.stride as usize;
         for c in 0..stride.min(keys.len()) {
-            group.clear();
-            group.extend(keys.iter().skip(c).step_by(stride).copied());
-            sorted.clone_from(&group);
-            sorted.sort_unstable();
-            for (b, &key) in group.iter().enumerate() {
-                let e = slab_first + start + (b * stride + c) as u64;
-                if e < from || e >= to {
-                    continue;
-                }
-                let less = sorted.partition_point(|&k| k < key);
-                let equal = sorted.partition_point(|&k| k <= key) - less;
-                let r = less as f64 + (equal - 1) as f64 / 2.0;
+            order.clear();
+            let group = keys.iter().skip(c).step_by(stride);
+            order.extend(group.enumerate().map(|(b, &k)| (k, b as u32)));
+            order.sort_unstable();
+            let mut run = 0;
+            while run < order.len() {
+                let key = order[run].0;
+                let len = order[run..].iter().take_while(|p| p.0 == key).count();
+                let r = run as f64 + (len - 1) as f64 / 2.0;
                 let threshold = (drop.probability(r) * (1u64 << 53) as f64).ceil() as u64;
-                let keep = (drop.mask.draw(e) >> 11) < threshold;
-                let at = (e - from) as usize;
-                bits[at / 64] |= (keep as u64) << (at % 64);
-                if let Some(n) = norms.as_deref_mut() {
-                    n.all.add_bits(key as u64);
-                    if keep {
-                        n.kept.add_bits(key as u64);
+                for &(_, b) in &order[run..run + len] {
+                    let e = slab_first + start + (b as usize * stride + c) as u64;
+                    if e < from || e >= to {
+                        continue;
+                    }
+                    let keep = (drop.mask.draw(e) >> 11) < threshold;
+                    let at = (e - from) as usize;
+                    bits[at / 64] |= (keep as u64) << (at % 64);
+                    if let Some(n) = norms.as_deref_mut() {
+                        n.all.add_bits(key as u64);
+                        if keep {
+                            n.kept.add_bits(key as u64);
+                        }
                     }
                 }
+                run += len;
             }
         }
     }
