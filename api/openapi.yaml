@@ -764,7 +764,10 @@ paths:
         and `codemerge.scale` for `task_arithmetic`, `dare_linear` and `dare_ties`, with
         `codemerge.density` and `codemerge.rescale` for the DARE methods, and
         `codemerge.seed` and `codemerge.mask` (`dare-mask/1`, the mask's version) when they
-        drop anything (density < 1). A failure after the headers are sent
+        drop anything (density < 1); for the geometric methods `codemerge.t` (`slerp`),
+        `codemerge.use_base` and `codemerge.nuslerp_flatten` (`nuslerp`), `codemerge.use_base`
+        and `codemerge.normalize` (`multislerp`), `codemerge.max_iter` and `codemerge.tol`
+        (`karcher`), `codemerge.filter_wise` (`model_stock`). A failure after the headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader
@@ -802,6 +805,21 @@ paths:
                   method: dare_ties
                   density: 0.3
                   seed: 7
+              slerp:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 3
+                  method: slerp
+                  t: 0.5
+              model_stock:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 1
+                    - 2
+                    - 3
+                  method: model_stock
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -829,7 +847,14 @@ paths:
             `invalid_parameter` (as for select, and `density` outside (0, 1], a non-finite
             `scale`, `tensors` matching no tensor, a parameter the method does not have:
             `renormalize` with the task-vector methods, `normalize` with the others,
-            `rescale` with any but the DARE methods).
+            `rescale` with any but the DARE methods; for the geometric methods, any parameter
+            but their own: `t` for `slerp`, `use_base` and `nuslerp_flatten` for `nuslerp`,
+            `use_base` and `normalize` for `multislerp`, `max_iter` and `tol` for `karcher`,
+            `filter_wise` for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside
+            1..=10000, `tol` not > 0, the unsupported `filter_wise: true` and
+            `nuslerp_flatten: false`, and a selection with the wrong number of entries (`slerp`
+            takes 1, `nuslerp` 2, `model_stock` at least 2). `base_required` also for `slerp`,
+            `model_stock`, and `nuslerp` or `multislerp` with `use_base`.
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -929,6 +954,46 @@ paths:
             type: array
             items:
               type: string
+        - name: t
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: number
+            minimum: 0
+            maximum: 1
+        - name: use_base
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: boolean
+        - name: max_iter
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: integer
+            minimum: 1
+            maximum: 10000
+        - name: tol
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: number
+            exclusiveMinimum: 0
+        - name: filter_wise
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: boolean
+        - name: nuslerp_flatten
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: boolean
+        - name: nuslerp_row_wise
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: boolean
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -1463,7 +1528,10 @@ components:
         base), `linear`, and mergekit's task-vector family, each on deltas against the base
         (README.md, "Merge methods"): `task_arithmetic` (base + scale times the weighted sum
         of the deltas), `dare_linear` (the same after DARE's random drop and rescaling),
-        `dare_ties` (DARE's drop, then TIES's sign election and disjoint sum).
+        `dare_ties` (DARE's drop, then TIES's sign election and disjoint sum); and mergekit's
+        geometric merges: `slerp` (the base and one entry), `nuslerp` (two entries, or their
+        deltas), `multislerp` (K entries on the hypersphere), `karcher` (the Karcher mean of
+        K entries), `model_stock` (the base and K >= 2 entries).
       type: string
       enum:
         - sign_consistent
@@ -1472,6 +1540,11 @@ components:
         - task_arithmetic
         - dare_linear
         - dare_ties
+        - slerp
+        - nuslerp
+        - multislerp
+        - karcher
+        - model_stock
     Strategy:
       description: >-
         `leverage` (highest scores; score and weights as the codebook's or request's
@@ -2083,7 +2156,8 @@ components:
             sum 1, as mergekit takes weights (the list is still checked: one per seq, finite,
             >= 0, not all 0); leverage and uniform weights sum to 1 either way. With it, the
             list is normalised as for every other method, which changes nothing after the
-            division.
+            division. `multislerp`: mergekit's `normalize_weights` (default true); false uses
+            an explicit `weights` list as sent.
           type: boolean
         density:
           description: >-
@@ -2120,3 +2194,45 @@ components:
           type: array
           items:
             type: string
+        t:
+          description: >-
+            `slerp` only, required: the interpolation factor, 0 the base, 1 the entry.
+          type: number
+          minimum: 0
+          maximum: 1
+        use_base:
+          description: >-
+            `nuslerp` and `multislerp` only (default false): interpolate the deltas against
+            the codebook's base and add the base back (mergekit does when its config names a
+            base model).
+          type: boolean
+        max_iter:
+          description: '`karcher` only: the most iterations (default 10, mergekit''s).'
+          type: integer
+          minimum: 1
+          maximum: 10000
+          default: 10
+        tol:
+          description: >-
+            `karcher` only: stop when the step's norm is below it; inputs of norm at most
+            `tol` are left out of the mean (default 1e-5, mergekit's).
+          type: number
+          exclusiveMinimum: 0
+          default: 1.0e-5
+        filter_wise:
+          description: >-
+            `model_stock` only: one interpolation factor per row instead of per tensor
+            (mergekit's option). Only false (the default) is supported; true is a 422.
+          type: boolean
+          default: false
+        nuslerp_flatten:
+          description: >-
+            `nuslerp` only: one interpolation over the whole tensor (mergekit's default, true).
+            Per-row nuslerp (false) is not supported: a 422.
+          type: boolean
+          default: true
+        nuslerp_row_wise:
+          description: >-
+            Accepted by name for mergekit users and always refused (422): it applies to per-row
+            nuslerp, which is not supported.
+          type: boolean

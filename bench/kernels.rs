@@ -113,6 +113,7 @@ fn main() {
                         factors: &factors,
                         first: (r.start / 4) as u64,
                     }),
+                    geometric: None,
                 };
                 merge_chunk(
                     FloatDtype::F32,

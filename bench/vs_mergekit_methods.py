@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""codemerge's task-vector merges against mergekit's on the same inputs (issue 18).
+"""codemerge's task-vector and geometric merges against mergekit's on the same inputs (issue 18).
 
     python3 bench/vs_mergekit_methods.py [--mb 50] [--weights 1,0.6,0.4]
         [--bin target/release/codemerge] [--venv DIR] [--work DIR] [--keep]
@@ -23,6 +23,12 @@ Cases:
   - dare_linear at density 0.3 (rescale true): only statistics, which both must share: the
     share of elements whose merged delta is non-zero, and the L1 norm of the merged delta
     relative to the undropped one (mergekit's L1 rescaling keeps each input's norm).
+  - the geometric merges: slerp (the base and checkpoint 1, t 0.3), nuslerp (checkpoints 1
+    and 2 with their weights; and on deltas, mergekit's base_model, codemerge's use_base),
+    multislerp (the three with their weights; and on deltas), karcher (the three, weighed
+    equally as mergekit does: codemerge's explicit selection without weights is uniform),
+    model_stock (the base and the three, plain mean: uniform weights). Elementwise, at the
+    F32 tolerance.
 Exit status 1 when an element outside the tolerance is not explained, or the statistics
 disagree by more than 1% (absolute) of the share or 2% of the norm.
 """
@@ -53,16 +59,52 @@ CASES = [
      {"method": "dare_ties", "density": 1.0}),
     ("dare_linear density 0.3 (statistics)", "dare_linear", {"density": 0.3},
      {"method": "dare_linear", "density": 0.3, "seed": 1}),
+    # The geometric merges: ("models" picks the checkpoints (1-based), "base" whether mergekit
+    # gets base_model, "as_input" whether the base is also one of mergekit's models (slerp),
+    # "weights" whether mergekit's models carry the weights).
+    ("slerp t 0.3", "slerp", {"t": 0.3, "models": [1], "base": True, "as_input": True, "weights": False},
+     {"method": "slerp", "t": 0.3, "seqs": [1], "weights": None}),
+    ("nuslerp", "nuslerp", {"models": [1, 2], "base": False, "weights": True},
+     {"method": "nuslerp", "seqs": [1, 2]}),
+    ("nuslerp on deltas", "nuslerp", {"models": [1, 2], "base": True, "weights": True},
+     {"method": "nuslerp", "use_base": True, "seqs": [1, 2]}),
+    ("multislerp", "multislerp", {"models": [1, 2, 3], "base": False, "weights": True},
+     {"method": "multislerp"}),
+    ("multislerp on deltas", "multislerp", {"models": [1, 2, 3], "base": True, "weights": True},
+     {"method": "multislerp", "use_base": True}),
+    ("karcher", "karcher", {"models": [1, 2, 3], "base": False, "weights": False},
+     {"method": "karcher", "weights": None}),
+    ("model_stock", "model_stock", {"models": [1, 2, 3], "base": True, "weights": False},
+     {"method": "model_stock", "weights": None}),
 ]
+
+GEOMETRIC = {"slerp", "nuslerp", "multislerp", "karcher", "model_stock"}
 
 
 def mergekit_config(dirs, method, params, weights):
+    if method in GEOMETRIC:
+        return geometric_config(dirs, method, params, weights)
     per_model = {k: v for k, v in params.items() if k == "density"}
     shared = {k: v for k, v in params.items() if k != "density"}
     return {"merge_method": method, "base_model": dirs[0],
             "models": [{"model": d, "parameters": {"weight": w, **per_model}}
                        for d, w in zip(dirs[1:], weights)],
             "parameters": shared, "dtype": "float32"}
+
+
+def geometric_config(dirs, method, params, weights):
+    picked = params["models"]
+    models = [{"model": dirs[i], **({"parameters": {"weight": weights[i - 1]}} if params["weights"] else {})}
+              for i in picked]
+    if params.get("as_input"):
+        models = [{"model": dirs[0]}] + models
+    shared = {k: v for k, v in params.items() if k not in ("models", "base", "as_input", "weights")}
+    cfg = {"merge_method": method, "models": models, "dtype": "float32"}
+    if shared:
+        cfg["parameters"] = shared
+    if params["base"]:
+        cfg["base_model"] = dirs[0]
+    return cfg
 
 
 def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
@@ -163,6 +205,9 @@ def main():
                 if fn.endswith(".safetensors"):
                     mk_idx.update(vm.st_index(os.path.join(mk_out, fn)))
             body = {"strategy": "explicit", "seqs": [1, 2, 3], "weights": weights, **cm_req}
+            if "seqs" in cm_req and body.get("weights") is not None:
+                body["weights"] = [weights[s - 1] for s in cm_req["seqs"]]
+            body = {k: v for k, v in body.items() if v is not None}
             cm_out = os.path.join(work, f"codemerge-{n}.safetensors")
             print(f"# {tag}: codemerge ...", flush=True)
             t_cm, rss_cm, _ = vm.peak_rss_during(srv.pid, lambda: vm.curl(

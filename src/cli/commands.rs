@@ -448,6 +448,12 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("rescale", json!(a.rescale));
     put("scale", json!(a.scale));
     put("tensors", json!(a.tensors));
+    put("t", json!(a.t));
+    put("use_base", json!(a.use_base));
+    put("max_iter", json!(a.max_iter));
+    put("tol", json!(a.tol));
+    put("filter_wise", json!(a.filter_wise));
+    put("nuslerp_flatten", json!(a.nuslerp_flatten));
     let merge = c.request(Method::POST, &format!("{base}/merge"));
     let got = c
         .download(merge.json(&Value::Object(req)), &a.output)

@@ -202,8 +202,8 @@ pub struct MergeArgs {
     /// Centre the fingerprints before scoring (default: the codebook's).
     #[arg(long)]
     pub center: Option<bool>,
-    /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties
-    /// (default: the codebook's).
+    /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties,
+    /// slerp, nuslerp, multislerp, karcher, model_stock (default: the codebook's).
     #[arg(long)]
     pub method: Option<String>,
     /// sign_consistent and ties: divide by the sum of the kept weights (default: the
@@ -229,6 +229,24 @@ pub struct MergeArgs {
     /// Only these tensors (names or globs), comma-separated (default: all).
     #[arg(long, value_delimiter = ',')]
     pub tensors: Option<Vec<String>>,
+    /// slerp: the interpolation factor in [0, 1] from the base (0) to the entry (1); required.
+    #[arg(long)]
+    pub t: Option<f64>,
+    /// nuslerp, multislerp: interpolate the deltas against the codebook's base (default: false).
+    #[arg(long)]
+    pub use_base: Option<bool>,
+    /// karcher: most iterations (default: 10).
+    #[arg(long)]
+    pub max_iter: Option<u32>,
+    /// karcher: stop when the step is below this (default: 1e-5).
+    #[arg(long)]
+    pub tol: Option<f64>,
+    /// model_stock: one factor per row (only false is supported; default: false).
+    #[arg(long)]
+    pub filter_wise: Option<bool>,
+    /// nuslerp: one interpolation over the whole tensor (only true is supported; default: true).
+    #[arg(long)]
+    pub nuslerp_flatten: Option<bool>,
     #[command(flatten)]
     pub server: ServerOpts,
 }

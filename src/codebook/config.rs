@@ -36,16 +36,26 @@ pub enum MethodName {
     TaskArithmetic,
     DareLinear,
     DareTies,
+    Slerp,
+    Nuslerp,
+    Multislerp,
+    Karcher,
+    ModelStock,
 }
 
 impl MethodName {
-    pub const ALL: [MethodName; 6] = [
+    pub const ALL: [MethodName; 11] = [
         MethodName::SignConsistent,
         MethodName::Ties,
         MethodName::Linear,
         MethodName::TaskArithmetic,
         MethodName::DareLinear,
         MethodName::DareTies,
+        MethodName::Slerp,
+        MethodName::Nuslerp,
+        MethodName::Multislerp,
+        MethodName::Karcher,
+        MethodName::ModelStock,
     ];
 
     pub fn parse(s: &str) -> Option<MethodName> {
@@ -59,6 +69,11 @@ impl MethodName {
             MethodName::TaskArithmetic => "task_arithmetic",
             MethodName::DareLinear => "dare_linear",
             MethodName::DareTies => "dare_ties",
+            MethodName::Slerp => "slerp",
+            MethodName::Nuslerp => "nuslerp",
+            MethodName::Multislerp => "multislerp",
+            MethodName::Karcher => "karcher",
+            MethodName::ModelStock => "model_stock",
         }
     }
     /// `renormalize` when neither the request nor the codebook says: the paper normalises over
@@ -66,14 +81,30 @@ impl MethodName {
     pub fn default_renormalize(&self) -> bool {
         matches!(self, MethodName::Ties)
     }
-    /// Whether the method merges deltas against the codebook's base.
+    /// Whether the method always reads the codebook's base (`nuslerp` and `multislerp` do
+    /// with `use_base`).
     pub fn needs_base(&self) -> bool {
-        !matches!(self, MethodName::SignConsistent | MethodName::Linear)
+        match self {
+            MethodName::Slerp | MethodName::ModelStock => true,
+            m if m.is_geometric() => false,
+            m => !matches!(m, MethodName::SignConsistent | MethodName::Linear),
+        }
+    }
+    /// mergekit's geometric merges (a pass for each tensor's norms and dot products first).
+    pub fn is_geometric(&self) -> bool {
+        matches!(
+            self,
+            MethodName::Slerp
+                | MethodName::Nuslerp
+                | MethodName::Multislerp
+                | MethodName::Karcher
+                | MethodName::ModelStock
+        )
     }
     /// mergekit's task-vector family, whose parameters are mergekit's `normalize` (and, for
     /// DARE, `rescale`) instead of `renormalize`.
     pub fn is_task_vector(&self) -> bool {
-        self.needs_base() && *self != MethodName::Ties
+        self.needs_base() && *self != MethodName::Ties && !self.is_geometric()
     }
     /// Whether the method drops elements at random (DARE), with `rescale` and `seed`.
     pub fn is_dare(&self) -> bool {

@@ -40,8 +40,11 @@ pub enum Error {
     UnsupportedStrategy(String),
     #[error("{0}")]
     UnsupportedMethod(String),
-    #[error("the `ties` method needs a base checkpoint, and codebook `{0}` has none; store one with PUT /v1/codebooks/{0}/base")]
-    BaseRequired(String),
+    #[error("the `{method}` method needs a base checkpoint, and codebook `{codebook}` has none; store one with PUT /v1/codebooks/{codebook}/base")]
+    BaseRequired {
+        method: &'static str,
+        codebook: String,
+    },
     #[error("codebook `{0}` has no entries to select or merge; upload one first")]
     Empty(String),
     #[error("{0}")]

@@ -134,7 +134,7 @@ impl From<Error> for ApiError {
             Error::InvalidParameter(_) => (S::UNPROCESSABLE_ENTITY, "invalid_parameter"),
             Error::UnsupportedStrategy(_) => (S::UNPROCESSABLE_ENTITY, "unsupported_strategy"),
             Error::UnsupportedMethod(_) => (S::UNPROCESSABLE_ENTITY, "unsupported_method"),
-            Error::BaseRequired(_) => (S::UNPROCESSABLE_ENTITY, "base_required"),
+            Error::BaseRequired { .. } => (S::UNPROCESSABLE_ENTITY, "base_required"),
             Error::Empty(_) => (S::CONFLICT, "codebook_empty"),
             Error::IdempotencyConflict(_) => (S::CONFLICT, "idempotency_conflict"),
             Error::CapacityPinned(_) => (S::CONFLICT, "capacity_pinned"),

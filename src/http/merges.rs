@@ -113,6 +113,20 @@ pub struct MergedQuery {
     trim: Option<String>,
     #[serde(default, deserialize_with = "de::names")]
     tensors: Option<Vec<String>>,
+    #[serde(default, deserialize_with = "de::number")]
+    t: Option<f64>,
+    #[serde(default, deserialize_with = "de::boolean")]
+    use_base: Option<bool>,
+    #[serde(default, deserialize_with = "de::int")]
+    max_iter: Option<u32>,
+    #[serde(default, deserialize_with = "de::number")]
+    tol: Option<f64>,
+    #[serde(default, deserialize_with = "de::boolean")]
+    filter_wise: Option<bool>,
+    #[serde(default, deserialize_with = "de::boolean")]
+    nuslerp_flatten: Option<bool>,
+    #[serde(default, deserialize_with = "de::boolean")]
+    nuslerp_row_wise: Option<bool>,
 }
 
 /// `leverage`, `uniform`, or a comma-separated list of numbers.
@@ -150,6 +164,13 @@ impl From<MergedQuery> for MergeRequest {
             scale: q.scale,
             trim: q.trim,
             tensors: q.tensors,
+            t: q.t,
+            use_base: q.use_base,
+            max_iter: q.max_iter,
+            tol: q.tol,
+            filter_wise: q.filter_wise,
+            nuslerp_flatten: q.nuslerp_flatten,
+            nuslerp_row_wise: q.nuslerp_row_wise,
         }
     }
 }

@@ -23,6 +23,7 @@ mod concurrency;
 mod crash;
 mod faults;
 mod fuzz_replay;
+mod geometric_merges;
 mod layering;
 mod math_fixtures;
 mod memory_budget;

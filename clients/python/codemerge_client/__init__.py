@@ -632,7 +632,11 @@ class Client:
         (the task-vector methods, mergekit's; without it explicit weights are used as sent),
         ``density``, ``rescale`` (the DARE methods), ``scale`` (mergekit's ``lambda``),
         ``trim``, ``tensors`` (glob patterns). Defaults are the codebook's, and mergekit's for
-        ``normalize`` (False) and ``rescale`` (True).
+        ``normalize`` (False) and ``rescale`` (True). The geometric methods (``slerp``,
+        ``nuslerp``, ``multislerp``, ``karcher``, ``model_stock``) take ``t`` (slerp, required),
+        ``use_base`` (nuslerp, multislerp), ``normalize`` (multislerp, default True),
+        ``max_iter`` and ``tol`` (karcher), ``filter_wise`` (model_stock) and
+        ``nuslerp_flatten`` (nuslerp); every field is passed through as given.
         """
         resp = self._request(
             "POST", self._cb(name, "merge"), retry=True, json=_merge_body(merge_request), stream=True

@@ -18,11 +18,12 @@ use super::query::{SelectRequest, Selected, WeightsSpec};
 use super::{Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
 use crate::math::leverage::Normalization;
-use crate::math::merge::{Method, TrimState};
+use crate::math::merge::{Coefficients, Method, TrimState};
 use crate::store::ChunkId;
 
 mod buffers;
 mod dare;
+mod geometric;
 mod plan;
 mod run;
 mod trim;
@@ -50,6 +51,14 @@ pub struct MergeRequest {
     pub scale: Option<f64>,
     pub trim: Option<String>,
     pub tensors: Option<Vec<String>>,
+    // The geometric merges' (`geometric`).
+    pub t: Option<f64>,
+    pub use_base: Option<bool>,
+    pub max_iter: Option<u32>,
+    pub tol: Option<f64>,
+    pub filter_wise: Option<bool>,
+    pub nuslerp_flatten: Option<bool>,
+    pub nuslerp_row_wise: Option<bool>,
 }
 
 /// Where `ties` trims (request field `trim`): the floor(density * numel) largest |δ| of each
@@ -117,6 +126,8 @@ struct Prepared {
     trims: HashMap<(usize, usize), Vec<TrimState>>,
     /// The DARE methods with density < 1: per tensor.
     dare: HashMap<usize, dare::DareTensor>,
+    /// The geometric methods: per tensor.
+    geometric: HashMap<usize, Coefficients>,
 }
 
 /// One output tensor: its header fields and, per input, the chunks it is merged from.

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use super::{trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
+use super::{geometric, trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
 use crate::codebook::config::{validate_density, validate_scale, CodebookConfig, MethodName};
 use crate::codebook::glob::glob_match;
 use crate::codebook::query::{select_in, Selected, WeightsSpec};
@@ -13,7 +13,7 @@ use crate::codebook::records::{Manifest, Schema};
 use crate::codebook::snapshot::Snapshot;
 use crate::codebook::{Codebook, Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
-use crate::math::merge::{key_bits, Method, Sparsify, TaskVector, DARE_MASK};
+use crate::math::merge::{key_bits, Geometric, Method, Sparsify, TaskVector, DARE_MASK};
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
 
@@ -40,10 +40,16 @@ impl Service {
             self.read_pinned(name, true, |cb, snapshot| {
                 let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
                 let trim = TrimScope::parse(req.trim.as_deref())?;
-                if method_name.needs_base() && snapshot.record.base.is_none() {
-                    return Err(Error::BaseRequired(name.to_string()));
+                if method.needs_base() && snapshot.record.base.is_none() {
+                    return Err(Error::BaseRequired {
+                        method: method_name.as_str(),
+                        codebook: name.to_string(),
+                    });
                 }
                 let inputs = self.gather(cb, snapshot, req, &method)?;
+                if let Some(i) = &inputs {
+                    geometric::check_inputs(method_name, i.selected.len())?;
+                }
                 Ok(inputs.map(|i| (method_name, method, trim, i)))
             })?;
 
@@ -176,6 +182,10 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
             Error::UnsupportedMethod(format!("unknown method `{m}`; use {}", names.join(", ")))
         })?,
     };
+    if method_name.is_geometric() {
+        return Ok((method_name, geometric::resolve(req, method_name)?));
+    }
+    geometric::check_absent(req, method_name)?;
     check_parameters_of(req, method_name)?;
     let density = req.density.unwrap_or(c.density);
     validate_density(density).map_err(Error::InvalidParameter)?;
@@ -213,6 +223,11 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
         MethodName::TaskArithmetic => task(Sparsify::None, false),
         MethodName::DareLinear => task(dare, false),
         MethodName::DareTies => task(dare, true),
+        MethodName::Slerp
+        | MethodName::Nuslerp
+        | MethodName::Multislerp
+        | MethodName::Karcher
+        | MethodName::ModelStock => unreachable!("resolved above"),
     };
     Ok((method_name, method))
 }
@@ -243,6 +258,13 @@ fn check_parameters_of(req: &MergeRequest, m: MethodName) -> Result<()> {
 /// the task-vector family without `normalize`, as mergekit takes weights.
 fn weights_as_sent(method: &Method) -> bool {
     matches!(method, Method::TaskVector(tv) if !tv.normalize)
+        || matches!(
+            method,
+            Method::Geometric(Geometric::Multislerp {
+                normalize: false,
+                ..
+            })
+        )
 }
 
 /// The tensors to produce, in the schema's order (those matching `patterns`, when any), with
@@ -371,6 +393,7 @@ fn output_metadata(
                 keys.push(("trim", trim.as_str().to_string()));
             }
         }
+        Method::Geometric(_) => {}
         Method::TaskVector(tv) => {
             keys.extend([
                 ("normalize", json(tv.normalize.into())),
@@ -390,6 +413,9 @@ fn output_metadata(
                 keys.extend([("seed", json(seed.into())), ("mask", DARE_MASK.to_string())]);
             }
         }
+    }
+    if let Method::Geometric(g) = method {
+        keys.extend(geometric::metadata_keys(g));
     }
     source.extend(keys.into_iter().map(|(k, v)| (format!("codemerge.{k}"), v)));
     source

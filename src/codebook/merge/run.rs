@@ -6,7 +6,7 @@ use bytes::Bytes;
 
 use super::{piece_bytes, trim_density, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
-use crate::math::merge::{merge_chunk, ChunkState};
+use crate::math::merge::{merge_chunk, ChunkState, Method};
 use crate::store::{Check, ChunkReader, StoreError};
 
 /// Tensors whose passes run together (`ties` trimming per tensor, DARE's norms): fewer
@@ -46,7 +46,17 @@ impl MergeJob {
     /// The output chunks of tensor `ti`, in order.
     fn pieces(&self, ti: usize) -> impl Iterator<Item = Piece> + '_ {
         let t = &self.plan[ti];
+        // A geometric merge combines whole tensors: only an unchanged tensor is copied.
+        let geometric = matches!(self.method, Method::Geometric(_));
+        let unchanged = geometric && self.tensor_unchanged(ti);
         (0..t.chunks[0].len()).map(move |j| {
+            if geometric {
+                return if t.float.is_none() || unchanged {
+                    Piece::Copy { tensor: ti, j }
+                } else {
+                    Piece::Merge { tensor: ti, j }
+                };
+            }
             let first = t.chunks[0][j];
             let all_same = t.chunks.iter().all(|c| c[j] == first);
             // On deltas an unchanged chunk must also be the base's: merged = base exactly.
@@ -78,7 +88,7 @@ impl MergeJob {
         // Passes per tensor run those of up to TRIM_BATCH tensors at once, so the threads meet
         // at a barrier a few times per batch, not per tensor; `model` is one group.
         let per = match (trim_density(&self.method), self.method.dare(), self.trim) {
-            (None, None, _) => {
+            (None, None, _) if !matches!(self.method, Method::Geometric(_)) => {
                 let pieces: Vec<Piece> = tensors.iter().flat_map(|&t| self.pieces(t)).collect();
                 return self.run_pieces(&pieces, &Prepared::default(), threads, emit);
             }
@@ -115,6 +125,9 @@ impl MergeJob {
         }
         if let Some(dare) = self.method.dare() {
             prepared.dare = self.dare_tensors(batch, dare, threads)?;
+        }
+        if let Method::Geometric(g) = &self.method {
+            prepared.geometric = self.geometric_coefficients(batch, g, threads)?;
         }
         Ok(prepared)
     }
@@ -233,6 +246,7 @@ impl MergeJob {
                 ChunkState {
                     trims: states.as_deref_mut(),
                     dare: dare.map(|d| d.chunk(j, off / dtype.size())),
+                    geometric: prepared.geometric.get(&ti),
                 },
                 &mut out[off..off + n],
             )

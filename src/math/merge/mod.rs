@@ -47,6 +47,7 @@
 mod avx2;
 mod bits;
 mod dare;
+mod geometric;
 mod kernels;
 mod task;
 mod trim;
@@ -57,6 +58,9 @@ mod task_tests;
 mod tests;
 
 pub use dare::{keep_threshold, name_hash, DareMask, DareNorms, L1Sum, DARE_MASK};
+pub use geometric::{
+    check_karcher, Coefficients, ExactSum, Geometric, Gram, Space, MAX_KARCHER_ITER,
+};
 pub use trim::{
     key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimState, TRIM_BUCKETS,
 };
@@ -81,6 +85,9 @@ pub enum Method {
     /// mergekit's task-vector family (`task_arithmetic`, `dare_linear`, `dare_ties`); needs a
     /// base.
     TaskVector(TaskVector),
+    /// mergekit's geometric merges (`slerp`, `nuslerp`, `multislerp`, `karcher`,
+    /// `model_stock`): a pass for each tensor's Gram matrix, then a combination ([`geometric`]).
+    Geometric(Geometric),
 }
 
 /// A method of mergekit's generalised task arithmetic: each δ_i sparsified, weighted, then
@@ -115,7 +122,10 @@ pub enum Sparsify {
 impl Method {
     /// Whether the method works on deltas against a base.
     pub fn needs_base(&self) -> bool {
-        matches!(self, Method::Ties { .. } | Method::TaskVector(_))
+        match self {
+            Method::Geometric(g) => g.needs_base(),
+            _ => matches!(self, Method::Ties { .. } | Method::TaskVector(_)),
+        }
     }
 
     /// DARE's (density, rescale, seed) when it drops anything (density < 1).
@@ -142,13 +152,15 @@ pub struct ChunkState<'a> {
     pub trims: Option<&'a mut [TrimState]>,
     /// The DARE methods with density < 1.
     pub dare: Option<DareChunk<'a>>,
+    /// The geometric methods: the tensor's coefficients.
+    pub geometric: Option<&'a Coefficients>,
 }
 
 impl<'a> ChunkState<'a> {
     pub fn trims(trims: &'a mut [TrimState]) -> Self {
         ChunkState {
             trims: Some(trims),
-            dare: None,
+            ..Default::default()
         }
     }
 }
@@ -198,6 +210,12 @@ pub fn merge_chunk(
 ) -> Result<(), MathError> {
     check_weights(inputs.len(), weights)?;
     check_lengths(dtype, inputs, base, out)?;
+    if let Method::Geometric(_) = method {
+        let c = state.geometric.ok_or(MathError::Protocol(
+            "a geometric merge needs the tensor's coefficients (ChunkState::geometric)",
+        ))?;
+        return geometric::combine_chunk(dtype, c, inputs, base, out);
+    }
     let kernel = Kernel::new(method, inputs.len(), weights, base, state)?;
     dispatch(dtype, kernel, inputs, weights, out);
     Ok(())
@@ -269,6 +287,9 @@ pub fn merge_tensor(
     base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Result<Vec<u8>, MathError> {
+    if let Method::Geometric(g) = method {
+        return geometric::merge_tensor(dtype, g, inputs, weights, base, chunk_elems);
+    }
     let size = dtype.size();
     let len = inputs.first().map_or(0, |x| x.len());
     let chunk_elems = chunk_elems.max(1);
@@ -303,6 +324,7 @@ pub fn merge_tensor(
                 factors,
                 first: (start / size) as u64,
             }),
+            geometric: None,
         };
         merge_chunk(
             dtype,
@@ -428,6 +450,9 @@ impl<'a> Kernel<'a> {
                 let task = task::TaskKernel::new(&tv, k, weights, state.dare)?;
                 Ok(Kernel::Task { base, task })
             }
+            Method::Geometric(_) => Err(MathError::Protocol(
+                "geometric merges are combined by geometric::combine_chunk",
+            )),
         }
     }
 }

@@ -189,7 +189,7 @@ const BAD_REQUESTS: &[BadRequest] = &[
         method: "post",
         template: "/v1/codebooks/{name}/merge",
         uri: "/v1/codebooks/c/merge",
-        body: Some(r#"{"method": "slerp"}"#),
+        body: Some(r#"{"method": "no_such_method"}"#),
         code: "unsupported_method",
     },
     BadRequest {

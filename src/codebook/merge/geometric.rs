@@ -1,0 +1,285 @@
+//! The geometric merges (`slerp`, `nuslerp`, `multislerp`, `karcher`, `model_stock`; the maths
+//! in `math::merge`'s `geometric`): their request parameters, how many inputs each takes, the
+//! metadata they record, and the first pass, which sums each merged tensor's Gram matrix (its
+//! vectors' norms and dot products) exactly over its chunks, so that the output pass can
+//! write each chunk as a fixed combination of the inputs' chunks.
+//!
+//! Decisions where mergekit's configuration has no counterpart here:
+//! - mergekit uses a base for `nuslerp` and `multislerp` when its config names one; here a
+//!   request says `use_base: true` (default false), since the codebook's base is always there.
+//! - `karcher` takes the selected entries only (mergekit also takes the base model as an input
+//!   when one is configured) and weighs them by the selection's weights (mergekit: equally;
+//!   uniform weights are its result). `model_stock` averages with the selection's weights
+//!   (mergekit: the plain mean).
+//! - `multislerp`'s `normalize` is mergekit's `normalize_weights` (default true); false uses an
+//!   explicit `weights` list as sent.
+//! - `filter_wise` (model_stock) and `nuslerp_flatten: false` (per-row nuslerp) are not
+//!   implemented: a request for them is a 422 that says so.
+//!
+//! The pass reads without verifying hashes, as the other first passes do (the merge pass
+//! verifies the same bytes before any output is sent). A tensor whose chunks are the same in
+//! every input (and the base, where the method reads it) is copied, not computed: every one
+//! of these methods returns such an input unchanged; a single shared chunk of an otherwise
+//! changed tensor is not copied, since the combination of equal chunks is not that chunk.
+
+use std::collections::hash_map::{Entry, HashMap};
+
+use super::{piece_bytes, MergeJob, MergeRequest, Piece};
+use crate::codebook::config::MethodName;
+use crate::codebook::{Error, Result};
+use crate::math::merge::{Coefficients, Geometric, Gram, Method};
+use crate::store::{Check, ChunkReader};
+
+/// The geometric method `m` with the request's parameters, checked.
+pub(super) fn resolve(req: &MergeRequest, m: MethodName) -> Result<Method> {
+    check_parameters(req, m)?;
+    let use_base = req.use_base.unwrap_or(false);
+    let g = match m {
+        MethodName::Slerp => {
+            let t = req.t.ok_or_else(|| {
+                Error::InvalidParameter(
+                    "slerp needs `t`, the interpolation factor from the base (0) to the entry \
+                     (1), e.g. \"t\": 0.5"
+                        .into(),
+                )
+            })?;
+            if !(t.is_finite() && (0.0..=1.0).contains(&t)) {
+                return Err(Error::InvalidParameter(format!(
+                    "invalid t = {t}: t must be in [0, 1] (0 is the base, 1 the entry)"
+                )));
+            }
+            Geometric::Slerp { t }
+        }
+        MethodName::Nuslerp => {
+            if req.nuslerp_flatten == Some(false) {
+                return Err(Error::InvalidParameter(
+                    "nuslerp_flatten false (per-row nuslerp) is not supported; use \
+                     nuslerp_flatten true (the default: one interpolation over the whole tensor)"
+                        .into(),
+                ));
+            }
+            Geometric::Nuslerp { on_base: use_base }
+        }
+        MethodName::Multislerp => Geometric::Multislerp {
+            on_base: use_base,
+            normalize: req.normalize.unwrap_or(true),
+        },
+        MethodName::Karcher => {
+            let (max_iter, tol) = (req.max_iter.unwrap_or(10), req.tol.unwrap_or(1e-5));
+            crate::math::merge::check_karcher(max_iter, tol)
+                .map_err(|e| Error::InvalidParameter(e.to_string()))?;
+            Geometric::Karcher { max_iter, tol }
+        }
+        MethodName::ModelStock => {
+            if req.filter_wise == Some(true) {
+                return Err(Error::InvalidParameter(
+                    "model_stock with filter_wise true (one interpolation factor per row) is not \
+                     supported; use filter_wise false (the default: one per tensor)"
+                        .into(),
+                ));
+            }
+            Geometric::ModelStock
+        }
+        other => {
+            return Err(Error::Internal(format!(
+                "{} is not a geometric merge",
+                other.as_str()
+            )))
+        }
+    };
+    Ok(Method::Geometric(g))
+}
+
+/// A 422 for a geometric method's parameter on a method that is not geometric.
+pub(super) fn check_absent(req: &MergeRequest, m: MethodName) -> Result<()> {
+    let given = [
+        ("t", req.t.is_some()),
+        ("use_base", req.use_base.is_some()),
+        ("max_iter", req.max_iter.is_some()),
+        ("tol", req.tol.is_some()),
+        ("filter_wise", req.filter_wise.is_some()),
+        ("nuslerp_flatten", req.nuslerp_flatten.is_some()),
+        ("nuslerp_row_wise", req.nuslerp_row_wise.is_some()),
+    ];
+    match given.iter().find(|(_, set)| *set) {
+        None => Ok(()),
+        Some((name, _)) => Err(Error::InvalidParameter(format!(
+            "method {} has no parameter `{name}` (`t` is slerp's, `use_base` nuslerp's and \
+             multislerp's, `max_iter` and `tol` karcher's, `filter_wise` model_stock's, \
+             `nuslerp_flatten` nuslerp's)",
+            m.as_str()
+        ))),
+    }
+}
+
+/// A 422 for a parameter that the geometric method `m` does not have.
+fn check_parameters(req: &MergeRequest, m: MethodName) -> Result<()> {
+    use MethodName::*;
+    let given: [(&str, bool, &[MethodName]); 13] = [
+        ("t", req.t.is_some(), &[Slerp]),
+        ("use_base", req.use_base.is_some(), &[Nuslerp, Multislerp]),
+        ("normalize", req.normalize.is_some(), &[Multislerp]),
+        ("max_iter", req.max_iter.is_some(), &[Karcher]),
+        ("tol", req.tol.is_some(), &[Karcher]),
+        ("filter_wise", req.filter_wise.is_some(), &[ModelStock]),
+        ("nuslerp_flatten", req.nuslerp_flatten.is_some(), &[Nuslerp]),
+        ("nuslerp_row_wise", req.nuslerp_row_wise.is_some(), &[]),
+        ("renormalize", req.renormalize.is_some(), &[]),
+        ("density", req.density.is_some(), &[]),
+        ("scale", req.scale.is_some(), &[]),
+        ("rescale", req.rescale.is_some(), &[]),
+        ("trim", req.trim.is_some(), &[]),
+    ];
+    let Some((name, _, _)) = given.iter().find(|(_, set, of)| *set && !of.contains(&m)) else {
+        return Ok(());
+    };
+    let hint = match *name {
+        "nuslerp_row_wise" => {
+            " (mergekit's nuslerp_row_wise applies to per-row nuslerp, nuslerp_flatten false, \
+             which is not supported)"
+        }
+        _ => "",
+    };
+    Err(Error::InvalidParameter(format!(
+        "method {} has no parameter `{name}`{hint}; its parameters are {}",
+        m.as_str(),
+        parameters_of(m)
+    )))
+}
+
+/// What a geometric method takes, for messages.
+fn parameters_of(m: MethodName) -> &'static str {
+    match m {
+        MethodName::Slerp => "`t` (required, in [0, 1])",
+        MethodName::Nuslerp => "`use_base` (false) and `nuslerp_flatten` (true)",
+        MethodName::Multislerp => "`use_base` (false) and `normalize` (true)",
+        MethodName::Karcher => "`max_iter` (10) and `tol` (1e-5)",
+        MethodName::ModelStock => "`filter_wise` (false)",
+        _ => "none",
+    }
+}
+
+/// A 422 unless the selection has as many entries as the method takes.
+pub(super) fn check_inputs(m: MethodName, k: usize) -> Result<()> {
+    let (ok, takes) = match m {
+        MethodName::Slerp => (k == 1, "exactly 1 entry (merged with the codebook's base)"),
+        MethodName::Nuslerp => (k == 2, "exactly 2 entries"),
+        MethodName::ModelStock => (k >= 2, "at least 2 entries (and the codebook's base)"),
+        _ => (true, ""),
+    };
+    if ok {
+        return Ok(());
+    }
+    Err(Error::InvalidParameter(format!(
+        "{} takes {takes}, and the selection has {k}; select with `k` or explicit `seqs`, \
+         e.g. {{\"strategy\": \"explicit\", \"seqs\": [...]}}",
+        m.as_str()
+    )))
+}
+
+/// The `codemerge.*` keys of a geometric merge's parameters (JSON text).
+pub(super) fn metadata_keys(g: &Geometric) -> Vec<(&'static str, String)> {
+    let json = |v: serde_json::Value| v.to_string();
+    match *g {
+        Geometric::Slerp { t } => vec![("t", json(t.into()))],
+        Geometric::Nuslerp { on_base } => vec![
+            ("use_base", json(on_base.into())),
+            ("nuslerp_flatten", json(true.into())),
+        ],
+        Geometric::Multislerp { on_base, normalize } => vec![
+            ("use_base", json(on_base.into())),
+            ("normalize", json(normalize.into())),
+        ],
+        Geometric::Karcher { max_iter, tol } => vec![
+            ("max_iter", json(max_iter.into())),
+            ("tol", json(tol.into())),
+        ],
+        Geometric::ModelStock => vec![("filter_wise", json(false.into()))],
+    }
+}
+
+impl MergeJob {
+    /// Whether tensor `ti` is the same chunks in every input (and the base's, where the
+    /// method reads it): a geometric merge copies it.
+    pub(super) fn tensor_unchanged(&self, ti: usize) -> bool {
+        let t = &self.plan[ti];
+        let first = &t.chunks[0];
+        t.chunks.iter().all(|c| c == first)
+            && (!self.method.needs_base() || t.base.as_ref() == Some(first))
+    }
+
+    /// The coefficients of every merged float tensor among `pieces`, from its Gram matrix
+    /// summed over its chunks by `threads` threads.
+    pub(super) fn geometric_coefficients(
+        &self,
+        pieces: &[Piece],
+        g: &Geometric,
+        threads: usize,
+    ) -> Result<HashMap<usize, Coefficients>> {
+        let units: Vec<(usize, usize)> = pieces
+            .iter()
+            .filter_map(|p| match *p {
+                Piece::Merge { tensor, j } => Some((tensor, j)),
+                Piece::Copy { .. } => None,
+            })
+            .collect();
+        let k = self.selected.len();
+        let space = g.space();
+        let per_thread = super::trim::parallel(threads, units.len(), HashMap::new, |acc, u| {
+            let (t, j) = units[u];
+            let gram = acc.entry(t).or_insert_with(|| Gram::new(space, k));
+            self.feed_gram(t, j, gram)
+        })?;
+        let mut total: HashMap<usize, Gram> = HashMap::new();
+        for (t, gram) in per_thread.into_iter().flatten() {
+            match total.entry(t) {
+                Entry::Occupied(mut sum) => sum.get_mut().absorb(&gram),
+                Entry::Vacant(slot) => {
+                    slot.insert(gram);
+                }
+            }
+        }
+        let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
+        total
+            .into_iter()
+            .map(|(t, gram)| {
+                let c = g.coefficients(&gram.matrix(), &weights).map_err(|e| {
+                    Error::Internal(format!("merging tensor `{}`: {e}", self.plan[t].name))
+                })?;
+                Ok((t, c))
+            })
+            .collect()
+    }
+
+    /// Adds chunk `j` of tensor `t` (every input's, and the base's where the method reads it)
+    /// to `gram`, piece by piece.
+    fn feed_gram(&self, t: usize, j: usize, gram: &mut Gram) -> Result<()> {
+        let plan = &self.plan[t];
+        let dtype = plan
+            .float
+            .ok_or_else(|| Error::Internal("a Gram pass over a copied tensor".into()))?;
+        let chunks = self.svc.chunks();
+        let mut readers = plan
+            .chunks
+            .iter()
+            .map(|c| ChunkReader::open(chunks, &c[j], Check::None))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let mut base = match (&plan.base, self.method.needs_base()) {
+            (Some(b), true) => Some(ChunkReader::open(chunks, &b[j], Check::None)?),
+            _ => None,
+        };
+        let len = readers[0].len();
+        let piece = piece_bytes(readers.len()).min(len).max(1);
+        for off in (0..len).step_by(piece) {
+            let n = piece.min(len - off);
+            let ins = readers
+                .iter_mut()
+                .map(|r| r.piece(n))
+                .collect::<std::result::Result<Vec<&[u8]>, _>>()?;
+            let b = base.as_mut().map(|r| r.piece(n)).transpose()?;
+            gram.feed(dtype, &ins, b)
+                .map_err(|e| Error::Internal(format!("a pass over tensor `{}`: {e}", plan.name)))?;
+        }
+        Ok(())
+    }
+}
