@@ -853,7 +853,7 @@ paths:
             `filter_wise` for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside
             1..=10000, `tol` not > 0, the unsupported `filter_wise: true` and
             `nuslerp_flatten: false`, and a selection with the wrong number of entries (`slerp`
-            takes 1, `nuslerp` 2, `model_stock` at least 2). `base_required` also for `slerp`,
+            takes 1, `nuslerp` 2, `model_stock` 2 to 32, `multislerp` and `karcher` at most 32). `base_required` also for `slerp`,
             `model_stock`, and `nuslerp` or `multislerp` with `use_base`.
         '500':
           $ref: '#/components/responses/Internal'

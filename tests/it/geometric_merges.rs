@@ -345,7 +345,7 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
             "geo",
             with(&one, json!({"method": "model_stock"})),
             "invalid_parameter",
-            "at least 2",
+            "2 to 32 entries",
         ),
         (
             "geo",

@@ -16,6 +16,10 @@
 //! - `filter_wise` (model_stock) and `nuslerp_flatten: false` (per-row nuslerp) are not
 //!   implemented: a request for them is a 422 that says so.
 //!
+//! Memory: the pass keeps, per tensor of a batch (16) and thread, K(K + 1)/2 exact sums of
+//! 1 KiB (K + 1 choose 2 for slerp), so a geometric merge takes at most 32 entries (528 KiB per
+//! tensor and thread).
+//!
 //! The pass reads without verifying hashes, as the other first passes do (the merge pass
 //! verifies the same bytes before any output is sent). A tensor whose chunks are the same in
 //! every input (and the base, where the method reads it) is copied, not computed: every one
@@ -159,12 +163,20 @@ fn parameters_of(m: MethodName) -> &'static str {
     }
 }
 
+/// The most entries a geometric merge takes: its first pass keeps K(K + 1)/2 exact sums of
+/// 1 KiB per tensor and thread, and costs as many additions per element.
+pub const MAX_GEOMETRIC_INPUTS: usize = 32;
+
 /// A 422 unless the selection has as many entries as the method takes.
 pub(super) fn check_inputs(m: MethodName, k: usize) -> Result<()> {
     let (ok, takes) = match m {
         MethodName::Slerp => (k == 1, "exactly 1 entry (merged with the codebook's base)"),
         MethodName::Nuslerp => (k == 2, "exactly 2 entries"),
-        MethodName::ModelStock => (k >= 2, "at least 2 entries (and the codebook's base)"),
+        MethodName::ModelStock => (
+            (2..=MAX_GEOMETRIC_INPUTS).contains(&k),
+            "2 to 32 entries (and the codebook's base)",
+        ),
+        _ if m.is_geometric() => (k <= MAX_GEOMETRIC_INPUTS, "at most 32 entries"),
         _ => (true, ""),
     };
     if ok {
