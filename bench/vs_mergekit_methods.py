@@ -107,17 +107,84 @@ def geometric_config(dirs, method, params, weights):
     return cfg
 
 
-def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
+def geometric_reference(method, params, cm_req, weights, b, xs):
+    """The float64 result of a geometric merge on one tensor, from mergekit's definition (b the
+    base, xs the picked checkpoints, weights theirs, normalised to sum 1)."""
+    w = np.asarray(weights, np.float64)
+    w = w / w.sum()
+    xs = [x.astype(np.float64) for x in xs]
+    b = b.astype(np.float64)
+    on_base = cm_req.get("use_base", False)
+    if method == "slerp":
+        t = params["t"]
+        n0, n1 = np.linalg.norm(b), np.linalg.norm(xs[0])
+        d = np.clip(np.dot(b / (n0 if n0 > 1e-8 else 1), xs[0] / (n1 if n1 > 1e-8 else 1)), -1, 1)
+        if abs(d) > 0.9995:
+            return (1 - t) * b + t * xs[0]
+        th = np.arccos(d)
+        return (np.sin((1 - t) * th) * b + np.sin(t * th) * xs[0]) / np.sin(th)
+    if method == "model_stock":
+        ds = [x - b for x in xs]
+        cos = [np.clip(np.dot(ds[i], ds[j]) / max(np.linalg.norm(ds[i]) * np.linalg.norm(ds[j]), 1e-6), -1, 1)
+               for i in range(len(ds)) for j in range(i + 1, len(ds))]
+        c, k = np.mean(cos), len(xs)
+        t = 0.0 if abs(1 + (k - 1) * c) < 1e-6 else k * c / (1 + (k - 1) * c)
+        return t * sum(wi * x for wi, x in zip(w, xs)) + (1 - t) * b
+    ys = [x - b for x in xs] if on_base else xs
+    add = b if on_base else 0.0
+    if method == "nuslerp":
+        t = w[1] / w.sum()
+        u = [y / max(np.linalg.norm(y), 1e-7) for y in ys]
+        c = np.clip(np.dot(u[0], u[1]), -1, 1)
+        if 1 - c * c <= 1e-16:
+            return add + (1 - t) * ys[0] + t * ys[1]
+        th = np.arccos(c)
+        return add + (np.sin((1 - t) * th) * ys[0] + np.sin(t * th) * ys[1]) / np.sin(th)
+    if method == "multislerp":
+        norms = [np.linalg.norm(y) for y in ys]
+        u = [y / (n + 1e-8) for y, n in zip(ys, norms)]
+        m = sum(wi * ui for wi, ui in zip(w, u))
+        m = m / np.linalg.norm(m)
+        tan = sum(wi * (ui - np.dot(ui, m) * m) for wi, ui in zip(w, u))
+        tn = np.linalg.norm(tan) + 1e-8
+        return add + float(np.dot(norms, w)) * (m * np.cos(tn) + tan * np.sin(tn) / tn)
+    if method == "karcher":
+        k = len(xs)
+        norms = [np.linalg.norm(x) for x in xs]
+        u = [x / n for x, n in zip(xs, norms)]
+        mean = sum(u) / k
+        mean = mean / np.linalg.norm(mean)
+        for _ in range(10):
+            tan = np.zeros_like(mean)
+            for ui in u:
+                d = np.clip(np.dot(mean, ui), -1, 1)
+                th = np.arccos(d)
+                if th >= 1e-5:
+                    tan += th / np.sin(th) / k * (ui - d * mean)
+            tn = np.linalg.norm(tan)
+            if tn < 1e-5:
+                break
+            mean = np.cos(tn) * mean + np.sin(tn) * tan / tn
+            mean = mean / np.linalg.norm(mean)
+        return sum(norms) / k * mean
+    raise ValueError(method)
+
+
+def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, reference=None):
     """Elementwise: counts, the largest |mk - cm|, and (with `elected`) the differing elements
-    explained by an elected sum within rounding of 0."""
+    explained by an elected sum within rounding of 0; with `reference` (a function of the base
+    and checkpoints' arrays of a tensor giving its float64 result), the differing elements where
+    codemerge is within the tolerance of that float64 result and mergekit is not (mergekit's
+    f32 reductions), counted as explained too."""
     w = np.asarray(weights, np.float64)
     base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
-    c = dict(total=0, differ=0, near0=0, max_abs=0.0, max_rel=0.0)
+    c = dict(total=0, differ=0, near0=0, f32=0, cm_vs_f64=0.0, max_abs=0.0, max_rel=0.0)
     for name, _ in tensors:
         b = vm.st_array(base_idx[name])
         xs = [vm.st_array(ix[name]) for ix in ck_idx]
         mk, cm = vm.st_array(mk_idx[name]), vm.st_array(cm_idx[name])
         max_in = max(float(np.abs(a).max()) for a in [b] + xs)
+        exact = reference(b, xs) if reference is not None else None
         for s in range(0, b.size, vm.BLOCK):
             e = min(b.size, s + vm.BLOCK)
             a32, c32 = mk[s:e].astype(np.float64), cm[s:e].astype(np.float64)
@@ -129,6 +196,13 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected):
                 near0 = np.abs(wd.sum(0)) <= 1e-6 * np.abs(wd).sum(0)
                 c["near0"] += int((out & near0).sum())
                 out &= ~near0
+            if exact is not None:
+                ex = exact[s:e]
+                cm_err = np.abs(c32 - ex)
+                c["cm_vs_f64"] = max(c["cm_vs_f64"], float((cm_err / (max_in + np.abs(ex))).max()))
+                f32 = out & (cm_err <= 1e-6 * (max_in + np.abs(ex))) & (np.abs(a32 - ex) > 1e-6 * (max_in + np.abs(ex)))
+                c["f32"] += int(f32.sum())
+                out &= ~f32
             c["total"] += e - s
             c["differ"] += int(out.sum())
             c["max_abs"] = max(c["max_abs"], float(diff.max()))
@@ -167,6 +241,8 @@ def main():
     ap.add_argument("--work", default=None, help="scratch directory (default: a temp dir under /tmp)")
     ap.add_argument("--keep", action="store_true", help="keep the scratch directory")
     ap.add_argument("--seed", type=int, default=4)
+    ap.add_argument("--only", default=None,
+                    help="comma-separated methods to run (e.g. slerp,karcher; default: every case)")
     args = ap.parse_args()
     weights = [float(x) for x in args.weights.split(",")]
     if len(weights) != 3:
@@ -193,7 +269,10 @@ def main():
             vm.curl("-X", "POST", f"{url}/v1/codebooks/mk/entries",
                     "-F", f"fingerprint={json.dumps([float(i + 1), 1.0, 0.5, 0.25])}", "-F", f"checkpoint=@{f}")
 
+        only = set(args.only.split(",")) if args.only else None
         for n, (tag, method, mk_params, cm_req) in enumerate(CASES):
+            if only is not None and method not in only:
+                continue
             cfg_path = os.path.join(work, f"mergekit-{n}.yml")
             with open(cfg_path, "w") as f:
                 json.dump(mergekit_config(dirs, method, mk_params, weights), f, indent=1)
@@ -221,11 +300,20 @@ def main():
                 result = (f"changed share mergekit {mk_stats[0]:.4f} codemerge {cm_stats[0]:.4f}; "
                           f"L1 of merged delta / undropped mergekit {mk_stats[1]:.4f} codemerge {cm_stats[1]:.4f}")
             else:
-                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, method == "dare_ties")
+                reference = None
+                if method in GEOMETRIC:
+                    picked = mk_params["models"]
+                    pw = [weights[i - 1] for i in picked] if mk_params["weights"] else [1.0] * len(picked)
+                    reference = (lambda b, xs, m=method, p=mk_params, r=cm_req, pw=pw, picked=picked:
+                                 geometric_reference(m, p, r, pw, b, [xs[i - 1] for i in picked]))
+                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, method == "dare_ties", reference)
                 passed = c["differ"] == 0
                 result = (f"max |mk-cm| {c['max_abs']:.3g} (relative to max|input| + |cm|: {c['max_rel']:.3g}); "
-                          f"{c['total'] - c['differ'] - c['near0']}/{c['total']} within, {c['near0']} at an elected "
-                          f"sum within rounding of 0, {c['differ']} unexplained")
+                          f"{c['total'] - c['differ'] - c['near0'] - c['f32']}/{c['total']} within, {c['near0']} at an elected "
+                          f"sum within rounding of 0, {c['f32']} where codemerge is within the tolerance of the float64 "
+                          f"result and mergekit is not, {c['differ']} unexplained")
+                if reference is not None:
+                    result += f"; codemerge vs float64 reference {c['cm_vs_f64']:.3g}"
             ok &= passed
             rows.append((tag, t_mk, t_cm, rss_mk, rss_cm, result, passed))
             shutil.rmtree(mk_out, ignore_errors=True)
