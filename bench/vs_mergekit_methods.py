@@ -28,7 +28,10 @@ Cases:
     multislerp (the three with their weights; and on deltas), karcher (the three, weighed
     equally as mergekit does: codemerge's explicit selection without weights is uniform),
     model_stock (the base and the three, plain mean: uniform weights). Elementwise, at the
-    F32 tolerance.
+    F32 tolerance; where the two differ by more, each is compared with a float64 result of
+    mergekit's definition computed here (numpy, per tensor), and an element where codemerge is
+    within the tolerance of it and nearer than mergekit is counted as explained (mergekit
+    sums norms and dot products over millions of elements in f32).
 Exit status 1 when an element outside the tolerance is not explained, or the statistics
 disagree by more than 1% (absolute) of the share or 2% of the norm.
 """
@@ -174,11 +177,11 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, referenc
     """Elementwise: counts, the largest |mk - cm|, and (with `elected`) the differing elements
     explained by an elected sum within rounding of 0; with `reference` (a function of the base
     and checkpoints' arrays of a tensor giving its float64 result), the differing elements where
-    codemerge is within the tolerance of that float64 result and mergekit is not (mergekit's
-    f32 reductions), counted as explained too."""
+    codemerge is within the tolerance of that float64 result and nearer to it than mergekit
+    (mergekit reduces norms and dot products in f32), counted as explained too."""
     w = np.asarray(weights, np.float64)
     base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
-    c = dict(total=0, differ=0, near0=0, f32=0, cm_vs_f64=0.0, max_abs=0.0, max_rel=0.0)
+    c = dict(total=0, differ=0, near0=0, f32=0, cm_vs_f64=0.0, mk_vs_f64=0.0, max_abs=0.0, max_rel=0.0)
     for name, _ in tensors:
         b = vm.st_array(base_idx[name])
         xs = [vm.st_array(ix[name]) for ix in ck_idx]
@@ -200,7 +203,9 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, referenc
                 ex = exact[s:e]
                 cm_err = np.abs(c32 - ex)
                 c["cm_vs_f64"] = max(c["cm_vs_f64"], float((cm_err / (max_in + np.abs(ex))).max()))
-                f32 = out & (cm_err <= 1e-6 * (max_in + np.abs(ex))) & (np.abs(a32 - ex) > 1e-6 * (max_in + np.abs(ex)))
+                mk_err = np.abs(a32 - ex)
+                c["mk_vs_f64"] = max(c["mk_vs_f64"], float((mk_err / (max_in + np.abs(ex))).max()))
+                f32 = out & (cm_err <= 1e-6 * (max_in + np.abs(ex))) & (mk_err > cm_err)
                 c["f32"] += int(f32.sum())
                 out &= ~f32
             c["total"] += e - s
@@ -311,9 +316,10 @@ def main():
                 result = (f"max |mk-cm| {c['max_abs']:.3g} (relative to max|input| + |cm|: {c['max_rel']:.3g}); "
                           f"{c['total'] - c['differ'] - c['near0'] - c['f32']}/{c['total']} within, {c['near0']} at an elected "
                           f"sum within rounding of 0, {c['f32']} where codemerge is within the tolerance of the float64 "
-                          f"result and mergekit is not, {c['differ']} unexplained")
+                          f"result and nearer to it than mergekit, {c['differ']} unexplained")
                 if reference is not None:
-                    result += f"; codemerge vs float64 reference {c['cm_vs_f64']:.3g}"
+                    result += (f"; largest |x - float64| / (max|input| + |float64|): codemerge {c['cm_vs_f64']:.3g}, "
+                               f"mergekit {c['mk_vs_f64']:.3g}")
             ok &= passed
             rows.append((tag, t_mk, t_cm, rss_mk, rss_cm, result, passed))
             shutil.rmtree(mk_out, ignore_errors=True)
