@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""codemerge's task-vector merges against mergekit's on the same inputs (issue 18).
+"""codemerge's task-vector and geometric merges against mergekit's on the same inputs (issue 18).
 
     python3 bench/vs_mergekit_methods.py [--mb 50] [--weights 1,0.6,0.4] [--only WORD,...]
         [--bin target/release/codemerge] [--venv DIR] [--work DIR] [--keep]
@@ -30,6 +30,15 @@ Cases:
     breadcrumbs_ties.
   - della (normalize true, TIES's election) and della_linear at density 0.4, epsilon 0.1:
     statistics, as for DARE (both draw from their own generators).
+  - the geometric merges: slerp (the base and checkpoint 1, t 0.3), nuslerp (checkpoints 1
+    and 2 with their weights; and on deltas, mergekit's base_model, codemerge's use_base),
+    multislerp (the three with their weights; and on deltas), karcher (the three, weighed
+    equally as mergekit does: codemerge's explicit selection without weights is uniform),
+    model_stock (the base and the three, plain mean: uniform weights). Elementwise, at the
+    F32 tolerance; where the two differ by more, each is compared with a float64 result of
+    mergekit's definition computed here (numpy, per tensor), and an element where codemerge is
+    within the tolerance of it and nearer than mergekit is counted as explained (mergekit
+    sums norms and dot products over millions of elements in f32).
 Exit status 1 when an element outside the tolerance is not explained, or the statistics
 disagree by more than 1% (absolute) of the share or 2% of the norm.
 """
@@ -68,15 +77,35 @@ CASES = [
      {"method": "della", "density": 0.4, "epsilon": 0.1, "seed": 1}),
     ("della_linear density 0.4 epsilon 0.1 (statistics)", "della_linear", {"density": 0.4, "epsilon": 0.1},
      {"method": "della_linear", "density": 0.4, "epsilon": 0.1, "seed": 1}),
+    # The geometric merges: ("models" picks the checkpoints (1-based), "base" whether mergekit
+    # gets base_model, "as_input" whether the base is also one of mergekit's models (slerp),
+    # "weights" whether mergekit's models carry the weights).
+    ("slerp t 0.3", "slerp", {"t": 0.3, "models": [1], "base": True, "as_input": True, "weights": False},
+     {"method": "slerp", "t": 0.3, "seqs": [1], "weights": None}),
+    ("nuslerp", "nuslerp", {"models": [1, 2], "base": False, "weights": True},
+     {"method": "nuslerp", "seqs": [1, 2]}),
+    ("nuslerp on deltas", "nuslerp", {"models": [1, 2], "base": True, "weights": True},
+     {"method": "nuslerp", "use_base": True, "seqs": [1, 2]}),
+    ("multislerp", "multislerp", {"models": [1, 2, 3], "base": False, "weights": True},
+     {"method": "multislerp"}),
+    ("multislerp on deltas", "multislerp", {"models": [1, 2, 3], "base": True, "weights": True},
+     {"method": "multislerp", "use_base": True}),
+    ("karcher", "karcher", {"models": [1, 2, 3], "base": False, "weights": False},
+     {"method": "karcher", "weights": None}),
+    ("model_stock", "model_stock", {"models": [1, 2, 3], "base": True, "weights": False},
+     {"method": "model_stock", "weights": None}),
 ]
 
 # Methods whose masks are random: compared by statistics only.
 RANDOM = {"dare_linear", "dare_ties", "della", "della_linear"}
 # Per-model parameters in mergekit's configuration.
 PER_MODEL = {"density", "gamma", "epsilon"}
+GEOMETRIC = {"slerp", "nuslerp", "multislerp", "karcher", "model_stock"}
 
 
 def mergekit_config(dirs, method, params, weights):
+    if method in GEOMETRIC:
+        return geometric_config(dirs, method, params, weights)
     per_model = {k: v for k, v in params.items() if k in PER_MODEL}
     shared = {k: v for k, v in params.items() if k not in PER_MODEL}
     return {"merge_method": method, "base_model": dirs[0],
@@ -98,19 +127,101 @@ def cut_values(d, density, gamma):
     return [a[bot], a[bot + target - 1]]
 
 
-def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=None):
+def geometric_config(dirs, method, params, weights):
+    picked = params["models"]
+    models = [{"model": dirs[i], **({"parameters": {"weight": weights[i - 1]}} if params["weights"] else {})}
+              for i in picked]
+    if params.get("as_input"):
+        models = [{"model": dirs[0]}] + models
+    shared = {k: v for k, v in params.items() if k not in ("models", "base", "as_input", "weights")}
+    cfg = {"merge_method": method, "models": models, "dtype": "float32"}
+    if shared:
+        cfg["parameters"] = shared
+    if params["base"]:
+        cfg["base_model"] = dirs[0]
+    return cfg
+
+
+def geometric_reference(method, params, cm_req, weights, b, xs):
+    """The float64 result of a geometric merge on one tensor, from mergekit's definition (b the
+    base, xs the picked checkpoints, weights theirs, normalised to sum 1)."""
+    w = np.asarray(weights, np.float64)
+    w = w / w.sum()
+    xs = [x.astype(np.float64) for x in xs]
+    b = b.astype(np.float64)
+    on_base = cm_req.get("use_base", False)
+    if method == "slerp":
+        t = params["t"]
+        n0, n1 = np.linalg.norm(b), np.linalg.norm(xs[0])
+        d = np.clip(np.dot(b / (n0 if n0 > 1e-8 else 1), xs[0] / (n1 if n1 > 1e-8 else 1)), -1, 1)
+        if abs(d) > 0.9995:
+            return (1 - t) * b + t * xs[0]
+        th = np.arccos(d)
+        return (np.sin((1 - t) * th) * b + np.sin(t * th) * xs[0]) / np.sin(th)
+    if method == "model_stock":
+        ds = [x - b for x in xs]
+        cos = [np.clip(np.dot(ds[i], ds[j]) / max(np.linalg.norm(ds[i]) * np.linalg.norm(ds[j]), 1e-6), -1, 1)
+               for i in range(len(ds)) for j in range(i + 1, len(ds))]
+        c, k = np.mean(cos), len(xs)
+        t = 0.0 if abs(1 + (k - 1) * c) < 1e-6 else k * c / (1 + (k - 1) * c)
+        return t * sum(wi * x for wi, x in zip(w, xs)) + (1 - t) * b
+    ys = [x - b for x in xs] if on_base else xs
+    add = b if on_base else 0.0
+    if method == "nuslerp":
+        t = w[1] / w.sum()
+        u = [y / max(np.linalg.norm(y), 1e-7) for y in ys]
+        c = np.clip(np.dot(u[0], u[1]), -1, 1)
+        if 1 - c * c <= 1e-16:
+            return add + (1 - t) * ys[0] + t * ys[1]
+        th = np.arccos(c)
+        return add + (np.sin((1 - t) * th) * ys[0] + np.sin(t * th) * ys[1]) / np.sin(th)
+    if method == "multislerp":
+        norms = [np.linalg.norm(y) for y in ys]
+        u = [y / (n + 1e-8) for y, n in zip(ys, norms)]
+        m = sum(wi * ui for wi, ui in zip(w, u))
+        m = m / np.linalg.norm(m)
+        tan = sum(wi * (ui - np.dot(ui, m) * m) for wi, ui in zip(w, u))
+        tn = np.linalg.norm(tan) + 1e-8
+        return add + float(np.dot(norms, w)) * (m * np.cos(tn) + tan * np.sin(tn) / tn)
+    if method == "karcher":
+        k = len(xs)
+        norms = [np.linalg.norm(x) for x in xs]
+        u = [x / n for x, n in zip(xs, norms)]
+        mean = sum(u) / k
+        mean = mean / np.linalg.norm(mean)
+        for _ in range(10):
+            tan = np.zeros_like(mean)
+            for ui in u:
+                d = np.clip(np.dot(mean, ui), -1, 1)
+                th = np.arccos(d)
+                if th >= 1e-5:
+                    tan += th / np.sin(th) / k * (ui - d * mean)
+            tn = np.linalg.norm(tan)
+            if tn < 1e-5:
+                break
+            mean = np.cos(tn) * mean + np.sin(tn) * tan / tn
+            mean = mean / np.linalg.norm(mean)
+        return sum(norms) / k * mean
+    raise ValueError(method)
+
+
+def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=None, reference=None):
     """Elementwise: counts, the largest |mk - cm|, and the differing elements explained (with
-    `elected`) by an elected sum within rounding of 0 or (with `crumbs`, (density, gamma)) by an
-    input's |delta| at one of its breadcrumbs cuts."""
+    `elected`) by an elected sum within rounding of 0, (with `crumbs`, (density, gamma)) by an
+    input's |delta| at one of its breadcrumbs cuts, or (with `reference`, a function of the base
+    and checkpoints' arrays of a tensor giving its float64 result) where codemerge is within the
+    tolerance of that float64 result and nearer to it than mergekit (mergekit reduces norms and
+    dot products in f32)."""
     w = np.asarray(weights, np.float64)
     base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
-    c = dict(total=0, differ=0, near0=0, max_abs=0.0, max_rel=0.0)
+    c = dict(total=0, differ=0, near0=0, f32=0, cm_vs_f64=0.0, mk_vs_f64=0.0, max_abs=0.0, max_rel=0.0)
     for name, _ in tensors:
         b = vm.st_array(base_idx[name])
         xs = [vm.st_array(ix[name]) for ix in ck_idx]
         mk, cm = vm.st_array(mk_idx[name]), vm.st_array(cm_idx[name])
         max_in = max(float(np.abs(a).max()) for a in [b] + xs)
         cuts = [cut_values(x - b, *crumbs) for x in xs] if crumbs else None
+        exact = reference(b, xs) if reference is not None else None
         for s in range(0, b.size, vm.BLOCK):
             e = min(b.size, s + vm.BLOCK)
             a32, c32 = mk[s:e].astype(np.float64), cm[s:e].astype(np.float64)
@@ -130,6 +241,15 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=N
                         at |= mag == v
                 c["at_cut"] = c.get("at_cut", 0) + int((out & at).sum())
                 out &= ~at
+            if exact is not None:
+                ex = exact[s:e]
+                cm_err = np.abs(c32 - ex)
+                c["cm_vs_f64"] = max(c["cm_vs_f64"], float((cm_err / (max_in + np.abs(ex))).max()))
+                mk_err = np.abs(a32 - ex)
+                c["mk_vs_f64"] = max(c["mk_vs_f64"], float((mk_err / (max_in + np.abs(ex))).max()))
+                f32 = out & (cm_err <= 1e-6 * (max_in + np.abs(ex))) & (mk_err > cm_err)
+                c["f32"] += int(f32.sum())
+                out &= ~f32
             c["total"] += e - s
             c["differ"] += int(out.sum())
             c["max_abs"] = max(c["max_abs"], float(diff.max()))
@@ -196,6 +316,7 @@ def main():
             vm.curl("-X", "POST", f"{url}/v1/codebooks/mk/entries",
                     "-F", f"fingerprint={json.dumps([float(i + 1), 1.0, 0.5, 0.25])}", "-F", f"checkpoint=@{f}")
 
+        only = set(args.only.split(",")) if args.only else None
         for n, (tag, method, mk_params, cm_req) in enumerate(CASES):
             if only and not any(word in tag for word in only):
                 continue
@@ -210,6 +331,9 @@ def main():
                 if fn.endswith(".safetensors"):
                     mk_idx.update(vm.st_index(os.path.join(mk_out, fn)))
             body = {"strategy": "explicit", "seqs": [1, 2, 3], "weights": weights, **cm_req}
+            if "seqs" in cm_req and body.get("weights") is not None:
+                body["weights"] = [weights[s - 1] for s in cm_req["seqs"]]
+            body = {k: v for k, v in body.items() if v is not None}
             cm_out = os.path.join(work, f"codemerge-{n}.safetensors")
             print(f"# {tag}: codemerge ...", flush=True)
             t_cm, rss_cm, _ = vm.peak_rss_during(srv.pid, lambda: vm.curl(
@@ -225,12 +349,22 @@ def main():
             else:
                 elected = method in ("dare_ties", "breadcrumbs_ties")
                 crumbs = (mk_params["density"], mk_params["gamma"]) if "gamma" in mk_params else None
-                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, elected, crumbs)
+                reference = None
+                if method in GEOMETRIC:
+                    picked = mk_params["models"]
+                    pw = [weights[i - 1] for i in picked] if mk_params["weights"] else [1.0] * len(picked)
+                    reference = (lambda b, xs, m=method, p=mk_params, r=cm_req, pw=pw, picked=picked:
+                                 geometric_reference(m, p, r, pw, b, [xs[i - 1] for i in picked]))
+                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, elected, crumbs, reference)
                 passed = c["differ"] == 0
                 at_cut = c.get("at_cut", 0)
                 result = (f"max |mk-cm| {c['max_abs']:.3g} (relative to max|input| + |cm|: {c['max_rel']:.3g}); "
-                          f"{c['total'] - c['differ'] - c['near0'] - at_cut}/{c['total']} within, {c['near0']} at an "
-                          f"elected sum within rounding of 0, {at_cut} at a cut tie, {c['differ']} unexplained")
+                          f"{c['total'] - c['differ'] - c['near0'] - at_cut - c['f32']}/{c['total']} within, {c['near0']} at an "
+                          f"elected sum within rounding of 0, {at_cut} at a cut tie, {c['f32']} where codemerge is within "
+                          f"the tolerance of the float64 result and nearer to it than mergekit, {c['differ']} unexplained")
+                if reference is not None:
+                    result += (f"; largest |x - float64| / (max|input| + |float64|): codemerge {c['cm_vs_f64']:.3g}, "
+                               f"mergekit {c['mk_vs_f64']:.3g}")
             ok &= passed
             rows.append((tag, t_mk, t_cm, rss_mk, rss_cm, result, passed))
             shutil.rmtree(mk_out, ignore_errors=True)

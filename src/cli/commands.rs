@@ -471,6 +471,12 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("epsilon", json!(a.epsilon));
     put("scale", json!(a.scale));
     put("tensors", json!(a.tensors));
+    put("t", json!(a.t));
+    put("use_base", json!(a.use_base));
+    put("max_iter", json!(a.max_iter));
+    put("tol", json!(a.tol));
+    put("filter_wise", json!(a.filter_wise));
+    put("nuslerp_flatten", json!(a.nuslerp_flatten));
     let merge = c
         .request(Method::POST, &format!("{base}/merge"))
         .json(&Value::Object(req));

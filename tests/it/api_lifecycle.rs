@@ -177,7 +177,7 @@ async fn merged_files_keep_the_first_inputs_metadata_and_name_every_parameter() 
     let (_, meta) = merged_metadata(&c, &s, trimmed).await;
     assert_eq!(meta["codemerge.trim"], "model");
     assert_eq!(meta["codemerge.density"], "0.5");
-    let (_, meta) = merged_metadata(&c, &s, json!({"density": 0.5, "trim": "model"})).await;
+    let (_, meta) = merged_metadata(&c, &s, json!({"density": 0.5})).await;
     assert_eq!(meta["codemerge.method"], "sign_consistent");
     assert_eq!(
         meta["codemerge.renormalize"], "false",

@@ -768,7 +768,11 @@ class Client:
         (breadcrumbs), ``epsilon`` (DELLA), ``scale`` (mergekit's ``lambda``), ``trim`` (ties),
         ``tensors`` (glob patterns). Defaults are the codebook's, and mergekit's for
         ``normalize`` (False; True for della), ``rescale`` (True), ``gamma`` (0.01) and
-        ``epsilon`` (0.15).
+        ``epsilon`` (0.15). The geometric methods (``slerp``,
+        ``nuslerp``, ``multislerp``, ``karcher``, ``model_stock``) take ``t`` (slerp, required),
+        ``use_base`` (nuslerp, multislerp), ``normalize`` (multislerp, default True),
+        ``max_iter`` and ``tol`` (karcher), ``filter_wise`` (model_stock) and
+        ``nuslerp_flatten`` (nuslerp); every field is passed through as given.
         """
         resp = self._request(
             "POST", self._cb(name, "merge"), retry=True, json=_merge_body(merge_request), stream=True

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use super::{trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
+use super::{geometric, trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
 use crate::codebook::config::{validate_density, validate_scale, CodebookConfig, MethodName};
 use crate::codebook::glob::glob_match;
 use crate::codebook::query::{select_in, Selected, WeightsSpec};
@@ -14,8 +14,8 @@ use crate::codebook::snapshot::Snapshot;
 use crate::codebook::{Codebook, Error, Pins, Result, Service};
 use crate::math::dtype::FloatDtype;
 use crate::math::merge::{
-    check_della, key_bits, DellaGroups, Method, Sparsify, TaskVector, DARE_MASK, DELLA_MASK,
-    DELLA_SLAB_MAX,
+    check_della, key_bits, DellaGroups, Geometric, Method, Sparsify, TaskVector, DARE_MASK,
+    DELLA_MASK, DELLA_SLAB_MAX,
 };
 use crate::safetensors::build_header;
 use crate::store::ChunkId;
@@ -43,10 +43,16 @@ impl Service {
             self.read_pinned(name, true, |cb, snapshot| {
                 let (method_name, method) = resolve_method(req, &snapshot.record.config)?;
                 let trim = TrimScope::parse(req.trim.as_deref())?;
-                if method_name.needs_base() && snapshot.record.base.is_none() {
-                    return Err(Error::BaseRequired(name.to_string()));
+                if method.needs_base() && snapshot.record.base.is_none() {
+                    return Err(Error::BaseRequired {
+                        method: method_name.as_str(),
+                        codebook: name.to_string(),
+                    });
                 }
                 let inputs = self.gather(cb, snapshot, req, &method)?;
+                if let Some(i) = &inputs {
+                    geometric::check_inputs(method_name, i.selected.len())?;
+                }
                 Ok(inputs.map(|i| (method_name, method, trim, i)))
             })?;
 
@@ -185,6 +191,10 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
             Error::UnsupportedMethod(format!("unknown method `{m}`; use {}", names.join(", ")))
         })?,
     };
+    if method_name.is_geometric() {
+        return Ok((method_name, geometric::resolve(req, method_name)?));
+    }
+    geometric::check_absent(req, method_name)?;
     check_parameters_of(req, method_name)?;
     let density = req.density.unwrap_or(c.density);
     validate_density(density).map_err(Error::InvalidParameter)?;
@@ -222,6 +232,11 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
         MethodName::BreadcrumbsTies => task(crumbs, true),
         MethodName::Della => task(della, true),
         MethodName::DellaLinear => task(della, false),
+        MethodName::Slerp
+        | MethodName::Nuslerp
+        | MethodName::Multislerp
+        | MethodName::Karcher
+        | MethodName::ModelStock => unreachable!("resolved above"),
     };
     Ok((method_name, method))
 }
@@ -323,6 +338,13 @@ fn check_della_slabs(plan: &[TensorPlan]) -> Result<()> {
 /// the task-vector family without `normalize`, as mergekit takes weights.
 fn weights_as_sent(method: &Method) -> bool {
     matches!(method, Method::TaskVector(tv) if !tv.normalize)
+        || matches!(
+            method,
+            Method::Geometric(Geometric::Multislerp {
+                normalize: false,
+                ..
+            })
+        )
 }
 
 /// The tensors to produce, in the schema's order (those matching `patterns`, when any), with
@@ -450,6 +472,7 @@ fn output_metadata(
                 keys.push(("trim", trim.as_str().to_string()));
             }
         }
+        Method::Geometric(_) => {}
         Method::TaskVector(tv) => {
             keys.extend([
                 ("normalize", json(tv.normalize.into())),
@@ -457,6 +480,9 @@ fn output_metadata(
             ]);
             keys.extend(sparsify_metadata(method, &tv.sparsify));
         }
+    }
+    if let Method::Geometric(g) = method {
+        keys.extend(geometric::metadata_keys(g));
     }
     source.extend(keys.into_iter().map(|(k, v)| (format!("codemerge.{k}"), v)));
     source

@@ -6,7 +6,7 @@ use bytes::Bytes;
 
 use super::{piece_bytes, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
-use crate::math::merge::{merge_chunk, ChunkState};
+use crate::math::merge::{merge_chunk, ChunkState, Method};
 use crate::store::{Check, ChunkReader, StoreError};
 
 /// Tensors whose passes run together (magnitude cuts per tensor, DARE's and DELLA's norms): fewer
@@ -46,7 +46,17 @@ impl MergeJob {
     /// The output chunks of tensor `ti`, in order.
     fn pieces(&self, ti: usize) -> impl Iterator<Item = Piece> + '_ {
         let t = &self.plan[ti];
+        // A geometric merge combines whole tensors: only an unchanged tensor is copied.
+        let geometric = matches!(self.method, Method::Geometric(_));
+        let unchanged = geometric && self.tensor_unchanged(ti);
         (0..t.chunks[0].len()).map(move |j| {
+            if geometric {
+                return if t.float.is_none() || unchanged {
+                    Piece::Copy { tensor: ti, j }
+                } else {
+                    Piece::Merge { tensor: ti, j }
+                };
+            }
             let first = t.chunks[0][j];
             let all_same = t.chunks.iter().all(|c| c[j] == first);
             // On deltas an unchanged chunk must also be the base's: merged = base exactly.
@@ -80,7 +90,7 @@ impl MergeJob {
         let cuts = !self.method.trim_shares().is_empty();
         let drops = self.method.dare().is_some() || self.method.della().is_some();
         let per = match (cuts, drops, self.trim) {
-            (false, false, _) => {
+            (false, false, _) if !matches!(self.method, Method::Geometric(_)) => {
                 let pieces: Vec<Piece> = tensors.iter().flat_map(|&t| self.pieces(t)).collect();
                 return self.run_pieces(&pieces, &Prepared::default(), threads, emit);
             }
@@ -123,6 +133,9 @@ impl MergeJob {
         }
         if let Some(della) = self.method.della() {
             prepared.della = self.della_tensors(batch, della, threads)?;
+        }
+        if let Method::Geometric(g) = &self.method {
+            prepared.geometric = self.geometric_coefficients(batch, g, threads)?;
         }
         Ok(prepared)
     }
@@ -246,6 +259,7 @@ impl MergeJob {
                     della: della
                         .zip(kept.as_ref())
                         .map(|(d, k)| d.chunk(k, off / dtype.size())),
+                    geometric: prepared.geometric.get(&ti),
                 },
                 &mut out[off..off + n],
             )

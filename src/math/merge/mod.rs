@@ -61,6 +61,7 @@ mod avx2;
 mod bits;
 mod dare;
 mod della;
+mod geometric;
 mod kernels;
 mod task;
 mod trim;
@@ -75,6 +76,9 @@ mod tests;
 pub use dare::{keep_threshold, name_hash, DareMask, DareNorms, L1Sum, DARE_MASK};
 pub use della::{
     check_della, della_keeps, DellaDrop, DellaGroups, DellaNorms, DELLA_MASK, DELLA_SLAB_MAX,
+};
+pub use geometric::{
+    check_karcher, Coefficients, ExactSum, Geometric, Gram, Space, MAX_KARCHER_ITER,
 };
 pub use trim::{
     key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimShare, TrimState,
@@ -101,6 +105,9 @@ pub enum Method {
     /// mergekit's task-vector family (`task_arithmetic`, `dare_linear`, `dare_ties`); needs a
     /// base.
     TaskVector(TaskVector),
+    /// mergekit's geometric merges (`slerp`, `nuslerp`, `multislerp`, `karcher`,
+    /// `model_stock`): a pass for each tensor's Gram matrix, then a combination ([`geometric`]).
+    Geometric(Geometric),
 }
 
 /// A method of mergekit's generalised task arithmetic: each δ_i sparsified, weighted, then
@@ -147,7 +154,10 @@ pub enum Sparsify {
 impl Method {
     /// Whether the method works on deltas against a base.
     pub fn needs_base(&self) -> bool {
-        matches!(self, Method::Ties { .. } | Method::TaskVector(_))
+        match self {
+            Method::Geometric(g) => g.needs_base(),
+            _ => matches!(self, Method::Ties { .. } | Method::TaskVector(_)),
+        }
     }
 
     /// The magnitude cuts a tensor needs before its merge, per input: `ties`'s one (density
@@ -214,6 +224,8 @@ pub struct ChunkState<'a> {
     pub dare: Option<DareChunk<'a>>,
     /// The DELLA methods with density < 1.
     pub della: Option<DellaChunk<'a>>,
+    /// The geometric methods: the tensor's coefficients.
+    pub geometric: Option<&'a Coefficients>,
 }
 
 impl<'a> ChunkState<'a> {
@@ -281,6 +293,12 @@ pub fn merge_chunk(
 ) -> Result<(), MathError> {
     check_weights(inputs.len(), weights)?;
     check_lengths(dtype, inputs, base, out)?;
+    if let Method::Geometric(_) = method {
+        let c = state.geometric.ok_or(MathError::Protocol(
+            "a geometric merge needs the tensor's coefficients (ChunkState::geometric)",
+        ))?;
+        return geometric::combine_chunk(dtype, c, inputs, base, out);
+    }
     let kernel = Kernel::new(method, inputs.len(), weights, base, state)?;
     dispatch(dtype, kernel, inputs, weights, out);
     Ok(())
@@ -367,6 +385,9 @@ pub fn merge_shaped(
     base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Result<Vec<u8>, MathError> {
+    if let Method::Geometric(g) = method {
+        return geometric::merge_tensor(dtype, g, inputs, weights, base, chunk_elems);
+    }
     let size = dtype.size();
     let len = inputs.first().map_or(0, |x| x.len());
     let chunk_elems = chunk_elems.max(1);
@@ -411,6 +432,7 @@ pub fn merge_shaped(
                 factors,
                 offset: 0,
             }),
+            geometric: None,
         };
         merge_chunk(
             dtype,
@@ -601,6 +623,9 @@ impl<'a> Kernel<'a> {
                 let task = task::TaskKernel::new(&tv, k, weights, chunk, trims)?;
                 Ok(Kernel::Task { base, task })
             }
+            Method::Geometric(_) => Err(MathError::Protocol(
+                "geometric merges are combined by geometric::combine_chunk",
+            )),
         }
     }
 }
