@@ -97,13 +97,7 @@ impl MergeJob {
         density: f64,
         threads: usize,
     ) -> Result<Norms> {
-        let units: Vec<(usize, usize)> = pieces
-            .iter()
-            .filter_map(|p| match *p {
-                Piece::Merge { tensor, j } => Some((tensor, j)),
-                Piece::Copy { .. } => None,
-            })
-            .collect();
+        let units = Piece::merged(pieces);
         let threshold = keep_threshold(density);
         let inputs: Vec<usize> = (0..self.selected.len()).collect();
         let per_thread = parallel(threads, units.len(), Norms::new, |acc, u| {

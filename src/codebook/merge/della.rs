@@ -86,13 +86,7 @@ impl MergeJob {
         tensors: &HashMap<usize, DellaTensor>,
         threads: usize,
     ) -> Result<HashMap<(usize, usize), DellaNorms>> {
-        let units: Vec<(usize, usize)> = pieces
-            .iter()
-            .filter_map(|p| match *p {
-                Piece::Merge { tensor, j } => Some((tensor, j)),
-                Piece::Copy { .. } => None,
-            })
-            .collect();
+        let units = Piece::merged(pieces);
         let k = self.selected.len();
         let per_thread = parallel(threads, units.len(), HashMap::new, |acc, u| {
             let (t, j) = units[u];

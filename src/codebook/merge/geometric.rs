@@ -228,13 +228,7 @@ impl MergeJob {
         g: &Geometric,
         threads: usize,
     ) -> Result<HashMap<usize, Coefficients>> {
-        let units: Vec<(usize, usize)> = pieces
-            .iter()
-            .filter_map(|p| match *p {
-                Piece::Merge { tensor, j } => Some((tensor, j)),
-                Piece::Copy { .. } => None,
-            })
-            .collect();
+        let units = Piece::merged(pieces);
         let k = self.selected.len();
         let space = g.space();
         let per_thread = super::trim::parallel(threads, units.len(), HashMap::new, |acc, u| {

@@ -178,6 +178,18 @@ enum Piece {
     Merge { tensor: usize, j: usize },
 }
 
+impl Piece {
+    /// The (tensor, chunk) of each merged piece among `pieces`, in order: what a first pass
+    /// over a batch (DARE's and DELLA's norms, the geometric Gram sums) reads.
+    fn merged(pieces: &[Piece]) -> Vec<(usize, usize)> {
+        let merged = pieces.iter().filter_map(|p| match *p {
+            Piece::Merge { tensor, j } => Some((tensor, j)),
+            Piece::Copy { .. } => None,
+        });
+        merged.collect()
+    }
+}
+
 /// Bytes of each input read at a time while merging a chunk: K + 1 pieces and the kernel's
 /// blocks stay in the core's L2 cache, and the reads do not grow with K.
 fn piece_bytes(inputs: usize) -> usize {
