@@ -202,7 +202,16 @@ async fn bad_checkpoint_directories_are_refused_and_store_nothing() {
     let s = Server::start(tmp.path());
     let c = client();
     create(&c, &s, "hf", json!({"fingerprint_dim": 3})).await;
-    let good = directory(0);
+    // Refused uploads are sent small (a 1 KiB tokenizer: the 5 MiB one's chunks are the first
+    // test's) and each on a connection of its own, so that no answer depends on how much of a
+    // refused body the server reads before it closes, nor on a connection it closed after one.
+    let mut good = directory(0);
+    good[4].2.truncate(1 << 10);
+    let c = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .no_proxy()
+        .build()
+        .unwrap();
     let with = |k: usize, f: (&'static str, &str, Vec<u8>)| {
         let mut d = good.clone();
         d[k] = (f.0, f.1.to_string(), f.2);
