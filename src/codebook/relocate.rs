@@ -19,7 +19,7 @@ use std::sync::Arc;
 use super::metadata::{KvMetadata, Metadata};
 use super::{Error, Result};
 use crate::store::{
-    self, Bucket, ChunkId, ChunkStore, FsChunkStore, Index, ObjectChunkStore, StoreError,
+    self, Bucket, ChunkId, ChunkStore, Framed, FsChunkStore, Index, ObjectChunkStore, StoreError,
 };
 
 /// What a move did.
@@ -36,7 +36,8 @@ const THREADS: usize = 8;
 pub fn move_chunks(index: &Arc<dyn Index>, data_dir: &Path, bucket: &Bucket) -> Result<Moved> {
     // An index with data and no record has its chunks in files; a new one has none to move.
     store::migrate::check_chunk_location(index.as_ref(), "files", &|| Ok(true))?;
-    let files = FsChunkStore::open(&data_dir.join("chunks"))?;
+    let files: Arc<dyn ChunkStore> = Arc::new(FsChunkStore::open(&data_dir.join("chunks"))?);
+    let checked = Framed::new(files.clone());
     let remote = ObjectChunkStore::s3(bucket, &[], &data_dir.join("chunk-cache"), 0)?;
     let metadata = KvMetadata::new(index.clone());
     let mut ids = metadata.referenced_chunks()?;
@@ -57,8 +58,12 @@ pub fn move_chunks(index: &Arc<dyn Index>, data_dir: &Path, bucket: &Bucket) -> 
         let copies: Vec<_> = ids
             .chunks(per)
             .map(|part| {
-                let (from, to, bytes) = (&files as &dyn ChunkStore, &remote, &bytes);
-                scope.spawn(move || part.iter().try_for_each(|id| copy(from, to, id, bytes)))
+                let (from, to, bytes) = (files.as_ref(), &remote, &bytes);
+                let checked = &checked;
+                scope.spawn(move || {
+                    part.iter()
+                        .try_for_each(|id| copy(from, checked, to, id, bytes))
+                })
             })
             .collect();
         copies.into_iter().try_for_each(|h| {
@@ -73,16 +78,19 @@ pub fn move_chunks(index: &Arc<dyn Index>, data_dir: &Path, bucket: &Bucket) -> 
     })
 }
 
-/// Copies chunk `id` and checks the copy: read back from the bucket, the same bytes.
+/// Copies chunk `id` as it is stored (a frame stays a frame), once `checked` has decoded it to
+/// the bytes its name says, and checks the copy: read back from the bucket, the same bytes.
 fn copy(
     from: &dyn ChunkStore,
+    checked: &Framed,
     to: &ObjectChunkStore,
     id: &ChunkId,
     bytes: &AtomicU64,
 ) -> Result<()> {
-    let data = from.get(id)?;
+    checked.get(id)?;
+    let data = from.load(id)?.as_ref().as_ref().to_vec();
     to.publish(vec![to.stage(id, &data)?])?;
-    if to.get(id)? != data {
+    if to.load(id)?.as_ref().as_ref() != data.as_slice() {
         return Err(StoreError::CorruptChunk(*id).into());
     }
     bytes.fetch_add(data.len() as u64, Ordering::Relaxed);

@@ -13,6 +13,8 @@
 pub mod cache;
 mod chunk_cache;
 mod chunks;
+pub mod codec;
+mod framed;
 pub mod migrate;
 mod object;
 pub mod runtime;
@@ -24,6 +26,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use chunks::FsChunkStore;
+pub use framed::Framed;
 pub use object::{Bucket, ObjectChunkStore};
 pub use sled_index::SledIndex;
 
@@ -158,6 +161,12 @@ pub trait ChunkStore: Send + Sync + 'static {
     ///
     /// [`publish`]: ChunkStore::publish
     fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError>;
+    /// Stages a frame of [`codec`] that decodes to the bytes named `id`, as [`stage`] does.
+    ///
+    /// [`stage`]: ChunkStore::stage
+    fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
+        self.stage(id, frame)
+    }
     fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError>;
     /// Drops staged chunks that will not be published (a failed or repeated upload).
     fn discard(&self, staged: Vec<Staged>);
@@ -190,6 +199,15 @@ pub trait ChunkStore: Send + Sync + 'static {
     /// A chunk's length in bytes.
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
         Ok(self.load(id)?.as_ref().as_ref().len() as u64)
+    }
+    /// The bytes a chunk takes in the store: its frame's length when it is encoded.
+    fn stored_len(&self, id: &ChunkId) -> Result<u64, StoreError> {
+        self.len(id)
+    }
+    /// The chunks that must be kept for this one to be read: its reference and theirs, when
+    /// it is stored as a delta ([`codec`]); none otherwise.
+    fn deps(&self, _id: &ChunkId) -> Result<Vec<ChunkId>, StoreError> {
+        Ok(Vec::new())
     }
     fn contains(&self, id: &ChunkId) -> Result<bool, StoreError>;
     fn remove(&self, id: &ChunkId) -> Result<(), StoreError>;
@@ -277,7 +295,7 @@ pub fn open_chunks(
     let dir = &storage.data_dir;
     std::fs::create_dir_all(dir)
         .map_err(|e| StoreError::from_io("creating the data directory", e))?;
-    let chunks: Arc<dyn ChunkStore> = match &storage.chunks {
+    let engine: Arc<dyn ChunkStore> = match &storage.chunks {
         None => Arc::new(FsChunkStore::open(&dir.join("chunks"))?),
         Some(bucket) => Arc::new(ObjectChunkStore::s3(
             bucket,
@@ -286,6 +304,7 @@ pub fn open_chunks(
             storage.chunk_cache_bytes,
         )?),
     };
+    let chunks: Arc<dyn ChunkStore> = Arc::new(Framed::new(engine));
     let cache = Arc::new(cache::FileCache::open(
         &dir.join("cache"),
         merge_cache_bytes,

@@ -187,7 +187,8 @@ impl ObjectChunkStore {
                 Err(e) => Err(e),
             };
             let got = match got {
-                Ok(b) if ChunkId::of(&b) == id => {
+                // A frame is checked once decoded (`Framed`), as its name is its decoded bytes'.
+                Ok(b) if super::codec::is_frame(&b) || ChunkId::of(&b) == id => {
                     cache.insert(&id, &b);
                     Ok(b)
                 }

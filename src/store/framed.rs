@@ -1,0 +1,334 @@
+//! [`Framed`]: the chunk store every server uses, over the file or object engine, which decodes
+//! the frames of `store::codec` wherever chunks are read. Above it a chunk is its decoded bytes
+//! whatever its stored form: `load` gives them, `len` counts them and readers hash them against
+//! the chunk's name, so deduplication and integrity checks are those of raw chunks.
+//!
+//! Decoding a delta needs its reference decoded first; the last decoded chunks are kept in a
+//! small bounded memory cache, so that a merge of the newest entries of one adaptation run,
+//! each a delta of the one before, decodes each link of the chain once.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::codec::{self, Codec, FrameInfo};
+use super::{ChunkBytes, ChunkId, ChunkStore, Staged, StoreError};
+
+/// Bytes of decoded chunks kept in memory: the chain of one chunk position across the newest
+/// entries (up to `MAX_DEPTH` references and a K of a few, 4 MiB each) with room for a second
+/// merge at once.
+const DECODED_CACHE_BYTES: usize = 96 << 20;
+
+pub struct Framed {
+    inner: Arc<dyn ChunkStore>,
+    decoded: Mutex<Decoded>,
+}
+
+/// Decoded chunks, least recently used dropped first.
+#[derive(Default)]
+struct Decoded {
+    map: HashMap<ChunkId, (Arc<Vec<u8>>, u64)>,
+    clock: u64,
+    bytes: usize,
+}
+
+impl Decoded {
+    fn get(&mut self, id: &ChunkId) -> Option<Arc<Vec<u8>>> {
+        self.clock += 1;
+        let clock = self.clock;
+        self.map.get_mut(id).map(|(b, used)| {
+            *used = clock;
+            b.clone()
+        })
+    }
+
+    fn insert(&mut self, id: ChunkId, bytes: Arc<Vec<u8>>) {
+        if bytes.len() > DECODED_CACHE_BYTES / 4 {
+            return;
+        }
+        while self.bytes + bytes.len() > DECODED_CACHE_BYTES {
+            let oldest = self.map.iter().min_by_key(|(_, (_, used))| *used);
+            let Some((&old, _)) = oldest else { break };
+            self.remove(&old);
+        }
+        self.clock += 1;
+        self.bytes += bytes.len();
+        if let Some((b, _)) = self.map.insert(id, (bytes, self.clock)) {
+            self.bytes -= b.len();
+        }
+    }
+
+    fn remove(&mut self, id: &ChunkId) {
+        if let Some((b, _)) = self.map.remove(id) {
+            self.bytes -= b.len();
+        }
+    }
+}
+
+struct Shared(Arc<Vec<u8>>);
+
+impl AsRef<[u8]> for Shared {
+    fn as_ref(&self) -> &[u8] {
+        self.0.as_slice()
+    }
+}
+
+impl Framed {
+    pub fn new(inner: Arc<dyn ChunkStore>) -> Framed {
+        Framed {
+            inner,
+            decoded: Mutex::default(),
+        }
+    }
+
+    fn cache(&self) -> std::sync::MutexGuard<'_, Decoded> {
+        self.decoded.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The frame header of `id`, or None when it is stored raw.
+    fn frame_info(&self, id: &ChunkId) -> Result<Option<FrameInfo>, StoreError> {
+        let len = self.inner.len(id)?;
+        if len < codec::MAGIC.len() as u64 {
+            return Ok(None);
+        }
+        let head = self.inner.read_ranges(id, &[(0, codec::MAGIC.len())])?;
+        if !codec::is_frame(&head) {
+            return Ok(None);
+        }
+        let n = (codec::HEADER_MAX as u64).min(len) as usize;
+        let head = self.inner.read_ranges(id, &[(0, n)])?;
+        codec::parse(&head)
+            .map(Some)
+            .map_err(|_| StoreError::CorruptChunk(*id))
+    }
+
+    /// The decoded bytes of frame `stored` of chunk `id`; `depth` guards against a damaged
+    /// frame whose references loop.
+    fn decode(
+        &self,
+        id: &ChunkId,
+        stored: &[u8],
+        depth: usize,
+    ) -> Result<Arc<Vec<u8>>, StoreError> {
+        if let Some(hit) = self.cache().get(id) {
+            return Ok(hit);
+        }
+        let corrupt = |_| StoreError::CorruptChunk(*id);
+        let info = codec::parse(stored).map_err(corrupt)?;
+        let reference = match info.deps.first() {
+            Some(r) if depth < codec::MAX_DEPTH => Some(self.decoded(r, depth + 1)?),
+            Some(_) => return Err(StoreError::CorruptChunk(*id)),
+            None => None,
+        };
+        let bytes =
+            codec::decode(stored, reference.as_deref().map(Vec::as_slice)).map_err(corrupt)?;
+        let bytes = Arc::new(bytes);
+        if info.codec != Codec::Stored {
+            self.cache().insert(*id, bytes.clone());
+        }
+        Ok(bytes)
+    }
+
+    /// Chunk `id` decoded, shared.
+    fn decoded(&self, id: &ChunkId, depth: usize) -> Result<Arc<Vec<u8>>, StoreError> {
+        if let Some(hit) = self.cache().get(id) {
+            return Ok(hit);
+        }
+        let stored = self.inner.load(id)?;
+        let stored = stored.as_ref().as_ref();
+        if codec::is_frame(stored) {
+            self.decode(id, stored, depth)
+        } else {
+            Ok(Arc::new(stored.to_vec()))
+        }
+    }
+}
+
+impl ChunkStore for Framed {
+    /// Stores `data` as it is, unless it starts like a frame (then in a codec-0 frame).
+    fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+        if codec::is_frame(data) {
+            return self.inner.stage(id, &codec::stored(data));
+        }
+        self.inner.stage(id, data)
+    }
+
+    fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
+        debug_assert!(codec::is_frame(frame));
+        self.inner.stage(id, frame)
+    }
+
+    fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
+        self.inner.publish(staged)
+    }
+
+    fn discard(&self, staged: Vec<Staged>) {
+        self.inner.discard(staged)
+    }
+
+    fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
+        let bytes = self.load(id)?.as_ref().as_ref().to_vec();
+        if ChunkId::of(&bytes) != *id {
+            return Err(StoreError::CorruptChunk(*id));
+        }
+        Ok(bytes)
+    }
+
+    fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
+        if let Some(hit) = self.cache().get(id) {
+            return Ok(Box::new(Shared(hit)));
+        }
+        let stored = self.inner.load(id)?;
+        if !codec::is_frame(stored.as_ref().as_ref()) {
+            return Ok(stored);
+        }
+        Ok(Box::new(Shared(self.decode(
+            id,
+            stored.as_ref().as_ref(),
+            0,
+        )?)))
+    }
+
+    fn prefetch(&self, id: &ChunkId) {
+        self.inner.prefetch(id)
+    }
+
+    fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
+        if self.frame_info(id)?.is_none() {
+            return self.inner.read_ranges(id, ranges);
+        }
+        let bytes = self.decoded(id, 0)?;
+        let mut out = Vec::with_capacity(ranges.iter().map(|r| r.1).sum());
+        for &(off, len) in ranges {
+            let r = usize::try_from(off)
+                .ok()
+                .and_then(|o| bytes.get(o..o.checked_add(len)?));
+            out.extend_from_slice(r.ok_or(StoreError::CorruptChunk(*id))?);
+        }
+        Ok(out)
+    }
+
+    fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
+        match self.frame_info(id)? {
+            Some(info) => Ok(info.decoded_len),
+            None => self.inner.len(id),
+        }
+    }
+
+    fn stored_len(&self, id: &ChunkId) -> Result<u64, StoreError> {
+        self.inner.len(id)
+    }
+
+    fn deps(&self, id: &ChunkId) -> Result<Vec<ChunkId>, StoreError> {
+        Ok(self.frame_info(id)?.map(|i| i.deps).unwrap_or_default())
+    }
+
+    fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
+        self.inner.contains(id)
+    }
+
+    fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
+        self.cache().remove(id);
+        self.inner.remove(id)
+    }
+
+    fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
+        self.inner.list()
+    }
+
+    fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
+        self.inner.available_bytes()
+    }
+
+    fn clean_temporaries(&self) -> Result<usize, StoreError> {
+        self.inner.clean_temporaries()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::FsChunkStore;
+
+    fn store() -> (tempfile::TempDir, Framed) {
+        let dir = tempfile::tempdir().unwrap();
+        let fs = FsChunkStore::open(dir.path()).unwrap();
+        (dir, Framed::new(Arc::new(fs)))
+    }
+
+    fn put(s: &Framed, id: &ChunkId, stored: &[u8], frame: bool) {
+        let staged = if frame {
+            s.stage_frame(id, stored)
+        } else {
+            s.stage(id, stored)
+        };
+        s.publish(vec![staged.unwrap()]).unwrap();
+    }
+
+    /// A chain of deltas at the depth limit reads back as the bytes each chunk was named by,
+    /// with the decoded length, ranges and references of each; a raw chunk that happens to
+    /// start with the magic reads back as itself.
+    #[test]
+    fn chains_read_back_decoded() {
+        let (_dir, s) = store();
+        let mut prev: Option<(ChunkId, Vec<u8>, Vec<ChunkId>)> = None;
+        let mut all = Vec::new();
+        for step in 0..=codec::MAX_DEPTH as u32 {
+            let data: Vec<u8> = (0..10_000u32)
+                .flat_map(|i| ((i as f32) * (1.0 + step as f32 * 1e-6)).to_le_bytes())
+                .collect();
+            let id = ChunkId::of(&data);
+            let frame = match &prev {
+                Some((pid, pbytes, pdeps)) => codec::encode(
+                    &data,
+                    4,
+                    Some(&codec::Reference {
+                        id: *pid,
+                        bytes: pbytes,
+                        deps: pdeps,
+                    }),
+                ),
+                None => codec::encode(&data, 4, None),
+            };
+            put(&s, &id, &frame, true);
+            let deps = s.deps(&id).unwrap();
+            assert_eq!(deps.len(), step as usize);
+            assert_eq!(s.len(&id).unwrap(), data.len() as u64);
+            assert!(s.stored_len(&id).unwrap() < data.len() as u64);
+            all.push((id, data.clone()));
+            prev = Some((id, data, deps));
+        }
+        for (id, data) in &all {
+            s.cache().map.clear();
+            assert_eq!(&s.get(id).unwrap(), data);
+            assert_eq!(s.read_ranges(id, &[(4, 8)]).unwrap(), data[4..12].to_vec());
+        }
+        let mut odd = codec::MAGIC.to_vec();
+        odd.extend_from_slice(b"integer data");
+        let id = ChunkId::of(&odd);
+        put(&s, &id, &odd, false);
+        assert_eq!(s.get(&id).unwrap(), odd);
+        assert_eq!(s.len(&id).unwrap(), odd.len() as u64);
+        assert!(s.deps(&id).unwrap().is_empty());
+    }
+
+    /// A delta whose reference is gone reads as missing, not as other bytes.
+    #[test]
+    fn a_missing_reference_is_an_error() {
+        let (_dir, s) = store();
+        let r = vec![1u8; 4096];
+        let rid = ChunkId::of(&r);
+        put(&s, &rid, &r, false);
+        let data = vec![2u8; 4096];
+        let id = ChunkId::of(&data);
+        let reference = codec::Reference {
+            id: rid,
+            bytes: &r,
+            deps: &[],
+        };
+        put(&s, &id, &codec::encode(&data, 4, Some(&reference)), true);
+        assert_eq!(s.get(&id).unwrap(), data);
+        s.remove(&rid).unwrap();
+        s.cache().map.clear();
+        assert!(matches!(s.get(&id), Err(StoreError::MissingChunk(m)) if m == rid));
+    }
+}
