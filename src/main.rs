@@ -102,6 +102,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         min_free_bytes: args.min_free_bytes,
         verify_window_s: args.verify_window_seconds,
         trim_memory_bytes: args.trim_memory_bytes,
+        compress: args.compress == "zstd",
         ..Limits::default()
     };
     let http_limits = HttpLimits {

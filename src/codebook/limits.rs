@@ -24,6 +24,9 @@ pub struct Limits {
     /// Memory a `ties` merge may use to hold the magnitudes near its trim cuts (see
     /// `codebook::merge::trim`); past it, more passes over the inputs instead.
     pub trim_memory_bytes: u64,
+    /// Uploaded float chunks are stored compressed when that is smaller (`--compress zstd`,
+    /// see `ingest::sink`); false stores every chunk as it arrives.
+    pub compress: bool,
 }
 
 impl Default for Limits {
@@ -38,6 +41,7 @@ impl Default for Limits {
             min_free_bytes: 128 << 20,
             verify_window_s: 60,
             trim_memory_bytes: 64 << 20,
+            compress: true,
         }
     }
 }

@@ -181,6 +181,12 @@ pub struct Manifest {
     /// before files existed read as they were.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub files: Option<Files>,
+    /// Chunks that some of its chunks are stored as deltas of (`store::codec`), with what
+    /// those need in turn: held with the checkpoint so that it can always be decoded, whatever
+    /// happens to the entries they came from. Absent when empty, so manifests written before
+    /// compression read as they were.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub deps: Vec<ChunkId>,
 }
 
 /// A checkpoint stored as named files: what `save_pretrained` writes, a sharded safetensors
@@ -269,6 +275,7 @@ impl Manifest {
             chunks.extend(f.shards.iter().map(|s| s.header));
             chunks.extend(f.side.iter().flat_map(|s| s.chunks.iter().copied()));
         }
+        chunks.extend_from_slice(&self.deps);
         chunks.push(id);
         chunks.sort();
         chunks.dedup();

@@ -12,11 +12,12 @@ use serde::Serialize;
 use super::files::Received;
 use super::parts::{self, FingerprintPart, Parent};
 use super::schema::{check_or_fix, SchemaFix};
-use super::ChunkSink;
+use super::{ChunkSink, References};
 use crate::codebook::chunks::{load_json_chunk, Freed};
 use crate::codebook::config::Eviction;
 use crate::codebook::metadata::{Added, Change, Metadata};
 use crate::codebook::records::*;
+use crate::codebook::snapshot::Snapshot;
 use crate::codebook::state::State;
 use crate::codebook::{time, Codebook, EntryView, Error, Result, Service};
 use crate::safetensors::build_header;
@@ -56,10 +57,12 @@ struct NewEntry {
 impl EntryUpload {
     pub fn new(svc: &Arc<Service>, name: &str) -> Result<EntryUpload> {
         let cb = svc.codebook_to_upload(name)?;
-        let schema = cb.read().schema.clone();
+        let snapshot = cb.read();
+        let schema = snapshot.schema.clone();
+        let against = references(svc, &snapshot);
         Ok(EntryUpload {
             svc: svc.clone(),
-            files: Received::new(svc.clone(), schema),
+            files: Received::new(svc.clone(), schema).against(against),
             cb,
             vector: None,
             metadata: None,
@@ -305,6 +308,22 @@ fn parent_manifest(svc: &Service, state: &State, parent: &Parent) -> Result<Mani
     load_json_chunk(svc.chunks(), &id, "manifest")
 }
 
+/// What an upload to the codebook of `snapshot` is stored as deltas of: its newest entry, then
+/// its base (where the newest is too many deltas deep; see `sink`). None when the server does
+/// not compress; a checkpoint that cannot be read now (released meanwhile) is left out.
+fn references(svc: &Service, snapshot: &Snapshot) -> Option<Arc<References>> {
+    if !svc.limits.compress {
+        return None;
+    }
+    let newest = snapshot.entries.values().next_back().map(|e| e.manifest);
+    let refs = newest.into_iter().chain(snapshot.record.base).filter_map(|id| {
+        let manifest: Manifest = load_json_chunk(svc.chunks(), &id, "manifest").ok()?;
+        let by_name = manifest.tensors.into_iter();
+        Some(by_name.map(|t| (t.info.name, t.chunks)).collect())
+    });
+    Some(Arc::new(refs.collect()))
+}
+
 /// Completes a partial upload with the parent's tensors: the result has the parent's tensor
 /// order and a freshly written header (the uploaded header describes only the uploaded part).
 fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Result<Manifest> {
@@ -325,6 +344,12 @@ fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Resul
             "tensor `{name}` is not in the parent checkpoint"
         )));
     }
+    // What the inherited chunks are deltas of comes with them (more than they need is harmless).
+    sink.hold(&parent.deps);
+    let mut deps = uploaded.deps;
+    deps.extend_from_slice(&parent.deps);
+    deps.sort();
+    deps.dedup();
     let layout: Vec<(String, String, Vec<u64>)> = parts
         .iter()
         .map(|t| {
@@ -346,6 +371,7 @@ fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Resul
         header_bytes: (prefix.len() - 8) as u64,
         tensors: parts,
         files: None,
+        deps,
     })
 }
 

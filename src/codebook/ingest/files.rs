@@ -18,7 +18,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::{CheckpointIngest, ChunkSink};
+use super::{CheckpointIngest, ChunkSink, References};
 use crate::codebook::records::{Files, Manifest, Schema, Shard, SideFile};
 use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
 use crate::store::ChunkId;
@@ -45,6 +45,8 @@ pub struct Received {
     side_bytes: u64,
     /// The index's name and bytes, kept to be checked against the shards.
     index: Option<(String, Vec<u8>)>,
+    /// What the chunks may be stored as deltas of (see [`ChunkSink::against`]).
+    against: Option<Arc<References>>,
 }
 
 /// A side file being received: its chunks so far and the piece not yet cut.
@@ -69,14 +71,23 @@ impl Received {
             side: Vec::new(),
             side_bytes: 0,
             index: None,
+            against: None,
         }
     }
 
+    /// Stores the chunks received as deltas of `refs` where that is smaller.
+    pub fn against(mut self, refs: Option<Arc<References>>) -> Received {
+        self.against = refs;
+        self
+    }
+
     fn take_sink(&mut self) -> ChunkSink {
-        let (svc, schema) = (&self.svc, &self.schema);
-        self.sink
-            .take()
-            .unwrap_or_else(|| ChunkSink::new(svc.clone(), schema.clone()))
+        let (svc, schema, against) = (&self.svc, &self.schema, &self.against);
+        self.sink.take().unwrap_or_else(|| {
+            let mut sink = ChunkSink::new(svc.clone(), schema.clone());
+            sink.against(against.clone());
+            sink
+        })
     }
 
     fn count_file(&self) -> Result<()> {
@@ -307,8 +318,10 @@ fn assemble(shards: Vec<(Option<String>, Manifest)>, side: Vec<SideFile>) -> Res
     let first = &shards[0].1;
     let (header, header_bytes) = (first.header, first.header_bytes);
     let mut tensors = Vec::new();
+    let mut deps = Vec::new();
     let mut list = Vec::with_capacity(shards.len());
     for (name, m) in shards {
+        deps.extend(m.deps);
         list.push(Shard {
             name: name.expect("checked above"),
             header: m.header,
@@ -322,6 +335,11 @@ fn assemble(shards: Vec<(Option<String>, Manifest)>, side: Vec<SideFile>) -> Res
         header_bytes,
         tensors,
         files: Some(Files { shards: list, side }),
+        deps: {
+            deps.sort();
+            deps.dedup();
+            deps
+        },
     })
 }
 

@@ -20,4 +20,4 @@ pub use archive::{ArchiveImport, Imported};
 pub use base::BaseUpload;
 pub use checkpoint::CheckpointIngest;
 pub use entry::{EntryUpload, UploadResult};
-pub use sink::ChunkSink;
+pub use sink::{ChunkSink, References};

@@ -5,8 +5,18 @@
 //! takes the codebook's lock) and [`ChunkSink::commit`] references them; a sink dropped before
 //! the commit discards what is staged and lets go of what is published, which the last pin
 //! deletes (or the sweep at open, after a crash).
+//!
+//! **Compression** (`--compress zstd`, the default). A float tensor's chunk is stored as a frame
+//! of `store::codec` when that is smaller than its bytes: a delta of the chunk at the same place
+//! of the same tensor in the checkpoint given by [`ChunkSink::against`] (an entry upload's is
+//! the codebook's newest entry, else its base), or byte planes alone when there is none, when
+//! that one is the same chunk, or when it is already [`MAX_DEPTH`] deltas deep (so that no read
+//! decodes more than that many frames). Encoding runs on the chunk's writer thread, so it
+//! overlaps the receipt of the next chunk. What a frame needs (its reference and theirs) is
+//! pinned and leased as the upload's own chunks are and goes into the manifest's `deps`, which
+//! the entry holds: deleting or evicting the entry a reference came from never breaks another.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 
 use crate::codebook::chunks::{Freed, Pins};
@@ -15,7 +25,16 @@ use crate::codebook::records::{CodebookRecord, Manifest, Schema, StoredTensor};
 use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::{first_non_finite, FloatDtype};
 use crate::safetensors::{Header, SafetensorsError, TensorInfo, TensorSink};
-use crate::store::{Check, ChunkId, ChunkReader, Staged, StoreError, WRITE_ALIGN};
+use crate::store::codec::{self, MAX_DEPTH};
+use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, Staged, StoreError, WRITE_ALIGN};
+
+/// The chunks of each tensor of stored checkpoints, by name, in order of preference: what an
+/// upload's chunks may be stored as deltas of.
+pub type References = Vec<HashMap<String, Vec<ChunkId>>>;
+
+/// A frame is kept only if it saves at least this fraction of the chunk's bytes: below it,
+/// decoding on every read costs more than the bytes are worth.
+const MIN_SAVING: f64 = 0.03;
 
 /// The chunk being filled, kept at a [`WRITE_ALIGN`]ed address so that the chunk store can
 /// write it as it is (direct I/O) rather than copy it first.
@@ -52,8 +71,82 @@ impl ChunkBuf {
     }
 }
 
-/// A chunk being staged by a thread of its own, handing its buffer back when done.
-type Writing = std::thread::JoinHandle<(std::result::Result<Staged, StoreError>, ChunkBuf)>;
+/// A chunk being staged by a thread of its own, handing its buffer back when done, with the
+/// chunks it needs to be read (see [`write_chunk`]).
+type Writing = std::thread::JoinHandle<(std::result::Result<Written, StoreError>, ChunkBuf)>;
+
+/// A chunk staged by [`write_chunk`].
+struct Written {
+    staged: Staged,
+    /// What its stored form needs to be read.
+    deps: Vec<ChunkId>,
+    /// The bytes it takes in the store.
+    stored: u64,
+}
+
+/// How a chunk may be encoded: its element width and the reference chosen for it, if any
+/// (pinned, with what it needs, by the sink).
+struct Encoding {
+    width: usize,
+    reference: Option<(ChunkId, Vec<ChunkId>)>,
+}
+
+/// Stages chunk `id` (`data`): as a frame when `encoding` makes one smaller by [`MIN_SAVING`],
+/// else as it is. An existing chunk is not written again, and what its stored form needs comes
+/// back with it, whatever this server's `--compress`.
+fn write_chunk(
+    store: &dyn ChunkStore,
+    id: &ChunkId,
+    data: &[u8],
+    encoding: Option<Encoding>,
+) -> std::result::Result<Written, StoreError> {
+    let raw = || {
+        let staged = store.stage(id, data)?;
+        let (deps, stored) = match staged.tmp {
+            Some(_) => (Vec::new(), data.len() as u64),
+            None => (store.deps(id)?, store.stored_len(id)?),
+        };
+        Ok(Written {
+            staged,
+            deps,
+            stored,
+        })
+    };
+    let Some(enc) = encoding else {
+        return raw();
+    };
+    if store.contains(id)? {
+        return raw();
+    }
+    let loaded = match &enc.reference {
+        Some((rid, _)) => Some(store.load(rid)?),
+        None => None,
+    };
+    let reference = match (&enc.reference, &loaded) {
+        (Some((rid, deps)), Some(bytes)) if bytes.as_ref().as_ref().len() == data.len() => {
+            Some(codec::Reference {
+                id: *rid,
+                bytes: bytes.as_ref().as_ref(),
+                deps,
+            })
+        }
+        _ => None,
+    };
+    let mut frame = codec::encode(data, enc.width, reference.as_ref());
+    let worth = |f: &[u8]| (f.len() as f64) <= data.len() as f64 * (1.0 - MIN_SAVING);
+    if reference.is_some() && !worth(&frame) {
+        // Moved too far from the reference: byte planes alone may still pay.
+        frame = codec::encode(data, enc.width, None);
+    }
+    if !worth(&frame) {
+        return raw();
+    }
+    Ok(Written {
+        staged: store.stage_frame(id, &frame)?,
+        deps: codec::parse(&frame).map(|i| i.deps).unwrap_or_default(),
+        stored: frame.len() as u64,
+    })
+}
 
 /// Cuts tensors into chunks and writes them as they arrive.
 pub struct ChunkSink {
@@ -77,6 +170,11 @@ pub struct ChunkSink {
     writing: Option<Writing>,
     /// The buffer of the last chunk written, for the next one but one.
     spare: ChunkBuf,
+    /// The checkpoint whose chunks this upload's may be deltas of (see the module's doc).
+    against: Option<Arc<References>>,
+    /// What the frames written or found so far need (see [`Manifest::deps`]); taken with the
+    /// manifest.
+    deps: BTreeSet<ChunkId>,
     /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
     /// reader only carries a message, and a full disk (507) must not turn into a 422.
     failed: Option<Error>,
@@ -103,9 +201,17 @@ impl ChunkSink {
             written: Vec::new(),
             writing: None,
             spare: ChunkBuf::default(),
+            against: None,
+            deps: BTreeSet::new(),
             failed: None,
             unavailable: None,
         }
+    }
+
+    /// Stores the float chunks to come as deltas of `refs`'s where that is smaller (and in byte
+    /// planes alone where there is none), when the server compresses.
+    pub fn against(&mut self, refs: Option<Arc<References>>) {
+        self.against = refs;
     }
 
     /// Keeps `e` for [`super::CheckpointIngest`] and hands the stream reader its message.
@@ -140,6 +246,7 @@ impl ChunkSink {
             header_bytes: self.raw_header_bytes,
             tensors: std::mem::take(&mut self.tensors),
             files: None,
+            deps: std::mem::take(&mut self.deps).into_iter().collect(),
         })
     }
 
@@ -149,8 +256,8 @@ impl ChunkSink {
         let id = ChunkId::of(data);
         self.wait_for_write()?;
         if self.claim(id, data.len())? {
-            match self.svc.chunks().stage(&id, data) {
-                Ok(staged) => self.staged.push(staged),
+            match write_chunk(self.svc.chunks(), &id, data, None) {
+                Ok(w) => self.written(w)?,
                 Err(e) => self.hold_back(e.into())?,
             }
         }
@@ -221,10 +328,82 @@ impl ChunkSink {
         buf.clear();
         self.spare = buf;
         match staged {
-            Ok(staged) => self.staged.push(staged),
+            Ok(w) => self.written(w)?,
             Err(e) => self.hold_back(e.into())?,
         }
         Ok(())
+    }
+
+    fn written(&mut self, w: Written) -> Result<()> {
+        self.chunk_sizes.insert(w.staged.id, w.stored);
+        self.staged.push(w.staged);
+        self.need(&w.deps)
+    }
+
+    /// Holds `deps`, which a chunk of this upload needs to be read, until the commit references
+    /// them: pinned and leased, then checked present (a reference released meanwhile by
+    /// another upload that failed would leave its frame unreadable).
+    fn need(&mut self, deps: &[ChunkId]) -> Result<()> {
+        let fresh: Vec<ChunkId> = deps
+            .iter()
+            .filter(|d| !self.chunk_sizes.contains_key(d))
+            .copied()
+            .collect();
+        for d in &fresh {
+            let bytes = self.svc.chunks().stored_len(d)?;
+            self.svc.lease(d, bytes)?;
+            self.chunk_sizes.insert(*d, bytes);
+        }
+        self.pins.extend(&fresh);
+        for d in &fresh {
+            if !self.svc.chunks().contains(d)? {
+                return Err(Error::Internal(format!(
+                    "chunk {d}, which a stored chunk is a delta of, is missing; try the upload again"
+                )));
+            }
+        }
+        self.deps.extend(deps.iter().copied());
+        Ok(())
+    }
+
+    /// How chunk `j` of tensor `index` may be encoded, its reference (if any) held.
+    fn encoding(&mut self, index: usize, j: usize, id: &ChunkId) -> Result<Option<Encoding>> {
+        let t = &self.tensors[index].info;
+        let width = match FloatDtype::from_safetensors_name(&t.dtype) {
+            Some(dt) if self.svc.limits.compress => dt.size(),
+            _ => return Ok(None),
+        };
+        let candidates: Vec<ChunkId> = self
+            .against
+            .iter()
+            .flat_map(|refs| refs.iter())
+            .filter_map(|refs| refs.get(&t.name)?.get(j).copied())
+            .filter(|r| r != id)
+            .collect();
+        for rid in candidates {
+            // Pinned before it is read, and checked present after: then it stays for this
+            // upload.
+            self.pins.add(rid);
+            let chunks = self.svc.chunks();
+            if !chunks.contains(&rid)? {
+                continue;
+            }
+            let deps = chunks.deps(&rid)?;
+            if deps.len() >= MAX_DEPTH {
+                continue;
+            }
+            let mut all = vec![rid];
+            all.extend_from_slice(&deps);
+            self.need(&all)?;
+            return Ok(Some(Encoding {
+                width,
+                reference: Some((rid, deps)),
+            }));
+        }
+        Ok(Some(Encoding {
+            width,
+            reference: None,
+        }))
     }
 
     /// Makes every chunk written so far durable and visible: called right before the commit
@@ -303,17 +482,19 @@ impl ChunkSink {
             self.buf_start += (self.buf.len() / dt.size()) as u64;
         }
         let id = ChunkId::of(self.buf.bytes());
+        let j = self.tensors[index].chunks.len();
         self.tensors[index].chunks.push(id);
         self.wait_for_write()?;
         if !self.claim(id, self.buf.len())? {
             self.buf.clear();
             return Ok(());
         }
+        let encoding = self.encoding(index, j, &id)?;
         let buf = std::mem::replace(&mut self.buf, std::mem::take(&mut self.spare));
         let svc = self.svc.clone();
         let writing = std::thread::Builder::new()
             .name("chunk-writer".into())
-            .spawn(move || (svc.chunks().stage(&id, buf.bytes()), buf))
+            .spawn(move || (write_chunk(svc.chunks(), &id, buf.bytes(), encoding), buf))
             .map_err(|e| Error::Internal(format!("starting a chunk writer thread: {e}")))?;
         self.writing = Some(writing);
         Ok(())
