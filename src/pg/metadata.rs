@@ -158,16 +158,19 @@ async fn query_unless(
 /// (their rows must exist: a release of a chunk nothing holds is a bug, as is a count below
 /// 0, which the check constraint refuses); a count that reaches 0 is kept `grace_s` seconds.
 /// Returns the rows as they are now, (chunk, refs, bytes): those that went up, then down.
+/// A reference that comes with its bytes sets them: a lease records a chunk's bytes before it
+/// is written, and a compressed chunk takes fewer in the store (`store::codec`).
 async fn add_global(tx: &Transaction<'_>, deltas: &RefDeltas, grace_s: f64) -> Rows {
-    let (ids, ds, _) = columns(deltas, true);
+    let (ids, ds, bs) = columns(deltas, true);
     let mut rows = query_unless(
         ids.is_empty(),
         tx,
-        "UPDATE chunks SET refs = chunks.refs + d.delta
-         FROM unnest($1::bytea[], $2::bigint[]) AS d (id, delta)
+        "UPDATE chunks SET refs = chunks.refs + d.delta,
+             bytes = CASE WHEN d.bytes > 0 THEN d.bytes ELSE chunks.bytes END
+         FROM unnest($1::bytea[], $2::bigint[], $3::bigint[]) AS d (id, delta, bytes)
          WHERE chunks.id = d.id AND chunks.deleting_since IS NULL
          RETURNING chunks.id, chunks.refs, chunks.bytes",
-        &[&ids, &ds],
+        &[&ids, &ds, &bs],
     )
     .await?;
     let (ids, ds, _) = columns(deltas, false);

@@ -117,6 +117,11 @@ impl ChunkStore for FsChunkStore {
         if self.path(id).exists() {
             return Ok(Staged { id: *id, tmp: None });
         }
+        self.stage_over(id, data)
+    }
+
+    /// Published by a rename over the stored file: readers that have it open keep the old one.
+    fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
         let n = self.counter.fetch_add(1, Ordering::Relaxed);
         let tmp = self
             .tmp

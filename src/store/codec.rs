@@ -238,10 +238,10 @@ fn unplanes(planar: &[u8], width: usize) -> Vec<u8> {
 macro_rules! per_width {
     ($width:expr, $f:ident, $($arg:expr),*) => {
         match $width {
-            1 => $f::<1, u8, i8>($($arg),*),
-            2 => $f::<2, u16, i16>($($arg),*),
-            4 => $f::<4, u32, i32>($($arg),*),
-            8 => $f::<8, u64, i64>($($arg),*),
+            1 => $f::<1, u8>($($arg),*),
+            2 => $f::<2, u16>($($arg),*),
+            4 => $f::<4, u32>($($arg),*),
+            8 => $f::<8, u64>($($arg),*),
             w => unreachable!("element width {w}"),
         }
     };
@@ -296,7 +296,7 @@ lanes!(u16, i16);
 lanes!(u32, i32);
 lanes!(u64, i64);
 
-fn delta_as<const W: usize, U: Lanes, I>(out: &mut [u8], reference: &[u8], forward: bool) {
+fn delta_as<const W: usize, U: Lanes>(out: &mut [u8], reference: &[u8], forward: bool) {
     let n = out.len() / W * W;
     let (body, tail) = out.split_at_mut(n);
     for (x, r) in body.chunks_exact_mut(W).zip(reference.chunks_exact(W)) {

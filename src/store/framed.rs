@@ -64,6 +64,13 @@ impl Decoded {
     }
 }
 
+/// Whether a stored chunk is a frame: it starts with the magic and has a frame's header. A
+/// chunk of storage format 1 that starts with the magic (only integer, boolean or 8-bit float
+/// data can) is raw, and reads as raw unless its next bytes also make a frame header.
+fn is_stored_frame(stored: &[u8]) -> bool {
+    codec::is_frame(stored) && codec::parse(stored).is_ok()
+}
+
 struct Shared(Arc<Vec<u8>>);
 
 impl AsRef<[u8]> for Shared {
@@ -96,9 +103,7 @@ impl Framed {
         }
         let n = (codec::HEADER_MAX as u64).min(len) as usize;
         let head = self.inner.read_ranges(id, &[(0, n)])?;
-        codec::parse(&head)
-            .map(Some)
-            .map_err(|_| StoreError::CorruptChunk(*id))
+        Ok(codec::parse(&head).ok())
     }
 
     /// The decoded bytes of frame `stored` of chunk `id`; `depth` guards against a damaged
@@ -135,7 +140,7 @@ impl Framed {
         }
         let stored = self.inner.load(id)?;
         let stored = stored.as_ref().as_ref();
-        if codec::is_frame(stored) {
+        if is_stored_frame(stored) {
             self.decode(id, stored, depth)
         } else {
             Ok(Arc::new(stored.to_vec()))
@@ -150,6 +155,14 @@ impl ChunkStore for Framed {
             return self.inner.stage(id, &codec::stored(data));
         }
         self.inner.stage(id, data)
+    }
+
+    fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+        self.cache().remove(id);
+        if codec::is_frame(data) {
+            return self.inner.stage_over(id, &codec::stored(data));
+        }
+        self.inner.stage_over(id, data)
     }
 
     fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
@@ -178,7 +191,7 @@ impl ChunkStore for Framed {
             return Ok(Box::new(Shared(hit)));
         }
         let stored = self.inner.load(id)?;
-        if !codec::is_frame(stored.as_ref().as_ref()) {
+        if !is_stored_frame(stored.as_ref().as_ref()) {
             return Ok(stored);
         }
         Ok(Box::new(Shared(self.decode(

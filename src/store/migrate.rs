@@ -5,7 +5,7 @@
 
 use super::{Index, Op, StoreError};
 
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 const VERSION_KEY: &[u8] = b"meta/format";
 /// Where the index's chunks are: `files` (the data directory's `chunks/`) or a bucket's URL.
 const CHUNKS_KEY: &[u8] = b"meta/chunks";
@@ -21,9 +21,18 @@ struct Step {
     run: fn(&dyn Index) -> Result<(), StoreError>,
 }
 
-/// The steps, in order. Version 1 is the first format, so there is nothing to upgrade yet; a
-/// future `Step { from: 1, run: v1_to_v2 }` goes here with its `migrations/0002-*.md`.
-const STEPS: &[Step] = &[];
+/// The steps, in order, each with its `migrations/000N-*.md`.
+const STEPS: &[Step] = &[Step {
+    from: 1,
+    run: v1_to_v2,
+}];
+
+/// Version 2 stores chunks as frames of `store::codec` too. Format-1 chunks stay as they are
+/// (raw) and are read as before, so nothing is rewritten: the step only records that a build
+/// which cannot decode frames must not open the directory any more.
+fn v1_to_v2(_index: &dyn Index) -> Result<(), StoreError> {
+    Ok(())
+}
 
 /// Checks that the index's chunks are at `given` (`files` or `s3://BUCKET/PREFIX`), and records
 /// it in a new index. An index from before this record has its chunks in files. Opening an

@@ -167,6 +167,11 @@ pub trait ChunkStore: Send + Sync + 'static {
     fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
         self.stage(id, frame)
     }
+    /// Stages `data` as [`stage`] does, replacing the stored form of `id` if there is one (a
+    /// frame whose references are gone: the same bytes, readable again).
+    ///
+    /// [`stage`]: ChunkStore::stage
+    fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError>;
     fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError>;
     /// Drops staged chunks that will not be published (a failed or repeated upload).
     fn discard(&self, staged: Vec<Staged>);
@@ -500,6 +505,9 @@ mod tests {
         impl ChunkStore for ViaLoad {
             fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
                 self.0.stage(id, data)
+            }
+            fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+                self.0.stage_over(id, data)
             }
             fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
                 self.0.publish(staged)

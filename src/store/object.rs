@@ -231,6 +231,16 @@ impl ChunkStore for ObjectChunkStore {
         Ok(Staged { id: *id, tmp: None })
     }
 
+    fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+        let (remote, path) = (self.remote.clone(), self.object(id));
+        let payload = PutPayload::from(Bytes::copy_from_slice(data));
+        let put = self.run(async move { remote.put(&path, payload).await });
+        put.map_err(|e| self.unavailable("writing a chunk", e))?;
+        self.cache.remove(id);
+        self.cache.insert(id, data);
+        Ok(Staged { id: *id, tmp: None })
+    }
+
     fn publish(&self, _staged: Vec<Staged>) -> Result<(), StoreError> {
         Ok(())
     }

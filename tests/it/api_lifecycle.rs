@@ -493,7 +493,8 @@ async fn entries_page_in_seq_order_and_deleting_one_frees_its_chunks() {
 #[tokio::test]
 async fn identical_tensors_are_stored_once_and_a_delta_upload_stores_only_what_changed() {
     let dir = tempfile::tempdir().unwrap();
-    let s = Server::start(dir.path());
+    // Deduplication alone: compressed, the backbone would take less than its bytes.
+    let s = Server::start_with(dir.path(), &["--compress", "none"]);
     let c = client();
     create(&c, &s, "d", json!({"fingerprint_dim": 2})).await;
     let backbone: Vec<f32> = (0..250_000).map(|i| (i as f32).sin()).collect();

@@ -6,8 +6,9 @@
 //! - an upload cut off before its answer is whole or absent, a rejected one absent;
 //! - an acknowledged delete is gone; evictions only happen in the codebook with a capacity;
 //! - leverage scores equal a from-scratch f64 computation on the fingerprints sent;
-//! - every tensor chunk on disk belongs to a present entry, and the rest are a bounded number
-//!   of headers, manifests and schemas.
+//! - every tensor chunk on disk belongs to a present entry or is one that a present entry's
+//!   compressed chunks are deltas of (at most `MAX_DEPTH` per present tensor), and the rest are
+//!   a bounded number of headers, manifests and schemas.
 //!
 //! At the end everything is deleted and the chunk directory must be empty.
 //! `CODEMERGE_CRASH_CYCLES` (default 10) and `CODEMERGE_CRASH_SEED` choose the run;
@@ -543,8 +544,10 @@ fn check_no_orphans(
         "cycle {cycle}: tensor chunks of present entries are missing"
     );
     let others = files.difference(present_tensors).count();
+    // Chunks of entries gone that present ones are stored as deltas of (`store::codec`).
+    let references = codemerge::store::codec::MAX_DEPTH * present_tensors.len();
     assert!(
-        others <= present_total + 2 * BOOKS.len() + 2,
+        others <= present_total + 2 * BOOKS.len() + 2 + references,
         "cycle {cycle}: {others} chunk files that no present tensor needs, for {present_total} entries: orphans"
     );
     assert_eq!(
@@ -623,10 +626,18 @@ async fn crash_run(engine: Engine) {
         tokio::time::sleep(Duration::from_millis(after_ms)).await;
         ctx.killing.store(true, Ordering::SeqCst);
         let data_dir = s.data_dir.clone();
+        let log = s.log.clone();
         s.kill9();
         for t in tasks {
             if let Err(e) = t.await.unwrap() {
-                panic!("cycle {cycle}: {e}");
+                let errors: Vec<String> = log
+                    .lock()
+                    .unwrap()
+                    .iter()
+                    .filter(|l| l.contains("ERROR"))
+                    .cloned()
+                    .collect();
+                panic!("cycle {cycle}: {e} DEBUG {errors:#?}");
             }
         }
         s = engine.start(&data_dir);

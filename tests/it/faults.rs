@@ -70,7 +70,10 @@ async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
     };
     let data = fs.path.join("data");
     // The server is declared after the mount guard, so it is killed before the unmount.
-    let s = Server::start_with(&data, &["--min-free-bytes", "1048576"]);
+    let s = Server::start_with(
+        &data,
+        &["--min-free-bytes", "1048576", "--compress", "none"],
+    );
     let c = client();
     create(&c, &s, "full", json!({"fingerprint_dim": 3})).await;
     create(&c, &s, "small", json!({"fingerprint_dim": 3})).await;
@@ -143,7 +146,10 @@ async fn a_full_disk_answers_507_loses_nothing_and_recovers_after_deletes() {
     stored.push(("small", body["seq"].as_u64().unwrap(), ck));
     // And all of it survives a restart.
     s.kill9();
-    let s = Server::start_with(&data, &["--min-free-bytes", "1048576"]);
+    let s = Server::start_with(
+        &data,
+        &["--min-free-bytes", "1048576", "--compress", "none"],
+    );
     for book in ["full", "small"] {
         let (_, cb) = get_json(&c, &s, &format!("/v1/codebooks/{book}")).await;
         assert_eq!(cb["stats"]["entries"], count(book, &stored));
@@ -321,7 +327,11 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     let dir = tempfile::tempdir().unwrap();
     // A chunk checked within the window is not hashed again, and uploads read their chunks
     // back (a check) right away: a 1 s window, and the reads below start after it has passed.
-    let s = Server::start_with(dir.path(), &["--verify-window-seconds", "1"]);
+    // Stored raw, so that the byte flipped below is a byte of the tensor.
+    let s = Server::start_with(
+        dir.path(),
+        &["--verify-window-seconds", "1", "--compress", "none"],
+    );
     let c = client();
     create(&c, &s, "x", json!({"fingerprint_dim": 3})).await;
     let good: Vec<f32> = (0..16_384).map(|i| i as f32).collect();

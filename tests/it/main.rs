@@ -19,6 +19,7 @@ mod api_limits;
 mod archives;
 mod chunk_engines;
 mod cli;
+mod compression;
 mod concurrency;
 mod crash;
 mod faults;

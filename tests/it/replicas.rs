@@ -878,7 +878,9 @@ async fn the_rest((mut r, mut got): (reqwest::Response, Vec<u8>)) -> Vec<u8> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_download_and_a_merge_outlive_a_delete_on_another_replica_within_the_grace() {
     let (c, fleet) = (client(), Engine::pg_s3());
-    let grace = ["--chunk-grace-s", "3"];
+    // Uncompressed, so that entry 1's chunks are its own: compressed, entry 2's would be
+    // deltas of them and keep them (tests/it/compression.rs).
+    let grace = ["--chunk-grace-s", "3", "--compress", "none"];
     let a = fleet.replica(&grace);
     // B reads every chunk from the bucket: no local chunk cache, no merge cache.
     let uncached = ["--chunk-cache-bytes", "0", "--merge-cache-bytes", "0"];

@@ -316,11 +316,14 @@ fn references(svc: &Service, snapshot: &Snapshot) -> Option<Arc<References>> {
         return None;
     }
     let newest = snapshot.entries.values().next_back().map(|e| e.manifest);
-    let refs = newest.into_iter().chain(snapshot.record.base).filter_map(|id| {
-        let manifest: Manifest = load_json_chunk(svc.chunks(), &id, "manifest").ok()?;
-        let by_name = manifest.tensors.into_iter();
-        Some(by_name.map(|t| (t.info.name, t.chunks)).collect())
-    });
+    let refs = newest
+        .into_iter()
+        .chain(snapshot.record.base)
+        .filter_map(|id| {
+            let manifest: Manifest = load_json_chunk(svc.chunks(), &id, "manifest").ok()?;
+            let by_name = manifest.tensors.into_iter();
+            Some(by_name.map(|t| (t.info.name, t.chunks)).collect())
+        });
     Some(Arc::new(refs.collect()))
 }
 

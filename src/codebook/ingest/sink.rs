@@ -102,14 +102,26 @@ fn write_chunk(
 ) -> std::result::Result<Written, StoreError> {
     let raw = || {
         let staged = store.stage(id, data)?;
-        let (deps, stored) = match staged.tmp {
-            Some(_) => (Vec::new(), data.len() as u64),
-            None => (store.deps(id)?, store.stored_len(id)?),
+        let fresh = |staged| Written {
+            staged,
+            deps: Vec::new(),
+            stored: data.len() as u64,
         };
+        if staged.tmp.is_some() {
+            return Ok(fresh(staged));
+        }
+        let deps = store.deps(id)?;
+        for d in &deps {
+            if !store.contains(d)? {
+                // A frame an upload left that never committed, whose references were swept
+                // since: written again, as it is.
+                return Ok(fresh(store.stage_over(id, data)?));
+            }
+        }
         Ok(Written {
             staged,
             deps,
-            stored,
+            stored: store.stored_len(id)?,
         })
     };
     let Some(enc) = encoding else {
@@ -237,6 +249,8 @@ impl ChunkSink {
 
     /// The manifest of the checkpoint received, once the stream reader has finished.
     pub(super) fn take_manifest(&mut self) -> Result<Manifest> {
+        // The last chunk's write tells what its frame needs.
+        self.wait_for_write()?;
         let header = self
             .raw_header
             .take()
@@ -257,7 +271,7 @@ impl ChunkSink {
         self.wait_for_write()?;
         if self.claim(id, data.len())? {
             match write_chunk(self.svc.chunks(), &id, data, None) {
-                Ok(w) => self.written(w)?,
+                Ok(w) => self.written(w, data)?,
                 Err(e) => self.hold_back(e.into())?,
             }
         }
@@ -325,25 +339,38 @@ impl ChunkSink {
         let (staged, mut buf) = writing
             .join()
             .map_err(|_| Error::Internal("a chunk writer thread panicked".into()))?;
+        let done = match staged {
+            Ok(w) => self.written(w, buf.bytes()),
+            Err(e) => self.hold_back(e.into()),
+        };
         buf.clear();
         self.spare = buf;
-        match staged {
-            Ok(w) => self.written(w)?,
-            Err(e) => self.hold_back(e.into())?,
+        done
+    }
+
+    /// Takes chunk `w` (`data`) as this upload's, holding what its stored form needs. A frame
+    /// found stored whose references went meanwhile (left by an upload that never committed)
+    /// is written again as it is.
+    fn written(&mut self, mut w: Written, data: &[u8]) -> Result<()> {
+        if self.hold_needed(&w.deps)?.is_some() {
+            w = Written {
+                staged: self.svc.chunks().stage_over(&w.staged.id, data)?,
+                deps: Vec::new(),
+                stored: data.len() as u64,
+            };
         }
+        self.chunk_sizes.insert(w.staged.id, w.stored);
+        self.staged.push(w.staged);
+        self.deps.extend(w.deps);
         Ok(())
     }
 
-    fn written(&mut self, w: Written) -> Result<()> {
-        self.chunk_sizes.insert(w.staged.id, w.stored);
-        self.staged.push(w.staged);
-        self.need(&w.deps)
-    }
-
-    /// Holds `deps`, which a chunk of this upload needs to be read, until the commit references
-    /// them: pinned and leased, then checked present (a reference released meanwhile by
-    /// another upload that failed would leave its frame unreadable).
-    fn need(&mut self, deps: &[ChunkId]) -> Result<()> {
+    /// Holds `deps`, which a chunk of this upload may need to be read, until the commit
+    /// references them: pinned and leased, then checked present (a reference released
+    /// meanwhile by another upload that failed would leave its frame unreadable). Only what a
+    /// stored chunk does need goes into the manifest (`written`), so the same content makes
+    /// the same manifest. Returns one that is missing, if any.
+    fn hold_needed(&mut self, deps: &[ChunkId]) -> Result<Option<ChunkId>> {
         let fresh: Vec<ChunkId> = deps
             .iter()
             .filter(|d| !self.chunk_sizes.contains_key(d))
@@ -357,13 +384,10 @@ impl ChunkSink {
         self.pins.extend(&fresh);
         for d in &fresh {
             if !self.svc.chunks().contains(d)? {
-                return Err(Error::Internal(format!(
-                    "chunk {d}, which a stored chunk is a delta of, is missing; try the upload again"
-                )));
+                return Ok(Some(*d));
             }
         }
-        self.deps.extend(deps.iter().copied());
-        Ok(())
+        Ok(None)
     }
 
     /// How chunk `j` of tensor `index` may be encoded, its reference (if any) held.
@@ -394,7 +418,10 @@ impl ChunkSink {
             }
             let mut all = vec![rid];
             all.extend_from_slice(&deps);
-            self.need(&all)?;
+            // A reference released meanwhile (its entry evicted) may have lost what it needs.
+            if self.hold_needed(&all)?.is_some() {
+                continue;
+            }
             return Ok(Some(Encoding {
                 width,
                 reference: Some((rid, deps)),
