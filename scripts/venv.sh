@@ -58,16 +58,18 @@ venv_test() {
   echo "$dir"
 }
 
-# The venv of the client's torch tests (clients/python/tests/test_torch.py): the test venv's
-# packages plus torch and transformers as pinned in clients/python/requirements-torch.txt. Apart
-# from the test venv because PyPI's torch is the CUDA build (about 3 GB of wheels; building this
-# venv on a fresh machine takes minutes, see that file), which nothing else needs. Prints its path.
+# The venv of the client's torch tests (clients/python/tests/test_torch.py) and of the CNN TTA
+# demo (demo/tta_cnn.py): the test venv's packages plus torch and transformers as pinned in
+# clients/python/requirements-torch.txt and the demo's demo/requirements.txt (mlxtend, scipy,
+# Pillow, matplotlib: about 60 MB of wheels beside torch's 3 GB). Apart from the test venv
+# because PyPI's torch is the CUDA build (building this venv on a fresh machine takes minutes,
+# see that file), which nothing else needs. Prints its path.
 venv_torch() {
   local dir="${CARGO_TARGET_DIR:-target}/torch-venv"
   case "$dir" in /*) ;; *) dir="$PWD/$dir" ;; esac
   local key
-  key="$(venv_hash tests/requirements.txt clients/python/requirements-torch.txt clients/python/pyproject.toml)" || return 1
-  venv_ensure "$dir" "$key $PWD" -r tests/requirements.txt -r clients/python/requirements-torch.txt -e clients/python || return 1
+  key="$(venv_hash tests/requirements.txt clients/python/requirements-torch.txt clients/python/pyproject.toml demo/requirements.txt)" || return 1
+  venv_ensure "$dir" "$key $PWD" -r tests/requirements.txt -r clients/python/requirements-torch.txt -r demo/requirements.txt -e clients/python || return 1
   echo "$dir"
 }
 
