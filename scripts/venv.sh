@@ -61,9 +61,9 @@ venv_test() {
 # The venv of the client's torch tests (clients/python/tests/test_torch.py) and of the CNN TTA
 # demo (demo/tta_cnn.py): the test venv's packages plus torch and transformers as pinned in
 # clients/python/requirements-torch.txt and the demo's demo/requirements.txt (mlxtend, scipy,
-# Pillow, matplotlib: about 60 MB of wheels beside torch's 3 GB). Apart from the test venv
-# because PyPI's torch is the CUDA build (building this venv on a fresh machine takes minutes,
-# see that file), which nothing else needs. Prints its path.
+# Pillow, matplotlib and what they bring: 85 MB of wheels, 0.4 GB installed, beside torch's
+# 3 GB). Apart from the test venv because PyPI's torch is the CUDA build (building this venv on
+# a fresh machine takes minutes, see that file), which nothing else needs. Prints its path.
 venv_torch() {
   local dir="${CARGO_TARGET_DIR:-target}/torch-venv"
   case "$dir" in /*) ;; *) dir="$PWD/$dir" ;; esac
