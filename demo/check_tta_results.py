@@ -38,6 +38,8 @@ def check(out: str, min_clean: float) -> list:
     seeds = r["seeds"]
     expect(isinstance(seeds, list) and len(seeds) >= 1 and all(isinstance(s, int) for s in seeds), f"seeds: {seeds!r}")
     expect([row["teacher"] for row in r["rows"]] == TEACHERS, f"teachers: {[row['teacher'] for row in r['rows']]}")
+    if errors:
+        return errors  # the rest is looked up by teacher and seed
     expect(len(r["corruptions"]) >= 10, f"only {len(r['corruptions'])} corruptions")
     cfg = r["config"]
     steps = cfg["rounds"] * len(r["corruptions"]) * cfg["batches"]
@@ -80,7 +82,10 @@ def main() -> int:
     ap.add_argument("out")
     ap.add_argument("--min-clean", type=float, default=90.0, help="lowest clean accuracy of a source model, in %%")
     args = ap.parse_args()
-    errors = check(args.out, args.min_clean)
+    try:
+        errors = check(args.out, args.min_clean)
+    except (KeyError, TypeError, ValueError, OSError) as e:
+        errors = [f"results unreadable or incomplete: {type(e).__name__}: {e}"]
     for e in errors:
         print("FAIL:", e)
     print(f"tta_cnn results: {'ok' if not errors else f'{len(errors)} problem(s)'} ({args.out}/results.json)")
