@@ -62,7 +62,7 @@ paths:
         `codemerge_dedup_saved_bytes_total` for uploads; `codemerge_merged_bytes_total`,
         `codemerge_merge_seconds_total` and `codemerge_merges_total` for merges; and per codebook
         `codemerge_codebook_entries`, `codemerge_codebook_stored_bytes`,
-        `codemerge_codebook_logical_bytes` and `codemerge_codebook_memory_bytes` (by `part`:
+        `codemerge_codebook_logical_bytes`, `codemerge_codebook_saved_bytes` and `codemerge_codebook_memory_bytes` (by `part`:
         fingerprints, engine, projection); `codemerge_merge_cache_hits_total` and
         `codemerge_merge_cache_misses_total` for the cache of recent merge outputs;
         `codemerge_trim_cuts_total` (by `way`: band, passes) for how `ties` trim cuts were
@@ -1934,6 +1934,8 @@ components:
         - entries
         - logical_bytes
         - stored_bytes
+        - saved_bytes
+        - compression_ratio
         - last_upload_at
         - base_bytes
       properties:
@@ -1945,8 +1947,22 @@ components:
           type: integer
           minimum: 0
         stored_bytes:
-          description: Bytes this codebook's chunks take on disk, each chunk once.
+          description: >-
+            Bytes this codebook's chunks take in the store, each chunk once, compressed chunks
+            as stored (README.md, "Compression").
           type: integer
+          minimum: 0
+        saved_bytes:
+          description: >-
+            `logical_bytes - stored_bytes` (0 if the chunks take more): what deduplication and
+            compression save.
+          type: integer
+          minimum: 0
+        compression_ratio:
+          description: '`logical_bytes / stored_bytes`; null when nothing is stored.'
+          type:
+            - number
+            - 'null'
           minimum: 0
         last_upload_at:
           description: >-

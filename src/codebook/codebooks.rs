@@ -22,7 +22,13 @@ pub struct CodebookView {
 pub struct Stats {
     pub entries: u64,
     pub logical_bytes: u64,
+    /// Bytes its distinct chunks take in the store (compressed ones as stored).
     pub stored_bytes: u64,
+    /// `logical_bytes - stored_bytes` (0 if the chunks take more): what deduplication and
+    /// compression save.
+    pub saved_bytes: u64,
+    /// `logical_bytes / stored_bytes`; None when nothing is stored.
+    pub compression_ratio: Option<f64>,
     /// The newest entry's `created_at` (RFC 3339 strings of one format sort as times); None
     /// when the codebook has no entries.
     pub last_upload_at: Option<String>,
@@ -32,14 +38,18 @@ pub struct Stats {
 
 impl CodebookView {
     fn of(state: &Snapshot) -> CodebookView {
+        let logical = state.entries.values().map(|e| e.logical_bytes).sum::<u64>()
+            + state.record.base_logical_bytes;
+        let stored = state.record.stored_bytes;
         CodebookView {
             name: state.record.name.clone(),
             config: state.record.config.clone(),
             stats: Stats {
                 entries: state.entries.len() as u64,
-                logical_bytes: state.entries.values().map(|e| e.logical_bytes).sum::<u64>()
-                    + state.record.base_logical_bytes,
-                stored_bytes: state.record.stored_bytes,
+                logical_bytes: logical,
+                stored_bytes: stored,
+                saved_bytes: logical.saturating_sub(stored),
+                compression_ratio: (stored > 0).then(|| logical as f64 / stored as f64),
                 last_upload_at: state.entries.values().map(|e| &e.created_at).max().cloned(),
                 base_bytes: state.record.base.map(|_| state.record.base_logical_bytes),
             },

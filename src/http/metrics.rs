@@ -192,7 +192,7 @@ impl Metrics {
 
 fn render_codebooks(out: &mut String, codebooks: &[CodebookView], memory: &[MemoryView]) {
     type Gauge = fn(&CodebookView) -> u64;
-    let gauges: [(&str, &str, Gauge); 3] = [
+    let gauges: [(&str, &str, Gauge); 4] = [
         ("codemerge_codebook_entries", "Entries per codebook.", |c| {
             c.stats.entries
         }),
@@ -205,6 +205,11 @@ fn render_codebooks(out: &mut String, codebooks: &[CodebookView], memory: &[Memo
             "codemerge_codebook_logical_bytes",
             "Bytes of checkpoints as served, per codebook.",
             |c| c.stats.logical_bytes,
+        ),
+        (
+            "codemerge_codebook_saved_bytes",
+            "Logical bytes minus stored bytes, per codebook: what deduplication and compression save.",
+            |c| c.stats.saved_bytes,
         ),
     ];
     for (name, help, get) in gauges {

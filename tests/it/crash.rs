@@ -626,6 +626,7 @@ async fn crash_run(engine: Engine) {
         tokio::time::sleep(Duration::from_millis(after_ms)).await;
         ctx.killing.store(true, Ordering::SeqCst);
         let data_dir = s.data_dir.clone();
+        // Its errors, for a failed request's message.
         let log = s.log.clone();
         s.kill9();
         for t in tasks {
@@ -637,7 +638,7 @@ async fn crash_run(engine: Engine) {
                     .filter(|l| l.contains("ERROR"))
                     .cloned()
                     .collect();
-                panic!("cycle {cycle}: {e} DEBUG {errors:#?}");
+                panic!("cycle {cycle}: {e}; the server logged: {errors:#?}");
             }
         }
         s = engine.start(&data_dir);
