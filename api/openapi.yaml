@@ -787,7 +787,8 @@ paths:
         methods `codemerge.t` (`slerp`), `codemerge.use_base` and `codemerge.nuslerp_flatten`
         (`nuslerp`), `codemerge.use_base` and `codemerge.normalize` (`multislerp`),
         `codemerge.max_iter` and `codemerge.tol` (`karcher`), `codemerge.filter_wise`
-        (`model_stock`). A failure after the headers are sent
+        (`model_stock`); `codemerge.select_topk` for `sce` (whose `codemerge.weights` are
+        the selection's, which SCE does not use). A failure after the headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader
@@ -840,6 +841,15 @@ paths:
                     - 2
                     - 3
                   method: model_stock
+              sce:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 1
+                    - 2
+                    - 3
+                  method: sce
+                  select_topk: 0.5
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -877,8 +887,10 @@ paths:
             for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside 1..=10000,
             `tol` not > 0, the unsupported `filter_wise: true` and `nuslerp_flatten: false`,
             and a selection with the wrong number of entries (`slerp` takes 1, `nuslerp` 2,
-            `model_stock` 2 to 32, `multislerp` and `karcher` at most 32). `base_required`
-            also for `slerp`, `model_stock`, and `nuslerp` or `multislerp` with `use_base`.
+            `model_stock` 2 to 32, `multislerp` and `karcher` at most 32); for `sce`, any
+            parameter but `select_topk`, `select_topk` outside (0, 1], an explicit `weights`
+            list, and `select_topk` with any other method). `base_required` also for `slerp`,
+            `model_stock`, `sce`, and `nuslerp` or `multislerp` with `use_base`.
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -1031,6 +1043,13 @@ paths:
           description: As in MergeRequest.
           schema:
             type: boolean
+        - name: select_topk
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: number
+            exclusiveMinimum: 0
+            maximum: 1
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -1725,7 +1744,10 @@ components:
         `della_linear` (DELLA's drop, then task arithmetic); and mergekit's
         geometric merges: `slerp` (the base and one entry), `nuslerp` (two entries, or their
         deltas), `multislerp` (K entries on the hypersphere), `karcher` (the Karcher mean of
-        K entries), `model_stock` (the base and K >= 2 entries).
+        K entries), `model_stock` (the base and K >= 2 entries); and `sce` (mergekit's SCE on
+        deltas: the `select_topk` share of elements of largest variance across the inputs,
+        weights from each input's squared deltas, TIES's sign election, the weighted mean of
+        the agreeing deltas added to the base).
       type: string
       enum:
         - sign_consistent
@@ -1743,6 +1765,7 @@ components:
         - multislerp
         - karcher
         - model_stock
+        - sce
     Strategy:
       description: >-
         `leverage` (highest scores; score and weights as the codebook's or request's
@@ -2510,3 +2533,15 @@ components:
             Accepted by name for mergekit users and always refused (422): it applies to per-row
             nuslerp, which is not supported.
           type: boolean
+        select_topk:
+          description: >-
+            `sce` only (default 1, mergekit's): per tensor, of the elements whose deltas'
+            variance across the inputs is not 0, the floor(select_topk * their number) of
+            largest variance are kept and the others left at the base (1 keeps every element).
+            Equal variances at the cut go by flat index, the lower first. SCE weighs the inputs
+            itself (each input's mean selected squared delta, normalised; equal weights when
+            those sum below 1e-6), so it takes no explicit `weights` list.
+          type: number
+          exclusiveMinimum: 0
+          maximum: 1
+          default: 1

@@ -45,10 +45,11 @@ pub enum MethodName {
     Multislerp,
     Karcher,
     ModelStock,
+    Sce,
 }
 
 impl MethodName {
-    pub const ALL: [MethodName; 15] = [
+    pub const ALL: [MethodName; 16] = [
         MethodName::SignConsistent,
         MethodName::Ties,
         MethodName::Linear,
@@ -64,6 +65,7 @@ impl MethodName {
         MethodName::Multislerp,
         MethodName::Karcher,
         MethodName::ModelStock,
+        MethodName::Sce,
     ];
 
     pub fn parse(s: &str) -> Option<MethodName> {
@@ -86,6 +88,7 @@ impl MethodName {
             MethodName::Multislerp => "multislerp",
             MethodName::Karcher => "karcher",
             MethodName::ModelStock => "model_stock",
+            MethodName::Sce => "sce",
         }
     }
     /// `renormalize` when neither the request nor the codebook says: the paper normalises over
@@ -116,7 +119,9 @@ impl MethodName {
     /// mergekit's task-vector family, whose parameters are mergekit's `normalize` (and, for
     /// DARE, `rescale`) instead of `renormalize`.
     pub fn is_task_vector(&self) -> bool {
-        self.needs_base() && *self != MethodName::Ties && !self.is_geometric()
+        self.needs_base()
+            && !matches!(self, MethodName::Ties | MethodName::Sce)
+            && !self.is_geometric()
     }
     /// Whether the method drops elements at random (DARE), with `rescale` and `seed`.
     pub fn is_dare(&self) -> bool {

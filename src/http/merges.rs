@@ -131,6 +131,8 @@ pub struct MergedQuery {
     nuslerp_flatten: Option<bool>,
     #[serde(default, deserialize_with = "de::boolean")]
     nuslerp_row_wise: Option<bool>,
+    #[serde(default, deserialize_with = "de::number")]
+    select_topk: Option<f64>,
 }
 
 /// `leverage`, `uniform`, or a comma-separated list of numbers.
@@ -177,6 +179,7 @@ impl From<MergedQuery> for MergeRequest {
             filter_wise: q.filter_wise,
             nuslerp_flatten: q.nuslerp_flatten,
             nuslerp_row_wise: q.nuslerp_row_wise,
+            select_topk: q.select_topk,
         }
     }
 }

@@ -37,6 +37,7 @@ mod replicas;
 mod safetensors_differential;
 mod safetensors_fixtures;
 mod safetensors_rejections;
+mod sce_merges;
 mod sharded;
 mod snapshots;
 mod task_vector_merges;

@@ -4,7 +4,7 @@
 //! are read, merged by `math::merge` and sent. Memory is a few chunks, whatever the model size.
 //! `ties` and breadcrumbs with density < 1 first find their magnitude cuts (`trim`), the DARE
 //! methods with density < 1 their masks' rescaling (`dare`), DELLA its ranks and rescaling
-//! (`della`); output buffers are reused (`buffers`). The
+//! (`della`), SCE its variance cut and weights (`sce`); output buffers are reused (`buffers`). The
 //! methods are those of the CodeMerge paper ("CodeMerge: Codebook-Guided Model Merging for
 //! Robust Test-Time Adaptation in Autonomous Driving", arXiv 2505.16524), mergekit's TIES and
 //! its task-vector family; api/openapi.yaml says what a request may set.
@@ -28,6 +28,7 @@ mod della;
 mod geometric;
 mod plan;
 mod run;
+mod sce;
 mod trim;
 
 use buffers::Buffers;
@@ -63,6 +64,8 @@ pub struct MergeRequest {
     pub filter_wise: Option<bool>,
     pub nuslerp_flatten: Option<bool>,
     pub nuslerp_row_wise: Option<bool>,
+    /// SCE's (`sce`).
+    pub select_topk: Option<f64>,
 }
 
 /// Where `ties` trims (request field `trim`): the floor(density * numel) largest |δ| of each
@@ -135,6 +138,8 @@ struct Prepared {
     della: HashMap<usize, della::DellaTensor>,
     /// The geometric methods: per tensor.
     geometric: HashMap<usize, Coefficients>,
+    /// SCE: per tensor.
+    sce: HashMap<usize, sce::SceTensor>,
 }
 
 /// One output tensor: its header fields and, per input, the chunks it is merged from.

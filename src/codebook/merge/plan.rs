@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use super::{geometric, trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
+use super::{geometric, sce, trim_density, MergeJob, MergeRequest, TensorPlan, TrimScope};
 use crate::codebook::config::{validate_density, validate_scale, CodebookConfig, MethodName};
 use crate::codebook::glob::glob_match;
 use crate::codebook::query::{select_in, Selected, WeightsSpec};
@@ -191,6 +191,10 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
             Error::UnsupportedMethod(format!("unknown method `{m}`; use {}", names.join(", ")))
         })?,
     };
+    if method_name == MethodName::Sce {
+        return Ok((method_name, sce::resolve(req)?));
+    }
+    sce::check_absent(req, method_name.as_str())?;
     if method_name.is_geometric() {
         return Ok((method_name, geometric::resolve(req, method_name)?));
     }
@@ -236,7 +240,8 @@ fn resolve_method(req: &MergeRequest, c: &CodebookConfig) -> Result<(MethodName,
         | MethodName::Nuslerp
         | MethodName::Multislerp
         | MethodName::Karcher
-        | MethodName::ModelStock => unreachable!("resolved above"),
+        | MethodName::ModelStock
+        | MethodName::Sce => unreachable!("resolved above"),
     };
     Ok((method_name, method))
 }
@@ -473,6 +478,7 @@ fn output_metadata(
             }
         }
         Method::Geometric(_) => {}
+        Method::Sce { select_topk } => keys.push(("select_topk", json(select_topk.into()))),
         Method::TaskVector(tv) => {
             keys.extend([
                 ("normalize", json(tv.normalize.into())),

@@ -6,7 +6,7 @@ use bytes::Bytes;
 
 use super::{piece_bytes, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
-use crate::math::merge::{merge_chunk, ChunkState, Method};
+use crate::math::merge::{merge_chunk, ChunkState, Method, SceChunk};
 use crate::store::{Check, ChunkReader, StoreError};
 
 /// Tensors whose passes run together (magnitude cuts per tensor, DARE's and DELLA's norms): fewer
@@ -90,7 +90,9 @@ impl MergeJob {
         let cuts = !self.method.trim_shares().is_empty();
         let drops = self.method.dare().is_some() || self.method.della().is_some();
         let per = match (cuts, drops, self.trim) {
-            (false, false, _) if !matches!(self.method, Method::Geometric(_)) => {
+            (false, false, _)
+                if !matches!(self.method, Method::Geometric(_) | Method::Sce { .. }) =>
+            {
                 let pieces: Vec<Piece> = tensors.iter().flat_map(|&t| self.pieces(t)).collect();
                 return self.run_pieces(&pieces, &Prepared::default(), threads, emit);
             }
@@ -136,6 +138,9 @@ impl MergeJob {
         }
         if let Method::Geometric(g) = &self.method {
             prepared.geometric = self.geometric_coefficients(batch, g, threads)?;
+        }
+        if let Method::Sce { select_topk } = self.method {
+            prepared.sce = self.sce_tensors(batch, select_topk, threads)?;
         }
         Ok(prepared)
     }
@@ -239,6 +244,8 @@ impl MergeJob {
         let dare = prepared.dare.get(&ti);
         let della = prepared.della.get(&ti);
         let kept = della.map(|d| self.della_bits(ti, j, d)).transpose()?;
+        let sce = prepared.sce.get(&ti);
+        let mut sce_state = sce.map(|s| s.states[j].clone());
         let mut out = self.buffers.take(len);
         for off in (0..len).step_by(piece) {
             let n = piece.min(len - off);
@@ -260,6 +267,10 @@ impl MergeJob {
                         .zip(kept.as_ref())
                         .map(|(d, k)| d.chunk(k, off / dtype.size())),
                     geometric: prepared.geometric.get(&ti),
+                    sce: sce.zip(sce_state.as_mut()).map(|(s, state)| SceChunk {
+                        weights: &s.weights,
+                        state,
+                    }),
                 },
                 &mut out[off..off + n],
             )

@@ -39,6 +39,10 @@
 //!   ([`della`]: kept with a chance by the rank of |δ| in its row, the pinned DELLA mask v1,
 //!   the L1 rescaling with `rescale`), then TIES's election (`della`) or the plain sum.
 //!   Every d_i zero (or dropped): Θ0 bit for bit.
+//! - `sce` (mergekit's SCE, [`sce`]), from the base Θ0: the `select_topk` share of elements
+//!   with the largest non-zero variance of δ across the inputs, weights from each input's
+//!   mean selected δ², TIES's sign election by the plain sum, and the weighted mean of the
+//!   agreeing δ_i added to Θ0; the selection's weights do not enter.
 //! - Bit-identical inputs (`sign_consistent`, `linear`): when all K inputs hold the same bits at
 //!   an element, that value comes out exactly, whatever the weights.
 //!
@@ -51,7 +55,7 @@
 //! DARE rescaling and the sums in BF16; codemerge keeps them in f64 until the one rounding.)
 //!
 //! Where things are: `kernels` (the block loops, one per rule), `task` (the task-vector
-//! family's block), `dare` (the DARE mask v1 and the exact norms), `della` (DELLA's ranks and
+//! family's block), `sce` (SCE's keys, weights and block), `dare` (the DARE mask v1 and the exact norms), `della` (DELLA's ranks and
 //! mask), `avx2` (the one block
 //! written with intrinsics), `bits` (how an element is read), `trim` (the cuts),
 //! `crate::math::simd` (the choice of instruction set).
@@ -63,11 +67,14 @@ mod dare;
 mod della;
 mod geometric;
 mod kernels;
+mod sce;
 mod task;
 mod trim;
 
 #[cfg(test)]
 mod rank_tests;
+#[cfg(test)]
+mod sce_tests;
 #[cfg(test)]
 mod task_tests;
 #[cfg(test)]
@@ -79,6 +86,9 @@ pub use della::{
 };
 pub use geometric::{
     check_karcher, Coefficients, ExactSum, Geometric, Gram, Space, MAX_KARCHER_ITER,
+};
+pub use sce::{
+    check_select_topk, sce_chunk, sce_keys, sce_share, sce_squares, sce_weights, SceChunk,
 };
 pub use trim::{
     key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimShare, TrimState,
@@ -108,6 +118,8 @@ pub enum Method {
     /// mergekit's geometric merges (`slerp`, `nuslerp`, `multislerp`, `karcher`,
     /// `model_stock`): a pass for each tensor's Gram matrix, then a combination ([`geometric`]).
     Geometric(Geometric),
+    /// mergekit's SCE ([`sce`]); needs a base.
+    Sce { select_topk: f64 },
 }
 
 /// A method of mergekit's generalised task arithmetic: each δ_i sparsified, weighted, then
@@ -156,7 +168,10 @@ impl Method {
     pub fn needs_base(&self) -> bool {
         match self {
             Method::Geometric(g) => g.needs_base(),
-            _ => matches!(self, Method::Ties { .. } | Method::TaskVector(_)),
+            _ => matches!(
+                self,
+                Method::Ties { .. } | Method::TaskVector(_) | Method::Sce { .. }
+            ),
         }
     }
 
@@ -226,6 +241,8 @@ pub struct ChunkState<'a> {
     pub della: Option<DellaChunk<'a>>,
     /// The geometric methods: the tensor's coefficients.
     pub geometric: Option<&'a Coefficients>,
+    /// SCE: the tensor's weights and the chunk's cut state.
+    pub sce: Option<SceChunk<'a>>,
 }
 
 impl<'a> ChunkState<'a> {
@@ -298,6 +315,13 @@ pub fn merge_chunk(
             "a geometric merge needs the tensor's coefficients (ChunkState::geometric)",
         ))?;
         return geometric::combine_chunk(dtype, c, inputs, base, out);
+    }
+    if let Method::Sce { select_topk } = *method {
+        check_select_topk(select_topk)?;
+        let c = state.sce.ok_or(MathError::Protocol(
+            "an sce merge needs the tensor's weights and cut state (ChunkState::sce)",
+        ))?;
+        return sce_chunk(dtype, inputs, base.ok_or(MathError::MissingBase)?, c, out);
     }
     let kernel = Kernel::new(method, inputs.len(), weights, base, state)?;
     dispatch(dtype, kernel, inputs, weights, out);
@@ -388,6 +412,10 @@ pub fn merge_shaped(
     if let Method::Geometric(g) = method {
         return geometric::merge_tensor(dtype, g, inputs, weights, base, chunk_elems);
     }
+    if let Method::Sce { select_topk } = *method {
+        let base = base.ok_or(MathError::MissingBase)?;
+        return sce::merge_tensor(dtype, select_topk, inputs, base, chunk_elems);
+    }
     let size = dtype.size();
     let len = inputs.first().map_or(0, |x| x.len());
     let chunk_elems = chunk_elems.max(1);
@@ -433,6 +461,7 @@ pub fn merge_shaped(
                 offset: 0,
             }),
             geometric: None,
+            sce: None,
         };
         merge_chunk(
             dtype,
@@ -626,6 +655,7 @@ impl<'a> Kernel<'a> {
             Method::Geometric(_) => Err(MathError::Protocol(
                 "geometric merges are combined by geometric::combine_chunk",
             )),
+            Method::Sce { .. } => Err(MathError::Protocol("sce is merged by sce::sce_chunk")),
         }
     }
 }

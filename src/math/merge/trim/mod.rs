@@ -85,7 +85,7 @@ pub struct TrimState {
 impl TrimState {
     /// Which elements of a block are kept, from their keys (in flat order).
     #[inline(always)]
-    pub(super) fn mask<B: Bits>(&mut self, key: &[B::Int], keep: &mut [bool]) {
+    pub(in crate::math::merge) fn mask<B: Bits>(&mut self, key: &[B::Int], keep: &mut [bool]) {
         let t = B::key(self.threshold);
         for (k, m) in key.iter().zip(keep.iter_mut()) {
             *m = *k > t;
@@ -124,7 +124,8 @@ pub struct TrimCut {
 }
 
 impl TrimCut {
-    pub(super) fn all() -> TrimCut {
+    /// Every key kept.
+    pub fn all() -> TrimCut {
         TrimCut {
             threshold: -1,
             need_equal: 0,
@@ -218,6 +219,9 @@ pub enum TrimShare {
         gamma: f64,
         outliers: bool,
     },
+    /// Exactly this many keys (at most all): SCE's cut, whose count depends on the tensor
+    /// (floor(select_topk · its non-zero variances)).
+    Count(u64),
 }
 
 impl From<f64> for TrimShare {
@@ -235,6 +239,7 @@ impl TrimShare {
                 check_density(density)?;
                 check_gamma(gamma)
             }
+            TrimShare::Count(_) => Ok(()),
         }
     }
 
@@ -254,6 +259,7 @@ impl TrimShare {
                     (o + t).min(numel)
                 }
             }
+            TrimShare::Count(count) => count.min(numel),
         }
     }
 }

@@ -52,6 +52,25 @@ impl TrimPass {
         Ok(numel as u64)
     }
 
+    /// Adds keys computed elsewhere (SCE's variance keys: non-negative, of this pass's width)
+    /// to `hist` ([`TRIM_BUCKETS`] counters); returns the keys seen.
+    pub fn histogram_keys(&self, keys: &[i64], hist: &mut [u64]) -> Result<u64, MathError> {
+        if hist.len() != TRIM_BUCKETS {
+            return Err(MathError::LengthMismatch {
+                what: "trim histogram buckets",
+                expected: TRIM_BUCKETS,
+                actual: hist.len(),
+            });
+        }
+        let digit = (1u64 << (self.high_shift - self.low_shift)) - 1;
+        for &k in keys {
+            if k as u64 >> self.high_shift == self.prefix {
+                hist[((k as u64 >> self.low_shift) & digit) as usize] += 1;
+            }
+        }
+        Ok(keys.len() as u64)
+    }
+
     /// Adds `numel` elements whose δ is exactly 0 (a chunk equal to the base's) to `hist`
     /// without reading them: key 0 matches only the zero prefix, in bucket 0.
     pub fn zeros(&self, numel: u64, hist: &mut [u64]) {
@@ -215,6 +234,13 @@ impl TrimFinder {
     pub fn feed(&mut self, dtype: FloatDtype, input: &[u8], base: &[u8]) -> Result<(), MathError> {
         let pass = self.pass()?;
         self.fed += pass.histogram(dtype, input, base, &mut self.hist)?;
+        Ok(())
+    }
+
+    /// Keys computed elsewhere ([`TrimPass::histogram_keys`]), in this thread.
+    pub fn feed_keys(&mut self, keys: &[i64]) -> Result<(), MathError> {
+        let pass = self.pass()?;
+        self.fed += pass.histogram_keys(keys, &mut self.hist)?;
         Ok(())
     }
 
