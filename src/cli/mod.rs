@@ -215,7 +215,7 @@ pub struct MergeArgs {
     pub center: Option<bool>,
     /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties,
     /// breadcrumbs, breadcrumbs_ties, della, della_linear, slerp, nuslerp, multislerp, karcher,
-    /// model_stock (default: the codebook's).
+    /// model_stock, sce (default: the codebook's).
     #[arg(long)]
     pub method: Option<String>,
     /// sign_consistent and ties: divide by the sum of the kept weights (default: the
@@ -267,6 +267,10 @@ pub struct MergeArgs {
     /// nuslerp: one interpolation over the whole tensor (only true is supported; default: true).
     #[arg(long)]
     pub nuslerp_flatten: Option<bool>,
+    /// sce: the share of elements of largest variance across the inputs kept, in (0, 1]
+    /// (default: 1).
+    #[arg(long)]
+    pub select_topk: Option<f64>,
     #[command(flatten)]
     pub server: ServerOpts,
 }

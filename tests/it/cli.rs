@@ -436,6 +436,20 @@ async fn merge(s: &Server, d: &Path) {
     let meta = meta.metadata().clone().unwrap();
     assert_eq!(meta["codemerge.rescale"], "false");
     assert_eq!(meta["codemerge.seed"], "3");
+    // And sce's `--select-topk`.
+    let sce = "merge ex --strategy explicit --seqs 1,2 --method sce --select-topk 0.5 \
+               -o sce.safetensors";
+    cm(s, d, 0, &sce.split_whitespace().collect::<Vec<_>>());
+    let query = "/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2&method=sce&select_topk=0.5";
+    let want = client().get(s.url(query)).send().await.unwrap();
+    assert_eq!(want.status(), 200);
+    let sce = std::fs::read(d.join("sce.safetensors")).unwrap();
+    assert_eq!(sce, want.bytes().await.unwrap().to_vec());
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&sce).unwrap();
+    assert_eq!(
+        meta.metadata().clone().unwrap()["codemerge.select_topk"],
+        "0.5"
+    );
 }
 
 /// Stats: the codebook's figures and the server's counters (`sent`: every checkpoint byte

@@ -772,7 +772,8 @@ class Client:
         ``nuslerp``, ``multislerp``, ``karcher``, ``model_stock``) take ``t`` (slerp, required),
         ``use_base`` (nuslerp, multislerp), ``normalize`` (multislerp, default True),
         ``max_iter`` and ``tol`` (karcher), ``filter_wise`` (model_stock) and
-        ``nuslerp_flatten`` (nuslerp); every field is passed through as given.
+        ``nuslerp_flatten`` (nuslerp); ``sce`` takes ``select_topk`` (default 1) and no
+        explicit weights; every field is passed through as given.
         """
         resp = self._request(
             "POST", self._cb(name, "merge"), retry=True, json=_merge_body(merge_request), stream=True
