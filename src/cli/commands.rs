@@ -21,7 +21,7 @@ pub async fn run(cmd: ClientCommand) -> Result<()> {
         ClientCommand::Pull(a) => pull(a).await,
         ClientCommand::Export(a) => export(a).await,
         ClientCommand::Import(a) => import(a).await,
-        ClientCommand::Merge(a) => merge(a).await,
+        ClientCommand::Merge(a) => merge(*a).await,
         ClientCommand::Pin(a) => pin(a, true).await,
         ClientCommand::Unpin(a) => pin(a, false).await,
         ClientCommand::Rm(a) => rm(a).await,

@@ -56,7 +56,8 @@ pub enum ClientCommand {
     Pull(PullArgs),
     /// Select entries and download their merge to a file.
     #[command(after_help = EXIT_CODES_HELP)]
-    Merge(MergeArgs),
+    // Boxed: its many merge parameters make it far larger than the other commands.
+    Merge(Box<MergeArgs>),
     /// Pin an entry: eviction never takes it (an explicit `rm` still does).
     #[command(after_help = EXIT_CODES_HELP)]
     Pin(PinArgs),
