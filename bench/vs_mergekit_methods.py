@@ -39,6 +39,12 @@ Cases:
     mergekit's definition computed here (numpy, per tensor), and an element where codemerge is
     within the tolerance of it and nearer than mergekit is counted as explained (mergekit
     sums norms and dot products over millions of elements in f32).
+  - sce at select_topk 1 and 0.3 (mergekit's SCE; no weights: SCE weighs the inputs by their
+    own squared deltas, so neither side gets any). Elementwise; an element may differ and is
+    counted as explained when its variance across the inputs is within 4e-6 (relative) of the
+    variance at the cut (torch computes the variance in f32 and ranks with topk, whose order
+    among equal values is its own), or when the plain sum of its selected deltas is within
+    rounding of 0 (the sign election).
 Exit status 1 when an element outside the tolerance is not explained, or the statistics
 disagree by more than 1% (absolute) of the share or 2% of the norm.
 """
@@ -94,6 +100,10 @@ CASES = [
      {"method": "karcher", "weights": None}),
     ("model_stock", "model_stock", {"models": [1, 2, 3], "base": True, "weights": False},
      {"method": "model_stock", "weights": None}),
+    ("sce select_topk 1", "sce", {"select_topk": 1.0},
+     {"method": "sce", "weights": None}),
+    ("sce select_topk 0.3", "sce", {"select_topk": 0.3},
+     {"method": "sce", "select_topk": 0.3, "weights": None}),
 ]
 
 # Methods whose masks are random: compared by statistics only.
@@ -106,6 +116,10 @@ GEOMETRIC = {"slerp", "nuslerp", "multislerp", "karcher", "model_stock"}
 def mergekit_config(dirs, method, params, weights):
     if method in GEOMETRIC:
         return geometric_config(dirs, method, params, weights)
+    if method == "sce":
+        return {"merge_method": "sce", "base_model": dirs[0],
+                "models": [{"model": d} for d in dirs[1:]],
+                "parameters": params, "dtype": "float32"}
     per_model = {k: v for k, v in params.items() if k in PER_MODEL}
     shared = {k: v for k, v in params.items() if k not in PER_MODEL}
     return {"merge_method": method, "base_model": dirs[0],
@@ -125,6 +139,20 @@ def cut_values(d, density, gamma):
         return []
     a = np.sort(np.abs(d.astype(np.float32)).ravel())
     return [a[bot], a[bot + target - 1]]
+
+
+def sce_cut_variance(b, xs, topk):
+    """The per-element variance of the deltas across the inputs (float64 of the f32 deltas) and
+    the variance at SCE's cut (None when everything, or nothing, is kept)."""
+    ds = np.stack([(x - b).astype(np.float64) for x in xs])
+    var = ds.var(axis=0)
+    if topk >= 1:
+        return var, None
+    nz = var[var != 0]
+    k = int(nz.size * topk)
+    if k == 0:
+        return var, None
+    return var, float(np.partition(nz, nz.size - k)[nz.size - k])
 
 
 def geometric_config(dirs, method, params, weights):
@@ -205,13 +233,15 @@ def geometric_reference(method, params, cm_req, weights, b, xs):
     raise ValueError(method)
 
 
-def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=None, reference=None):
+def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=None, reference=None,
+            sce=None):
     """Elementwise: counts, the largest |mk - cm|, and the differing elements explained (with
     `elected`) by an elected sum within rounding of 0, (with `crumbs`, (density, gamma)) by an
     input's |delta| at one of its breadcrumbs cuts, or (with `reference`, a function of the base
     and checkpoints' arrays of a tensor giving its float64 result) where codemerge is within the
     tolerance of that float64 result and nearer to it than mergekit (mergekit reduces norms and
-    dot products in f32)."""
+    dot products in f32), or (with `sce`, its select_topk) by a variance at SCE's cut or a plain
+    sum of the deltas within rounding of 0."""
     w = np.asarray(weights, np.float64)
     base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
     c = dict(total=0, differ=0, near0=0, f32=0, cm_vs_f64=0.0, mk_vs_f64=0.0, max_abs=0.0, max_rel=0.0)
@@ -222,6 +252,7 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=N
         max_in = max(float(np.abs(a).max()) for a in [b] + xs)
         cuts = [cut_values(x - b, *crumbs) for x in xs] if crumbs else None
         exact = reference(b, xs) if reference is not None else None
+        var, cut = sce_cut_variance(b, xs, sce) if sce is not None else (None, None)
         for s in range(0, b.size, vm.BLOCK):
             e = min(b.size, s + vm.BLOCK)
             a32, c32 = mk[s:e].astype(np.float64), cm[s:e].astype(np.float64)
@@ -233,6 +264,14 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=N
                 near0 = np.abs(wd.sum(0)) <= 1e-6 * np.abs(wd).sum(0)
                 c["near0"] += int((out & near0).sum())
                 out &= ~near0
+            if sce is not None:
+                at = np.zeros(e - s, bool) if cut is None else np.abs(var[s:e] - cut) <= 4e-6 * cut
+                ds = np.stack([(x[s:e] - b[s:e]).astype(np.float64) for x in xs])
+                if cut is not None:
+                    ds = ds * (var[s:e] >= cut * (1 - 4e-6))
+                at |= np.abs(ds.sum(0)) <= 1e-6 * np.abs(ds).sum(0)
+                c["at_cut"] = c.get("at_cut", 0) + int((out & at).sum())
+                out &= ~at
             if cuts:
                 at = np.zeros(e - s, bool)
                 for x, cv in zip(xs, cuts):
@@ -355,7 +394,9 @@ def main():
                     pw = [weights[i - 1] for i in picked] if mk_params["weights"] else [1.0] * len(picked)
                     reference = (lambda b, xs, m=method, p=mk_params, r=cm_req, pw=pw, picked=picked:
                                  geometric_reference(m, p, r, pw, b, [xs[i - 1] for i in picked]))
-                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, elected, crumbs, reference)
+                sce = mk_params["select_topk"] if method == "sce" else None
+                c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, elected, crumbs, reference,
+                            sce)
                 passed = c["differ"] == 0
                 at_cut = c.get("at_cut", 0)
                 result = (f"max |mk-cm| {c['max_abs']:.3g} (relative to max|input| + |cm|: {c['max_rel']:.3g}); "
