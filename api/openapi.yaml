@@ -885,7 +885,8 @@ paths:
             `slerp`, `use_base` and `nuslerp_flatten` for `nuslerp`, `use_base` and
             `normalize` for `multislerp`, `max_iter` and `tol` for `karcher`, `filter_wise`
             for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside 1..=10000,
-            `tol` not > 0, the unsupported `filter_wise: true` and `nuslerp_flatten: false`,
+            `tol` not > 0, the unsupported `nuslerp_flatten: false`, `filter_wise: true` on a
+            tensor with more than 2^21 row sums (K(K + 1)/2 per row),
             and a selection with the wrong number of entries (`slerp` takes 1, `nuslerp` 2,
             `model_stock` 2 to 32, `multislerp` and `karcher` at most 32); for `sce`, any
             parameter but `select_topk`, `select_topk` outside (0, 1], an explicit `weights`
@@ -2518,8 +2519,9 @@ components:
           default: 1.0e-5
         filter_wise:
           description: >-
-            `model_stock` only: one interpolation factor per row instead of per tensor
-            (mergekit's option). Only false (the default) is supported; true is a 422.
+            `model_stock` only: one interpolation factor per row of the last dimension instead
+            of per tensor (mergekit's option; a 1-D tensor is one row). A tensor with more than
+            2^21 row sums (K(K + 1)/2 per row) is a 422 naming it.
           type: boolean
           default: false
         nuslerp_flatten:

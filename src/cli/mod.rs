@@ -262,7 +262,7 @@ pub struct MergeArgs {
     /// karcher: stop when the step is below this (default: 1e-5).
     #[arg(long)]
     pub tol: Option<f64>,
-    /// model_stock: one factor per row (only false is supported; default: false).
+    /// model_stock: one factor per row of the last dimension (default: false).
     #[arg(long)]
     pub filter_wise: Option<bool>,
     /// nuslerp: one interpolation over the whole tensor (only true is supported; default: true).

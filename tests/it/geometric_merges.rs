@@ -2,7 +2,8 @@
 //! `model_stock`): each against a float64 reference computed here from mergekit's definition
 //! on the uploaded values, with a tensor that spans two stored chunks (so the first pass sums
 //! over chunks and threads), a frozen tensor that is copied, and an integer tensor; the
-//! metadata they record; and the 422s, which change nothing.
+//! metadata they record; `model_stock` with `filter_wise` on a 2-D tensor whose rows straddle
+//! its two chunks; and the 422s, which change nothing.
 
 use crate::common::*;
 use codemerge::math::rng::Rng;
@@ -361,10 +362,7 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
         ),
         (
             "geo",
-            with(
-                &three,
-                json!({"method": "model_stock", "filter_wise": true}),
-            ),
+            with(&three, json!({"method": "karcher", "filter_wise": true})),
             "invalid_parameter",
             "filter_wise",
         ),
@@ -454,4 +452,89 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
     assert_eq!(before, after);
     // And a good merge still works after them.
     merge(&c, &s, with(&one, json!({"method": "slerp", "t": 0.5}))).await;
+}
+
+/// Rows × columns of `rows`: 4.4 MB of F32, two chunks, the first ending inside a row.
+const ROWS: (usize, usize) = (1100, 1001);
+
+#[tokio::test]
+async fn filter_wise_model_stock_has_a_t_per_row_over_http() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    let (r, n) = ROWS;
+    let base = noise(1, r * n, 0.02);
+    let shared = noise(2, r * n, 0.004);
+    let ms: Vec<Vec<f32>> = (0..4)
+        .map(|i| {
+            let own = noise(10 + i as u64, r * n, 0.004);
+            (0..r * n)
+                .map(|e| {
+                    // Row 5 is left as the base's by every fine-tune: t = 0 there.
+                    let moved = i > 0 && e / n != 5;
+                    (base[e] + if moved { shared[e] + own[e] } else { 0.0 }) as f32
+                })
+                .collect()
+        })
+        .collect();
+    // `column` has 400,000 rows of 1: more row sums than a filter-wise merge keeps.
+    let column: Vec<f32> = noise(3, 400_000, 1.0).iter().map(|&v| v as f32).collect();
+    let file = |m: &[f32]| {
+        let t = f32_tensor("rows", m);
+        let col = f32_tensor("column", &column);
+        safetensors_file(&[
+            T {
+                shape: vec![r, n],
+                ..t
+            },
+            T {
+                shape: vec![400_000, 1],
+                ..col
+            },
+        ])
+    };
+    create(&c, &s, "fw", json!({"fingerprint_dim": 3})).await;
+    for (i, m) in ms[1..].iter().enumerate() {
+        let (st, body) = upload(&c, &s, "fw", entry_form(&FP[i], file(m))).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    let put = c.put(s.url("/v1/codebooks/fw/base")).body(file(&ms[0]));
+    assert_eq!(put.send().await.unwrap().status(), 201);
+    let mut req = json!({"method": "model_stock", "filter_wise": true, "strategy": "explicit",
+                     "seqs": [1, 2, 3], "weights": [5, 3, 2]});
+    let r422 = c
+        .post(s.url("/v1/codebooks/fw/merge"))
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r422.status(), 422);
+    let body: Value = r422.json().await.unwrap();
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("`column`") && msg.contains("filter_wise"),
+        "{msg}"
+    );
+    req["tensors"] = json!(["rows"]);
+    let bytes = merge_bytes(&c, &s, "fw", req).await.1;
+    assert_eq!(metadata(&bytes)["codemerge.filter_wise"], "true");
+    let got = read_f32(&bytes, "rows");
+    let mut exact = Vec::with_capacity(r * n);
+    for row in 0..r {
+        let span = row * n..(row + 1) * n;
+        let xs: Vec<&[f32]> = ms[1..].iter().map(|m| &m[span.clone()]).collect();
+        exact.extend(model_stock(&[0.5, 0.3, 0.2], &ms[0][span.clone()], &xs));
+    }
+    let inputs: Vec<&[f32]> = ms.iter().map(|m| m.as_slice()).collect();
+    assert_within(&got, &exact, &inputs, "filter-wise model_stock");
+    assert_eq!(&got[5 * n..6 * n], &ms[0][5 * n..6 * n]);
+    // Per row is not per tensor: the tensor-wide t gives other values.
+    let per_tensor = json!({"method": "model_stock", "strategy": "explicit", "seqs": [1, 2, 3],
+                            "weights": [5, 3, 2], "tensors": ["rows"]});
+    let whole = merge_bytes(&c, &s, "fw", per_tensor).await.1;
+    assert_ne!(read_f32(&whole, "rows"), got);
+    // The same merge from query parameters gives the same bytes.
+    let q = "/v1/codebooks/fw/merged?method=model_stock&filter_wise=true&strategy=explicit\
+             &seqs=1,2,3&weights=5,3,2&tensors=rows";
+    assert_eq!(get_bytes(&c, &s, q).await, bytes);
 }

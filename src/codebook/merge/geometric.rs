@@ -13,8 +13,12 @@
 //!   (mergekit: the plain mean).
 //! - `multislerp`'s `normalize` is mergekit's `normalize_weights` (default true); false uses an
 //!   explicit `weights` list as sent.
-//! - `filter_wise` (model_stock) and `nuslerp_flatten: false` (per-row nuslerp) are not
-//!   implemented: a request for them is a 422 that says so.
+//! - `nuslerp_flatten: false` (per-row nuslerp) is not implemented: a request for it is a
+//!   422 that says so.
+//! - `filter_wise` (model_stock) keeps K(K + 1)/2 f64 sums per row of the last dimension
+//!   through its first pass, so a tensor with more than [`MAX_ROW_SUMS`] of them is refused
+//!   (422, naming it: leave it out with `tensors`), and such a merge runs its passes one
+//!   tensor at a time (at most 2 × 16 MiB of sums).
 //!
 //! Memory: the pass keeps, per tensor of a batch (16) and thread, K(K + 1)/2 exact sums of
 //! 1 KiB (K + 1 choose 2 for slerp), so a geometric merge takes at most 32 entries (528 KiB per
@@ -31,7 +35,9 @@ use std::collections::hash_map::{Entry, HashMap};
 use super::{piece_bytes, MergeJob, MergeRequest, Piece};
 use crate::codebook::config::MethodName;
 use crate::codebook::{Error, Result};
-use crate::math::merge::{Coefficients, Geometric, Gram, Method};
+use crate::math::merge::{
+    model_stock_rows, row_len, Coefficients, Geometric, Gram, Method, RowChunk, RowGram,
+};
 use crate::store::{Check, ChunkReader};
 
 /// The geometric method `m` with the request's parameters, checked.
@@ -74,16 +80,8 @@ pub(super) fn resolve(req: &MergeRequest, m: MethodName) -> Result<Method> {
                 .map_err(|e| Error::InvalidParameter(e.to_string()))?;
             Geometric::Karcher { max_iter, tol }
         }
-        MethodName::ModelStock => {
-            if req.filter_wise == Some(true) {
-                return Err(Error::InvalidParameter(
-                    "model_stock with filter_wise true (one interpolation factor per row) is not \
-                     supported; use filter_wise false (the default: one per tensor)"
-                        .into(),
-                ));
-            }
-            Geometric::ModelStock
-        }
+        MethodName::ModelStock if req.filter_wise == Some(true) => Geometric::ModelStockRows,
+        MethodName::ModelStock => Geometric::ModelStock,
         other => {
             return Err(Error::Internal(format!(
                 "{} is not a geometric merge",
@@ -163,6 +161,48 @@ fn parameters_of(m: MethodName) -> &'static str {
     }
 }
 
+/// The most per-row sums (K(K + 1)/2 per row) a filter-wise `model_stock` keeps for one
+/// tensor: 16 MiB of f64.
+pub const MAX_ROW_SUMS: u64 = 1 << 21;
+
+/// A 422 when a tensor of `plan` has more rows than a filter-wise `model_stock` of `k`
+/// entries keeps sums for.
+pub(super) fn check_row_sums(plan: &[super::TensorPlan], k: usize) -> Result<()> {
+    let pairs = (k * (k + 1) / 2) as u64;
+    for t in plan.iter().filter(|t| t.float.is_some()) {
+        let numel: u64 = t.shape.iter().product();
+        let rows = numel.div_ceil(row_len(&t.shape));
+        if rows * pairs > MAX_ROW_SUMS {
+            return Err(Error::InvalidParameter(format!(
+                "model_stock with filter_wise keeps {pairs} sums per row of the last dimension, \
+                 at most {MAX_ROW_SUMS} per tensor; tensor `{}` (shape {:?}) has {rows} rows: \
+                 leave it out with `tensors`, select fewer entries, or use filter_wise false",
+                t.name, t.shape
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// What the output pass of a filter-wise `model_stock` needs for one tensor.
+pub(super) struct RowsTensor {
+    t: Vec<f64>,
+    row_len: u64,
+    /// The flat index of each chunk's first element, and the tensor's element count last.
+    starts: Vec<u64>,
+}
+
+impl RowsTensor {
+    /// The state of the piece `offset` elements into chunk `j`.
+    pub(super) fn chunk(&self, j: usize, offset: usize) -> RowChunk<'_> {
+        RowChunk {
+            t: &self.t,
+            row_len: self.row_len,
+            first: self.starts[j] + offset as u64,
+        }
+    }
+}
+
 /// The most entries a geometric merge takes: its first pass keeps K(K + 1)/2 exact sums of
 /// 1 KiB per tensor and thread, and costs as many additions per element.
 pub const MAX_GEOMETRIC_INPUTS: usize = 32;
@@ -207,6 +247,7 @@ pub(super) fn metadata_keys(g: &Geometric) -> Vec<(&'static str, String)> {
             ("tol", json(tol.into())),
         ],
         Geometric::ModelStock => vec![("filter_wise", json(false.into()))],
+        Geometric::ModelStockRows => vec![("filter_wise", json(true.into()))],
     }
 }
 
@@ -253,6 +294,61 @@ impl MergeJob {
                     Error::Internal(format!("merging tensor `{}`: {e}", self.plan[t].name))
                 })?;
                 Ok((t, c))
+            })
+            .collect()
+    }
+
+    /// Every row's t of each merged float tensor among `pieces` (a filter-wise
+    /// `model_stock`): the chunks' row sums made in parallel, then added in chunk order.
+    pub(super) fn row_factors(
+        &self,
+        pieces: &[Piece],
+        threads: usize,
+    ) -> Result<HashMap<usize, RowsTensor>> {
+        let units = Piece::merged(pieces);
+        let k = self.selected.len();
+        let mut tensors = HashMap::new();
+        for &(t, _) in &units {
+            if let Entry::Vacant(slot) = tensors.entry(t) {
+                let len = row_len(&self.plan[t].shape);
+                let starts = self.chunk_starts(t)?;
+                slot.insert((len, starts));
+            }
+        }
+        let per_thread = super::trim::parallel(threads, units.len(), Vec::new, |acc, u| {
+            let (t, j) = units[u];
+            let (len, starts) = &tensors[&t];
+            let mut g = RowGram::new(k, *len, starts[j]);
+            self.each_piece(t, j, &mut |dtype, ins, b| g.feed(dtype, ins, b))?;
+            acc.push(((t, j), g));
+            Ok(())
+        })?;
+        let mut parts: Vec<((usize, usize), RowGram)> = per_thread.into_iter().flatten().collect();
+        parts.sort_by_key(|(unit, _)| *unit);
+        let mut totals: HashMap<usize, Vec<f64>> = HashMap::new();
+        for ((t, _), g) in &parts {
+            let (len, starts) = &tensors[t];
+            let rows = starts.last().copied().unwrap_or(0).div_ceil(*len) as usize;
+            let total = totals
+                .entry(*t)
+                .or_insert_with(|| vec![0.0; rows * k * (k + 1) / 2]);
+            g.add_to(total);
+        }
+        totals
+            .into_iter()
+            .map(|(t, total)| {
+                let factors = model_stock_rows(&total, k).map_err(|e| {
+                    Error::Internal(format!("merging tensor `{}`: {e}", self.plan[t].name))
+                })?;
+                let (row_len, starts) = tensors.remove(&t).expect("a planned tensor");
+                Ok((
+                    t,
+                    RowsTensor {
+                        t: factors,
+                        row_len,
+                        starts,
+                    },
+                ))
             })
             .collect()
     }

@@ -138,6 +138,8 @@ struct Prepared {
     della: HashMap<usize, della::DellaTensor>,
     /// The geometric methods: per tensor.
     geometric: HashMap<usize, Coefficients>,
+    /// Filter-wise `model_stock`: per tensor.
+    rows: HashMap<usize, geometric::RowsTensor>,
     /// SCE: per tensor.
     sce: HashMap<usize, sce::SceTensor>,
 }

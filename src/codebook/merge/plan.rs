@@ -61,6 +61,9 @@ impl Service {
         if method.della().is_some() {
             check_della_slabs(&plan)?;
         }
+        if method == Method::Geometric(Geometric::ModelStockRows) {
+            geometric::check_row_sums(&plan, inputs.selected.len())?;
+        }
         if trim == TrimScope::Model && trim_density(&method).is_some() {
             check_one_key_width(&plan)?;
         }

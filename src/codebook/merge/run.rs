@@ -6,7 +6,7 @@ use bytes::Bytes;
 
 use super::{piece_bytes, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
-use crate::math::merge::{merge_chunk, ChunkState, Method, SceChunk};
+use crate::math::merge::{merge_chunk, ChunkState, Geometric, Method, SceChunk};
 use crate::store::{Check, ChunkReader, StoreError};
 
 /// Tensors whose passes run together (magnitude cuts per tensor, DARE's and DELLA's norms): fewer
@@ -97,6 +97,8 @@ impl MergeJob {
                 return self.run_pieces(&pieces, &Prepared::default(), threads, emit);
             }
             (true, _, TrimScope::Model) => tensors.len().max(1),
+            // Its row sums take up to 16 MiB per tensor (`geometric`): one at a time.
+            _ if self.method == Method::Geometric(Geometric::ModelStockRows) => 1,
             _ => TRIM_BATCH,
         };
         let batches: Vec<Vec<Piece>> = tensors
@@ -136,8 +138,14 @@ impl MergeJob {
         if let Some(della) = self.method.della() {
             prepared.della = self.della_tensors(batch, della, threads)?;
         }
-        if let Method::Geometric(g) = &self.method {
-            prepared.geometric = self.geometric_coefficients(batch, g, threads)?;
+        match &self.method {
+            Method::Geometric(Geometric::ModelStockRows) => {
+                prepared.rows = self.row_factors(batch, threads)?;
+            }
+            Method::Geometric(g) => {
+                prepared.geometric = self.geometric_coefficients(batch, g, threads)?;
+            }
+            _ => {}
         }
         if let Method::Sce { select_topk } = self.method {
             prepared.sce = self.sce_tensors(batch, select_topk, threads)?;
@@ -267,6 +275,10 @@ impl MergeJob {
                         .zip(kept.as_ref())
                         .map(|(d, k)| d.chunk(k, off / dtype.size())),
                     geometric: prepared.geometric.get(&ti),
+                    rows: prepared
+                        .rows
+                        .get(&ti)
+                        .map(|r| r.chunk(j, off / dtype.size())),
                     sce: sce.zip(sce_state.as_mut()).map(|(s, state)| SceChunk {
                         weights: &s.weights,
                         state,

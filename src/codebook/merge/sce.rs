@@ -269,7 +269,7 @@ impl MergeJob {
     }
 
     /// Feeds chunk `j` of tensor `t` (every input's and the base's) to `f` piece by piece.
-    fn each_piece(&self, t: usize, j: usize, f: &mut PieceSink) -> Result<()> {
+    pub(super) fn each_piece(&self, t: usize, j: usize, f: &mut PieceSink) -> Result<()> {
         let (dtype, base) = self.float_and_base(t)?;
         let chunks = self.svc.chunks();
         let plan = &self.plan[t];

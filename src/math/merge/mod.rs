@@ -85,7 +85,8 @@ pub use della::{
     check_della, della_keeps, DellaDrop, DellaGroups, DellaNorms, DELLA_MASK, DELLA_SLAB_MAX,
 };
 pub use geometric::{
-    check_karcher, Coefficients, ExactSum, Geometric, Gram, Space, MAX_KARCHER_ITER,
+    check_karcher, combine_rows, model_stock_rows, row_len, Coefficients, ExactSum, Geometric,
+    Gram, RowChunk, RowGram, Space, MAX_KARCHER_ITER,
 };
 pub use sce::{
     check_select_topk, sce_chunk, sce_keys, sce_share, sce_squares, sce_weights, SceChunk,
@@ -241,6 +242,8 @@ pub struct ChunkState<'a> {
     pub della: Option<DellaChunk<'a>>,
     /// The geometric methods: the tensor's coefficients.
     pub geometric: Option<&'a Coefficients>,
+    /// Filter-wise `model_stock`: the rows' t and where the piece starts.
+    pub rows: Option<RowChunk<'a>>,
     /// SCE: the tensor's weights and the chunk's cut state.
     pub sce: Option<SceChunk<'a>>,
 }
@@ -310,6 +313,13 @@ pub fn merge_chunk(
 ) -> Result<(), MathError> {
     check_weights(inputs.len(), weights)?;
     check_lengths(dtype, inputs, base, out)?;
+    if let Method::Geometric(Geometric::ModelStockRows) = method {
+        let r = state.rows.ok_or(MathError::Protocol(
+            "a filter-wise model_stock needs the rows' t (ChunkState::rows)",
+        ))?;
+        let base = base.ok_or(MathError::MissingBase)?;
+        return combine_rows(dtype, (r.t, r.row_len, r.first), weights, inputs, base, out);
+    }
     if let Method::Geometric(_) = method {
         let c = state.geometric.ok_or(MathError::Protocol(
             "a geometric merge needs the tensor's coefficients (ChunkState::geometric)",
@@ -409,6 +419,10 @@ pub fn merge_shaped(
     base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Result<Vec<u8>, MathError> {
+    if let Method::Geometric(Geometric::ModelStockRows) = method {
+        let base = base.ok_or(MathError::MissingBase)?;
+        return geometric::merge_rows(dtype, shape, inputs, weights, base, chunk_elems);
+    }
     if let Method::Geometric(g) = method {
         return geometric::merge_tensor(dtype, g, inputs, weights, base, chunk_elems);
     }
@@ -461,6 +475,7 @@ pub fn merge_shaped(
                 offset: 0,
             }),
             geometric: None,
+            rows: None,
             sce: None,
         };
         merge_chunk(

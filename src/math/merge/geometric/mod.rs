@@ -28,6 +28,7 @@
 //!   step the exponential map of Σ α_i θ_i / sin θ_i (u_i − (u_i·μ) μ) (terms with θ_i < tol
 //!   skipped), stopping when its norm is below tol; scaled by Σ w_i ‖x_i‖. mergekit weighs
 //!   the inputs equally: with uniform weights the two agree.
+//! - `model_stock` with `filter_wise`: the same per row of the last dimension ([`rows`]).
 //! - `model_stock` (Θ0 and K ≥ 2 entries): cos = the mean over pairs i < j of clamp(δ_i·δ_j
 //!   / max(‖δ_i‖‖δ_j‖, 1e-6), −1, 1); t = K cos / (1 + (K − 1) cos), or 0 where
 //!   |1 + (K − 1) cos| < 1e-6; the result t Σ w_i x_i + (1 − t) Θ0 (mergekit's plain mean is
@@ -42,12 +43,14 @@
 
 mod combine;
 mod exact;
+mod rows;
 
 #[cfg(test)]
 mod tests;
 
 pub use combine::combine_chunk;
 pub use exact::ExactSum;
+pub use rows::{combine_rows, merge_rows, model_stock_rows, row_len, RowChunk, RowGram};
 
 use super::bits::{load_bits32, load_bits64, Bits};
 use super::BLOCK;
@@ -74,6 +77,8 @@ pub enum Geometric {
         tol: f64,
     },
     ModelStock,
+    /// `model_stock` with `filter_wise`: a t per row ([`rows`]).
+    ModelStockRows,
 }
 
 /// Which vectors a method's Gram matrix is taken of.
@@ -91,7 +96,7 @@ impl Geometric {
     pub fn space(&self) -> Space {
         match *self {
             Geometric::Slerp { .. } => Space::BaseAndInputs,
-            Geometric::ModelStock => Space::Deltas,
+            Geometric::ModelStock | Geometric::ModelStockRows => Space::Deltas,
             Geometric::Nuslerp { on_base } | Geometric::Multislerp { on_base, .. } if on_base => {
                 Space::Deltas
             }
@@ -147,6 +152,11 @@ impl Geometric {
             Geometric::Karcher { max_iter, tol } => {
                 check_karcher(max_iter, tol)?;
                 Coefficients::raw(0.0, karcher_coefficients(&g, weights, max_iter, tol))
+            }
+            Geometric::ModelStockRows => {
+                return Err(MathError::Protocol(
+                    "filter-wise model_stock has a t per row (rows::model_stock_rows)",
+                ))
             }
             Geometric::ModelStock => {
                 check_inputs("model_stock", k, 2, None)?;

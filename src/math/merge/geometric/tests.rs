@@ -567,3 +567,67 @@ fn wrong_input_counts_and_karcher_parameters_are_refused() {
         .coefficients(&[f64::INFINITY, 0.0, 0.0, 1.0], &[0.5, 0.5])
         .is_err());
 }
+
+/// mergekit's filter-wise model_stock: `ref_model_stock` on each row of `row` elements.
+fn ref_model_stock_rows(w: &[f64], base: &[f64], xs: &[Vec<f64>], row: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(base.len());
+    for r in (0..base.len()).step_by(row) {
+        let end = (r + row).min(base.len());
+        let xr: Vec<Vec<f64>> = xs.iter().map(|x| x[r..end].to_vec()).collect();
+        out.extend(ref_model_stock(w, &base[r..end], &xr));
+    }
+    out
+}
+
+fn run_rows(
+    dtype: FloatDtype,
+    shape: &[u64],
+    w: &[f64],
+    xs: &[Vec<f64>],
+    base: &[f64],
+    chunk: usize,
+) -> (Vec<Vec<f64>>, Vec<f64>, Vec<f64>) {
+    let xb: Vec<Vec<u8>> = xs.iter().map(|x| enc(dtype, x)).collect();
+    let bb = enc(dtype, base);
+    let ins: Vec<&[u8]> = xb.iter().map(|x| x.as_slice()).collect();
+    let out = merge_rows(dtype, shape, &ins, w, &bb, chunk).unwrap();
+    let rounded = xb.iter().map(|x| dec(dtype, x)).collect();
+    (rounded, dec(dtype, &bb), dec(dtype, &out))
+}
+
+#[test]
+fn filter_wise_model_stock_has_a_t_per_row_of_the_last_dimension_whatever_the_chunking() {
+    let (rows, cols) = (23usize, 131usize);
+    let (base, mut xs) = family(3, rows * cols);
+    // Row 4: the first two deltas opposite, the third zero: cos = (−1 + 0 + 0) / 3, so
+    // t = 3 cos / (1 + 2 cos) = −3, a row far from the others' t.
+    // Row 7: every delta zero: t = 0, the base.
+    for e in 7 * cols..8 * cols {
+        xs.iter_mut().for_each(|x| x[e] = base[e]);
+    }
+    for e in 4 * cols..5 * cols {
+        let d = xs[0][e] - base[e];
+        xs[1][e] = base[e] - d;
+        xs[2][e] = base[e];
+    }
+    let w = [0.5, 0.3, 0.2];
+    let shape = [rows as u64, cols as u64];
+    for dtype in [FloatDtype::F32, FloatDtype::F64] {
+        for chunk in [rows * cols, 1000, 131, 97] {
+            let (x, b, out) = run_rows(dtype, &shape, &w, &xs, &base, chunk);
+            let mut r: Vec<&[f64]> = x.iter().map(|v| v.as_slice()).collect();
+            r.push(&b);
+            let exact = ref_model_stock_rows(&w, &b, &x, cols);
+            assert_within(&out, &exact, &r, &format!("{dtype:?} chunk {chunk}"));
+            assert_eq!(&out[7 * cols..8 * cols], &b[7 * cols..8 * cols]);
+        }
+    }
+    // A 1-D tensor is one row: the per-tensor model_stock.
+    let (base, xs) = family(3, N);
+    let (x, b, out) = run_rows(FloatDtype::F64, &[N as u64], &w, &xs, &base, 500);
+    assert_within(&out, &ref_model_stock(&w, &b, &x), &[&b], "1-D");
+    // Rows are the last dimension: a [2, 3, 5] tensor has 6 rows of 5.
+    assert_eq!(row_len(&[2, 3, 5]), 5);
+    assert_eq!(row_len(&[7]), 7);
+    assert_eq!(row_len(&[]), 1);
+}
