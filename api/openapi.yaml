@@ -885,8 +885,9 @@ paths:
             `slerp`, `use_base` and `nuslerp_flatten` for `nuslerp`, `use_base` and
             `normalize` for `multislerp`, `max_iter` and `tol` for `karcher`, `filter_wise`
             for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside 1..=10000,
-            `tol` not > 0, the unsupported `nuslerp_flatten: false`, `filter_wise: true` on a
-            tensor with more than 2^21 row sums (K(K + 1)/2 per row),
+            `tol` not > 0, the unsupported `nuslerp_row_wise`, `filter_wise: true` or
+            `nuslerp_flatten: false` on a tensor with more than 2^21 row sums (K(K + 1)/2 per
+            row),
             and a selection with the wrong number of entries (`slerp` takes 1, `nuslerp` 2,
             `model_stock` 2 to 32, `multislerp` and `karcher` at most 32); for `sce`, any
             parameter but `select_topk`, `select_topk` outside (0, 1], an explicit `weights`
@@ -2526,14 +2527,16 @@ components:
           default: false
         nuslerp_flatten:
           description: >-
-            `nuslerp` only: one interpolation over the whole tensor (mergekit's default, true).
-            Per-row nuslerp (false) is not supported: a 422.
+            `nuslerp` only: one interpolation over the whole tensor (mergekit's default, true),
+            or (false) one per row of the last dimension (a 1-D tensor is one row). A tensor
+            with more than 2^21 row sums is a 422 naming it.
           type: boolean
           default: true
         nuslerp_row_wise:
           description: >-
-            Accepted by name for mergekit users and always refused (422): it applies to per-row
-            nuslerp, which is not supported.
+            Accepted by name for mergekit users and always refused (422): mergekit's nuslerp
+            along dim 0 is not supported (`nuslerp_flatten: false` interpolates along the last
+            dimension).
           type: boolean
         select_topk:
           description: >-

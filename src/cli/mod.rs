@@ -265,7 +265,8 @@ pub struct MergeArgs {
     /// model_stock: one factor per row of the last dimension (default: false).
     #[arg(long)]
     pub filter_wise: Option<bool>,
-    /// nuslerp: one interpolation over the whole tensor (only true is supported; default: true).
+    /// nuslerp: one interpolation over the whole tensor, or per row of the last dimension with
+    /// false (default: true).
     #[arg(long)]
     pub nuslerp_flatten: Option<bool>,
     /// sce: the share of elements of largest variance across the inputs kept, in (0, 1]

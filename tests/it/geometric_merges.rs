@@ -2,8 +2,9 @@
 //! `model_stock`): each against a float64 reference computed here from mergekit's definition
 //! on the uploaded values, with a tensor that spans two stored chunks (so the first pass sums
 //! over chunks and threads), a frozen tensor that is copied, and an integer tensor; the
-//! metadata they record; `model_stock` with `filter_wise` on a 2-D tensor whose rows straddle
-//! its two chunks; and the 422s, which change nothing.
+//! metadata they record; `model_stock` with `filter_wise` and `nuslerp` with
+//! `nuslerp_flatten: false` on a 2-D tensor whose rows straddle its two chunks; and the 422s,
+//! which change nothing.
 
 use crate::common::*;
 use codemerge::math::rng::Rng;
@@ -370,7 +371,7 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
             "geo",
             with(
                 &three,
-                json!({"method": "nuslerp", "nuslerp_flatten": false}),
+                json!({"method": "karcher", "nuslerp_flatten": false}),
             ),
             "invalid_parameter",
             "nuslerp_flatten",
@@ -458,7 +459,7 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
 const ROWS: (usize, usize) = (1100, 1001);
 
 #[tokio::test]
-async fn filter_wise_model_stock_has_a_t_per_row_over_http() {
+async fn per_row_model_stock_and_nuslerp_have_their_own_factors_per_row_over_http() {
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path());
     let c = client();
@@ -537,4 +538,51 @@ async fn filter_wise_model_stock_has_a_t_per_row_over_http() {
     let q = "/v1/codebooks/fw/merged?method=model_stock&filter_wise=true&strategy=explicit\
              &seqs=1,2,3&weights=5,3,2&tensors=rows";
     assert_eq!(get_bytes(&c, &s, q).await, bytes);
+
+    // nuslerp per row, on the entries and on their deltas, at t = 0.75.
+    for use_base in [false, true] {
+        let req = json!({"method": "nuslerp", "nuslerp_flatten": false, "use_base": use_base,
+                         "strategy": "explicit", "seqs": [1, 3], "weights": [0.25, 0.75],
+                         "tensors": ["rows"]});
+        let bytes = merge_bytes(&c, &s, "fw", req).await.1;
+        let meta = metadata(&bytes);
+        assert_eq!(meta["codemerge.nuslerp_flatten"], "false");
+        assert_eq!(meta["codemerge.use_base"], use_base.to_string());
+        let mut exact = Vec::with_capacity(r * n);
+        for row in 0..r {
+            let span = row * n..(row + 1) * n;
+            let b = f64s(&ms[0][span.clone()]);
+            let (y1, y2) = if use_base {
+                (
+                    delta(&ms[1][span.clone()], &ms[0][span.clone()]),
+                    delta(&ms[3][span.clone()], &ms[0][span.clone()]),
+                )
+            } else {
+                (f64s(&ms[1][span.clone()]), f64s(&ms[3][span.clone()]))
+            };
+            let (u1, u2) = (norm(&y1).max(1e-7), norm(&y2).max(1e-7));
+            let cos = (dot(&y1, &y2) / (u1 * u2)).clamp(-1.0, 1.0);
+            let (a, bb) = if 1.0 - cos * cos <= 1e-16 {
+                (0.25, 0.75)
+            } else {
+                let th = cos.acos();
+                ((0.25 * th).sin() / th.sin(), (0.75 * th).sin() / th.sin())
+            };
+            for e in 0..n {
+                let add = if use_base { b[e] } else { 0.0 };
+                exact.push(add + a * y1[e] + bb * y2[e]);
+            }
+        }
+        let got = read_f32(&bytes, "rows");
+        assert_within(
+            &got,
+            &exact,
+            &inputs,
+            &format!("per-row nuslerp, use_base {use_base}"),
+        );
+        if use_base {
+            // Row 5 has zero deltas: colinear, the linear branch on zeros: the base.
+            assert_eq!(&got[5 * n..6 * n], &ms[0][5 * n..6 * n]);
+        }
+    }
 }

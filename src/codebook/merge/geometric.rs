@@ -13,9 +13,10 @@
 //!   (mergekit: the plain mean).
 //! - `multislerp`'s `normalize` is mergekit's `normalize_weights` (default true); false uses an
 //!   explicit `weights` list as sent.
-//! - `nuslerp_flatten: false` (per-row nuslerp) is not implemented: a request for it is a
-//!   422 that says so.
-//! - `filter_wise` (model_stock) keeps K(K + 1)/2 f64 sums per row of the last dimension
+//! - mergekit's `nuslerp_row_wise` (nuslerp along dim 0) is not implemented: a request for
+//!   it is a 422 that says so.
+//! - `filter_wise` (model_stock) and `nuslerp_flatten: false` (nuslerp per row) keep
+//!   K(K + 1)/2 f64 sums per row of the last dimension
 //!   through its first pass, so a tensor with more than [`MAX_ROW_SUMS`] of them is refused
 //!   (422, naming it: leave it out with `tensors`), and such a merge runs its passes one
 //!   tensor at a time (at most 2 × 16 MiB of sums).
@@ -36,7 +37,7 @@ use super::{piece_bytes, MergeJob, MergeRequest, Piece};
 use crate::codebook::config::MethodName;
 use crate::codebook::{Error, Result};
 use crate::math::merge::{
-    model_stock_rows, row_len, Coefficients, Geometric, Gram, Method, RowChunk, RowGram,
+    row_len, Coefficients, Geometric, Gram, Method, RowChunk, RowCoefficients, RowGram,
 };
 use crate::store::{Check, ChunkReader};
 
@@ -62,13 +63,10 @@ pub(super) fn resolve(req: &MergeRequest, m: MethodName) -> Result<Method> {
         }
         MethodName::Nuslerp => {
             if req.nuslerp_flatten == Some(false) {
-                return Err(Error::InvalidParameter(
-                    "nuslerp_flatten false (per-row nuslerp) is not supported; use \
-                     nuslerp_flatten true (the default: one interpolation over the whole tensor)"
-                        .into(),
-                ));
+                Geometric::NuslerpRows { on_base: use_base }
+            } else {
+                Geometric::Nuslerp { on_base: use_base }
             }
-            Geometric::Nuslerp { on_base: use_base }
         }
         MethodName::Multislerp => Geometric::Multislerp {
             on_base: use_base,
@@ -137,8 +135,8 @@ fn check_parameters(req: &MergeRequest, m: MethodName) -> Result<()> {
     };
     let hint = match *name {
         "nuslerp_row_wise" => {
-            " (mergekit's nuslerp_row_wise applies to per-row nuslerp, nuslerp_flatten false, \
-             which is not supported)"
+            " (mergekit's nuslerp_row_wise, which interpolates along dim 0, is not supported; \
+             nuslerp_flatten false interpolates each row of the last dimension)"
         }
         _ => "",
     };
@@ -161,12 +159,20 @@ fn parameters_of(m: MethodName) -> &'static str {
     }
 }
 
+/// What [`MergeJob::each_geometric_piece`] feeds: the dtype, the inputs' pieces, the base's.
+type GeometricSink<'a> = dyn FnMut(
+        crate::math::dtype::FloatDtype,
+        &[&[u8]],
+        Option<&[u8]>,
+    ) -> std::result::Result<(), crate::math::MathError>
+    + 'a;
+
 /// The most per-row sums (K(K + 1)/2 per row) a filter-wise `model_stock` keeps for one
 /// tensor: 16 MiB of f64.
 pub const MAX_ROW_SUMS: u64 = 1 << 21;
 
-/// A 422 when a tensor of `plan` has more rows than a filter-wise `model_stock` of `k`
-/// entries keeps sums for.
+/// A 422 when a tensor of `plan` has more rows than a per-row merge of `k` entries keeps
+/// sums for.
 pub(super) fn check_row_sums(plan: &[super::TensorPlan], k: usize) -> Result<()> {
     let pairs = (k * (k + 1) / 2) as u64;
     for t in plan.iter().filter(|t| t.float.is_some()) {
@@ -174,9 +180,10 @@ pub(super) fn check_row_sums(plan: &[super::TensorPlan], k: usize) -> Result<()>
         let rows = numel.div_ceil(row_len(&t.shape));
         if rows * pairs > MAX_ROW_SUMS {
             return Err(Error::InvalidParameter(format!(
-                "model_stock with filter_wise keeps {pairs} sums per row of the last dimension, \
-                 at most {MAX_ROW_SUMS} per tensor; tensor `{}` (shape {:?}) has {rows} rows: \
-                 leave it out with `tensors`, select fewer entries, or use filter_wise false",
+                "a per-row merge (model_stock with filter_wise, nuslerp with nuslerp_flatten \
+                 false) keeps {pairs} sums per row of the last dimension, at most \
+                 {MAX_ROW_SUMS} per tensor; tensor `{}` (shape {:?}) has {rows} rows: leave it \
+                 out with `tensors`, select fewer entries, or merge per tensor",
                 t.name, t.shape
             )));
         }
@@ -184,9 +191,9 @@ pub(super) fn check_row_sums(plan: &[super::TensorPlan], k: usize) -> Result<()>
     Ok(())
 }
 
-/// What the output pass of a filter-wise `model_stock` needs for one tensor.
+/// What the output pass of a per-row merge needs for one tensor.
 pub(super) struct RowsTensor {
-    t: Vec<f64>,
+    coefficients: RowCoefficients,
     row_len: u64,
     /// The flat index of each chunk's first element, and the tensor's element count last.
     starts: Vec<u64>,
@@ -196,7 +203,7 @@ impl RowsTensor {
     /// The state of the piece `offset` elements into chunk `j`.
     pub(super) fn chunk(&self, j: usize, offset: usize) -> RowChunk<'_> {
         RowChunk {
-            t: &self.t,
+            coefficients: &self.coefficients,
             row_len: self.row_len,
             first: self.starts[j] + offset as u64,
         }
@@ -248,6 +255,10 @@ pub(super) fn metadata_keys(g: &Geometric) -> Vec<(&'static str, String)> {
         ],
         Geometric::ModelStock => vec![("filter_wise", json(false.into()))],
         Geometric::ModelStockRows => vec![("filter_wise", json(true.into()))],
+        Geometric::NuslerpRows { on_base } => vec![
+            ("use_base", json(on_base.into())),
+            ("nuslerp_flatten", json(false.into())),
+        ],
     }
 }
 
@@ -298,11 +309,12 @@ impl MergeJob {
             .collect()
     }
 
-    /// Every row's t of each merged float tensor among `pieces` (a filter-wise
-    /// `model_stock`): the chunks' row sums made in parallel, then added in chunk order.
-    pub(super) fn row_factors(
+    /// Every row's coefficients of each merged float tensor among `pieces` (a per-row
+    /// method): the chunks' row sums made in parallel, then added in chunk order.
+    pub(super) fn row_coefficients(
         &self,
         pieces: &[Piece],
+        g: &Geometric,
         threads: usize,
     ) -> Result<HashMap<usize, RowsTensor>> {
         let units = Piece::merged(pieces);
@@ -318,39 +330,72 @@ impl MergeJob {
         let per_thread = super::trim::parallel(threads, units.len(), Vec::new, |acc, u| {
             let (t, j) = units[u];
             let (len, starts) = &tensors[&t];
-            let mut g = RowGram::new(k, *len, starts[j]);
-            self.each_piece(t, j, &mut |dtype, ins, b| g.feed(dtype, ins, b))?;
-            acc.push(((t, j), g));
+            let mut rows = RowGram::new(g.space(), k, *len, starts[j]);
+            self.each_geometric_piece(t, j, &mut |dtype, ins, b| rows.feed(dtype, ins, b))?;
+            acc.push(((t, j), rows));
             Ok(())
         })?;
         let mut parts: Vec<((usize, usize), RowGram)> = per_thread.into_iter().flatten().collect();
         parts.sort_by_key(|(unit, _)| *unit);
         let mut totals: HashMap<usize, Vec<f64>> = HashMap::new();
-        for ((t, _), g) in &parts {
+        let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
+        for ((t, _), part) in &parts {
             let (len, starts) = &tensors[t];
             let rows = starts.last().copied().unwrap_or(0).div_ceil(*len) as usize;
             let total = totals
                 .entry(*t)
                 .or_insert_with(|| vec![0.0; rows * k * (k + 1) / 2]);
-            g.add_to(total);
+            part.add_to(total);
         }
         totals
             .into_iter()
             .map(|(t, total)| {
-                let factors = model_stock_rows(&total, k).map_err(|e| {
+                let coefficients = g.row_coefficients(&total, &weights).map_err(|e| {
                     Error::Internal(format!("merging tensor `{}`: {e}", self.plan[t].name))
                 })?;
                 let (row_len, starts) = tensors.remove(&t).expect("a planned tensor");
                 Ok((
                     t,
                     RowsTensor {
-                        t: factors,
+                        coefficients,
                         row_len,
                         starts,
                     },
                 ))
             })
             .collect()
+    }
+
+    /// Feeds chunk `j` of tensor `t` (every input's, and the base's where the method reads
+    /// it) to `f`, piece by piece.
+    fn each_geometric_piece(&self, t: usize, j: usize, f: &mut GeometricSink) -> Result<()> {
+        let plan = &self.plan[t];
+        let dtype = plan
+            .float
+            .ok_or_else(|| Error::Internal("a geometric pass over a copied tensor".into()))?;
+        let chunks = self.svc.chunks();
+        let mut readers = plan
+            .chunks
+            .iter()
+            .map(|c| ChunkReader::open(chunks, &c[j], Check::None))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let mut base = match (&plan.base, self.method.needs_base()) {
+            (Some(b), true) => Some(ChunkReader::open(chunks, &b[j], Check::None)?),
+            _ => None,
+        };
+        let len = readers[0].len();
+        let piece = piece_bytes(readers.len()).min(len).max(1);
+        for off in (0..len).step_by(piece) {
+            let n = piece.min(len - off);
+            let ins = readers
+                .iter_mut()
+                .map(|r| r.piece(n))
+                .collect::<std::result::Result<Vec<&[u8]>, _>>()?;
+            let b = base.as_mut().map(|r| r.piece(n)).transpose()?;
+            f(dtype, &ins, b)
+                .map_err(|e| Error::Internal(format!("a pass over tensor `{}`: {e}", plan.name)))?;
+        }
+        Ok(())
     }
 
     /// Adds chunk `j` of tensor `t` (every input's, and the base's where the method reads it)

@@ -61,7 +61,7 @@ impl Service {
         if method.della().is_some() {
             check_della_slabs(&plan)?;
         }
-        if method == Method::Geometric(Geometric::ModelStockRows) {
+        if matches!(method, Method::Geometric(g) if g.per_row()) {
             geometric::check_row_sums(&plan, inputs.selected.len())?;
         }
         if trim == TrimScope::Model && trim_density(&method).is_some() {

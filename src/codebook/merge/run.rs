@@ -6,7 +6,7 @@ use bytes::Bytes;
 
 use super::{piece_bytes, MergeJob, Piece, Prepared, TrimScope};
 use crate::codebook::{Error, Result, CHUNK_BYTES};
-use crate::math::merge::{merge_chunk, ChunkState, Geometric, Method, SceChunk};
+use crate::math::merge::{merge_chunk, ChunkState, Method, SceChunk};
 use crate::store::{Check, ChunkReader, StoreError};
 
 /// Tensors whose passes run together (magnitude cuts per tensor, DARE's and DELLA's norms): fewer
@@ -98,7 +98,7 @@ impl MergeJob {
             }
             (true, _, TrimScope::Model) => tensors.len().max(1),
             // Its row sums take up to 16 MiB per tensor (`geometric`): one at a time.
-            _ if self.method == Method::Geometric(Geometric::ModelStockRows) => 1,
+            _ if matches!(self.method, Method::Geometric(g) if g.per_row()) => 1,
             _ => TRIM_BATCH,
         };
         let batches: Vec<Vec<Piece>> = tensors
@@ -139,8 +139,8 @@ impl MergeJob {
             prepared.della = self.della_tensors(batch, della, threads)?;
         }
         match &self.method {
-            Method::Geometric(Geometric::ModelStockRows) => {
-                prepared.rows = self.row_factors(batch, threads)?;
+            Method::Geometric(g) if g.per_row() => {
+                prepared.rows = self.row_coefficients(batch, g, threads)?;
             }
             Method::Geometric(g) => {
                 prepared.geometric = self.geometric_coefficients(batch, g, threads)?;

@@ -85,8 +85,8 @@ pub use della::{
     check_della, della_keeps, DellaDrop, DellaGroups, DellaNorms, DELLA_MASK, DELLA_SLAB_MAX,
 };
 pub use geometric::{
-    check_karcher, combine_rows, model_stock_rows, row_len, Coefficients, ExactSum, Geometric,
-    Gram, RowChunk, RowGram, Space, MAX_KARCHER_ITER,
+    check_karcher, combine_rows, row_len, Coefficients, ExactSum, Geometric, Gram, RowChunk,
+    RowCoefficients, RowGram, Space, MAX_KARCHER_ITER,
 };
 pub use sce::{
     check_select_topk, sce_chunk, sce_keys, sce_share, sce_squares, sce_weights, SceChunk,
@@ -313,12 +313,13 @@ pub fn merge_chunk(
 ) -> Result<(), MathError> {
     check_weights(inputs.len(), weights)?;
     check_lengths(dtype, inputs, base, out)?;
-    if let Method::Geometric(Geometric::ModelStockRows) = method {
-        let r = state.rows.ok_or(MathError::Protocol(
-            "a filter-wise model_stock needs the rows' t (ChunkState::rows)",
-        ))?;
-        let base = base.ok_or(MathError::MissingBase)?;
-        return combine_rows(dtype, (r.t, r.row_len, r.first), weights, inputs, base, out);
+    if let Method::Geometric(g) = method {
+        if g.per_row() {
+            let r = state.rows.ok_or(MathError::Protocol(
+                "a per-row merge needs the rows' coefficients (ChunkState::rows)",
+            ))?;
+            return combine_rows(dtype, r, inputs, base, out);
+        }
     }
     if let Method::Geometric(_) = method {
         let c = state.geometric.ok_or(MathError::Protocol(
@@ -419,9 +420,10 @@ pub fn merge_shaped(
     base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Result<Vec<u8>, MathError> {
-    if let Method::Geometric(Geometric::ModelStockRows) = method {
-        let base = base.ok_or(MathError::MissingBase)?;
-        return geometric::merge_rows(dtype, shape, inputs, weights, base, chunk_elems);
+    if let Method::Geometric(g) = method {
+        if g.per_row() {
+            return geometric::merge_rows(dtype, g, shape, inputs, weights, base, chunk_elems);
+        }
     }
     if let Method::Geometric(g) = method {
         return geometric::merge_tensor(dtype, g, inputs, weights, base, chunk_elems);

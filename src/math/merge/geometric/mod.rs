@@ -28,7 +28,8 @@
 //!   step the exponential map of Σ α_i θ_i / sin θ_i (u_i − (u_i·μ) μ) (terms with θ_i < tol
 //!   skipped), stopping when its norm is below tol; scaled by Σ w_i ‖x_i‖. mergekit weighs
 //!   the inputs equally: with uniform weights the two agree.
-//! - `model_stock` with `filter_wise`: the same per row of the last dimension ([`rows`]).
+//! - `model_stock` with `filter_wise`, `nuslerp` with `nuslerp_flatten: false`: the same per
+//!   row of the last dimension ([`rows`]).
 //! - `model_stock` (Θ0 and K ≥ 2 entries): cos = the mean over pairs i < j of clamp(δ_i·δ_j
 //!   / max(‖δ_i‖‖δ_j‖, 1e-6), −1, 1); t = K cos / (1 + (K − 1) cos), or 0 where
 //!   |1 + (K − 1) cos| < 1e-6; the result t Σ w_i x_i + (1 − t) Θ0 (mergekit's plain mean is
@@ -50,7 +51,10 @@ mod tests;
 
 pub use combine::combine_chunk;
 pub use exact::ExactSum;
-pub use rows::{combine_rows, merge_rows, model_stock_rows, row_len, RowChunk, RowGram};
+pub use rows::{
+    combine_rows, merge_rows, model_stock_rows, nuslerp_rows, row_len, RowChunk, RowCoefficients,
+    RowGram,
+};
 
 use super::bits::{load_bits32, load_bits64, Bits};
 use super::BLOCK;
@@ -79,6 +83,10 @@ pub enum Geometric {
     ModelStock,
     /// `model_stock` with `filter_wise`: a t per row ([`rows`]).
     ModelStockRows,
+    /// `nuslerp` with `nuslerp_flatten: false`: a slerp per row ([`rows`]).
+    NuslerpRows {
+        on_base: bool,
+    },
 }
 
 /// Which vectors a method's Gram matrix is taken of.
@@ -97,7 +105,11 @@ impl Geometric {
         match *self {
             Geometric::Slerp { .. } => Space::BaseAndInputs,
             Geometric::ModelStock | Geometric::ModelStockRows => Space::Deltas,
-            Geometric::Nuslerp { on_base } | Geometric::Multislerp { on_base, .. } if on_base => {
+            Geometric::Nuslerp { on_base }
+            | Geometric::NuslerpRows { on_base }
+            | Geometric::Multislerp { on_base, .. }
+                if on_base =>
+            {
                 Space::Deltas
             }
             _ => Space::Inputs,
@@ -106,6 +118,29 @@ impl Geometric {
 
     pub fn needs_base(&self) -> bool {
         self.space() != Space::Inputs
+    }
+
+    /// Whether the method has coefficients per row of the last dimension ([`rows`]).
+    pub fn per_row(&self) -> bool {
+        matches!(
+            self,
+            Geometric::ModelStockRows | Geometric::NuslerpRows { .. }
+        )
+    }
+
+    /// The per-row methods' coefficients from the rows' sums ([`RowGram::add_to`]).
+    pub fn row_coefficients(
+        &self,
+        total: &[f64],
+        weights: &[f64],
+    ) -> Result<RowCoefficients, MathError> {
+        match *self {
+            Geometric::ModelStockRows => model_stock_rows(total, weights),
+            Geometric::NuslerpRows { on_base } => nuslerp_rows(total, weights, on_base),
+            _ => Err(MathError::Protocol(
+                "row coefficients are for the per-row methods",
+            )),
+        }
     }
 
     /// The output's coefficients from the Gram matrix of the method's vectors (`gram`, m×m,
@@ -153,9 +188,9 @@ impl Geometric {
                 check_karcher(max_iter, tol)?;
                 Coefficients::raw(0.0, karcher_coefficients(&g, weights, max_iter, tol))
             }
-            Geometric::ModelStockRows => {
+            Geometric::ModelStockRows | Geometric::NuslerpRows { .. } => {
                 return Err(MathError::Protocol(
-                    "filter-wise model_stock has a t per row (rows::model_stock_rows)",
+                    "the per-row methods have coefficients per row (row_coefficients)",
                 ))
             }
             Geometric::ModelStock => {

@@ -1,9 +1,13 @@
-//! `model_stock` with `filter_wise` (mergekit 0.1.5's per-row Model Stock): the rows are the
-//! runs of the last dimension (a 1-D tensor, or a scalar, is one row, as mergekit's
-//! `unsqueeze(0)`), and each row r gets its own t_r from the cosines of the K deltas' pieces
-//! in that row, by `model_stock`'s formula; the output is t_r Σ w_i x_i + (1 − t_r) Θ0.
+//! The per-row geometric merges of mergekit 0.1.5: the rows are the runs of the last
+//! dimension (a 1-D tensor, or a scalar, is one row, as mergekit's `unsqueeze(0)` and
+//! `dim=-1`), and each row r gets its own coefficients from its own Gram matrix:
 //!
-//! The first pass sums each row's K(K + 1)/2 products of deltas in f64 ([`RowGram`], a row's
+//! - `model_stock` with `filter_wise`: t_r from the cosines of the K deltas' parts in row r,
+//!   by `model_stock`'s formula; the output is t_r Σ w_i x_i + (1 − t_r) Θ0.
+//! - `nuslerp` with `nuslerp_flatten: false`: `nuslerp`'s slerp of the two entries' (or
+//!   deltas') parts in row r, at the tensor's t = w_2 / (w_1 + w_2).
+//!
+//! The first pass sums each row's K(K + 1)/2 products in f64 ([`RowGram`], a row's
 //! products in flat order; the parts of a row split across chunks are added in chunk order),
 //! not exactly as the per-tensor Gram is: a tensor has as many sums as rows times that, too
 //! many for the exact accumulators. The sums are deterministic for a tensor's stored chunks;
@@ -11,17 +15,25 @@
 
 use super::super::bits::{load_bits32, load_bits64, Bits};
 use super::super::BLOCK;
-use super::model_stock_t;
+use super::{model_stock_t, nuslerp_coefficients, Space};
 use crate::math::dtype::{encode, FloatDtype};
 use crate::math::MathError;
 
-/// What a chunk of a filter-wise `model_stock` needs: every row's t, the row length, and
-/// the flat index of the piece's first element.
+/// What a chunk of a per-row merge needs: every row's coefficients ([`RowCoefficients`]),
+/// the row length, and the flat index of the piece's first element.
 #[derive(Clone, Copy, Debug)]
 pub struct RowChunk<'a> {
-    pub t: &'a [f64],
+    pub coefficients: &'a RowCoefficients,
     pub row_len: u64,
     pub first: u64,
+}
+
+/// Per row, b_r Θ0 + Σ c_ri y_i: `per_row` holds [b_r, c_r1, .., c_rK] for each row, and
+/// y_i = δ_i with `deltas`, else x_i.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RowCoefficients {
+    pub per_row: Vec<f64>,
+    pub deltas: bool,
 }
 
 /// Elements per row of a tensor of `shape` for `filter_wise` (at least 1).
@@ -32,10 +44,11 @@ pub fn row_len(shape: &[u64]) -> u64 {
     }
 }
 
-/// The per-row sums of products of K deltas over a contiguous run of a tensor's elements, fed
+/// The per-row sums of products of K vectors (the inputs, or their deltas) over a contiguous run of a tensor's elements, fed
 /// in flat order from the run's first element.
 #[derive(Clone, Debug)]
 pub struct RowGram {
+    deltas: bool,
     k: usize,
     row_len: u64,
     first_row: u64,
@@ -46,9 +59,11 @@ pub struct RowGram {
 }
 
 impl RowGram {
-    /// For `k` deltas, rows of `row_len` elements, the run starting at flat index `first`.
-    pub fn new(k: usize, row_len: u64, first: u64) -> RowGram {
+    /// For `k` vectors in `space` (the inputs, or their deltas), rows of `row_len` elements,
+    /// the run starting at flat index `first`.
+    pub fn new(space: Space, k: usize, row_len: u64, first: u64) -> RowGram {
         RowGram {
+            deltas: space == Space::Deltas,
             k,
             row_len: row_len.max(1),
             first_row: first / row_len.max(1),
@@ -61,16 +76,22 @@ impl RowGram {
         self.k * (self.k + 1) / 2
     }
 
-    /// The next piece: the same elements of every input and of the base.
+    /// The next piece: the same elements of every input and of the base (on deltas).
     pub fn feed(
         &mut self,
         dtype: FloatDtype,
         inputs: &[&[u8]],
-        base: &[u8],
+        base: Option<&[u8]>,
     ) -> Result<(), MathError> {
+        let len = inputs.first().map_or(0, |x| x.len());
+        let base = match (self.deltas, base) {
+            (true, None) => return Err(MathError::MissingBase),
+            (true, Some(b)) => Some(b),
+            (false, _) => None,
+        };
         if inputs.len() != self.k
-            || inputs.iter().any(|x| x.len() != base.len())
-            || !base.len().is_multiple_of(dtype.size())
+            || inputs.iter().chain(base.iter()).any(|x| x.len() != len)
+            || !len.is_multiple_of(dtype.size())
         {
             return Err(MathError::LengthMismatch {
                 what: "row Gram piece (one per input, as long as the base's, whole elements)",
@@ -78,7 +99,7 @@ impl RowGram {
                 actual: inputs.len(),
             });
         }
-        let numel = (base.len() / dtype.size()) as u64;
+        let numel = (len / dtype.size()) as u64;
         let last_row = (self.next + numel).div_ceil(self.row_len);
         let rows = (last_row - self.first_row) as usize;
         let p = self.pairs();
@@ -99,22 +120,28 @@ impl RowGram {
         &mut self,
         dtype: FloatDtype,
         inputs: &[&[u8]],
-        base: &[u8],
+        base: Option<&[u8]>,
         load: impl Fn(&[u8], &mut [B]),
     ) {
         let size = dtype.size();
-        let numel = base.len() / size;
+        let numel = inputs.first().map_or(0, |x| x.len()) / size;
         let p = self.pairs();
         let (mut raw, mut bs) = ([B::default(); BLOCK], [B::default(); BLOCK]);
         let mut ds = vec![[0.0f64; BLOCK]; self.k];
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
             let bytes = start * size..(start + n) * size;
-            load(&base[bytes.clone()], &mut bs[..n]);
+            if let Some(b) = base {
+                load(&b[bytes.clone()], &mut bs[..n]);
+            }
             for (x, d) in inputs.iter().zip(ds.iter_mut()) {
                 load(&x[bytes.clone()], &mut raw[..n]);
                 for ((d, x), b) in d[..n].iter_mut().zip(&raw[..n]).zip(&bs[..n]) {
-                    *d = x.delta(*b).0;
+                    *d = if self.deltas {
+                        x.delta(*b).0
+                    } else {
+                        x.value()
+                    };
                 }
             }
             let first = self.next + start as u64;
@@ -140,15 +167,15 @@ impl RowGram {
     }
 }
 
-/// Each row's t from its sums (`total`, K(K + 1)/2 per row, as [`RowGram::add_to`] leaves
-/// them).
-pub fn model_stock_rows(total: &[f64], k: usize) -> Result<Vec<f64>, MathError> {
+/// The Gram matrix accessor of each row of `total` (K(K + 1)/2 sums per row, as
+/// [`RowGram::add_to`] leaves them), after checking them.
+fn rows_of(total: &[f64], k: usize) -> Result<Vec<impl Fn(usize, usize) -> f64 + '_>, MathError> {
     let p = k * (k + 1) / 2;
-    if k < 2 || !total.len().is_multiple_of(p) {
-        return Err(MathError::InvalidParameter {
-            name: "inputs",
-            value: format!("{k} checkpoints for model_stock"),
-            expected: "model_stock takes at least 2 entries",
+    if p == 0 || !total.len().is_multiple_of(p) {
+        return Err(MathError::LengthMismatch {
+            what: "row sums (K(K + 1)/2 per row)",
+            expected: p,
+            actual: total.len(),
         });
     }
     if let Some(index) = total.iter().position(|g| !g.is_finite()) {
@@ -158,58 +185,105 @@ pub fn model_stock_rows(total: &[f64], k: usize) -> Result<Vec<f64>, MathError> 
         });
     }
     // The index of pair (a, b), a ≤ b, in a row's sums.
-    let at = |a: usize, b: usize| a * k - a * (a + 1) / 2 + b;
+    let at = move |a: usize, b: usize| a * k - a * (a + 1) / 2 + b;
     Ok(total
         .chunks_exact(p)
-        .map(|row| model_stock_t(&|i, j| row[at(i.min(j), i.max(j))], k))
+        .map(|row| move |i: usize, j: usize| row[at(i.min(j), i.max(j))])
         .collect())
 }
 
-/// The output of one piece: t_r Σ w_i x_i + (1 − t_r) Θ0 per element, r its row (the piece
-/// starting at flat index `first`), in f64, rounded once.
+/// Filter-wise `model_stock`'s coefficients per row, from the deltas' row sums: [1 − t_r,
+/// t_r w_1, .., t_r w_K].
+pub fn model_stock_rows(total: &[f64], weights: &[f64]) -> Result<RowCoefficients, MathError> {
+    let k = weights.len();
+    if k < 2 {
+        return Err(MathError::InvalidParameter {
+            name: "inputs",
+            value: format!("{k} checkpoints for model_stock"),
+            expected: "model_stock takes at least 2 entries",
+        });
+    }
+    let rows = rows_of(total, k)?;
+    let mut per_row = Vec::with_capacity(rows.len() * (k + 1));
+    for g in &rows {
+        let t = model_stock_t(g, k);
+        per_row.push(1.0 - t);
+        per_row.extend(weights.iter().map(|w| t * w));
+    }
+    Ok(RowCoefficients {
+        per_row,
+        deltas: false,
+    })
+}
+
+/// Per-row `nuslerp`'s coefficients, from the two vectors' row sums (on deltas: plus Θ0).
+pub fn nuslerp_rows(
+    total: &[f64],
+    weights: &[f64],
+    deltas: bool,
+) -> Result<RowCoefficients, MathError> {
+    if weights.len() != 2 {
+        return Err(MathError::InvalidParameter {
+            name: "inputs",
+            value: format!("{} checkpoints for nuslerp", weights.len()),
+            expected: "nuslerp takes 2 entries",
+        });
+    }
+    let sum = weights[0] + weights[1];
+    let t = if sum.abs() < 1e-6 {
+        0.5
+    } else {
+        weights[1] / sum
+    };
+    let rows = rows_of(total, 2)?;
+    let mut per_row = Vec::with_capacity(rows.len() * 3);
+    for g in &rows {
+        let (a, b) = nuslerp_coefficients(t, [g(0, 0), g(1, 1), g(0, 1)]);
+        per_row.extend([if deltas { 1.0 } else { 0.0 }, a, b]);
+    }
+    Ok(RowCoefficients { per_row, deltas })
+}
+
+/// The output of one piece (starting at flat index `r.first`): per element, its row's
+/// combination, in f64, rounded once.
 pub fn combine_rows(
     dtype: FloatDtype,
-    (t, row_len, first): (&[f64], u64, u64),
-    weights: &[f64],
+    r: RowChunk,
     inputs: &[&[u8]],
-    base: &[u8],
+    base: Option<&[u8]>,
     out: &mut [u8],
 ) -> Result<(), MathError> {
     let size = dtype.size();
     let numel = (out.len() / size) as u64;
-    let row_len = row_len.max(1);
-    if weights.len() != inputs.len()
-        || inputs.iter().any(|x| x.len() != out.len())
-        || base.len() != out.len()
-        || (first + numel).div_ceil(row_len) > t.len() as u64
+    let (row_len, m) = (r.row_len.max(1), inputs.len() + 1);
+    let c = r.coefficients;
+    let base = match base {
+        Some(b) => b,
+        None if !c.deltas && c.per_row.iter().step_by(m).all(|b| *b == 0.0) => &[],
+        None => return Err(MathError::MissingBase),
+    };
+    if inputs.iter().any(|x| x.len() != out.len())
+        || (!base.is_empty() && base.len() != out.len())
+        || (r.first + numel).div_ceil(row_len) * m as u64 > c.per_row.len() as u64
     {
         return Err(MathError::LengthMismatch {
-            what: "filter-wise model_stock piece (inputs, base and output alike, inside the rows)",
+            what: "per-row merge piece (inputs, base and output alike, inside the rows)",
             expected: out.len(),
-            actual: base.len(),
+            actual: inputs.iter().map(|x| x.len()).max().unwrap_or(0),
         });
     }
     if dtype == FloatDtype::F64 {
-        rows_out::<u64>(
-            dtype,
-            (t, row_len, first),
-            weights,
-            inputs,
-            base,
-            out,
-            load_bits64,
-        );
+        rows_out::<u64>(dtype, r, inputs, base, out, load_bits64);
     } else {
         let load = |b: &[u8], o: &mut [u32]| load_bits32(dtype, b, o);
-        rows_out::<u32>(dtype, (t, row_len, first), weights, inputs, base, out, load);
+        rows_out::<u32>(dtype, r, inputs, base, out, load);
     }
     Ok(())
 }
 
 fn rows_out<B: Bits>(
     dtype: FloatDtype,
-    (t, row_len, first): (&[f64], u64, u64),
-    weights: &[f64],
+    r: RowChunk,
     inputs: &[&[u8]],
     base: &[u8],
     out: &mut [u8],
@@ -217,56 +291,74 @@ fn rows_out<B: Bits>(
 ) {
     let size = dtype.size();
     let numel = out.len() / size;
+    let (row_len, m) = (r.row_len.max(1), inputs.len() + 1);
+    let (coef, deltas) = (&r.coefficients.per_row, r.coefficients.deltas);
     let (mut x, mut b) = ([B::default(); BLOCK], [B::default(); BLOCK]);
-    let mut avg = [0.0f64; BLOCK];
+    let mut merged = [0.0f64; BLOCK];
+    let mut row = [0usize; BLOCK];
     for start in (0..numel).step_by(BLOCK) {
         let n = BLOCK.min(numel - start);
         let bytes = start * size..(start + n) * size;
-        avg[..n].fill(0.0);
-        for (input, &w) in inputs.iter().zip(weights) {
-            load(&input[bytes.clone()], &mut x[..n]);
-            for (a, x) in avg[..n].iter_mut().zip(&x[..n]) {
-                *a += w * x.value();
+        for (e, row) in row[..n].iter_mut().enumerate() {
+            *row = ((r.first + (start + e) as u64) / row_len) as usize * m;
+        }
+        merged[..n].fill(0.0);
+        if !base.is_empty() {
+            load(&base[bytes.clone()], &mut b[..n]);
+            for ((v, b), row) in merged[..n].iter_mut().zip(&b[..n]).zip(&row[..n]) {
+                *v += coef[*row] * b.value();
             }
         }
-        load(&base[bytes.clone()], &mut b[..n]);
-        for (e, (a, b)) in avg[..n].iter_mut().zip(&b[..n]).enumerate() {
-            let tr = t[((first + (start + e) as u64) / row_len) as usize];
-            *a = tr * *a + (1.0 - tr) * b.value();
+        for (i, input) in inputs.iter().enumerate() {
+            load(&input[bytes.clone()], &mut x[..n]);
+            for (e, (v, row)) in merged[..n].iter_mut().zip(&row[..n]).enumerate() {
+                let y = if deltas {
+                    x[e].delta(b[e]).0
+                } else {
+                    x[e].value()
+                };
+                *v += coef[row + 1 + i] * y;
+            }
         }
-        encode(dtype, &avg[..n], &mut out[bytes]);
+        encode(dtype, &merged[..n], &mut out[bytes]);
     }
 }
 
 /// The server's procedure on one tensor in memory (for tests): the row pass in pieces of
-/// `chunk_elems`, each piece's sums added in order, the rows' t, the output pass.
+/// `chunk_elems`, each piece's sums added in order, the rows' coefficients, the output pass.
 pub fn merge_rows(
     dtype: FloatDtype,
+    g: &super::Geometric,
     shape: &[u64],
     inputs: &[&[u8]],
     weights: &[f64],
-    base: &[u8],
+    base: Option<&[u8]>,
     chunk_elems: usize,
 ) -> Result<Vec<u8>, MathError> {
     let (k, size) = (inputs.len(), dtype.size());
-    let numel = (base.len() / size) as u64;
+    let len_bytes = inputs.first().map_or(0, |x| x.len());
+    let numel = (len_bytes / size) as u64;
     let len = row_len(shape);
     let step = chunk_elems.max(1) * size;
     let mut total = vec![0.0; numel.div_ceil(len) as usize * k * (k + 1) / 2];
-    for s in (0..base.len()).step_by(step) {
-        let end = (s + step).min(base.len());
+    for s in (0..len_bytes).step_by(step) {
+        let end = (s + step).min(len_bytes);
         let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[s..end]).collect();
-        let mut g = RowGram::new(k, len, (s / size) as u64);
-        g.feed(dtype, &ins, &base[s..end])?;
-        g.add_to(&mut total);
+        let mut rg = RowGram::new(g.space(), k, len, (s / size) as u64);
+        rg.feed(dtype, &ins, base.map(|b| &b[s..end]))?;
+        rg.add_to(&mut total);
     }
-    let t = model_stock_rows(&total, k)?;
-    let mut out = vec![0u8; base.len()];
-    for s in (0..base.len()).step_by(step) {
-        let end = (s + step).min(base.len());
+    let c = g.row_coefficients(&total, weights)?;
+    let mut out = vec![0u8; len_bytes];
+    for s in (0..len_bytes).step_by(step) {
+        let end = (s + step).min(len_bytes);
         let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[s..end]).collect();
-        let rows = (&t[..], len, (s / size) as u64);
-        combine_rows(dtype, rows, weights, &ins, &base[s..end], &mut out[s..end])?;
+        let r = RowChunk {
+            coefficients: &c,
+            row_len: len,
+            first: (s / size) as u64,
+        };
+        combine_rows(dtype, r, &ins, base.map(|b| &b[s..end]), &mut out[s..end])?;
     }
     Ok(out)
 }

@@ -590,7 +590,8 @@ fn run_rows(
     let xb: Vec<Vec<u8>> = xs.iter().map(|x| enc(dtype, x)).collect();
     let bb = enc(dtype, base);
     let ins: Vec<&[u8]> = xb.iter().map(|x| x.as_slice()).collect();
-    let out = merge_rows(dtype, shape, &ins, w, &bb, chunk).unwrap();
+    let g = Geometric::ModelStockRows;
+    let out = merge_rows(dtype, &g, shape, &ins, w, Some(&bb), chunk).unwrap();
     let rounded = xb.iter().map(|x| dec(dtype, x)).collect();
     (rounded, dec(dtype, &bb), dec(dtype, &out))
 }
@@ -630,4 +631,55 @@ fn filter_wise_model_stock_has_a_t_per_row_of_the_last_dimension_whatever_the_ch
     assert_eq!(row_len(&[2, 3, 5]), 5);
     assert_eq!(row_len(&[7]), 7);
     assert_eq!(row_len(&[]), 1);
+}
+
+#[test]
+fn nuslerp_without_flatten_slerps_each_row_on_inputs_and_on_deltas() {
+    let (rows, cols) = (17usize, 59usize);
+    let (base, mut xs) = family(2, rows * cols);
+    // Row 3: the second entry a multiple of the first (colinear: the linear branch).
+    let (first, second) = xs.split_at_mut(1);
+    let row3 = 3 * cols..4 * cols;
+    for (y, x) in second[0][row3.clone()].iter_mut().zip(&first[0][row3]) {
+        *y = 2.0 * x;
+    }
+    let w = [0.25, 0.75];
+    let shape = [rows as u64, cols as u64];
+    for on_base in [false, true] {
+        let g = Geometric::NuslerpRows { on_base };
+        for dtype in [FloatDtype::F32, FloatDtype::F64] {
+            for chunk in [rows * cols, 100, 59, 31] {
+                let xb: Vec<Vec<u8>> = xs.iter().map(|x| enc(dtype, x)).collect();
+                let bb = enc(dtype, &base);
+                let ins: Vec<&[u8]> = xb.iter().map(|x| x.as_slice()).collect();
+                let b = on_base.then_some(&bb[..]);
+                let out = dec(
+                    dtype,
+                    &merge_rows(dtype, &g, &shape, &ins, &w, b, chunk).unwrap(),
+                );
+                let x: Vec<Vec<f64>> = xb.iter().map(|x| dec(dtype, x)).collect();
+                let b = dec(dtype, &bb);
+                let mut exact = Vec::new();
+                for r in 0..rows {
+                    let span = r * cols..(r + 1) * cols;
+                    let (y0, y1) = (&x[0][span.clone()], &x[1][span.clone()]);
+                    if on_base {
+                        let bs = &b[span.clone()];
+                        let s = ref_nuslerp(0.75, &minus(y0, bs), &minus(y1, bs));
+                        exact.extend(plus(&s, bs));
+                    } else {
+                        exact.extend(ref_nuslerp(0.75, y0, y1));
+                    }
+                }
+                let what = format!("{dtype:?} on_base {on_base} chunk {chunk}");
+                assert_within(&out, &exact, &[&x[0], &x[1], &b], &what);
+            }
+        }
+    }
+    // Without a base on inputs, none is needed; on deltas it is.
+    let g = Geometric::NuslerpRows { on_base: true };
+    let xb: Vec<Vec<u8>> = xs.iter().map(|x| enc(FloatDtype::F32, x)).collect();
+    let ins: Vec<&[u8]> = xb.iter().map(|x| x.as_slice()).collect();
+    let err = merge_rows(FloatDtype::F32, &g, &shape, &ins, &w, None, 100).unwrap_err();
+    assert!(matches!(err, MathError::MissingBase), "{err}");
 }
