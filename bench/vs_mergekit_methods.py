@@ -34,7 +34,9 @@ Cases:
     and 2 with their weights; and on deltas, mergekit's base_model, codemerge's use_base),
     multislerp (the three with their weights; and on deltas), karcher (the three, weighed
     equally as mergekit does: codemerge's explicit selection without weights is uniform),
-    model_stock (the base and the three, plain mean: uniform weights). Elementwise, at the
+    model_stock (the base and the three, plain mean: uniform weights; and filter_wise, a t per
+    row of the last dimension), nuslerp with nuslerp_flatten false (per row, on the checkpoints
+    and on deltas). Elementwise, at the
     F32 tolerance; where the two differ by more, each is compared with a float64 result of
     mergekit's definition computed here (numpy, per tensor), and an element where codemerge is
     within the tolerance of it and nearer than mergekit is counted as explained (mergekit
@@ -100,6 +102,14 @@ CASES = [
      {"method": "karcher", "weights": None}),
     ("model_stock", "model_stock", {"models": [1, 2, 3], "base": True, "weights": False},
      {"method": "model_stock", "weights": None}),
+    ("nuslerp per row", "nuslerp", {"models": [1, 2], "base": False, "weights": True, "nuslerp_flatten": False},
+     {"method": "nuslerp", "seqs": [1, 2], "nuslerp_flatten": False}),
+    ("nuslerp per row on deltas", "nuslerp",
+     {"models": [1, 2], "base": True, "weights": True, "nuslerp_flatten": False},
+     {"method": "nuslerp", "use_base": True, "seqs": [1, 2], "nuslerp_flatten": False}),
+    ("model_stock filter_wise", "model_stock",
+     {"models": [1, 2, 3], "base": True, "weights": False, "filter_wise": True},
+     {"method": "model_stock", "filter_wise": True, "weights": None}),
     ("sce select_topk 1", "sce", {"select_topk": 1.0},
      {"method": "sce", "weights": None}),
     ("sce select_topk 0.3", "sce", {"select_topk": 0.3},
@@ -162,6 +172,7 @@ def geometric_config(dirs, method, params, weights):
     if params.get("as_input"):
         models = [{"model": dirs[0]}] + models
     shared = {k: v for k, v in params.items() if k not in ("models", "base", "as_input", "weights")}
+    # mergekit takes filter_wise as a parameter of the merge method.
     cfg = {"merge_method": method, "models": models, "dtype": "float32"}
     if shared:
         cfg["parameters"] = shared
@@ -170,7 +181,37 @@ def geometric_config(dirs, method, params, weights):
     return cfg
 
 
-def geometric_reference(method, params, cm_req, weights, b, xs):
+def model_stock_rows(w, b, xs, shape):
+    """mergekit's filter-wise model_stock in float64: a t per row of the last dimension (a 1-D
+    tensor is one row)."""
+    n = shape[-1] if len(shape) > 1 else b.size
+    rb = b.reshape(-1, n)
+    rx = [x.reshape(-1, n) for x in xs]
+    ds = [x - rb for x in rx]
+    norms = [np.linalg.norm(d, axis=1) for d in ds]
+    cos = [np.clip((ds[i] * ds[j]).sum(1) / np.maximum(norms[i] * norms[j], 1e-6), -1, 1)
+           for i in range(len(ds)) for j in range(i + 1, len(ds))]
+    c, k = np.mean(cos, axis=0), len(xs)
+    den = 1 + (k - 1) * c
+    t = np.where(np.abs(den) < 1e-6, 0.0, k * c / np.where(np.abs(den) < 1e-6, 1.0, den))[:, None]
+    return (t * sum(wi * x for wi, x in zip(w, rx)) + (1 - t) * rb).ravel()
+
+
+def nuslerp_rows(t, y0, y1, shape):
+    """mergekit's nuslerp with flatten false in float64: a slerp per row of the last dimension."""
+    n = shape[-1] if len(shape) > 1 else y0.size
+    a, b = y0.reshape(-1, n), y1.reshape(-1, n)
+    ua = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-7)
+    ub = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-7)
+    c = np.clip((ua * ub).sum(1, keepdims=True), -1, 1)
+    lin = 1 - c * c <= 1e-16
+    th = np.arccos(np.where(lin, 0.0, c))
+    s = np.where(lin, 1.0, np.sin(th))
+    out = np.where(lin, (1 - t) * a + t * b, (np.sin((1 - t) * th) * a + np.sin(t * th) * b) / s)
+    return out.ravel()
+
+
+def geometric_reference(method, params, cm_req, weights, b, xs, shape=None):
     """The float64 result of a geometric merge on one tensor, from mergekit's definition (b the
     base, xs the picked checkpoints, weights theirs, normalised to sum 1)."""
     w = np.asarray(weights, np.float64)
@@ -186,6 +227,8 @@ def geometric_reference(method, params, cm_req, weights, b, xs):
             return (1 - t) * b + t * xs[0]
         th = np.arccos(d)
         return (np.sin((1 - t) * th) * b + np.sin(t * th) * xs[0]) / np.sin(th)
+    if method == "model_stock" and params.get("filter_wise"):
+        return model_stock_rows(w, b, xs, shape)
     if method == "model_stock":
         ds = [x - b for x in xs]
         cos = [np.clip(np.dot(ds[i], ds[j]) / max(np.linalg.norm(ds[i]) * np.linalg.norm(ds[j]), 1e-6), -1, 1)
@@ -195,6 +238,8 @@ def geometric_reference(method, params, cm_req, weights, b, xs):
         return t * sum(wi * x for wi, x in zip(w, xs)) + (1 - t) * b
     ys = [x - b for x in xs] if on_base else xs
     add = b if on_base else 0.0
+    if method == "nuslerp" and params.get("nuslerp_flatten") is False:
+        return add + nuslerp_rows(w[1] / w.sum(), ys[0], ys[1], shape)
     if method == "nuslerp":
         t = w[1] / w.sum()
         u = [y / max(np.linalg.norm(y), 1e-7) for y in ys]
@@ -245,13 +290,13 @@ def compare(tensors, base_f, ckpt_fs, weights, mk_idx, cm_idx, elected, crumbs=N
     w = np.asarray(weights, np.float64)
     base_idx, ck_idx = vm.st_index(base_f), [vm.st_index(p) for p in ckpt_fs]
     c = dict(total=0, differ=0, near0=0, f32=0, cm_vs_f64=0.0, mk_vs_f64=0.0, max_abs=0.0, max_rel=0.0)
-    for name, _ in tensors:
+    for name, shape in tensors:
         b = vm.st_array(base_idx[name])
         xs = [vm.st_array(ix[name]) for ix in ck_idx]
         mk, cm = vm.st_array(mk_idx[name]), vm.st_array(cm_idx[name])
         max_in = max(float(np.abs(a).max()) for a in [b] + xs)
         cuts = [cut_values(x - b, *crumbs) for x in xs] if crumbs else None
-        exact = reference(b, xs) if reference is not None else None
+        exact = reference(b, xs, shape) if reference is not None else None
         var, cut = sce_cut_variance(b, xs, sce) if sce is not None else (None, None)
         for s in range(0, b.size, vm.BLOCK):
             e = min(b.size, s + vm.BLOCK)
@@ -392,8 +437,8 @@ def main():
                 if method in GEOMETRIC:
                     picked = mk_params["models"]
                     pw = [weights[i - 1] for i in picked] if mk_params["weights"] else [1.0] * len(picked)
-                    reference = (lambda b, xs, m=method, p=mk_params, r=cm_req, pw=pw, picked=picked:
-                                 geometric_reference(m, p, r, pw, b, [xs[i - 1] for i in picked]))
+                    reference = (lambda b, xs, shape, m=method, p=mk_params, r=cm_req, pw=pw, picked=picked:
+                                 geometric_reference(m, p, r, pw, b, [xs[i - 1] for i in picked], shape))
                 sce = mk_params["select_topk"] if method == "sce" else None
                 c = compare(tensors, files[0], files[1:], weights, mk_idx, cm_idx, elected, crumbs, reference,
                             sce)
