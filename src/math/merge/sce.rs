@@ -94,11 +94,11 @@ impl Block {
 }
 
 /// Calls `f` with each block of the chunk (its first element's index and length) after
-/// filling `blk` with its deltas, base values and variance keys.
+/// filling `blk` with its deltas, base values and (with `keys`) variance keys.
 fn blocks(
     dtype: FloatDtype,
-    inputs: &[&[u8]],
-    base: &[u8],
+    (inputs, base): (&[&[u8]], &[u8]),
+    keys: bool,
     mut f: impl FnMut(usize, usize, &Block),
 ) -> Result<(), MathError> {
     let size = dtype.size();
@@ -127,7 +127,9 @@ fn blocks(
             let load = |b: &[u8], o: &mut [u32]| load_bits32(dtype, b, o);
             fill::<u32>(inputs, (base, bytes), n, &mut blk, load);
         }
-        variance_keys(dtype, inputs.len(), n, &mut blk);
+        if keys {
+            variance_keys(dtype, inputs.len(), n, &mut blk);
+        }
         f(start, n, &blk);
     }
     Ok(())
@@ -186,7 +188,7 @@ pub fn sce_keys(
     base: &[u8],
     out: &mut Vec<i64>,
 ) -> Result<(), MathError> {
-    blocks(dtype, inputs, base, |_, n, blk| {
+    blocks(dtype, (inputs, base), true, |_, n, blk| {
         out.extend_from_slice(&blk.keys[..n])
     })
 }
@@ -207,7 +209,9 @@ pub fn sce_squares(
         });
     }
     let mut keep = [false; BLOCK];
-    blocks(dtype, inputs, base, |_, n, blk| {
+    // Every element kept (select_topk 1): the keys are not needed.
+    let keys = !state.keeps_all();
+    blocks(dtype, (inputs, base), keys, |_, n, blk| {
         state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
         for (i, s) in squares.iter_mut().enumerate() {
             let d = &blk.deltas[i * BLOCK..i * BLOCK + n];
@@ -238,7 +242,8 @@ pub fn sce_chunk(
     let mut keep = [false; BLOCK];
     let mut merged = [0.0f64; BLOCK];
     let k = inputs.len();
-    blocks(dtype, inputs, base, |start, n, blk| {
+    let keys = !c.state.keeps_all();
+    blocks(dtype, (inputs, base), keys, |start, n, blk| {
         c.state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
         for e in 0..n {
             merged[e] = blk.base[e];

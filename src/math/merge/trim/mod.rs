@@ -83,6 +83,11 @@ pub struct TrimState {
 }
 
 impl TrimState {
+    /// Whether every key is kept, whatever it is ([`TrimCut::all`]'s state).
+    pub fn keeps_all(&self) -> bool {
+        self.threshold < 0 && self.equal_left == 0
+    }
+
     /// Which elements of a block are kept, from their keys (in flat order).
     #[inline(always)]
     pub(in crate::math::merge) fn mask<B: Bits>(&mut self, key: &[B::Int], keep: &mut [bool]) {
