@@ -787,7 +787,8 @@ paths:
         methods `codemerge.t` (`slerp`), `codemerge.use_base` and `codemerge.nuslerp_flatten`
         (`nuslerp`), `codemerge.use_base` and `codemerge.normalize` (`multislerp`),
         `codemerge.max_iter` and `codemerge.tol` (`karcher`), `codemerge.filter_wise`
-        (`model_stock`). A failure after the headers are sent
+        (`model_stock`); `codemerge.select_topk` for `sce` (whose `codemerge.weights` are
+        the selection's, which SCE does not use). A failure after the headers are sent
         cuts the body short (the client sees fewer bytes than Content-Length). Changes
         nothing, so a reader token may call it.
       x-codemerge-role: reader
@@ -840,6 +841,15 @@ paths:
                     - 2
                     - 3
                   method: model_stock
+              sce:
+                value:
+                  strategy: explicit
+                  seqs:
+                    - 1
+                    - 2
+                    - 3
+                  method: sce
+                  select_topk: 0.5
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -875,10 +885,14 @@ paths:
             `slerp`, `use_base` and `nuslerp_flatten` for `nuslerp`, `use_base` and
             `normalize` for `multislerp`, `max_iter` and `tol` for `karcher`, `filter_wise`
             for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside 1..=10000,
-            `tol` not > 0, the unsupported `filter_wise: true` and `nuslerp_flatten: false`,
+            `tol` not > 0, the unsupported `nuslerp_row_wise`, `filter_wise: true` or
+            `nuslerp_flatten: false` on a tensor with more than 2^21 row sums (K(K + 1)/2 per
+            row),
             and a selection with the wrong number of entries (`slerp` takes 1, `nuslerp` 2,
-            `model_stock` 2 to 32, `multislerp` and `karcher` at most 32). `base_required`
-            also for `slerp`, `model_stock`, and `nuslerp` or `multislerp` with `use_base`.
+            `model_stock` 2 to 32, `multislerp` and `karcher` at most 32); for `sce`, any
+            parameter but `select_topk`, `select_topk` outside (0, 1], an explicit `weights`
+            list, and `select_topk` with any other method). `base_required` also for `slerp`,
+            `model_stock`, `sce`, and `nuslerp` or `multislerp` with `use_base`.
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -1031,6 +1045,13 @@ paths:
           description: As in MergeRequest.
           schema:
             type: boolean
+        - name: select_topk
+          in: query
+          description: As in MergeRequest.
+          schema:
+            type: number
+            exclusiveMinimum: 0
+            maximum: 1
       responses:
         '200':
           $ref: '#/components/responses/MergedFile'
@@ -1725,7 +1746,10 @@ components:
         `della_linear` (DELLA's drop, then task arithmetic); and mergekit's
         geometric merges: `slerp` (the base and one entry), `nuslerp` (two entries, or their
         deltas), `multislerp` (K entries on the hypersphere), `karcher` (the Karcher mean of
-        K entries), `model_stock` (the base and K >= 2 entries).
+        K entries), `model_stock` (the base and K >= 2 entries); and `sce` (mergekit's SCE on
+        deltas: the `select_topk` share of elements of largest variance across the inputs,
+        weights from each input's squared deltas, TIES's sign election, the weighted mean of
+        the agreeing deltas added to the base).
       type: string
       enum:
         - sign_consistent
@@ -1743,6 +1767,7 @@ components:
         - multislerp
         - karcher
         - model_stock
+        - sce
     Strategy:
       description: >-
         `leverage` (highest scores; score and weights as the codebook's or request's
@@ -2511,18 +2536,33 @@ components:
           default: 1.0e-5
         filter_wise:
           description: >-
-            `model_stock` only: one interpolation factor per row instead of per tensor
-            (mergekit's option). Only false (the default) is supported; true is a 422.
+            `model_stock` only: one interpolation factor per row of the last dimension instead
+            of per tensor (mergekit's option; a 1-D tensor is one row). A tensor with more than
+            2^21 row sums (K(K + 1)/2 per row) is a 422 naming it.
           type: boolean
           default: false
         nuslerp_flatten:
           description: >-
-            `nuslerp` only: one interpolation over the whole tensor (mergekit's default, true).
-            Per-row nuslerp (false) is not supported: a 422.
+            `nuslerp` only: one interpolation over the whole tensor (mergekit's default, true),
+            or (false) one per row of the last dimension (a 1-D tensor is one row). A tensor
+            with more than 2^21 row sums is a 422 naming it.
           type: boolean
           default: true
         nuslerp_row_wise:
           description: >-
-            Accepted by name for mergekit users and always refused (422): it applies to per-row
-            nuslerp, which is not supported.
+            Accepted by name for mergekit users and always refused (422): mergekit's nuslerp
+            along dim 0 is not supported (`nuslerp_flatten: false` interpolates along the last
+            dimension).
           type: boolean
+        select_topk:
+          description: >-
+            `sce` only (default 1, mergekit's): per tensor, of the elements whose deltas'
+            variance across the inputs is not 0, the floor(select_topk * their number) of
+            largest variance are kept and the others left at the base (1 keeps every element).
+            Equal variances at the cut go by flat index, the lower first. SCE weighs the inputs
+            itself (each input's mean selected squared delta, normalised; equal weights when
+            those sum below 1e-6), so it takes no explicit `weights` list.
+          type: number
+          exclusiveMinimum: 0
+          maximum: 1
+          default: 1

@@ -21,7 +21,7 @@ pub async fn run(cmd: ClientCommand) -> Result<()> {
         ClientCommand::Pull(a) => pull(a).await,
         ClientCommand::Export(a) => export(a).await,
         ClientCommand::Import(a) => import(a).await,
-        ClientCommand::Merge(a) => merge(a).await,
+        ClientCommand::Merge(a) => merge(*a).await,
         ClientCommand::Pin(a) => pin(a, true).await,
         ClientCommand::Unpin(a) => pin(a, false).await,
         ClientCommand::Rm(a) => rm(a).await,
@@ -477,6 +477,7 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("tol", json!(a.tol));
     put("filter_wise", json!(a.filter_wise));
     put("nuslerp_flatten", json!(a.nuslerp_flatten));
+    put("select_topk", json!(a.select_topk));
     let merge = c
         .request(Method::POST, &format!("{base}/merge"))
         .json(&Value::Object(req));

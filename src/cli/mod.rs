@@ -56,7 +56,8 @@ pub enum ClientCommand {
     Pull(PullArgs),
     /// Select entries and download their merge to a file.
     #[command(after_help = EXIT_CODES_HELP)]
-    Merge(MergeArgs),
+    // Boxed: its many merge parameters make it far larger than the other commands.
+    Merge(Box<MergeArgs>),
     /// Pin an entry: eviction never takes it (an explicit `rm` still does).
     #[command(after_help = EXIT_CODES_HELP)]
     Pin(PinArgs),
@@ -215,7 +216,7 @@ pub struct MergeArgs {
     pub center: Option<bool>,
     /// Merge method: sign_consistent, ties, linear, task_arithmetic, dare_linear, dare_ties,
     /// breadcrumbs, breadcrumbs_ties, della, della_linear, slerp, nuslerp, multislerp, karcher,
-    /// model_stock (default: the codebook's).
+    /// model_stock, sce (default: the codebook's).
     #[arg(long)]
     pub method: Option<String>,
     /// sign_consistent and ties: divide by the sum of the kept weights (default: the
@@ -261,12 +262,17 @@ pub struct MergeArgs {
     /// karcher: stop when the step is below this (default: 1e-5).
     #[arg(long)]
     pub tol: Option<f64>,
-    /// model_stock: one factor per row (only false is supported; default: false).
+    /// model_stock: one factor per row of the last dimension (default: false).
     #[arg(long)]
     pub filter_wise: Option<bool>,
-    /// nuslerp: one interpolation over the whole tensor (only true is supported; default: true).
+    /// nuslerp: one interpolation over the whole tensor, or per row of the last dimension with
+    /// false (default: true).
     #[arg(long)]
     pub nuslerp_flatten: Option<bool>,
+    /// sce: the share of elements of largest variance across the inputs kept, in (0, 1]
+    /// (default: 1).
+    #[arg(long)]
+    pub select_topk: Option<f64>,
     #[command(flatten)]
     pub server: ServerOpts,
 }

@@ -83,9 +83,14 @@ pub struct TrimState {
 }
 
 impl TrimState {
+    /// Whether every key is kept, whatever it is ([`TrimCut::all`]'s state).
+    pub fn keeps_all(&self) -> bool {
+        self.threshold < 0 && self.equal_left == 0
+    }
+
     /// Which elements of a block are kept, from their keys (in flat order).
     #[inline(always)]
-    pub(super) fn mask<B: Bits>(&mut self, key: &[B::Int], keep: &mut [bool]) {
+    pub(in crate::math::merge) fn mask<B: Bits>(&mut self, key: &[B::Int], keep: &mut [bool]) {
         let t = B::key(self.threshold);
         for (k, m) in key.iter().zip(keep.iter_mut()) {
             *m = *k > t;
@@ -124,7 +129,8 @@ pub struct TrimCut {
 }
 
 impl TrimCut {
-    pub(super) fn all() -> TrimCut {
+    /// Every key kept.
+    pub fn all() -> TrimCut {
         TrimCut {
             threshold: -1,
             need_equal: 0,
@@ -218,6 +224,9 @@ pub enum TrimShare {
         gamma: f64,
         outliers: bool,
     },
+    /// Exactly this many keys (at most all): SCE's cut, whose count depends on the tensor
+    /// (floor(select_topk · its non-zero variances)).
+    Count(u64),
 }
 
 impl From<f64> for TrimShare {
@@ -235,6 +244,7 @@ impl TrimShare {
                 check_density(density)?;
                 check_gamma(gamma)
             }
+            TrimShare::Count(_) => Ok(()),
         }
     }
 
@@ -254,6 +264,7 @@ impl TrimShare {
                     (o + t).min(numel)
                 }
             }
+            TrimShare::Count(count) => count.min(numel),
         }
     }
 }
