@@ -141,7 +141,7 @@ def push_trajectory(binary, work, files, extra=()):
                                      "checkpoint": ("c.safetensors", f)})
             times.append(time.perf_counter() - t)
             r.raise_for_status()
-        stats = requests.get(f"{url}/v1/codebooks/t/stats").json()
+        stats = requests.get(f"{url}/v1/codebooks/t").json()["stats"]
         return stats, times, (p, url, d)
     except BaseException:
         p.kill()

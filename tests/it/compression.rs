@@ -164,3 +164,54 @@ async fn compressed_chunks_outlive_their_writer_under_compress_none() {
     let got = get_bytes(&c, &s, "/v1/codebooks/b/entries/1/checkpoint").await;
     assert!(got == steps[2]);
 }
+
+/// Sets the storage format version recorded in a stopped server's index, returning the old one.
+fn set_format(dir: &std::path::Path, version: &str) -> String {
+    use codemerge::store::{Index, Op, SledIndex};
+    let index = SledIndex::open(&dir.join("index")).unwrap();
+    let old = index.get(b"meta/format").unwrap().unwrap();
+    index
+        .commit(vec![Op::Put(b"meta/format".to_vec(), version.into())])
+        .unwrap();
+    String::from_utf8(old).unwrap()
+}
+
+/// A format-1 data directory (raw chunks only, as every server before compression wrote them)
+/// opens, is upgraded to format 2, reads back byte for byte, and stores its next entries as
+/// deltas of the old raw chunks; a directory of a newer format is refused.
+#[tokio::test]
+async fn a_format_1_directory_is_upgraded_and_its_raw_chunks_serve_as_references() {
+    let (base, steps) = trajectory(3, 1e-5);
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start_with(dir.path(), &["--compress", "none"]);
+    create(&c, &s, "v1", json!({"fingerprint_dim": 2, "capacity": 10})).await;
+    put_base(&c, &s, "v1", base.clone()).await;
+    for (i, f) in steps[..2].iter().enumerate() {
+        let (st, _) = upload(&c, &s, "v1", entry_form(&[i as f32, 1.0], f.clone())).await;
+        assert_eq!(st, 201);
+    }
+    let raw_stored = stats(&c, &s, "v1").await["stored_bytes"].as_u64().unwrap();
+    s.stop();
+    assert_eq!(set_format(dir.path(), "1"), "2");
+
+    let s = Server::start(dir.path());
+    for (seq, want) in [(1, &steps[0]), (2, &steps[1])] {
+        let path = format!("/v1/codebooks/v1/entries/{seq}/checkpoint");
+        assert!(get_bytes(&c, &s, &path).await == *want, "entry {seq}");
+    }
+    let (st, body) = upload(&c, &s, "v1", entry_form(&[2.0, 1.0], steps[2].clone())).await;
+    assert_eq!(st, 201, "{body}");
+    let added = body["stored_bytes"].as_u64().unwrap();
+    assert!(
+        added * 2 < steps[2].len() as u64,
+        "the new entry as deltas of the raw ones: {added} bytes stored for {}",
+        steps[2].len()
+    );
+    assert!(stats(&c, &s, "v1").await["stored_bytes"].as_u64().unwrap() < raw_stored + added + 1);
+    assert!(get_bytes(&c, &s, "/v1/codebooks/v1/entries/3/checkpoint").await == steps[2]);
+    s.stop();
+    assert_eq!(set_format(dir.path(), "3"), "2", "upgraded in place");
+    let refused = refused_to_serve(dir.path(), &[], &[]);
+    assert!(refused.contains("format version 3"), "{refused}");
+}
