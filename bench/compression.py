@@ -18,8 +18,8 @@ What it measures:
   torch : the same for a small CNN's SGD trajectory (real gradients on random data).
   speed : at `--speed-mib`, a server storing compressed chunks against one started with
           `--compress none`: upload of each step (against `dd bs=4M conv=fsync` of the file),
-          a merge of the newest 5 (`GET .../merged?k=5`, against `cat` of their files) and a
-          download of the newest entry.
+          a merge of the newest 5 (`GET .../merged?k=5` with the merge cache off, against `cat`
+          of their files) and a download of the newest entry.
 """
 import argparse
 import json
@@ -214,7 +214,9 @@ def speed_rows(args, work):
         with open(paths[-1], "wb") as out:
             out.write(f)
     rows = []
-    for label, extra in [("zstd", ()), ("none", ("--compress", "none"))]:
+    # No merge cache: every merge below is computed, not a repeat answered from the cache.
+    nocache = ("--merge-cache-bytes", "0")
+    for label, extra in [("zstd", nocache), ("none", ("--compress", "none", *nocache))]:
         stats, ups, (p, url, d) = push_trajectory(args.bin, work, files, extra)
         try:
             dd = np.median([dd_seconds(paths[-1], d) for _ in range(3)])

@@ -122,10 +122,11 @@ pub struct ServeArgs {
     /// it, the merge makes more passes over its inputs instead (same output).
     #[arg(long, env = "CODEMERGE_TRIM_MEMORY_BYTES", default_value_t = 64 << 20)]
     pub trim_memory_bytes: u64,
-    /// How uploaded chunks are stored: `zstd` (each float tensor's chunks as a delta of the
-    /// codebook's newest entry, or of its base, in byte planes through zstd, when that is
-    /// smaller) or `none` (as they arrive). Reads decode either; see README, "Compression".
-    #[arg(long, env = "CODEMERGE_COMPRESS", default_value = "zstd", value_parser = ["zstd", "none"])]
+    /// How uploaded chunks are stored: `none` (as they arrive) or `zstd` (each float tensor's
+    /// chunks as a delta of the codebook's newest entry, or of its base, in byte planes through
+    /// zstd, when that is smaller: about a third of the bytes for an adaptation trajectory, at
+    /// the price of decoding on every read). Reads decode either; see README, "Compression".
+    #[arg(long, env = "CODEMERGE_COMPRESS", default_value = "none", value_parser = ["zstd", "none"])]
     pub compress: String,
     /// Seconds a shutdown waits for open requests (streams included) before it ends them.
     #[arg(long, env = "CODEMERGE_SHUTDOWN_TIMEOUT_S", default_value_t = 10)]

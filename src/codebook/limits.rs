@@ -25,7 +25,7 @@ pub struct Limits {
     /// `codebook::merge::trim`); past it, more passes over the inputs instead.
     pub trim_memory_bytes: u64,
     /// Uploaded float chunks are stored compressed when that is smaller (`--compress zstd`,
-    /// see `ingest::sink`); false stores every chunk as it arrives.
+    /// see `ingest::sink`); false (the default) stores every chunk as it arrives.
     pub compress: bool,
 }
 
@@ -41,7 +41,7 @@ impl Default for Limits {
             min_free_bytes: 128 << 20,
             verify_window_s: 60,
             trim_memory_bytes: 64 << 20,
-            compress: true,
+            compress: false,
         }
     }
 }

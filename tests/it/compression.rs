@@ -1,4 +1,4 @@
-//! Compressed chunks (`--compress zstd`, the default; `store::codec`): an adaptation
+//! Compressed chunks (`--compress zstd`; `store::codec`): an adaptation
 //! trajectory is stored at a fraction of its bytes, every download is the bytes pushed, also
 //! after the entries its chunks are deltas of were evicted or deleted and after `kill -9`,
 //! merges give the bytes a server storing raw chunks gives, and deleting everything leaves no
@@ -8,6 +8,8 @@ use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
 use crate::common::*;
+
+const ZSTD: &[&str] = &["--compress", "zstd"];
 
 /// A checkpoint of a trajectory: `w` (F32, 6 MiB: two chunks), a BF16 tensor moved with it, and
 /// a step counter (I64, stored raw).
@@ -88,7 +90,7 @@ async fn a_trajectory_is_stored_compressed_and_read_back_exactly() {
     let raw_dir = tempfile::tempdir().unwrap();
     let raw = Server::start_with(raw_dir.path(), &["--compress", "none"]);
     let dir = tempfile::tempdir().unwrap();
-    let s = Server::start(dir.path());
+    let s = Server::start_with(dir.path(), ZSTD);
     let kept = push_all(&c, &s, &base, &steps).await;
     assert_eq!(kept, vec![6, 7, 8, 9]);
     assert_eq!(push_all(&c, &raw, &base, &steps).await, kept);
@@ -125,7 +127,7 @@ async fn a_trajectory_is_stored_compressed_and_read_back_exactly() {
         );
     }
     s.kill9();
-    let s = Server::start(dir.path());
+    let s = Server::start_with(dir.path(), ZSTD);
     let path = "/v1/codebooks/tr/entries/9/checkpoint";
     assert!(get_bytes(&c, &s, path).await == steps[8]);
     assert!(get_bytes(&c, &s, "/v1/codebooks/tr/base").await == base);
@@ -146,7 +148,7 @@ async fn compressed_chunks_outlive_their_writer_under_compress_none() {
     let (base, steps) = trajectory(3, 1e-5);
     let c = client();
     let dir = tempfile::tempdir().unwrap();
-    let s = Server::start(dir.path());
+    let s = Server::start_with(dir.path(), ZSTD);
     let cfg = json!({"fingerprint_dim": 2, "capacity": 10});
     create(&c, &s, "a", cfg.clone()).await;
     put_base(&c, &s, "a", base.clone()).await;
@@ -195,7 +197,7 @@ async fn a_format_1_directory_is_upgraded_and_its_raw_chunks_serve_as_references
     s.stop();
     assert_eq!(set_format(dir.path(), "1"), "2");
 
-    let s = Server::start(dir.path());
+    let s = Server::start_with(dir.path(), ZSTD);
     for (seq, want) in [(1, &steps[0]), (2, &steps[1])] {
         let path = format!("/v1/codebooks/v1/entries/{seq}/checkpoint");
         assert!(get_bytes(&c, &s, &path).await == *want, "entry {seq}");

@@ -6,7 +6,7 @@
 //! the commit discards what is staged and lets go of what is published, which the last pin
 //! deletes (or the sweep at open, after a crash).
 //!
-//! **Compression** (`--compress zstd`, the default). A float tensor's chunk is stored as a frame
+//! **Compression** (`--compress zstd`; off by default). A float tensor's chunk is stored as a frame
 //! of `store::codec` when that is smaller than its bytes: a delta of the chunk at the same place
 //! of the same tensor in the checkpoint given by [`ChunkSink::against`] (an entry upload's is
 //! the codebook's newest entry, else its base), or byte planes alone when there is none, when
