@@ -73,7 +73,12 @@ impl CheckpointStream {
     }
 
     /// One file of a stored checkpoint (`GET .../files/{file}`), byte for byte as uploaded.
-    fn file(svc: &Arc<Service>, manifest: &Manifest, file: &str, pins: Pins) -> Result<Self> {
+    pub(crate) fn file(
+        svc: &Arc<Service>,
+        manifest: &Manifest,
+        file: &str,
+        pins: Pins,
+    ) -> Result<Self> {
         let side = manifest.files.iter().flat_map(|f| f.side.iter());
         if let Some(f) = side.into_iter().find(|f| f.name == file) {
             let parts = f.chunks.iter().map(|c| Part::Chunk(*c)).collect();

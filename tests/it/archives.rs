@@ -18,7 +18,15 @@ fn members(tar: &[u8]) -> Vec<(String, Vec<u8>)> {
     let mut at = 0;
     while tar[at..at + 512].iter().any(|&b| b != 0) {
         let h = &tar[at..at + 512];
-        let name = String::from_utf8(h[..100].split(|&b| b == 0).next().unwrap().to_vec()).unwrap();
+        let field = |r: std::ops::Range<usize>| {
+            String::from_utf8(h[r].split(|&b| b == 0).next().unwrap().to_vec()).unwrap()
+        };
+        let (prefix, name) = (field(345..500), field(0..100));
+        let name = if prefix.is_empty() {
+            name
+        } else {
+            format!("{prefix}/{name}")
+        };
         let size_text = std::str::from_utf8(&h[124..135]).unwrap();
         let size = usize::from_str_radix(size_text, 8).unwrap();
         assert_eq!(&h[257..263], b"ustar\0");
@@ -32,7 +40,12 @@ fn members(tar: &[u8]) -> Vec<(String, Vec<u8>)> {
 /// A ustar header for `name` claiming `size` bytes, of tar type `kind`.
 fn header(name: &str, size: usize, kind: u8) -> Vec<u8> {
     let mut h = vec![0u8; 512];
+    let (prefix, name) = match name.len() > 100 {
+        true => name.rsplit_once('/').unwrap(),
+        false => ("", name),
+    };
     h[..name.len()].copy_from_slice(name.as_bytes());
+    h[345..345 + prefix.len()].copy_from_slice(prefix.as_bytes());
     h[100..107].copy_from_slice(b"0000644");
     h[108..115].copy_from_slice(b"0000000");
     h[116..123].copy_from_slice(b"0000000");
@@ -168,6 +181,10 @@ async fn a_codebook_moves_from_the_embedded_engines_to_postgres_and_s3_whole() {
     }
     assert_eq!(names, want);
     let descriptor: Value = serde_json::from_slice(&m[0].1).unwrap();
+    assert_eq!(
+        descriptor["version"], 1,
+        "without checkpoint directories, the layout servers before them read"
+    );
     assert_eq!(descriptor["next_seq"], 8);
     assert_eq!(descriptor["entries"], 4);
 
@@ -416,7 +433,7 @@ fn hostile(
         ),
         (
             "another format version",
-            descriptor_with(m, "version", json!(2)),
+            descriptor_with(m, "version", json!(3)),
             422,
             ia,
         ),
@@ -699,4 +716,381 @@ async fn an_export_outlives_the_evictions_of_what_it_sends() {
     let (st, answer) = put_archive(&c, &s, "old", body).await;
     assert_eq!(st, 201, "{answer}");
     assert_eq!(seqs_of(&entries(&c, &s, "old").await), vec![1, 2, 3]);
+}
+
+/// Files of a checkpoint directory in upload order: (a shard, file name, bytes).
+type Dir = Vec<(bool, String, Vec<u8>)>;
+
+const SHARDS: [&str; 2] = [
+    "model-00001-of-00002.safetensors",
+    "model-00002-of-00002.safetensors",
+];
+
+/// The tensors of checkpoint `i`: `a` (5 values) and `b` (3), `c` (4), and `steps`.
+fn values(i: usize) -> [Vec<f32>; 3] {
+    let v = |n: usize, k: f32| {
+        (0..n)
+            .map(|j| (i as f32 + 1.0) * k + j as f32 * 0.25)
+            .collect()
+    };
+    [v(5, 1.0), v(3, -2.0), v(4, 0.5)]
+}
+
+/// A `save_pretrained`-like directory of checkpoint `i`: `a` and `b` in the first shard, `c`
+/// and `steps` in the second, an index, a config and a tokenizer (over one 4 MiB chunk when
+/// `big`); `odd` adds a side file whose name ends in `.safetensors`.
+fn directory(i: usize, big: bool, odd: bool) -> Dir {
+    let [a, b, c] = values(i);
+    let pt = [("format", "pt")];
+    let s1 = safetensors_file_with(&[f32_tensor("a", &a), f32_tensor("b", &b)], &pt);
+    let s2 = safetensors_file_with(
+        &[f32_tensor("c", &c), i64_tensor("steps", &[i as i64])],
+        &pt,
+    );
+    let [n1, n2] = SHARDS;
+    let index = json!({"metadata": {"total_size": 64},
+        "weight_map": {"a": n1, "b": n1, "c": n2, "steps": n2}});
+    let len = if big { 5 << 20 } else { 3000 };
+    let tokenizer: Vec<u8> = (0..len).map(|j: usize| (j * 31 + i) as u8).collect();
+    let mut d = vec![
+        (true, n1.to_string(), s1),
+        (
+            false,
+            "config.json".into(),
+            br#"{"model_type": "tiny"}"#.to_vec(),
+        ),
+        (true, n2.to_string(), s2),
+        (
+            false,
+            "model.safetensors.index.json".into(),
+            index.to_string().into_bytes(),
+        ),
+        (false, "tokenizer.json".into(), tokenizer),
+    ];
+    if odd {
+        d.push((false, "extra.safetensors".into(), b"not a shard".to_vec()));
+    }
+    d
+}
+
+/// The multipart parts of `dir`: `checkpoint` parts for shards, `file` parts for the rest.
+fn dir_form(mut form: reqwest::multipart::Form, dir: &Dir) -> reqwest::multipart::Form {
+    for (shard, name, bytes) in dir {
+        let part = reqwest::multipart::Part::bytes(bytes.clone()).file_name(name.clone());
+        form = form.part(if *shard { "checkpoint" } else { "file" }, part);
+    }
+    form
+}
+
+/// `dir` in the order its archive members come: shards, then side files, each in upload
+/// order.
+fn member_order(dir: &Dir) -> Vec<(bool, String, Vec<u8>)> {
+    let (mut shards, side): (Dir, Dir) = dir.iter().cloned().partition(|f| f.0);
+    shards.extend(side);
+    shards
+}
+
+fn listing(dir: &Dir) -> Value {
+    let names = |shard: bool| -> Vec<&str> {
+        let files = dir.iter().filter(|f| f.0 == shard);
+        files.map(|f| f.1.as_str()).collect()
+    };
+    json!({"shards": names(true), "side": names(false)})
+}
+
+/// A codebook `hf` with a directory base (checkpoint 9), directory entries 1 (checkpoint 0,
+/// its tokenizer over one chunk when `big`) and 3 (checkpoint 1, with a side file named like a shard),
+/// and entry 2, one file (checkpoint 2); returns the directories by seq (0 for the base).
+async fn fill_directories(c: &reqwest::Client, s: &Server, big: bool) -> Vec<(u64, Dir)> {
+    create(c, s, "hf", json!({"fingerprint_dim": 3})).await;
+    let fp = |z: [f32; 3]| {
+        reqwest::multipart::Form::new().text("fingerprint", serde_json::to_string(&z).unwrap())
+    };
+    let (d1, d3) = (directory(0, big, false), directory(1, false, true));
+    let (st, body) = upload(c, s, "hf", dir_form(fp([1.0, 0.0, 0.0]), &d1)).await;
+    assert_eq!(st, 201, "{body}");
+    let [a, b, cc] = values(2);
+    let one = safetensors_file(&[
+        f32_tensor("a", &a),
+        f32_tensor("b", &b),
+        f32_tensor("c", &cc),
+        i64_tensor("steps", &[2]),
+    ]);
+    let (st, body) = upload(c, s, "hf", entry_form(&[0.0, 1.0, 0.0], one)).await;
+    assert_eq!(st, 201, "{body}");
+    let (st, body) = upload(c, s, "hf", dir_form(fp([0.0, 0.0, 1.0]), &d3)).await;
+    assert_eq!(st, 201, "{body}");
+    let base = directory(9, false, false);
+    let r = c
+        .put(s.url("/v1/codebooks/hf/base"))
+        .multipart(dir_form(reqwest::multipart::Form::new(), &base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    vec![(0, base), (1, d1), (3, d3)]
+}
+
+/// The URL path of the base (seq 0) or an entry.
+fn stored_path(name: &str, seq: u64) -> String {
+    match seq {
+        0 => format!("/v1/codebooks/{name}/base"),
+        seq => format!("/v1/codebooks/{name}/entries/{seq}"),
+    }
+}
+
+#[tokio::test]
+async fn checkpoint_directories_travel_in_archives_file_for_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let origin = Server::start(dir.path());
+    let c = client();
+    let dirs = fill_directories(&c, &origin, true).await;
+    let archive = get_archive(&c, &origin, "hf").await;
+
+    // The layout: each directory's files under its folder, shards first, as pushed.
+    let m = members(&archive);
+    let mut want: Vec<(String, Option<Vec<u8>>)> = vec![("codebook.json".into(), None)];
+    let files_of = |seq: u64, want: &mut Vec<(String, Option<Vec<u8>>)>| {
+        let d = &dirs.iter().find(|d| d.0 == seq).unwrap().1;
+        for (_, file, bytes) in member_order(d) {
+            let folder = if seq == 0 {
+                "base".to_string()
+            } else {
+                format!("entries/{seq}/files")
+            };
+            want.push((format!("{folder}/{file}"), Some(bytes)));
+        }
+    };
+    files_of(0, &mut want);
+    for seq in 1..=3 {
+        want.push((format!("entries/{seq}/entry.json"), None));
+        want.push((format!("entries/{seq}/fingerprint.f32"), None));
+        match seq {
+            2 => want.push(("entries/2/checkpoint.safetensors".into(), None)),
+            _ => files_of(seq, &mut want),
+        }
+    }
+    assert_eq!(m.len(), want.len());
+    for ((name, bytes), (want_name, want_bytes)) in m.iter().zip(&want) {
+        assert_eq!(name, want_name);
+        if let Some(w) = want_bytes {
+            assert!(bytes == w, "{name} is not the file pushed");
+        }
+    }
+    let descriptor: Value = serde_json::from_slice(&m[0].1).unwrap();
+    assert_eq!(descriptor["version"], 2);
+    assert_eq!(descriptor["base_files"], listing(&dirs[0].1));
+    let entry = |seq: u64| -> Value {
+        let at = m
+            .iter()
+            .position(|(n, _)| *n == format!("entries/{seq}/entry.json"));
+        serde_json::from_slice(&m[at.unwrap()].1).unwrap()
+    };
+    assert_eq!(entry(1)["files"], listing(&dirs[1].1));
+    assert_eq!(entry(3)["files"]["side"][3], "extra.safetensors");
+    assert!(entry(2).get("files").is_none());
+
+    // Imported under a new name: the same files, byte for byte, listed the same.
+    let other_dir = tempfile::tempdir().unwrap();
+    let other = Server::start(other_dir.path());
+    let (st, body) = put_archive(&c, &other, "moved", archive.clone()).await;
+    assert_eq!((st, body["entries"].as_u64()), (201, Some(3)), "{body}");
+    for (seq, d) in &dirs {
+        let (_, la) = get_json(&c, &origin, &format!("{}/files", stored_path("hf", *seq))).await;
+        let (st, lb) = get_json(&c, &other, &format!("{}/files", stored_path("moved", *seq))).await;
+        assert_eq!((st, &la), (200, &lb), "files of {seq}");
+        assert_eq!(lb["files"].as_array().unwrap().len(), d.len());
+        for (shard, file, bytes) in d {
+            let got = get_bytes(
+                &c,
+                &other,
+                &format!("{}/files/{file}", stored_path("moved", *seq)),
+            )
+            .await;
+            assert!(got == *bytes, "{seq}: {file} differs from what was pushed");
+            let kind = lb["files"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|f| f["name"] == *file);
+            let want_kind = if *shard { "safetensors" } else { "file" };
+            assert_eq!(kind.unwrap()["kind"], want_kind, "{seq}: {file}");
+        }
+    }
+    for seq in 1..=3 {
+        let path = |n: &str| format!("/v1/codebooks/{n}/entries/{seq}/checkpoint");
+        assert_eq!(
+            get_bytes(&c, &origin, &path("hf")).await,
+            get_bytes(&c, &other, &path("moved")).await
+        );
+    }
+    let (_, ca) = get_json(&c, &origin, "/v1/codebooks/hf").await;
+    let (_, cb) = get_json(&c, &other, "/v1/codebooks/moved").await;
+    assert_eq!(ca["stats"]["logical_bytes"], cb["stats"]["logical_bytes"]);
+
+    // A merge over the three: the same bytes on both servers, and the weighted sum in f64.
+    let w = [0.5, 0.3, 0.2];
+    let req = json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": w, "method": "linear"});
+    let (_, merged) = merge_bytes(&c, &origin, "hf", req.clone()).await;
+    let (_, moved) = merge_bytes(&c, &other, "moved", req).await;
+    assert!(
+        merged == moved,
+        "the imported codebook merges to other bytes"
+    );
+    let checkpoint_of = [0, 2, 1];
+    for (t, name) in ["a", "b", "c"].iter().enumerate() {
+        let want: Vec<f64> = (0..values(0)[t].len())
+            .map(|e| {
+                (0..3)
+                    .map(|i| w[i] * values(checkpoint_of[i])[t][e] as f64)
+                    .sum()
+            })
+            .collect();
+        assert_close(&read_f32(&moved, name), &want, 1e-6);
+    }
+
+    // Exported again, the same archive.
+    assert_eq!(get_archive(&c, &other, "moved").await, archive);
+}
+
+/// Hostile variants of archive members `m` of [`fill_directories`]' codebook, whose entry 1
+/// is `d1`: (what, archive, status, error code).
+fn hostile_directories(
+    m: &[(String, Vec<u8>)],
+    d1: &Dir,
+) -> Vec<(&'static str, Vec<u8>, u16, &'static str)> {
+    let file = |f: &str| format!("entries/1/files/{f}");
+    let with_listing = |m: &[(String, Vec<u8>)], edit: &dyn Fn(&mut Value)| {
+        with(m, "entries/1/entry.json", |b| {
+            let mut e: Value = serde_json::from_slice(b).unwrap();
+            edit(&mut e["files"]);
+            e.to_string().into_bytes()
+        })
+    };
+    let renamed = |to: &str| {
+        let mut r = with_listing(m, &|l| l["side"][0] = json!(to));
+        let at = r
+            .iter()
+            .position(|(n, _)| *n == file("config.json"))
+            .unwrap();
+        r[at].0 = file(to);
+        tar(&r)
+    };
+    let config_at = m
+        .iter()
+        .position(|(n, _)| *n == file("config.json"))
+        .unwrap();
+    let mut listed_twice = with_listing(m, &|l| {
+        l["side"]
+            .as_array_mut()
+            .unwrap()
+            .insert(0, json!("config.json"))
+    });
+    listed_twice.insert(config_at, m[config_at].clone());
+    let mut sent_twice = m.to_vec();
+    sent_twice.insert(config_at, m[config_at].clone());
+    let lone: Vec<_> = with_listing(m, &|l| *l = json!({"shards": [SHARDS[0]], "side": []}))
+        .into_iter()
+        .filter(|(n, _)| !n.starts_with("entries/1/files/") || *n == file(SHARDS[0]))
+        .collect();
+    let missing: Vec<_> = m
+        .iter()
+        .filter(|(n, _)| *n != file("tokenizer.json"))
+        .cloned()
+        .collect();
+    let unmapped = with(m, &file("model.safetensors.index.json"), |_| {
+        let [n1, n2] = SHARDS;
+        json!({"weight_map": {"a": n1, "b": n1, "c": n1, "steps": n2}})
+            .to_string()
+            .into_bytes()
+    });
+    let shard_as_side = with_listing(m, &|l| {
+        *l = json!({"shards": [SHARDS[0]],
+            "side": [SHARDS[1], "config.json", "model.safetensors.index.json", "tokenizer.json"]})
+    });
+    let tokenizer_at = m
+        .iter()
+        .position(|(n, _)| *n == file("tokenizer.json"))
+        .unwrap();
+    assert!(d1.iter().any(|f| f.1 == "tokenizer.json"));
+    let ia = "invalid_archive";
+    vec![
+        ("a file name with a space", renamed("con fig.json"), 422, ia),
+        (
+            "a file name with a path",
+            renamed("sub/config.json"),
+            422,
+            ia,
+        ),
+        (
+            "a file name with a dot first",
+            renamed(".config.json"),
+            422,
+            ia,
+        ),
+        ("a file listed twice", tar(&listed_twice), 422, ia),
+        ("a file sent twice", tar(&sent_twice), 422, ia),
+        ("a lone shard listed", tar(&lone), 422, ia),
+        ("a listed file missing", tar(&missing), 422, ia),
+        ("a shard the index maps elsewhere", tar(&unmapped), 422, ia),
+        (
+            "a shard listed as a side file",
+            tar(&shard_as_side),
+            422,
+            ia,
+        ),
+        (
+            "a side file over its limit",
+            lying_size(m, tokenizer_at, (64 << 20) + 1),
+            422,
+            ia,
+        ),
+        (
+            "a directory in a version 1 archive",
+            descriptor_with(m, "version", json!(1)),
+            422,
+            ia,
+        ),
+        (
+            "a shard that is not safetensors",
+            tar(&with(m, &file(SHARDS[0]), |_| b"not safetensors".to_vec())),
+            422,
+            "invalid_safetensors",
+        ),
+    ]
+}
+
+#[tokio::test]
+async fn hostile_checkpoint_directories_in_archives_create_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let origin = Server::start(dir.path());
+    let c = client();
+    // Small files: a refused archive's answer comes before the rest of its body is sent.
+    let dirs = fill_directories(&c, &origin, false).await;
+    let archive = get_archive(&c, &origin, "hf").await;
+    let m = members(&archive);
+
+    let empty_dir = tempfile::tempdir().unwrap();
+    let s = Server::start(empty_dir.path());
+    for (what, body, status, code) in hostile_directories(&m, &dirs[1].1) {
+        let (st, answer) = put_archive(&c, &s, "x", body).await;
+        assert_eq!(
+            (st, answer["error"]["code"].as_str()),
+            (status, Some(code)),
+            "{what}: {answer}"
+        );
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(message.len() > 20, "{what}: {message}");
+        assert_eq!(get_json(&c, &s, "/v1/codebooks/x").await.0, 404, "{what}");
+        assert!(
+            eventually(std::time::Duration::from_secs(5), || chunk_files(
+                empty_dir.path()
+            )
+            .is_empty())
+            .await,
+            "{what} left chunks behind"
+        );
+    }
+    let (st, body) = put_archive(&c, &s, "x", archive).await;
+    assert_eq!(st, 201, "{body}");
 }

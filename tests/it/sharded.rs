@@ -325,7 +325,8 @@ async fn bad_checkpoint_directories_are_refused_and_store_nothing() {
         "no chunk outlives a refused upload"
     );
 
-    // Unknown files are 404; a codebook holding a directory cannot be archived yet (409).
+    // Unknown files are 404; a codebook holding a directory archives (tests/it/archives.rs
+    // checks what the archive holds).
     let (st, _) = upload(&c, &s, "hf", form_of(fingerprint(0), &good)).await;
     assert_eq!(st, 201);
     let (st, body) = get_json(&c, &s, "/v1/codebooks/hf/entries/1/files/nope.json").await;
@@ -334,12 +335,12 @@ async fn bad_checkpoint_directories_are_refused_and_store_nothing() {
         (404, Some("file_not_found")),
         "{body}"
     );
-    let (st, body) = get_json(&c, &s, "/v1/codebooks/hf/archive").await;
-    assert_eq!(
-        (st, body["error"]["code"].as_str()),
-        (409, Some("not_archivable")),
-        "{body}"
-    );
+    let r = c
+        .get(s.url("/v1/codebooks/hf/archive"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
 }
 
 fn codemerge(url: &str, dir: &Path, args: &[&str]) -> (i32, String, String) {

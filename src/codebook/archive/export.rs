@@ -7,7 +7,10 @@ use std::sync::Arc;
 use bytes::Bytes;
 
 use super::tar;
-use super::{Descriptor, EntryDescriptor, EntryPart, BASE, DESCRIPTOR, FORMAT, VERSION};
+use super::{
+    file_member, Descriptor, EntryDescriptor, EntryPart, FileList, BASE, DESCRIPTOR, FORMAT,
+    VERSION, VERSION_ONE_FILE,
+};
 use crate::codebook::chunks::Pins;
 use crate::codebook::download::CheckpointStream;
 use crate::codebook::records::{f32s_to_le, json, CodebookRecord, Manifest, Schema};
@@ -21,9 +24,37 @@ pub struct ArchiveStream {
     schema: Option<Arc<Schema>>,
     entries: Arc<Entries>,
     scores: Arc<ScoreView>,
-    base: Option<CheckpointStream>,
+    base: Option<Stored>,
     /// One per entry, seq ascending.
-    checkpoints: Vec<CheckpointStream>,
+    checkpoints: Vec<Stored>,
+}
+
+/// A stored checkpoint as archive members.
+enum Stored {
+    /// One safetensors file.
+    One(CheckpointStream),
+    /// A checkpoint directory: its files in member order, with the pins that hold them all.
+    Dir {
+        list: FileList,
+        files: Vec<CheckpointStream>,
+        _pins: Pins,
+    },
+}
+
+impl Stored {
+    fn list(&self) -> Option<FileList> {
+        match self {
+            Stored::One(_) => None,
+            Stored::Dir { list, .. } => Some(list.clone()),
+        }
+    }
+
+    fn sizes(&self) -> Vec<u64> {
+        match self {
+            Stored::One(c) => vec![c.content_length],
+            Stored::Dir { files, .. } => files.iter().map(|f| f.content_length).collect(),
+        }
+    }
 }
 
 impl Service {
@@ -76,20 +107,28 @@ impl Service {
     }
 }
 
-/// The checkpoint member of a stored checkpoint (`what`), which must be one file.
-fn archivable(
-    svc: &Arc<Service>,
-    m: &Manifest,
-    pins: Pins,
-    what: &str,
-) -> Result<CheckpointStream> {
-    if m.files.is_some() {
-        return Err(Error::NotArchivable(format!(
-            "{what} is stored as several files (a checkpoint directory), which archives cannot \
-             hold yet; pull its files with GET .../files instead"
-        )));
+/// The members of a stored checkpoint (`what`): one file, or each file of a directory.
+fn archivable(svc: &Arc<Service>, m: &Manifest, pins: Pins, what: &str) -> Result<Stored> {
+    let Some(list) = FileList::of(m) else {
+        return Ok(Stored::One(CheckpointStream::of(svc, m, pins)?));
+    };
+    let mut files = Vec::with_capacity(list.count());
+    for (file, _) in list.members() {
+        if tar::split_name(&file_member(Some(u64::MAX), file)).is_none() {
+            return Err(Error::NotArchivable(format!(
+                "{what} has a file named `{file}`, {} bytes long; a tar member's file name is at \
+                 most 100 bytes. Pull its files with GET .../files instead",
+                file.len()
+            )));
+        }
+        // The directory's pins hold every file's chunks; each stream needs none of its own.
+        files.push(CheckpointStream::file(svc, m, file, svc.pins())?);
     }
-    CheckpointStream::of(svc, m, pins)
+    Ok(Stored::Dir {
+        list,
+        files,
+        _pins: pins,
+    })
 }
 
 impl ArchiveStream {
@@ -97,14 +136,24 @@ impl ArchiveStream {
         let r = &self.record;
         json(&Descriptor {
             format: FORMAT.into(),
-            version: VERSION,
+            version: if self.has_directory() {
+                VERSION
+            } else {
+                VERSION_ONE_FILE
+            },
             config: r.config.clone(),
             created_at: r.created_at.clone(),
             next_seq: r.next_seq,
             base: self.base.is_some(),
             entries: self.entries.len() as u64,
             schema: self.schema.as_deref().cloned(),
+            base_files: self.base.as_ref().and_then(Stored::list),
         })
+    }
+
+    fn has_directory(&self) -> bool {
+        let dir = |s: &Stored| matches!(s, Stored::Dir { .. });
+        self.base.iter().chain(&self.checkpoints).any(dir)
     }
 
     /// The sizes of the members, in archive order.
@@ -115,11 +164,11 @@ impl ArchiveStream {
             .values()
             .zip(&self.checkpoints)
             .flat_map(move |(e, c)| {
-                let entry = json(&EntryDescriptor::of(e)).len() as u64;
-                [entry, fingerprint, c.content_length]
+                let entry = json(&EntryDescriptor::of(e, c.list())).len() as u64;
+                [entry, fingerprint].into_iter().chain(c.sizes())
             });
         std::iter::once(self.descriptor().len() as u64)
-            .chain(self.base.iter().map(|b| b.content_length))
+            .chain(self.base.iter().flat_map(Stored::sizes))
             .chain(per_entry)
     }
 
@@ -128,18 +177,18 @@ impl ArchiveStream {
         let mut out = Sender { emit, gone: false };
         out.small(DESCRIPTOR, self.descriptor());
         if let Some(b) = self.base {
-            out.checkpoint(BASE, b)?;
+            out.stored(None, b)?;
         }
-        for ((seq, e), stream) in self.entries.iter().zip(self.checkpoints) {
+        for ((seq, e), stored) in self.entries.iter().zip(self.checkpoints) {
             out.small(
                 &EntryPart::Entry.member(*seq),
-                json(&EntryDescriptor::of(e)),
+                json(&EntryDescriptor::of(e, stored.list())),
             );
             let z = self.scores.fingerprint(*seq).ok_or_else(|| {
                 Error::Internal(format!("entry {seq} has no fingerprint in its snapshot"))
             })?;
             out.small(&EntryPart::Fingerprint.member(*seq), f32s_to_le(z));
-            out.checkpoint(&EntryPart::Checkpoint.member(*seq), stream)?;
+            out.stored(Some(*seq), stored)?;
             if out.gone {
                 return Ok(());
             }
@@ -168,6 +217,25 @@ impl Sender<'_> {
         self.send(Bytes::copy_from_slice(&tar::header(name, size)));
         self.send(Bytes::from(data));
         self.pad(size);
+    }
+
+    /// The members of the base (None) or of entry `seq`'s checkpoint.
+    fn stored(&mut self, owner: Option<u64>, stored: Stored) -> Result<()> {
+        match stored {
+            Stored::One(c) => {
+                let name = match owner {
+                    None => BASE.to_string(),
+                    Some(seq) => EntryPart::Checkpoint.member(seq),
+                };
+                self.checkpoint(&name, c)
+            }
+            Stored::Dir { list, files, _pins } => {
+                for ((file, _), c) in list.members().zip(files) {
+                    self.checkpoint(&file_member(owner, file), c)?;
+                }
+                Ok(())
+            }
+        }
     }
 
     /// A stored checkpoint, streamed from its chunks.

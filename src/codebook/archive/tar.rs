@@ -36,11 +36,28 @@ const TYPEFLAG: usize = 156;
 const MAGIC: std::ops::Range<usize> = 257..265;
 const PREFIX: std::ops::Range<usize> = 345..500;
 
-/// The header block of a regular file `name` (at most 100 bytes) of `size` bytes.
+/// How a member name is written: all of it in the name field (at most 100 bytes), or else
+/// split at the last `/` that fits into the prefix field (at most 155) and the name field, as ustar does; None
+/// for a name that fits neither way.
+pub fn split_name(name: &str) -> Option<(&str, &str)> {
+    if name.len() <= NAME.len() {
+        return Some(("", name));
+    }
+    let fits = |&(i, _): &(usize, char)| i <= PREFIX.len() && name.len() - i - 1 <= NAME.len();
+    let (i, _) = name
+        .char_indices()
+        .rev()
+        .filter(|&(_, c)| c == '/')
+        .find(fits)?;
+    Some((&name[..i], &name[i + 1..]))
+}
+
+/// The header block of a regular file `name` (see [`split_name`]) of `size` bytes.
 pub fn header(name: &str, size: u64) -> [u8; BLOCK] {
-    assert!(name.len() <= NAME.len(), "archive member names are short");
+    let (prefix, rest) = split_name(name).expect("archive member names fit a ustar header");
     let mut h = [0u8; BLOCK];
-    h[..name.len()].copy_from_slice(name.as_bytes());
+    h[..rest.len()].copy_from_slice(rest.as_bytes());
+    h[PREFIX.start..PREFIX.start + prefix.len()].copy_from_slice(prefix.as_bytes());
     octal(&mut h[MODE], 0o644);
     octal(&mut h[UID], 0);
     octal(&mut h[GID], 0);
@@ -365,8 +382,13 @@ mod tests {
                 (0..1500u32).map(|i| i as u8).collect(),
             ),
             ("block", vec![9; BLOCK]),
+            (LONG, b"{}".to_vec()),
         ]
     }
+
+    /// A directory's file (97 bytes of name) under its folder: over 100 bytes in all.
+    const LONG: &str =
+        "entries/12/files/tokenizer-with-a-name-long-enough-that-its-member-needs-the-ustar-prefix-field-of-the-header.json";
 
     #[test]
     fn members_come_back_whole_whatever_the_pieces() {
@@ -410,7 +432,8 @@ mod tests {
         );
         let listing = String::from_utf8(out.stdout).unwrap();
         let lines: Vec<&str> = listing.lines().collect();
-        assert_eq!(lines.len(), 4, "{listing}");
+        assert_eq!(lines.len(), 5, "{listing}");
+        assert!(LONG.len() > 100 && lines[4].ends_with(LONG), "{listing}");
         assert!(
             lines[2].contains(" 1500 ") && lines[2].ends_with("entries/7/checkpoint.safetensors"),
             "{listing}"
@@ -479,6 +502,16 @@ mod tests {
             let err = read_in_pieces(&bytes, 512).err().unwrap();
             assert!(err.0.contains("regular files only"), "{}", err.0);
         }
+    }
+
+    #[test]
+    fn long_names_split_at_a_slash_or_do_not_fit() {
+        assert_eq!(split_name("a/b"), Some(("", "a/b")));
+        let (prefix, name) = split_name(LONG).unwrap();
+        assert_eq!((prefix, name.len()), ("entries/12/files", 97));
+        let file = "f".repeat(101);
+        assert_eq!(split_name(&format!("entries/1/files/{file}")), None);
+        assert_eq!(split_name(&"x".repeat(120)), None);
     }
 
     #[test]

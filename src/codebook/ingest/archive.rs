@@ -4,18 +4,25 @@
 //! record, fingerprint and checkpoint, seqs ascending below the descriptor's next seq. The
 //! checkpoints go through the same stream reader and chunk sink as any upload (one sink for
 //! the whole archive, so chunks shared between entries are written once), against the
-//! schema the first of them fixes. Nothing is visible until [`ArchiveImport::finish`]: one
+//! schema the first of them fixes. A checkpoint directory's files (version 2) go through a
+//! [`Received`] on that sink, as the parts of a multipart upload do: the listing in the
+//! descriptor before them says which are shards and in what order they come, and every rule
+//! of a directory upload holds (file names, duplicates, the index against the shards, the
+//! side-file limits), broken ones answered `invalid_archive`. Nothing is visible until
+//! [`ArchiveImport::finish`]: one
 //! commit creates the codebook with every entry, and an archive refused at any point leaves
 //! only unreferenced chunks, which its pins' drop deletes.
 
 use std::sync::Arc;
 
+use super::files::{Received, MAX_FILES, MAX_SIDE_BYTES, MAX_SIDE_FILE_BYTES};
 use super::parts;
 use super::schema::{check_or_fix, SchemaFix};
 use super::{CheckpointIngest, ChunkSink};
 use crate::codebook::archive::tar::{self, Member, TarError, Visitor};
 use crate::codebook::archive::{
-    entry_member, Descriptor, EntryDescriptor, EntryPart, BASE, DESCRIPTOR, FORMAT, VERSION,
+    entry_member, file_member, Descriptor, EntryDescriptor, EntryPart, FileList, BASE, BASE_FOLDER,
+    DESCRIPTOR, FORMAT, VERSION, VERSION_ONE_FILE,
 };
 use crate::codebook::codebooks::validate_name;
 use crate::codebook::metadata::{Added, Change};
@@ -61,13 +68,31 @@ enum Next {
     BaseOrEntry,
     /// The given part of entry `seq`, whose record came.
     Part(u64, EntryPart),
+    /// File `at` of the listed checkpoint directory of entry `seq` (None: of the base).
+    File(Option<u64>, usize),
     Finished,
 }
 
 /// The member being read.
 enum Reading {
-    Small { name: String, bytes: Vec<u8> },
+    Small {
+        name: String,
+        bytes: Vec<u8>,
+    },
     Checkpoint(Box<CheckpointIngest>),
+    /// A file of the directory being received (a shard when true).
+    File {
+        name: String,
+        shard: bool,
+    },
+}
+
+/// A checkpoint directory being received: its listing, the parts so far, and their bytes.
+struct DirIn {
+    list: FileList,
+    received: Received,
+    bytes: u64,
+    side_bytes: u64,
 }
 
 /// An entry whose record and fingerprint arrived, waiting for its checkpoint.
@@ -89,6 +114,7 @@ struct Importing {
     schema: Option<SchemaFix>,
     base: Option<(ChunkId, Manifest)>,
     pending: Option<Pending>,
+    dir: Option<DirIn>,
     added: Vec<Added>,
 }
 
@@ -106,6 +132,7 @@ impl ArchiveImport {
             schema: None,
             base: None,
             pending: None,
+            dir: None,
             added: Vec::new(),
         };
         at.refuse_existing()?;
@@ -140,10 +167,17 @@ impl Visitor for Importing {
     type Error = Error;
 
     fn start(&mut self, m: &Member) -> Result<()> {
+        if let Next::File(owner, at) = self.next {
+            return self.file_start(m, owner, at);
+        }
         let checkpoint = match (&self.next, m.name.as_str()) {
             (Next::Descriptor, DESCRIPTOR) => self.small_ok(m, MAX_DESCRIPTOR_BYTES)?,
-            (Next::BaseOrEntry, BASE) if self.promised_base() && self.base.is_none() => true,
-            (Next::BaseOrEntry, _) if self.promised_base() && self.base.is_none() => {
+            (Next::BaseOrEntry, _) if self.awaiting_base() && self.base_is_directory() => {
+                self.next = Next::File(None, 0);
+                return self.file_start(m, None, 0);
+            }
+            (Next::BaseOrEntry, BASE) if self.awaiting_base() => true,
+            (Next::BaseOrEntry, _) if self.awaiting_base() => {
                 return Err(invalid(format!(
                     "`{}` comes where the archive's `{BASE}` should (its {DESCRIPTOR} says it has a base)",
                     m.name
@@ -187,6 +221,14 @@ impl Visitor for Importing {
                 Ok(())
             }
             Reading::Checkpoint(c) => c.feed(bytes),
+            Reading::File { name, shard } => {
+                let dir = self.dir.as_mut().expect("a directory is open");
+                let fed = match shard {
+                    true => dir.received.checkpoint_data(bytes),
+                    false => dir.received.file_data(bytes),
+                };
+                fed.map_err(|e| in_archive(name, e))
+            }
         }
     }
 
@@ -194,6 +236,7 @@ impl Visitor for Importing {
         match self.reading.take().expect("a member ends after it starts") {
             Reading::Small { name, bytes } => self.small_member(&name, &bytes),
             Reading::Checkpoint(c) => self.checkpoint_member(*c),
+            Reading::File { name, shard } => self.file_end(&name, shard),
         }
     }
 
@@ -242,8 +285,13 @@ impl Importing {
             .expect("members after the descriptor")
     }
 
-    fn promised_base(&self) -> bool {
-        self.descriptor().base
+    /// Whether the base is the next checkpoint: promised, and not read yet.
+    fn awaiting_base(&self) -> bool {
+        self.descriptor().base && self.base.is_none()
+    }
+
+    fn base_is_directory(&self) -> bool {
+        self.descriptor().base_files.is_some()
     }
 
     /// The metadata as the exporting server wrote it (see [`METADATA_REWRITTEN`]).
@@ -297,6 +345,10 @@ impl Importing {
             Next::Descriptor => format!("`{DESCRIPTOR}` first"),
             Next::BaseOrEntry => "an entry's `entries/{seq}/entry.json` or the end".to_string(),
             Next::Part(seq, part) => format!("`{}`", part.member(*seq)),
+            Next::File(owner, at) => match self.listing(*owner).members().nth(*at) {
+                Some((file, _)) => format!("`{}` (as its listing says)", file_member(*owner, file)),
+                None => "the next listed file".to_string(),
+            },
             Next::Finished => "nothing".to_string(),
         };
         invalid(format!(
@@ -329,7 +381,10 @@ impl Importing {
                     .as_mut()
                     .expect("a fingerprint follows its record");
                 pending.fingerprint = fingerprint;
-                self.next = Next::Part(seq, EntryPart::Checkpoint);
+                self.next = match pending.described.files {
+                    Some(_) => Next::File(Some(seq), 0),
+                    None => Next::Part(seq, EntryPart::Checkpoint),
+                };
             }
             _ => {
                 let described = self.parse_entry(name, bytes)?;
@@ -346,11 +401,19 @@ impl Importing {
     fn parse_descriptor(&self, bytes: &[u8]) -> Result<Descriptor> {
         let d: Descriptor = serde_json::from_slice(bytes)
             .map_err(|e| invalid(format!("`{DESCRIPTOR}` is not a codebook descriptor: {e}")))?;
-        if d.format != FORMAT || d.version != VERSION {
+        if d.format != FORMAT || !(VERSION_ONE_FILE..=VERSION).contains(&d.version) {
             return Err(invalid(format!(
-                "`{DESCRIPTOR}` says format `{}` version {}; this server reads `{FORMAT}` version {VERSION}",
+                "`{DESCRIPTOR}` says format `{}` version {}; this server reads `{FORMAT}` versions {VERSION_ONE_FILE} to {VERSION}",
                 d.format, d.version
             )));
+        }
+        if let Some(list) = &d.base_files {
+            if !d.base {
+                return Err(invalid(format!(
+                    "`{DESCRIPTOR}` lists the base's files but says there is no base"
+                )));
+            }
+            check_list(DESCRIPTOR, "the base", d.version, list)?;
         }
         let c = &d.config;
         c.validate().map_err(Error::InvalidConfig)?;
@@ -401,6 +464,10 @@ impl Importing {
         }
         parts::metadata(&json(&e.metadata), self.max_metadata())?;
         check_time(name, &e.created_at)?;
+        if let Some(list) = &e.files {
+            let what = format!("entry {seq}");
+            check_list(name, &what, self.descriptor().version, list)?;
+        }
         Ok(e)
     }
 
@@ -441,6 +508,103 @@ impl Importing {
         });
         self.next = Next::BaseOrEntry;
         Ok(())
+    }
+
+    /// The listing of the directory of the base (None) or of entry `owner`.
+    fn listing(&self, owner: Option<u64>) -> &FileList {
+        let list = match owner {
+            None => self.descriptor().base_files.as_ref(),
+            Some(_) => self
+                .pending
+                .as_ref()
+                .and_then(|p| p.described.files.as_ref()),
+        };
+        list.expect("a directory's files are read after its listing")
+    }
+
+    /// File `at` of a listed directory begins: it must be the listed one, within the limits of
+    /// an upload; the first opens the directory's [`Received`] on the archive's sink.
+    fn file_start(&mut self, m: &Member, owner: Option<u64>, at: usize) -> Result<()> {
+        let (file, shard) = match self.listing(owner).members().nth(at) {
+            Some((f, shard)) if file_member(owner, f) == m.name => (f.to_string(), shard),
+            _ => return Err(self.out_of_order(m)),
+        };
+        if at == 0 {
+            let mut sink = self
+                .sink
+                .take()
+                .expect("the sink is back between checkpoints");
+            if let Some(fix) = &self.schema {
+                sink.expect_schema(fix.schema());
+            }
+            self.dir = Some(DirIn {
+                list: self.listing(owner).clone(),
+                received: Received::new(self.svc.clone(), None).with_sink(sink),
+                bytes: 0,
+                side_bytes: 0,
+            });
+        }
+        let max = self.max_checkpoint_bytes;
+        let dir = self.dir.as_mut().expect("a directory is open");
+        dir.bytes += m.size;
+        if dir.bytes > max {
+            return Err(Error::TooLarge(format!(
+                "the files of {} are over the server's limit of {max} bytes for one checkpoint by `{}`",
+                owner.map_or("the base".to_string(), |seq| format!("entry {seq}")),
+                m.name
+            )));
+        }
+        if !shard {
+            dir.side_bytes += m.size;
+            if m.size > MAX_SIDE_FILE_BYTES || dir.side_bytes > MAX_SIDE_BYTES {
+                return Err(invalid(format!(
+                    "`{}` is {} bytes: a file beside a checkpoint may have at most \
+                     {MAX_SIDE_FILE_BYTES} bytes, and all of a checkpoint's at most {MAX_SIDE_BYTES}",
+                    m.name, m.size
+                )));
+            }
+        }
+        let started = match shard {
+            true => dir.received.checkpoint_start(Some(file)),
+            false => dir.received.file_start(Some(file)),
+        };
+        started.map_err(|e| in_archive(&m.name, e))?;
+        self.reading = Some(Reading::File {
+            name: m.name.clone(),
+            shard,
+        });
+        Ok(())
+    }
+
+    /// A directory's file ended; after its last, the directory is one checkpoint.
+    fn file_end(&mut self, name: &str, shard: bool) -> Result<()> {
+        let Next::File(owner, at) = self.next else {
+            return Err(Error::Internal(
+                "a directory's file outside a directory".into(),
+            ));
+        };
+        let dir = self.dir.as_mut().expect("a directory is open");
+        let ended = match shard {
+            true => dir.received.checkpoint_end(),
+            false => dir.received.file_end(),
+        };
+        ended.map_err(|e| in_archive(name, e))?;
+        if at + 1 < dir.list.count() {
+            self.next = Next::File(owner, at + 1);
+            return Ok(());
+        }
+        let dir = self.dir.take().expect("a directory is open");
+        let folder = match owner {
+            None => format!("{BASE_FOLDER}/"),
+            Some(seq) => file_member(Some(seq), ""),
+        };
+        let (manifest, mut sink) = dir.received.finish().map_err(|e| in_archive(&folder, e))?;
+        let kept = self.keep_checkpoint(manifest, &mut sink);
+        self.sink = Some(sink);
+        if owner.is_none() {
+            self.next = Next::BaseOrEntry;
+        }
+        kept
     }
 
     /// The new codebook's record, before its base and schema.
@@ -514,6 +678,43 @@ impl Importing {
             logical_bytes,
             stored_bytes,
         })
+    }
+}
+
+/// A directory's error as an archive's: a rule of directory uploads broken by `member`.
+fn in_archive(member: &str, e: Error) -> Error {
+    match e {
+        Error::InvalidUpload(m) | Error::TooLarge(m) => invalid(format!("`{member}`: {m}")),
+        other => other,
+    }
+}
+
+/// The listing of `what`'s files in `member` (an archive of layout `version`): shards, each
+/// file once, and more than one file (one shard alone is written as a single checkpoint).
+fn check_list(member: &str, what: &str, version: u32, list: &FileList) -> Result<()> {
+    let bad = |why: String| {
+        Err(invalid(format!(
+            "`{member}` lists the files of {what}: {why}"
+        )))
+    };
+    if version == VERSION_ONE_FILE {
+        return bad(format!(
+            "a version {VERSION_ONE_FILE} archive has no checkpoint directories (they came with version {VERSION})"
+        ));
+    }
+    if list.shards.is_empty() || list.count() < 2 {
+        return bad("a checkpoint directory has a shard and at least one other file; a lone shard is archived as one checkpoint file".into());
+    }
+    if list.count() > MAX_FILES {
+        return bad(format!(
+            "{} files, over the limit of {MAX_FILES}",
+            list.count()
+        ));
+    }
+    let mut names = std::collections::HashSet::new();
+    match list.members().find(|(f, _)| !names.insert(*f)) {
+        Some((f, _)) => bad(format!("`{f}` is listed twice; each file comes once")),
+        None => Ok(()),
     }
 }
 

@@ -75,6 +75,12 @@ impl Received {
         }
     }
 
+    /// Sends every part's chunks into `sink` (an archive's one sink for all its checkpoints).
+    pub(super) fn with_sink(mut self, sink: ChunkSink) -> Received {
+        self.sink = Some(sink);
+        self
+    }
+
     /// Stores the chunks received as deltas of `refs` where that is smaller.
     pub fn against(mut self, refs: Option<Arc<References>>) -> Received {
         self.against = refs;
