@@ -1187,15 +1187,22 @@ paths:
       summary: Download the whole codebook as one archive.
       description: >-
         A POSIX tar of the codebook's newest state, streamed: `codebook.json` (format, version,
-        config, creation time, next seq, whether a base follows, the number of entries, and
-        the schema once a checkpoint fixed it, even if that checkpoint is gone), then
-        `base.safetensors` when there is a base, then for each entry in ascending seq
-        `entries/{seq}/entry.json` (seq, created_at, metadata, pinned),
+        config, creation time, next seq, whether a base follows, the number of entries, the
+        schema once a checkpoint fixed it, even if that checkpoint is gone, and `base_files`
+        when the base is a checkpoint directory), then `base.safetensors` when there is a
+        base, then for each entry in ascending seq `entries/{seq}/entry.json` (seq,
+        created_at, metadata, pinned, and `files` when its checkpoint is a directory),
         `entries/{seq}/fingerprint.f32` (little-endian f32) and
-        `entries/{seq}/checkpoint.safetensors` (byte for byte as uploaded). Every member has
-        mode 0644, owner 0 and time 0, so the same state always gives the same bytes. The
-        state is one snapshot, held whole while it streams; uploads go on meanwhile.
-        Idempotency keys and the merge cache are not in it.
+        `entries/{seq}/checkpoint.safetensors` (byte for byte as uploaded). A checkpoint
+        uploaded as a directory (shards, index, side files) is instead one member per file,
+        byte for byte, named by its file name: `base/{file}` or `entries/{seq}/files/{file}`,
+        the shards first, then the side files, each in upload order, as `base_files` / `files`
+        list them (`{"shards": [...], "side": [...]}`, which says which files are shards).
+        The descriptor says version 2 when the archive holds such a directory and version 1
+        otherwise, which is then byte for byte what servers before directories wrote and
+        read; this server reads both. Every member has mode 0644, owner 0 and time 0, so the
+        same state always gives the same bytes. The state is one snapshot, held whole while it
+        streams; uploads go on meanwhile. Idempotency keys and the merge cache are not in it.
       x-codemerge-role: reader
       responses:
         '200':
@@ -1224,8 +1231,8 @@ paths:
         '409':
           $ref: '#/components/responses/Conflict'
           description: >-
-            `not_archivable`: a checkpoint of the codebook is stored as several files (a
-            checkpoint directory), which archives do not hold yet.
+            `not_archivable`: a file of a checkpoint directory has a name longer than 100
+            bytes (uploads allow 255; a tar member's file name holds 100).
         '500':
           $ref: '#/components/responses/Internal'
         '503':
@@ -1242,9 +1249,13 @@ paths:
         its entries with their seqs, records, fingerprints and byte-identical checkpoints; the
         scores follow from the fingerprints. Members are checked as they arrive and must come in
         the layout's order; the codebook is created in one commit at the end, so an archive
-        that is cut short, corrupted or refused creates nothing. Each checkpoint is held to the
-        upload limit; the archive as a whole is not. Needs the admin role, as creating a
-        codebook does.
+        that is cut short, corrupted or refused creates nothing. A checkpoint directory's files
+        must come exactly as its listing says and are checked as a multipart upload of the
+        directory is (file names, each file once, one index mapping exactly the shards'
+        tensors, side files of at most 64 MiB and 256 MiB in all); a broken rule is
+        `invalid_archive`. Each checkpoint (a directory: all its files) is held to the upload
+        limit; the archive as a whole is not. Needs the admin role, as creating a codebook
+        does.
       x-codemerge-role: admin
       requestBody:
         required: true
@@ -1277,7 +1288,8 @@ paths:
           description: >-
             `invalid_archive` (not a tar, cut short, corrupted, a member out of the layout's
             order or of the wrong size, a seq twice, counts that disagree, a next seq below 1
-            or above 2^62), `invalid_config`,
+            or above 2^62, a checkpoint directory whose files break an upload's rules or its
+            listing), `invalid_config`,
             `invalid_safetensors`, `schema_mismatch`, `non_finite_value`, `invalid_upload`
             (metadata that is not an object).
         '429':
