@@ -400,6 +400,21 @@ async fn the_cli_pushes_pulls_and_merges_checkpoint_directories() {
             "{name}"
         );
     }
+    // export and import: the directories come back through the archive, file for file.
+    let (code, out, err) = codemerge(&s.base, w, &["export", "hf", "-o", "hf.tar"]);
+    assert_eq!(code, 0, "{out}{err}");
+    let (code, out, err) = codemerge(&s.base, w, &["import", "hf.tar", "--name", "hf2"]);
+    assert_eq!(code, 0, "{out}{err}");
+    for i in 0..2 {
+        let seq = (i + 1).to_string();
+        let (code, out, err) = codemerge(&s.base, w, &["pull", "hf2", &seq, "-o", "back/"]);
+        assert_eq!(code, 0, "{out}{err}");
+        for (_, name, bytes) in directory(i) {
+            let got = std::fs::read(w.join("back").join(&name)).unwrap();
+            assert!(got == bytes, "entry {seq}: {name} through the archive");
+        }
+        std::fs::remove_dir_all(w.join("back")).unwrap();
+    }
     // merge into a directory: shards of at most 24 bytes of data, an index, the side files.
     let req = [
         "merge",
