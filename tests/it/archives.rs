@@ -890,9 +890,11 @@ async fn checkpoint_directories_travel_in_archives_file_for_file() {
     assert_eq!(entry(3)["files"]["side"][3], "extra.safetensors");
     assert!(entry(2).get("files").is_none());
 
-    // Imported under a new name: the same files, byte for byte, listed the same.
+    // Imported under a new name (into PostgreSQL + S3): the same files, byte for byte,
+    // listed the same.
     let other_dir = tempfile::tempdir().unwrap();
-    let other = Server::start(other_dir.path());
+    let engine = Engine::pg_s3();
+    let other = engine.start(other_dir.path());
     let (st, body) = put_archive(&c, &other, "moved", archive.clone()).await;
     assert_eq!((st, body["entries"].as_u64()), (201, Some(3)), "{body}");
     for (seq, d) in &dirs {
@@ -1093,4 +1095,35 @@ async fn hostile_checkpoint_directories_in_archives_create_nothing() {
     }
     let (st, body) = put_archive(&c, &s, "x", archive).await;
     assert_eq!(st, 201, "{body}");
+}
+
+#[tokio::test]
+async fn a_file_name_a_tar_member_cannot_hold_is_not_archivable() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path());
+    let c = client();
+    // 100 bytes of file name fit a ustar name field (the folder goes in its prefix); 101 do not.
+    for (name, len, status) in [("fits", 100, 200), ("long", 101, 409)] {
+        create(&c, &s, name, json!({"fingerprint_dim": 3})).await;
+        let mut d = directory(0, false, false);
+        let file = format!("{}.json", "n".repeat(len - 5));
+        d.push((false, file.clone(), b"{}".to_vec()));
+        let form = reqwest::multipart::Form::new().text("fingerprint", "[1, 0, 0]");
+        let (st, body) = upload(&c, &s, name, dir_form(form, &d)).await;
+        assert_eq!(st, 201, "{body}");
+        let url = s.url(&format!("/v1/codebooks/{name}/archive"));
+        let r = c.get(url).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), status, "{len} bytes");
+        if status == 409 {
+            let body: Value = r.json().await.unwrap();
+            assert_eq!(body["error"]["code"], "not_archivable", "{body}");
+            assert!(body["error"]["message"].as_str().unwrap().contains(&file));
+            continue;
+        }
+        let archive = r.bytes().await.unwrap().to_vec();
+        let (st, body) = put_archive(&c, &s, "fits-again", archive).await;
+        assert_eq!(st, 201, "{body}");
+        let path = format!("/v1/codebooks/fits-again/entries/1/files/{file}");
+        assert_eq!(get_bytes(&c, &s, &path).await, b"{}");
+    }
 }
