@@ -474,6 +474,17 @@ def directory_checks(c: Client, tmp: str) -> None:
     check("merged_to_dir: the shards hold the float64 reference", all(np.allclose(got[k], want[k], rtol=0, atol=1e-6) for k in "abc"))
     c.put_base("t-dirs", os.path.join(tmp, "dir0"))
     check("put_base of a directory: its files under base", [f["name"] for f in c.files("t-dirs", "base")] == [f["name"] for f in listed])
+    tar_path = os.path.join(tmp, "t-dirs.tar")
+    c.export_to_file("t-dirs", tar_path)
+    with tarfile.open(tar_path) as t:
+        members = t.getnames()
+    check("an archive holds each directory's files as members", [f"entries/2/files/{f['name']}" for f in listed] == [m for m in members if m.startswith("entries/2/files/")], str(members))
+    c.import_archive("t-dirs-copy", tar_path)
+    back = os.path.join(tmp, "through-archive")
+    c.pull_files("t-dirs-copy", 2, back)
+    same = all(open(os.path.join(back, f["name"]), "rb").read() == open(os.path.join(tmp, "dir1", f["name"]), "rb").read() for f in listed)
+    check("import_archive gives the directory back file for file", same and c.files("t-dirs-copy", "base") == c.files("t-dirs", "base"))
+    c.delete_codebook("t-dirs-copy")
     c.delete_codebook("t-dirs")
 
 
