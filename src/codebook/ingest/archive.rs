@@ -9,9 +9,9 @@
 //! descriptor before them says which are shards and in what order they come, and every rule
 //! of a directory upload holds (file names, duplicates, the index against the shards, the
 //! side-file limits), broken ones answered `invalid_archive`. Nothing is visible until
-//! [`ArchiveImport::finish`]: one
-//! commit creates the codebook with every entry, and an archive refused at any point leaves
-//! only unreferenced chunks, which its pins' drop deletes.
+//! [`ArchiveImport::finish`]: one commit creates the codebook with every entry, and an
+//! archive refused at any point leaves only unreferenced chunks, which its pins' drop
+//! deletes.
 
 use std::sync::Arc;
 
