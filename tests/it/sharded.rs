@@ -325,7 +325,8 @@ async fn bad_checkpoint_directories_are_refused_and_store_nothing() {
         "no chunk outlives a refused upload"
     );
 
-    // Unknown files are 404; a codebook holding a directory cannot be archived yet (409).
+    // Unknown files are 404; a codebook holding a directory archives (tests/it/archives.rs
+    // checks what the archive holds).
     let (st, _) = upload(&c, &s, "hf", form_of(fingerprint(0), &good)).await;
     assert_eq!(st, 201);
     let (st, body) = get_json(&c, &s, "/v1/codebooks/hf/entries/1/files/nope.json").await;
@@ -334,12 +335,12 @@ async fn bad_checkpoint_directories_are_refused_and_store_nothing() {
         (404, Some("file_not_found")),
         "{body}"
     );
-    let (st, body) = get_json(&c, &s, "/v1/codebooks/hf/archive").await;
-    assert_eq!(
-        (st, body["error"]["code"].as_str()),
-        (409, Some("not_archivable")),
-        "{body}"
-    );
+    let r = c
+        .get(s.url("/v1/codebooks/hf/archive"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
 }
 
 fn codemerge(url: &str, dir: &Path, args: &[&str]) -> (i32, String, String) {
@@ -398,6 +399,21 @@ async fn the_cli_pushes_pulls_and_merges_checkpoint_directories() {
             std::fs::read(w.join("entry-2").join(&name)).unwrap() == bytes,
             "{name}"
         );
+    }
+    // export and import: the directories come back through the archive, file for file.
+    let (code, out, err) = codemerge(&s.base, w, &["export", "hf", "-o", "hf.tar"]);
+    assert_eq!(code, 0, "{out}{err}");
+    let (code, out, err) = codemerge(&s.base, w, &["import", "hf.tar", "--name", "hf2"]);
+    assert_eq!(code, 0, "{out}{err}");
+    for i in 0..2 {
+        let seq = (i + 1).to_string();
+        let (code, out, err) = codemerge(&s.base, w, &["pull", "hf2", &seq, "-o", "back/"]);
+        assert_eq!(code, 0, "{out}{err}");
+        for (_, name, bytes) in directory(i) {
+            let got = std::fs::read(w.join("back").join(&name)).unwrap();
+            assert!(got == bytes, "entry {seq}: {name} through the archive");
+        }
+        std::fs::remove_dir_all(w.join("back")).unwrap();
     }
     // merge into a directory: shards of at most 24 bytes of data, an index, the side files.
     let req = [
