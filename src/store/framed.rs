@@ -209,15 +209,7 @@ impl ChunkStore for Framed {
         if self.frame_info(id)?.is_none() {
             return self.inner.read_ranges(id, ranges);
         }
-        let bytes = self.decoded(id, 0)?;
-        let mut out = Vec::with_capacity(ranges.iter().map(|r| r.1).sum());
-        for &(off, len) in ranges {
-            let r = usize::try_from(off)
-                .ok()
-                .and_then(|o| bytes.get(o..o.checked_add(len)?));
-            out.extend_from_slice(r.ok_or(StoreError::CorruptChunk(*id))?);
-        }
-        Ok(out)
+        super::slice_ranges(id, &self.decoded(id, 0)?, ranges)
     }
 
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {

@@ -190,16 +190,7 @@ pub trait ChunkStore: Send + Sync + 'static {
     /// past the end means the chunk is not what was recorded (CorruptChunk). The file engine
     /// reads just those bytes; the default loads the chunk.
     fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
-        let chunk = self.load(id)?;
-        let bytes = chunk.as_ref().as_ref();
-        let mut out = Vec::with_capacity(ranges.iter().map(|r| r.1).sum());
-        for &(off, len) in ranges {
-            let r = usize::try_from(off)
-                .ok()
-                .and_then(|o| bytes.get(o..o.checked_add(len)?));
-            out.extend_from_slice(r.ok_or(StoreError::CorruptChunk(*id))?);
-        }
-        Ok(out)
+        slice_ranges(id, self.load(id)?.as_ref().as_ref(), ranges)
     }
     /// A chunk's length in bytes.
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
@@ -222,6 +213,23 @@ pub trait ChunkStore: Send + Sync + 'static {
     fn available_bytes(&self) -> Result<Option<u64>, StoreError>;
     /// Removes what interrupted writes left behind (temporary files).
     fn clean_temporaries(&self) -> Result<usize, StoreError>;
+}
+
+/// The bytes at `ranges` of chunk `id`'s `bytes`, one after another; a range past the end is a
+/// corrupt chunk.
+fn slice_ranges(
+    id: &ChunkId,
+    bytes: &[u8],
+    ranges: &[(u64, usize)],
+) -> Result<Vec<u8>, StoreError> {
+    let mut out = Vec::with_capacity(ranges.iter().map(|r| r.1).sum());
+    for &(off, len) in ranges {
+        let r = usize::try_from(off)
+            .ok()
+            .and_then(|o| bytes.get(o..o.checked_add(len)?));
+        out.extend_from_slice(r.ok_or(StoreError::CorruptChunk(*id))?);
+    }
+    Ok(out)
 }
 
 /// The engines a server runs on: the index (sled in `index/`), the chunks, and `cache/`
