@@ -376,16 +376,21 @@ impl ChunkSink {
             .filter(|d| !self.chunk_sizes.contains_key(d))
             .copied()
             .collect();
-        for d in &fresh {
-            let bytes = self.svc.chunks().stored_len(d)?;
-            self.svc.lease(d, bytes)?;
-            self.chunk_sizes.insert(*d, bytes);
-        }
-        self.pins.extend(&fresh);
-        for d in &fresh {
-            if !self.svc.chunks().contains(d)? {
-                return Ok(Some(*d));
+        for d in fresh {
+            let bytes = match self.svc.chunks().stored_len(&d) {
+                Ok(bytes) => bytes,
+                Err(StoreError::MissingChunk(_)) => return Ok(Some(d)),
+                Err(e) => return Err(e.into()),
+            };
+            self.svc.lease(&d, bytes)?;
+            self.pins.add(d);
+            if !self.svc.chunks().contains(&d)? {
+                // Not this upload's to hold: were it listed, a chunk of the upload with these
+                // bytes would be taken as written.
+                self.svc.end_leases(&[d]);
+                return Ok(Some(d));
             }
+            self.chunk_sizes.insert(d, bytes);
         }
         Ok(None)
     }
