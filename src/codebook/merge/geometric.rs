@@ -401,32 +401,6 @@ impl MergeJob {
     /// Adds chunk `j` of tensor `t` (every input's, and the base's where the method reads it)
     /// to `gram`, piece by piece.
     fn feed_gram(&self, t: usize, j: usize, gram: &mut Gram) -> Result<()> {
-        let plan = &self.plan[t];
-        let dtype = plan
-            .float
-            .ok_or_else(|| Error::Internal("a Gram pass over a copied tensor".into()))?;
-        let chunks = self.svc.chunks();
-        let mut readers = plan
-            .chunks
-            .iter()
-            .map(|c| ChunkReader::open(chunks, &c[j], Check::None))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let mut base = match (&plan.base, self.method.needs_base()) {
-            (Some(b), true) => Some(ChunkReader::open(chunks, &b[j], Check::None)?),
-            _ => None,
-        };
-        let len = readers[0].len();
-        let piece = piece_bytes(readers.len()).min(len).max(1);
-        for off in (0..len).step_by(piece) {
-            let n = piece.min(len - off);
-            let ins = readers
-                .iter_mut()
-                .map(|r| r.piece(n))
-                .collect::<std::result::Result<Vec<&[u8]>, _>>()?;
-            let b = base.as_mut().map(|r| r.piece(n)).transpose()?;
-            gram.feed(dtype, &ins, b)
-                .map_err(|e| Error::Internal(format!("a pass over tensor `{}`: {e}", plan.name)))?;
-        }
-        Ok(())
+        self.each_geometric_piece(t, j, &mut |dtype, ins, b| gram.feed(dtype, ins, b))
     }
 }
