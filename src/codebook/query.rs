@@ -3,6 +3,7 @@
 //! of `POST .../select` in api/openapi.yaml). Pure maths lives in `math`; this file maps
 //! requests onto it.
 
+use bytes::Bytes;
 use serde::{Deserialize, Serialize};
 
 use super::config::{validate_lambda, CodebookConfig, WeightsKind};
@@ -139,32 +140,48 @@ fn leverage_top(
         .collect())
 }
 
+fn leverage_report(
+    view: &ScoreView,
+    params: &LeverageParams,
+    k: usize,
+    weights: WeightsKind,
+) -> Result<LeverageReport> {
+    let scores = view.scores(params)?;
+    let top_k = leverage_top(view, params, k, weights)?;
+    Ok(LeverageReport {
+        n: view.len(),
+        lambda: params.lambda,
+        normalization: params.normalization,
+        center: params.center,
+        scores: view
+            .seqs()
+            .iter()
+            .zip(scores.iter())
+            .map(|(&seq, &score)| SeqScore { seq, score })
+            .collect(),
+        top_k,
+    })
+}
+
 impl Service {
-    pub fn leverage(
+    /// `GET .../leverage` as its JSON body, rendered once per snapshot (see
+    /// [`ScoreView::rendered`]).
+    pub fn leverage_json(
         &self,
         name: &str,
         o: &LeverageOverrides,
         k: Option<usize>,
-    ) -> Result<LeverageReport> {
+    ) -> Result<Bytes> {
         let snapshot = self.read_resident(&*self.codebook(name)?)?;
         let config = &snapshot.record.config;
         let params = params_with(config, o)?;
         let k = check_k(k.unwrap_or(config.top_k))?;
         let view = snapshot.scores()?;
-        let scores = view.scores(&params)?;
-        let top_k = leverage_top(view, &params, k, config.weights)?;
-        Ok(LeverageReport {
-            n: view.len(),
-            lambda: params.lambda,
-            normalization: params.normalization,
-            center: params.center,
-            scores: view
-                .seqs()
-                .iter()
-                .zip(scores.iter())
-                .map(|(&seq, &score)| SeqScore { seq, score })
-                .collect(),
-            top_k,
+        view.rendered(&params, k, || {
+            let report = leverage_report(view, &params, k, config.weights)?;
+            let body = serde_json::to_vec(&report)
+                .map_err(|e| Error::Internal(format!("rendering the leverage report: {e}")))?;
+            Ok(Bytes::from(body))
         })
     }
 

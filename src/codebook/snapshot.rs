@@ -11,8 +11,11 @@
 //!
 //! Scores are computed once per snapshot and shared by every reader of it: the full score
 //! vector for the codebook's own parameters (an O(n) read of the engine's kept values when its
-//! shift is current, which the writer does at publication), and a small memo of top-k answers
-//! and override scorings.
+//! shift is current, which the writer does at publication), and a small memo of top-k answers,
+//! override scorings and rendered `GET .../leverage` bodies. The body is the memo that matters
+//! for a large codebook: 100,000 scores are about 4 MB of JSON, whose rendering costs far more
+//! than the scores' O(n) read, so it is done once per snapshot and every reader of that
+//! snapshot sends the same bytes.
 //!
 //! Chunks outlive a snapshot only while pinned: a reader pins what it will read, then checks
 //! that the checkpoint is still held by the newest snapshot ([`super::Service::pinned_manifest`]); a stale
@@ -20,6 +23,8 @@
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
+
+use bytes::Bytes;
 
 use super::records::{CodebookRecord, EntryRecord, Schema};
 use super::{Codebook, Error, Result, Service};
@@ -121,11 +126,14 @@ pub(crate) type Top = Vec<(usize, f64)>;
 /// Override scorings and top-k answers kept per snapshot (a few: dashboards ask the same).
 const MEMO_SCORES: usize = 4;
 const MEMO_TOPS: usize = 8;
+const MEMO_BODIES: usize = 2;
 
 #[derive(Default)]
 struct Memo {
     scores: Vec<(LeverageParams, Arc<Vec<f64>>)>,
     tops: Vec<(LeverageParams, usize, Arc<Top>)>,
+    /// Rendered `GET .../leverage` answers, by parameters and k.
+    bodies: Vec<(LeverageParams, usize, Bytes)>,
 }
 
 /// What the writer's engine gives a view: the own scores when it keeps them current, else the
@@ -154,6 +162,8 @@ pub(crate) struct ScoreView {
     own_scores: OnceLock<std::result::Result<Arc<Vec<f64>>, MathError>>,
     memo: Mutex<Memo>,
     rescoring: Arc<Mutex<()>>,
+    /// Held while a body is rendered (see [`ScoreView::rendered`]).
+    rendering: Mutex<()>,
 }
 
 impl ScoreView {
@@ -179,6 +189,7 @@ impl ScoreView {
             own_scores,
             memo: Mutex::default(),
             rescoring: kept.rescoring,
+            rendering: Mutex::default(),
         }
     }
 
@@ -211,8 +222,9 @@ impl ScoreView {
             Some(Ok(s)) => 8 * s.capacity(),
             _ => 0,
         };
+        let bodies: usize = self.memo().bodies.iter().map(|b| b.2.len()).sum();
         (
-            (4 * self.d + ROW_OVERHEAD) * self.z.len() + 8 * self.seqs.capacity() + scores,
+            (4 * self.d + ROW_OVERHEAD) * self.z.len() + 8 * self.seqs.capacity() + scores + bodies,
             self.engine_bytes,
         )
     }
@@ -290,6 +302,35 @@ impl ScoreView {
         Ok(top)
     }
 
+    /// The answer `render` gives for (params, k), rendered once per snapshot: concurrent first
+    /// readers wait for the one rendering it instead of repeating the work.
+    pub fn rendered(
+        &self,
+        params: &LeverageParams,
+        k: usize,
+        render: impl FnOnce() -> Result<Bytes>,
+    ) -> Result<Bytes> {
+        let memoised = || {
+            let memo = self.memo();
+            let hit = memo.bodies.iter().find(|m| m.0 == *params && m.1 == k);
+            hit.map(|m| m.2.clone())
+        };
+        if let Some(b) = memoised() {
+            return Ok(b);
+        }
+        let _one = lock(&self.rendering);
+        if let Some(b) = memoised() {
+            return Ok(b);
+        }
+        let body = render()?;
+        remember(
+            &mut self.memo().bodies,
+            (*params, k, body.clone()),
+            MEMO_BODIES,
+        );
+        Ok(body)
+    }
+
     fn memo(&self) -> MutexGuard<'_, Memo> {
         lock(&self.memo)
     }
@@ -305,4 +346,57 @@ fn remember<T>(memo: &mut Vec<T>, item: T, cap: usize) {
         memo.remove(0);
     }
     memo.push(item);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::leverage::Normalization;
+
+    fn view() -> ScoreView {
+        let own = LeverageParams {
+            lambda: 1e-2,
+            normalization: Normalization::Rows,
+            center: false,
+            top_k: 2,
+        };
+        let kept = Kept {
+            scores: Some(vec![0.5, 0.25]),
+            engine: None,
+            engine_bytes: 0,
+            rescoring: Arc::default(),
+        };
+        let z = Arc::new(vec![
+            Row::from(vec![1.0f32, 0.0]),
+            Row::from(vec![0.0f32, 1.0]),
+        ]);
+        ScoreView::new(2, own, Arc::new(vec![3, 7]), z, kept)
+    }
+
+    #[test]
+    fn a_body_is_rendered_once_per_parameters_and_k_and_counted_in_memory() {
+        let v = view();
+        let own = v.own;
+        let calls = std::cell::Cell::new(0);
+        let render = |tag: &'static str| {
+            calls.set(calls.get() + 1);
+            Ok(Bytes::from(tag))
+        };
+        let before = v.memory_bytes().0;
+        assert_eq!(v.rendered(&own, 5, || render("a")).unwrap(), "a");
+        assert_eq!(v.rendered(&own, 5, || render("b")).unwrap(), "a");
+        assert_eq!(calls.get(), 1);
+        assert_eq!(v.memory_bytes().0, before + 1);
+        // Another k, or other parameters, is another body.
+        assert_eq!(v.rendered(&own, 4, || render("c")).unwrap(), "c");
+        let other = LeverageParams { lambda: 0.5, ..own };
+        assert_eq!(v.rendered(&other, 5, || render("d")).unwrap(), "d");
+        assert_eq!(calls.get(), 3);
+        // The memo keeps the newest MEMO_BODIES: the first is rendered again.
+        assert_eq!(v.rendered(&own, 5, || render("e")).unwrap(), "e");
+        // A failed rendering is not kept.
+        let failed = v.rendered(&own, 9, || Err(Error::Internal("no".into())));
+        assert!(failed.is_err());
+        assert_eq!(v.rendered(&own, 9, || render("f")).unwrap(), "f");
+    }
 }

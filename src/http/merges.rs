@@ -3,7 +3,7 @@
 
 use axum::body::Bytes;
 use axum::extract::State;
-use axum::http::HeaderValue;
+use axum::http::{header, HeaderValue};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Deserializer};
@@ -57,8 +57,8 @@ pub async fn get_leverage(
         normalization: q.normalization,
         center: q.center,
     };
-    let report = call(&app, move |svc| svc.leverage(&name, &o, q.k)).await?;
-    Ok(Json(report).into_response())
+    let body = call(&app, move |svc| svc.leverage_json(&name, &o, q.k)).await?;
+    Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
 }
 
 pub async fn select(

@@ -58,10 +58,15 @@ fn a_dropped_codebook_is_rebuilt_with_the_same_scores_and_memory_stays_in_budget
         }
     }
     let scores = |name: &str| -> Vec<f64> {
-        let r = svc
-            .leverage(name, &LeverageOverrides::default(), None)
+        let body = svc
+            .leverage_json(name, &LeverageOverrides::default(), None)
             .unwrap();
-        r.scores.iter().map(|s| s.score).collect()
+        let r: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        let scores = r["scores"].as_array().unwrap();
+        scores
+            .iter()
+            .map(|s| s["score"].as_f64().unwrap())
+            .collect()
     };
     let first: Vec<Vec<f64>> = names.iter().map(|n| scores(n)).collect();
     assert!(first.iter().all(|s| s.len() == 40));
