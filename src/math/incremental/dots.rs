@@ -1,6 +1,9 @@
 //! The one pass over Z that every update makes: dot products of each f32 fingerprint row with
 //! one or two f64 vectors, accumulated in f64.
 //!
+//! An insert into a full codebook also takes, in its pass, the dots a likely removal will need
+//! ([`dot_rows8`]: eight vectors), so that an insert and its eviction read Z once.
+//!
 //! Sixteen independent accumulators per row keep two FMA ports busy and let the compiler
 //! vectorise; the order of the sums is fixed. The copy for AVX2 with FMA fuses each multiply
 //! and add (one rounding instead of two), so its results can differ from the baseline's in the
@@ -28,6 +31,13 @@ simd::dispatch! {
     pub fn dot_rows2(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]);
     ["avx2", "fma"] => dot_rows2_body::<true>,
     _ => dot_rows2_body::<false>,
+}
+
+simd::dispatch! {
+    /// Eight dot products per row in one pass: `out[i][k] = z_i · vs[k]`.
+    pub fn dot_rows8(z: &[Row], vs: &[&[f64]; 8], out: &mut [[f64; 8]]);
+    ["avx2", "fma"] => dot_rows_k_avx2::<8>,
+    _ => dot_rows_k_body::<8, false>,
 }
 
 const LANES: usize = 16;
@@ -71,6 +81,20 @@ pub fn dot_rows2_par(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f6
         let outs = a.chunks_mut(band).zip(b.chunks_mut(band));
         for (zb, (ab, bb)) in z.chunks(band).zip(outs) {
             s.spawn(move || dot_rows2(zb, u, v, ab, bb));
+        }
+    });
+}
+
+/// [`dot_rows8`] on every core for a large Z.
+pub fn dot_rows8_par(z: &[Row], vs: &[&[f64]; 8], out: &mut [[f64; 8]]) {
+    let n = bands(z.len(), z.len() * vs[0].len());
+    if n == 1 {
+        return dot_rows8(z, vs, out);
+    }
+    let band = z.len().div_ceil(n);
+    std::thread::scope(|s| {
+        for (zb, ob) in z.chunks(band).zip(out.chunks_mut(band)) {
+            s.spawn(move || dot_rows8(zb, vs, ob));
         }
     });
 }
@@ -134,5 +158,75 @@ fn dot_rows2_body<const FMA: bool>(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64
         }
         *oa = acc_a.iter().sum::<f64>() + sa;
         *ob = acc_b.iter().sum::<f64>() + sb;
+    }
+}
+
+/// K dots per row: four accumulators per vector (4 K in all, which for K = 8 fills the sixteen
+/// AVX2 registers with the row's values), each value of the row read once for all K vectors.
+#[inline(always)]
+pub(super) fn dot_rows_k_body<const K: usize, const FMA: bool>(
+    z: &[Row],
+    vs: &[&[f64]; K],
+    out: &mut [[f64; K]],
+) {
+    const H: usize = 4;
+    let d = vs[0].len();
+    assert!(vs.iter().all(|v| v.len() == d) && z.len() == out.len());
+    assert!(z.iter().all(|r| r.len() == d));
+    let whole = d - d % H;
+    for (row, o) in z.iter().zip(out.iter_mut()) {
+        let mut acc = [[0.0f64; H]; K];
+        for j in (0..whole).step_by(H) {
+            let r: &[f32; H] = row[j..j + H].try_into().expect("H values");
+            for (a, v) in acc.iter_mut().zip(vs) {
+                let w: &[f64; H] = v[j..j + H].try_into().expect("H values");
+                for l in 0..H {
+                    a[l] = madd::<FMA>(a[l], r[l] as f64, w[l]);
+                }
+            }
+        }
+        for ((ok, a), v) in o.iter_mut().zip(&acc).zip(vs) {
+            let mut tail = 0.0;
+            for j in whole..d {
+                tail = madd::<FMA>(tail, row[j] as f64, v[j]);
+            }
+            *ok = a.iter().sum::<f64>() + tail;
+        }
+    }
+}
+
+/// [`dot_rows8`] with AVX2 and FMA, written out: LLVM spills the generic body's 4 K
+/// accumulators of one lane instead of keeping K registers of four. Four values of a row
+/// are widened once and multiplied into one accumulator per vector; the tail and the final
+/// sums are those of [`dot_rows_k_body`]'s FMA copy, lane for lane.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2", enable = "fma")]
+fn dot_rows_k_avx2<const K: usize>(z: &[Row], vs: &[&[f64]; K], out: &mut [[f64; K]]) {
+    use std::arch::x86_64::*;
+    const H: usize = 4;
+    let d = vs[0].len();
+    assert!(vs.iter().all(|v| v.len() == d) && z.len() == out.len());
+    assert!(z.iter().all(|r| r.len() == d));
+    let whole = d - d % H;
+    for (row, o) in z.iter().zip(out.iter_mut()) {
+        let mut acc = [_mm256_setzero_pd(); K];
+        for j in (0..whole).step_by(H) {
+            // SAFETY: j + H <= whole <= d = row.len() = v.len(): four in-bounds values each.
+            let r = _mm256_cvtps_pd(unsafe { _mm_loadu_ps(row.as_ptr().add(j)) });
+            for (a, v) in acc.iter_mut().zip(vs) {
+                let w = unsafe { _mm256_loadu_pd(v.as_ptr().add(j)) };
+                *a = _mm256_fmadd_pd(r, w, *a);
+            }
+        }
+        for ((ok, a), v) in o.iter_mut().zip(&acc).zip(vs) {
+            let mut lanes = [0.0f64; H];
+            // SAFETY: `lanes` holds four f64, one unaligned 256-bit store.
+            unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), *a) };
+            let mut tail = 0.0;
+            for j in whole..d {
+                tail = madd::<true>(tail, row[j] as f64, v[j]);
+            }
+            *ok = lanes.iter().sum::<f64>() + tail;
+        }
     }
 }

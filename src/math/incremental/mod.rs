@@ -11,7 +11,7 @@ mod dots;
 #[cfg(test)]
 mod tests;
 
-pub use dots::{dot_rows, dot_rows2, dot_rows2_par, dot_rows_par};
+pub use dots::{dot_rows, dot_rows2, dot_rows2_par, dot_rows8, dot_rows8_par, dot_rows_par};
 
 use std::sync::Arc;
 

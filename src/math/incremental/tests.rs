@@ -65,6 +65,45 @@ fn dot_rows_matches_a_plain_f64_sum_on_both_cpu_paths() {
 }
 
 #[test]
+fn dot_rows8_matches_a_plain_f64_sum_on_both_cpu_paths_and_every_core() {
+    let mut r = Rng::new(5);
+    for (d, n) in [(1, 3), (7, 5), (64, 4), (1027, 9)] {
+        let z: Vec<f32> = (0..n * d).map(|_| r.normal() as f32).collect();
+        let vs: Vec<Vec<f64>> = (0..8)
+            .map(|_| (0..d).map(|_| r.normal()).collect())
+            .collect();
+        let refs: [&[f64]; 8] = std::array::from_fn(|k| vs[k].as_slice());
+        let rows = rows_of(&z, d);
+        let (mut fast, mut base) = (vec![[0.0; 8]; n], vec![[0.0; 8]; n]);
+        dot_rows8(&rows, &refs, &mut fast);
+        super::dots::dot_rows_k_body::<8, false>(&rows, &refs, &mut base);
+        for i in 0..n {
+            for k in 0..8 {
+                let terms = (0..d).map(|j| z[i * d + j] as f64 * vs[k][j]);
+                let want: f64 = terms.clone().sum();
+                let scale: f64 = terms.map(f64::abs).sum();
+                for got in [fast[i][k], base[i][k]] {
+                    assert!((got - want).abs() <= 1e-14 * scale, "d={d} i={i} k={k}");
+                }
+            }
+        }
+    }
+    let d = 1024;
+    let n = super::dots::PARALLEL_VALUES / d * 3 + 7;
+    let z: Vec<f32> = (0..n * d).map(|_| r.normal() as f32).collect();
+    let rows = rows_of(&z, d);
+    let vs: Vec<Vec<f64>> = (0..8)
+        .map(|_| (0..d).map(|_| r.normal()).collect())
+        .collect();
+    let refs: [&[f64]; 8] = std::array::from_fn(|k| vs[k].as_slice());
+    let (mut one, mut par) = (vec![[0.0; 8]; n], vec![[1.0; 8]; n]);
+    dot_rows8(&rows, &refs, &mut one);
+    dot_rows8_par(&rows, &refs, &mut par);
+    let bits = |x: &[[f64; 8]]| x.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&one), bits(&par));
+}
+
+#[test]
 fn best_k_orders_like_top_leverage_and_bottom_reverses_it() {
     let key = [1.0, 3.0, 3.0, 0.5, 2.0, 3.0];
     let all: Vec<usize> = (0..key.len()).collect();
