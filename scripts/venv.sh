@@ -22,24 +22,41 @@ print(h.hexdigest())' "$@"
 venv_ensure() {
   local dir="$1" key="$2"
   shift 2
+  cache_ensure "$dir" "$key" venv_runs venv_build "$@"
+}
+
+venv_runs() { "$1/bin/python" -c ''; }
+
+venv_build() { # DIR PIP_ARGS...
+  local dir="$1"
+  shift
+  echo "venv: building $dir (pip install $*)" >&2
+  if ! python3 -m venv "$dir" >&2; then
+    echo "venv: python3 -m venv failed; on Debian/Ubuntu: apt-get install python3-venv" >&2
+    return 1
+  fi
+  "$dir/bin/python" -m pip install --quiet --disable-pip-version-check "$@" >&2
+}
+
+# cache_ensure DIR KEY CHECK BUILD ARGS...: runs `BUILD DIR ARGS...` into an empty DIR unless
+# DIR was built for KEY and `CHECK DIR` succeeds; the flock and the key written last are what
+# venv_ensure's description says.
+cache_ensure() {
+  local dir="$1" key="$2" check="$3" build="$4"
+  shift 4
   mkdir -p "$(dirname "$dir")" || return 1
   (
     if command -v flock >/dev/null; then
       exec 9>"$dir.lock"
       flock 9
     fi
-    # The key is written last, so a venv whose pip install did not finish is never reused.
-    if [ "$(cat "$dir/.codemerge-key" 2>/dev/null)" = "$key" ] && "$dir/bin/python" -c '' 2>/dev/null; then
+    # The key is written last, so a build that did not finish is never reused.
+    if [ "$(cat "$dir/.codemerge-key" 2>/dev/null)" = "$key" ] && "$check" "$dir" 2>/dev/null; then
       exit 0
     fi
     # Every step checks its own status: this may run where `set -e` is off (in a `$(...)`).
-    echo "venv: building $dir (pip install $*)" >&2
     rm -rf "$dir" || exit 1
-    if ! python3 -m venv "$dir" >&2; then
-      echo "venv: python3 -m venv failed; on Debian/Ubuntu: apt-get install python3-venv" >&2
-      exit 1
-    fi
-    "$dir/bin/python" -m pip install --quiet --disable-pip-version-check "$@" >&2 || exit 1
+    "$build" "$dir" "$@" || exit 1
     printf '%s\n' "$key" >"$dir/.codemerge-key" || exit 1
   )
 }
@@ -71,6 +88,28 @@ venv_torch() {
   key="$(venv_hash tests/requirements.txt clients/python/requirements-torch.txt clients/python/pyproject.toml demo/requirements.txt)" || return 1
   venv_ensure "$dir" "$key $PWD" -r tests/requirements.txt -r clients/python/requirements-torch.txt -r demo/requirements.txt -e clients/python || return 1
   echo "$dir"
+}
+
+# transformers 4.x for clients/python/tests/test_transformers4.py: the three packages pinned in
+# clients/python/requirements-transformers4.txt, `pip install --no-deps --target`ed into a folder
+# beside the torch venv (transformers-4/, 16 MB of wheels, 135 MB installed, about 15 s), which
+# the torch venv's python puts in front of its own 5.x with PYTHONPATH; everything else they
+# import is the venv's. TORCH_VENV is venv_torch's path; prints the folder's.
+venv_transformers4() {
+  local torch_venv="$1"
+  local dir="${CARGO_TARGET_DIR:-target}/transformers-4"
+  case "$dir" in /*) ;; *) dir="$PWD/$dir" ;; esac
+  local key
+  key="$(venv_hash clients/python/requirements-transformers4.txt "$torch_venv/.codemerge-key")" || return 1
+  cache_ensure "$dir" "$key" true pip_target_build "$torch_venv/bin/python" -r clients/python/requirements-transformers4.txt || return 1
+  echo "$dir"
+}
+
+pip_target_build() { # DIR PYTHON PIP_ARGS...
+  local dir="$1" python="$2"
+  shift 2
+  echo "venv: installing into $dir (pip install --no-deps --target $dir $*)" >&2
+  "$python" -m pip install --quiet --disable-pip-version-check --no-deps --target "$dir" "$@" >&2
 }
 
 if [ "${BASH_SOURCE[0]}" = "$0" ]; then

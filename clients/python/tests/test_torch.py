@@ -8,7 +8,9 @@ venv it builds for them):
 A small CNN (conv, batch norm with its int64 counter, linear) and a tiny GPT-2 built from a
 `transformers.GPT2Config` (random init, no download, BF16, tied embeddings) are pushed as
 modules, state_dicts and `save_pretrained` files, merged, loaded back with `merged_into(...,
-strict=True)` and run. Merged values are checked against a float64 numpy reference computed
+strict=True)` and run; `save_pretrained` directories with small shards of it and of a tiny
+Llama are pushed with the CLI, merged into sharded directories and loaded by `from_pretrained`
+(test_transformers4.py runs those through transformers 4.x). Merged values are checked against a float64 numpy reference computed
 here from the pushed tensors and rounded once to the tensor's dtype from the definition of
 round-to-nearest-even (not with torch's conversion). The last line is `N passed, M failed`.
 """
@@ -117,6 +119,20 @@ def tiny_gpt2(seed: int):
     )
     torch.manual_seed(seed)
     return transformers.GPT2LMHeadModel(cfg).to(torch.bfloat16).eval()
+
+
+def tiny_llama(seed: int):
+    """A two-layer Llama (grouped-query attention, RMSNorm, SwiGLU, rotary positions) in BF16
+    with tied embeddings, random init, no download."""
+    import transformers
+
+    cfg = transformers.LlamaConfig(
+        vocab_size=96, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+        num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=32,
+        tie_word_embeddings=True, bos_token_id=0, eos_token_id=0,
+    )
+    torch.manual_seed(seed)
+    return transformers.LlamaForCausalLM(cfg).to(torch.bfloat16).eval()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -283,47 +299,57 @@ def same_files(a: str, b: str, names) -> bool:
     return all(read(a, n) == read(b, n) for n in names)
 
 
-def sharded_checks(c: Client, tmp: str, binary: str) -> None:
-    """save_pretrained directories with small shards (a BF16 GPT-2 with tied embeddings) go up
-    with the CLI as one entry each, come back file for file, and a merge written as a sharded
-    directory loads with from_pretrained and runs with the reference weights."""
+def sharded_checks(c: Client, tmp: str, binary: str, build=None) -> None:
+    """save_pretrained directories with small shards (a BF16 model with tied embeddings, by
+    default the tiny GPT-2) go up with the CLI as one entry each, come back file for file, and a
+    merge written as a sharded directory, by the CLI and by the client, loads with
+    from_pretrained and runs with the reference weights."""
     import transformers
 
-    models = [tiny_gpt2(s) for s in (21, 22, 23)]
+    build = build or tiny_gpt2
+    models = [build(s) for s in (21, 22, 23)]
+    kind = type(models[0]).__name__
     sds = [{k: v.clone() for k, v in m.state_dict().items()} for m in models]
+    book = f"t-hf-{kind.lower()}"
     dirs = []
     for i, m in enumerate(models):
-        d = os.path.join(tmp, f"hf-{i}")
+        d = os.path.join(tmp, f"{book}-{i}")
         m.save_pretrained(d, max_shard_size="20KB")
         dirs.append(d)
     files = sorted(os.listdir(dirs[0]))
     shards = [f for f in files if f.endswith(".safetensors")]
-    check("save_pretrained wrote several shards and an index", len(shards) > 1 and "model.safetensors.index.json" in files, str(files))
-    c.create_codebook("t-hf", fingerprint_dim=4)
+    check(f"save_pretrained wrote several shards and an index ({kind}, transformers {transformers.__version__})", len(shards) > 1 and "model.safetensors.index.json" in files, str(files))
+    c.create_codebook(book, fingerprint_dim=4)
     for i, d in enumerate(dirs):
         fp = ",".join("1" if j == i else "0" for j in range(4))
-        codemerge_cli(binary, c.url, "push", "t-hf", d, "--fingerprint", fp)
-    pulled = os.path.join(tmp, "pulled")
-    codemerge_cli(binary, c.url, "pull", "t-hf", "2", "-o", pulled + "/")
-    check("pull gives back every file of the directory byte for byte", sorted(os.listdir(pulled)) == files and same_files(pulled, dirs[1], files), str(sorted(os.listdir(pulled))))
+        codemerge_cli(binary, c.url, "push", book, d, "--fingerprint", fp)
+    pulled = os.path.join(tmp, f"{book}-pulled")
+    codemerge_cli(binary, c.url, "pull", book, "2", "-o", pulled + "/")
+    check(f"pull gives back every file of the {kind} directory byte for byte", sorted(os.listdir(pulled)) == files and same_files(pulled, dirs[1], files), str(sorted(os.listdir(pulled))))
 
     w = [0.5, 0.3, 0.2]
-    merged = os.path.join(tmp, "merged")
-    codemerge_cli(binary, c.url, "merge", "t-hf", "--strategy", "explicit", "--seqs", "1,2,3", "--weights", "0.5,0.3,0.2", "--method", "linear", "-o", merged, "--shard-size", "20KB")
-    out_files = sorted(os.listdir(merged))
-    check("the merged directory: shards, an index, the first entry's config", "model.safetensors.index.json" in out_files and sum(f.endswith(".safetensors") for f in out_files) > 1 and "config.json" in out_files, str(out_files))
-    check("its config is the first entry's, byte for byte", same_files(merged, dirs[0], ["config.json"]))
-    loaded = transformers.GPT2LMHeadModel.from_pretrained(merged, torch_dtype=torch.bfloat16).eval()
-    got = loaded.state_dict()
-    bad = [k for k in sds[0] if not same_bits(got[k], linear_ref(sds, w, k))]
-    check("from_pretrained of the merged shards: every tensor = the float64 reference rounded to BF16", not bad, str(bad[:5]))
-    check("from_pretrained ties lm_head to the embeddings again", loaded.lm_head.weight.data_ptr() == loaded.transformer.wte.weight.data_ptr())
-    ref_model = tiny_gpt2(98)
+    by_cli = os.path.join(tmp, f"{book}-merged")
+    codemerge_cli(binary, c.url, "merge", book, "--strategy", "explicit", "--seqs", "1,2,3", "--weights", "0.5,0.3,0.2", "--method", "linear", "-o", by_cli, "--shard-size", "20KB")
+    by_client = os.path.join(tmp, f"{book}-merged-client")
+    c.merged_to_dir(book, by_client, shard_size="20KB", strategy="explicit", seqs=[1, 2, 3], weights=w, method="linear")
+    ref_model = build(98)
     ref_model.load_state_dict({k: linear_ref(sds, w, k) for k in sds[0]})
     ids = torch.tensor([[1, 5, 9, 2, 7]])
     with torch.no_grad():
-        check("the loaded merge runs with the reference's logits", torch.equal(loaded(ids).logits, ref_model(ids).logits))
-    c.delete_codebook("t-hf")
+        logits_ref = ref_model(ids).logits
+    for merged, by in ((by_cli, "codemerge merge -o DIR"), (by_client, "client.merged_to_dir")):
+        out_files = sorted(os.listdir(merged))
+        check(f"{by} ({kind}): shards, an index, the first entry's config", "model.safetensors.index.json" in out_files and sum(f.endswith(".safetensors") for f in out_files) > 1 and "config.json" in out_files, str(out_files))
+        check(f"{by} ({kind}): its config is the first entry's, byte for byte", same_files(merged, dirs[0], ["config.json"]))
+        loaded = type(models[0]).from_pretrained(merged, dtype=torch.bfloat16).eval()
+        got = loaded.state_dict()
+        bad = [k for k in sds[0] if not same_bits(got[k], linear_ref(sds, w, k))]
+        check(f"from_pretrained of {by} ({kind}): every tensor = the float64 reference rounded to BF16", not bad and set(got) == set(sds[0]), str(bad[:5]))
+        check(f"from_pretrained of {by} ({kind}) ties the output embeddings to the input's again", loaded.get_output_embeddings().weight.data_ptr() == loaded.get_input_embeddings().weight.data_ptr())
+        with torch.no_grad():
+            logits = loaded(ids).logits
+        check(f"the loaded merge ({by}, {kind}) runs with the reference's logits", logits.shape == (1, 5, 96) and bool(torch.isfinite(logits).all()) and torch.equal(logits, logits_ref))
+    c.delete_codebook(book)
 
 
 def run(url: str, binary: str) -> None:
@@ -339,6 +365,7 @@ def run(url: str, binary: str) -> None:
     shared_view_checks(c)
     print("== save_pretrained directories with shards, through the CLI")
     sharded_checks(c, tmp, binary)
+    sharded_checks(c, tmp, binary, tiny_llama)
 
 
 def main() -> int:
