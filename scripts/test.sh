@@ -18,8 +18,8 @@
 #   4. the Python end-to-end test (tests/e2e/e2e_test.py: checkpoints written and read with the
 #      `safetensors` package, merges checked against numpy) and the client's tests
 #      (clients/python/tests/test_client.py), with the venv's python against the debug binary,
-#      and the client's torch tests (clients/python/tests/test_torch.py: a small CNN and a tiny
-#      BF16 GPT-2 pushed, merged and loaded back) with torch-venv's, the same python with
+#      and the client's torch tests (clients/python/tests/test_torch.py: a small CNN, a
+#      ResNet-18 and tiny BF16 GPT-2 and Llama pushed, merged and loaded back) with torch-venv's, the same python with
 #      transformers 4.57 in front (clients/python/tests/test_transformers4.py: merged shards
 #      through 4.x's from_pretrained, about 13 s), and the CNN TTA demo's
 #      quick run (demo/tta_cnn.py --quick: one seed, a short stream, every teacher through the

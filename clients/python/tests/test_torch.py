@@ -5,7 +5,8 @@ venv it builds for them):
 
     python3 clients/python/tests/test_torch.py [PATH_TO_CODEMERGE_BINARY]
 
-A small CNN (conv, batch norm with its int64 counter, linear) and a tiny GPT-2 built from a
+A small CNN (conv, batch norm with its int64 counter, linear), torchvision's ResNet-18 (random
+init) and a tiny GPT-2 built from a
 `transformers.GPT2Config` (random init, no download, BF16, tied embeddings) are pushed as
 modules, state_dicts and `save_pretrained` files, merged, loaded back with `merged_into(...,
 strict=True)` and run; `save_pretrained` directories with small shards of it and of a tiny
@@ -198,6 +199,64 @@ def cnn_checks(c: Client) -> None:
     c.delete_codebook("t-cnn")
 
 
+def trained_resnet18(seed: int):
+    """torchvision's ResNet-18 (random init, no download) whose batch-norm statistics moved in
+    1 + seed % 3 training-mode passes, so running means, variances and counters differ between
+    seeds."""
+    import torchvision
+
+    torch.manual_seed(seed)
+    m = torchvision.models.resnet18(weights=None)
+    m.train()
+    with torch.no_grad():
+        for _ in range(1 + seed % 3):
+            m(torch.randn(2, 3, 32, 32))
+    return m.eval()
+
+
+def resnet_checks(c: Client, tmp: str) -> None:
+    """torchvision's ResNet-18 (F32 weights, running stats, int64 num_batches_tracked): pushed
+    as a safetensors file, a state_dict and a module, pulled byte for byte, merged, loaded with
+    load_state_dict(strict=True) and run, against the float64 reference of the merge."""
+    from safetensors.torch import save_file
+
+    models = [trained_resnet18(s) for s in (31, 32, 33)]
+    sds = [{k: v.clone() for k, v in m.state_dict().items()} for m in models]
+    counters = [k for k, v in sds[0].items() if v.dtype == torch.int64]
+    check("ResNet-18 has its 20 int64 num_batches_tracked buffers", len(counters) == 20 and all(k.endswith("num_batches_tracked") for k in counters), str(counters[:3]))
+    c.create_codebook("t-resnet", fingerprint_dim=3)
+    path = os.path.join(tmp, "resnet-1.safetensors")
+    save_file(sds[0], path, metadata={"format": "pt"})
+    c.push("t-resnet", path, fingerprint=[1.0, 0, 0])
+    c.push("t-resnet", models[1].state_dict(), fingerprint=[0, 1.0, 0])
+    c.push("t-resnet", models[2], fingerprint=[0, 0, 1.0])
+    with open(path, "rb") as f:
+        check("the pushed ResNet-18 file comes back byte for byte", bytes(c.checkpoint_bytes("t-resnet", 1)) == f.read())
+    for seq in (2, 3):
+        back = c.checkpoint_state_dict("t-resnet", seq)
+        check(f"ResNet-18 entry {seq} comes back bit for bit", set(back) == set(sds[0]) and all(same_bits(back[k], sds[seq - 1][k]) for k in sds[0]))
+
+    w = [0.5, 0.3, 0.2]
+    fresh = trained_resnet18(99)
+    res = c.merged_into("t-resnet", fresh, strategy="explicit", seqs=[1, 2, 3], weights=w, method="linear")
+    check("merged_into(strict=True) of a ResNet-18: no missing or unexpected keys", not res.missing_keys and not res.unexpected_keys, str(res))
+    loaded = fresh.state_dict()
+    bad = [k for k in sds[0] if not same_bits(loaded[k], linear_ref(sds, w, k))]
+    check("every ResNet-18 tensor = the float64 reference rounded once to F32; counters copied from the first", not bad, str(bad[:5]))
+    check(
+        "the counters are the first input's (they differ between the inputs)",
+        all(int(loaded[k]) == int(sds[0][k]) for k in counters) and len({int(sd[counters[0]]) for sd in sds}) == 3,
+        str([int(sd[counters[0]]) for sd in sds]),
+    )
+    ref = trained_resnet18(98)
+    ref.load_state_dict({k: linear_ref(sds, w, k) for k in sds[0]}, strict=True)
+    x = torch.randn(2, 3, 32, 32)
+    with torch.no_grad():
+        y, y_ref = fresh(x), ref(x)
+    check("the merged ResNet-18 runs with the reference's logits", y.shape == (2, 1000) and bool(torch.isfinite(y).all()) and torch.equal(y, y_ref))
+    c.delete_codebook("t-resnet")
+
+
 def gpt2_checks(c: Client, tmp: str) -> None:
     """A BF16 GPT-2 with tied embeddings: pushes of modules, state_dicts and save_pretrained
     files share one schema; merges come back tied, strict, equal to the reference, and run."""
@@ -359,6 +418,8 @@ def run(url: str, binary: str) -> None:
     dtype_checks(c)
     print("== a small CNN")
     cnn_checks(c)
+    print("== torchvision's ResNet-18")
+    resnet_checks(c, tmp)
     print("== a tiny GPT-2 in BF16 with tied embeddings")
     gpt2_checks(c, tmp)
     print("== tensors sharing memory")
