@@ -1252,8 +1252,9 @@ paths:
         '409':
           $ref: '#/components/responses/Conflict'
           description: >-
-            `not_archivable`: a file of a checkpoint directory has a name longer than 100
-            bytes (uploads allow 255; a tar member's file name holds 100).
+            `not_archivable`: a member name would be over 1024 bytes (uploads keep file
+            names to 255, so no stored codebook has one; names over 100 bytes go in pax
+            extended headers).
         '500':
           $ref: '#/components/responses/Internal'
         '503':

@@ -4,18 +4,20 @@
 //! their own; it survives `kill -9`, and exporting it again gives the same bytes. Cut,
 //! corrupted and hostile archives are 4xx, create nothing and leave no chunk behind.
 //!
-//! The tar files are read and written here by code of this file's own (ustar, octal sizes),
-//! not the server's.
+//! The tar files are read and written here by code of this file's own (ustar, octal sizes,
+//! pax `path` records for names ustar cannot hold), not the server's.
 
 use serde_json::{json, Value};
 
 use crate::common::leverage::rows_leverage;
 use crate::common::*;
 
-/// Members of a ustar archive, in order (name, bytes); panics on anything else.
+/// Members of a ustar archive, in order (name, bytes), a pax extended header's `path` record
+/// naming the member after it; panics on anything else.
 fn members(tar: &[u8]) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
     let mut at = 0;
+    let mut path = None;
     while tar[at..at + 512].iter().any(|&b| b != 0) {
         let h = &tar[at..at + 512];
         let field = |r: std::ops::Range<usize>| {
@@ -30,7 +32,18 @@ fn members(tar: &[u8]) -> Vec<(String, Vec<u8>)> {
         let size_text = std::str::from_utf8(&h[124..135]).unwrap();
         let size = usize::from_str_radix(size_text, 8).unwrap();
         assert_eq!(&h[257..263], b"ustar\0");
-        out.push((name, tar[at + 512..at + 512 + size].to_vec()));
+        let data = tar[at + 512..at + 512 + size].to_vec();
+        match h[156] {
+            b'x' => {
+                let text = String::from_utf8(data).unwrap();
+                let (len, record) = text.split_once(' ').unwrap();
+                assert_eq!(len.parse::<usize>().unwrap(), text.len(), "one record");
+                let p = record.strip_prefix("path=").unwrap().strip_suffix('\n');
+                path = Some(p.unwrap().to_string());
+            }
+            b'0' => out.push((path.take().unwrap_or(name), data)),
+            t => panic!("member type {t}"),
+        }
         at += 512 + size.div_ceil(512) * 512;
     }
     assert!(tar[at..].iter().all(|&b| b == 0) && tar.len() - at >= 1024);
@@ -59,10 +72,41 @@ fn header(name: &str, size: usize, kind: u8) -> Vec<u8> {
     h
 }
 
-/// A tar of `members`, each a regular file whose header tells its true size.
+/// A pax `path` record for `name`: its length in decimal counts the record's own bytes.
+fn path_record(name: &str) -> Vec<u8> {
+    let rest = " path=\n".len() + name.len();
+    let digits = (1..).find(|&d| (rest + d).to_string().len() == d).unwrap();
+    format!("{} path={name}\n", rest + digits).into_bytes()
+}
+
+/// A pax extended header member whose records are `records`.
+fn extended(records: &[u8]) -> Vec<u8> {
+    let mut out = header("PaxHeaders/x", records.len(), b'x');
+    out.extend_from_slice(records);
+    out.resize(out.len().next_multiple_of(512), 0);
+    out
+}
+
+/// Whether ustar's fields hold `name`: 100 bytes, or a folder of up to 155 and 100 after it.
+fn fits_ustar(name: &str) -> bool {
+    name.len() <= 100
+        || name
+            .rsplit_once('/')
+            .is_some_and(|(folder, file)| folder.len() <= 155 && file.len() <= 100)
+}
+
+/// A tar of `members`, each a regular file whose header tells its true size, led by a pax
+/// `path` record when ustar cannot hold its name.
 fn tar(members: &[(String, Vec<u8>)]) -> Vec<u8> {
     let mut out = Vec::new();
     for (name, data) in members {
+        if !fits_ustar(name) {
+            out.extend(extended(&path_record(name)));
+            out.extend(header(&name[..100], data.len(), b'0'));
+            out.extend_from_slice(data);
+            out.resize(out.len().next_multiple_of(512), 0);
+            continue;
+        }
         out.extend(header(name, data.len(), b'0'));
         out.extend_from_slice(data);
         out.resize(out.len().next_multiple_of(512), 0);
@@ -1097,33 +1141,147 @@ async fn hostile_checkpoint_directories_in_archives_create_nothing() {
     assert_eq!(st, 201, "{body}");
 }
 
+/// A codebook `name` whose entry 1 is a checkpoint directory with a side file of a
+/// `len`-byte name (holding `{}`); returns that file's name.
+async fn with_file_name_of(c: &reqwest::Client, s: &Server, name: &str, len: usize) -> String {
+    create(c, s, name, json!({"fingerprint_dim": 3})).await;
+    let mut d = directory(0, false, false);
+    let file = format!("{}.json", "n".repeat(len - 5));
+    d.push((false, file.clone(), b"{}".to_vec()));
+    let form = reqwest::multipart::Form::new().text("fingerprint", "[1, 0, 0]");
+    let (st, body) = upload(c, s, name, dir_form(form, &d)).await;
+    assert_eq!(st, 201, "{body}");
+    file
+}
+
 #[tokio::test]
-async fn a_file_name_a_tar_member_cannot_hold_is_not_archivable() {
+async fn file_names_of_100_101_and_255_bytes_travel_in_archives() {
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path());
     let c = client();
-    // 100 bytes of file name fit a ustar name field (the folder goes in its prefix); 101 do not.
-    for (name, len, status) in [("fits", 100, 200), ("long", 101, 409)] {
-        create(&c, &s, name, json!({"fingerprint_dim": 3})).await;
-        let mut d = directory(0, false, false);
-        let file = format!("{}.json", "n".repeat(len - 5));
-        d.push((false, file.clone(), b"{}".to_vec()));
-        let form = reqwest::multipart::Form::new().text("fingerprint", "[1, 0, 0]");
-        let (st, body) = upload(&c, &s, name, dir_form(form, &d)).await;
-        assert_eq!(st, 201, "{body}");
-        let url = s.url(&format!("/v1/codebooks/{name}/archive"));
-        let r = c.get(url).send().await.unwrap();
-        assert_eq!(r.status().as_u16(), status, "{len} bytes");
-        if status == 409 {
-            let body: Value = r.json().await.unwrap();
-            assert_eq!(body["error"]["code"], "not_archivable", "{body}");
-            assert!(body["error"]["message"].as_str().unwrap().contains(&file));
-            continue;
+    // 100 bytes of file name fit a ustar name field (the folder goes in its prefix); 101 and
+    // up to the 255 that uploads allow come in a pax `path` record.
+    for len in [100, 101, 255] {
+        let name = format!("n{len}");
+        let file = with_file_name_of(&c, &s, &name, len).await;
+        let archive = get_archive(&c, &s, &name).await;
+        let m = members(&archive);
+        let member = format!("entries/1/files/{file}");
+        assert!(m.iter().any(|(n, d)| *n == member && d == b"{}"), "{len}");
+        let extended = (0..archive.len()).step_by(512).any(|at| {
+            let h = &archive[at..at + 512];
+            h[156] == b'x' && &h[257..262] == b"ustar"
+        });
+        assert_eq!(
+            extended,
+            len > 100,
+            "an extended header iff the name needs one"
+        );
+        if len == 100 {
+            // No long name: this file's ustar writer, which knows the format and not the
+            // server, gives the same bytes, as for every archive before pax.
+            assert_eq!(tar(&m), archive);
         }
-        let archive = r.bytes().await.unwrap().to_vec();
-        let (st, body) = put_archive(&c, &s, "fits-again", archive).await;
+        let copy = format!("{name}-again");
+        let (st, body) = put_archive(&c, &s, &copy, archive.clone()).await;
         assert_eq!(st, 201, "{body}");
-        let path = format!("/v1/codebooks/fits-again/entries/1/files/{file}");
+        let path = format!("/v1/codebooks/{copy}/entries/1/files/{file}");
         assert_eq!(get_bytes(&c, &s, &path).await, b"{}");
+        assert_eq!(
+            get_archive(&c, &s, &copy).await,
+            archive,
+            "{len}: exported again"
+        );
+    }
+}
+
+#[tokio::test]
+async fn hostile_pax_headers_are_refused_and_create_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let origin = Server::start(dir.path());
+    let c = client();
+    let file = with_file_name_of(&c, &origin, "long", 255).await;
+    let m = members(&get_archive(&c, &origin, "long").await);
+    let at = m.iter().position(|(n, _)| n.ends_with(&file)).unwrap();
+    // The archive with member `at` led by an extended header holding `records`.
+    let with_records = |records: &[u8]| {
+        let mut out = tar(&m[..at]);
+        out.truncate(out.len() - 1024);
+        out.extend(extended(records));
+        let (_, data) = &m[at];
+        out.extend(header("stand-in.json", data.len(), b'0'));
+        out.extend_from_slice(data);
+        out.resize(out.len().next_multiple_of(512), 0);
+        let mut rest = tar(&m[at + 1..]);
+        out.append(&mut rest);
+        out
+    };
+    let real = format!("entries/1/files/{file}");
+    let mut longer = path_record(&real);
+    longer.splice(0..3, b"999".iter().copied());
+    let mut shorter = path_record(&real);
+    shorter.splice(0..3, b"100".iter().copied());
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        (
+            "its own records, as exported",
+            with_records(&path_record(&real)),
+        ),
+        (
+            "a length that is not a number",
+            with_records(format!("2x7 path={real}\n").as_bytes()),
+        ),
+        ("a record longer than the header", with_records(&longer)),
+        (
+            "a record length short of its newline",
+            with_records(&shorter),
+        ),
+        (
+            "a path with `..`",
+            with_records(&path_record("entries/1/files/../../../etc/passwd")),
+        ),
+        (
+            "a path with `..` to the listed name",
+            with_records(&path_record(&format!("entries/2/../1/files/{file}"))),
+        ),
+        (
+            "an absolute path",
+            with_records(&path_record(&format!("/{real}"))),
+        ),
+        (
+            "a size record",
+            with_records(&[path_record(&real), b"9 size=2\n".to_vec()].concat()),
+        ),
+    ];
+    let (sane, cases) = cases.split_first().unwrap();
+    // The harness itself builds an archive the server takes.
+    let (st, answer) = put_archive(&c, &origin, "sane", sane.1.clone()).await;
+    assert_eq!(st, 201, "{}: {answer}", sane.0);
+    let path = format!("/v1/codebooks/sane/entries/1/files/{file}");
+    assert_eq!(get_bytes(&c, &origin, &path).await, b"{}");
+    let empty_dir = tempfile::tempdir().unwrap();
+    let s = Server::start(empty_dir.path());
+    for (what, body) in cases.iter().cloned() {
+        let (st, answer) = put_archive(&c, &s, "x", body).await;
+        assert_eq!(
+            (st, answer["error"]["code"].as_str()),
+            (422, Some("invalid_archive")),
+            "{what}: {answer}"
+        );
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains("extended header")
+                || message.contains("component")
+                || message.contains("absolute"),
+            "{what}: {message}"
+        );
+        assert_eq!(get_json(&c, &s, "/v1/codebooks/x").await.0, 404, "{what}");
+        assert!(
+            eventually(std::time::Duration::from_secs(5), || chunk_files(
+                empty_dir.path()
+            )
+            .is_empty())
+            .await,
+            "{what} left chunks behind"
+        );
     }
 }

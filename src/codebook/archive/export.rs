@@ -49,11 +49,24 @@ impl Stored {
         }
     }
 
-    fn sizes(&self) -> Vec<u64> {
+    /// Its members' names and sizes, as the base (None) or entry `owner`'s checkpoint.
+    fn members(&self, owner: Option<u64>) -> Vec<(String, u64)> {
         match self {
-            Stored::One(c) => vec![c.content_length],
-            Stored::Dir { files, .. } => files.iter().map(|f| f.content_length).collect(),
+            Stored::One(c) => vec![(one_file(owner), c.content_length)],
+            Stored::Dir { list, files, .. } => list
+                .members()
+                .zip(files)
+                .map(|((file, _), f)| (file_member(owner, file), f.content_length))
+                .collect(),
         }
+    }
+}
+
+/// The member name of the base (None) or entry `owner`'s checkpoint stored as one file.
+fn one_file(owner: Option<u64>) -> String {
+    match owner {
+        None => BASE.to_string(),
+        Some(seq) => EntryPart::Checkpoint.member(seq),
     }
 }
 
@@ -61,8 +74,10 @@ impl Service {
     /// Codebook `name`'s newest state as an archive, every chunk it names pinned.
     pub fn archive(self: &Arc<Self>, name: &str) -> Result<ArchiveStream> {
         let mut stream = self.read_pinned(name, true, |cb, s| self.pin_all(cb, s))?;
-        stream.content_length =
-            stream.members().map(tar::member_len).sum::<u64>() + tar::END.len() as u64;
+        let members = stream
+            .members()
+            .map(|(name, size)| tar::member_len(&name, size));
+        stream.content_length = members.sum::<u64>() + tar::END.len() as u64;
         Ok(stream)
     }
 
@@ -114,11 +129,11 @@ fn archivable(svc: &Arc<Service>, m: &Manifest, pins: Pins, what: &str) -> Resul
     };
     let mut files = Vec::with_capacity(list.count());
     for (file, _) in list.members() {
-        if tar::split_name(&file_member(Some(u64::MAX), file)).is_none() {
+        // Uploads keep file names far below the archive's bound; this guards the writer.
+        if let Err(why) = tar::check_name(&file_member(Some(u64::MAX), file)) {
             return Err(Error::NotArchivable(format!(
-                "{what} has a file named `{file}`, {} bytes long; a tar member's file name is at \
-                 most 100 bytes. Pull its files with GET .../files instead",
-                file.len()
+                "{what} has a file named `{file}`, whose archive member name {why}. Pull its \
+                 files with GET .../files instead"
             )));
         }
         // The directory's pins hold every file's chunks; each stream needs none of its own.
@@ -156,19 +171,22 @@ impl ArchiveStream {
         self.base.iter().chain(&self.checkpoints).any(dir)
     }
 
-    /// The sizes of the members, in archive order.
-    fn members(&self) -> impl Iterator<Item = u64> + '_ {
+    /// The names and sizes of the members, in archive order.
+    fn members(&self) -> impl Iterator<Item = (String, u64)> + '_ {
         let fingerprint = 4 * self.record.config.fingerprint_dim as u64;
-        let per_entry = self
-            .entries
-            .values()
-            .zip(&self.checkpoints)
-            .flat_map(move |(e, c)| {
-                let entry = json(&EntryDescriptor::of(e, c.list())).len() as u64;
-                [entry, fingerprint].into_iter().chain(c.sizes())
-            });
-        std::iter::once(self.descriptor().len() as u64)
-            .chain(self.base.iter().flat_map(Stored::sizes))
+        let per_entry =
+            self.entries
+                .iter()
+                .zip(&self.checkpoints)
+                .flat_map(move |((seq, e), c)| {
+                    let entry = json(&EntryDescriptor::of(e, c.list())).len() as u64;
+                    let record = (EntryPart::Entry.member(*seq), entry);
+                    let fp = (EntryPart::Fingerprint.member(*seq), fingerprint);
+                    [record, fp].into_iter().chain(c.members(Some(*seq)))
+                });
+        let descriptor = (DESCRIPTOR.to_string(), self.descriptor().len() as u64);
+        std::iter::once(descriptor)
+            .chain(self.base.iter().flat_map(|b| b.members(None)))
             .chain(per_entry)
     }
 
@@ -214,7 +232,7 @@ impl Sender<'_> {
     /// A member held in memory, with its header and padding.
     fn small(&mut self, name: &str, data: Vec<u8>) {
         let size = data.len() as u64;
-        self.send(Bytes::copy_from_slice(&tar::header(name, size)));
+        self.send(Bytes::from(tar::header(name, size)));
         self.send(Bytes::from(data));
         self.pad(size);
     }
@@ -222,13 +240,7 @@ impl Sender<'_> {
     /// The members of the base (None) or of entry `seq`'s checkpoint.
     fn stored(&mut self, owner: Option<u64>, stored: Stored) -> Result<()> {
         match stored {
-            Stored::One(c) => {
-                let name = match owner {
-                    None => BASE.to_string(),
-                    Some(seq) => EntryPart::Checkpoint.member(seq),
-                };
-                self.checkpoint(&name, c)
-            }
+            Stored::One(c) => self.checkpoint(&one_file(owner), c),
             Stored::Dir { list, files, _pins } => {
                 for ((file, _), c) in list.members().zip(files) {
                     self.checkpoint(&file_member(owner, file), c)?;
@@ -241,7 +253,7 @@ impl Sender<'_> {
     /// A stored checkpoint, streamed from its chunks.
     fn checkpoint(&mut self, name: &str, stream: CheckpointStream) -> Result<()> {
         let size = stream.content_length;
-        self.send(Bytes::copy_from_slice(&tar::header(name, size)));
+        self.send(Bytes::from(tar::header(name, size)));
         if self.gone {
             return Ok(());
         }

@@ -31,9 +31,11 @@
 //! through the same [`crate::codebook::ingest::files::Received`] as a multipart upload of the
 //! directory, so the rules (names, one index that maps exactly the shards' tensors, side-file
 //! limits) are the upload's and the stored entry is the exported one, file for file. File
-//! names go in the ustar name field (at most 100 bytes) with the folder in its prefix; a
-//! stored file name longer than 100 bytes (uploads allow 255) makes the codebook
-//! `not_archivable`.
+//! names go in the ustar name field (at most 100 bytes) with the folder in its prefix, and a
+//! longer one (uploads allow 255) in a POSIX extended header's `path` record before it
+//! ([`tar`]), so an archive without such names is byte for byte what servers before them
+//! wrote. Only a member name over [`tar::MAX_NAME_BYTES`], which no upload stores, would make
+//! the codebook `not_archivable`.
 //!
 //! **Versions.** An archive is written as version 2 only when it holds a checkpoint
 //! directory; any other archive is version 1, byte for byte what servers before directories

@@ -5,13 +5,22 @@
 //! Writing: [`header`] for each member, its bytes, [`padding`] to the next block, and
 //! [`END`] after the last. Sizes of 8 GiB and more use the base-256 size field that GNU tar and
 //! bsdtar read. Every member has mode 0644, owner 0 and time 0, so the same codebook state
-//! always gives the same bytes.
+//! always gives the same bytes. A name that fits the ustar fields (100 bytes, or a folder of
+//! at most 155 in the prefix field and the rest in 100) is written there alone, as before
+//! long names were supported; a longer one (a directory's file names may have 255 bytes) gets
+//! a POSIX extended header first (pax, typeflag `x`) holding one `path` record, and the ustar
+//! header after it carries the name cut to fit, for readers that know no pax.
 //!
 //! Reading: [`Reader`] is fed the archive in pieces of any size and tells a [`Visitor`] where
-//! each member starts, its bytes and its end. It accepts only what it could have written:
-//! regular files with a valid checksum and a plain name; links, directories, extended headers
-//! and anything after the end marker but zero blocks are errors, and an archive that stops
-//! before its end marker is incomplete ([`Reader::finish`]).
+//! each member starts, its bytes and its end. It accepts only what it could have written, and
+//! what a `tar --format=pax` repack of it adds: regular files with a valid checksum and a
+//! plain name (relative, no empty, `.` or `..` component, no control character, at most
+//! [`MAX_NAME_BYTES`]), each optionally led by one extended header of at most
+//! [`MAX_EXTENDED_BYTES`] whose records are well formed (`LENGTH key=value\n`, the length
+//! counting the whole record) and name a `path` and nothing else but times and owners, which
+//! are ignored. Links, directories, global extended headers, GNU long names and anything after
+//! the end marker but zero blocks are errors, and an archive that stops before its end marker
+//! is incomplete ([`Reader::finish`]).
 
 pub const BLOCK: usize = 512;
 
@@ -36,6 +45,20 @@ const TYPEFLAG: usize = 156;
 const MAGIC: std::ops::Range<usize> = 257..265;
 const PREFIX: std::ops::Range<usize> = 345..500;
 
+/// Longest member name read or written: a directory's file name (255 bytes at most) under its
+/// folder (`entries/{seq}/files/`) is far below it.
+pub const MAX_NAME_BYTES: usize = 1024;
+
+/// Largest extended header read: a `path` record of [`MAX_NAME_BYTES`] and room for the time
+/// and owner records other tars add.
+pub const MAX_EXTENDED_BYTES: u64 = 8192;
+
+/// Extended header keys read and ignored: an archive's members have no times or owners, but a
+/// repack by `tar --format=pax` adds them.
+const IGNORED_KEYS: [&str; 8] = [
+    "atime", "ctime", "mtime", "uid", "gid", "uname", "gname", "comment",
+];
+
 /// How a member name is written: all of it in the name field (at most 100 bytes), or else
 /// split at the last `/` that fits into the prefix field (at most 155) and the name field, as ustar does; None
 /// for a name that fits neither way.
@@ -52,9 +75,59 @@ pub fn split_name(name: &str) -> Option<(&str, &str)> {
     Some((&name[..i], &name[i + 1..]))
 }
 
-/// The header block of a regular file `name` (see [`split_name`]) of `size` bytes.
-pub fn header(name: &str, size: u64) -> [u8; BLOCK] {
-    let (prefix, rest) = split_name(name).expect("archive member names fit a ustar header");
+/// What precedes the bytes of regular file `name` (at most [`MAX_NAME_BYTES`], see
+/// [`check_name`]) of `size` bytes: its ustar header block when the name fits one
+/// ([`split_name`]), else an extended header member with the name's `path` record and then the
+/// ustar block with the name cut to fit.
+pub fn header(name: &str, size: u64) -> Vec<u8> {
+    if let Some((prefix, rest)) = split_name(name) {
+        return ustar(prefix, rest, size, b'0').to_vec();
+    }
+    let record = record("path", name);
+    let file = name.rsplit('/').next().unwrap_or(name);
+    let own_name = cut(&format!("PaxHeaders/{file}"), NAME.len()).to_string();
+    let mut out = ustar("", &own_name, record.len() as u64, b'x').to_vec();
+    out.extend_from_slice(&record);
+    out.resize(out.len() + padding(record.len() as u64), 0);
+    let (prefix, rest) = match name.rsplit_once('/') {
+        Some((folder, file)) if folder.len() <= PREFIX.len() => (folder, file),
+        _ => ("", name),
+    };
+    out.extend_from_slice(&ustar(prefix, cut(rest, NAME.len()), size, b'0'));
+    out
+}
+
+/// Bytes [`header`] gives for `name`.
+pub fn header_len(name: &str) -> u64 {
+    match split_name(name) {
+        Some(_) => BLOCK as u64,
+        None => {
+            2 * BLOCK as u64 + (record("path", name).len() as u64).next_multiple_of(BLOCK as u64)
+        }
+    }
+}
+
+/// One extended header record: `LENGTH key=value\n`, LENGTH the record's own bytes in decimal.
+fn record(key: &str, value: &str) -> Vec<u8> {
+    let rest = key.len() + value.len() + 3; // the space, `=` and the newline
+    let mut len = rest + 1;
+    while len != rest + len.to_string().len() {
+        len = rest + len.to_string().len();
+    }
+    format!("{len} {key}={value}\n").into_bytes()
+}
+
+/// The longest start of `s` of at most `max` bytes that ends on a character boundary.
+fn cut(s: &str, max: usize) -> &str {
+    let mut end = max.min(s.len());
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    &s[..end]
+}
+
+/// A ustar header block of `size` bytes of type `typeflag` (`0` a file, `x` an extended header).
+fn ustar(prefix: &str, rest: &str, size: u64, typeflag: u8) -> [u8; BLOCK] {
     let mut h = [0u8; BLOCK];
     h[..rest.len()].copy_from_slice(rest.as_bytes());
     h[PREFIX.start..PREFIX.start + prefix.len()].copy_from_slice(prefix.as_bytes());
@@ -68,10 +141,35 @@ pub fn header(name: &str, size: u64) -> [u8; BLOCK] {
         h[SIZE.end - 8..SIZE.end].copy_from_slice(&size.to_be_bytes());
     }
     octal(&mut h[MTIME], 0);
-    h[TYPEFLAG] = b'0';
+    h[TYPEFLAG] = typeflag;
     h[MAGIC].copy_from_slice(b"ustar\x0000");
     seal(&mut h);
     h
+}
+
+/// Whether `name` may be a member's: what is wrong with it otherwise.
+pub fn check_name(name: &str) -> Result<(), String> {
+    if name.len() > MAX_NAME_BYTES {
+        return Err(format!(
+            "is {} bytes long; a member's name has at most {MAX_NAME_BYTES}",
+            name.len()
+        ));
+    }
+    if name.starts_with('/') {
+        return Err("is absolute; members are named relative to the archive".into());
+    }
+    if name.chars().any(char::is_control) {
+        return Err("has a control character".into());
+    }
+    match name
+        .split('/')
+        .find(|c| c.is_empty() || *c == "." || *c == "..")
+    {
+        Some(c) => Err(format!(
+            "has a `{c}` component; a member's name is a plain relative path"
+        )),
+        None => Ok(()),
+    }
 }
 
 /// Writes the header's checksum: the sum of its bytes with the checksum field as spaces, as
@@ -87,9 +185,10 @@ pub fn padding(size: u64) -> usize {
     (size.next_multiple_of(BLOCK as u64) - size) as usize
 }
 
-/// Bytes a member of `size` bytes takes in the archive: its header, data and padding.
-pub fn member_len(size: u64) -> u64 {
-    BLOCK as u64 + size.next_multiple_of(BLOCK as u64)
+/// Bytes member `name` of `size` bytes takes in the archive: its header (see [`header`]),
+/// data and padding.
+pub fn member_len(name: &str, size: u64) -> u64 {
+    header_len(name) + size.next_multiple_of(BLOCK as u64)
 }
 
 /// Writes `value` as zero-padded octal digits and a NUL into `field`.
@@ -124,6 +223,8 @@ enum Step {
     Header,
     /// Inside a member's data: bytes left, then padding.
     Data { left: u64, pad: usize },
+    /// Inside the records of the extended header at byte `at`: bytes left, then padding.
+    Extended { left: u64, pad: usize, at: u64 },
     /// Inside a member's padding.
     Padding { left: usize },
     /// One zero block read: the next must be zero too.
@@ -140,6 +241,10 @@ pub struct Reader {
     offset: u64,
     /// Zero bytes read after the end marker.
     trailing: u64,
+    /// The records of the extended header being read.
+    records: Vec<u8>,
+    /// The name the last extended header gave the member that follows it.
+    path: Option<String>,
 }
 
 impl Default for Reader {
@@ -149,6 +254,8 @@ impl Default for Reader {
             block: Vec::with_capacity(BLOCK),
             offset: 0,
             trailing: 0,
+            records: Vec::new(),
+            path: None,
         }
     }
 }
@@ -185,6 +292,20 @@ impl Reader {
                 if *left == 0 {
                     let pad = *pad;
                     v.end()?;
+                    self.step = Step::Padding { left: pad };
+                }
+                Ok(take)
+            }
+            Step::Extended { left, pad, at } => {
+                let take = (*left).min(data.len() as u64) as usize;
+                self.records.extend_from_slice(&data[..take]);
+                *left -= take as u64;
+                if *left == 0 {
+                    let (pad, at) = (*pad, *at);
+                    let path = parse_records(&self.records)
+                        .map_err(|m| TarError(format!("the extended header at byte {at} {m}")))?;
+                    self.records.clear();
+                    self.path = Some(path);
                     self.step = Step::Padding { left: pad };
                 }
                 Ok(take)
@@ -239,31 +360,126 @@ impl Reader {
                 "the archive has a lone zero block where a member's header should be".into(),
             )
             .into()),
+            (_, true) if self.path.is_some() => Err(TarError(format!(
+                "the archive has an extended header with no member after it, at byte {at}"
+            ))
+            .into()),
             (_, true) => {
                 self.step = Step::SecondZero;
                 Ok(())
             }
-            (_, false) => {
-                let member = parse_header(&block)
-                    .map_err(|m| TarError(format!("the member header at byte {at} {m}")))?;
-                v.start(&member)?;
-                self.step = if member.size == 0 {
-                    v.end()?;
-                    Step::Header
-                } else {
-                    Step::Data {
-                        left: member.size,
-                        pad: padding(member.size),
-                    }
-                };
-                Ok(())
-            }
+            (_, false) => self.on_header(&block, at, v),
         }
+    }
+
+    /// A header block at byte `at`: a member starts, or the extended header of the next one.
+    fn on_header<V: Visitor>(
+        &mut self,
+        h: &[u8; BLOCK],
+        at: u64,
+        v: &mut V,
+    ) -> Result<(), V::Error> {
+        let problem = |m: String| TarError(format!("the member header at byte {at} {m}"));
+        let (mut member, extended) = parse_header(h).map_err(problem)?;
+        if extended {
+            if self.path.is_some() {
+                return Err(problem("is a second extended header for one member".into()).into());
+            }
+            if member.size > MAX_EXTENDED_BYTES {
+                let m = format!(
+                    "is an extended header of {} bytes; at most {MAX_EXTENDED_BYTES} are read",
+                    member.size
+                );
+                return Err(problem(m).into());
+            }
+            if member.size == 0 {
+                return Err(problem("is an empty extended header: it names no path".into()).into());
+            }
+            self.step = Step::Extended {
+                left: member.size,
+                pad: padding(member.size),
+                at,
+            };
+            return Ok(());
+        }
+        if let Some(path) = self.path.take() {
+            member.name = path;
+        }
+        check_name(&member.name)
+            .map_err(|m| problem(format!("names `{}`, which {m}", member.name)))?;
+        v.start(&member)?;
+        self.step = if member.size == 0 {
+            v.end()?;
+            Step::Header
+        } else {
+            Step::Data {
+                left: member.size,
+                pad: padding(member.size),
+            }
+        };
+        Ok(())
     }
 }
 
-/// The member a header block describes; the message says what is wrong otherwise.
-fn parse_header(h: &[u8; BLOCK]) -> Result<Member, String> {
+/// The `path` an extended header's records give; the message says what is wrong otherwise.
+fn parse_records(mut records: &[u8]) -> Result<String, String> {
+    let mut path = None;
+    while !records.is_empty() {
+        let (len, record) = next_record(records)?;
+        let text = std::str::from_utf8(record).map_err(|_| "has a record that is not UTF-8")?;
+        let (key, value) = text
+            .split_once('=')
+            .ok_or_else(|| format!("has a record `{}` with no `=`", cut(text, 40)))?;
+        match key {
+            "path" if path.is_some() => return Err("names a path twice".into()),
+            "path" => path = Some(value.to_string()),
+            k if IGNORED_KEYS.contains(&k) => {}
+            k => {
+                return Err(format!(
+                    "has a `{}` record; an archive's extended headers hold a member's `path` (and times or owners, ignored) only",
+                    cut(k, 40)
+                ))
+            }
+        }
+        records = &records[len..];
+    }
+    path.ok_or_else(|| "has no `path` record".to_string())
+}
+
+/// The first record of `records`: its length in bytes and its `key=value` text.
+fn next_record(records: &[u8]) -> Result<(usize, &[u8]), String> {
+    let digits = records.iter().take_while(|b| b.is_ascii_digit()).count();
+    if digits == 0 || digits > 19 || records.get(digits) != Some(&b' ') {
+        return Err(
+            "has a record that does not start with its length (decimal digits and a space)".into(),
+        );
+    }
+    let len: usize = std::str::from_utf8(&records[..digits])
+        .ok()
+        .and_then(|d| d.parse().ok())
+        .ok_or("has a record length that is not a number")?;
+    if len < digits + 3 {
+        return Err(format!(
+            "has a record of length {len}, shorter than its own length field and `=`"
+        ));
+    }
+    if len > records.len() {
+        return Err(format!(
+            "has a record of {len} bytes where {} are left in the header: its length is wrong",
+            records.len()
+        ));
+    }
+    match records[..len].split_last() {
+        Some((b'\n', record)) => Ok((len, &record[digits + 1..])),
+        _ => Err(format!(
+            "has a record of {len} bytes that does not end in a newline: its length is wrong"
+        )),
+    }
+}
+
+/// The member a header block describes, and whether it is an extended header (whose size is
+/// its records'); the message says what is wrong otherwise.
+fn parse_header(h: &[u8; BLOCK]) -> Result<(Member, bool), String> {
     let stored = parse_octal(&h[CHECKSUM]).ok_or("has an unreadable checksum field")?;
     let mut sum: u64 = h.iter().map(|&b| u64::from(b)).sum();
     sum = sum - h[CHECKSUM].iter().map(|&b| u64::from(b)).sum::<u64>() + 8 * u64::from(b' ');
@@ -274,17 +490,18 @@ fn parse_header(h: &[u8; BLOCK]) -> Result<Member, String> {
         return Err("is not a ustar header: write the archive as POSIX tar".into());
     }
     let name = join_name(&field_str(&h[PREFIX])?, &field_str(&h[NAME])?);
-    match h[TYPEFLAG] {
-        b'0' | 0 => {}
+    let extended = match h[TYPEFLAG] {
+        b'0' | 0 => false,
+        b'x' => true,
         t => {
             return Err(format!(
-                "names `{name}` of type `{}`; an archive holds regular files only (no links, directories or extended headers)",
+                "names `{name}` of type `{}`; an archive holds regular files only, each led by at most one extended header (no links, directories or global headers)",
                 t as char
             ))
         }
-    }
+    };
     let size = parse_size(&h[SIZE]).ok_or_else(|| format!("of `{name}` has an unreadable size"))?;
-    Ok(Member { name, size })
+    Ok((Member { name, size }, extended))
 }
 
 fn join_name(prefix: &str, name: &str) -> String {
@@ -356,7 +573,9 @@ mod tests {
     fn archive(members: &[(&str, Vec<u8>)]) -> Vec<u8> {
         let mut out = Vec::new();
         for (name, data) in members {
-            out.extend_from_slice(&header(name, data.len() as u64));
+            let h = header(name, data.len() as u64);
+            assert_eq!(h.len() as u64, header_len(name));
+            out.extend_from_slice(&h);
             out.extend_from_slice(data);
             out.resize(out.len() + padding(data.len() as u64), 0);
         }
@@ -444,18 +663,21 @@ mod tests {
     #[test]
     fn sizes_past_the_octal_field_use_base_256() {
         let size = (1u64 << 33) + 5;
-        let h = header("big", size);
+        let h = ustar("", "big", size, b'0');
         assert_eq!(h[SIZE.start], 0x80);
         assert_eq!(
             parse_header(&h).unwrap(),
-            Member {
-                name: "big".into(),
-                size
-            }
+            (
+                Member {
+                    name: "big".into(),
+                    size
+                },
+                false
+            )
         );
-        let small = header("small", MAX_OCTAL_SIZE);
+        let small = ustar("", "small", MAX_OCTAL_SIZE, b'0');
         assert_eq!(&small[SIZE], b"77777777777\0");
-        assert_eq!(parse_header(&small).unwrap().size, MAX_OCTAL_SIZE);
+        assert_eq!(parse_header(&small).unwrap().0.size, MAX_OCTAL_SIZE);
     }
 
     #[test]
@@ -493,10 +715,8 @@ mod tests {
 
     #[test]
     fn only_regular_files_are_members() {
-        for flag in [b'1', b'2', b'5', b'x', b'g', b'L'] {
-            let mut h = header("link", 0);
-            h[TYPEFLAG] = flag;
-            seal(&mut h);
+        for flag in [b'1', b'2', b'5', b'g', b'L', b'K'] {
+            let h = ustar("", "link", 0, flag);
             let mut bytes = h.to_vec();
             bytes.extend_from_slice(&END);
             let err = read_in_pieces(&bytes, 512).err().unwrap();
@@ -516,12 +736,284 @@ mod tests {
 
     #[test]
     fn a_prefixed_name_is_joined() {
-        let mut h = header("checkpoint.safetensors", 3);
-        h[PREFIX.start..PREFIX.start + 9].copy_from_slice(b"entries/2");
-        seal(&mut h);
+        let h = ustar("entries/2", "checkpoint.safetensors", 3, b'0');
         assert_eq!(
-            parse_header(&h).unwrap().name,
+            parse_header(&h).unwrap().0.name,
             "entries/2/checkpoint.safetensors"
         );
+    }
+
+    /// `entries/12/files/` and a file name of `len` bytes.
+    fn file_of(len: usize) -> String {
+        format!("entries/12/files/{}.json", "t".repeat(len - 5))
+    }
+
+    #[test]
+    fn names_that_fit_ustar_are_one_block_as_before_longer_ones_get_an_extended_header() {
+        // Fits the name field, or the prefix and name fields: one block, no extended header.
+        let fits = file_of(100);
+        for name in ["codebook.json", LONG, fits.as_str()] {
+            let h = header(name, 7);
+            assert_eq!(h.len(), BLOCK, "{name}");
+            assert_eq!(h[TYPEFLAG], b'0');
+        }
+        // 101 and 255 bytes of file name: an `x` member with the path record, then the file's.
+        for len in [101, 255] {
+            let name = file_of(len);
+            let h = header(&name, 7);
+            assert_eq!(h.len() as u64, header_len(&name));
+            assert_eq!(
+                (h.len(), h[TYPEFLAG], h[2 * BLOCK + TYPEFLAG]),
+                (3 * BLOCK, b'x', b'0')
+            );
+            let (x, _) = parse_header(h[..BLOCK].try_into().unwrap()).unwrap();
+            // Three digits of length, a space, `path=`, the name and a newline.
+            let want = format!("{} path={name}\n", name.len() + 10);
+            assert_eq!(&h[BLOCK..BLOCK + x.size as usize], want.as_bytes());
+            let (file, _) = parse_header(h[2 * BLOCK..].try_into().unwrap()).unwrap();
+            assert_eq!(file.size, 7);
+            assert!(
+                name.starts_with(&file.name) && file.name.starts_with("entries/12/files/t"),
+                "{}",
+                file.name
+            );
+        }
+    }
+
+    #[test]
+    fn records_count_their_own_length() {
+        // 1 + 1 + 1 + 1 + 1: `5 a=\n` is 5 bytes; around the step from one digit to two.
+        assert_eq!(record("a", ""), b"5 a=\n");
+        assert_eq!(record("path", "xx"), b"11 path=xx\n");
+        assert_eq!(record("path", "x"), b"9 path=x\n");
+        assert_eq!(record("path", ""), b"8 path=\n");
+        for n in [88, 89, 90, 91, 990, 991, 992, 993, 994, 995] {
+            let r = record("path", &"y".repeat(n));
+            let digits = r.iter().position(|&b| b == b' ').unwrap();
+            let len: usize = std::str::from_utf8(&r[..digits]).unwrap().parse().unwrap();
+            assert_eq!(len, r.len(), "{n}");
+        }
+    }
+
+    #[test]
+    fn names_of_100_101_and_255_bytes_come_back_whole() {
+        let names: Vec<String> = [100, 101, 255].into_iter().map(file_of).collect();
+        let members: Vec<(&str, Vec<u8>)> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.as_str(), vec![i as u8 + 1; 700 * i]))
+            .collect();
+        let bytes = archive(&members);
+        for piece in [1, 100, 512, 4096, bytes.len()] {
+            let log = read_in_pieces(&bytes, piece).unwrap();
+            let got: Vec<(String, Vec<u8>)> =
+                log.members.into_iter().map(|(m, d)| (m.name, d)).collect();
+            let want: Vec<(String, Vec<u8>)> = members
+                .iter()
+                .map(|(n, d)| (n.to_string(), d.clone()))
+                .collect();
+            assert_eq!(got, want, "piece {piece}");
+        }
+        let Ok(out) = std::process::Command::new("tar").arg("--version").output() else {
+            return;
+        };
+        assert!(out.status.success());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("long.tar");
+        std::fs::write(&path, &bytes).unwrap();
+        let out = std::process::Command::new("tar")
+            .arg("-tf")
+            .arg(&path)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let listed: Vec<String> = String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(String::from)
+            .collect();
+        assert_eq!(listed, names, "system tar reads the pax path records");
+    }
+
+    /// An archive of one member named by an extended header holding `records` (its size field
+    /// `size`, or the records' length), then `after` (a file's header and data, or nothing).
+    fn extended(records: &[u8], size: Option<u64>, file: bool) -> Vec<u8> {
+        let size = size.unwrap_or(records.len() as u64);
+        let mut out = ustar("", "PaxHeaders/f", size, b'x').to_vec();
+        out.extend_from_slice(records);
+        out.resize(out.len().next_multiple_of(BLOCK), 0);
+        if file {
+            out.extend_from_slice(&ustar("", "short-name", 2, b'0'));
+            out.extend_from_slice(b"{}");
+            out.resize(out.len().next_multiple_of(BLOCK), 0);
+        }
+        out.extend_from_slice(&END);
+        out
+    }
+
+    #[test]
+    fn well_formed_extended_headers_name_the_member() {
+        let repacked = b"30 mtime=1766048400.123456789\n24 path=a/b/config.json\n8 uid=0\n";
+        let log = read_in_pieces(&extended(repacked, None, true), 13).unwrap();
+        assert_eq!(log.members.len(), 1);
+        assert_eq!(log.members[0].0.name, "a/b/config.json");
+        assert_eq!(log.members[0].1, b"{}");
+    }
+
+    #[test]
+    fn hostile_extended_headers_are_refused_with_what_is_wrong() {
+        let path = |p: &str| record("path", p);
+        let big = vec![b'7'; MAX_EXTENDED_BYTES as usize + 1];
+        let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+            (
+                "a length that is not a number",
+                extended(b"ab path=x\n", None, true),
+                "does not start with its length",
+            ),
+            (
+                "no length",
+                extended(b" path=x\n", None, true),
+                "does not start with its length",
+            ),
+            (
+                "a length past the header",
+                extended(b"99 path=abc\n", None, true),
+                "are left in the header",
+            ),
+            (
+                "a length short of the record",
+                extended(b"9 path=abc\n", None, true),
+                "does not end in a newline",
+            ),
+            (
+                "a length below its own field",
+                extended(b"2 path=abc\n", None, true),
+                "shorter than its own length",
+            ),
+            (
+                "a huge length",
+                extended(b"99999999999999999999 path=x\n", None, true),
+                "does not start with its length",
+            ),
+            (
+                "a record without `=`",
+                extended(b"8 pathx\n", None, true),
+                "no `=`",
+            ),
+            (
+                "a header size past its records",
+                extended(&path("abc"), Some(600), true),
+                "does not start with its length",
+            ),
+            (
+                "a parent component",
+                extended(&path("entries/1/files/../../x"), None, true),
+                "`..` component",
+            ),
+            (
+                "a leading parent",
+                extended(&path("../etc/passwd"), None, true),
+                "`..` component",
+            ),
+            (
+                "an absolute path",
+                extended(&path("/etc/passwd"), None, true),
+                "is absolute",
+            ),
+            (
+                "a dot component",
+                extended(&path("entries/./x"), None, true),
+                "`.` component",
+            ),
+            (
+                "an empty component",
+                extended(&path("entries//x"), None, true),
+                "`` component",
+            ),
+            (
+                "an empty path",
+                extended(&path(""), None, true),
+                "`` component",
+            ),
+            (
+                "a NUL in the path",
+                extended(&path("a\0b"), None, true),
+                "control character",
+            ),
+            (
+                "a newline in the path",
+                extended(&path("a\nb"), None, true),
+                "control character",
+            ),
+            (
+                "a path over the limit",
+                extended(&path(&"p".repeat(MAX_NAME_BYTES + 1)), None, true),
+                "at most 1024",
+            ),
+            (
+                "a path twice",
+                extended(&[path("a"), path("b")].concat(), None, true),
+                "path twice",
+            ),
+            (
+                "no path",
+                extended(b"8 uid=0\n", None, true),
+                "no `path` record",
+            ),
+            (
+                "a size record",
+                extended(&[path("a"), record("size", "5")].concat(), None, true),
+                "`size` record",
+            ),
+            (
+                "a link record",
+                extended(&[record("linkpath", "/x"), path("a")].concat(), None, true),
+                "`linkpath` record",
+            ),
+            (
+                "records not UTF-8",
+                extended(b"11 path=\xff\xfe\n", None, true),
+                "not UTF-8",
+            ),
+            (
+                "no member after it",
+                extended(&path("a"), None, false),
+                "no member after it",
+            ),
+            (
+                "an empty extended header",
+                extended(b"", None, true),
+                "empty extended header",
+            ),
+            (
+                "an extended header too large",
+                extended(&big, None, true),
+                "at most 8192",
+            ),
+        ];
+        for (what, bytes, want) in cases {
+            let err = read_in_pieces(&bytes, 512)
+                .err()
+                .unwrap_or_else(|| panic!("{what}: accepted"));
+            assert!(err.0.contains(want), "{what}: {}", err.0);
+        }
+        // Two extended headers for one member.
+        let mut two = extended(&path("a"), None, false);
+        two.truncate(2 * BLOCK);
+        two.extend_from_slice(&extended(&path("b"), None, true));
+        let err = read_in_pieces(&two, 512).err().unwrap();
+        assert!(err.0.contains("second extended header"), "{}", err.0);
+        // Plain ustar names are held to the same rules.
+        let mut dotdot = ustar("entries/..", "x", 0, b'0').to_vec();
+        dotdot.extend_from_slice(&END);
+        assert!(read_in_pieces(&dotdot, 512)
+            .err()
+            .unwrap()
+            .0
+            .contains("`..` component"));
     }
 }
