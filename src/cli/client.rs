@@ -198,7 +198,8 @@ async fn write_body(mut resp: Response, mut file: tokio::fs::File, partial: &Pat
     }
 }
 
-fn partial_path(out: &Path) -> PathBuf {
+/// Where output `out` is written until it is complete: `out.partial` beside it.
+pub fn partial_path(out: &Path) -> PathBuf {
     let mut name = out.file_name().unwrap_or_default().to_os_string();
     name.push(".partial");
     out.with_file_name(name)

@@ -525,7 +525,7 @@ async fn merge(a: MergeArgs) -> Result<()> {
 const DEFAULT_SHARD_SIZE: &str = "5GB";
 
 /// A merge written as a checkpoint directory: shards of at most `max` data bytes (an index
-/// when several), and the first selected entry's side files.
+/// when several), and the first selected entry's side files, named `out` only once complete.
 async fn merge_into_dir(
     c: &Client,
     base: &str,
@@ -533,9 +533,10 @@ async fn merge_into_dir(
     out: &Path,
     max: u64,
 ) -> Result<client::Downloaded> {
+    let dest = dir::PartialDir::create(out).await?;
     let resp = c.send(merge).await?;
     let headers = resp.headers().clone();
-    let mut bytes = dir::write_sharded(resp, out, max).await?;
+    let mut bytes = dir::write_sharded(resp, dest.path(), max).await?;
     let selected = headers
         .get("x-codemerge-selected")
         .and_then(|v| v.to_str().ok())
@@ -544,8 +545,9 @@ async fn merge_into_dir(
     if let Some(first) = selected {
         let side = |name: &str, kind: &str| kind == "file" && !name.ends_with(".index.json");
         let stored = format!("{base}/entries/{first}");
-        bytes += dir::pull_files(c, &stored, out, side).await?.1;
+        bytes += dir::pull_files(c, &stored, dest.path(), side).await?.1;
     }
+    dest.finish().await?;
     Ok(client::Downloaded { headers, bytes })
 }
 

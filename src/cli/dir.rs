@@ -13,7 +13,12 @@
 //!   `save_pretrained` does: `model-00001-of-0000N.safetensors` and an index, or one
 //!   `model.safetensors` when everything fits; each shard keeps the merged file's
 //!   `__metadata__`. The first selected entry's side files (not its index) are copied beside
-//!   them, so that the directory loads as it is.
+//!   them, so that the directory loads as it is. All of it is written into `DIR.partial`
+//!   ([`PartialDir`]), created before the request is sent and renamed to `DIR` once the last
+//!   file is complete, so a merge cut off or refused at any point leaves no `DIR` that looks
+//!   whole (and removes its `DIR.partial`; one a killed run left is cleared by the next). `DIR`
+//!   may exist if it is empty; a non-empty one is a usage error before anything is sent,
+//!   rather than a mix of an earlier merge's shards with this one's.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,7 +28,7 @@ use reqwest::{Method, Response};
 use serde_json::{json, Value};
 use tokio::io::AsyncWriteExt;
 
-use super::client::{file_body, usage, CliError, Client, Result};
+use super::client::{file_body, partial_path, usage, CliError, Client, Result};
 use crate::codebook::ingest::files::{INDEX_SUFFIX, MAX_SIDE_FILE_BYTES};
 use crate::safetensors::{build_header, parse_header, Limits, TensorInfo};
 
@@ -133,6 +138,87 @@ pub async fn pull_files(
         n += 1;
     }
     Ok((n, bytes))
+}
+
+/// A directory written as a whole or not at all: its files go into `out.partial`, which
+/// [`finish`](Self::finish) renames to `out`; dropped before that, it is removed.
+pub struct PartialDir {
+    partial: PathBuf,
+    out: PathBuf,
+    done: bool,
+}
+
+impl PartialDir {
+    /// An empty `out.partial` (a left-over of an interrupted run is removed first); `out` must
+    /// not exist, or be an empty directory.
+    pub async fn create(out: &Path) -> Result<PartialDir> {
+        if let Ok(m) = tokio::fs::metadata(out).await {
+            let empty = m.is_dir() && is_empty_dir(out).await?;
+            if !empty {
+                let what = if m.is_dir() {
+                    "a directory that is not empty"
+                } else {
+                    "a file"
+                };
+                return Err(usage(format!(
+                    "{} is {what}; a merged directory is written only where nothing is: remove \
+                     it or choose another -o",
+                    out.display()
+                )));
+            }
+        }
+        let partial = partial_path(out);
+        let cannot = |e: std::io::Error| usage(format!("cannot create {}: {e}", partial.display()));
+        match tokio::fs::symlink_metadata(&partial).await {
+            Ok(m) if m.is_dir() => tokio::fs::remove_dir_all(&partial).await.map_err(cannot)?,
+            Ok(_) => tokio::fs::remove_file(&partial).await.map_err(cannot)?,
+            Err(_) => {}
+        }
+        tokio::fs::create_dir_all(&partial).await.map_err(cannot)?;
+        Ok(PartialDir {
+            partial,
+            out: out.to_path_buf(),
+            done: false,
+        })
+    }
+
+    /// Where the files go until [`finish`](Self::finish).
+    pub fn path(&self) -> &Path {
+        &self.partial
+    }
+
+    /// Every file is complete: the directory takes its name.
+    pub async fn finish(mut self) -> Result<()> {
+        let cannot = |e: std::io::Error| {
+            usage(format!(
+                "cannot move {} to {}: {e}",
+                self.partial.display(),
+                self.out.display()
+            ))
+        };
+        if tokio::fs::metadata(&self.out).await.is_ok() {
+            tokio::fs::remove_dir(&self.out).await.map_err(cannot)?;
+        }
+        tokio::fs::rename(&self.partial, &self.out)
+            .await
+            .map_err(cannot)?;
+        self.done = true;
+        Ok(())
+    }
+}
+
+impl Drop for PartialDir {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_dir_all(&self.partial);
+        }
+    }
+}
+
+async fn is_empty_dir(dir: &Path) -> Result<bool> {
+    let cannot = |e: std::io::Error| usage(format!("cannot read {}: {e}", dir.display()));
+    let mut rd = tokio::fs::read_dir(dir).await.map_err(cannot)?;
+    Ok(rd.next_entry().await.map_err(cannot)?.is_none())
 }
 
 /// Parses a size: bytes, or with a unit (`KB`, `MB`, `GB` are powers of 1000 and `KiB`,

@@ -479,3 +479,178 @@ async fn the_cli_pushes_pulls_and_merges_checkpoint_directories() {
     );
     assert_eq!(code, 2, "{err}");
 }
+
+/// A server that answers every request with `answer(request line)` (the whole response, as
+/// bytes), then hangs up; `count` connections, then the thread ends.
+fn fake_server(count: usize, answer: fn(&str) -> Vec<u8>) -> String {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    std::thread::spawn(move || {
+        for stream in listener.incoming().take(count) {
+            let mut stream = stream.unwrap();
+            let mut reader = BufReader::new(stream.try_clone().unwrap());
+            let (mut line, mut request, mut body_len) = (String::new(), String::new(), 0);
+            while reader.read_line(&mut line).unwrap() > 0 && line != "\r\n" {
+                if request.is_empty() {
+                    request = line.trim().to_string();
+                }
+                if let Some(n) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                    body_len = n.trim().parse().unwrap();
+                }
+                line.clear();
+            }
+            let mut body = vec![0; body_len];
+            reader.read_exact(&mut body).unwrap();
+            let _ = stream.write_all(&answer(&request));
+        }
+    });
+    url
+}
+
+/// A merged file of three 16-byte tensors (one shard each at `--shard-size 16`).
+fn merged_file() -> Vec<u8> {
+    let t = |name: &str| f32_tensor(name, &[1.0, 2.0, 3.0, 4.0]);
+    safetensors_file(&[t("a"), t("b"), t("c")])
+}
+
+/// 200 with the merged file's headers; `keep` of its bytes sent, then the connection closes.
+fn merge_answer(keep: usize) -> Vec<u8> {
+    let file = merged_file();
+    let mut out = format!(
+        "HTTP/1.1 200 OK\r\ncontent-type: application/octet-stream\r\ncontent-length: {}\r\n\
+         x-codemerge-selected: 1\r\nx-codemerge-weights: 1\r\nx-codemerge-method: linear\r\n\
+         connection: close\r\n\r\n",
+        file.len()
+    )
+    .into_bytes();
+    out.extend_from_slice(&file[..keep.min(file.len())]);
+    out
+}
+
+fn error_answer() -> Vec<u8> {
+    let body = r#"{"error": {"code": "internal", "message": "the listing failed"}}"#;
+    format!(
+        "HTTP/1.1 500 Internal Server Error\r\ncontent-type: application/json\r\n\
+         content-length: {}\r\nconnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .into_bytes()
+}
+
+/// What a merge into `out` left in `w`: the names of the entries there beginning with `out`.
+fn left_behind(w: &Path, out: &str) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(w)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(out))
+        .collect();
+    names.sort();
+    names
+}
+
+#[tokio::test]
+async fn a_merge_into_a_directory_is_named_only_once_complete() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let s = Server::start(tmp.path());
+    let c = client();
+    create(&c, &s, "hf", json!({"fingerprint_dim": 3})).await;
+    let d = w.join("ckpt");
+    write_dir(&d, &directory(0));
+    let (code, out, err) = codemerge(
+        &s.base,
+        w,
+        &["push", "hf", "ckpt", "--fingerprint", "1,0,0"],
+    );
+    assert_eq!(code, 0, "{out}{err}");
+    let merge = |url: &str, out: &str| {
+        let args = [
+            "merge",
+            "hf",
+            "--strategy",
+            "explicit",
+            "--seqs",
+            "1",
+            "--weights",
+            "1",
+        ];
+        let mut args = args.to_vec();
+        args.extend(["--method", "linear", "-o", out, "--shard-size", "16"]);
+        codemerge(url, w, &args)
+    };
+
+    // Refused by the server (no entry 7): exit 1, nothing named `m1`, no `m1.partial`.
+    let args = [
+        "merge",
+        "hf",
+        "--strategy",
+        "explicit",
+        "--seqs",
+        "7",
+        "--weights",
+        "1",
+    ];
+    let (code, _, err) = codemerge(
+        &s.base,
+        w,
+        &[&args[..], &["-o", "m1", "--shard-size", "16"]].concat(),
+    );
+    assert_eq!(code, 1, "{err}");
+    assert_eq!(left_behind(w, "m1"), Vec::<String>::new());
+
+    // Cut off in the second shard: exit 3, and the first shard, written whole, is gone too.
+    let cut = fake_server(1, |_| merge_answer(merged_file().len() - 20));
+    let (code, _, err) = merge(&cut, "m2");
+    assert_eq!(code, 3, "{err}");
+    assert!(err.contains("cut off"), "{err}");
+    assert_eq!(left_behind(w, "m2"), Vec::<String>::new());
+
+    // Every shard written, then the side files cannot be listed: still no `m3`.
+    let listing_fails = fake_server(2, |request| match request.contains("/merge") {
+        true => merge_answer(usize::MAX),
+        false => error_answer(),
+    });
+    let (code, _, err) = merge(&listing_fails, "m3");
+    assert_eq!(code, 3, "{err}");
+    assert_eq!(left_behind(w, "m3"), Vec::<String>::new());
+
+    // A `.partial` a killed run left is cleared; the merge lands whole under its name.
+    write_dir(
+        &w.join("m4.partial"),
+        &[(
+            "file",
+            "model-00009-of-00009.safetensors".into(),
+            b"stale".to_vec(),
+        )],
+    );
+    let (code, out, err) = merge(&s.base, "m4");
+    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(left_behind(w, "m4"), vec!["m4".to_string()]);
+    let mut files: Vec<String> = std::fs::read_dir(w.join("m4"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let shards = files.iter().filter(|f| f.ends_with(".safetensors")).count();
+    assert!(
+        shards > 1 && !files.iter().any(|f| f.contains("00009")),
+        "{files:?}"
+    );
+    assert!(files.contains(&"config.json".to_string()), "{files:?}");
+
+    // An existing empty directory is fine; a non-empty one is a usage error that touches nothing.
+    std::fs::create_dir(w.join("m5")).unwrap();
+    let (code, out, err) = merge(&s.base, "m5/");
+    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(left_behind(w, "m5"), vec!["m5".to_string()]);
+    let (code, _, err) = merge(&s.base, "m5");
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("not empty"), "{err}");
+    assert_eq!(
+        std::fs::read_dir(w.join("m5")).unwrap().count(),
+        files.len()
+    );
+    assert_eq!(left_behind(w, "m5"), vec!["m5".to_string()]);
+}

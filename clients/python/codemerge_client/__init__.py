@@ -663,19 +663,22 @@ class Client:
         of at most `shard_size` bytes of tensor data (``"5GB"``, ``"500MB"``, ``"2GiB"`` or
         bytes; a larger tensor alone), an index when there are several, and the first selected
         entry's side files (config, tokenizer; not its index), so ``from_pretrained(dest)``
-        loads it. Returns the selection (``data`` is empty)."""
+        loads it. All of it goes into ``dest.partial`` first, renamed to `dest` when complete
+        (a failed merge leaves neither); `dest` must not exist or be empty. Returns the
+        selection (``data`` is empty)."""
         dest = os.fspath(dest)
         max_bytes = _dirs.parse_size(shard_size)
-        resp = self._request("POST", self._cb(name, "merge"), retry=True, stream=True, json=_merge_body(merge_request))
-        with resp:
-            try:
-                _dirs.write_sharded(resp.iter_content(chunk_size=1 << 20), dest, max_bytes)
-            except (requests.RequestException, _stream.FormatError) as e:
-                raise _truncated(resp, 0, e) from e
-        selected, weights, method = _selection_from_headers(resp)
-        if selected:
-            side = lambda f: f["kind"] == "file" and not f["name"].endswith(".index.json")  # noqa: E731
-            self._pull_files(self._stored(name, selected[0]), dest, side)
+        with _dirs.partial_dir(dest) as partial:
+            resp = self._request("POST", self._cb(name, "merge"), retry=True, stream=True, json=_merge_body(merge_request))
+            with resp:
+                try:
+                    _dirs.write_sharded(resp.iter_content(chunk_size=1 << 20), partial, max_bytes)
+                except (requests.RequestException, _stream.FormatError) as e:
+                    raise _truncated(resp, 0, e) from e
+            selected, weights, method = _selection_from_headers(resp)
+            if selected:
+                side = lambda f: f["kind"] == "file" and not f["name"].endswith(".index.json")  # noqa: E731
+                self._pull_files(self._stored(name, selected[0]), partial, side)
         return MergedBytes(bytearray(), selected, weights, method)
 
     def _stored(self, name: str, seq: Union[int, str]) -> str:

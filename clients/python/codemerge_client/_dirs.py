@@ -6,15 +6,20 @@ checkpoint directories"):
   ``checkpoint`` parts (in name order), the others ``file`` parts of at most 64 MiB each;
 - down: a merge streamed into shards of at most ``shard_size`` bytes of tensor data (a larger
   tensor alone), named and indexed as ``save_pretrained`` names them, each with the merged
-  file's ``__metadata__``. No I/O of the network here: chunks in, files out.
+  file's ``__metadata__``, all written into ``DEST.partial`` and renamed to ``DEST`` once
+  complete (``partial_dir``), so a merge that fails leaves no directory that looks whole;
+  ``DEST`` may be an empty directory, a non-empty one is an ``OSError`` before anything is
+  sent. No I/O of the network here: chunks in, files out.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
 import re
+import shutil
 import stat
 from typing import Any, Dict, Iterator, List, Tuple
 
@@ -90,6 +95,29 @@ def _header(meta: Dict[str, Any], tensors: List[Tuple[str, Dict[str, Any]]]) -> 
     raw = json.dumps(h, separators=(",", ":")).encode()
     raw += b" " * (-len(raw) % 8)
     return len(raw).to_bytes(8, "little") + raw
+
+
+@contextlib.contextmanager
+def partial_dir(dest: str) -> Iterator[str]:
+    """Yields ``DEST.partial``, empty (a left-over of an interrupted run removed), to write a
+    directory into; renamed to `dest` when the block ends normally, removed when it raises."""
+    if os.path.lexists(dest) and not (os.path.isdir(dest) and not os.listdir(dest)):
+        what = "a directory that is not empty" if os.path.isdir(dest) else "a file"
+        raise FileExistsError(errno.EEXIST, f"{dest} is {what}; a merged directory is written only where nothing is: remove it or choose another", dest)
+    partial = os.path.normpath(dest) + ".partial"
+    if os.path.isdir(partial) and not os.path.islink(partial):
+        shutil.rmtree(partial)
+    elif os.path.lexists(partial):
+        os.remove(partial)
+    os.makedirs(partial)
+    try:
+        yield partial
+        if os.path.isdir(dest):
+            os.rmdir(dest)
+        os.rename(partial, dest)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
 
 
 def write_sharded(chunks: Iterator[bytes], dest: str, max_bytes: int) -> int:

@@ -402,6 +402,13 @@ def run(url: str) -> None:
     raises("merged_to_file() on a short body", lambda: short.merged_to_file("x", os.path.join(os.path.dirname(path), "short.st")), 200, "truncated_response")
     check("no partial file left behind", not any(f.startswith("short.st") for f in os.listdir(os.path.dirname(path))))
     srv.shutdown()
+    srv = http.server.HTTPServer(("127.0.0.1", 0), _CutHandler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    cut = Client(f"http://127.0.0.1:{srv.server_address[1]}", retries=0)
+    short_dir = os.path.join(os.path.dirname(path), "short-dir")
+    raises("merged_to_dir() cut off in its second shard", lambda: cut.merged_to_dir("x", short_dir, shard_size=1 << 20), 200, "truncated_response")
+    check("merged_to_dir() that fails leaves no directory and no .partial (the first shard was whole)", not any(f.startswith("short-dir") for f in os.listdir(os.path.dirname(path))))
+    srv.shutdown()
 
     print("== a dtype numpy lacks")
     bf16_checks(c)
@@ -431,6 +438,26 @@ class _ShortHandler(http.server.BaseHTTPRequestHandler):
         self.send_header("X-Codemerge-Selected", "1")
         self.end_headers()
         self.wfile.write(b"\x08" + b"\x00" * 15)
+        self.wfile.flush()
+        self.close_connection = True
+
+    def log_message(self, *a):
+        pass
+
+
+class _CutHandler(http.server.BaseHTTPRequestHandler):
+    """Answers a merge with a safetensors file of three 1 MiB tensors, its header and the
+    first 1.5 MiB of data sent of all its Content-Length, then hangs up (the client reads 1 MiB
+    at a time: the first shard is written whole before the cut)."""
+
+    def do_POST(self):  # noqa: N802
+        self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        body = stnp.save({k: np.arange(1 << 18, dtype=np.float32) for k in "abc"})
+        self.send_response(200)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("X-Codemerge-Selected", "1")
+        self.end_headers()
+        self.wfile.write(body[: len(body) - (3 << 19)])
         self.wfile.flush()
         self.close_connection = True
 
@@ -472,6 +499,12 @@ def directory_checks(c: Client, tmp: str) -> None:
     want = {k: 0.25 * tensors[0][k].astype(np.float64) + 0.75 * tensors[1][k].astype(np.float64) for k in "abc"}
     check("merged_to_dir: shards of at most 30 data bytes, indexed, the first entry's config", m.selected == [1, 2] and "config.json" in files and len(index["weight_map"]) == 3 and open(os.path.join(merged, "config.json")).read() == '{"model": 0}', str(files))
     check("merged_to_dir: the shards hold the float64 reference", all(np.allclose(got[k], want[k], rtol=0, atol=1e-6) for k in "abc"))
+    check("merged_to_dir: the directory under its name, no .partial beside it", sorted(f for f in os.listdir(tmp) if f.startswith("merged-dir")) == ["merged-dir"])
+    try:
+        c.merged_to_dir("t-dirs", merged, shard_size=30, k=1)
+        check("merged_to_dir into a directory that is not empty: FileExistsError", False, "no exception")
+    except FileExistsError as e:
+        check("merged_to_dir into a directory that is not empty: FileExistsError, the directory untouched", "not empty" in str(e) and sorted(os.listdir(merged)) == files, str(e))
     c.put_base("t-dirs", os.path.join(tmp, "dir0"))
     check("put_base of a directory: its files under base", [f["name"] for f in c.files("t-dirs", "base")] == [f["name"] for f in listed])
     tar_path = os.path.join(tmp, "t-dirs.tar")
