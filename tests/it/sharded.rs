@@ -654,3 +654,82 @@ async fn a_merge_into_a_directory_is_named_only_once_complete() {
     );
     assert_eq!(left_behind(w, "m5"), vec!["m5".to_string()]);
 }
+
+/// `good`'s shards, config and index with side files of `big` bytes each (sent from one shared
+/// buffer) and a last one of `last` bytes.
+fn with_side_files(good: &Dir, big: &bytes::Bytes, count: usize, last: usize) -> Form {
+    let small: Dir = good
+        .iter()
+        .filter(|f| f.1 != "tokenizer.json")
+        .cloned()
+        .collect();
+    let mut form = form_of(fingerprint(0), &small);
+    let sizes = std::iter::repeat_n(big.len(), count).chain([last]);
+    for (i, n) in sizes.enumerate() {
+        let body = reqwest::Body::from(big.slice(..n));
+        let part = Part::stream_with_length(body, n as u64).file_name(format!("side-{i}.bin"));
+        form = form.part("file", part);
+    }
+    form
+}
+
+#[tokio::test]
+async fn side_files_may_total_256_mib_and_not_a_byte_more() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Server::start(tmp.path());
+    let c = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .no_proxy()
+        .build()
+        .unwrap();
+    create(&c, &s, "hf", json!({"fingerprint_dim": 3})).await;
+    let good = directory(0);
+    // The limits of src/codebook/ingest/files.rs: 64 MiB a file, 256 MiB in all.
+    let (per_file, total) = (64usize << 20, 256usize << 20);
+    let small: usize = good
+        .iter()
+        .filter(|f| f.0 == "file" && f.1 != "tokenizer.json")
+        .map(|f| f.2.len())
+        .sum();
+    let big = bytes::Bytes::from((0..per_file).map(|j| (j * 7) as u8).collect::<Vec<u8>>());
+    let last = total - 3 * per_file - small;
+
+    // One byte over, in the last byte of the last file: 413, nothing stored.
+    let form = with_side_files(&good, &big, 3, last + 1);
+    let (st, body) = upload(&c, &s, "hf", form).await;
+    assert_eq!(
+        (st, body["error"]["code"].as_str()),
+        (413, Some("payload_too_large")),
+        "{body}"
+    );
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(msg.contains(&format!("over {total} bytes in all")), "{msg}");
+    let (_, list) = get_json(&c, &s, "/v1/codebooks/hf/entries").await;
+    assert_eq!(list["entries"], json!([]), "nothing was stored");
+    assert!(
+        eventually(std::time::Duration::from_secs(10), || chunk_files(
+            tmp.path()
+        )
+        .is_empty())
+        .await,
+        "no chunk outlives the refused upload"
+    );
+
+    // Exactly the limit: stored, and listed with every byte.
+    let (st, body) = upload(&c, &s, "hf", with_side_files(&good, &big, 3, last)).await;
+    assert_eq!(st, 201, "{body}");
+    let (_, files) = get_json(&c, &s, "/v1/codebooks/hf/entries/1/files").await;
+    let side: u64 = files["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f["kind"] == "file")
+        .map(|f| f["bytes"].as_u64().unwrap())
+        .sum();
+    assert_eq!(side, total as u64, "{files}");
+    let got = get_bytes(&c, &s, "/v1/codebooks/hf/entries/1/files/side-3.bin").await;
+    assert!(
+        got.len() == last && got[..] == big[..last],
+        "the last side file, byte for byte"
+    );
+}
