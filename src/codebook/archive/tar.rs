@@ -13,7 +13,7 @@
 //!
 //! Reading: [`Reader`] is fed the archive in pieces of any size and tells a [`Visitor`] where
 //! each member starts, its bytes and its end. It accepts only what it could have written, and
-//! what a `tar --format=pax` repack of it adds: regular files with a valid checksum and a
+//! the time and owner records other pax writers add: regular files with a valid checksum and a
 //! plain name (relative, no empty, `.` or `..` component, no control character, at most
 //! [`MAX_NAME_BYTES`]), each optionally led by one extended header of at most
 //! [`MAX_EXTENDED_BYTES`] whose records are well formed (`LENGTH key=value\n`, the length
@@ -53,8 +53,8 @@ pub const MAX_NAME_BYTES: usize = 1024;
 /// and owner records other tars add.
 pub const MAX_EXTENDED_BYTES: u64 = 8192;
 
-/// Extended header keys read and ignored: an archive's members have no times or owners, but a
-/// repack by `tar --format=pax` adds them.
+/// Extended header keys read and ignored: an archive's members have no times or owners, but
+/// other pax writers add them (GNU tar's `--format=pax` writes `mtime`, `atime` and `ctime`).
 const IGNORED_KEYS: [&str; 8] = [
     "atime", "ctime", "mtime", "uid", "gid", "uname", "gname", "comment",
 ];
