@@ -856,6 +856,29 @@ mod tests {
     }
 
     #[test]
+    fn any_byte_of_the_records_changed_reads_or_fails_without_a_name_it_would_refuse() {
+        let name = file_of(255);
+        let good = archive(&[(name.as_str(), b"{}".to_vec())]);
+        let records = BLOCK..BLOCK + record("path", &name).len();
+        let (mut read, mut refused) = (0, 0);
+        for at in records {
+            for byte in [0, b' ', b'0', b'9', b'=', b'\n', b'/', b'.', 0xff] {
+                let mut bad = good.clone();
+                bad[at] = byte;
+                match read_in_pieces(&bad, 97) {
+                    Ok(log) => {
+                        read += 1;
+                        assert!(log.members.iter().all(|(m, _)| check_name(&m.name).is_ok()));
+                    }
+                    Err(_) => refused += 1,
+                }
+            }
+        }
+        // Letters of the name changed to other name bytes still read; lengths and syntax not.
+        assert!(read > 0 && refused > 0, "{read} read, {refused} refused");
+    }
+
+    #[test]
     fn well_formed_extended_headers_name_the_member() {
         let repacked = b"30 mtime=1766048400.123456789\n24 path=a/b/config.json\n8 uid=0\n";
         let log = read_in_pieces(&extended(repacked, None, true), 13).unwrap();
