@@ -221,37 +221,37 @@ fn main() {
 }
 
 /// An upload into a full 100,000-entry codebook at d' = 1024 (400 MB of rows): its insert and
-/// its eviction as two passes of two dots each (`dot_rows2_par`), against one pass of eight
-/// (`dot_rows8_par`, the folded step). Wall clock, on every core: the passes are threaded.
+/// its eviction as two passes of two dots each (`dot_rows2_par`), against one pass of four
+/// (`dot_rows4_par`, the folded step). Wall clock, on every core: the passes are threaded.
 /// `LEVERAGE_ROWS=N` changes the row count.
 fn leverage_passes(rng: &mut codemerge::math::rng::Rng) {
-    use codemerge::math::incremental::{dot_rows2_par, dot_rows8_par, rows_of};
+    use codemerge::math::incremental::{dot_rows2_par, dot_rows4_par, rows_of};
     let n: usize = std::env::var("LEVERAGE_ROWS").map_or(100_000, |v| v.parse().unwrap());
     let d = 1024;
     let z: Vec<f32> = (0..n * d).map(|_| rng.normal() as f32).collect();
     let rows = rows_of(&z, d);
     drop(z);
-    let vs: Vec<Vec<f64>> = (0..8)
+    let vs: Vec<Vec<f64>> = (0..4)
         .map(|_| (0..d).map(|_| rng.normal()).collect())
         .collect();
     let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
-    let mut out = vec![[0.0; 8]; n];
     let reps = 10;
-    let (mut two, mut one) = (f64::MAX, f64::MAX);
+    let (mut two, mut four) = (f64::MAX, f64::MAX);
+    let mut out4 = vec![[0.0; 4]; n];
     for _ in 0..reps {
         let t = std::time::Instant::now();
         dot_rows2_par(&rows, &vs[0], &vs[1], &mut a, &mut b);
         dot_rows2_par(&rows, &vs[2], &vs[3], &mut a, &mut b);
         two = two.min(t.elapsed().as_secs_f64());
         let t = std::time::Instant::now();
-        let refs: [&[f64]; 8] = std::array::from_fn(|k| vs[k].as_slice());
-        dot_rows8_par(&rows, &refs, &mut out);
-        one = one.min(t.elapsed().as_secs_f64());
+        let refs4: [&[f64]; 4] = std::array::from_fn(|k| vs[k].as_slice());
+        dot_rows4_par(&rows, &refs4, &mut out4);
+        four = four.min(t.elapsed().as_secs_f64());
     }
-    std::hint::black_box((&a, &b, &out));
+    std::hint::black_box((&a, &b, &out4));
     println!(
-        "leverage passes   {n} x {d}: two passes of 2 dots {:.1} ms, one of 8 dots {:.1} ms (best of {reps})",
+        "leverage passes   {n} x {d}: two passes of 2 dots {:.1} ms, one of 4 dots {:.1} ms (best of {reps})",
         two * 1e3,
-        one * 1e3
+        four * 1e3
     );
 }

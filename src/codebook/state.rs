@@ -429,12 +429,22 @@ impl Scores {
     /// engine's bounds when it is kept (only the rows near the bottom are scored exactly),
     /// else from every score.
     pub fn lowest(&mut self, k: usize, keep: impl Fn(u64) -> bool) -> Result<Vec<u64>> {
+        let n = self.seqs.len();
+        let seqs = self.seqs.clone();
+        let exclude = |i: usize| keep(seqs[i]);
+        if self.pending == 1 && k == 1 {
+            // One new row and one eviction, the upload into a full codebook: the insert
+            // prepares the removal of the row it will most likely evict (one pass over Z).
+            if let Some(e) = &mut self.engine {
+                match Arc::make_mut(e).insert_preparing(&self.z, n, &exclude) {
+                    Ok(()) => self.pending = 0,
+                    Err(_) => self.drop_engine(),
+                }
+            }
+        }
         if self.sync().is_err() {
             self.drop_engine();
         }
-        let n = self.seqs.len();
-        let seqs = &self.seqs;
-        let exclude = |i: usize| keep(seqs[i]);
         let rows: Vec<usize> = match &self.engine {
             Some(e) => e
                 .bottom(&self.z, n, k, &exclude)?

@@ -2,7 +2,7 @@
 //! one or two f64 vectors, accumulated in f64.
 //!
 //! An insert into a full codebook also takes, in its pass, the dots a likely removal will need
-//! ([`dot_rows8`]: eight vectors), so that an insert and its eviction read Z once.
+//! ([`dot_rows4`]: four vectors), so that an insert and its eviction read Z once.
 //!
 //! Sixteen independent accumulators per row keep two FMA ports busy and let the compiler
 //! vectorise; the order of the sums is fixed. The copy for AVX2 with FMA fuses each multiply
@@ -34,10 +34,24 @@ simd::dispatch! {
 }
 
 simd::dispatch! {
-    /// Eight dot products per row in one pass: `out[i][k] = z_i · vs[k]`.
-    pub fn dot_rows8(z: &[Row], vs: &[&[f64]; 8], out: &mut [[f64; 8]]);
-    ["avx2", "fma"] => dot_rows_k_avx2::<8>,
-    _ => dot_rows_k_body::<8, false>,
+    /// Four dot products per row in one pass: `out[i][k] = z_i · vs[k]`.
+    pub fn dot_rows4(z: &[Row], vs: &[&[f64]; 4], out: &mut [[f64; 4]]);
+    ["avx2", "fma"] => dot_rows_k_avx2::<4>,
+    _ => dot_rows_k_body::<4, false>,
+}
+
+/// [`dot_rows4`] on every core for a large Z.
+pub fn dot_rows4_par(z: &[Row], vs: &[&[f64]; 4], out: &mut [[f64; 4]]) {
+    let n = bands(z.len(), z.len() * vs[0].len());
+    if n == 1 {
+        return dot_rows4(z, vs, out);
+    }
+    let band = z.len().div_ceil(n);
+    std::thread::scope(|s| {
+        for (zb, ob) in z.chunks(band).zip(out.chunks_mut(band)) {
+            s.spawn(move || dot_rows4(zb, vs, ob));
+        }
+    });
 }
 
 const LANES: usize = 16;
@@ -81,20 +95,6 @@ pub fn dot_rows2_par(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f6
         let outs = a.chunks_mut(band).zip(b.chunks_mut(band));
         for (zb, (ab, bb)) in z.chunks(band).zip(outs) {
             s.spawn(move || dot_rows2(zb, u, v, ab, bb));
-        }
-    });
-}
-
-/// [`dot_rows8`] on every core for a large Z.
-pub fn dot_rows8_par(z: &[Row], vs: &[&[f64]; 8], out: &mut [[f64; 8]]) {
-    let n = bands(z.len(), z.len() * vs[0].len());
-    if n == 1 {
-        return dot_rows8(z, vs, out);
-    }
-    let band = z.len().div_ceil(n);
-    std::thread::scope(|s| {
-        for (zb, ob) in z.chunks(band).zip(out.chunks_mut(band)) {
-            s.spawn(move || dot_rows8(zb, vs, ob));
         }
     });
 }
@@ -161,8 +161,7 @@ fn dot_rows2_body<const FMA: bool>(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64
     }
 }
 
-/// K dots per row: four accumulators per vector (4 K in all, which for K = 8 fills the sixteen
-/// AVX2 registers with the row's values), each value of the row read once for all K vectors.
+/// K dots per row, each value of the row read once for all K vectors.
 #[inline(always)]
 pub(super) fn dot_rows_k_body<const K: usize, const FMA: bool>(
     z: &[Row],
@@ -195,7 +194,7 @@ pub(super) fn dot_rows_k_body<const K: usize, const FMA: bool>(
     }
 }
 
-/// [`dot_rows8`] with AVX2 and FMA, written out: LLVM spills the generic body's 4 K
+/// [`dot_rows4`] with AVX2 and FMA, written out: LLVM spills the generic body's 4 K
 /// accumulators of one lane instead of keeping K registers of four. Four values of a row
 /// are widened once and multiplied into one accumulator per vector; the tail and the final
 /// sums are those of [`dot_rows_k_body`]'s FMA copy, lane for lane.

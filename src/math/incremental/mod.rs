@@ -11,7 +11,7 @@ mod dots;
 #[cfg(test)]
 mod tests;
 
-pub use dots::{dot_rows, dot_rows2, dot_rows2_par, dot_rows8, dot_rows8_par, dot_rows_par};
+pub use dots::{dot_rows, dot_rows2, dot_rows2_par, dot_rows4, dot_rows4_par, dot_rows_par};
 
 use std::sync::Arc;
 
@@ -72,6 +72,8 @@ pub struct EngineStats {
     pub rebuilds: usize,
     pub refreshes: usize,
     pub updates: usize,
+    /// Removals that took their dots from the insert before them ([`Incremental::insert_preparing`]).
+    pub folded: usize,
 }
 
 /// A ranking's rows (index, exact score) in order, and how many rows it scored exactly.
@@ -118,8 +120,27 @@ pub struct Incremental {
     log: Option<RefreshLog>,
     /// Counts the refreshes handed out, so a result is taken in only by the state it was for.
     epoch: u64,
+    /// Counts the times P was computed afresh (rebuilds, refreshes), so that dots prepared
+    /// against one P are never used with another.
+    generation: u64,
+    /// The dots an insert prepared for the removal that may follow it.
+    prepared: Option<Arc<Prepared>>,
     spot: Rng,
     stats: EngineStats,
+}
+
+/// What [`Incremental::insert_preparing`] computed for the removal of one row `row` (its index
+/// after the insert) right after it: `a[i] = z_i · P y` and `b[i] = z_i · P P y` for every row
+/// i, y the row's fingerprint and P the matrix after the insert. Valid only while the engine is
+/// at `updates` and `generation`.
+#[derive(Debug)]
+struct Prepared {
+    updates: usize,
+    generation: u64,
+    row: usize,
+    fingerprint: Row,
+    a: Vec<f64>,
+    b: Vec<f64>,
 }
 
 /// The rows inserted (true) and removed (false), in order, since refresh `epoch` was handed out.
@@ -188,6 +209,8 @@ impl Incremental {
             since_refresh: 0,
             log: None,
             epoch: 0,
+            generation: 0,
+            prepared: None,
             spot: Rng::stream(0x5eed_1e7e, d as u64),
             stats: EngineStats::default(),
         };
@@ -217,10 +240,12 @@ impl Incremental {
         &self.gram
     }
 
-    /// Heap bytes held (P, the Gram, the per-row vectors); Z itself belongs to the caller.
+    /// Heap bytes held (P, the Gram, the per-row vectors, a prepared removal's dots); Z itself
+    /// belongs to the caller.
     pub fn heap_bytes(&self) -> usize {
         let d = self.d;
-        8 * (2 * d * d + d) + 8 * (self.m1.capacity() + self.m2.capacity())
+        let prepared = self.prepared.as_ref().map_or(0, |p| p.a.len() + p.b.len());
+        8 * (2 * d * d + d) + 8 * (self.m1.capacity() + self.m2.capacity() + prepared)
     }
 
     fn is_rows(&self) -> bool {
@@ -270,6 +295,7 @@ impl Incremental {
     fn reshift(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.mu0 = self.shift_for(n);
         self.p = self.fresh_inverse()?;
+        self.generation += 1;
         self.m1 = vec![0.0; n];
         self.m2 = if self.is_rows() {
             vec![0.0; n]
@@ -320,6 +346,7 @@ impl Incremental {
     /// Recomputes P from the Gram and spot-checks a few kept rows against it.
     fn refresh(&mut self, z: &[Row], n: usize) -> Result<(), MathError> {
         self.p = self.fresh_inverse()?;
+        self.generation += 1;
         self.since_refresh = 0;
         self.log = None;
         self.stats.refreshes += 1;
@@ -377,6 +404,7 @@ impl Incremental {
             p.ger(-g, &u, &u, 1.0);
         }
         self.p = p;
+        self.generation += 1;
         self.since_refresh = log.updates.len();
         self.stats.refreshes += 1;
         self.spot_check(z, n)
@@ -435,6 +463,7 @@ impl Incremental {
                 "Incremental::insert: z must hold the kept rows plus one",
             ));
         }
+        self.prepared = None;
         let row = &z[n - 1];
         self.gram.add(row)?;
         let y = vector(row);
@@ -443,12 +472,82 @@ impl Incremental {
         let g = gain(t, true).expect("an insert always has a gain");
         let uu = u.norm_squared();
         self.rank1(&z[..n - 1], &u, g, uu);
+        self.push_inserted(z, t, g, uu)
+    }
+
+    /// The inserted row's own kept values, and the bookkeeping of every update.
+    fn push_inserted(&mut self, z: &[Row], t: f64, g: f64, uu: f64) -> Result<(), MathError> {
+        let n = z.len();
         self.m1.push(t * g);
         if self.is_rows() {
             self.m2.push(uu * g * g);
         }
         self.log_update(|| z[n - 1].clone(), true);
         self.maintain(z, n)
+    }
+
+    /// [`Self::insert`] for `rows`, preparing the removal that is likely to follow: an insert
+    /// into a full codebook evicts the row of lowest score after it, which is nearly always
+    /// the row of lowest score before it (among those `exclude` does not keep). The insert's
+    /// pass over Z also takes that row's dots, so that its removal needs no pass of its own
+    /// ([`Self::remove`] uses them when it removes that row next): an insert and its eviction
+    /// read Z once instead of twice. With P the matrix before and P' = P - g u u^T after
+    /// (u = P y_new), and w = P y for the prepared row y, the pass takes z_i · u, z_i · P u,
+    /// z_i · w and z_i · P w, from which z_i · P' y and z_i · P' P' y follow exactly
+    /// (docs/leverage.md, "An insert and its eviction in one pass").
+    pub fn insert_preparing(
+        &mut self,
+        z: &[Row],
+        n: usize,
+        exclude: &dyn Fn(usize) -> bool,
+    ) -> Result<(), MathError> {
+        let among: Vec<usize> = (0..self.m1.len()).filter(|&i| !exclude(i)).collect();
+        let Some(&c) = End::Bottom.best(&among, &self.m1, 1).first() else {
+            return self.insert(z, n);
+        };
+        if !self.is_rows() {
+            return self.insert(z, n);
+        }
+        self.check_rows(z, n)?;
+        if n != self.m1.len() + 1 {
+            return Err(protocol(
+                "Incremental::insert_preparing: z must hold the kept rows plus one",
+            ));
+        }
+        self.prepared = None;
+        self.gram.add(&z[n - 1])?;
+        let y = vector(&z[n - 1]);
+        let u = &self.p * &y;
+        let t = y.dot(&u);
+        let g = gain(t, true).expect("an insert always has a gain");
+        let uu = u.norm_squared();
+        let v = &self.p * &u;
+        let w = &self.p * vector(&z[c]);
+        let pw = &self.p * &w;
+        let vs = [u.as_slice(), v.as_slice(), w.as_slice(), pw.as_slice()];
+        let mut dots = vec![[0.0; 4]; n];
+        dot_rows4_par(z, &vs, &mut dots);
+        let (a, b): (Vec<f64>, Vec<f64>) = dots[..n - 1].iter().map(|d| (d[0], d[1])).unzip();
+        self.apply_rank1(&a, Some(&b), &u, g, uu);
+        // z_i . P' y = z_i . w - g s a_i, s = u . y; z_i . P' P' y = z_i . P w - g s b_i
+        // - g (u . w) a_i + g^2 s (u . u) a_i. The new row's a is t, its b is u . u.
+        let (s, uw) = (dots[c][0], u.dot(&w));
+        let (mut pa, mut pb) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for (i, d) in dots.iter().enumerate() {
+            let (ai, bi) = if i + 1 == n { (t, uu) } else { (d[0], d[1]) };
+            pa.push(d[2] - g * s * ai);
+            pb.push(d[3] - g * s * bi - g * uw * ai + g * g * s * uu * ai);
+        }
+        self.push_inserted(z, t, g, uu)?;
+        self.prepared = Some(Arc::new(Prepared {
+            updates: self.stats.updates,
+            generation: self.generation,
+            row: c,
+            fingerprint: z[c].clone(),
+            a: pa,
+            b: pb,
+        }));
+        Ok(())
     }
 
     /// Row `i` of the previous block was removed; `z` (n rows) is the block without it and `row`
@@ -460,6 +559,12 @@ impl Incremental {
                 "Incremental::remove: z must hold the kept rows minus row i",
             ));
         }
+        let prepared = self.prepared.take().filter(|p| {
+            p.updates == self.stats.updates
+                && p.generation == self.generation
+                && p.row == i
+                && *p.fingerprint == *row
+        });
         self.gram.remove(row)?;
         self.m1.remove(i);
         if self.is_rows() {
@@ -471,7 +576,20 @@ impl Incremental {
             return self.rebuild(z, n);
         };
         let uu = u.norm_squared();
-        self.rank1(z, &u, g, uu);
+        match prepared {
+            Some(p) => {
+                let without = |x: &[f64]| -> Vec<f64> {
+                    x.iter()
+                        .enumerate()
+                        .filter(|&(j, _)| j != i)
+                        .map(|(_, v)| *v)
+                        .collect()
+                };
+                self.apply_rank1(&without(&p.a), Some(&without(&p.b)), &u, g, uu);
+                self.stats.folded += 1;
+            }
+            None => self.rank1(z, &u, g, uu),
+        }
         self.log_update(|| Row::from(row), false);
         self.maintain(z, n)
     }
@@ -484,15 +602,21 @@ impl Incremental {
             let v = &self.p * u;
             let mut b = vec![0.0; n];
             dot_rows2_par(z, u.as_slice(), v.as_slice(), &mut a, &mut b);
-            for i in 0..n {
-                let ai = a[i];
-                self.m1[i] -= g * ai * ai;
-                self.m2[i] += g * ai * (g * uu * ai - 2.0 * b[i]);
-            }
+            self.apply_rank1(&a, Some(&b), u, g, uu);
         } else {
             dot_rows_par(z, u.as_slice(), &mut a);
-            for (m, ai) in self.m1.iter_mut().zip(&a) {
-                *m -= g * ai * ai;
+            self.apply_rank1(&a, None, u, g, uu);
+        }
+    }
+
+    /// [`Self::rank1`] given its dots: `a[i] = z_i · u` and, for `rows`, `b[i] = z_i · P u`.
+    fn apply_rank1(&mut self, a: &[f64], b: Option<&[f64]>, u: &DVector<f64>, g: f64, uu: f64) {
+        for (m, ai) in self.m1.iter_mut().zip(a) {
+            *m -= g * ai * ai;
+        }
+        if let Some(b) = b {
+            for ((m, ai), bi) in self.m2.iter_mut().zip(a).zip(b) {
+                *m += g * ai * (g * uu * ai - 2.0 * bi);
             }
         }
         self.p.ger(-g, u, u, 1.0);

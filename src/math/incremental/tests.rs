@@ -65,20 +65,20 @@ fn dot_rows_matches_a_plain_f64_sum_on_both_cpu_paths() {
 }
 
 #[test]
-fn dot_rows8_matches_a_plain_f64_sum_on_both_cpu_paths_and_every_core() {
+fn dot_rows4_matches_a_plain_f64_sum_on_both_cpu_paths_and_every_core() {
     let mut r = Rng::new(5);
     for (d, n) in [(1, 3), (7, 5), (64, 4), (1027, 9)] {
         let z: Vec<f32> = (0..n * d).map(|_| r.normal() as f32).collect();
         let vs: Vec<Vec<f64>> = (0..8)
             .map(|_| (0..d).map(|_| r.normal()).collect())
             .collect();
-        let refs: [&[f64]; 8] = std::array::from_fn(|k| vs[k].as_slice());
+        let refs: [&[f64]; 4] = std::array::from_fn(|k| vs[k].as_slice());
         let rows = rows_of(&z, d);
-        let (mut fast, mut base) = (vec![[0.0; 8]; n], vec![[0.0; 8]; n]);
-        dot_rows8(&rows, &refs, &mut fast);
-        super::dots::dot_rows_k_body::<8, false>(&rows, &refs, &mut base);
+        let (mut fast, mut base) = (vec![[0.0; 4]; n], vec![[0.0; 4]; n]);
+        dot_rows4(&rows, &refs, &mut fast);
+        super::dots::dot_rows_k_body::<4, false>(&rows, &refs, &mut base);
         for i in 0..n {
-            for k in 0..8 {
+            for k in 0..4 {
                 let terms = (0..d).map(|j| z[i * d + j] as f64 * vs[k][j]);
                 let want: f64 = terms.clone().sum();
                 let scale: f64 = terms.map(f64::abs).sum();
@@ -95,11 +95,11 @@ fn dot_rows8_matches_a_plain_f64_sum_on_both_cpu_paths_and_every_core() {
     let vs: Vec<Vec<f64>> = (0..8)
         .map(|_| (0..d).map(|_| r.normal()).collect())
         .collect();
-    let refs: [&[f64]; 8] = std::array::from_fn(|k| vs[k].as_slice());
-    let (mut one, mut par) = (vec![[0.0; 8]; n], vec![[1.0; 8]; n]);
-    dot_rows8(&rows, &refs, &mut one);
-    dot_rows8_par(&rows, &refs, &mut par);
-    let bits = |x: &[[f64; 8]]| x.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let refs: [&[f64]; 4] = std::array::from_fn(|k| vs[k].as_slice());
+    let (mut one, mut par) = (vec![[0.0; 4]; n], vec![[1.0; 4]; n]);
+    dot_rows4(&rows, &refs, &mut one);
+    dot_rows4_par(&rows, &refs, &mut par);
+    let bits = |x: &[[f64; 4]]| x.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&one), bits(&par));
 }
 
@@ -360,4 +360,66 @@ fn centred_parameters_are_refused() {
         Incremental::new(&rows_of(&[1.0, 2.0], 2), 1, 2, &params, Tuning::default()),
         Err(MathError::Protocol(_))
     ));
+}
+
+/// A full codebook: every insert prepares its eviction, then the lowest row (never the new
+/// one) is removed, or now and then another row; refreshes are taken in between. Every score
+/// against the exact ones after each operation, and most removals folded into their insert.
+#[test]
+fn an_insert_and_its_eviction_in_one_pass_keep_every_score_exact() {
+    for (seed, d, cap) in [(21, 6, 12), (22, 16, 40), (23, 24, 20)] {
+        let mut r = Rng::new(seed);
+        let params = LeverageParams {
+            lambda: 1e-2,
+            normalization: Normalization::Rows,
+            center: false,
+            top_k: 3,
+        };
+        let tuning = Tuning {
+            refresh_elsewhere: true,
+            ..Tuning::default()
+        };
+        let mut z: Vec<Row> = (0..cap).map(|s| random_row(&mut r, d, s).into()).collect();
+        let mut e = Incremental::new(&z, cap, d, &params, tuning).unwrap();
+        let mut out = None;
+        let steps = 200;
+        for step in 0..steps {
+            z.push(random_row(&mut r, d, step).into());
+            let n = cap + 1;
+            let pinned = r.below(cap as u64) as usize;
+            e.insert_preparing(&z, n, &|i| i == pinned).unwrap();
+            let what = format!("seed {seed} step {step}");
+            check_against_exact(&mut e, &z, n, d, 3, 1e-9, &format!("{what} inserted"));
+            if step % 9 == 4 {
+                out = e.start_refresh().or(out);
+            }
+            if step % 9 == 6 {
+                if let Some(job) = out.take() {
+                    e.finish_refresh(job.run(), &z, n).unwrap();
+                }
+            }
+            let i = match step % 13 {
+                0 => r.below(cap as u64) as usize,
+                _ => e.bottom(&z, n, 1, &|i| i == cap || i == pinned).unwrap()[0].0,
+            };
+            let row = z.remove(i);
+            e.remove(&z, cap, i, &row).unwrap();
+            check_against_exact(&mut e, &z, cap, d, 3, 1e-9, &format!("{what} removed {i}"));
+            // Back at the shift of its row count: every kept score is read, none recomputed.
+            assert!(e.scores_are_kept(), "{what}");
+            let want = exact_scores(&flatten(&z), cap, d, &params).unwrap();
+            for (j, (got, want)) in e.scores(&z, cap).unwrap().iter().zip(&want).enumerate() {
+                assert_close(*got, *want, 1e-9, &format!("{what}: score {j}"));
+            }
+        }
+        let folded = e.stats().folded;
+        assert!(
+            folded > steps / 2,
+            "seed {seed}: {folded} of {steps} removals folded"
+        );
+        assert!(
+            folded < steps,
+            "seed {seed}: some removals must take the pass of their own"
+        );
+    }
 }
