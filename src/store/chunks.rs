@@ -2,13 +2,18 @@
 //!
 //! A write goes to `tmp/` first, is fsynced, renamed into place and the directory fsynced, so a
 //! chunk file is either whole or absent after a crash. Leftover temporaries are removed at open.
+//!
+//! A new chunk is renamed into place only where no file of that name is (`RENAME_NOREPLACE`,
+//! or a hard link where the file system lacks it): of two uploads that write the same chunk
+//! at once, perhaps as deltas of different references, the first to publish keeps its file and
+//! the other learns so from `publish`. Only `stage_over` renames over a stored file.
 
 use std::fs::{self, File};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::{ChunkBytes, ChunkId, ChunkStore, Staged, StoreError, WRITE_ALIGN};
+use super::{ChunkBytes, ChunkId, ChunkStore, Staged, Staging, StoreError, WRITE_ALIGN};
 
 pub struct FsChunkStore {
     pub(super) root: PathBuf,
@@ -37,6 +42,23 @@ impl FsChunkStore {
             }
             Err(e) => Err(StoreError::from_io("opening a chunk", e)),
         }
+    }
+
+    /// Writes `data` to a temporary of its own for `publish` to move into place.
+    fn write_tmp(&self, id: &ChunkId, data: &[u8], how: Staging) -> Result<Staged, StoreError> {
+        let n = self.counter.fetch_add(1, Ordering::Relaxed);
+        let tmp = self
+            .tmp
+            .join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
+        if let Err(e) = write_new(&tmp, data) {
+            let _ = fs::remove_file(&tmp);
+            return Err(StoreError::from_io("writing a chunk", e));
+        }
+        Ok(Staged {
+            id: *id,
+            tmp: Some(tmp),
+            how,
+        })
     }
 
     fn path(&self, id: &ChunkId) -> PathBuf {
@@ -91,6 +113,40 @@ fn write_new(path: &Path, data: &[u8]) -> std::io::Result<()> {
     File::create(path)?.write_all(data)
 }
 
+/// Moves `tmp` to `dest` unless a file is there: false when one is (`tmp` is left as it was).
+fn rename_new(tmp: &Path, dest: &Path) -> std::io::Result<bool> {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let c = |p: &Path| std::ffi::CString::new(p.as_os_str().as_bytes());
+        let (from, to) = (c(tmp)?, c(dest)?);
+        // SAFETY: two NUL-terminated paths that outlive the call, which only reads them
+        // (relative ones resolve against the working directory, as `fs::rename`'s do).
+        let rc = unsafe {
+            libc::renameat2(
+                libc::AT_FDCWD,
+                from.as_ptr(),
+                libc::AT_FDCWD,
+                to.as_ptr(),
+                libc::RENAME_NOREPLACE,
+            )
+        };
+        let err = std::io::Error::last_os_error();
+        match rc {
+            0 => return Ok(true),
+            _ if err.kind() == std::io::ErrorKind::AlreadyExists => return Ok(false),
+            // A file system without RENAME_NOREPLACE: the link below refuses the same way.
+            _ if matches!(err.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS)) => {}
+            _ => return Err(err),
+        }
+    }
+    match fs::hard_link(tmp, dest) {
+        Ok(()) => fs::remove_file(tmp).map(|()| true),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
+        Err(e) => Err(e),
+    }
+}
+
 /// Threads that wait on the disk at once in `publish`: concurrent fsyncs share ext4's journal
 /// commits, so a batch costs about one wait instead of one per file.
 const SYNC_THREADS: usize = 8;
@@ -115,57 +171,60 @@ fn parallel<T: Sync>(
 impl ChunkStore for FsChunkStore {
     fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
         if self.path(id).exists() {
-            return Ok(Staged { id: *id, tmp: None });
+            return Ok(Staged {
+                id: *id,
+                tmp: None,
+                how: Staging::Found,
+            });
         }
-        self.stage_over(id, data)
+        self.write_tmp(id, data, Staging::New)
     }
 
     /// Published by a rename over the stored file: readers that have it open keep the old one.
     fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-        let n = self.counter.fetch_add(1, Ordering::Relaxed);
-        let tmp = self
-            .tmp
-            .join(format!("{}.{}.{}", id.to_hex(), std::process::id(), n));
-        if let Err(e) = write_new(&tmp, data) {
-            let _ = fs::remove_file(&tmp);
-            return Err(StoreError::from_io("writing a chunk", e));
-        }
-        Ok(Staged {
-            id: *id,
-            tmp: Some(tmp),
-        })
+        self.write_tmp(id, data, Staging::Over)
     }
 
-    fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
-        let pending: Vec<(PathBuf, PathBuf)> = staged
+    fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
+        let pending: Vec<(PathBuf, PathBuf, Staged)> = staged
             .into_iter()
-            .filter_map(|s| s.tmp.map(|t| (t, self.path(&s.id))))
+            .filter_map(|s| Some((s.tmp.clone()?, self.path(&s.id), s)))
             .collect();
+        let mut found = Vec::new();
         let result = (|| {
-            parallel(&pending, |(tmp, _)| {
+            parallel(&pending, |(tmp, _, _)| {
                 File::open(tmp)
                     .and_then(|f| f.sync_all())
                     .map_err(|e| StoreError::from_io("syncing a chunk", e))
             })?;
             let mut dirs = std::collections::BTreeSet::new();
-            for (tmp, dest) in &pending {
+            for (tmp, dest, s) in &pending {
                 let dir = dest.parent().expect("chunk paths have a parent");
                 if dirs.insert(dir.to_path_buf()) {
                     fs::create_dir_all(dir)
                         .map_err(|e| StoreError::from_io("creating a chunk directory", e))?;
                 }
-                fs::rename(tmp, dest)
-                    .map_err(|e| StoreError::from_io("renaming a chunk into place", e))?;
+                let io = |e| StoreError::from_io("renaming a chunk into place", e);
+                if s.how == Staging::Over {
+                    fs::rename(tmp, dest).map_err(io)?;
+                } else if !rename_new(tmp, dest).map_err(io)? {
+                    let _ = fs::remove_file(tmp);
+                    found.push(s.id);
+                }
             }
             let dirs: Vec<PathBuf> = dirs.into_iter().collect();
             parallel(&dirs, |d| sync_dir(d))
         })();
         if result.is_err() {
-            for (tmp, _) in &pending {
+            for (tmp, _, _) in &pending {
                 let _ = fs::remove_file(tmp);
             }
         }
-        result
+        result.map(|()| found)
+    }
+
+    fn keeps_first(&self) -> Result<bool, StoreError> {
+        Ok(true)
     }
 
     fn discard(&self, staged: Vec<Staged>) {

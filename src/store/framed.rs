@@ -165,13 +165,24 @@ impl ChunkStore for Framed {
         self.inner.stage_over(id, data)
     }
 
+    /// `frame` must be shorter than the bytes it decodes to (the object engine tells a raw
+    /// chunk found stored by its length).
     fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
-        debug_assert!(codec::is_frame(frame));
+        debug_assert!(codec::parse(frame).is_ok_and(|i| (frame.len() as u64) < i.decoded_len));
         self.inner.stage(id, frame)
     }
 
-    fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
+    fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
         self.inner.publish(staged)
+    }
+
+    fn keeps_first(&self) -> Result<bool, StoreError> {
+        self.inner.keeps_first()
+    }
+
+    fn refresh(&self, id: &ChunkId) {
+        self.cache().remove(id);
+        self.inner.refresh(id)
     }
 
     fn discard(&self, staged: Vec<Staged>) {
@@ -194,11 +205,21 @@ impl ChunkStore for Framed {
         if !is_stored_frame(stored.as_ref().as_ref()) {
             return Ok(stored);
         }
-        Ok(Box::new(Shared(self.decode(
-            id,
-            stored.as_ref().as_ref(),
-            0,
-        )?)))
+        match self.decode(id, stored.as_ref().as_ref(), 0) {
+            Ok(bytes) => Ok(Box::new(Shared(bytes))),
+            // A local copy (an object store's cache) may be a frame that another server has
+            // since replaced with the raw bytes, its references being gone: read the store's.
+            Err(StoreError::MissingChunk(m)) if m != *id => {
+                self.inner.refresh(id);
+                let stored = self.inner.load(id)?;
+                if !is_stored_frame(stored.as_ref().as_ref()) {
+                    return Ok(stored);
+                }
+                let bytes = self.decode(id, stored.as_ref().as_ref(), 0)?;
+                Ok(Box::new(Shared(bytes)))
+            }
+            Err(e) => Err(e),
+        }
     }
 
     fn prefetch(&self, id: &ChunkId) {

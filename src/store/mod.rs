@@ -121,12 +121,27 @@ impl<'de> serde::Deserialize<'de> for ChunkId {
     }
 }
 
-/// A chunk written by [`ChunkStore::stage`], not yet durable or visible. `tmp` is the
-/// engine's handle on the pending write; None when the chunk was already stored.
+/// A chunk written by [`ChunkStore::stage`], not yet durable or visible (on an engine whose
+/// write publishes, an object store's, already both). `tmp` is the engine's handle on the
+/// pending write; None when nothing is left for `publish` to do.
 #[derive(Debug)]
 pub struct Staged {
     pub id: ChunkId,
     pub tmp: Option<std::path::PathBuf>,
+    pub how: Staging,
+}
+
+/// What a [`Staged`] write does to the chunk's stored form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Staging {
+    /// The store had the chunk already: nothing was written, and the stored form may be
+    /// another writer's (another frame, or raw), so what it needs is its [`ChunkStore::deps`].
+    Found,
+    /// A first stored form: published only if the store does not have the chunk by then
+    /// (else `publish` names it, and the form found stays).
+    New,
+    /// Replaces the stored form ([`ChunkStore::stage_over`]).
+    Over,
 }
 
 /// A key and its value.
@@ -154,6 +169,14 @@ pub const WRITE_ALIGN: usize = 4096;
 
 /// Immutable blobs named by their hash, written in batches (`stage`, then `publish` makes them
 /// durable and visible); `get` verifies the hash so a corrupted chunk is reported, never served.
+///
+/// A chunk's stored form may be a frame that needs other chunks to be read (a delta,
+/// [`codec`]). Writers of one chunk at once may stage different forms; on a store that
+/// [`keeps_first`], the first published stays, so each writer can learn the form that is
+/// stored (`Staging::Found`, or named by `publish`) and hold what that one needs. Only
+/// `stage_over` replaces a stored form, and callers replace only with one that needs nothing.
+///
+/// [`keeps_first`]: ChunkStore::keeps_first
 pub trait ChunkStore: Send + Sync + 'static {
     /// Writes `data` (whose id must be `ChunkId::of(data)`) without waiting for the disk and without making it visible; [`publish`]
     /// makes a batch durable and visible at once (one wait for the disk instead of one per
@@ -172,7 +195,21 @@ pub trait ChunkStore: Send + Sync + 'static {
     ///
     /// [`stage`]: ChunkStore::stage
     fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError>;
-    fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError>;
+    /// Makes `staged` durable and visible. Returns the chunks staged `New` that the store had
+    /// by then (another writer published first): the form found stays, this batch's bytes of
+    /// them are dropped, and what they need is the stored form's [`deps`].
+    ///
+    /// [`deps`]: ChunkStore::deps
+    fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError>;
+    /// Whether a write never replaces a stored chunk (only `stage_over` does), so that the
+    /// first stored form of a chunk stays. Frames that need other chunks are written only to a
+    /// store that does: elsewhere two writers could each believe their own frame stored.
+    fn keeps_first(&self) -> Result<bool, StoreError> {
+        Ok(false)
+    }
+    /// Forgets any local copy of `id` (an object store's cache), so that the next read fetches
+    /// the stored form: another server may have replaced it (`stage_over`). Best effort.
+    fn refresh(&self, _id: &ChunkId) {}
     /// Drops staged chunks that will not be published (a failed or repeated upload).
     fn discard(&self, staged: Vec<Staged>);
     fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError>;
@@ -517,7 +554,7 @@ mod tests {
             fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
                 self.0.stage_over(id, data)
             }
-            fn publish(&self, staged: Vec<Staged>) -> Result<(), StoreError> {
+            fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
                 self.0.publish(staged)
             }
             fn discard(&self, staged: Vec<Staged>) {

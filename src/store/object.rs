@@ -2,12 +2,16 @@
 //! crate): chunk `ab12…` is the object `PREFIX/chunks/ab12…`, with a bounded local cache
 //! ([`ChunkCache`]) in front.
 //!
-//! - A write is a PUT that may only create (`If-None-Match: *`); "already exists" is success,
-//!   since the bytes of a name are always the same. Nothing relies on that answer: some
-//!   servers replace the object instead, which is as harmless. Whether a chunk is stored is the
-//!   index's knowledge (reference counts), never the bucket's. A PUT is durable when it returns,
-//!   so `publish` has nothing left to do; an object no commit came to reference is deleted when
-//!   the upload's pins go, or swept at the next open, like a staged file.
+//! - A write is a PUT that may only create (`If-None-Match: *`). "Already exists" (412) is
+//!   `Staging::Found`: the decoded bytes of a name are always the same, but its stored form
+//!   may be another writer's frame, so the writer reads that one's references (`deps`) and
+//!   never caches its own bytes for it. Some servers (Garage) ignore the condition and replace
+//!   the object: [`ChunkStore::keeps_first`] finds out once, with a probe object written twice
+//!   under `PREFIX/probes/`, and such a store gets no frame that needs others (compression
+//!   stores byte planes alone there). Whether a chunk is stored is the index's knowledge
+//!   (reference counts), never the bucket's. A PUT is durable when it returns, so `publish`
+//!   has nothing left to do; an object no commit came to reference is deleted when the
+//!   upload's pins go, or swept at the next open, like a staged file.
 //! - A chunk written or read goes into the cache too, so the next merge of the newest top-K
 //!   reads local files. `prefetch` starts fetching into the cache in the background and a load
 //!   of the same chunk meanwhile waits for that fetch instead of making its own.
@@ -22,7 +26,7 @@
 use std::collections::HashMap;
 use std::future::Future;
 use std::path::Path as LocalPath;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
 use bytes::Bytes;
@@ -33,7 +37,7 @@ use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload}
 
 use super::chunk_cache::ChunkCache;
 use super::runtime::Runtime;
-use super::{ChunkBytes, ChunkId, ChunkStore, Staged, StoreError};
+use super::{ChunkBytes, ChunkId, ChunkStore, Staged, Staging, StoreError};
 
 /// Where chunks live in a bucket: `s3://BUCKET/PREFIX` (PREFIX may be empty).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -89,6 +93,10 @@ pub struct ObjectChunkStore {
     cache: Arc<ChunkCache>,
     fetching: Arc<Mutex<HashMap<ChunkId, Fetch>>>,
     rt: Runtime,
+    /// `PREFIX/probes`: where [`ChunkStore::keeps_first`] writes its probe.
+    probes: Path,
+    /// Whether the server honours `If-None-Match: *`, once a probe found out.
+    creates_only: OnceLock<bool>,
 }
 
 /// Each request is retried with backoff for at most this long before the client hears 503.
@@ -134,17 +142,44 @@ impl ObjectChunkStore {
     ) -> Result<ObjectChunkStore, StoreError> {
         let rt = Runtime::new("object-store", 2)
             .map_err(|e| StoreError::from_io("starting the object store's runtime", e))?;
-        let root = Path::parse(&bucket.prefix)
-            .map_err(|e| StoreError::Io(format!("the chunk prefix: {e}")))?
-            .join("chunks");
+        let prefix = Path::parse(&bucket.prefix)
+            .map_err(|e| StoreError::Io(format!("the chunk prefix: {e}")))?;
         Ok(ObjectChunkStore {
             remote,
-            root,
+            root: prefix.clone().join("chunks"),
             url: bucket.url(),
             cache: Arc::new(ChunkCache::open(cache_dir, cache_bytes)?),
             fetching: Default::default(),
             rt,
+            probes: prefix.join("probes"),
+            creates_only: OnceLock::new(),
         })
+    }
+
+    /// Whether a second create-only PUT of one object is refused: writes an object of its own
+    /// name twice, then deletes it.
+    fn probe_creates_only(&self) -> Result<bool, StoreError> {
+        let name = format!("{:016x}", rand::random::<u64>());
+        let (remote, path) = (self.remote.clone(), self.probes.clone().join(name));
+        let probed = self.run(async move {
+            let put = || {
+                let create = PutOptions::from(PutMode::Create);
+                remote.put_opts(&path, PutPayload::from_static(b"probe"), create)
+            };
+            let first = put().await;
+            let second = match first {
+                Ok(_) => put().await,
+                Err(e) => Err(e),
+            };
+            let _ = remote.delete(&path).await;
+            match second {
+                Ok(_) | Err(object_store::Error::NotImplemented { .. }) => Ok(false),
+                Err(object_store::Error::AlreadyExists { .. })
+                | Err(object_store::Error::Precondition { .. }) => Ok(true),
+                Err(e) => Err(e),
+            }
+        });
+        probed.map_err(|e| self.unavailable("probing conditional writes", e))
     }
 
     fn object(&self, id: &ChunkId) -> Path {
@@ -211,24 +246,41 @@ impl ObjectChunkStore {
 }
 
 impl ChunkStore for ObjectChunkStore {
+    /// The stored form found is cached only when it must be `data` itself: raw bytes of the
+    /// same length (a frame is never as long as the bytes it decodes to: a delta or byte
+    /// planes is kept only when smaller, a codec-0 wrapper is longer). Another form is read,
+    /// and cached, from the bucket when it is used.
     fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
         let (remote, path) = (self.remote.clone(), self.object(id));
         let payload = PutPayload::from(Bytes::copy_from_slice(data));
         let put = self.run(async move {
-            if remote.head(&path).await.is_ok() {
-                return Ok(());
+            if let Ok(meta) = remote.head(&path).await {
+                return Ok(Some(meta.size));
             }
             let create = PutOptions::from(PutMode::Create);
             match remote.put_opts(&path, payload, create).await {
-                Ok(_)
-                | Err(object_store::Error::AlreadyExists { .. })
-                | Err(object_store::Error::Precondition { .. }) => Ok(()),
+                Ok(_) => Ok(None),
+                Err(object_store::Error::AlreadyExists { .. })
+                | Err(object_store::Error::Precondition { .. }) => {
+                    remote.head(&path).await.map(|m| Some(m.size))
+                }
                 Err(e) => Err(e),
             }
         });
-        put.map_err(|e| self.unavailable("writing a chunk", e))?;
-        self.cache.insert(id, data);
-        Ok(Staged { id: *id, tmp: None })
+        let found = put.map_err(|e| self.unavailable("writing a chunk", e))?;
+        let raw = !super::codec::is_frame(data);
+        if found.is_none_or(|n| raw && n == data.len() as u64) {
+            self.cache.insert(id, data);
+        }
+        let how = match found {
+            Some(_) => Staging::Found,
+            None => Staging::New,
+        };
+        Ok(Staged {
+            id: *id,
+            tmp: None,
+            how,
+        })
     }
 
     fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
@@ -238,11 +290,31 @@ impl ChunkStore for ObjectChunkStore {
         put.map_err(|e| self.unavailable("writing a chunk", e))?;
         self.cache.remove(id);
         self.cache.insert(id, data);
-        Ok(Staged { id: *id, tmp: None })
+        Ok(Staged {
+            id: *id,
+            tmp: None,
+            how: Staging::Over,
+        })
     }
 
-    fn publish(&self, _staged: Vec<Staged>) -> Result<(), StoreError> {
-        Ok(())
+    /// The writes were made by `stage`, which found out there whether the chunk was stored.
+    fn publish(&self, _staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
+        Ok(Vec::new())
+    }
+
+    fn keeps_first(&self) -> Result<bool, StoreError> {
+        if let Some(known) = self.creates_only.get() {
+            return Ok(*known);
+        }
+        let known = self.probe_creates_only()?;
+        if !known {
+            tracing::warn!(chunks = %self.url, "the S3 server replaces objects on a create-only PUT (If-None-Match: *): compressed chunks are stored without references to others");
+        }
+        Ok(*self.creates_only.get_or_init(|| known))
+    }
+
+    fn refresh(&self, id: &ChunkId) {
+        self.cache.remove(id);
     }
 
     fn discard(&self, _staged: Vec<Staged>) {}

@@ -26,7 +26,9 @@ use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::{first_non_finite, FloatDtype};
 use crate::safetensors::{Header, SafetensorsError, TensorInfo, TensorSink};
 use crate::store::codec::{self, MAX_DEPTH};
-use crate::store::{Check, ChunkId, ChunkReader, ChunkStore, Staged, StoreError, WRITE_ALIGN};
+use crate::store::{
+    Check, ChunkId, ChunkReader, ChunkStore, Staged, Staging, StoreError, WRITE_ALIGN,
+};
 
 /// The chunks of each tensor of stored checkpoints, by name, in order of preference: what an
 /// upload's chunks may be stored as deltas of.
@@ -100,36 +102,65 @@ fn write_chunk(
     data: &[u8],
     encoding: Option<Encoding>,
 ) -> std::result::Result<Written, StoreError> {
-    let raw = || {
-        let staged = store.stage(id, data)?;
-        let fresh = |staged| Written {
+    let frame = match encoding {
+        Some(enc) if !store.contains(id)? => encode(store, data, &enc)?,
+        _ => None,
+    };
+    let staged = match &frame {
+        Some(f) => store.stage_frame(id, f)?,
+        None => store.stage(id, data)?,
+    };
+    if staged.how == Staging::Found {
+        // Stored before, or by another upload since `contains` was asked: its form, not this
+        // one, is what is read.
+        return found(store, id, data, staged);
+    }
+    Ok(match frame {
+        Some(f) => Written {
+            staged,
+            deps: codec::parse(&f).map(|i| i.deps).unwrap_or_default(),
+            stored: f.len() as u64,
+        },
+        None => Written {
             staged,
             deps: Vec::new(),
             stored: data.len() as u64,
-        };
-        if staged.tmp.is_some() {
-            return Ok(fresh(staged));
+        },
+    })
+}
+
+/// Chunk `id` (`data`) as the store has it, with what its stored form needs; one whose
+/// references are gone (a frame an upload left that never committed, its references swept
+/// since) is written again as it is.
+fn found(
+    store: &dyn ChunkStore,
+    id: &ChunkId,
+    data: &[u8],
+    staged: Staged,
+) -> std::result::Result<Written, StoreError> {
+    let deps = store.deps(id)?;
+    for d in &deps {
+        if !store.contains(d)? {
+            return Ok(Written {
+                staged: store.stage_over(id, data)?,
+                deps: Vec::new(),
+                stored: data.len() as u64,
+            });
         }
-        let deps = store.deps(id)?;
-        for d in &deps {
-            if !store.contains(d)? {
-                // A frame an upload left that never committed, whose references were swept
-                // since: written again, as it is.
-                return Ok(fresh(store.stage_over(id, data)?));
-            }
-        }
-        Ok(Written {
-            staged,
-            deps,
-            stored: store.stored_len(id)?,
-        })
-    };
-    let Some(enc) = encoding else {
-        return raw();
-    };
-    if store.contains(id)? {
-        return raw();
     }
+    Ok(Written {
+        staged,
+        deps,
+        stored: store.stored_len(id)?,
+    })
+}
+
+/// The frame `enc` makes of `data` when it saves [`MIN_SAVING`], or None.
+fn encode(
+    store: &dyn ChunkStore,
+    data: &[u8],
+    enc: &Encoding,
+) -> std::result::Result<Option<Vec<u8>>, StoreError> {
     let loaded = match &enc.reference {
         Some((rid, _)) => Some(store.load(rid)?),
         None => None,
@@ -150,14 +181,7 @@ fn write_chunk(
         // Moved too far from the reference: byte planes alone may still pay.
         frame = codec::encode(data, enc.width, None);
     }
-    if !worth(&frame) {
-        return raw();
-    }
-    Ok(Written {
-        staged: store.stage_frame(id, &frame)?,
-        deps: codec::parse(&frame).map(|i| i.deps).unwrap_or_default(),
-        stored: frame.len() as u64,
-    })
+    Ok(worth(&frame).then_some(frame))
 }
 
 /// Cuts tensors into chunks and writes them as they arrive.
@@ -184,9 +208,9 @@ pub struct ChunkSink {
     spare: ChunkBuf,
     /// The checkpoint whose chunks this upload's may be deltas of (see the module's doc).
     against: Option<Arc<References>>,
-    /// What the frames written or found so far need (see [`Manifest::deps`]); taken with the
-    /// manifest.
-    deps: BTreeSet<ChunkId>,
+    /// What the stored form of each chunk written or found needs, where it needs something
+    /// (see [`Manifest::deps`]): the form the store kept, which may be another upload's.
+    deps: BTreeMap<ChunkId, Vec<ChunkId>>,
     /// The typed error behind the last `SafetensorsError::Sink` this sink returned: the stream
     /// reader only carries a message, and a full disk (507) must not turn into a 422.
     failed: Option<Error>,
@@ -214,7 +238,7 @@ impl ChunkSink {
             writing: None,
             spare: ChunkBuf::default(),
             against: None,
-            deps: BTreeSet::new(),
+            deps: BTreeMap::new(),
             failed: None,
             unavailable: None,
         }
@@ -247,20 +271,31 @@ impl ChunkSink {
         self.schema = Some(schema);
     }
 
-    /// The manifest of the checkpoint received, once the stream reader has finished.
+    /// The manifest of the checkpoint received, once the stream reader has finished. Its
+    /// chunks are published first: which form of each the store keeps, and so what the
+    /// manifest must hold, is known only then (see `adopt`).
     pub(super) fn take_manifest(&mut self) -> Result<Manifest> {
-        // The last chunk's write tells what its frame needs.
         self.wait_for_write()?;
+        if self.unavailable.is_none() {
+            self.publish_staged()?;
+        }
         let header = self
             .raw_header
             .take()
             .ok_or_else(|| Error::InvalidSafetensors("the checkpoint has no header".into()))?;
+        let tensors = std::mem::take(&mut self.tensors);
+        let chunks = tensors.iter().flat_map(|t| &t.chunks).chain([&header]);
+        let deps: BTreeSet<ChunkId> = chunks
+            .filter_map(|c| self.deps.get(c))
+            .flatten()
+            .copied()
+            .collect();
         Ok(Manifest {
             header,
             header_bytes: self.raw_header_bytes,
-            tensors: std::mem::take(&mut self.tensors),
+            tensors,
             files: None,
-            deps: std::mem::take(&mut self.deps).into_iter().collect(),
+            deps: deps.into_iter().collect(),
         })
     }
 
@@ -360,8 +395,33 @@ impl ChunkSink {
             };
         }
         self.chunk_sizes.insert(w.staged.id, w.stored);
+        if !w.deps.is_empty() {
+            self.deps.insert(w.staged.id, w.deps);
+        }
         self.staged.push(w.staged);
-        self.deps.extend(w.deps);
+        Ok(())
+    }
+
+    /// Takes the stored form of chunk `id`, which another upload published between this one's
+    /// stage and publish, in place of this upload's: holds what that form needs and lists it
+    /// instead (what this upload's own frame needed stays held until the upload ends, but the
+    /// manifest lists only what the stored form needs). A form whose references are gone
+    /// already (its writer failed before its commit, and they were swept) cannot be kept, and
+    /// this upload's bytes of the chunk are no longer at hand to write it again: the upload
+    /// fails, and sent again it finds the chunk stored and writes it raw.
+    fn adopt(&mut self, id: ChunkId) -> Result<()> {
+        let chunks = self.svc.chunks();
+        let (deps, stored) = (chunks.deps(&id)?, chunks.stored_len(&id)?);
+        if let Some(gone) = self.hold_needed(&deps)? {
+            return Err(Error::ChunksUnavailable(format!(
+                "another upload stored chunk {id} of this one at the same moment and went away                  before its commit, taking chunk {gone} that its stored form needs; send the                  upload again"
+            )));
+        }
+        self.chunk_sizes.insert(id, stored);
+        match deps.is_empty() {
+            true => self.deps.remove(&id),
+            false => self.deps.insert(id, deps),
+        };
         Ok(())
     }
 
@@ -402,9 +462,13 @@ impl ChunkSink {
             Some(dt) if self.svc.limits.compress => dt.size(),
             _ => return Ok(None),
         };
+        // Deltas only where the first stored form of a chunk stays (see `ChunkStore`); a store
+        // that cannot say now gets byte planes, which need nothing.
+        let deltas = self.svc.chunks().keeps_first().unwrap_or(false);
         let candidates: Vec<ChunkId> = self
             .against
             .iter()
+            .filter(|_| deltas)
             .flat_map(|refs| refs.iter())
             .filter_map(|refs| refs.get(&t.name)?.get(j).copied())
             .filter(|r| r != id)
@@ -427,6 +491,12 @@ impl ChunkSink {
             if self.hold_needed(&all)?.is_some() {
                 continue;
             }
+            // Each link needs the ones after it, should a chunk of this upload be one of them.
+            for (k, link) in all.iter().enumerate().filter(|(k, _)| k + 1 < all.len()) {
+                self.deps
+                    .entry(*link)
+                    .or_insert_with(|| all[k + 1..].to_vec());
+            }
             return Ok(Some(Encoding {
                 width,
                 reference: Some((rid, deps)),
@@ -445,15 +515,25 @@ impl ChunkSink {
         if let Some(e) = self.unavailable.take() {
             return Err(e);
         }
+        self.publish_staged()
+    }
+
+    /// Publishes what is staged, and takes the stored form of each chunk another upload
+    /// published first (`adopt`).
+    fn publish_staged(&mut self) -> Result<()> {
         let staged = std::mem::take(&mut self.staged);
         let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
-        let written: Vec<ChunkId> = written.collect();
+        let mut written: Vec<ChunkId> = written.collect();
         for id in &written {
             // A check recorded for an earlier file of the same chunk (since removed) does not
             // vouch for this one: its first read, the read-back below, hashes it.
             self.svc.recent.forget(id);
         }
-        self.svc.chunks().publish(staged)?;
+        let found = self.svc.chunks().publish(staged)?;
+        for id in &found {
+            self.adopt(*id)?;
+        }
+        written.retain(|id| !found.contains(id));
         self.written.extend(written);
         Ok(())
     }
