@@ -26,6 +26,8 @@ use rand::{Rng, SeedableRng};
 use reqwest::multipart::Form;
 use serde_json::json;
 
+/// The crash test runs on compressed storage, which has more to keep consistent.
+const COMPRESSED: &[&str] = &["--compress", "zstd"];
 const DIM: usize = 8;
 const CLIENTS: usize = 4;
 const CAPACITY: usize = 6;
@@ -599,7 +601,7 @@ async fn crash_run(engine: Engine) {
         merges_ok: AtomicU64::new(0),
     });
     let mut kills = Vec::new();
-    let mut s = engine.start(dir.path());
+    let mut s = engine.start_with(dir.path(), COMPRESSED);
     let c = client();
     create(
         &c,
@@ -641,7 +643,7 @@ async fn crash_run(engine: Engine) {
                 panic!("cycle {cycle}: {e}; the server logged: {errors:#?}");
             }
         }
-        s = engine.start(&data_dir);
+        s = engine.start_with(&data_dir, COMPRESSED);
         check(&ctx, &engine, &s, cycle).await;
     }
     let (acked, unknown_whole, unknown_absent) = {
@@ -684,7 +686,7 @@ async fn delete_everything_and_find_nothing_left(c: &reqwest::Client, engine: &E
     );
     let data_dir = s.data_dir.clone();
     s.kill9();
-    let s = engine.start(&data_dir);
+    let s = engine.start_with(&data_dir, COMPRESSED);
     assert!(engine.chunk_files(&dir).is_empty());
     let (_, list) = get_json(c, &s, "/v1/codebooks").await;
     assert_eq!(
