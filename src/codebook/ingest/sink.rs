@@ -15,6 +15,26 @@
 //! overlaps the receipt of the next chunk. What a frame needs (its reference and theirs) is
 //! pinned and leased as the upload's own chunks are and goes into the manifest's `deps`, which
 //! the entry holds: deleting or evicting the entry a reference came from never breaks another.
+//!
+//! **One chunk, several writers.** Two uploads may write the same new chunk at once, each as a
+//! delta of its own reference. Only the first stored form is kept (`ChunkStore::keeps_first`:
+//! a file is renamed into place only where none is, a PUT only creates), and each upload learns
+//! which form the store kept: at `stage` when it finds the chunk stored (`Staging::Found`: an
+//! object store, or a file published before), at `publish` when another upload's file came
+//! first (`adopt`). It then leases, pins and checks present what *that* form needs, and the
+//! manifest lists those; so a manifest is built after its chunks are published. A stored form
+//! whose references are already gone is replaced by the raw bytes (`stage_over`), the one
+//! replacement there is, and raw needs nothing, so what any upload found needed is never more
+//! than what it holds. On a store that replaces objects anyway (an S3 server ignoring
+//! `If-None-Match: *`, found by a probe) frames get no reference: byte planes alone need
+//! nothing, whichever form stays.
+//!
+//! Across replicas sharing PostgreSQL and a bucket the same holds: the bucket decides the first
+//! form for every server, a form found is read from the bucket (a server caches its own bytes
+//! of a chunk only when they are what is stored), and leases are rows every server's sweep
+//! honours. A server's local cache may still hold a frame that another server has since
+//! replaced raw, its references being gone: a read that finds a reference missing reads the
+//! chunk again from the bucket (`store::Framed`).
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
@@ -481,7 +501,13 @@ impl ChunkSink {
             if !chunks.contains(&rid)? {
                 continue;
             }
-            let deps = chunks.deps(&rid)?;
+            // A pin does not stop a shared metadata's sweep that already chose the chunk: it
+            // may go before the lease below, and is passed over then.
+            let deps = match chunks.deps(&rid) {
+                Ok(deps) => deps,
+                Err(StoreError::MissingChunk(_)) => continue,
+                Err(e) => return Err(e.into()),
+            };
             if deps.len() >= MAX_DEPTH {
                 continue;
             }
