@@ -5,7 +5,7 @@
 
 use codemerge::store::{
     Bucket, Check, ChunkId, ChunkReader, ChunkStore, FsChunkStore, ObjectChunkStore,
-    RecentlyVerified, StoreError,
+    RecentlyVerified, Staging, StoreError,
 };
 
 use crate::common::s3::{S3Server, BUCKET};
@@ -53,9 +53,11 @@ fn contract(store: &dyn ChunkStore) {
         .map(|(d, id)| store.stage(id, d).unwrap())
         .collect();
     store.publish(staged).unwrap();
-    // Staging a stored chunk again changes nothing.
-    let again = vec![store.stage(&ids[1], &data[1]).unwrap()];
-    store.publish(again).unwrap();
+    // Staging a stored chunk again changes nothing, and says the chunk was found.
+    let again = store.stage(&ids[1], &data[1]).unwrap();
+    assert_eq!(again.how, Staging::Found);
+    assert_eq!(store.publish(vec![again]).unwrap(), Vec::<ChunkId>::new());
+    first_form_stays(store);
 
     for (d, id) in data.iter().zip(&ids) {
         assert_eq!(&store.get(id).unwrap(), d);
@@ -99,6 +101,30 @@ fn contract(store: &dyn ChunkStore) {
     // A prefetch is only a hint: the load after it gives the same bytes.
     store.prefetch(&ids[3]);
     assert_eq!(store.load(&ids[3]).unwrap().as_ref().as_ref(), &data[3][..]);
+}
+
+/// Two writers of one new chunk, with different stored forms (here two byte strings of
+/// different lengths under one name, as a frame and the raw bytes differ), both staged before
+/// either is published: the first published stays, and the second
+/// hears that the store had the chunk (at `stage`, or from `publish`). Only `stage_over`
+/// replaces it.
+fn first_form_stays(store: &dyn ChunkStore) {
+    assert!(store.keeps_first().unwrap());
+    let id = ChunkId::of(b"first form");
+    let first = store.stage(&id, b"first form").unwrap();
+    let second = store.stage(&id, b"a second, longer form").unwrap();
+    let second_found = second.how == Staging::Found;
+    assert_eq!(store.publish(vec![first]).unwrap(), Vec::<ChunkId>::new());
+    let named = store.publish(vec![second]).unwrap();
+    assert!(
+        second_found != (named == vec![id]),
+        "the second writer hears it once: at stage ({second_found}) or publish ({named:?})"
+    );
+    assert_eq!(store.load(&id).unwrap().as_ref().as_ref(), b"first form");
+    let over = store.stage_over(&id, b"third form").unwrap();
+    assert_eq!(store.publish(vec![over]).unwrap(), Vec::<ChunkId>::new());
+    assert_eq!(store.load(&id).unwrap().as_ref().as_ref(), b"third form");
+    store.remove(&id).unwrap();
 }
 
 #[test]
