@@ -103,16 +103,18 @@ fn contract(store: &dyn ChunkStore) {
     assert_eq!(store.load(&ids[3]).unwrap().as_ref().as_ref(), &data[3][..]);
 }
 
-/// Two writers of one new chunk, with different stored forms (here two byte strings of
-/// different lengths under one name, as a frame and the raw bytes differ), both staged before
-/// either is published: the first published stays, and the second
-/// hears that the store had the chunk (at `stage`, or from `publish`). Only `stage_over`
-/// replaces it.
+/// Two writers of one new chunk, each with its own stored form (a stand-in for a frame, and
+/// the raw bytes), both staged before either is published: the first published stays, and the
+/// second hears that the store had the chunk (at `stage`, or from `publish`). Only
+/// `stage_over` replaces it.
 fn first_form_stays(store: &dyn ChunkStore) {
     assert!(store.keeps_first().unwrap());
-    let id = ChunkId::of(b"first form");
-    let first = store.stage(&id, b"first form").unwrap();
-    let second = store.stage(&id, b"a second, longer form").unwrap();
+    let raw = b"the chunk's bytes".to_vec();
+    let id = ChunkId::of(&raw);
+    let mut frame = codemerge::store::codec::MAGIC.to_vec();
+    frame.extend_from_slice(b"another form of them");
+    let first = store.stage(&id, &frame).unwrap();
+    let second = store.stage(&id, &raw).unwrap();
     let second_found = second.how == Staging::Found;
     assert_eq!(store.publish(vec![first]).unwrap(), Vec::<ChunkId>::new());
     let named = store.publish(vec![second]).unwrap();
@@ -120,10 +122,10 @@ fn first_form_stays(store: &dyn ChunkStore) {
         second_found != (named == vec![id]),
         "the second writer hears it once: at stage ({second_found}) or publish ({named:?})"
     );
-    assert_eq!(store.load(&id).unwrap().as_ref().as_ref(), b"first form");
-    let over = store.stage_over(&id, b"third form").unwrap();
+    assert_eq!(store.load(&id).unwrap().as_ref().as_ref(), &frame[..]);
+    let over = store.stage_over(&id, &raw).unwrap();
     assert_eq!(store.publish(vec![over]).unwrap(), Vec::<ChunkId>::new());
-    assert_eq!(store.load(&id).unwrap().as_ref().as_ref(), b"third form");
+    assert_eq!(store.load(&id).unwrap().as_ref().as_ref(), &raw[..]);
     store.remove(&id).unwrap();
 }
 
