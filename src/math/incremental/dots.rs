@@ -4,11 +4,15 @@
 //! An insert into a full codebook also takes, in its pass, the dots a likely removal will need
 //! ([`dot_rows4`]: four vectors), so that an insert and its eviction read Z once.
 //!
-//! Sixteen independent accumulators per row keep two FMA ports busy and let the compiler
-//! vectorise; the order of the sums is fixed. The copy for AVX2 with FMA fuses each multiply
-//! and add (one rounding instead of two), so its results can differ from the baseline's in the
-//! last bits; both are far inside the engine's 1e-9 checks, and a test holds each to a plain
-//! f64 sum.
+//! The baseline copies keep sixteen independent accumulators per row, which lets the compiler
+//! vectorise them; the order of the sums is fixed. With AVX2 and FMA the passes of two and four
+//! dots are written with intrinsics ([`dot_rows_k_avx2`]: one widened register of the row's
+//! values multiplied into one accumulator register per vector): the compiled generic bodies
+//! spilled their accumulators and ran at a third of the memory's rate (at 100,000 x 1024, two
+//! passes of two dots took 106 to 162 ms before and 40 to 74 ms after, `bench_kernels`). The
+//! FMA copies fuse each multiply and add (one rounding instead of two), so their results can
+//! differ from the baseline's in the last bits; both are far inside the engine's 1e-9 checks,
+//! and a test holds each to a plain f64 sum.
 //!
 //! Past a few MB of rows ([`PARALLEL_VALUES`]) the pass runs on every core, each on a band of
 //! rows ([`dot_rows_par`], [`dot_rows2_par`]): at 100,000 rows of d' = 1024 it reads 400 MB per
@@ -29,7 +33,7 @@ simd::dispatch! {
 simd::dispatch! {
     /// Two dot products per row in the same pass: `a[i] = z_i · u`, `b[i] = z_i · v`.
     pub fn dot_rows2(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]);
-    ["avx2", "fma"] => dot_rows2_body::<true>,
+    ["avx2", "fma"] => dot_rows2_avx2,
     _ => dot_rows2_body::<false>,
 }
 
@@ -226,6 +230,28 @@ fn dot_rows_k_avx2<const K: usize>(z: &[Row], vs: &[&[f64]; K], out: &mut [[f64;
                 tail = madd::<true>(tail, row[j] as f64, v[j]);
             }
             *ok = lanes.iter().sum::<f64>() + tail;
+        }
+    }
+}
+
+/// [`dot_rows2`] with AVX2 and FMA: [`dot_rows_k_avx2`] for two vectors, a block of rows at a
+/// time (the generic body vectorises across the row's values but keeps half the registers
+/// idle; this one reads Z at the memory's rate).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2", enable = "fma")]
+fn dot_rows2_avx2(z: &[Row], u: &[f64], v: &[f64], a: &mut [f64], b: &mut [f64]) {
+    const BLOCK: usize = 256;
+    assert!(z.len() == a.len() && a.len() == b.len());
+    let mut out = [[0.0f64; 2]; BLOCK];
+    let blocks = z
+        .chunks(BLOCK)
+        .zip(a.chunks_mut(BLOCK))
+        .zip(b.chunks_mut(BLOCK));
+    for ((zb, ab), bb) in blocks {
+        let out = &mut out[..zb.len()];
+        dot_rows_k_avx2::<2>(zb, &[u, v], out);
+        for ((o, ai), bi) in out.iter().zip(ab).zip(bb) {
+            (*ai, *bi) = (o[0], o[1]);
         }
     }
 }

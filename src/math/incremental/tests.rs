@@ -26,6 +26,15 @@ fn the_passes_over_every_core_give_the_bits_of_one() {
     let (mut a, mut b, mut pa, mut pb) = (vec![0.0; n], vec![0.0; n], vec![1.0; n], vec![1.0; n]);
     dot_rows2(&rows, &u, &v, &mut a, &mut b);
     dot_rows2_par(&rows, &u, &v, &mut pa, &mut pb);
+    // Rows on both sides of the kernels' blocks of 256 are each their own row's dots.
+    for i in [0, 255, 256, 257, 511, 512, n - 1] {
+        for (w, got) in [(&u, a[i]), (&v, b[i])] {
+            let terms = (0..d).map(|j| z[i * d + j] as f64 * w[j]);
+            let want: f64 = terms.clone().sum();
+            let scale: f64 = terms.map(f64::abs).sum();
+            assert!((got - want).abs() <= 1e-14 * scale, "row {i}");
+        }
+    }
     assert!(a.iter().zip(&pa).all(|(x, y)| x.to_bits() == y.to_bits()));
     assert!(b.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()));
     let (mut one, mut par) = (vec![0.0; n], vec![1.0; n]);
