@@ -2,7 +2,8 @@
 //! input's drop (`math::merge::DellaDrop`, the pinned DELLA mask v1) and, with `rescale`, its
 //! factor ‖δ‖₁ / ‖kept δ‖₁ over the tensor from one pass over its chunks (exact norms, so the
 //! factor does not depend on how the pass is split); per merged chunk, the bits of the
-//! elements each input keeps.
+//! elements each input keeps (with `rescale`, those the norms pass computed, kept for the
+//! merge pass: ranking is most of DELLA's work, so each chunk is ranked once).
 //!
 //! An element's chance depends on the rank of its |δ| in its group (`math::merge::della`), and
 //! a group's slab may straddle chunks: the bits of a chunk are computed from the whole slabs
@@ -12,6 +13,7 @@
 //! verifies it before any output is sent. A chunk whose inputs are all the base's is copied,
 //! adds nothing to the norms (δ = 0) and is not read.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 
 use super::trim::parallel;
@@ -27,7 +29,17 @@ pub(super) struct DellaTensor {
     factors: Vec<f64>,
     /// The flat index of each chunk's first element, and the tensor's element count last.
     starts: Vec<u64>,
+    /// With `rescale`: each merged chunk's kept bits, from the norms pass (which computes
+    /// them anyway), so the merge pass does not rank the chunk's slabs again. One bit per
+    /// element and input: under 1/32 of the batch's F32 inputs.
+    kept: HashMap<usize, ChunkBits>,
 }
+
+/// Each (tensor, input)'s norms.
+type Norms = HashMap<(usize, usize), DellaNorms>;
+
+/// Each (tensor, chunk)'s kept bits.
+type KeptBits = HashMap<(usize, usize), ChunkBits>;
 
 /// One chunk's kept bits, per input, for [`DellaTensor::chunk`].
 pub(super) type ChunkBits = Vec<Vec<u64>>;
@@ -66,55 +78,79 @@ impl MergeJob {
                     drops,
                     factors: vec![1.0; k],
                     starts: self.chunk_starts(tensor)?,
+                    kept: HashMap::new(),
                 },
             );
         }
         if rescale {
-            for ((t, i), norms) in self.della_norms(pieces, &tensors, threads)? {
+            let (norms, kept) = self.della_norms(pieces, &tensors, threads)?;
+            for ((t, i), norms) in norms {
                 if let Some(d) = tensors.get_mut(&t) {
                     d.factors[i] = norms.factor();
+                }
+            }
+            for ((t, j), bits) in kept {
+                if let Some(d) = tensors.get_mut(&t) {
+                    d.kept.insert(j, bits);
                 }
             }
         }
         Ok(tensors)
     }
 
-    /// Each (tensor, input)'s norms over the merged chunks among `pieces`.
+    /// Each (tensor, input)'s norms over the merged chunks among `pieces`, and each merged
+    /// (tensor, chunk)'s kept bits.
     fn della_norms(
         &self,
         pieces: &[Piece],
         tensors: &HashMap<usize, DellaTensor>,
         threads: usize,
-    ) -> Result<HashMap<(usize, usize), DellaNorms>> {
+    ) -> Result<(Norms, KeptBits)> {
         let units = Piece::merged(pieces);
         let k = self.selected.len();
-        let per_thread = parallel(threads, units.len(), HashMap::new, |acc, u| {
+        type Acc = (Norms, KeptBits);
+        let per_thread = parallel(threads, units.len(), Acc::default, |(acc, kept), u| {
             let (t, j) = units[u];
+            let mut bits = Vec::with_capacity(k);
             for i in 0..k {
                 let dtype = self.plan[t].float.expect("float tensors");
                 let norms = acc.entry((t, i)).or_insert_with(|| DellaNorms::new(dtype));
-                self.della_input_bits(t, j, i, &tensors[&t], Some(norms))?;
+                bits.push(self.della_input_bits(t, j, i, &tensors[&t], Some(norms))?);
             }
+            kept.insert((t, j), bits);
             Ok(())
         })?;
-        let mut total: HashMap<(usize, usize), DellaNorms> = HashMap::new();
-        let per_thread: Vec<HashMap<(usize, usize), DellaNorms>> = per_thread;
-        for (key, norms) in per_thread.into_iter().flatten() {
-            match total.get_mut(&key) {
-                Some(sum) => sum.absorb(&norms),
-                None => {
-                    total.insert(key, norms);
+        let mut total = Norms::new();
+        let mut all_kept = HashMap::new();
+        for (norms, kept) in per_thread {
+            all_kept.extend(kept); // one thread per unit
+            for (key, norms) in norms {
+                match total.get_mut(&key) {
+                    Some(sum) => sum.absorb(&norms),
+                    None => {
+                        total.insert(key, norms);
+                    }
                 }
             }
         }
-        Ok(total)
+        Ok((total, all_kept))
     }
 
-    /// The kept bits of chunk `j` of tensor `t`, per input.
-    pub(super) fn della_bits(&self, t: usize, j: usize, d: &DellaTensor) -> Result<ChunkBits> {
-        (0..self.selected.len())
+    /// The kept bits of chunk `j` of tensor `t`, per input: those the norms pass kept, or
+    /// computed here (no `rescale`, so no norms pass).
+    pub(super) fn della_bits<'a>(
+        &self,
+        t: usize,
+        j: usize,
+        d: &'a DellaTensor,
+    ) -> Result<Cow<'a, ChunkBits>> {
+        if let Some(bits) = d.kept.get(&j) {
+            return Ok(Cow::Borrowed(bits));
+        }
+        let bits = (0..self.selected.len())
             .map(|i| self.della_input_bits(t, j, i, d, None))
-            .collect()
+            .collect::<Result<ChunkBits>>()?;
+        Ok(Cow::Owned(bits))
     }
 
     /// Input i's kept bits of chunk `j` of tensor `t` (adding its norms to `norms`): from the

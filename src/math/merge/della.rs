@@ -202,12 +202,12 @@ pub fn della_keeps(
     bits.clear();
     bits.resize((to - from).div_ceil(64) as usize, 0);
     let mut keys = Vec::new();
-    // (key, place in the group), sorted: equal keys form runs whose mean rank is their middle.
-    let mut order: Vec<(i64, u32)> = Vec::new();
+    let mut order = RankOrder::default();
     let size = dtype.size();
     let stride = drop.groups.stride as usize;
     let first_slab = (from - slab_first) / slab;
     let last_slab = (to - slab_first).div_ceil(slab);
+    let packed = key_bits(dtype) == 32;
     for s in first_slab..last_slab {
         let start = s * slab;
         let end = (start + slab).min(numel);
@@ -215,18 +215,19 @@ pub fn della_keeps(
         keys.clear();
         trim_keys(dtype, &x[bytes.clone()], &base[bytes], &mut keys)?;
         for c in 0..stride.min(keys.len()) {
-            order.clear();
             let group = keys.iter().skip(c).step_by(stride);
-            order.extend(group.enumerate().map(|(b, &k)| (k, b as u32)));
-            order.sort_unstable();
+            order.sort(group, packed);
             let mut run = 0;
             while run < order.len() {
-                let key = order[run].0;
-                let len = order[run..].iter().take_while(|p| p.0 == key).count();
+                let key = order.key(run);
+                let len = (run..order.len())
+                    .take_while(|&p| order.key(p) == key)
+                    .count();
                 let r = run as f64 + (len - 1) as f64 / 2.0;
                 let threshold = (drop.probability(r) * (1u64 << 53) as f64).ceil() as u64;
-                for &(_, b) in &order[run..run + len] {
-                    let e = slab_first + start + (b as usize * stride + c) as u64;
+                for p in run..run + len {
+                    let b = order.place(p);
+                    let e = slab_first + start + (b * stride + c) as u64;
                     if e < from || e >= to {
                         continue;
                     }
@@ -245,6 +246,62 @@ pub fn della_keeps(
         }
     }
     Ok(())
+}
+
+/// A group's (key, place in the group) pairs sorted by key, then place: equal keys form runs
+/// whose mean rank is their middle. Keys of 32-bit floats (below 2^31) are packed with their
+/// place (below 2^18, [`DELLA_SLAB_MAX`]) into one u64, `key << 32 | place`, which sorts as
+/// the pair does at about half the cost; F64 keys sort as pairs.
+#[derive(Default)]
+struct RankOrder {
+    packed: Vec<u64>,
+    pairs: Vec<(i64, u32)>,
+    is_packed: bool,
+}
+
+impl RankOrder {
+    fn sort<'a>(&mut self, group: impl Iterator<Item = &'a i64>, packed: bool) {
+        self.is_packed = packed;
+        if packed {
+            self.packed.clear();
+            let keyed = group
+                .enumerate()
+                .map(|(b, &k)| ((k as u64) << 32) | b as u64);
+            self.packed.extend(keyed);
+            self.packed.sort_unstable();
+        } else {
+            self.pairs.clear();
+            self.pairs
+                .extend(group.enumerate().map(|(b, &k)| (k, b as u32)));
+            self.pairs.sort_unstable();
+        }
+    }
+
+    fn len(&self) -> usize {
+        if self.is_packed {
+            self.packed.len()
+        } else {
+            self.pairs.len()
+        }
+    }
+
+    #[inline(always)]
+    fn key(&self, p: usize) -> i64 {
+        if self.is_packed {
+            (self.packed[p] >> 32) as i64
+        } else {
+            self.pairs[p].0
+        }
+    }
+
+    #[inline(always)]
+    fn place(&self, p: usize) -> usize {
+        if self.is_packed {
+            (self.packed[p] & u32::MAX as u64) as usize
+        } else {
+            self.pairs[p].1 as usize
+        }
+    }
 }
 
 /// Whether bit `at` of `bits` is set.
