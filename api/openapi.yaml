@@ -65,7 +65,7 @@ paths:
         `codemerge_codebook_logical_bytes`, `codemerge_codebook_saved_bytes` and `codemerge_codebook_memory_bytes` (by `part`:
         fingerprints, engine, projection); `codemerge_merge_cache_hits_total` and
         `codemerge_merge_cache_misses_total` for the cache of recent merge outputs;
-        `codemerge_trim_cuts_total` (by `way`: band, passes) for how `ties` trim cuts were
+        `codemerge_trim_cuts_total` (by `way`: band, passes) for how `ties` trim cuts and SCE variance cuts were
         found (see the README's decisions). Needs
         a token (any role) when tokens are configured.
       x-codemerge-role: reader

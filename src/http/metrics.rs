@@ -264,7 +264,7 @@ impl ServerCounters {
         );
         let _ = writeln!(out, "codemerge_merge_cache_misses_total {misses}");
         let (band, passes) = self.trim_cuts;
-        family(out, "codemerge_trim_cuts_total", "counter", "ties trim cuts found, by one band pass or by radix passes (a band that missed or outgrew --trim-memory-bytes).");
+        family(out, "codemerge_trim_cuts_total", "counter", "ties trim cuts and SCE variance cuts found, by one band pass or by radix passes (a band that missed or outgrew --trim-memory-bytes).");
         let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"band\"}} {band}");
         let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"passes\"}} {passes}");
     }

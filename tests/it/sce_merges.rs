@@ -329,3 +329,35 @@ async fn bad_sce_requests_are_422_and_change_nothing() {
     let (_, after) = get_json(&c, &s, "/v1/codebooks/sce").await;
     assert_eq!(before, after);
 }
+
+#[tokio::test]
+async fn the_band_pass_and_the_radix_passes_give_the_same_sce_bytes() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let bands = Server::start_with(a.path(), &["--merge-cache-bytes", "0"]);
+    // No trimming memory: every band outgrows it, so the radix passes find every cut.
+    let passes = Server::start_with(
+        b.path(),
+        &["--merge-cache-bytes", "0", "--trim-memory-bytes", "0"],
+    );
+    let c = client();
+    let ms = models();
+    codebook(&c, &bands, &ms).await;
+    codebook(&c, &passes, &ms).await;
+    for (seqs, topk) in [(vec![1, 2, 3], 0.3), (vec![1, 3], 0.5), (vec![2, 3], 0.9)] {
+        let req =
+            json!({"method": "sce", "strategy": "explicit", "seqs": seqs, "select_topk": topk});
+        let (_, want) = merge_bytes(&c, &passes, "sce", req.clone()).await;
+        let (_, got) = merge_bytes(&c, &bands, "sce", req.clone()).await;
+        assert!(got == want, "{req}: the band and the radix passes differ");
+    }
+    // Three merged tensors (big, small, grid) per merge: the bands found every cut.
+    let way = |w: &str| format!("codemerge_trim_cuts_total{{way=\"{w}\"}}");
+    let band_cuts = metric(&c, &bands, &way("band")).await;
+    let passes_there = metric(&c, &bands, &way("passes")).await;
+    assert_eq!((band_cuts, passes_there), (9.0, 0.0));
+    let radix_cuts = metric(&c, &passes, &way("passes")).await;
+    assert_eq!(
+        (radix_cuts, metric(&c, &passes, &way("band")).await),
+        (9.0, 0.0)
+    );
+}

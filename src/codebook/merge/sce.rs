@@ -1,16 +1,20 @@
 //! SCE (`sce`; the maths in `math::merge`'s `sce`): its request parameter, and the passes
 //! before the output pass, per merged tensor of a batch, all parallel over its chunks:
 //!
-//! 1. with `select_topk` < 1, a count of the elements whose variance across the inputs is
-//!    not 0, then the radix passes of `ties`'s trim (`math::merge::TrimFinder`, fed the
-//!    variance keys: three for F32/F16/BF16, six for F64) for the cut, and when equal keys
-//!    straddle it a counting pass, which gives each chunk its cut state;
+//! 1. with `select_topk` < 1, the variance cut: most tensors take one band pass (`band`: a
+//!    sample places a band of keys around the cut, the pass counts the non-zero variances and
+//!    keeps the keys inside the band, the cut is selected among them); the others (a band
+//!    that missed, or outgrew `--trim-memory-bytes`) a count of the non-zero variances, then
+//!    the radix passes of `ties`'s trim (`math::merge::TrimFinder`, fed the variance keys:
+//!    three for F32/F16/BF16, six for F64) and, when equal keys straddle the cut, a counting
+//!    pass. Both give each chunk the same cut state;
 //! 2. each input's sum of selected δ², from which the tensor's weights follow.
 //!
 //! Every pass reads the K inputs and the base; a chunk equal to the base's in every input has
 //! variance 0 throughout (never selected) and δ = 0, so it is counted, not read, and the
 //! output pass copies it. Memory per thread: a 16 KiB histogram per tensor of the batch and
-//! the keys of one piece (at most 1 MiB). The passes read without verifying hashes, as the
+//! the keys of one piece (at most 1 MiB); the band pass's keys, at most `--trim-memory-bytes`
+//! in all. The passes read without verifying hashes, as the
 //! other first passes do (the merge pass verifies the same bytes before any output is sent).
 //!
 //! Decisions where mergekit has no counterpart: the selection picks the inputs, but SCE
@@ -19,6 +23,8 @@
 //! own) has no counterpart.
 
 use std::collections::{BTreeMap, HashMap};
+
+mod band;
 
 use super::{piece_bytes, MergeJob, MergeRequest, Piece};
 use crate::codebook::query::WeightsSpec;
@@ -93,6 +99,9 @@ type PieceSink<'a> =
 /// Per tensor: the elements, and the merged chunks in order.
 type Tensors = BTreeMap<usize, (u64, Vec<usize>)>;
 
+/// Per tensor whose cut the band pass found: each chunk's count of keys equal to it.
+type BandEqual = HashMap<usize, Vec<u64>>;
+
 impl MergeJob {
     /// The weights and chunk states of every merged float tensor among `pieces`.
     pub(super) fn sce_tensors(
@@ -107,12 +116,13 @@ impl MergeJob {
             let numel = self.plan[t].shape.iter().product::<u64>();
             tensors.entry(t).or_insert((numel, Vec::new())).1.push(j);
         }
-        let cuts = if select_topk < 1.0 {
+        let (cuts, equal) = if select_topk < 1.0 {
             self.sce_cuts(&units, &tensors, select_topk, threads)?
         } else {
-            tensors.keys().map(|&t| (t, TrimCut::all())).collect()
+            let all = tensors.keys().map(|&t| (t, TrimCut::all())).collect();
+            (all, HashMap::new())
         };
-        let states = self.sce_states(&units, &cuts, threads)?;
+        let states = self.sce_states(&units, &cuts, equal, threads)?;
         let per_thread = super::trim::parallel(threads, units.len(), HashMap::new, |acc, u| {
             let (t, j) = units[u];
             let squares: &mut Vec<f64> = acc
@@ -137,8 +147,35 @@ impl MergeJob {
             .collect())
     }
 
-    /// Each tensor's cut: the count of non-zero variances, then the radix passes.
+    /// Each tensor's cut, and for those the band pass found, each chunk's count of keys equal
+    /// to the cut; the others' by the radix passes.
     fn sce_cuts(
+        &self,
+        units: &[(usize, usize)],
+        tensors: &Tensors,
+        select_topk: f64,
+        threads: usize,
+    ) -> Result<(HashMap<usize, TrimCut>, BandEqual)> {
+        let (mut cuts, equal) = self.sce_band_cuts(units, tensors, select_topk, threads)?;
+        let rest: Tensors = tensors
+            .iter()
+            .filter(|(t, _)| !cuts.contains_key(t))
+            .map(|(&t, v)| (t, v.clone()))
+            .collect();
+        if !rest.is_empty() {
+            let rest_units: Vec<(usize, usize)> = units
+                .iter()
+                .copied()
+                .filter(|(t, _)| rest.contains_key(t))
+                .collect();
+            cuts.extend(self.sce_radix_cuts(&rest_units, &rest, select_topk, threads)?);
+        }
+        Ok((cuts, equal))
+    }
+
+    /// Each tensor's cut by the exact passes: the count of non-zero variances, then the radix
+    /// passes.
+    fn sce_radix_cuts(
         &self,
         units: &[(usize, usize)],
         tensors: &Tensors,
@@ -230,12 +267,13 @@ impl MergeJob {
         &self,
         units: &[(usize, usize)],
         cuts: &HashMap<usize, TrimCut>,
+        band_equal: BandEqual,
         threads: usize,
     ) -> Result<HashMap<usize, Vec<TrimState>>> {
         let todo: Vec<(usize, usize)> = units
             .iter()
             .copied()
-            .filter(|(t, _)| cuts[t].needs_equal_counts())
+            .filter(|(t, _)| cuts[t].needs_equal_counts() && !band_equal.contains_key(t))
             .collect();
         let per_thread = super::trim::parallel(threads, todo.len(), HashMap::new, |acc, u| {
             let (t, j) = todo[u];
@@ -251,7 +289,10 @@ impl MergeJob {
             acc.insert((t, j), equal);
             Ok(())
         })?;
-        let equal: HashMap<(usize, usize), u64> = per_thread.into_iter().flatten().collect();
+        let mut equal: HashMap<(usize, usize), u64> = per_thread.into_iter().flatten().collect();
+        for (t, counts) in band_equal {
+            equal.extend(counts.into_iter().enumerate().map(|(j, n)| ((t, j), n)));
+        }
         Ok(cuts
             .iter()
             .map(|(&t, cut)| {

@@ -89,7 +89,8 @@ pub use geometric::{
     RowCoefficients, RowGram, Space, MAX_KARCHER_ITER,
 };
 pub use sce::{
-    check_select_topk, sce_chunk, sce_keys, sce_share, sce_squares, sce_weights, SceChunk,
+    check_select_topk, sce_band_cut, sce_chunk, sce_keys, sce_share, sce_squares, sce_weights,
+    SceChunk,
 };
 pub use trim::{
     key_bits, trim_keys, TrimBand, TrimCut, TrimFinder, TrimPass, TrimPlan, TrimShare, TrimState,

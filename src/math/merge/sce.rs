@@ -20,11 +20,13 @@
 //! the f64 itself (F64); equal keys at the cut go to the lower flat index. mergekit ranks with
 //! torch's `topk`, whose order among equal variances is its own, so at such ties the two may
 //! keep different elements, as for TIES. The squares and the output sums are f64, rounded
-//! once. The cut is found by the same radix passes as `ties`'s trim ([`TrimFinder`], fed
-//! the variance keys): a first pass counts z, then one pass per 11 key bits.
+//! once. The cut is found as `ties`'s trim finds its cuts, fed the variance keys: one
+//! [`TrimBand`] pass that also counts z ([`sce_band_cut`]), or where the band misses, a first
+//! pass that counts z and then the radix passes ([`TrimFinder`], one per 11 key bits); both
+//! give the same cut.
 
 use super::bits::{load_bits32, load_bits64, Bits};
-use super::trim::{key_bits, TrimCut, TrimFinder, TrimShare, TrimState};
+use super::trim::{key_bits, TrimBand, TrimCut, TrimFinder, TrimShare, TrimState};
 use super::BLOCK;
 use crate::math::dtype::{encode, FloatDtype};
 use crate::math::MathError;
@@ -64,6 +66,23 @@ pub fn sce_keep(nonzero: u64, select_topk: f64) -> u64 {
 /// The share a [`TrimFinder`] over the variance keys keeps.
 pub fn sce_share(nonzero: u64, select_topk: f64) -> TrimShare {
     TrimShare::Count(sce_keep(nonzero, select_topk))
+}
+
+/// The cut from a band pass over the variance keys (see [`TrimBand`]) that counted
+/// `nonzero` non-zero keys and `above` keys above the band, with per chunk in flat order the
+/// keys inside it and the unlisted zeros it holds; and each chunk's count of keys equal to
+/// the cut. None when the band missed the cut (the radix passes then find it).
+pub fn sce_band_cut(
+    band: &TrimBand,
+    (nonzero, select_topk): (u64, f64),
+    above: u64,
+    chunks: &[(&[i64], u64)],
+) -> Option<(TrimCut, Vec<u64>)> {
+    let keep = sce_keep(nonzero, select_topk);
+    if keep == 0 {
+        return Some((TrimCut::none(), vec![0; chunks.len()]));
+    }
+    band.keeping(keep).resolve(above, chunks)
 }
 
 /// The weights from each input's sum of selected δ² over a tensor of `numel` elements.
@@ -215,10 +234,13 @@ pub fn sce_squares(
         state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
         for (i, s) in squares.iter_mut().enumerate() {
             let d = &blk.deltas[i * BLOCK..i * BLOCK + n];
-            *s += (0..n)
-                .filter(|&e| keep[e])
-                .map(|e| d[e] * d[e])
-                .sum::<f64>();
+            // In flat order, one chain per input: the sum of the kept squares, an erased one
+            // adding +0.0 (no change: squares are >= 0), without a branch per element.
+            let mut sum = 0.0;
+            for (d, &k) in d.iter().zip(&keep[..n]) {
+                sum += if k { d * d } else { 0.0 };
+            }
+            *s += sum;
         }
     })
 }
@@ -245,31 +267,52 @@ pub fn sce_chunk(
     let keys = !c.state.keeps_all();
     blocks(dtype, (inputs, base), keys, |start, n, blk| {
         c.state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
-        for e in 0..n {
-            merged[e] = blk.base[e];
-            if !keep[e] {
-                continue;
-            }
-            let delta = |i: usize| blk.deltas[i * BLOCK + e];
-            let positive = (0..k).map(delta).sum::<f64>() >= 0.0;
-            let (mut num, mut den) = (0.0, 0.0);
-            for (i, &w) in c.weights.iter().enumerate() {
-                let d = delta(i);
-                if (positive && d > 0.0) || (!positive && d < 0.0) {
-                    num += w * d;
-                    den += w;
-                }
-            }
-            if den != 0.0 {
-                merged[e] = blk.base[e] + num / den.max(SCE_EPS);
-            }
-        }
+        erase_and_merge(blk, (k, n), c.weights, &keep, &mut merged);
         encode(
             dtype,
             &merged[..n],
             &mut out[start * size..(start + n) * size],
         );
     })
+}
+
+/// Steps 3 and 4 for the first `n` elements of a block, input by input over whole blocks
+/// (no branch per element, so the compiler vectorises it): the plain sum Σ δ_i in input order
+/// for the sign, then Σ w_i δ_i and Σ w_i over the δ_i of that sign in input order, an erased
+/// one adding +0.0 (which changes neither sum: both start at +0.0 and a sum that starts at
+/// +0.0 is never −0.0), so the bits are those of the element-by-element rule.
+fn erase_and_merge(
+    blk: &Block,
+    (k, n): (usize, usize),
+    weights: &[f64],
+    keep: &[bool; BLOCK],
+    merged: &mut [f64; BLOCK],
+) {
+    let deltas = |i: usize| -> &[f64] { &blk.deltas[i * BLOCK..i * BLOCK + n] };
+    let mut sum = [0.0f64; BLOCK];
+    for i in 0..k {
+        for (s, d) in sum[..n].iter_mut().zip(deltas(i)) {
+            *s += d;
+        }
+    }
+    let mut num = [0.0f64; BLOCK];
+    let mut den = [0.0f64; BLOCK];
+    for (i, &w) in weights.iter().enumerate() {
+        let each = num[..n]
+            .iter_mut()
+            .zip(&mut den[..n])
+            .zip(deltas(i).iter().zip(&sum[..n]));
+        for ((num, den), (&d, &s)) in each {
+            let agree = if s >= 0.0 { d > 0.0 } else { d < 0.0 };
+            *num += if agree { w * d } else { 0.0 };
+            *den += if agree { w } else { 0.0 };
+        }
+    }
+    for e in 0..n {
+        let b = blk.base[e];
+        let mixed = b + num[e] / den[e].max(SCE_EPS);
+        merged[e] = if keep[e] && den[e] != 0.0 { mixed } else { b };
+    }
 }
 
 /// The cut of a tensor held in memory (for tests and benchmarks; the server makes the same

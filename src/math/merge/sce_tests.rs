@@ -2,6 +2,7 @@
 //! `sce_mask`, `sce_weight` and the "sum" sign consensus): a full sort of the variances, the
 //! weights from the means of the selected squares, the election and the clamped division.
 
+use super::sce::sce_cut;
 use super::task_tests::{delta_ref, inputs, ulp};
 use super::tests::{dec, enc, FLOATS};
 use super::*;
@@ -219,4 +220,95 @@ fn select_topk_outside_0_1_is_refused_by_name() {
     let m = Method::Sce { select_topk: 0.5 };
     let err = merge_tensor(dtype, &m, "t", &[&x], &[1.0], None, 2).unwrap_err();
     assert!(matches!(err, MathError::MissingBase), "{err}");
+}
+
+/// Each chunk's state, in order, from a cut and its chunks' counts of
+/// keys equal to it.
+fn states_of(cut: &TrimCut, equal: &[u64]) -> Vec<TrimState> {
+    let mut before = 0;
+    equal
+        .iter()
+        .map(|&n| {
+            let s = cut.state(before);
+            before += n;
+            s
+        })
+        .collect()
+}
+
+#[test]
+fn a_band_pass_over_the_variance_keys_gives_the_radix_cut_or_says_it_missed() {
+    // Deltas of a few small integers: many equal variances, so cuts split runs of equal keys.
+    let mut r = Rng::new(11);
+    let n = 3000;
+    let base: Vec<f64> = (0..n).map(|e| (e % 5) as f64).collect();
+    let xs: Vec<Vec<f64>> = (0..3)
+        .map(|_| base.iter().map(|b| b + r.below(5) as f64 - 2.0).collect())
+        .collect();
+    let (mut found, mut missed) = (0, 0);
+    for dtype in FLOATS {
+        let xb: Vec<Vec<u8>> = xs.iter().map(|x| enc(dtype, x)).collect();
+        let ins: Vec<&[u8]> = xb.iter().map(|x| &x[..]).collect();
+        let bb = enc(dtype, &base);
+        let step = 37 * dtype.size();
+        let chunks: Vec<(Vec<&[u8]>, &[u8])> = (0..bb.len())
+            .step_by(step)
+            .map(|s| {
+                let e = (s + step).min(bb.len());
+                (ins.iter().map(|x| &x[s..e]).collect(), &bb[s..e])
+            })
+            .collect();
+        let keys: Vec<Vec<i64>> = chunks
+            .iter()
+            .map(|(x, b)| {
+                let mut k = Vec::new();
+                sce_keys(dtype, x, b, &mut k).unwrap();
+                k
+            })
+            .collect();
+        let all: Vec<i64> = keys.concat();
+        let nonzero = all.iter().filter(|&&k| k != 0).count() as u64;
+        for topk in [0.9, 0.5, 0.25, 0.01] {
+            let radix = sce_cut(dtype, topk, &ins, &bb, step).unwrap();
+            let radix_equal: Vec<u64> = keys
+                .iter()
+                .map(|k| k.iter().filter(|&&x| x == radix.threshold()).count() as u64)
+                .collect();
+            // Samples of every key, of some, and planned for the wrong share (a band that
+            // may miss).
+            for (every, planned_topk) in [(1, topk), (3, topk), (40, topk), (7, topk * 0.5)] {
+                let mut sample: Vec<i64> = all.iter().step_by(every).copied().collect();
+                let share = sce_share(nonzero, planned_topk);
+                let TrimPlan::Band(band) =
+                    TrimBand::plan(n as u64, share, Some(&mut sample)).unwrap()
+                else {
+                    continue;
+                };
+                let mut above = 0;
+                let lists: Vec<Vec<i64>> = keys
+                    .iter()
+                    .map(|k| {
+                        let mut kept = Vec::new();
+                        above += band.collect_keys(k, &mut kept);
+                        kept
+                    })
+                    .collect();
+                let lists: Vec<(&[i64], u64)> = lists.iter().map(|l| (&l[..], 0)).collect();
+                match sce_band_cut(&band, (nonzero, topk), above, &lists) {
+                    Some((cut, equal)) => {
+                        found += 1;
+                        assert_eq!(cut.threshold(), radix.threshold(), "{dtype:?} {topk}");
+                        assert_eq!(
+                            states_of(&cut, &equal),
+                            states_of(&radix, &radix_equal),
+                            "{dtype:?} topk {topk} sample 1 in {every}"
+                        );
+                    }
+                    None => missed += 1,
+                }
+            }
+        }
+    }
+    // Whole samples never miss; the test exercised both outcomes.
+    assert!(found >= 16 && missed >= 1, "found {found}, missed {missed}");
 }

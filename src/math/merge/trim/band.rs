@@ -88,6 +88,21 @@ impl TrimBand {
         Ok(band_collect(self, dtype, input, base, kept))
     }
 
+    /// This band keeping `keep` keys instead: for SCE, whose count kept (a share of the
+    /// non-zero variances) only the band pass itself counts; the band is planned from the
+    /// sample's estimate of it, and [`resolve`](Self::resolve) says when that missed.
+    pub fn keeping(self, keep: u64) -> TrimBand {
+        TrimBand { keep, ..self }
+    }
+
+    /// The band pass over keys already computed (SCE's variance keys), in flat order: appends
+    /// those inside the band to `kept` and returns how many lie above it.
+    pub fn collect_keys(&self, keys: &[i64], kept: &mut Vec<i64>) -> u64 {
+        let above = keys.iter().map(|&k| (k > self.hi) as u64).sum();
+        kept.extend(keys.iter().filter(|&&k| k >= self.lo && k <= self.hi));
+        above
+    }
+
     /// Whether the keys of a chunk equal to the base's (all 0, never above the band) are
     /// inside it.
     pub fn holds_zero(&self) -> bool {

@@ -138,7 +138,7 @@ impl TrimCut {
         }
     }
 
-    fn none() -> TrimCut {
+    pub(in crate::math::merge) fn none() -> TrimCut {
         // Keys are magnitudes' bits, never i64::MAX, so nothing is above or equal to it.
         TrimCut {
             threshold: i64::MAX,
