@@ -140,18 +140,54 @@ pub(super) fn ties_untrimmed_block32<const RENORMALIZE: bool>(
     scale: f64,
     merged: &mut [f64; BLOCK],
 ) {
+    let at = |x: &[u32; BLOCK], c: usize| -> __m256 {
+        let lanes: &[u32; STEP] = x[c..c + STEP].try_into().expect("BLOCK is a multiple of 8");
+        // SAFETY: `lanes` is 8 u32, one unaligned 256-bit load.
+        _mm256_castsi256_ps(unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) })
+    };
+    ties_untrimmed_lanes::<RENORMALIZE, _>((xs, base), n, (weights, scale), merged, at)
+}
+
+/// [`ties_untrimmed_block32`] for a whole block of F32 elements read where they are: the
+/// `BLOCK` elements from byte `from` of each input and of the base, without copying them into
+/// a block first (the copy was a tenth of a density-1 merge's CPU time). Same operations, so
+/// the same bits.
+#[target_feature(enable = "avx2")]
+pub(super) fn ties_untrimmed_in_place32<const RENORMALIZE: bool>(
+    xs: &[&[u8]],
+    base: &[u8],
+    from: usize,
+    (weights, scale): (&[f64], f64),
+    merged: &mut [f64; BLOCK],
+) {
+    let at = |x: &&[u8], c: usize| -> __m256 {
+        let at = from + 4 * c;
+        let lanes: &[u8; 4 * STEP] = x[at..at + 4 * STEP].try_into().expect("32 bytes");
+        // SAFETY: `lanes` is 32 bytes, one unaligned 256-bit load.
+        _mm256_castsi256_ps(unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) })
+    };
+    ties_untrimmed_lanes::<RENORMALIZE, _>((xs, &base), BLOCK, (weights, scale), merged, at)
+}
+
+/// The body of the untrimmed `ties` blocks, over inputs that `at(input, c)` reads eight
+/// elements of (from element `c` of the block on).
+#[inline]
+#[target_feature(enable = "avx2")]
+fn ties_untrimmed_lanes<const RENORMALIZE: bool, X>(
+    (xs, base): (&[X], &X),
+    n: usize,
+    (weights, scale): (&[f64], f64),
+    merged: &mut [f64; BLOCK],
+    at: impl Fn(&X, usize) -> __m256,
+) {
     let zero = _mm256_setzero_pd();
     let one = _mm256_set1_pd(1.0);
     let scale = _mm256_set1_pd(scale);
     for c in (0..n).step_by(STEP) {
-        let at = |x: &[u32; BLOCK]| -> __m256 {
-            let lanes: &[u32; STEP] = x[c..c + STEP].try_into().expect("BLOCK is a multiple of 8");
-            // SAFETY: `lanes` is 8 u32, one unaligned 256-bit load.
-            _mm256_castsi256_ps(unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) })
-        };
+        let at = |x: &X| at(x, c);
         let b = at(base);
         // δ = x − Θ0 in f32, widened.
-        let delta = |x: &[u32; BLOCK]| widen(_mm256_castps_si256(_mm256_sub_ps(at(x), b)));
+        let delta = |x: &X| widen(_mm256_castps_si256(_mm256_sub_ps(at(x), b)));
         let mut elected = [zero; 2];
         for (x, &w) in xs.iter().zip(weights) {
             let (d, w) = (delta(x), _mm256_set1_pd(w));

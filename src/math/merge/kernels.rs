@@ -88,6 +88,11 @@ fn run_bits<B: Bits, const AVX2: bool>(
     for start in (0..numel).step_by(BLOCK) {
         let n = BLOCK.min(numel - start);
         let bytes = start * size..(start + n) * size;
+        if AVX2 && n == BLOCK && ties_in_place(dtype, &kernel, inputs, start, weights, &mut merged)
+        {
+            encode(dtype, &merged[..n], &mut out[bytes]);
+            continue;
+        }
         for (x, input) in xs.iter_mut().zip(inputs) {
             load(&input[bytes.clone()], &mut x[..n]);
         }
@@ -124,6 +129,44 @@ fn run_bits<B: Bits, const AVX2: bool>(
         }
         encode(dtype, &merged[..n], &mut out[bytes]);
     }
+}
+
+/// Untrimmed `ties` on a whole block of F32 read in place (`avx2::ties_untrimmed_in_place32`);
+/// false, computing nothing, for any other kernel or dtype. Call only from the AVX2 copy of
+/// the block loop.
+#[inline(always)]
+fn ties_in_place(
+    dtype: FloatDtype,
+    kernel: &Kernel,
+    inputs: &[&[u8]],
+    start: usize,
+    weights: &[f64],
+    merged: &mut [f64; BLOCK],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if let (
+        FloatDtype::F32,
+        Kernel::Ties {
+            base,
+            trims: None,
+            scale,
+            renormalize,
+        },
+    ) = (dtype, kernel)
+    {
+        use super::avx2::ties_untrimmed_in_place32;
+        let at = (inputs, *base, start * 4);
+        // SAFETY: only the AVX2 block loop (`run_avx2`, an AVX2 function) calls this.
+        unsafe {
+            if *renormalize {
+                ties_untrimmed_in_place32::<true>(at.0, at.1, at.2, (weights, *scale), merged)
+            } else {
+                ties_untrimmed_in_place32::<false>(at.0, at.1, at.2, (weights, *scale), merged)
+            }
+        }
+        return true;
+    }
+    false
 }
 
 /// `v` if `keep`, else +0.0, as a bit mask: written as a select, LLVM turns `sum += select`
