@@ -26,9 +26,11 @@
 //! give the same cut.
 
 use super::bits::{load_bits32, load_bits64, Bits};
+use super::kernels::only;
 use super::trim::{key_bits, TrimBand, TrimCut, TrimFinder, TrimShare, TrimState};
 use super::BLOCK;
 use crate::math::dtype::{encode, FloatDtype};
+use crate::math::simd;
 use crate::math::MathError;
 
 /// mergekit's floor below which the weights' sum counts as 0 (uniform weights), and below
@@ -114,6 +116,7 @@ impl Block {
 
 /// Calls `f` with each block of the chunk (its first element's index and length) after
 /// filling `blk` with its deltas, base values and (with `keys`) variance keys.
+#[inline(always)]
 fn blocks(
     dtype: FloatDtype,
     (inputs, base): (&[&[u8]], &[u8]),
@@ -154,6 +157,7 @@ fn blocks(
     Ok(())
 }
 
+#[inline(always)]
 fn fill<B: Bits>(
     inputs: &[&[u8]],
     (base, bytes): (&[u8], std::ops::Range<usize>),
@@ -176,6 +180,7 @@ fn fill<B: Bits>(
 }
 
 /// The variance key of each element of the block (see the module docs).
+#[inline(always)]
 fn variance_keys(dtype: FloatDtype, k: usize, n: usize, blk: &mut Block) {
     let mut mean = [0.0f64; BLOCK];
     for d in blk.deltas.chunks_exact(BLOCK) {
@@ -200,8 +205,49 @@ fn variance_keys(dtype: FloatDtype, k: usize, n: usize, blk: &mut Block) {
     }
 }
 
-/// Appends the variance key of every element of the chunk to `out`.
-pub fn sce_keys(
+simd::dispatch! {
+    /// Appends the variance key of every element of the chunk to `out`.
+    pub fn sce_keys(
+        dtype: FloatDtype,
+        inputs: &[&[u8]],
+        base: &[u8],
+        out: &mut Vec<i64>,
+    ) -> Result<(), MathError>;
+    ["avx2"] => keys_body,
+    _ => keys_body,
+}
+
+simd::dispatch! {
+    /// Adds each input's sum of selected δ² over the chunk to `squares`, advancing `state`.
+    pub fn sce_squares(
+        dtype: FloatDtype,
+        inputs: &[&[u8]],
+        base: &[u8],
+        state: &mut TrimState,
+        squares: &mut [f64],
+    ) -> Result<(), MathError>;
+    ["avx2"] => squares_body,
+    _ => squares_body,
+}
+
+simd::dispatch! {
+    /// The output of one chunk (see the module docs), advancing the chunk's cut state.
+    pub fn sce_chunk(
+        dtype: FloatDtype,
+        inputs: &[&[u8]],
+        base: &[u8],
+        c: SceChunk,
+        out: &mut [u8],
+    ) -> Result<(), MathError>;
+    ["avx2"] => chunk_body,
+    _ => chunk_body,
+}
+
+// The bodies of the dispatched functions: the same operations in the same order in every
+// copy (no FMA), so the bytes do not depend on the CPU.
+
+#[inline(always)]
+fn keys_body(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
@@ -212,8 +258,8 @@ pub fn sce_keys(
     })
 }
 
-/// Adds each input's sum of selected δ² over the chunk to `squares`, advancing `state`.
-pub fn sce_squares(
+#[inline(always)]
+pub(super) fn squares_body(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
@@ -232,21 +278,53 @@ pub fn sce_squares(
     let keys = !state.keeps_all();
     blocks(dtype, (inputs, base), keys, |_, n, blk| {
         state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
-        for (i, s) in squares.iter_mut().enumerate() {
-            let d = &blk.deltas[i * BLOCK..i * BLOCK + n];
-            // In flat order, one chain per input: the sum of the kept squares, an erased one
-            // adding +0.0 (no change: squares are >= 0), without a branch per element.
-            let mut sum = 0.0;
-            for (d, &k) in d.iter().zip(&keep[..n]) {
-                sum += if k { d * d } else { 0.0 };
+        match squares.len() {
+            1 => add_squares::<1>(blk, n, &keep, squares),
+            2 => add_squares::<2>(blk, n, &keep, squares),
+            3 => add_squares::<3>(blk, n, &keep, squares),
+            4 => add_squares::<4>(blk, n, &keep, squares),
+            _ => {
+                for (i, s) in squares.chunks_exact_mut(1).enumerate() {
+                    add_squares_of::<1>(blk, i, n, &keep, s);
+                }
             }
-            *s += sum;
         }
     })
 }
 
-/// The output of one chunk (see the module docs), advancing the chunk's cut state.
-pub fn sce_chunk(
+/// Each of the K inputs' sum of the block's kept squares, added to `squares`.
+#[inline(always)]
+fn add_squares<const K: usize>(blk: &Block, n: usize, keep: &[bool; BLOCK], squares: &mut [f64]) {
+    add_squares_of::<K>(blk, 0, n, keep, squares)
+}
+
+/// Inputs `first..first + K`'s sums of the block's kept squares, added to `squares`: in flat
+/// order, one chain per input (the K chains side by side, so they wait on the adds' latency
+/// once, not K times), an erased square adding +0.0 (no change: squares are >= 0), without a
+/// branch per element.
+#[inline(always)]
+fn add_squares_of<const K: usize>(
+    blk: &Block,
+    first: usize,
+    n: usize,
+    keep: &[bool; BLOCK],
+    squares: &mut [f64],
+) {
+    let d: [&[f64]; K] =
+        std::array::from_fn(|i| &blk.deltas[(first + i) * BLOCK..(first + i) * BLOCK + n]);
+    let mut sum = [0.0f64; K];
+    for e in 0..n {
+        for i in 0..K {
+            sum[i] += only(keep[e], d[i][e] * d[i][e]);
+        }
+    }
+    for (s, add) in squares.iter_mut().zip(sum) {
+        *s += add;
+    }
+}
+
+#[inline(always)]
+pub(super) fn chunk_body(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
@@ -281,6 +359,7 @@ pub fn sce_chunk(
 /// for the sign, then Σ w_i δ_i and Σ w_i over the δ_i of that sign in input order, an erased
 /// one adding +0.0 (which changes neither sum: both start at +0.0 and a sum that starts at
 /// +0.0 is never −0.0), so the bits are those of the element-by-element rule.
+#[inline(always)]
 fn erase_and_merge(
     blk: &Block,
     (k, n): (usize, usize),
@@ -303,15 +382,18 @@ fn erase_and_merge(
             .zip(&mut den[..n])
             .zip(deltas(i).iter().zip(&sum[..n]));
         for ((num, den), (&d, &s)) in each {
-            let agree = if s >= 0.0 { d > 0.0 } else { d < 0.0 };
-            *num += if agree { w * d } else { 0.0 };
-            *den += if agree { w } else { 0.0 };
+            let agree = (s >= 0.0) & (d > 0.0) | (s < 0.0) & (d < 0.0);
+            *num += only(agree, w * d);
+            *den += only(agree, w);
         }
     }
     for e in 0..n {
         let b = blk.base[e];
         let mixed = b + num[e] / den[e].max(SCE_EPS);
-        merged[e] = if keep[e] && den[e] != 0.0 { mixed } else { b };
+        // Θ0 bit for bit where the element is not selected or nothing survives.
+        let take = (keep[e] & (den[e] != 0.0)) as u64;
+        let m = take.wrapping_neg();
+        merged[e] = f64::from_bits((mixed.to_bits() & m) | (b.to_bits() & !m));
     }
 }
 

@@ -312,3 +312,36 @@ fn a_band_pass_over_the_variance_keys_gives_the_radix_cut_or_says_it_missed() {
     // Whole samples never miss; the test exercised both outcomes.
     assert!(found >= 16 && missed >= 1, "found {found}, missed {missed}");
 }
+
+#[test]
+fn the_dispatched_sce_kernels_give_the_bytes_of_the_baseline_copy() {
+    // The baseline compile of the bodies (this test's own) against the copy the CPU picks
+    // (AVX2 where present), with a cut that splits equal keys and with none.
+    let mut r = Rng::new(23);
+    for dtype in FLOATS {
+        for k in [1, 3, 6] {
+            let (xs, base) = inputs(&mut r, k, 1000);
+            let xb: Vec<Vec<u8>> = xs.iter().map(|x| enc(dtype, x)).collect();
+            let ins: Vec<&[u8]> = xb.iter().map(|x| &x[..]).collect();
+            let bb = enc(dtype, &base);
+            for topk in [1.0, 0.4] {
+                let cut = sce_cut(dtype, topk, &ins, &bb, bb.len()).unwrap();
+                let (mut fast, mut slow) = (vec![0.0; k], vec![0.0; k]);
+                let (mut s1, mut s2) = (cut.state(0), cut.state(0));
+                sce_squares(dtype, &ins, &bb, &mut s1, &mut fast).unwrap();
+                super::sce::squares_body(dtype, &ins, &bb, &mut s2, &mut slow).unwrap();
+                assert_eq!(fast, slow, "{dtype:?} K {k} topk {topk}: squares");
+                let weights = sce_weights(&fast, 1000);
+                let (mut a, mut b) = (vec![0u8; bb.len()], vec![0u8; bb.len()]);
+                let (mut s1, mut s2) = (cut.state(0), cut.state(0));
+                let c = |state| SceChunk {
+                    weights: &weights,
+                    state,
+                };
+                sce_chunk(dtype, &ins, &bb, c(&mut s1), &mut a).unwrap();
+                super::sce::chunk_body(dtype, &ins, &bb, c(&mut s2), &mut b).unwrap();
+                assert_eq!(a, b, "{dtype:?} K {k} topk {topk}: output");
+            }
+        }
+    }
+}
