@@ -208,6 +208,12 @@ pub fn della_keeps(
     let first_slab = (from - slab_first) / slab;
     let last_slab = (to - slab_first).div_ceil(slab);
     let packed = key_bits(dtype) == 32;
+    // The threshold of each half-integer mean rank r = h / 2 (h = 2 · run + len − 1), the
+    // same expression as per element, computed once per call instead of per element (the
+    // division and the rounding up were a third of the ranking's time).
+    let threshold_of = |r: f64| (drop.probability(r) * (1u64 << 53) as f64).ceil() as u64;
+    let halves = (2 * drop.groups.size).saturating_sub(1).max(1) as usize;
+    let thresholds: Vec<u64> = (0..halves).map(|h| threshold_of(h as f64 / 2.0)).collect();
     for s in first_slab..last_slab {
         let start = s * slab;
         let end = (start + slab).min(numel);
@@ -223,8 +229,11 @@ pub fn della_keeps(
                 let len = (run..order.len())
                     .take_while(|&p| order.key(p) == key)
                     .count();
-                let r = run as f64 + (len - 1) as f64 / 2.0;
-                let threshold = (drop.probability(r) * (1u64 << 53) as f64).ceil() as u64;
+                let h = 2 * run + len - 1;
+                let threshold = match thresholds.get(h) {
+                    Some(&t) => t,
+                    None => threshold_of(run as f64 + (len - 1) as f64 / 2.0),
+                };
                 for p in run..run + len {
                     let b = order.place(p);
                     let e = slab_first + start + (b * stride + c) as u64;
