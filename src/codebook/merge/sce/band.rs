@@ -28,13 +28,13 @@ const SAMPLE_RUN: u64 = 256;
 /// Bytes the band keeps per key.
 const KEY_BYTES: u64 = std::mem::size_of::<i64>() as u64;
 
-/// What the band pass found: per tensor the non-zero keys and those above the band, per
-/// (tensor, chunk) the keys inside it in flat order.
+/// What the band pass found in one tensor: its non-zero keys, those above the band, and per
+/// chunk the keys inside it in flat order.
 #[derive(Default)]
 struct Found {
-    nonzero: HashMap<usize, u64>,
-    above: HashMap<usize, u64>,
-    kept: HashMap<(usize, usize), Vec<i64>>,
+    nonzero: u64,
+    above: u64,
+    kept: HashMap<usize, Vec<i64>>,
 }
 
 impl MergeJob {
@@ -82,7 +82,7 @@ impl MergeJob {
             let Some(found) = found.as_ref().and_then(|f| f.get(&t)) else {
                 continue;
             };
-            if let Some((cut, counts)) = resolve(band, found, &starts[&t], t, select_topk) {
+            if let Some((cut, counts)) = resolve(band, found, &starts[&t], select_topk) {
                 cuts.insert(t, cut);
                 equal.insert(t, counts);
             }
@@ -175,7 +175,7 @@ impl MergeJob {
         let used = AtomicUsize::new(0);
         let over: HashMap<usize, AtomicBool> =
             bands.keys().map(|&t| (t, AtomicBool::new(false))).collect();
-        let parts = parallel(threads, todo.len(), Found::default, |acc, u| {
+        let parts = parallel(threads, todo.len(), HashMap::new, |acc, u| {
             let (t, j) = todo[u];
             let band = &bands[&t];
             let (mut keys, mut list) = (Vec::new(), Vec::new());
@@ -194,21 +194,19 @@ impl MergeJob {
                 }
                 Ok(())
             })?;
-            *acc.nonzero.entry(t).or_default() += nonzero;
-            *acc.above.entry(t).or_default() += above;
-            acc.kept.insert((t, j), list);
+            let found: &mut Found = acc.entry(t).or_default();
+            found.nonzero += nonzero;
+            found.above += above;
+            found.kept.insert(j, list);
             Ok(())
         })?;
         let mut per: HashMap<usize, Found> = HashMap::new();
         for part in parts {
-            for (t, n) in part.nonzero {
-                *per.entry(t).or_default().nonzero.entry(t).or_default() += n;
-            }
-            for (t, n) in part.above {
-                *per.entry(t).or_default().above.entry(t).or_default() += n;
-            }
-            for ((t, j), keys) in part.kept {
-                per.entry(t).or_default().kept.insert((t, j), keys);
+            for (t, found) in part {
+                let sum = per.entry(t).or_default();
+                sum.nonzero += found.nonzero;
+                sum.above += found.above;
+                sum.kept.extend(found.kept); // one thread per chunk
             }
         }
         per.retain(|t, _| !over[t].load(Relaxed));
@@ -216,24 +214,20 @@ impl MergeJob {
     }
 }
 
-/// The cut of tensor `t` from its band pass, and each chunk's count of keys equal to it (the
+/// The cut of a tensor from its band pass, and each chunk's count of keys equal to it (the
 /// chunks not read, copies of the base's, hold zeros); None when the band missed.
 fn resolve(
     band: &TrimBand,
     found: &Found,
     starts: &[u64],
-    t: usize,
     select_topk: f64,
 ) -> Option<(TrimCut, Vec<u64>)> {
-    let chunks = starts.len() - 1;
-    let nonzero = found.nonzero.get(&t).copied().unwrap_or(0);
-    let lists: Vec<(&[i64], u64)> = (0..chunks)
-        .map(|j| match found.kept.get(&(t, j)) {
+    let lists: Vec<(&[i64], u64)> = (0..starts.len() - 1)
+        .map(|j| match found.kept.get(&j) {
             Some(keys) => (&keys[..], 0),
             None if band.holds_zero() => (&[][..], starts[j + 1] - starts[j]),
             None => (&[][..], 0),
         })
         .collect();
-    let above = found.above.get(&t).copied().unwrap_or(0);
-    sce_band_cut(band, (nonzero, select_topk), above, &lists)
+    sce_band_cut(band, (found.nonzero, select_topk), found.above, &lists)
 }
