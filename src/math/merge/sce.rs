@@ -20,13 +20,17 @@
 //! the f64 itself (F64); equal keys at the cut go to the lower flat index. mergekit ranks with
 //! torch's `topk`, whose order among equal variances is its own, so at such ties the two may
 //! keep different elements, as for TIES. The squares and the output sums are f64, rounded
-//! once. The cut is found by the same radix passes as `ties`'s trim ([`TrimFinder`], fed
-//! the variance keys): a first pass counts z, then one pass per 11 key bits.
+//! once. The cut is found as `ties`'s trim finds its cuts, fed the variance keys: one
+//! [`TrimBand`] pass that also counts z ([`sce_band_cut`]), or where the band misses, a first
+//! pass that counts z and then the radix passes ([`TrimFinder`], one per 11 key bits); both
+//! give the same cut.
 
 use super::bits::{load_bits32, load_bits64, Bits};
-use super::trim::{key_bits, TrimCut, TrimFinder, TrimShare, TrimState};
+use super::kernels::only;
+use super::trim::{key_bits, TrimBand, TrimCut, TrimFinder, TrimShare, TrimState};
 use super::BLOCK;
 use crate::math::dtype::{encode, FloatDtype};
+use crate::math::simd;
 use crate::math::MathError;
 
 /// mergekit's floor below which the weights' sum counts as 0 (uniform weights), and below
@@ -66,6 +70,23 @@ pub fn sce_share(nonzero: u64, select_topk: f64) -> TrimShare {
     TrimShare::Count(sce_keep(nonzero, select_topk))
 }
 
+/// The cut from a band pass over the variance keys (see [`TrimBand`]) that counted
+/// `nonzero` non-zero keys and `above` keys above the band, with per chunk in flat order the
+/// keys inside it and the unlisted zeros it holds; and each chunk's count of keys equal to
+/// the cut. None when the band missed the cut (the radix passes then find it).
+pub fn sce_band_cut(
+    band: &TrimBand,
+    (nonzero, select_topk): (u64, f64),
+    above: u64,
+    chunks: &[(&[i64], u64)],
+) -> Option<(TrimCut, Vec<u64>)> {
+    let keep = sce_keep(nonzero, select_topk);
+    if keep == 0 {
+        return Some((TrimCut::none(), vec![0; chunks.len()]));
+    }
+    band.keeping(keep).resolve(above, chunks)
+}
+
 /// The weights from each input's sum of selected δ² over a tensor of `numel` elements.
 pub fn sce_weights(squares: &[f64], numel: u64) -> Vec<f64> {
     let means: Vec<f64> = squares.iter().map(|s| s / numel.max(1) as f64).collect();
@@ -95,6 +116,7 @@ impl Block {
 
 /// Calls `f` with each block of the chunk (its first element's index and length) after
 /// filling `blk` with its deltas, base values and (with `keys`) variance keys.
+#[inline(always)]
 fn blocks(
     dtype: FloatDtype,
     (inputs, base): (&[&[u8]], &[u8]),
@@ -135,6 +157,7 @@ fn blocks(
     Ok(())
 }
 
+#[inline(always)]
 fn fill<B: Bits>(
     inputs: &[&[u8]],
     (base, bytes): (&[u8], std::ops::Range<usize>),
@@ -157,6 +180,7 @@ fn fill<B: Bits>(
 }
 
 /// The variance key of each element of the block (see the module docs).
+#[inline(always)]
 fn variance_keys(dtype: FloatDtype, k: usize, n: usize, blk: &mut Block) {
     let mut mean = [0.0f64; BLOCK];
     for d in blk.deltas.chunks_exact(BLOCK) {
@@ -181,8 +205,49 @@ fn variance_keys(dtype: FloatDtype, k: usize, n: usize, blk: &mut Block) {
     }
 }
 
-/// Appends the variance key of every element of the chunk to `out`.
-pub fn sce_keys(
+simd::dispatch! {
+    /// Appends the variance key of every element of the chunk to `out`.
+    pub fn sce_keys(
+        dtype: FloatDtype,
+        inputs: &[&[u8]],
+        base: &[u8],
+        out: &mut Vec<i64>,
+    ) -> Result<(), MathError>;
+    ["avx2"] => keys_body,
+    _ => keys_body,
+}
+
+simd::dispatch! {
+    /// Adds each input's sum of selected δ² over the chunk to `squares`, advancing `state`.
+    pub fn sce_squares(
+        dtype: FloatDtype,
+        inputs: &[&[u8]],
+        base: &[u8],
+        state: &mut TrimState,
+        squares: &mut [f64],
+    ) -> Result<(), MathError>;
+    ["avx2"] => squares_body,
+    _ => squares_body,
+}
+
+simd::dispatch! {
+    /// The output of one chunk (see the module docs), advancing the chunk's cut state.
+    pub fn sce_chunk(
+        dtype: FloatDtype,
+        inputs: &[&[u8]],
+        base: &[u8],
+        c: SceChunk,
+        out: &mut [u8],
+    ) -> Result<(), MathError>;
+    ["avx2"] => chunk_body,
+    _ => chunk_body,
+}
+
+// The bodies of the dispatched functions: the same operations in the same order in every
+// copy (no FMA), so the bytes do not depend on the CPU.
+
+#[inline(always)]
+fn keys_body(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
@@ -193,8 +258,8 @@ pub fn sce_keys(
     })
 }
 
-/// Adds each input's sum of selected δ² over the chunk to `squares`, advancing `state`.
-pub fn sce_squares(
+#[inline(always)]
+pub(super) fn squares_body(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
@@ -213,18 +278,53 @@ pub fn sce_squares(
     let keys = !state.keeps_all();
     blocks(dtype, (inputs, base), keys, |_, n, blk| {
         state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
-        for (i, s) in squares.iter_mut().enumerate() {
-            let d = &blk.deltas[i * BLOCK..i * BLOCK + n];
-            *s += (0..n)
-                .filter(|&e| keep[e])
-                .map(|e| d[e] * d[e])
-                .sum::<f64>();
+        match squares.len() {
+            1 => add_squares::<1>(blk, n, &keep, squares),
+            2 => add_squares::<2>(blk, n, &keep, squares),
+            3 => add_squares::<3>(blk, n, &keep, squares),
+            4 => add_squares::<4>(blk, n, &keep, squares),
+            _ => {
+                for (i, s) in squares.chunks_exact_mut(1).enumerate() {
+                    add_squares_of::<1>(blk, i, n, &keep, s);
+                }
+            }
         }
     })
 }
 
-/// The output of one chunk (see the module docs), advancing the chunk's cut state.
-pub fn sce_chunk(
+/// Each of the K inputs' sum of the block's kept squares, added to `squares`.
+#[inline(always)]
+fn add_squares<const K: usize>(blk: &Block, n: usize, keep: &[bool; BLOCK], squares: &mut [f64]) {
+    add_squares_of::<K>(blk, 0, n, keep, squares)
+}
+
+/// Inputs `first..first + K`'s sums of the block's kept squares, added to `squares`: in flat
+/// order, one chain per input (the K chains side by side, so they wait on the adds' latency
+/// once, not K times), an erased square adding +0.0 (no change: squares are >= 0), without a
+/// branch per element.
+#[inline(always)]
+fn add_squares_of<const K: usize>(
+    blk: &Block,
+    first: usize,
+    n: usize,
+    keep: &[bool; BLOCK],
+    squares: &mut [f64],
+) {
+    let d: [&[f64]; K] =
+        std::array::from_fn(|i| &blk.deltas[(first + i) * BLOCK..(first + i) * BLOCK + n]);
+    let mut sum = [0.0f64; K];
+    for e in 0..n {
+        for i in 0..K {
+            sum[i] += only(keep[e], d[i][e] * d[i][e]);
+        }
+    }
+    for (s, add) in squares.iter_mut().zip(sum) {
+        *s += add;
+    }
+}
+
+#[inline(always)]
+pub(super) fn chunk_body(
     dtype: FloatDtype,
     inputs: &[&[u8]],
     base: &[u8],
@@ -245,31 +345,56 @@ pub fn sce_chunk(
     let keys = !c.state.keeps_all();
     blocks(dtype, (inputs, base), keys, |start, n, blk| {
         c.state.mask::<u64>(&blk.keys[..n], &mut keep[..n]);
-        for e in 0..n {
-            merged[e] = blk.base[e];
-            if !keep[e] {
-                continue;
-            }
-            let delta = |i: usize| blk.deltas[i * BLOCK + e];
-            let positive = (0..k).map(delta).sum::<f64>() >= 0.0;
-            let (mut num, mut den) = (0.0, 0.0);
-            for (i, &w) in c.weights.iter().enumerate() {
-                let d = delta(i);
-                if (positive && d > 0.0) || (!positive && d < 0.0) {
-                    num += w * d;
-                    den += w;
-                }
-            }
-            if den != 0.0 {
-                merged[e] = blk.base[e] + num / den.max(SCE_EPS);
-            }
-        }
+        erase_and_merge(blk, (k, n), c.weights, &keep, &mut merged);
         encode(
             dtype,
             &merged[..n],
             &mut out[start * size..(start + n) * size],
         );
     })
+}
+
+/// Steps 3 and 4 for the first `n` elements of a block, input by input over whole blocks
+/// (no branch per element, so the compiler vectorises it): the plain sum Σ δ_i in input order
+/// for the sign, then Σ w_i δ_i and Σ w_i over the δ_i of that sign in input order, an erased
+/// one adding +0.0 (which changes neither sum: both start at +0.0 and a sum that starts at
+/// +0.0 is never −0.0), so the bits are those of the element-by-element rule.
+#[inline(always)]
+fn erase_and_merge(
+    blk: &Block,
+    (k, n): (usize, usize),
+    weights: &[f64],
+    keep: &[bool; BLOCK],
+    merged: &mut [f64; BLOCK],
+) {
+    let deltas = |i: usize| -> &[f64] { &blk.deltas[i * BLOCK..i * BLOCK + n] };
+    let mut sum = [0.0f64; BLOCK];
+    for i in 0..k {
+        for (s, d) in sum[..n].iter_mut().zip(deltas(i)) {
+            *s += d;
+        }
+    }
+    let mut num = [0.0f64; BLOCK];
+    let mut den = [0.0f64; BLOCK];
+    for (i, &w) in weights.iter().enumerate() {
+        let each = num[..n]
+            .iter_mut()
+            .zip(&mut den[..n])
+            .zip(deltas(i).iter().zip(&sum[..n]));
+        for ((num, den), (&d, &s)) in each {
+            let agree = (s >= 0.0) & (d > 0.0) | (s < 0.0) & (d < 0.0);
+            *num += only(agree, w * d);
+            *den += only(agree, w);
+        }
+    }
+    for e in 0..n {
+        let b = blk.base[e];
+        let mixed = b + num[e] / den[e].max(SCE_EPS);
+        // Θ0 bit for bit where the element is not selected or nothing survives.
+        let take = (keep[e] & (den[e] != 0.0)) as u64;
+        let m = take.wrapping_neg();
+        merged[e] = f64::from_bits((mixed.to_bits() & m) | (b.to_bits() & !m));
+    }
 }
 
 /// The cut of a tensor held in memory (for tests and benchmarks; the server makes the same
