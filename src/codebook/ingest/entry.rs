@@ -428,10 +428,18 @@ fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
     if over == 0 {
         return Ok(Vec::new());
     }
-    let pinned = state.entries.values().filter(|e| e.pinned).count();
-    if state.entries.len() - pinned < over {
+    // Sorted, since the entries are: the eviction choice asks for every row of a large
+    // codebook, where a map lookup per row would cost more than the scores' pass.
+    let pinned: Vec<u64> = state
+        .entries
+        .values()
+        .filter(|e| e.pinned)
+        .map(|e| e.seq)
+        .collect();
+    let pinned_count = pinned.len();
+    if state.entries.len() - pinned_count < over {
         return Err(Error::CapacityPinned(format!(
-            "codebook `{}` is at its capacity of {cap} and {pinned} of its {} entries are pinned, \
+            "codebook `{}` is at its capacity of {cap} and {pinned_count} of its {} entries are pinned, \
              so none can be evicted to make room; unpin one (PATCH \
              /v1/codebooks/{}/entries/{{seq}} with {{\"pinned\": false}}) or delete one",
             state.record.name,
@@ -446,7 +454,7 @@ fn evict(state: &mut State, seq: u64, change: &mut Change) -> Result<Vec<u64>> {
             unpinned.take(over).map(|e| e.seq).collect()
         }
         Eviction::LowestLeverage => {
-            let keep = |s: u64| s == seq || entries.get(&s).is_some_and(|e| e.pinned);
+            let keep = |s: u64| s == seq || pinned.binary_search(&s).is_ok();
             state.scores.lowest(over, keep)?
         }
     };
