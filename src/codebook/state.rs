@@ -432,9 +432,11 @@ impl Scores {
         let n = self.seqs.len();
         let seqs = self.seqs.clone();
         let exclude = |i: usize| keep(seqs[i]);
-        if self.pending == 1 && k == 1 {
+        if self.pending == 1 && k == 1 && n >= 2 * self.d {
             // One new row and one eviction, the upload into a full codebook: the insert
             // prepares the removal of the row it will most likely evict (one pass over Z).
+            // Preparing costs two products with P (d^2 values each), so it pays once Z is
+            // larger than P twice over.
             if let Some(e) = &mut self.engine {
                 match Arc::make_mut(e).insert_preparing(&self.z, n, &exclude) {
                     Ok(()) => self.pending = 0,
