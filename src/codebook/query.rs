@@ -165,7 +165,7 @@ fn leverage_report(
 
 impl Service {
     /// `GET .../leverage` as its JSON body, rendered once per snapshot (see
-    /// [`ScoreView::rendered`]).
+    /// `ScoreView::rendered`).
     pub fn leverage_json(
         &self,
         name: &str,
