@@ -46,16 +46,7 @@ simd::dispatch! {
 
 /// [`dot_rows4`] on every core for a large Z.
 pub fn dot_rows4_par(z: &[Row], vs: &[&[f64]; 4], out: &mut [[f64; 4]]) {
-    let n = bands(z.len(), z.len() * vs[0].len());
-    if n == 1 {
-        return dot_rows4(z, vs, out);
-    }
-    let band = z.len().div_ceil(n);
-    std::thread::scope(|s| {
-        for (zb, ob) in z.chunks(band).zip(out.chunks_mut(band)) {
-            s.spawn(move || dot_rows4(zb, vs, ob));
-        }
-    });
+    in_bands(z, vs[0].len(), out, |zb, ob| dot_rows4(zb, vs, ob));
 }
 
 const LANES: usize = 16;
@@ -76,14 +67,21 @@ fn bands(rows: usize, values: usize) -> usize {
 
 /// [`dot_rows`] on every core for a large Z.
 pub fn dot_rows_par(z: &[Row], u: &[f64], out: &mut [f64]) {
-    let n = bands(z.len(), z.len() * u.len());
+    in_bands(z, u.len(), out, |zb, ob| dot_rows(zb, u, ob));
+}
+
+/// Runs `pass` over bands of rows of `z` (each of `d` values) and the matching bands of
+/// `out`, one thread each, or over all of them on this thread when Z is small.
+fn in_bands<T: Send>(z: &[Row], d: usize, out: &mut [T], pass: impl Fn(&[Row], &mut [T]) + Sync) {
+    let n = bands(z.len(), z.len() * d);
     if n == 1 {
-        return dot_rows(z, u, out);
+        return pass(z, out);
     }
     let band = z.len().div_ceil(n);
+    let pass = &pass;
     std::thread::scope(|s| {
         for (zb, ob) in z.chunks(band).zip(out.chunks_mut(band)) {
-            s.spawn(move || dot_rows(zb, u, ob));
+            s.spawn(move || pass(zb, ob));
         }
     });
 }
