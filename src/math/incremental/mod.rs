@@ -501,13 +501,13 @@ impl Incremental {
         n: usize,
         exclude: &dyn Fn(usize) -> bool,
     ) -> Result<(), MathError> {
+        if !self.is_rows() {
+            return self.insert(z, n);
+        }
         let among: Vec<usize> = (0..self.m1.len()).filter(|&i| !exclude(i)).collect();
         let Some(&c) = End::Bottom.best(&among, &self.m1, 1).first() else {
             return self.insert(z, n);
         };
-        if !self.is_rows() {
-            return self.insert(z, n);
-        }
         self.check_rows(z, n)?;
         if n != self.m1.len() + 1 {
             return Err(protocol(
@@ -538,10 +538,15 @@ impl Incremental {
             pa.push(d[2] - g * s * ai);
             pb.push(d[3] - g * s * bi - g * uw * ai + g * g * s * uu * ai);
         }
+        // The dots are of this P': a rebuild or refresh in the insert's upkeep makes them moot.
+        let generation = self.generation;
         self.push_inserted(z, t, g, uu)?;
+        if self.generation != generation {
+            return Ok(());
+        }
         self.prepared = Some(Arc::new(Prepared {
             updates: self.stats.updates,
-            generation: self.generation,
+            generation,
             row: c,
             fingerprint: z[c].clone(),
             a: pa,

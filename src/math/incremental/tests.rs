@@ -376,7 +376,9 @@ fn centred_parameters_are_refused() {
 /// against the exact ones after each operation, and most removals folded into their insert.
 #[test]
 fn an_insert_and_its_eviction_in_one_pass_keep_every_score_exact() {
-    for (seed, d, cap) in [(21, 6, 12), (22, 16, 40), (23, 24, 20)] {
+    // At capacity 12 each insert moves the `rows` shift by 1/13, past the 5% that rebuilds at
+    // the new shift: the prepared dots are of the P before it and must go unused.
+    for (seed, d, cap) in [(21, 6, 30), (22, 16, 40), (23, 24, 25), (24, 6, 12)] {
         let mut r = Rng::new(seed);
         let params = LeverageParams {
             lambda: 1e-2,
@@ -422,6 +424,10 @@ fn an_insert_and_its_eviction_in_one_pass_keep_every_score_exact() {
             }
         }
         let folded = e.stats().folded;
+        if cap == 12 {
+            assert_eq!(folded, 0, "seed {seed}: dots of another P used");
+            continue;
+        }
         assert!(
             folded > steps / 2,
             "seed {seed}: {folded} of {steps} removals folded"
