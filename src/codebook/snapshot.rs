@@ -162,7 +162,7 @@ pub(crate) struct ScoreView {
     own_scores: OnceLock<std::result::Result<Arc<Vec<f64>>, MathError>>,
     memo: Mutex<Memo>,
     rescoring: Arc<Mutex<()>>,
-    /// Held while a body is rendered (see [`ScoreView::rendered`]).
+    /// Held while the own parameters' body is rendered (see [`ScoreView::rendered`]).
     rendering: Mutex<()>,
 }
 
@@ -303,7 +303,8 @@ impl ScoreView {
     }
 
     /// The answer `render` gives for (params, k), rendered once per snapshot: concurrent first
-    /// readers wait for the one rendering it instead of repeating the work.
+    /// readers of the own parameters wait for the one rendering it instead of repeating the
+    /// work (overrides may render twice; their scorings are memoised and serialised anyway).
     pub fn rendered(
         &self,
         params: &LeverageParams,
@@ -318,7 +319,10 @@ impl ScoreView {
         if let Some(b) = memoised() {
             return Ok(b);
         }
-        let _one = lock(&self.rendering);
+        // Only the own parameters' first readers wait for each other: an override's rendering
+        // holds a full rescoring (which queues on `rescoring` anyway), and the own body's
+        // readers must not wait behind it.
+        let _one = self.kept(params).then(|| lock(&self.rendering));
         if let Some(b) = memoised() {
             return Ok(b);
         }

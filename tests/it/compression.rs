@@ -217,3 +217,57 @@ async fn a_format_1_directory_is_upgraded_and_its_raw_chunks_serve_as_references
     let refused = refused_to_serve(dir.path(), &[], &[]);
     assert!(refused.contains("format version 3"), "{refused}");
 }
+
+/// A side file of a directory upload whose bytes are a chunk another codebook stored as a delta:
+/// the entry takes that chunk's stored form, and with it the references it needs, so deleting
+/// the other codebook and sweeping (a restart) leaves the side file readable.
+#[tokio::test]
+async fn a_side_file_stored_as_another_entrys_delta_keeps_its_references() {
+    use reqwest::multipart::{Form, Part};
+    let (base, steps) = trajectory(2, 1e-5);
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start_with(dir.path(), ZSTD);
+    create(&c, &s, "a", json!({"fingerprint_dim": 2, "capacity": 10})).await;
+    put_base(&c, &s, "a", base.clone()).await;
+    for (i, f) in steps.iter().enumerate() {
+        let (st, body) = upload(&c, &s, "a", entry_form(&[i as f32, 1.0], f.clone())).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    // The first chunk of `w` in the newest entry, stored as a delta of the one before.
+    let (header_len, header) = safetensors::SafeTensors::read_metadata(&steps[1]).unwrap();
+    let w = header.info("w").unwrap();
+    let start = 8 + header_len + w.data_offsets.0;
+    let side = steps[1][start..start + codemerge::codebook::CHUNK_BYTES].to_vec();
+    let frames = || -> usize {
+        let files = chunk_files(dir.path());
+        files
+            .iter()
+            .filter(|p| std::fs::read(p).unwrap().starts_with(&[0xff; 4]))
+            .count()
+    };
+    assert!(frames() > 0, "nothing was stored as a frame");
+
+    create(&c, &s, "b", json!({"fingerprint_dim": 2, "capacity": 10})).await;
+    let part = |name: &str, bytes: Vec<u8>| {
+        let p = Part::bytes(bytes).file_name(name.to_string());
+        p.mime_str("application/octet-stream").unwrap()
+    };
+    let form = Form::new()
+        .text("fingerprint", "[1.0, 0.0]")
+        .part(
+            "checkpoint",
+            part("model.safetensors", step_file(&[0.5; 4096], 7)),
+        )
+        .part("file", part("blob.bin", side.clone()));
+    let (st, body) = upload(&c, &s, "b", form).await;
+    assert_eq!(st, 201, "{body}");
+
+    assert_eq!(delete(&c, &s, "/v1/codebooks/a").await, 204);
+    s.stop();
+    let s = Server::start_with(dir.path(), ZSTD);
+    let got = get_bytes(&c, &s, "/v1/codebooks/b/entries/1/files/blob.bin").await;
+    assert!(got == side, "the side file no longer reads back");
+    assert_eq!(delete(&c, &s, "/v1/codebooks/b").await, 204);
+    assert!(chunk_files(dir.path()).is_empty());
+}

@@ -369,6 +369,9 @@ fn inherit(sink: &mut ChunkSink, uploaded: Manifest, parent: &Manifest) -> Resul
         t.info = info;
     }
     let header = sink.put_chunk(&prefix[8..])?;
+    deps.extend(sink.deps_of(&[header])?);
+    deps.sort();
+    deps.dedup();
     Ok(Manifest {
         header,
         header_bytes: (prefix.len() - 8) as u64,

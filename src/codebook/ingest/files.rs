@@ -212,12 +212,21 @@ impl Received {
                 "the upload has no `checkpoint` part (a safetensors file)".into(),
             ));
         }
-        let sink = self.take_sink();
+        let mut sink = self.take_sink();
         if !self.is_directory() {
             let (_, manifest) = self.shards.pop().expect("one shard");
             return Ok((manifest, sink));
         }
-        let manifest = assemble(self.shards, self.side)?;
+        // A side file's chunk may be stored as a delta of another upload's chunk: its
+        // references are the entry's too.
+        let side_chunks: Vec<ChunkId> = self.side.iter().flat_map(|f| f.chunks.clone()).collect();
+        let side_deps = sink.deps_of(&side_chunks)?;
+        let mut manifest = assemble(self.shards, self.side)?;
+        if !side_deps.is_empty() {
+            manifest.deps.extend(side_deps);
+            manifest.deps.sort();
+            manifest.deps.dedup();
+        }
         if let Some((name, bytes)) = &self.index {
             check_index(name, bytes, &manifest)?;
         }

@@ -319,6 +319,18 @@ impl ChunkSink {
         })
     }
 
+    /// The references the stored forms of `chunks` need, for chunks a manifest lists outside
+    /// its tensors (side files, a header built by the server). Publishes what is staged first:
+    /// which form of a chunk the store keeps is known only then (see `adopt`).
+    pub(super) fn deps_of(&mut self, chunks: &[ChunkId]) -> Result<Vec<ChunkId>> {
+        self.wait_for_write()?;
+        if self.unavailable.is_none() {
+            self.publish_staged()?;
+        }
+        let deps = chunks.iter().filter_map(|c| self.deps.get(c)).flatten();
+        Ok(deps.copied().collect())
+    }
+
     /// Writes `data` as a chunk (pinned until this upload ends) and returns its id. It becomes
     /// durable and visible at [`ChunkSink::publish`].
     pub fn put_chunk(&mut self, data: &[u8]) -> Result<ChunkId> {
@@ -434,7 +446,9 @@ impl ChunkSink {
         let (deps, stored) = (chunks.deps(&id)?, chunks.stored_len(&id)?);
         if let Some(gone) = self.hold_needed(&deps)? {
             return Err(Error::ChunksUnavailable(format!(
-                "another upload stored chunk {id} of this one at the same moment and went away                  before its commit, taking chunk {gone} that its stored form needs; send the                  upload again"
+                "another upload stored chunk {id} of this one at the same moment and went away \
+                 before its commit, taking chunk {gone} that its stored form needs; send the \
+                 upload again"
             )));
         }
         self.chunk_sizes.insert(id, stored);
