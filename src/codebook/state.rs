@@ -432,11 +432,11 @@ impl Scores {
         let n = self.seqs.len();
         let seqs = self.seqs.clone();
         let exclude = |i: usize| keep(seqs[i]);
-        if self.pending == 1 && k == 1 && n >= 2 * self.d {
+        if self.pending == 1 && k == 1 && n >= 4 * self.d {
             // One new row and one eviction, the upload into a full codebook: the insert
             // prepares the removal of the row it will most likely evict (one pass over Z).
-            // Preparing costs two products with P (d^2 values each), so it pays once Z is
-            // larger than P twice over.
+            // Preparing reads P (8 d^2 bytes) twice more and saves a pass over Z (4 n d
+            // bytes), so it pays from n = 4 d on.
             if let Some(e) = &mut self.engine {
                 match Arc::make_mut(e).insert_preparing(&self.z, n, &exclude) {
                     Ok(()) => self.pending = 0,
@@ -648,6 +648,9 @@ mod tests {
                 let want = exact_scores(&flatten(&s.z), cap, d, &own).unwrap();
                 close(&view.scores(&own).unwrap(), &want, "at capacity");
             }
+            // The evictions took their dots from their inserts (cap >= 4 d).
+            let folded = s.engine.as_ref().map_or(0, |e| e.stats().folded);
+            assert!(folded > cap, "cap {cap}: {folded} evictions folded");
         }
     }
 }
