@@ -785,7 +785,7 @@ paths:
         DELLA, and `codemerge.seed` and `codemerge.mask` (`dare-mask/1` or `della-mask/1`,
         the mask's version) when DARE or DELLA drops anything (density < 1); for the geometric
         methods `codemerge.t` (`slerp`), `codemerge.use_base` and `codemerge.nuslerp_flatten`
-        (`nuslerp`), `codemerge.use_base` and `codemerge.normalize` (`multislerp`),
+        (`nuslerp`; and `codemerge.nuslerp_row_wise` when it is true), `codemerge.use_base` and `codemerge.normalize` (`multislerp`),
         `codemerge.max_iter` and `codemerge.tol` (`karcher`), `codemerge.filter_wise`
         (`model_stock`); `codemerge.select_topk` for `sce` (whose `codemerge.weights` are
         the selection's, which SCE does not use). A failure after the headers are sent
@@ -882,12 +882,12 @@ paths:
             `normalize` with the others, `rescale` with any but the DARE and DELLA methods,
             `gamma` with any but breadcrumbs, `epsilon` with any but DELLA, `trim` with any
             but `ties`; for the geometric methods, any parameter but their own: `t` for
-            `slerp`, `use_base` and `nuslerp_flatten` for `nuslerp`, `use_base` and
+            `slerp`, `use_base`, `nuslerp_flatten` and `nuslerp_row_wise` for `nuslerp`, `use_base` and
             `normalize` for `multislerp`, `max_iter` and `tol` for `karcher`, `filter_wise`
             for `model_stock`), `t` missing or outside [0, 1], `max_iter` outside 1..=10000,
-            `tol` not > 0, the unsupported `nuslerp_row_wise`, `filter_wise: true` or
-            `nuslerp_flatten: false` on a tensor with more than 2^21 row sums (K(K + 1)/2 per
-            row),
+            `tol` not > 0, `nuslerp_row_wise: true` without `nuslerp_flatten: false`,
+            `filter_wise: true` or `nuslerp_flatten: false` on a tensor with more than 2^21 row
+            sums (K(K + 1)/2 per row; per column with `nuslerp_row_wise`),
             and a selection with the wrong number of entries (`slerp` takes 1, `nuslerp` 2,
             `model_stock` 2 to 32, `multislerp` and `karcher` at most 32); for `sce`, any
             parameter but `select_topk`, `select_topk` outside (0, 1], an explicit `weights`
@@ -2563,10 +2563,14 @@ components:
           default: true
         nuslerp_row_wise:
           description: >-
-            Accepted by name for mergekit users and always refused (422): mergekit's nuslerp
-            along dim 0 is not supported (`nuslerp_flatten: false` interpolates along the last
-            dimension).
+            `nuslerp` with `nuslerp_flatten: false` only (mergekit's option): one interpolation
+            per column, the vectors along dim 0 (mergekit transposes dims 0 and -1), instead of
+            per row of the last dimension; a [R, C] tensor has C columns of R elements, a 1-D
+            tensor is one. mergekit ignores it when it flattens, so `true` without
+            `nuslerp_flatten: false` is a 422. A tensor with more than 2^21 column sums
+            (3 per column) is a 422 naming it.
           type: boolean
+          default: false
         select_topk:
           description: >-
             `sce` only (default 1, mergekit's): per tensor, of the elements whose deltas'

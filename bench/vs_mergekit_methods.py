@@ -36,7 +36,7 @@ Cases:
     equally as mergekit does: codemerge's explicit selection without weights is uniform),
     model_stock (the base and the three, plain mean: uniform weights; and filter_wise, a t per
     row of the last dimension), nuslerp with nuslerp_flatten false (per row, on the checkpoints
-    and on deltas). Elementwise, at the
+    and on deltas) and with nuslerp_row_wise too (per column along dim 0, both ways). Elementwise, at the
     F32 tolerance; where the two differ by more, each is compared with a float64 result of
     mergekit's definition computed here (numpy, per tensor), and an element where codemerge is
     within the tolerance of it and nearer than mergekit is counted as explained (mergekit
@@ -107,6 +107,13 @@ CASES = [
     ("nuslerp per row on deltas", "nuslerp",
      {"models": [1, 2], "base": True, "weights": True, "nuslerp_flatten": False},
      {"method": "nuslerp", "use_base": True, "seqs": [1, 2], "nuslerp_flatten": False}),
+    ("nuslerp per row, row_wise (per column)", "nuslerp",
+     {"models": [1, 2], "base": False, "weights": True, "nuslerp_flatten": False, "nuslerp_row_wise": True},
+     {"method": "nuslerp", "seqs": [1, 2], "nuslerp_flatten": False, "nuslerp_row_wise": True}),
+    ("nuslerp per row, row_wise (per column) on deltas", "nuslerp",
+     {"models": [1, 2], "base": True, "weights": True, "nuslerp_flatten": False, "nuslerp_row_wise": True},
+     {"method": "nuslerp", "use_base": True, "seqs": [1, 2], "nuslerp_flatten": False,
+      "nuslerp_row_wise": True}),
     ("model_stock filter_wise", "model_stock",
      {"models": [1, 2, 3], "base": True, "weights": False, "filter_wise": True},
      {"method": "model_stock", "filter_wise": True, "weights": None}),
@@ -197,8 +204,14 @@ def model_stock_rows(w, b, xs, shape):
     return (t * sum(wi * x for wi, x in zip(w, rx)) + (1 - t) * rb).ravel()
 
 
-def nuslerp_rows(t, y0, y1, shape):
-    """mergekit's nuslerp with flatten false in float64: a slerp per row of the last dimension."""
+def nuslerp_rows(t, y0, y1, shape, row_wise=False):
+    """mergekit's nuslerp with flatten false in float64: a slerp per row of the last dimension,
+    or (row_wise) per column along dim 0: mergekit transposes dims 0 and -1, so each vector is
+    the elements that share every index but the first (a 1-D tensor is one vector)."""
+    if row_wise and len(shape) > 1:
+        cols = lambda y: y.reshape(shape[0], -1).T  # noqa: E731
+        out = nuslerp_rows(t, cols(y0).ravel(), cols(y1).ravel(), (y0.size // shape[0], shape[0]))
+        return out.reshape(-1, shape[0]).T.ravel()
     n = shape[-1] if len(shape) > 1 else y0.size
     a, b = y0.reshape(-1, n), y1.reshape(-1, n)
     ua = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-7)
@@ -239,7 +252,8 @@ def geometric_reference(method, params, cm_req, weights, b, xs, shape=None):
     ys = [x - b for x in xs] if on_base else xs
     add = b if on_base else 0.0
     if method == "nuslerp" and params.get("nuslerp_flatten") is False:
-        return add + nuslerp_rows(w[1] / w.sum(), ys[0], ys[1], shape)
+        row_wise = params.get("nuslerp_row_wise", False)
+        return add + nuslerp_rows(w[1] / w.sum(), ys[0], ys[1], shape, row_wise)
     if method == "nuslerp":
         t = w[1] / w.sum()
         u = [y / max(np.linalg.norm(y), 1e-7) for y in ys]

@@ -477,6 +477,7 @@ async fn merge(a: MergeArgs) -> Result<()> {
     put("tol", json!(a.tol));
     put("filter_wise", json!(a.filter_wise));
     put("nuslerp_flatten", json!(a.nuslerp_flatten));
+    put("nuslerp_row_wise", json!(a.nuslerp_row_wise));
     put("select_topk", json!(a.select_topk));
     let merge = c
         .request(Method::POST, &format!("{base}/merge"))

@@ -269,6 +269,10 @@ pub struct MergeArgs {
     /// false (default: true).
     #[arg(long)]
     pub nuslerp_flatten: Option<bool>,
+    /// nuslerp with --nuslerp-flatten false: interpolate per column, along dim 0, instead of
+    /// per row (default: false).
+    #[arg(long)]
+    pub nuslerp_row_wise: Option<bool>,
     /// sce: the share of elements of largest variance across the inputs kept, in (0, 1]
     /// (default: 1).
     #[arg(long)]

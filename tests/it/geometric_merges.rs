@@ -2,9 +2,9 @@
 //! `model_stock`): each against a float64 reference computed here from mergekit's definition
 //! on the uploaded values, with a tensor that spans two stored chunks (so the first pass sums
 //! over chunks and threads), a frozen tensor that is copied, and an integer tensor; the
-//! metadata they record; `model_stock` with `filter_wise` and `nuslerp` with
-//! `nuslerp_flatten: false` on a 2-D tensor whose rows straddle its two chunks; and the 422s,
-//! which change nothing.
+//! metadata they record; `model_stock` with `filter_wise`, `nuslerp` with
+//! `nuslerp_flatten: false` and with `nuslerp_row_wise` on a 2-D tensor whose rows (and so
+//! every column) straddle its two chunks; and the 422s, which change nothing.
 
 use crate::common::*;
 use codemerge::math::rng::Rng;
@@ -304,6 +304,7 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
     let ms = models();
     codebook(&c, &s, &ms).await;
     let one = json!({"strategy": "explicit", "seqs": [1]});
+    let two = json!({"strategy": "explicit", "seqs": [1, 2]});
     let three = json!({"strategy": "explicit", "seqs": [1, 2, 3]});
     let with = |sel: &Value, extra: Value| {
         let mut r = sel.clone();
@@ -378,9 +379,24 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
         ),
         (
             "geo",
+            with(&two, json!({"method": "nuslerp", "nuslerp_row_wise": true})),
+            "invalid_parameter",
+            "only with \"nuslerp_flatten\": false",
+        ),
+        (
+            "geo",
+            with(
+                &two,
+                json!({"method": "nuslerp", "nuslerp_row_wise": true, "nuslerp_flatten": true}),
+            ),
+            "invalid_parameter",
+            "only with \"nuslerp_flatten\": false",
+        ),
+        (
+            "geo",
             with(
                 &three,
-                json!({"method": "nuslerp", "nuslerp_row_wise": true}),
+                json!({"method": "karcher", "nuslerp_row_wise": false}),
             ),
             "invalid_parameter",
             "nuslerp_row_wise",
@@ -478,11 +494,14 @@ async fn per_row_model_stock_and_nuslerp_have_their_own_factors_per_row_over_htt
                 .collect()
         })
         .collect();
-    // `column` has 400,000 rows of 1: more row sums than a filter-wise merge keeps.
+    // `column` has 400,000 rows of 1: more row sums than a filter-wise merge keeps; `wide`
+    // has 700,000 columns (one row): more column sums than nuslerp_row_wise keeps.
     let column: Vec<f32> = noise(3, 400_000, 1.0).iter().map(|&v| v as f32).collect();
+    let wide: Vec<f32> = noise(4, 700_000, 1.0).iter().map(|&v| v as f32).collect();
     let file = |m: &[f32]| {
         let t = f32_tensor("rows", m);
         let col = f32_tensor("column", &column);
+        let w = f32_tensor("wide", &wide);
         safetensors_file(&[
             T {
                 shape: vec![r, n],
@@ -491,6 +510,10 @@ async fn per_row_model_stock_and_nuslerp_have_their_own_factors_per_row_over_htt
             T {
                 shape: vec![400_000, 1],
                 ..col
+            },
+            T {
+                shape: vec![1, 700_000],
+                ..w
             },
         ])
     };
@@ -584,5 +607,63 @@ async fn per_row_model_stock_and_nuslerp_have_their_own_factors_per_row_over_htt
             // Row 5 has zero deltas: colinear, the linear branch on zeros: the base.
             assert_eq!(&got[5 * n..6 * n], &ms[0][5 * n..6 * n]);
         }
+    }
+
+    // nuslerp per column (along dim 0): n columns of r elements, each split by the chunk
+    // boundary (which falls inside a row).
+    let mut req = json!({"method": "nuslerp", "nuslerp_flatten": false, "nuslerp_row_wise": true,
+                         "strategy": "explicit", "seqs": [1, 3], "weights": [0.25, 0.75]});
+    let r422 = c.post(s.url("/v1/codebooks/fw/merge")).json(&req);
+    let r422 = r422.send().await.unwrap();
+    assert_eq!(r422.status(), 422);
+    let body: Value = r422.json().await.unwrap();
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("`wide`") && msg.contains("700000 columns"),
+        "{msg}"
+    );
+    for use_base in [false, true] {
+        req["use_base"] = json!(use_base);
+        req["tensors"] = json!(["rows", "column"]);
+        let bytes = merge_bytes(&c, &s, "fw", req.clone()).await.1;
+        let meta = metadata(&bytes);
+        assert_eq!(meta["codemerge.nuslerp_flatten"], "false");
+        assert_eq!(meta["codemerge.nuslerp_row_wise"], "true");
+        let mut exact = vec![0.0; r * n];
+        for col in 0..n {
+            let at = |m: &[f32]| (0..r).map(|row| m[row * n + col]).collect::<Vec<f32>>();
+            let b = f64s(&at(&ms[0]));
+            let (y1, y2) = if use_base {
+                (
+                    delta(&at(&ms[1]), &at(&ms[0])),
+                    delta(&at(&ms[3]), &at(&ms[0])),
+                )
+            } else {
+                (f64s(&at(&ms[1])), f64s(&at(&ms[3])))
+            };
+            let (u1, u2) = (norm(&y1).max(1e-7), norm(&y2).max(1e-7));
+            let cos = (dot(&y1, &y2) / (u1 * u2)).clamp(-1.0, 1.0);
+            let (a, bb) = if 1.0 - cos * cos <= 1e-16 {
+                (0.25, 0.75)
+            } else {
+                let th = cos.acos();
+                ((0.25 * th).sin() / th.sin(), (0.75 * th).sin() / th.sin())
+            };
+            for row in 0..r {
+                let add = if use_base { b[row] } else { 0.0 };
+                exact[row * n + col] = add + a * y1[row] + bb * y2[row];
+            }
+        }
+        let got = read_f32(&bytes, "rows");
+        let what = format!("per-column nuslerp, use_base {use_base}");
+        assert_within(&got, &exact, &inputs, &what);
+        // `column` ([400000, 1], one column) is the same chunks in every entry and the base:
+        // copied.
+        assert_eq!(read_f32(&bytes, "column"), column, "{what}");
+        // Per column is not per row.
+        let mut rows_req = req.clone();
+        rows_req.as_object_mut().unwrap().remove("nuslerp_row_wise");
+        let per_row = merge_bytes(&c, &s, "fw", rows_req).await.1;
+        assert_ne!(read_f32(&per_row, "rows"), got, "{what}");
     }
 }

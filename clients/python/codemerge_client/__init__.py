@@ -774,8 +774,9 @@ class Client:
         ``epsilon`` (0.15). The geometric methods (``slerp``,
         ``nuslerp``, ``multislerp``, ``karcher``, ``model_stock``) take ``t`` (slerp, required),
         ``use_base`` (nuslerp, multislerp), ``normalize`` (multislerp, default True),
-        ``max_iter`` and ``tol`` (karcher), ``filter_wise`` (model_stock) and
-        ``nuslerp_flatten`` (nuslerp); ``sce`` takes ``select_topk`` (default 1) and no
+        ``max_iter`` and ``tol`` (karcher), ``filter_wise`` (model_stock),
+        ``nuslerp_flatten`` and ``nuslerp_row_wise`` (nuslerp; per column along dim 0, with
+        ``nuslerp_flatten=False``); ``sce`` takes ``select_topk`` (default 1) and no
         explicit weights; every field is passed through as given.
         """
         resp = self._request(

@@ -13,13 +13,18 @@
 //!   (mergekit: the plain mean).
 //! - `multislerp`'s `normalize` is mergekit's `normalize_weights` (default true); false uses an
 //!   explicit `weights` list as sent.
-//! - mergekit's `nuslerp_row_wise` (nuslerp along dim 0) is not implemented: a request for
-//!   it is a 422 that says so.
-//! - `filter_wise` (model_stock) and `nuslerp_flatten: false` (nuslerp per row) keep
-//!   K(K + 1)/2 f64 sums per row of the last dimension
-//!   through its first pass, so a tensor with more than [`MAX_ROW_SUMS`] of them is refused
-//!   (422, naming it: leave it out with `tensors`), and such a merge runs its passes one
-//!   tensor at a time (at most 2 × 16 MiB of sums).
+//! - mergekit's `nuslerp_row_wise` (nuslerp along dim 0, per column) acts only with
+//!   `nuslerp_flatten: false`: mergekit flattens first and ignores it otherwise. Here
+//!   `nuslerp_row_wise: true` without `nuslerp_flatten: false` is a 422 that says so, rather
+//!   than a flag that silently does nothing.
+//! - `filter_wise` (model_stock), `nuslerp_flatten: false` (nuslerp per row) and
+//!   `nuslerp_row_wise` (nuslerp per column) keep K(K + 1)/2 f64 sums per vector (row of the
+//!   last dimension, or column along dim 0) through their first pass, so a tensor with more
+//!   than [`MAX_ROW_SUMS`] of them is refused (422, naming it: leave it out with `tensors`),
+//!   and such a merge runs its passes one tensor at a time: the tensor's sums (at most
+//!   16 MiB) and its chunks' partial sums, a window of chunks at a time (at most
+//!   [`MAX_PART_SUMS`] in all; a chunk's part has a slot per vector it touches, so a column
+//!   merge's parts hold up to every column each).
 //!
 //! Memory: the pass keeps, per tensor of a batch (16) and thread, K(K + 1)/2 exact sums of
 //! 1 KiB (K + 1 choose 2 for slerp), so a geometric merge takes at most 32 entries (528 KiB per
@@ -37,7 +42,7 @@ use super::{piece_bytes, MergeJob, MergeRequest, Piece};
 use crate::codebook::config::MethodName;
 use crate::codebook::{Error, Result};
 use crate::math::merge::{
-    row_len, Coefficients, Geometric, Gram, Method, RowChunk, RowCoefficients, RowGram,
+    Coefficients, Geometric, Gram, Lines, Method, RowChunk, RowCoefficients, RowGram,
 };
 use crate::store::{Check, ChunkReader};
 
@@ -61,13 +66,20 @@ pub(super) fn resolve(req: &MergeRequest, m: MethodName) -> Result<Method> {
             }
             Geometric::Slerp { t }
         }
-        MethodName::Nuslerp => {
-            if req.nuslerp_flatten == Some(false) {
-                Geometric::NuslerpRows { on_base: use_base }
-            } else {
-                Geometric::Nuslerp { on_base: use_base }
+        MethodName::Nuslerp => match (req.nuslerp_flatten, req.nuslerp_row_wise) {
+            (Some(false), Some(true)) => Geometric::NuslerpColumns { on_base: use_base },
+            (Some(false), _) => Geometric::NuslerpRows { on_base: use_base },
+            (_, Some(true)) => {
+                return Err(Error::InvalidParameter(
+                    "nuslerp_row_wise interpolates along dim 0 only with \"nuslerp_flatten\": \
+                     false (mergekit flattens the tensor first and ignores it otherwise): add \
+                     \"nuslerp_flatten\": false for a slerp per column, or leave \
+                     nuslerp_row_wise out for the flattened nuslerp"
+                        .into(),
+                ))
             }
-        }
+            _ => Geometric::Nuslerp { on_base: use_base },
+        },
         MethodName::Multislerp => Geometric::Multislerp {
             on_base: use_base,
             normalize: req.normalize.unwrap_or(true),
@@ -106,7 +118,7 @@ pub(super) fn check_absent(req: &MergeRequest, m: MethodName) -> Result<()> {
         Some((name, _)) => Err(Error::InvalidParameter(format!(
             "method {} has no parameter `{name}` (`t` is slerp's, `use_base` nuslerp's and \
              multislerp's, `max_iter` and `tol` karcher's, `filter_wise` model_stock's, \
-             `nuslerp_flatten` nuslerp's)",
+             `nuslerp_flatten` and `nuslerp_row_wise` nuslerp's)",
             m.as_str()
         ))),
     }
@@ -123,7 +135,11 @@ fn check_parameters(req: &MergeRequest, m: MethodName) -> Result<()> {
         ("tol", req.tol.is_some(), &[Karcher]),
         ("filter_wise", req.filter_wise.is_some(), &[ModelStock]),
         ("nuslerp_flatten", req.nuslerp_flatten.is_some(), &[Nuslerp]),
-        ("nuslerp_row_wise", req.nuslerp_row_wise.is_some(), &[]),
+        (
+            "nuslerp_row_wise",
+            req.nuslerp_row_wise.is_some(),
+            &[Nuslerp],
+        ),
         ("renormalize", req.renormalize.is_some(), &[]),
         ("density", req.density.is_some(), &[]),
         ("scale", req.scale.is_some(), &[]),
@@ -133,15 +149,8 @@ fn check_parameters(req: &MergeRequest, m: MethodName) -> Result<()> {
     let Some((name, _, _)) = given.iter().find(|(_, set, of)| *set && !of.contains(&m)) else {
         return Ok(());
     };
-    let hint = match *name {
-        "nuslerp_row_wise" => {
-            " (mergekit's nuslerp_row_wise, which interpolates along dim 0, is not supported; \
-             nuslerp_flatten false interpolates each row of the last dimension)"
-        }
-        _ => "",
-    };
     Err(Error::InvalidParameter(format!(
-        "method {} has no parameter `{name}`{hint}; its parameters are {}",
+        "method {} has no parameter `{name}`; its parameters are {}",
         m.as_str(),
         parameters_of(m)
     )))
@@ -151,7 +160,9 @@ fn check_parameters(req: &MergeRequest, m: MethodName) -> Result<()> {
 fn parameters_of(m: MethodName) -> &'static str {
     match m {
         MethodName::Slerp => "`t` (required, in [0, 1])",
-        MethodName::Nuslerp => "`use_base` (false) and `nuslerp_flatten` (true)",
+        MethodName::Nuslerp => {
+            "`use_base` (false), `nuslerp_flatten` (true) and `nuslerp_row_wise` (false)"
+        }
         MethodName::Multislerp => "`use_base` (false) and `normalize` (true)",
         MethodName::Karcher => "`max_iter` (10) and `tol` (1e-5)",
         MethodName::ModelStock => "`filter_wise` (false)",
@@ -167,23 +178,32 @@ type GeometricSink<'a> = dyn FnMut(
     ) -> std::result::Result<(), crate::math::MathError>
     + 'a;
 
-/// The most per-row sums (K(K + 1)/2 per row) a filter-wise `model_stock` keeps for one
+/// The most per-vector sums (K(K + 1)/2 per row or column) a per-row merge keeps for one
 /// tensor: 16 MiB of f64.
 pub const MAX_ROW_SUMS: u64 = 1 << 21;
 
-/// A 422 when a tensor of `plan` has more rows than a per-row merge of `k` entries keeps
-/// sums for.
-pub(super) fn check_row_sums(plan: &[super::TensorPlan], k: usize) -> Result<()> {
+/// The most partial sums a per-row merge's first pass holds at once (32 MiB of f64): the
+/// chunks' parts of one window, added in chunk order before the next window is read.
+pub const MAX_PART_SUMS: u64 = 1 << 22;
+
+/// A 422 when a tensor of `plan` has more vectors than the per-row merge `g` of `k` entries
+/// keeps sums for.
+pub(super) fn check_row_sums(plan: &[super::TensorPlan], g: &Geometric, k: usize) -> Result<()> {
     let pairs = (k * (k + 1) / 2) as u64;
     for t in plan.iter().filter(|t| t.float.is_some()) {
         let numel: u64 = t.shape.iter().product();
-        let rows = numel.div_ceil(row_len(&t.shape));
-        if rows * pairs > MAX_ROW_SUMS {
+        let lines = g.lines(&t.shape);
+        let n = lines.count(numel);
+        if n * pairs > MAX_ROW_SUMS {
+            let what = match lines {
+                Lines::Rows(_) => "rows of the last dimension",
+                Lines::Columns(_) => "columns along dim 0 (nuslerp_row_wise)",
+            };
             return Err(Error::InvalidParameter(format!(
                 "a per-row merge (model_stock with filter_wise, nuslerp with nuslerp_flatten \
-                 false) keeps {pairs} sums per row of the last dimension, at most \
-                 {MAX_ROW_SUMS} per tensor; tensor `{}` (shape {:?}) has {rows} rows: leave it \
-                 out with `tensors`, select fewer entries, or merge per tensor",
+                 false, per column with nuslerp_row_wise) keeps {pairs} sums per vector, at \
+                 most {MAX_ROW_SUMS} per tensor; tensor `{}` (shape {:?}) has {n} {what}: \
+                 leave it out with `tensors`, select fewer entries, or merge per tensor",
                 t.name, t.shape
             )));
         }
@@ -194,7 +214,7 @@ pub(super) fn check_row_sums(plan: &[super::TensorPlan], k: usize) -> Result<()>
 /// What the output pass of a per-row merge needs for one tensor.
 pub(super) struct RowsTensor {
     coefficients: RowCoefficients,
-    row_len: u64,
+    lines: Lines,
     /// The flat index of each chunk's first element, and the tensor's element count last.
     starts: Vec<u64>,
 }
@@ -204,7 +224,7 @@ impl RowsTensor {
     pub(super) fn chunk(&self, j: usize, offset: usize) -> RowChunk<'_> {
         RowChunk {
             coefficients: &self.coefficients,
-            row_len: self.row_len,
+            lines: self.lines,
             first: self.starts[j] + offset as u64,
         }
     }
@@ -259,6 +279,11 @@ pub(super) fn metadata_keys(g: &Geometric) -> Vec<(&'static str, String)> {
             ("use_base", json(on_base.into())),
             ("nuslerp_flatten", json(false.into())),
         ],
+        Geometric::NuslerpColumns { on_base } => vec![
+            ("use_base", json(on_base.into())),
+            ("nuslerp_flatten", json(false.into())),
+            ("nuslerp_row_wise", json(true.into())),
+        ],
     }
 }
 
@@ -309,8 +334,9 @@ impl MergeJob {
             .collect()
     }
 
-    /// Every row's coefficients of each merged float tensor among `pieces` (a per-row
-    /// method): the chunks' row sums made in parallel, then added in chunk order.
+    /// Every vector's coefficients of each merged float tensor among `pieces` (a per-row
+    /// method): the chunks' sums made in parallel, a window of chunks at a time, then added in
+    /// chunk order.
     pub(super) fn row_coefficients(
         &self,
         pieces: &[Piece],
@@ -319,46 +345,56 @@ impl MergeJob {
     ) -> Result<HashMap<usize, RowsTensor>> {
         let units = Piece::merged(pieces);
         let k = self.selected.len();
+        let pairs = (k * (k + 1) / 2) as u64;
         let mut tensors = HashMap::new();
+        // The most sums a chunk's part holds: a slot per vector it touches.
+        let mut part_sums = 1;
         for &(t, _) in &units {
             if let Entry::Vacant(slot) = tensors.entry(t) {
-                let len = row_len(&self.plan[t].shape);
+                let lines = g.lines(&self.plan[t].shape);
                 let starts = self.chunk_starts(t)?;
-                slot.insert((len, starts));
+                let chunk = starts.windows(2).map(|s| s[1] - s[0]).max().unwrap_or(0);
+                let numel = starts.last().copied().unwrap_or(0);
+                part_sums = part_sums.max(lines.count(numel).min(chunk + 1) * pairs);
+                slot.insert((lines, starts));
             }
         }
-        let per_thread = super::trim::parallel(threads, units.len(), Vec::new, |acc, u| {
-            let (t, j) = units[u];
-            let (len, starts) = &tensors[&t];
-            let mut rows = RowGram::new(g.space(), k, *len, starts[j]);
-            self.each_geometric_piece(t, j, &mut |dtype, ins, b| rows.feed(dtype, ins, b))?;
-            acc.push(((t, j), rows));
-            Ok(())
-        })?;
-        let mut parts: Vec<((usize, usize), RowGram)> = per_thread.into_iter().flatten().collect();
-        parts.sort_by_key(|(unit, _)| *unit);
+        let window = (MAX_PART_SUMS / part_sums).max(1) as usize;
         let mut totals: HashMap<usize, Vec<f64>> = HashMap::new();
-        let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
-        for ((t, _), part) in &parts {
-            let (len, starts) = &tensors[t];
-            let rows = starts.last().copied().unwrap_or(0).div_ceil(*len) as usize;
-            let total = totals
-                .entry(*t)
-                .or_insert_with(|| vec![0.0; rows * k * (k + 1) / 2]);
-            part.add_to(total);
+        for units in units.chunks(window) {
+            let per_thread = super::trim::parallel(threads, units.len(), Vec::new, |acc, u| {
+                let (t, j) = units[u];
+                let (lines, starts) = &tensors[&t];
+                let mut rows = RowGram::new(g.space(), k, *lines, starts[j]);
+                self.each_geometric_piece(t, j, &mut |dtype, ins, b| rows.feed(dtype, ins, b))?;
+                acc.push(((t, j), rows));
+                Ok(())
+            })?;
+            let mut parts: Vec<((usize, usize), RowGram)> =
+                per_thread.into_iter().flatten().collect();
+            parts.sort_by_key(|(unit, _)| *unit);
+            for ((t, _), part) in &parts {
+                let (lines, starts) = &tensors[t];
+                let n = lines.count(starts.last().copied().unwrap_or(0)) as usize;
+                let total = totals
+                    .entry(*t)
+                    .or_insert_with(|| vec![0.0; n * k * (k + 1) / 2]);
+                part.add_to(total);
+            }
         }
+        let weights: Vec<f64> = self.selected.iter().map(|s| s.weight).collect();
         totals
             .into_iter()
             .map(|(t, total)| {
                 let coefficients = g.row_coefficients(&total, &weights).map_err(|e| {
                     Error::Internal(format!("merging tensor `{}`: {e}", self.plan[t].name))
                 })?;
-                let (row_len, starts) = tensors.remove(&t).expect("a planned tensor");
+                let (lines, starts) = tensors.remove(&t).expect("a planned tensor");
                 Ok((
                     t,
                     RowsTensor {
                         coefficients,
-                        row_len,
+                        lines,
                         starts,
                     },
                 ))

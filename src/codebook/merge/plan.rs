@@ -61,8 +61,10 @@ impl Service {
         if method.della().is_some() {
             check_della_slabs(&plan)?;
         }
-        if matches!(method, Method::Geometric(g) if g.per_row()) {
-            geometric::check_row_sums(&plan, inputs.selected.len())?;
+        if let Method::Geometric(g) = &method {
+            if g.per_row() {
+                geometric::check_row_sums(&plan, g, inputs.selected.len())?;
+            }
         }
         if trim == TrimScope::Model && trim_density(&method).is_some() {
             check_one_key_width(&plan)?;

@@ -85,8 +85,8 @@ pub use della::{
     check_della, della_keeps, DellaDrop, DellaGroups, DellaNorms, DELLA_MASK, DELLA_SLAB_MAX,
 };
 pub use geometric::{
-    check_karcher, combine_rows, row_len, Coefficients, ExactSum, Geometric, Gram, RowChunk,
-    RowCoefficients, RowGram, Space, MAX_KARCHER_ITER,
+    check_karcher, column_stride, combine_rows, row_len, Coefficients, ExactSum, Geometric, Gram,
+    Lines, RowChunk, RowCoefficients, RowGram, Space, MAX_KARCHER_ITER,
 };
 pub use sce::{
     check_select_topk, sce_band_cut, sce_chunk, sce_keys, sce_share, sce_squares, sce_weights,

@@ -29,7 +29,8 @@
 //!   skipped), stopping when its norm is below tol; scaled by Σ w_i ‖x_i‖. mergekit weighs
 //!   the inputs equally: with uniform weights the two agree.
 //! - `model_stock` with `filter_wise`, `nuslerp` with `nuslerp_flatten: false`: the same per
-//!   row of the last dimension ([`rows`]).
+//!   row of the last dimension; `nuslerp` with `nuslerp_flatten: false` and
+//!   `nuslerp_row_wise`: per column, the vectors along dim 0 ([`rows`]).
 //! - `model_stock` (Θ0 and K ≥ 2 entries): cos = the mean over pairs i < j of clamp(δ_i·δ_j
 //!   / max(‖δ_i‖‖δ_j‖, 1e-6), −1, 1); t = K cos / (1 + (K − 1) cos), or 0 where
 //!   |1 + (K − 1) cos| < 1e-6; the result t Σ w_i x_i + (1 − t) Θ0 (mergekit's plain mean is
@@ -52,8 +53,8 @@ mod tests;
 pub use combine::combine_chunk;
 pub use exact::ExactSum;
 pub use rows::{
-    combine_rows, merge_rows, model_stock_rows, nuslerp_rows, row_len, RowChunk, RowCoefficients,
-    RowGram,
+    column_stride, combine_rows, merge_rows, model_stock_rows, nuslerp_rows, row_len, Lines,
+    RowChunk, RowCoefficients, RowGram,
 };
 
 use super::bits::{load_bits32, load_bits64, Bits};
@@ -87,6 +88,11 @@ pub enum Geometric {
     NuslerpRows {
         on_base: bool,
     },
+    /// `nuslerp` with `nuslerp_flatten: false` and `nuslerp_row_wise`: a slerp per column,
+    /// along dim 0 ([`rows`]).
+    NuslerpColumns {
+        on_base: bool,
+    },
 }
 
 /// Which vectors a method's Gram matrix is taken of.
@@ -107,6 +113,7 @@ impl Geometric {
             Geometric::ModelStock | Geometric::ModelStockRows => Space::Deltas,
             Geometric::Nuslerp { on_base }
             | Geometric::NuslerpRows { on_base }
+            | Geometric::NuslerpColumns { on_base }
             | Geometric::Multislerp { on_base, .. }
                 if on_base =>
             {
@@ -120,12 +127,23 @@ impl Geometric {
         self.space() != Space::Inputs
     }
 
-    /// Whether the method has coefficients per row of the last dimension ([`rows`]).
+    /// Whether the method has coefficients per vector: per row of the last dimension, or per
+    /// column along dim 0 ([`rows`]).
     pub fn per_row(&self) -> bool {
         matches!(
             self,
-            Geometric::ModelStockRows | Geometric::NuslerpRows { .. }
+            Geometric::ModelStockRows
+                | Geometric::NuslerpRows { .. }
+                | Geometric::NuslerpColumns { .. }
         )
+    }
+
+    /// Where a per-row method's vectors lie in a tensor of `shape`.
+    pub fn lines(&self, shape: &[u64]) -> Lines {
+        match self {
+            Geometric::NuslerpColumns { .. } => Lines::Columns(column_stride(shape)),
+            _ => Lines::Rows(row_len(shape)),
+        }
     }
 
     /// The per-row methods' coefficients from the rows' sums ([`RowGram::add_to`]).
@@ -136,7 +154,9 @@ impl Geometric {
     ) -> Result<RowCoefficients, MathError> {
         match *self {
             Geometric::ModelStockRows => model_stock_rows(total, weights),
-            Geometric::NuslerpRows { on_base } => nuslerp_rows(total, weights, on_base),
+            Geometric::NuslerpRows { on_base } | Geometric::NuslerpColumns { on_base } => {
+                nuslerp_rows(total, weights, on_base)
+            }
             _ => Err(MathError::Protocol(
                 "row coefficients are for the per-row methods",
             )),
@@ -188,7 +208,9 @@ impl Geometric {
                 check_karcher(max_iter, tol)?;
                 Coefficients::raw(0.0, karcher_coefficients(&g, weights, max_iter, tol))
             }
-            Geometric::ModelStockRows | Geometric::NuslerpRows { .. } => {
+            Geometric::ModelStockRows
+            | Geometric::NuslerpRows { .. }
+            | Geometric::NuslerpColumns { .. } => {
                 return Err(MathError::Protocol(
                     "the per-row methods have coefficients per row (row_coefficients)",
                 ))

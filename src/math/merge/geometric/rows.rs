@@ -1,17 +1,23 @@
-//! The per-row geometric merges of mergekit 0.1.5: the rows are the runs of the last
-//! dimension (a 1-D tensor, or a scalar, is one row, as mergekit's `unsqueeze(0)` and
-//! `dim=-1`), and each row r gets its own coefficients from its own Gram matrix:
+//! The per-row geometric merges of mergekit 0.1.5: a tensor is cut into vectors ([`Lines`]),
+//! and each vector r gets its own coefficients from its own Gram matrix. The vectors are the
+//! rows, the runs of the last dimension (a 1-D tensor, or a scalar, is one row, as mergekit's
+//! `unsqueeze(0)` and `dim=-1`), or, for `nuslerp_row_wise`, the columns: the fibres along
+//! dim 0 (mergekit transposes dims 0 and −1 and works along the last), so element f of a
+//! tensor with s elements per index of dim 0 is in column f mod s (a 1-D tensor, or a scalar,
+//! is one column, dims 0 and −1 being the same):
 //!
 //! - `model_stock` with `filter_wise`: t_r from the cosines of the K deltas' parts in row r,
 //!   by `model_stock`'s formula; the output is t_r Σ w_i x_i + (1 − t_r) Θ0.
 //! - `nuslerp` with `nuslerp_flatten: false`: `nuslerp`'s slerp of the two entries' (or
-//!   deltas') parts in row r, at the tensor's t = w_2 / (w_1 + w_2).
+//!   deltas') parts in row r, at the tensor's t = w_2 / (w_1 + w_2); with `nuslerp_row_wise`
+//!   the same per column.
 //!
-//! The first pass sums each row's K(K + 1)/2 products in f64 ([`RowGram`], a row's
-//! products in flat order; the parts of a row split across chunks are added in chunk order),
-//! not exactly as the per-tensor Gram is: a tensor has as many sums as rows times that, too
-//! many for the exact accumulators. The sums are deterministic for a tensor's stored chunks;
-//! they round like any f64 dot product (relative error about 1e-16 times the row's length).
+//! The first pass sums each vector's K(K + 1)/2 products in f64 ([`RowGram`], a vector's
+//! products in flat order; the parts of a vector split across chunks are added in chunk
+//! order), not exactly as the per-tensor Gram is: a tensor has as many sums as vectors times
+//! that, too many for the exact accumulators. The sums are deterministic for a tensor's stored
+//! chunks; they round like any f64 dot product (relative error about 1e-16 times the vector's
+//! length).
 
 use super::super::bits::{load_bits32, load_bits64, Bits};
 use super::super::BLOCK;
@@ -19,17 +25,18 @@ use super::{model_stock_t, nuslerp_coefficients, Space};
 use crate::math::dtype::{encode, FloatDtype};
 use crate::math::MathError;
 
-/// What a chunk of a per-row merge needs: every row's coefficients ([`RowCoefficients`]),
-/// the row length, and the flat index of the piece's first element.
+/// What a chunk of a per-row merge needs: every vector's coefficients
+/// ([`RowCoefficients`]), where the vectors lie, and the flat index of the piece's first
+/// element.
 #[derive(Clone, Copy, Debug)]
 pub struct RowChunk<'a> {
     pub coefficients: &'a RowCoefficients,
-    pub row_len: u64,
+    pub lines: Lines,
     pub first: u64,
 }
 
-/// Per row, b_r Θ0 + Σ c_ri y_i: `per_row` holds [b_r, c_r1, .., c_rK] for each row, and
-/// y_i = δ_i with `deltas`, else x_i.
+/// Per vector (row or column, [`Lines`]), b_r Θ0 + Σ c_ri y_i: `per_row` holds [b_r, c_r1,
+/// .., c_rK] for each vector, and y_i = δ_i with `deltas`, else x_i.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RowCoefficients {
     pub per_row: Vec<f64>,
@@ -44,31 +51,108 @@ pub fn row_len(shape: &[u64]) -> u64 {
     }
 }
 
-/// The per-row sums of products of K vectors (the inputs, or their deltas) over a contiguous run of a tensor's elements, fed
-/// in flat order from the run's first element.
+/// Elements per index of dim 0 of a tensor of `shape`: its column count for
+/// `nuslerp_row_wise` (at least 1; a 1-D tensor, or a scalar, is one column).
+pub fn column_stride(shape: &[u64]) -> u64 {
+    match shape {
+        [] | [_] => 1,
+        [_, rest @ ..] => rest.iter().product::<u64>().max(1),
+    }
+}
+
+/// Where a per-row merge's vectors lie in a tensor's flat (row-major) elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Lines {
+    /// The runs of `len` consecutive elements: row f / len holds element f.
+    Rows(u64),
+    /// The fibres along dim 0, one per index of the other dims: column f mod `stride` holds
+    /// element f.
+    Columns(u64),
+}
+
+impl Lines {
+    /// The vectors of a tensor of `numel` elements.
+    pub fn count(self, numel: u64) -> u64 {
+        match self {
+            Lines::Rows(len) => numel.div_ceil(len.max(1)),
+            Lines::Columns(_) if numel == 0 => 0,
+            Lines::Columns(stride) => stride.max(1),
+        }
+    }
+
+    /// The vector that holds flat element `f`.
+    pub fn index(self, f: u64) -> u64 {
+        match self {
+            Lines::Rows(len) => f / len.max(1),
+            Lines::Columns(stride) => f % stride.max(1),
+        }
+    }
+
+    /// One more than the highest vector that elements `first..first + n` touch.
+    fn end(self, first: u64, n: u64) -> u64 {
+        match self {
+            _ if n == 0 => 0,
+            Lines::Rows(len) => (first + n).div_ceil(len.max(1)),
+            Lines::Columns(stride) => {
+                let (s, c) = (stride.max(1), first % stride.max(1));
+                if c + n > s {
+                    s
+                } else {
+                    c + n
+                }
+            }
+        }
+    }
+}
+
+/// The per-vector sums of products of K vectors (the inputs, or their deltas) over a
+/// contiguous run of a tensor's elements, fed in flat order from the run's first element.
+/// The sums are kept per slot: rows from the run's first row on; columns from the run's
+/// first column on, wrapping, at most one slot per column.
 #[derive(Clone, Debug)]
 pub struct RowGram {
     deltas: bool,
     k: usize,
-    row_len: u64,
-    first_row: u64,
+    lines: Lines,
+    /// The flat index of the run's first element.
+    first: u64,
     /// The flat index of the next element fed.
     next: u64,
-    /// Per row from `first_row`, K(K + 1)/2 sums (pairs a ≤ b in order).
+    /// Per slot, K(K + 1)/2 sums (pairs a ≤ b in order).
     sums: Vec<f64>,
 }
 
 impl RowGram {
-    /// For `k` vectors in `space` (the inputs, or their deltas), rows of `row_len` elements,
-    /// the run starting at flat index `first`.
-    pub fn new(space: Space, k: usize, row_len: u64, first: u64) -> RowGram {
+    /// For `k` vectors in `space` (the inputs, or their deltas), cut into `lines`, the run
+    /// starting at flat index `first`.
+    pub fn new(space: Space, k: usize, lines: Lines, first: u64) -> RowGram {
+        let lines = match lines {
+            Lines::Rows(len) => Lines::Rows(len.max(1)),
+            Lines::Columns(stride) => Lines::Columns(stride.max(1)),
+        };
         RowGram {
             deltas: space == Space::Deltas,
             k,
-            row_len: row_len.max(1),
-            first_row: first / row_len.max(1),
+            lines,
+            first,
             next: first,
             sums: Vec::new(),
+        }
+    }
+
+    /// The slot of flat element `f` (at or after the run's first).
+    fn slot(&self, f: u64) -> usize {
+        match self.lines {
+            Lines::Rows(len) => (f / len - self.first / len) as usize,
+            Lines::Columns(stride) => ((f - self.first) % stride) as usize,
+        }
+    }
+
+    /// The slots the run's elements up to flat index `end` (exclusive) take.
+    fn slots(&self, end: u64) -> usize {
+        match self.lines {
+            Lines::Rows(len) => (end.div_ceil(len) - self.first / len) as usize,
+            Lines::Columns(stride) => (end - self.first).min(stride) as usize,
         }
     }
 
@@ -100,11 +184,10 @@ impl RowGram {
             });
         }
         let numel = (len / dtype.size()) as u64;
-        let last_row = (self.next + numel).div_ceil(self.row_len);
-        let rows = (last_row - self.first_row) as usize;
+        let slots = self.slots(self.next + numel);
         let p = self.pairs();
-        if self.sums.len() < rows * p {
-            self.sums.resize(rows * p, 0.0);
+        if self.sums.len() < slots * p {
+            self.sums.resize(slots * p, 0.0);
         }
         if dtype == FloatDtype::F64 {
             self.feed_bits::<u64>(dtype, inputs, base, load_bits64);
@@ -128,6 +211,7 @@ impl RowGram {
         let p = self.pairs();
         let (mut raw, mut bs) = ([B::default(); BLOCK], [B::default(); BLOCK]);
         let mut ds = vec![[0.0f64; BLOCK]; self.k];
+        let mut slot = [0usize; BLOCK];
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
             let bytes = start * size..(start + n) * size;
@@ -145,12 +229,14 @@ impl RowGram {
                 }
             }
             let first = self.next + start as u64;
+            for (e, slot) in slot[..n].iter_mut().enumerate() {
+                *slot = self.slot(first + e as u64) * p;
+            }
             let mut s = 0;
             for a in 0..self.k {
                 for b in a..self.k {
-                    for (e, (da, db)) in ds[a][..n].iter().zip(&ds[b][..n]).enumerate() {
-                        let row = ((first + e as u64) / self.row_len - self.first_row) as usize;
-                        self.sums[row * p + s] += da * db;
+                    for ((da, db), at) in ds[a][..n].iter().zip(&ds[b][..n]).zip(&slot[..n]) {
+                        self.sums[at + s] += da * db;
                     }
                     s += 1;
                 }
@@ -158,11 +244,28 @@ impl RowGram {
         }
     }
 
-    /// Adds these sums into a tensor's (`total`: K(K + 1)/2 per row of the whole tensor).
+    /// Adds these sums into a tensor's (`total`: K(K + 1)/2 per vector of the whole tensor,
+    /// in vector order).
     pub fn add_to(&self, total: &mut [f64]) {
-        let at = self.first_row as usize * self.pairs();
-        for (t, s) in total[at..].iter_mut().zip(&self.sums) {
-            *t += s;
+        let p = self.pairs();
+        let at = self.lines.index(self.first) as usize * p;
+        match self.lines {
+            Lines::Rows(_) => {
+                for (t, s) in total[at..].iter_mut().zip(&self.sums) {
+                    *t += s;
+                }
+            }
+            Lines::Columns(_) => {
+                // Slot i is column (first column + i) mod stride: the slots from the first
+                // column to the last, then those that wrapped to column 0.
+                let (tail, head) = self.sums.split_at(self.sums.len().min(total.len() - at));
+                for (t, s) in total[at..].iter_mut().zip(tail) {
+                    *t += s;
+                }
+                for (t, s) in total.iter_mut().zip(head) {
+                    *t += s;
+                }
+            }
         }
     }
 }
@@ -255,7 +358,7 @@ pub fn combine_rows(
 ) -> Result<(), MathError> {
     let size = dtype.size();
     let numel = (out.len() / size) as u64;
-    let (row_len, m) = (r.row_len.max(1), inputs.len() + 1);
+    let m = inputs.len() + 1;
     let c = r.coefficients;
     let base = match base {
         Some(b) => b,
@@ -264,7 +367,7 @@ pub fn combine_rows(
     };
     if inputs.iter().any(|x| x.len() != out.len())
         || (!base.is_empty() && base.len() != out.len())
-        || (r.first + numel).div_ceil(row_len) * m as u64 > c.per_row.len() as u64
+        || r.lines.end(r.first, numel) * m as u64 > c.per_row.len() as u64
     {
         return Err(MathError::LengthMismatch {
             what: "per-row merge piece (inputs, base and output alike, inside the rows)",
@@ -291,7 +394,7 @@ fn rows_out<B: Bits>(
 ) {
     let size = dtype.size();
     let numel = out.len() / size;
-    let (row_len, m) = (r.row_len.max(1), inputs.len() + 1);
+    let m = inputs.len() + 1;
     let (coef, deltas) = (&r.coefficients.per_row, r.coefficients.deltas);
     let (mut x, mut b) = ([B::default(); BLOCK], [B::default(); BLOCK]);
     let mut merged = [0.0f64; BLOCK];
@@ -300,7 +403,7 @@ fn rows_out<B: Bits>(
         let n = BLOCK.min(numel - start);
         let bytes = start * size..(start + n) * size;
         for (e, row) in row[..n].iter_mut().enumerate() {
-            *row = ((r.first + (start + e) as u64) / row_len) as usize * m;
+            *row = r.lines.index(r.first + (start + e) as u64) as usize * m;
         }
         merged[..n].fill(0.0);
         if !base.is_empty() {
@@ -325,7 +428,8 @@ fn rows_out<B: Bits>(
 }
 
 /// The server's procedure on one tensor in memory (for tests): the row pass in pieces of
-/// `chunk_elems`, each piece's sums added in order, the rows' coefficients, the output pass.
+/// `chunk_elems`, each piece's sums added in order, the vectors' coefficients, the output
+/// pass.
 pub fn merge_rows(
     dtype: FloatDtype,
     g: &super::Geometric,
@@ -338,13 +442,13 @@ pub fn merge_rows(
     let (k, size) = (inputs.len(), dtype.size());
     let len_bytes = inputs.first().map_or(0, |x| x.len());
     let numel = (len_bytes / size) as u64;
-    let len = row_len(shape);
+    let lines = g.lines(shape);
     let step = chunk_elems.max(1) * size;
-    let mut total = vec![0.0; numel.div_ceil(len) as usize * k * (k + 1) / 2];
+    let mut total = vec![0.0; lines.count(numel) as usize * k * (k + 1) / 2];
     for s in (0..len_bytes).step_by(step) {
         let end = (s + step).min(len_bytes);
         let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[s..end]).collect();
-        let mut rg = RowGram::new(g.space(), k, len, (s / size) as u64);
+        let mut rg = RowGram::new(g.space(), k, lines, (s / size) as u64);
         rg.feed(dtype, &ins, base.map(|b| &b[s..end]))?;
         rg.add_to(&mut total);
     }
@@ -355,7 +459,7 @@ pub fn merge_rows(
         let ins: Vec<&[u8]> = inputs.iter().map(|x| &x[s..end]).collect();
         let r = RowChunk {
             coefficients: &c,
-            row_len: len,
+            lines,
             first: (s / size) as u64,
         };
         combine_rows(dtype, r, &ins, base.map(|b| &b[s..end]), &mut out[s..end])?;

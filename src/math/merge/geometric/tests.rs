@@ -6,6 +6,8 @@ use super::super::tests::{dec, enc};
 use super::*;
 use crate::math::rng::Rng;
 
+mod columns;
+
 fn norm(v: &[f64]) -> f64 {
     v.iter().map(|x| x * x).sum::<f64>().sqrt()
 }
