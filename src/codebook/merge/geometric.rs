@@ -38,13 +38,12 @@
 
 use std::collections::hash_map::{Entry, HashMap};
 
-use super::{piece_bytes, MergeJob, MergeRequest, Piece};
+use super::{MergeJob, MergeRequest, Piece};
 use crate::codebook::config::MethodName;
 use crate::codebook::{Error, Result};
 use crate::math::merge::{
     Coefficients, Geometric, Gram, Lines, Method, RowChunk, RowCoefficients, RowGram,
 };
-use crate::store::{Check, ChunkReader};
 
 /// The geometric method `m` with the request's parameters, checked.
 pub(super) fn resolve(req: &MergeRequest, m: MethodName) -> Result<Method> {
@@ -169,14 +168,6 @@ fn parameters_of(m: MethodName) -> &'static str {
         _ => "none",
     }
 }
-
-/// What [`MergeJob::each_geometric_piece`] feeds: the dtype, the inputs' pieces, the base's.
-type GeometricSink<'a> = dyn FnMut(
-        crate::math::dtype::FloatDtype,
-        &[&[u8]],
-        Option<&[u8]>,
-    ) -> std::result::Result<(), crate::math::MathError>
-    + 'a;
 
 /// The most per-vector sums (K(K + 1)/2 per row or column) a per-row merge keeps for one
 /// tensor: 16 MiB of f64.
@@ -366,7 +357,8 @@ impl MergeJob {
                 let (t, j) = units[u];
                 let (lines, starts) = &tensors[&t];
                 let mut rows = RowGram::new(g.space(), k, *lines, starts[j]);
-                self.each_geometric_piece(t, j, &mut |dtype, ins, b| rows.feed(dtype, ins, b))?;
+                let base = self.method.needs_base();
+                self.each_chunk_piece(t, j, base, &mut |dtype, ins, b| rows.feed(dtype, ins, b))?;
                 acc.push(((t, j), rows));
                 Ok(())
             })?;
@@ -402,41 +394,10 @@ impl MergeJob {
             .collect()
     }
 
-    /// Feeds chunk `j` of tensor `t` (every input's, and the base's where the method reads
-    /// it) to `f`, piece by piece.
-    fn each_geometric_piece(&self, t: usize, j: usize, f: &mut GeometricSink) -> Result<()> {
-        let plan = &self.plan[t];
-        let dtype = plan
-            .float
-            .ok_or_else(|| Error::Internal("a geometric pass over a copied tensor".into()))?;
-        let chunks = self.svc.chunks();
-        let mut readers = plan
-            .chunks
-            .iter()
-            .map(|c| ChunkReader::open(chunks, &c[j], Check::None))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let mut base = match (&plan.base, self.method.needs_base()) {
-            (Some(b), true) => Some(ChunkReader::open(chunks, &b[j], Check::None)?),
-            _ => None,
-        };
-        let len = readers[0].len();
-        let piece = piece_bytes(readers.len()).min(len).max(1);
-        for off in (0..len).step_by(piece) {
-            let n = piece.min(len - off);
-            let ins = readers
-                .iter_mut()
-                .map(|r| r.piece(n))
-                .collect::<std::result::Result<Vec<&[u8]>, _>>()?;
-            let b = base.as_mut().map(|r| r.piece(n)).transpose()?;
-            f(dtype, &ins, b)
-                .map_err(|e| Error::Internal(format!("a pass over tensor `{}`: {e}", plan.name)))?;
-        }
-        Ok(())
-    }
-
     /// Adds chunk `j` of tensor `t` (every input's, and the base's where the method reads it)
     /// to `gram`, piece by piece.
     fn feed_gram(&self, t: usize, j: usize, gram: &mut Gram) -> Result<()> {
-        self.each_geometric_piece(t, j, &mut |dtype, ins, b| gram.feed(dtype, ins, b))
+        let base = self.method.needs_base();
+        self.each_chunk_piece(t, j, base, &mut |dtype, ins, b| gram.feed(dtype, ins, b))
     }
 }

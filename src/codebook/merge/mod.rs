@@ -26,6 +26,7 @@ mod buffers;
 mod dare;
 mod della;
 mod geometric;
+mod pieces;
 mod plan;
 mod run;
 mod sce;

@@ -26,7 +26,7 @@ use std::collections::{BTreeMap, HashMap};
 
 mod band;
 
-use super::{piece_bytes, MergeJob, MergeRequest, Piece};
+use super::{MergeJob, MergeRequest, Piece};
 use crate::codebook::query::WeightsSpec;
 use crate::codebook::{Error, Result};
 use crate::math::dtype::FloatDtype;
@@ -35,7 +35,6 @@ use crate::math::merge::{
     TrimFinder, TrimState, TRIM_BUCKETS,
 };
 use crate::math::MathError;
-use crate::store::{Check, ChunkReader};
 
 /// What the output pass of one tensor needs: the weights and each chunk's cut state.
 pub(super) struct SceTensor {
@@ -311,28 +310,8 @@ impl MergeJob {
 
     /// Feeds chunk `j` of tensor `t` (every input's and the base's) to `f` piece by piece.
     pub(super) fn each_piece(&self, t: usize, j: usize, f: &mut PieceSink) -> Result<()> {
-        let (dtype, base) = self.float_and_base(t)?;
-        let chunks = self.svc.chunks();
-        let plan = &self.plan[t];
-        let mut readers = plan
-            .chunks
-            .iter()
-            .map(|c| ChunkReader::open(chunks, &c[j], Check::None))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        let mut b = ChunkReader::open(chunks, &base[j], Check::None)?;
-        let len = b.len();
-        let piece = piece_bytes(readers.len()).min(len).max(1);
-        for off in (0..len).step_by(piece) {
-            let n = piece.min(len - off);
-            let bp = b.piece(n)?;
-            let ins = readers
-                .iter_mut()
-                .map(|r| r.piece(n))
-                .collect::<std::result::Result<Vec<&[u8]>, _>>()?;
-            f(dtype, &ins, bp).map_err(|e| {
-                Error::Internal(format!("an sce pass over tensor `{}`: {e}", plan.name))
-            })?;
-        }
-        Ok(())
+        self.each_chunk_piece(t, j, true, &mut |dtype, ins, b| {
+            f(dtype, ins, b.ok_or(MathError::MissingBase)?)
+        })
     }
 }
