@@ -2,10 +2,12 @@
 //! definition on the uploaded values: a tensor of two stored chunks whose first chunk is the
 //! base's in every input (so the passes count it as zeros and the output copies it) and whose
 //! second spans the threads, a small tensor, one of equal variances at the cut, a frozen one
-//! and an integer one; the metadata;
+//! and an integer one; with three inputs, the bytes of the in-memory procedure; the metadata;
 //! the GET form; and the 422s, which change nothing.
 
 use crate::common::*;
+use codemerge::math::dtype::FloatDtype;
+use codemerge::math::merge::{merge_tensor, Method};
 use codemerge::math::rng::Rng;
 use serde_json::{json, Value};
 
@@ -209,6 +211,30 @@ async fn sce_matches_mergekits_definition_over_http() {
             let mut inputs = xr.clone();
             inputs.push(&b);
             assert_within(&got, &exact, &inputs, &format!("sce {name} {topk:?}"));
+            if seqs.len() == 3 {
+                // The server's bytes are the in-memory procedure's (each chunk's squares added
+                // in chunk order, whichever thread summed it): with three inputs its pieces
+                // hold whole blocks, so the sums group as the procedure's do.
+                let bytes_of = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect();
+                let xb: Vec<Vec<u8>> = xs.iter().map(|v| bytes_of(v)).collect();
+                let ins: Vec<&[u8]> = xb.iter().map(|v| v.as_slice()).collect();
+                let method = Method::Sce {
+                    select_topk: topk.unwrap_or(1.0),
+                };
+                let bb: Vec<u8> = bytes_of(&b);
+                let w = [1.0 / 3.0; 3];
+                let want =
+                    merge_tensor(FloatDtype::F32, &method, name, &ins, &w, Some(&bb), 1 << 20);
+                let want: Vec<f32> = want
+                    .unwrap()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                    .collect();
+                assert!(
+                    got == want,
+                    "sce {name} {topk:?}: not the in-memory procedure's bytes"
+                );
+            }
             if name == "big" {
                 // The chunk every input shares with the base comes out as the base's.
                 assert_eq!(&got[..FIRST_CHUNK], &b[..FIRST_CHUNK]);

@@ -8,7 +8,8 @@
 //!    the radix passes of `ties`'s trim (`math::merge::TrimFinder`, fed the variance keys:
 //!    three for F32/F16/BF16, six for F64) and, when equal keys straddle the cut, a counting
 //!    pass. Both give each chunk the same cut state;
-//! 2. each input's sum of selected δ², from which the tensor's weights follow.
+//! 2. each input's sum of selected δ², from which the tensor's weights follow (per chunk,
+//!    the chunks' sums added in chunk order, whatever thread made them).
 //!
 //! Every pass reads the K inputs and the base; a chunk equal to the base's in every input has
 //! variance 0 throughout (never selected) and δ = 0, so it is counted, not read, and the
@@ -122,18 +123,23 @@ impl MergeJob {
             (all, HashMap::new())
         };
         let states = self.sce_states(&units, &cuts, equal, threads)?;
-        let per_thread = super::trim::parallel(threads, units.len(), HashMap::new, |acc, u| {
+        // Each chunk's sums, added in chunk order: f64 sums in an order that does not depend
+        // on which thread took which chunk, so the weights (and the bytes) are the same on
+        // every run.
+        let per_thread = super::trim::parallel(threads, units.len(), Vec::new, |acc, u| {
             let (t, j) = units[u];
-            let squares: &mut Vec<f64> = acc
-                .entry(t)
-                .or_insert_with(|| vec![0.0; self.selected.len()]);
+            let mut squares = vec![0.0; self.selected.len()];
             let mut state = states[&t][j].clone();
             self.each_piece(t, j, &mut |dtype, ins, b| {
-                sce_squares(dtype, ins, b, &mut state, squares)
-            })
+                sce_squares(dtype, ins, b, &mut state, &mut squares)
+            })?;
+            acc.push(((t, j), squares));
+            Ok(())
         })?;
+        let mut parts: Vec<((usize, usize), Vec<f64>)> = per_thread.into_iter().flatten().collect();
+        parts.sort_by_key(|(unit, _)| *unit);
         let mut squares: HashMap<usize, Vec<f64>> = HashMap::new();
-        for (t, s) in per_thread.into_iter().flatten() {
+        for ((t, _), s) in parts {
             let total = squares.entry(t).or_insert_with(|| vec![0.0; s.len()]);
             total.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
         }

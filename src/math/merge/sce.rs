@@ -436,7 +436,8 @@ pub fn sce_cut(
 }
 
 /// [`super::merge_tensor`] for SCE: the cut, then each chunk's state (the equal keys before
-/// it counted), the weights, and the output chunk by chunk.
+/// it counted), the weights (each chunk's squares added in chunk order), and the output chunk
+/// by chunk.
 pub fn merge_tensor(
     dtype: FloatDtype,
     select_topk: f64,
@@ -466,7 +467,10 @@ pub fn merge_tensor(
     for (j, start) in (0..base.len()).step_by(step).enumerate() {
         let (ins, r) = chunk(start);
         let mut state = states[j].clone();
-        sce_squares(dtype, &ins, &base[r], &mut state, &mut squares)?;
+        // Per chunk, then added in chunk order, as the server does.
+        let mut part = vec![0.0; inputs.len()];
+        sce_squares(dtype, &ins, &base[r], &mut state, &mut part)?;
+        squares.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
     }
     let weights = sce_weights(&squares, (base.len() / dtype.size()) as u64);
     let mut out = vec![0u8; base.len()];
