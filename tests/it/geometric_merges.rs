@@ -471,6 +471,29 @@ async fn bad_geometric_requests_are_422_and_change_nothing() {
     merge(&c, &s, with(&one, json!({"method": "slerp", "t": 0.5}))).await;
 }
 
+/// mergekit's nuslerp at t = 0.75 of the vectors `pick` takes from entries 1 and 3 of `ms`
+/// (or, `on_base`, of their deltas against `ms[0]`, plus the base's), in float64.
+fn nuslerp_of(ms: &[Vec<f32>], pick: impl Fn(&[f32]) -> Vec<f32>, on_base: bool) -> Vec<f64> {
+    let b = pick(&ms[0]);
+    let (y1, y2) = if on_base {
+        (delta(&pick(&ms[1]), &b), delta(&pick(&ms[3]), &b))
+    } else {
+        (f64s(&pick(&ms[1])), f64s(&pick(&ms[3])))
+    };
+    let (u1, u2) = (norm(&y1).max(1e-7), norm(&y2).max(1e-7));
+    let cos = (dot(&y1, &y2) / (u1 * u2)).clamp(-1.0, 1.0);
+    let (a, bb) = if 1.0 - cos * cos <= 1e-16 {
+        (0.25, 0.75)
+    } else {
+        let th = cos.acos();
+        ((0.25 * th).sin() / th.sin(), (0.75 * th).sin() / th.sin())
+    };
+    let add = |e: usize| if on_base { b[e] as f64 } else { 0.0 };
+    (0..y1.len())
+        .map(|e| add(e) + a * y1[e] + bb * y2[e])
+        .collect()
+}
+
 /// Rows × columns of `rows`: 4.4 MB of F32, two chunks, the first ending inside a row.
 const ROWS: (usize, usize) = (1100, 1001);
 
@@ -574,27 +597,7 @@ async fn per_row_model_stock_and_nuslerp_have_their_own_factors_per_row_over_htt
         let mut exact = Vec::with_capacity(r * n);
         for row in 0..r {
             let span = row * n..(row + 1) * n;
-            let b = f64s(&ms[0][span.clone()]);
-            let (y1, y2) = if use_base {
-                (
-                    delta(&ms[1][span.clone()], &ms[0][span.clone()]),
-                    delta(&ms[3][span.clone()], &ms[0][span.clone()]),
-                )
-            } else {
-                (f64s(&ms[1][span.clone()]), f64s(&ms[3][span.clone()]))
-            };
-            let (u1, u2) = (norm(&y1).max(1e-7), norm(&y2).max(1e-7));
-            let cos = (dot(&y1, &y2) / (u1 * u2)).clamp(-1.0, 1.0);
-            let (a, bb) = if 1.0 - cos * cos <= 1e-16 {
-                (0.25, 0.75)
-            } else {
-                let th = cos.acos();
-                ((0.25 * th).sin() / th.sin(), (0.75 * th).sin() / th.sin())
-            };
-            for e in 0..n {
-                let add = if use_base { b[e] } else { 0.0 };
-                exact.push(add + a * y1[e] + bb * y2[e]);
-            }
+            exact.extend(nuslerp_of(&ms, |m| m[span.clone()].to_vec(), use_base));
         }
         let got = read_f32(&bytes, "rows");
         assert_within(
@@ -632,26 +635,8 @@ async fn per_row_model_stock_and_nuslerp_have_their_own_factors_per_row_over_htt
         let mut exact = vec![0.0; r * n];
         for col in 0..n {
             let at = |m: &[f32]| (0..r).map(|row| m[row * n + col]).collect::<Vec<f32>>();
-            let b = f64s(&at(&ms[0]));
-            let (y1, y2) = if use_base {
-                (
-                    delta(&at(&ms[1]), &at(&ms[0])),
-                    delta(&at(&ms[3]), &at(&ms[0])),
-                )
-            } else {
-                (f64s(&at(&ms[1])), f64s(&at(&ms[3])))
-            };
-            let (u1, u2) = (norm(&y1).max(1e-7), norm(&y2).max(1e-7));
-            let cos = (dot(&y1, &y2) / (u1 * u2)).clamp(-1.0, 1.0);
-            let (a, bb) = if 1.0 - cos * cos <= 1e-16 {
-                (0.25, 0.75)
-            } else {
-                let th = cos.acos();
-                ((0.25 * th).sin() / th.sin(), (0.75 * th).sin() / th.sin())
-            };
-            for row in 0..r {
-                let add = if use_base { b[row] } else { 0.0 };
-                exact[row * n + col] = add + a * y1[row] + bb * y2[row];
+            for (row, v) in nuslerp_of(&ms, at, use_base).into_iter().enumerate() {
+                exact[row * n + col] = v;
             }
         }
         let got = read_f32(&bytes, "rows");
