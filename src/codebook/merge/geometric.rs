@@ -23,8 +23,9 @@
 //!   than [`MAX_ROW_SUMS`] of them is refused (422, naming it: leave it out with `tensors`),
 //!   and such a merge runs its passes one tensor at a time: the tensor's sums (at most
 //!   16 MiB) and its chunks' partial sums, a window of chunks at a time (at most
-//!   [`MAX_PART_SUMS`] in all; a chunk's part has a slot per vector it touches, so a column
-//!   merge's parts hold up to every column each).
+//!   [`MAX_PART_SUMS`] in use, and up to twice that allocated, since a part grows piece by
+//!   piece; a chunk's part has a slot per vector it touches, so a column merge's parts hold up
+//!   to every column each).
 //!
 //! Memory: the pass keeps, per tensor of a batch (16) and thread, K(K + 1)/2 exact sums of
 //! 1 KiB (K + 1 choose 2 for slerp), so a geometric merge takes at most 32 entries (528 KiB per

@@ -50,7 +50,10 @@ impl MergeJob {
             let b = base.as_mut().map(|r| r.piece(n)).transpose()?;
             f(dtype, &ins, b).map_err(|e| {
                 let method = self.method_name.as_str();
-                Error::Internal(format!("a {method} pass over tensor `{}`: {e}", plan.name))
+                Error::Internal(format!(
+                    "the {method} pass over tensor `{}`: {e}",
+                    plan.name
+                ))
             })?;
         }
         Ok(())

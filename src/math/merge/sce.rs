@@ -467,7 +467,9 @@ pub fn merge_tensor(
     for (j, start) in (0..base.len()).step_by(step).enumerate() {
         let (ins, r) = chunk(start);
         let mut state = states[j].clone();
-        // Per chunk, then added in chunk order, as the server does.
+        // Per chunk, then added in chunk order, as the server does (whose pieces hold whole
+        // 256-element blocks for K <= 7, so that its sums group as these do; for more inputs
+        // the server groups them otherwise, equally deterministic).
         let mut part = vec![0.0; inputs.len()];
         sce_squares(dtype, &ins, &base[r], &mut state, &mut part)?;
         squares.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
