@@ -61,6 +61,7 @@ fn main() {
         "blake3            {:6.2} GiB/s",
         gib(t.elapsed().as_secs_f64(), n * 4)
     );
+    codec(&inputs[0], reps);
     let t = Instant::now();
     for _ in 0..reps {
         let mut v = vec![0f64; n];
@@ -254,4 +255,43 @@ fn leverage_passes(rng: &mut codemerge::math::rng::Rng) {
         two * 1e3,
         four * 1e3
     );
+}
+
+/// The chunk codec (`store::codec`) on a 4 MiB F32 chunk moved by 1e-5 of itself from its
+/// reference: encode and decode, as a delta and as byte planes alone, in GiB/s of chunk bytes.
+fn codec(reference: &[u8], reps: usize) {
+    use codemerge::store::{codec, ChunkId};
+    let mut rng = codemerge::math::rng::Rng::new(2);
+    let moved: Vec<u8> = reference
+        .chunks_exact(4)
+        .flat_map(|b| {
+            let x = f32::from_le_bytes(b.try_into().unwrap());
+            (x * (1.0 + 1e-5 * rng.normal() as f32)).to_le_bytes()
+        })
+        .collect();
+    let deps: Vec<ChunkId> = Vec::new();
+    let r = codec::Reference {
+        id: ChunkId::of(reference),
+        bytes: reference,
+        deps: &deps,
+    };
+    let gib = |secs: f64| moved.len() as f64 * reps as f64 / secs / (1u64 << 30) as f64;
+    for (name, against) in [("delta", Some(&r)), ("planes", None)] {
+        let t = Instant::now();
+        let mut frame = Vec::new();
+        for _ in 0..reps {
+            frame = std::hint::black_box(codec::encode(&moved, 4, against));
+        }
+        let enc = gib(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        for _ in 0..reps {
+            let back = codec::decode(&frame, against.map(|r| r.bytes)).unwrap();
+            assert!(back == moved);
+        }
+        println!(
+            "codec {name:<11} encode {enc:6.2} GiB/s, decode {:6.2} GiB/s ({:.3} of the bytes)",
+            gib(t.elapsed().as_secs_f64()),
+            frame.len() as f64 / moved.len() as f64
+        );
+    }
 }

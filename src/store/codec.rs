@@ -153,13 +153,10 @@ pub struct Reference<'a> {
 /// alone.
 pub fn encode(data: &[u8], width: usize, reference: Option<&Reference>) -> Vec<u8> {
     assert!(matches!(width, 1 | 2 | 4 | 8), "element width {width}");
-    let transformed = match reference {
-        Some(r) => {
-            assert!(r.bytes.len() == data.len() && r.deps.len() < MAX_DEPTH);
-            planes(&delta(data, r.bytes, width), width)
-        }
-        None => planes(data, width),
-    };
+    if let Some(r) = reference {
+        assert!(r.bytes.len() == data.len() && r.deps.len() < MAX_DEPTH);
+    }
+    let transformed = to_planes(data, reference.map(|r| r.bytes), width);
     let (codec, deps) = match reference {
         Some(r) => {
             let mut deps = vec![r.id];
@@ -177,62 +174,64 @@ pub fn encode(data: &[u8], width: usize, reference: Option<&Reference>) -> Vec<u
 /// The bytes `stored` decodes to; `reference` is the decoded bytes of its first reference
 /// (`deps[0]`) when it is a delta.
 pub fn decode(stored: &[u8], reference: Option<&[u8]>) -> Result<Vec<u8>, CodecError> {
+    let mut out = Vec::new();
+    decode_into(stored, reference, &mut Scratch::default(), &mut out)?;
+    Ok(out)
+}
+
+/// What decoding needs besides its input and output, kept between decodes: zstd's context and
+/// the buffer it decompresses into. A fresh 4 MiB buffer costs a page fault and the zeroing of
+/// each page, on this kind of VM more than the decoding itself (docs/PERFORMANCE.md).
+#[derive(Default)]
+pub struct Scratch {
+    zstd: Option<zstd::bulk::Decompressor<'static>>,
+    planar: Vec<u8>,
+}
+
+/// [`decode`] into `out` (cleared first; its allocation is reused when large enough).
+pub fn decode_into(
+    stored: &[u8],
+    reference: Option<&[u8]>,
+    scratch: &mut Scratch,
+    out: &mut Vec<u8>,
+) -> Result<(), CodecError> {
     let info = parse(stored)?;
     let payload = &stored[info.payload_at..];
     let len = usize::try_from(info.decoded_len)
         .map_err(|_| CodecError::Invalid("decoded length too large".into()))?;
+    out.clear();
     if info.codec == Codec::Stored {
         if payload.len() != len {
             return Err(CodecError::Invalid("stored length mismatch".into()));
         }
-        return Ok(payload.to_vec());
+        out.extend_from_slice(payload);
+        return Ok(());
     }
+    let reference = match info.codec {
+        Codec::Delta => match reference {
+            Some(r) if r.len() == len => Some(r),
+            _ => return Err(CodecError::WrongReference),
+        },
+        _ => None,
+    };
+    let zstd_err = |e: std::io::Error| CodecError::Invalid(format!("zstd: {e}"));
+    let dctx = match &mut scratch.zstd {
+        Some(d) => d,
+        none => none.insert(zstd::bulk::Decompressor::new().map_err(zstd_err)?),
+    };
     // One byte more than the frame claims, so that a payload decoding to more is caught.
-    let transformed = zstd::bulk::decompress(payload, len + 1)
-        .map_err(|e| CodecError::Invalid(format!("zstd: {e}")))?;
-    if transformed.len() != len {
+    let planar = &mut scratch.planar;
+    planar.clear();
+    planar.reserve(len + 1);
+    dctx.decompress_to_buffer(payload, planar)
+        .map_err(zstd_err)?;
+    if planar.len() != len {
         return Err(CodecError::Invalid("decoded length mismatch".into()));
     }
-    let mut out = unplanes(&transformed, info.width);
-    if info.codec == Codec::Delta {
-        let r = reference.ok_or(CodecError::WrongReference)?;
-        if r.len() != len {
-            return Err(CodecError::WrongReference);
-        }
-        undelta(&mut out, r, info.width);
-    }
-    Ok(out)
-}
-
-/// The elements of `data` as byte planes; a tail shorter than one element stays at the end.
-fn planes(data: &[u8], width: usize) -> Vec<u8> {
-    if width == 1 {
-        return data.to_vec();
-    }
-    let n = data.len() / width;
-    let mut out = vec![0u8; data.len()];
-    for (i, e) in data.chunks_exact(width).enumerate() {
-        for (b, &byte) in e.iter().enumerate() {
-            out[b * n + i] = byte;
-        }
-    }
-    out[n * width..].copy_from_slice(&data[n * width..]);
-    out
-}
-
-fn unplanes(planar: &[u8], width: usize) -> Vec<u8> {
-    if width == 1 {
-        return planar.to_vec();
-    }
-    let n = planar.len() / width;
-    let mut out = vec![0u8; planar.len()];
-    for (i, e) in out.chunks_exact_mut(width).enumerate() {
-        for (b, byte) in e.iter_mut().enumerate() {
-            *byte = planar[b * n + i];
-        }
-    }
-    out[n * width..].copy_from_slice(&planar[n * width..]);
-    out
+    // Every byte is written by the transform: the zeros only make the length.
+    out.resize(len, 0);
+    from_planes(planar, reference, info.width, out);
+    Ok(())
 }
 
 macro_rules! per_width {
@@ -247,20 +246,27 @@ macro_rules! per_width {
     };
 }
 
-/// Element-wise zigzag(x - r) in the integer view; a partial tail is XORed.
-fn delta(data: &[u8], reference: &[u8], width: usize) -> Vec<u8> {
-    let mut out = data.to_vec();
-    per_width!(width, delta_as, &mut out, reference, true);
-    out
+/// The elements of `data` as byte planes, each element first replaced by its zigzagged
+/// difference from `reference`'s when one is given (wrapping, in the integer view); a tail
+/// shorter than one element stays at the end, XORed with the reference's.
+///
+/// One pass, element width known at compile time: each element is read once and its bytes
+/// go to `width` sequential output streams (the transform runs at memory speed, not at the
+/// speed of a byte loop of unknown length).
+fn to_planes(data: &[u8], reference: Option<&[u8]>, width: usize) -> Vec<u8> {
+    per_width!(width, to_planes_as, data, reference)
 }
 
-fn undelta(out: &mut [u8], reference: &[u8], width: usize) {
-    per_width!(width, delta_as, out, reference, false);
+/// The inverse of [`to_planes`]: `planar` back to elements, the reference added back, into
+/// `out` (as long as `planar`).
+fn from_planes(planar: &[u8], reference: Option<&[u8]>, width: usize, out: &mut [u8]) {
+    per_width!(width, from_planes_as, planar, reference, out)
 }
 
 trait Lanes: Copy {
-    fn from_le(b: &[u8]) -> Self;
-    fn put_le(self, b: &mut [u8]);
+    fn from_bytes<const W: usize>(b: [u8; W]) -> Self;
+    fn byte(self, i: usize) -> u8;
+    fn to_bytes<const W: usize>(self) -> [u8; W];
     fn sub(self, o: Self) -> Self;
     fn add(self, o: Self) -> Self;
     fn zigzag(self) -> Self;
@@ -270,21 +276,35 @@ trait Lanes: Copy {
 macro_rules! lanes {
     ($u:ty, $i:ty) => {
         impl Lanes for $u {
-            fn from_le(b: &[u8]) -> Self {
-                <$u>::from_le_bytes(b.try_into().expect("one element"))
+            #[inline(always)]
+            fn from_bytes<const W: usize>(b: [u8; W]) -> Self {
+                let mut x: $u = 0;
+                for (k, byte) in b.into_iter().enumerate() {
+                    x |= (byte as $u) << (8 * k);
+                }
+                x
             }
-            fn put_le(self, b: &mut [u8]) {
-                b.copy_from_slice(&self.to_le_bytes());
+            #[inline(always)]
+            fn byte(self, i: usize) -> u8 {
+                (self >> (8 * i)) as u8
             }
+            #[inline(always)]
+            fn to_bytes<const W: usize>(self) -> [u8; W] {
+                std::array::from_fn(|k| (self >> (8 * k)) as u8)
+            }
+            #[inline(always)]
             fn sub(self, o: Self) -> Self {
                 self.wrapping_sub(o)
             }
+            #[inline(always)]
             fn add(self, o: Self) -> Self {
                 self.wrapping_add(o)
             }
+            #[inline(always)]
             fn zigzag(self) -> Self {
                 (self << 1) ^ (((self as $i) >> (<$u>::BITS - 1)) as $u)
             }
+            #[inline(always)]
             fn unzigzag(self) -> Self {
                 (self >> 1) ^ (self & 1).wrapping_neg()
             }
@@ -296,20 +316,84 @@ lanes!(u16, i16);
 lanes!(u32, i32);
 lanes!(u64, i64);
 
-fn delta_as<const W: usize, U: Lanes>(out: &mut [u8], reference: &[u8], forward: bool) {
-    let n = out.len() / W * W;
-    let (body, tail) = out.split_at_mut(n);
-    for (x, r) in body.chunks_exact_mut(W).zip(reference.chunks_exact(W)) {
-        let (a, b) = (U::from_le(x), U::from_le(r));
-        let y = if forward {
-            a.sub(b).zigzag()
-        } else {
-            b.add(a.unzigzag())
-        };
-        y.put_le(x);
+/// Elements per block of the transforms: the block's `W` planes and its elements stay in the
+/// L1 cache while they are gathered or scattered.
+const BLOCK: usize = 1024;
+
+fn to_planes_as<const W: usize, U: Lanes>(data: &[u8], reference: Option<&[u8]>) -> Vec<u8> {
+    if W == 1 && reference.is_none() {
+        return data.to_vec();
     }
-    for (x, r) in tail.iter_mut().zip(&reference[n..]) {
-        *x ^= r;
+    let n = data.len() / W;
+    let mut out = vec![0u8; data.len()];
+    let (body, tail) = out.split_at_mut(n * W);
+    let mut planes: Vec<&mut [u8]> = body.chunks_exact_mut(n.max(1)).collect();
+    planes.truncate(if n == 0 { 0 } else { W });
+    let elements = data[..n * W].chunks_exact(W);
+    match reference {
+        Some(r) => {
+            let refs = r[..n * W].chunks_exact(W);
+            for (i, (x, r)) in elements.zip(refs).enumerate() {
+                let x = U::from_bytes::<W>(x.try_into().expect("W bytes"));
+                let r = U::from_bytes::<W>(r.try_into().expect("W bytes"));
+                let d = x.sub(r).zigzag();
+                for (k, plane) in planes.iter_mut().enumerate() {
+                    plane[i] = d.byte(k);
+                }
+            }
+            for ((t, x), r) in tail.iter_mut().zip(&data[n * W..]).zip(&r[n * W..]) {
+                *t = x ^ r;
+            }
+        }
+        None => {
+            for (i, x) in elements.enumerate() {
+                for (k, plane) in planes.iter_mut().enumerate() {
+                    plane[i] = x[k];
+                }
+            }
+            tail.copy_from_slice(&data[n * W..]);
+        }
+    }
+    out
+}
+
+fn from_planes_as<const W: usize, U: Lanes>(
+    planar: &[u8],
+    reference: Option<&[u8]>,
+    out: &mut [u8],
+) {
+    if W == 1 && reference.is_none() {
+        out.copy_from_slice(planar);
+        return;
+    }
+    let n = planar.len() / W;
+    let (body, tail) = out.split_at_mut(n * W);
+    let planes: [&[u8]; W] = std::array::from_fn(|k| &planar[k * n..(k + 1) * n]);
+    for (b, block) in body.chunks_mut(BLOCK * W).enumerate() {
+        let at = b * BLOCK;
+        let m = block.len() / W;
+        let p: [&[u8]; W] = std::array::from_fn(|k| &planes[k][at..at + m]);
+        let gathered = (0..m).map(|i| U::from_bytes::<W>(std::array::from_fn(|k| p[k][i])));
+        match reference {
+            Some(r) => {
+                let r = r[at * W..(at + m) * W].chunks_exact(W);
+                for ((x, d), r) in block.chunks_exact_mut(W).zip(gathered).zip(r) {
+                    let r = U::from_bytes::<W>(r.try_into().expect("W bytes"));
+                    x.copy_from_slice(&r.add(d.unzigzag()).to_bytes::<W>());
+                }
+            }
+            None => {
+                for (x, v) in block.chunks_exact_mut(W).zip(gathered) {
+                    x.copy_from_slice(&v.to_bytes::<W>());
+                }
+            }
+        }
+    }
+    tail.copy_from_slice(&planar[n * W..]);
+    if let Some(r) = reference {
+        for (t, r) in tail.iter_mut().zip(&r[n * W..]) {
+            *t ^= r;
+        }
     }
 }
 
@@ -426,6 +510,64 @@ mod tests {
         let noise: Vec<u8> = (0..n * 4).map(|_| rng.gen()).collect();
         let framed = round_trip(&noise, 4, None);
         assert!(framed <= noise.len() + HEADER_MAX + 1024, "{framed}");
+    }
+
+    /// The payload is the transform the frame format names, computed here element by element
+    /// with u128 arithmetic: byte k of element i's zigzag(x - r) (mod 2^(8 width)) at
+    /// k n + i, a partial tail XORed at the end. Frames written before stay readable.
+    #[test]
+    fn the_payload_is_the_documented_transform() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for width in [1usize, 2, 4, 8] {
+            for len in [0usize, 3, 8, 4096 * 3 + 5, 70_001] {
+                let data: Vec<u8> = (0..len).map(|_| rng.gen()).collect();
+                let r: Vec<u8> = data
+                    .iter()
+                    .map(|&b| if rng.gen_bool(0.3) { rng.gen() } else { b })
+                    .collect();
+                let n = len / width;
+                let bits = 8 * width as u32;
+                let modulus = 1u128 << bits;
+                let value = |b: &[u8]| b.iter().rev().fold(0u128, |v, &x| v << 8 | x as u128);
+                for reference in [None, Some(&r)] {
+                    let mut want = vec![0u8; len];
+                    for i in 0..n {
+                        let x = value(&data[i * width..(i + 1) * width]);
+                        let v = match reference {
+                            Some(r) => {
+                                let d =
+                                    (x + modulus - value(&r[i * width..(i + 1) * width])) % modulus;
+                                // zigzag: 2d for d < 2^(bits-1), else 2(2^bits - d) - 1
+                                if d < modulus / 2 {
+                                    2 * d
+                                } else {
+                                    2 * (modulus - d) - 1
+                                }
+                            }
+                            None => x,
+                        };
+                        for k in 0..width {
+                            want[k * n + i] = (v >> (8 * k)) as u8;
+                        }
+                    }
+                    for t in n * width..len {
+                        want[t] = data[t] ^ reference.map_or(0, |r| r[t]);
+                    }
+                    let rf = reference.map(|bytes| Reference {
+                        id: ChunkId::of(bytes),
+                        bytes,
+                        deps: &[],
+                    });
+                    let frame = encode(&data, width, rf.as_ref());
+                    let info = parse(&frame).unwrap();
+                    let payload =
+                        zstd::bulk::decompress(&frame[info.payload_at..], len + 1).unwrap();
+                    assert!(payload == want, "width {width} len {len}");
+                    let back = decode(&frame, reference.map(Vec::as_slice)).unwrap();
+                    assert!(back == data, "width {width} len {len}");
+                }
+            }
+        }
     }
 
     #[test]
