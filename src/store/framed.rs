@@ -5,7 +5,12 @@
 //!
 //! Decoding a delta needs its reference decoded first; the last decoded chunks are kept in a
 //! small bounded memory cache, so that a merge of the newest entries of one adaptation run,
-//! each a delta of the one before, decodes each link of the chain once.
+//! each a delta of the one before, decodes each link of the chain once. A reference stored raw
+//! is read in place (mapped), not copied. Decoded buffers that nothing uses any more, and
+//! zstd's contexts and buffers, are kept for the next decodes (a few of each): a fresh 4 MiB
+//! buffer faults in and zeroes every page, which costs about as much as the decoding.
+//! Decoding runs on the reader's thread: downloads and merges read their chunks on a thread
+//! per core, so they decode in parallel.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -14,25 +19,94 @@ use super::codec::{self, Codec, FrameInfo};
 use super::{ChunkBytes, ChunkId, ChunkStore, Staged, StoreError};
 
 /// Bytes of decoded chunks kept in memory: the chain of one chunk position across the newest
-/// entries (up to `MAX_DEPTH` references and a K of a few, 4 MiB each) with room for a second
-/// merge at once.
+/// entries (up to `MAX_DEPTH` references and a K of a few, 4 MiB each) for each of two merge
+/// workers, with room for a download at once.
 const DECODED_CACHE_BYTES: usize = 96 << 20;
+
+/// Decoded buffers kept for reuse once nothing holds them (at most 4 MiB each, as chunks).
+const KEEP_BUFFERS: usize = 6;
+
+/// The largest buffer kept for reuse (chunks are at most 4 MiB).
+const MAX_POOLED: usize = 8 << 20;
+
+/// zstd contexts and their output buffers kept for reuse: about one per core decoding at once.
+const KEEP_SCRATCH: usize = 4;
 
 pub struct Framed {
     inner: Arc<dyn ChunkStore>,
     decoded: Mutex<Decoded>,
+    pool: Arc<Pool>,
+}
+
+/// What decoding reuses: buffers of decoded chunks nothing holds any more, and scratch.
+#[derive(Default)]
+struct Pool {
+    free: Mutex<Vec<Vec<u8>>>,
+    scratch: Mutex<Vec<codec::Scratch>>,
+}
+
+impl Pool {
+    fn take(&self) -> Vec<u8> {
+        self.free
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop()
+            .unwrap_or_default()
+    }
+
+    fn scratch(&self) -> codec::Scratch {
+        let mut s = self.scratch.lock().unwrap_or_else(|p| p.into_inner());
+        s.pop().unwrap_or_default()
+    }
+
+    fn give_scratch(&self, scratch: codec::Scratch) {
+        let mut s = self.scratch.lock().unwrap_or_else(|p| p.into_inner());
+        if s.len() < KEEP_SCRATCH {
+            s.push(scratch);
+        }
+    }
+}
+
+/// A decoded chunk; its buffer goes back to the pool when the last holder drops it.
+struct Buf {
+    bytes: Vec<u8>,
+    pool: Arc<Pool>,
+}
+
+impl Drop for Buf {
+    fn drop(&mut self) {
+        let mut free = self.pool.free.lock().unwrap_or_else(|p| p.into_inner());
+        if free.len() < KEEP_BUFFERS && self.bytes.capacity() <= MAX_POOLED {
+            free.push(std::mem::take(&mut self.bytes));
+        }
+    }
+}
+
+/// A chunk's decoded bytes: a decoded frame's, or a raw chunk's as the engine reads it.
+enum Plain {
+    Decoded(Arc<Buf>),
+    Raw(ChunkBytes),
+}
+
+impl AsRef<[u8]> for Plain {
+    fn as_ref(&self) -> &[u8] {
+        match self {
+            Plain::Decoded(b) => &b.bytes,
+            Plain::Raw(b) => b.as_ref().as_ref(),
+        }
+    }
 }
 
 /// Decoded chunks, least recently used dropped first.
 #[derive(Default)]
 struct Decoded {
-    map: HashMap<ChunkId, (Arc<Vec<u8>>, u64)>,
+    map: HashMap<ChunkId, (Arc<Buf>, u64)>,
     clock: u64,
     bytes: usize,
 }
 
 impl Decoded {
-    fn get(&mut self, id: &ChunkId) -> Option<Arc<Vec<u8>>> {
+    fn get(&mut self, id: &ChunkId) -> Option<Arc<Buf>> {
         self.clock += 1;
         let clock = self.clock;
         self.map.get_mut(id).map(|(b, used)| {
@@ -41,25 +115,26 @@ impl Decoded {
         })
     }
 
-    fn insert(&mut self, id: ChunkId, bytes: Arc<Vec<u8>>) {
-        if bytes.len() > DECODED_CACHE_BYTES / 4 {
+    fn insert(&mut self, id: ChunkId, bytes: Arc<Buf>) {
+        let len = bytes.bytes.len();
+        if len > DECODED_CACHE_BYTES / 4 {
             return;
         }
-        while self.bytes + bytes.len() > DECODED_CACHE_BYTES {
+        while self.bytes + len > DECODED_CACHE_BYTES {
             let oldest = self.map.iter().min_by_key(|(_, (_, used))| *used);
             let Some((&old, _)) = oldest else { break };
             self.remove(&old);
         }
         self.clock += 1;
-        self.bytes += bytes.len();
+        self.bytes += len;
         if let Some((b, _)) = self.map.insert(id, (bytes, self.clock)) {
-            self.bytes -= b.len();
+            self.bytes -= b.bytes.len();
         }
     }
 
     fn remove(&mut self, id: &ChunkId) {
         if let Some((b, _)) = self.map.remove(id) {
-            self.bytes -= b.len();
+            self.bytes -= b.bytes.len();
         }
     }
 }
@@ -71,19 +146,12 @@ fn is_stored_frame(stored: &[u8]) -> bool {
     codec::is_frame(stored) && codec::parse(stored).is_ok()
 }
 
-struct Shared(Arc<Vec<u8>>);
-
-impl AsRef<[u8]> for Shared {
-    fn as_ref(&self) -> &[u8] {
-        self.0.as_slice()
-    }
-}
-
 impl Framed {
     pub fn new(inner: Arc<dyn ChunkStore>) -> Framed {
         Framed {
             inner,
             decoded: Mutex::default(),
+            pool: Arc::default(),
         }
     }
 
@@ -108,42 +176,47 @@ impl Framed {
 
     /// The decoded bytes of frame `stored` of chunk `id`; `depth` guards against a damaged
     /// frame whose references loop.
-    fn decode(
-        &self,
-        id: &ChunkId,
-        stored: &[u8],
-        depth: usize,
-    ) -> Result<Arc<Vec<u8>>, StoreError> {
+    fn decode(&self, id: &ChunkId, stored: &[u8], depth: usize) -> Result<Arc<Buf>, StoreError> {
         if let Some(hit) = self.cache().get(id) {
             return Ok(hit);
         }
         let corrupt = |_| StoreError::CorruptChunk(*id);
         let info = codec::parse(stored).map_err(corrupt)?;
         let reference = match info.deps.first() {
-            Some(r) if depth < codec::MAX_DEPTH => Some(self.decoded(r, depth + 1)?),
+            Some(r) if depth < codec::MAX_DEPTH => Some(self.plain(r, depth + 1)?),
             Some(_) => return Err(StoreError::CorruptChunk(*id)),
             None => None,
         };
-        let bytes =
-            codec::decode(stored, reference.as_deref().map(Vec::as_slice)).map_err(corrupt)?;
-        let bytes = Arc::new(bytes);
+        let mut out = self.pool.take();
+        let mut scratch = self.pool.scratch();
+        let reference = reference.as_ref().map(|r| r.as_ref());
+        let decoded = codec::decode_into(stored, reference, &mut scratch, &mut out);
+        self.pool.give_scratch(scratch);
+        let bytes = Arc::new(Buf {
+            bytes: out,
+            pool: self.pool.clone(),
+        });
+        decoded.map_err(corrupt)?;
         if info.codec != Codec::Stored {
             self.cache().insert(*id, bytes.clone());
         }
         Ok(bytes)
     }
 
-    /// Chunk `id` decoded, shared.
-    fn decoded(&self, id: &ChunkId, depth: usize) -> Result<Arc<Vec<u8>>, StoreError> {
+    /// Chunk `id`'s decoded bytes.
+    fn plain(&self, id: &ChunkId, depth: usize) -> Result<Plain, StoreError> {
         if let Some(hit) = self.cache().get(id) {
-            return Ok(hit);
+            return Ok(Plain::Decoded(hit));
         }
         let stored = self.inner.load(id)?;
-        let stored = stored.as_ref().as_ref();
-        if is_stored_frame(stored) {
-            self.decode(id, stored, depth)
+        if is_stored_frame(stored.as_ref().as_ref()) {
+            Ok(Plain::Decoded(self.decode(
+                id,
+                stored.as_ref().as_ref(),
+                depth,
+            )?))
         } else {
-            Ok(Arc::new(stored.to_vec()))
+            Ok(Plain::Raw(stored))
         }
     }
 }
@@ -199,14 +272,14 @@ impl ChunkStore for Framed {
 
     fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
         if let Some(hit) = self.cache().get(id) {
-            return Ok(Box::new(Shared(hit)));
+            return Ok(Box::new(Plain::Decoded(hit)));
         }
         let stored = self.inner.load(id)?;
         if !is_stored_frame(stored.as_ref().as_ref()) {
             return Ok(stored);
         }
         match self.decode(id, stored.as_ref().as_ref(), 0) {
-            Ok(bytes) => Ok(Box::new(Shared(bytes))),
+            Ok(bytes) => Ok(Box::new(Plain::Decoded(bytes))),
             // A local copy (an object store's cache) may be a frame that another server has
             // since replaced with the raw bytes, its references being gone: read the store's.
             Err(StoreError::MissingChunk(m)) if m != *id => {
@@ -216,7 +289,7 @@ impl ChunkStore for Framed {
                     return Ok(stored);
                 }
                 let bytes = self.decode(id, stored.as_ref().as_ref(), 0)?;
-                Ok(Box::new(Shared(bytes)))
+                Ok(Box::new(Plain::Decoded(bytes)))
             }
             Err(e) => Err(e),
         }
@@ -230,7 +303,7 @@ impl ChunkStore for Framed {
         if self.frame_info(id)?.is_none() {
             return self.inner.read_ranges(id, ranges);
         }
-        super::slice_ranges(id, &self.decoded(id, 0)?, ranges)
+        super::slice_ranges(id, self.plain(id, 0)?.as_ref(), ranges)
     }
 
     fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
