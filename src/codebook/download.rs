@@ -1,6 +1,12 @@
 //! Downloads of stored checkpoints (an entry's, the base): the 8-byte header length, the raw
 //! header chunk and the tensor chunks in order, each hash-checked as it is read, so a download
 //! gives back the uploaded file byte for byte. Merged checkpoints are in `merge`.
+//!
+//! A chunk's read is the work of a download: its hash, and for a compressed chunk its decoding
+//! (`store::Framed`). Chunks are read on one thread per core (at most [`READERS`]), each
+//! taking every n-th chunk and at most [`READ_AHEAD`] ahead of the one sent, and sent in order;
+//! so a download decodes on every core, and holds at most `READERS x (READ_AHEAD + 1)` chunks
+//! whatever the checkpoint's size.
 
 use std::sync::Arc;
 
@@ -21,7 +27,13 @@ const PREFETCH_BYTES: usize = 8 << 20;
 
 /// Chunks a download asks the store for ahead of the one it sends: with chunks in an object
 /// store, a download then waits on several requests at once instead of one after the other.
-const READ_AHEAD: usize = 4;
+const PREFETCH_AHEAD: usize = 4;
+
+/// Threads that read (hash, decode) a download's chunks at most: one per core up to this.
+const READERS: usize = 4;
+
+/// Chunks each reader may have read ahead of the one being sent.
+const READ_AHEAD: usize = 1;
 
 /// Bytes to send in order: literal bytes or a stored chunk.
 enum Part {
@@ -103,36 +115,93 @@ impl CheckpointStream {
     /// missing chunk there is an error answer (500 `data_corrupted`) instead of a 200 cut off
     /// after its headers. Small checkpoints are thus checked whole before the answer starts.
     pub fn prefetch(&mut self, max_bytes: usize) -> Result<()> {
-        for i in 0..READ_AHEAD {
+        for i in 0..PREFETCH_AHEAD {
             self.read_ahead(i);
         }
-        let mut read = 0usize;
-        for p in self.parts.iter_mut() {
-            if read >= max_bytes {
+        // The chunks of the first `max_bytes`, by their recorded lengths, read in parallel.
+        let mut first = 0;
+        let mut bytes = 0u64;
+        for p in &self.parts {
+            if bytes >= max_bytes as u64 {
                 break;
             }
             if let Part::Chunk(id) = p {
-                let b = self.svc.verified_chunk(id)?;
-                read += b.len();
-                *p = Part::Inline(b);
+                bytes += self.svc.chunks().len(id).unwrap_or(0).max(1);
             }
+            first += 1;
+        }
+        let mut read = Vec::with_capacity(first);
+        self.read_in_order(0..first, &mut |b| {
+            read.push(b);
+            true
+        })?;
+        for (p, b) in self.parts.iter_mut().zip(read) {
+            *p = Part::Inline(b);
         }
         Ok(())
     }
 
     /// Sends the file piece by piece; stops early (Ok) when `emit` says the client is gone.
     pub fn run(self, emit: &mut dyn FnMut(Bytes) -> bool) -> Result<()> {
-        for (i, p) in self.parts.iter().enumerate() {
-            self.read_ahead(i + READ_AHEAD);
-            let b = match p {
+        self.read_in_order(0..self.parts.len(), emit)
+    }
+
+    /// The parts in `range` read and given to `emit` in order, the chunks read on up to
+    /// [`READERS`] threads; stops early (Ok) when `emit` returns false, and at the first error.
+    fn read_in_order(
+        &self,
+        range: std::ops::Range<usize>,
+        emit: &mut dyn FnMut(Bytes) -> bool,
+    ) -> Result<()> {
+        let first = range.start;
+        let parts = &self.parts[range];
+        let chunks = parts.iter().filter(|p| matches!(p, Part::Chunk(_))).count();
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(READERS)
+            .min(chunks);
+        let read = |i: usize| -> Result<Bytes> {
+            self.read_ahead(first + i + PREFETCH_AHEAD);
+            Ok(match &parts[i] {
                 Part::Inline(b) => b.clone(),
                 Part::Chunk(id) => self.svc.verified_chunk(id)?,
-            };
-            if !emit(b) {
-                return Ok(());
+            })
+        };
+        if threads < 2 {
+            for i in 0..parts.len() {
+                if !emit(read(i)?) {
+                    break;
+                }
             }
+            return Ok(());
         }
-        Ok(())
+        std::thread::scope(|scope| {
+            let mut outputs = Vec::with_capacity(threads);
+            for w in 0..threads {
+                let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Bytes>>(READ_AHEAD);
+                outputs.push(rx);
+                let read = &read;
+                scope.spawn(move || {
+                    for i in (w..parts.len()).step_by(threads) {
+                        let b = read(i);
+                        let failed = b.is_err();
+                        if tx.send(b).is_err() || failed {
+                            return;
+                        }
+                    }
+                });
+            }
+            for i in 0..parts.len() {
+                let b = outputs[i % threads]
+                    .recv()
+                    .map_err(|_| Error::Internal("a download's reader stopped".into()))??;
+                if !emit(b) {
+                    break;
+                }
+            }
+            // Dropping the receivers stops the readers at their next chunk.
+            Ok(())
+        })
     }
 }
 
