@@ -10,14 +10,14 @@ use crate::common::*;
 use serde_json::json;
 
 /// A small tmpfs mounted for one test, unmounted when dropped (also when the test fails).
-struct Tmpfs {
-    path: PathBuf,
+pub(crate) struct Tmpfs {
+    pub(crate) path: PathBuf,
 }
 
 impl Tmpfs {
     /// [`mount`](Self::mount), or None when it cannot and CODEMERGE_SKIP_TMPFS=1 says to skip
     /// the test (knowingly: it prints why); panics otherwise.
-    fn mount_or_skip(parent: &Path, size: &str) -> Option<Tmpfs> {
+    pub(crate) fn mount_or_skip(parent: &Path, size: &str) -> Option<Tmpfs> {
         match Tmpfs::mount(parent, size) {
             Ok(fs) => Some(fs),
             Err(why) if std::env::var("CODEMERGE_SKIP_TMPFS").as_deref() == Ok("1") => {

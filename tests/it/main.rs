@@ -20,6 +20,7 @@ mod archives;
 mod chunk_engines;
 mod cli;
 mod compression;
+mod compression_full;
 mod compression_race;
 mod concurrency;
 mod crash;
