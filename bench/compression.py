@@ -19,7 +19,8 @@ What it measures:
   speed : at `--speed-mib`, a server storing compressed chunks against one started with
           `--compress none`: upload of each step (against `dd bs=4M conv=fsync` of the file),
           a merge of the newest 5 (`GET .../merged?k=5` with the merge cache off, against `cat`
-          of their files) and a download of the newest entry.
+          of their files) and a download of the newest entry, five times each (the first and
+          the median), and the server's peak RSS (VmHWM) over all of it.
 """
 import argparse
 import json
@@ -216,7 +217,7 @@ def speed_rows(args, work):
     rows = []
     # No merge cache: every merge below is computed, not a repeat answered from the cache.
     nocache = ("--merge-cache-bytes", "0")
-    for label, extra in [("zstd", nocache), ("none", ("--compress", "none", *nocache))]:
+    for label, extra in [("zstd", ("--compress", "zstd", *nocache)), ("none", ("--compress", "none", *nocache))]:
         stats, ups, (p, url, d) = push_trajectory(args.bin, work, files, extra)
         try:
             dd = np.median([dd_seconds(paths[-1], d) for _ in range(3)])
@@ -234,11 +235,16 @@ def speed_rows(args, work):
                 r = requests.get(f"{url}/v1/codebooks/t/entries/10/checkpoint", stream=True)
                 n = sum(len(b) for b in r.iter_content(1 << 20))
                 downs.append(time.perf_counter() - t)
+            with open(f"/proc/{p.pid}/status") as st:
+                hwm = next(int(l.split()[1]) for l in st if l.startswith("VmHWM:"))
             row = {"compress": label, "stored/logical": stats["stored_bytes"] / stats["logical_bytes"],
                    "upload_p50_ms": 1e3 * float(np.median(ups)), "upload/dd": dd / float(np.median(ups)),
+                   "merge5_first_ms": 1e3 * merges[0],
                    "merge5_p50_ms": 1e3 * float(np.median(merges)),
                    "merge5/cat": float(np.median(cats)) / float(np.median(merges)),
-                   "download_MBps": n / float(np.median(downs)) / 1e6}
+                   "download_first_MBps": n / downs[0] / 1e6,
+                   "download_MBps": n / float(np.median(downs)) / 1e6,
+                   "server_peak_rss_MiB": hwm / 1024}
             rows.append(row)
             print(json.dumps(row), flush=True)
         finally:
