@@ -155,7 +155,7 @@ def ratio_rows(args, work):
         for rel in [float(r) for r in args.rels.split(",")]:
             tensors = [t for _, t in trajectory(args.mib, args.steps, rel, dtype)]
             files = [safetensors_bytes(t) for t in tensors]
-            stats, _, (p, _, d) = push_trajectory(args.bin, work, files)
+            stats, _, (p, _, d) = push_trajectory(args.bin, work, files, ("--compress", "zstd"))
             p.kill()
             p.wait()
             shutil.rmtree(d, ignore_errors=True)
@@ -186,7 +186,7 @@ def torch_rows(args, work):
         opt.step()
         tensors.append(snap())
     files = [safetensors_bytes(t) for t in tensors]
-    stats, _, (p, _, d) = push_trajectory(args.bin, work, files)
+    stats, _, (p, _, d) = push_trajectory(args.bin, work, files, ("--compress", "zstd"))
     p.kill()
     p.wait()
     shutil.rmtree(d, ignore_errors=True)

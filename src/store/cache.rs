@@ -201,8 +201,13 @@ mod tests {
 
     /// The writer of `key`'s second request (the first gets none).
     fn admitted<'a>(cache: &'a FileCache, key: &str, bytes: u64) -> CacheWriter<'a> {
-        assert!(cache.writer(key, bytes).is_none(), "{key}: admitted on its first request");
-        cache.writer(key, bytes).expect("admitted on its second request")
+        assert!(
+            cache.writer(key, bytes).is_none(),
+            "{key}: admitted on its first request"
+        );
+        cache
+            .writer(key, bytes)
+            .expect("admitted on its second request")
     }
 
     #[test]
@@ -257,7 +262,10 @@ mod tests {
         for i in 0..SEEN_KEYS {
             assert!(cache.writer(&format!("m{i}"), 10).is_none());
         }
-        assert!(cache.writer("twice", 10).is_none(), "forgotten, so a first request again");
+        assert!(
+            cache.writer("twice", 10).is_none(),
+            "forgotten, so a first request again"
+        );
         assert!(cache.writer("twice", 10).is_some());
         let inner = cache.lock();
         assert_eq!(inner.seen.len(), inner.seen_set.len());

@@ -97,7 +97,9 @@ impl AsRef<[u8]> for Plain {
     }
 }
 
-/// Decoded chunks, least recently used dropped first.
+/// Decoded chunks, least recently used dropped first. Each counts at its buffer's capacity, not
+/// its length: a small chunk may be decoded into a reused buffer of a large one, and the bound
+/// is on the memory held.
 #[derive(Default)]
 struct Decoded {
     map: HashMap<ChunkId, (Arc<Buf>, u64)>,
@@ -116,7 +118,7 @@ impl Decoded {
     }
 
     fn insert(&mut self, id: ChunkId, bytes: Arc<Buf>) {
-        let len = bytes.bytes.len();
+        let len = bytes.bytes.capacity();
         if len > DECODED_CACHE_BYTES / 4 {
             return;
         }
@@ -128,13 +130,13 @@ impl Decoded {
         self.clock += 1;
         self.bytes += len;
         if let Some((b, _)) = self.map.insert(id, (bytes, self.clock)) {
-            self.bytes -= b.bytes.len();
+            self.bytes -= b.bytes.capacity();
         }
     }
 
     fn remove(&mut self, id: &ChunkId) {
         if let Some((b, _)) = self.map.remove(id) {
-            self.bytes -= b.bytes.len();
+            self.bytes -= b.bytes.capacity();
         }
     }
 }

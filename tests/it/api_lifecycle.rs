@@ -282,14 +282,15 @@ async fn worked_example_merges_match_the_reference_values_for_every_method() {
     }
 
     // The GET form gives the same bytes as the POST form. An output enters the merge cache on
-    // its second request: the first is computed and not kept, the second computed and kept.
+    // its second request: the first (a merge not asked for above) is computed and not kept,
+    // the second computed and kept, the third answered from the cache.
     let hits = || metric(&c, &s, "codemerge_merge_cache_hits_total");
     let before = hits().await;
-    let (_, posted) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2], "method": "linear"})).await;
+    let (_, posted) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [4, 3, 3], "method": "linear"})).await;
     assert_eq!(hits().await, before);
     let got = c
         .get(s.url(
-            "/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2,3&weights=5,3,2&method=linear",
+            "/v1/codebooks/ex/merged?strategy=explicit&seqs=1,2,3&weights=4,3,3&method=linear",
         ))
         .send()
         .await
@@ -297,9 +298,7 @@ async fn worked_example_merges_match_the_reference_values_for_every_method() {
     assert_eq!(got.status(), 200);
     assert_eq!(got.bytes().await.unwrap().to_vec(), posted);
     assert_eq!(hits().await, before, "the second request is computed too");
-
-    // The third is answered from the cache: same bytes, one more hit.
-    let (_, again) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [5, 3, 2], "method": "linear"})).await;
+    let (_, again) = merge_bytes(&c, &s, "ex", json!({"strategy": "explicit", "seqs": [1, 2, 3], "weights": [4, 3, 3], "method": "linear"})).await;
     assert_eq!(again, posted);
     assert_eq!(hits().await, before + 1.0);
     // Other weights are another merge.
