@@ -12,20 +12,19 @@ use std::time::Duration;
 
 use codemerge::codebook::{Limits, Service};
 use codemerge::store::{
-    cache::FileCache, migrate, open_index, ChunkBytes, ChunkId, ChunkStore, Engines, Framed,
-    FsChunkStore, Staged, StoreError,
+    cache::FileCache, migrate, open_index, ChunkId, ChunkStore, Engines, Framed, FsChunkStore,
 };
 use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
+use crate::common::frame_hook::{FrameHook, Hooked};
 use crate::common::*;
 use crate::faults::Tmpfs;
 
-/// A chunk store whose disk fills up right before the n-th frame written after [`arm`].
+/// Fills the chunks' disk up right before the n-th frame written after [`arm`].
 ///
 /// [`arm`]: FillsUp::arm
 struct FillsUp {
-    inner: Arc<dyn ChunkStore>,
     disk: PathBuf,
     /// Frames still to be written before the disk fills, when armed.
     left: Mutex<Option<usize>>,
@@ -58,11 +57,8 @@ impl FillsUp {
     }
 }
 
-impl ChunkStore for FillsUp {
-    fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-        self.inner.stage(id, data)
-    }
-    fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
+impl FrameHook for FillsUp {
+    fn before(&self, _id: &ChunkId) {
         let fill = {
             let mut left = self.left.lock().unwrap();
             match left.as_mut() {
@@ -80,52 +76,6 @@ impl ChunkStore for FillsUp {
         if fill {
             self.fill();
         }
-        self.inner.stage_frame(id, frame)
-    }
-    fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-        self.inner.stage_over(id, data)
-    }
-    fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
-        self.inner.publish(staged)
-    }
-    fn keeps_first(&self) -> Result<bool, StoreError> {
-        self.inner.keeps_first()
-    }
-    fn discard(&self, staged: Vec<Staged>) {
-        self.inner.discard(staged)
-    }
-    fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
-        self.inner.get(id)
-    }
-    fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
-        self.inner.load(id)
-    }
-    fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
-        self.inner.read_ranges(id, ranges)
-    }
-    fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
-        self.inner.len(id)
-    }
-    fn stored_len(&self, id: &ChunkId) -> Result<u64, StoreError> {
-        self.inner.stored_len(id)
-    }
-    fn deps(&self, id: &ChunkId) -> Result<Vec<ChunkId>, StoreError> {
-        self.inner.deps(id)
-    }
-    fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
-        self.inner.contains(id)
-    }
-    fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
-        self.inner.remove(id)
-    }
-    fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
-        self.inner.list()
-    }
-    fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
-        self.inner.available_bytes()
-    }
-    fn clean_temporaries(&self) -> Result<usize, StoreError> {
-        self.inner.clean_temporaries()
     }
 }
 
@@ -168,17 +118,19 @@ fn trajectory(steps: usize) -> (Vec<u8>, Vec<Vec<u8>>) {
 
 /// The service with its index and merge cache in `dir` and its chunks on `disk`, compressing,
 /// behind a [`FillsUp`].
-fn open(dir: &Path, disk: &Path) -> (Arc<Service>, Arc<FillsUp>) {
+fn open(dir: &Path, disk: &Path) -> (Arc<Service>, Arc<Hooked<FillsUp>>) {
     let index = open_index(dir).unwrap();
     let fs = FsChunkStore::open(&disk.join("chunks")).unwrap();
     let framed: Arc<dyn ChunkStore> = Arc::new(Framed::new(Arc::new(fs)));
     let empty = || Ok(framed.list()?.is_empty());
     migrate::check_chunk_location(index.as_ref(), "files", &empty).unwrap();
-    let store = Arc::new(FillsUp {
+    let store = Arc::new(Hooked {
         inner: framed,
-        disk: disk.to_path_buf(),
-        left: Mutex::default(),
-        ballast: Mutex::default(),
+        hook: FillsUp {
+            disk: disk.to_path_buf(),
+            left: Mutex::default(),
+            ballast: Mutex::default(),
+        },
     });
     let engines = Engines {
         index,

@@ -10,19 +10,19 @@ use std::time::Duration;
 
 use codemerge::codebook::{Limits, Service};
 use codemerge::store::{
-    cache::FileCache, migrate, open_index, Bucket, ChunkBytes, ChunkId, ChunkStore, Engines,
-    Framed, FsChunkStore, ObjectChunkStore, Staged, StoreError,
+    cache::FileCache, migrate, open_index, Bucket, ChunkId, ChunkStore, Engines, Framed,
+    FsChunkStore, ObjectChunkStore,
 };
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 
+use crate::common::frame_hook::{FrameHook, Hooked};
 use crate::common::s3::{S3Server, BUCKET};
 use crate::common::*;
 
-/// A chunk store that holds the frame writes of one chunk until two have arrived, then lets
-/// them through one after the other.
+/// Holds the frame writes of one chunk until two have arrived, then lets them through one
+/// after the other.
 struct Gate {
-    inner: Arc<dyn ChunkStore>,
     watch: Mutex<Option<ChunkId>>,
     /// (writes arrived, writes done)
     seen: Mutex<(usize, usize)>,
@@ -59,60 +59,12 @@ impl Gate {
     }
 }
 
-impl ChunkStore for Gate {
-    fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-        self.inner.stage(id, data)
-    }
-    fn stage_frame(&self, id: &ChunkId, frame: &[u8]) -> Result<Staged, StoreError> {
+impl FrameHook for Gate {
+    fn before(&self, id: &ChunkId) {
         self.pass(id);
-        let staged = self.inner.stage_frame(id, frame);
+    }
+    fn after(&self, id: &ChunkId) {
         self.done(id);
-        staged
-    }
-    fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-        self.inner.stage_over(id, data)
-    }
-    fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
-        self.inner.publish(staged)
-    }
-    fn keeps_first(&self) -> Result<bool, StoreError> {
-        self.inner.keeps_first()
-    }
-    fn discard(&self, staged: Vec<Staged>) {
-        self.inner.discard(staged)
-    }
-    fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
-        self.inner.get(id)
-    }
-    fn load(&self, id: &ChunkId) -> Result<ChunkBytes, StoreError> {
-        self.inner.load(id)
-    }
-    fn read_ranges(&self, id: &ChunkId, ranges: &[(u64, usize)]) -> Result<Vec<u8>, StoreError> {
-        self.inner.read_ranges(id, ranges)
-    }
-    fn len(&self, id: &ChunkId) -> Result<u64, StoreError> {
-        self.inner.len(id)
-    }
-    fn stored_len(&self, id: &ChunkId) -> Result<u64, StoreError> {
-        self.inner.stored_len(id)
-    }
-    fn deps(&self, id: &ChunkId) -> Result<Vec<ChunkId>, StoreError> {
-        self.inner.deps(id)
-    }
-    fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
-        self.inner.contains(id)
-    }
-    fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
-        self.inner.remove(id)
-    }
-    fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
-        self.inner.list()
-    }
-    fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
-        self.inner.available_bytes()
-    }
-    fn clean_temporaries(&self) -> Result<usize, StoreError> {
-        self.inner.clean_temporaries()
     }
 }
 
@@ -144,7 +96,7 @@ fn chunk_of(w: &[f32]) -> ChunkId {
 }
 
 /// The service on `engine`'s chunks in `dir`, compressing, behind a [`Gate`].
-fn open(engine: &Engine, dir: &std::path::Path) -> (Arc<Service>, Arc<Gate>) {
+fn open(engine: &Engine, dir: &std::path::Path) -> (Arc<Service>, Arc<Hooked<Gate>>) {
     let index = open_index(dir).unwrap();
     let (inner, location): (Arc<dyn ChunkStore>, String) = match engine {
         Engine::Files => (
@@ -166,11 +118,13 @@ fn open(engine: &Engine, dir: &std::path::Path) -> (Arc<Service>, Arc<Gate>) {
     let framed: Arc<dyn ChunkStore> = Arc::new(Framed::new(inner));
     let empty = || Ok(framed.list()?.is_empty());
     migrate::check_chunk_location(index.as_ref(), &location, &empty).unwrap();
-    let gate = Arc::new(Gate {
+    let gate = Arc::new(Hooked {
         inner: framed,
-        watch: Mutex::default(),
-        seen: Mutex::default(),
-        moved: Condvar::new(),
+        hook: Gate {
+            watch: Mutex::default(),
+            seen: Mutex::default(),
+            moved: Condvar::new(),
+        },
     });
     let engines = Engines {
         index,

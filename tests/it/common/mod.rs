@@ -8,6 +8,7 @@
 
 mod checkpoints;
 mod engine;
+pub mod frame_hook;
 pub mod leverage;
 pub mod life;
 pub mod pg;
