@@ -351,17 +351,7 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
         201
     );
     // Flip one byte of entry 2's tensor chunk on disk.
-    let tensor_bytes: Vec<u8> = bad.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let hex = blake3::hash(&tensor_bytes).to_hex().to_string();
-    let path = dir.path().join("chunks").join(&hex[..2]).join(&hex);
-    let mut bytes = std::fs::read(&path).expect("the tensor is one chunk named by its hash");
-    bytes[1000] ^= 0x40;
-    // Replaced by a rename, not rewritten in place: the upload's read-back may still have
-    // the file mapped, and truncating a mapped file is a SIGBUS for the server, not the bit
-    // flip this test is about.
-    let flipped = path.with_extension("flipped");
-    std::fs::write(&flipped, &bytes).unwrap();
-    std::fs::rename(&flipped, &path).unwrap();
+    let hex = flip_a_byte_of(dir.path(), &bad);
     tokio::time::sleep(Duration::from_millis(1100)).await;
 
     // The download: small enough to be checked before the answer starts, so a clean 500.
@@ -419,6 +409,115 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
         .await,
         "the log names the corrupted chunk {hex}: {:?}",
         s.log.lock().unwrap()
+    );
+}
+
+/// Flips one byte of the stored chunk that holds exactly `values` (stored raw), and returns
+/// its name. The file is replaced by a rename, not rewritten in place: the upload's read-back
+/// may still have it mapped, and truncating a mapped file is a SIGBUS for the server, not the
+/// bit flip these tests are about.
+fn flip_a_byte_of(data_dir: &Path, values: &[f32]) -> String {
+    let tensor_bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let hex = blake3::hash(&tensor_bytes).to_hex().to_string();
+    let path = data_dir.join("chunks").join(&hex[..2]).join(&hex);
+    let mut bytes = std::fs::read(&path).expect("the values are one chunk named by its hash");
+    bytes[1000] ^= 0x40;
+    let flipped = path.with_extension("flipped");
+    std::fs::write(&flipped, &bytes).unwrap();
+    std::fs::rename(&flipped, &path).unwrap();
+    hex
+}
+
+/// A download reads its chunks on several threads, ahead of the one it sends: a chunk found
+/// corrupted far into the stream (past the part checked before the answer starts, and read by
+/// a thread other than the first) cuts the download short, never sends the bad bytes or a
+/// complete-looking body, leaves no pin or thread behind, and other downloads go on.
+#[tokio::test]
+async fn a_chunk_corrupted_deep_in_a_download_cuts_it_short_and_the_rest_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start_with(
+        dir.path(),
+        &["--verify-window-seconds", "1", "--compress", "none"],
+    );
+    let c = client();
+    create(&c, &s, "x", json!({"fingerprint_dim": 3})).await;
+    // 7 tensors of a bit over 4 MiB: 14 chunks, the 4 MiB ones at offsets 0, 4, 8, ... MiB.
+    let tensors = 7;
+    let cks = [big_checkpoint(1.0, tensors), big_checkpoint(50.0, tensors)];
+    for (fp, ck) in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]].iter().zip(&cks) {
+        let (st, body) = upload(&c, &s, "x", entry_form(fp, ck.clone())).await;
+        assert_eq!(st, 201, "{body}");
+    }
+    // Entry 1's tensor t05 starts past 20 MiB into the file.
+    let t05: Vec<f32> = (0..(4 << 20) / 4)
+        .map(|j| 1.0 + 5.0 + j as f32 * 1e-6)
+        .collect();
+    let hex = flip_a_byte_of(dir.path(), &t05);
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+
+    for _ in 0..2 {
+        let got = tokio::time::timeout(Duration::from_secs(60), async {
+            let r = c
+                .get(s.url("/v1/codebooks/x/entries/1/checkpoint"))
+                .send()
+                .await;
+            match r {
+                Ok(r) => (
+                    r.status().as_u16(),
+                    r.bytes().await.map_err(|e| e.to_string()),
+                ),
+                Err(e) => (0, Err(e.to_string())),
+            }
+        })
+        .await
+        .expect("the download ends instead of hanging");
+        match got {
+            (0 | 200, Err(_)) => {}
+            (500, Ok(b)) => {
+                let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+                assert_eq!(v["error"]["code"], "data_corrupted");
+            }
+            (st, b) => panic!(
+                "a download of a corrupted entry answered {st} with {:?} bytes (of {})",
+                b.map(|b| b.len()),
+                cks[0].len()
+            ),
+        }
+    }
+    // The intact entry downloads whole, as often as asked.
+    for _ in 0..3 {
+        let r = c
+            .get(s.url("/v1/codebooks/x/entries/2/checkpoint"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200);
+        assert!(r.bytes().await.unwrap() == cks[1][..]);
+    }
+    // No pin is left behind: deleting the corrupted entry frees its chunks (those not shared).
+    let before = chunk_files(dir.path()).len();
+    let r = c
+        .delete(s.url("/v1/codebooks/x/entries/1"))
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success(), "{}", r.status());
+    assert!(
+        eventually(Duration::from_secs(10), || chunk_files(dir.path()).len()
+            <= before - 2 * tensors)
+        .await,
+        "entry 1's chunks are freed: {} of {before} left",
+        chunk_files(dir.path()).len()
+    );
+    assert!(
+        eventually(Duration::from_secs(10), || s
+            .log
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|l| l.contains(&hex) && l.contains("corrupted")))
+        .await,
+        "the log names the corrupted chunk {hex}"
     );
 }
 
