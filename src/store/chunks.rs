@@ -370,6 +370,16 @@ pub(super) fn map_whole(file: &File) -> Result<ChunkBytes, StoreError> {
 /// only ever unlinked, which leaves existing mappings intact. (A disk error while a mapped page
 /// is read in is a SIGBUS instead of an error return; the same error through `read` would fail
 /// the request either way.)
+///
+/// The mapping asks for huge pages (`MADV_HUGEPAGE`) before its pages are read in. Chunk
+/// files are written with direct I/O, so their first read fills the page cache; read through
+/// such a mapping, the kernel fills it with 2 MiB folios and maps each with one page-table
+/// entry, where a plain mapping reads and maps 4 KiB pages one by one. On this project's test
+/// machines, mapping and reading 256 MiB of direct-written 4 MiB chunk files ran at 7.5-8 GB/s
+/// that way against 2.6-3.5 GB/s with 4 KiB pages (docs/PERFORMANCE.md, "Chunks in huge
+/// pages"). The first reader of a chunk decides: an upload's read-back
+/// (`ChunkSink::read_back`) maps it this way, and so every later merge finds it in 2 MiB
+/// folios. Where transparent huge pages are off (`never`), the advice changes nothing.
 struct Mapped {
     ptr: std::ptr::NonNull<u8>,
     len: usize,
@@ -384,14 +394,13 @@ impl Mapped {
     fn of(file: &File, len: usize) -> Result<Mapped, StoreError> {
         use std::os::fd::AsRawFd;
         // SAFETY: a fresh private read-only mapping of `len` (> 0) bytes of an open file; the
-        // result is checked before use. MAP_POPULATE maps the (usually cached) pages at once
-        // instead of faulting them in one by one.
+        // result is checked before use.
         let ptr = unsafe {
             libc::mmap(
                 std::ptr::null_mut(),
                 len,
                 libc::PROT_READ,
-                libc::MAP_PRIVATE | libc::MAP_POPULATE,
+                libc::MAP_PRIVATE,
                 file.as_raw_fd(),
                 0,
             )
@@ -404,7 +413,29 @@ impl Mapped {
         }
         let ptr = std::ptr::NonNull::new(ptr.cast::<u8>())
             .ok_or_else(|| StoreError::Io("mapping a chunk returned null".into()))?;
-        Ok(Mapped { ptr, len })
+        let mapped = Mapped { ptr, len };
+        mapped.populate()?;
+        Ok(mapped)
+    }
+
+    /// Reads the whole mapping in now, as `MAP_POPULATE` would, after asking for huge pages
+    /// (see the type's doc). Both are advice: a kernel without huge pages refuses the first
+    /// (EINVAL) and one older than 5.14 the second, and the pages are then faulted in as
+    /// they are read. A disk error reading them in is an error here instead of a SIGBUS later.
+    fn populate(&self) -> Result<(), StoreError> {
+        // SAFETY: advice on exactly the mapping this value owns; neither call changes its
+        // contents or lifetime.
+        unsafe {
+            libc::madvise(self.ptr.as_ptr().cast(), self.len, libc::MADV_HUGEPAGE);
+            if libc::madvise(self.ptr.as_ptr().cast(), self.len, libc::MADV_POPULATE_READ) == 0 {
+                return Ok(());
+            }
+        }
+        let err = std::io::Error::last_os_error();
+        match err.raw_os_error() {
+            Some(libc::EINVAL) | Some(libc::ENOSYS) => Ok(()),
+            _ => Err(StoreError::from_io("reading a mapped chunk", err)),
+        }
     }
 }
 
