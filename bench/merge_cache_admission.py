@@ -6,7 +6,9 @@ Usage: python bench/merge_cache_admission.py BIN [--mib 64] [--cache-bytes N]
 Starts BIN on a fresh data directory, pushes 6 F32 checkpoints of `--mib` MiB (four tensors of
 random normal values, every chunk new) into one codebook, then asks `GET .../merged?k=5` three
 times and `?k=4` three times, reading each answer to its end. Prints (k, wall s, server CPU s)
-for each, the CPU from /proc/PID/stat before and after. `--cache-bytes` sets
+for each, the CPU from /proc/PID/stat before and after, and then the rate of `cat` of all the
+stored chunk files to /dev/null (best of 3, from the page cache) beside the merges' rate of
+input (K x MiB over the wall time), the floor the issue's ratios are taken against. `--cache-bytes` sets
 CODEMERGE_MERGE_CACHE_BYTES (0: no merge cache). Needs numpy, requests and safetensors (the
 test venv). Nothing is asserted.
 """
@@ -80,6 +82,17 @@ def main() -> None:
                 pass
             out.append((k, round(time.time() - t0, 3), round(cpu_seconds(server.pid) - c0, 3)))
         print(os.path.basename(a.bin), f"{a.mib} MiB", "cache", a.cache_bytes, out)
+        files = [os.path.join(d, f) for d, _, fs in os.walk(os.path.join(data, "chunks")) for f in fs]
+        size = sum(os.path.getsize(f) for f in files)
+        cat = []
+        for _ in range(3):
+            t0 = time.time()
+            subprocess.run(["cat", *files], stdout=subprocess.DEVNULL, check=True)
+            cat.append(time.time() - t0)
+        cat_rate = size / min(cat) / 2**20
+        first = [k * a.mib / w for k, w, _ in (out[0], out[3])]
+        print(f"  cat {cat_rate:.0f} MiB/s of {size / 2**20:.0f} MiB; first merges "
+              + ", ".join(f"{r:.0f} MiB/s ({r / cat_rate:.2f} of cat)" for r in first))
     finally:
         server.kill()
         server.wait()
