@@ -1,5 +1,6 @@
 //! Two blocks of the merge kernels for 32-bit element bits (F32, and F16/BF16 widened) written
-//! with AVX2 intrinsics: `sign_consistent` and untrimmed `ties`. The portable blocks
+//! with AVX2 intrinsics: `sign_consistent` and untrimmed `ties`, each also in a copy that reads
+//! whole F32 blocks where they lie in the mapped chunks. The portable blocks
 //! (`kernels::sign_consistent_block`, `kernels::ties_untrimmed_block`) are what LLVM makes of
 //! plain Rust, and for these rules it spills accumulators and finishes each lane in scalar
 //! code; these keep eight elements in registers from the loads to the stores.
@@ -33,16 +34,54 @@ pub(super) fn sign_consistent_block32<const RENORMALIZE: bool>(
     weights: &[f64],
     merged: &mut [f64; BLOCK],
 ) {
+    let at = |x: &[u32; BLOCK], c: usize| -> __m256i {
+        let lanes: &[u32; STEP] = x[c..c + STEP].try_into().expect("BLOCK is a multiple of 8");
+        // SAFETY: `lanes` is 8 u32, one unaligned 256-bit load.
+        unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) }
+    };
+    sign_consistent_lanes::<RENORMALIZE, _>(xs, n, weights, merged, at)
+}
+
+/// [`sign_consistent_block32`] for a whole block of F32 elements read where they are: the
+/// `BLOCK` elements from byte `from` of each input, without copying them into a block first
+/// (the copy was a fifth of a merge's CPU time). Same operations, so the same bits.
+#[target_feature(enable = "avx2")]
+pub(super) fn sign_consistent_in_place32<const RENORMALIZE: bool>(
+    xs: &[&[u8]],
+    from: usize,
+    weights: &[f64],
+    merged: &mut [f64; BLOCK],
+) {
+    sign_consistent_lanes::<RENORMALIZE, _>(xs, BLOCK, weights, merged, |x, c| in_place(x, from, c))
+}
+
+/// The eight elements from element `c` of the block that starts at byte `from` of `x`.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn in_place(x: &&[u8], from: usize, c: usize) -> __m256i {
+    let at = from + 4 * c;
+    let lanes: &[u8; 4 * STEP] = x[at..at + 4 * STEP].try_into().expect("32 bytes");
+    // SAFETY: `lanes` is 32 bytes, one unaligned 256-bit load.
+    unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) }
+}
+
+/// The body of the `sign_consistent` blocks, over inputs that `at(input, c)` reads the bits
+/// of eight elements of (from element `c` of the block on).
+#[inline]
+#[target_feature(enable = "avx2")]
+fn sign_consistent_lanes<const RENORMALIZE: bool, X>(
+    xs: &[X],
+    n: usize,
+    weights: &[f64],
+    merged: &mut [f64; BLOCK],
+    at: impl Fn(&X, usize) -> __m256i,
+) {
     let k = xs.len() as i32;
     let sign = _mm256_set1_epi32(i32::MIN);
     let zero_i = _mm256_setzero_si256();
     let zero = _mm256_setzero_pd();
     for c in (0..n).step_by(STEP) {
-        let at = |x: &[u32; BLOCK]| -> __m256i {
-            let lanes: &[u32; STEP] = x[c..c + STEP].try_into().expect("BLOCK is a multiple of 8");
-            // SAFETY: `lanes` is 8 u32, one unaligned 256-bit load.
-            unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) }
-        };
+        let at = |x: &X| at(x, c);
         let first = at(&xs[0]);
         let (mut pos, mut neg) = (zero_i, zero_i);
         let (mut rank_pos, mut rank_neg, mut rank_zero) = (zero_i, zero_i, zero_i);
@@ -160,12 +199,7 @@ pub(super) fn ties_untrimmed_in_place32<const RENORMALIZE: bool>(
     (weights, scale): (&[f64], f64),
     merged: &mut [f64; BLOCK],
 ) {
-    let at = |x: &&[u8], c: usize| -> __m256 {
-        let at = from + 4 * c;
-        let lanes: &[u8; 4 * STEP] = x[at..at + 4 * STEP].try_into().expect("32 bytes");
-        // SAFETY: `lanes` is 32 bytes, one unaligned 256-bit load.
-        _mm256_castsi256_ps(unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) })
-    };
+    let at = |x: &&[u8], c: usize| _mm256_castsi256_ps(in_place(x, from, c));
     ties_untrimmed_lanes::<RENORMALIZE, _>((xs, &base), BLOCK, (weights, scale), merged, at)
 }
 

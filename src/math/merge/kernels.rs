@@ -88,8 +88,7 @@ fn run_bits<B: Bits, const AVX2: bool>(
     for start in (0..numel).step_by(BLOCK) {
         let n = BLOCK.min(numel - start);
         let bytes = start * size..(start + n) * size;
-        if AVX2 && n == BLOCK && ties_in_place(dtype, &kernel, inputs, start, weights, &mut merged)
-        {
+        if AVX2 && n == BLOCK && in_place(dtype, &kernel, inputs, start, weights, &mut merged) {
             encode(dtype, &merged[..n], &mut out[bytes]);
             continue;
         }
@@ -131,11 +130,11 @@ fn run_bits<B: Bits, const AVX2: bool>(
     }
 }
 
-/// Untrimmed `ties` on a whole block of F32 read in place (`avx2::ties_untrimmed_in_place32`);
-/// false, computing nothing, for any other kernel or dtype. Call only from the AVX2 copy of
-/// the block loop.
+/// `sign_consistent` or untrimmed `ties` on a whole block of F32 read in place
+/// (`avx2::sign_consistent_in_place32`, `avx2::ties_untrimmed_in_place32`); false, computing
+/// nothing, for any other kernel or dtype. Call only from the AVX2 copy of the block loop.
 #[inline(always)]
-fn ties_in_place(
+fn in_place(
     dtype: FloatDtype,
     kernel: &Kernel,
     inputs: &[&[u8]],
@@ -144,27 +143,40 @@ fn ties_in_place(
     merged: &mut [f64; BLOCK],
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if let (
-        FloatDtype::F32,
-        Kernel::Ties {
-            base,
-            trims: None,
-            scale,
-            renormalize,
-        },
-    ) = (dtype, kernel)
-    {
-        use super::avx2::ties_untrimmed_in_place32;
-        let at = (inputs, *base, start * 4);
-        // SAFETY: only the AVX2 block loop (`run_avx2`, an AVX2 function) calls this.
-        unsafe {
-            if *renormalize {
-                ties_untrimmed_in_place32::<true>(at.0, at.1, at.2, (weights, *scale), merged)
-            } else {
-                ties_untrimmed_in_place32::<false>(at.0, at.1, at.2, (weights, *scale), merged)
+    if dtype == FloatDtype::F32 {
+        use super::avx2::{sign_consistent_in_place32, ties_untrimmed_in_place32};
+        let from = start * 4;
+        // SAFETY (both calls): only the AVX2 block loop (`run_avx2`, an AVX2 function) calls
+        // this.
+        match kernel {
+            Kernel::SignConsistent { renormalize } => {
+                unsafe {
+                    if *renormalize {
+                        sign_consistent_in_place32::<true>(inputs, from, weights, merged)
+                    } else {
+                        sign_consistent_in_place32::<false>(inputs, from, weights, merged)
+                    }
+                }
+                return true;
             }
+            Kernel::Ties {
+                base,
+                trims: None,
+                scale,
+                renormalize,
+            } => {
+                let w = (weights, *scale);
+                unsafe {
+                    if *renormalize {
+                        ties_untrimmed_in_place32::<true>(inputs, base, from, w, merged)
+                    } else {
+                        ties_untrimmed_in_place32::<false>(inputs, base, from, w, merged)
+                    }
+                }
+                return true;
+            }
+            _ => {}
         }
-        return true;
     }
     false
 }
