@@ -374,12 +374,14 @@ pub(super) fn map_whole(file: &File) -> Result<ChunkBytes, StoreError> {
 /// The mapping asks for huge pages (`MADV_HUGEPAGE`) before its pages are read in. Chunk
 /// files are written with direct I/O, so their first read fills the page cache; read through
 /// such a mapping, the kernel fills it with 2 MiB folios and maps each with one page-table
-/// entry, where a plain mapping reads and maps 4 KiB pages one by one. On this project's test
-/// machines, mapping and reading 256 MiB of direct-written 4 MiB chunk files ran at 7.5-8 GB/s
-/// that way against 2.6-3.5 GB/s with 4 KiB pages (docs/PERFORMANCE.md, "Chunks in huge
-/// pages"). The first reader of a chunk decides: an upload's read-back
-/// (`ChunkSink::read_back`) maps it this way, and so every later merge finds it in 2 MiB
-/// folios. Where transparent huge pages are off (`never`), the advice changes nothing.
+/// entry, where a plain mapping reads and maps 4 KiB pages one by one. On the development
+/// machine (kernel 7.3, ext4), mapping and reading 256 MiB of direct-written 4 MiB chunk files
+/// ran at 7.5-8 GB/s that way against 2.6-3.5 GB/s with 4 KiB pages (docs/PERFORMANCE.md,
+/// "Chunks in huge pages"). The first reader of a chunk decides: an upload's read-back
+/// (`ChunkSink::read_back`) maps it this way, and merges find it in 2 MiB folios while those
+/// pages stay cached. A chunk brought back in by [`willneed`] (a merge's read-ahead hint,
+/// after the page cache dropped it or after a restart) comes in 4 KiB pages. Not measured
+/// with transparent huge pages set to `never`.
 struct Mapped {
     ptr: std::ptr::NonNull<u8>,
     len: usize,
@@ -392,6 +394,17 @@ unsafe impl Sync for Mapped {}
 
 impl Mapped {
     fn of(file: &File, len: usize) -> Result<Mapped, StoreError> {
+        let mapped = Mapped::map(file, len, 0)?;
+        if mapped.populate()? {
+            return Ok(mapped);
+        }
+        // A kernel without MADV_POPULATE_READ (before 5.14): map as before, populated at once.
+        drop(mapped);
+        Mapped::map(file, len, libc::MAP_POPULATE)
+    }
+
+    /// A private read-only mapping of the first `len` (> 0) bytes of `file`, with `flags`.
+    fn map(file: &File, len: usize, flags: libc::c_int) -> Result<Mapped, StoreError> {
         use std::os::fd::AsRawFd;
         // SAFETY: a fresh private read-only mapping of `len` (> 0) bytes of an open file; the
         // result is checked before use.
@@ -400,7 +413,7 @@ impl Mapped {
                 std::ptr::null_mut(),
                 len,
                 libc::PROT_READ,
-                libc::MAP_PRIVATE,
+                libc::MAP_PRIVATE | flags,
                 file.as_raw_fd(),
                 0,
             )
@@ -413,28 +426,31 @@ impl Mapped {
         }
         let ptr = std::ptr::NonNull::new(ptr.cast::<u8>())
             .ok_or_else(|| StoreError::Io("mapping a chunk returned null".into()))?;
-        let mapped = Mapped { ptr, len };
-        mapped.populate()?;
-        Ok(mapped)
+        Ok(Mapped { ptr, len })
     }
 
-    /// Reads the whole mapping in now, as `MAP_POPULATE` would, after asking for huge pages
-    /// (see the type's doc). Both are advice: a kernel without huge pages refuses the first
-    /// (EINVAL) and one older than 5.14 the second, and the pages are then faulted in as
-    /// they are read. A disk error reading them in is an error here instead of a SIGBUS later.
-    fn populate(&self) -> Result<(), StoreError> {
+    /// Asks for huge pages (see the type's doc), then reads the whole mapping in now, as
+    /// `MAP_POPULATE` would. False where the kernel has no `MADV_POPULATE_READ`. The huge-page
+    /// advice is only advice: its result is not looked at. Of the reading's errors, a page
+    /// that cannot be read (EFAULT, where a later access would be a SIGBUS) or is poisoned
+    /// (EHWPOISON) fails the read here; any other (ENOMEM under a memory limit, EINTR) leaves
+    /// the pages to be faulted in as they are read, as `MAP_POPULATE` silently did.
+    fn populate(&self) -> Result<bool, StoreError> {
         // SAFETY: advice on exactly the mapping this value owns; neither call changes its
         // contents or lifetime.
         unsafe {
             libc::madvise(self.ptr.as_ptr().cast(), self.len, libc::MADV_HUGEPAGE);
             if libc::madvise(self.ptr.as_ptr().cast(), self.len, libc::MADV_POPULATE_READ) == 0 {
-                return Ok(());
+                return Ok(true);
             }
         }
         let err = std::io::Error::last_os_error();
         match err.raw_os_error() {
-            Some(libc::EINVAL) | Some(libc::ENOSYS) => Ok(()),
-            _ => Err(StoreError::from_io("reading a mapped chunk", err)),
+            Some(libc::EINVAL) | Some(libc::ENOSYS) => Ok(false),
+            Some(libc::EFAULT) | Some(libc::EHWPOISON) => Err(StoreError::Io(format!(
+                "a chunk file could not be read from the disk: {err}"
+            ))),
+            _ => Ok(true),
         }
     }
 }

@@ -309,9 +309,11 @@ fn avx2_blocks_give_the_bytes_of_the_portable_kernels() {
     };
     for round in 0..200 {
         let dtype = [FloatDtype::F32, FloatDtype::BF16, FloatDtype::F16][round % 3];
+        // Every dtype meets every length (the lengths cycle at a third of the dtypes' pace),
+        // so F32's in-place blocks are compared beyond the first block and before a tail.
         let (k, n) = (
             1 + r.below(7) as usize,
-            [256, 1, 13, 100, 300, 1000][round % 6],
+            [256, 1, 13, 100, 300, 1000, 512, 1013][(round / 3) % 8],
         );
         // A third of the elements hold the same value in every input; a sixth of the base's
         // equal the first input's.
