@@ -7,9 +7,9 @@ Starts BIN on a fresh data directory, pushes 6 F32 checkpoints of `--mib` MiB (f
 random normal values, every chunk new) into one codebook, then asks `GET .../merged?k=5` three
 times and `?k=4` three times, reading each answer to its end. Prints (k, wall s, server CPU s)
 for each, the CPU from /proc/PID/stat before and after, and then the rate of `cat` of all the
-stored chunk files to /dev/null (best of 3, from the page cache) beside the merges' rate of
-input (K x MiB over the wall time), the floor the issue's ratios are taken against. `--cache-bytes` sets
-CODEMERGE_MERGE_CACHE_BYTES (0: no merge cache). Needs numpy, requests and safetensors (the
+stored chunk files to /dev/null (best of 3, from the page cache) beside the first merges' rate
+of input (K x MiB over the wall time): `cat` is the floor the merge ratios are taken against.
+`--cache-bytes` sets CODEMERGE_MERGE_CACHE_BYTES (0: no merge cache). Needs numpy, requests and safetensors (the
 test venv). Nothing is asserted.
 """
 

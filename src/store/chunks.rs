@@ -367,9 +367,10 @@ pub(super) fn map_whole(file: &File) -> Result<ChunkBytes, StoreError> {
 /// `read`, which saves a copy of every byte (a quarter of a merge's CPU time went to it).
 ///
 /// Sound because chunk files are never written after they are renamed into place: they are
-/// only ever unlinked, which leaves existing mappings intact. (A disk error while a mapped page
-/// is read in is a SIGBUS instead of an error return; the same error through `read` would fail
-/// the request either way.)
+/// only ever unlinked, which leaves existing mappings intact. (A disk error while the mapping
+/// is populated is an error return, see [`Mapped::populate`]; one while a page dropped from
+/// the page cache meanwhile is read in again is a SIGBUS, where the same error through `read`
+/// would fail the request either way.)
 ///
 /// The mapping asks for huge pages (`MADV_HUGEPAGE`) before its pages are read in. Chunk
 /// files are written with direct I/O, so their first read fills the page cache; read through
