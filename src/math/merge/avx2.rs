@@ -1,9 +1,11 @@
-//! Two blocks of the merge kernels for 32-bit element bits (F32, and F16/BF16 widened) written
+//! Blocks of the merge kernels for 32-bit element bits (F32, and F16/BF16 widened) written
 //! with AVX2 intrinsics: `sign_consistent` and untrimmed `ties`, each also in a copy that reads
-//! whole F32 blocks where they lie in the mapped chunks. The portable blocks
-//! (`kernels::sign_consistent_block`, `kernels::ties_untrimmed_block`) are what LLVM makes of
-//! plain Rust, and for these rules it spills accumulators and finishes each lane in scalar
-//! code; these keep eight elements in registers from the loads to the stores.
+//! whole F32 blocks where they lie in the mapped chunks, and the task vectors with nothing
+//! dropped, in that copy only. The portable blocks (`kernels::sign_consistent_block`,
+//! `kernels::ties_untrimmed_block`, `task::task_block`) are what LLVM makes of plain Rust, and
+//! for these rules it spills accumulators and finishes each lane in scalar code, or (the task
+//! vectors) stores each input's w_i δ_i to read it back; these keep eight elements in
+//! registers from the loads to the stores.
 //!
 //! Each does the operations of its portable block, in the same order and without FMA, so the
 //! two give the same bits (`tests::avx2_blocks_give_the_bytes_of_the_portable_kernels`). For
@@ -184,7 +186,8 @@ pub(super) fn ties_untrimmed_block32<const RENORMALIZE: bool>(
         // SAFETY: `lanes` is 8 u32, one unaligned 256-bit load.
         _mm256_castsi256_ps(unsafe { _mm256_loadu_si256(lanes.as_ptr().cast()) })
     };
-    ties_untrimmed_lanes::<RENORMALIZE, _>((xs, base), n, (weights, scale), merged, at)
+    let sums = (weights, scale, 1.0);
+    untrimmed_lanes::<true, RENORMALIZE, false, _>((xs, base), n, sums, merged, at)
 }
 
 /// [`ties_untrimmed_block32`] for a whole block of F32 elements read where they are: the
@@ -200,60 +203,97 @@ pub(super) fn ties_untrimmed_in_place32<const RENORMALIZE: bool>(
     merged: &mut [f64; BLOCK],
 ) {
     let at = |x: &&[u8], c: usize| _mm256_castsi256_ps(in_place(x, from, c));
-    ties_untrimmed_lanes::<RENORMALIZE, _>((xs, &base), BLOCK, (weights, scale), merged, at)
+    let sums = (weights, scale, 1.0);
+    untrimmed_lanes::<true, RENORMALIZE, false, _>((xs, &base), BLOCK, sums, merged, at)
 }
 
-/// The body of the untrimmed `ties` blocks, over inputs that `at(input, c)` reads eight
-/// elements of (from element `c` of the block on).
+/// The task-vector block with nothing dropped (`task_arithmetic`, DARE at density 1; with
+/// `CONSENSUS`, `dare_ties` at density 1) for a whole block of F32 read in place: the
+/// operations of `task::task_block` in the same order (δ in f32, widened; w_i δ_i, then the
+/// plain sum divided by `div`, or TIES's election on the signs of the w_i δ_i), so the same
+/// bits. `div`: the plain sum's divisor (the guarded sum of the weights with `normalize`, else
+/// 1); with `CONSENSUS`, `NORMALIZE` divides by the agreeing weights instead.
+#[target_feature(enable = "avx2")]
+pub(super) fn task_in_place32<const CONSENSUS: bool, const NORMALIZE: bool>(
+    xs: &[&[u8]],
+    base: &[u8],
+    from: usize,
+    sums: (&[f64], f64, f64),
+    merged: &mut [f64; BLOCK],
+) {
+    let at = |x: &&[u8], c: usize| _mm256_castsi256_ps(in_place(x, from, c));
+    untrimmed_lanes::<CONSENSUS, NORMALIZE, true, _>((xs, &base), BLOCK, sums, merged, at)
+}
+
+/// The body of the untrimmed `ties` and dense task-vector blocks, over inputs that
+/// `at(input, c)` reads eight elements of (from element `c` of the block on):
+/// - `ELECT`: TIES's election by the sign of Σ w_i δ_i (+ for an exact 0), then the sum of
+///   the agreeing non-zero terms, divided by their weights with `RENORMALIZE` (by 1 where
+///   those sum to 0); else the plain Σ w_i δ_i divided by `div`;
+/// - `WEIGHTED`: the agreement is judged on w_i δ_i (the task vectors'), else on δ_i (`ties`'s).
 #[inline]
 #[target_feature(enable = "avx2")]
-fn ties_untrimmed_lanes<const RENORMALIZE: bool, X>(
+fn untrimmed_lanes<const ELECT: bool, const RENORMALIZE: bool, const WEIGHTED: bool, X>(
     (xs, base): (&[X], &X),
     n: usize,
-    (weights, scale): (&[f64], f64),
+    (weights, scale, div): (&[f64], f64, f64),
     merged: &mut [f64; BLOCK],
     at: impl Fn(&X, usize) -> __m256,
 ) {
     let zero = _mm256_setzero_pd();
     let one = _mm256_set1_pd(1.0);
     let scale = _mm256_set1_pd(scale);
+    let div = _mm256_set1_pd(div);
     for c in (0..n).step_by(STEP) {
         let at = |x: &X| at(x, c);
         let b = at(base);
         // δ = x − Θ0 in f32, widened.
         let delta = |x: &X| widen(_mm256_castps_si256(_mm256_sub_ps(at(x), b)));
-        let mut elected = [zero; 2];
-        for (x, &w) in xs.iter().zip(weights) {
-            let (d, w) = (delta(x), _mm256_set1_pd(w));
-            for h in 0..2 {
-                elected[h] = _mm256_add_pd(elected[h], _mm256_mul_pd(w, d[h]));
-            }
-        }
         let (mut mixed, mut kept_w, mut any) = ([zero; 2], [zero; 2], [zero; 2]);
-        // An exact zero sum elects +.
-        let plus = [0, 1].map(|h| _mm256_cmp_pd::<_CMP_GE_OQ>(elected[h], zero));
-        for (x, &w) in xs.iter().zip(weights) {
-            let (d, w) = (delta(x), _mm256_set1_pd(w));
-            for h in 0..2 {
-                let nonzero = _mm256_cmp_pd::<_CMP_NEQ_UQ>(d[h], zero);
-                let positive = _mm256_cmp_pd::<_CMP_GT_OQ>(d[h], zero);
-                // Non-zero, and of the elected sign.
-                let hit = _mm256_andnot_pd(_mm256_xor_pd(positive, plus[h]), nonzero);
-                mixed[h] = _mm256_add_pd(mixed[h], _mm256_and_pd(hit, _mm256_mul_pd(w, d[h])));
-                if RENORMALIZE {
-                    kept_w[h] = _mm256_add_pd(kept_w[h], _mm256_and_pd(hit, w));
+        if ELECT {
+            let mut elected = [zero; 2];
+            for (x, &w) in xs.iter().zip(weights) {
+                let (d, w) = (delta(x), _mm256_set1_pd(w));
+                for h in 0..2 {
+                    elected[h] = _mm256_add_pd(elected[h], _mm256_mul_pd(w, d[h]));
                 }
-                any[h] = _mm256_or_pd(any[h], hit);
+            }
+            // An exact zero sum elects +.
+            let plus = [0, 1].map(|h| _mm256_cmp_pd::<_CMP_GE_OQ>(elected[h], zero));
+            for (x, &w) in xs.iter().zip(weights) {
+                let (d, w) = (delta(x), _mm256_set1_pd(w));
+                for h in 0..2 {
+                    let wd = _mm256_mul_pd(w, d[h]);
+                    let judged = if WEIGHTED { wd } else { d[h] };
+                    let nonzero = _mm256_cmp_pd::<_CMP_NEQ_UQ>(judged, zero);
+                    let positive = _mm256_cmp_pd::<_CMP_GT_OQ>(judged, zero);
+                    // Non-zero, and of the elected sign.
+                    let hit = _mm256_andnot_pd(_mm256_xor_pd(positive, plus[h]), nonzero);
+                    mixed[h] = _mm256_add_pd(mixed[h], _mm256_and_pd(hit, wd));
+                    if RENORMALIZE {
+                        kept_w[h] = _mm256_add_pd(kept_w[h], _mm256_and_pd(hit, w));
+                    }
+                    any[h] = _mm256_or_pd(any[h], hit);
+                }
+            }
+        } else {
+            for (x, &w) in xs.iter().zip(weights) {
+                let (d, w) = (delta(x), _mm256_set1_pd(w));
+                for h in 0..2 {
+                    let wd = _mm256_mul_pd(w, d[h]);
+                    mixed[h] = _mm256_add_pd(mixed[h], wd);
+                    any[h] = _mm256_or_pd(any[h], _mm256_cmp_pd::<_CMP_NEQ_UQ>(wd, zero));
+                }
             }
         }
         let bases = widen(_mm256_castps_si256(b));
         for h in 0..2 {
             // Renormalising divides by the kept weights, by 1 where they sum to 0.
-            let denom = if RENORMALIZE {
+            let denom = if ELECT && RENORMALIZE {
                 let some = _mm256_cmp_pd::<_CMP_NEQ_UQ>(kept_w[h], zero);
                 _mm256_blendv_pd(one, kept_w[h], some)
             } else {
-                one
+                div
             };
             let moved = _mm256_add_pd(
                 bases[h],

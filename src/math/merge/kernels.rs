@@ -7,7 +7,8 @@
 //! vectorises it. Everything here is `#[inline(always)]` down from [`run`], so that each copy
 //! `simd::dispatch!` makes of it is compiled for its instruction set throughout. The two rules
 //! LLVM does not vectorise well, `sign_consistent` and untrimmed `ties` on 32-bit bits, have
-//! AVX2 blocks of their own (`super::avx2`), which [`run_avx2`] uses; the AVX-512 copy keeps
+//! AVX2 blocks of their own (`super::avx2`), which [`run_avx2`] uses, as it does the AVX2
+//! block of the task vectors that drop nothing on whole F32 blocks; the AVX-512 copy keeps
 //! the portable blocks (16 lanes in 32 registers; not measured here, these machines have no
 //! AVX-512).
 
@@ -130,9 +131,10 @@ fn run_bits<B: Bits, const AVX2: bool>(
     }
 }
 
-/// `sign_consistent` or untrimmed `ties` on a whole block of F32 read in place
-/// (`avx2::sign_consistent_in_place32`, `avx2::ties_untrimmed_in_place32`); false, computing
-/// nothing, for any other kernel or dtype. Call only from the AVX2 copy of the block loop.
+/// `sign_consistent`, untrimmed `ties` or a task-vector merge that drops nothing on a whole
+/// block of F32 read in place (`avx2::sign_consistent_in_place32`,
+/// `avx2::ties_untrimmed_in_place32`, `avx2::task_in_place32`); false, computing nothing, for
+/// any other kernel or dtype. Call only from the AVX2 copy of the block loop.
 #[inline(always)]
 fn in_place(
     dtype: FloatDtype,
@@ -171,6 +173,27 @@ fn in_place(
                         ties_untrimmed_in_place32::<true>(inputs, base, from, w, merged)
                     } else {
                         ties_untrimmed_in_place32::<false>(inputs, base, from, w, merged)
+                    }
+                }
+                return true;
+            }
+            Kernel::Task { base, task } => {
+                use super::avx2::task_in_place32;
+                let Some((consensus, normalize, scale, div)) = task.dense() else {
+                    return false;
+                };
+                let sums = (weights, scale, div);
+                unsafe {
+                    match (consensus, normalize) {
+                        (true, true) => {
+                            task_in_place32::<true, true>(inputs, base, from, sums, merged)
+                        }
+                        (true, false) => {
+                            task_in_place32::<true, false>(inputs, base, from, sums, merged)
+                        }
+                        (false, _) => {
+                            task_in_place32::<false, false>(inputs, base, from, sums, merged)
+                        }
                     }
                 }
                 return true;

@@ -70,6 +70,19 @@ impl<'a> TaskKernel<'a> {
     }
 }
 
+impl TaskKernel<'_> {
+    /// When nothing is dropped (no DARE, DELLA or breadcrumbs cut): whether the sum is
+    /// TIES's election, `normalize`, the scale, and the plain sum's divisor; for the blocks
+    /// that read their inputs in place (`avx2::task_in_place32`).
+    pub(super) fn dense(&self) -> Option<(bool, bool, f64, f64)> {
+        let dense = self.dare.is_none() && self.della.is_none() && self.crumbs.is_none();
+        let div = if self.normalize { self.weight_sum } else { 1.0 };
+        // `ties_result`'s guard, which the portable plain sum passes `div` through.
+        let div = if div != 0.0 { div } else { 1.0 };
+        dense.then_some((self.consensus, self.normalize, self.scale, div))
+    }
+}
+
 /// The chunk's DELLA state, which a DELLA method that drops (density < 1) needs.
 fn della_chunk(della: Option<DellaChunk>, k: usize) -> Result<DellaChunk, MathError> {
     let c = della.ok_or(MathError::Protocol(

@@ -290,8 +290,8 @@ fn untrimmed_ties_kernel_matches_the_trimming_one_keeping_everything() {
 }
 
 /// The AVX2 copy of the kernels (AVX2 blocks for `sign_consistent` and untrimmed `ties` on
-/// 32-bit bits) must give the bytes of the portable kernels, on the cases where they could
-/// part: zeros of both signs, subnormals, sign ties, elements equal in every input (and to
+/// 32-bit bits, and for the task vectors that drop nothing on F32) must give the bytes of the
+/// portable kernels, on the cases where they could part: zeros of both signs, subnormals, sign ties, elements equal in every input (and to
 /// the base), zero and negative weights, kept weights summing to 0, partial blocks.
 #[cfg(target_arch = "x86_64")]
 #[test]
@@ -352,7 +352,22 @@ fn avx2_blocks_give_the_bytes_of_the_portable_kernels() {
                 scale,
                 renormalize,
             };
-            for method in [Method::SignConsistent { renormalize }, ties] {
+            // The task vectors that drop nothing: the plain sum (normalised or not) and
+            // TIES's election on the w_i δ_i (`dare_ties` at density 1).
+            let task = |consensus| {
+                Method::TaskVector(TaskVector {
+                    sparsify: Sparsify::None,
+                    consensus,
+                    scale,
+                    normalize: renormalize,
+                })
+            };
+            for method in [
+                Method::SignConsistent { renormalize },
+                ties,
+                task(false),
+                task(true),
+            ] {
                 let mut fast = vec![0u8; base.len()];
                 merge_chunk(
                     dtype,
