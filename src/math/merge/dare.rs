@@ -25,6 +25,7 @@ use super::bits::{load_bits32, load_bits64, Bits};
 use super::BLOCK;
 use crate::math::dtype::FloatDtype;
 use crate::math::rng::{splitmix64, Rng};
+use crate::math::simd;
 use crate::math::MathError;
 
 /// Name and version of the mask, recorded in the merged file's metadata.
@@ -75,6 +76,83 @@ impl DareMask {
     #[inline(always)]
     pub fn keeps(&self, e: u64, threshold: u64) -> bool {
         (self.draw(e) >> 11) < threshold
+    }
+
+    /// [`DareMask::keeps`] for the [`BLOCK`] elements from `first` on, with the best
+    /// instruction set the CPU has (the same answers on every one).
+    pub fn keep_block(&self, first: u64, threshold: u64, kept: &mut [bool; BLOCK]) {
+        keep_block(self, first, threshold, kept)
+    }
+}
+
+simd::dispatch! {
+    /// See [`DareMask::keep_block`].
+    fn keep_block(mask: &DareMask, first: u64, threshold: u64, kept: &mut [bool; BLOCK]);
+    ["avx2"] => keep_block_avx2,
+    _ => keep_block_portable,
+}
+
+#[inline(always)]
+fn keep_block_portable(mask: &DareMask, first: u64, threshold: u64, kept: &mut [bool; BLOCK]) {
+    for (e, k) in kept.iter_mut().enumerate() {
+        *k = mask.keeps(first.wrapping_add(e as u64), threshold);
+    }
+}
+
+/// Four draws at a time in 64-bit lanes. AVX2 has no 64-bit multiply; each is three 32-bit
+/// ones (the high halves' product falls outside 64 bits). The compare is signed, which is
+/// exact here: a draw's top 53 bits and the threshold (at most 2^53) are below 2^63. Without
+/// this, LLVM's baseline code ran the mask at about 1 GiB/s of F32 input, under a third of a
+/// plain task-vector merge (measured, docs/PERFORMANCE.md).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn keep_block_avx2(mask: &DareMask, first: u64, threshold: u64, kept: &mut [bool; BLOCK]) {
+    use std::arch::x86_64::*;
+    /// The four bools of each 4-bit compare mask, lowest lane first.
+    const LANES4: [[bool; 4]; 16] = {
+        let mut t = [[false; 4]; 16];
+        let mut m = 0;
+        while m < 16 {
+            t[m] = [m & 1 != 0, m & 2 != 0, m & 4 != 0, m & 8 != 0];
+            m += 1;
+        }
+        t
+    };
+    let times = |z: __m256i, c: u64| {
+        let (lo, hi) = (
+            _mm256_set1_epi64x((c & 0xFFFF_FFFF) as i64),
+            _mm256_set1_epi64x((c >> 32) as i64),
+        );
+        let low = _mm256_mul_epu32(z, lo);
+        let cross = _mm256_add_epi64(
+            _mm256_mul_epu32(_mm256_srli_epi64::<32>(z), lo),
+            _mm256_mul_epu32(z, hi),
+        );
+        _mm256_add_epi64(low, _mm256_slli_epi64::<32>(cross))
+    };
+    // Lane j's SplitMix64 state after its increment: key + (first + j + 1)·γ.
+    let state = |j: u64| {
+        let e = first.wrapping_add(j + 1);
+        mask.key.wrapping_add(e.wrapping_mul(GAMMA)) as i64
+    };
+    let mut z0 = _mm256_set_epi64x(state(3), state(2), state(1), state(0));
+    let step = _mm256_set1_epi64x(GAMMA.wrapping_mul(4) as i64);
+    let threshold = _mm256_set1_epi64x(threshold as i64);
+    for lanes in kept.chunks_exact_mut(4) {
+        let mut z = z0;
+        z = times(
+            _mm256_xor_si256(z, _mm256_srli_epi64::<30>(z)),
+            0xBF58_476D_1CE4_E5B9,
+        );
+        z = times(
+            _mm256_xor_si256(z, _mm256_srli_epi64::<27>(z)),
+            0x94D0_49BB_1331_11EB,
+        );
+        z = _mm256_xor_si256(z, _mm256_srli_epi64::<31>(z));
+        let keep = _mm256_cmpgt_epi64(threshold, _mm256_srli_epi64::<11>(z));
+        let bits = _mm256_movemask_pd(_mm256_castsi256_pd(keep)) as usize;
+        lanes.copy_from_slice(&LANES4[bits]);
+        z0 = _mm256_add_epi64(z0, step);
     }
 }
 
@@ -251,9 +329,7 @@ impl DareNorms {
             load(&base[bytes], &mut bs[..n]);
             let at = first + start as u64;
             let mut kept = [false; BLOCK];
-            for (e, k) in kept.iter_mut().enumerate() {
-                *k = mask.keeps(at + e as u64, threshold);
-            }
+            mask.keep_block(at, threshold, &mut kept);
             let mut magnitudes = [0u64; BLOCK];
             for e in 0..n {
                 magnitudes[e] = xs[e].delta(bs[e]).1.into() as u64;

@@ -162,9 +162,11 @@ pub(super) fn task_block<B: Bits>(
         }
         if let Some(m) = &t.dare {
             let (mask, r, at) = (&m.masks[i], m.factors[i], m.first + start as u64);
-            for (e, v) in d.iter_mut().enumerate() {
+            let mut kept = [false; BLOCK];
+            mask.keep_block(at, m.threshold, &mut kept);
+            for (v, &keep) in d.iter_mut().zip(&kept) {
                 // mergekit: (δ · mask) · (‖δ‖₁ / ‖δ · mask‖₁), then the weight.
-                *v = only(mask.keeps(at + e as u64, m.threshold), *v) * r;
+                *v = only(keep, *v) * r;
             }
         }
         for v in d.iter_mut() {

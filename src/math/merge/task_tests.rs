@@ -450,6 +450,25 @@ fn golden_values_pin_the_dare_mask_v1() {
     assert_eq!(DARE_MASK, "dare-mask/1");
 }
 
+/// The block draw (AVX2 on machines that have it) answers as the per-element definition, at
+/// every threshold from none kept to all kept, and where the element index wraps.
+#[test]
+fn block_draws_keep_what_single_draws_keep() {
+    let mut r = Rng::new(5);
+    for round in 0..300 {
+        let mask = DareMask::new(r.next_u64(), round % 4, &format!("t{round}"));
+        let first = [0, r.next_u64() >> 8, u64::MAX - 100, r.next_u64()][round % 4];
+        let density = [1e-9, 0.3, 0.5, 0.999, 1.0][round % 5];
+        let threshold = [keep_threshold(density), 0][(round % 7 == 0) as usize];
+        let mut kept = [false; BLOCK];
+        mask.keep_block(first, threshold, &mut kept);
+        for (e, &k) in kept.iter().enumerate() {
+            let want = mask.keeps(first.wrapping_add(e as u64), threshold);
+            assert_eq!(k, want, "round {round} first {first} element {e}");
+        }
+    }
+}
+
 const GOLDEN_DRAWS: [u64; 3] = [
     4136661030684992373,
     11229559027440429153,
