@@ -36,7 +36,10 @@
 //! The chain of references is bounded: a frame lists everything it needs, at most
 //! [`MAX_DEPTH`] chunks, so no read decodes more than that many frames before its own.
 
+mod planes;
+
 use super::ChunkId;
+use planes::{from_planes, to_planes};
 
 /// The first bytes of every frame: NaN as F16, BF16, F32 and F64 read from its start.
 pub const MAGIC: [u8; 8] = [0xFF, 0xFF, 0xFF, 0xFF, b'C', b'M', 0xFF, 0xFF];
@@ -188,7 +191,8 @@ pub struct Scratch {
     planar: Vec<u8>,
 }
 
-/// [`decode`] into `out` (cleared first; its allocation is reused when large enough).
+/// [`decode`] into `out`, which then holds the decoded bytes alone (its allocation is reused
+/// when large enough; after an error it holds anything).
 pub fn decode_into(
     stored: &[u8],
     reference: Option<&[u8]>,
@@ -199,11 +203,11 @@ pub fn decode_into(
     let payload = &stored[info.payload_at..];
     let len = usize::try_from(info.decoded_len)
         .map_err(|_| CodecError::Invalid("decoded length too large".into()))?;
-    out.clear();
     if info.codec == Codec::Stored {
         if payload.len() != len {
             return Err(CodecError::Invalid("stored length mismatch".into()));
         }
+        out.clear();
         out.extend_from_slice(payload);
         return Ok(());
     }
@@ -228,173 +232,16 @@ pub fn decode_into(
     if planar.len() != len {
         return Err(CodecError::Invalid("decoded length mismatch".into()));
     }
-    // Every byte is written by the transform: the zeros only make the length.
-    out.resize(len, 0);
+    // Every byte is written by the transform, so what `out` held stays until then: a reused
+    // buffer of this length is not zeroed again (that was a fifth of a decode's time), and a
+    // new one comes zeroed from the allocator without a pass over it.
+    if out.capacity() < len {
+        *out = vec![0; len];
+    } else {
+        out.resize(len, 0);
+    }
     from_planes(planar, reference, info.width, out);
     Ok(())
-}
-
-macro_rules! per_width {
-    ($width:expr, $f:ident, $($arg:expr),*) => {
-        match $width {
-            1 => $f::<1, u8>($($arg),*),
-            2 => $f::<2, u16>($($arg),*),
-            4 => $f::<4, u32>($($arg),*),
-            8 => $f::<8, u64>($($arg),*),
-            w => unreachable!("element width {w}"),
-        }
-    };
-}
-
-/// The elements of `data` as byte planes, each element first replaced by its zigzagged
-/// difference from `reference`'s when one is given (wrapping, in the integer view); a tail
-/// shorter than one element stays at the end, XORed with the reference's.
-///
-/// One pass, element width known at compile time: each element is read once and its bytes
-/// go to `width` sequential output streams (the transform runs at memory speed, not at the
-/// speed of a byte loop of unknown length).
-fn to_planes(data: &[u8], reference: Option<&[u8]>, width: usize) -> Vec<u8> {
-    per_width!(width, to_planes_as, data, reference)
-}
-
-/// The inverse of [`to_planes`]: `planar` back to elements, the reference added back, into
-/// `out` (as long as `planar`).
-fn from_planes(planar: &[u8], reference: Option<&[u8]>, width: usize, out: &mut [u8]) {
-    per_width!(width, from_planes_as, planar, reference, out)
-}
-
-trait Lanes: Copy {
-    fn from_bytes<const W: usize>(b: [u8; W]) -> Self;
-    fn byte(self, i: usize) -> u8;
-    fn to_bytes<const W: usize>(self) -> [u8; W];
-    fn sub(self, o: Self) -> Self;
-    fn add(self, o: Self) -> Self;
-    fn zigzag(self) -> Self;
-    fn unzigzag(self) -> Self;
-}
-
-macro_rules! lanes {
-    ($u:ty, $i:ty) => {
-        impl Lanes for $u {
-            #[inline(always)]
-            fn from_bytes<const W: usize>(b: [u8; W]) -> Self {
-                let mut x: $u = 0;
-                for (k, byte) in b.into_iter().enumerate() {
-                    x |= (byte as $u) << (8 * k);
-                }
-                x
-            }
-            #[inline(always)]
-            fn byte(self, i: usize) -> u8 {
-                (self >> (8 * i)) as u8
-            }
-            #[inline(always)]
-            fn to_bytes<const W: usize>(self) -> [u8; W] {
-                std::array::from_fn(|k| (self >> (8 * k)) as u8)
-            }
-            #[inline(always)]
-            fn sub(self, o: Self) -> Self {
-                self.wrapping_sub(o)
-            }
-            #[inline(always)]
-            fn add(self, o: Self) -> Self {
-                self.wrapping_add(o)
-            }
-            #[inline(always)]
-            fn zigzag(self) -> Self {
-                (self << 1) ^ (((self as $i) >> (<$u>::BITS - 1)) as $u)
-            }
-            #[inline(always)]
-            fn unzigzag(self) -> Self {
-                (self >> 1) ^ (self & 1).wrapping_neg()
-            }
-        }
-    };
-}
-lanes!(u8, i8);
-lanes!(u16, i16);
-lanes!(u32, i32);
-lanes!(u64, i64);
-
-/// Elements per block of the transforms: the block's `W` planes and its elements stay in the
-/// L1 cache while they are gathered or scattered.
-const BLOCK: usize = 1024;
-
-fn to_planes_as<const W: usize, U: Lanes>(data: &[u8], reference: Option<&[u8]>) -> Vec<u8> {
-    if W == 1 && reference.is_none() {
-        return data.to_vec();
-    }
-    let n = data.len() / W;
-    let mut out = vec![0u8; data.len()];
-    let (body, tail) = out.split_at_mut(n * W);
-    let mut planes: Vec<&mut [u8]> = body.chunks_exact_mut(n.max(1)).collect();
-    planes.truncate(if n == 0 { 0 } else { W });
-    let elements = data[..n * W].chunks_exact(W);
-    match reference {
-        Some(r) => {
-            let refs = r[..n * W].chunks_exact(W);
-            for (i, (x, r)) in elements.zip(refs).enumerate() {
-                let x = U::from_bytes::<W>(x.try_into().expect("W bytes"));
-                let r = U::from_bytes::<W>(r.try_into().expect("W bytes"));
-                let d = x.sub(r).zigzag();
-                for (k, plane) in planes.iter_mut().enumerate() {
-                    plane[i] = d.byte(k);
-                }
-            }
-            for ((t, x), r) in tail.iter_mut().zip(&data[n * W..]).zip(&r[n * W..]) {
-                *t = x ^ r;
-            }
-        }
-        None => {
-            for (i, x) in elements.enumerate() {
-                for (k, plane) in planes.iter_mut().enumerate() {
-                    plane[i] = x[k];
-                }
-            }
-            tail.copy_from_slice(&data[n * W..]);
-        }
-    }
-    out
-}
-
-fn from_planes_as<const W: usize, U: Lanes>(
-    planar: &[u8],
-    reference: Option<&[u8]>,
-    out: &mut [u8],
-) {
-    if W == 1 && reference.is_none() {
-        out.copy_from_slice(planar);
-        return;
-    }
-    let n = planar.len() / W;
-    let (body, tail) = out.split_at_mut(n * W);
-    let planes: [&[u8]; W] = std::array::from_fn(|k| &planar[k * n..(k + 1) * n]);
-    for (b, block) in body.chunks_mut(BLOCK * W).enumerate() {
-        let at = b * BLOCK;
-        let m = block.len() / W;
-        let p: [&[u8]; W] = std::array::from_fn(|k| &planes[k][at..at + m]);
-        let gathered = (0..m).map(|i| U::from_bytes::<W>(std::array::from_fn(|k| p[k][i])));
-        match reference {
-            Some(r) => {
-                let r = r[at * W..(at + m) * W].chunks_exact(W);
-                for ((x, d), r) in block.chunks_exact_mut(W).zip(gathered).zip(r) {
-                    let r = U::from_bytes::<W>(r.try_into().expect("W bytes"));
-                    x.copy_from_slice(&r.add(d.unzigzag()).to_bytes::<W>());
-                }
-            }
-            None => {
-                for (x, v) in block.chunks_exact_mut(W).zip(gathered) {
-                    x.copy_from_slice(&v.to_bytes::<W>());
-                }
-            }
-        }
-    }
-    tail.copy_from_slice(&planar[n * W..]);
-    if let Some(r) = reference {
-        for (t, r) in tail.iter_mut().zip(&r[n * W..]) {
-            *t ^= r;
-        }
-    }
 }
 
 #[cfg(test)]
