@@ -372,34 +372,9 @@ mod tests {
                     .iter()
                     .map(|&b| if rng.gen_bool(0.3) { rng.gen() } else { b })
                     .collect();
-                let n = len / width;
-                let bits = 8 * width as u32;
-                let modulus = 1u128 << bits;
-                let value = |b: &[u8]| b.iter().rev().fold(0u128, |v, &x| v << 8 | x as u128);
                 for reference in [None, Some(&r)] {
-                    let mut want = vec![0u8; len];
-                    for i in 0..n {
-                        let x = value(&data[i * width..(i + 1) * width]);
-                        let v = match reference {
-                            Some(r) => {
-                                let d =
-                                    (x + modulus - value(&r[i * width..(i + 1) * width])) % modulus;
-                                // zigzag: 2d for d < 2^(bits-1), else 2(2^bits - d) - 1
-                                if d < modulus / 2 {
-                                    2 * d
-                                } else {
-                                    2 * (modulus - d) - 1
-                                }
-                            }
-                            None => x,
-                        };
-                        for k in 0..width {
-                            want[k * n + i] = (v >> (8 * k)) as u8;
-                        }
-                    }
-                    for t in n * width..len {
-                        want[t] = data[t] ^ reference.map_or(0, |r| r[t]);
-                    }
+                    let want =
+                        planes::tests::planes_by_hand(&data, reference.map(Vec::as_slice), width);
                     let rf = reference.map(|bytes| Reference {
                         id: ChunkId::of(bytes),
                         bytes,

@@ -283,13 +283,18 @@ fn from_planes_steps<const W: usize, U: Lanes, const DELTA: bool>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
     /// Byte k of element i's value at k n + i, computed one byte at a time with u128
-    /// arithmetic: the transform as its doc states it, independent of the code above.
-    fn planes_by_hand(data: &[u8], reference: Option<&[u8]>, width: usize) -> Vec<u8> {
+    /// arithmetic: the transform as its doc states it, independent of the code above (the
+    /// frame format's test in `codec` checks stored payloads against it too).
+    pub(in crate::store) fn planes_by_hand(
+        data: &[u8],
+        reference: Option<&[u8]>,
+        width: usize,
+    ) -> Vec<u8> {
         let n = data.len() / width;
         let modulus = 1u128 << (8 * width);
         let value = |b: &[u8]| b.iter().rev().fold(0u128, |v, &x| v << 8 | x as u128);
