@@ -6,8 +6,9 @@
 
 For each round and each binary in turn: a fresh server (merge cache off) on a fresh data
 directory, a base and 6 entries of --mib MiB F32 each (4 tensors; entry = base + 1e-3 N(0, 1),
-the same seeded data for every binary), then --repeats merges of the newest 5 per method
-through POST .../merge, each read to the end. A merge's cost is the server's user + system
+the same seeded data for every binary), then --repeats merges of 5 per method through
+POST .../merge with the default selection (the top 5 by leverage, weighted by their scores;
+the same 5 for every binary, as the fingerprints are seeded), each read to the end. A merge's cost is the server's user + system
 CPU time over the request (/proc/PID/stat): on a shared machine it moves less than the wall
 clock, which is printed beside it. The output's SHA-256 is taken too, and the script exits 1
 if two binaries (or two repeats) give different bytes for one method: a kernel change that
@@ -118,7 +119,7 @@ def main():
             medians = {name: round(statistics.median(c for c, _, _ in xs), 3) for name, xs in got.items()}
             print(f"round {rnd} {b} (load {load:.1f}): cpu s {medians}", flush=True)
     same = True
-    print(f"\nmedians over {args.rounds} x {args.repeats} merges of the newest 5 x {args.mib} MiB F32:")
+    print(f"\nmedians over {args.rounds} x {args.repeats} merges of 5 (top by leverage) of 6 x {args.mib} MiB F32:")
     for name, _ in methods:
         cells, digests = [], set()
         for b in bins:

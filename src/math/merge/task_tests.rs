@@ -450,6 +450,49 @@ fn golden_values_pin_the_dare_mask_v1() {
     assert_eq!(DARE_MASK, "dare-mask/1");
 }
 
+/// The norms pass's ‖δ‖₁ and ‖kept δ‖₁ over F32 inputs (fed in two pieces) are the float64
+/// sums of the same |δ| (δ taken in f32, as the kernels take it), split by the mask's own
+/// per-element answer: zeros, subnormals and magnitudes over seven decades.
+#[test]
+fn dare_norms_of_f32_deltas_are_their_sums() {
+    let mut r = Rng::new(21);
+    let (n, dtype) = (5000usize, FloatDtype::F32);
+    let x: Vec<f64> = (0..n)
+        .map(|e| match e % 5 {
+            0 => 0.0,
+            1 => 1e-40 * r.normal(),
+            _ => r.normal() * 10f64.powi((e % 7) as i32 - 3),
+        })
+        .collect();
+    let base: Vec<f64> = (0..n)
+        .map(|e| if e % 3 == 0 { x[e] } else { r.normal() })
+        .collect();
+    let (xb, bb) = (enc(dtype, &x), enc(dtype, &base));
+    let (xs, bs) = (dec(dtype, &xb), dec(dtype, &bb));
+    let (mask, threshold) = (DareMask::new(3, 1, "w"), keep_threshold(0.3));
+    let mut norms = DareNorms::new(dtype);
+    let cut = 1234 * 4;
+    norms
+        .feed(dtype, &mask, threshold, 0, &xb[..cut], &bb[..cut])
+        .unwrap();
+    norms
+        .feed(dtype, &mask, threshold, 1234, &xb[cut..], &bb[cut..])
+        .unwrap();
+    let (all, kept) = norms.sums();
+    let (mut want_all, mut want_kept) = (0.0f64, 0.0f64);
+    for e in 0..n {
+        let d = ((xs[e] as f32) - (bs[e] as f32)).abs() as f64;
+        want_all += d;
+        if mask.keeps(e as u64, threshold) {
+            want_kept += d;
+        }
+    }
+    assert!(want_kept > 0.0 && want_kept < want_all);
+    for (got, want) in [(all.value(), want_all), (kept.value(), want_kept)] {
+        assert!((got - want).abs() <= 1e-12 * want, "{got} against {want}");
+    }
+}
+
 /// The block draw (AVX2 on machines that have it) answers as the per-element definition, at
 /// every threshold from none kept to all kept, and where the element index wraps.
 #[test]
@@ -459,7 +502,7 @@ fn block_draws_keep_what_single_draws_keep() {
         let mask = DareMask::new(r.next_u64(), round % 4, &format!("t{round}"));
         let first = [0, r.next_u64() >> 8, u64::MAX - 100, r.next_u64()][round % 4];
         let density = [1e-9, 0.3, 0.5, 0.999, 1.0][round % 5];
-        let threshold = [keep_threshold(density), 0][(round % 7 == 0) as usize];
+        let threshold = [keep_threshold(density), 0, u64::MAX][round % 11 % 3];
         let mut kept = [false; BLOCK];
         mask.keep_block(first, threshold, &mut kept);
         for (e, &k) in kept.iter().enumerate() {
