@@ -257,44 +257,6 @@ const LANES: usize = 4;
 
 /// One input's norms over a tensor, of the dropped and of the kept |δ|: fed piece by piece, in
 /// any order, then [`DareNorms::factor`] is its rescaling.
-/// The part of element `e` of a block: its lane's sum of the dropped |δ|, or of the kept.
-#[inline(always)]
-fn part(kept: &[bool; BLOCK], e: usize) -> usize {
-    2 * (e % LANES) + kept[e] as usize
-}
-
-/// The f32 magnitudes' bins of all the parts during one [`DareNorms::feed`], exponent first:
-/// the parts of one exponent share a cache line or two. Laid out part first, as the parts keep
-/// them, the same bin of parts two apart sat 4 KiB apart, and each add waited on the store of
-/// another part's (a profile put the adds at about half of the norms pass). Integer sums,
-/// folded into the parts at the end: the same totals.
-struct Bins(Vec<[u64; 2 * LANES]>);
-
-impl Bins {
-    /// Bins for the f32 magnitudes (one bin per exponent), None for f64 ones.
-    fn for_parts(parts: &[L1Sum]) -> Option<Bins> {
-        (parts[0].stride == 1).then(|| Bins(vec![[0; 2 * LANES]; parts[0].bins.len()]))
-    }
-
-    #[inline(always)]
-    fn add_block(&mut self, magnitudes: &[u64], kept: &[bool; BLOCK]) {
-        let last = self.0.len() - 1;
-        for (e, &m) in magnitudes.iter().enumerate() {
-            let exp = (m >> 23) as usize;
-            let significand = (m & ((1 << 23) - 1)) | (((exp != 0) as u64) << 23);
-            self.0[exp.min(last)][part(kept, e)] += significand;
-        }
-    }
-
-    fn into_parts(self, parts: &mut [L1Sum]) {
-        for (exp, sums) in self.0.iter().enumerate() {
-            for (p, &sum) in parts.iter_mut().zip(sums) {
-                p.bins[exp] += sum;
-            }
-        }
-    }
-}
-
 #[derive(Clone, Debug, PartialEq)]
 pub struct DareNorms {
     /// Lane l's sum of the dropped |δ| is part 2l, of the kept ones part 2l + 1.
@@ -362,7 +324,6 @@ impl DareNorms {
         let size = dtype.size();
         let (mut xs, mut bs) = ([B::default(); BLOCK], [B::default(); BLOCK]);
         let numel = x.len() / size;
-        let mut bins = Bins::for_parts(&self.parts);
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
             let bytes = start * size..(start + n) * size;
@@ -375,17 +336,27 @@ impl DareNorms {
             for e in 0..n {
                 magnitudes[e] = xs[e].delta(bs[e]).1.into() as u64;
             }
-            match &mut bins {
-                Some(bins) => bins.add_block(&magnitudes[..n], &kept),
-                None => {
-                    for (e, &m) in magnitudes[..n].iter().enumerate() {
-                        self.parts[part(&kept, e)].add_bits(m);
-                    }
-                }
-            }
+            self.add_block(&magnitudes[..n], &kept);
         }
-        if let Some(bins) = bins {
-            bins.into_parts(&mut self.parts);
+    }
+
+    /// Adds `magnitudes` (bits) to the dropped or kept sums of their lanes. For f32 ones (one
+    /// bin per exponent) the loop is written out over the parts' bins; f64 ones take
+    /// [`L1Sum::add_bits`].
+    #[inline(always)]
+    fn add_block(&mut self, magnitudes: &[u64], kept: &[bool; BLOCK]) {
+        let part = |e: usize| 2 * (e % LANES) + kept[e] as usize;
+        if self.parts[0].stride != 1 {
+            for (e, &m) in magnitudes.iter().enumerate() {
+                self.parts[part(e)].add_bits(m);
+            }
+            return;
+        }
+        let mut bins: Vec<&mut [u64]> = self.parts.iter_mut().map(|p| &mut p.bins[..]).collect();
+        for (e, &m) in magnitudes.iter().enumerate() {
+            let exp = (m >> 23) as usize;
+            let significand = (m & ((1 << 23) - 1)) | (((exp != 0) as u64) << 23);
+            bins[part(e)][exp & 255] += significand;
         }
     }
 
