@@ -101,9 +101,9 @@ fn keep_block_portable(mask: &DareMask, first: u64, threshold: u64, kept: &mut [
 
 /// Four draws at a time in 64-bit lanes. AVX2 has no 64-bit multiply; each is three 32-bit
 /// ones (the high halves' product falls outside 64 bits). The compare is signed, which is
-/// exact here: a draw's top 53 bits and the threshold (clamped to 2^53) are below 2^63. Without
-/// this, LLVM's baseline code ran the mask at about 1 GiB/s of F32 input, under a third of a
-/// plain task-vector merge (measured, docs/PERFORMANCE.md).
+/// exact here: a draw's top 53 bits and the threshold (clamped to 2^53) are below 2^63. The
+/// norms pass drew element by element in its baseline copy before (docs/PERFORMANCE.md has
+/// what this gained).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn keep_block_avx2(mask: &DareMask, first: u64, threshold: u64, kept: &mut [bool; BLOCK]) {

@@ -148,7 +148,7 @@ fn in_place(
     if dtype == FloatDtype::F32 {
         use super::avx2::{sign_consistent_in_place32, ties_untrimmed_in_place32};
         let from = start * 4;
-        // SAFETY (both calls): only the AVX2 block loop (`run_avx2`, an AVX2 function) calls
+        // SAFETY (every call below): only the AVX2 block loop (`run_avx2`, an AVX2 function) calls
         // this.
         match kernel {
             Kernel::SignConsistent { renormalize } => {
