@@ -40,6 +40,22 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def start_server(binary: str, data: str, env: dict) -> tuple[subprocess.Popen, int]:
+    """A server of `binary` on `data` and a free loopback port, once it answers /healthz."""
+    port = free_port()
+    server = subprocess.Popen(
+        [binary, "serve", "--listen", f"127.0.0.1:{port}", "--data-dir", data],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    for _ in range(100):
+        try:
+            requests.get(f"http://127.0.0.1:{port}/healthz")
+            break
+        except requests.ConnectionError:
+            time.sleep(0.1)
+    return server, port
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("bin")
@@ -50,19 +66,9 @@ def main() -> None:
     if a.cache_bytes is not None:
         env["CODEMERGE_MERGE_CACHE_BYTES"] = str(a.cache_bytes)
     data = tempfile.mkdtemp()
-    port = free_port()
-    server = subprocess.Popen(
-        [a.bin, "serve", "--listen", f"127.0.0.1:{port}", "--data-dir", data],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
+    server, port = start_server(a.bin, data, env)
     url = f"http://127.0.0.1:{port}/v1/codebooks/b"
     try:
-        for _ in range(100):
-            try:
-                requests.get(f"http://127.0.0.1:{port}/healthz")
-                break
-            except requests.ConnectionError:
-                time.sleep(0.1)
         requests.put(url, json={"fingerprint_dim": 8}).raise_for_status()
         rng = np.random.default_rng(0)
         n = a.mib * 2**20 // 16

@@ -20,7 +20,6 @@ import argparse
 import hashlib
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,6 +29,9 @@ import time
 import numpy as np
 import requests
 from safetensors.numpy import save
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from merge_cache_admission import cpu_seconds, start_server  # noqa: E402  (the servers of the merge benches)
 
 METHODS = [
     ("sign_consistent", {}),
@@ -42,34 +44,13 @@ METHODS = [
 ]
 
 
-def cpu_seconds(pid):
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def session(binary, mib, methods, repeats, work):
     """{method: [(cpu s, wall s, sha256)]} for one server of `binary`."""
     data = tempfile.mkdtemp(dir=work)
-    port = free_port()
     env = dict(os.environ, CODEMERGE_MERGE_CACHE_BYTES="0")
-    p = subprocess.Popen([binary, "serve", "--listen", f"127.0.0.1:{port}", "--data-dir", data],
-                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p, port = start_server(binary, data, env)
     url = f"http://127.0.0.1:{port}/v1/codebooks/b"
     try:
-        for _ in range(200):
-            try:
-                requests.get(f"http://127.0.0.1:{port}/healthz")
-                break
-            except requests.ConnectionError:
-                time.sleep(0.05)
         requests.put(url, json={"fingerprint_dim": 8}).raise_for_status()
         rng = np.random.default_rng(0)
         n = mib * 2**20 // 16
