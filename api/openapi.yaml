@@ -66,7 +66,8 @@ paths:
         fingerprints, engine, projection); `codemerge_merge_cache_hits_total` and
         `codemerge_merge_cache_misses_total` for the cache of recent merge outputs;
         `codemerge_trim_cuts_total` (by `way`: band, passes) for how `ties` trim cuts and SCE variance cuts were
-        found (see the README's decisions). Needs
+        found; `codemerge_chunk_checks_total` (by `way`: blake3, crc32c) for the checks of chunks on read
+        (see the README's decisions). Needs
         a token (any role) when tokens are configured.
       x-codemerge-role: reader
       responses:

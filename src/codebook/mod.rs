@@ -255,6 +255,11 @@ impl Service {
         )
     }
 
+    /// Chunks checked on read by BLAKE3 and by CRC since start (see `store::RecentlyVerified`).
+    pub fn chunk_check_stats(&self) -> (u64, u64) {
+        self.recent.counts()
+    }
+
     pub fn chunks(&self) -> &dyn ChunkStore {
         self.chunks.as_ref()
     }

@@ -16,6 +16,7 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
         let server = super::metrics::ServerCounters {
             merge_cache: svc.merge_cache_stats(),
             trim_cuts: svc.trim_cut_stats(),
+            chunk_checks: svc.chunk_check_stats(),
         };
         app.metrics
             .render(&svc.known_codebooks(), &svc.memory(), &server)

@@ -239,11 +239,12 @@ fn render_codebooks(out: &mut String, codebooks: &[CodebookView], memory: &[Memo
     }
 }
 
-/// Counters the service keeps itself: merge cache (hits, misses) and `ties` trim cuts (found
-/// by a band pass, by radix passes).
+/// Counters the service keeps itself: merge cache (hits, misses), `ties` trim cuts (found by
+/// a band pass, by radix passes) and chunk checks on read (by BLAKE3, by CRC).
 pub struct ServerCounters {
     pub merge_cache: (u64, u64),
     pub trim_cuts: (u64, u64),
+    pub chunk_checks: (u64, u64),
 }
 
 impl ServerCounters {
@@ -267,6 +268,13 @@ impl ServerCounters {
         family(out, "codemerge_trim_cuts_total", "counter", "ties trim cuts and SCE variance cuts found, by one band pass or by radix passes (a band that missed or outgrew --trim-memory-bytes).");
         let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"band\"}} {band}");
         let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"passes\"}} {passes}");
+        let (hashed, crc) = self.chunk_checks;
+        family(out, "codemerge_chunk_checks_total", "counter", "Chunks checked on read: by BLAKE3 against their name (a first read, or a CRC that differed), or by the CRC of their last check (a read past --verify-window-seconds).");
+        let _ = writeln!(
+            out,
+            "codemerge_chunk_checks_total{{way=\"blake3\"}} {hashed}"
+        );
+        let _ = writeln!(out, "codemerge_chunk_checks_total{{way=\"crc32c\"}} {crc}");
     }
 }
 
@@ -334,6 +342,7 @@ mod tests {
             &ServerCounters {
                 merge_cache: (0, 0),
                 trim_cuts: (0, 0),
+                chunk_checks: (0, 0),
             },
         );
         let series = |le: &str| {

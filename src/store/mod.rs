@@ -14,6 +14,7 @@ pub mod cache;
 mod chunk_cache;
 mod chunks;
 pub mod codec;
+pub mod crc;
 mod framed;
 pub mod migrate;
 mod object;
@@ -365,20 +366,53 @@ pub fn open_chunks(
 /// A chunk's bytes, owned or mapped.
 pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 
-/// Chunks whose hash was checked within the last `window`, so that one read again soon — the
-/// same top-K merged at every adaptation step — is not hashed again: hashing costs as much CPU
-/// as the merge arithmetic. A chunk is hashed on its first read, and again once its check is
-/// older than the window (`--verify-window-seconds`; 0 hashes every read); an upload's chunks
-/// are first read, and checked, right after its commit (`ChunkSink::read_back`). What this gives
-/// up: corruption that appears on disk within a window of a successful check *and* reaches a
-/// reader (the page cache usually still holds the checked bytes) goes unnoticed until the
-/// next check.
+/// Chunks whose hash was checked, and when: a chunk read again soon — the same top-K merged at
+/// every adaptation step — is not checked again, and one read later is checked cheaply.
+///
+/// - A chunk's first read (since the server started, or since its file was written) hashes it
+///   with BLAKE3 against its name, and takes its [`crc::Crc`] from the same bytes.
+/// - A read within `window` (`--verify-window-seconds`) of the last check checks nothing.
+/// - A later read compares the chunk's CRC with the one taken at its BLAKE3 check: it tells
+///   whether the bytes changed since, at four times BLAKE3's speed (4.7 GB/s against 1.1-1.2 per
+///   core on the AMD EPYC test machine). BLAKE3 cost more CPU than the merge arithmetic on a
+///   merge whose inputs' checks were all older than the window. A CRC that differs is not taken
+///   as corruption by itself: BLAKE3 decides, on the same bytes.
+/// - A window of 0 hashes every read with BLAKE3 and records nothing.
+///
+/// An upload's chunks are first read, and checked, right after its commit
+/// (`ChunkSink::read_back`). What this gives up: corruption that appears on disk within a
+/// window of a check *and* reaches a reader (the page cache usually still holds the checked
+/// bytes) goes unnoticed until the next check; and a re-check, being a CRC, catches accidental
+/// changes (any burst of up to 32 bits in a lane, else all but about 2^-128 of random ones) but
+/// not bytes forged to keep the CRCs by someone who can write the chunk files while the server
+/// runs. `--verify-window-seconds 0` keeps BLAKE3 on every read for that threat.
 pub struct RecentlyVerified {
     window: std::time::Duration,
-    checked: std::sync::Mutex<HashMap<ChunkId, std::time::Instant>>,
+    checked: std::sync::Mutex<HashMap<ChunkId, Checked>>,
+    /// Checks done, by BLAKE3 and by CRC, for `/metrics`.
+    hashed: std::sync::atomic::AtomicU64,
+    crc_checked: std::sync::atomic::AtomicU64,
 }
 
-/// Entries kept before stale ones are dropped: 65,536 chunks of up to 4 MiB is 256 GiB.
+#[derive(Clone, Copy)]
+struct Checked {
+    at: std::time::Instant,
+    crc: crc::Crc,
+}
+
+/// What a read of a chunk must check.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Due {
+    /// Checked within the window.
+    Nothing,
+    /// Checked before the window: that the bytes still have this CRC.
+    Crc(crc::Crc),
+    /// Never checked (or the window is 0): BLAKE3 against the chunk's name.
+    Hash,
+}
+
+/// Entries kept: 65,536 chunks of up to 4 MiB is 256 GiB. Past it the records are dropped and
+/// the chunks' next reads hash them again.
 const RECENT_MAX: usize = 1 << 16;
 
 impl RecentlyVerified {
@@ -386,20 +420,25 @@ impl RecentlyVerified {
         RecentlyVerified {
             window,
             checked: Default::default(),
+            hashed: Default::default(),
+            crc_checked: Default::default(),
         }
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<ChunkId, std::time::Instant>> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<ChunkId, Checked>> {
         self.checked.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Whether `id` needs hashing on this read.
-    pub fn due(&self, id: &ChunkId) -> bool {
-        self.window.is_zero()
-            || self
-                .lock()
-                .get(id)
-                .is_none_or(|at| at.elapsed() >= self.window)
+    /// What this read of `id` must check.
+    pub fn due(&self, id: &ChunkId) -> Due {
+        if self.window.is_zero() {
+            return Due::Hash;
+        }
+        match self.lock().get(id) {
+            None => Due::Hash,
+            Some(c) if c.at.elapsed() >= self.window => Due::Crc(c.crc),
+            Some(_) => Due::Nothing,
+        }
     }
 
     /// Drops the record of `id`'s last check: its file was written anew (an upload of bytes
@@ -408,40 +447,53 @@ impl RecentlyVerified {
         self.lock().remove(id);
     }
 
-    /// Records a successful check of `id`.
-    pub fn checked(&self, id: &ChunkId) {
+    /// Records a successful check of `id`, whose bytes have `crc`.
+    pub fn checked(&self, id: &ChunkId, crc: crc::Crc) {
         if self.window.is_zero() {
             return;
         }
         let mut map = self.lock();
-        if map.len() >= RECENT_MAX {
-            let window = self.window;
-            map.retain(|_, at| at.elapsed() < window);
-            if map.len() >= RECENT_MAX {
-                map.clear();
-            }
+        if map.len() >= RECENT_MAX && !map.contains_key(id) {
+            map.clear();
         }
-        map.insert(*id, std::time::Instant::now());
+        let at = std::time::Instant::now();
+        map.insert(*id, Checked { at, crc });
+    }
+
+    /// Chunks checked so far by BLAKE3 and by CRC.
+    pub fn counts(&self) -> (u64, u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        (self.hashed.load(Relaxed), self.crc_checked.load(Relaxed))
+    }
+
+    fn count(&self, counter: &std::sync::atomic::AtomicU64) {
+        counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 }
 
 /// How a [`ChunkReader`] checks what it reads.
 #[derive(Clone, Copy)]
 pub enum Check<'a> {
-    /// Hash unless checked within the window (and record the check).
+    /// What [`RecentlyVerified::due`] says (and record the check).
     Recent(&'a RecentlyVerified),
     /// No hash: the bytes are read again, checked, before anything made from them is sent.
     None,
 }
 
-/// A chunk consumed in pieces of the caller's size, hashed piece by piece when it must be
-/// checked: a K-way merge hashes and merges each piece while it is in the core's cache, and
-/// the hash is compared before anything computed from the chunk is sent.
+/// A check under way, fed piece by piece.
+enum Checking<'a> {
+    Hash(Box<blake3::Hasher>, crc::Crc4, &'a RecentlyVerified),
+    Crc(crc::Crc4, crc::Crc, &'a RecentlyVerified),
+}
+
+/// A chunk consumed in pieces of the caller's size, checked piece by piece when it must be
+/// (see [`RecentlyVerified`]): a K-way merge checks and merges each piece while it is in the
+/// core's cache, and the check is done before anything computed from the chunk is sent.
 pub struct ChunkReader<'a> {
     id: ChunkId,
     data: ChunkBytes,
     at: usize,
-    hasher: Option<(blake3::Hasher, &'a RecentlyVerified)>,
+    checking: Option<Checking<'a>>,
 }
 
 impl<'a> ChunkReader<'a> {
@@ -450,15 +502,23 @@ impl<'a> ChunkReader<'a> {
         id: &ChunkId,
         check: Check<'a>,
     ) -> Result<ChunkReader<'a>, StoreError> {
-        let hasher = match check {
-            Check::Recent(recent) if recent.due(id) => Some((blake3::Hasher::new(), recent)),
-            _ => None,
+        let checking = match check {
+            Check::Recent(recent) => match recent.due(id) {
+                Due::Nothing => None,
+                Due::Crc(crc) => Some(Checking::Crc(Default::default(), crc, recent)),
+                Due::Hash => Some(Checking::Hash(
+                    Default::default(),
+                    Default::default(),
+                    recent,
+                )),
+            },
+            Check::None => None,
         };
         Ok(ChunkReader {
             id: *id,
             data: store.load(id)?,
             at: 0,
-            hasher,
+            checking,
         })
     }
 
@@ -481,14 +541,19 @@ impl<'a> ChunkReader<'a> {
             ))
         })?;
         self.at += n;
-        if let Some((h, _)) = &mut self.hasher {
-            h.update(piece);
+        match &mut self.checking {
+            Some(Checking::Hash(h, crc, _)) => {
+                h.update(piece);
+                crc.update(piece);
+            }
+            Some(Checking::Crc(crc, _, _)) => crc.update(piece),
+            None => {}
         }
         Ok(piece)
     }
 
-    /// Checks that the whole chunk was consumed and, when hashing, that it has its hash;
-    /// gives back its bytes.
+    /// Checks that the whole chunk was consumed and, when checking, that it has its hash (or
+    /// still the CRC of its last check); gives back its bytes.
     pub fn finish(self) -> Result<ChunkBytes, StoreError> {
         if self.at != self.len() {
             return Err(StoreError::Io(format!(
@@ -498,11 +563,26 @@ impl<'a> ChunkReader<'a> {
                 self.len()
             )));
         }
-        if let Some((h, recent)) = self.hasher {
-            if ChunkId(*h.finalize().as_bytes()) != self.id {
-                return Err(StoreError::CorruptChunk(self.id));
+        match self.checking {
+            Some(Checking::Hash(h, crc, recent)) => {
+                recent.count(&recent.hashed);
+                if ChunkId(*h.finalize().as_bytes()) != self.id {
+                    return Err(StoreError::CorruptChunk(self.id));
+                }
+                recent.checked(&self.id, crc.finish());
             }
-            recent.checked(&self.id);
+            Some(Checking::Crc(crc, want, recent)) => {
+                recent.count(&recent.crc_checked);
+                let got = crc.finish();
+                if got != want {
+                    recent.count(&recent.hashed);
+                    if ChunkId::of(self.data.as_ref().as_ref()) != self.id {
+                        return Err(StoreError::CorruptChunk(self.id));
+                    }
+                }
+                recent.checked(&self.id, got);
+            }
+            None => {}
         }
         Ok(self.data)
     }
@@ -613,7 +693,10 @@ mod tests {
             r.finish().unwrap();
             assert_eq!(got, data);
         }
-        assert!(!recent.due(&id) && always.due(&id));
+        assert_eq!(
+            (recent.due(&id), always.due(&id)),
+            (Due::Nothing, Due::Hash)
+        );
         corrupt(&store.root, &id);
         let whole = |check| ChunkReader::open(&store, &id, check).unwrap().whole();
         assert!(matches!(
@@ -627,7 +710,7 @@ mod tests {
             whole(Check::Recent(&fresh)),
             Err(StoreError::CorruptChunk(_))
         ));
-        assert!(fresh.due(&id), "a failed check is not recorded");
+        assert_eq!(fresh.due(&id), Due::Hash, "a failed check is not recorded");
         // Consuming less than the whole chunk is an error, not a silent pass.
         let mut r = ChunkReader::open(&store, &id, Check::None).unwrap();
         r.piece(10).unwrap();
@@ -639,14 +722,69 @@ mod tests {
     fn recently_verified_expires_and_stays_bounded() {
         let recent = RecentlyVerified::new(Duration::from_millis(50));
         let a = ChunkId::of(b"a");
-        assert!(recent.due(&a));
-        recent.checked(&a);
-        assert!(!recent.due(&a));
+        assert_eq!(recent.due(&a), Due::Hash);
+        recent.checked(&a, 7);
+        assert_eq!(recent.due(&a), Due::Nothing);
         std::thread::sleep(Duration::from_millis(60));
-        assert!(recent.due(&a), "a check older than the window is due again");
+        assert_eq!(
+            recent.due(&a),
+            Due::Crc(7),
+            "past the window: the CRC of the check"
+        );
+        recent.forget(&a);
+        assert_eq!(recent.due(&a), Due::Hash, "a file written anew is hashed");
         for i in 0..(RECENT_MAX as u32 + 10) {
-            recent.checked(&ChunkId::of(&i.to_le_bytes()));
+            recent.checked(&ChunkId::of(&i.to_le_bytes()), 0);
         }
         assert!(recent.lock().len() <= RECENT_MAX);
+    }
+
+    /// Past the window a read compares the CRC of the last check, without hashing: unchanged
+    /// bytes pass by CRC alone, changed ones fail. A recorded CRC that does not match correct
+    /// bytes (a stale record) sends the read to BLAKE3, which passes it and records the right CRC.
+    #[test]
+    fn rechecks_past_the_window_compare_the_crc_of_the_check() {
+        let data: Vec<u8> = (0..100_003u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect();
+        let (dir, store, id) = store_with(&data);
+        let recent = RecentlyVerified::new(Duration::from_millis(30));
+        let read = |recent: &RecentlyVerified| {
+            let mut r = ChunkReader::open(&store, &id, Check::Recent(recent))?;
+            r.piece(70_000)?;
+            r.piece(30_003)?;
+            r.finish().map(|b| b.as_ref().as_ref().to_vec())
+        };
+        assert_eq!(read(&recent).unwrap(), data);
+        assert_eq!(recent.counts(), (1, 0), "the first read hashes");
+        let mut crc = crc::Crc4::default();
+        crc.update(&data);
+        assert_eq!(
+            recent.lock()[&id].crc,
+            crc.finish(),
+            "the CRC of the hashed bytes"
+        );
+
+        std::thread::sleep(Duration::from_millis(40));
+        assert_eq!(read(&recent).unwrap(), data);
+        assert_eq!(recent.counts(), (1, 1), "past the window: a CRC, no hash");
+        assert_eq!(read(&recent).unwrap(), data);
+        assert_eq!(recent.counts(), (1, 1), "the CRC check renewed the window");
+
+        recent.checked(&id, crc.finish() ^ 1);
+        std::thread::sleep(Duration::from_millis(40));
+        assert_eq!(read(&recent).unwrap(), data, "BLAKE3 vouches for the bytes");
+        assert_eq!(recent.counts(), (2, 2));
+        assert_eq!(recent.lock()[&id].crc, crc.finish(), "the record is mended");
+
+        corrupt(&store.root, &id);
+        std::thread::sleep(Duration::from_millis(40));
+        assert!(matches!(read(&recent), Err(StoreError::CorruptChunk(c)) if c == id));
+        assert_eq!(recent.counts(), (3, 3), "the CRC differed, then BLAKE3 did");
+        assert!(
+            matches!(read(&recent), Err(StoreError::CorruptChunk(_))),
+            "and stays failed"
+        );
+        drop(dir);
     }
 }

@@ -171,7 +171,7 @@ fn a_damaged_object_is_corrupt_not_served() {
     // Even for a reader whose window says the chunk was checked a moment ago (so it would not
     // hash it again), the damaged bytes are refused where they arrive.
     let recent = RecentlyVerified::new(std::time::Duration::from_secs(3600));
-    recent.checked(&id);
+    recent.checked(&id, 0);
     let always = RecentlyVerified::new(std::time::Duration::ZERO);
     for _ in 0..2 {
         assert!(matches!(reader.get(&id), Err(StoreError::CorruptChunk(_))));

@@ -353,8 +353,18 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     // Flip one byte of entry 2's tensor chunk on disk.
     let hex = flip_a_byte_of(dir.path(), &bad);
     tokio::time::sleep(Duration::from_millis(1100)).await;
+    let checks = || async {
+        let way = |w: &str| format!("codemerge_chunk_checks_total{{way=\"{w}\"}}");
+        (
+            metric(&c, &s, &way("blake3")).await,
+            metric(&c, &s, &way("crc32c")).await,
+        )
+    };
+    let (hashed, crc) = checks().await;
+    assert!(hashed >= 2.0, "the read-backs hashed every chunk: {hashed}");
 
     // The download: small enough to be checked before the answer starts, so a clean 500.
+    // Past the window, by the CRC noted at the read-back: it differs, and BLAKE3 confirms.
     let r = c
         .get(s.url("/v1/codebooks/x/entries/2/checkpoint"))
         .send()
@@ -363,13 +373,23 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     assert_eq!(r.status().as_u16(), 500);
     let v: serde_json::Value = r.json().await.unwrap();
     assert_eq!(v["error"]["code"], "data_corrupted");
-    // The intact entry still downloads whole.
+    let (hashed_2, crc_2) = checks().await;
+    assert!(
+        hashed_2 > hashed && crc_2 > crc,
+        "{hashed}/{crc} -> {hashed_2}/{crc_2}"
+    );
+    // The intact entry still downloads whole, checked by its CRCs alone.
     let r = c
         .get(s.url("/v1/codebooks/x/entries/1/checkpoint"))
         .send()
         .await
         .unwrap();
     assert!(r.bytes().await.unwrap() == ck1[..]);
+    let (hashed_1, crc_1) = checks().await;
+    assert!(
+        hashed_1 == hashed_2 && crc_1 > crc_2,
+        "{hashed_2}/{crc_2} -> {hashed_1}/{crc_1}"
+    );
     // A merge that reads it is cut off with an error (its answer has started: the merged
     // bytes are computed as they are sent), never completed; one that does not still works.
     for (seqs, must_fail) in [(vec![1, 2], true), (vec![1], false)] {
