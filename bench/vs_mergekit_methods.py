@@ -47,6 +47,10 @@ Cases:
     variance at the cut (torch computes the variance in f32 and ranks with topk, whose order
     among equal values is its own), or when the plain sum of its selected deltas is within
     rounding of 0 (the sign election).
+Both tools start each run with the disk's queue empty (a sync before each): otherwise
+codemerge's merge, written to a file as mergekit's is, met the write-back of mergekit's 673 MB
+output from a second earlier. Each line gives both tools' wall and CPU seconds (the server's
+CPU over the request), and the ratio of each: the CPU ratio moves less with the machine's load.
 Exit status 1 when an element outside the tolerance is not explained, or the statistics
 disagree by more than 1% (absolute) of the share or 2% of the norm.
 """
@@ -423,7 +427,8 @@ def main():
                 json.dump(mergekit_config(dirs, method, mk_params, weights), f, indent=1)
             mk_out = os.path.join(work, f"mergekit-{n}")
             print(f"# {tag}: mergekit ...", flush=True)
-            t_mk, rss_mk, _ = vm.run_mergekit(exe, args.venv, cfg_path, mk_out, os.path.join(work, f"mergekit-{n}.log"), work)
+            os.sync()
+            t_mk, rss_mk, cpu_mk = vm.run_mergekit(exe, args.venv, cfg_path, mk_out, os.path.join(work, f"mergekit-{n}.log"), work)
             mk_idx = {}
             for fn in sorted(os.listdir(mk_out)):
                 if fn.endswith(".safetensors"):
@@ -434,7 +439,8 @@ def main():
             body = {k: v for k, v in body.items() if v is not None}
             cm_out = os.path.join(work, f"codemerge-{n}.safetensors")
             print(f"# {tag}: codemerge ...", flush=True)
-            t_cm, rss_cm, _ = vm.peak_rss_during(srv.pid, lambda: vm.curl(
+            os.sync()
+            t_cm, rss_cm, cpu_cm = vm.peak_rss_during(srv.pid, lambda: vm.curl(
                 "-X", "POST", f"{url}/v1/codebooks/mk/merge", "-H", "content-type: application/json",
                 "-d", json.dumps(body), "-o", cm_out))
             cm_idx = vm.st_index(cm_out)
@@ -466,15 +472,16 @@ def main():
                     result += (f"; largest |x - float64| / (max|input| + |float64|): codemerge {c['cm_vs_f64']:.3g}, "
                                f"mergekit {c['mk_vs_f64']:.3g}")
             ok &= passed
-            rows.append((tag, t_mk, t_cm, rss_mk, rss_cm, result, passed))
+            rows.append((tag, t_mk, t_cm, cpu_mk, cpu_cm, rss_mk, rss_cm, result, passed))
             shutil.rmtree(mk_out, ignore_errors=True)
             os.remove(cm_out)
         print()
         print(f"# codemerge vs mergekit {mk_version} (torch {torch_version}): base + 3 checkpoints of "
               f"{size / 1e6:.0f} MB F32 ({params / 1e6:.1f}M params), weights {args.weights}, {os.cpu_count()} cores")
-        for tag, t_mk, t_cm, rss_mk, rss_cm, result, passed in rows:
-            print(f"{tag}: mergekit {t_mk:.2f} s {rss_mk / 2**20:.0f} MiB, codemerge {t_cm:.2f} s "
-                  f"{rss_cm / 2**20:.0f} MiB ({t_mk / t_cm:.1f}x): {result}: {'PASS' if passed else 'FAIL'}")
+        for tag, t_mk, t_cm, cpu_mk, cpu_cm, rss_mk, rss_cm, result, passed in rows:
+            print(f"{tag}: mergekit {t_mk:.2f} s ({cpu_mk:.1f} s CPU) {rss_mk / 2**20:.0f} MiB, codemerge "
+                  f"{t_cm:.2f} s ({cpu_cm:.2f} s CPU) {rss_cm / 2**20:.0f} MiB ({t_mk / t_cm:.1f}x, CPU "
+                  f"{cpu_mk / max(cpu_cm, 1e-9):.1f}x): {result}: {'PASS' if passed else 'FAIL'}")
     finally:
         if srv is not None:
             srv.terminate()
