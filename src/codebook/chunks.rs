@@ -129,7 +129,8 @@ impl Service {
         }
     }
 
-    /// A whole chunk, hash-checked unless checked recently, without copying it.
+    /// A whole chunk, checked unless checked recently (`store::RecentlyVerified`), without
+    /// copying it.
     pub(crate) fn verified_chunk(&self, id: &ChunkId) -> std::result::Result<Bytes, StoreError> {
         ChunkReader::open(self.chunks(), id, Check::Recent(&self.recent))?.whole()
     }

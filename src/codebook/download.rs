@@ -1,5 +1,6 @@
 //! Downloads of stored checkpoints (an entry's, the base): the 8-byte header length, the raw
-//! header chunk and the tensor chunks in order, each hash-checked as it is read, so a download
+//! header chunk and the tensor chunks in order, each checked as it is read
+//! (`store::RecentlyVerified`), so a download
 //! gives back the uploaded file byte for byte. Merged checkpoints are in `merge`.
 //!
 //! A chunk's read is the work of a download: its hash, and for a compressed chunk its decoding

@@ -376,15 +376,18 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 ///   whether the bytes changed since, at four times BLAKE3's speed (4.7 GB/s against 1.1-1.2 per
 ///   core on the AMD EPYC test machine). BLAKE3 cost more CPU than the merge arithmetic on a
 ///   merge whose inputs' checks were all older than the window. A CRC that differs is not taken
-///   as corruption by itself: BLAKE3 decides, on the same bytes.
+///   as corruption by itself: the bytes are read again and pass only if BLAKE3 matches their
+///   name and their CRC is the one the reader consumed (a mapped page read anew from a flaky
+///   disk between the two reads fails).
 /// - A window of 0 hashes every read with BLAKE3 and records nothing.
 ///
 /// An upload's chunks are first read, and checked, right after its commit
 /// (`ChunkSink::read_back`). What this gives up: corruption that appears on disk within a
 /// window of a check *and* reaches a reader (the page cache usually still holds the checked
 /// bytes) goes unnoticed until the next check; and a re-check, being a CRC, catches accidental
-/// changes (any burst of up to 32 bits in a lane, else all but about 2^-128 of random ones) but
-/// not bytes forged to keep the CRCs by someone who can write the chunk files while the server
+/// changes (any burst of up to 32 bits in a lane; a random change within one lane's words escapes
+/// it with a chance of about 2^-32, one spread over all four lanes, such as a bad page, about
+/// 2^-128) but not bytes forged to keep the CRCs by someone who can write the chunk files while the server
 /// runs. `--verify-window-seconds 0` keeps BLAKE3 on every read for that threat.
 pub struct RecentlyVerified {
     window: std::time::Duration,
@@ -411,8 +414,9 @@ pub enum Due {
     Hash,
 }
 
-/// Entries kept: 65,536 chunks of up to 4 MiB is 256 GiB. Past it the records are dropped and
-/// the chunks' next reads hash them again.
+/// Records kept: 65,536 chunks (headers and small tensors take one each, as 4 MiB chunks do).
+/// Past it the records older than the window are dropped (those within it are the hot set), and
+/// if none are, all of them; the chunks' next reads hash them again.
 const RECENT_MAX: usize = 1 << 16;
 
 impl RecentlyVerified {
@@ -454,7 +458,11 @@ impl RecentlyVerified {
         }
         let mut map = self.lock();
         if map.len() >= RECENT_MAX && !map.contains_key(id) {
-            map.clear();
+            let window = self.window;
+            map.retain(|_, c| c.at.elapsed() < window);
+            if map.len() >= RECENT_MAX {
+                map.clear();
+            }
         }
         let at = std::time::Instant::now();
         map.insert(*id, Checked { at, crc });
@@ -469,6 +477,14 @@ impl RecentlyVerified {
     fn count(&self, counter: &std::sync::atomic::AtomicU64) {
         counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
+
+    /// Makes `id`'s record as old as the window, so that its next read re-checks it.
+    #[cfg(test)]
+    fn age(&self, id: &ChunkId) {
+        let mut map = self.lock();
+        let c = map.get_mut(id).expect("a record to age");
+        c.at = std::time::Instant::now() - self.window;
+    }
 }
 
 /// How a [`ChunkReader`] checks what it reads.
@@ -482,7 +498,8 @@ pub enum Check<'a> {
 
 /// A check under way, fed piece by piece.
 enum Checking<'a> {
-    Hash(Box<blake3::Hasher>, crc::Crc4, &'a RecentlyVerified),
+    /// BLAKE3, and the CRC to record (none when the window is 0: nothing is recorded).
+    Hash(Box<blake3::Hasher>, Option<crc::Crc4>, &'a RecentlyVerified),
     Crc(crc::Crc4, crc::Crc, &'a RecentlyVerified),
 }
 
@@ -506,11 +523,10 @@ impl<'a> ChunkReader<'a> {
             Check::Recent(recent) => match recent.due(id) {
                 Due::Nothing => None,
                 Due::Crc(crc) => Some(Checking::Crc(Default::default(), crc, recent)),
-                Due::Hash => Some(Checking::Hash(
-                    Default::default(),
-                    Default::default(),
-                    recent,
-                )),
+                Due::Hash => {
+                    let crc = (!recent.window.is_zero()).then(crc::Crc4::default);
+                    Some(Checking::Hash(Default::default(), crc, recent))
+                }
             },
             Check::None => None,
         };
@@ -544,7 +560,9 @@ impl<'a> ChunkReader<'a> {
         match &mut self.checking {
             Some(Checking::Hash(h, crc, _)) => {
                 h.update(piece);
-                crc.update(piece);
+                if let Some(crc) = crc {
+                    crc.update(piece);
+                }
             }
             Some(Checking::Crc(crc, _, _)) => crc.update(piece),
             None => {}
@@ -569,14 +587,20 @@ impl<'a> ChunkReader<'a> {
                 if ChunkId(*h.finalize().as_bytes()) != self.id {
                     return Err(StoreError::CorruptChunk(self.id));
                 }
-                recent.checked(&self.id, crc.finish());
+                if let Some(crc) = crc {
+                    recent.checked(&self.id, crc.finish());
+                }
             }
             Some(Checking::Crc(crc, want, recent)) => {
                 recent.count(&recent.crc_checked);
                 let got = crc.finish();
                 if got != want {
+                    // Read again: BLAKE3 decides, for bytes that are the ones consumed.
                     recent.count(&recent.hashed);
-                    if ChunkId::of(self.data.as_ref().as_ref()) != self.id {
+                    let again = self.data.as_ref().as_ref();
+                    let mut crc = crc::Crc4::default();
+                    crc.update(again);
+                    if crc.finish() != got || ChunkId::of(again) != self.id {
                         return Err(StoreError::CorruptChunk(self.id));
                     }
                 }
@@ -720,12 +744,12 @@ mod tests {
 
     #[test]
     fn recently_verified_expires_and_stays_bounded() {
-        let recent = RecentlyVerified::new(Duration::from_millis(50));
+        let recent = RecentlyVerified::new(Duration::from_secs(3600));
         let a = ChunkId::of(b"a");
         assert_eq!(recent.due(&a), Due::Hash);
         recent.checked(&a, 7);
         assert_eq!(recent.due(&a), Due::Nothing);
-        std::thread::sleep(Duration::from_millis(60));
+        recent.age(&a);
         assert_eq!(
             recent.due(&a),
             Due::Crc(7),
@@ -733,9 +757,27 @@ mod tests {
         );
         recent.forget(&a);
         assert_eq!(recent.due(&a), Due::Hash, "a file written anew is hashed");
-        for i in 0..(RECENT_MAX as u32 + 10) {
-            recent.checked(&ChunkId::of(&i.to_le_bytes()), 0);
+        // Full: the records past the window go first, the hot ones stay.
+        let ids: Vec<ChunkId> = (0..RECENT_MAX as u32)
+            .map(|i| ChunkId::of(&i.to_le_bytes()))
+            .collect();
+        for id in &ids {
+            recent.checked(id, 0);
         }
+        for id in &ids[1..] {
+            recent.age(id);
+        }
+        recent.checked(&a, 7);
+        assert_eq!(recent.lock().len(), 2);
+        assert_eq!(
+            (recent.due(&ids[0]), recent.due(&a)),
+            (Due::Nothing, Due::Nothing)
+        );
+        // Full of records within the window: all go.
+        for id in &ids {
+            recent.checked(id, 0);
+        }
+        recent.checked(&ChunkId::of(b"b"), 0);
         assert!(recent.lock().len() <= RECENT_MAX);
     }
 
@@ -748,7 +790,7 @@ mod tests {
             .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
             .collect();
         let (dir, store, id) = store_with(&data);
-        let recent = RecentlyVerified::new(Duration::from_millis(30));
+        let recent = RecentlyVerified::new(Duration::from_secs(3600));
         let read = |recent: &RecentlyVerified| {
             let mut r = ChunkReader::open(&store, &id, Check::Recent(recent))?;
             r.piece(70_000)?;
@@ -764,27 +806,35 @@ mod tests {
             crc.finish(),
             "the CRC of the hashed bytes"
         );
+        assert_eq!(read(&recent).unwrap(), data);
+        assert_eq!(recent.counts(), (1, 0), "within the window: nothing");
 
-        std::thread::sleep(Duration::from_millis(40));
+        recent.age(&id);
         assert_eq!(read(&recent).unwrap(), data);
         assert_eq!(recent.counts(), (1, 1), "past the window: a CRC, no hash");
         assert_eq!(read(&recent).unwrap(), data);
         assert_eq!(recent.counts(), (1, 1), "the CRC check renewed the window");
 
         recent.checked(&id, crc.finish() ^ 1);
-        std::thread::sleep(Duration::from_millis(40));
+        recent.age(&id);
         assert_eq!(read(&recent).unwrap(), data, "BLAKE3 vouches for the bytes");
         assert_eq!(recent.counts(), (2, 2));
         assert_eq!(recent.lock()[&id].crc, crc.finish(), "the record is mended");
 
         corrupt(&store.root, &id);
-        std::thread::sleep(Duration::from_millis(40));
+        recent.age(&id);
         assert!(matches!(read(&recent), Err(StoreError::CorruptChunk(c)) if c == id));
         assert_eq!(recent.counts(), (3, 3), "the CRC differed, then BLAKE3 did");
         assert!(
             matches!(read(&recent), Err(StoreError::CorruptChunk(_))),
             "and stays failed"
         );
+
+        // A window of 0: BLAKE3 every time, nothing recorded.
+        let always = RecentlyVerified::new(Duration::ZERO);
+        assert!(read(&always).is_err() && read(&always).is_err());
+        assert_eq!(always.counts(), (2, 0));
+        assert!(always.lock().is_empty());
         drop(dir);
     }
 }

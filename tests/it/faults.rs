@@ -350,9 +350,6 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
             .0,
         201
     );
-    // Flip one byte of entry 2's tensor chunk on disk.
-    let hex = flip_a_byte_of(dir.path(), &bad);
-    tokio::time::sleep(Duration::from_millis(1100)).await;
     let checks = || async {
         let way = |w: &str| format!("codemerge_chunk_checks_total{{way=\"{w}\"}}");
         (
@@ -360,11 +357,26 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
             metric(&c, &s, &way("crc32c")).await,
         )
     };
-    let (hashed, crc) = checks().await;
-    assert!(hashed >= 2.0, "the read-backs hashed every chunk: {hashed}");
+    // The read-backs hash every chunk written, once.
+    let written = std::fs::read_dir(dir.path().join("chunks"))
+        .unwrap()
+        .map(|d| std::fs::read_dir(d.unwrap().path()).unwrap().count())
+        .sum::<usize>() as f64;
+    assert!(
+        eventually_async(Duration::from_secs(10), || async {
+            checks().await == (written, 0.0)
+        })
+        .await,
+        "the read-backs' checks of {written} chunks: {:?}",
+        checks().await
+    );
+    // Flip one byte of entry 2's tensor chunk on disk.
+    let hex = flip_a_byte_of(dir.path(), &bad);
+    tokio::time::sleep(Duration::from_millis(1100)).await;
 
     // The download: small enough to be checked before the answer starts, so a clean 500.
-    // Past the window, by the CRC noted at the read-back: it differs, and BLAKE3 confirms.
+    // Past the window, its chunks by the CRC noted at the read-back: the tensor's differs,
+    // and BLAKE3, for it alone, confirms.
     let r = c
         .get(s.url("/v1/codebooks/x/entries/2/checkpoint"))
         .send()
@@ -373,12 +385,9 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     assert_eq!(r.status().as_u16(), 500);
     let v: serde_json::Value = r.json().await.unwrap();
     assert_eq!(v["error"]["code"], "data_corrupted");
-    let (hashed_2, crc_2) = checks().await;
-    assert!(
-        hashed_2 > hashed && crc_2 > crc,
-        "{hashed}/{crc} -> {hashed_2}/{crc_2}"
-    );
-    // The intact entry still downloads whole, checked by its CRCs alone.
+    let (hashed, crc) = checks().await;
+    assert!(hashed == written + 1.0 && crc >= 1.0, "{hashed} {crc}");
+    // The intact entry still downloads whole, checked by CRCs alone.
     let r = c
         .get(s.url("/v1/codebooks/x/entries/1/checkpoint"))
         .send()
@@ -387,8 +396,8 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     assert!(r.bytes().await.unwrap() == ck1[..]);
     let (hashed_1, crc_1) = checks().await;
     assert!(
-        hashed_1 == hashed_2 && crc_1 > crc_2,
-        "{hashed_2}/{crc_2} -> {hashed_1}/{crc_1}"
+        hashed_1 == hashed && crc_1 > crc,
+        "{hashed} {crc} -> {hashed_1} {crc_1}"
     );
     // A merge that reads it is cut off with an error (its answer has started: the merged
     // bytes are computed as they are sent), never completed; one that does not still works.
