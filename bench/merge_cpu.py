@@ -2,7 +2,7 @@
 """Server CPU seconds per merge, binaries side by side: the A/B of a kernel change.
 
     target/test-venv/bin/python bench/merge_cpu.py --bins OLD,NEW [--mib 64] [--rounds 3]
-        [--repeats 5] [--only WORD,...]
+        [--repeats 5] [--only WORD,...] [--window SECONDS]
 
 For each round and each binary in turn: a fresh server (merge cache off) on a fresh data
 directory, a base and 6 entries of --mib MiB F32 each (4 tensors; entry = base + 1e-3 N(0, 1),
@@ -13,6 +13,10 @@ CPU time over the request (/proc/PID/stat): on a shared machine it moves less th
 clock, which is printed beside it. The output's SHA-256 is taken too, and the script exits 1
 if two binaries (or two repeats) give different bytes for one method: a kernel change that
 is meant to keep the bytes is checked here at full size.
+
+With --window W the servers run with --verify-window-seconds W and every merge waits W + 0.5 s
+first, so that each one re-checks all its inputs (the cost of a merge whose inputs were last
+read more than a window ago); without it every merge after the first finds them checked.
 
 Needs numpy, requests and safetensors (the test venv has them).
 """
@@ -44,10 +48,12 @@ METHODS = [
 ]
 
 
-def session(binary, mib, methods, repeats, work):
+def session(binary, mib, methods, repeats, work, window=None):
     """{method: [(cpu s, wall s, sha256)]} for one server of `binary`."""
     data = tempfile.mkdtemp(dir=work)
     env = dict(os.environ, CODEMERGE_MERGE_CACHE_BYTES="0")
+    if window is not None:
+        env["CODEMERGE_VERIFY_WINDOW_SECONDS"] = str(window)
     p, port = start_server(binary, data, env)
     url = f"http://127.0.0.1:{port}/v1/codebooks/b"
     try:
@@ -65,6 +71,8 @@ def session(binary, mib, methods, repeats, work):
         out = {}
         for name, body in methods:
             for _ in range(repeats):
+                if window is not None:
+                    time.sleep(window + 0.5)
                 c0, t0, h = cpu_seconds(p.pid), time.time(), hashlib.sha256()
                 r = requests.post(f"{url}/merge", json={"k": 5, **body}, stream=True)
                 r.raise_for_status()
@@ -86,6 +94,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--only", default=None, help="methods whose name contains one of these words")
     ap.add_argument("--work", default=None, help="scratch directory (default: the system's)")
+    ap.add_argument("--window", type=int, default=None,
+                    help="the servers' --verify-window-seconds; each merge waits past it first")
     args = ap.parse_args()
     bins = args.bins.split(",")
     words = args.only.split(",") if args.only else None
@@ -94,7 +104,7 @@ def main():
     for rnd in range(args.rounds):
         for b in bins:
             load = os.getloadavg()[0]
-            got = session(b, args.mib, methods, args.repeats, args.work)
+            got = session(b, args.mib, methods, args.repeats, args.work, args.window)
             for name, xs in got.items():
                 runs[b].setdefault(name, []).extend(xs)
             medians = {name: round(statistics.median(c for c, _, _ in xs), 3) for name, xs in got.items()}
