@@ -88,6 +88,13 @@ impl Crc4 {
         self.carried = rest.len();
     }
 
+    /// The lanes of `data` at once.
+    pub fn of(data: &[u8]) -> Crc {
+        let mut crc = Crc4::default();
+        crc.update(data);
+        crc.finish()
+    }
+
     pub fn finish(&self) -> Crc {
         let mut lanes = self.lanes;
         for &b in &self.carry[..self.carried] {

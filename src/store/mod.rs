@@ -369,10 +369,15 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 /// Chunks whose hash was checked, and when: a chunk read again soon — the same top-K merged at
 /// every adaptation step — is not checked again, and one read later is checked cheaply.
 ///
-/// - A chunk's first read (since the server started, or since its file was written) hashes it
-///   with BLAKE3 against its name, and takes its [`crc::Crc`] from the same bytes.
+/// - A chunk's first read since the server started hashes it with BLAKE3 against its name,
+///   and takes its [`crc::Crc`] from the same bytes.
+/// - A chunk an upload wrote is not hashed again: the upload hashed its bytes in memory (that
+///   hash is its name) and took their CRC as it wrote them; the first read from the disk
+///   compares that CRC. It is what the upload's read-back (`ChunkSink::read_back`) does, or
+///   the next merge where it comes first. Before, both hashed the newest upload with BLAKE3
+///   while the adaptation step waited for its merge.
 /// - A read within `window` (`--verify-window-seconds`) of the last check checks nothing.
-/// - A later read compares the chunk's CRC with the one taken at its BLAKE3 check: it tells
+/// - A later read compares the chunk's CRC with the one taken at its last check: it tells
 ///   whether the bytes changed since, at four times BLAKE3's speed (4.7 GB/s against 1.1-1.2 per
 ///   core on the AMD EPYC test machine). BLAKE3 cost more CPU than the merge arithmetic on a
 ///   merge whose inputs' checks were all older than the window. A CRC that differs is not taken
@@ -381,26 +386,45 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 ///   disk between the two reads fails).
 /// - A window of 0 hashes every read with BLAKE3 and records nothing.
 ///
-/// An upload's chunks are first read, and checked, right after its commit
-/// (`ChunkSink::read_back`). What this gives up: corruption that appears on disk within a
-/// window of a check *and* reaches a reader (the page cache usually still holds the checked
-/// bytes) goes unnoticed until the next check; and a re-check, being a CRC, catches accidental
-/// changes (any burst of up to 32 bits in a lane; a random change within one lane's words escapes
-/// it with a chance of about 2^-32, one spread over all four lanes, such as a bad page, about
-/// 2^-128) but not bytes forged to keep the CRCs by someone who can write the chunk files while the server
-/// runs. `--verify-window-seconds 0` keeps BLAKE3 on every read for that threat.
+/// A check is recorded only if no upload wrote the chunk's file anew since the read began: a
+/// reader of the chunk's earlier file (since removed) does not vouch for the new one. Each
+/// write takes a number from a counter, and a check records only over a record of a write
+/// older than its read (or, where no record is left because the table was emptied, only if no
+/// write came since the emptying).
+///
+/// What this gives up: corruption that appears on disk within a window of a check *and* reaches
+/// a reader (the page cache usually still holds the checked bytes) goes unnoticed until the next
+/// check; and a CRC check catches accidental changes (any burst of up to 32 bits in a lane; a
+/// random change within one lane's words escapes it with a chance of about 2^-32, one spread
+/// over all four lanes, such as a bad page, about 2^-128) but not bytes forged to keep the CRCs
+/// by someone who can write the chunk files while the server runs. `--verify-window-seconds 0`
+/// keeps BLAKE3 on every read for that threat.
 pub struct RecentlyVerified {
     window: std::time::Duration,
-    checked: std::sync::Mutex<HashMap<ChunkId, Checked>>,
+    records: std::sync::Mutex<Records>,
     /// Checks done, by BLAKE3 and by CRC, for `/metrics`.
     hashed: std::sync::atomic::AtomicU64,
     crc_checked: std::sync::atomic::AtomicU64,
 }
 
+#[derive(Default)]
+struct Records {
+    map: HashMap<ChunkId, Record>,
+    /// Files written so far (see [`RecentlyVerified::written`]).
+    writes: u64,
+    /// `writes` when the table was last emptied.
+    emptied_at: u64,
+}
+
 #[derive(Clone, Copy)]
-struct Checked {
-    at: std::time::Instant,
+struct Record {
+    /// When the bytes on disk were last checked; None for an upload's CRC of the bytes it
+    /// hashed, before the first read from the disk.
+    at: Option<std::time::Instant>,
     crc: crc::Crc,
+    /// The write (of `Records::writes`) this record is about; 0 for a file older than the
+    /// server's start.
+    write: u64,
 }
 
 /// What a read of a chunk must check.
@@ -408,64 +432,127 @@ struct Checked {
 pub enum Due {
     /// Checked within the window.
     Nothing,
-    /// Checked before the window: that the bytes still have this CRC.
+    /// Checked before the window, or written by an upload and not read since: that the bytes
+    /// have this CRC.
     Crc(crc::Crc),
     /// Never checked (or the window is 0): BLAKE3 against the chunk's name.
     Hash,
 }
 
 /// Records kept: 65,536 chunks (headers and small tensors take one each, as 4 MiB chunks do).
-/// Past it the records older than the window are dropped (those within it are the hot set), and
-/// if none are, all of them; the chunks' next reads hash them again.
+/// Past it the records older than the window are dropped (those within it, and an upload's not
+/// yet read, are the hot set), and if none are, all of them; the chunks' next reads hash them
+/// again.
 const RECENT_MAX: usize = 1 << 16;
 
 impl RecentlyVerified {
     pub fn new(window: std::time::Duration) -> RecentlyVerified {
         RecentlyVerified {
             window,
-            checked: Default::default(),
+            records: Default::default(),
             hashed: Default::default(),
             crc_checked: Default::default(),
         }
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<ChunkId, Checked>> {
-        self.checked.lock().unwrap_or_else(|e| e.into_inner())
+    fn lock(&self) -> std::sync::MutexGuard<'_, Records> {
+        self.records.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// What this read of `id` must check.
     pub fn due(&self, id: &ChunkId) -> Due {
+        self.due_since(id).0
+    }
+
+    /// What this read of `id` must check, and the writes counted when it began (for
+    /// [`RecentlyVerified::record`]).
+    fn due_since(&self, id: &ChunkId) -> (Due, u64) {
         if self.window.is_zero() {
-            return Due::Hash;
+            return (Due::Hash, 0);
         }
-        match self.lock().get(id) {
+        let records = self.lock();
+        let due = match records.map.get(id) {
             None => Due::Hash,
-            Some(c) if c.at.elapsed() >= self.window => Due::Crc(c.crc),
+            Some(Record { at: None, crc, .. }) => Due::Crc(*crc),
+            Some(Record {
+                at: Some(at), crc, ..
+            }) if at.elapsed() >= self.window => Due::Crc(*crc),
             Some(_) => Due::Nothing,
-        }
+        };
+        (due, records.writes)
     }
 
-    /// Drops the record of `id`'s last check: its file was written anew (an upload of bytes
-    /// whose earlier chunk was removed), so its next read must hash it.
-    pub fn forget(&self, id: &ChunkId) {
-        self.lock().remove(id);
+    /// Whether reads are recorded at all (not with a window of 0): whether an upload's CRCs
+    /// are worth taking.
+    pub fn records(&self) -> bool {
+        !self.window.is_zero()
     }
 
-    /// Records a successful check of `id`, whose bytes have `crc`.
-    pub fn checked(&self, id: &ChunkId, crc: crc::Crc) {
+    /// `id`'s file was written anew by an upload that hashed its bytes and took their `crc`:
+    /// its first read compares the CRC. Call before the file replaces any earlier one.
+    pub fn written(&self, id: &ChunkId, crc: crc::Crc) {
         if self.window.is_zero() {
             return;
         }
-        let mut map = self.lock();
-        if map.len() >= RECENT_MAX && !map.contains_key(id) {
+        let mut records = self.lock();
+        records.writes += 1;
+        let write = records.writes;
+        self.insert(
+            &mut records,
+            id,
+            Record {
+                at: None,
+                crc,
+                write,
+            },
+        );
+    }
+
+    /// Drops the record of `id`'s last check: its file was written anew with no CRC taken,
+    /// so its next read must hash it. Call before the file replaces any earlier one.
+    pub fn forget(&self, id: &ChunkId) {
+        let mut records = self.lock();
+        records.writes += 1;
+        records.map.remove(id);
+        // A reader that began before the write must not record where no record is left (this
+        // holds back every such reader's record, not just `id`'s: the uploads' chunks come
+        // with CRCs, see `written`, and this is the rare case).
+        records.emptied_at = records.writes;
+    }
+
+    /// Records a check of `id`, whose bytes have `crc`, now.
+    pub fn checked(&self, id: &ChunkId, crc: crc::Crc) {
+        self.record(id, crc, u64::MAX);
+    }
+
+    /// Records a check of `id` by a read that began when `since` writes were counted, unless a
+    /// file of `id` was written since: that read may have been of the earlier file.
+    fn record(&self, id: &ChunkId, crc: crc::Crc, since: u64) {
+        if self.window.is_zero() {
+            return;
+        }
+        let mut records = self.lock();
+        let write = match records.map.get(id) {
+            Some(r) if r.write > since => return,
+            None if records.emptied_at > since => return,
+            Some(r) => r.write,
+            None => 0,
+        };
+        let at = Some(std::time::Instant::now());
+        self.insert(&mut records, id, Record { at, crc, write });
+    }
+
+    fn insert(&self, records: &mut Records, id: &ChunkId, record: Record) {
+        if records.map.len() >= RECENT_MAX && !records.map.contains_key(id) {
             let window = self.window;
-            map.retain(|_, c| c.at.elapsed() < window);
-            if map.len() >= RECENT_MAX {
-                map.clear();
+            let hot = |r: &Record| r.at.is_none_or(|at| at.elapsed() < window);
+            records.map.retain(|_, r| hot(r));
+            if records.map.len() >= RECENT_MAX {
+                records.map.clear();
+                records.emptied_at = records.writes;
             }
         }
-        let at = std::time::Instant::now();
-        map.insert(*id, Checked { at, crc });
+        records.map.insert(*id, record);
     }
 
     /// Chunks checked so far by BLAKE3 and by CRC.
@@ -481,9 +568,9 @@ impl RecentlyVerified {
     /// Makes `id`'s record as old as the window, so that its next read re-checks it.
     #[cfg(test)]
     fn age(&self, id: &ChunkId) {
-        let mut map = self.lock();
-        let c = map.get_mut(id).expect("a record to age");
-        c.at = std::time::Instant::now() - self.window;
+        let mut records = self.lock();
+        let r = records.map.get_mut(id).expect("a record to age");
+        r.at = Some(std::time::Instant::now() - self.window);
     }
 }
 
@@ -499,9 +586,12 @@ pub enum Check<'a> {
 /// A check under way, fed piece by piece.
 enum Checking<'a> {
     /// BLAKE3, and the CRC to record (none when the window is 0: nothing is recorded).
-    Hash(Box<blake3::Hasher>, Option<crc::Crc4>, &'a RecentlyVerified),
-    Crc(crc::Crc4, crc::Crc, &'a RecentlyVerified),
+    Hash(Box<blake3::Hasher>, Option<crc::Crc4>, Since<'a>),
+    Crc(crc::Crc4, crc::Crc, Since<'a>),
 }
+
+/// Where a check is recorded, and the writes counted when its read began.
+struct Since<'a>(&'a RecentlyVerified, u64);
 
 /// A chunk consumed in pieces of the caller's size, checked piece by piece when it must be
 /// (see [`RecentlyVerified`]): a K-way merge checks and merges each piece while it is in the
@@ -520,12 +610,14 @@ impl<'a> ChunkReader<'a> {
         check: Check<'a>,
     ) -> Result<ChunkReader<'a>, StoreError> {
         let checking = match check {
-            Check::Recent(recent) => match recent.due(id) {
-                Due::Nothing => None,
-                Due::Crc(crc) => Some(Checking::Crc(Default::default(), crc, recent)),
-                Due::Hash => {
-                    let crc = (!recent.window.is_zero()).then(crc::Crc4::default);
-                    Some(Checking::Hash(Default::default(), crc, recent))
+            Check::Recent(recent) => match recent.due_since(id) {
+                (Due::Nothing, _) => None,
+                (Due::Crc(crc), n) => {
+                    Some(Checking::Crc(Default::default(), crc, Since(recent, n)))
+                }
+                (Due::Hash, n) => {
+                    let crc = recent.records().then(crc::Crc4::default);
+                    Some(Checking::Hash(Default::default(), crc, Since(recent, n)))
                 }
             },
             Check::None => None,
@@ -582,29 +674,27 @@ impl<'a> ChunkReader<'a> {
             )));
         }
         match self.checking {
-            Some(Checking::Hash(h, crc, recent)) => {
+            Some(Checking::Hash(h, crc, Since(recent, since))) => {
                 recent.count(&recent.hashed);
                 if ChunkId(*h.finalize().as_bytes()) != self.id {
                     return Err(StoreError::CorruptChunk(self.id));
                 }
                 if let Some(crc) = crc {
-                    recent.checked(&self.id, crc.finish());
+                    recent.record(&self.id, crc.finish(), since);
                 }
             }
-            Some(Checking::Crc(crc, want, recent)) => {
+            Some(Checking::Crc(crc, want, Since(recent, since))) => {
                 recent.count(&recent.crc_checked);
                 let got = crc.finish();
                 if got != want {
                     // Read again: BLAKE3 decides, for bytes that are the ones consumed.
                     recent.count(&recent.hashed);
                     let again = self.data.as_ref().as_ref();
-                    let mut crc = crc::Crc4::default();
-                    crc.update(again);
-                    if crc.finish() != got || ChunkId::of(again) != self.id {
+                    if crc::Crc4::of(again) != got || ChunkId::of(again) != self.id {
                         return Err(StoreError::CorruptChunk(self.id));
                     }
                 }
-                recent.checked(&self.id, got);
+                recent.record(&self.id, got, since);
             }
             None => {}
         }
@@ -768,7 +858,7 @@ mod tests {
             recent.age(id);
         }
         recent.checked(&a, 7);
-        assert_eq!(recent.lock().len(), 2);
+        assert_eq!(recent.lock().map.len(), 2);
         assert_eq!(
             (recent.due(&ids[0]), recent.due(&a)),
             (Due::Nothing, Due::Nothing)
@@ -778,7 +868,65 @@ mod tests {
             recent.checked(id, 0);
         }
         recent.checked(&ChunkId::of(b"b"), 0);
-        assert!(recent.lock().len() <= RECENT_MAX);
+        assert!(recent.lock().map.len() <= RECENT_MAX);
+    }
+
+    /// A chunk an upload wrote is first read by the CRC of the bytes the upload hashed: intact
+    /// bytes pass without BLAKE3 and start the window; bytes the disk changed fail.
+    #[test]
+    fn an_uploads_chunks_are_first_checked_by_the_crc_it_took() {
+        let data: Vec<u8> = (0..50_001u32)
+            .map(|i| (i.wrapping_mul(40_503) >> 7) as u8)
+            .collect();
+        let (dir, store, id) = store_with(&data);
+        let recent = RecentlyVerified::new(Duration::from_secs(3600));
+        recent.written(&id, crc::Crc4::of(&data));
+        assert_eq!(recent.due(&id), Due::Crc(crc::Crc4::of(&data)));
+        let read = || ChunkReader::open(&store, &id, Check::Recent(&recent))?.whole();
+        assert!(read().unwrap() == data[..]);
+        assert_eq!(recent.counts(), (0, 1), "a CRC, no hash");
+        assert_eq!(recent.due(&id), Due::Nothing, "and the window starts");
+
+        corrupt(&store.root, &id);
+        recent.written(&id, crc::Crc4::of(&data));
+        assert!(matches!(read(), Err(StoreError::CorruptChunk(c)) if c == id));
+        assert_eq!(recent.counts(), (1, 2), "the CRC differed, then BLAKE3 did");
+        // Window 0: nothing recorded, BLAKE3 on every read.
+        let always = RecentlyVerified::new(Duration::ZERO);
+        always.written(&id, crc::Crc4::of(&data));
+        assert_eq!(always.due(&id), Due::Hash);
+        drop(dir);
+    }
+
+    /// A read that began before the chunk's file was written anew (it may have read the
+    /// earlier file) records nothing: the new file's first read still checks it.
+    #[test]
+    fn a_read_from_before_a_write_does_not_vouch_for_the_new_file() {
+        let data: Vec<u8> = (0..30_000u32).map(|i| (i % 251) as u8).collect();
+        let crc = crc::Crc4::of(&data);
+        let (dir, store, id) = store_with(&data);
+        let recent = RecentlyVerified::new(Duration::from_secs(3600));
+        let read_across = |write: &dyn Fn()| {
+            let r = ChunkReader::open(&store, &id, Check::Recent(&recent)).unwrap();
+            write();
+            r.whole().unwrap();
+        };
+        // No record (a BLAKE3 read), then the upload's CRC.
+        read_across(&|| recent.written(&id, crc));
+        assert_eq!(recent.due(&id), Due::Crc(crc));
+        // A record past the window (a CRC read), then a write anew.
+        recent.checked(&id, crc);
+        recent.age(&id);
+        read_across(&|| recent.written(&id, crc));
+        assert_eq!(recent.due(&id), Due::Crc(crc));
+        // No record, then a write anew without a CRC.
+        recent.forget(&id);
+        read_across(&|| recent.forget(&id));
+        assert_eq!(recent.due(&id), Due::Hash);
+        // A read that begins after the write records its check.
+        read_across(&|| {});
+        assert_eq!(recent.due(&id), Due::Nothing);
+        drop(dir);
     }
 
     /// Past the window a read compares the CRC of the last check, without hashing: unchanged
@@ -802,7 +950,7 @@ mod tests {
         let mut crc = crc::Crc4::default();
         crc.update(&data);
         assert_eq!(
-            recent.lock()[&id].crc,
+            recent.lock().map[&id].crc,
             crc.finish(),
             "the CRC of the hashed bytes"
         );
@@ -819,7 +967,11 @@ mod tests {
         recent.age(&id);
         assert_eq!(read(&recent).unwrap(), data, "BLAKE3 vouches for the bytes");
         assert_eq!(recent.counts(), (2, 2));
-        assert_eq!(recent.lock()[&id].crc, crc.finish(), "the record is mended");
+        assert_eq!(
+            recent.lock().map[&id].crc,
+            crc.finish(),
+            "the record is mended"
+        );
 
         corrupt(&store.root, &id);
         recent.age(&id);
@@ -834,7 +986,7 @@ mod tests {
         let always = RecentlyVerified::new(Duration::ZERO);
         assert!(read(&always).is_err() && read(&always).is_err());
         assert_eq!(always.counts(), (2, 0));
-        assert!(always.lock().is_empty());
+        assert!(always.lock().map.is_empty());
         drop(dir);
     }
 }

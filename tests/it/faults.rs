@@ -357,14 +357,15 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
             metric(&c, &s, &way("crc32c")).await,
         )
     };
-    // The read-backs hash every chunk written, once.
+    // The read-backs check every chunk written, once, by the CRC each upload took of the
+    // bytes it hashed: no BLAKE3.
     let written = std::fs::read_dir(dir.path().join("chunks"))
         .unwrap()
         .map(|d| std::fs::read_dir(d.unwrap().path()).unwrap().count())
         .sum::<usize>() as f64;
     assert!(
         eventually_async(Duration::from_secs(10), || async {
-            checks().await == (written, 0.0)
+            checks().await == (0.0, written)
         })
         .await,
         "the read-backs' checks of {written} chunks: {:?}",
@@ -375,8 +376,8 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     tokio::time::sleep(Duration::from_millis(1100)).await;
 
     // The download: small enough to be checked before the answer starts, so a clean 500.
-    // Past the window, its chunks by the CRC noted at the read-back: the tensor's differs,
-    // and BLAKE3, for it alone, confirms.
+    // Past the window, its chunks by the CRC of the read-back: the tensor's differs, and
+    // BLAKE3, for it alone, confirms.
     let r = c
         .get(s.url("/v1/codebooks/x/entries/2/checkpoint"))
         .send()
@@ -386,7 +387,7 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
     let v: serde_json::Value = r.json().await.unwrap();
     assert_eq!(v["error"]["code"], "data_corrupted");
     let (hashed, crc) = checks().await;
-    assert!(hashed == written + 1.0 && crc >= 1.0, "{hashed} {crc}");
+    assert!(hashed == 1.0 && crc >= written + 1.0, "{hashed} {crc}");
     // The intact entry still downloads whole, checked by CRCs alone.
     let r = c
         .get(s.url("/v1/codebooks/x/entries/1/checkpoint"))

@@ -46,6 +46,7 @@ use crate::codebook::{Error, Result, Service, CHUNK_BYTES};
 use crate::math::dtype::{first_non_finite, FloatDtype};
 use crate::safetensors::{Header, SafetensorsError, TensorInfo, TensorSink};
 use crate::store::codec::{self, MAX_DEPTH};
+use crate::store::crc::{Crc, Crc4};
 use crate::store::{
     Check, ChunkId, ChunkReader, ChunkStore, Staged, Staging, StoreError, WRITE_ALIGN,
 };
@@ -104,6 +105,9 @@ struct Written {
     deps: Vec<ChunkId>,
     /// The bytes it takes in the store.
     stored: u64,
+    /// The CRC of the bytes, taken where a file was written and reads are recorded (see
+    /// `store::RecentlyVerified::written`).
+    crc: Option<Crc>,
 }
 
 /// How a chunk may be encoded: its element width and the reference chosen for it, if any
@@ -115,12 +119,14 @@ struct Encoding {
 
 /// Stages chunk `id` (`data`): as a frame when `encoding` makes one smaller by [`MIN_SAVING`],
 /// else as it is. An existing chunk is not written again, and what its stored form needs comes
-/// back with it, whatever this server's `--compress`.
+/// back with it, whatever this server's `--compress`. With `crc`, a chunk written comes back
+/// with the CRC of `data`.
 fn write_chunk(
     store: &dyn ChunkStore,
     id: &ChunkId,
     data: &[u8],
     encoding: Option<Encoding>,
+    crc: bool,
 ) -> std::result::Result<Written, StoreError> {
     let frame = match encoding {
         Some(enc) if !store.contains(id)? => encode(store, data, &enc)?,
@@ -133,18 +139,21 @@ fn write_chunk(
     if staged.how == Staging::Found {
         // Stored before, or by another upload since `contains` was asked: its form, not this
         // one, is what is read.
-        return found(store, id, data, staged);
+        return found(store, id, data, staged, crc);
     }
+    let crc = crc.then(|| Crc4::of(data));
     Ok(match frame {
         Some(f) => Written {
             staged,
             deps: codec::parse(&f).map(|i| i.deps).unwrap_or_default(),
             stored: f.len() as u64,
+            crc,
         },
         None => Written {
             staged,
             deps: Vec::new(),
             stored: data.len() as u64,
+            crc,
         },
     })
 }
@@ -157,6 +166,7 @@ fn found(
     id: &ChunkId,
     data: &[u8],
     staged: Staged,
+    crc: bool,
 ) -> std::result::Result<Written, StoreError> {
     let deps = store.deps(id)?;
     for d in &deps {
@@ -165,6 +175,7 @@ fn found(
                 staged: store.stage_over(id, data)?,
                 deps: Vec::new(),
                 stored: data.len() as u64,
+                crc: crc.then(|| Crc4::of(data)),
             });
         }
     }
@@ -172,6 +183,7 @@ fn found(
         staged,
         deps,
         stored: store.stored_len(id)?,
+        crc: None,
     })
 }
 
@@ -221,6 +233,8 @@ pub struct ChunkSink {
     staged: Vec<Staged>,
     /// The chunks this upload wrote (not those the store had), once published.
     written: Vec<ChunkId>,
+    /// The CRCs of the chunks written and not yet published (see `Written::crc`).
+    crcs: HashMap<ChunkId, Crc>,
     /// The last chunk cut from a tensor, on its way to the store: the disk writes it while the next one is
     /// received, checked and hashed.
     writing: Option<Writing>,
@@ -255,6 +269,7 @@ impl ChunkSink {
             chunk_sizes: BTreeMap::new(),
             staged: Vec::new(),
             written: Vec::new(),
+            crcs: HashMap::new(),
             writing: None,
             spare: ChunkBuf::default(),
             against: None,
@@ -337,7 +352,8 @@ impl ChunkSink {
         let id = ChunkId::of(data);
         self.wait_for_write()?;
         if self.claim(id, data.len())? {
-            match write_chunk(self.svc.chunks(), &id, data, None) {
+            let crc = self.svc.recent.records();
+            match write_chunk(self.svc.chunks(), &id, data, None, crc) {
                 Ok(w) => self.written(w, data)?,
                 Err(e) => self.hold_back(e.into())?,
             }
@@ -424,7 +440,11 @@ impl ChunkSink {
                 staged: self.svc.chunks().stage_over(&w.staged.id, data)?,
                 deps: Vec::new(),
                 stored: data.len() as u64,
+                crc: self.svc.recent.records().then(|| Crc4::of(data)),
             };
+        }
+        if let Some(crc) = w.crc {
+            self.crcs.insert(w.staged.id, crc);
         }
         self.chunk_sizes.insert(w.staged.id, w.stored);
         if !w.deps.is_empty() {
@@ -566,8 +586,12 @@ impl ChunkSink {
         let mut written: Vec<ChunkId> = written.collect();
         for id in &written {
             // A check recorded for an earlier file of the same chunk (since removed) does not
-            // vouch for this one: its first read, the read-back below, hashes it.
-            self.svc.recent.forget(id);
+            // vouch for this one. Its first read, the read-back below, compares the CRC of the
+            // bytes this upload hashed (or hashes it, where no CRC was taken).
+            match self.crcs.remove(id) {
+                Some(crc) => self.svc.recent.written(id, crc),
+                None => self.svc.recent.forget(id),
+            }
         }
         let found = self.svc.chunks().publish(staged)?;
         for id in &found {
@@ -591,11 +615,10 @@ impl ChunkSink {
         self.svc.commit(record, change)
     }
 
-    /// After the commit: reads the chunks this upload wrote back from the store, checking
-    /// their hashes, on a thread of its own. Direct-I/O writes leave them out of the page
-    /// cache, and the next merge usually includes the newest checkpoint: this brings them in
-    /// and records the check (as any read does, see `store::RecentlyVerified`), off the
-    /// upload's path. A mismatch means the disk gave back other bytes than were written: it is
+    /// After the commit: reads the chunks this upload wrote back from the store, on a thread
+    /// of its own, comparing the CRC this upload took of each (see `store::RecentlyVerified`).
+    /// Direct-I/O writes leave them out of the page cache, and the next merge usually includes
+    /// the newest checkpoint: this brings them in and records the check, off the upload's path. A mismatch means the disk gave back other bytes than were written: it is
     /// logged here, and every read fails the same way until the entry is deleted.
     pub fn read_back(mut self) {
         let ids = std::mem::take(&mut self.written);
@@ -644,9 +667,15 @@ impl ChunkSink {
         let encoding = self.encoding(index, j, &id)?;
         let buf = std::mem::replace(&mut self.buf, std::mem::take(&mut self.spare));
         let svc = self.svc.clone();
+        let crc = svc.recent.records();
         let writing = std::thread::Builder::new()
             .name("chunk-writer".into())
-            .spawn(move || (write_chunk(svc.chunks(), &id, buf.bytes(), encoding), buf))
+            .spawn(move || {
+                (
+                    write_chunk(svc.chunks(), &id, buf.bytes(), encoding, crc),
+                    buf,
+                )
+            })
             .map_err(|e| Error::Internal(format!("starting a chunk writer thread: {e}")))?;
         self.writing = Some(writing);
         Ok(())
