@@ -116,8 +116,9 @@ pub struct ServeArgs {
     pub min_free_bytes: u64,
     /// Seconds during which a chunk whose hash was checked on a read is not checked again on
     /// the next reads (merges of the same top-K at every step); later reads compare the CRC32C
-    /// noted at its BLAKE3 check (for a chunk an upload wrote, its first read compares the
-    /// CRC32C the upload took of the bytes it hashed). 0 hashes every read with BLAKE3.
+    /// noted at its BLAKE3 check (for a chunk an upload wrote into a file, its first read
+    /// compares the CRC32C the upload took of the bytes it hashed). 0 hashes every read with
+    /// BLAKE3.
     #[arg(long, env = "CODEMERGE_VERIFY_WINDOW_SECONDS", default_value_t = 60)]
     pub verify_window_seconds: u64,
     /// Memory a `ties` merge may use for the magnitudes near its trim cuts, in bytes; past

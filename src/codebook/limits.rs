@@ -19,8 +19,8 @@ pub struct Limits {
     /// disk. Concurrent uploads can overshoot the check by about one chunk each.
     pub min_free_bytes: u64,
     /// A chunk checked on a read less than this many seconds ago is not checked again on the
-    /// next, and later reads compare the CRC32C noted at its BLAKE3 check (0: every read is
-    /// hashed with BLAKE3); see [`crate::store::RecentlyVerified`].
+    /// next, and later reads compare the CRC32C noted at its check (0: every read is hashed
+    /// with BLAKE3); see [`crate::store::RecentlyVerified`].
     pub verify_window_s: u64,
     /// Memory a `ties` merge may use to hold the magnitudes near its trim cuts (see
     /// `codebook::merge::trim`); past it, more passes over the inputs instead.

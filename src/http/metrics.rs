@@ -269,7 +269,7 @@ impl ServerCounters {
         let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"band\"}} {band}");
         let _ = writeln!(out, "codemerge_trim_cuts_total{{way=\"passes\"}} {passes}");
         let (hashed, crc) = self.chunk_checks;
-        family(out, "codemerge_chunk_checks_total", "counter", "Chunks checked on read: by BLAKE3 against their name (a first read, or a CRC that differed), or by a CRC32C (of their last check, for a read past --verify-window-seconds; taken by the upload that wrote them, for their first read).");
+        family(out, "codemerge_chunk_checks_total", "counter", "Chunks checked on read: by BLAKE3 against their name (a first read, or a CRC that differed), or by a CRC32C (of their last check, for a read past --verify-window-seconds; taken by the upload that wrote them into files, for their first read).");
         let _ = writeln!(
             out,
             "codemerge_chunk_checks_total{{way=\"blake3\"}} {hashed}"

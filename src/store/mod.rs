@@ -371,11 +371,12 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 ///
 /// - A chunk's first read since the server started hashes it with BLAKE3 against its name,
 ///   and takes its [`crc::Crc`] from the same bytes.
-/// - A chunk an upload wrote is not hashed again: the upload hashed its bytes in memory (that
-///   hash is its name) and took their CRC as it wrote them; the first read from the disk
-///   compares that CRC. It is what the upload's read-back (`ChunkSink::read_back`) does, or
-///   the next merge where it comes first. Before, both hashed the newest upload with BLAKE3
-///   while the adaptation step waited for its merge.
+/// - A chunk an upload wrote into a file is not hashed again: the upload hashed its bytes in
+///   memory (that hash is its name) and took their CRC as it wrote them; the first read from
+///   the disk compares that CRC. That read is the upload's read-back (`ChunkSink::read_back`),
+///   or the next merge where it comes first, so the merge that follows a push does not hash
+///   the newest checkpoint a second time. (Chunks an upload put in an object store are hashed
+///   on their first read, as they have no read-back.)
 /// - A read within `window` (`--verify-window-seconds`) of the last check checks nothing.
 /// - A later read compares the chunk's CRC with the one taken at its last check: it tells
 ///   whether the bytes changed since, at four times BLAKE3's speed (4.7 GB/s against 1.1-1.2 per
@@ -388,9 +389,11 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 ///
 /// A check is recorded only if no upload wrote the chunk's file anew since the read began: a
 /// reader of the chunk's earlier file (since removed) does not vouch for the new one. Each
-/// write takes a number from a counter, and a check records only over a record of a write
-/// older than its read (or, where no record is left because the table was emptied, only if no
-/// write came since the emptying).
+/// write takes a number from a counter, once before its file replaces the earlier one and once
+/// after, and a check records only over a record of a write older than its read (or, where
+/// no record is left because records were dropped, only if no write came since the drop). A
+/// read that finds a chunk written anew between the lookup of its record and the opening of
+/// its file checks it.
 ///
 /// What this gives up: corruption that appears on disk within a window of a check *and* reaches
 /// a reader (the page cache usually still holds the checked bytes) goes unnoticed until the next
@@ -410,18 +413,20 @@ pub struct RecentlyVerified {
 #[derive(Default)]
 struct Records {
     map: HashMap<ChunkId, Record>,
-    /// Files written so far (see [`RecentlyVerified::written`]).
+    /// Writes counted so far (see [`RecentlyVerified::note_written`]).
     writes: u64,
-    /// `writes` when the table was last emptied.
-    emptied_at: u64,
+    /// `writes` when records were last dropped to make room.
+    writes_when_dropped: u64,
 }
 
 #[derive(Clone, Copy)]
 struct Record {
-    /// When the bytes on disk were last checked; None for an upload's CRC of the bytes it
-    /// hashed, before the first read from the disk.
-    at: Option<std::time::Instant>,
+    /// When the bytes on disk were last checked, or, for an upload's CRC not yet compared,
+    /// when they were written.
+    at: std::time::Instant,
     crc: crc::Crc,
+    /// False for an upload's CRC of the bytes it hashed, before the first read from the disk.
+    read: bool,
     /// The write (of `Records::writes`) this record is about; 0 for a file older than the
     /// server's start.
     write: u64,
@@ -440,9 +445,8 @@ pub enum Due {
 }
 
 /// Records kept: 65,536 chunks (headers and small tensors take one each, as 4 MiB chunks do).
-/// Past it the records older than the window are dropped (those within it, and an upload's not
-/// yet read, are the hot set), and if none are, all of them; the chunks' next reads hash them
-/// again.
+/// Past it the records older than the window are dropped (those within it, checked or written,
+/// are the hot set), and if none are, all of them; the chunks' next reads hash them again.
 const RECENT_MAX: usize = 1 << 16;
 
 impl RecentlyVerified {
@@ -473,51 +477,60 @@ impl RecentlyVerified {
         let records = self.lock();
         let due = match records.map.get(id) {
             None => Due::Hash,
-            Some(Record { at: None, crc, .. }) => Due::Crc(*crc),
-            Some(Record {
-                at: Some(at), crc, ..
-            }) if at.elapsed() >= self.window => Due::Crc(*crc),
+            Some(r) if !r.read || r.at.elapsed() >= self.window => Due::Crc(r.crc),
             Some(_) => Due::Nothing,
         };
         (due, records.writes)
     }
 
+    /// Whether `id` was written anew, or may have been, since `since` writes were counted.
+    fn written_since(&self, id: &ChunkId, since: u64) -> bool {
+        let records = self.lock();
+        match records.map.get(id) {
+            Some(r) => r.write > since,
+            None => records.writes_when_dropped > since,
+        }
+    }
+
     /// Whether reads are recorded at all (not with a window of 0): whether an upload's CRCs
     /// are worth taking.
-    pub fn records(&self) -> bool {
+    pub fn keeps_records(&self) -> bool {
         !self.window.is_zero()
     }
 
-    /// `id`'s file was written anew by an upload that hashed its bytes and took their `crc`:
-    /// its first read compares the CRC. Call before the file replaces any earlier one.
-    pub fn written(&self, id: &ChunkId, crc: crc::Crc) {
-        if self.window.is_zero() {
+    /// The files of `chunks` were written anew by an upload that hashed their bytes and took
+    /// each one's CRC: their first reads compare the CRCs. Call before the files replace any
+    /// earlier ones and again after, so that a read that began between the two, which may have
+    /// found an earlier file, records nothing.
+    pub fn note_written(&self, chunks: &[(ChunkId, crc::Crc)]) {
+        if self.window.is_zero() || chunks.is_empty() {
             return;
         }
         let mut records = self.lock();
         records.writes += 1;
-        let write = records.writes;
-        self.insert(
-            &mut records,
-            id,
-            Record {
-                at: None,
+        let (write, at) = (records.writes, std::time::Instant::now());
+        for &(id, crc) in chunks {
+            let record = Record {
+                at,
                 crc,
+                read: false,
                 write,
-            },
-        );
+            };
+            self.insert(&mut records, &id, record);
+        }
     }
 
-    /// Drops the record of `id`'s last check: its file was written anew with no CRC taken,
-    /// so its next read must hash it. Call before the file replaces any earlier one.
+    /// Drops the record of `id`'s last check: its file was written anew with no CRC taken, so
+    /// its next read must hash it. Call before the file replaces any earlier one and again
+    /// after. Every write of an upload into files comes with a CRC where records are kept (see
+    /// `note_written`), so this is for a caller that has none.
     pub fn forget(&self, id: &ChunkId) {
         let mut records = self.lock();
         records.writes += 1;
         records.map.remove(id);
-        // A reader that began before the write must not record where no record is left (this
-        // holds back every such reader's record, not just `id`'s: the uploads' chunks come
-        // with CRCs, see `written`, and this is the rare case).
-        records.emptied_at = records.writes;
+        // A read that began before the write must not record where no record is left. This
+        // holds back the records of every such read, not only of `id`'s.
+        records.writes_when_dropped = records.writes;
     }
 
     /// Records a check of `id`, whose bytes have `crc`, now.
@@ -534,23 +547,27 @@ impl RecentlyVerified {
         let mut records = self.lock();
         let write = match records.map.get(id) {
             Some(r) if r.write > since => return,
-            None if records.emptied_at > since => return,
+            None if records.writes_when_dropped > since => return,
             Some(r) => r.write,
             None => 0,
         };
-        let at = Some(std::time::Instant::now());
-        self.insert(&mut records, id, Record { at, crc, write });
+        let record = Record {
+            at: std::time::Instant::now(),
+            crc,
+            read: true,
+            write,
+        };
+        self.insert(&mut records, id, record);
     }
 
     fn insert(&self, records: &mut Records, id: &ChunkId, record: Record) {
         if records.map.len() >= RECENT_MAX && !records.map.contains_key(id) {
             let window = self.window;
-            let hot = |r: &Record| r.at.is_none_or(|at| at.elapsed() < window);
-            records.map.retain(|_, r| hot(r));
+            records.map.retain(|_, r| r.at.elapsed() < window);
             if records.map.len() >= RECENT_MAX {
                 records.map.clear();
-                records.emptied_at = records.writes;
             }
+            records.writes_when_dropped = records.writes;
         }
         records.map.insert(*id, record);
     }
@@ -570,7 +587,7 @@ impl RecentlyVerified {
     fn age(&self, id: &ChunkId) {
         let mut records = self.lock();
         let r = records.map.get_mut(id).expect("a record to age");
-        r.at = Some(std::time::Instant::now() - self.window);
+        r.at = std::time::Instant::now() - self.window;
     }
 }
 
@@ -609,25 +626,31 @@ impl<'a> ChunkReader<'a> {
         id: &ChunkId,
         check: Check<'a>,
     ) -> Result<ChunkReader<'a>, StoreError> {
-        let checking = match check {
-            Check::Recent(recent) => match recent.due_since(id) {
-                (Due::Nothing, _) => None,
-                (Due::Crc(crc), n) => {
-                    Some(Checking::Crc(Default::default(), crc, Since(recent, n)))
-                }
-                (Due::Hash, n) => {
-                    let crc = recent.records().then(crc::Crc4::default);
-                    Some(Checking::Hash(Default::default(), crc, Since(recent, n)))
-                }
-            },
-            Check::None => None,
+        let Check::Recent(recent) = check else {
+            let data = store.load(id)?;
+            return Ok(ChunkReader::new(id, data, None));
         };
-        Ok(ChunkReader {
+        let (due, since) = recent.due_since(id);
+        let data = store.load(id)?;
+        let hash = |crc| Checking::Hash(Default::default(), crc, Since(recent, since));
+        let checking = match due {
+            // Written anew between the lookup and the load: this may be the new file, which
+            // no check vouches for yet (and this read records nothing, see `record`).
+            Due::Nothing if recent.written_since(id, since) => Some(hash(None)),
+            Due::Nothing => None,
+            Due::Crc(crc) => Some(Checking::Crc(Default::default(), crc, Since(recent, since))),
+            Due::Hash => Some(hash(recent.keeps_records().then(crc::Crc4::default))),
+        };
+        Ok(ChunkReader::new(id, data, checking))
+    }
+
+    fn new(id: &ChunkId, data: ChunkBytes, checking: Option<Checking<'a>>) -> ChunkReader<'a> {
+        ChunkReader {
             id: *id,
-            data: store.load(id)?,
+            data,
             at: 0,
             checking,
-        })
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -736,43 +759,63 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
     }
 
+    /// The file engine through the trait's required methods only (its defaults for the rest),
+    /// with a hook each `get` runs first, once.
+    struct ViaLoad(
+        FsChunkStore,
+        std::sync::Mutex<Option<Box<dyn FnOnce() + Send>>>,
+    );
+
+    impl ViaLoad {
+        fn new(store: FsChunkStore) -> ViaLoad {
+            ViaLoad(store, Default::default())
+        }
+
+        fn hooked(store: FsChunkStore, hook: impl FnOnce() + Send + 'static) -> ViaLoad {
+            ViaLoad(store, std::sync::Mutex::new(Some(Box::new(hook))))
+        }
+    }
+
+    impl ChunkStore for ViaLoad {
+        fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+            self.0.stage(id, data)
+        }
+        fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
+            self.0.stage_over(id, data)
+        }
+        fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
+            self.0.publish(staged)
+        }
+        fn discard(&self, staged: Vec<Staged>) {
+            self.0.discard(staged)
+        }
+        fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
+            if let Some(hook) = self.1.lock().unwrap().take() {
+                hook();
+            }
+            self.0.get(id)
+        }
+        fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
+            self.0.contains(id)
+        }
+        fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
+            self.0.remove(id)
+        }
+        fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
+            self.0.list()
+        }
+        fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
+            self.0.available_bytes()
+        }
+        fn clean_temporaries(&self) -> Result<usize, StoreError> {
+            self.0.clean_temporaries()
+        }
+    }
+
     /// The file engine's ranges and the trait's default (through `load`) agree with slicing;
     /// a range past the end is a corrupt chunk.
     #[test]
     fn read_ranges_reads_exactly_the_ranges() {
-        struct ViaLoad(FsChunkStore);
-        impl ChunkStore for ViaLoad {
-            fn stage(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-                self.0.stage(id, data)
-            }
-            fn stage_over(&self, id: &ChunkId, data: &[u8]) -> Result<Staged, StoreError> {
-                self.0.stage_over(id, data)
-            }
-            fn publish(&self, staged: Vec<Staged>) -> Result<Vec<ChunkId>, StoreError> {
-                self.0.publish(staged)
-            }
-            fn discard(&self, staged: Vec<Staged>) {
-                self.0.discard(staged)
-            }
-            fn get(&self, id: &ChunkId) -> Result<Vec<u8>, StoreError> {
-                self.0.get(id)
-            }
-            fn contains(&self, id: &ChunkId) -> Result<bool, StoreError> {
-                self.0.contains(id)
-            }
-            fn remove(&self, id: &ChunkId) -> Result<(), StoreError> {
-                self.0.remove(id)
-            }
-            fn list(&self) -> Result<Vec<ChunkId>, StoreError> {
-                self.0.list()
-            }
-            fn available_bytes(&self) -> Result<Option<u64>, StoreError> {
-                self.0.available_bytes()
-            }
-            fn clean_temporaries(&self) -> Result<usize, StoreError> {
-                self.0.clean_temporaries()
-            }
-        }
         let data: Vec<u8> = (0..10_000u32).map(|i| (i * 7 % 251) as u8).collect();
         let (_dir, store, id) = store_with(&data);
         let ranges = [(0u64, 3usize), (4096, 100), (9_990, 10), (17, 0)];
@@ -780,7 +823,7 @@ mod tests {
             .iter()
             .flat_map(|&(o, n)| data[o as usize..o as usize + n].to_vec())
             .collect();
-        let default = ViaLoad(store);
+        let default = ViaLoad::new(store);
         assert_eq!(default.0.read_ranges(&id, &ranges).unwrap(), want);
         assert_eq!(default.read_ranges(&id, &ranges).unwrap(), want);
         for s in [&default as &dyn ChunkStore, &default.0] {
@@ -847,21 +890,23 @@ mod tests {
         );
         recent.forget(&a);
         assert_eq!(recent.due(&a), Due::Hash, "a file written anew is hashed");
-        // Full: the records past the window go first, the hot ones stay.
+        // Full: the records past the window go first, checked or written (an upload's CRC
+        // that no read compared), and the hot ones stay.
         let ids: Vec<ChunkId> = (0..RECENT_MAX as u32)
             .map(|i| ChunkId::of(&i.to_le_bytes()))
             .collect();
         for id in &ids {
             recent.checked(id, 0);
         }
-        for id in &ids[1..] {
+        recent.note_written(&[(ids[1], 5), (ids[2], 6)]);
+        for id in &ids[2..] {
             recent.age(id);
         }
         recent.checked(&a, 7);
-        assert_eq!(recent.lock().map.len(), 2);
+        assert_eq!(recent.lock().map.len(), 3);
         assert_eq!(
-            (recent.due(&ids[0]), recent.due(&a)),
-            (Due::Nothing, Due::Nothing)
+            (recent.due(&ids[0]), recent.due(&ids[1]), recent.due(&a)),
+            (Due::Nothing, Due::Crc(5), Due::Nothing)
         );
         // Full of records within the window: all go.
         for id in &ids {
@@ -878,32 +923,36 @@ mod tests {
         let data: Vec<u8> = (0..50_001u32)
             .map(|i| (i.wrapping_mul(40_503) >> 7) as u8)
             .collect();
+        let crc = crc::Crc4::of(&data);
         let (dir, store, id) = store_with(&data);
         let recent = RecentlyVerified::new(Duration::from_secs(3600));
-        recent.written(&id, crc::Crc4::of(&data));
-        assert_eq!(recent.due(&id), Due::Crc(crc::Crc4::of(&data)));
+        recent.note_written(&[(id, crc)]);
+        assert_eq!(recent.due(&id), Due::Crc(crc));
         let read = || ChunkReader::open(&store, &id, Check::Recent(&recent))?.whole();
-        assert!(read().unwrap() == data[..]);
+        assert_eq!(&read().unwrap()[..], &data[..]);
         assert_eq!(recent.counts(), (0, 1), "a CRC, no hash");
         assert_eq!(recent.due(&id), Due::Nothing, "and the window starts");
 
         corrupt(&store.root, &id);
-        recent.written(&id, crc::Crc4::of(&data));
+        recent.note_written(&[(id, crc)]);
         assert!(matches!(read(), Err(StoreError::CorruptChunk(c)) if c == id));
         assert_eq!(recent.counts(), (1, 2), "the CRC differed, then BLAKE3 did");
         // Window 0: nothing recorded, BLAKE3 on every read.
         let always = RecentlyVerified::new(Duration::ZERO);
-        always.written(&id, crc::Crc4::of(&data));
+        always.note_written(&[(id, crc)]);
         assert_eq!(always.due(&id), Due::Hash);
         drop(dir);
     }
 
     /// A read that began before the chunk's file was written anew (it may have read the
-    /// earlier file) records nothing: the new file's first read still checks it.
+    /// earlier file) records nothing: the new file's first read still checks it. One that
+    /// finds the chunk written anew between the lookup of its record and the load hashes it.
     #[test]
     fn a_read_from_before_a_write_does_not_vouch_for_the_new_file() {
         let data: Vec<u8> = (0..30_000u32).map(|i| (i % 251) as u8).collect();
         let crc = crc::Crc4::of(&data);
+        // A different value, so that the record of the write is told from the reader's.
+        let noted = crc ^ 1;
         let (dir, store, id) = store_with(&data);
         let recent = RecentlyVerified::new(Duration::from_secs(3600));
         let read_across = |write: &dyn Fn()| {
@@ -912,13 +961,13 @@ mod tests {
             r.whole().unwrap();
         };
         // No record (a BLAKE3 read), then the upload's CRC.
-        read_across(&|| recent.written(&id, crc));
-        assert_eq!(recent.due(&id), Due::Crc(crc));
+        read_across(&|| recent.note_written(&[(id, noted)]));
+        assert_eq!(recent.due(&id), Due::Crc(noted));
         // A record past the window (a CRC read), then a write anew.
         recent.checked(&id, crc);
         recent.age(&id);
-        read_across(&|| recent.written(&id, crc));
-        assert_eq!(recent.due(&id), Due::Crc(crc));
+        read_across(&|| recent.note_written(&[(id, noted)]));
+        assert_eq!(recent.due(&id), Due::Crc(noted));
         // No record, then a write anew without a CRC.
         recent.forget(&id);
         read_across(&|| recent.forget(&id));
@@ -926,6 +975,25 @@ mod tests {
         // A read that begins after the write records its check.
         read_across(&|| {});
         assert_eq!(recent.due(&id), Due::Nothing);
+        assert_eq!(recent.counts(), (3, 1));
+
+        // Checked within the window, then written anew between the lookup and the load.
+        let recent = std::sync::Arc::new(RecentlyVerified::new(Duration::from_secs(3600)));
+        recent.checked(&id, crc);
+        let writer = recent.clone();
+        let hooked = ViaLoad::hooked(store, move || writer.note_written(&[(id, noted)]));
+        let r = ChunkReader::open(&hooked, &id, Check::Recent(&recent)).unwrap();
+        assert_eq!(&r.whole().unwrap()[..], &data[..]);
+        assert_eq!(
+            recent.counts(),
+            (1, 0),
+            "hashed: the load may have found the new file"
+        );
+        assert_eq!(
+            recent.due(&id),
+            Due::Crc(noted),
+            "and recorded nothing over the write"
+        );
         drop(dir);
     }
 

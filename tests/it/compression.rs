@@ -141,6 +141,46 @@ async fn a_trajectory_is_stored_compressed_and_read_back_exactly() {
     );
 }
 
+/// The read-backs of compressed uploads compare the CRC each upload took of the bytes it
+/// hashed (the decoded bytes, whatever form is stored): a trajectory of deltas is read back
+/// without one BLAKE3 hash, and its downloads within the window check nothing more.
+#[tokio::test]
+async fn compressed_uploads_are_read_back_by_the_crcs_of_their_bytes() {
+    let (base, steps) = trajectory(3, 1e-5);
+    let c = client();
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start_with(dir.path(), ZSTD);
+    let kept = push_all(&c, &s, &base, &steps).await;
+    assert_eq!(kept, vec![1, 2, 3]);
+    let z = stats(&c, &s, "tr").await;
+    let stored = z["stored_bytes"].as_f64().unwrap();
+    assert!(
+        stored < 0.5 * z["logical_bytes"].as_f64().unwrap(),
+        "frames stored: {z}"
+    );
+    let checks = || async {
+        let way = |w: &str| format!("codemerge_chunk_checks_total{{way=\"{w}\"}}");
+        (
+            metric(&c, &s, &way("blake3")).await,
+            metric(&c, &s, &way("crc32c")).await,
+        )
+    };
+    let written = chunk_files(dir.path()).len() as f64;
+    assert!(
+        eventually_async(std::time::Duration::from_secs(10), || async {
+            checks().await == (0.0, written)
+        })
+        .await,
+        "the read-backs' checks of {written} chunk files: {:?}",
+        checks().await
+    );
+    for (seq, want) in kept.iter().zip(&steps) {
+        let path = format!("/v1/codebooks/tr/entries/{seq}/checkpoint");
+        assert!(get_bytes(&c, &s, &path).await == *want, "entry {seq}");
+    }
+    assert_eq!(checks().await, (0.0, written), "within the window: nothing");
+}
+
 /// A server started with `--compress none` on a directory of compressed chunks reads them, and
 /// what it stores deduplicated against them stays readable after the entries that wrote them go.
 #[tokio::test]

@@ -106,7 +106,7 @@ struct Written {
     /// The bytes it takes in the store.
     stored: u64,
     /// The CRC of the bytes, taken where a file was written and reads are recorded (see
-    /// `store::RecentlyVerified::written`).
+    /// `store::RecentlyVerified::note_written`).
     crc: Option<Crc>,
 }
 
@@ -119,14 +119,14 @@ struct Encoding {
 
 /// Stages chunk `id` (`data`): as a frame when `encoding` makes one smaller by [`MIN_SAVING`],
 /// else as it is. An existing chunk is not written again, and what its stored form needs comes
-/// back with it, whatever this server's `--compress`. With `crc`, a chunk written comes back
-/// with the CRC of `data`.
+/// back with it, whatever this server's `--compress`. With `take_crc`, a chunk written into a
+/// file comes back with the CRC of `data`.
 fn write_chunk(
     store: &dyn ChunkStore,
     id: &ChunkId,
     data: &[u8],
     encoding: Option<Encoding>,
-    crc: bool,
+    take_crc: bool,
 ) -> std::result::Result<Written, StoreError> {
     let frame = match encoding {
         Some(enc) if !store.contains(id)? => encode(store, data, &enc)?,
@@ -139,9 +139,9 @@ fn write_chunk(
     if staged.how == Staging::Found {
         // Stored before, or by another upload since `contains` was asked: its form, not this
         // one, is what is read.
-        return found(store, id, data, staged, crc);
+        return found(store, id, data, staged, take_crc);
     }
-    let crc = crc.then(|| Crc4::of(data));
+    let crc = crc_of(take_crc, &staged, data);
     Ok(match frame {
         Some(f) => Written {
             staged,
@@ -166,16 +166,17 @@ fn found(
     id: &ChunkId,
     data: &[u8],
     staged: Staged,
-    crc: bool,
+    take_crc: bool,
 ) -> std::result::Result<Written, StoreError> {
     let deps = store.deps(id)?;
     for d in &deps {
         if !store.contains(d)? {
+            let staged = store.stage_over(id, data)?;
             return Ok(Written {
-                staged: store.stage_over(id, data)?,
+                crc: crc_of(take_crc, &staged, data),
+                staged,
                 deps: Vec::new(),
                 stored: data.len() as u64,
-                crc: crc.then(|| Crc4::of(data)),
             });
         }
     }
@@ -185,6 +186,13 @@ fn found(
         stored: store.stored_len(id)?,
         crc: None,
     })
+}
+
+/// The CRC of `data`, with `take_crc` and where `staged` wrote a file: what the chunk's first
+/// read from the disk compares (an object store's chunks have no read-back, and their first
+/// read hashes them).
+fn crc_of(take_crc: bool, staged: &Staged, data: &[u8]) -> Option<Crc> {
+    (take_crc && staged.tmp.is_some()).then(|| Crc4::of(data))
 }
 
 /// The frame `enc` makes of `data` when it saves [`MIN_SAVING`], or None.
@@ -352,8 +360,8 @@ impl ChunkSink {
         let id = ChunkId::of(data);
         self.wait_for_write()?;
         if self.claim(id, data.len())? {
-            let crc = self.svc.recent.records();
-            match write_chunk(self.svc.chunks(), &id, data, None, crc) {
+            let take_crc = self.svc.recent.keeps_records();
+            match write_chunk(self.svc.chunks(), &id, data, None, take_crc) {
                 Ok(w) => self.written(w, data)?,
                 Err(e) => self.hold_back(e.into())?,
             }
@@ -436,11 +444,12 @@ impl ChunkSink {
     /// is written again as it is.
     fn written(&mut self, mut w: Written, data: &[u8]) -> Result<()> {
         if self.hold_needed(&w.deps)?.is_some() {
+            let staged = self.svc.chunks().stage_over(&w.staged.id, data)?;
             w = Written {
-                staged: self.svc.chunks().stage_over(&w.staged.id, data)?,
+                crc: crc_of(self.svc.recent.keeps_records(), &staged, data),
+                staged,
                 deps: Vec::new(),
                 stored: data.len() as u64,
-                crc: self.svc.recent.records().then(|| Crc4::of(data)),
             };
         }
         if let Some(crc) = w.crc {
@@ -584,16 +593,25 @@ impl ChunkSink {
         let staged = std::mem::take(&mut self.staged);
         let written = staged.iter().filter(|s| s.tmp.is_some()).map(|s| s.id);
         let mut written: Vec<ChunkId> = written.collect();
+        // A check recorded for an earlier file of the same chunk (since removed) does not
+        // vouch for this one. Its first read, the read-back below, compares the CRC of the
+        // bytes this upload hashed (or hashes it, where no CRC was taken). Noted before the
+        // files are renamed into place and again after (see `note_written`).
+        let (mut crcs, mut without_crc) = (Vec::new(), Vec::new());
         for id in &written {
-            // A check recorded for an earlier file of the same chunk (since removed) does not
-            // vouch for this one. Its first read, the read-back below, compares the CRC of the
-            // bytes this upload hashed (or hashes it, where no CRC was taken).
             match self.crcs.remove(id) {
-                Some(crc) => self.svc.recent.written(id, crc),
-                None => self.svc.recent.forget(id),
+                Some(crc) => crcs.push((*id, crc)),
+                None => without_crc.push(*id),
             }
         }
-        let found = self.svc.chunks().publish(staged)?;
+        let note = |svc: &Service| {
+            svc.recent.note_written(&crcs);
+            without_crc.iter().for_each(|id| svc.recent.forget(id));
+        };
+        note(&self.svc);
+        let published = self.svc.chunks().publish(staged);
+        note(&self.svc);
+        let found = published?;
         for id in &found {
             self.adopt(*id)?;
         }
@@ -618,8 +636,9 @@ impl ChunkSink {
     /// After the commit: reads the chunks this upload wrote back from the store, on a thread
     /// of its own, comparing the CRC this upload took of each (see `store::RecentlyVerified`).
     /// Direct-I/O writes leave them out of the page cache, and the next merge usually includes
-    /// the newest checkpoint: this brings them in and records the check, off the upload's path. A mismatch means the disk gave back other bytes than were written: it is
-    /// logged here, and every read fails the same way until the entry is deleted.
+    /// the newest checkpoint: this brings them in and records the check, off the upload's
+    /// path. A mismatch means the disk gave back other bytes than were written: it is logged
+    /// here, and every read fails the same way until the entry is deleted.
     pub fn read_back(mut self) {
         let ids = std::mem::take(&mut self.written);
         if ids.is_empty() {
@@ -667,12 +686,12 @@ impl ChunkSink {
         let encoding = self.encoding(index, j, &id)?;
         let buf = std::mem::replace(&mut self.buf, std::mem::take(&mut self.spare));
         let svc = self.svc.clone();
-        let crc = svc.recent.records();
+        let take_crc = svc.recent.keeps_records();
         let writing = std::thread::Builder::new()
             .name("chunk-writer".into())
             .spawn(move || {
                 (
-                    write_chunk(svc.chunks(), &id, buf.bytes(), encoding, crc),
+                    write_chunk(svc.chunks(), &id, buf.bytes(), encoding, take_crc),
                     buf,
                 )
             })
