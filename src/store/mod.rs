@@ -389,11 +389,11 @@ pub type ChunkBytes = Box<dyn AsRef<[u8]> + Send + Sync>;
 ///
 /// A check is recorded only if no upload wrote the chunk's file anew since the read began: a
 /// reader of the chunk's earlier file (since removed) does not vouch for the new one. Each
-/// write takes a number from a counter, once before its file replaces the earlier one and once
-/// after, and a check records only over a record of a write older than its read (or, where
-/// no record is left because records were dropped, only if no write came since the drop). A
-/// read that finds a chunk written anew between the lookup of its record and the opening of
-/// its file checks it.
+/// write takes a number from a counter once its file is in place (until then its record is
+/// newer than every read), and a check records only over a record of a write older than its
+/// read (or, where no record is left because records were dropped, only over none newer than
+/// the read). A read that finds a chunk written anew between the lookup of its record and the
+/// opening of its file checks it.
 ///
 /// What this gives up: corruption that appears on disk within a window of a check *and* reaches
 /// a reader (the page cache usually still holds the checked bytes) goes unnoticed until the next
@@ -415,7 +415,7 @@ struct Records {
     map: HashMap<ChunkId, Record>,
     /// Writes counted so far (see [`RecentlyVerified::note_written`]).
     writes: u64,
-    /// `writes` when records were last dropped to make room.
+    /// The newest write of the records dropped to make room.
     writes_when_dropped: u64,
 }
 
@@ -428,9 +428,13 @@ struct Record {
     /// False for an upload's CRC of the bytes it hashed, before the first read from the disk.
     read: bool,
     /// The write (of `Records::writes`) this record is about; 0 for a file older than the
-    /// server's start.
+    /// server's start; [`RENAMING`] while the file may still be the earlier one.
     write: u64,
 }
+
+/// `Record::write` of a file being renamed into place (see
+/// [`RecentlyVerified::note_writing`]): newer than every read, so none records over it.
+const RENAMING: u64 = u64::MAX;
 
 /// What a read of a chunk must check.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -498,17 +502,27 @@ impl RecentlyVerified {
         !self.window.is_zero()
     }
 
-    /// The files of `chunks` were written anew by an upload that hashed their bytes and took
-    /// each one's CRC: their first reads compare the CRCs. Call before the files replace any
-    /// earlier ones and again after, so that a read that began between the two, which may have
-    /// found an earlier file, records nothing.
+    /// The files of `chunks` were written by an upload that hashed their bytes and took each
+    /// one's CRC, and are about to replace any earlier files of the same chunks: a read from
+    /// now until [`RecentlyVerified::note_written`] may find either file, so it checks the
+    /// chunk and records nothing.
+    pub fn note_writing(&self, chunks: &[(ChunkId, crc::Crc)]) {
+        self.note(chunks, |_| RENAMING);
+    }
+
+    /// The files of `chunks` (see [`RecentlyVerified::note_writing`]) are in place: their
+    /// first reads compare the CRCs, and record their checks.
     pub fn note_written(&self, chunks: &[(ChunkId, crc::Crc)]) {
+        self.note(chunks, |writes| writes);
+    }
+
+    fn note(&self, chunks: &[(ChunkId, crc::Crc)], write: impl Fn(u64) -> u64) {
         if self.window.is_zero() || chunks.is_empty() {
             return;
         }
         let mut records = self.lock();
         records.writes += 1;
-        let (write, at) = (records.writes, std::time::Instant::now());
+        let (write, at) = (write(records.writes), std::time::Instant::now());
         for &(id, crc) in chunks {
             let record = Record {
                 at,
@@ -518,19 +532,6 @@ impl RecentlyVerified {
             };
             self.insert(&mut records, &id, record);
         }
-    }
-
-    /// Drops the record of `id`'s last check: its file was written anew with no CRC taken, so
-    /// its next read must hash it. Call before the file replaces any earlier one and again
-    /// after. Every write of an upload into files comes with a CRC where records are kept (see
-    /// `note_written`), so this is for a caller that has none.
-    pub fn forget(&self, id: &ChunkId) {
-        let mut records = self.lock();
-        records.writes += 1;
-        records.map.remove(id);
-        // A read that began before the write must not record where no record is left. This
-        // holds back the records of every such read, not only of `id`'s.
-        records.writes_when_dropped = records.writes;
     }
 
     /// Records a check of `id`, whose bytes have `crc`, now.
@@ -562,12 +563,22 @@ impl RecentlyVerified {
 
     fn insert(&self, records: &mut Records, id: &ChunkId, record: Record) {
         if records.map.len() >= RECENT_MAX && !records.map.contains_key(id) {
+            // Files being renamed into place stay (they are few, and hot).
             let window = self.window;
-            records.map.retain(|_, r| r.at.elapsed() < window);
+            let mut dropped = 0;
+            let mut keep = |r: &Record, hot: bool| {
+                let kept = r.write == RENAMING || hot;
+                if !kept {
+                    dropped = dropped.max(r.write);
+                }
+                kept
+            };
+            records.map.retain(|_, r| keep(r, r.at.elapsed() < window));
             if records.map.len() >= RECENT_MAX {
-                records.map.clear();
+                records.map.retain(|_, r| keep(r, false));
             }
-            records.writes_when_dropped = records.writes;
+            // A read that began before a dropped record's write must not record where it was.
+            records.writes_when_dropped = records.writes_when_dropped.max(dropped);
         }
         records.map.insert(*id, record);
     }
@@ -635,7 +646,7 @@ impl<'a> ChunkReader<'a> {
         let hash = |crc| Checking::Hash(Default::default(), crc, Since(recent, since));
         let checking = match due {
             // Written anew between the lookup and the load: this may be the new file, which
-            // no check vouches for yet (and this read records nothing, see `record`).
+            // no check vouches for yet. (`record` refuses this read's check.)
             Due::Nothing if recent.written_since(id, since) => Some(hash(None)),
             Due::Nothing => None,
             Due::Crc(crc) => Some(Checking::Crc(Default::default(), crc, Since(recent, since))),
@@ -888,8 +899,14 @@ mod tests {
             Due::Crc(7),
             "past the window: the CRC of the check"
         );
-        recent.forget(&a);
-        assert_eq!(recent.due(&a), Due::Hash, "a file written anew is hashed");
+        recent.note_writing(&[(a, 9)]);
+        recent.note_written(&[(a, 9)]);
+        assert_eq!(
+            recent.due(&a),
+            Due::Crc(9),
+            "a file written anew: its upload's CRC"
+        );
+        recent.lock().map.remove(&a);
         // Full: the records past the window go first, checked or written (an upload's CRC
         // that no read compared), and the hot ones stay.
         let ids: Vec<ChunkId> = (0..RECENT_MAX as u32)
@@ -908,12 +925,18 @@ mod tests {
             (recent.due(&ids[0]), recent.due(&ids[1]), recent.due(&a)),
             (Due::Nothing, Due::Crc(5), Due::Nothing)
         );
-        // Full of records within the window: all go.
+        // Full of records within the window: all go but a file being renamed into place.
+        recent.lock().map.clear();
         for id in &ids {
             recent.checked(id, 0);
         }
-        recent.checked(&ChunkId::of(b"b"), 0);
-        assert!(recent.lock().map.len() <= RECENT_MAX);
+        recent.note_writing(&[(ids[0], 3)]);
+        recent.checked(&a, 7);
+        assert_eq!(recent.lock().map.len(), 2);
+        assert_eq!(
+            (recent.due(&ids[0]), recent.due(&ids[1]), recent.due(&a)),
+            (Due::Crc(3), Due::Hash, Due::Nothing)
+        );
     }
 
     /// A chunk an upload wrote is first read by the CRC of the bytes the upload hashed: intact
@@ -960,28 +983,33 @@ mod tests {
             write();
             r.whole().unwrap();
         };
+        let write = |crc| {
+            recent.note_writing(&[(id, crc)]);
+            recent.note_written(&[(id, crc)]);
+        };
         // No record (a BLAKE3 read), then the upload's CRC.
-        read_across(&|| recent.note_written(&[(id, noted)]));
+        read_across(&|| write(noted));
         assert_eq!(recent.due(&id), Due::Crc(noted));
         // A record past the window (a CRC read), then a write anew.
         recent.checked(&id, crc);
         recent.age(&id);
-        read_across(&|| recent.note_written(&[(id, noted)]));
+        read_across(&|| write(noted));
         assert_eq!(recent.due(&id), Due::Crc(noted));
-        // No record, then a write anew without a CRC.
-        recent.forget(&id);
-        read_across(&|| recent.forget(&id));
-        assert_eq!(recent.due(&id), Due::Hash);
-        // A read that begins after the write records its check.
+        // Between the two notes the file may still be the earlier one: a read (whose CRC
+        // matches, the bytes being the same) records nothing, and one after the second does.
+        recent.note_writing(&[(id, crc)]);
+        read_across(&|| {});
+        assert_eq!(recent.due(&id), Due::Crc(crc));
+        recent.note_written(&[(id, crc)]);
         read_across(&|| {});
         assert_eq!(recent.due(&id), Due::Nothing);
-        assert_eq!(recent.counts(), (3, 1));
+        assert_eq!(recent.counts(), (1, 3));
 
         // Checked within the window, then written anew between the lookup and the load.
         let recent = std::sync::Arc::new(RecentlyVerified::new(Duration::from_secs(3600)));
         recent.checked(&id, crc);
         let writer = recent.clone();
-        let hooked = ViaLoad::hooked(store, move || writer.note_written(&[(id, noted)]));
+        let hooked = ViaLoad::hooked(store, move || writer.note_writing(&[(id, noted)]));
         let r = ChunkReader::open(&hooked, &id, Check::Recent(&recent)).unwrap();
         assert_eq!(&r.whole().unwrap()[..], &data[..]);
         assert_eq!(

@@ -158,13 +158,7 @@ async fn compressed_uploads_are_read_back_by_the_crcs_of_their_bytes() {
         stored < 0.5 * z["logical_bytes"].as_f64().unwrap(),
         "frames stored: {z}"
     );
-    let checks = || async {
-        let way = |w: &str| format!("codemerge_chunk_checks_total{{way=\"{w}\"}}");
-        (
-            metric(&c, &s, &way("blake3")).await,
-            metric(&c, &s, &way("crc32c")).await,
-        )
-    };
+    let checks = || chunk_checks(&c, &s);
     let written = chunk_files(dir.path()).len() as f64;
     assert!(
         eventually_async(std::time::Duration::from_secs(10), || async {

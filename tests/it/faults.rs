@@ -350,13 +350,7 @@ async fn a_corrupted_chunk_is_reported_never_served_and_named_in_the_log() {
             .0,
         201
     );
-    let checks = || async {
-        let way = |w: &str| format!("codemerge_chunk_checks_total{{way=\"{w}\"}}");
-        (
-            metric(&c, &s, &way("blake3")).await,
-            metric(&c, &s, &way("crc32c")).await,
-        )
-    };
+    let checks = || chunk_checks(&c, &s);
     // The read-backs check every chunk written, once, by the CRC each upload took of the
     // bytes it hashed: no BLAKE3.
     let written = std::fs::read_dir(dir.path().join("chunks"))

@@ -595,22 +595,17 @@ impl ChunkSink {
         let mut written: Vec<ChunkId> = written.collect();
         // A check recorded for an earlier file of the same chunk (since removed) does not
         // vouch for this one. Its first read, the read-back below, compares the CRC of the
-        // bytes this upload hashed (or hashes it, where no CRC was taken). Noted before the
-        // files are renamed into place and again after (see `note_written`).
-        let (mut crcs, mut without_crc) = (Vec::new(), Vec::new());
-        for id in &written {
-            match self.crcs.remove(id) {
-                Some(crc) => crcs.push((*id, crc)),
-                None => without_crc.push(*id),
-            }
-        }
-        let note = |svc: &Service| {
-            svc.recent.note_written(&crcs);
-            without_crc.iter().for_each(|id| svc.recent.forget(id));
-        };
-        note(&self.svc);
+        // bytes this upload hashed. (A chunk another upload's file turns out to hold, see
+        // `adopt`, gets the same pending record: one CRC more.) Where records are kept every
+        // file written has its CRC; one without would get 0, which its bytes fail but for a
+        // chance of 2^-128, and so BLAKE3 on its first read.
+        let crcs: Vec<(ChunkId, Crc)> = written
+            .iter()
+            .map(|id| (*id, self.crcs.remove(id).unwrap_or_default()))
+            .collect();
+        self.svc.recent.note_writing(&crcs);
         let published = self.svc.chunks().publish(staged);
-        note(&self.svc);
+        self.svc.recent.note_written(&crcs);
         let found = published?;
         for id in &found {
             self.adopt(*id)?;

@@ -105,6 +105,15 @@ pub async fn metric(c: &reqwest::Client, s: &Server, key: &str) -> f64 {
     series(&text, key).unwrap_or_else(|| panic!("no series `{key}` in:\n{text}"))
 }
 
+/// The chunks checked on read so far, (by BLAKE3, by CRC32C), from `/metrics`.
+pub async fn chunk_checks(c: &reqwest::Client, s: &Server) -> (f64, f64) {
+    let way = |w: &str| format!("codemerge_chunk_checks_total{{way=\"{w}\"}}");
+    (
+        metric(c, s, &way("blake3")).await,
+        metric(c, s, &way("crc32c")).await,
+    )
+}
+
 /// The seqs of a JSON list of entries (`entries` of a listing, `selected` of a selection).
 pub fn seqs_of(list: &serde_json::Value) -> Vec<u64> {
     let items = list.as_array().expect("a JSON list");
