@@ -4,8 +4,8 @@
 //! L2-resident pieces over and over: the arithmetic alone)
 use codemerge::math::dtype::FloatDtype;
 use codemerge::math::merge::{
-    keep_threshold, merge_chunk, ChunkState, DareChunk, DareMask, DareNorms, Method, Sparsify,
-    TaskVector,
+    keep_threshold, merge_chunk, ChunkState, DareChunk, DareMask, DareNorms, Geometric, Gram,
+    Method, Sparsify, TaskVector,
 };
 
 /// This thread's CPU time: on a shared machine it varies less than the wall clock (time spent
@@ -151,6 +151,49 @@ fn main() {
     println!(
         "DARE norms pass   {:6.2} GiB/s of input",
         gib(t.elapsed().as_secs_f64(), n * 4 * k)
+    );
+    // model_stock's two passes over 3 inputs and their base: the exact Gram sums of the
+    // deltas (6 pairs), then the output's combination.
+    let stock = Geometric::ModelStock;
+    let t = Instant::now();
+    let mut gram = Gram::new(stock.space(), 3);
+    for _ in 0..reps {
+        for r in pieces() {
+            let ins: Vec<&[u8]> = refs[1..4].iter().map(|x| &x[r.clone()]).collect();
+            gram.feed(FloatDtype::F32, &ins, Some(&inputs[0][r]))
+                .unwrap();
+        }
+    }
+    println!(
+        "model_stock Gram  {:6.2} GiB/s of input",
+        gib(t.elapsed().as_secs_f64(), n * 4 * 3)
+    );
+    let c = stock.coefficients(&gram.matrix(), &[1.0 / 3.0; 3]).unwrap();
+    let t = Instant::now();
+    for _ in 0..reps {
+        for r in pieces() {
+            let ins: Vec<&[u8]> = refs[1..4].iter().map(|x| &x[r.clone()]).collect();
+            let b = &inputs[0][r.clone()];
+            let state = ChunkState {
+                geometric: Some(&c),
+                ..Default::default()
+            };
+            let m = Method::Geometric(stock);
+            merge_chunk(
+                FloatDtype::F32,
+                &m,
+                &ins,
+                &w[..3],
+                Some(b),
+                state,
+                &mut out[r],
+            )
+            .unwrap();
+        }
+    }
+    println!(
+        "model_stock out   {:6.2} GiB/s of input",
+        gib(t.elapsed().as_secs_f64(), n * 4 * 3)
     );
     // One histogram pass of the ties trim (the first: every element counted), as the server
     // runs it on pieces of a chunk and the base's.

@@ -45,6 +45,8 @@ METHODS = [
     ("task_arithmetic normalize", {"method": "task_arithmetic", "normalize": True}),
     ("dare_ties density 1", {"method": "dare_ties", "density": 1.0}),
     ("dare_linear density 0.3", {"method": "dare_linear", "density": 0.3, "seed": 1}),
+    ("model_stock", {"method": "model_stock"}),
+    ("karcher", {"method": "karcher"}),
 ]
 
 

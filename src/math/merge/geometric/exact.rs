@@ -4,13 +4,26 @@
 //! absorbed in any order, is the same; [`ExactSum::value`] rounds it to an f64 the same way
 //! every time. This is what makes a per-tensor norm or dot product independent of how the
 //! tensor is cut into chunks and which thread summed which.
+//!
+//! A bin add per term is slow (a 128-bit read-modify-write, about 0.2 GiB/s of a Gram pass's
+//! input), so [`ExactSum::add_products32`] takes a block of products of f32 values at a time
+//! and splits each exactly in two on a grid set by a bound on the block's products: the high parts
+//! are multiples of one unit, the low parts of a unit 2^46 smaller, and each part's sum over
+//! a block is bounded by 2^53 of its unit, so plain f64 adds sum them exactly, in any order
+//! and in vector lanes. Two bin adds take the block; a product too small for the low grid
+//! takes its own. The total is the same integer as one add per term: the same
+//! [`ExactSum::value`], to the bit.
+
+use crate::math::merge::BLOCK;
+use crate::math::simd;
 
 /// Windows of 32 exponents: 2048 biased exponents in 64 bins.
 const BINS: usize = 64;
 
 /// The exact sum of the f64 terms added (1 KiB). A significand (53 bits) shifted by up to 31
-/// fits in 84 bits, so a bin takes 2^43 terms before it could overflow.
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// fits in 84 bits, so a bin takes 2^43 terms before it could overflow. Two sums are equal
+/// when their totals are: the same terms may sit in different bins.
+#[derive(Clone, Debug)]
 pub struct ExactSum {
     bins: [i128; BINS],
     /// A term was infinite or NaN: the sum is not finite.
@@ -42,6 +55,56 @@ impl ExactSum {
         let negative = (bits >> 63) as i128;
         // (m ^ -s) + s is m for s = 0 and -m for s = 1, without a branch.
         self.bins[(e >> 5) as usize] += (magnitude ^ -negative) + negative;
+    }
+
+    /// Adds a_e · b_e for every e of a block, where every a_e and b_e is an f32 value held
+    /// as an f64 (a short block pads with zeros) and `ra`, `rb` are their [`Range32`]s.
+    ///
+    /// Such products are exact in f64 with at most 48 significant bits, and |a_e b_e| ≤
+    /// max|a| · max|b| < 2^(E + 1). Rounding a product to a multiple of u = 2^(E − 44) (adding
+    /// and subtracting 1.5 · 2^(E + 8), whose ulp u is) splits it exactly into a high part, at
+    /// most 2^(E + 1) = 2^45 u, and a low part, at most u/2 = 2^(E − 45). A product of at
+    /// least 2^(E − 43) is a multiple of 2^(E − 43 − 47) = 2^(E − 90), and so is its low part.
+    /// Over 256 products the high parts sum to at most 2^53 u and the low parts to at most
+    /// 2^(E − 37) = 2^53 · 2^(E − 90): every partial sum, in any order, is exact in f64. A
+    /// product below 2^(E − 43) (not zero) takes a bin add of its own.
+    pub fn add_products32(
+        &mut self,
+        a: &[f64; BLOCK],
+        ra: &Range32,
+        b: &[f64; BLOCK],
+        rb: &Range32,
+    ) {
+        debug_assert!(a
+            .iter()
+            .chain(b)
+            .all(|&v| v.is_nan() || v as f32 as f64 == v));
+        if !(ra.finite && rb.finite) {
+            // A product of a value that is not finite is not either.
+            self.not_finite = true;
+            return;
+        }
+        let Some((sigma, threshold)) = grid(ra, rb) else {
+            return;
+        };
+        let [high, low] = if ra.min * rb.min >= threshold {
+            split_all(a, b, sigma)
+        } else {
+            let (mut high, mut low) = (0.0, 0.0);
+            for (x, y) in a.iter().zip(b) {
+                let p = x * y;
+                if p.abs() >= threshold {
+                    let h = (p + sigma) - sigma;
+                    high += h;
+                    low += p - h;
+                } else if p != 0.0 {
+                    self.add(p);
+                }
+            }
+            [high, low]
+        };
+        self.add(high);
+        self.add(low);
     }
 
     pub fn absorb(&mut self, other: &ExactSum) {
@@ -78,6 +141,160 @@ impl ExactSum {
             sum += scale2(bin as f64, 32 * b as i32 - 1075);
         }
         sum
+    }
+}
+
+impl PartialEq for ExactSum {
+    fn eq(&self, other: &ExactSum) -> bool {
+        self.not_finite == other.not_finite && carried(self.bins) == carried(other.bins)
+    }
+}
+
+impl Eq for ExactSum {}
+
+/// The range of a block of f32 values (held as f64s): what bounds their products in
+/// [`ExactSum::add_products32`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Range32 {
+    /// The largest |v| (when every v is finite).
+    max: f64,
+    /// The smallest |v| that is not zero (zero when every v is).
+    min: f64,
+    finite: bool,
+}
+
+impl Range32 {
+    pub fn of(v: &[f64; BLOCK]) -> Range32 {
+        let [max, min] = range_bits(v);
+        Range32 {
+            max: f32::from_bits(max) as f64,
+            min: f32::from_bits(min.wrapping_add(1)) as f64,
+            // Infinities and NaNs have the largest bits of |v|.
+            finite: max < f32::INFINITY.to_bits(),
+        }
+    }
+}
+
+/// For blocks of ranges `ra` and `rb` (finite), 1.5 · 2^(E + 8) and 2^(E − 43) where 2^E ≤
+/// max|a| · max|b| < 2^(E + 1); None when that bound is zero (so is every product).
+fn grid(ra: &Range32, rb: &Range32) -> Option<(f64, f64)> {
+    let bound = ra.max * rb.max;
+    // A product of f32 values is a normal f64: the exponent field is E's, biased.
+    let e = (bound.to_bits() >> 52) & 0x7FF;
+    (bound != 0.0).then(|| {
+        (
+            f64::from_bits(((e + 8) << 52) | (1 << 51)),
+            f64::from_bits((e - 43) << 52),
+        )
+    })
+}
+
+/// Lanes of the block kernels: eight f64, two AVX2 registers per sum, so that the adds of one
+/// do not wait on each other.
+const LANES: usize = 8;
+
+simd::dispatch! {
+    /// The largest bits of |v| as an f32 and the smallest less one (wrapping: zero's is the
+    /// largest). The bits of magnitudes order as the magnitudes do.
+    fn range_bits(v: &[f64; BLOCK]) -> [u32; 2];
+    ["avx2"] => avx2::range_bits,
+    _ => range_bits_portable,
+}
+
+#[inline(always)]
+fn range_bits_portable(v: &[f64; BLOCK]) -> [u32; 2] {
+    let (mut max, mut min) = ([0u32; LANES], [u32::MAX; LANES]);
+    for x in v.chunks_exact(LANES) {
+        for l in 0..LANES {
+            let bits = (x[l] as f32).to_bits() & 0x7FFF_FFFF;
+            max[l] = max[l].max(bits);
+            min[l] = min[l].min(bits.wrapping_sub(1));
+        }
+    }
+    [max.into_iter().max(), min.into_iter().min()].map(|m| m.expect("LANES > 0"))
+}
+
+simd::dispatch! {
+    /// The sums of the high and the low parts of a block's products, every one of which is at
+    /// least the threshold of [`ExactSum::add_products32`] or zero. Each sum is exact, so the
+    /// order of its adds does not matter and every copy gives the same bits.
+    fn split_all(a: &[f64; BLOCK], b: &[f64; BLOCK], sigma: f64) -> [f64; 2];
+    ["avx2"] => avx2::split_all,
+    _ => split_all_portable,
+}
+
+#[inline(always)]
+fn split_all_portable(a: &[f64; BLOCK], b: &[f64; BLOCK], sigma: f64) -> [f64; 2] {
+    let (mut high, mut low) = (0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        let p = x * y;
+        let h = (p + sigma) - sigma;
+        high += h;
+        low += p - h;
+    }
+    [high, low]
+}
+
+/// The two kernels with AVX2 intrinsics: LLVM makes scalar code of the portable ones.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{BLOCK, LANES};
+
+    fn lanes(x: &[f64; BLOCK], i: usize) -> &[f64; 4] {
+        x[i..i + 4].try_into().expect("BLOCK is a multiple of 8")
+    }
+
+    #[target_feature(enable = "avx2")]
+    fn load(x: &[f64; 4]) -> __m256d {
+        // SAFETY: `x` is four f64, one unaligned 256-bit load.
+        unsafe { _mm256_loadu_pd(x.as_ptr()) }
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn range_bits(v: &[f64; BLOCK]) -> [u32; 2] {
+        let magnitude = _mm256_set1_epi32(0x7FFF_FFFF);
+        let one = _mm256_set1_epi32(1);
+        let (mut max, mut min) = (_mm256_setzero_si256(), _mm256_set1_epi32(-1));
+        for i in (0..BLOCK).step_by(LANES) {
+            let low = _mm256_cvtpd_ps(load(lanes(v, i)));
+            let high = _mm256_cvtpd_ps(load(lanes(v, i + 4)));
+            let f = _mm256_set_m128(high, low);
+            let bits = _mm256_and_si256(_mm256_castps_si256(f), magnitude);
+            max = _mm256_max_epu32(max, bits);
+            min = _mm256_min_epu32(min, _mm256_sub_epi32(bits, one));
+        }
+        let (mut maxs, mut mins) = ([0u32; 8], [0u32; 8]);
+        // SAFETY: each array is 32 bytes, one unaligned 256-bit store.
+        unsafe {
+            _mm256_storeu_si256(maxs.as_mut_ptr().cast(), max);
+            _mm256_storeu_si256(mins.as_mut_ptr().cast(), min);
+        }
+        [maxs.into_iter().max(), mins.into_iter().min()].map(|m| m.expect("8 lanes"))
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn split_all(a: &[f64; BLOCK], b: &[f64; BLOCK], sigma: f64) -> [f64; 2] {
+        let s = _mm256_set1_pd(sigma);
+        let zero = _mm256_setzero_pd();
+        let (mut high, mut low) = ([zero; 2], [zero; 2]);
+        for i in (0..BLOCK).step_by(LANES) {
+            for h in 0..2 {
+                let at = i + 4 * h;
+                let p = _mm256_mul_pd(load(lanes(a, at)), load(lanes(b, at)));
+                let part = _mm256_sub_pd(_mm256_add_pd(p, s), s);
+                high[h] = _mm256_add_pd(high[h], part);
+                low[h] = _mm256_add_pd(low[h], _mm256_sub_pd(p, part));
+            }
+        }
+        let sum = |v: [__m256d; 2]| {
+            let mut x = [0.0f64; 4];
+            // SAFETY: `x` is 32 bytes, one unaligned 256-bit store.
+            unsafe { _mm256_storeu_pd(x.as_mut_ptr(), _mm256_add_pd(v[0], v[1])) };
+            x.iter().sum()
+        };
+        [sum(high), sum(low)]
     }
 }
 
@@ -135,6 +352,98 @@ mod tests {
             s.absorb(&big);
         }
         assert_eq!(s.value(), 3.0 * (1u64 << 62) as f64);
+    }
+
+    /// Per term, the reference: one bin add each.
+    fn termwise(a: &[f64], b: &[f64]) -> ExactSum {
+        let mut s = ExactSum::default();
+        for (x, y) in a.iter().zip(b) {
+            s.add(x * y);
+        }
+        s
+    }
+
+    fn blockwise(a: &[f64; BLOCK], b: &[f64; BLOCK]) -> ExactSum {
+        let mut s = ExactSum::default();
+        s.add_products32(a, &Range32::of(a), b, &Range32::of(b));
+        s
+    }
+
+    #[test]
+    fn a_block_of_products_sums_to_the_bit_what_one_add_per_term_does() {
+        let mut r = Rng::new(11);
+        // f32 values: normal, subnormal, zero, of both signs, spread within a block over 2^-s
+        // to 2^s (up to the whole range, so that many products fall below the low grid).
+        let mut f32_value = |spread: u64, subnormals: bool| -> f64 {
+            let v = match r.below(16) {
+                0 => 0.0,
+                1 if subnormals => f32::from_bits(r.below(0x7F_FFFF) as u32 + 1),
+                _ => {
+                    let scale = 2f64.powi(r.below(2 * spread + 1) as i32 - spread as i32);
+                    (r.normal() * scale) as f32
+                }
+            };
+            (if r.below(2) == 0 { v } else { -v }) as f64
+        };
+        // Without subnormals, the narrow spreads' blocks take the split of every product.
+        let mut splits = 0;
+        for (spread, subnormals) in [0, 4, 20, 60, 126]
+            .into_iter()
+            .flat_map(|s| [(s, false), (s, true)])
+        {
+            for _ in 0..50 {
+                let a: [f64; BLOCK] = std::array::from_fn(|_| f32_value(spread, subnormals));
+                let b: [f64; BLOCK] = std::array::from_fn(|_| f32_value(spread, subnormals));
+                let s = blockwise(&a, &b);
+                let reference = termwise(&a, &b);
+                assert_eq!(
+                    s.value().to_bits(),
+                    reference.value().to_bits(),
+                    "spread {spread}"
+                );
+                assert_eq!(s, reference);
+                // The copies this CPU runs against the portable copies.
+                assert_eq!(range_bits(&a), range_bits_portable(&a));
+                let (ra, rb) = (Range32::of(&a), Range32::of(&b));
+                if let Some((sigma, threshold)) = grid(&ra, &rb) {
+                    if ra.min * rb.min >= threshold {
+                        let fast = split_all(&a, &b, sigma).map(f64::to_bits);
+                        assert_eq!(fast, split_all_portable(&a, &b, sigma).map(f64::to_bits));
+                        splits += 1;
+                    }
+                }
+                // Absorbed into a running sum of other blocks, still the same total.
+                let mut twice = s.clone();
+                twice.absorb(&blockwise(&b, &a));
+                let mut both = reference.clone();
+                both.absorb(&termwise(&b, &a));
+                assert_eq!(twice.value().to_bits(), both.value().to_bits());
+            }
+        }
+        assert!(
+            splits >= 100,
+            "{splits} blocks took the split of every product"
+        );
+        // Products that cancel but for a few low bits, beside one far below the low grid.
+        let mut a = [0.0f64; BLOCK];
+        let mut b = [0.0f64; BLOCK];
+        (a[0], b[0]) = (3.0e38f32 as f64, 1.5e37f32 as f64);
+        (a[1], b[1]) = (-a[0], b[0]);
+        (a[2], b[2]) = (1.0e-45f32 as f64, 1.0e-45f32 as f64);
+        (a[3], b[3]) = (1.0f32 as f64, (1.0f32 + f32::EPSILON) as f64);
+        let exact = 1.0e-45f32 as f64 * (1.0e-45f32 as f64) + (1.0 + f32::EPSILON as f64);
+        assert_eq!(blockwise(&a, &b).value(), exact);
+        // Not finite when a product is not.
+        for bad in [f64::INFINITY, f64::NAN] {
+            let mut c = a;
+            c[7] = bad;
+            assert!(blockwise(&c, &b).value().is_nan());
+        }
+        // All zeros: zero, and equal to an empty sum.
+        assert_eq!(
+            blockwise(&[0.0; BLOCK], &[-0.0; BLOCK]),
+            ExactSum::default()
+        );
     }
 
     #[test]

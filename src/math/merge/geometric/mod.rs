@@ -51,7 +51,7 @@ mod rows;
 mod tests;
 
 pub use combine::combine_chunk;
-pub use exact::ExactSum;
+pub use exact::{ExactSum, Range32};
 pub use rows::{
     column_stride, combine_rows, merge_rows, model_stock_rows, nuslerp_rows, row_len, Lines,
     RowChunk, RowCoefficients, RowGram,
@@ -494,8 +494,17 @@ impl Gram {
         let mut raw = [B::default(); BLOCK];
         let mut bs = [B::default(); BLOCK];
         let mut vs = vec![[0.0f64; BLOCK]; self.m];
+        // The products of f32 values (every dtype but F64) are exact: whole blocks go to the
+        // block sum, whose short last block reads zeros past n.
+        let exact_products = dtype != FloatDtype::F64;
+        let mut ranges = vec![Range32::default(); self.m];
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
+            if n < BLOCK {
+                for v in &mut vs {
+                    v[n..].fill(0.0);
+                }
+            }
             let bytes = start * size..(start + n) * size;
             if let Some(b) = base {
                 load(&b[bytes.clone()], &mut bs[..n]);
@@ -521,12 +530,21 @@ impl Gram {
                 }
                 v += 1;
             }
+            if exact_products {
+                for (r, v) in ranges.iter_mut().zip(&vs) {
+                    *r = Range32::of(v);
+                }
+            }
             let mut s = 0;
             for a in 0..self.m {
                 for b in a..self.m {
                     let sum = &mut self.sums[s];
-                    for (p, q) in vs[a][..n].iter().zip(&vs[b][..n]) {
-                        sum.add(p * q);
+                    if exact_products {
+                        sum.add_products32(&vs[a], &ranges[a], &vs[b], &ranges[b]);
+                    } else {
+                        for (p, q) in vs[a][..n].iter().zip(&vs[b][..n]) {
+                            sum.add(p * q);
+                        }
                     }
                     s += 1;
                 }
