@@ -7,15 +7,18 @@
 //!
 //! A bin add per term is slow (a 128-bit read-modify-write, about 0.2 GiB/s of a Gram pass's
 //! input), so [`ExactSum::add_products32`] takes a block of products of f32 values at a time
-//! and splits each exactly in two on a grid set by a bound on the block's products: the high parts
-//! are multiples of one unit, the low parts of a unit 2^46 smaller, and each part's sum over
-//! a block is bounded by 2^53 of its unit, so plain f64 adds sum them exactly, in any order
-//! and in vector lanes. Two bin adds take the block; a product too small for the low grid
-//! takes its own. The total is the same integer as one add per term: the same
+//! and splits each exactly in two on a grid set by a bound on the block's products: the high
+//! parts are multiples of one unit, the low parts of a unit 2^46 smaller, and each part's sum
+//! over a block is bounded by 2^53 of its unit, so plain f64 adds sum them exactly, in any
+//! order and in vector lanes. Two bin adds take the block; a product too small for the low
+//! grid takes its own. The total is the same integer as one add per term: the same
 //! [`ExactSum::value`], to the bit.
 
 use crate::math::merge::BLOCK;
 use crate::math::simd;
+
+// The bounds of `add_products32` are for at most 256 products a block.
+const _: () = assert!(BLOCK <= 256);
 
 /// Windows of 32 exponents: 2048 biased exponents in 64 bins.
 const BINS: usize = 64;
@@ -57,10 +60,10 @@ impl ExactSum {
         self.bins[(e >> 5) as usize] += (magnitude ^ -negative) + negative;
     }
 
-    /// Adds a_e · b_e for every e of a block, where every a_e and b_e is an f32 value held
+    /// Adds a_i · b_i for every i of a block, where every a_i and b_i is an f32 value held
     /// as an f64 (a short block pads with zeros) and `ra`, `rb` are their [`Range32`]s.
     ///
-    /// Such products are exact in f64 with at most 48 significant bits, and |a_e b_e| ≤
+    /// Such products are exact in f64 with at most 48 significant bits, and |a_i b_i| ≤
     /// max|a| · max|b| < 2^(E + 1). Rounding a product to a multiple of u = 2^(E − 44) (adding
     /// and subtracting 1.5 · 2^(E + 8), whose ulp u is) splits it exactly into a high part, at
     /// most 2^(E + 1) = 2^45 u, and a low part, at most u/2 = 2^(E − 45). A product of at
@@ -84,27 +87,27 @@ impl ExactSum {
             self.not_finite = true;
             return;
         }
-        let Some((sigma, threshold)) = grid(ra, rb) else {
+        let bound = ra.max * rb.max;
+        if bound == 0.0 {
             return;
-        };
-        let [high, low] = if ra.min * rb.min >= threshold {
-            split_all(a, b, sigma)
+        }
+        let grid = Grid::below(bound);
+        // Where no product but zero can be under the threshold, nothing needs masking.
+        let split = if ra.min * rb.min >= grid.threshold {
+            split_all(a, b, &grid)
         } else {
-            let (mut high, mut low) = (0.0, 0.0);
+            split_masked(a, b, &grid)
+        };
+        self.add(split.high);
+        self.add(split.low);
+        if split.small {
             for (x, y) in a.iter().zip(b) {
                 let p = x * y;
-                if p.abs() >= threshold {
-                    let h = (p + sigma) - sigma;
-                    high += h;
-                    low += p - h;
-                } else if p != 0.0 {
+                if p.abs() < grid.threshold && p != 0.0 {
                     self.add(p);
                 }
             }
-            [high, low]
-        };
-        self.add(high);
-        self.add(low);
+        }
     }
 
     pub fn absorb(&mut self, other: &ExactSum) {
@@ -146,7 +149,9 @@ impl ExactSum {
 
 impl PartialEq for ExactSum {
     fn eq(&self, other: &ExactSum) -> bool {
-        self.not_finite == other.not_finite && carried(self.bins) == carried(other.bins)
+        // Not finite, the bins do not count (the block sums stop adding to them).
+        self.not_finite == other.not_finite
+            && (self.not_finite || carried(self.bins) == carried(other.bins))
     }
 }
 
@@ -154,7 +159,7 @@ impl Eq for ExactSum {}
 
 /// The range of a block of f32 values (held as f64s): what bounds their products in
 /// [`ExactSum::add_products32`].
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug)]
 pub struct Range32 {
     /// The largest |v| (when every v is finite).
     max: f64,
@@ -165,82 +170,108 @@ pub struct Range32 {
 
 impl Range32 {
     pub fn of(v: &[f64; BLOCK]) -> Range32 {
-        let [max, min] = range_bits(v);
+        // The bits of f32 magnitudes order as the magnitudes do, infinities and NaNs last.
+        let [max, min] = magnitude_bits(v);
         Range32 {
             max: f32::from_bits(max) as f64,
             min: f32::from_bits(min.wrapping_add(1)) as f64,
-            // Infinities and NaNs have the largest bits of |v|.
             finite: max < f32::INFINITY.to_bits(),
         }
     }
 }
 
-/// For blocks of ranges `ra` and `rb` (finite), 1.5 · 2^(E + 8) and 2^(E − 43) where 2^E ≤
-/// max|a| · max|b| < 2^(E + 1); None when that bound is zero (so is every product).
-fn grid(ra: &Range32, rb: &Range32) -> Option<(f64, f64)> {
-    let bound = ra.max * rb.max;
-    // A product of f32 values is a normal f64: the exponent field is E's, biased.
-    let e = (bound.to_bits() >> 52) & 0x7FF;
-    (bound != 0.0).then(|| {
-        (
-            f64::from_bits(((e + 8) << 52) | (1 << 51)),
-            f64::from_bits((e - 43) << 52),
-        )
-    })
+/// The split of a block whose products are below `bound` < 2^(E + 1) (see
+/// [`ExactSum::add_products32`]).
+struct Grid {
+    /// 1.5 · 2^(E + 8): adding and subtracting it rounds to a multiple of 2^(E − 44).
+    sigma: f64,
+    /// 2^(E − 43): the least product the split takes.
+    threshold: f64,
 }
 
-/// Lanes of the block kernels: eight f64, two AVX2 registers per sum, so that the adds of one
-/// do not wait on each other.
+impl Grid {
+    fn below(bound: f64) -> Grid {
+        // A product of f32 values is a normal f64 (2^-298 to 2^256): the exponent field is
+        // E's, biased, and e − 43, e + 8 stay in range.
+        let e = (bound.to_bits() >> 52) & 0x7FF;
+        Grid {
+            sigma: f64::from_bits(((e + 8) << 52) | (1 << 51)),
+            threshold: f64::from_bits((e - 43) << 52),
+        }
+    }
+}
+
+/// The sums of the high and the low parts of a block's products of at least the threshold,
+/// and whether a product below it is not zero. Each sum is exact, so the order of its adds
+/// does not matter and every copy of the kernel gives the same bits.
+struct Split {
+    high: f64,
+    low: f64,
+    small: bool,
+}
+
+/// f64 lanes of the AVX2 kernels: two registers per sum, so that the adds of one do not wait
+/// on each other.
+#[cfg(target_arch = "x86_64")]
 const LANES: usize = 8;
 
 simd::dispatch! {
-    /// The largest bits of |v| as an f32 and the smallest less one (wrapping: zero's is the
-    /// largest). The bits of magnitudes order as the magnitudes do.
-    fn range_bits(v: &[f64; BLOCK]) -> [u32; 2];
-    ["avx2"] => avx2::range_bits,
-    _ => range_bits_portable,
+    /// The largest bits of |v| taken as f32s, and the smallest less one: zero's bits less one
+    /// wrap to u32::MAX, so a zero is never the smallest.
+    fn magnitude_bits(v: &[f64; BLOCK]) -> [u32; 2];
+    ["avx2"] => avx2::magnitude_bits,
+    _ => magnitude_bits_portable,
 }
 
 #[inline(always)]
-fn range_bits_portable(v: &[f64; BLOCK]) -> [u32; 2] {
-    let (mut max, mut min) = ([0u32; LANES], [u32::MAX; LANES]);
-    for x in v.chunks_exact(LANES) {
-        for l in 0..LANES {
-            let bits = (x[l] as f32).to_bits() & 0x7FFF_FFFF;
-            max[l] = max[l].max(bits);
-            min[l] = min[l].min(bits.wrapping_sub(1));
-        }
-    }
-    [max.into_iter().max(), min.into_iter().min()].map(|m| m.expect("LANES > 0"))
+fn magnitude_bits_portable(v: &[f64; BLOCK]) -> [u32; 2] {
+    let bits = v.iter().map(|&x| (x as f32).to_bits() & 0x7FFF_FFFF);
+    let max = bits.clone().max().expect("BLOCK > 0");
+    [
+        max,
+        bits.map(|b| b.wrapping_sub(1)).min().expect("BLOCK > 0"),
+    ]
 }
 
 simd::dispatch! {
-    /// The sums of the high and the low parts of a block's products, every one of which is at
-    /// least the threshold of [`ExactSum::add_products32`] or zero. Each sum is exact, so the
-    /// order of its adds does not matter and every copy gives the same bits.
-    fn split_all(a: &[f64; BLOCK], b: &[f64; BLOCK], sigma: f64) -> [f64; 2];
-    ["avx2"] => avx2::split_all,
-    _ => split_all_portable,
+    /// [`split_portable`] where every product is zero or at least the threshold.
+    fn split_all(a: &[f64; BLOCK], b: &[f64; BLOCK], grid: &Grid) -> Split;
+    ["avx2"] => avx2::split::<false>,
+    _ => split_portable,
+}
+
+simd::dispatch! {
+    fn split_masked(a: &[f64; BLOCK], b: &[f64; BLOCK], grid: &Grid) -> Split;
+    ["avx2"] => avx2::split::<true>,
+    _ => split_portable,
 }
 
 #[inline(always)]
-fn split_all_portable(a: &[f64; BLOCK], b: &[f64; BLOCK], sigma: f64) -> [f64; 2] {
-    let (mut high, mut low) = (0.0, 0.0);
+fn split_portable(a: &[f64; BLOCK], b: &[f64; BLOCK], grid: &Grid) -> Split {
+    let mut s = Split {
+        high: 0.0,
+        low: 0.0,
+        small: false,
+    };
     for (x, y) in a.iter().zip(b) {
         let p = x * y;
-        let h = (p + sigma) - sigma;
-        high += h;
-        low += p - h;
+        if p.abs() >= grid.threshold {
+            let h = (p + grid.sigma) - grid.sigma;
+            s.high += h;
+            s.low += p - h;
+        } else {
+            s.small |= p != 0.0;
+        }
     }
-    [high, low]
+    s
 }
 
-/// The two kernels with AVX2 intrinsics: LLVM makes scalar code of the portable ones.
+/// The kernels with AVX2 intrinsics: LLVM makes scalar code of the portable ones.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{BLOCK, LANES};
+    use super::{Grid, Split, BLOCK, LANES};
 
     fn lanes(x: &[f64; BLOCK], i: usize) -> &[f64; 4] {
         x[i..i + 4].try_into().expect("BLOCK is a multiple of 8")
@@ -253,15 +284,22 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2")]
-    pub(super) fn range_bits(v: &[f64; BLOCK]) -> [u32; 2] {
-        let magnitude = _mm256_set1_epi32(0x7FFF_FFFF);
-        let one = _mm256_set1_epi32(1);
+    fn sum(v: [__m256d; 2]) -> f64 {
+        let mut x = [0.0f64; 4];
+        // SAFETY: `x` is 32 bytes, one unaligned 256-bit store.
+        unsafe { _mm256_storeu_pd(x.as_mut_ptr(), _mm256_add_pd(v[0], v[1])) };
+        x.iter().sum()
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn magnitude_bits(v: &[f64; BLOCK]) -> [u32; 2] {
+        let (magnitude, one) = (_mm256_set1_epi32(0x7FFF_FFFF), _mm256_set1_epi32(1));
         let (mut max, mut min) = (_mm256_setzero_si256(), _mm256_set1_epi32(-1));
         for i in (0..BLOCK).step_by(LANES) {
             let low = _mm256_cvtpd_ps(load(lanes(v, i)));
             let high = _mm256_cvtpd_ps(load(lanes(v, i + 4)));
-            let f = _mm256_set_m128(high, low);
-            let bits = _mm256_and_si256(_mm256_castps_si256(f), magnitude);
+            let bits = _mm256_castps_si256(_mm256_set_m128(high, low));
+            let bits = _mm256_and_si256(bits, magnitude);
             max = _mm256_max_epu32(max, bits);
             min = _mm256_min_epu32(min, _mm256_sub_epi32(bits, one));
         }
@@ -274,27 +312,39 @@ mod avx2 {
         [maxs.into_iter().max(), mins.into_iter().min()].map(|m| m.expect("8 lanes"))
     }
 
+    /// [`super::split_portable`]; with `MASKED` false, for blocks whose products are all zero
+    /// or at least the threshold (nothing to mask).
     #[target_feature(enable = "avx2")]
-    pub(super) fn split_all(a: &[f64; BLOCK], b: &[f64; BLOCK], sigma: f64) -> [f64; 2] {
-        let s = _mm256_set1_pd(sigma);
-        let zero = _mm256_setzero_pd();
-        let (mut high, mut low) = ([zero; 2], [zero; 2]);
+    pub(super) fn split<const MASKED: bool>(
+        a: &[f64; BLOCK],
+        b: &[f64; BLOCK],
+        grid: &Grid,
+    ) -> Split {
+        let (sigma, threshold) = (_mm256_set1_pd(grid.sigma), _mm256_set1_pd(grid.threshold));
+        let (sign, zero) = (_mm256_set1_pd(-0.0), _mm256_setzero_pd());
+        let (mut high, mut low, mut small) = ([zero; 2], [zero; 2], zero);
         for i in (0..BLOCK).step_by(LANES) {
             for h in 0..2 {
                 let at = i + 4 * h;
                 let p = _mm256_mul_pd(load(lanes(a, at)), load(lanes(b, at)));
-                let part = _mm256_sub_pd(_mm256_add_pd(p, s), s);
+                let mut part = _mm256_sub_pd(_mm256_add_pd(p, sigma), sigma);
+                let mut rest = _mm256_sub_pd(p, part);
+                if MASKED {
+                    let taken = _mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_andnot_pd(sign, p), threshold);
+                    part = _mm256_and_pd(taken, part);
+                    rest = _mm256_and_pd(taken, rest);
+                    let nonzero = _mm256_cmp_pd::<_CMP_NEQ_OQ>(p, zero);
+                    small = _mm256_or_pd(small, _mm256_andnot_pd(taken, nonzero));
+                }
                 high[h] = _mm256_add_pd(high[h], part);
-                low[h] = _mm256_add_pd(low[h], _mm256_sub_pd(p, part));
+                low[h] = _mm256_add_pd(low[h], rest);
             }
         }
-        let sum = |v: [__m256d; 2]| {
-            let mut x = [0.0f64; 4];
-            // SAFETY: `x` is 32 bytes, one unaligned 256-bit store.
-            unsafe { _mm256_storeu_pd(x.as_mut_ptr(), _mm256_add_pd(v[0], v[1])) };
-            x.iter().sum()
-        };
-        [sum(high), sum(low)]
+        Split {
+            high: sum(high),
+            low: sum(low),
+            small: _mm256_movemask_pd(small) != 0,
+        }
     }
 }
 
@@ -369,81 +419,106 @@ mod tests {
         s
     }
 
+    /// The block sum against the per-term one, and the kernels this CPU runs against the
+    /// portable ones.
+    /// Whether the block took the unmasked split.
+    fn check_block(a: &[f64; BLOCK], b: &[f64; BLOCK], what: &str) -> bool {
+        let (s, reference) = (blockwise(a, b), termwise(a, b));
+        assert_eq!(s.value().to_bits(), reference.value().to_bits(), "{what}");
+        assert_eq!(s, reference, "{what}");
+        // Absorbed into a running sum of other blocks, still the same total.
+        let mut twice = s.clone();
+        twice.absorb(&blockwise(b, a));
+        let mut both = reference.clone();
+        both.absorb(&termwise(b, a));
+        assert_eq!(twice.value().to_bits(), both.value().to_bits(), "{what}");
+        assert_eq!(magnitude_bits(a), magnitude_bits_portable(a));
+        let (ra, rb) = (Range32::of(a), Range32::of(b));
+        if !(ra.finite && rb.finite && ra.max * rb.max != 0.0) {
+            return false;
+        }
+        let grid = Grid::below(ra.max * rb.max);
+        let bits = |s: Split| [s.high.to_bits(), s.low.to_bits(), s.small as u64];
+        let portable = bits(split_portable(a, b, &grid));
+        assert_eq!(bits(split_masked(a, b, &grid)), portable, "{what}");
+        let unmasked = ra.min * rb.min >= grid.threshold;
+        if unmasked {
+            assert_eq!(bits(split_all(a, b, &grid)), portable, "{what}");
+        }
+        unmasked
+    }
+
+    /// An f32 of exponent 2^e and a significand drawn in [1 + lo, 1 + hi), as an f64.
+    fn significand_in(r: &mut Rng, e: i32, lo: f64, hi: f64) -> f64 {
+        let (lo, hi) = ((lo * 8388608.0) as u64, (hi * 8388608.0) as u64);
+        f32::from_bits((((127 + e) as u32) << 23) | (lo + r.below(hi - lo)) as u32) as f64
+    }
+
     #[test]
     fn a_block_of_products_sums_to_the_bit_what_one_add_per_term_does() {
         let mut r = Rng::new(11);
         // f32 values: normal, subnormal, zero, of both signs, spread within a block over 2^-s
-        // to 2^s (up to the whole range, so that many products fall below the low grid).
-        let mut f32_value = |spread: u64, subnormals: bool| -> f64 {
-            let v = match r.below(16) {
-                0 => 0.0,
-                1 if subnormals => f32::from_bits(r.below(0x7F_FFFF) as u32 + 1),
-                _ => {
-                    let scale = 2f64.powi(r.below(2 * spread + 1) as i32 - spread as i32);
-                    (r.normal() * scale) as f32
-                }
-            };
-            (if r.below(2) == 0 { v } else { -v }) as f64
-        };
-        // Without subnormals, the narrow spreads' blocks take the split of every product.
-        let mut splits = 0;
-        for (spread, subnormals) in [0, 4, 20, 60, 126]
+        // to 2^s (up to nearly the whole range, so that many products fall below the low grid).
+        // Without subnormals, the blocks of narrow spreads take the unmasked split.
+        let mut unmasked = [0, 0];
+        for (spread, subnormals) in [0, 4, 20, 60, 120]
             .into_iter()
             .flat_map(|s| [(s, false), (s, true)])
         {
-            for _ in 0..50 {
-                let a: [f64; BLOCK] = std::array::from_fn(|_| f32_value(spread, subnormals));
-                let b: [f64; BLOCK] = std::array::from_fn(|_| f32_value(spread, subnormals));
-                let s = blockwise(&a, &b);
-                let reference = termwise(&a, &b);
-                assert_eq!(
-                    s.value().to_bits(),
-                    reference.value().to_bits(),
-                    "spread {spread}"
-                );
-                assert_eq!(s, reference);
-                // The copies this CPU runs against the portable copies.
-                assert_eq!(range_bits(&a), range_bits_portable(&a));
-                let (ra, rb) = (Range32::of(&a), Range32::of(&b));
-                if let Some((sigma, threshold)) = grid(&ra, &rb) {
-                    if ra.min * rb.min >= threshold {
-                        let fast = split_all(&a, &b, sigma).map(f64::to_bits);
-                        assert_eq!(fast, split_all_portable(&a, &b, sigma).map(f64::to_bits));
-                        splits += 1;
+            let mut f32_value = || -> f64 {
+                let v = match r.below(16) {
+                    0 => 0.0,
+                    1 if subnormals => f32::from_bits(r.below(0x7F_FFFF) as u32 + 1),
+                    _ => {
+                        let scale = 2f64.powi(r.below(2 * spread + 1) as i32 - spread as i32);
+                        let v = r.normal() * scale;
+                        v.clamp(-f32::MAX as f64, f32::MAX as f64) as f32
                     }
-                }
-                // Absorbed into a running sum of other blocks, still the same total.
-                let mut twice = s.clone();
-                twice.absorb(&blockwise(&b, &a));
-                let mut both = reference.clone();
-                both.absorb(&termwise(&b, &a));
-                assert_eq!(twice.value().to_bits(), both.value().to_bits());
+                };
+                (if r.below(2) == 0 { v } else { -v }) as f64
+            };
+            for _ in 0..50 {
+                let a: [f64; BLOCK] = std::array::from_fn(|_| f32_value());
+                let b: [f64; BLOCK] = std::array::from_fn(|_| f32_value());
+                unmasked[check_block(&a, &b, &format!("spread {spread}")) as usize] += 1;
             }
         }
-        assert!(
-            splits >= 100,
-            "{splits} blocks took the split of every product"
-        );
-        // Products that cancel but for a few low bits, beside one far below the low grid.
+        assert!(unmasked[0] > 0 && unmasked[1] > 0, "{unmasked:?}");
+        for _ in 0..10 {
+            // The high parts at their bound: 256 products of one sign in [2^20, 2^22), whose
+            // sum needs all of 2^53 units of 2^(21 − 44).
+            let a: [f64; BLOCK] = std::array::from_fn(|_| significand_in(&mut r, 10, 0.0, 1.0));
+            let b: [f64; BLOCK] = std::array::from_fn(|_| significand_in(&mut r, 10, 0.0, 1.0));
+            assert!(check_block(&a, &b, "high parts at their bound"));
+            // Just under the threshold 2^(1 − 43) of a bound 1.9² (E = 1), 255 products of 48
+            // bits (significands multiplying to 2.75-2.97) whose low parts, taken into the
+            // split, would sum past 2^53 of their unit: they go one by one.
+            let mut a: [f64; BLOCK] =
+                std::array::from_fn(|_| significand_in(&mut r, -22, 0.6, 0.62));
+            let mut b: [f64; BLOCK] =
+                std::array::from_fn(|_| significand_in(&mut r, -22, 0.72, 0.83));
+            (a[0], b[0]) = (1.9f32 as f64, 1.9f32 as f64);
+            assert!(!check_block(&a, &b, "products under the threshold"));
+        }
+        // Products that cancel, beside one far below the low grid: 2^-149 · 2^-149 exactly.
         let mut a = [0.0f64; BLOCK];
         let mut b = [0.0f64; BLOCK];
         (a[0], b[0]) = (3.0e38f32 as f64, 1.5e37f32 as f64);
         (a[1], b[1]) = (-a[0], b[0]);
         (a[2], b[2]) = (1.0e-45f32 as f64, 1.0e-45f32 as f64);
-        (a[3], b[3]) = (1.0f32 as f64, (1.0f32 + f32::EPSILON) as f64);
-        let exact = 1.0e-45f32 as f64 * (1.0e-45f32 as f64) + (1.0 + f32::EPSILON as f64);
-        assert_eq!(blockwise(&a, &b).value(), exact);
-        // Not finite when a product is not.
+        assert_eq!(blockwise(&a, &b).value(), 2f64.powi(-298));
+        check_block(&a, &b, "cancelling");
+        // Not finite when a product is not, and equal to the per-term sum then.
         for bad in [f64::INFINITY, f64::NAN] {
             let mut c = a;
             c[7] = bad;
             assert!(blockwise(&c, &b).value().is_nan());
+            check_block(&c, &b, "not finite");
         }
         // All zeros: zero, and equal to an empty sum.
-        assert_eq!(
-            blockwise(&[0.0; BLOCK], &[-0.0; BLOCK]),
-            ExactSum::default()
-        );
+        let zero = blockwise(&[0.0; BLOCK], &[-0.0; BLOCK]);
+        assert_eq!(zero, ExactSum::default());
+        assert_eq!(zero.value().to_bits(), 0);
     }
 
     #[test]

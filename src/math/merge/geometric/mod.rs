@@ -51,7 +51,8 @@ mod rows;
 mod tests;
 
 pub use combine::combine_chunk;
-pub use exact::{ExactSum, Range32};
+pub use exact::ExactSum;
+use exact::Range32;
 pub use rows::{
     column_stride, combine_rows, merge_rows, model_stock_rows, nuslerp_rows, row_len, Lines,
     RowChunk, RowCoefficients, RowGram,
@@ -497,7 +498,7 @@ impl Gram {
         // The products of f32 values (every dtype but F64) are exact: whole blocks go to the
         // block sum, whose short last block reads zeros past n.
         let exact_products = dtype != FloatDtype::F64;
-        let mut ranges = vec![Range32::default(); self.m];
+        let mut ranges = Vec::with_capacity(self.m);
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
             if n < BLOCK {
@@ -531,9 +532,8 @@ impl Gram {
                 v += 1;
             }
             if exact_products {
-                for (r, v) in ranges.iter_mut().zip(&vs) {
-                    *r = Range32::of(v);
-                }
+                ranges.clear();
+                ranges.extend(vs.iter().map(Range32::of));
             }
             let mut s = 0;
             for a in 0..self.m {
