@@ -210,11 +210,6 @@ struct Split {
     small: bool,
 }
 
-/// f64 lanes of the AVX2 kernels: two registers per sum, so that the adds of one do not wait
-/// on each other.
-#[cfg(target_arch = "x86_64")]
-const LANES: usize = 8;
-
 simd::dispatch! {
     /// The largest bits of |v| taken as f32s, and the smallest less one: zero's bits less one
     /// wrap to u32::MAX, so a zero is never the smallest.
@@ -241,6 +236,8 @@ simd::dispatch! {
 }
 
 simd::dispatch! {
+    /// [`split_portable`] for any block: the products under the threshold masked out of the
+    /// sums and flagged in `small`.
     fn split_masked(a: &[f64; BLOCK], b: &[f64; BLOCK], grid: &Grid) -> Split;
     ["avx2"] => avx2::split::<true>,
     _ => split_portable,
@@ -271,7 +268,11 @@ fn split_portable(a: &[f64; BLOCK], b: &[f64; BLOCK], grid: &Grid) -> Split {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{Grid, Split, BLOCK, LANES};
+    use super::{Grid, Split, BLOCK};
+
+    /// f64 lanes a step: two registers per sum, so that the adds of one do not wait on each
+    /// other.
+    const LANES: usize = 8;
 
     fn lanes(x: &[f64; BLOCK], i: usize) -> &[f64; 4] {
         x[i..i + 4].try_into().expect("BLOCK is a multiple of 8")
@@ -421,7 +422,8 @@ mod tests {
 
     /// The block sum against the per-term one, and the kernels this CPU runs against the
     /// portable ones.
-    /// Whether the block took the unmasked split.
+    ///
+    /// Returns whether the block took the unmasked split.
     fn check_block(a: &[f64; BLOCK], b: &[f64; BLOCK], what: &str) -> bool {
         let (s, reference) = (blockwise(a, b), termwise(a, b));
         assert_eq!(s.value().to_bits(), reference.value().to_bits(), "{what}");
@@ -433,6 +435,7 @@ mod tests {
         both.absorb(&termwise(b, a));
         assert_eq!(twice.value().to_bits(), both.value().to_bits(), "{what}");
         assert_eq!(magnitude_bits(a), magnitude_bits_portable(a));
+        assert_eq!(magnitude_bits(b), magnitude_bits_portable(b));
         let (ra, rb) = (Range32::of(a), Range32::of(b));
         if !(ra.finite && rb.finite && ra.max * rb.max != 0.0) {
             return false;
@@ -500,6 +503,14 @@ mod tests {
             (a[0], b[0]) = (1.9f32 as f64, 1.9f32 as f64);
             assert!(!check_block(&a, &b, "products under the threshold"));
         }
+        // A product exactly at the threshold 2^(0 − 43) of a bound 1 is the split's, on both
+        // paths (the smallest values' product is the threshold, then one far under it).
+        let (mut a, mut b) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+        (a[0], b[0]) = (1.0, 1.0);
+        (a[1], b[1]) = (2f64.powi(-22), 2f64.powi(-21));
+        assert!(check_block(&a, &b, "at the threshold"));
+        (a[2], b[2]) = (2f64.powi(-30), 2f64.powi(-30));
+        assert!(!check_block(&a, &b, "at the threshold, masked"));
         // Products that cancel, beside one far below the low grid: 2^-149 · 2^-149 exactly.
         let mut a = [0.0f64; BLOCK];
         let mut b = [0.0f64; BLOCK];
