@@ -4,8 +4,8 @@
 //! L2-resident pieces over and over: the arithmetic alone)
 use codemerge::math::dtype::FloatDtype;
 use codemerge::math::merge::{
-    keep_threshold, merge_chunk, ChunkState, DareChunk, DareMask, DareNorms, Geometric, Gram,
-    Method, Sparsify, TaskVector,
+    combine_rows, keep_threshold, merge_chunk, ChunkState, DareChunk, DareMask, DareNorms,
+    Geometric, Gram, Lines, Method, RowChunk, RowGram, Sparsify, TaskVector,
 };
 
 /// This thread's CPU time: on a shared machine it varies less than the wall clock (time spent
@@ -169,6 +169,7 @@ fn main() {
         gib(t.elapsed().as_secs_f64(), n * 4 * 3)
     );
     let c = stock.coefficients(&gram.matrix(), &[1.0 / 3.0; 3]).unwrap();
+    let m = Method::Geometric(stock);
     let t = Instant::now();
     for _ in 0..reps {
         for r in pieces() {
@@ -178,7 +179,6 @@ fn main() {
                 geometric: Some(&c),
                 ..Default::default()
             };
-            let m = Method::Geometric(stock);
             merge_chunk(
                 FloatDtype::F32,
                 &m,
@@ -193,6 +193,48 @@ fn main() {
     }
     println!(
         "model_stock out   {:6.2} GiB/s of input",
+        gib(t.elapsed().as_secs_f64(), n * 4 * 3)
+    );
+    // Filter-wise model_stock's two passes, rows of 4,096 (a 4096 x 1024 projection's
+    // rows): each row's Gram sums in f64, then each element's row combination.
+    let rows = Geometric::ModelStockRows;
+    let lines = Lines::Rows(4096);
+    let mut total = vec![0.0; (n / 4096) * 6];
+    let t = Instant::now();
+    for _ in 0..reps {
+        for r in pieces() {
+            let ins: Vec<&[u8]> = refs[1..4].iter().map(|x| &x[r.clone()]).collect();
+            let mut rg = RowGram::new(rows.space(), 3, lines, (r.start / 4) as u64);
+            rg.feed(FloatDtype::F32, &ins, Some(&inputs[0][r])).unwrap();
+            rg.add_to(&mut total);
+        }
+    }
+    println!(
+        "filter_wise rows  {:6.2} GiB/s of input",
+        gib(t.elapsed().as_secs_f64(), n * 4 * 3)
+    );
+    let c = rows.row_coefficients(&total, &[1.0 / 3.0; 3]).unwrap();
+    let t = Instant::now();
+    for _ in 0..reps {
+        for r in pieces() {
+            let ins: Vec<&[u8]> = refs[1..4].iter().map(|x| &x[r.clone()]).collect();
+            let chunk = RowChunk {
+                coefficients: &c,
+                lines,
+                first: (r.start / 4) as u64,
+            };
+            combine_rows(
+                FloatDtype::F32,
+                chunk,
+                &ins,
+                Some(&inputs[0][r.clone()]),
+                &mut out[r],
+            )
+            .unwrap();
+        }
+    }
+    println!(
+        "filter_wise out   {:6.2} GiB/s of input",
         gib(t.elapsed().as_secs_f64(), n * 4 * 3)
     );
     // One histogram pass of the ties trim (the first: every element counted), as the server

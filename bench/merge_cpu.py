@@ -5,8 +5,8 @@
         [--repeats 5] [--only WORD,...] [--window SECONDS]
 
 For each round and each binary in turn: a fresh server (merge cache off) on a fresh data
-directory, a base and 6 entries of --mib MiB F32 each (4 tensors; entry = base + 1e-3 N(0, 1),
-the same seeded data for every binary), then --repeats merges of 5 per method through
+directory, a base and 6 entries of --mib MiB F32 each (4 tensors of rows of 1,024, for the
+per-row methods; entry = base + 1e-3 N(0, 1), the same seeded data for every binary), then --repeats merges of 5 per method through
 POST .../merge with the default selection (the top 5 by leverage, weighted by their scores;
 the same 5 for every binary, as the fingerprints are seeded), each read to the end. A merge's cost is the server's user + system
 CPU time over the request (/proc/PID/stat): on a shared machine it moves less than the wall
@@ -47,6 +47,10 @@ METHODS = [
     ("dare_linear density 0.3", {"method": "dare_linear", "density": 0.3, "seed": 1}),
     ("model_stock", {"method": "model_stock"}),
     ("karcher", {"method": "karcher"}),
+    ("model_stock filter_wise", {"method": "model_stock", "filter_wise": True}),
+    ("nuslerp per row", {"method": "nuslerp", "k": 2, "nuslerp_flatten": False}),
+    ("nuslerp per column", {"method": "nuslerp", "k": 2, "nuslerp_flatten": False,
+                            "nuslerp_row_wise": True}),
 ]
 
 
@@ -62,10 +66,10 @@ def session(binary, mib, methods, repeats, work, window=None):
         requests.put(url, json={"fingerprint_dim": 8}).raise_for_status()
         rng = np.random.default_rng(0)
         n = mib * 2**20 // 16
-        base = {f"t{j}": rng.standard_normal(n).astype(np.float32) for j in range(4)}
+        base = {f"t{j}": rng.standard_normal(n).astype(np.float32).reshape(-1, 1024) for j in range(4)}
         requests.put(f"{url}/base", data=save(base)).raise_for_status()
         for _ in range(6):
-            ck = save({k: v + 1e-3 * rng.standard_normal(n).astype(np.float32) for k, v in base.items()})
+            ck = save({k: v + 1e-3 * rng.standard_normal(v.shape).astype(np.float32) for k, v in base.items()})
             fp = json.dumps(rng.standard_normal(8).tolist())
             requests.post(f"{url}/entries", files={"checkpoint": ("c.safetensors", ck)},
                           data={"fingerprint": fp}).raise_for_status()

@@ -18,12 +18,19 @@
 //! that, too many for the exact accumulators. The sums are deterministic for a tensor's stored
 //! chunks; they round like any f64 dot product (relative error about 1e-16 times the vector's
 //! length).
+//!
+//! Each sum takes its products one at a time in flat order, and each output element its terms
+//! in the order b_r Θ0, c_r1 y_1, .., c_rK y_K: the kernels keep four sums in registers over a
+//! row's run of a block, take one set of coefficients per run, and count columns on instead
+//! of dividing, but the bytes are those of the one-add-per-element definition
+//! (`tests/row_order.rs` holds them to it to the bit): the kernels did not change a merge.
 
 use super::super::bits::{load_bits32, load_bits64, Bits};
 use super::super::BLOCK;
 use super::{model_stock_t, nuslerp_coefficients, Space};
 use crate::math::dtype::{encode, FloatDtype};
 use crate::math::MathError;
+use std::ops::Range;
 
 /// What a chunk of a per-row merge needs: every vector's coefficients
 /// ([`RowCoefficients`]), where the vectors lie, and the flat index of the piece's first
@@ -212,6 +219,9 @@ impl RowGram {
         let (mut raw, mut bs) = ([B::default(); BLOCK], [B::default(); BLOCK]);
         let mut ds = vec![[0.0f64; BLOCK]; self.k];
         let mut slot = [0usize; BLOCK];
+        let pairs: Vec<(usize, usize)> = (0..self.k)
+            .flat_map(|a| (a..self.k).map(move |b| (a, b)))
+            .collect();
         for start in (0..numel).step_by(BLOCK) {
             let n = BLOCK.min(numel - start);
             let bytes = start * size..(start + n) * size;
@@ -229,16 +239,22 @@ impl RowGram {
                 }
             }
             let first = self.next + start as u64;
-            for (e, slot) in slot[..n].iter_mut().enumerate() {
-                *slot = self.slot(first + e as u64) * p;
-            }
-            let mut s = 0;
-            for a in 0..self.k {
-                for b in a..self.k {
-                    for ((da, db), at) in ds[a][..n].iter().zip(&ds[b][..n]).zip(&slot[..n]) {
-                        self.sums[at + s] += da * db;
+            match self.lines {
+                Lines::Rows(len) => {
+                    for run in row_runs(first, n, len) {
+                        let at = self.slot(first + run.start as u64) * p;
+                        run_sums(&ds, &pairs, run, &mut self.sums[at..at + p]);
                     }
-                    s += 1;
+                }
+                Lines::Columns(stride) => {
+                    // Consecutive elements are in different columns (but for a wrap): one
+                    // add per product, into its column's sums.
+                    count_columns(&mut slot[..n], self.slot(first), stride, p);
+                    for (s, &(a, b)) in pairs.iter().enumerate() {
+                        for ((da, db), at) in ds[a][..n].iter().zip(&ds[b][..n]).zip(&slot[..n]) {
+                            self.sums[at + s] += da * db;
+                        }
+                    }
                 }
             }
         }
@@ -268,6 +284,67 @@ impl RowGram {
             }
         }
     }
+}
+
+/// The runs of a block of `n` elements, from flat index `first`, that lie in one row of
+/// `len`: ranges of the block's positions.
+fn row_runs(first: u64, n: usize, len: u64) -> impl Iterator<Item = Range<usize>> {
+    let mut e = 0;
+    std::iter::from_fn(move || {
+        let left = (len - (first + e as u64) % len).min((n - e) as u64) as usize;
+        let run = e..e + left;
+        e += left;
+        (!run.is_empty()).then_some(run)
+    })
+}
+
+/// `scale` times the column of each position of a block whose first is in `column`, of
+/// `stride` columns: counted on, wrapping, without a division per element.
+fn count_columns(out: &mut [usize], column: usize, stride: u64, scale: usize) {
+    let mut c = column;
+    for o in out {
+        *o = c * scale;
+        c += 1;
+        if c as u64 == stride {
+            c = 0;
+        }
+    }
+}
+
+/// Adds each pair's products over the block positions `run` (one row's) to its sum in `sums`
+/// (one per pair, in `pairs`' order). Each sum takes its products one by one in element order,
+/// as one add per element into memory would, to the bit; but four sums at a time in registers,
+/// so that the adds of one sum do not wait for each other's store.
+fn run_sums(ds: &[[f64; BLOCK]], pairs: &[(usize, usize)], run: Range<usize>, sums: &mut [f64]) {
+    let mut at = 0;
+    for group in pairs.chunks(4) {
+        let sums = &mut sums[at..at + group.len()];
+        match group {
+            [p0, p1, p2, p3] => sum_group(ds, [*p0, *p1, *p2, *p3], run.clone(), sums),
+            [p0, p1, p2] => sum_group(ds, [*p0, *p1, *p2], run.clone(), sums),
+            [p0, p1] => sum_group(ds, [*p0, *p1], run.clone(), sums),
+            [p0] => sum_group(ds, [*p0], run.clone(), sums),
+            _ => unreachable!("chunks of 1 to 4"),
+        }
+        at += group.len();
+    }
+}
+
+#[inline(always)]
+fn sum_group<const G: usize>(
+    ds: &[[f64; BLOCK]],
+    pairs: [(usize, usize); G],
+    run: Range<usize>,
+    sums: &mut [f64],
+) {
+    let cols = pairs.map(|(a, b)| (&ds[a][run.clone()], &ds[b][run.clone()]));
+    let mut acc: [f64; G] = std::array::from_fn(|j| sums[j]);
+    for e in 0..run.len() {
+        for (acc, (a, b)) in acc.iter_mut().zip(&cols) {
+            *acc += a[e] * b[e];
+        }
+    }
+    sums.copy_from_slice(&acc);
 }
 
 /// The Gram matrix accessor of each row of `total` (K(K + 1)/2 sums per row, as
@@ -398,32 +475,66 @@ fn rows_out<B: Bits>(
     let (coef, deltas) = (&r.coefficients.per_row, r.coefficients.deltas);
     let (mut x, mut b) = ([B::default(); BLOCK], [B::default(); BLOCK]);
     let mut merged = [0.0f64; BLOCK];
+    let mut ys = [0.0f64; BLOCK];
     let mut row = [0usize; BLOCK];
+    let mut runs = Vec::new();
     for start in (0..numel).step_by(BLOCK) {
         let n = BLOCK.min(numel - start);
         let bytes = start * size..(start + n) * size;
-        for (e, row) in row[..n].iter_mut().enumerate() {
-            *row = r.lines.index(r.first + (start + e) as u64) as usize * m;
+        let first = r.first + start as u64;
+        // Each element's coefficients: for rows, one set per run of the block; for columns,
+        // one per element.
+        runs.clear();
+        match r.lines {
+            Lines::Rows(len) => runs.extend(row_runs(first, n, len.max(1)).map(|run| {
+                let at = r.lines.index(first + run.start as u64) as usize * m;
+                (run, at)
+            })),
+            Lines::Columns(stride) => {
+                let column = r.lines.index(first) as usize;
+                count_columns(&mut row[..n], column, stride.max(1), m);
+            }
         }
         merged[..n].fill(0.0);
         if !base.is_empty() {
             load(&base[bytes.clone()], &mut b[..n]);
-            for ((v, b), row) in merged[..n].iter_mut().zip(&b[..n]).zip(&row[..n]) {
-                *v += coef[*row] * b.value();
+            for (y, b) in ys[..n].iter_mut().zip(&b[..n]) {
+                *y = b.value();
             }
+            add_scaled(&mut merged[..n], &ys[..n], &runs, &row[..n], coef, 0);
         }
         for (i, input) in inputs.iter().enumerate() {
             load(&input[bytes.clone()], &mut x[..n]);
-            for (e, (v, row)) in merged[..n].iter_mut().zip(&row[..n]).enumerate() {
-                let y = if deltas {
-                    x[e].delta(b[e]).0
-                } else {
-                    x[e].value()
-                };
-                *v += coef[row + 1 + i] * y;
+            for ((y, x), b) in ys[..n].iter_mut().zip(&x[..n]).zip(&b[..n]) {
+                *y = if deltas { x.delta(*b).0 } else { x.value() };
             }
+            add_scaled(&mut merged[..n], &ys[..n], &runs, &row[..n], coef, 1 + i);
         }
         encode(dtype, &merged[..n], &mut out[bytes]);
+    }
+}
+
+/// merged[e] += c · y[e], with c the coefficient `which` of element e's vector: one per run
+/// (`runs`, for rows: the block's positions and where the row's coefficients start), else one
+/// per element (`rows`).
+fn add_scaled(
+    merged: &mut [f64],
+    ys: &[f64],
+    runs: &[(Range<usize>, usize)],
+    rows: &[usize],
+    coef: &[f64],
+    which: usize,
+) {
+    if runs.is_empty() {
+        for ((v, y), row) in merged.iter_mut().zip(ys).zip(rows) {
+            *v += coef[row + which] * y;
+        }
+    }
+    for (run, at) in runs {
+        let c = coef[at + which];
+        for (v, y) in merged[run.clone()].iter_mut().zip(&ys[run.clone()]) {
+            *v += c * y;
+        }
     }
 }
 

@@ -7,6 +7,7 @@ use super::*;
 use crate::math::rng::Rng;
 
 mod columns;
+mod row_order;
 
 fn norm(v: &[f64]) -> f64 {
     v.iter().map(|x| x * x).sum::<f64>().sqrt()
