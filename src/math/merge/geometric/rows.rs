@@ -20,10 +20,12 @@
 //! length).
 //!
 //! Each sum takes its products one at a time in flat order, and each output element its terms
-//! in the order b_r Θ0, c_r1 y_1, .., c_rK y_K: the kernels keep four sums in registers over a
-//! row's run of a block, take one set of coefficients per run, and count columns on instead
-//! of dividing, but the bytes are those of the one-add-per-element definition
-//! (`tests/row_order.rs` holds them to it to the bit): the kernels did not change a merge.
+//! in the order b_r Θ0 (when there is a base), c_r1 y_1, .., c_rK y_K, from 0: for rows the
+//! kernels keep four sums in registers over a row's run of a block and take one set of
+//! coefficients per run; for columns they add each product into its column's sum and count
+//! the columns on instead of dividing (a single column, a 1-D tensor, is summed as a row).
+//! The bytes are those of the one-add-per-element definition (`tests/row_order.rs` holds them
+//! to it to the bit): the kernels did not change a merge.
 
 use super::super::bits::{load_bits32, load_bits64, Bits};
 use super::super::BLOCK;
@@ -240,6 +242,8 @@ impl RowGram {
             }
             let first = self.next + start as u64;
             match self.lines {
+                // One column: every element's products go to the one sum, as in a row.
+                Lines::Columns(1) => run_sums(&ds, &pairs, 0..n, &mut self.sums[..p]),
                 Lines::Rows(len) => {
                     for run in row_runs(first, n, len) {
                         let at = self.slot(first + run.start as u64) * p;
@@ -247,8 +251,8 @@ impl RowGram {
                     }
                 }
                 Lines::Columns(stride) => {
-                    // Consecutive elements are in different columns (but for a wrap): one
-                    // add per product, into its column's sums.
+                    // Consecutive elements are in different slots (the stride is over 1):
+                    // one add per product, into its slot's sums.
                     count_columns(&mut slot[..n], self.slot(first), stride, p);
                     for (s, &(a, b)) in pairs.iter().enumerate() {
                         for ((da, db), at) in ds[a][..n].iter().zip(&ds[b][..n]).zip(&slot[..n]) {
@@ -289,6 +293,7 @@ impl RowGram {
 /// The runs of a block of `n` elements, from flat index `first`, that lie in one row of
 /// `len`: ranges of the block's positions.
 fn row_runs(first: u64, n: usize, len: u64) -> impl Iterator<Item = Range<usize>> {
+    debug_assert!(len > 0);
     let mut e = 0;
     std::iter::from_fn(move || {
         let left = (len - (first + e as u64) % len).min((n - e) as u64) as usize;
@@ -298,9 +303,10 @@ fn row_runs(first: u64, n: usize, len: u64) -> impl Iterator<Item = Range<usize>
     })
 }
 
-/// `scale` times the column of each position of a block whose first is in `column`, of
-/// `stride` columns: counted on, wrapping, without a division per element.
+/// `scale` times the column (or slot) of each position of a block whose first is in
+/// `column`, of `stride`: counted on, wrapping, without a division per element.
 fn count_columns(out: &mut [usize], column: usize, stride: u64, scale: usize) {
+    debug_assert!(stride > 0 && (column as u64) < stride);
     let mut c = column;
     for o in out {
         *o = c * scale;
@@ -495,45 +501,53 @@ fn rows_out<B: Bits>(
                 count_columns(&mut row[..n], column, stride.max(1), m);
             }
         }
+        let spans = match r.lines {
+            Lines::Rows(_) => Spans::Runs(&runs),
+            Lines::Columns(_) => Spans::PerElement(&row[..n]),
+        };
         merged[..n].fill(0.0);
         if !base.is_empty() {
             load(&base[bytes.clone()], &mut b[..n]);
             for (y, b) in ys[..n].iter_mut().zip(&b[..n]) {
                 *y = b.value();
             }
-            add_scaled(&mut merged[..n], &ys[..n], &runs, &row[..n], coef, 0);
+            add_scaled(&mut merged[..n], &ys[..n], spans, coef, 0);
         }
         for (i, input) in inputs.iter().enumerate() {
             load(&input[bytes.clone()], &mut x[..n]);
             for ((y, x), b) in ys[..n].iter_mut().zip(&x[..n]).zip(&b[..n]) {
                 *y = if deltas { x.delta(*b).0 } else { x.value() };
             }
-            add_scaled(&mut merged[..n], &ys[..n], &runs, &row[..n], coef, 1 + i);
+            add_scaled(&mut merged[..n], &ys[..n], spans, coef, 1 + i);
         }
         encode(dtype, &merged[..n], &mut out[bytes]);
     }
 }
 
-/// merged[e] += c · y[e], with c the coefficient `which` of element e's vector: one per run
-/// (`runs`, for rows: the block's positions and where the row's coefficients start), else one
-/// per element (`rows`).
-fn add_scaled(
-    merged: &mut [f64],
-    ys: &[f64],
-    runs: &[(Range<usize>, usize)],
-    rows: &[usize],
-    coef: &[f64],
-    which: usize,
-) {
-    if runs.is_empty() {
-        for ((v, y), row) in merged.iter_mut().zip(ys).zip(rows) {
-            *v += coef[row + which] * y;
+/// Where a block's elements find their vector's coefficients in `per_row`.
+#[derive(Clone, Copy)]
+enum Spans<'a> {
+    /// Rows: per run of the block's positions in one row, where its coefficients start.
+    Runs(&'a [(Range<usize>, usize)]),
+    /// Columns: per element.
+    PerElement(&'a [usize]),
+}
+
+/// merged[e] += c · y[e], with c the coefficient `which` of element e's vector.
+fn add_scaled(merged: &mut [f64], ys: &[f64], spans: Spans, coef: &[f64], which: usize) {
+    match spans {
+        Spans::Runs(runs) => {
+            for (run, at) in runs {
+                let c = coef[at + which];
+                for (v, y) in merged[run.clone()].iter_mut().zip(&ys[run.clone()]) {
+                    *v += c * y;
+                }
+            }
         }
-    }
-    for (run, at) in runs {
-        let c = coef[at + which];
-        for (v, y) in merged[run.clone()].iter_mut().zip(&ys[run.clone()]) {
-            *v += c * y;
+        Spans::PerElement(rows) => {
+            for ((v, y), row) in merged.iter_mut().zip(ys).zip(rows) {
+                *v += coef[row + which] * y;
+            }
         }
     }
 }
